@@ -1,0 +1,1 @@
+"""dlolab backend: FastAPI app factory, routes, services, ORM, auth, storage."""

@@ -1,0 +1,1 @@
+"""dlolab workers: pure pipelines and the job entry points that run them."""

@@ -1,0 +1,1 @@
+"""DLO-WSL labelling pipelines: calibration, trajectory, projection, spline, correction, masks."""

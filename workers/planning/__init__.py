@@ -1,0 +1,1 @@
+"""Planning pipelines: perception, parameter estimation, action search, sessions."""

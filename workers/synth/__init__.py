@@ -1,0 +1,1 @@
+"""Synthetic scenes and DLO data for demos, tests and training."""

@@ -1,0 +1,1 @@
+"""Training CLIs that need the data generators."""

@@ -1,0 +1,97 @@
+"""The FastAPI app factory: create_app(settings) builds everything once per process."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from backend.errors import ServiceError
+from backend.runtime import Runtime, build_runtime
+from backend.settings import Settings
+
+log = logging.getLogger("dlolab.api")
+FRONTEND_DIR = Path(__file__).resolve().parents[1] / "frontend"
+API_PREFIX = "/api/v1"
+
+
+class BodyLimit:
+    """Reject request bodies over the limit with 413, by header or while streaming."""
+
+    def __init__(self, app: ASGIApp, *, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        length = headers.get(b"content-length")
+        too_large = JSONResponse(
+            {"detail": f"request body larger than {self.max_bytes} bytes"}, status_code=413
+        )
+        if length is not None and length.isdigit() and int(length) > self.max_bytes:
+            await too_large(scope, receive, send)
+            return
+        seen = 0
+
+        async def limited_receive() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _TooLarge()
+            return message
+
+        try:
+            await self.app(scope, limited_receive, send)
+        except _TooLarge:
+            await too_large(scope, receive, send)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ServiceError)
+    async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
+        headers = {"WWW-Authenticate": "Bearer"} if exc.status_code == 401 else None
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = []
+        for err in exc.errors():
+            item = {k: v for k, v in err.items() if k in ("loc", "msg", "type")}
+            errors.append(item)
+        return JSONResponse({"detail": errors}, status_code=422)
+
+
+def create_app(settings: Settings, *, runtime: Runtime | None = None) -> FastAPI:
+    """Build the API app for these settings (the runtime may be shared, e.g. in tests)."""
+    runtime = runtime or build_runtime(settings)
+    settings.ensure_dirs()
+    app = FastAPI(title="dlolab", version="0.1.0",
+                  description="Weakly supervised DLO labelling and manipulation planning")
+    app.state.runtime = runtime
+    _install_error_handlers(app)
+
+    from backend.routes import health, jobs, projects, users
+
+    routers: list[Any] = [health.router, users.router, projects.router, jobs.router]
+    for router in routers:
+        app.include_router(router, prefix=API_PREFIX)
+    if FRONTEND_DIR.is_dir():
+        app.mount("/", StaticFiles(directory=FRONTEND_DIR, html=True), name="frontend")
+    # Multipart framing adds a little to the file itself: allow for it.
+    app.add_middleware(BodyLimit, max_bytes=settings.max_upload_bytes + 64 * 1024)
+    return app

@@ -1,0 +1,188 @@
+"""Command line: `python -m backend.cli run|api|worker|viewer|migrate|create-user|create-token|seed-demo`."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from backend.settings import Settings
+
+log = logging.getLogger("dlolab.cli")
+
+
+def ensure_admin_token(settings: Settings) -> str:
+    """DLOLAB_ADMIN_TOKEN, or one generated once and kept in the data dir across restarts."""
+    if settings.admin_token:
+        return settings.admin_token
+    settings.ensure_dirs()
+    path = settings.data_dir / "admin_token"
+    if path.exists():
+        token = path.read_text().strip()
+        if token:
+            return token
+    token = "dlo_admin_" + secrets.token_urlsafe(24)
+    path.write_text(token + "\n")
+    path.chmod(0o600)
+    return token
+
+
+def cmd_migrate(settings: Settings) -> None:
+    """Apply migrations."""
+    from backend.migrate import upgrade
+
+    upgrade(settings)
+    print(f"database at head: {settings.resolved_database_url.split('@')[-1]}")
+
+
+def cmd_create_user(settings: Settings, name: str, role: str) -> None:
+    """Create a user and print their token once."""
+    from backend.db import make_engine, make_session_factory
+    from backend.services.users import add_user
+
+    factory = make_session_factory(make_engine(settings))
+    with factory() as session:
+        user, token = add_user(session, name=name, role=role)
+        print(f"user id={user.id} name={user.name} role={user.role}\ntoken: {token}")
+
+
+def cmd_create_token(settings: Settings, user_id: int) -> None:
+    """Print a new token for an existing user."""
+    from backend.auth import Principal
+    from backend.db import make_engine, make_session_factory
+    from backend.services.users import add_token
+
+    factory = make_session_factory(make_engine(settings))
+    with factory() as session:
+        token = add_token(session, Principal(None, "cli", "admin"), user_id=user_id)
+        print(f"token: {token}")
+
+
+def cmd_api(settings: Settings) -> None:
+    """Serve the API (uvicorn) on DLOLAB_API_PORT."""
+    import torch
+    import uvicorn
+
+    from backend.app import create_app
+
+    torch.set_num_threads(settings.torch_threads)
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.api_port, log_level="info")
+
+
+def cmd_viewer(settings: Settings) -> None:
+    """Serve the viser 3D view on DLOLAB_VIEWER_PORT."""
+    from backend.viewer import run_viewer
+
+    run_viewer(settings)
+
+
+def cmd_seed_demo(settings: Settings) -> None:
+    """Create the demo project (idempotent)."""
+    from backend.demo import seed_demo
+
+    seed_demo(settings)
+
+
+def cmd_run(settings: Settings) -> int:
+    """Migrate, seed the demo, then run API + worker + viewer until Ctrl-C."""
+    token = ensure_admin_token(settings)
+    cmd_migrate(settings)
+    env = dict(os.environ, DLOLAB_ADMIN_TOKEN=token, DLOLAB_DATA_DIR=str(settings.data_dir),
+               PYTHONUNBUFFERED="1")
+    py = sys.executable
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    for name, args in (("api", ["api"]), ("worker", ["worker"]), ("viewer", ["viewer"])):
+        procs[name] = subprocess.Popen([py, "-m", "backend.cli", *args], env=env)
+    seed = subprocess.Popen([py, "-m", "backend.cli", "seed-demo"], env=env)
+    base = f"http://{settings.host}:{settings.api_port}"
+    print(
+        "\n dlolab is starting\n"
+        f"   web page + API : {base}/  (docs {base}/docs, health {base}/api/v1/health)\n"
+        f"   3D viewer      : http://{settings.host}:{settings.viewer_port}/\n"
+        f"   data dir       : {settings.data_dir}\n"
+        f"   admin token    : {token}\n"
+        "   Ctrl-C stops everything.\n",
+        flush=True,
+    )
+    stopping = False
+
+    def _stop(*_: object) -> None:
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    code = 0
+    try:
+        while not stopping:
+            for name, proc in procs.items():
+                if proc.poll() is not None:
+                    print(f"{name} exited with {proc.returncode}; stopping", flush=True)
+                    code = proc.returncode or 1
+                    stopping = True
+            time.sleep(0.5)
+    finally:
+        for proc in [seed, *procs.values()]:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        deadline = time.time() + 15
+        for proc in [seed, *procs.values()]:
+            try:
+                proc.wait(timeout=max(deadline - time.time(), 0.1))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        print("dlolab stopped", flush=True)
+    return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    parser = argparse.ArgumentParser(prog="dlolab", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("run", help="migrate, seed, start API + worker + viewer")
+    sub.add_parser("api", help="serve the API")
+    w = sub.add_parser("worker", help="run a job worker")
+    w.add_argument("--workers", type=int, default=1)
+    sub.add_parser("viewer", help="serve the 3D viewer")
+    sub.add_parser("migrate", help="apply database migrations")
+    sub.add_parser("seed-demo", help="create the demo project if missing")
+    sub.add_parser("admin-token", help="print the admin token")
+    u = sub.add_parser("create-user", help="create a user and print their token")
+    u.add_argument("name")
+    u.add_argument("--role", choices=["admin", "annotator", "viewer"], default="annotator")
+    t = sub.add_parser("create-token", help="create another token for a user")
+    t.add_argument("user_id", type=int)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    settings = Settings()
+    if args.command == "run":
+        return cmd_run(settings)
+    if args.command == "api":
+        cmd_api(settings)
+    elif args.command == "worker":
+        from backend.worker import run_worker
+
+        run_worker(settings, workers=args.workers)
+    elif args.command == "viewer":
+        cmd_viewer(settings)
+    elif args.command == "migrate":
+        cmd_migrate(settings)
+    elif args.command == "seed-demo":
+        cmd_seed_demo(settings)
+    elif args.command == "admin-token":
+        print(ensure_admin_token(settings))
+    elif args.command == "create-user":
+        cmd_create_user(settings, args.name, args.role)
+    elif args.command == "create-token":
+        cmd_create_token(settings, args.user_id)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

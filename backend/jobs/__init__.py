@@ -1,0 +1,1 @@
+"""Jobs: the `jobs` table is the truth; huey only carries job ids to workers."""

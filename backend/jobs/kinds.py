@@ -1,0 +1,50 @@
+"""The job kinds a client may submit, each with the pydantic model of its options."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from backend.errors import Unprocessable
+from backend.schemas import SleepJobParams
+
+
+class LabelJobParams(BaseModel):
+    """`label`: project every instance into every image, correct, and make the masks."""
+
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["label"]
+    correction: Literal["cnn", "none"] = "cnn"
+    image_ids: list[int] | None = Field(default=None, description="only these images")
+    refine: bool = Field(default=True, description="multi-view refinement (with cnn)")
+
+
+class EvaluateJobParams(BaseModel):
+    """`evaluate`: IoU per image and instance of the current masks against imported ground truth."""
+
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["evaluate"]
+
+
+PROJECT_JOB_KINDS: dict[str, type[BaseModel]] = {
+    "sleep": SleepJobParams,
+    "label": LabelJobParams,
+    "evaluate": EvaluateJobParams,
+}
+
+
+def parse_job_params(body: dict[str, Any], kinds: dict[str, type[BaseModel]]) -> dict[str, Any]:
+    """Validate a job request against its kind's model; 422 naming the bad field."""
+    kind = body.get("kind")
+    if kind not in kinds:
+        raise Unprocessable([{"loc": ["body", "kind"], "type": "value_error",
+                              "msg": f"unknown job kind {kind!r}; one of {sorted(kinds)}"}])
+    try:
+        params = kinds[kind].model_validate(body)
+    except ValidationError as exc:
+        raise Unprocessable([
+            {"loc": ["body", *map(str, e["loc"])], "msg": e["msg"], "type": e["type"]}
+            for e in exc.errors()
+        ]) from exc
+    return params.model_dump()

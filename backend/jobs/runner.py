@@ -1,0 +1,194 @@
+"""Running one job in a worker: claim, heartbeat, progress, cancel, result; and the reaper."""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import timedelta
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy import select, update
+
+from backend.orm import Job, utcnow
+
+if TYPE_CHECKING:
+    from backend.runtime import Runtime
+
+log = logging.getLogger("dlolab.jobs")
+
+Handler = Callable[["JobContext"], dict[str, Any]]
+HANDLERS: dict[str, Handler] = {}
+
+
+def register(kind: str) -> Callable[[Handler], Handler]:
+    """Register the handler that runs jobs of `kind`."""
+
+    def deco(fn: Handler) -> Handler:
+        HANDLERS[kind] = fn
+        return fn
+
+    return deco
+
+
+class JobCancelled(Exception):
+    """Raised inside a handler when someone cancelled its job."""
+
+
+class JobInputError(Exception):
+    """A job whose inputs are unusable: fails at once, without retries."""
+
+
+def worker_id() -> str:
+    """host:pid of this process."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+@dataclass
+class JobContext:
+    """What a handler gets: its job's parameters and a way to report progress."""
+
+    runtime: Runtime
+    job_id: int
+    kind: str
+    project_id: int | None
+    params: dict[str, Any]
+    attempt: int
+
+    def progress(self, fraction: float, message: str = "") -> None:
+        """Store progress (0..1) on the job row; raises JobCancelled if it was cancelled."""
+        fraction = float(min(max(fraction, 0.0), 1.0))
+        with self.runtime.session_factory.begin() as s:
+            s.execute(
+                update(Job)
+                .where(Job.id == self.job_id)
+                .values(progress=fraction, message=message, heartbeat_at=utcnow())
+            )
+            cancelled = s.execute(
+                select(Job.cancel_requested).where(Job.id == self.job_id)
+            ).scalar_one()
+        if cancelled:
+            raise JobCancelled()
+
+    def check_cancelled(self) -> None:
+        """Raise JobCancelled when the job was cancelled."""
+        with self.runtime.session_factory() as s:
+            if s.execute(select(Job.cancel_requested).where(Job.id == self.job_id)).scalar_one():
+                raise JobCancelled()
+
+
+def _heartbeat(runtime: Runtime, job_id: int, stop: threading.Event) -> None:
+    while not stop.wait(runtime.settings.job_heartbeat_s):
+        try:
+            with runtime.session_factory.begin() as s:
+                s.execute(
+                    update(Job)
+                    .where(Job.id == job_id, Job.status == "running")
+                    .values(heartbeat_at=utcnow())
+                )
+        except Exception:  # noqa: BLE001 - a missed beat is retried next period
+            log.exception("job.heartbeat_failed job_id=%s", job_id)
+
+
+def _finish(runtime: Runtime, job_id: int, **values: Any) -> None:
+    with runtime.session_factory.begin() as s:
+        s.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.status == "running")
+            .values(finished_at=utcnow(), **values)
+        )
+
+
+def execute_job(runtime: Runtime, job_id: int) -> None:
+    """Claim the job (only a queued one), run its handler, and record how it ended."""
+    import backend.jobs.handlers  # noqa: F401 - registers the handlers
+
+    with runtime.session_factory.begin() as s:
+        claimed = s.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.status == "queued", Job.cancel_requested.is_(False))
+            .values(
+                status="running",
+                attempts=Job.attempts + 1,
+                started_at=utcnow(),
+                heartbeat_at=utcnow(),
+                worker=worker_id(),
+            )
+        ).rowcount
+        job = s.get(Job, job_id)
+        if not claimed or job is None:
+            log.info("job.skip job_id=%s (not queued)", job_id)
+            return
+        ctx = JobContext(
+            runtime=runtime,
+            job_id=job.id,
+            kind=job.kind,
+            project_id=job.project_id,
+            params=dict(job.params or {}),
+            attempt=job.attempts,
+        )
+    handler = HANDLERS.get(ctx.kind)
+    if handler is None:
+        _finish(runtime, job_id, status="failed", error=f"unknown job kind {ctx.kind!r}")
+        return
+    stop = threading.Event()
+    beat = threading.Thread(target=_heartbeat, args=(runtime, job_id, stop), daemon=True)
+    beat.start()
+    t0 = time.perf_counter()
+    log.info("job.started job_id=%s kind=%s attempt=%s", job_id, ctx.kind, ctx.attempt)
+    try:
+        result = handler(ctx)
+    except JobCancelled:
+        _finish(runtime, job_id, status="cancelled", message="cancelled")
+        log.info("job.cancelled job_id=%s", job_id)
+    except Exception as exc:  # noqa: BLE001 - any handler failure is the job's failure
+        log.exception("job.failed job_id=%s", job_id)
+        _finish(runtime, job_id, status="failed", error=f"{type(exc).__name__}: {exc}")
+    else:
+        _finish(runtime, job_id, status="succeeded", progress=1.0, result=result or {})
+        log.info("job.finished job_id=%s seconds=%.2f", job_id, time.perf_counter() - t0)
+    finally:
+        stop.set()
+
+
+def reap_stale_jobs(runtime: Runtime) -> list[int]:
+    """Re-queue (bounded) or fail running jobs whose worker stopped beating; returns re-queued ids."""
+    stale_before = utcnow() - timedelta(seconds=runtime.settings.job_stale_s)
+    requeued: list[int] = []
+    with runtime.session_factory.begin() as s:
+        rows = s.execute(
+            select(Job.id, Job.attempts, Job.max_attempts, Job.worker, Job.cancel_requested).where(
+                Job.status == "running", Job.heartbeat_at < stale_before
+            )
+        ).all()
+        for job_id, attempts, max_attempts, worker, cancel in rows:
+            base = (Job.id == job_id, Job.status == "running", Job.heartbeat_at < stale_before)
+            lost = f"worker {worker} stopped (no heartbeat for {runtime.settings.job_stale_s:g} s)"
+            if cancel:
+                s.execute(update(Job).where(*base).values(status="cancelled", finished_at=utcnow()))
+            elif attempts < max_attempts:
+                n = s.execute(
+                    update(Job)
+                    .where(*base)
+                    .values(status="queued", message=f"retrying: {lost}", heartbeat_at=None)
+                ).rowcount
+                if n:
+                    requeued.append(job_id)
+            else:
+                s.execute(
+                    update(Job)
+                    .where(*base)
+                    .values(
+                        status="failed",
+                        finished_at=utcnow(),
+                        error=f"{lost}; gave up after {attempts} attempts",
+                    )
+                )
+    for job_id in requeued:
+        log.warning("job.requeued job_id=%s", job_id)
+        runtime.enqueue(job_id)
+    return requeued

@@ -1,0 +1,1 @@
+"""Use cases: take the session first, keyword-only arguments, never import fastapi."""

@@ -1,0 +1,78 @@
+"""Jobs: create (row first, then the queue message), read, list, cancel."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+
+from backend.auth import Principal, get_project_for
+from backend.errors import Conflict, NotFound
+from backend.orm import Job, utcnow
+from backend.runtime import Runtime
+from backend.services.common import paginate
+
+log = logging.getLogger("dlolab.jobs")
+
+
+class QueueUnavailable(Exception):
+    """The queue did not take the message (the job row is marked failed)."""
+
+
+def submit_job(session: Session, runtime: Runtime, *, kind: str, params: dict[str, Any],
+               project_id: int | None, created_by: int | None) -> Job:
+    """Write the job row, commit, then enqueue its id; a lost enqueue fails the row visibly."""
+    job = Job(kind=kind, params=params, project_id=project_id, created_by=created_by,
+              status="queued", max_attempts=runtime.settings.job_max_attempts)
+    session.add(job)
+    session.commit()
+    try:
+        runtime.enqueue(job.id)
+    except Exception as exc:  # noqa: BLE001 - any broker failure
+        log.exception("job.enqueue_failed job_id=%s", job.id)
+        job.status = "failed"
+        job.error = f"queue unavailable: {exc}"
+        job.finished_at = utcnow()
+        session.commit()
+        raise QueueUnavailable(str(exc)) from exc
+    return job
+
+
+def get_job_for(session: Session, principal: Principal, *, job_id: int, write: bool = False) -> Job:
+    """A job the caller may see: through its project, or their own project-less job."""
+    job = session.get(Job, job_id)
+    if job is None:
+        raise NotFound(f"job {job_id} not found")
+    if job.project_id is not None:
+        get_project_for(session, principal, job.project_id, write=write)
+    elif not principal.is_admin and job.created_by != principal.user_id:
+        raise NotFound(f"job {job_id} not found")
+    return job
+
+
+def list_project_jobs(session: Session, principal: Principal, *, project_id: int, offset: int,
+                      limit: int, kind: str | None = None) -> dict[str, Any]:
+    """Jobs of a project, newest first."""
+    get_project_for(session, principal, project_id)
+    stmt = select(Job).where(Job.project_id == project_id).order_by(Job.id.desc())
+    if kind:
+        stmt = stmt.where(Job.kind == kind)
+    return paginate(session, stmt, offset=offset, limit=limit)
+
+
+def cancel_job(session: Session, principal: Principal, *, job_id: int) -> Job:
+    """Cancel a queued job at once; a running one stops at its next progress report."""
+    job = get_job_for(session, principal, job_id=job_id, write=True)
+    if job.status in ("succeeded", "failed", "cancelled"):
+        raise Conflict(f"job {job_id} already {job.status}")
+    session.execute(update(Job).where(Job.id == job_id).values(cancel_requested=True))
+    session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.status == "queued")
+        .values(status="cancelled", finished_at=utcnow(), message="cancelled before start")
+    )
+    session.commit()
+    session.refresh(job)
+    return job

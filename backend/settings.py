@@ -1,0 +1,60 @@
+"""Process settings: the environment variables of CONTRACT section 4, built once at the edge."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Everything a dlolab process is configured with; build it once and pass it down."""
+
+    model_config = SettingsConfigDict(env_prefix="DLOLAB_", env_file=None, extra="ignore")
+
+    data_dir: Path = Path("./var")
+    database_url: str | None = Field(default=None, validation_alias="DATABASE_URL")
+    broker_url: str | None = None
+    admin_token: str | None = None
+    host: str = "127.0.0.1"
+    api_port: int = 8000
+    viewer_port: int = 8080
+    max_upload_bytes: int = 50 * 1024 * 1024
+    max_image_pixels: int = 40_000_000
+    queue_name: str = "dlolab"
+    job_heartbeat_s: float = 2.0
+    job_stale_s: float = 30.0
+    job_max_attempts: int = 3
+    reaper_interval_s: float = 5.0
+    torch_threads: int = 1
+
+    @field_validator("data_dir")
+    @classmethod
+    def _absolute(cls, value: Path) -> Path:
+        return value.expanduser().resolve()
+
+    @property
+    def resolved_database_url(self) -> str:
+        """The SQLAlchemy URL: DATABASE_URL, or a SQLite file in the data dir."""
+        if self.database_url:
+            url = self.database_url
+            if url.startswith("postgres://"):
+                url = "postgresql://" + url[len("postgres://") :]
+            return url
+        return f"sqlite:///{self.data_dir / 'dlolab.db'}"
+
+    @property
+    def images_dir(self) -> Path:
+        """Where uploaded image bytes live (content-addressed)."""
+        return self.data_dir / "images"
+
+    @property
+    def queue_path(self) -> Path:
+        """The embedded huey SQLite queue file."""
+        return self.data_dir / "queue.db"
+
+    def ensure_dirs(self) -> None:
+        """Create the data directories."""
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.images_dir.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,52 @@
+"""The worker process: a huey consumer plus the reaper of jobs whose worker died."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+
+from backend.jobs.runner import reap_stale_jobs
+from backend.runtime import Runtime, build_runtime
+from backend.settings import Settings
+
+log = logging.getLogger("dlolab.worker")
+
+
+def _reaper_loop(runtime: Runtime, stop: threading.Event) -> None:
+    while True:
+        try:
+            reap_stale_jobs(runtime)
+        except Exception:  # noqa: BLE001 - the reaper must outlive a database hiccup
+            log.exception("reaper.failed")
+        if stop.wait(runtime.settings.reaper_interval_s):
+            return
+
+
+def run_worker(settings: Settings, *, workers: int = 1) -> None:
+    """Consume jobs until interrupted (SIGINT/SIGTERM stop it gracefully)."""
+    import torch
+
+    torch.set_num_threads(settings.torch_threads)
+    runtime = build_runtime(settings)
+    stop = threading.Event()
+    threading.Thread(target=_reaper_loop, args=(runtime, stop), daemon=True).start()
+    consumer = runtime.huey.create_consumer(workers=workers, worker_type="thread", periodic=False)
+    log.info("worker.started queue=%s storage=%s", settings.queue_name, type(runtime.huey).__name__)
+    try:
+        consumer.run()
+    finally:
+        stop.set()
+
+
+def main(argv: list[str] | None = None) -> None:
+    """CLI entry: python -m backend.worker [--workers N]."""
+    parser = argparse.ArgumentParser(description="dlolab job worker")
+    parser.add_argument("--workers", type=int, default=1)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    run_worker(Settings(), workers=args.workers)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,68 @@
+# dlolab on PostgreSQL + Redis: the same commands `make run` starts, with the environment switched.
+# Scale workers with `docker compose up --scale worker=4`.
+x-dlolab: &dlolab
+  image: dlolab:latest
+  build: .
+  working_dir: /app
+  environment: &env
+    DATABASE_URL: postgresql+psycopg2://dlolab:dlolab@postgres:5432/dlolab
+    DLOLAB_BROKER_URL: redis://redis:6379/0
+    DLOLAB_DATA_DIR: /data
+    DLOLAB_HOST: 0.0.0.0
+    DLOLAB_ADMIN_TOKEN: ${DLOLAB_ADMIN_TOKEN:-change-me}
+  volumes:
+    - dlolab-data:/data
+  depends_on:
+    postgres:
+      condition: service_healthy
+    redis:
+      condition: service_started
+
+services:
+  migrate:
+    <<: *dlolab
+    command: [".venv/bin/python", "-m", "backend.cli", "migrate"]
+    restart: "no"
+
+  api:
+    <<: *dlolab
+    command: [".venv/bin/python", "-m", "backend.cli", "api"]
+    ports:
+      - "8000:8000"
+
+  worker:
+    <<: *dlolab
+    command: [".venv/bin/python", "-m", "backend.cli", "worker"]
+
+  viewer:
+    <<: *dlolab
+    command: [".venv/bin/python", "-m", "backend.cli", "viewer"]
+    environment:
+      <<: *env
+      DLOLAB_VIEWER_PORT: "8080"
+    ports:
+      - "8080:8080"
+
+  postgres:
+    image: postgres:15
+    environment:
+      POSTGRES_USER: dlolab
+      POSTGRES_PASSWORD: dlolab
+      POSTGRES_DB: dlolab
+    volumes:
+      - pg-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U dlolab"]
+      interval: 2s
+      retries: 30
+
+  redis:
+    image: redis:7
+    command: ["redis-server", "--appendonly", "yes"]
+    volumes:
+      - redis-data:/data
+
+volumes:
+  dlolab-data:
+  pg-data:
+  redis-data:

@@ -1,0 +1,193 @@
+"""Column-wise DLO centreline corrector (DLO-WSL sec. 2.4): a compact CNN, imports nothing of ours.
+
+Input: a batch of crops (B, 3, S, S) float32, normalised per crop (see `normalise_crops`), cut around
+a labelled point and rotated by the local tangent so that the DLO runs vertically (crop row axis =
+DLO tangent). Output: (B, S) logits, one per crop column: the (softmax) probability that the column
+holds the DLO centreline at the centre row. `decode_columns` turns logits into a sub-pixel column
+(soft-argmax around the peak) and a confidence (peak probability mass).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "corrector.pt"
+MODEL_NAME = "dlolab-column-corrector"
+
+
+@dataclasses.dataclass(frozen=True)
+class CorrectorConfig:
+    """Architecture and crop geometry of the corrector (stored in every checkpoint)."""
+
+    crop_size: int = 48  # crop side in crop pixels (rows = along the DLO, cols = across)
+    window_factor: float = 8.0  # source window side = clamp(window_factor * width_px)
+    window_min_px: float = 32.0
+    window_max_px: float = 192.0
+    channels: tuple[int, ...] = (16, 32, 64, 96)
+    version: int = 1
+
+    def window_px(self, width_px: Any) -> Any:
+        """Source-image window side (px) for DLO width(s) `width_px` (px); works on floats/arrays."""
+        w = width_px * self.window_factor
+        try:
+            return min(max(float(w), self.window_min_px), self.window_max_px)
+        except TypeError:
+            return w.clip(self.window_min_px, self.window_max_px)
+
+
+def _conv_block(c_in: int, c_out: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, padding=1, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(c_out, c_out, 3, padding=1, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+class _Conv1dBlock(nn.Sequential):
+    def __init__(self, c_in: int, c_out: int) -> None:
+        super().__init__(
+            nn.Conv1d(c_in, c_out, 3, padding=1, bias=False),
+            nn.BatchNorm1d(c_out),
+            nn.ReLU(inplace=True),
+        )
+
+
+class ColumnCorrector(nn.Module):
+    """2D encoder (4 scales) -> row-attention pooling -> 1D decoder with skips -> (B, S) column logits."""
+
+    def __init__(self, config: CorrectorConfig) -> None:
+        super().__init__()
+        self.config = config
+        ch = list(config.channels)
+        self.enc = nn.ModuleList()
+        c_prev = 3
+        for c in ch:
+            self.enc.append(_conv_block(c_prev, c))
+            c_prev = c
+        # Per-scale row weights: which rows matter (centre rows most, learned), softmax over rows.
+        self.row_logits = nn.ParameterList(
+            [nn.Parameter(torch.zeros(config.crop_size // (2**i))) for i in range(len(ch))]
+        )
+        self.dec = nn.ModuleList()
+        for i in range(len(ch) - 1, 0, -1):
+            self.dec.append(_Conv1dBlock(ch[i] + ch[i - 1], ch[i - 1]))
+        self.head = nn.Sequential(_Conv1dBlock(ch[0], ch[0]), nn.Conv1d(ch[0], 1, 1))
+
+    def _pool_rows(self, f: torch.Tensor, i: int) -> torch.Tensor:
+        w = torch.softmax(self.row_logits[i], dim=0)  # (H,)
+        return torch.einsum("bchw,h->bcw", f, w)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S, S) normalised crops -> (B, S) column logits."""
+        feats = []
+        f = x
+        for i, block in enumerate(self.enc):
+            if i > 0:
+                f = F.max_pool2d(f, 2)
+            f = block(f)
+            feats.append(self._pool_rows(f, i))
+        g = feats[-1]
+        for j, block in enumerate(self.dec):
+            skip = feats[-2 - j]
+            g = F.interpolate(g, size=skip.shape[-1], mode="linear", align_corners=False)
+            g = block(torch.cat([g, skip], dim=1))
+        return self.head(g)[:, 0, :]
+
+
+def build_corrector(config: CorrectorConfig | None = None) -> ColumnCorrector:
+    """A fresh (randomly initialised) corrector network for `config` (default CorrectorConfig())."""
+    config = config or CorrectorConfig()
+    if config.crop_size % (2 ** (len(config.channels) - 1)) != 0:
+        raise ValueError("config: crop_size must be divisible by 2**(len(channels)-1)")
+    return ColumnCorrector(config)
+
+
+def normalise_crops(crops: torch.Tensor) -> torch.Tensor:
+    """(B, 3, S, S) float in [0, 255] -> per-crop, per-channel zero-mean, crop-std-scaled float32."""
+    x = crops.float()
+    mean = x.mean(dim=(2, 3), keepdim=True)
+    std = x.std(dim=(1, 2, 3), keepdim=True).clamp_min(4.0)
+    return (x - mean) / std
+
+
+def decode_columns(logits: torch.Tensor, *, radius: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, S) logits -> (B,) sub-pixel column (crop px, 0 = first column centre), (B,) confidence in [0, 1].
+
+    Soft-argmax of the softmax in a +-radius window around the arg-max; the confidence is the
+    probability mass in that window.
+    """
+    p = torch.softmax(logits.float(), dim=-1)
+    s = p.shape[-1]
+    idx = p.argmax(dim=-1)
+    offs = torch.arange(-radius, radius + 1, device=p.device)
+    cols = (idx[:, None] + offs[None, :]).clamp(0, s - 1)
+    pw = torch.gather(p, 1, cols)
+    # columns clamped at the border would be counted twice: mask them out
+    valid = ((idx[:, None] + offs[None, :]) >= 0) & ((idx[:, None] + offs[None, :]) <= s - 1)
+    pw = pw * valid
+    mass = pw.sum(dim=-1)
+    col = (pw * cols.float()).sum(dim=-1) / mass.clamp_min(1e-9)
+    return col, mass
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def save_checkpoint(
+    net: ColumnCorrector, path: str | Path, *, manifest: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Save weights + config to `path` (.pt) and a manifest JSON beside it (.json); returns the manifest."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().half() if v.is_floating_point() else v.cpu()
+             for k, v in net.state_dict().items()}
+    cfg = dataclasses.asdict(net.config)
+    torch.save({"config": cfg, "state_dict": state, "model_name": MODEL_NAME}, path)
+    man = dict(manifest or {})
+    man.update(
+        {
+            "model_name": MODEL_NAME,
+            "config": cfg,
+            "weights_file": path.name,
+            "weights_bytes": path.stat().st_size,
+            "weights_sha256": _sha256(path),
+            "n_parameters": int(sum(p.numel() for p in net.parameters())),
+        }
+    )
+    path.with_suffix(".json").write_text(json.dumps(man, indent=2, sort_keys=True))
+    return man
+
+
+def load_corrector(path: str | Path = DEFAULT_WEIGHTS) -> tuple[ColumnCorrector, dict[str, Any]]:
+    """Load a checkpoint -> (net in eval mode, float32, CPU; manifest dict with weights_sha256)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"path: no corrector checkpoint at {path}")
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    cfg = dict(ck["config"])
+    cfg["channels"] = tuple(cfg["channels"])
+    net = build_corrector(CorrectorConfig(**cfg))
+    net.load_state_dict({k: v.float() if v.is_floating_point() else v
+                         for k, v in ck["state_dict"].items()})
+    net.eval()
+    man_path = path.with_suffix(".json")
+    manifest: dict[str, Any] = json.loads(man_path.read_text()) if man_path.is_file() else {}
+    manifest["weights_sha256"] = _sha256(path)
+    manifest.setdefault("model_name", ck.get("model_name", MODEL_NAME))
+    return net, manifest

@@ -1,0 +1,386 @@
+"""CNN-based centreline correction of projected / clicked DLO keypoints (DLO-WSL sec. 2.4).
+
+`CnnCorrector(net)(image, centreline_px, width_px) -> (centreline_px, width_px, confidence)`:
+densify the (spline) centreline, cut tangent-aligned crops around every sample point (the DLO runs
+vertically in the crop), let the column network predict where the centreline crosses the centre
+row, move every point along its normal by that offset (low-confidence / inconsistent points keep
+their position), iterate, smooth + resample, and extend both ends while the network stays confident.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from models.corrector import (
+    DEFAULT_WEIGHTS,
+    ColumnCorrector,
+    CorrectorConfig,
+    decode_columns,
+    load_corrector,
+    normalise_crops,
+)
+
+__all__ = [
+    "CnnCorrector",
+    "extract_crops",
+    "load_default_corrector",
+    "correct_clicks",
+    "resample_polyline",
+    "smooth_resample",
+    "polyline_tangents",
+]
+
+
+# ----------------------------------------------------------------------------- geometry helpers
+
+
+def resample_polyline(uv_px: np.ndarray, step_px: float, *, values: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray | None]:
+    """(M, 2) px polyline -> (K, 2) px points every `step_px` of arc length (ends kept), + values (K,)."""
+    uv = np.asarray(uv_px, float)
+    seg = np.linalg.norm(np.diff(uv, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    uv = uv[keep]
+    vals = None if values is None else np.asarray(values, float)[keep]
+    if len(uv) < 2:
+        return uv.copy(), vals
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(uv, axis=0), axis=1))])
+    n = max(int(np.ceil(s[-1] / max(step_px, 1e-3))), 1)
+    t = np.linspace(0.0, s[-1], n + 1)
+    out = np.stack([np.interp(t, s, uv[:, 0]), np.interp(t, s, uv[:, 1])], axis=1)
+    out_v = None if vals is None else np.interp(t, s, vals)
+    return out, out_v
+
+
+def polyline_tangents(uv_px: np.ndarray) -> np.ndarray:
+    """(K, 2) px polyline -> (K, 2) unit tangents (central differences)."""
+    uv = np.asarray(uv_px, float)
+    if len(uv) < 2:
+        return np.tile([[0.0, 1.0]], (len(uv), 1))
+    d = np.gradient(uv, axis=0)
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    return d / np.maximum(n, 1e-9)
+
+
+def smooth_resample(uv_px: np.ndarray, width_px: np.ndarray, *, step_px: float = 1.0,
+                    sigma_px: float = 3.0, conf: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Smooth a (K, 2) px polyline by arc-length gaussian filtering (ends pinned softly), resample at
+    `step_px`; widths (K,) and optional confidences (K,) are interpolated alongside."""
+    uv, w = resample_polyline(uv_px, step_px, values=width_px)
+    c = None
+    if conf is not None:
+        _, c = resample_polyline(uv_px, step_px, values=conf)
+    if len(uv) >= 5 and sigma_px > 0:
+        sig = sigma_px / step_px
+        r = int(np.ceil(3 * sig))
+        k = np.exp(-0.5 * (np.arange(-r, r + 1) / sig) ** 2)
+        k /= k.sum()
+        # reflect-odd padding keeps the end points and end tangents (no shrinking at the ends)
+        pad_l = 2 * uv[0] - uv[1 : r + 1][::-1]
+        pad_r = 2 * uv[-1] - uv[-r - 1 : -1][::-1]
+        if len(uv) > r + 1:
+            ext = np.concatenate([pad_l, uv, pad_r])
+            uv = np.stack([np.convolve(ext[:, i], k, mode="valid") for i in range(2)], axis=1)
+    return uv, w, c
+
+
+# ----------------------------------------------------------------------------- crops
+
+
+def _pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
+    pyr = [image]
+    for _ in range(levels):
+        if min(pyr[-1].shape[:2]) < 8:
+            break
+        pyr.append(cv2.pyrDown(pyr[-1]))
+    return pyr
+
+
+def extract_crops(image: np.ndarray, points_px: np.ndarray, tangents: np.ndarray,
+                  window_px: np.ndarray, *, crop_size: int = 48,
+                  pyramid: list[np.ndarray] | None = None) -> np.ndarray:
+    """Tangent-aligned crops: image (H, W, 3) uint8, points (N, 2) px, unit tangents (N, 2), window
+    sides (N,) px -> (N, crop_size, crop_size, 3) uint8. Crop row axis = tangent, column axis =
+    normal n = (t_y, -t_x); crop pixel (c, r) samples p + ((c - h) n + (r - h) t) * window / crop_size
+    with h = (crop_size - 1) / 2. A pyramid level is used so the sampling step stays <= 1.5 px."""
+    pts = np.asarray(points_px, float).reshape(-1, 2)
+    tg = np.asarray(tangents, float).reshape(-1, 2)
+    win = np.broadcast_to(np.asarray(window_px, float), (len(pts),))
+    n_lev = int(np.ceil(np.log2(max(float(win.max(initial=1.0)) / crop_size / 1.5, 1.0)))) + 1
+    pyr = pyramid if pyramid is not None else _pyramid(image, n_lev)
+    out = np.empty((len(pts), crop_size, crop_size, 3), np.uint8)
+    h = (crop_size - 1) / 2.0
+    for i in range(len(pts)):
+        s = win[i] / crop_size
+        lev = 0
+        while s / (2**lev) > 1.5 and lev + 1 < len(pyr):
+            lev += 1
+        sl = s / (2**lev)
+        tx, ty = tg[i]
+        nx, ny = ty, -tx
+        px, py = pts[i] / (2**lev)
+        a = np.array(
+            [[sl * nx, sl * tx, px - sl * (nx + tx) * h], [sl * ny, sl * ty, py - sl * (ny + ty) * h]]
+        )
+        out[i] = cv2.warpAffine(
+            pyr[lev], a, (crop_size, crop_size),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT101,
+        )
+    return out
+
+
+def crops_to_tensor(crops: np.ndarray) -> torch.Tensor:
+    """(N, S, S, 3) uint8 -> (N, 3, S, S) normalised float32 tensor."""
+    t = torch.from_numpy(np.ascontiguousarray(crops)).permute(0, 3, 1, 2).float()
+    return normalise_crops(t)
+
+
+# ----------------------------------------------------------------------------- corrector
+
+
+class CnnCorrector:
+    """Callable centreline corrector around a trained `ColumnCorrector` network."""
+
+    def __init__(
+        self,
+        net: ColumnCorrector,
+        *,
+        manifest: dict[str, Any] | None = None,
+        step_factor: float = 0.5,
+        min_step_px: float = 2.0,
+        iterations: int = 2,
+        min_confidence: float = 0.35,
+        max_offset_factor: float = 1.5,
+        max_offset_px: float = 12.0,
+        neighbour_tol_factor: float = 0.5,
+        extend_max_px: float = 50.0,
+        extend_min_confidence: float = 0.5,
+        smooth_sigma_factor: float = 1.0,
+        batch_size: int = 512,
+    ) -> None:
+        """Wrap `net`; options are in units of the DLO width (factor) or px."""
+        self.net = net.eval()
+        self.config: CorrectorConfig = net.config
+        self.manifest = dict(manifest or {})
+        self.model_name = str(self.manifest.get("model_name", "dlolab-column-corrector"))
+        self.weights_sha256 = str(self.manifest.get("weights_sha256", ""))
+        self.step_factor = step_factor
+        self.min_step_px = min_step_px
+        self.iterations = iterations
+        self.min_confidence = min_confidence
+        self.max_offset_factor = max_offset_factor
+        self.max_offset_px = max_offset_px
+        self.neighbour_tol_factor = neighbour_tol_factor
+        self.extend_max_px = extend_max_px
+        self.extend_min_confidence = extend_min_confidence
+        self.smooth_sigma_factor = smooth_sigma_factor
+        self.batch_size = batch_size
+
+    # -- network on a set of points ------------------------------------------------------
+    @torch.no_grad()
+    def predict_offsets(self, image: np.ndarray, points_px: np.ndarray, tangents: np.ndarray,
+                        width_px: np.ndarray, *, pyramid: list[np.ndarray] | None = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 2) px points, (N, 2) tangents, (N,) widths -> signed offsets (N,) px along the
+        normal n = (t_y, -t_x) to the predicted centreline, confidences (N,) in [0, 1]."""
+        if len(points_px) == 0:
+            return np.zeros(0), np.zeros(0)
+        cfg = self.config
+        win = np.asarray(cfg.window_px(np.asarray(width_px, float)), float)
+        crops = extract_crops(image, points_px, tangents, win, crop_size=cfg.crop_size,
+                              pyramid=pyramid)
+        cols, confs = [], []
+        for b in range(0, len(crops), self.batch_size):
+            logits = self.net(crops_to_tensor(crops[b : b + self.batch_size]))
+            c, m = decode_columns(logits)
+            cols.append(c.numpy())
+            confs.append(m.numpy())
+        col = np.concatenate(cols)
+        conf = np.concatenate(confs)
+        h = (cfg.crop_size - 1) / 2.0
+        return (col - h) * win / cfg.crop_size, conf
+
+    def _pyr(self, image: np.ndarray, width_px: np.ndarray) -> list[np.ndarray]:
+        wmax = float(self.config.window_px(float(np.max(width_px))))
+        n_lev = int(np.ceil(np.log2(max(wmax / self.config.crop_size / 1.5, 1.0)))) + 1
+        return _pyramid(image, n_lev)
+
+    # -- one correction pass -------------------------------------------------------------
+    def _pass(self, image, pyr, uv, w):
+        step = max(self.min_step_px, self.step_factor * float(np.median(w)))
+        pts, ww = resample_polyline(uv, step, values=w)
+        tg = polyline_tangents(pts)
+        off, conf = self.predict_offsets(image, pts, tg, ww, pyramid=pyr)
+        lim = np.minimum(self.max_offset_factor * ww, self.max_offset_px)
+        ok = (conf >= self.min_confidence) & (np.abs(off) <= lim)
+        # consistency with neighbours: robust local median of accepted offsets
+        if ok.sum() >= 3:
+            idx = np.flatnonzero(ok)
+            med = np.empty(len(off))
+            r = 3
+            for i in range(len(off)):
+                j = idx[(idx >= i - r) & (idx <= i + r)]
+                med[i] = np.median(off[j]) if len(j) else 0.0
+            tol = np.maximum(self.neighbour_tol_factor * ww, 1.5)
+            ok &= np.abs(off - med) <= tol
+        # points without a trusted offset take the interpolation of their trusted neighbours
+        # (or zero when there are none)
+        if ok.any():
+            s = np.arange(len(off), dtype=float)
+            off_f = np.interp(s, s[ok], off[ok])
+        else:
+            off_f = np.zeros(len(off))
+        n = np.stack([tg[:, 1], -tg[:, 0]], axis=1)
+        return pts + off_f[:, None] * n, ww, np.where(ok, conf, 0.0)
+
+    def _extend(self, image, pyr, uv, w, conf):
+        """Extend both ends along the DLO while the net stays confident (up to extend_max_px)."""
+        if self.extend_max_px <= 0 or len(uv) < 2:
+            return uv, w, conf
+        out_uv, out_w, out_c = [uv], [w], [conf]
+        for end in (0, 1):
+            p = uv[-1] if end else uv[0]
+            q = uv[max(len(uv) - 4, 0)] if end else uv[min(3, len(uv) - 1)]
+            t = p - q
+            t /= max(np.linalg.norm(t), 1e-9)
+            we = float(w[-1] if end else w[0])
+            step = max(self.min_step_px, self.step_factor * we)
+            added, total = [], 0.0
+            hgt, wid = image.shape[:2]
+            while total + step <= self.extend_max_px:
+                cand = p + step * t
+                if not (0 <= cand[0] <= wid - 1 and 0 <= cand[1] <= hgt - 1):
+                    break
+                off, c = self.predict_offsets(image, cand[None], t[None], np.array([we]),
+                                              pyramid=pyr)
+                if c[0] < self.extend_min_confidence or abs(off[0]) > 0.5 * we + 1.0:
+                    break
+                n = np.array([t[1], -t[0]])
+                new = cand + off[0] * n
+                tn = new - p
+                tn /= max(np.linalg.norm(tn), 1e-9)
+                if float(tn @ t) < np.cos(np.deg2rad(30)):
+                    break
+                t = tn
+                p = new
+                added.append((new, c[0]))
+                total += step
+            if added:
+                pts = np.array([a[0] for a in added])
+                cs = np.array([a[1] for a in added])
+                if end:
+                    out_uv.append(pts)
+                    out_w.append(np.full(len(pts), we))
+                    out_c.append(cs)
+                else:
+                    out_uv.insert(0, pts[::-1])
+                    out_w.insert(0, np.full(len(pts), we))
+                    out_c.insert(0, cs[::-1])
+        return np.concatenate(out_uv), np.concatenate(out_w), np.concatenate(out_c)
+
+    # -- public call -------------------------------------------------------------------
+    def __call__(self, image: np.ndarray, centreline_px: np.ndarray, width_px: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """image (H, W, 3) uint8 RGB, centreline (M, 2) px, width (M,) px -> corrected dense
+        centreline (K, 2) px (~1 px spacing), width (K,) px (input width interpolated),
+        confidence (K,) in [0, 1] (0 where the spline position was kept)."""
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError("image: expected (H, W, 3) uint8 RGB")
+        uv = np.asarray(centreline_px, float)
+        if uv.ndim != 2 or uv.shape[1] != 2 or len(uv) < 2 or not np.isfinite(uv).all():
+            raise ValueError("centreline_px: expected (M, 2) finite px with M >= 2")
+        w = np.broadcast_to(np.asarray(width_px, float), (len(uv),)).copy()
+        if not np.isfinite(w).all() or (w <= 0).any():
+            raise ValueError("width_px: expected (M,) positive px")
+        pyr = self._pyr(image, w)
+        conf = np.zeros(len(uv))
+        for _ in range(max(self.iterations, 1)):
+            uv, w, conf = self._pass(image, pyr, uv, w)
+            sig = self.smooth_sigma_factor * max(float(np.median(w)), 2.0)
+            uv, w, conf = smooth_resample(uv, w, step_px=1.0, sigma_px=sig, conf=conf)
+        uv, w, conf = self._extend(image, pyr, uv, w, conf)
+        uv, w, conf = smooth_resample(uv, w, step_px=1.0, sigma_px=1.0, conf=conf)
+        return uv, w, np.clip(conf, 0.0, 1.0)
+
+    correct = __call__
+
+    def refine_width(self, image: np.ndarray, centreline_px: np.ndarray, width_px: np.ndarray,
+                     *, min_scale: float = 0.6, max_scale: float = 1.6) -> np.ndarray:
+        """Per-point width (K,) px measured from the image profile across the centreline
+        (half-maximum of the colour contrast to the local background), clamped to
+        [min_scale, max_scale] x the input width; falls back to the input width."""
+        uv = np.asarray(centreline_px, float)
+        w = np.broadcast_to(np.asarray(width_px, float), (len(uv),)).astype(float)
+        tg = polyline_tangents(uv)
+        n = np.stack([tg[:, 1], -tg[:, 0]], axis=1)
+        img = image.astype(np.float32)
+        out = w.copy()
+        for i in range(len(uv)):
+            r = 1.5 * w[i]
+            ts = np.arange(-r, r + 0.25, 0.25)
+            pts = uv[i] + ts[:, None] * n[i]
+            prof = cv2.remap(img, pts[:, 0].astype(np.float32)[None], pts[:, 1].astype(np.float32)[None],
+                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)[0]
+            bg = 0.5 * (prof[:4].mean(0) + prof[-4:].mean(0))
+            d = np.linalg.norm(prof - bg, axis=1)
+            if d.max() < 15:
+                continue
+            inside = d >= 0.5 * d.max()
+            c = len(ts) // 2
+            if not inside[c]:
+                continue
+            lo = c
+            while lo > 0 and inside[lo - 1]:
+                lo -= 1
+            hi = c
+            while hi < len(ts) - 1 and inside[hi + 1]:
+                hi += 1
+            out[i] = np.clip((hi - lo + 1) * 0.25, min_scale * w[i], max_scale * w[i])
+        if len(out) >= 5:
+            k = np.ones(5) / 5
+            out = np.convolve(np.pad(out, 2, mode="edge"), k, mode="valid")
+        return out
+
+
+def load_default_corrector(path: str | None = None, **options: Any) -> CnnCorrector:
+    """CnnCorrector with the shipped weights (models/weights/corrector.pt) or those at `path`."""
+    net, man = load_corrector(path or DEFAULT_WEIGHTS)
+    return CnnCorrector(net, manifest=man, **options)
+
+
+def correct_clicks(corrector: Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]],
+                   image: np.ndarray, clicks_px: np.ndarray, width_px: float, *,
+                   smooth: Callable[[np.ndarray], np.ndarray] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """2D interactive case: clicked points (M, 2) px + one width (px) -> spline through the clicks
+    (optional `smooth`, default a Catmull-Rom-like dense interpolation), then the corrector's call."""
+    clicks = np.asarray(clicks_px, float)
+    if clicks.ndim != 2 or clicks.shape[1] != 2 or len(clicks) < 2:
+        raise ValueError("clicks_px: expected (M, 2) px with M >= 2")
+    if not np.isfinite(width_px) or width_px <= 0:
+        raise ValueError("width_px: expected a positive number")
+    dense = smooth(clicks) if smooth is not None else spline_through(clicks)
+    return corrector(image, dense, np.full(len(dense), float(width_px)))
+
+
+def spline_through(points_px: np.ndarray, *, step_px: float = 1.0) -> np.ndarray:
+    """(M, 2) px points -> (K, 2) px dense interpolating spline (chord-length cubic), ~step_px apart."""
+    from scipy.interpolate import CubicSpline
+
+    p = np.asarray(points_px, float)
+    d = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    keep = np.concatenate([[True], d > 1e-6])
+    p = p[keep]
+    if len(p) < 3:
+        return resample_polyline(p, step_px)[0]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    cs = CubicSpline(s, p, bc_type="natural")
+    t = np.linspace(0, s[-1], max(int(np.ceil(s[-1] / step_px)), 1) + 1)
+    return cs(t)

@@ -1,0 +1,233 @@
+"""Train the column corrector from scratch on synthetic crops (CPU, seeded, reproducible).
+
+python -m workers.training.train_corrector --out models/weights --seed 0 [--n-proc 36000 ...]
+
+Data: procedural crops (workers.synth.crops) + GNN_DMLO synthetic renders (MIT; images 2000-2008
+train, 2009-2010 validation). No real photo is used. Writes corrector.pt, corrector.json (manifest)
+and corrector_curve.png into --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from models.corrector import CorrectorConfig, build_corrector, normalise_crops, save_checkpoint
+from workers.synth.crops import CropBatch, concat, load_gnn_dmlo, procedural_crops, render_crops
+
+GNN_DIR = Path(__file__).resolve().parents[2] / "../shared/peerdata/GNN_DMLO/example_synthetic_dataset_converted"
+
+
+def make_data(seed: int, n_proc: int, n_gnn: int, cfg: CorrectorConfig, *, val: bool,
+              cache_dir: Path | None) -> CropBatch:
+    """Generate (or load from cache) a crop set; val=True uses held-out GNN images + other seeds."""
+    key = hashlib.sha256(json.dumps([seed, n_proc, n_gnn, cfg.crop_size, cfg.window_factor,
+                                     cfg.window_min_px, cfg.window_max_px, val, 3]).encode()
+                         ).hexdigest()[:16]
+    if cache_dir is not None:
+        f = cache_dir / f"corrector_data_{key}.npz"
+        if f.is_file():
+            d = np.load(f)
+            return CropBatch(d["crops"], d["label"], d["width_crop"], d["source"], d["px_per_col"])
+    rng = np.random.default_rng([seed, 1 if val else 0])
+    parts = [procedural_crops(rng, n_proc, config=cfg)]
+    if n_gnn > 0 and GNN_DIR.is_dir():
+        scenes = load_gnn_dmlo(GNN_DIR)
+        scenes = scenes[-2:] if val else scenes[:-2]
+        parts.append(render_crops(rng, scenes, n_gnn, config=cfg, source_id=1))
+    data = concat(parts)
+    if cache_dir is not None:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        np.savez(cache_dir / f"corrector_data_{key}.npz", crops=data.crops, label=data.label,
+                 width_crop=data.width_crop, source=data.source, px_per_col=data.px_per_col)
+    return data
+
+
+def soft_target(label: torch.Tensor, n_cols: int, sigma: float) -> torch.Tensor:
+    """(B,) sub-pixel columns -> (B, n_cols) gaussian target distributions."""
+    j = torch.arange(n_cols, dtype=torch.float32)
+    t = torch.exp(-0.5 * ((j[None, :] - label[:, None]) / sigma) ** 2)
+    return t / t.sum(dim=1, keepdim=True)
+
+
+def augment(x: torch.Tensor, y: torch.Tensor, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Batch augmentation on uint8->float crops (B, 3, S, S) and labels (B,): flips, channel
+    permutation, colour inversion, per-channel gains."""
+    b, _, _, s = x.shape
+    hf = torch.rand(b, generator=g) < 0.5
+    x = torch.where(hf[:, None, None, None], x.flip(-1), x)
+    y = torch.where(hf, (s - 1) - y, y)
+    vf = torch.rand(b, generator=g) < 0.5
+    x = torch.where(vf[:, None, None, None], x.flip(-2), x)
+    perm = torch.stack([torch.randperm(3, generator=g) for _ in range(b)])
+    x = torch.gather(x, 1, perm[:, :, None, None].expand_as(x))
+    inv = torch.rand(b, generator=g) < 0.1
+    x = torch.where(inv[:, None, None, None], 255.0 - x, x)
+    gains = 0.8 + 0.4 * torch.rand(b, 3, 1, 1, generator=g)
+    return x * gains, y
+
+
+def evaluate(net, data: CropBatch, batch: int = 512) -> dict:
+    """Validation: mean |column error| in crop px and source px, per source."""
+    from models.corrector import decode_columns
+
+    net.eval()
+    errs = []
+    with torch.no_grad():
+        for i in range(0, len(data.label), batch):
+            x = torch.from_numpy(data.crops[i : i + batch]).permute(0, 3, 1, 2).float()
+            col, _ = decode_columns(net(normalise_crops(x)))
+            errs.append(np.abs(col.numpy() - data.label[i : i + batch]))
+    e = np.concatenate(errs)
+    epx = e * data.px_per_col
+    out = {"val_err_col_mean": float(e.mean()), "val_err_px_mean": float(epx.mean()),
+           "val_err_px_median": float(np.median(epx)), "val_frac_err_gt_2px": float((epx > 2).mean())}
+    for sid, name in ((0, "procedural"), (1, "gnn_dmlo")):
+        m = data.source == sid
+        if m.any():
+            out[f"val_err_px_mean_{name}"] = float(epx[m].mean())
+    net.train()
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """CLI entry point; returns the manifest."""
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", type=Path, default=Path("models/weights"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--n-proc", type=int, default=36000)
+    ap.add_argument("--n-gnn", type=int, default=8000)
+    ap.add_argument("--n-val-proc", type=int, default=2000)
+    ap.add_argument("--n-val-gnn", type=int, default=500)
+    ap.add_argument("--epochs", type=int, default=6)
+    ap.add_argument("--batch", type=int, default=128)
+    ap.add_argument("--lr", type=float, default=3e-3)
+    ap.add_argument("--sigma", type=float, default=1.0, help="soft target sigma (crop px)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/dlolab_corrector_cache"))
+    ap.add_argument("--max-minutes", type=float, default=1e9, help="stop training after this")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    cfg = CorrectorConfig()
+    t0 = time.time()
+    train = make_data(args.seed, args.n_proc, args.n_gnn, cfg, val=False, cache_dir=args.cache)
+    val = make_data(args.seed + 1000, args.n_val_proc, args.n_val_gnn, cfg, val=True,
+                    cache_dir=args.cache)
+    t_data = time.time() - t0
+    print(f"data: {len(train.label)} train / {len(val.label)} val crops in {t_data:.0f}s", flush=True)
+    net = build_corrector(cfg)
+    net.train()
+    opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
+    n = len(train.label)
+    steps_per_epoch = n // args.batch
+    total = steps_per_epoch * args.epochs
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=total,
+                                                pct_start=0.15)
+    g = torch.Generator().manual_seed(args.seed)
+    S = cfg.crop_size
+    crops_t = torch.from_numpy(train.crops)  # (N, S, S, 3) uint8
+    labels_t = torch.from_numpy(train.label)
+    history = []
+    t1 = time.time()
+    step = 0
+    stop = False
+    for ep in range(args.epochs):
+        perm = torch.randperm(n, generator=g)
+        run_loss = 0.0
+        for bi in range(steps_per_epoch):
+            idx = perm[bi * args.batch : (bi + 1) * args.batch]
+            x = crops_t[idx].permute(0, 3, 1, 2).float()
+            y = labels_t[idx].clone()
+            x, y = augment(x, y, g)
+            logits = net(normalise_crops(x))
+            tgt = soft_target(y, S, args.sigma)
+            ce = -(tgt * F.log_softmax(logits, dim=1)).sum(1).mean()
+            p = torch.softmax(logits, dim=1)
+            j = torch.arange(S, dtype=torch.float32)
+            near = (j[None, :] - y[:, None]).abs() <= 4
+            pn = p * near
+            col = (pn * j).sum(1) / pn.sum(1).clamp_min(1e-6)
+            reg = F.smooth_l1_loss(col, y)
+            loss = ce + 0.2 * reg
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            run_loss += loss.item()
+            if step % 50 == 0:
+                print(f"ep {ep} step {step}/{total} loss {run_loss / (bi + 1):.4f} "
+                      f"{time.time() - t1:.0f}s", flush=True)
+            if (time.time() - t1) / 60 > args.max_minutes:
+                stop = True
+                break
+        ev = evaluate(net, val)
+        ev.update({"epoch": ep + 1, "step": step, "train_loss": run_loss / max(bi + 1, 1),
+                   "time_s": time.time() - t1})
+        history.append(ev)
+        print(json.dumps(ev), flush=True)
+        if stop:
+            break
+    t_train = time.time() - t1
+    manifest = {
+        "data_sources": {
+            "procedural": {"n": int((train.source == 0).sum()), "module": "workers.synth.crops"},
+            "gnn_dmlo": {"n": int((train.source == 1).sum()),
+                         "path": "peerdata/GNN_DMLO/example_synthetic_dataset_converted (MIT)",
+                         "train_images": "2000-2008", "val_images": "2009-2010"},
+            "real_photos_used_for_training": False,
+        },
+        "seed": args.seed,
+        "epochs": len(history),
+        "batch": args.batch,
+        "lr": args.lr,
+        "sigma": args.sigma,
+        "n_train": int(n),
+        "n_val": int(len(val.label)),
+        "threads": args.threads,
+        "data_time_s": round(t_data, 1),
+        "train_time_s": round(t_train, 1),
+        "metrics": history[-1] if history else {},
+        "history": history,
+        "command": "python -m workers.training.train_corrector " + " ".join(argv if argv is not None else sys.argv[1:]),
+    }
+    man = save_checkpoint(net, args.out / "corrector.pt", manifest=manifest)
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+        ep = [h["epoch"] for h in history]
+        ax[0].plot(ep, [h["train_loss"] for h in history], "o-")
+        ax[0].set_xlabel("epoch")
+        ax[0].set_ylabel("train loss")
+        ax[1].plot(ep, [h["val_err_px_mean"] for h in history], "o-", label="all")
+        for k in ("procedural", "gnn_dmlo"):
+            key = f"val_err_px_mean_{k}"
+            if key in history[-1]:
+                ax[1].plot(ep, [h.get(key, math.nan) for h in history], ".--", label=k)
+        ax[1].set_xlabel("epoch")
+        ax[1].set_ylabel("val offset error (px)")
+        ax[1].legend()
+        fig.tight_layout()
+        fig.savefig(args.out / "corrector_curve.png", dpi=80)
+    except Exception as e:  # plotting is optional
+        print("plot failed:", e)
+    print(json.dumps(man["metrics"]))
+    return man
+
+
+if __name__ == "__main__":
+    main()

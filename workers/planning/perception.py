@@ -1,0 +1,720 @@
+"""Binary mask -> DLO line graphs (RT-DLO-like skeleton graph, mBEST-like crossing resolution).
+
+Pipeline: mask -> Zhang-Suen thinning (vectorised numpy) -> skeleton pixel graph (junction regions
+and segments) -> spur pruning -> junction regions joined by short segments merged into crossing
+clusters -> at every cluster the branches are paired by minimal bending (the pair whose directions
+continue most straightly) -> chains walked end to end -> one dense ordered polyline per DLO with its
+pixel width -> back-projection onto the table plane z = table_z (robot frame) -> 16 nodes.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+N_NODES = 16
+
+# Tuning, in units of the DLO pixel width (measured on the mask).
+SPUR_WIDTHS = 1.2  # an end branch shorter than this at a junction is a thinning artefact
+MERGE_WIDTHS = 3.0  # junctions joined by a segment shorter than this form one crossing
+DIR_NEAR_WIDTHS = 0.5  # branch direction measured from this far along the branch ...
+DIR_FAR_WIDTHS = 2.5  # ... to this far
+MIN_CHAIN_WIDTHS = 2.0  # chains shorter than this are noise
+
+
+# ----------------------------------------------------------------------------- camera helpers
+
+
+def _camera_matrix(intrinsics: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Intrinsics dict -> (K (3,3), dist (5,))."""
+    try:
+        fx, fy = float(intrinsics["fx"]), float(intrinsics["fy"])
+        cx, cy = float(intrinsics["cx"]), float(intrinsics["cy"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError("intrinsics: needs numeric fx, fy, cx, cy") from exc
+    dist = np.zeros(5)
+    d = intrinsics.get("dist") or []
+    d = np.asarray(d, dtype=np.float64).reshape(-1)
+    dist[: min(5, d.size)] = d[:5]
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return K, dist
+
+
+def _check_transform(T: Any, name: str) -> np.ndarray:
+    """Validate a rigid (4, 4) transform."""
+    M = np.asarray(T, dtype=np.float64)
+    if M.shape != (4, 4) or not np.all(np.isfinite(M)):
+        raise ValueError(f"{name}: expected a finite (4, 4) matrix")
+    R = M[:3, :3]
+    if np.max(np.abs(R.T @ R - np.eye(3))) > 1e-4 or abs(np.linalg.det(R) - 1.0) > 1e-4:
+        raise ValueError(f"{name}: rotation is not orthonormal with det +1")
+    return M
+
+
+def project_points(
+    points_robot: np.ndarray, *, intrinsics: dict[str, Any], T_robot_camera: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) m robot -> ((N, 2) px distorted, (N,) bool in front of the camera)."""
+    K, dist = _camera_matrix(intrinsics)
+    T = _check_transform(T_robot_camera, "T_robot_camera")
+    P = np.asarray(points_robot, dtype=np.float64).reshape(-1, 3)
+    Tcr = np.linalg.inv(T)
+    Pc = P @ Tcr[:3, :3].T + Tcr[:3, 3]
+    front = Pc[:, 2] > 1e-9
+    uv = np.full((P.shape[0], 2), np.nan)
+    if front.any():
+        img, _ = cv2.projectPoints(Pc[front].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)
+        uv[front] = img.reshape(-1, 2)
+    return uv, front
+
+
+def backproject_to_plane(
+    uv_px: np.ndarray,
+    *,
+    intrinsics: dict[str, Any],
+    T_robot_camera: np.ndarray,
+    table_z: float = 0.0,
+) -> np.ndarray:
+    """(N, 2) px distorted -> (N, 3) m robot: ray through the undistorted pixel meets z = table_z."""
+    K, dist = _camera_matrix(intrinsics)
+    T = _check_transform(T_robot_camera, "T_robot_camera")
+    uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+    if uv.shape[0] == 0:
+        return np.zeros((0, 3))
+    xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+    rays_c = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
+    rays = rays_c @ T[:3, :3].T
+    origin = T[:3, 3]
+    dz = rays[:, 2]
+    if np.any(np.abs(dz) < 1e-12):
+        raise ValueError("uv_px: a ray is parallel to the table plane")
+    s = (float(table_z) - origin[2]) / dz
+    if np.any(s <= 0):
+        raise ValueError("uv_px: a ray meets the table plane behind the camera")
+    return origin + s[:, None] * rays
+
+
+# ----------------------------------------------------------------------------- polylines
+
+
+def resample_polyline(points: np.ndarray, n: int = N_NODES) -> np.ndarray:
+    """(M, D) polyline -> (n, D) nodes at equal arc length (ends kept)."""
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[0] < 2:
+        raise ValueError("points: need a (M>=2, D) polyline")
+    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return np.repeat(P[:1], n, axis=0)
+    t = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(t, s, P[:, d]) for d in range(P.shape[1])], axis=1)
+
+
+def polyline_length(points: np.ndarray) -> float:
+    """(M, D) polyline -> arc length."""
+    P = np.asarray(points, dtype=np.float64)
+    return float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum()) if len(P) > 1 else 0.0
+
+
+def _smooth(P: np.ndarray, win: int) -> np.ndarray:
+    """Moving-average smoothing of an (M, 2) polyline, ends kept (window shrinks near ends)."""
+    M = P.shape[0]
+    h = max(0, win // 2)
+    if M < 3 or h == 0:
+        return P.copy()
+    c = np.concatenate([np.zeros((1, P.shape[1])), np.cumsum(P, axis=0)])
+    idx = np.arange(M)
+    hh = np.minimum(h, np.minimum(idx, M - 1 - idx))
+    lo, hi = idx - hh, idx + hh + 1
+    return (c[hi] - c[lo]) / (hi - lo)[:, None]
+
+
+def _densify(P: np.ndarray, step: float = 1.0) -> np.ndarray:
+    """Insert points so that consecutive points of (M, 2) are at most `step` apart."""
+    out = [P[:1]]
+    for a, b in zip(P[:-1], P[1:], strict=True):
+        d = float(np.linalg.norm(b - a))
+        k = max(1, int(math.ceil(d / step)))
+        t = np.arange(1, k + 1)[:, None] / k
+        out.append(a + t * (b - a))
+    return np.concatenate(out, axis=0)
+
+
+# ----------------------------------------------------------------------------- skeleton
+
+
+def zhang_suen_thinning(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool -> (H, W) bool one-pixel skeleton (Zhang-Suen, vectorised)."""
+    m = np.asarray(mask).astype(bool)
+    H, W = m.shape
+    ys, xs = np.nonzero(m)
+    out = np.zeros((H, W), dtype=bool)
+    if ys.size == 0:
+        return out
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    img = np.zeros((y1 - y0 + 2, x1 - x0 + 2), dtype=np.uint8)
+    img[1:-1, 1:-1] = m[y0:y1, x0:x1]
+    while True:
+        changed = False
+        for step in (0, 1):
+            p2 = img[:-2, 1:-1]
+            p3 = img[:-2, 2:]
+            p4 = img[1:-1, 2:]
+            p5 = img[2:, 2:]
+            p6 = img[2:, 1:-1]
+            p7 = img[2:, :-2]
+            p8 = img[1:-1, :-2]
+            p9 = img[:-2, :-2]
+            nb = [p2, p3, p4, p5, p6, p7, p8, p9, p2]
+            B = sum(x.astype(np.int16) for x in nb[:8])
+            A = sum(((nb[i] == 0) & (nb[i + 1] == 1)).astype(np.int16) for i in range(8))
+            if step == 0:
+                c = ((p2 & p4 & p6) == 0) & ((p4 & p6 & p8) == 0)
+            else:
+                c = ((p2 & p4 & p8) == 0) & ((p2 & p6 & p8) == 0)
+            core = img[1:-1, 1:-1]
+            rm = (core == 1) & (B >= 2) & (B <= 6) & (A == 1) & c
+            if rm.any():
+                core[rm] = 0
+                changed = True
+        if not changed:
+            break
+    out[y0:y1, x0:x1] = img[1:-1, 1:-1].astype(bool)
+    return out
+
+
+_NB8 = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+_K8 = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], dtype=np.float32)
+
+
+def _count8(m: np.ndarray) -> np.ndarray:
+    """Number of 8-neighbours set, per pixel."""
+    return cv2.filter2D(m.astype(np.float32), -1, _K8, borderType=cv2.BORDER_CONSTANT).astype(
+        np.int32
+    )
+
+
+@dataclass
+class _Seg:
+    px: np.ndarray  # (L, 2) int (row, col), ordered
+    a: int  # node at px[0]
+    b: int  # node at px[-1]
+    alive: bool = True
+
+    @property
+    def length(self) -> float:
+        """Arc length in px."""
+        return polyline_length(self.px.astype(np.float64)) + 1.0
+
+
+@dataclass
+class _Graph:
+    segs: list[_Seg]
+    node_is_junction: list[bool]
+    node_center: list[np.ndarray]  # (row, col)
+    junction_pixels: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+def _order_component(pix: np.ndarray, index: dict[tuple[int, int], int]) -> np.ndarray:
+    """Order the pixels (L, 2) of a path/cycle component by walking from an end."""
+    L = pix.shape[0]
+    if L <= 1:
+        return pix
+    nbrs: list[list[int]] = [[] for _ in range(L)]
+    for i, (r, c) in enumerate(pix):
+        for dr, dc in _NB8:
+            j = index.get((int(r) + dr, int(c) + dc))
+            if j is not None:
+                nbrs[i].append(j)
+    deg = np.array([len(n) for n in nbrs])
+    ends = np.nonzero(deg <= 1)[0]
+    start = int(ends[0]) if ends.size else 0
+    order = [start]
+    seen = np.zeros(L, dtype=bool)
+    seen[start] = True
+    cur = start
+    while True:
+        nxt = [j for j in nbrs[cur] if not seen[j]]
+        if not nxt:
+            break
+        if len(nxt) > 1:  # prefer the 4-neighbour (keeps staircases in order)
+            r, c = pix[cur]
+            nxt.sort(key=lambda j: abs(pix[j][0] - r) + abs(pix[j][1] - c))
+        cur = nxt[0]
+        seen[cur] = True
+        order.append(cur)
+    if len(order) < L:  # branching inside (should not happen): keep what was walked
+        rest = [i for i in range(L) if not seen[i]]
+        order.extend(rest)
+    return pix[np.array(order)]
+
+
+def _build_graph(skel: np.ndarray) -> _Graph:
+    """Skeleton -> junction regions (nodes), free ends (nodes) and segments (edges)."""
+    n8 = _count8(skel)
+    junc = skel & (n8 >= 3)
+    segm = skel & ~junc
+    nj, jlab = cv2.connectedComponents(junc.astype(np.uint8), connectivity=8)
+    ns, slab = cv2.connectedComponents(segm.astype(np.uint8), connectivity=8)
+    node_is_junction: list[bool] = []
+    node_center: list[np.ndarray] = []
+    jp: dict[int, np.ndarray] = {}
+    if nj > 1:
+        jr, jc = np.nonzero(jlab)
+        jl = jlab[jr, jc]
+        o = np.argsort(jl, kind="stable")
+        jr, jc, jl = jr[o], jc[o], jl[o]
+        splits = np.searchsorted(jl, np.arange(1, nj + 1))
+        for k in range(1, nj):
+            sl = slice(splits[k - 1], splits[k])
+            p = np.stack([jr[sl], jc[sl]], axis=1)
+            jp[k - 1] = p
+            node_is_junction.append(True)
+            node_center.append(p.mean(axis=0))
+    segs: list[_Seg] = []
+    if ns > 1:
+        sr, sc = np.nonzero(slab)
+        sl_ = slab[sr, sc]
+        o = np.argsort(sl_, kind="stable")
+        sr, sc, sl_ = sr[o], sc[o], sl_[o]
+        splits = np.searchsorted(sl_, np.arange(1, ns + 1))
+        H, W = skel.shape
+        for k in range(1, ns):
+            sl = slice(splits[k - 1], splits[k])
+            pix = np.stack([sr[sl], sc[sl]], axis=1)
+            index = {(int(r), int(c)): i for i, (r, c) in enumerate(pix)}
+            pix = _order_component(pix, index)
+
+            def adj_junctions(p: np.ndarray) -> list[int]:
+                out = []
+                for dr, dc in _NB8:
+                    r, c = int(p[0]) + dr, int(p[1]) + dc
+                    if 0 <= r < H and 0 <= c < W and jlab[r, c] > 0:
+                        lab = int(jlab[r, c]) - 1
+                        if lab not in out:
+                            out.append(lab)
+                return out
+
+            ja, jb = adj_junctions(pix[0]), adj_junctions(pix[-1])
+            if len(pix) == 1:
+                a = ja[0] if ja else None
+                b = ja[1] if len(ja) > 1 else None
+            else:
+                a = ja[0] if ja else None
+                b = jb[0] if jb else None
+                if len(pix) > 2 and a is not None and a == b and len(ja) == 1 and len(jb) == 1:
+                    pass  # a loop from a junction back to itself
+            if a is None:
+                node_is_junction.append(False)
+                node_center.append(pix[0].astype(np.float64))
+                a = len(node_is_junction) - 1
+            if b is None:
+                node_is_junction.append(False)
+                node_center.append(pix[-1].astype(np.float64))
+                b = len(node_is_junction) - 1
+            segs.append(_Seg(px=pix, a=a, b=b))
+    # junction regions directly adjacent to each other cannot exist (they would be one region);
+    # junction regions with no segment at all (isolated blobs) are dropped implicitly.
+    return _Graph(segs=segs, node_is_junction=node_is_junction, node_center=node_center,
+                  junction_pixels=jp)
+
+
+def _degree(g: _Graph) -> np.ndarray:
+    """Number of live segment ends at each node."""
+    deg = np.zeros(len(g.node_is_junction), dtype=np.int32)
+    for s in g.segs:
+        if s.alive:
+            deg[s.a] += 1
+            deg[s.b] += 1
+    return deg
+
+
+def _prune_spurs(g: _Graph, spur_px: float) -> None:
+    """Remove short end branches at junctions (keep at least 2 branches at each junction)."""
+    for _ in range(4):
+        deg = _degree(g)
+        changed = False
+        cands: dict[int, list[tuple[float, int]]] = {}
+        for i, s in enumerate(g.segs):
+            if not s.alive:
+                continue
+            ja, jb = g.node_is_junction[s.a], g.node_is_junction[s.b]
+            if ja == jb:
+                if not ja and s.length < spur_px:  # isolated speck
+                    s.alive = False
+                    changed = True
+                continue
+            j = s.a if ja else s.b
+            if s.length < spur_px:
+                cands.setdefault(j, []).append((s.length, i))
+        for j, lst in cands.items():
+            lst.sort()
+            for _, i in lst:
+                if deg[j] <= 2:
+                    break
+                g.segs[i].alive = False
+                deg[j] -= 1
+                changed = True
+        if not changed:
+            break
+
+
+def _contract_pass_through(g: _Graph) -> None:
+    """Join the two segments at every junction region with exactly 2 branches (thinning staircases)."""
+    while True:
+        ends: dict[int, list[tuple[int, int]]] = {}
+        for i, s in enumerate(g.segs):
+            if s.alive:
+                ends.setdefault(s.a, []).append((i, 0))
+                ends.setdefault(s.b, []).append((i, 1))
+        done = True
+        for j, lst in ends.items():
+            if not g.node_is_junction[j] or len(lst) != 2 or lst[0][0] == lst[1][0]:
+                continue
+            (i1, s1), (i2, s2) = lst
+            a, b = g.segs[i1], g.segs[i2]
+            if not (a.alive and b.alive):
+                continue
+            pa = a.px if s1 == 1 else a.px[::-1]  # ends at j
+            pb = b.px if s2 == 0 else b.px[::-1]  # starts at j
+            na = a.a if s1 == 1 else a.b
+            nb = b.b if s2 == 0 else b.a
+            c = np.round(g.node_center[j]).astype(pa.dtype)[None]
+            a.px = np.concatenate([pa, c, pb], axis=0)
+            a.a, a.b = na, nb
+            b.alive = False
+            g.node_is_junction[j] = False  # consumed
+            done = False
+            break_outer = True
+            if break_outer:
+                break
+        if done:
+            return
+
+
+def _branch_dir(px: np.ndarray, near: float, far: float) -> np.ndarray:
+    """Unit direction (row, col) pointing away from px[0] along an ordered pixel list."""
+    P = px.astype(np.float64)
+    d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    total = d[-1]
+    if total < 1e-9:
+        return np.zeros(2)
+    far_ = min(far, total)
+    near_ = min(near, 0.3 * far_)
+    p0 = np.array([np.interp(near_, d, P[:, 0]), np.interp(near_, d, P[:, 1])])
+    p1 = np.array([np.interp(far_, d, P[:, 0]), np.interp(far_, d, P[:, 1])])
+    v = p1 - p0
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-9 else np.zeros(2)
+
+
+def _best_pairing(
+    dirs: list[np.ndarray], tips: list[np.ndarray], free: list[bool]
+) -> list[tuple[int, int]]:
+    """Pair branches minimising total bending (angle between d_a and -d_b); floor(k/2) pairs.
+
+    With an odd number of branches one stays unpaired (a DLO end at the junction); leaving a
+    branch that leads to a free end unpaired is free, leaving one that leads on costs pi/2.
+    """
+    k = len(dirs)
+    if k < 2:
+        return []
+    if k == 2:
+        return [(0, 1)]
+
+    def cost(a: int, b: int) -> float:
+        c = float(np.clip(-np.dot(dirs[a], dirs[b]), -1.0, 1.0))
+        ang = math.acos(c)
+        # the line joining the two tips should also follow the branch directions
+        v = tips[b] - tips[a]
+        nv = np.linalg.norm(v)
+        if nv > 1e-6:
+            v = v / nv
+            off = 0.5 * (math.acos(float(np.clip(np.dot(-dirs[a], v), -1, 1)))
+                         + math.acos(float(np.clip(np.dot(dirs[b], v), -1, 1))))
+            ang += 0.25 * off
+        return ang
+
+    C = np.array([[cost(a, b) if a != b else np.inf for b in range(k)] for a in range(k)])
+    best: tuple[float, list[tuple[int, int]]] = (np.inf, [])
+    if k <= 8:
+        idx = list(range(k))
+
+        def rec(rest: list[int], acc: list[tuple[int, int]], tot: float) -> None:
+            nonlocal best
+            if tot >= best[0]:
+                return
+            if len(rest) < 2:
+                best = (tot, list(acc))
+                return
+            a = rest[0]
+            if len(rest) % 2 == 1:  # a may stay unpaired (a DLO end at the junction)
+                rec(rest[1:], acc, tot + (0.0 if free[a] else math.pi / 2))
+            for b in rest[1:]:
+                r2 = [x for x in rest[1:] if x != b]
+                acc.append((a, b))
+                rec(r2, acc, tot + C[a, b])
+                acc.pop()
+
+        rec(idx, [], 0.0)
+        return best[1]
+    pairs = []
+    used: set[int] = set()
+    for a, b in sorted(itertools.combinations(range(k), 2), key=lambda ab: C[ab]):
+        if a not in used and b not in used:
+            pairs.append((a, b))
+            used |= {a, b}
+    return pairs
+
+
+@dataclass(frozen=True)
+class LineGraph:
+    """One DLO found in a mask: dense ordered centreline (M, 2) px as (u, v) and its width in px."""
+
+    dense_px: np.ndarray
+    width_px: float
+
+    @property
+    def length_px(self) -> float:
+        """Arc length of the dense polyline in px."""
+        return polyline_length(self.dense_px)
+
+
+def _extend_end(P: np.ndarray, mask: np.ndarray, width: float) -> np.ndarray:
+    """Extend the (M, 2) (u, v) polyline beyond P[0] along its end tangent while inside mask."""
+    H, W = mask.shape
+    if len(P) < 2:
+        return P
+    d = np.cumsum(np.concatenate([[0.0], np.linalg.norm(np.diff(P, axis=0), axis=1)]))
+    j = int(np.searchsorted(d, min(1.5 * width, d[-1] * 0.5)))
+    j = max(1, min(j, len(P) - 1))
+    t = P[0] - P[j]
+    n = np.linalg.norm(t)
+    if n < 1e-9:
+        return P
+    t /= n
+    ext = []
+    step = 0.5
+    for k in range(1, int(2.0 * width / step) + 1):
+        q = P[0] + k * step * t
+        u, v = int(round(q[0])), int(round(q[1]))
+        if not (0 <= u < W and 0 <= v < H) or not mask[v, u]:
+            break
+        ext.append(q)
+    if not ext:
+        return P
+    # the centreline ends where the mask ends: half a pixel beyond the last mask pixel centre
+    last = ext[-1] + 0.5 * step * t
+    return np.concatenate([[last], P], axis=0)
+
+
+def extract_line_graphs(
+    mask: np.ndarray, *, min_area_px: int = 30, merge_widths: float = MERGE_WIDTHS
+) -> list[LineGraph]:
+    """(H, W) bool mask -> every DLO as a dense ordered (u, v) polyline with its width, longest first."""
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ValueError(f"mask: expected a 2D array, got shape {m.shape}")
+    m = m.astype(bool)
+    if not m.any():
+        return []
+    # drop specks
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, dtype=bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_px
+    m = keep[lab]
+    if not m.any():
+        return []
+    dt = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 5)
+    skel = zhang_suen_thinning(m)
+    if not skel.any():
+        return []
+    width_all = float(max(1.0, 2.0 * np.median(dt[skel]) - 1.0))
+    g = _build_graph(skel)
+    _contract_pass_through(g)
+    _prune_spurs(g, max(3.0, SPUR_WIDTHS * width_all))
+    _contract_pass_through(g)
+
+    # union junctions joined by short segments into crossing clusters
+    nn = len(g.node_is_junction)
+    parent = list(range(nn))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    deg = _degree(g)
+    internal = np.zeros(len(g.segs), dtype=bool)
+    merge_px = merge_widths * width_all
+    for i, s in enumerate(g.segs):
+        if not s.alive or s.a == s.b:
+            continue
+        if (g.node_is_junction[s.a] and g.node_is_junction[s.b] and deg[s.a] >= 3
+                and deg[s.b] >= 3 and s.length < merge_px):
+            internal[i] = True
+            parent[find(s.a)] = find(s.b)
+    # branches at each cluster: (segment index, side 0=start/1=end)
+    branches: dict[int, list[tuple[int, int]]] = {}
+    for i, s in enumerate(g.segs):
+        if not s.alive or internal[i]:
+            continue
+        for side, node in ((0, s.a), (1, s.b)):
+            branches.setdefault(find(node), []).append((i, side))
+    near, far = DIR_NEAR_WIDTHS * width_all, max(4.0, DIR_FAR_WIDTHS * width_all)
+    link: dict[tuple[int, int], tuple[int, int] | None] = {}
+    for _, br in branches.items():
+        if len(br) == 1:
+            link[br[0]] = None
+            continue
+        dirs, tips, free = [], [], []
+        for i, side in br:
+            px = g.segs[i].px if side == 0 else g.segs[i].px[::-1]
+            dirs.append(_branch_dir(px, near, far))
+            tips.append(px[0].astype(np.float64))
+            other = g.segs[i].b if side == 0 else g.segs[i].a
+            free.append(not g.node_is_junction[other])
+        pairs = _best_pairing(dirs, tips, free)
+        for b in br:
+            link[b] = None
+        for a, b in pairs:
+            link[br[a]] = br[b]
+            link[br[b]] = br[a]
+
+    # walk chains
+    visited = np.zeros(len(g.segs), dtype=bool)
+    chains: list[np.ndarray] = []
+
+    def walk(i: int, side: int) -> np.ndarray:
+        parts: list[np.ndarray] = []
+        while True:
+            visited[i] = True
+            px = g.segs[i].px if side == 0 else g.segs[i].px[::-1]
+            px = px.astype(np.float64)
+            if parts:
+                parts.append(_densify(np.stack([parts[-1][-1], px[0]]), 1.0)[1:-1])
+            parts.append(px)
+            nxt = link.get((i, 1 - side))
+            if nxt is None or visited[nxt[0]]:
+                break
+            i, side = nxt
+        return np.concatenate([p for p in parts if len(p)], axis=0)
+
+    for (i, side), partner in list(link.items()):
+        if partner is None and not visited[i]:
+            chains.append(walk(i, side))
+    for i, s in enumerate(g.segs):  # closed loops without free ends
+        if s.alive and not internal[i] and not visited[i]:
+            chains.append(walk(i, 0))
+
+    out: list[LineGraph] = []
+    for ch in chains:
+        uv = ch[:, ::-1].copy()  # (row, col) -> (u, v)
+        if polyline_length(uv) < MIN_CHAIN_WIDTHS * width_all:
+            continue
+        rr, cc = ch[:, 0].astype(int), ch[:, 1].astype(int)
+        w = float(max(1.0, 2.0 * np.median(dt[rr, cc]) - 1.0))  # dt at the centre is (w + 1) / 2
+        uv = _smooth(uv, max(3, int(round(w / 2)) | 1))
+        uv = _extend_end(uv, m, w)
+        uv = _extend_end(uv[::-1], m, w)[::-1]
+        out.append(LineGraph(dense_px=uv, width_px=w))
+    out.sort(key=lambda lg: -lg.length_px)
+    return out
+
+
+# ----------------------------------------------------------------------------- public API
+
+
+@dataclass(frozen=True)
+class Perceived:
+    """A perceived DLO: 16 nodes (16, 2) m robot xy, length m, dense (M, 2) px (u, v), width px."""
+
+    shape: np.ndarray
+    length: float
+    dense_px: np.ndarray
+    width_px: float
+    dense_robot: np.ndarray  # (M, 2) m
+
+
+def orient_nodes(nodes: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
+    """(n, 2) -> (n, 2): node 0 nearer node 0 of `previous` (mean node distance), else smaller x."""
+    P = np.asarray(nodes, dtype=np.float64)
+    if previous is not None:
+        prev = np.asarray(previous, dtype=np.float64)
+        if prev.ndim != 2 or prev.shape[1] != 2 or prev.shape[0] < 2:
+            raise ValueError("previous: expected an (n, 2) shape")
+        if prev.shape[0] != P.shape[0]:
+            prev = resample_polyline(prev, P.shape[0])
+        fwd = np.linalg.norm(P - prev, axis=1).mean()
+        bwd = np.linalg.norm(P[::-1] - prev, axis=1).mean()
+        return P if fwd <= bwd else P[::-1].copy()
+    return P if P[0, 0] <= P[-1, 0] else P[::-1].copy()
+
+
+def _perceive_graph(
+    lg: LineGraph,
+    *,
+    intrinsics: dict[str, Any],
+    T_robot_camera: np.ndarray,
+    table_z: float,
+    previous: np.ndarray | None,
+    n_nodes: int,
+) -> Perceived:
+    """Back-project one line graph and resample it."""
+    dense_robot = backproject_to_plane(
+        lg.dense_px, intrinsics=intrinsics, T_robot_camera=T_robot_camera, table_z=table_z
+    )[:, :2]
+    nodes = resample_polyline(dense_robot, n_nodes)
+    oriented = orient_nodes(nodes, previous)
+    flipped = not np.allclose(oriented[0], nodes[0])
+    dense_px = lg.dense_px[::-1].copy() if flipped else lg.dense_px
+    dense_robot = dense_robot[::-1].copy() if flipped else dense_robot
+    return Perceived(
+        shape=oriented,
+        length=polyline_length(dense_robot),
+        dense_px=dense_px,
+        width_px=lg.width_px,
+        dense_robot=dense_robot,
+    )
+
+
+def perceive_all(
+    mask: np.ndarray,
+    *,
+    intrinsics: dict[str, Any],
+    T_robot_camera: np.ndarray,
+    table_z: float = 0.0,
+    previous: np.ndarray | None = None,
+    n_nodes: int = N_NODES,
+) -> list[Perceived]:
+    """(H, W) bool mask -> every DLO, longest first: 16 nodes (16, 2) m robot xy and length m."""
+    if n_nodes < 2:
+        raise ValueError("n_nodes: must be >= 2")
+    return [
+        _perceive_graph(lg, intrinsics=intrinsics, T_robot_camera=T_robot_camera,
+                        table_z=table_z, previous=previous, n_nodes=n_nodes)
+        for lg in extract_line_graphs(mask)
+    ]
+
+
+def perceive_mask(
+    mask: np.ndarray,
+    *,
+    intrinsics: dict[str, Any],
+    T_robot_camera: np.ndarray,
+    table_z: float = 0.0,
+    previous: np.ndarray | None = None,
+    n_nodes: int = N_NODES,
+) -> Perceived:
+    """(H, W) bool mask -> the longest DLO: 16 nodes (16, 2) m robot xy, its length m."""
+    lgs = extract_line_graphs(mask)
+    if not lgs:
+        raise ValueError("mask: no DLO found")
+    return _perceive_graph(lgs[0], intrinsics=intrinsics, T_robot_camera=T_robot_camera,
+                           table_z=table_z, previous=previous, n_nodes=n_nodes)

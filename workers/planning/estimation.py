@@ -1,0 +1,256 @@
+"""Physical-parameter estimation from observed actions (D5.5 section 3.4.1).
+
+Two methods: "grid" (forward passes over a grid of log(kb/kd), refined once) and "gradient"
+(Adam through a differentiable model on sigmoid-bounded kd, kb; several starts and every
+observation in one batch). On this overdamped rope only the ratio r = kb/kd is identifiable, so
+both methods estimate r and then apply one split rule (`split_ratio`):
+
+    kd = clip(sqrt(kd_min * kd_max), kb_min / r, kb_max / r),  kb = r * kd
+
+i.e. kd at the geometric middle of its range, moved only as far as needed for kb to stay inside
+its range. The uncertainty of r is a bootstrap over observations of the per-observation loss
+profile over log r (cheap: the profile is computed once).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from workers.planning.model import KB_RANGE, KD_RANGE, N_EDGES, N_NODES, Model, is_differentiable
+
+R_MIN = KB_RANGE[0] / KD_RANGE[1]
+R_MAX = KB_RANGE[1] / KD_RANGE[0]
+
+Observation = tuple[np.ndarray, int, np.ndarray, np.ndarray]
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Estimated kd N*s/m, kb N*m/rad, ratio kb/kd and its relative (1-sigma, log) uncertainty."""
+
+    kd: float
+    kb: float
+    ratio: float
+    ratio_uncertainty: float
+    loss: float  # mean node distance m at the estimate
+    loss_curve: list[float]
+    method: str
+    seconds: float
+    split_rule: str = "kd = clip(sqrt(kd_min*kd_max), kb_min/r, kb_max/r); kb = r*kd"
+    ratio_interval: tuple[float, float] = (math.nan, math.nan)  # bootstrap 5 %..95 %
+    profile: list[tuple[float, float]] = field(default_factory=list)  # (ratio, loss m)
+
+    def as_dict(self) -> dict:
+        """JSON-able dict."""
+        return {
+            "kd": self.kd, "kb": self.kb, "ratio": self.ratio,
+            "ratio_uncertainty": self.ratio_uncertainty, "ratio_interval": list(self.ratio_interval),
+            "loss": self.loss, "loss_curve": self.loss_curve, "method": self.method,
+            "seconds": self.seconds, "split_rule": self.split_rule,
+            "profile": [list(p) for p in self.profile],
+        }
+
+
+def split_ratio(ratio: float) -> tuple[float, float]:
+    """kb/kd -> (kd, kb) by the split rule, both inside their ranges."""
+    r = float(np.clip(ratio, R_MIN, R_MAX))
+    kd = math.sqrt(KD_RANGE[0] * KD_RANGE[1])
+    kd = float(np.clip(kd, KB_RANGE[0] / r, KB_RANGE[1] / r))
+    kd = float(np.clip(kd, *KD_RANGE))
+    return kd, float(np.clip(r * kd, *KB_RANGE))
+
+
+def _stack(observations: Sequence[Observation], length: float, mass: float, dtype):
+    """Observations -> batched tensors (O,16,2), (O,), (O,3), (O,16,2)."""
+    if len(observations) == 0:
+        raise ValueError("observations: need at least one")
+    init, edges, mot, fin = [], [], [], []
+    for i, ob in enumerate(observations):
+        try:
+            a, e, m, f = ob
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"observations[{i}]: expected (initial, edge, motion, final)") from exc
+        a = np.asarray(a, dtype=np.float64)
+        f = np.asarray(f, dtype=np.float64)
+        m = np.asarray(m, dtype=np.float64).reshape(-1)
+        if a.shape != (N_NODES, 2) or f.shape != (N_NODES, 2) or m.shape != (3,):
+            raise ValueError(f"observations[{i}]: shapes must be (16, 2) and motion (3,)")
+        if not (0 <= int(e) <= N_EDGES - 1):
+            raise ValueError(f"observations[{i}]: edge {e} outside [0, 14]")
+        init.append(a)
+        edges.append(int(e))
+        mot.append(m)
+        fin.append(f)
+    if not (0.15 <= length <= 0.50):
+        raise ValueError(f"length: {length} outside [0.15, 0.50] m")
+    if not (0.01 <= mass <= 0.10):
+        raise ValueError(f"mass: {mass} outside [0.01, 0.10] kg")
+    t = lambda x: torch.as_tensor(np.stack(x), dtype=dtype)  # noqa: E731
+    return t(init), torch.as_tensor(edges, dtype=torch.long), t(mot), t(fin)
+
+
+def _per_obs_loss(model: Model, ratios: np.ndarray, obs, length: float, mass: float) -> np.ndarray:
+    """Mean node distance (G, O) m of every observation at every ratio (split rule applied)."""
+    init, edges, mot, fin = obs
+    G, O = len(ratios), init.shape[0]
+    kdkb = np.array([split_ratio(r) for r in ratios])
+    params = torch.as_tensor(
+        np.concatenate([np.repeat(kdkb, O, axis=0),
+                        np.tile([[length, mass]], (G * O, 1))], axis=1), dtype=init.dtype)
+    with torch.no_grad():
+        pred = model(init.repeat(G, 1, 1), edges.repeat(G), mot.repeat(G, 1), params)
+    d = (pred.detach() - fin.repeat(G, 1, 1)).norm(dim=-1).mean(dim=-1)
+    return d.reshape(G, O).double().numpy()
+
+
+def _argmin_parabola(x: np.ndarray, y: np.ndarray) -> float:
+    """Minimiser of y(x) on a sorted grid, refined by a parabola through the 3 nearest points."""
+    i = int(np.argmin(y))
+    if 0 < i < len(x) - 1:
+        x0, x1, x2 = x[i - 1 : i + 2]
+        y0, y1, y2 = y[i - 1 : i + 2]
+        den = (x0 - x1) * (x0 - x2) * (x1 - x2)
+        a = (x2 * (y1 - y0) + x1 * (y0 - y2) + x0 * (y2 - y1)) / den
+        b = (x2**2 * (y0 - y1) + x1**2 * (y2 - y0) + x0**2 * (y1 - y2)) / den
+        if a > 0:
+            return float(np.clip(-b / (2 * a), x0, x2))
+    return float(x[i])
+
+
+def _bootstrap(logr: np.ndarray, L: np.ndarray, rng: np.random.Generator, n: int = 200):
+    """Bootstrap over observations of the argmin of the mean profile -> (sigma log r, q05, q95)."""
+    O = L.shape[1]
+    if O < 2:
+        return math.nan, math.nan, math.nan
+    est = []
+    for _ in range(n):
+        idx = rng.integers(0, O, O)
+        est.append(_argmin_parabola(logr, L[:, idx].mean(axis=1)))
+    est = np.array(est)
+    return float(est.std()), float(np.exp(np.quantile(est, 0.05))), float(np.exp(np.quantile(est, 0.95)))
+
+
+def _grid(model, obs, length, mass, n_coarse, n_fine):
+    """Coarse grid over the whole log r range, then a fine grid around the best cell."""
+    lo, hi = math.log(R_MIN), math.log(R_MAX)
+    g1 = np.linspace(lo, hi, n_coarse)
+    L1 = _per_obs_loss(model, np.exp(g1), obs, length, mass)
+    step = g1[1] - g1[0]
+    c = _argmin_parabola(g1, L1.mean(axis=1))
+    g2 = np.linspace(max(lo, c - 1.5 * step), min(hi, c + 1.5 * step), n_fine)
+    L2 = _per_obs_loss(model, np.exp(g2), obs, length, mass)
+    g = np.concatenate([g1, g2])
+    L = np.concatenate([L1, L2])
+    o = np.argsort(g)
+    return g[o], L[o]
+
+
+def _gradient(model, obs, length, mass, starts, steps, lr, rng):
+    """Adam on sigmoid-bounded (kd, kb), `starts` starts x all observations in one batch."""
+    init, edges, mot, fin = obs
+    O = init.shape[0]
+    dtype = init.dtype
+    # starts spread over log r
+    lr0 = np.linspace(math.log(R_MIN) + 0.7, math.log(R_MAX) - 0.7, starts)
+    lr0 = lr0 + rng.normal(0, 0.1, starts)
+    kd0 = np.array([split_ratio(math.exp(v))[0] for v in lr0])
+    kb0 = np.clip(np.exp(lr0) * kd0, KB_RANGE[0] * 1.02, KB_RANGE[1] * 0.98)
+    kd0 = np.clip(kd0, KD_RANGE[0] * 1.02, KD_RANGE[1] * 0.98)
+
+    def logit(v, lo, hi):
+        p = (v - lo) / (hi - lo)
+        return np.log(p / (1 - p))
+
+    a = torch.tensor(logit(kd0, *KD_RANGE), dtype=dtype, requires_grad=True)
+    b = torch.tensor(logit(kb0, *KB_RANGE), dtype=dtype, requires_grad=True)
+    opt = torch.optim.Adam([a, b], lr=lr)
+    I, E, M, F = init.repeat(starts, 1, 1), edges.repeat(starts), mot.repeat(starts, 1), fin.repeat(
+        starts, 1, 1)
+    lm = torch.tensor([[length, mass]], dtype=dtype).expand(starts * O, 2)
+    curve: list[float] = []
+    for _ in range(steps):
+        kd = KD_RANGE[0] + (KD_RANGE[1] - KD_RANGE[0]) * torch.sigmoid(a)
+        kb = KB_RANGE[0] + (KB_RANGE[1] - KB_RANGE[0]) * torch.sigmoid(b)
+        params = torch.cat([torch.stack([kd, kb], 1).repeat_interleave(O, 0), lm], 1)
+        pred = model(I, E, M, params)
+        per = ((pred - F) ** 2).sum(-1).mean(-1).reshape(starts, O).mean(1)  # m^2 per start
+        opt.zero_grad()
+        per.sum().backward()
+        opt.step()
+        curve.append(float(per.detach().min().sqrt()))
+    with torch.no_grad():
+        kd = KD_RANGE[0] + (KD_RANGE[1] - KD_RANGE[0]) * torch.sigmoid(a)
+        kb = KB_RANGE[0] + (KB_RANGE[1] - KB_RANGE[0]) * torch.sigmoid(b)
+    ratios = (kb / kd).double().numpy()
+    return ratios, curve
+
+
+def estimate_params(
+    observations: Sequence[Observation],
+    *,
+    length: float,
+    mass: float,
+    model: Model,
+    method: str = "gradient",
+    n_coarse: int = 17,
+    n_fine: int = 9,
+    starts: int = 4,
+    steps: int = 60,
+    lr: float = 0.15,
+    seed: int = 0,
+) -> Estimate:
+    """[(initial (16,2) m, edge, motion (3,), final (16,2) m), ...] -> Estimate of kd, kb, kb/kd.
+
+    method "grid": forward passes only (any model); "gradient": Adam through a differentiable model
+    (falls back to "grid" for a model without gradients, reported in `method`).
+    """
+    if method not in ("gradient", "grid"):
+        raise ValueError(f"method: expected 'gradient' or 'grid', got {method!r}")
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    dtype = torch.float32 if is_differentiable(model) else torch.float64
+    obs = _stack(observations, float(length), float(mass), dtype)
+    used = method
+    if method == "gradient" and not is_differentiable(model):
+        used = "grid (model has no gradients)"
+    if used == "gradient":
+        ratios, curve = _gradient(model, obs, length, mass, starts, steps, lr, rng)
+        # profile around the candidates: picks the best start and gives the uncertainty
+        cands = np.log(np.clip(ratios, R_MIN, R_MAX))
+        Lc = _per_obs_loss(model, np.exp(cands), obs, length, mass)
+        c = float(cands[int(np.argmin(Lc.mean(axis=1)))])
+        g = np.linspace(c - 0.4, c + 0.4, 9)
+        g = np.clip(g, math.log(R_MIN), math.log(R_MAX))
+        g = np.unique(g)
+        L = _per_obs_loss(model, np.exp(g), obs, length, mass)
+        logr = _argmin_parabola(g, L.mean(axis=1)) if len(g) >= 3 else c
+    else:
+        g, L = _grid(model, obs, length, mass, n_coarse, n_fine)
+        curve = [float(v) for v in L.mean(axis=1)]
+        logr = _argmin_parabola(g, L.mean(axis=1))
+    sigma, q05, q95 = _bootstrap(g, L, rng)
+    ratio = float(math.exp(logr))
+    kd, kb = split_ratio(ratio)
+    loss = float(_per_obs_loss(model, np.array([ratio]), obs, length, mass).mean())
+    return Estimate(
+        kd=kd, kb=kb, ratio=ratio, ratio_uncertainty=sigma, loss=loss, loss_curve=curve,
+        method=used, seconds=time.perf_counter() - t0, ratio_interval=(q05, q95),
+        profile=[(float(math.exp(x)), float(y)) for x, y in zip(g, L.mean(axis=1), strict=True)],
+    )
+
+
+def random_probe_actions(n: int, rng: np.random.Generator) -> list[dict]:
+    """n random valid probing actions (D5.5: displacement 5-10 cm, rotation within +-pi/4)."""
+    out = []
+    for _ in range(n):
+        d = rng.uniform(0.05, 0.10)
+        phi = rng.uniform(-math.pi, math.pi)
+        out.append({"edge": int(rng.integers(0, N_EDGES)), "dx": d * math.cos(phi),
+                    "dy": d * math.sin(phi), "dtheta": float(rng.uniform(-math.pi / 4, math.pi / 4))})
+    return out

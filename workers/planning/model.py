@@ -1,0 +1,158 @@
+"""The `Model` protocol the planners code to, and the models that plug into it.
+
+A model is any callable `(shape (B,16,2) m, edge (B,) long, motion (B,3) [dx,dy,dtheta],
+params (B,4) [kd,kb,length,mass]) -> final shape (B,16,2) m`. Differentiable models (the neural
+dynamics network, the surrogate below) let the planners follow gradients; a model whose output
+carries no gradient (the analytical simulator) gets derivative-free search instead.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol, runtime_checkable
+
+import torch
+
+N_NODES = 16
+N_EDGES = N_NODES - 1
+KD_RANGE = (1.0, 30.0)
+KB_RANGE = (0.05, 1.5)
+MAX_DISPLACEMENT = 0.10
+MAX_ROTATION = math.pi / 4
+
+
+@runtime_checkable
+class Model(Protocol):
+    """(shape (B,16,2), edge (B,), motion (B,3), params (B,4)) -> (B,16,2) final shape, m."""
+
+    def __call__(
+        self, shape: torch.Tensor, edge: torch.Tensor, motion: torch.Tensor, params: torch.Tensor
+    ) -> torch.Tensor: ...
+
+
+def is_differentiable(model: Model) -> bool:
+    """True when the model's output carries a gradient w.r.t. motion and params."""
+    flag = getattr(model, "differentiable", None)
+    if flag is not None:
+        return bool(flag)
+    shape = torch.zeros(1, N_NODES, 2)
+    shape[0, :, 0] = torch.linspace(0, 0.3, N_NODES)
+    motion = torch.tensor([[0.02, 0.01, 0.1]], requires_grad=True)
+    params = torch.tensor([[10.0, 0.5, 0.3, 0.05]], requires_grad=True)
+    try:
+        out = model(shape, torch.tensor([7]), motion, params)
+    except Exception:  # noqa: BLE001 - a model that cannot take grads is simply not differentiable
+        return False
+    return bool(getattr(out, "requires_grad", False))
+
+
+class SimulatorModel:
+    """The analytical simulator (models.simulator.simulate) as a Model; no gradients."""
+
+    differentiable = False
+
+    def __init__(self, *, dt: float | None = None) -> None:
+        """Wrap models.simulator.simulate with an optional step dt s."""
+        from models.simulator import simulate
+
+        self._simulate = simulate
+        self.dt = dt
+
+    def __call__(self, shape, edge, motion, params):  # noqa: D102 - see Model
+        dtype = shape.dtype
+        out = self._simulate(
+            shape.detach().to(torch.float64), edge.long(), motion.detach().to(torch.float64),
+            params.detach().to(torch.float64), dt=self.dt,
+        )
+        return out.to(dtype)
+
+
+class NeuralModel:
+    """The shipped dynamics network (models.dynamics.load_dynamics) as a Model."""
+
+    differentiable = True
+
+    def __init__(self, net: torch.nn.Module, manifest: dict | None = None) -> None:
+        """Wrap a loaded dynamics network and its manifest."""
+        self.net = net.eval()
+        self.manifest = manifest or {}
+        for p in self.net.parameters():
+            p.requires_grad_(False)
+
+    def __call__(self, shape, edge, motion, params):  # noqa: D102 - see Model
+        dtype = next(self.net.parameters()).dtype
+        return self.net(shape.to(dtype), edge.long(), motion.to(dtype), params.to(dtype))
+
+
+class SurrogateModel:
+    """A cheap differentiable stand-in (position-based rope): for tests and for planning without
+    shipped weights. Not physics-accurate; it depends on params only through kb/kd like the rope.
+    """
+
+    differentiable = True
+
+    def __init__(self, *, substeps: int = 12, settle: int = 6, length_iters: int = 2) -> None:
+        """Substeps of the motion phase, relaxation steps of the settle phase, length passes."""
+        self.substeps, self.settle, self.length_iters = substeps, settle, length_iters
+
+    def _lengths(self, x: torch.Tensor, l0: torch.Tensor) -> torch.Tensor:
+        """Jacobi passes pulling every link toward its rest length l0 (B,) m."""
+        for _ in range(self.length_iters):
+            d = x[:, 1:] - x[:, :-1]
+            n = d.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+            corr = 0.5 * (n - l0[:, None, None]) * d / n
+            x = x + torch.nn.functional.pad(corr, (0, 0, 0, 1)) - torch.nn.functional.pad(
+                corr, (0, 0, 1, 0))
+        return x
+
+    def __call__(self, shape, edge, motion, params):  # noqa: D102 - see Model
+        x = shape
+        B = x.shape[0]
+        edge = edge.long()
+        ratio = params[:, 1] / params[:, 0]
+        # smoothing gain per step: stiffer (larger kb/kd) ropes relax faster
+        alpha = (0.45 * ratio / (ratio + 0.02))[:, None, None]
+        l0 = params[:, 2] / (N_NODES - 1)
+        ar = torch.arange(B, device=x.device)
+        p0, p1 = x[ar, edge], x[ar, edge + 1]
+        mid = 0.5 * (p0 + p1)
+        rel = torch.stack([p0 - mid, p1 - mid], dim=1)
+        node = torch.arange(N_NODES, device=x.device)[None]
+        held_mask = ((node == edge[:, None]) | (node == edge[:, None] + 1))[..., None]
+        for k in range(self.substeps + self.settle):
+            if k < self.substeps:
+                s = (k + 1) / self.substeps
+                th = s * motion[:, 2]
+                c, sn = torch.cos(th), torch.sin(th)
+                r = torch.stack([c[:, None] * rel[..., 0] - sn[:, None] * rel[..., 1],
+                                 sn[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]], dim=-1)
+                tgt = mid[:, None] + s * motion[:, None, :2] + r
+            lap = torch.nn.functional.pad(0.5 * (x[:, :-2] + x[:, 2:]) - x[:, 1:-1], (0, 0, 1, 1))
+            x = self._lengths(x + alpha * lap, l0)
+            if k < self.substeps:
+                pinned = torch.zeros_like(x)
+                pinned[ar, edge] = tgt[:, 0]
+                pinned[ar, edge + 1] = tgt[:, 1]
+                x = torch.where(held_mask, pinned, x)
+        return x
+
+
+def load_planning_model(kind: str = "auto") -> tuple[Model, dict]:
+    """kind "neural" | "simulator" | "surrogate" | "auto" (neural if its weights load, else the
+    simulator) -> (model, info dict with "kind" and the manifest when neural)."""
+    if kind not in ("auto", "neural", "simulator", "surrogate"):
+        raise ValueError(f"kind: unknown model kind {kind!r}")
+    if kind in ("auto", "neural"):
+        try:
+            from models.dynamics import load_dynamics
+
+            net, manifest = load_dynamics()
+            return NeuralModel(net, manifest), {"kind": "neural", "manifest": manifest}
+        except Exception as exc:  # noqa: BLE001 - fall back when no weights are shipped
+            if kind == "neural":
+                raise
+            info_err = repr(exc)
+        return SimulatorModel(), {"kind": "simulator", "neural_error": info_err}
+    if kind == "simulator":
+        return SimulatorModel(), {"kind": "simulator"}
+    return SurrogateModel(), {"kind": "surrogate"}

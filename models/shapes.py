@@ -1,0 +1,111 @@
+"""DLO shape helpers: arc length, equal-arc-length resampling, canonical frame, shape error.
+
+A DLO shape is an ordered polyline of nodes on the table plane, ``(N, 2)`` metres; the planning
+model uses ``N_NODES = 16`` nodes (shared/CONTRACT.md section 2). numpy and torch inputs are both
+accepted where noted; torch versions keep gradients.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+N_NODES = 16
+N_EDGES = N_NODES - 1
+
+
+def _check_points(points: np.ndarray, name: str = "points") -> np.ndarray:
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] < 2:
+        raise ValueError(f"{name} must have shape (N>=2, 2), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite")
+    return arr
+
+
+def arc_length(points: np.ndarray | torch.Tensor) -> np.ndarray | float | torch.Tensor:
+    """Polyline length: (N, 2) m -> float m, or batched (..., N, 2) m -> (...,) m (numpy/torch)."""
+    if isinstance(points, torch.Tensor):
+        return torch.linalg.norm(points[..., 1:, :] - points[..., :-1, :], dim=-1).sum(-1)
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim < 2 or arr.shape[-1] != 2:
+        raise ValueError(f"points must have shape (..., N, 2), got {arr.shape}")
+    out = np.linalg.norm(np.diff(arr, axis=-2), axis=-1).sum(-1)
+    return float(out) if out.ndim == 0 else out
+
+
+def resample_polyline(points: np.ndarray, n: int = N_NODES) -> np.ndarray:
+    """Resample a polyline by equal arc length: (N, 2) m -> (n, 2) m, both ends kept."""
+    arr = _check_points(points)
+    if n < 2:
+        raise ValueError(f"n must be >= 2, got {n}")
+    seg = np.linalg.norm(np.diff(arr, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-12])  # drop repeated points
+    arr = arr[keep]
+    if arr.shape[0] < 2:
+        raise ValueError("points must span a non-zero length")
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(arr, axis=0), axis=1))])
+    t = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(t, s, arr[:, 0]), np.interp(t, s, arr[:, 1])], axis=1)
+
+
+def resample_polyline_torch(points: torch.Tensor, n: int = N_NODES) -> torch.Tensor:
+    """Batched equal-arc-length resampling: (B, N, 2) m -> (B, n, 2) m (differentiable a.e.)."""
+    if points.ndim != 3 or points.shape[-1] != 2 or points.shape[1] < 2:
+        raise ValueError(f"points must have shape (B, N>=2, 2), got {tuple(points.shape)}")
+    seg = torch.linalg.norm(points[:, 1:] - points[:, :-1], dim=-1)
+    s = torch.cat([torch.zeros_like(seg[:, :1]), torch.cumsum(seg, dim=1)], dim=1)  # (B, N)
+    t = torch.linspace(0.0, 1.0, n, dtype=points.dtype, device=points.device)[None] * s[:, -1:]
+    idx = torch.searchsorted(s.contiguous(), t.contiguous(), right=True).clamp(1, points.shape[1] - 1)
+    s0 = torch.gather(s, 1, idx - 1)
+    s1 = torch.gather(s, 1, idx)
+    w = ((t - s0) / (s1 - s0).clamp_min(1e-12)).clamp(0.0, 1.0)[..., None]
+    p0 = torch.gather(points, 1, (idx - 1)[..., None].expand(-1, -1, 2))
+    p1 = torch.gather(points, 1, idx[..., None].expand(-1, -1, 2))
+    return p0 + w * (p1 - p0)
+
+
+def shape_error(a: np.ndarray | torch.Tensor, b: np.ndarray | torch.Tensor):
+    """Mean distance between corresponding nodes: (..., N, 2) m x2 -> (...,) m (numpy/torch)."""
+    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
+        return torch.linalg.norm(torch.as_tensor(a) - torch.as_tensor(b), dim=-1).mean(-1)
+    out = np.linalg.norm(np.asarray(a, np.float64) - np.asarray(b, np.float64), axis=-1).mean(-1)
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def principal_angle(shapes: torch.Tensor) -> torch.Tensor:
+    """Direction of the principal axis (PCA of the nodes), sign-free: (B, N, 2) m -> (B,) rad."""
+    c = shapes - shapes.mean(dim=1, keepdim=True)
+    sxx = (c[..., 0] ** 2).mean(1)
+    syy = (c[..., 1] ** 2).mean(1)
+    sxy = (c[..., 0] * c[..., 1]).mean(1)
+    return 0.5 * torch.atan2(2.0 * sxy, sxx - syy)
+
+
+def canonical_frame(
+    shapes: torch.Tensor, edge: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Canonical frame of DLO shapes: (B, N, 2) m -> (centroid (B, 2) m, R (B, 2, 2), flipped (B,) bool).
+
+    ``flipped`` says the node order is reversed in the canonical frame (edge e -> N-2-e): with an
+    ``edge`` it is ``edge > (N-2)/2`` (the grasp lies on the first half), else never. The
+    principal axis (PCA) is then signed so that it points from the (reordered) first node to the
+    last, and ``R`` rotates world vectors into the canonical frame: ``q = R @ (p - centroid)``.
+    """
+    if shapes.ndim != 3 or shapes.shape[-1] != 2:
+        raise ValueError(f"shapes must have shape (B, N, 2), got {tuple(shapes.shape)}")
+    n = shapes.shape[1]
+    centroid = shapes.mean(dim=1)
+    if edge is None:
+        flipped = torch.zeros(shapes.shape[0], dtype=torch.bool, device=shapes.device)
+    else:
+        flipped = edge > (n - 2) // 2
+    ang = principal_angle(shapes)
+    axis = torch.stack([torch.cos(ang), torch.sin(ang)], dim=-1)
+    end_to_end = shapes[:, -1] - shapes[:, 0]
+    end_to_end = torch.where(flipped[:, None], -end_to_end, end_to_end)
+    sign = torch.where((axis * end_to_end).sum(-1) < 0, -1.0, 1.0).to(shapes.dtype)
+    ang = ang + torch.where(sign < 0, torch.pi, 0.0).to(shapes.dtype)
+    c, s = torch.cos(ang), torch.sin(ang)
+    rotation = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], dim=-2)
+    return centroid, rotation, flipped

@@ -29,8 +29,14 @@ class Runtime:
     cache: dict[str, Any] = field(default_factory=dict)
 
     def enqueue(self, job_id: int) -> None:
-        """Put a message for the job on the queue."""
+        """Put a message for the job on the queue and note when (the reaper resends lost ones)."""
+        from sqlalchemy import update
+
+        from backend.orm import Job, utcnow
+
         self.run_job_task(job_id)
+        with self.session_factory.begin() as s:
+            s.execute(update(Job).where(Job.id == job_id).values(enqueued_at=utcnow()))
 
 
 def build_runtime(settings: Settings) -> Runtime:

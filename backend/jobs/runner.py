@@ -188,7 +188,16 @@ def reap_stale_jobs(runtime: Runtime) -> list[int]:
                         error=f"{lost}; gave up after {attempts} attempts",
                     )
                 )
+        # A consumer killed after taking a message but before claiming its job loses the
+        # message; resend for jobs queued that long. Duplicates are harmless: only one claim wins.
+        resend_before = utcnow() - timedelta(seconds=4 * runtime.settings.job_stale_s)
+        lost_messages = list(s.execute(
+            select(Job.id).where(Job.status == "queued", Job.enqueued_at < resend_before)
+        ).scalars())
     for job_id in requeued:
         log.warning("job.requeued job_id=%s", job_id)
+        runtime.enqueue(job_id)
+    for job_id in lost_messages:
+        log.warning("job.resent job_id=%s", job_id)
         runtime.enqueue(job_id)
     return requeued

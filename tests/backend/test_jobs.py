@@ -1,0 +1,131 @@
+"""Job lifecycle with a real huey consumer on both storages: progress, cancel, a killed worker."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+from tests.conftest import make_user, stop_process
+
+API = "/api/v1"
+
+
+def _project(stack, headers=None) -> int:
+    r = stack.client.post(f"{API}/projects", json={"name": "jobs"}, headers=headers or stack.admin)
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def test_job_runs_with_progress(stack, consumer):
+    pid = _project(stack)
+    r = stack.client.post(f"{API}/projects/{pid}/jobs", json={"kind": "sleep", "seconds": 1.0,
+                                                              "steps": 5}, headers=stack.admin)
+    assert r.status_code == 202, r.text
+    job = r.json()
+    assert job["status"] == "queued"
+    seen = set()
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        j = stack.client.get(f"{API}/jobs/{job['id']}", headers=stack.admin).json()
+        seen.add(round(j["progress"], 1))
+        if j["status"] == "succeeded":
+            break
+        time.sleep(0.05)
+    assert j["status"] == "succeeded", j
+    assert j["progress"] == 1.0 and j["result"]["steps"] == 5 and j["attempts"] == 1
+    assert any(0 < p < 1 for p in seen), seen  # progress was visible while running
+    listing = stack.client.get(f"{API}/projects/{pid}/jobs", headers=stack.admin).json()
+    assert [x["id"] for x in listing["items"]] == [job["id"]]
+
+
+def test_cancel_running_job(stack, consumer):
+    pid = _project(stack)
+    jid = stack.client.post(f"{API}/projects/{pid}/jobs", json={"kind": "sleep", "seconds": 30,
+                                                                "steps": 300},
+                            headers=stack.admin).json()["id"]
+    stack.wait_job(jid, until=("running",))
+    r = stack.client.post(f"{API}/jobs/{jid}/cancel", headers=stack.admin)
+    assert r.status_code == 200
+    job = stack.wait_job(jid, timeout=30)
+    assert job["status"] == "cancelled"
+    assert stack.client.post(f"{API}/jobs/{jid}/cancel", headers=stack.admin).status_code == 409
+
+
+def test_bad_job_requests(stack):
+    pid = _project(stack)
+    c = stack.client
+    r = c.post(f"{API}/projects/{pid}/jobs", json={"kind": "teleport"}, headers=stack.admin)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "kind"]
+    r = c.post(f"{API}/projects/{pid}/jobs", json={"kind": "sleep", "seconds": -1}, headers=stack.admin)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "seconds"
+    assert c.get(f"{API}/jobs/999999", headers=stack.admin).status_code == 404
+
+
+def test_other_users_jobs_are_hidden(stack):
+    alice, _ = make_user(stack, "ja")
+    bob, _ = make_user(stack, "jb")
+    pid = _project(stack, alice)
+    jid = stack.client.post(f"{API}/projects/{pid}/jobs", json={"kind": "sleep", "seconds": 0},
+                            headers=alice).json()["id"]
+    assert stack.client.get(f"{API}/jobs/{jid}", headers=bob).status_code == 404
+    assert stack.client.get(f"{API}/projects/{pid}/jobs", headers=bob).status_code == 404
+    assert stack.client.post(f"{API}/jobs/{jid}/cancel", headers=bob).status_code == 404
+
+
+def test_killed_worker_job_is_retried_then_succeeds(stack, consumer):
+    # Stop the shared consumer so the one we kill is the only one taking work.
+    stop_process(consumer)
+    pid = _project(stack)
+    victim = stack.start_consumer()
+    try:
+        jid = stack.client.post(f"{API}/projects/{pid}/jobs",
+                                json={"kind": "sleep", "seconds": 4, "steps": 40},
+                                headers=stack.admin).json()["id"]
+        stack.wait_job(jid, until=("running",), timeout=60)
+        time.sleep(0.5)
+        victim.send_signal(signal.SIGKILL)
+        victim.wait()
+        # The row still says running: nobody told it the worker died.
+        assert stack.client.get(f"{API}/jobs/{jid}", headers=stack.admin).json()["status"] == "running"
+        rescuer = stack.start_consumer()
+        try:
+            job = stack.wait_job(jid, timeout=90)
+        finally:
+            stop_process(rescuer)
+        assert job["status"] == "succeeded", job
+        assert job["attempts"] == 2 and job["result"]["attempt"] == 2
+    finally:
+        stop_process(victim)
+
+
+def _wait_attempt(stack, jid, attempt, timeout=60.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        job = stack.client.get(f"{API}/jobs/{jid}", headers=stack.admin).json()
+        if job["status"] == "running" and job["attempts"] == attempt:
+            return job
+        time.sleep(0.1)
+    raise AssertionError(f"job {jid} never ran attempt {attempt}: {job}")
+
+
+def test_job_fails_with_reason_after_bounded_retries(stack):
+    pid = _project(stack)
+    jid = stack.client.post(f"{API}/projects/{pid}/jobs",
+                            json={"kind": "sleep", "seconds": 60, "steps": 600},
+                            headers=stack.admin).json()["id"]
+    # Every consumer dies mid-job; the next one's reaper re-queues it until max_attempts.
+    for attempt in range(1, stack.settings.job_max_attempts + 1):
+        worker = stack.start_consumer()
+        try:
+            _wait_attempt(stack, jid, attempt)
+        finally:
+            worker.send_signal(signal.SIGKILL)
+            worker.wait()
+    last = stack.start_consumer()
+    try:
+        job = stack.wait_job(jid, timeout=60)
+    finally:
+        stop_process(last)
+    assert job["status"] == "failed", job
+    assert "heartbeat" in job["error"] and "gave up after 3 attempts" in job["error"]
+    assert job["attempts"] == stack.settings.job_max_attempts

@@ -1,0 +1,68 @@
+"""Point cloud -> plane removal -> mask -> perception, on a synthetic cloud."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+
+from workers.planning.perception import resample_polyline
+from workers.planning.pointcloud import perceive_cloud, ransac_plane, read_points
+
+_spec = importlib.util.spec_from_file_location(
+    "_perc_helpers", Path(__file__).with_name("test_perception.py"))
+_h = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_h)
+
+
+def synthetic_cloud(curve: np.ndarray, *, table_z: float, radius: float, rng) -> np.ndarray:
+    """Table grid (noisy) plus the upper half of a tube of `radius` m along curve (M, 2)."""
+    g = np.arange(0.15, 0.75, 0.004)
+    X, Y = np.meshgrid(g, np.arange(-0.3, 0.3, 0.004))
+    table = np.stack([X.ravel(), Y.ravel(), table_z + rng.normal(0, 0.0005, X.size)], axis=1)
+    d = np.gradient(curve, axis=0)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    nrm = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    pts = []
+    for a in np.linspace(0, math.pi, 9):
+        xy = curve + nrm * radius * math.cos(a)
+        z = table_z + radius + radius * math.sin(a)
+        pts.append(np.hstack([xy, np.full((len(curve), 1), z)]))
+    below = np.hstack([curve[::10], np.full((len(curve[::10]), 1), table_z - 0.05)])  # outliers
+    return np.concatenate([table, *pts, below])
+
+
+def test_ply_and_json_readers_roundtrip():
+    P = np.random.default_rng(0).normal(size=(20, 3))
+    txt = "ply\nformat ascii 1.0\nelement vertex 20\nproperty float x\nproperty float y\n" \
+          "property float z\nend_header\n" + "\n".join(" ".join(f"{v:.6f}" for v in p) for p in P)
+    assert np.allclose(read_points(txt), P, atol=1e-5)
+    hdr = b"ply\nformat binary_little_endian 1.0\nelement vertex 20\nproperty double x\n" \
+          b"property double y\nproperty double z\nproperty uchar red\nend_header\n"
+    rec = np.zeros(20, dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("r", "u1")])
+    rec["x"], rec["y"], rec["z"] = P.T
+    assert np.allclose(read_points(hdr + rec.tobytes()), P)
+    assert np.allclose(read_points(P.tolist()), P)
+
+
+def test_ransac_finds_table():
+    rng = np.random.default_rng(1)
+    curve = _h.rope_curve("arc")
+    cloud = synthetic_cloud(curve, table_z=0.02, radius=0.004, rng=rng)
+    n, d = ransac_plane(cloud)
+    assert n[2] > 0.999 and abs(-d - 0.02) < 0.001
+
+
+def test_cloud_perception_matches_rope():
+    rng = np.random.default_rng(2)
+    T = _h.camera_pose()
+    curve = _h.rope_curve("s")
+    cloud = synthetic_cloud(curve, table_z=0.0, radius=0.004, rng=rng)
+    p = perceive_cloud(cloud, intrinsics=_h.INTR, T_robot_camera=T)
+    truth = resample_polyline(curve, 16)
+    truth = truth if truth[0, 0] <= truth[-1, 0] else truth[::-1]
+    err = np.linalg.norm(p.shape - truth, axis=1).mean()
+    assert err < 0.004, err
+    assert abs(p.length - 0.40) < 0.02

@@ -1,0 +1,142 @@
+"""Point cloud (robot frame) -> table plane removed -> DLO binary mask in the camera -> perception."""
+
+from __future__ import annotations
+
+import json
+import struct
+from typing import Any
+
+import cv2
+import numpy as np
+
+from workers.planning.perception import Perceived, perceive_all, perceive_mask, project_points
+
+
+def read_points(data: bytes | str | list) -> np.ndarray:
+    """PLY (ascii or binary little/big endian, float/double x y z first) or JSON [[x,y,z],...]
+    -> (N, 3) m."""
+    if isinstance(data, list):
+        P = np.asarray(data, dtype=np.float64)
+    else:
+        raw = data.encode() if isinstance(data, str) else bytes(data)
+        if raw[:3] != b"ply":
+            P = np.asarray(json.loads(raw.decode()), dtype=np.float64)
+        else:
+            P = _read_ply(raw)
+    if P.ndim != 2 or P.shape[1] < 3:
+        raise ValueError(f"points: expected (N, 3), got {P.shape}")
+    P = P[:, :3]
+    return P[np.all(np.isfinite(P), axis=1)]
+
+
+_PLY_TYPES = {"float": "f", "float32": "f", "double": "d", "float64": "d", "uchar": "B",
+              "uint8": "B", "char": "b", "int8": "b", "short": "h", "int16": "h", "ushort": "H",
+              "uint16": "H", "int": "i", "int32": "i", "uint": "I", "uint32": "I"}
+
+
+def _read_ply(raw: bytes) -> np.ndarray:
+    """Vertices x, y, z of a PLY file."""
+    end = raw.find(b"end_header")
+    if end < 0:
+        raise ValueError("points: PLY without end_header")
+    header = raw[:end].decode("ascii", "replace").splitlines()
+    body = raw[raw.index(b"\n", end) + 1 :]
+    fmt, n, props, in_vertex = "ascii", 0, [], False
+    for line in header:
+        t = line.split()
+        if not t:
+            continue
+        if t[0] == "format":
+            fmt = t[1]
+        elif t[0] == "element":
+            in_vertex = t[1] == "vertex"
+            if in_vertex:
+                n = int(t[2])
+        elif t[0] == "property" and in_vertex:
+            if t[1] == "list":
+                raise ValueError("points: list properties on vertices are not supported")
+            props.append((t[2], _PLY_TYPES[t[1]]))
+    names = [p[0] for p in props]
+    if not all(k in names for k in ("x", "y", "z")):
+        raise ValueError("points: PLY vertices need x, y, z")
+    ix = [names.index(k) for k in ("x", "y", "z")]
+    if fmt == "ascii":
+        rows = body.decode().split("\n")[:n]
+        A = np.array([[float(v) for v in r.split()[: len(props)]] for r in rows if r.strip()])
+        return A[:, ix]
+    endian = "<" if fmt == "binary_little_endian" else ">"
+    st = struct.Struct(endian + "".join(p[1] for p in props))
+    dt = np.dtype([(nm, endian + tp) for nm, tp in props])
+    A = np.frombuffer(body[: n * st.size], dtype=dt, count=n)
+    return np.stack([A["x"], A["y"], A["z"]], axis=1).astype(np.float64)
+
+
+def ransac_plane(
+    points: np.ndarray, *, threshold: float = 0.003, iterations: int = 200, seed: int = 0
+) -> tuple[np.ndarray, float]:
+    """(N, 3) m -> plane (unit normal n with n_z >= 0, d) with n.p + d = 0, most inliers."""
+    P = np.asarray(points, dtype=np.float64)
+    if P.shape[0] < 3:
+        raise ValueError("points: need at least 3 points")
+    rng = np.random.default_rng(seed)
+    best, best_in = (np.array([0.0, 0.0, 1.0]), 0.0), -1
+    for _ in range(iterations):
+        a, b, c = P[rng.choice(P.shape[0], 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        nn = np.linalg.norm(n)
+        if nn < 1e-12:
+            continue
+        n /= nn
+        d = -n @ a
+        k = int((np.abs(P @ n + d) < threshold).sum())
+        if k > best_in:
+            best, best_in = (n, d), k
+    n, d = best
+    inl = np.abs(P @ n + d) < threshold
+    if inl.sum() >= 3:  # least-squares refit on the inliers
+        Q = P[inl]
+        c = Q.mean(axis=0)
+        n = np.linalg.svd(Q - c)[2][-1]
+        d = -n @ c
+    if n[2] < 0:
+        n, d = -n, -d
+    return n, float(d)
+
+
+def cloud_to_mask(
+    points_robot: np.ndarray, *, intrinsics: dict[str, Any], T_robot_camera: np.ndarray,
+    threshold: float = 0.003, max_height: float = 0.05, close_px: int = 5, seed: int = 0,
+) -> tuple[np.ndarray, float]:
+    """(N, 3) m robot -> ((H, W) bool DLO mask, table_z m): the table plane and everything below
+    it removed, the rest (up to max_height above it) projected into the camera, then closed."""
+    P = read_points(points_robot) if not isinstance(points_robot, np.ndarray) else points_robot
+    n, d = ransac_plane(P, threshold=threshold, seed=seed)
+    h = P @ n + d  # signed height above the plane
+    keep = (h > threshold) & (h < max_height)
+    W, H = int(intrinsics["width"]), int(intrinsics["height"])
+    mask = np.zeros((H, W), np.uint8)
+    uv, front = project_points(P[keep], intrinsics=intrinsics, T_robot_camera=T_robot_camera)
+    uv = uv[front]
+    ij = np.round(uv).astype(int)
+    ok = (ij[:, 0] >= 0) & (ij[:, 0] < W) & (ij[:, 1] >= 0) & (ij[:, 1] < H)
+    mask[ij[ok, 1], ij[ok, 0]] = 1
+    if close_px > 1:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_px, close_px))
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
+    # table height where the plane meets the camera's optical axis region: z of the plane at
+    # the centroid of the kept points
+    c = P[keep].mean(axis=0) if keep.any() else P.mean(axis=0)
+    table_z = float(-(n[0] * c[0] + n[1] * c[1] + d) / n[2]) if abs(n[2]) > 1e-6 else float(c[2])
+    return mask.astype(bool), table_z
+
+
+def perceive_cloud(
+    points_robot: np.ndarray, *, intrinsics: dict[str, Any], T_robot_camera: np.ndarray,
+    previous: np.ndarray | None = None, all_dlos: bool = False, **mask_kw: Any,
+) -> Perceived | list[Perceived]:
+    """(N, 3) m robot cloud -> the largest DLO (or all) as 16 nodes on the fitted table plane."""
+    mask, table_z = cloud_to_mask(points_robot, intrinsics=intrinsics,
+                                  T_robot_camera=T_robot_camera, **mask_kw)
+    f = perceive_all if all_dlos else perceive_mask
+    return f(mask, intrinsics=intrinsics, T_robot_camera=T_robot_camera, table_z=table_z,
+             previous=previous)

@@ -1,0 +1,171 @@
+"""Neural DLO dynamics model (deliverable 3.3.2): predicts the result of an action on a DLO.
+
+Four blocks (action, physical parameters, DLO shape, prediction) work in a canonical frame of
+the initial shape (models.shapes.canonical_frame): origin at the centroid, x along the principal
+axis, and the node order reversed when the grasped edge lies on the second half (edge e -> 14-e),
+so the prediction is invariant to translation and rotation by construction and uses the rope's
+end-to-end symmetry. The action is expressed in that frame as well (displacement rotated,
+dtheta unchanged, edge remapped) and, besides its raw numbers, as the displacement every node
+would get if the gripper's rigid motion carried the whole rope. The parameter block (log kb/kd,
+log kd, log kb, length, mass, normalised) conditions the fused shape/action features
+multiplicatively, and the prediction block outputs the node displacements (residual on the
+initial shape). Everything is differentiable w.r.t. params and motion (the planner descends
+through it) and batched.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from models.shapes import canonical_frame
+
+N_NODES = 16
+N_EDGES = N_NODES - 1
+SCALE = 0.1  # m: coordinates and displacements are fed to the network in decimetres
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "dynamics.pt"
+
+
+@dataclass
+class DynamicsConfig:
+    """Sizes of the four blocks."""
+
+    hidden: int = 256
+    param_hidden: int = 128
+    pred_layers: int = 3
+    n_nodes: int = N_NODES
+    extra: dict = field(default_factory=dict)
+
+
+def _mlp(sizes: list[int], last_act: bool = True) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or last_act:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+def normalise_params(params: torch.Tensor) -> torch.Tensor:
+    """Physical parameters to network features: (B, 4) [kd, kb, length, mass] -> (B, 5)."""
+    kd, kb, length, mass = params.clamp_min(1e-6).unbind(-1)
+    log_ratio = torch.log(kb / kd)
+    return torch.stack(
+        [
+            (log_ratio + 3.6) / 1.8,  # log(kb/kd) spans about [-6.4, 0.4]
+            (torch.log(kd) - 1.7) / 1.0,
+            (torch.log(kb) - -1.3) / 1.0,
+            (length - 0.325) / 0.1,
+            (mass - 0.055) / 0.026,
+        ],
+        dim=-1,
+    )
+
+
+class DynamicsNet(nn.Module):
+    """shape (B,16,2) m, edge (B,), motion (B,3) [dx m, dy m, dtheta rad], params (B,4) -> (B,16,2) m."""
+
+    def __init__(self, config: DynamicsConfig):
+        super().__init__()
+        self.config = config
+        n, h = config.n_nodes, config.hidden
+        self.n_nodes = n
+        self.shape_block = _mlp([2 * n, h, h])
+        self.action_block = _mlp([(n - 1) + 3 + 2 * n + 4, h, h])
+        self.param_block = _mlp([5, config.param_hidden, h], last_act=False)
+        self.fuse = _mlp([2 * h, h])
+        self.pred_block = _mlp([h] * config.pred_layers + [2 * n], last_act=False)
+
+    def forward(self, shape: torch.Tensor, edge: torch.Tensor, motion: torch.Tensor,
+                params: torch.Tensor) -> torch.Tensor:
+        """Predicted final shape in the world frame: (B,16,2) m."""
+        n = self.n_nodes
+        if shape.ndim != 3 or shape.shape[1:] != (n, 2):
+            raise ValueError(f"shape must be (B, {n}, 2), got {tuple(shape.shape)}")
+        bsz = shape.shape[0]
+        if edge.shape != (bsz,) or motion.shape != (bsz, 3) or params.shape != (bsz, 4):
+            raise ValueError("edge (B,), motion (B, 3) and params (B, 4) must match shape (B, ...)")
+        dtype = next(self.parameters()).dtype
+        x = shape.to(dtype)
+        motion = motion.to(dtype)
+        params = params.to(dtype)
+        edge = edge.long()
+        with torch.no_grad():
+            centroid, rot, flipped = canonical_frame(x.detach(), edge)
+        xs = torch.where(flipped[:, None, None], x.flip(1), x)
+        e = torch.where(flipped, (n - 2) - edge, edge)
+        q = torch.einsum("bij,bnj->bni", rot, xs - centroid[:, None]) / SCALE  # (B, n, 2)
+        d = torch.einsum("bij,bj->bi", rot, motion[:, :2]) / SCALE
+        dth = motion[:, 2]
+        ar = torch.arange(bsz, device=x.device)
+        pa, pb = q[ar, e], q[ar, e + 1]
+        mid = 0.5 * (pa + pb)
+        link = pb - pa
+        link = link / link.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        c, s = torch.cos(dth), torch.sin(dth)
+        rel = q - mid[:, None]
+        rigid = torch.stack([(c[:, None] - 1) * rel[..., 0] - s[:, None] * rel[..., 1],
+                             s[:, None] * rel[..., 0] + (c[:, None] - 1) * rel[..., 1]], -1)
+        rigid = rigid + d[:, None]
+        onehot = torch.nn.functional.one_hot(e, n - 1).to(dtype)
+        act = torch.cat([onehot, d, (dth / (math.pi / 4))[:, None], rigid.reshape(bsz, -1),
+                         mid, link], dim=-1)
+        hs = self.shape_block(q.reshape(bsz, -1))
+        ha = self.action_block(act)
+        hp = self.param_block(normalise_params(params))
+        z = self.fuse(torch.cat([hs, ha], dim=-1)) * (1.0 + hp)
+        disp = self.pred_block(z).view(bsz, n, 2) * SCALE  # canonical frame, m
+        disp = torch.einsum("bji,bnj->bni", rot, disp)  # back to world axes (R^T)
+        disp = torch.where(flipped[:, None, None], disp.flip(1), disp)
+        return (x + disp).to(shape.dtype)
+
+
+def build_dynamics(config: DynamicsConfig | None = None) -> DynamicsNet:
+    """Build an untrained DynamicsNet from a config (default sizes when None)."""
+    return DynamicsNet(config or DynamicsConfig())
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def save_checkpoint(path: str | Path, net: DynamicsNet, manifest: dict | None = None) -> dict:
+    """Write net weights + config to path (.pt) and the manifest (with weights_sha256) beside it (.json)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
+    torch.save({"config": asdict(net.config), "state_dict": state}, path)
+    manifest = dict(manifest or {})
+    manifest.update({"model": "dynamics", "config": asdict(net.config),
+                     "weights_file": path.name, "weights_sha256": file_sha256(path)})
+    path.with_suffix(".json").write_text(json.dumps(manifest, indent=2))
+    return manifest
+
+
+def load_dynamics(path: str | Path = DEFAULT_WEIGHTS) -> tuple[DynamicsNet, dict]:
+    """Load a checkpoint -> (net in eval mode, manifest); manifest["weights_sha256"] is the file's."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no dynamics weights at {path}")
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    net = build_dynamics(DynamicsConfig(**ckpt["config"]))
+    net.load_state_dict(ckpt["state_dict"])
+    net.eval()
+    mpath = path.with_suffix(".json")
+    manifest = json.loads(mpath.read_text()) if mpath.exists() else {}
+    sha = file_sha256(path)
+    if manifest.get("weights_sha256") not in (None, sha):
+        raise ValueError(f"weights {path} do not match the sha256 in {mpath}")
+    manifest["weights_sha256"] = sha
+    return net, manifest

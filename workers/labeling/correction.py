@@ -90,6 +90,16 @@ def smooth_resample(uv_px: np.ndarray, width_px: np.ndarray, *, step_px: float =
     return uv, w, c
 
 
+def _wide_tangents(uv: np.ndarray, r: int) -> np.ndarray:
+    """(K, 2) polyline -> (K, 2) unit tangents from points +-r samples away (clamped at ends)."""
+    k = len(uv)
+    if k < 2:
+        return np.tile([[0.0, 1.0]], (k, 1))
+    i = np.arange(k)
+    d = uv[np.minimum(i + r, k - 1)] - uv[np.maximum(i - r, 0)]
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+
+
 # ----------------------------------------------------------------------------- crops
 
 
@@ -152,7 +162,7 @@ class CnnCorrector:
         net: ColumnCorrector,
         *,
         manifest: dict[str, Any] | None = None,
-        step_factor: float = 0.5,
+        step_factor: float = 0.7,
         min_step_px: float = 2.0,
         iterations: int = 2,
         min_confidence: float = 0.35,
@@ -213,10 +223,15 @@ class CnnCorrector:
 
     # -- one correction pass -------------------------------------------------------------
     def _pass(self, image, pyr, uv, w):
-        step = max(self.min_step_px, self.step_factor * float(np.median(w)))
-        pts, ww = resample_polyline(uv, step, values=w)
-        tg = polyline_tangents(pts)
-        off, conf = self.predict_offsets(image, pts, tg, ww, pyramid=pyr)
+        """One pass: dense 1 px polyline, net offsets at samples every ~step, filtered offsets
+        interpolated + lightly smoothed along the arc, dense points moved along their normals."""
+        dense, wd = resample_polyline(uv, 1.0, values=w)
+        tg = _wide_tangents(dense, 3)
+        step = max(self.min_step_px, self.step_factor * float(np.median(wd)))
+        n_s = max(int(round((len(dense) - 1) / step)), 1)
+        si = np.unique(np.round(np.linspace(0, len(dense) - 1, n_s + 1)).astype(int))
+        off, conf = self.predict_offsets(image, dense[si], tg[si], wd[si], pyramid=pyr)
+        ww = wd[si]
         lim = np.minimum(self.max_offset_factor * ww, self.max_offset_px)
         ok = (conf >= self.min_confidence) & (np.abs(off) <= lim)
         # consistency with neighbours: robust local median of accepted offsets
@@ -229,15 +244,20 @@ class CnnCorrector:
                 med[i] = np.median(off[j]) if len(j) else 0.0
             tol = np.maximum(self.neighbour_tol_factor * ww, 1.5)
             ok &= np.abs(off - med) <= tol
-        # points without a trusted offset take the interpolation of their trusted neighbours
-        # (or zero when there are none)
+        arc = np.arange(len(dense), dtype=float)
         if ok.any():
-            s = np.arange(len(off), dtype=float)
-            off_f = np.interp(s, s[ok], off[ok])
+            off_d = np.interp(arc, si[ok].astype(float), off[ok])
+            sig = max(step * self.smooth_sigma_factor, 1.0)
+            rad = int(np.ceil(2.5 * sig))
+            k = np.exp(-0.5 * (np.arange(-rad, rad + 1) / sig) ** 2)
+            k /= k.sum()
+            off_d = np.convolve(np.pad(off_d, rad, mode="edge"), k, mode="valid")
+            conf_d = np.interp(arc, si.astype(float), np.where(ok, conf, 0.0))
         else:
-            off_f = np.zeros(len(off))
+            off_d = np.zeros(len(dense))
+            conf_d = np.zeros(len(dense))
         n = np.stack([tg[:, 1], -tg[:, 0]], axis=1)
-        return pts + off_f[:, None] * n, ww, np.where(ok, conf, 0.0)
+        return dense + off_d[:, None] * n, wd, conf_d
 
     def _extend(self, image, pyr, uv, w, conf):
         """Extend both ends along the DLO while the net stays confident (up to extend_max_px)."""
@@ -303,8 +323,7 @@ class CnnCorrector:
         conf = np.zeros(len(uv))
         for _ in range(max(self.iterations, 1)):
             uv, w, conf = self._pass(image, pyr, uv, w)
-            sig = self.smooth_sigma_factor * max(float(np.median(w)), 2.0)
-            uv, w, conf = smooth_resample(uv, w, step_px=1.0, sigma_px=sig, conf=conf)
+            uv, w, conf = smooth_resample(uv, w, step_px=1.0, sigma_px=1.0, conf=conf)
         uv, w, conf = self._extend(image, pyr, uv, w, conf)
         uv, w, conf = smooth_resample(uv, w, step_px=1.0, sigma_px=1.0, conf=conf)
         return uv, w, np.clip(conf, 0.0, 1.0)

@@ -131,8 +131,14 @@ def main(argv: list[str] | None = None) -> dict:
     n = len(train.label)
     steps_per_epoch = n // args.batch
     total = steps_per_epoch * args.epochs
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=total,
-                                                pct_start=0.15)
+    budget_s = args.max_minutes * 60.0
+
+    def lr_at(progress: float) -> float:
+        # warm-up 5 %, then cosine to 2 % of the peak; progress = max(step / total, time / budget)
+        if progress < 0.05:
+            return args.lr * (0.1 + 0.9 * progress / 0.05)
+        q = (progress - 0.05) / 0.95
+        return args.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(q, 1.0))))
     g = torch.Generator().manual_seed(args.seed)
     S = cfg.crop_size
     crops_t = torch.from_numpy(train.crops)  # (N, S, S, 3) uint8
@@ -159,17 +165,19 @@ def main(argv: list[str] | None = None) -> dict:
             col = (pn * j).sum(1) / pn.sum(1).clamp_min(1e-6)
             reg = F.smooth_l1_loss(col, y)
             loss = ce + 0.2 * reg
+            progress = max(step / total, (time.time() - t1) / budget_s)
+            for gr in opt.param_groups:
+                gr["lr"] = lr_at(progress)
             opt.zero_grad()
             loss.backward()
             opt.step()
-            sched.step()
             step += 1
             run_loss += loss.item()
             if step % 50 == 0:
                 print(f"ep {ep} step {step}/{total} loss {run_loss / (bi + 1):.4f} "
                       f"{time.time() - t1:.0f}s", flush=True)
-            if (time.time() - t1) / 60 > args.max_minutes:
-                stop = True
+            if (time.time() - t1) >= budget_s:
+                stop = True  # time-capped run (then not bit-reproducible: steps depend on load)
                 break
         ev = evaluate(net, val)
         ev.update({"epoch": ep + 1, "step": step, "train_loss": run_loss / max(bi + 1, 1),
@@ -189,6 +197,8 @@ def main(argv: list[str] | None = None) -> dict:
         },
         "seed": args.seed,
         "epochs": len(history),
+        "steps": step,
+        "time_capped": bool(stop),
         "batch": args.batch,
         "lr": args.lr,
         "sigma": args.sigma,

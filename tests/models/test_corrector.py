@@ -1,0 +1,84 @@
+"""Tests of the column corrector network: shapes, decoding, checkpoint round trip, shipped weights."""
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from models.corrector import (
+    DEFAULT_WEIGHTS,
+    CorrectorConfig,
+    build_corrector,
+    decode_columns,
+    load_corrector,
+    normalise_crops,
+    save_checkpoint,
+)
+
+
+def test_output_shape_per_column():
+    cfg = CorrectorConfig()
+    net = build_corrector(cfg).eval()
+    x = normalise_crops(torch.rand(5, 3, cfg.crop_size, cfg.crop_size) * 255)
+    with torch.no_grad():
+        y = net(x)
+    assert y.shape == (5, cfg.crop_size)
+    assert torch.isfinite(y).all()
+
+
+def test_bad_config_rejected():
+    with pytest.raises(ValueError, match="config"):
+        build_corrector(CorrectorConfig(crop_size=50))
+
+
+def test_decode_subpixel_peak():
+    s = 48
+    j = torch.arange(s, dtype=torch.float32)
+    logits = -0.5 * ((j - 17.3) / 1.0) ** 2
+    col, conf = decode_columns(logits[None].repeat(2, 1))
+    assert abs(float(col[0]) - 17.3) < 0.15
+    assert 0.9 < float(conf[0]) <= 1.0
+    flat_col, flat_conf = decode_columns(torch.zeros(1, s))
+    assert float(flat_conf[0]) < 0.2
+
+
+def test_window_scales_with_width():
+    cfg = CorrectorConfig()
+    assert cfg.window_px(1.0) == cfg.window_min_px
+    assert cfg.window_px(10.0) == pytest.approx(10.0 * cfg.window_factor)
+    assert cfg.window_px(1000.0) == cfg.window_max_px
+    w = cfg.window_px(np.array([1.0, 10.0]))
+    assert w.shape == (2,)
+
+
+def test_save_load_round_trip(tmp_path):
+    torch.manual_seed(0)
+    net = build_corrector().eval()
+    man = save_checkpoint(net, tmp_path / "c.pt", manifest={"seed": 3})
+    net2, man2 = load_corrector(tmp_path / "c.pt")
+    assert man2["weights_sha256"] == man["weights_sha256"]
+    assert man2["seed"] == 3
+    x = normalise_crops(torch.rand(3, 3, 48, 48) * 255)
+    with torch.no_grad():
+        a, b = net(x), net2(x)
+    # weights are stored in float16: predictions agree closely
+    assert torch.allclose(a, b, atol=0.05)
+    assert (a.argmax(1) == b.argmax(1)).all()
+
+
+def test_load_missing_raises(tmp_path):
+    with pytest.raises(ValueError, match="path"):
+        load_corrector(tmp_path / "nope.pt")
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+def test_shipped_weights_match_manifest():
+    man = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    sha = hashlib.sha256(DEFAULT_WEIGHTS.read_bytes()).hexdigest()
+    assert man["weights_sha256"] == sha
+    assert DEFAULT_WEIGHTS.stat().st_size < 5 * 2**20
+    net, man2 = load_corrector()
+    assert man2["weights_sha256"] == sha
+    assert man2["data_sources"]["real_photos_used_for_training"] is False

@@ -1,0 +1,131 @@
+"""Tests of the CNN centreline correction (geometry with an oracle net; shipped weights on a render)."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+from torch import nn
+
+from models.corrector import DEFAULT_WEIGHTS, CorrectorConfig
+from workers.labeling.correction import (
+    CnnCorrector,
+    correct_clicks,
+    extract_crops,
+    load_default_corrector,
+    polyline_tangents,
+)
+from workers.synth import crops as C
+
+
+class OracleNet(nn.Module):
+    """Logits = darkness of each column in the central rows (the DLO is dark on white)."""
+
+    def __init__(self, flat: bool = False):
+        super().__init__()
+        self.config = CorrectorConfig()
+        self.flat = flat
+
+    def forward(self, x):
+        s = x.shape[-1]
+        if self.flat:
+            return torch.zeros(x.shape[0], s)
+        prof = x[:, :, s // 2 - 4 : s // 2 + 4, :].mean(dim=(1, 2))
+        return -8.0 * prof
+
+
+def _scene(seed=0, width=7.0, textured=False, size=200):
+    rng = np.random.default_rng(seed)
+    if textured:
+        img = C._background(rng, size, size)
+    else:
+        img = np.full((size, size, 3), 230.0, np.float32)
+    t = np.linspace(0, 1, 400)
+    curve = np.stack([30 + 140 * t, 100 + 35 * np.sin(2.5 * t * np.pi)], 1)
+    if textured:
+        C._draw_tube(rng, img, curve, width, shadow=False)
+    else:
+        yy, xx = np.mgrid[0:size, 0:size]
+        d, _ = cKDTree(curve).query(np.stack([xx.ravel(), yy.ravel()], 1))
+        a = np.clip(width / 2 + 0.5 - d, 0, 1).reshape(size, size)
+        img = (230 * (1 - a) + 40 * a)[..., None].repeat(3, 2).astype(np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8), curve
+
+
+def _shift(curve, px):
+    tg = polyline_tangents(curve)
+    n = np.stack([tg[:, 1], -tg[:, 0]], 1)
+    return curve + px * n
+
+
+def _mean_dist(uv, curve, margin=10):
+    tree = cKDTree(curve)
+    d, _ = tree.query(uv[margin:-margin] if len(uv) > 3 * margin else uv)
+    return float(d.mean())
+
+
+def test_extract_crops_puts_dlo_at_offset_column():
+    img, curve = _scene()
+    i = 200
+    tg = polyline_tangents(curve)[i : i + 1]
+    n = np.array([tg[0, 1], -tg[0, 0]])
+    q = curve[i] + 5.0 * n  # crop centre 5 px along +n: DLO appears at -5 px
+    win = 48.0
+    crop = extract_crops(img, q[None], tg, np.array([win]), crop_size=48)[0]
+    prof = crop[20:28].mean(axis=(0, 2))
+    dark = np.clip(prof.max() - prof, 0, None)
+    col = float((dark * np.arange(48)).sum() / dark.sum())
+    assert abs((col - 23.5) * win / 48 - (-5.0)) <= 0.5
+
+
+def test_oracle_correction_moves_points_back():
+    img, curve = _scene()
+    corr = CnnCorrector(OracleNet(), manifest={"model_name": "oracle", "weights_sha256": "x"})
+    shifted = _shift(curve, 4.0)
+    assert _mean_dist(shifted, curve) > 3.5
+    uv, w, conf = corr(img, shifted, np.full(len(shifted), 7.0))
+    assert uv.shape[1] == 2 and len(uv) == len(w) == len(conf)
+    assert _mean_dist(uv, curve) < 1.0
+    assert np.allclose(w, 7.0)
+    assert corr.model_name == "oracle" and corr.weights_sha256 == "x"
+
+
+def test_low_confidence_keeps_spline_position():
+    img, curve = _scene()
+    corr = CnnCorrector(OracleNet(flat=True), extend_max_px=0)
+    shifted = _shift(curve, 4.0)
+    uv, _, conf = corr(img, shifted, np.full(len(shifted), 7.0))
+    assert np.all(conf == 0)
+    assert _mean_dist(uv, shifted) < 0.5
+
+
+def test_validation_errors():
+    corr = CnnCorrector(OracleNet())
+    img, curve = _scene()
+    with pytest.raises(ValueError, match="image"):
+        corr(img[..., 0], curve, np.full(len(curve), 7.0))
+    with pytest.raises(ValueError, match="centreline_px"):
+        corr(img, curve[:1], np.full(1, 7.0))
+    with pytest.raises(ValueError, match="width_px"):
+        corr(img, curve, np.full(len(curve), -1.0))
+    with pytest.raises(ValueError, match="clicks_px"):
+        correct_clicks(corr, img, curve[:1], 7.0)
+
+
+def test_correct_clicks_2d_case():
+    img, curve = _scene()
+    clicks = _shift(curve, 4.0)[::40]
+    uv, w, conf = correct_clicks(CnnCorrector(OracleNet()), img, clicks, 7.0)
+    assert _mean_dist(uv, curve) < 1.0
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+@pytest.mark.parametrize("seed,width", [(3, 7.0), (5, 10.0)])
+def test_shipped_weights_correct_rendered_dlo(seed, width):
+    torch.set_num_threads(1)
+    img, curve = _scene(seed=seed, width=width, textured=True)
+    corr = load_default_corrector()
+    assert len(corr.weights_sha256) == 64
+    shifted = _shift(curve, 4.0)
+    uv, w, conf = corr(img, shifted, np.full(len(shifted), width))
+    assert _mean_dist(uv, curve) < 1.5
+    assert conf.max() > 0.5

@@ -1,0 +1,363 @@
+"""Benchmark of the CNN centreline corrector vs spline-only masks from shifted clicks.
+
+Protocol (seeded): per DLO instance, 8-12 clicks along its true centreline, ALL shifted 4 px to one
+side of that DLO plus 1.5 px gaussian jitter; width = true mask area / centreline length.
+spline-only: spline through the clicks drawn at that width; cnn: the corrector's output drawn with
+its width; perfect: the true centreline drawn at that width (upper bound of the mask model).
+Datasets: cables_dataset (simple + hard), mBEST S1-S3 (real photos, evaluation only; DLOs >= 5 px
+wide), procedural synthetic scenes (unseen seed). Reports mean instance IoU per dataset.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import shortest_path
+
+try:  # the labelling pipeline's own drawing / spline (preferred, same as production)
+    from workers.labeling.masks import polyline_mask_2d as _mask_fn
+    from workers.labeling.spline import smooth_polyline as _smooth_fn
+except Exception:  # pragma: no cover - local equivalents
+    _mask_fn = None
+    _smooth_fn = None
+
+from workers.labeling.correction import (
+    CnnCorrector,
+    load_default_corrector,
+    polyline_tangents,
+    resample_polyline,
+    spline_through,
+)
+
+
+def peerdata_dir() -> Path:
+    """Folder of the shared peer data (env DLOLAB_PEERDATA or ../shared/peerdata from the repo)."""
+    env = os.environ.get("DLOLAB_PEERDATA")
+    if env:
+        return Path(env)
+    return (Path(__file__).resolve().parents[1] / "../shared/peerdata").resolve()
+
+
+def draw_mask(uv_px: np.ndarray, width_px: float | np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(K, 2) px centreline + width px -> (H, W) bool mask (pixel centres within width/2)."""
+    if _mask_fn is not None:
+        return _mask_fn(uv_px, width_px, shape)
+    from scipy.spatial import cKDTree
+
+    d, w = resample_polyline(uv_px, 0.25, values=np.broadcast_to(width_px, (len(uv_px),)))
+    h, wd = shape
+    yy, xx = np.mgrid[0:h, 0:wd]
+    q = np.stack([xx.ravel(), yy.ravel()], 1)
+    dist, idx = cKDTree(d).query(q, distance_upper_bound=float(w.max()) / 2 + 1)
+    ok = np.isfinite(dist)
+    inside = np.zeros(len(q), bool)
+    inside[ok] = dist[ok] <= w[idx[ok]] / 2
+    return inside.reshape(h, wd)
+
+
+def spline(points_px: np.ndarray) -> np.ndarray:
+    """(M, 2) clicks -> (K, 2) dense interpolating spline (~1 px)."""
+    if _smooth_fn is not None:
+        return np.asarray(_smooth_fn(points_px, spacing_px=1.0))
+    return spline_through(points_px)
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two bool masks."""
+    u = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / u) if u else 1.0
+
+
+# ----------------------------------------------------------------------------- skeletons
+
+
+def _zhang_suen(mask: np.ndarray) -> np.ndarray:
+    """Zhang-Suen thinning of a bool mask -> bool skeleton."""
+    img = np.pad(mask.astype(np.uint8), 1)
+    while True:
+        changed = False
+        for step in (0, 1):
+            p = img
+            n = [np.roll(np.roll(p, dy, 0), dx, 1) for dy, dx in
+                 ((1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1))]
+            # neighbours P2..P9 clockwise from north: roll(+1,0) brings the pixel above down
+            P2, P3, P4, P5, P6, P7, P8, P9 = n[0], n[1], n[2], n[3], n[4], n[5], n[6], n[7]
+            B = sum(n)
+            seq = [P2, P3, P4, P5, P6, P7, P8, P9, P2]
+            A = sum(((seq[i] == 0) & (seq[i + 1] == 1)).astype(np.uint8) for i in range(8))
+            if step == 0:
+                c = (P2 * P4 * P6 == 0) & (P4 * P6 * P8 == 0)
+            else:
+                c = (P2 * P4 * P8 == 0) & (P2 * P6 * P8 == 0)
+            rm = (p == 1) & (B >= 2) & (B <= 6) & (A == 1) & c
+            if rm.any():
+                img = img.copy()
+                img[rm] = 0
+                changed = True
+        if not changed:
+            break
+    return img[1:-1, 1:-1].astype(bool)
+
+
+def _crossing_number(skel: np.ndarray) -> np.ndarray:
+    """Bool skeleton -> (H, W) number of 0->1 transitions around each pixel's 8-neighbourhood."""
+    p = np.pad(skel.astype(np.int8), 1)
+    seq = [np.roll(np.roll(p, dy, 0), dx, 1)[1:-1, 1:-1] for dy, dx in
+           ((1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0))]
+    return sum(((seq[i] == 0) & (seq[i + 1] == 1)).astype(np.int8) for i in range(8))
+
+
+def _longest_path(skel: np.ndarray) -> np.ndarray:
+    """Bool skeleton (one component) -> (K, 2) px (u, v) ordered longest geodesic path."""
+    vv, uu = np.nonzero(skel)
+    n = len(vv)
+    if n < 2:
+        return np.stack([uu, vv], 1).astype(float)
+    index = -np.ones(skel.shape, np.int64)
+    index[vv, uu] = np.arange(n)
+    rows, cols, wts = [], [], []
+    h, w = skel.shape
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        v2, u2 = vv + dy, uu + dx
+        ok = (v2 >= 0) & (v2 < h) & (u2 >= 0) & (u2 < w)
+        j = np.full(n, -1)
+        j[ok] = index[v2[ok], u2[ok]]
+        m = j >= 0
+        rows.append(np.flatnonzero(m))
+        cols.append(j[m])
+        wts.append(np.full(m.sum(), np.hypot(dy, dx)))
+    r, c, wt = np.concatenate(rows), np.concatenate(cols), np.concatenate(wts)
+    g = coo_matrix((wt, (r, c)), shape=(n, n)).tocsr()
+    d0 = shortest_path(g, directed=False, indices=0)
+    d0[~np.isfinite(d0)] = -1
+    a = int(np.argmax(d0))
+    da, pred = shortest_path(g, directed=False, indices=a, return_predecessors=True)
+    da[~np.isfinite(da)] = -1
+    b = int(np.argmax(da))
+    path = [b]
+    while path[-1] != a and pred[path[-1]] >= 0:
+        path.append(int(pred[path[-1]]))
+    return np.stack([uu[path], vv[path]], 1).astype(float)
+
+
+def centreline_pieces(mask: np.ndarray, *, min_len_px: float = 15.0) -> list[np.ndarray]:
+    """Bool instance mask -> ordered centreline pieces [(K, 2) px], one per connected part."""
+    lab, n = ndimage.label(mask, structure=np.ones((3, 3)))
+    out = []
+    objs = ndimage.find_objects(lab)
+    for k in range(1, n + 1):
+        sl = objs[k - 1]
+        sub = lab[sl] == k
+        if sub.sum() < 20:
+            continue
+        sub = cv2.morphologyEx(sub.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
+        sk = _zhang_suen(sub)
+        # split at junctions (crossings of the DLO with itself, skeleton spurs): each branch is a
+        # simple curve; pixels within ~0.6 width of a junction are dropped
+        junction = sk & (_crossing_number(sk) >= 3)
+        if junction.any():
+            dt = ndimage.distance_transform_edt(sub)
+            w_est = 2.0 * float(np.median(dt[sk])) if sk.any() else 4.0
+            rad = max(2, int(round(0.6 * w_est)))
+            disc = (np.hypot(*np.mgrid[-rad : rad + 1, -rad : rad + 1]) <= rad).astype(np.uint8)
+            sk = sk & ~(cv2.dilate(junction.astype(np.uint8), disc) > 0)
+        sl2, n2 = ndimage.label(sk, structure=np.ones((3, 3)))
+        for j in range(1, n2 + 1):
+            p = _longest_path(sl2 == j)
+            if len(p) < 2:
+                continue
+            p = p + [sl[1].start, sl[0].start]
+            p, _ = resample_polyline(p, 1.0)
+            if len(p) >= 2 and np.linalg.norm(np.diff(p, axis=0), axis=1).sum() >= min_len_px:
+                # light smoothing of the pixel staircase
+                k_ = np.ones(5) / 5
+                if len(p) > 7:
+                    p = np.stack([np.convolve(np.pad(p[:, i], 2, mode="edge"), k_, "valid")
+                                  for i in range(2)], 1)
+                out.append(p)
+    return out
+
+
+# ----------------------------------------------------------------------------- datasets
+
+
+def load_cables(root: Path) -> list[dict]:
+    """cables_dataset samples -> [{image, instances: [{mask, pieces}]}]."""
+    out = []
+    for sub in ("cable_dataset_simple", "cable_dataset_hard"):
+        for jp in sorted((root / sub).glob("*.jpg")):
+            img = cv2.cvtColor(cv2.imread(str(jp)), cv2.COLOR_BGR2RGB)
+            lines = (jp.with_suffix(".txt")).read_text().strip().splitlines()
+            inst = []
+            for m, line in enumerate(lines):
+                v = [float(x) for x in line.split()]
+                k = int(v[0])
+                pts = np.array(v[1 : 1 + 2 * k]).reshape(k, 2)
+                mp = jp.parent / f"{jp.stem}_mask_{m}.png"
+                if not mp.is_file() or k < 2:
+                    continue
+                mask = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE) > 127
+                # the txt polyline is a simplified control polygon (up to ~2 px off the cable:
+                # 'perfect' IoU ~0.73 with it); the mask skeleton is the true centreline (~0.93)
+                inst.append({"mask": mask, "pieces": centreline_pieces(mask),
+                             "polyline": spline(pts)})
+            out.append({"name": f"{sub}/{jp.stem}", "image": img, "instances": inst})
+    return out
+
+
+def load_mbest(root: Path) -> list[dict]:
+    """mBEST S1-S3 samples -> [{image, instances: [{mask, pieces}]}] (skeleton centrelines)."""
+    out = []
+    for s in ("S1", "S2", "S3"):
+        for jp in sorted((root / s / "images").glob("img*.jpg"), key=lambda p: int(p.stem[3:])):
+            img = cv2.cvtColor(cv2.imread(str(jp)), cv2.COLOR_BGR2RGB)
+            lab = cv2.imread(str(root / s / "labels_png" / f"{jp.stem}.png"), cv2.IMREAD_UNCHANGED)
+            inst = []
+            for k in range(1, int(lab.max()) + 1):
+                mask = lab == k
+                if mask.sum() < 50:
+                    continue
+                inst.append({"mask": mask, "pieces": centreline_pieces(mask)})
+            out.append({"name": f"{s}/{jp.stem}", "image": img, "instances": inst})
+    return out
+
+
+def synthetic_scenes(seed: int, n: int, *, size: int = 384) -> list[dict]:
+    """Unseen procedural scenes (workers.synth.crops renderer): 3-5 DLOs, visible-pixel GT masks."""
+    from workers.synth import crops as C
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        img = C._background(rng, size, size)
+        lab = np.zeros((size, size), np.int32)
+        curves = []
+        for k in range(int(rng.integers(3, 6))):
+            width = float(rng.uniform(5, 16))
+            p0 = rng.uniform(0.25, 0.75, 2) * size
+            curve = C._random_curve(rng, p0, rng.uniform(0, 2 * np.pi), size * rng.uniform(0.3, 0.6),
+                                    0.6 / size * rng.uniform(1, 6))
+            C._draw_tube(rng, img, curve, width, shadow=False)
+            lab[draw_mask(curve, width, (size, size))] = k + 1  # later DLOs occlude earlier ones
+            curves.append((curve, width))
+        u8 = C._photometric(rng, img)
+        inst = []
+        for k, (curve, width) in enumerate(curves):
+            mask = lab == k + 1
+            inside = (curve >= 0).all(1) & (curve <= size - 1).all(1)
+            if mask.sum() < 100 or inside.sum() < 20:
+                continue
+            i0, i1 = np.flatnonzero(inside)[[0, -1]]
+            inst.append({"mask": mask, "pieces": [curve[i0 : i1 + 1]]})
+        out.append({"name": f"synth{len(out)}", "image": u8, "instances": inst})
+    return out
+
+
+# ----------------------------------------------------------------------------- protocol
+
+
+def make_clicks(piece: np.ndarray, n_clicks: int, side: float, rng: np.random.Generator, *,
+                shift_px: float = 4.0, jitter_px: float = 1.5) -> np.ndarray:
+    """(K, 2) px true centreline -> (n, 2) clicks: equal arc spacing, shifted `shift_px` towards
+    `side` (+1/-1) along the normal, plus gaussian jitter."""
+    seg = np.linalg.norm(np.diff(piece, axis=0), axis=1)
+    s = np.concatenate([[0], np.cumsum(seg)])
+    t = np.linspace(0, s[-1], n_clicks)
+    p = np.stack([np.interp(t, s, piece[:, 0]), np.interp(t, s, piece[:, 1])], 1)
+    tg = polyline_tangents(piece)
+    ti = np.stack([np.interp(t, s, tg[:, 0]), np.interp(t, s, tg[:, 1])], 1)
+    ti /= np.maximum(np.linalg.norm(ti, axis=1, keepdims=True), 1e-9)
+    nrm = np.stack([ti[:, 1], -ti[:, 0]], 1)
+    return p + side * shift_px * nrm + rng.normal(0, jitter_px, p.shape)
+
+
+def evaluate_dataset(samples: list[dict], corrector: Callable | None, *, seed: int,
+                     min_width_px: float = 5.0) -> dict:
+    """Mean instance IoU of perfect / spline / cnn masks over a dataset's samples."""
+    rng = np.random.default_rng(seed)
+    res = {"perfect": [], "spline": [], "cnn": []}
+    t_cnn = 0.0
+    for smp in samples:
+        img = smp["image"]
+        shape = img.shape[:2]
+        for ins in smp["instances"]:
+            pieces = [p for p in ins["pieces"] if len(p) >= 2]
+            if not pieces:
+                continue
+            lens = np.array([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in pieces])
+            width = float(ins["mask"].sum() / lens.sum())
+            if width < min_width_px:
+                continue
+            n_total = int(rng.integers(8, 13))
+            side = float(rng.choice([-1.0, 1.0]))
+            m_perf = np.zeros(shape, bool)
+            m_spl = np.zeros(shape, bool)
+            m_cnn = np.zeros(shape, bool)
+            for p, L in zip(pieces, lens, strict=True):
+                nc = max(2, int(round(n_total * L / lens.sum())))
+                clicks = make_clicks(p, nc, side, rng)
+                dense = spline(clicks)
+                m_perf |= draw_mask(p, width, shape)
+                m_spl |= draw_mask(dense, width, shape)
+                if corrector is not None:
+                    t0 = time.time()
+                    uv, w, _ = corrector(img, dense, np.full(len(dense), width))
+                    t_cnn += time.time() - t0
+                    m_cnn |= draw_mask(uv, w, shape)
+            res["perfect"].append(iou(m_perf, ins["mask"]))
+            res["spline"].append(iou(m_spl, ins["mask"]))
+            if corrector is not None:
+                res["cnn"].append(iou(m_cnn, ins["mask"]))
+    out = {f"iou_{k}": float(np.mean(v)) for k, v in res.items() if v}
+    out["n_instances"] = len(res["spline"])
+    out["cnn_seconds"] = round(t_cnn, 2)
+    if res["cnn"]:
+        out["iou_gain"] = out["iou_cnn"] - out["iou_spline"]
+    return out
+
+
+def bench(*, corrector: Callable | None = None, seed: int = 0, max_samples: int | None = None,
+          datasets: tuple[str, ...] = ("synthetic", "cables_dataset", "mbest")) -> dict:
+    """Run the corrector benchmark -> {dataset: {iou_perfect, iou_spline, iou_cnn, ...}}."""
+    import torch
+
+    torch.set_num_threads(1)
+    if corrector is None:
+        corrector = load_default_corrector()
+    root = peerdata_dir()
+    out: dict = {"model": getattr(corrector, "model_name", ""),
+                 "weights_sha256": getattr(corrector, "weights_sha256", ""),
+                 "mask_fn": "workers.labeling.masks.polyline_mask_2d" if _mask_fn else "local"}
+    for name in datasets:
+        if name == "synthetic":
+            samples = synthetic_scenes(10_000 + seed, max_samples or 12)
+        elif name == "cables_dataset":
+            if not (root / "cables_dataset").is_dir():
+                continue
+            samples = load_cables(root / "cables_dataset")
+        elif name == "mbest":
+            if not (root / "mBEST").is_dir():
+                continue
+            samples = load_mbest(root / "mBEST")
+        else:
+            raise ValueError(f"datasets: unknown {name}")
+        if max_samples:
+            idx = np.linspace(0, len(samples) - 1, min(max_samples, len(samples))).round().astype(int)
+            samples = [samples[i] for i in sorted(set(idx))]
+        out[name] = evaluate_dataset(samples, corrector, seed=seed)
+    return out
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    ms = int(sys.argv[1]) if len(sys.argv) > 1 else None
+    print(json.dumps(bench(max_samples=ms), indent=2))

@@ -1,0 +1,78 @@
+"""kb/kd recovery from 5 random actions (simulated ropes), both methods, and the split rule."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from workers.planning.estimation import R_MAX, R_MIN, estimate_params, random_probe_actions, split_ratio
+from workers.planning.model import SimulatorModel, SurrogateModel
+from workers.planning.simsystem import SimulatedRope
+
+
+def _observations(model, kd, kb, length, mass, rng, n=5):
+    s = np.zeros((16, 2))
+    s[:, 0] = np.linspace(0, length, 16)
+    out = []
+    for a in random_probe_actions(n, rng):
+        m = np.array([a["dx"], a["dy"], a["dtheta"]])
+        f = model(torch.as_tensor(s)[None], torch.tensor([a["edge"]]), torch.as_tensor(m)[None],
+                  torch.tensor([[kd, kb, length, mass]], dtype=torch.float64))
+        f = f[0].detach().numpy()
+        out.append((s, a["edge"], m, f))
+        s = f
+    return out
+
+
+@pytest.mark.parametrize("r", [R_MIN, 0.01, 0.3, R_MAX, 10.0])
+def test_split_rule_in_range(r):
+    kd, kb = split_ratio(r)
+    assert 1.0 <= kd <= 30.0 and 0.05 <= kb <= 1.5
+    if R_MIN <= r <= R_MAX:
+        assert math.isclose(kb / kd, r, rel_tol=1e-9)
+
+
+def test_grid_recovers_ratio_with_simulator():
+    rng = np.random.default_rng(3)
+    sim = SimulatorModel()
+    errs = []
+    for _ in range(3):
+        kd, kb, length = rng.uniform(1, 30), rng.uniform(0.05, 1.5), rng.uniform(0.3, 0.45)
+        rope = SimulatedRope(length, 0.05, kd, kb, seed=int(rng.integers(1000)), noise=0.0)
+        obs = []
+        for a in random_probe_actions(5, rng):
+            before = rope.observe()
+            after = rope.execute(a)
+            obs.append((before, a["edge"], np.array([a["dx"], a["dy"], a["dtheta"]]), after))
+        est = estimate_params(obs, length=length, mass=0.05, model=sim, method="gradient",
+                              n_coarse=11, n_fine=5)
+        assert est.method.startswith("grid")  # the simulator has no gradients
+        assert 1 <= est.kd <= 30 and 0.05 <= est.kb <= 1.5
+        errs.append(abs(est.ratio / (kb / kd) - 1))
+    assert np.median(errs) < 0.10, errs
+
+
+def test_gradient_recovers_ratio_with_differentiable_model():
+    rng = np.random.default_rng(4)
+    sur = SurrogateModel(substeps=6, settle=3)
+    errs = []
+    for _ in range(3):
+        kd, kb = rng.uniform(1, 30), rng.uniform(0.05, 1.5)
+        obs = _observations(sur, kd, kb, 0.4, 0.05, rng)
+        est = estimate_params(obs, length=0.4, mass=0.05, model=sur, method="gradient",
+                              starts=3, steps=40)
+        assert est.method == "gradient" and len(est.loss_curve) == 40
+        assert est.loss_curve[-1] < est.loss_curve[0]
+        errs.append(abs(est.ratio / (kb / kd) - 1))
+    assert np.median(errs) < 0.10, errs
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="observations"):
+        estimate_params([], length=0.4, mass=0.05, model=SurrogateModel())
+    with pytest.raises(ValueError, match="method"):
+        estimate_params([(np.zeros((16, 2)), 0, np.zeros(3), np.zeros((16, 2)))], length=0.4,
+                        mass=0.05, model=SurrogateModel(), method="magic")

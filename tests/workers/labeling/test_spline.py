@@ -1,0 +1,52 @@
+import numpy as np
+import pytest
+
+from workers.labeling.spline import polyline_length, resample_polyline, smooth_polyline
+
+
+def test_two_points_straight_line():
+    out = smooth_polyline(np.array([[0.0, 0.0], [10.0, 0.0]]), spacing_px=1.0)
+    assert np.allclose(out[:, 0], np.arange(11)) and np.allclose(out[:, 1], 0)
+
+
+def test_three_points_quadratic_passes_through():
+    P = np.array([[0.0, 0.0], [10.0, 5.0], [20.0, 0.0]])
+    out = smooth_polyline(P, spacing_px=0.5)
+    assert np.allclose(out[0], P[0]) and np.allclose(out[-1], P[-1])
+    assert np.min(np.linalg.norm(out - P[1], axis=1)) < 0.3
+    steps = np.linalg.norm(np.diff(out, axis=0), axis=1)
+    assert steps.max() <= 0.51 and steps.min() > 0.45
+
+
+def test_circle_equal_spacing_and_on_curve():
+    th = np.linspace(0, np.pi, 9)
+    P = np.stack([100 + 50 * np.cos(th), 100 + 50 * np.sin(th)], 1)
+    out, par = smooth_polyline(np.vstack([P[:3], P[2:3], P[3:]]), spacing_px=1.0, return_param=True)
+    r = np.linalg.norm(out - 100, axis=1)
+    assert np.max(np.abs(r - 50)) < 0.05
+    steps = np.linalg.norm(np.diff(out, axis=0), axis=1)
+    assert np.ptp(steps) < 0.02 and abs(steps.mean() - 1) < 0.02
+    assert par[0] == 0 and par[-1] == pytest.approx(8) and np.all(np.diff(par) > 0)
+
+
+def test_smoothing_reduces_noise():
+    rng = np.random.default_rng(1)
+    x = np.linspace(0, 200, 21)
+    P = np.stack([x, 0.5 * x], 1) + rng.normal(0, 2, (21, 2))
+    s0 = smooth_polyline(P)
+    s1 = smooth_polyline(P, smoothing=21 * 8.0)
+    assert polyline_length(s1) < polyline_length(s0)
+
+
+def test_resample_any_dim():
+    P = np.array([[0, 0, 0], [0, 0, 1.0], [0, 1.0, 1.0]])
+    out = resample_polyline(P, 0.25)
+    assert out.shape == (9, 3) and np.allclose(out[4], [0, 0, 1])
+    assert resample_polyline(np.zeros((3, 3)), 0.1).shape == (1, 3)
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="uv"):
+        smooth_polyline(np.array([[0.0, np.nan], [1.0, 1.0]]))
+    with pytest.raises(ValueError, match="spacing"):
+        resample_polyline(np.zeros((2, 2)), 0)

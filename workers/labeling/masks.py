@@ -1,0 +1,247 @@
+"""Instance masks from centrelines: 3D tube (DLO-WSL polygon) and 2D polyline with width."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from workers.labeling.geometry import Intrinsics
+from workers.labeling.projection import (
+    camera_points,
+    fov_limits,
+    monotonic_radius,
+    project_camera_points,
+)
+from workers.labeling.spline import resample_polyline
+
+SHIFT = 4  # sub-pixel bits for cv2 drawing
+_ONE = 1 << SHIFT
+
+
+def _fx(p: np.ndarray) -> np.ndarray:
+    """Float px -> cv2 fixed-point int32."""
+    return np.round(np.asarray(p) * _ONE).astype(np.int32)
+
+
+def _shape(shape: Sequence[int], name: str = "shape") -> tuple[int, int]:
+    if len(shape) < 2 or int(shape[0]) <= 0 or int(shape[1]) <= 0:
+        raise ValueError(f"{name}: expected (H, W) with positive sizes")
+    return int(shape[0]), int(shape[1])
+
+
+def polyline_mask_2d(uv: np.ndarray, width_px: float | np.ndarray, shape: Sequence[int], *,
+                     sample_px: float = 0.25, values: np.ndarray | None = None):
+    """(M, 2) px centreline, width px (scalar or (M,)) -> (H, W) bool mask.
+
+    With values (M,), returns (mask, value_map (H, W) float32, NaN off-mask): each mask pixel
+    gets the value interpolated at its nearest centreline point (e.g. depth in m).
+
+    A pixel belongs to the mask when its centre lies within width/2 of the centreline
+    (round joins and caps): the exact pixel-centre coverage of the swept disc. Candidate pixels
+    come from a thick cv2 polyline, distances from a KD-tree over the centreline densely
+    resampled every `sample_px` (error << 0.1 px)."""
+    H, W = _shape(shape)
+    P = np.asarray(uv, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 2 or P.shape[0] < 1:
+        raise ValueError(f"uv: expected shape (M, 2), got {P.shape}")
+    w = np.asarray(width_px, dtype=np.float64)
+    if w.ndim == 0:
+        w = np.full(len(P), float(w))
+    if w.shape != (len(P),):
+        raise ValueError("width_px: expected a scalar or shape (M,)")
+    vals = None
+    if values is not None:
+        vals = np.asarray(values, dtype=np.float64).reshape(-1)
+        if vals.shape != (len(P),):
+            raise ValueError("values: expected shape (M,)")
+    good = np.all(np.isfinite(P), axis=1) & np.isfinite(w)
+    P, w = P[good], np.maximum(w[good], 0.0)
+    mask = np.zeros((H, W), dtype=bool)
+    vmap = None
+    if vals is not None:
+        vals = vals[good]
+        vmap = np.full((H, W), np.nan, dtype=np.float32)
+
+    def _ret():
+        return mask if vmap is None else (mask, vmap)
+
+    if len(P) == 0 or w.max() <= 0:
+        return _ret()
+    # dense resampling carrying the per-point radius as a third coordinate-like attribute
+    r = w / 2.0
+    if len(P) > 1:
+        seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        n = max(int(np.ceil(s[-1] / sample_px)), 1) + 1
+        t = np.linspace(0.0, s[-1], n)
+        keep = np.concatenate([[True], seg > 0])
+        D = np.stack([np.interp(t, s[keep], P[keep, 0]), np.interp(t, s[keep], P[keep, 1])], 1)
+        rD = np.interp(t, s[keep], r[keep])
+        vD = None if vals is None else np.interp(t, s[keep], vals[keep])
+    else:
+        D, rD, vD = P, r, vals
+    rmax = float(rD.max())
+    # candidate pixels: thick polyline superset of the band
+    band = np.zeros((H, W), dtype=np.uint8)
+    thick = int(np.ceil(2 * rmax)) + 3
+    pts = _fx(D[:: max(1, int(round(2.0 / sample_px)))] if len(D) > 2 else D)
+    pts = np.concatenate([pts, _fx(D[-1:])])
+    if len(pts) == 1:
+        cv2.circle(band, tuple(int(x) for x in pts[0]), thick * _ONE // 2 + _ONE, 1, -1,
+                   cv2.LINE_8, SHIFT)
+    else:
+        cv2.polylines(band, [pts.reshape(-1, 1, 2)], False, 1, thick, cv2.LINE_8, SHIFT)
+    vv, uu = np.nonzero(band)
+    if len(vv) == 0:
+        return _ret()
+    q = np.stack([uu, vv], axis=1).astype(np.float64)
+    tree = cKDTree(D)
+    if np.ptp(rD) < 1e-9:
+        dist, nearest = tree.query(q, k=1, distance_upper_bound=rmax + 1.0)
+        inside = dist <= rmax
+    else:
+        # variable width: pixel inside if within r_j of some sample j (check a few nearest)
+        k = min(8, len(D))
+        dist, idx = tree.query(q, k=k, distance_upper_bound=rmax + 1.0)
+        dist = dist.reshape(len(q), -1)
+        idx = idx.reshape(len(q), -1)
+        rr = np.where(idx < len(D), rD[np.minimum(idx, len(D) - 1)], -1.0)
+        inside = np.any(dist <= rr, axis=1)
+        nearest = idx[:, 0]
+    mask[vv[inside], uu[inside]] = True
+    if vmap is not None and vD is not None:
+        vmap[vv[inside], uu[inside]] = vD[nearest[inside]]
+    return _ret()
+
+
+def _tube_borders(C: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) camera-frame centreline -> (left, right) (N, 3) borders offset by +-radius
+    perpendicular to the DLO direction and to the viewing ray."""
+    tng = np.gradient(C, axis=0) if len(C) > 1 else np.array([[1.0, 0.0, 0.0]])
+    n = np.cross(tng, C)  # C is the viewing ray (camera centre at origin)
+    nn = np.linalg.norm(n, axis=1, keepdims=True)
+    fallback = np.cross(tng, [0.0, 0.0, 1.0])
+    n = np.where(nn > 1e-12, n / np.maximum(nn, 1e-300),
+                 fallback / np.maximum(np.linalg.norm(fallback, axis=1, keepdims=True), 1e-12))
+    return C + radius * n, C - radius * n
+
+
+def tube_mask_3d(centreline_robot: np.ndarray, diameter_m: float, T_robot_camera: np.ndarray,
+                 intr: Intrinsics, *, spacing_px: float = 3.0, shrink_px: float = 0.5,
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) robot m centreline, diameter m -> (mask (H, W) bool, depth (H, W) float32 m, NaN off).
+
+    DLO-WSL polygon: the centreline is resampled (about spacing_px in the image), offset by
+    +-diameter/2 perpendicular to its direction and to the viewing ray, both borders projected
+    and the quads between them filled (cv2 sub-pixel fill, borders moved in by shrink_px to
+    undo cv2's inclusive edges), plus round caps. Out-of-view (and distortion-folded) parts are
+    split off, never bridged."""
+    C = np.asarray(centreline_robot, dtype=np.float64)
+    if C.ndim != 2 or C.shape[1] != 3 or len(C) < 1:
+        raise ValueError(f"centreline_robot: expected shape (N, 3), got {C.shape}")
+    if not np.all(np.isfinite(C)):
+        raise ValueError("centreline_robot: contains non-finite values")
+    if not (np.isfinite(diameter_m) and diameter_m > 0):
+        raise ValueError("diameter_m: must be > 0")
+    H, W = intr.height, intr.width
+    mask8 = np.zeros((H, W), dtype=np.uint8)
+    depth = np.full((H, W), np.nan, dtype=np.float32)
+    Cc = camera_points(C, T_robot_camera)
+    zpos = Cc[:, 2][Cc[:, 2] > 0]
+    if len(zpos) == 0:
+        return mask8.astype(bool), depth
+    # resample in 3D so that consecutive samples are ~spacing_px apart in the image
+    step_m = spacing_px * max(float(zpos.min()), 1e-3) / max(intr.fx, intr.fy)
+    if len(Cc) > 1:
+        Cc = resample_polyline(Cc, max(step_m, 1e-5))
+    radius = diameter_m / 2.0
+    left, right = _tube_borders(Cc, radius)
+    uvc, z = project_camera_points(Cc, intr)
+    uvl, _ = project_camera_points(left, intr)
+    uvr, _ = project_camera_points(right, intr)
+    # visibility: in front, inside the (enlarged) FOV so distortion cannot fold points in,
+    # and within a margin of the image
+    xmin, xmax, ymin, ymax = fov_limits(intr)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        xn, yn = Cc[:, 0] / Cc[:, 2], Cc[:, 1] / Cc[:, 2]
+        margin = 0.25 * max(H, W)
+        ok = (z > 1e-6) & (xn >= xmin) & (xn <= xmax) & (yn >= ymin) & (yn <= ymax)
+        ok &= np.hypot(xn, yn) < monotonic_radius(intr.dist_coeffs)
+        ok &= (uvc[:, 0] > -margin) & (uvc[:, 0] < W + margin)
+        ok &= (uvc[:, 1] > -margin) & (uvc[:, 1] < H + margin)
+        ok &= np.all(np.isfinite(uvl), 1) & np.all(np.isfinite(uvr), 1)
+    # move borders in by shrink_px (cv2 fills edge pixels inclusively)
+    half = 0.5 * (uvl - uvr)
+    hl = np.linalg.norm(half, axis=1, keepdims=True)
+    scale = np.maximum(hl - shrink_px, 0.0) / np.maximum(hl, 1e-12)
+    Lb = uvc + half * scale
+    Rb = uvc - half * scale
+    rad_px = (hl[:, 0] * scale[:, 0])
+    # run boundaries
+    d = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    Lf, Rf = _fx(Lb), _fx(Rb)
+    for s, e in zip(starts, ends, strict=True):
+        for i in range(s, e - 1):
+            quad = np.array([Lf[i], Lf[i + 1], Rf[i + 1], Rf[i]], dtype=np.int32)
+            cv2.fillConvexPoly(mask8, quad, 1, cv2.LINE_8, SHIFT)
+            cv2.fillConvexPoly(depth, quad, float(0.5 * (z[i] + z[i + 1])), cv2.LINE_8, SHIFT)
+        for i in {s, e - 1}:
+            # round caps (a sphere projects to a disc)
+            c = tuple(int(v) for v in _fx(uvc[i]))
+            rr = int(round(rad_px[i] * _ONE))
+            if rr > 0:
+                cv2.circle(mask8, c, rr, 1, -1, cv2.LINE_8, SHIFT)
+                cv2.circle(depth, c, rr, float(z[i]), -1, cv2.LINE_8, SHIFT)
+    mask = mask8.astype(bool)
+    depth[~mask] = np.nan
+    return mask, depth
+
+
+def resolve_overlaps(masks: Sequence[np.ndarray], depths: Sequence[np.ndarray | float]) -> list[np.ndarray]:
+    """Give each pixel claimed by several masks to the nearest one.
+
+    masks: list of (H, W) bool; depths: per mask a scalar m or an (H, W) depth map (NaN where
+    unknown -> the mask's mean depth). Returns new (H, W) bool masks, disjoint."""
+    if len(masks) != len(depths):
+        raise ValueError("depths: must have one entry per mask")
+    if not masks:
+        return []
+    M = np.stack([np.asarray(m, dtype=bool) for m in masks])
+    count = M.sum(0)
+    if not np.any(count > 1):
+        return [m.copy() for m in M]
+    conflict = count > 1
+    cv_, cu_ = np.nonzero(conflict)
+    Z = np.full((len(masks), len(cv_)), np.inf)
+    for k, (m, dk) in enumerate(zip(M, depths, strict=True)):
+        dk = np.asarray(dk, dtype=np.float64)
+        if dk.ndim == 0:
+            vals = np.full(len(cv_), float(dk))
+        else:
+            vals = dk[cv_, cu_]
+            if np.any(~np.isfinite(vals)):
+                fin = dk[m & np.isfinite(dk)]
+                mean = float(fin.mean()) if fin.size else np.inf
+                vals = np.where(np.isfinite(vals), vals, mean)
+        Z[k] = np.where(m[cv_, cu_], vals, np.inf)
+    owner = np.argmin(Z, axis=0)
+    out = []
+    for k in range(len(masks)):
+        mk = M[k].copy()
+        mk[cv_, cu_] = owner == k
+        out.append(mk)
+    return out
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two bool masks (1.0 when both are empty)."""
+    a = np.asarray(a, dtype=bool)
+    b = np.asarray(b, dtype=bool)
+    if a.shape != b.shape:
+        raise ValueError(f"b: shape {b.shape} differs from a {a.shape}")
+    union = np.count_nonzero(a | b)
+    return 1.0 if union == 0 else float(np.count_nonzero(a & b) / union)

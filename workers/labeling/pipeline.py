@@ -1,0 +1,173 @@
+"""Per-image DLO-WSL label step: 3D instances + 2D annotations -> instance masks."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from workers.labeling.geometry import Intrinsics, as_transform
+from workers.labeling.masks import polyline_mask_2d, resolve_overlaps, tube_mask_3d
+from workers.labeling.projection import camera_points, in_view_mask, project_camera_points, runs_from_mask
+from workers.labeling.spline import smooth_polyline
+
+# correct(image (H,W,3) uint8, centreline_px (M,2), width_px (M,)) -> (centreline (K,2), width (K,), confidence (K,))
+Corrector = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class Instance3D:
+    """A 3D-labelled DLO: centreline in the robot frame (already lowered by diameter/2), m."""
+
+    id: int
+    centreline_robot: np.ndarray
+    diameter_m: float
+
+
+@dataclass(frozen=True)
+class Annotation2D:
+    """A DLO clicked in one image: (N, 2) px keypoints and width in px."""
+
+    id: int
+    uv: np.ndarray
+    width_px: float
+
+
+@dataclass
+class LabelMask:
+    """One output mask; depth is the mean depth in m (None for 2D annotations)."""
+
+    source: str
+    source_id: int
+    mask: np.ndarray
+    score: float
+    depth: float | None
+
+
+def centreline_from_touch_points(points_robot: np.ndarray, diameter_m: float, *,
+                                 table_z: float | None = None) -> np.ndarray:
+    """(N, 3) pen points on the top of the DLO -> (N, 3) centreline = points - [0, 0, d/2]."""
+    P = np.asarray(points_robot, dtype=np.float64).reshape(-1, 3).copy()
+    P[:, 2] -= diameter_m / 2.0
+    if table_z is not None:
+        P[:, 2] = np.maximum(P[:, 2], table_z + diameter_m / 2.0)
+    return P
+
+
+def _mask_margin(intr: Intrinsics) -> float:
+    return 0.25 * max(intr.width, intr.height)
+
+
+def instance_centreline_px(inst: Instance3D, T_robot_camera: np.ndarray, intr: Intrinsics, *,
+                           spacing_px: float = 1.0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Project an instance, split where it leaves the view, spline-smooth each run in 2D.
+
+    Returns per run (centreline (M, 2) px, width (M,) px = fx*diameter/depth, depth (M,) m)."""
+    C = np.asarray(inst.centreline_robot, dtype=np.float64).reshape(-1, 3)
+    Pc = camera_points(C, T_robot_camera)
+    uv, z = project_camera_points(Pc, intr)
+    ok = in_view_mask(Pc, intr, margin_px=_mask_margin(intr))
+    out = []
+    for run in runs_from_mask(ok):
+        if len(run) < 2:
+            continue
+        u_r, z_r = uv[run], z[run]
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(u_r, axis=0), axis=1) > 1e-9])
+        u_r, z_r = u_r[keep], z_r[keep]
+        if len(u_r) < 2:
+            continue
+        dense, par = smooth_polyline(u_r, spacing_px=spacing_px, return_param=True)
+        zi = np.interp(par, np.arange(len(z_r), dtype=np.float64), z_r)
+        out.append((dense, intr.fx * inst.diameter_m / zi, zi))
+    return out
+
+
+def _smooth_3d(C: np.ndarray, T_robot_camera: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """Dense 3D spline through the centreline keypoints (~1 px apart at the nearest depth)."""
+    if len(C) < 2:
+        return C
+    Pc = camera_points(C, T_robot_camera)
+    zpos = Pc[:, 2][Pc[:, 2] > 0]
+    zmin = float(zpos.min()) if len(zpos) else 1.0
+    step = max(1.0 * zmin / intr.fx, 1e-5)
+    return smooth_polyline(C, spacing_px=step)
+
+
+def label_image(*, image_shape: Sequence[int], intr: Intrinsics | None,
+                T_robot_camera: np.ndarray | None, instances: Sequence[Instance3D],
+                annotations: Sequence[Annotation2D], image: np.ndarray | None = None,
+                correct: Corrector | None = None) -> list[LabelMask]:
+    """Label one image: masks of the visible 3D instances (overlaps go to the nearer DLO) and of
+    its 2D annotations; empty masks are left out."""
+    if len(image_shape) < 2 or int(image_shape[0]) <= 0 or int(image_shape[1]) <= 0:
+        raise ValueError("image_shape: expected (H, W)")
+    H, W = int(image_shape[0]), int(image_shape[1])
+    if correct is not None and image is None:
+        raise ValueError("image: required when correct is given")
+    if image is not None and tuple(np.asarray(image).shape[:2]) != (H, W):
+        raise ValueError("image: shape differs from image_shape")
+    results: list[LabelMask] = []
+    if intr is not None and T_robot_camera is not None and instances:
+        if (intr.height, intr.width) != (H, W):
+            raise ValueError(f"intr: size {intr.width}x{intr.height} differs from image {W}x{H}")
+        T = as_transform(T_robot_camera, name="T_robot_camera")
+        inst_masks, inst_depths, inst_meta = [], [], []
+        for inst in instances:
+            C = np.asarray(inst.centreline_robot, dtype=np.float64)
+            if C.ndim != 2 or C.shape[1] != 3 or len(C) < 2 or not np.all(np.isfinite(C)):
+                raise ValueError(f"instances[{inst.id}].centreline_robot: expected finite (N>=2, 3)")
+            if correct is None:
+                m, dmap = tube_mask_3d(_smooth_3d(C, T, intr), inst.diameter_m, T, intr)
+                score = 1.0
+            else:
+                m = np.zeros((H, W), dtype=bool)
+                dmap = np.full((H, W), np.nan, dtype=np.float32)
+                confs = []
+                for cl, wpx, zd in instance_centreline_px(inst, T, intr):
+                    cl2, w2, conf = correct(image, cl, wpx)
+                    cl2 = np.asarray(cl2, float).reshape(-1, 2)
+                    w2 = np.asarray(w2, float).reshape(-1)
+                    if len(cl2) == 0:
+                        continue
+                    # depth along the corrected line: resample the original depth profile
+                    zc = np.interp(np.linspace(0, 1, len(cl2)), np.linspace(0, 1, len(zd)), zd)
+                    mk, dk = polyline_mask_2d(cl2, w2, (H, W), values=zc)
+                    new = mk & ~m
+                    dmap[new] = dk[new]
+                    m |= mk
+                    confs.append(np.asarray(conf, float).reshape(-1))
+                score = float(np.mean(np.concatenate(confs))) if confs else 0.0
+            if not m.any():
+                continue
+            inst_masks.append(m)
+            inst_depths.append(dmap)
+            inst_meta.append((inst.id, score))
+        for m, dmap, (iid, score) in zip(resolve_overlaps(inst_masks, inst_depths), inst_depths,
+                                         inst_meta, strict=True):
+            if not m.any():
+                continue
+            d = dmap[m]
+            d = d[np.isfinite(d)]
+            results.append(LabelMask("instance", iid, m, score, float(d.mean()) if d.size else None))
+    for ann in annotations:
+        uv = np.asarray(ann.uv, dtype=np.float64)
+        if uv.ndim != 2 or uv.shape[1] != 2 or len(uv) < 2 or not np.all(np.isfinite(uv)):
+            raise ValueError(f"annotations[{ann.id}].uv: expected finite (N>=2, 2)")
+        if not (np.isfinite(ann.width_px) and ann.width_px > 0):
+            raise ValueError(f"annotations[{ann.id}].width_px: must be > 0")
+        cl = smooth_polyline(uv, spacing_px=1.0)
+        wpx = np.full(len(cl), float(ann.width_px))
+        score = 1.0
+        if correct is not None:
+            cl, wpx, conf = correct(image, cl, wpx)
+            cl = np.asarray(cl, float).reshape(-1, 2)
+            wpx = np.asarray(wpx, float).reshape(-1)
+            conf = np.asarray(conf, float).reshape(-1)
+            score = float(conf.mean()) if conf.size else 0.0
+        if len(cl) == 0:
+            continue
+        m = polyline_mask_2d(cl, wpx, (H, W))
+        if m.any():
+            results.append(LabelMask("annotation", ann.id, m, score, None))
+    return results

@@ -1,0 +1,99 @@
+"""Spline smoothing and equal-spacing resampling of polylines."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import interpolate
+
+
+def _dedupe(P: np.ndarray, tol: float) -> np.ndarray:
+    """Drop consecutive points closer than tol."""
+    if len(P) < 2:
+        return P
+    keep = [0]
+    for i in range(1, len(P)):
+        if np.linalg.norm(P[i] - P[keep[-1]]) > tol:
+            keep.append(i)
+    return P[keep]
+
+
+def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
+    """(N, D) polyline -> (M, D) points at equal arc-length spacing (<= spacing), ends kept."""
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[0] < 1:
+        raise ValueError(f"points: expected shape (N, D), got {P.shape}")
+    if not np.all(np.isfinite(P)):
+        raise ValueError("points: contains non-finite values")
+    if not spacing > 0:
+        raise ValueError("spacing: must be > 0")
+    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    L = s[-1]
+    if L <= 0:
+        return P[:1].copy()
+    m = max(int(np.ceil(L / spacing)), 1)
+    t = np.linspace(0.0, L, m + 1)
+    keep = np.concatenate([[True], seg > 0])
+    s_u, P_u = s[keep], P[keep]
+    return np.stack([np.interp(t, s_u, P_u[:, d]) for d in range(P.shape[1])], axis=1)
+
+
+def polyline_length(points: np.ndarray) -> float:
+    """Arc length of an (N, D) polyline."""
+    P = np.asarray(points, dtype=np.float64)
+    return float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1))) if len(P) > 1 else 0.0
+
+
+def smooth_polyline(uv: np.ndarray, *, spacing_px: float = 1.0, smoothing: float | None = None,
+                    return_param: bool = False):
+    """(N, 2) px keypoints -> (M, 2) px dense smoothing spline, ~spacing_px apart.
+
+    Chord-length parametrised scipy splprep (k = min(3, N-1)); smoothing=None interpolates
+    (s = 0), else s is splprep's smoothing factor in px^2 summed over points. N=2 gives a straight
+    line; consecutive duplicates are removed. With return_param, also returns (M,) positions of
+    each output point in the [0, N'-1] index space of the deduplicated input (for interpolating
+    per-keypoint attributes)."""
+    P = np.asarray(uv, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] < 2:
+        raise ValueError(f"uv: expected shape (N, 2), got {P.shape}")
+    if not np.all(np.isfinite(P)):
+        raise ValueError("uv: contains non-finite values")
+    if not spacing_px > 0:
+        raise ValueError("spacing_px: must be > 0")
+    P = _dedupe(P, 1e-9)
+    n = len(P)
+    if n == 0:
+        raise ValueError("uv: empty")
+    if n == 1:
+        out = P.copy()
+        return (out, np.zeros(1)) if return_param else out
+    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    L = s[-1]
+    if n == 2:
+        out = resample_polyline(P, spacing_px)
+        if return_param:
+            return out, np.linalg.norm(out - P[0], axis=1) / L
+        return out
+    u = s / L
+    k = min(3, n - 1)
+    try:
+        tck, _ = interpolate.splprep(P.T, u=u, k=k, s=0.0 if smoothing is None else float(smoothing))
+    except (ValueError, TypeError):
+        out = resample_polyline(P, spacing_px)
+        if return_param:
+            return out, np.interp(np.linspace(0, 1, len(out)), u, np.arange(n))
+        return out
+    # dense evaluation, then arc-length reparametrisation for equal spacing
+    n_dense = int(min(max(8 * L / spacing_px, 16 * n), 200000))
+    ud = np.linspace(0.0, 1.0, n_dense)
+    D = np.stack(interpolate.splev(ud, tck), axis=1)
+    sd = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(D, axis=0), axis=1))])
+    Ld = sd[-1]
+    m = max(int(np.ceil(Ld / spacing_px)), 1)
+    target = np.linspace(0.0, Ld, m + 1)
+    ut = np.interp(target, sd, ud)
+    out = np.stack(interpolate.splev(ut, tck), axis=1)
+    if return_param:
+        return out, np.interp(ut, u, np.arange(n, dtype=np.float64))
+    return out

@@ -17,3 +17,7 @@ def run_sleep(ctx: JobContext) -> dict[str, Any]:
         time.sleep(seconds / steps)
         ctx.progress((i + 1) / steps, f"step {i + 1}/{steps}")
     return {"slept": seconds, "steps": steps, "attempt": ctx.attempt}
+
+
+# Importing the modules registers their job kinds.
+from backend.jobs import label  # noqa: E402,F401

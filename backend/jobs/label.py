@@ -1,0 +1,115 @@
+"""The `label` job: project every instance into every image, correct, and make the masks."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+from sqlalchemy import delete, select
+
+from backend.imaging import decode_rgb
+from backend.jobs.runner import JobContext, register
+from backend.orm import Annotation, Camera, Image, Instance, Mask, Project
+from backend.services.labeling import calibration_of, camera_intrinsics
+from backend.storage import read_bytes
+from workers.labeling.coco import encode_rle, rle_area, rle_bbox
+from workers.labeling.pipeline import Annotation2D, Instance3D, centreline_from_touch_points, label_image
+
+log = logging.getLogger("dlolab.jobs.label")
+
+
+def load_corrector(ctx: JobContext) -> Any | None:
+    """The CNN corrector, loaded once per process; None when no weights are available."""
+    cache = ctx.runtime.cache
+    if "corrector" not in cache:
+        try:
+            from workers.labeling.correction import load_default_corrector
+
+            cache["corrector"] = load_default_corrector()
+        except (FileNotFoundError, ImportError, RuntimeError) as exc:
+            log.warning("label.no_corrector reason=%s", exc)
+            cache["corrector"] = None
+    return cache["corrector"]
+
+
+def instances_in_robot_frame(project: Project, rows: list[Instance]) -> list[Instance3D]:
+    """Pen points -> robot frame -> centreline (diameter/2 below the touched tops)."""
+    calib = calibration_of(project)
+    T_rt = np.asarray(calib["T_robot_tracker"], dtype=np.float64)
+    out = []
+    for inst in rows:
+        P = np.asarray(inst.points, dtype=np.float64)
+        if inst.frame == "tracker":
+            P = P @ T_rt[:3, :3].T + T_rt[:3, 3]
+        C = centreline_from_touch_points(P, inst.diameter, table_z=calib["table_z"])
+        out.append(Instance3D(id=inst.id, centreline_robot=C, diameter_m=inst.diameter))
+    return out
+
+
+@register("label")
+def run_label(ctx: JobContext) -> dict[str, Any]:
+    """Label the project's images; masks of earlier label jobs on these images are replaced."""
+    t0 = time.perf_counter()
+    want = ctx.params.get("correction", "cnn")
+    with ctx.runtime.session_factory() as s:
+        project = s.get(Project, ctx.project_id)
+        calib = calibration_of(project)
+        stmt = select(Image).where(Image.project_id == project.id).order_by(Image.id)
+        if ctx.params.get("image_ids"):
+            stmt = stmt.where(Image.id.in_(ctx.params["image_ids"]))
+        images = list(s.execute(stmt).scalars())
+        cameras = {c.id: camera_intrinsics(c) for c in s.execute(
+            select(Camera).where(Camera.project_id == project.id)).scalars()}
+        inst_rows = list(s.execute(select(Instance).where(Instance.project_id == project.id)
+                                   .order_by(Instance.id)).scalars())
+        instances = instances_in_robot_frame(project, inst_rows)
+        categories = {i.id: i.category for i in inst_rows}
+        annotations: dict[int, list[Annotation2D]] = defaultdict(list)
+        for a in s.execute(select(Annotation).where(Annotation.project_id == project.id)).scalars():
+            annotations[a.image_id].append(Annotation2D(id=a.id, uv=np.asarray(a.points, float),
+                                                        width_px=a.width_px))
+            categories[-a.id] = a.category
+    corrector = load_corrector(ctx) if want == "cnn" else None
+    used = "cnn" if corrector is not None else "none"
+    model = getattr(corrector, "model_name", None) if corrector else None
+    sha = getattr(corrector, "weights_sha256", None) if corrector else None
+    T_fc = np.asarray(calib["T_flange_camera"], dtype=np.float64)
+    rows: list[dict[str, Any]] = []
+    images_dir = ctx.runtime.settings.images_dir
+    n = max(len(images), 1)
+    for k, image in enumerate(images):
+        intr = cameras.get(image.camera_id) if image.camera_id else None
+        posed = intr is not None and image.T_robot_flange is not None
+        T_rc = np.asarray(image.T_robot_flange, float) @ T_fc if posed else None
+        anns = annotations.get(image.id, [])
+        if (posed and instances) or anns:
+            pixels = decode_rgb(read_bytes(images_dir, image.storage_key)) if corrector else None
+            masks = label_image(image_shape=(image.height, image.width), intr=intr if posed else None,
+                                T_robot_camera=T_rc, instances=instances if posed else [],
+                                annotations=anns, image=pixels, correct=corrector)
+            for m in masks:
+                rle = encode_rle(m.mask)
+                key = m.source_id if m.source == "instance" else -m.source_id
+                rows.append(dict(
+                    project_id=project.id, image_id=image.id, source=m.source,
+                    instance_id=m.source_id if m.source == "instance" else None,
+                    annotation_id=m.source_id if m.source == "annotation" else None,
+                    category=categories[key], origin="machine", rle=rle, area=rle_area(rle),
+                    bbox=rle_bbox(rle), score=float(m.score), correction=used, model=model,
+                    weights_sha256=sha, job_id=ctx.job_id,
+                    info={"depth_m": m.depth} if m.depth is not None else {}))
+        ctx.progress((k + 1) / n * 0.99, f"image {k + 1}/{len(images)}")
+    # One transaction: the new masks replace the machine masks of these images, or nothing changes.
+    with ctx.runtime.session_factory.begin() as s:
+        ids = [im.id for im in images]
+        for chunk in range(0, len(ids), 500):
+            s.execute(delete(Mask).where(Mask.image_id.in_(ids[chunk:chunk + 500]),
+                                         Mask.origin == "machine"))
+        s.add_all([Mask(**row) for row in rows])
+    seconds = time.perf_counter() - t0
+    return {"images": len(images), "masks": len(rows), "correction": used,
+            "correction_requested": want, "model": model, "weights_sha256": sha,
+            "seconds": round(seconds, 3), "images_per_s": round(len(images) / max(seconds, 1e-9), 2)}

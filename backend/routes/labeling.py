@@ -1,0 +1,336 @@
+"""Labelling routes (CONTRACT section 3): thin wrappers over backend.services.labeling."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any
+
+from fastapi import APIRouter, File, Form, UploadFile, status
+from fastapi.responses import JSONResponse, Response
+
+from backend.deps import PagingDep, PrincipalDep, SessionDep, SettingsDep
+from backend.errors import field_error
+from backend.schemas import Page
+from backend.schemas_labeling import (
+    AnnotationCreate,
+    AnnotationPublic,
+    AnnotationUpdate,
+    CalibrationPublic,
+    CalibrationSet,
+    CameraCreate,
+    CameraPublic,
+    CameraUpdate,
+    HandEyeRequest,
+    HandEyeResult,
+    ImageMeta,
+    ImagePublic,
+    ImageUpdate,
+    ImportResult,
+    InstanceCreate,
+    InstancePublic,
+    InstanceUpdate,
+    IntrinsicsRequest,
+    MaskEdit,
+    MaskPublic,
+    TrackerCalibrationRequest,
+    TrackerCalibrationResult,
+    TrajectoryRequest,
+    TrajectoryResult,
+)
+from backend.auth import get_project_for
+from backend.services import export as export_svc
+from backend.services import labeling as svc
+from backend.storage import read_bytes
+
+router = APIRouter(prefix="/projects/{project_id}", tags=["labelling"])
+
+
+# cameras
+@router.post("/cameras", status_code=status.HTTP_201_CREATED, response_model=CameraPublic)
+def create_camera(project_id: int, body: CameraCreate, session: SessionDep,
+                  principal: PrincipalDep) -> object:
+    """Add a camera (intrinsics JSON)."""
+    return svc.create_camera(session, principal, project_id=project_id,
+                             values=body.model_dump(exclude_none=True))
+
+
+@router.get("/cameras", response_model=Page[CameraPublic])
+def list_cameras(project_id: int, session: SessionDep, principal: PrincipalDep,
+                 paging: PagingDep) -> dict:
+    """Cameras of the project."""
+    return svc.list_cameras(session, principal, project_id=project_id, offset=paging.offset,
+                            limit=paging.limit)
+
+
+@router.get("/cameras/{camera_id}", response_model=CameraPublic)
+def get_camera(project_id: int, camera_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+    """One camera."""
+    return svc.get_camera(session, principal, project_id=project_id, camera_id=camera_id)
+
+
+@router.patch("/cameras/{camera_id}", response_model=CameraPublic)
+def update_camera(project_id: int, camera_id: int, body: CameraUpdate, session: SessionDep,
+                  principal: PrincipalDep) -> object:
+    """Change a camera."""
+    return svc.update_camera(session, principal, project_id=project_id, camera_id=camera_id,
+                             changes=body.model_dump(exclude_unset=True))
+
+
+@router.delete("/cameras/{camera_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_camera(project_id: int, camera_id: int, session: SessionDep, principal: PrincipalDep) -> None:
+    """Delete a camera."""
+    svc.delete_camera(session, principal, project_id=project_id, camera_id=camera_id)
+
+
+@router.post("/cameras/calibrate", status_code=status.HTTP_201_CREATED)
+def calibrate_camera(project_id: int, body: IntrinsicsRequest, session: SessionDep,
+                     principal: PrincipalDep) -> dict:
+    """Intrinsics from checkerboard corners (cv2.calibrateCamera), stored as a new camera."""
+    return svc.calibrate_camera(session, principal, project_id=project_id, body=body.model_dump())
+
+
+# calibration
+@router.put("/calibration", response_model=CalibrationPublic)
+def put_calibration(project_id: int, body: CalibrationSet, session: SessionDep,
+                    principal: PrincipalDep) -> dict:
+    """Replace the whole calibration."""
+    return svc.set_calibration(session, principal, project_id=project_id, **body.model_dump())
+
+
+@router.get("/calibration", response_model=CalibrationPublic)
+def get_calibration(project_id: int, session: SessionDep, principal: PrincipalDep) -> dict:
+    """The calibration (identity / 0 where never set)."""
+    return svc.calibration_of(get_project_for(session, principal, project_id))
+
+
+@router.post("/calibration/tracker", response_model=TrackerCalibrationResult)
+def calibrate_tracker(project_id: int, body: TrackerCalibrationRequest, session: SessionDep,
+                      principal: PrincipalDep) -> dict:
+    """Estimate T_robot_tracker from point pairs and store it."""
+    return svc.estimate_tracker_calibration(session, principal, project_id=project_id,
+                                            tracker_points=body.tracker_points,
+                                            robot_points=body.robot_points)
+
+
+@router.post("/calibration/hand-eye", response_model=HandEyeResult)
+def calibrate_hand_eye(project_id: int, body: HandEyeRequest, session: SessionDep,
+                       principal: PrincipalDep) -> dict:
+    """Estimate T_flange_camera from board views and store it."""
+    return svc.estimate_hand_eye(session, principal, project_id=project_id,
+                                 T_robot_flange=body.T_robot_flange,
+                                 T_camera_board=body.T_camera_board)
+
+
+@router.post("/trajectory", response_model=TrajectoryResult)
+def trajectory(project_id: int, body: TrajectoryRequest, session: SessionDep,
+               principal: PrincipalDep) -> dict:
+    """Poses of the ellipsoidal recording trajectory."""
+    return svc.trajectory(session, principal, project_id=project_id, body=body.model_dump())
+
+
+# images
+def _parse_meta(meta: str | None) -> dict[str, Any]:
+    if meta is None or not meta.strip():
+        return {}
+    try:
+        raw = json.loads(meta)
+    except ValueError as exc:
+        raise field_error("meta", f"not valid JSON: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise field_error("meta", "expected a JSON object")
+    from pydantic import ValidationError
+
+    try:
+        return ImageMeta.model_validate(raw).model_dump(exclude_none=True)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise field_error("meta." + ".".join(map(str, err["loc"])), err["msg"]) from exc
+
+
+@router.post("/images", status_code=status.HTTP_201_CREATED, response_model=ImagePublic)
+async def upload_image(project_id: int, session: SessionDep, principal: PrincipalDep,
+                       settings: SettingsDep, file: Annotated[UploadFile, File()],
+                       meta: Annotated[str | None, Form()] = None) -> object:
+    """Upload a PNG/JPEG with optional camera and pose."""
+    data = await file.read()
+    return svc.add_image(session, principal, project_id=project_id, data=data,
+                         file_name=file.filename or "image", meta=_parse_meta(meta),
+                         images_dir=settings.images_dir, max_pixels=settings.max_image_pixels)
+
+
+@router.post("/images/import", status_code=status.HTTP_201_CREATED, response_model=ImportResult)
+async def import_images(project_id: int, session: SessionDep, principal: PrincipalDep,
+                        settings: SettingsDep, file: Annotated[UploadFile, File()]) -> dict:
+    """Bulk import of a recording: a zip of images with poses.json."""
+    data = await file.read()
+    images = svc.import_recording(session, principal, project_id=project_id, data=data,
+                                  images_dir=settings.images_dir,
+                                  max_pixels=settings.max_image_pixels,
+                                  max_bytes=settings.max_upload_bytes)
+    return {"images": images}
+
+
+@router.get("/images", response_model=Page[ImagePublic])
+def list_images(project_id: int, session: SessionDep, principal: PrincipalDep,
+                paging: PagingDep) -> dict:
+    """Images of the project."""
+    return svc.list_images(session, principal, project_id=project_id, offset=paging.offset,
+                           limit=paging.limit)
+
+
+@router.get("/images/{image_id}", response_model=ImagePublic)
+def get_image(project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+    """One image's metadata."""
+    return svc.get_image(session, principal, project_id=project_id, image_id=image_id)
+
+
+@router.get("/images/{image_id}/file")
+def get_image_file(project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep,
+                   settings: SettingsDep) -> Response:
+    """The image bytes as uploaded."""
+    image = svc.get_image(session, principal, project_id=project_id, image_id=image_id)
+    return Response(read_bytes(settings.images_dir, image.storage_key), media_type=image.media_type)
+
+
+@router.patch("/images/{image_id}", response_model=ImagePublic)
+def update_image(project_id: int, image_id: int, body: ImageUpdate, session: SessionDep,
+                 principal: PrincipalDep) -> object:
+    """Set an image's camera or pose."""
+    return svc.update_image(session, principal, project_id=project_id, image_id=image_id,
+                            changes=body.model_dump(exclude_unset=True))
+
+
+@router.delete("/images/{image_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_image(project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep,
+                 settings: SettingsDep) -> None:
+    """Delete an image with its annotations and masks."""
+    svc.delete_image(session, principal, project_id=project_id, image_id=image_id,
+                     images_dir=settings.images_dir)
+
+
+# 3D instances
+@router.post("/instances", status_code=status.HTTP_201_CREATED, response_model=InstancePublic)
+def create_instance(project_id: int, body: InstanceCreate, session: SessionDep,
+                    principal: PrincipalDep) -> object:
+    """A DLO labelled once in 3D with the tracker pen."""
+    return svc.create_instance(session, principal, project_id=project_id, values=body.model_dump())
+
+
+@router.get("/instances", response_model=Page[InstancePublic])
+def list_instances(project_id: int, session: SessionDep, principal: PrincipalDep,
+                   paging: PagingDep) -> dict:
+    """3D instances of the project."""
+    return svc.list_instances(session, principal, project_id=project_id, offset=paging.offset,
+                              limit=paging.limit)
+
+
+@router.get("/instances/{instance_id}", response_model=InstancePublic)
+def get_instance(project_id: int, instance_id: int, session: SessionDep,
+                 principal: PrincipalDep) -> object:
+    """One 3D instance."""
+    return svc.get_instance(session, principal, project_id=project_id, instance_id=instance_id)
+
+
+@router.patch("/instances/{instance_id}", response_model=InstancePublic)
+def update_instance(project_id: int, instance_id: int, body: InstanceUpdate, session: SessionDep,
+                    principal: PrincipalDep) -> object:
+    """Change a 3D instance."""
+    return svc.update_instance(session, principal, project_id=project_id, instance_id=instance_id,
+                               changes=body.model_dump(exclude_unset=True))
+
+
+@router.delete("/instances/{instance_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_instance(project_id: int, instance_id: int, session: SessionDep,
+                    principal: PrincipalDep) -> None:
+    """Delete a 3D instance and its masks."""
+    svc.delete_instance(session, principal, project_id=project_id, instance_id=instance_id)
+
+
+# 2D annotations
+@router.post("/images/{image_id}/annotations", status_code=status.HTTP_201_CREATED,
+             response_model=AnnotationPublic)
+def create_annotation(project_id: int, image_id: int, body: AnnotationCreate, session: SessionDep,
+                      principal: PrincipalDep) -> object:
+    """A DLO clicked in one image."""
+    return svc.create_annotation(session, principal, project_id=project_id, image_id=image_id,
+                                 values=body.model_dump())
+
+
+@router.get("/images/{image_id}/annotations", response_model=Page[AnnotationPublic])
+def list_image_annotations(project_id: int, image_id: int, session: SessionDep,
+                           principal: PrincipalDep, paging: PagingDep) -> dict:
+    """2D annotations of one image."""
+    svc.get_image(session, principal, project_id=project_id, image_id=image_id)
+    return svc.list_annotations(session, principal, project_id=project_id, image_id=image_id,
+                                offset=paging.offset, limit=paging.limit)
+
+
+@router.get("/annotations", response_model=Page[AnnotationPublic])
+def list_annotations(project_id: int, session: SessionDep, principal: PrincipalDep,
+                     paging: PagingDep) -> dict:
+    """2D annotations of the project."""
+    return svc.list_annotations(session, principal, project_id=project_id, image_id=None,
+                                offset=paging.offset, limit=paging.limit)
+
+
+@router.get("/annotations/{annotation_id}", response_model=AnnotationPublic)
+def get_annotation(project_id: int, annotation_id: int, session: SessionDep,
+                   principal: PrincipalDep) -> object:
+    """One 2D annotation."""
+    return svc.get_annotation(session, principal, project_id=project_id,
+                              annotation_id=annotation_id)
+
+
+@router.patch("/annotations/{annotation_id}", response_model=AnnotationPublic)
+def update_annotation(project_id: int, annotation_id: int, body: AnnotationUpdate,
+                      session: SessionDep, principal: PrincipalDep) -> object:
+    """Change a 2D annotation."""
+    return svc.update_annotation(session, principal, project_id=project_id,
+                                 annotation_id=annotation_id,
+                                 changes=body.model_dump(exclude_unset=True))
+
+
+@router.delete("/annotations/{annotation_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_annotation(project_id: int, annotation_id: int, session: SessionDep,
+                      principal: PrincipalDep) -> None:
+    """Delete a 2D annotation and its masks."""
+    svc.delete_annotation(session, principal, project_id=project_id, annotation_id=annotation_id)
+
+
+# masks
+@router.get("/images/{image_id}/masks", response_model=list[MaskPublic])
+def list_masks(project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+    """Masks of an image (machine and human)."""
+    return svc.list_masks(session, principal, project_id=project_id, image_id=image_id)
+
+
+@router.post("/images/{image_id}/masks", status_code=status.HTTP_201_CREATED,
+             response_model=MaskPublic)
+def save_mask(project_id: int, image_id: int, body: MaskEdit, session: SessionDep,
+              principal: PrincipalDep) -> object:
+    """A person's mask for one DLO (RLE or polygon); it wins over the machine's."""
+    return svc.save_human_mask(session, principal, project_id=project_id, image_id=image_id,
+                               body=body.model_dump())
+
+
+@router.delete("/masks/{mask_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_mask(project_id: int, mask_id: int, session: SessionDep, principal: PrincipalDep) -> None:
+    """Delete a mask."""
+    svc.delete_mask(session, principal, project_id=project_id, mask_id=mask_id)
+
+
+# export
+@router.get("/export/coco")
+def export_coco(project_id: int, session: SessionDep, principal: PrincipalDep) -> JSONResponse:
+    """COCO instance segmentation of the current masks."""
+    return JSONResponse(export_svc.build_coco(session, principal, project_id=project_id))
+
+
+@router.get("/export/zip")
+def export_zip(project_id: int, session: SessionDep, principal: PrincipalDep,
+               settings: SettingsDep) -> Response:
+    """Images plus annotations.json in one zip."""
+    data = export_svc.build_zip(session, principal, project_id=project_id,
+                                images_dir=settings.images_dir)
+    return Response(data, media_type="application/zip",
+                    headers={"Content-Disposition": f'attachment; filename="project_{project_id}.zip"'})

@@ -1,0 +1,226 @@
+"""Bodies of the labelling routes (CONTRACT section 3 "Labelling")."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from backend.schemas import Public
+
+Matrix4 = list[list[float]]
+Point3 = list[float]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class CameraCreate(Strict):
+    width: int = Field(gt=0, le=20000)
+    height: int = Field(gt=0, le=20000)
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    dist: list[float] | None = None
+    name: str = ""
+
+
+class CameraUpdate(Strict):
+    name: str | None = None
+    width: int | None = Field(default=None, gt=0, le=20000)
+    height: int | None = Field(default=None, gt=0, le=20000)
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+    dist: list[float] | None = None
+
+
+class CameraPublic(Public):
+    id: int
+    project_id: int
+    name: str
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    dist: list[float]
+
+
+class CalibrationSet(Strict):
+    T_robot_tracker: Matrix4 | None = None
+    T_flange_camera: Matrix4 | None = None
+    table_z: float = 0.0
+
+
+class CalibrationPublic(BaseModel):
+    T_robot_tracker: Matrix4
+    T_flange_camera: Matrix4
+    table_z: float
+    info: dict[str, Any] = {}
+
+
+class TrackerCalibrationRequest(Strict):
+    tracker_points: list[Point3] = Field(min_length=1)
+    robot_points: list[Point3] = Field(min_length=1)
+
+
+class TrackerCalibrationResult(BaseModel):
+    T_robot_tracker: Matrix4
+    rms_error: float
+
+
+class HandEyeRequest(Strict):
+    """Checkerboard views: the robot pose of each view and the board pose seen by the camera."""
+
+    T_robot_flange: list[Matrix4] = Field(min_length=3)
+    T_camera_board: list[Matrix4] = Field(min_length=3)
+
+
+class HandEyeResult(BaseModel):
+    T_flange_camera: Matrix4
+    rotation_error_deg: float
+    translation_error_m: float
+
+
+class IntrinsicsRequest(Strict):
+    """Checkerboard corner detections (one list of inner corners per view) and the board."""
+
+    corners_px: list[list[list[float]]] = Field(min_length=3)
+    board_cols: int = Field(gt=1)
+    board_rows: int = Field(gt=1)
+    square_m: float = Field(gt=0)
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+
+
+class TrajectoryRequest(Strict):
+    center: list[float]
+    axes: list[float]
+    zenith: list[float]
+    azimuth: list[float]
+    count: int = Field(ge=1, le=10000)
+
+
+class TrajectoryPoseOut(BaseModel):
+    T_robot_camera: Matrix4
+    T_robot_flange: Matrix4
+
+
+class TrajectoryResult(BaseModel):
+    poses: list[TrajectoryPoseOut]
+
+
+class ImageMeta(Strict):
+    camera_id: int | None = None
+    T_robot_flange: Matrix4 | None = None
+    file_name: str | None = None
+
+
+class ImageUpdate(Strict):
+    camera_id: int | None = None
+    T_robot_flange: Matrix4 | None = None
+
+
+class ImagePublic(Public):
+    id: int
+    project_id: int
+    camera_id: int | None
+    file_name: str
+    width: int
+    height: int
+    sha256: str
+    media_type: str
+    T_robot_flange: Matrix4 | None
+    created_at: datetime
+
+
+class ImportResult(BaseModel):
+    images: list[ImagePublic]
+
+
+class InstanceCreate(Strict):
+    category: str
+    diameter: float = Field(gt=0, le=0.2, description="m")
+    frame: Literal["tracker", "robot"] = "robot"
+    points: list[Point3] = Field(min_length=2)
+
+
+class InstanceUpdate(Strict):
+    category: str | None = None
+    diameter: float | None = Field(default=None, gt=0, le=0.2)
+    frame: Literal["tracker", "robot"] | None = None
+    points: list[Point3] | None = Field(default=None, min_length=2)
+
+
+class InstancePublic(Public):
+    id: int
+    project_id: int
+    category: str
+    diameter: float
+    frame: str
+    points: list[Point3]
+
+
+class AnnotationCreate(Strict):
+    category: str
+    width_px: float = Field(gt=0, le=1000)
+    points: list[list[float]] = Field(min_length=2)
+
+
+class AnnotationUpdate(Strict):
+    category: str | None = None
+    width_px: float | None = Field(default=None, gt=0, le=1000)
+    points: list[list[float]] | None = Field(default=None, min_length=2)
+
+
+class AnnotationPublic(Public):
+    id: int
+    project_id: int
+    image_id: int
+    category: str
+    width_px: float
+    points: list[list[float]]
+
+
+class MaskPublic(Public):
+    id: int
+    image_id: int
+    source: str
+    instance_id: int | None
+    annotation_id: int | None
+    category: str
+    origin: str
+    rle: dict[str, Any]
+    area: int
+    bbox: list[float]
+    score: float | None
+    correction: str
+    model: str | None
+    weights_sha256: str | None
+    job_id: int | None
+    info: dict[str, Any]
+
+
+class MaskEdit(Strict):
+    """A person's mask for one DLO in one image: wins over the machine's in exports."""
+
+    source: Literal["instance", "annotation"]
+    source_id: int
+    rle: dict[str, Any] | None = None
+    polygon: list[list[float]] | None = None
+
+
+class CorrectRequest(Strict):
+    """Interactive correction: annotation ids of the image (default all), or ad-hoc clicks."""
+
+    annotation_ids: list[int] | None = None
+    points: list[list[float]] | None = None
+    width_px: float | None = Field(default=None, gt=0, le=1000)
+    correction: Literal["cnn", "none"] = "cnn"
+    save: bool = False

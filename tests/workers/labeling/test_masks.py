@@ -1,0 +1,91 @@
+import numpy as np
+import pytest
+
+from workers.labeling.geometry import Intrinsics, make_transform
+from workers.labeling.masks import mask_iou, polyline_mask_2d, resolve_overlaps, tube_mask_3d
+from workers.labeling.projection import project_points
+from workers.labeling.trajectory import look_at_rotation
+
+
+def coverage_gt(uv, w, shape, ss=4):
+    """Independent 4x supersampled GT: subpixel within w/2 of the segments, coverage >= 0.5."""
+    H, W = shape
+    ys, xs = np.mgrid[0:H * ss, 0:W * ss]
+    q = np.stack([(xs.ravel() + 0.5) / ss - 0.5, (ys.ravel() + 0.5) / ss - 0.5], 1)
+    best = np.full(len(q), np.inf)
+    for a, b in zip(uv[:-1], uv[1:]):
+        ab = b - a
+        t = np.clip(((q - a) @ ab) / max(ab @ ab, 1e-12), 0, 1)
+        best = np.minimum(best, np.linalg.norm(q - (a + t[:, None] * ab), axis=1))
+    return (best <= w / 2).reshape(H, ss, W, ss).mean((1, 3)) >= 0.5
+
+
+def test_polyline_mask_exact_rectangle():
+    m = polyline_mask_2d(np.array([[10.0, 20.0], [50.0, 20.0]]), 6.0, (40, 70))
+    # pixel centres within 3 px of the segment: rows 17..23, caps round
+    assert m[17:24, 10:51].all() and not m[16, 30] and not m[24, 30]
+    assert m[20, 7] and not m[20, 6] and m[20, 53] and not m[20, 54]
+
+
+@pytest.mark.parametrize("w", [3.0, 5.5, 9.0])
+def test_polyline_mask_matches_coverage_gt(w):
+    t = np.linspace(0, 1, 25)
+    uv = np.stack([10 + 100 * t, 40 + 20 * np.sin(5 * t)], 1)
+    gt = coverage_gt(uv, w, (80, 120))
+    m = polyline_mask_2d(uv, w, (80, 120))
+    assert mask_iou(m, gt) > 0.96
+
+
+def test_polyline_mask_variable_width_and_values():
+    uv = np.array([[10.0, 30.0], [90.0, 30.0]])
+    m, vmap = polyline_mask_2d(uv, np.array([2.0, 12.0]), (60, 100), values=np.array([1.0, 2.0]))
+    assert m[:, 15].sum() < m[:, 85].sum()
+    assert np.isclose(vmap[30, 50], 1.5, atol=0.02) and np.isnan(vmap[0, 0])
+
+
+def _cam(pos, target=(0, 0, 0)):
+    return make_transform(look_at_rotation(np.array(pos, float), np.array(target, float)), pos)
+
+
+def test_tube_mask_matches_2d_width_and_depth():
+    intr = Intrinsics(320, 240, 300.0, 300.0, 159.5, 119.5)
+    T = _cam([0.0, 0.0, 0.5])
+    C = np.stack([np.linspace(-0.15, 0.15, 50), 0.03 * np.sin(np.linspace(0, 6, 50)),
+                  np.zeros(50)], 1)
+    m, depth = tube_mask_3d(C, 0.01, T, intr)
+    uv, z = project_points(C, T, intr)
+    gt = coverage_gt(uv, 300 * 0.01 / 0.5, (240, 320), ss=2)
+    assert mask_iou(m, gt) > 0.9
+    assert np.nanmean(depth) == pytest.approx(0.5, abs=0.002) and np.isnan(depth[~m]).all()
+
+
+def test_tube_mask_leaving_image_not_bridged():
+    intr = Intrinsics(200, 100, 200.0, 200.0, 99.5, 49.5)
+    T = _cam([0.0, 0.0, 0.5])
+    # U shape that leaves the image at the top and comes back
+    x = np.concatenate([np.full(20, -0.15), np.linspace(-0.15, 0.15, 30), np.full(20, 0.15)])
+    y = np.concatenate([np.linspace(0.05, -0.5, 20), np.full(30, -0.5), np.linspace(-0.5, 0.05, 20)])
+    C = np.stack([x, y, np.zeros_like(x)], 1)
+    m, _ = tube_mask_3d(C, 0.004, T, intr)
+    # legs at u = 39.5 and 159.5; the bottom of the U (out of view) is never bridged
+    assert m[:, 45:155].sum() == 0
+    assert m[:, 35:45].sum() > 100 and m[:, 155:165].sum() > 100
+
+
+def test_resolve_overlaps_nearer_wins():
+    a = np.zeros((10, 10), bool); a[2:8, :] = True
+    b = np.zeros((10, 10), bool); b[:, 3:6] = True
+    da = np.where(a, 1.0, np.nan); db = np.full((10, 10), 0.5)
+    ra, rb = resolve_overlaps([a, b], [da, db])
+    assert not (ra & rb).any() and rb[4, 4] and not ra[4, 4] and ra[4, 0]
+    ra, rb = resolve_overlaps([a, b], [0.4, 0.9])
+    assert ra[4, 4] and not rb[4, 4] and rb[0, 4]
+    with pytest.raises(ValueError, match="depths"):
+        resolve_overlaps([a], [])
+
+
+def test_mask_iou():
+    a = np.zeros((4, 4), bool); a[:2] = True
+    b = np.zeros((4, 4), bool); b[1:3] = True
+    assert mask_iou(a, b) == pytest.approx(1 / 3)
+    assert mask_iou(np.zeros((2, 2), bool), np.zeros((2, 2), bool)) == 1.0

@@ -14,12 +14,19 @@ from workers.synth.scene import make_scene
 def _run(scene, views):
     ious, secs = [], 0.0
     for i in views:
-        insts = [Instance3D(d.id, scene.centreline_believed(k), d.diameter_m)
-                 for k, d in enumerate(scene.dlos)]
+        insts = [
+            Instance3D(d.id, scene.centreline_believed(k), d.diameter_m)
+            for k, d in enumerate(scene.dlos)
+        ]
         t0 = time.perf_counter()
-        out = label_image(image_shape=scene.intrinsics.shape, intr=scene.intrinsics,
-                          T_robot_camera=scene.T_robot_camera_believed(i), instances=insts,
-                          annotations=[], image=None)
+        out = label_image(
+            image_shape=scene.intrinsics.shape,
+            intr=scene.intrinsics,
+            T_robot_camera=scene.T_robot_camera_believed(i),
+            instances=insts,
+            annotations=[],
+            image=None,
+        )
         secs += time.perf_counter() - t0
         got = {o.source_id: o.mask for o in out}
         gt = scene.gt_masks(i)
@@ -49,15 +56,25 @@ def bench(*, seeds: tuple[int, ...] = (101, 102, 103), n_views: int = 4) -> dict
         exact += ious
         secs += dt
         n_img += sc.n_views
-        scp = make_scene(s, operator_error_m=0.003, calib_error=(0.75, 0.004), perturb_hand_eye=True, **kw)
+        scp = make_scene(
+            s, operator_error_m=0.003, calib_error=(0.75, 0.004), perturb_hand_eye=True, **kw
+        )
         pert += _run(scp, range(scp.n_views))[0]
-    return {"label_images_per_s": n_img / secs, "label_ms_per_image": 1000 * secs / n_img,
-            "render_ms_per_view": 1000 * render_s / n_img,
-            "iou_spline_exact_calib": float(np.mean(exact)),
-            "iou_spline_perturbed_calib": float(np.mean(pert)),
-            "perturbation": {"operator_error_m": 0.003, "calib_rot_deg": 0.75, "calib_trans_m": 0.004,
-                             "hand_eye_perturbed": True},
-            "n_images": n_img, "n_masks_scored": len(exact)}
+    return {
+        "label_images_per_s": n_img / secs,
+        "label_ms_per_image": 1000 * secs / n_img,
+        "render_ms_per_view": 1000 * render_s / n_img,
+        "iou_spline_exact_calib": float(np.mean(exact)),
+        "iou_spline_perturbed_calib": float(np.mean(pert)),
+        "perturbation": {
+            "operator_error_m": 0.003,
+            "calib_rot_deg": 0.75,
+            "calib_trans_m": 0.004,
+            "hand_eye_perturbed": True,
+        },
+        "n_images": n_img,
+        "n_masks_scored": len(exact),
+    }
 
 
 if __name__ == "__main__":

@@ -116,9 +116,18 @@ def calibrate_intrinsics(
     )
     d = np.zeros(5)
     d[: min(5, dist.size)] = dist.ravel()[:5]
-    intr = Intrinsics(W, H, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
-                      tuple(float(x) for x in d))  # type: ignore[arg-type]
-    poses = [make_transform(cv2.Rodrigues(r)[0], t.ravel()) for r, t in zip(rvecs, tvecs, strict=True)]
+    intr = Intrinsics(
+        W,
+        H,
+        float(K[0, 0]),
+        float(K[1, 1]),
+        float(K[0, 2]),
+        float(K[1, 2]),
+        tuple(float(x) for x in d),
+    )  # type: ignore[arg-type]
+    poses = [
+        make_transform(cv2.Rodrigues(r)[0], t.ravel()) for r, t in zip(rvecs, tvecs, strict=True)
+    ]
     return IntrinsicsCalibration(intr, float(rms), poses)
 
 
@@ -143,7 +152,7 @@ def calibrate_hand_eye(
     intrinsics: Intrinsics | None = None,
 ) -> HandEyeCalibration:
     """Eye-in-hand cv2.calibrateHandEye -> T_flange_camera; residuals are the spread of the
-    implied T_robot_board over views (mean rot deg, mean trans m) and optional reprojection RMS px."""
+    implied T_robot_board over views (mean rot deg, mean trans m), optional reprojection px."""
     if len(T_robot_flange) != len(T_camera_board):
         raise ValueError("T_robot_flange and T_camera_board: lengths differ")
     if len(T_robot_flange) < 3:
@@ -151,8 +160,11 @@ def calibrate_hand_eye(
     Tf = [as_transform(T, name=f"T_robot_flange[{k}]") for k, T in enumerate(T_robot_flange)]
     Tc = [as_transform(T, name=f"T_camera_board[{k}]") for k, T in enumerate(T_camera_board)]
     R, t = cv2.calibrateHandEye(
-        [T[:3, :3] for T in Tf], [T[:3, 3].reshape(3, 1) for T in Tf],
-        [T[:3, :3] for T in Tc], [T[:3, 3].reshape(3, 1) for T in Tc], method=method,
+        [T[:3, :3] for T in Tf],
+        [T[:3, 3].reshape(3, 1) for T in Tf],
+        [T[:3, :3] for T in Tc],
+        [T[:3, 3].reshape(3, 1) for T in Tc],
+        method=method,
     )
     X = make_transform(R, t.ravel())
     boards = [Tf[k] @ X @ Tc[k] for k in range(len(Tf))]
@@ -178,6 +190,12 @@ def calibrate_hand_eye(
 
 
 __all__ = [
-    "RigidFit", "fit_rigid", "BoardSpec", "IntrinsicsCalibration", "calibrate_intrinsics",
-    "HandEyeCalibration", "calibrate_hand_eye", "invert_transform",
+    "RigidFit",
+    "fit_rigid",
+    "BoardSpec",
+    "IntrinsicsCalibration",
+    "calibrate_intrinsics",
+    "HandEyeCalibration",
+    "calibrate_hand_eye",
+    "invert_transform",
 ]

@@ -17,8 +17,10 @@ def encode_rle(mask: np.ndarray) -> dict[str, Any]:
         raise ValueError(f"mask: expected shape (H, W), got {m.shape}")
     rle = mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))
     counts = rle["counts"]
-    return {"size": [int(rle["size"][0]), int(rle["size"][1])],
-            "counts": counts.decode("ascii") if isinstance(counts, bytes) else counts}
+    return {
+        "size": [int(rle["size"][0]), int(rle["size"][1])],
+        "counts": counts.decode("ascii") if isinstance(counts, bytes) else counts,
+    }
 
 
 def _to_c(rle: dict[str, Any]) -> dict[str, Any]:
@@ -60,17 +62,29 @@ def mask_bbox(mask: np.ndarray) -> list[float]:
         return [0.0, 0.0, 0.0, 0.0]
     rows = np.flatnonzero(m.any(1))
     cols = np.flatnonzero(m.any(0))
-    return [float(cols[0]), float(rows[0]), float(cols[-1] - cols[0] + 1),
-            float(rows[-1] - rows[0] + 1)]
+    return [
+        float(cols[0]),
+        float(rows[0]),
+        float(cols[-1] - cols[0] + 1),
+        float(rows[-1] - rows[0] + 1),
+    ]
 
 
-def coco_annotation(ann_id: int, image_id: int, category_id: int, mask: np.ndarray,
-                    **extra: Any) -> dict[str, Any]:
+def coco_annotation(
+    ann_id: int, image_id: int, category_id: int, mask: np.ndarray, **extra: Any
+) -> dict[str, Any]:
     """One COCO annotation dict for a bool mask (RLE segmentation, area, bbox, iscrowd 0)."""
     rle = encode_rle(mask)
-    return {"id": int(ann_id), "image_id": int(image_id), "category_id": int(category_id),
-            "segmentation": rle, "area": rle_area(rle), "bbox": rle_bbox(rle), "iscrowd": 0,
-            **extra}
+    return {
+        "id": int(ann_id),
+        "image_id": int(image_id),
+        "category_id": int(category_id),
+        "segmentation": rle,
+        "area": rle_area(rle),
+        "bbox": rle_bbox(rle),
+        "iscrowd": 0,
+        **extra,
+    }
 
 
 def validate_coco(dataset: dict[str, Any]) -> None:
@@ -122,8 +136,10 @@ def validate_coco(dataset: dict[str, Any]) -> None:
             raise ValueError(f"annotations[{aid}].segmentation: must be RLE with string counts")
         im = images[a["image_id"]]
         if list(seg.get("size", [])) != [im["height"], im["width"]]:
-            raise ValueError(f"annotations[{aid}].segmentation.size: {seg.get('size')} != "
-                             f"[{im['height']}, {im['width']}] of image {im['id']}")
+            raise ValueError(
+                f"annotations[{aid}].segmentation.size: {seg.get('size')} != "
+                f"[{im['height']}, {im['width']}] of image {im['id']}"
+            )
         try:
             m = decode_rle(seg)
         except ValueError as exc:
@@ -132,8 +148,11 @@ def validate_coco(dataset: dict[str, Any]) -> None:
         if a.get("area") is None or abs(float(a["area"]) - area) > 0.5:
             raise ValueError(f"annotations[{aid}].area: {a.get('area')} != mask area {area}")
         bb = a.get("bbox")
-        if not isinstance(bb, list) or len(bb) != 4 or \
-                np.max(np.abs(np.asarray(bb, float) - mask_bbox(m))) > 1e-6:
+        if (
+            not isinstance(bb, list)
+            or len(bb) != 4
+            or np.max(np.abs(np.asarray(bb, float) - mask_bbox(m))) > 1e-6
+        ):
             raise ValueError(f"annotations[{aid}].bbox: {bb} != mask bbox {mask_bbox(m)}")
     from pycocotools.coco import COCO
 

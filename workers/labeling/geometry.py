@@ -74,7 +74,7 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Intrinsics:
-    """Pinhole camera with OpenCV 5-coefficient distortion; pixel (0,0) = centre of top-left pixel."""
+    """Pinhole camera, OpenCV 5-coefficient distortion; pixel (0,0) = centre of top-left pixel."""
 
     width: int
     height: int
@@ -82,9 +82,7 @@ class Intrinsics:
     fy: float
     cx: float
     cy: float
-    dist_coeffs: tuple[float, float, float, float, float] = field(
-        default=(0.0, 0.0, 0.0, 0.0, 0.0)
-    )
+    dist_coeffs: tuple[float, float, float, float, float] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0))
 
     def __post_init__(self) -> None:
         for fname in ("fx", "fy", "cx", "cy"):
@@ -137,13 +135,27 @@ class Intrinsics:
                 raise ValueError(f"intrinsics.{key}: must be a number")
         if not (isinstance(w, int) or float(w).is_integer()):
             raise ValueError("intrinsics.width: must be an integer")
-        return cls(int(w), int(h), float(d["fx"]), float(d["fy"]), float(d["cx"]),
-                   float(d["cy"]), tuple(dist))  # type: ignore[arg-type]
+        return cls(
+            int(w),
+            int(h),
+            float(d["fx"]),
+            float(d["fy"]),
+            float(d["cx"]),
+            float(d["cy"]),
+            tuple(dist),
+        )  # type: ignore[arg-type]
 
     def to_dict(self) -> dict[str, Any]:
         """Contract JSON form."""
-        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy,
-                "cx": self.cx, "cy": self.cy, "dist": list(self.dist_coeffs)}
+        return {
+            "width": self.width,
+            "height": self.height,
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "dist": list(self.dist_coeffs),
+        }
 
     @property
     def K(self) -> np.ndarray:
@@ -162,6 +174,12 @@ class Intrinsics:
 
     def scaled(self, s: float) -> Intrinsics:
         """Intrinsics of the image resized by factor s (pixel-centre convention kept)."""
-        return Intrinsics(int(round(self.width * s)), int(round(self.height * s)),
-                          self.fx * s, self.fy * s, (self.cx + 0.5) * s - 0.5,
-                          (self.cy + 0.5) * s - 0.5, self.dist_coeffs)
+        return Intrinsics(
+            int(round(self.width * s)),
+            int(round(self.height * s)),
+            self.fx * s,
+            self.fy * s,
+            (self.cx + 0.5) * s - 0.5,
+            (self.cy + 0.5) * s - 0.5,
+            self.dist_coeffs,
+        )

@@ -32,8 +32,14 @@ def _shape(shape: Sequence[int], name: str = "shape") -> tuple[int, int]:
     return int(shape[0]), int(shape[1])
 
 
-def polyline_mask_2d(uv: np.ndarray, width_px: float | np.ndarray, shape: Sequence[int], *,
-                     sample_px: float = 0.25, values: np.ndarray | None = None):
+def polyline_mask_2d(
+    uv: np.ndarray,
+    width_px: float | np.ndarray,
+    shape: Sequence[int],
+    *,
+    sample_px: float = 0.25,
+    values: np.ndarray | None = None,
+):
     """(M, 2) px centreline, width px (scalar or (M,)) -> (H, W) bool mask.
 
     With values (M,), returns (mask, value_map (H, W) float32, NaN off-mask): each mask pixel
@@ -90,8 +96,9 @@ def polyline_mask_2d(uv: np.ndarray, width_px: float | np.ndarray, shape: Sequen
     pts = _fx(D[:: max(1, int(round(2.0 / sample_px)))] if len(D) > 2 else D)
     pts = np.concatenate([pts, _fx(D[-1:])])
     if len(pts) == 1:
-        cv2.circle(band, tuple(int(x) for x in pts[0]), thick * _ONE // 2 + _ONE, 1, -1,
-                   cv2.LINE_8, SHIFT)
+        cv2.circle(
+            band, tuple(int(x) for x in pts[0]), thick * _ONE // 2 + _ONE, 1, -1, cv2.LINE_8, SHIFT
+        )
     else:
         cv2.polylines(band, [pts.reshape(-1, 1, 2)], False, 1, thick, cv2.LINE_8, SHIFT)
     vv, uu = np.nonzero(band)
@@ -124,14 +131,23 @@ def _tube_borders(C: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]
     n = np.cross(tng, C)  # C is the viewing ray (camera centre at origin)
     nn = np.linalg.norm(n, axis=1, keepdims=True)
     fallback = np.cross(tng, [0.0, 0.0, 1.0])
-    n = np.where(nn > 1e-12, n / np.maximum(nn, 1e-300),
-                 fallback / np.maximum(np.linalg.norm(fallback, axis=1, keepdims=True), 1e-12))
+    n = np.where(
+        nn > 1e-12,
+        n / np.maximum(nn, 1e-300),
+        fallback / np.maximum(np.linalg.norm(fallback, axis=1, keepdims=True), 1e-12),
+    )
     return C + radius * n, C - radius * n
 
 
-def tube_mask_3d(centreline_robot: np.ndarray, diameter_m: float, T_robot_camera: np.ndarray,
-                 intr: Intrinsics, *, spacing_px: float = 3.0, shrink_px: float = 0.5,
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def tube_mask_3d(
+    centreline_robot: np.ndarray,
+    diameter_m: float,
+    T_robot_camera: np.ndarray,
+    intr: Intrinsics,
+    *,
+    spacing_px: float = 3.0,
+    shrink_px: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) robot m centreline, diameter m -> (mask (H, W) bool, depth (H, W) float32 m, NaN off).
 
     DLO-WSL polygon: the centreline is resampled (about spacing_px in the image), offset by
@@ -179,7 +195,7 @@ def tube_mask_3d(centreline_robot: np.ndarray, diameter_m: float, T_robot_camera
     scale = np.maximum(hl - shrink_px, 0.0) / np.maximum(hl, 1e-12)
     Lb = uvc + half * scale
     Rb = uvc - half * scale
-    rad_px = (hl[:, 0] * scale[:, 0])
+    rad_px = hl[:, 0] * scale[:, 0]
     # run boundaries
     d = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
@@ -201,7 +217,9 @@ def tube_mask_3d(centreline_robot: np.ndarray, diameter_m: float, T_robot_camera
     return mask, depth
 
 
-def resolve_overlaps(masks: Sequence[np.ndarray], depths: Sequence[np.ndarray | float]) -> list[np.ndarray]:
+def resolve_overlaps(
+    masks: Sequence[np.ndarray], depths: Sequence[np.ndarray | float]
+) -> list[np.ndarray]:
     """Give each pixel claimed by several masks to the nearest one.
 
     masks: list of (H, W) bool; depths: per mask a scalar m or an (H, W) depth map (NaN where

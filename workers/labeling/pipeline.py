@@ -9,11 +9,19 @@ import numpy as np
 
 from workers.labeling.geometry import Intrinsics, as_transform
 from workers.labeling.masks import polyline_mask_2d, resolve_overlaps, tube_mask_3d
-from workers.labeling.projection import camera_points, in_view_mask, project_camera_points, runs_from_mask
+from workers.labeling.projection import (
+    camera_points,
+    in_view_mask,
+    project_camera_points,
+    runs_from_mask,
+)
 from workers.labeling.spline import smooth_polyline
 
-# correct(image (H,W,3) uint8, centreline_px (M,2), width_px (M,)) -> (centreline (K,2), width (K,), confidence (K,))
-Corrector = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+# correct(image (H,W,3) uint8, centreline_px (M,2), width_px (M,))
+#   -> (centreline (K,2) px, width (K,) px, confidence (K,))
+Corrector = Callable[
+    [np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]
+]
 
 
 @dataclass(frozen=True)
@@ -45,8 +53,9 @@ class LabelMask:
     depth: float | None
 
 
-def centreline_from_touch_points(points_robot: np.ndarray, diameter_m: float, *,
-                                 table_z: float | None = None) -> np.ndarray:
+def centreline_from_touch_points(
+    points_robot: np.ndarray, diameter_m: float, *, table_z: float | None = None
+) -> np.ndarray:
     """(N, 3) pen points on the top of the DLO -> (N, 3) centreline = points - [0, 0, d/2]."""
     P = np.asarray(points_robot, dtype=np.float64).reshape(-1, 3).copy()
     P[:, 2] -= diameter_m / 2.0
@@ -59,8 +68,9 @@ def _mask_margin(intr: Intrinsics) -> float:
     return 0.25 * max(intr.width, intr.height)
 
 
-def instance_centreline_px(inst: Instance3D, T_robot_camera: np.ndarray, intr: Intrinsics, *,
-                           spacing_px: float = 1.0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def instance_centreline_px(
+    inst: Instance3D, T_robot_camera: np.ndarray, intr: Intrinsics, *, spacing_px: float = 1.0
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Project an instance, split where it leaves the view, spline-smooth each run in 2D.
 
     Returns per run (centreline (M, 2) px, width (M,) px = fx*diameter/depth, depth (M,) m)."""
@@ -94,10 +104,16 @@ def _smooth_3d(C: np.ndarray, T_robot_camera: np.ndarray, intr: Intrinsics) -> n
     return smooth_polyline(C, spacing_px=step)
 
 
-def label_image(*, image_shape: Sequence[int], intr: Intrinsics | None,
-                T_robot_camera: np.ndarray | None, instances: Sequence[Instance3D],
-                annotations: Sequence[Annotation2D], image: np.ndarray | None = None,
-                correct: Corrector | None = None) -> list[LabelMask]:
+def label_image(
+    *,
+    image_shape: Sequence[int],
+    intr: Intrinsics | None,
+    T_robot_camera: np.ndarray | None,
+    instances: Sequence[Instance3D],
+    annotations: Sequence[Annotation2D],
+    image: np.ndarray | None = None,
+    correct: Corrector | None = None,
+) -> list[LabelMask]:
     """Label one image: masks of the visible 3D instances (overlaps go to the nearer DLO) and of
     its 2D annotations; empty masks are left out."""
     if len(image_shape) < 2 or int(image_shape[0]) <= 0 or int(image_shape[1]) <= 0:
@@ -116,7 +132,9 @@ def label_image(*, image_shape: Sequence[int], intr: Intrinsics | None,
         for inst in instances:
             C = np.asarray(inst.centreline_robot, dtype=np.float64)
             if C.ndim != 2 or C.shape[1] != 3 or len(C) < 2 or not np.all(np.isfinite(C)):
-                raise ValueError(f"instances[{inst.id}].centreline_robot: expected finite (N>=2, 3)")
+                raise ValueError(
+                    f"instances[{inst.id}].centreline_robot: expected finite (N>=2, 3)"
+                )
             if correct is None:
                 m, dmap = tube_mask_3d(_smooth_3d(C, T, intr), inst.diameter_m, T, intr)
                 score = 1.0
@@ -143,13 +161,16 @@ def label_image(*, image_shape: Sequence[int], intr: Intrinsics | None,
             inst_masks.append(m)
             inst_depths.append(dmap)
             inst_meta.append((inst.id, score))
-        for m, dmap, (iid, score) in zip(resolve_overlaps(inst_masks, inst_depths), inst_depths,
-                                         inst_meta, strict=True):
+        for m, dmap, (iid, score) in zip(
+            resolve_overlaps(inst_masks, inst_depths), inst_depths, inst_meta, strict=True
+        ):
             if not m.any():
                 continue
             d = dmap[m]
             d = d[np.isfinite(d)]
-            results.append(LabelMask("instance", iid, m, score, float(d.mean()) if d.size else None))
+            results.append(
+                LabelMask("instance", iid, m, score, float(d.mean()) if d.size else None)
+            )
     for ann in annotations:
         uv = np.asarray(ann.uv, dtype=np.float64)
         if uv.ndim != 2 or uv.shape[1] != 2 or len(uv) < 2 or not np.all(np.isfinite(uv)):

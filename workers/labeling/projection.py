@@ -9,7 +9,9 @@ import numpy as np
 from workers.labeling.geometry import Intrinsics, invert_transform
 
 
-def distort_normalized(xn: np.ndarray, yn: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def distort_normalized(
+    xn: np.ndarray, yn: np.ndarray, dist: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """OpenCV 5-coefficient distortion of normalised coordinates."""
     k1, k2, p1, p2, k3 = dist
     r2 = xn * xn + yn * yn
@@ -39,8 +41,9 @@ def project_camera_points(Pc: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray,
     return uv, z
 
 
-def project_points(points_robot: np.ndarray, T_robot_camera: np.ndarray,
-                   intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+def project_points(
+    points_robot: np.ndarray, T_robot_camera: np.ndarray, intr: Intrinsics
+) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) robot m -> (uv (N, 2) px, depth (N,) m) as cv2.projectPoints; depth<=0 -> NaN uv."""
     P = np.asarray(points_robot, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3:
@@ -48,14 +51,17 @@ def project_points(points_robot: np.ndarray, T_robot_camera: np.ndarray,
     return project_camera_points(camera_points(P, T_robot_camera), intr)
 
 
-def fov_limits(intr: Intrinsics, *, margin_px: float = 0.0,
-               slack: float = 1.15) -> tuple[float, float, float, float]:
+def fov_limits(
+    intr: Intrinsics, *, margin_px: float = 0.0, slack: float = 1.15
+) -> tuple[float, float, float, float]:
     """Box (xmin, xmax, ymin, ymax) of normalised coords that can reach the image (cached)."""
     return _fov_limits(intr, float(margin_px), float(slack))
 
 
 @functools.lru_cache(maxsize=256)
-def _fov_limits(intr: Intrinsics, margin_px: float, slack: float) -> tuple[float, float, float, float]:
+def _fov_limits(
+    intr: Intrinsics, margin_px: float, slack: float
+) -> tuple[float, float, float, float]:
     """Box (xmin, xmax, ymin, ymax) of normalised coords that can reach the image.
 
     Found by undistorting a dense image-border sampling (cv2.undistortPoints) and enlarging by
@@ -66,13 +72,21 @@ def _fov_limits(intr: Intrinsics, margin_px: float, slack: float) -> tuple[float
     m = margin_px
     us = np.linspace(-m, W - 1 + m, 64)
     vs = np.linspace(-m, H - 1 + m, 64)
-    border = np.concatenate([
-        np.stack([us, np.full_like(us, -m)], 1), np.stack([us, np.full_like(us, H - 1 + m)], 1),
-        np.stack([np.full_like(vs, -m), vs], 1), np.stack([np.full_like(vs, W - 1 + m), vs], 1),
-    ])
+    border = np.concatenate(
+        [
+            np.stack([us, np.full_like(us, -m)], 1),
+            np.stack([us, np.full_like(us, H - 1 + m)], 1),
+            np.stack([np.full_like(vs, -m), vs], 1),
+            np.stack([np.full_like(vs, W - 1 + m), vs], 1),
+        ]
+    )
     if np.any(intr.dist != 0):
-        und = cv2.undistortPoints(border.reshape(-1, 1, 2), intr.K, intr.dist,
-                                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9))
+        und = cv2.undistortPoints(
+            border.reshape(-1, 1, 2),
+            intr.K,
+            intr.dist,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9),
+        )
         und = und.reshape(-1, 2)
     else:
         und = np.stack([(border[:, 0] - intr.cx) / intr.fx, (border[:, 1] - intr.cy) / intr.fy], 1)
@@ -93,8 +107,13 @@ def monotonic_radius(dist: tuple[float, ...], limit: float = 4.0) -> float:
     return float(r[bad[0]]) if bad.size else np.inf
 
 
-def in_view_mask(points_camera: np.ndarray, intr: Intrinsics, *, margin_px: float = 0.0,
-                 fov: tuple[float, float, float, float] | None = None) -> np.ndarray:
+def in_view_mask(
+    points_camera: np.ndarray,
+    intr: Intrinsics,
+    *,
+    margin_px: float = 0.0,
+    fov: tuple[float, float, float, float] | None = None,
+) -> np.ndarray:
     """(N, 3) camera m -> (N,) bool: in front, normalised coords inside the (enlarged) FOV,
     and distorted pixel inside the image (+ margin)."""
     Pc = np.asarray(points_camera, dtype=np.float64).reshape(-1, 3)
@@ -121,8 +140,14 @@ def runs_from_mask(ok: np.ndarray) -> list[np.ndarray]:
     return [np.arange(s, e) for s, e in zip(starts, ends, strict=True)]
 
 
-def visible_runs(uv: np.ndarray, depth: np.ndarray, intr: Intrinsics, *, margin_px: float = 0.0,
-                 points_camera: np.ndarray | None = None) -> list[np.ndarray]:
+def visible_runs(
+    uv: np.ndarray,
+    depth: np.ndarray,
+    intr: Intrinsics,
+    *,
+    margin_px: float = 0.0,
+    points_camera: np.ndarray | None = None,
+) -> list[np.ndarray]:
     """Index runs of consecutive points in front of the camera and inside the image (+margin).
 
     uv (N, 2) px, depth (N,) m. If points_camera (N, 3) is given, points whose normalised
@@ -143,8 +168,13 @@ def visible_runs(uv: np.ndarray, depth: np.ndarray, intr: Intrinsics, *, margin_
     return runs_from_mask(ok)
 
 
-def project_visible(points_robot: np.ndarray, T_robot_camera: np.ndarray, intr: Intrinsics, *,
-                    margin_px: float = 0.0) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+def project_visible(
+    points_robot: np.ndarray,
+    T_robot_camera: np.ndarray,
+    intr: Intrinsics,
+    *,
+    margin_px: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
     """(N, 3) robot m -> uv (N, 2) px, depth (N,) m, visible index runs (FOV-fold safe)."""
     Pc = camera_points(points_robot, T_robot_camera)
     uv, z = project_camera_points(Pc, intr)

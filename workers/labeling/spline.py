@@ -44,8 +44,13 @@ def polyline_length(points: np.ndarray) -> float:
     return float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1))) if len(P) > 1 else 0.0
 
 
-def smooth_polyline(uv: np.ndarray, *, spacing_px: float = 1.0, smoothing: float | None = None,
-                    return_param: bool = False):
+def smooth_polyline(
+    uv: np.ndarray,
+    *,
+    spacing_px: float = 1.0,
+    smoothing: float | None = None,
+    return_param: bool = False,
+):
     """(N, 2) px keypoints -> (M, 2) px dense smoothing spline, ~spacing_px apart.
 
     Chord-length parametrised scipy splprep (k = min(3, N-1)); smoothing=None interpolates
@@ -78,7 +83,9 @@ def smooth_polyline(uv: np.ndarray, *, spacing_px: float = 1.0, smoothing: float
     u = s / L
     k = min(3, n - 1)
     try:
-        tck, _ = interpolate.splprep(P.T, u=u, k=k, s=0.0 if smoothing is None else float(smoothing))
+        tck, _ = interpolate.splprep(
+            P.T, u=u, k=k, s=0.0 if smoothing is None else float(smoothing)
+        )
     except (ValueError, TypeError):
         out = resample_polyline(P, spacing_px)
         if return_param:

@@ -60,7 +60,11 @@ def ellipsoid_trajectory(
     if isinstance(count, bool) or int(count) != count or count < 1:
         raise ValueError("count: must be a positive integer")
     count = int(count)
-    X = np.eye(4) if T_flange_camera is None else as_transform(T_flange_camera, name="T_flange_camera")
+    X = (
+        np.eye(4)
+        if T_flange_camera is None
+        else as_transform(T_flange_camera, name="T_flange_camera")
+    )
     X_inv = invert_transform(X)
     a, b, c = ax
     poses = []
@@ -68,9 +72,13 @@ def ellipsoid_trajectory(
         t = 0.0 if count == 1 else i / (count - 1)
         th = zen[0] + t * (zen[1] - zen[0])
         ph = azi[0] + t * (azi[1] - azi[0])
-        p = np.array([a * np.sin(th) * np.sin(ph) + c0[0],
-                      -b * np.sin(th) * np.cos(ph) + c0[1],
-                      c * np.cos(th) + c0[2]])
+        p = np.array(
+            [
+                a * np.sin(th) * np.sin(ph) + c0[0],
+                -b * np.sin(th) * np.cos(ph) + c0[1],
+                c * np.cos(th) + c0[2],
+            ]
+        )
         T = np.eye(4)
         T[:3, :3] = look_at_rotation(p, c0)
         T[:3, 3] = p

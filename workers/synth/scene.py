@@ -49,15 +49,17 @@ def random_rotation(rng: np.random.Generator, angle_deg: float) -> np.ndarray:
     return rotvec_to_matrix(axis * np.radians(angle_deg))
 
 
-def perturb_transform(rng: np.random.Generator, T: np.ndarray, rot_deg: float,
-                      trans_m: float) -> np.ndarray:
+def perturb_transform(
+    rng: np.random.Generator, T: np.ndarray, rot_deg: float, trans_m: float
+) -> np.ndarray:
     """T @ dT with dT a rotation of exactly rot_deg (random axis) and a translation of trans_m."""
     if rot_deg == 0 and trans_m == 0:
         return T.copy()
     d = rng.normal(size=3)
     d = d / np.linalg.norm(d) * trans_m
-    return make_transform(random_rotation(rng, rot_deg), np.zeros(3)) @ T + \
-        np.pad(d.reshape(3, 1), ((0, 1), (3, 0)))  # rotate about the robot origin, then shift
+    return make_transform(random_rotation(rng, rot_deg), np.zeros(3)) @ T + np.pad(
+        d.reshape(3, 1), ((0, 1), (3, 0))
+    )  # rotate about the robot origin, then shift
 
 
 @dataclass
@@ -127,23 +129,33 @@ class Scene:
         return buf.tobytes()
 
 
-def _random_curve(rng: np.random.Generator, length: float, start: np.ndarray, heading: float,
-                  step: float = 0.001) -> np.ndarray:
+def _random_curve(
+    rng: np.random.Generator, length: float, start: np.ndarray, heading: float, step: float = 0.001
+) -> np.ndarray:
     """Smooth planar curve (N, 2) m of given length, curvature bounded (< 12 1/m)."""
     n = int(round(length / step)) + 1
     s = np.linspace(0, length, n)
     kappa = np.zeros(n)
     for _ in range(3):
-        kappa += rng.uniform(-6, 6) * np.sin(2 * np.pi * s / rng.uniform(0.1, 0.5) + rng.uniform(0, 6.3))
+        kappa += rng.uniform(-6, 6) * np.sin(
+            2 * np.pi * s / rng.uniform(0.1, 0.5) + rng.uniform(0, 6.3)
+        )
     kappa = np.clip(kappa, -12, 12)
     theta = heading + np.concatenate([[0.0], np.cumsum(kappa[:-1] * np.diff(s))])
-    xy = start + np.concatenate([[[0.0, 0.0]], np.cumsum(
-        np.stack([np.cos(theta[:-1]), np.sin(theta[:-1])], 1) * np.diff(s)[:, None], 0)])
+    xy = start + np.concatenate(
+        [
+            [[0.0, 0.0]],
+            np.cumsum(
+                np.stack([np.cos(theta[:-1]), np.sin(theta[:-1])], 1) * np.diff(s)[:, None], 0
+            ),
+        ]
+    )
     return xy
 
 
-def _drape(xy: np.ndarray, diameter: float, placed: list[tuple[np.ndarray, float]],
-           table_z: float) -> np.ndarray:
+def _drape(
+    xy: np.ndarray, diameter: float, placed: list[tuple[np.ndarray, float]], table_z: float
+) -> np.ndarray:
     """Heights (N,) of a new DLO draped over already placed ones (smooth bumps)."""
     base = table_z + diameter / 2
     z = np.full(len(xy), base)
@@ -155,25 +167,35 @@ def _drape(xy: np.ndarray, diameter: float, placed: list[tuple[np.ndarray, float
         from scipy.spatial import cKDTree
 
         dist, j = cKDTree(P[:, :2]).query(xy, k=1)
-        need = (dist < (d + diameter) / 2 + 0.002)
+        need = dist < (d + diameter) / 2 + 0.002
         req = P[j, 2] + (d + diameter) / 2 - base
         excess = np.maximum(excess, np.where(need, req, 0.0))
     idx = np.flatnonzero(excess > 0)
     if idx.size == 0:
         return z
     w = 0.015
-    bump = np.max(excess[idx][None, :] * np.exp(-((s[:, None] - s[idx][None, :]) / w) ** 2), axis=1)
+    bump = np.max(
+        excess[idx][None, :] * np.exp(-(((s[:, None] - s[idx][None, :]) / w) ** 2)), axis=1
+    )
     return z + bump
 
 
-def make_scene(seed: int, *, n_dlos: int | None = None, n_views: int = 12,
-               image_size: tuple[int, int] = (960, 540),
-               diameter_range: tuple[float, float] = (0.003, 0.012),
-               length_range: tuple[float, float] = (0.2, 0.6),
-               operator_error_m: float = 0.0, calib_error: tuple[float, float] = (0.0, 0.0),
-               perturb_hand_eye: bool = False, keypoint_spacing_m: float = 0.02,
-               distance_range: tuple[float, float] = (0.35, 0.6), distortion: bool = True,
-               table_z: float = 0.0) -> Scene:
+def make_scene(
+    seed: int,
+    *,
+    n_dlos: int | None = None,
+    n_views: int = 12,
+    image_size: tuple[int, int] = (960, 540),
+    diameter_range: tuple[float, float] = (0.003, 0.012),
+    length_range: tuple[float, float] = (0.2, 0.6),
+    operator_error_m: float = 0.0,
+    calib_error: tuple[float, float] = (0.0, 0.0),
+    perturb_hand_eye: bool = False,
+    keypoint_spacing_m: float = 0.02,
+    distance_range: tuple[float, float] = (0.35, 0.6),
+    distortion: bool = True,
+    table_z: float = 0.0,
+) -> Scene:
     """Random scene: 1-4 DLOs on the table (may cross), ellipsoidal eye-in-hand views, operator
     keypoints every keypoint_spacing_m with isotropic gaussian error, believed calibrations off by
     calib_error = (rot deg, trans m)."""
@@ -182,16 +204,42 @@ def make_scene(seed: int, *, n_dlos: int | None = None, n_views: int = 12,
     rng = np.random.default_rng(seed)
     W, H = image_size
     f = rng.uniform(680, 820) * W / 960
-    dist = (rng.uniform(-0.15, 0.05), rng.uniform(-0.05, 0.1), rng.uniform(-1e-3, 1e-3),
-            rng.uniform(-1e-3, 1e-3), 0.0) if distortion else (0.0,) * 5
-    intr = Intrinsics(W, H, f, f * rng.uniform(0.995, 1.005), (W - 1) / 2 + rng.uniform(-8, 8),
-                      (H - 1) / 2 + rng.uniform(-8, 8), dist)
-    T_fc = make_transform(random_rotation(rng, rng.uniform(1, 5)) @ rotvec_to_matrix([0, 0, rng.uniform(-np.pi, np.pi)]),
-                          [rng.uniform(-0.04, 0.04), rng.uniform(-0.04, 0.04), rng.uniform(0.03, 0.1)])
-    T_rt = make_transform(rotvec_to_matrix([0, 0, rng.uniform(-np.pi, np.pi)]) @ random_rotation(rng, rng.uniform(0, 10)),
-                          [rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5), rng.uniform(0.5, 2.0)])
+    dist = (
+        (
+            rng.uniform(-0.15, 0.05),
+            rng.uniform(-0.05, 0.1),
+            rng.uniform(-1e-3, 1e-3),
+            rng.uniform(-1e-3, 1e-3),
+            0.0,
+        )
+        if distortion
+        else (0.0,) * 5
+    )
+    intr = Intrinsics(
+        W,
+        H,
+        f,
+        f * rng.uniform(0.995, 1.005),
+        (W - 1) / 2 + rng.uniform(-8, 8),
+        (H - 1) / 2 + rng.uniform(-8, 8),
+        dist,
+    )
+    T_fc = make_transform(
+        random_rotation(rng, rng.uniform(1, 5))
+        @ rotvec_to_matrix([0, 0, rng.uniform(-np.pi, np.pi)]),
+        [rng.uniform(-0.04, 0.04), rng.uniform(-0.04, 0.04), rng.uniform(0.03, 0.1)],
+    )
+    T_rt = make_transform(
+        rotvec_to_matrix([0, 0, rng.uniform(-np.pi, np.pi)])
+        @ random_rotation(rng, rng.uniform(0, 10)),
+        [rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5), rng.uniform(0.5, 2.0)],
+    )
     T_rt_bel = perturb_transform(rng, T_rt, calib_error[0], calib_error[1])
-    T_fc_bel = perturb_transform(rng, T_fc, calib_error[0], calib_error[1]) if perturb_hand_eye else T_fc.copy()
+    T_fc_bel = (
+        perturb_transform(rng, T_fc, calib_error[0], calib_error[1])
+        if perturb_hand_eye
+        else T_fc.copy()
+    )
     centre = np.array([rng.uniform(0.4, 0.6), rng.uniform(-0.1, 0.1)])
     n = int(rng.integers(1, 5)) if n_dlos is None else int(n_dlos)
     placed: list[tuple[np.ndarray, float]] = []
@@ -220,18 +268,39 @@ def make_scene(seed: int, *, n_dlos: int | None = None, n_views: int = 12,
     axes = np.array([R, R, R]) * rng.uniform(0.95, 1.05, 3)
     zen0 = rng.uniform(0.0, 0.25)
     az0 = rng.uniform(-np.pi, np.pi)
-    poses = ellipsoid_trajectory(np.array([centre[0], centre[1], table_z]), axes,
-                                 (zen0, zen0 + rng.uniform(0.2, 0.5)),
-                                 (az0, az0 + rng.uniform(np.pi, 2 * np.pi)), n_views,
-                                 T_flange_camera=T_fc)
-    light = {"dir": rng.normal(size=2), "ambient": rng.uniform(0.35, 0.5),
-             "spec": rng.uniform(0.2, 0.5), "noise": rng.uniform(1.5, 4.0),
-             "blur": rng.uniform(0.4, 0.9), "shadow": rng.uniform(0.2, 0.4),
-             "grad": rng.uniform(-0.25, 0.25, 3)}
+    poses = ellipsoid_trajectory(
+        np.array([centre[0], centre[1], table_z]),
+        axes,
+        (zen0, zen0 + rng.uniform(0.2, 0.5)),
+        (az0, az0 + rng.uniform(np.pi, 2 * np.pi)),
+        n_views,
+        T_flange_camera=T_fc,
+    )
+    light = {
+        "dir": rng.normal(size=2),
+        "ambient": rng.uniform(0.35, 0.5),
+        "spec": rng.uniform(0.2, 0.5),
+        "noise": rng.uniform(1.5, 4.0),
+        "blur": rng.uniform(0.4, 0.9),
+        "shadow": rng.uniform(0.2, 0.4),
+        "grad": rng.uniform(-0.25, 0.25, 3),
+    }
     light["dir"] /= np.linalg.norm(light["dir"])
     tex = table_texture(rng, int(TEX_SIZE_M / TEX_RES_M), TEX_RES_M)
-    scene = Scene(seed, intr, T_fc, T_fc_bel, T_rt, T_rt_bel, dlos, poses, table_z, light,
-                  tex, centre - TEX_SIZE_M / 2)
+    scene = Scene(
+        seed,
+        intr,
+        T_fc,
+        T_fc_bel,
+        T_rt,
+        T_rt_bel,
+        dlos,
+        poses,
+        table_z,
+        light,
+        tex,
+        centre - TEX_SIZE_M / 2,
+    )
     return scene
 
 
@@ -240,8 +309,12 @@ def _undistorted_grid(intr: Intrinsics) -> np.ndarray:
     v, u = np.mgrid[0 : intr.height, 0 : intr.width]
     pts = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64).reshape(-1, 1, 2)
     if np.any(intr.dist != 0):
-        und = cv2.undistortPoints(pts, intr.K, intr.dist,
-                                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-7))
+        und = cv2.undistortPoints(
+            pts,
+            intr.K,
+            intr.dist,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-7),
+        )
         return und.reshape(-1, 2)
     p = pts.reshape(-1, 2)
     return np.stack([(p[:, 0] - intr.cx) / intr.fx, (p[:, 1] - intr.cy) / intr.fy], 1)
@@ -267,12 +340,20 @@ def _render_view(scene: Scene, i: int) -> View:
     mapx = ((X - scene._tex_origin[0]) / TEX_RES_M).astype(np.float32)
     mapy = ((Y - scene._tex_origin[1]) / TEX_RES_M).astype(np.float32)
     mapx[~hit] = -1e6
-    img = cv2.remap(scene._texture, mapx.reshape(H, W), mapy.reshape(H, W), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_CONSTANT, borderValue=(90, 90, 90)).astype(np.float32)
+    img = cv2.remap(
+        scene._texture,
+        mapx.reshape(H, W),
+        mapy.reshape(H, W),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(90, 90, 90),
+    ).astype(np.float32)
     L = scene.light
     xx = (np.arange(W, dtype=np.float32) / W - 0.5)[None, :]
     yy = (np.arange(H, dtype=np.float32) / H - 0.5)[:, None]
-    shade = (1.0 + L["grad"][0] * xx + L["grad"][1] * yy - L["grad"][2] * (xx**2 + yy**2)).astype(np.float32)
+    shade = (1.0 + L["grad"][0] * xx + L["grad"][1] * yy - L["grad"][2] * (xx**2 + yy**2)).astype(
+        np.float32
+    )
     # DLO rasters, far first
     rasters = []
     for k, dlo in enumerate(scene.dlos):
@@ -297,7 +378,7 @@ def _render_view(scene: Scene, i: int) -> View:
         col = np.array(scene.dlos[k].color_rgb, np.float32)
         nz = np.sqrt(np.clip(1 - r.sigma**2, 0, 1))
         lam = np.clip(0.6 * nz + 0.5 * r.sigma * ldir[0], 0, 1)
-        spec = L["spec"] * np.exp(-((r.sigma + 0.35 * ldir[0]) / 0.18) ** 2) * 255
+        spec = L["spec"] * np.exp(-(((r.sigma + 0.35 * ldir[0]) / 0.18) ** 2)) * 255
         c = col[None, :] * (L["ambient"] + (1 - L["ambient"]) * lam)[:, None] + spec[:, None]
         # stripes along some DLOs (braided look) for texture
         if scene.dlos[k].id % 2 == 0:
@@ -306,8 +387,9 @@ def _render_view(scene: Scene, i: int) -> View:
         a = (r.coverage * front)[:, None]
         img[r.pix_v, r.pix_u] = img[r.pix_v, r.pix_u] * (1 - a) + c * a
         cov_ok = front & (r.coverage >= 0.5)
-        zbuf[r.pix_v[front], r.pix_u[front]] = np.where(r.coverage[front] >= 0.5, r.depth[front],
-                                                        zbuf[r.pix_v[front], r.pix_u[front]])
+        zbuf[r.pix_v[front], r.pix_u[front]] = np.where(
+            r.coverage[front] >= 0.5, r.depth[front], zbuf[r.pix_v[front], r.pix_u[front]]
+        )
         owner[r.pix_v[cov_ok], r.pix_u[cov_ok]] = k
     masks = np.stack([owner == k for k in range(n)]) if n else np.zeros((0, H, W), bool)
     img = cv2.GaussianBlur(img, (0, 0), L["blur"])

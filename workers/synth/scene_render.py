@@ -11,8 +11,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
-def smooth_noise(rng: np.random.Generator, shape: tuple[int, int], scales: tuple[int, ...],
-                 weights: tuple[float, ...] | None = None) -> np.ndarray:
+def smooth_noise(
+    rng: np.random.Generator,
+    shape: tuple[int, int],
+    scales: tuple[int, ...],
+    weights: tuple[float, ...] | None = None,
+) -> np.ndarray:
     """Multi-octave value noise in [0, 1], (H, W) float32."""
     H, W = shape
     out = np.zeros((H, W), np.float32)
@@ -64,11 +68,20 @@ def table_texture(rng: np.random.Generator, size_px: int, res_m: float) -> np.nd
             t = np.linspace(0, 1, len(pts))
             tt = np.linspace(0, 1, 50)
             pts = np.stack([np.interp(tt, t, pts[:, 0]), np.interp(tt, t, pts[:, 1])], 1)
-            pts = cv2.GaussianBlur(pts.reshape(-1, 1, 2).astype(np.float32), (1, 9), 0).reshape(-1, 2)
+            pts = cv2.GaussianBlur(pts.reshape(-1, 1, 2).astype(np.float32), (1, 9), 0).reshape(
+                -1, 2
+            )
         col = tuple(int(x) for x in rng.uniform(0, 255, 3))
         th = int(rng.integers(1, 4))
-        cv2.polylines(tex, [np.round(pts * 16).astype(np.int32).reshape(-1, 1, 2)], False, col, th,
-                      cv2.LINE_AA, 4)
+        cv2.polylines(
+            tex,
+            [np.round(pts * 16).astype(np.int32).reshape(-1, 1, 2)],
+            False,
+            col,
+            th,
+            cv2.LINE_AA,
+            4,
+        )
     return tex
 
 
@@ -85,8 +98,9 @@ def cv_project(P_cam: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray
     """(N, 3) camera-frame points -> (N, 2) px with cv2.projectPoints."""
     if len(P_cam) == 0:
         return np.zeros((0, 2))
-    uv, _ = cv2.projectPoints(P_cam.reshape(-1, 1, 3).astype(np.float64), np.zeros(3), np.zeros(3),
-                              K, dist)
+    uv, _ = cv2.projectPoints(
+        P_cam.reshape(-1, 1, 3).astype(np.float64), np.zeros(3), np.zeros(3), K, dist
+    )
     return uv.reshape(-1, 2)
 
 
@@ -103,8 +117,9 @@ class DloRaster:
 _SUB = (np.arange(4) + 0.5) / 4 - 0.5  # 4x4 supersampling offsets
 
 
-def raster_tube(C_cam: np.ndarray, radius_m: float, K: np.ndarray, dist: np.ndarray,
-                shape: tuple[int, int]) -> list[DloRaster]:
+def raster_tube(
+    C_cam: np.ndarray, radius_m: float, K: np.ndarray, dist: np.ndarray, shape: tuple[int, int]
+) -> list[DloRaster]:
     """Rasterise a camera-frame tube centreline (N, 3) m into per-run pixel lists."""
     H, W = shape
     z = C_cam[:, 2]
@@ -115,7 +130,12 @@ def raster_tube(C_cam: np.ndarray, radius_m: float, K: np.ndarray, dist: np.ndar
     uv = np.full((len(C_cam), 2), np.nan)
     uv[ok] = cv_project(C_cam[ok], K, dist)
     margin = 60
-    ok &= (uv[:, 0] > -margin) & (uv[:, 0] < W + margin) & (uv[:, 1] > -margin) & (uv[:, 1] < H + margin)
+    ok &= (
+        (uv[:, 0] > -margin)
+        & (uv[:, 0] < W + margin)
+        & (uv[:, 1] > -margin)
+        & (uv[:, 1] < H + margin)
+    )
     # projected radius from a border point perpendicular to the tangent and the viewing ray
     tng = np.gradient(C_cam, axis=0)
     n = np.cross(tng, C_cam)
@@ -141,8 +161,15 @@ def raster_tube(C_cam: np.ndarray, radius_m: float, K: np.ndarray, dist: np.ndar
         Td /= np.maximum(np.linalg.norm(Td, axis=1, keepdims=True), 1e-12)
         r_hi = float(Rd.max())
         band = np.zeros((H, W), np.uint8)
-        cv2.polylines(band, [np.round(D[::4] * 16).astype(np.int32).reshape(-1, 1, 2)], False, 1,
-                      int(np.ceil(2 * r_hi)) + 4, cv2.LINE_8, 4)
+        cv2.polylines(
+            band,
+            [np.round(D[::4] * 16).astype(np.int32).reshape(-1, 1, 2)],
+            False,
+            1,
+            int(np.ceil(2 * r_hi)) + 4,
+            cv2.LINE_8,
+            4,
+        )
         pv, pu = np.nonzero(band)
         if len(pv) == 0:
             continue
@@ -154,7 +181,9 @@ def raster_tube(C_cam: np.ndarray, radius_m: float, K: np.ndarray, dist: np.ndar
         partial = np.abs(dd - rr) < 0.75
         if partial.any():
             qp = q[partial]
-            sub = (qp[:, None, None, :] + np.stack(np.meshgrid(_SUB, _SUB), -1)[None]).reshape(-1, 2)
+            sub = (qp[:, None, None, :] + np.stack(np.meshgrid(_SUB, _SUB), -1)[None]).reshape(
+                -1, 2
+            )
             ds, js = tree.query(sub, k=1)
             cov[partial] = (ds <= Rd[js]).reshape(-1, 16).mean(1)
         keep = cov > 0

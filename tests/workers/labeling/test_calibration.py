@@ -2,8 +2,19 @@ import cv2
 import numpy as np
 import pytest
 
-from workers.labeling.calibration import BoardSpec, calibrate_hand_eye, calibrate_intrinsics, fit_rigid
-from workers.labeling.geometry import Intrinsics, invert_transform, make_transform, rotation_angle_deg, rotvec_to_matrix
+from workers.labeling.calibration import (
+    BoardSpec,
+    calibrate_hand_eye,
+    calibrate_intrinsics,
+    fit_rigid,
+)
+from workers.labeling.geometry import (
+    Intrinsics,
+    invert_transform,
+    make_transform,
+    rotation_angle_deg,
+    rotvec_to_matrix,
+)
 from workers.labeling.projection import project_points
 from workers.labeling.trajectory import look_at_rotation
 
@@ -28,13 +39,16 @@ def test_fit_rigid_three_points_and_reflection_case():
     assert np.allclose(fit.T_dst_src, T) and np.isclose(np.linalg.det(fit.T_dst_src[:3, :3]), 1)
 
 
-@pytest.mark.parametrize("src,dst,msg", [
-    (np.zeros((2, 3)), np.zeros((2, 3)), "at least 3"),
-    (np.zeros((4, 3)), np.zeros((5, 3)), "differ"),
-    (np.array([[0, 0, 0], [1, 1, 1], [2, 2, 2], [3, 3, 3.0]]), np.eye(4, 3), "collinear"),
-    (np.full((3, 3), np.nan), np.zeros((3, 3)), "non-finite"),
-    (np.zeros((3, 2)), np.zeros((3, 2)), "shape"),
-])
+@pytest.mark.parametrize(
+    "src,dst,msg",
+    [
+        (np.zeros((2, 3)), np.zeros((2, 3)), "at least 3"),
+        (np.zeros((4, 3)), np.zeros((5, 3)), "differ"),
+        (np.array([[0, 0, 0], [1, 1, 1], [2, 2, 2], [3, 3, 3.0]]), np.eye(4, 3), "collinear"),
+        (np.full((3, 3), np.nan), np.zeros((3, 3)), "non-finite"),
+        (np.zeros((3, 2)), np.zeros((3, 2)), "shape"),
+    ],
+)
 def test_fit_rigid_errors(src, dst, msg):
     with pytest.raises(ValueError, match=msg):
         fit_rigid(src, dst)
@@ -82,7 +96,9 @@ def test_calibrate_hand_eye_recovers():
     flanges, cam_boards, corners = [], [], []
     while len(flanges) < 10:
         p = c_robot + rng.uniform([-0.25, -0.25, 0.35], [0.25, 0.25, 0.6])
-        T_rc = make_transform(look_at_rotation(p, c_robot) @ rotvec_to_matrix([0, 0, rng.uniform(-0.6, 0.6)]), p)
+        T_rc = make_transform(
+            look_at_rotation(p, c_robot) @ rotvec_to_matrix([0, 0, rng.uniform(-0.6, 0.6)]), p
+        )
         uv, z = project_points(obj @ T_robot_board[:3, :3].T + T_robot_board[:3, 3], T_rc, intr)
         if not np.all((uv > 0) & (uv < [959, 539])):
             continue
@@ -91,7 +107,9 @@ def test_calibrate_hand_eye_recovers():
         flanges.append(T_rc @ invert_transform(X))
         cam_boards.append(make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel()))
         corners.append(uv)
-    res = calibrate_hand_eye(flanges, cam_boards, board_points=obj, corners_px=corners, intrinsics=intr)
+    res = calibrate_hand_eye(
+        flanges, cam_boards, board_points=obj, corners_px=corners, intrinsics=intr
+    )
     assert rotation_angle_deg(res.T_flange_camera[:3, :3].T @ X[:3, :3]) < 0.3
     assert np.linalg.norm(res.T_flange_camera[:3, 3] - X[:3, 3]) < 0.003
     assert np.allclose(res.T_robot_board[:3, 3], T_robot_board[:3, 3], atol=0.003)

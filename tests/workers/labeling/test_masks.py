@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from workers.labeling.geometry import Intrinsics, make_transform
 from workers.labeling.masks import mask_iou, polyline_mask_2d, resolve_overlaps, tube_mask_3d
@@ -8,15 +9,15 @@ from workers.labeling.trajectory import look_at_rotation
 
 
 def coverage_gt(uv, w, shape, ss=4):
-    """Independent 4x supersampled GT: subpixel within w/2 of the segments, coverage >= 0.5."""
+    """Independent 4x supersampled GT: subpixel within w/2 of the polyline, coverage >= 0.5."""
     H, W = shape
-    ys, xs = np.mgrid[0:H * ss, 0:W * ss]
+    seg = np.linalg.norm(np.diff(uv, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.linspace(0, s[-1], int(s[-1] / 0.02) + 2)
+    dense = np.stack([np.interp(t, s, uv[:, 0]), np.interp(t, s, uv[:, 1])], 1)
+    ys, xs = np.mgrid[0 : H * ss, 0 : W * ss]
     q = np.stack([(xs.ravel() + 0.5) / ss - 0.5, (ys.ravel() + 0.5) / ss - 0.5], 1)
-    best = np.full(len(q), np.inf)
-    for a, b in zip(uv[:-1], uv[1:]):
-        ab = b - a
-        t = np.clip(((q - a) @ ab) / max(ab @ ab, 1e-12), 0, 1)
-        best = np.minimum(best, np.linalg.norm(q - (a + t[:, None] * ab), axis=1))
+    best, _ = cKDTree(dense).query(q, distance_upper_bound=w)
     return (best <= w / 2).reshape(H, ss, W, ss).mean((1, 3)) >= 0.5
 
 
@@ -50,8 +51,9 @@ def _cam(pos, target=(0, 0, 0)):
 def test_tube_mask_matches_2d_width_and_depth():
     intr = Intrinsics(320, 240, 300.0, 300.0, 159.5, 119.5)
     T = _cam([0.0, 0.0, 0.5])
-    C = np.stack([np.linspace(-0.15, 0.15, 50), 0.03 * np.sin(np.linspace(0, 6, 50)),
-                  np.zeros(50)], 1)
+    C = np.stack(
+        [np.linspace(-0.15, 0.15, 50), 0.03 * np.sin(np.linspace(0, 6, 50)), np.zeros(50)], 1
+    )
     m, depth = tube_mask_3d(C, 0.01, T, intr)
     uv, z = project_points(C, T, intr)
     gt = coverage_gt(uv, 300 * 0.01 / 0.5, (240, 320), ss=2)
@@ -64,7 +66,9 @@ def test_tube_mask_leaving_image_not_bridged():
     T = _cam([0.0, 0.0, 0.5])
     # U shape that leaves the image at the top and comes back
     x = np.concatenate([np.full(20, -0.15), np.linspace(-0.15, 0.15, 30), np.full(20, 0.15)])
-    y = np.concatenate([np.linspace(0.05, -0.5, 20), np.full(30, -0.5), np.linspace(-0.5, 0.05, 20)])
+    y = np.concatenate(
+        [np.linspace(0.05, -0.5, 20), np.full(30, -0.5), np.linspace(-0.5, 0.05, 20)]
+    )
     C = np.stack([x, y, np.zeros_like(x)], 1)
     m, _ = tube_mask_3d(C, 0.004, T, intr)
     # legs at u = 39.5 and 159.5; the bottom of the U (out of view) is never bridged
@@ -73,9 +77,12 @@ def test_tube_mask_leaving_image_not_bridged():
 
 
 def test_resolve_overlaps_nearer_wins():
-    a = np.zeros((10, 10), bool); a[2:8, :] = True
-    b = np.zeros((10, 10), bool); b[:, 3:6] = True
-    da = np.where(a, 1.0, np.nan); db = np.full((10, 10), 0.5)
+    a = np.zeros((10, 10), bool)
+    a[2:8, :] = True
+    b = np.zeros((10, 10), bool)
+    b[:, 3:6] = True
+    da = np.where(a, 1.0, np.nan)
+    db = np.full((10, 10), 0.5)
     ra, rb = resolve_overlaps([a, b], [da, db])
     assert not (ra & rb).any() and rb[4, 4] and not ra[4, 4] and ra[4, 0]
     ra, rb = resolve_overlaps([a, b], [0.4, 0.9])
@@ -85,7 +92,9 @@ def test_resolve_overlaps_nearer_wins():
 
 
 def test_mask_iou():
-    a = np.zeros((4, 4), bool); a[:2] = True
-    b = np.zeros((4, 4), bool); b[1:3] = True
+    a = np.zeros((4, 4), bool)
+    a[:2] = True
+    b = np.zeros((4, 4), bool)
+    b[1:3] = True
     assert mask_iou(a, b) == pytest.approx(1 / 3)
     assert mask_iou(np.zeros((2, 2), bool), np.zeros((2, 2), bool)) == 1.0

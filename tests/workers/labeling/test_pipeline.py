@@ -1,20 +1,31 @@
 import numpy as np
 import pytest
 
-from workers.labeling.masks import mask_iou
-from workers.labeling.pipeline import Annotation2D, Instance3D, centreline_from_touch_points, label_image
 from workers.labeling.geometry import transform_points
+from workers.labeling.masks import mask_iou
+from workers.labeling.pipeline import (
+    Annotation2D,
+    Instance3D,
+    centreline_from_touch_points,
+    label_image,
+)
 from workers.synth.scene import make_scene
 
 
 def _mean_iou(scene, views, *, believed=True):
     ious = []
     for i in views:
-        insts = [Instance3D(d.id, scene.centreline_believed(k), d.diameter_m)
-                 for k, d in enumerate(scene.dlos)]
-        out = label_image(image_shape=scene.intrinsics.shape, intr=scene.intrinsics,
-                          T_robot_camera=scene.T_robot_camera_believed(i), instances=insts,
-                          annotations=[])
+        insts = [
+            Instance3D(d.id, scene.centreline_believed(k), d.diameter_m)
+            for k, d in enumerate(scene.dlos)
+        ]
+        out = label_image(
+            image_shape=scene.intrinsics.shape,
+            intr=scene.intrinsics,
+            T_robot_camera=scene.T_robot_camera_believed(i),
+            instances=insts,
+            annotations=[],
+        )
         assert all(o.source == "instance" for o in out)
         got = {o.source_id: o.mask for o in out}
         gt = scene.gt_masks(i)
@@ -26,16 +37,31 @@ def _mean_iou(scene, views, *, believed=True):
     return float(np.mean(ious))
 
 
-KW = dict(n_dlos=3, n_views=3, diameter_range=(0.007, 0.012), image_size=(640, 360),
-          distance_range=(0.35, 0.45))
+KW = dict(
+    n_dlos=3,
+    n_views=3,
+    diameter_range=(0.007, 0.012),
+    image_size=(640, 360),
+    distance_range=(0.35, 0.45),
+)
 
 
 def test_end_to_end_exact_vs_perturbed_calibration():
     exact, noisy = [], []
     for seed in (11, 12):
         exact.append(_mean_iou(make_scene(seed, **KW), range(3)))
-        noisy.append(_mean_iou(make_scene(seed, operator_error_m=0.003, calib_error=(0.75, 0.004),
-                                          perturb_hand_eye=True, **KW), range(3)))
+        noisy.append(
+            _mean_iou(
+                make_scene(
+                    seed,
+                    operator_error_m=0.003,
+                    calib_error=(0.75, 0.004),
+                    perturb_hand_eye=True,
+                    **KW,
+                ),
+                range(3),
+            )
+        )
     e, n = np.mean(exact), np.mean(noisy)
     assert e >= 0.85, exact
     assert n < 0.7 and e - n >= 0.15, (exact, noisy)
@@ -59,12 +85,26 @@ def test_correct_callback_and_annotations():
         assert image.shape == (270, 480, 3) and cl.shape[0] == w.shape[0]
         return cl + [0.0, 0.0], w, np.full(len(cl), 0.8)
 
-    insts = [Instance3D(d.id, sc.centreline_believed(k), d.diameter_m) for k, d in enumerate(sc.dlos)]
+    insts = [
+        Instance3D(d.id, sc.centreline_believed(k), d.diameter_m) for k, d in enumerate(sc.dlos)
+    ]
     ann = Annotation2D(77, np.array([[20.0, 20.0], [200.0, 60.0], [400.0, 30.0]]), 6.0)
-    base = label_image(image_shape=(270, 480), intr=sc.intrinsics, T_robot_camera=sc.T_robot_camera(0),
-                       instances=insts, annotations=[ann])
-    out = label_image(image_shape=(270, 480), intr=sc.intrinsics, T_robot_camera=sc.T_robot_camera(0),
-                      instances=insts, annotations=[ann], image=sc.image(0), correct=correct)
+    base = label_image(
+        image_shape=(270, 480),
+        intr=sc.intrinsics,
+        T_robot_camera=sc.T_robot_camera(0),
+        instances=insts,
+        annotations=[ann],
+    )
+    out = label_image(
+        image_shape=(270, 480),
+        intr=sc.intrinsics,
+        T_robot_camera=sc.T_robot_camera(0),
+        instances=insts,
+        annotations=[ann],
+        image=sc.image(0),
+        correct=correct,
+    )
     assert calls and {o.source for o in out} == {"instance", "annotation"}
     by = {(o.source, o.source_id): o for o in out}
     for o in base:
@@ -74,17 +114,31 @@ def test_correct_callback_and_annotations():
     a = by[("annotation", 77)]
     assert a.mask[20, 20] and a.mask[60, 200] and not a.mask[200, 200] and a.depth is None
     # no camera -> annotations only
-    only = label_image(image_shape=(270, 480), intr=None, T_robot_camera=None, instances=insts,
-                       annotations=[ann])
+    only = label_image(
+        image_shape=(270, 480), intr=None, T_robot_camera=None, instances=insts, annotations=[ann]
+    )
     assert [o.source for o in only] == ["annotation"]
 
 
 def test_bad_inputs():
     with pytest.raises(ValueError, match="image_shape"):
-        label_image(image_shape=(0, 3), intr=None, T_robot_camera=None, instances=[], annotations=[])
+        label_image(
+            image_shape=(0, 3), intr=None, T_robot_camera=None, instances=[], annotations=[]
+        )
     with pytest.raises(ValueError, match="annotations"):
-        label_image(image_shape=(10, 10), intr=None, T_robot_camera=None, instances=[],
-                    annotations=[Annotation2D(1, np.zeros((1, 2)), 3.0)])
+        label_image(
+            image_shape=(10, 10),
+            intr=None,
+            T_robot_camera=None,
+            instances=[],
+            annotations=[Annotation2D(1, np.zeros((1, 2)), 3.0)],
+        )
     with pytest.raises(ValueError, match="image"):
-        label_image(image_shape=(10, 10), intr=None, T_robot_camera=None, instances=[],
-                    annotations=[], correct=lambda *a: a)
+        label_image(
+            image_shape=(10, 10),
+            intr=None,
+            T_robot_camera=None,
+            instances=[],
+            annotations=[],
+            correct=lambda *a: a,
+        )

@@ -35,11 +35,14 @@ def test_visible_runs_split_never_bridged():
     intr = Intrinsics(100, 100, 50.0, 50.0, 49.5, 49.5)
     u = np.concatenate([np.linspace(10, 90, 5), np.linspace(120, 200, 3), np.linspace(90, 10, 4)])
     uv = np.stack([u, np.full_like(u, 50)], 1)
-    depth = np.ones(len(u)); depth[2] = -1
+    depth = np.ones(len(u))
+    depth[2] = -1
     runs = visible_runs(uv, depth, intr)
     assert [list(r) for r in runs] == [[0, 1], [3, 4], [8, 9, 10, 11]]
     assert [list(r) for r in visible_runs(uv, np.ones(len(u)), intr, margin_px=30)] == [
-        list(range(0, 6)), list(range(8, 12))]
+        list(range(0, 6)),
+        list(range(8, 12)),
+    ]
 
 
 def test_distortion_fold_back_dropped():

@@ -20,7 +20,9 @@ def test_scene_structure_and_determinism():
         steps = np.linalg.norm(np.diff(d.keypoints_robot_true, axis=0), axis=1)
         assert steps.max() <= 0.0201
     for p in a.poses:
-        dist = np.linalg.norm(p.T_robot_camera[:3, 3] - np.r_[a.dlos[0].centreline_robot[:, :2].mean(0), 0])
+        dist = np.linalg.norm(
+            p.T_robot_camera[:3, 3] - np.r_[a.dlos[0].centreline_robot[:, :2].mean(0), 0]
+        )
         assert 0.2 < dist < 0.8
     png = a.image_png(0)
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
@@ -33,10 +35,22 @@ def test_exact_keypoints_and_calibration_errors():
         P = transform_points(sc.T_robot_tracker, d.keypoints_tracker)
         assert np.allclose(P, d.keypoints_robot_true)
         assert np.allclose(sc.centreline_believed(k)[:, 2] + d.diameter_m / 2, P[:, 2])
-    sc = make_scene(8, n_dlos=2, n_views=1, calib_error=(1.0, 0.005), perturb_hand_eye=True,
-                    operator_error_m=0.002)
+    sc = make_scene(
+        8,
+        n_dlos=2,
+        n_views=1,
+        calib_error=(1.0, 0.005),
+        perturb_hand_eye=True,
+        operator_error_m=0.002,
+    )
     dT = invert_transform(sc.T_robot_tracker) @ sc.T_robot_tracker_believed
-    assert abs(rotation_angle_deg(sc.T_robot_tracker[:3, :3].T @ sc.T_robot_tracker_believed[:3, :3]) - 1.0) < 1e-6
+    assert (
+        abs(
+            rotation_angle_deg(sc.T_robot_tracker[:3, :3].T @ sc.T_robot_tracker_believed[:3, :3])
+            - 1.0
+        )
+        < 1e-6
+    )
     assert not np.allclose(dT, np.eye(4))
     assert not np.allclose(sc.T_flange_camera, sc.T_flange_camera_believed)
     d = sc.dlos[0]
@@ -45,13 +59,19 @@ def test_exact_keypoints_and_calibration_errors():
 
 
 def test_gt_mask_matches_rendered_colour():
-    rgb, masks, sc = make_single_image(2, n_dlos=1, image_size=(480, 270), diameter_range=(0.01, 0.012))
+    rgb, masks, sc = make_single_image(
+        2, n_dlos=1, image_size=(480, 270), diameter_range=(0.01, 0.012)
+    )
     m = masks[0]
     assert m.sum() > 500
     inner = cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     col = np.array(sc.dlos[0].color_rgb, float)
     # DLO pixels are closer to the DLO colour (shaded) than background pixels are on average
-    d_in = np.linalg.norm(rgb[inner].astype(float) / max(col.max(), 1) - col / max(col.max(), 1), axis=1)
+    d_in = np.linalg.norm(
+        rgb[inner].astype(float) / max(col.max(), 1) - col / max(col.max(), 1), axis=1
+    )
     far = cv2.dilate(m.astype(np.uint8), np.ones((15, 15), np.uint8)) == 0
-    d_out = np.linalg.norm(rgb[far].astype(float) / max(col.max(), 1) - col / max(col.max(), 1), axis=1)
+    d_out = np.linalg.norm(
+        rgb[far].astype(float) / max(col.max(), 1) - col / max(col.max(), 1), axis=1
+    )
     assert np.median(d_in) < np.median(d_out)

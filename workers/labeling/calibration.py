@@ -111,9 +111,14 @@ def calibrate_intrinsics(
     if W <= 0 or H <= 0:
         raise ValueError("image_size: must be positive (W, H)")
     flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
-    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
-        [obj] * len(img_pts), img_pts, (W, H), None, None, flags=flags
-    )
+    try:
+        rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
+            [obj] * len(img_pts), img_pts, (W, H), None, None, flags=flags
+        )
+    except cv2.error as exc:
+        raise ValueError(
+            f"corners_px: calibration failed ({exc.msg if hasattr(exc, 'msg') else exc})"
+        ) from exc
     d = np.zeros(5)
     d[: min(5, dist.size)] = dist.ravel()[:5]
     intr = Intrinsics(
@@ -159,13 +164,16 @@ def calibrate_hand_eye(
         raise ValueError("T_robot_flange: need at least 3 poses")
     Tf = [as_transform(T, name=f"T_robot_flange[{k}]") for k, T in enumerate(T_robot_flange)]
     Tc = [as_transform(T, name=f"T_camera_board[{k}]") for k, T in enumerate(T_camera_board)]
-    R, t = cv2.calibrateHandEye(
-        [T[:3, :3] for T in Tf],
-        [T[:3, 3].reshape(3, 1) for T in Tf],
-        [T[:3, :3] for T in Tc],
-        [T[:3, 3].reshape(3, 1) for T in Tc],
-        method=method,
-    )
+    try:
+        R, t = cv2.calibrateHandEye(
+            [T[:3, :3] for T in Tf],
+            [T[:3, 3].reshape(3, 1) for T in Tf],
+            [T[:3, :3] for T in Tc],
+            [T[:3, 3].reshape(3, 1) for T in Tc],
+            method=method,
+        )
+    except cv2.error as exc:
+        raise ValueError(f"T_camera_board: hand-eye calibration failed ({exc})") from exc
     X = make_transform(R, t.ravel())
     boards = [Tf[k] @ X @ Tc[k] for k in range(len(Tf))]
     # mean board pose: average translation, chordal mean rotation

@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 
 import scipy.linalg
+import scipy.linalg.lapack
 import torch
 
 N_NODES = 16
@@ -88,64 +89,80 @@ def bending_forces(shape: torch.Tensor, kb: torch.Tensor | float) -> torch.Tenso
 _BW = 5  # half bandwidth of the stiffness matrix in interleaved (x0, y0, x1, y1, ...) DOFs
 
 
-class _Structure:
-    """Index patterns that scatter local stiffness outer products into banded storage."""
-
-    def __init__(self, n: int, device: torch.device):
-        self.n = n
-        ndof = 2 * n
-
-        def pattern(width: int, starts: torch.Tensor):
-            a, b = torch.triu_indices(width, width)
-            i = starts[:, None] + a[None]  # (R, P) row DOF
-            j = starts[:, None] + b[None]  # (R, P) column DOF, j >= i
-            flat = (_BW - (j - i)) * ndof + j  # LAPACK upper band storage ab[u + i - j, j]
-            return a, b, flat.reshape(-1).to(device)
-
-        self.ax_a, self.ax_b, self.ax_flat = pattern(4, 2 * torch.arange(n - 1))
-        self.bd_a, self.bd_b, self.bd_flat = pattern(6, 2 * torch.arange(n - 2))
+def _sh(t: torch.Tensor, left: int, right: int) -> torch.Tensor:
+    """Zero-pad the last dim (shifts node-indexed terms onto the node axis)."""
+    return torch.nn.functional.pad(t, (left, right))
 
 
 def _forces_and_band(
-    x: torch.Tensor, ks: float, kb: torch.Tensor, l0: torch.Tensor, st: _Structure
+    x: torch.Tensor, ks: float, kb: torch.Tensor, l0: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Conservative forces (B, N, 2) N and Gauss-Newton stiffness K in band form (B, 6, 2N)."""
+    """Conservative forces (B, N, 2) N and Gauss-Newton stiffness K in band form (B, 2N, 6).
+
+    Band layout: ``band[b, j, 5 - k] = K[j - k, j]`` (LAPACK upper storage, transposed), built
+    from the 2x2 node blocks of K (block-pentadiagonal: links couple neighbours, bending nodes at
+    distance 2), component by component on contiguous (B, nodes) arrays for speed.
+    """
     bsz, n = x.shape[0], x.shape[1]
-    d = x[:, 1:] - x[:, :-1]
-    length = torch.linalg.norm(d, dim=-1).clamp_min(1e-9)
-    u = d / length[..., None]
-    nrm = _perp(u)
-    stretch = length - l0[:, None]
-    fs = ks * stretch[..., None] * u  # force on node j (towards j+1 when stretched)
-    f = torch.zeros_like(x)
-    f[:, :-1] += fs
-    f[:, 1:] -= fs
-    beta, grad = _bending_terms(x)
-    contrib = -(kb[:, None] * beta)[..., None, None] * grad
-    f[:, :-2] += contrib[:, :, 0]
-    f[:, 1:-1] += contrib[:, :, 1]
-    f[:, 2:] += contrib[:, :, 2]
-    # axial: ks (u u^T + gamma n n^T) on [x_j, x_j+1] (gamma: tension geometric term, >= 0)
+    px, py = x[..., 0].contiguous(), x[..., 1].contiguous()
+    dx, dy = px[:, 1:] - px[:, :-1], py[:, 1:] - py[:, :-1]  # links (B, n-1)
+    ll2 = dx * dx + dy * dy
+    length = ll2.sqrt().clamp_min(1e-9)
+    ux, uy = dx / length, dy / length
+    fsm = ks * (length - l0[:, None])  # tension (N)
+    # bending: beta_i between links i-1 (a) and i (b); grads g0 (node i-1), g1 (i), g2 (i+1)
+    ax_, ay_, bx_, by_ = dx[:, :-1], dy[:, :-1], dx[:, 1:], dy[:, 1:]
+    beta = torch.atan2(ax_ * by_ - ay_ * bx_, ax_ * bx_ + ay_ * by_)
+    ia = 1.0 / ll2[:, :-1].clamp_min(_EPS)
+    ib = 1.0 / ll2[:, 1:].clamp_min(_EPS)
+    g0x, g0y = -ay_ * ia, ax_ * ia  # perp(a) / |a|^2
+    g2x, g2y = -by_ * ib, bx_ * ib  # perp(b) / |b|^2
+    g1x, g1y = -g0x - g2x, -g0y - g2y
+    kbc = kb[:, None]
+    kbeta = kbc * beta
+    fx = _sh(fsm * ux, 0, 1) - _sh(fsm * ux, 1, 0)
+    fx = fx - _sh(kbeta * g0x, 0, 2) - _sh(kbeta * g1x, 1, 1) - _sh(kbeta * g2x, 2, 0)
+    fy = _sh(fsm * uy, 0, 1) - _sh(fsm * uy, 1, 0)
+    fy = fy - _sh(kbeta * g0y, 0, 2) - _sh(kbeta * g1y, 1, 1) - _sh(kbeta * g2y, 2, 0)
+    f = torch.stack([fx, fy], dim=-1)
+    # axial blocks S = ks (u u^T + gamma n n^T), n = perp(u), gamma >= 0 the tension term
     gamma = (1.0 - l0[:, None] / length).clamp_min(0.0)
-    wu = torch.cat([-u, u], dim=-1)  # (B, ne, 4)
-    wn = torch.cat([-nrm, nrm], dim=-1)
-    ax = ks * (
-        wu[..., st.ax_a] * wu[..., st.ax_b]
-        + gamma[..., None] * wn[..., st.ax_a] * wn[..., st.ax_b]
-    )
-    g = grad.reshape(bsz, n - 2, 6)
-    bd = kb[:, None, None] * g[..., st.bd_a] * g[..., st.bd_b]
-    band = torch.zeros(bsz, (_BW + 1) * 2 * n, dtype=x.dtype, device=x.device)
-    band.index_add_(1, st.ax_flat, ax.reshape(bsz, -1))
-    band.index_add_(1, st.bd_flat, bd.reshape(bsz, -1))
-    return f, band.view(bsz, _BW + 1, 2 * n)
+    sxx = ks * (ux * ux + gamma * uy * uy)
+    syy = ks * (uy * uy + gamma * ux * ux)
+    sxy = ks * (1.0 - gamma) * ux * uy
+
+    def trio(a0, a1, a2):  # bending terms of nodes i-1, i, i+1 onto node axis
+        return kbc * (_sh(a0, 0, 2) + _sh(a1, 1, 1) + _sh(a2, 2, 0))
+
+    d0xx = _sh(sxx, 0, 1) + _sh(sxx, 1, 0) + trio(g0x * g0x, g1x * g1x, g2x * g2x)
+    d0yy = _sh(syy, 0, 1) + _sh(syy, 1, 0) + trio(g0y * g0y, g1y * g1y, g2y * g2y)
+    d0xy = _sh(sxy, 0, 1) + _sh(sxy, 1, 0) + trio(g0x * g0y, g1x * g1y, g2x * g2y)
+
+    def duo(a0, a1):  # K[a, a+1] bending terms for a = 0..n-2
+        return kbc * (_sh(a0, 0, 1) + _sh(a1, 1, 0))
+
+    d1xx = -sxx + duo(g0x * g1x, g1x * g2x)
+    d1yy = -syy + duo(g0y * g1y, g1y * g2y)
+    d1xy = -sxy + duo(g0x * g1y, g1x * g2y)  # x of node a, y of node a+1
+    d1yx = -sxy + duo(g0y * g1x, g1y * g2x)
+    d2xx, d2yy = kbc * g0x * g2x, kbc * g0y * g2y
+    d2xy, d2yx = kbc * g0x * g2y, kbc * g0y * g2x
+    z = torch.zeros_like(px)
+    cols = [  # column 2a (x of node a): rows 5-k for k = 5..0; then column 2a+1
+        z, _sh(d2xx, 2, 0), _sh(d2yx, 2, 0), _sh(d1xx, 1, 0), _sh(d1yx, 1, 0), d0xx,
+        _sh(d2xy, 2, 0), _sh(d2yy, 2, 0), _sh(d1xy, 1, 0), _sh(d1yy, 1, 0), d0xy, d0yy,
+    ]
+    band = torch.stack(cols, dim=-1).view(bsz, 2 * n, _BW + 1)
+    return f, band
 
 
 def _solve_banded(band: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
-    """Solve B SPD banded systems at once as one block-diagonal band: (B, 6, D), (B, D) -> (B, D)."""
-    bsz, rows, ndof = band.shape
-    ab = band.permute(1, 0, 2).reshape(rows, bsz * ndof).numpy()
-    sol = scipy.linalg.solveh_banded(ab, rhs.reshape(-1).numpy(), check_finite=False)
+    """Solve B SPD banded systems at once as one block-diagonal band: (B, D, 6), (B, D) -> (B, D)."""
+    bsz, ndof, rows = band.shape
+    ab = band.reshape(bsz * ndof, rows).numpy().T  # Fortran-ordered (6, B*D) upper storage
+    _, sol, info = scipy.linalg.lapack.dpbsv(ab, rhs.reshape(-1).numpy())
+    if info != 0:
+        raise RuntimeError(f"banded solve failed (info={info})")
     return torch.from_numpy(sol).view(bsz, ndof)
 
 
@@ -239,7 +256,6 @@ def simulate(
         kd, kb, length, mass = params.unbind(-1)
         m = (mass / n)[:, None]  # (B, 1) kg per DOF
         l0 = length / (n - 1)
-        st = _Structure(n, dev)
         n_motion = max(1, int(round(MOTION_TIME / dt)))
         n_settle = max(1, int(round(SETTLE_TIME / dt)))
         if steps is not None:
@@ -266,17 +282,17 @@ def simulate(
                 h = 2.0 / 3.0 * h_dt
                 x_hat = (4.0 * x - x_prev) / 3.0
                 v_hat = (4.0 * v - v_prev) / 3.0
-            f, band = _forces_and_band(x_hat, AXIAL_STIFFNESS, kb, l0, st)
+            f, band = _forces_and_band(x_hat, AXIAL_STIFFNESS, kb, l0)
             band = band * (h * h)
-            band[:, _BW] += m + h * kd[:, None]
+            band[:, :, _BW] += m + h * kd[:, None]
             rhs = (m[:, :, None] * v_hat + h * f).reshape(bsz, 2 * n)
             if in_motion:
                 # held DOFs: a stiff penalty pins them to their prescribed velocities
                 target = _held_targets(x_init, edge, motion, (step + 1) / n_motion)
                 xh_held = torch.stack([x_hat[ar, edge], x_hat[ar, edge + 1]], dim=1)
                 vh = ((target - xh_held) / h).reshape(bsz, 4)
-                pen = _PENALTY * band[:, _BW].amax(dim=1, keepdim=True)  # (B, 1)
-                band[:, _BW].scatter_add_(1, held_cols, pen.expand(-1, 4))
+                pen = _PENALTY * band[:, :, _BW].amax(dim=1, keepdim=True)  # (B, 1)
+                band[:, :, _BW].scatter_add_(1, held_cols, pen.expand(-1, 4))
                 rhs.scatter_add_(1, held_cols, pen * vh)
             v_new = _solve_banded(band, rhs).reshape(bsz, n, 2)
             x_new = x_hat + h * v_new

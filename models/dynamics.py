@@ -69,7 +69,7 @@ def normalise_params(params: torch.Tensor) -> torch.Tensor:
 
 
 class DynamicsNet(nn.Module):
-    """shape (B,16,2) m, edge (B,), motion (B,3) [dx m, dy m, dtheta rad], params (B,4) -> (B,16,2) m."""
+    """shape (B,16,2) m, edge (B,), motion (B,3) [dx, dy m, dtheta], params (B,4) -> (B,16,2) m."""
 
     def __init__(self, config: DynamicsConfig):
         super().__init__()
@@ -82,8 +82,9 @@ class DynamicsNet(nn.Module):
         self.fuse = _mlp([2 * h, h])
         self.pred_block = _mlp([h] * config.pred_layers + [2 * n], last_act=False)
 
-    def forward(self, shape: torch.Tensor, edge: torch.Tensor, motion: torch.Tensor,
-                params: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, shape: torch.Tensor, edge: torch.Tensor, motion: torch.Tensor, params: torch.Tensor
+    ) -> torch.Tensor:
         """Predicted final shape in the world frame: (B,16,2) m."""
         n = self.n_nodes
         if shape.ndim != 3 or shape.shape[1:] != (n, 2):
@@ -110,12 +111,18 @@ class DynamicsNet(nn.Module):
         link = link / link.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         c, s = torch.cos(dth), torch.sin(dth)
         rel = q - mid[:, None]
-        rigid = torch.stack([(c[:, None] - 1) * rel[..., 0] - s[:, None] * rel[..., 1],
-                             s[:, None] * rel[..., 0] + (c[:, None] - 1) * rel[..., 1]], -1)
+        rigid = torch.stack(
+            [
+                (c[:, None] - 1) * rel[..., 0] - s[:, None] * rel[..., 1],
+                s[:, None] * rel[..., 0] + (c[:, None] - 1) * rel[..., 1],
+            ],
+            -1,
+        )
         rigid = rigid + d[:, None]
         onehot = torch.nn.functional.one_hot(e, n - 1).to(dtype)
-        act = torch.cat([onehot, d, (dth / (math.pi / 4))[:, None], rigid.reshape(bsz, -1),
-                         mid, link], dim=-1)
+        act = torch.cat(
+            [onehot, d, (dth / (math.pi / 4))[:, None], rigid.reshape(bsz, -1), mid, link], dim=-1
+        )
         hs = self.shape_block(q.reshape(bsz, -1))
         ha = self.action_block(act)
         hp = self.param_block(normalise_params(params))
@@ -141,20 +148,26 @@ def file_sha256(path: str | Path) -> str:
 
 
 def save_checkpoint(path: str | Path, net: DynamicsNet, manifest: dict | None = None) -> dict:
-    """Write net weights + config to path (.pt) and the manifest (with weights_sha256) beside it (.json)."""
+    """Write weights + config to path (.pt), the manifest with weights_sha256 beside it (.json)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
     torch.save({"config": asdict(net.config), "state_dict": state}, path)
     manifest = dict(manifest or {})
-    manifest.update({"model": "dynamics", "config": asdict(net.config),
-                     "weights_file": path.name, "weights_sha256": file_sha256(path)})
+    manifest.update(
+        {
+            "model": "dynamics",
+            "config": asdict(net.config),
+            "weights_file": path.name,
+            "weights_sha256": file_sha256(path),
+        }
+    )
     path.with_suffix(".json").write_text(json.dumps(manifest, indent=2))
     return manifest
 
 
 def load_dynamics(path: str | Path = DEFAULT_WEIGHTS) -> tuple[DynamicsNet, dict]:
-    """Load a checkpoint -> (net in eval mode, manifest); manifest["weights_sha256"] is the file's."""
+    """Load a checkpoint -> (net in eval mode, manifest with the file's "weights_sha256")."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no dynamics weights at {path}")

@@ -56,7 +56,9 @@ def resample_polyline_torch(points: torch.Tensor, n: int = N_NODES) -> torch.Ten
     seg = torch.linalg.norm(points[:, 1:] - points[:, :-1], dim=-1)
     s = torch.cat([torch.zeros_like(seg[:, :1]), torch.cumsum(seg, dim=1)], dim=1)  # (B, N)
     t = torch.linspace(0.0, 1.0, n, dtype=points.dtype, device=points.device)[None] * s[:, -1:]
-    idx = torch.searchsorted(s.contiguous(), t.contiguous(), right=True).clamp(1, points.shape[1] - 1)
+    idx = torch.searchsorted(s.contiguous(), t.contiguous(), right=True).clamp(
+        1, points.shape[1] - 1
+    )
     s0 = torch.gather(s, 1, idx - 1)
     s1 = torch.gather(s, 1, idx)
     w = ((t - s0) / (s1 - s0).clamp_min(1e-12)).clamp(0.0, 1.0)[..., None]
@@ -85,7 +87,7 @@ def principal_angle(shapes: torch.Tensor) -> torch.Tensor:
 def canonical_frame(
     shapes: torch.Tensor, edge: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Canonical frame of DLO shapes: (B, N, 2) m -> (centroid (B, 2) m, R (B, 2, 2), flipped (B,) bool).
+    """Canonical frame: shapes (B, N, 2) m -> (centroid (B, 2) m, R (B, 2, 2), flipped (B,) bool).
 
     ``flipped`` says the node order is reversed in the canonical frame (edge e -> N-2-e): with an
     ``edge`` it is ``edge > (N-2)/2`` (the grasp lies on the first half), else never. The

@@ -149,15 +149,25 @@ def _forces_and_band(
     d2xy, d2yx = kbc * g0x * g2y, kbc * g0y * g2x
     z = torch.zeros_like(px)
     cols = [  # column 2a (x of node a): rows 5-k for k = 5..0; then column 2a+1
-        z, _sh(d2xx, 2, 0), _sh(d2yx, 2, 0), _sh(d1xx, 1, 0), _sh(d1yx, 1, 0), d0xx,
-        _sh(d2xy, 2, 0), _sh(d2yy, 2, 0), _sh(d1xy, 1, 0), _sh(d1yy, 1, 0), d0xy, d0yy,
+        z,
+        _sh(d2xx, 2, 0),
+        _sh(d2yx, 2, 0),
+        _sh(d1xx, 1, 0),
+        _sh(d1yx, 1, 0),
+        d0xx,
+        _sh(d2xy, 2, 0),
+        _sh(d2yy, 2, 0),
+        _sh(d1xy, 1, 0),
+        _sh(d1yy, 1, 0),
+        d0xy,
+        d0yy,
     ]
     band = torch.stack(cols, dim=-1).view(bsz, 2 * n, _BW + 1)
     return f, band
 
 
 def _solve_banded(band: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
-    """Solve B SPD banded systems at once as one block-diagonal band: (B, D, 6), (B, D) -> (B, D)."""
+    """Solve B SPD banded systems as one block-diagonal band: (B, D, 6), (B, D) -> (B, D)."""
     bsz, ndof, rows = band.shape
     ab = band.reshape(bsz * ndof, rows).numpy().T  # Fortran-ordered (6, B*D) upper storage
     _, sol, info = scipy.linalg.lapack.dpbsv(ab, rhs.reshape(-1).numpy())
@@ -166,9 +176,7 @@ def _solve_banded(band: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(sol).view(bsz, ndof)
 
 
-def _project_lengths(
-    x: torch.Tensor, l0: torch.Tensor, edge: torch.Tensor | None
-) -> torch.Tensor:
+def _project_lengths(x: torch.Tensor, l0: torch.Tensor, edge: torch.Tensor | None) -> torch.Tensor:
     """Inextensibility projection: keep link directions, set lengths to l0 (B, N, 2) m.
 
     Anchored at the held nodes while held (they keep their prescribed positions), else at the
@@ -197,8 +205,10 @@ def _held_targets(
     c, sn = torch.cos(th), torch.sin(th)
     rel = p - mid
     rot = torch.stack(
-        [c[:, None] * rel[..., 0] - sn[:, None] * rel[..., 1],
-         sn[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]],
+        [
+            c[:, None] * rel[..., 0] - sn[:, None] * rel[..., 1],
+            sn[:, None] * rel[..., 0] + c[:, None] * rel[..., 1],
+        ],
         dim=-1,
     )
     return mid + s * motion[:, None, :2] + rot
@@ -206,16 +216,22 @@ def _held_targets(
 
 def _check_inputs(shape, edge, motion, params):
     if not isinstance(shape, torch.Tensor) or shape.ndim != 3 or shape.shape[1:] != (N_NODES, 2):
-        raise ValueError(f"shape must be a tensor (B, {N_NODES}, 2), got {getattr(shape, 'shape', None)}")
+        raise ValueError(
+            f"shape must be a tensor (B, {N_NODES}, 2), got {getattr(shape, 'shape', None)}"
+        )
     bsz = shape.shape[0]
     if not isinstance(edge, torch.Tensor) or edge.shape != (bsz,):
         raise ValueError(f"edge must be a tensor ({bsz},), got {getattr(edge, 'shape', None)}")
     if edge.dtype.is_floating_point or bool(((edge < 0) | (edge > N_EDGES - 1)).any()):
         raise ValueError(f"edge must be integer in [0, {N_EDGES - 1}]")
     if not isinstance(motion, torch.Tensor) or motion.shape != (bsz, 3):
-        raise ValueError(f"motion must be a tensor ({bsz}, 3), got {getattr(motion, 'shape', None)}")
+        raise ValueError(
+            f"motion must be a tensor ({bsz}, 3), got {getattr(motion, 'shape', None)}"
+        )
     if not isinstance(params, torch.Tensor) or params.shape != (bsz, 4):
-        raise ValueError(f"params must be a tensor ({bsz}, 4), got {getattr(params, 'shape', None)}")
+        raise ValueError(
+            f"params must be a tensor ({bsz}, 4), got {getattr(params, 'shape', None)}"
+        )
     for name, t in (("shape", shape), ("motion", motion), ("params", params)):
         if not bool(torch.isfinite(t).all()):
             raise ValueError(f"{name} must be finite")
@@ -237,7 +253,8 @@ def simulate(
 
     shape (B, 16, 2) m, edge (B,) long in [0, 14], motion (B, 3) [dx m, dy m, dtheta rad],
     params (B, 4) [kd N*s/m, kb N*m/rad, length m, mass kg] -> final shape (B, 16, 2) m after
-    the 1.0 s motion and 0.5 s settle (``steps = (n_motion, n_settle)`` overrides ``dt``). With ``return_trajectory`` returns ``(final, traj)`` with
+    the 1.0 s motion and 0.5 s settle (``steps = (n_motion, n_settle)`` overrides ``dt``).
+    With ``return_trajectory`` returns ``(final, traj)`` with
     traj (B, S + 1, 16, 2) m the state after every step (S steps) and the initial one. Computes
     in float64 without gradients; the result has the dtype of ``shape``.
     """

@@ -14,11 +14,18 @@ from workers.synth.dlo_data import generate_samples, sample_actions
 
 
 def _straight_set(length: float, n: int, rng: np.random.Generator):
-    params = np.stack([rng.uniform(*PARAM_RANGES[k], n) if k != "length" else np.full(n, length)
-                       for k in ("kd", "kb", "length", "mass")], axis=1)
+    params = np.stack(
+        [
+            rng.uniform(*PARAM_RANGES[k], n) if k != "length" else np.full(n, length)
+            for k in ("kd", "kb", "length", "mass")
+        ],
+        axis=1,
+    )
     shape = straight_shape(torch.as_tensor(params[:, 2])).numpy()
     th = rng.uniform(-math.pi, math.pi, n)
-    rot = np.stack([np.stack([np.cos(th), -np.sin(th)], -1), np.stack([np.sin(th), np.cos(th)], -1)], -2)
+    rot = np.stack(
+        [np.stack([np.cos(th), -np.sin(th)], -1), np.stack([np.sin(th), np.cos(th)], -1)], -2
+    )
     shape = np.einsum("bij,bnj->bni", rot, shape - shape.mean(1, keepdims=True)) + 0.5
     edge, motion = sample_actions(rng, n)
     t = [torch.as_tensor(a) for a in (shape, edge, motion, params)]
@@ -30,8 +37,11 @@ def _errors(net, inputs, final) -> dict:
     with torch.no_grad():
         pred = net(*inputs)
     err = (pred - final).norm(dim=-1).mean(-1).numpy() * 1e3
-    return {"mean_mm": float(err.mean()), "p95_mm": float(np.quantile(err, 0.95)),
-            "n": int(err.shape[0])}
+    return {
+        "mean_mm": float(err.mean()),
+        "p95_mm": float(np.quantile(err, 0.95)),
+        "n": int(err.shape[0]),
+    }
 
 
 def bench(*, threads: int = 2, batch: int = 1024, n_heldout: int = 2048, seed: int = 9001) -> dict:
@@ -40,13 +50,19 @@ def bench(*, threads: int = 2, batch: int = 1024, n_heldout: int = 2048, seed: i
     rng = np.random.default_rng(seed)
     p = np.stack([rng.uniform(*PARAM_RANGES[k], batch) for k in ("kd", "kb", "length", "mass")], 1)
     edge, motion = sample_actions(rng, batch)
-    sim_in = [torch.as_tensor(a) for a in (straight_shape(torch.as_tensor(p[:, 2])).numpy(), edge,
-                                           motion, p)]
+    sim_in = [
+        torch.as_tensor(a)
+        for a in (straight_shape(torch.as_tensor(p[:, 2])).numpy(), edge, motion, p)
+    ]
     t0 = time.perf_counter()
     simulate(*sim_in)
     sim_s = time.perf_counter() - t0
-    out: dict = {"threads": threads, "batch": batch,
-                 "simulator_samples_per_s": batch / sim_s, "simulator_seconds": sim_s}
+    out: dict = {
+        "threads": threads,
+        "batch": batch,
+        "simulator_samples_per_s": batch / sim_s,
+        "simulator_seconds": sim_s,
+    }
     if not DEFAULT_WEIGHTS.exists():
         out["neural"] = "no shipped weights"
         return out

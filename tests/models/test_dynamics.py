@@ -21,10 +21,12 @@ def _batch(b: int = 5, seed: int = 0):
     shape = torch.cumsum(0.02 * torch.randn(b, 16, 2, generator=g), dim=1)
     shape[..., 0] += torch.linspace(0, 0.3, 16)
     edge = torch.randint(0, 15, (b,), generator=g)
-    motion = torch.cat([0.05 * torch.randn(b, 2, generator=g),
-                        0.5 * torch.rand(b, 1, generator=g) - 0.25], 1)
+    motion = torch.cat(
+        [0.05 * torch.randn(b, 2, generator=g), 0.5 * torch.rand(b, 1, generator=g) - 0.25], 1
+    )
     params = torch.tensor([[10.0, 0.5, 0.3, 0.05]]).repeat(b, 1) * (
-        0.5 + torch.rand(b, 4, generator=g))
+        0.5 + torch.rand(b, 4, generator=g)
+    )
     return shape, edge, motion, params
 
 
@@ -84,8 +86,12 @@ def test_save_load_round_trip(tmp_path):
 
 def test_rejects_bad_shape():
     with pytest.raises(ValueError, match="shape"):
-        _net()(torch.zeros(2, 5, 2), torch.zeros(2, dtype=torch.long), torch.zeros(2, 3),
-               torch.ones(2, 4))
+        _net()(
+            torch.zeros(2, 5, 2),
+            torch.zeros(2, dtype=torch.long),
+            torch.zeros(2, 3),
+            torch.ones(2, 4),
+        )
 
 
 def test_shipped_weights_match_manifest():

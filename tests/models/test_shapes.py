@@ -47,8 +47,9 @@ def test_canonical_frame_is_rotation_invariant_and_flips_by_edge():
     shape = torch.tensor(np.cumsum(rng.normal(scale=0.02, size=(1, 16, 2)), axis=1))
     shape[..., 0] += torch.linspace(0, 0.3, 16, dtype=torch.float64)
     th = 2.0
-    rot = torch.tensor([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]],
-                       dtype=torch.float64)
+    rot = torch.tensor(
+        [[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]], dtype=torch.float64
+    )
     for edge in (2, 12):
         e = torch.tensor([edge])
         c1, r1, f1 = canonical_frame(shape, e)

@@ -56,8 +56,9 @@ def test_translation_and_rotation_invariance():
     shape, edge, motion, params = _curved(6, 3)
     out = simulate(shape, edge, motion, params, steps=(40, 20))
     th, t = 0.7, torch.tensor([0.3, -1.2], dtype=torch.float64)
-    rot = torch.tensor([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]],
-                       dtype=torch.float64)
+    rot = torch.tensor(
+        [[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]], dtype=torch.float64
+    )
     motion2 = motion.clone()
     motion2[:, :2] = motion[:, :2] @ rot.T
     out2 = simulate(shape @ rot.T + t, edge, motion2, params, steps=(40, 20))
@@ -75,14 +76,23 @@ def test_halving_dt_changes_result_by_less_than_half_mm():
 
 def test_strain_bound_over_parameter_corners():
     corners = torch.tensor(
-        [[kd, kb, ln, ms] for kd in (1.0, 30.0) for kb in (0.05, 1.5)
-         for ln in (0.15, 0.5) for ms in (0.01, 0.1)], dtype=torch.float64)
+        [
+            [kd, kb, ln, ms]
+            for kd in (1.0, 30.0)
+            for kb in (0.05, 1.5)
+            for ln in (0.15, 0.5)
+            for ms in (0.01, 0.1)
+        ],
+        dtype=torch.float64,
+    )
     b = corners.shape[0]
     edge = torch.arange(b) % 15
-    motion = torch.tensor([[0.1, 0.0, math.pi / 4], [0.0, -0.1, -math.pi / 4]],
-                          dtype=torch.float64).repeat(b // 2, 1)
-    final, traj = simulate(straight_shape(corners[:, 2]), edge, motion, corners,
-                           return_trajectory=True)
+    motion = torch.tensor(
+        [[0.1, 0.0, math.pi / 4], [0.0, -0.1, -math.pi / 4]], dtype=torch.float64
+    ).repeat(b // 2, 1)
+    final, traj = simulate(
+        straight_shape(corners[:, 2]), edge, motion, corners, return_trajectory=True
+    )
     link = (traj[:, :, 1:] - traj[:, :, :-1]).norm(dim=-1)
     strain = (link / (corners[:, 2, None, None] / 15) - 1).abs()
     assert torch.isfinite(final).all()
@@ -91,15 +101,21 @@ def test_strain_bound_over_parameter_corners():
 
 @settings(max_examples=8, deadline=None)
 @given(
-    kd=st.floats(1.0, 30.0), kb=st.floats(0.05, 1.5), length=st.floats(0.15, 0.5),
-    mass=st.floats(0.01, 0.1), edge=st.integers(0, 14), r=st.floats(0.0, 0.1),
-    ang=st.floats(-math.pi, math.pi), dth=st.floats(-math.pi / 4, math.pi / 4),
+    kd=st.floats(1.0, 30.0),
+    kb=st.floats(0.05, 1.5),
+    length=st.floats(0.15, 0.5),
+    mass=st.floats(0.01, 0.1),
+    edge=st.integers(0, 14),
+    r=st.floats(0.0, 0.1),
+    ang=st.floats(-math.pi, math.pi),
+    dth=st.floats(-math.pi / 4, math.pi / 4),
 )
 def test_no_nan_anywhere(kd, kb, length, mass, edge, r, ang, dth):
     params = torch.tensor([[kd, kb, length, mass]], dtype=torch.float64)
     motion = torch.tensor([[r * math.cos(ang), r * math.sin(ang), dth]], dtype=torch.float64)
-    out = simulate(straight_shape(params[:, 2]), torch.tensor([edge]), motion, params,
-                   steps=(50, 25))
+    out = simulate(
+        straight_shape(params[:, 2]), torch.tensor([edge]), motion, params, steps=(50, 25)
+    )
     assert torch.isfinite(out).all()
     link = (out[:, 1:] - out[:, :-1]).norm(dim=-1)
     assert (link / (length / 15) - 1).abs().max().item() < 0.02
@@ -111,8 +127,9 @@ def test_straight_rope_pulled_at_end_translates():
     motion = torch.tensor([[0.05, 0.0, 0.0]], dtype=torch.float64)
     out = simulate(shape, torch.tensor([14]), motion, params)
     shift = out - shape
-    torch.testing.assert_close(shift[..., 0], torch.full_like(shift[..., 0], 0.05), atol=1e-4,
-                               rtol=0)
+    torch.testing.assert_close(
+        shift[..., 0], torch.full_like(shift[..., 0], 0.05), atol=1e-4, rtol=0
+    )
     assert shift[..., 1].abs().max().item() < 1e-6
 
 
@@ -121,8 +138,10 @@ def test_stiffer_rope_is_straighter():
     stiff = torch.tensor([[10.0, 1.5, 0.3, 0.05]], dtype=torch.float64)
     shape = straight_shape(torch.tensor([0.3]))
     motion = torch.tensor([[0.0, 0.08, 0.0]], dtype=torch.float64)
-    bend = [bending_angles(simulate(shape, torch.tensor([7]), motion, p)).abs().sum().item()
-            for p in (soft, stiff)]
+    bend = [
+        bending_angles(simulate(shape, torch.tensor([7]), motion, p)).abs().sum().item()
+        for p in (soft, stiff)
+    ]
     assert bend[1] < bend[0]
 
 

@@ -46,8 +46,11 @@ def sample_actions(rng: np.random.Generator, b: int) -> tuple[np.ndarray, np.nda
     """Random valid actions: -> edge (b,) int in [0, 14], motion (b, 3) [dx m, dy m, dtheta rad]."""
     edge = rng.integers(0, N_EDGES, size=b)
     small = rng.random(b) < SMALL_MOVE_FRACTION
-    mag = np.where(small, rng.uniform(0.0, MAX_DISPLACEMENT, b),
-                   rng.uniform(0.5 * MAX_DISPLACEMENT, MAX_DISPLACEMENT, b))
+    mag = np.where(
+        small,
+        rng.uniform(0.0, MAX_DISPLACEMENT, b),
+        rng.uniform(0.5 * MAX_DISPLACEMENT, MAX_DISPLACEMENT, b),
+    )
     ang = rng.uniform(-math.pi, math.pi, b)
     dth = rng.uniform(-MAX_ROTATION, MAX_ROTATION, b)
     return edge, np.stack([mag * np.cos(ang), mag * np.sin(ang), dth], axis=1)
@@ -64,8 +67,9 @@ def _random_straight(rng: np.random.Generator, length: np.ndarray) -> np.ndarray
     return np.einsum("bij,bnj->bni", rot, s) + centre[:, None]
 
 
-def _generate(n: int, rng: np.random.Generator, batch: int,
-              progress: Callable[[float], None] | None = None) -> dict[str, np.ndarray]:
+def _generate(
+    n: int, rng: np.random.Generator, batch: int, progress: Callable[[float], None] | None = None
+) -> dict[str, np.ndarray]:
     out = {k: [] for k in KEYS}
     done = 0
     while done < n:
@@ -77,8 +81,9 @@ def _generate(n: int, rng: np.random.Generator, batch: int,
             if done >= n:
                 break
             edge, motion = sample_actions(rng, b)
-            final = simulate(torch.as_tensor(shape), torch.as_tensor(edge), torch.as_tensor(motion),
-                             p_t).numpy()
+            final = simulate(
+                torch.as_tensor(shape), torch.as_tensor(edge), torch.as_tensor(motion), p_t
+            ).numpy()
             take = min(b, n - done)
             for k, v in zip(KEYS, (shape, edge, motion, params, final), strict=True):
                 out[k].append(v[:take])
@@ -93,9 +98,18 @@ def _generate(n: int, rng: np.random.Generator, batch: int,
     return res
 
 
-def generate_samples(n: int, *, seed: int | Sequence[int], batch: int = 1024,
-                     progress: Callable[[float], None] | None = None) -> dict[str, np.ndarray]:
-    """Simulate n random samples -> {init (n,16,2) m, edge (n,), motion (n,3), params (n,4), final (n,16,2) m}."""
+def generate_samples(
+    n: int,
+    *,
+    seed: int | Sequence[int],
+    batch: int = 1024,
+    progress: Callable[[float], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """Simulate n random samples -> dict of arrays.
+
+    init (n,16,2) m, edge (n,) int, motion (n,3) [dx, dy m, dtheta rad], params (n,4)
+    [kd, kb, length, mass], final (n,16,2) m.
+    """
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     if batch < 1:
@@ -107,9 +121,16 @@ def _shard_sizes(n: int, shard_size: int) -> list[int]:
     return [min(shard_size, n - i) for i in range(0, n, shard_size)]
 
 
-def write_shards(out_dir: str | Path, n: int, *, seed: int, shard_size: int = 10000,
-                 batch: int = 1024, shard_indices: Sequence[int] | None = None,
-                 progress: Callable[[float], None] | None = None) -> dict:
+def write_shards(
+    out_dir: str | Path,
+    n: int,
+    *,
+    seed: int,
+    shard_size: int = 10000,
+    batch: int = 1024,
+    shard_indices: Sequence[int] | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> dict:
     """Write n samples as .npz shards + manifest.json in out_dir -> the manifest dict.
 
     Shard i is generated from the seed (seed, i), so any subset of shards (``shard_indices``) can
@@ -124,8 +145,9 @@ def write_shards(out_dir: str | Path, n: int, *, seed: int, shard_size: int = 10
     for i in todo:
         if not 0 <= i < len(sizes):
             raise ValueError(f"shard_indices has {i}, outside [0, {len(sizes) - 1}]")
-    shards = [{"file": f"shard_{i:05d}.npz", "n": s, "seed": [int(seed), i]}
-              for i, s in enumerate(sizes)]
+    shards = [
+        {"file": f"shard_{i:05d}.npz", "n": s, "seed": [int(seed), i]} for i, s in enumerate(sizes)
+    ]
     manifest = {
         "generator": "workers.synth.dlo_data",
         "version": GENERATOR_VERSION,
@@ -133,8 +155,12 @@ def write_shards(out_dir: str | Path, n: int, *, seed: int, shard_size: int = 10
         "n": int(n),
         "shard_size": int(shard_size),
         "shards": shards,
-        "simulator": {"dt": DEFAULT_DT, "motion_time": MOTION_TIME, "settle_time": SETTLE_TIME,
-                      "n_nodes": N_NODES},
+        "simulator": {
+            "dt": DEFAULT_DT,
+            "motion_time": MOTION_TIME,
+            "settle_time": SETTLE_TIME,
+            "n_nodes": N_NODES,
+        },
         "distribution": {
             "params": {k: list(v) for k, v in PARAM_RANGES.items()},
             "chain_length": CHAIN_LENGTH,
@@ -151,9 +177,10 @@ def write_shards(out_dir: str | Path, n: int, *, seed: int, shard_size: int = 10
     for i in todo:
         path = out / shards[i]["file"]
         if not path.exists():
-            def cb(f: float, _i: int = i) -> None:
+
+            def cb(f: float, _i: int = i, _done: int = finished) -> None:
                 if progress is not None:
-                    progress((finished + f * sizes[_i]) / total)
+                    progress((_done + f * sizes[_i]) / total)
 
             data = generate_samples(sizes[i], seed=(int(seed), i), batch=batch, progress=cb)
             tmp = path.with_suffix(".tmp.npz")
@@ -169,7 +196,7 @@ def write_shards(out_dir: str | Path, n: int, *, seed: int, shard_size: int = 10
 
 
 def load_shards(data_dir: str | Path) -> tuple[dict[str, np.ndarray], dict]:
-    """Load every shard listed in data_dir/manifest.json -> (arrays as generate_samples, manifest)."""
+    """Load the shards listed in data_dir/manifest.json -> (arrays, manifest)."""
     d = Path(data_dir)
     manifest = json.loads((d / "manifest.json").read_text())
     parts = [np.load(d / s["file"]) for s in manifest["shards"] if (d / s["file"]).exists()]

@@ -21,8 +21,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--shard-size", type=int, default=10_000)
     ap.add_argument("--batch", type=int, default=1024)
-    ap.add_argument("--shards", type=int, nargs="*", default=None,
-                    help="only these shard indices (for splitting over workers)")
+    ap.add_argument(
+        "--shards",
+        type=int,
+        nargs="*",
+        default=None,
+        help="only these shard indices (for splitting over workers)",
+    )
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -34,10 +39,19 @@ def main(argv: list[str] | None = None) -> None:
             last[0] = f
             print(f"dataset.progress fraction={f:.3f} seconds={time.time() - t0:.0f}", flush=True)
 
-    m = write_shards(a.out, a.n, seed=a.seed, shard_size=a.shard_size, batch=a.batch,
-                     shard_indices=a.shards, progress=progress)
-    print(f"dataset.finished n={m['n']} shards={len(m['shards'])} seconds={time.time() - t0:.0f}",
-          flush=True)
+    m = write_shards(
+        a.out,
+        a.n,
+        seed=a.seed,
+        shard_size=a.shard_size,
+        batch=a.batch,
+        shard_indices=a.shards,
+        progress=progress,
+    )
+    print(
+        f"dataset.finished n={m['n']} shards={len(m['shards'])} seconds={time.time() - t0:.0f}",
+        flush=True,
+    )
 
 
 if __name__ == "__main__":

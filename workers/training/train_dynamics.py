@@ -22,7 +22,9 @@ from workers.synth.dlo_data import load_shards
 
 
 def _tensors(data: dict, idx: np.ndarray) -> tuple[torch.Tensor, ...]:
-    return tuple(torch.as_tensor(data[k][idx]) for k in ("init", "edge", "motion", "params", "final"))
+    return tuple(
+        torch.as_tensor(data[k][idx]) for k in ("init", "edge", "motion", "params", "final")
+    )
 
 
 def evaluate(net, tensors, *, batch: int = 4096) -> np.ndarray:
@@ -31,7 +33,7 @@ def evaluate(net, tensors, *, batch: int = 4096) -> np.ndarray:
     net.eval()
     with torch.no_grad():
         for i in range(0, tensors[0].shape[0], batch):
-            init, edge, motion, params, final = (t[i:i + batch] for t in tensors)
+            init, edge, motion, params, final = (t[i : i + batch] for t in tensors)
             pred = net(init, edge, motion, params)
             out.append((pred - final).norm(dim=-1).mean(-1).numpy())
     return np.concatenate(out)
@@ -40,7 +42,9 @@ def evaluate(net, tensors, *, batch: int = 4096) -> np.ndarray:
 def _mirror(init, motion, final, mask):
     """Reflect samples y -> -y where mask (the model is mirror symmetric): augmentation."""
     flip_y = torch.where(mask[:, None, None], torch.tensor([1.0, -1.0]), torch.tensor([1.0, 1.0]))
-    m_flip = torch.where(mask[:, None], torch.tensor([1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0]))
+    m_flip = torch.where(
+        mask[:, None], torch.tensor([1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0])
+    )
     return init * flip_y, motion * m_flip, final * flip_y
 
 
@@ -69,9 +73,18 @@ def _plot(curve: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def train(data_dir: str | Path, out_dir: str | Path, *, epochs: int, seed: int = 0,
-          lr: float = 2e-3, batch: int = 512, max_minutes: float | None = None,
-          config: DynamicsConfig | None = None, log=print) -> dict:
+def train(
+    data_dir: str | Path,
+    out_dir: str | Path,
+    *,
+    epochs: int,
+    seed: int = 0,
+    lr: float = 2e-3,
+    batch: int = 512,
+    max_minutes: float | None = None,
+    config: DynamicsConfig | None = None,
+    log=print,
+) -> dict:
     """Train and write dynamics.pt/.json/_curve.png into out_dir -> the manifest."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -105,7 +118,7 @@ def train(data_dir: str | Path, out_dir: str | Path, *, epochs: int, seed: int =
             warm = min(1.0, (step + 1) / 200)
             for g in opt.param_groups:
                 g["lr"] = lr * warm * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * prog)))
-            b = perm[i:i + batch]
+            b = perm[i : i + batch]
             init, edge, motion, params, final = (t[b] for t in tr)
             init, motion, final = _mirror(init, motion, final, torch.rand(len(b)) < 0.5)
             pred = net(init, edge, motion, params)
@@ -117,14 +130,20 @@ def train(data_dir: str | Path, out_dir: str | Path, *, epochs: int, seed: int =
             step += 1
         err = evaluate(net, va)
         val_loss = float(np.mean(evaluate_sq(net, va)))
-        rec = {"epoch": epoch, "train_loss": float(np.mean(losses)) if losses else float("nan"),
-               "val_loss": val_loss, "val_mean_mm": float(err.mean() * 1e3),
-               "val_p95_mm": float(np.quantile(err, 0.95) * 1e3),
-               "seconds": round(time.time() - t0, 1)}
+        rec = {
+            "epoch": epoch,
+            "train_loss": float(np.mean(losses)) if losses else float("nan"),
+            "val_loss": val_loss,
+            "val_mean_mm": float(err.mean() * 1e3),
+            "val_p95_mm": float(np.quantile(err, 0.95) * 1e3),
+            "seconds": round(time.time() - t0, 1),
+        }
         curve.append(rec)
-        log(f"train.epoch epoch={epoch} train_loss={rec['train_loss']:.5f} val_loss={val_loss:.5f} "
+        log(
+            f"train.epoch epoch={epoch} train_loss={rec['train_loss']:.5f} val_loss={val_loss:.5f} "
             f"val_mean_mm={rec['val_mean_mm']:.3f} val_p95_mm={rec['val_p95_mm']:.3f} "
-            f"seconds={rec['seconds']}")
+            f"seconds={rec['seconds']}"
+        )
         if val_loss < best:
             best = val_loss
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
@@ -134,26 +153,45 @@ def train(data_dir: str | Path, out_dir: str | Path, *, epochs: int, seed: int =
     err = evaluate(net, va)
     best_rec = min(curve, key=lambda c: c["val_loss"])
     manifest = {
-        "data": {"dir": str(data_dir), "n": int(n), "n_train": int(len(train_idx)),
-                 "n_val": int(n_val), "seed": dmanifest.get("seed"),
-                 "generator": dmanifest.get("generator"),
-                 "generator_version": dmanifest.get("version"),
-                 "simulator": dmanifest.get("simulator"), "complete": dmanifest.get("complete")},
-        "training": {"epochs_planned": epochs, "epochs_run": len(curve), "seed": seed, "lr": lr,
-                     "batch": batch, "optimizer": "AdamW, warmup + cosine",
-                     "loss": "MSE on node displacements (dm)", "augmentation": "mirror y",
-                     "max_minutes": max_minutes, "seconds": round(time.time() - t0, 1),
-                     "n_parameters": int(sum(p.numel() for p in net.parameters())),
-                     "best_epoch": best_rec["epoch"]},
-        "metrics": {"val_mean_mm": float(err.mean() * 1e3),
-                    "val_p95_mm": float(np.quantile(err, 0.95) * 1e3),
-                    "val_max_mm": float(err.max() * 1e3), "curve": curve},
+        "data": {
+            "dir": str(data_dir),
+            "n": int(n),
+            "n_train": int(len(train_idx)),
+            "n_val": int(n_val),
+            "seed": dmanifest.get("seed"),
+            "generator": dmanifest.get("generator"),
+            "generator_version": dmanifest.get("version"),
+            "simulator": dmanifest.get("simulator"),
+            "complete": dmanifest.get("complete"),
+        },
+        "training": {
+            "epochs_planned": epochs,
+            "epochs_run": len(curve),
+            "seed": seed,
+            "lr": lr,
+            "batch": batch,
+            "optimizer": "AdamW, warmup + cosine",
+            "loss": "MSE on node displacements (dm)",
+            "augmentation": "mirror y",
+            "max_minutes": max_minutes,
+            "seconds": round(time.time() - t0, 1),
+            "n_parameters": int(sum(p.numel() for p in net.parameters())),
+            "best_epoch": best_rec["epoch"],
+        },
+        "metrics": {
+            "val_mean_mm": float(err.mean() * 1e3),
+            "val_p95_mm": float(np.quantile(err, 0.95) * 1e3),
+            "val_max_mm": float(err.max() * 1e3),
+            "curve": curve,
+        },
     }
     out = Path(out_dir)
     manifest = save_checkpoint(out / "dynamics.pt", net, manifest)
     _plot(curve, out / "dynamics_curve.png")
-    log(f"train.finished val_mean_mm={manifest['metrics']['val_mean_mm']:.3f} "
-        f"val_p95_mm={manifest['metrics']['val_p95_mm']:.3f} sha256={manifest['weights_sha256']}")
+    log(
+        f"train.finished val_mean_mm={manifest['metrics']['val_mean_mm']:.3f} "
+        f"val_p95_mm={manifest['metrics']['val_p95_mm']:.3f} sha256={manifest['weights_sha256']}"
+    )
     return manifest
 
 
@@ -162,7 +200,7 @@ def evaluate_sq(net, tensors, *, batch: int = 4096) -> np.ndarray:
     out = []
     with torch.no_grad():
         for i in range(0, tensors[0].shape[0], batch):
-            init, edge, motion, params, final = (t[i:i + batch] for t in tensors)
+            init, edge, motion, params, final = (t[i : i + batch] for t in tensors)
             pred = net(init, edge, motion, params)
             out.append((((pred - final) / SCALE) ** 2).mean(dim=(1, 2)).numpy())
     return np.concatenate(out)
@@ -182,9 +220,17 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
-    train(a.data, a.out, epochs=a.epochs, seed=a.seed, lr=a.lr, batch=a.batch,
-          max_minutes=a.max_minutes, config=DynamicsConfig(hidden=a.hidden),
-          log=lambda s: print(s, flush=True))
+    train(
+        a.data,
+        a.out,
+        epochs=a.epochs,
+        seed=a.seed,
+        lr=a.lr,
+        batch=a.batch,
+        max_minutes=a.max_minutes,
+        config=DynamicsConfig(hidden=a.hidden),
+        log=lambda s: print(s, flush=True),
+    )
 
 
 if __name__ == "__main__":

@@ -12,7 +12,9 @@ torch.set_num_threads(1)
 def test_generate_samples_shapes_and_ranges():
     d = generate_samples(10, seed=0, batch=4)
     assert d["init"].shape == (10, 16, 2) and d["final"].shape == (10, 16, 2)
-    assert d["edge"].shape == (10,) and d["motion"].shape == (10, 3) and d["params"].shape == (10, 4)
+    assert (
+        d["edge"].shape == (10,) and d["motion"].shape == (10, 3) and d["params"].shape == (10, 4)
+    )
     assert d["edge"].min() >= 0 and d["edge"].max() <= 14
     assert np.all(np.hypot(d["motion"][:, 0], d["motion"][:, 1]) <= 0.1 + 1e-6)
     assert np.all(np.abs(d["motion"][:, 2]) <= np.pi / 4 + 1e-6)

@@ -85,10 +85,10 @@ def create_app(settings: Settings, *, runtime: Runtime | None = None) -> FastAPI
     app.state.runtime = runtime
     _install_error_handlers(app)
 
-    from backend.routes import health, jobs, labeling, projects, users
+    from backend.routes import health, jobs, labeling, planning, projects, users
 
     routers: list[Any] = [health.router, users.router, projects.router, jobs.router,
-                          labeling.router]
+                          labeling.router, planning.router]
     for router in routers:
         app.include_router(router, prefix=API_PREFIX)
     if FRONTEND_DIR.is_dir():

@@ -20,4 +20,4 @@ def run_sleep(ctx: JobContext) -> dict[str, Any]:
 
 
 # Importing the modules registers their job kinds.
-from backend.jobs import label  # noqa: E402,F401
+from backend.jobs import evaluate, label, planning  # noqa: E402,F401

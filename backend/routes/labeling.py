@@ -8,7 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, File, Form, UploadFile, status
 from fastapi.responses import JSONResponse, Response
 
-from backend.deps import PagingDep, PrincipalDep, SessionDep, SettingsDep
+from backend.deps import PagingDep, PrincipalDep, RuntimeDep, SessionDep, SettingsDep
 from backend.errors import field_error
 from backend.schemas import Page
 from backend.schemas_labeling import (
@@ -20,6 +20,7 @@ from backend.schemas_labeling import (
     CameraCreate,
     CameraPublic,
     CameraUpdate,
+    CorrectRequest,
     HandEyeRequest,
     HandEyeResult,
     ImageMeta,
@@ -38,6 +39,8 @@ from backend.schemas_labeling import (
     TrajectoryResult,
 )
 from backend.auth import get_project_for
+from backend.services import correction as correction_svc
+from backend.services import evaluation as evaluation_svc
 from backend.services import export as export_svc
 from backend.services import labeling as svc
 from backend.storage import read_bytes
@@ -334,3 +337,23 @@ def export_zip(project_id: int, session: SessionDep, principal: PrincipalDep,
                                 images_dir=settings.images_dir)
     return Response(data, media_type="application/zip",
                     headers={"Content-Disposition": f'attachment; filename="project_{project_id}.zip"'})
+
+
+# interactive correction and evaluation
+@router.post("/images/{image_id}/correct")
+def correct(project_id: int, image_id: int, body: CorrectRequest, session: SessionDep,
+            principal: PrincipalDep, runtime: RuntimeDep) -> dict:
+    """Correct this image's 2D annotations (or given clicks) now and return their masks."""
+    return correction_svc.correct_image(session, principal, runtime, project_id=project_id,
+                                        image_id=image_id, body=body.model_dump())
+
+
+@router.put("/ground-truth")
+async def import_ground_truth(project_id: int, session: SessionDep, principal: PrincipalDep,
+                              file: Annotated[UploadFile, File()]) -> dict:
+    """Replace the project's ground truth with a COCO file (for the evaluate job)."""
+    try:
+        coco = json.loads(await file.read())
+    except ValueError as exc:
+        raise field_error("file", f"not valid JSON: {exc}") from exc
+    return evaluation_svc.import_ground_truth(session, principal, project_id=project_id, coco=coco)

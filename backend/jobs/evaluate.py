@@ -1,0 +1,16 @@
+"""The `evaluate` job: IoU per image and instance against imported ground truth."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from backend.jobs.runner import JobContext, register
+from backend.services.evaluation import evaluate_project
+
+
+@register("evaluate")
+def run_evaluate(ctx: JobContext) -> dict[str, Any]:
+    """Score the current masks of the job's project."""
+    ctx.progress(0.05, "loading masks")
+    with ctx.runtime.session_factory() as s:
+        return evaluate_project(s, ctx.project_id)

@@ -1,0 +1,198 @@
+"""Planning routes (CONTRACT section 3 "Planning"): thin wrappers over backend.services.planning."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import cv2
+import numpy as np
+from fastapi import APIRouter, File, Form, UploadFile, status
+from fastapi.responses import Response
+from pydantic import ValidationError
+
+from backend.deps import PagingDep, PrincipalDep, RuntimeDep, SessionDep
+from backend.errors import Forbidden, NotFound, field_error
+from backend.schemas import JobPublic, Page
+from backend.schemas_planning import (
+    BestActionRequest,
+    BestActionResult,
+    DatasetCreate,
+    DatasetPublic,
+    EstimateRequest,
+    ExperimentCreate,
+    ObservationPost,
+    PerceiveMeta,
+    SessionCreate,
+    SessionPublic,
+    ShapeResult,
+    SimulateRequest,
+    StepPublic,
+)
+from backend.services import datasets as datasets_svc
+from backend.services import jobs as jobs_svc
+from backend.services import planning as svc
+
+router = APIRouter(tags=["planning"])
+
+
+@router.post("/planning/simulate", response_model=ShapeResult)
+def simulate(body: SimulateRequest, _: PrincipalDep) -> dict:
+    """The analytical mass-spring model's result of one action."""
+    return svc.simulate(body.model_dump())
+
+
+@router.post("/planning/predict", response_model=ShapeResult)
+def predict(body: SimulateRequest, _: PrincipalDep, runtime: RuntimeDep) -> dict:
+    """The neural DLO model's prediction of one action."""
+    return svc.predict(runtime, body.model_dump())
+
+
+@router.post("/planning/estimate")
+def estimate(body: EstimateRequest, _: PrincipalDep, runtime: RuntimeDep) -> dict:
+    """kd and kb that explain the observations (their ratio is what they determine)."""
+    return svc.estimate(runtime, body.model_dump())
+
+
+@router.post("/planning/best-action", response_model=BestActionResult)
+def best_action(body: BestActionRequest, _: PrincipalDep, runtime: RuntimeDep) -> dict:
+    """The valid action whose predicted result is closest to the target, with grasp poses."""
+    return svc.best_action(runtime, body.model_dump())
+
+
+def _meta(meta: str) -> dict[str, Any]:
+    try:
+        raw = json.loads(meta)
+    except ValueError as exc:
+        raise field_error("meta", f"not valid JSON: {exc}") from exc
+    try:
+        return PerceiveMeta.model_validate(raw).model_dump()
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise field_error("meta." + ".".join(map(str, err["loc"])), err["msg"]) from exc
+
+
+def _mask(data: bytes) -> np.ndarray:
+    from backend.imaging import ImageRejected, check_image
+
+    try:
+        check_image(data, max_pixels=40_000_000)
+    except ImageRejected as exc:
+        raise field_error("file", str(exc).removeprefix("file: ")) from exc
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    return img > 0
+
+
+@router.post("/planning/perceive")
+async def perceive(_: PrincipalDep, file: Annotated[UploadFile, File()],
+                   meta: Annotated[str, Form()]) -> dict:
+    """Binary mask PNG -> the largest DLO's 16 nodes on the table and its length."""
+    return svc.perceive(_mask(await file.read()), _meta(meta), all_dlos=False)
+
+
+@router.post("/planning/perceive-all")
+async def perceive_all(_: PrincipalDep, file: Annotated[UploadFile, File()],
+                       meta: Annotated[str, Form()]) -> dict:
+    """Binary mask PNG -> every DLO (longest first), each with its measured length."""
+    return svc.perceive(_mask(await file.read()), _meta(meta), all_dlos=True)
+
+
+@router.post("/planning/perceive-cloud")
+async def perceive_cloud(_: PrincipalDep, file: Annotated[UploadFile, File()],
+                         meta: Annotated[str, Form()], all: Annotated[bool, Form()] = False) -> dict:
+    """Point cloud (PLY or JSON, robot frame) -> table removed -> the same perception path."""
+    from workers.planning.pointcloud import read_points
+
+    try:
+        points = read_points(await file.read())
+    except ValueError as exc:
+        raise field_error("file", str(exc)) from exc
+    return svc.perceive_points(points, _meta(meta), all_dlos=all)
+
+
+# sessions
+@router.post("/planning/sessions", status_code=status.HTTP_201_CREATED, response_model=SessionPublic)
+def create_session(body: SessionCreate, session: SessionDep, principal: PrincipalDep,
+                   runtime: RuntimeDep) -> object:
+    """A planning session: DLO, parameters (given, estimated from observations, or mid), target."""
+    if principal.role == "viewer":
+        raise Forbidden("viewers cannot create planning sessions")
+    return svc.create_session(session, principal, runtime, body=body.model_dump())
+
+
+@router.get("/planning/sessions", response_model=Page[SessionPublic])
+def list_sessions(session: SessionDep, principal: PrincipalDep, paging: PagingDep) -> dict:
+    """The caller's planning sessions."""
+    return svc.list_sessions(session, principal, offset=paging.offset, limit=paging.limit)
+
+
+@router.get("/planning/sessions/{session_id}", response_model=SessionPublic)
+def get_session(session_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+    """One planning session."""
+    return svc.get_session(session, principal, session_id=session_id)
+
+
+@router.delete("/planning/sessions/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_session(session_id: int, session: SessionDep, principal: PrincipalDep) -> None:
+    """Delete a session and its steps."""
+    svc.delete_session(session, principal, session_id=session_id)
+
+
+@router.post("/planning/sessions/{session_id}/observations", status_code=status.HTTP_201_CREATED,
+             response_model=StepPublic)
+def post_observation(session_id: int, body: ObservationPost, session: SessionDep,
+                     principal: PrincipalDep, runtime: RuntimeDep) -> object:
+    """Record the observed shape and get the next action (in the step's `action`)."""
+    return svc.post_observation(session, principal, runtime, session_id=session_id,
+                                body=body.model_dump())
+
+
+@router.get("/planning/sessions/{session_id}/steps", response_model=list[StepPublic])
+def list_steps(session_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+    """Steps of a session in order."""
+    return svc.get_session(session, principal, session_id=session_id).steps
+
+
+# the deliverable's experiment as a job
+@router.post("/planning/experiments", status_code=status.HTTP_202_ACCEPTED, response_model=JobPublic)
+def run_experiment(body: ExperimentCreate, session: SessionDep, principal: PrincipalDep,
+                   runtime: RuntimeDep) -> object:
+    """Ropes from straight, parameters from 5 random actions, targets I/L/S/U: estimated vs mid."""
+    if principal.role == "viewer":
+        raise Forbidden("viewers cannot start jobs")
+    return jobs_svc.submit_job(session, runtime, kind="experiment",
+                               params={"kind": "experiment", **body.model_dump()},
+                               project_id=None, created_by=principal.user_id)
+
+
+@router.get("/planning/experiments/{job_id}/plot.png")
+def experiment_plot(job_id: int, session: SessionDep, principal: PrincipalDep) -> Response:
+    """The error-per-step plot of a finished experiment job."""
+    job = jobs_svc.get_job_for(session, principal, job_id=job_id)
+    path = Path(job.result.get("plot", "")) if job.kind == "experiment" else None
+    if path is None or not path.is_file():
+        raise NotFound(f"no plot for job {job_id}")
+    return Response(path.read_bytes(), media_type="image/png")
+
+
+# simulated datasets
+@router.post("/datasets", status_code=status.HTTP_202_ACCEPTED, response_model=DatasetPublic)
+def create_dataset(body: DatasetCreate, session: SessionDep, principal: PrincipalDep,
+                   runtime: RuntimeDep) -> object:
+    """Generate N simulated samples in shards, fanned out over `chunks` queue tasks."""
+    if principal.role == "viewer":
+        raise Forbidden("viewers cannot start jobs")
+    return datasets_svc.create_dataset(session, principal, runtime, body=body.model_dump())
+
+
+@router.get("/datasets", response_model=Page[DatasetPublic])
+def list_datasets(session: SessionDep, principal: PrincipalDep, paging: PagingDep) -> dict:
+    """Datasets of the caller."""
+    return datasets_svc.list_datasets(session, principal, offset=paging.offset, limit=paging.limit)
+
+
+@router.get("/datasets/{dataset_id}")
+def get_dataset(dataset_id: int, session: SessionDep, principal: PrincipalDep) -> dict:
+    """A dataset with the progress of its jobs."""
+    return datasets_svc.dataset_status(session, principal, dataset_id=dataset_id)

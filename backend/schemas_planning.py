@@ -1,0 +1,168 @@
+"""Bodies of the planning routes (CONTRACT sections 2 and 3 "Planning")."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from backend.schemas import Public
+
+Shape = list[list[float]]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Params(Strict):
+    kd: float = Field(ge=1.0, le=30.0, description="N*s/m")
+    kb: float = Field(ge=0.05, le=1.5, description="N*m/rad")
+    length: float = Field(ge=0.15, le=0.50, description="m")
+    mass: float = Field(ge=0.01, le=0.10, description="kg")
+
+
+class Action(Strict):
+    edge: int = Field(ge=0, le=14)
+    dx: float
+    dy: float
+    dtheta: float
+
+
+class SimulateRequest(Strict):
+    shape: Shape = Field(min_length=2)
+    action: Action
+    params: Params
+
+
+class ModelInfo(BaseModel):
+    name: str
+    kind: str
+    weights_sha256: str | None = None
+
+
+class ShapeResult(BaseModel):
+    shape: Shape
+    model: ModelInfo
+
+
+class Observation(Strict):
+    initial: Shape = Field(min_length=2)
+    action: Action
+    final: Shape = Field(min_length=2)
+
+
+class EstimateRequest(Strict):
+    observations: list[Observation] = Field(min_length=1, max_length=200)
+    length: float = Field(ge=0.15, le=0.50)
+    mass: float = Field(ge=0.01, le=0.10)
+    method: Literal["gradient", "grid"] = "gradient"
+
+
+class BestActionRequest(Strict):
+    shape: Shape = Field(min_length=2)
+    target: Shape = Field(min_length=2)
+    params: Params
+    horizon: int = Field(default=1, ge=1, le=3)
+    restarts: int = Field(default=4, ge=1, le=32)
+    steps: int = Field(default=50, ge=0, le=500)
+    seed: int = 0
+
+
+class Pose2D(BaseModel):
+    x: float
+    y: float
+    yaw: float
+
+
+class BestActionResult(BaseModel):
+    action: dict[str, Any]
+    predicted: Shape
+    predicted_error: float
+    grasp_before: Pose2D
+    grasp_after: Pose2D
+    horizon: int
+    sequence_error: float | None
+    candidates: list[dict[str, Any]]
+    model: ModelInfo
+    seconds: float
+
+
+class PerceiveMeta(Strict):
+    intrinsics: dict[str, Any]
+    T_robot_camera: list[list[float]]
+    table_z: float = 0.0
+    previous: Shape | None = None
+
+
+class SessionCreate(Strict):
+    name: str = ""
+    length: float = Field(ge=0.15, le=0.50)
+    mass: float = Field(ge=0.01, le=0.10)
+    kd: float | None = Field(default=None, ge=1.0, le=30.0)
+    kb: float | None = Field(default=None, ge=0.05, le=1.5)
+    observations: list[Observation] | None = Field(default=None, description="estimate kd, kb")
+    target: Literal["I", "L", "S", "U"] | Shape = "U"
+    target_centre: list[float] | None = Field(default=None, min_length=2, max_length=2)
+    target_angle: float = 0.0
+    horizon: int = Field(default=1, ge=1, le=3)
+
+
+class SessionPublic(Public):
+    id: int
+    name: str
+    length: float
+    mass: float
+    kd: float
+    kb: float
+    params_source: str
+    estimation: dict[str, Any]
+    target_kind: str
+    target: Shape
+    options: dict[str, Any]
+    created_at: datetime
+
+
+class ObservationPost(Strict):
+    shape: Shape = Field(min_length=2)
+    plan: bool = True
+
+
+class StepPublic(Public):
+    id: int
+    index: int
+    observed: Shape
+    error: float
+    action: dict[str, Any] | None
+    predicted: Shape | None
+    predicted_error: float | None
+    info: dict[str, Any]
+
+
+class DatasetCreate(Strict):
+    name: str = ""
+    n: int = Field(default=200_000, ge=1, le=5_000_000)
+    seed: int = 0
+    shard_size: int = Field(default=10_000, ge=100, le=1_000_000)
+    chunks: int = Field(default=1, ge=1, le=256, description="queue tasks to fan out over")
+
+
+class DatasetPublic(Public):
+    id: int
+    name: str
+    n_samples: int
+    seed: int
+    shard_size: int
+    path: str
+    status: str
+    job_id: int | None
+    manifest: dict[str, Any]
+
+
+class ExperimentCreate(Strict):
+    lengths: list[float] = Field(default_factory=lambda: [0.30, 0.44], min_length=1, max_length=4)
+    shapes: str = Field(default="ILSU", pattern="^[ILSU]{1,4}$")
+    steps: int = Field(default=10, ge=1, le=50)
+    seed: int = 0
+    horizon: int = Field(default=1, ge=1, le=3)

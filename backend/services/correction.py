@@ -1,0 +1,95 @@
+"""Interactive correction of one image's 2D clicks, answered within the request."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from sqlalchemy import delete, select
+from sqlalchemy.orm import Session
+
+from backend.auth import Principal
+from backend.errors import field_error
+from backend.imaging import decode_rgb
+from backend.orm import Annotation, Mask
+from backend.runtime import Runtime
+from backend.services.labeling import _check_uv, get_image
+from backend.storage import read_bytes
+from workers.labeling.coco import encode_rle, rle_area, rle_bbox
+from workers.labeling.pipeline import Annotation2D, label_image
+from workers.labeling.spline import smooth_polyline
+
+
+def get_corrector(runtime: Runtime) -> Any | None:
+    """The process's CNN corrector (loaded once), or None when no weights ship."""
+    if "corrector" not in runtime.cache:
+        try:
+            from workers.labeling.correction import load_default_corrector
+
+            runtime.cache["corrector"] = load_default_corrector()
+        except (FileNotFoundError, ImportError, RuntimeError):
+            runtime.cache["corrector"] = None
+    return runtime.cache["corrector"]
+
+
+def correct_image(session: Session, principal: Principal, runtime: Runtime, *, project_id: int,
+                  image_id: int, body: dict[str, Any]) -> dict[str, Any]:
+    """Correct the image's annotations (or ad-hoc clicks) and return their masks."""
+    t0 = time.perf_counter()
+    image = get_image(session, principal, project_id=project_id, image_id=image_id,
+                      write=bool(body.get("save")))
+    items: list[tuple[int | None, np.ndarray, float]] = []
+    if body.get("points") is not None:
+        if body.get("width_px") is None:
+            raise field_error("width_px", "required with points")
+        if len(body["points"]) < 2:
+            raise field_error("points", "at least 2 points")
+        _check_uv(body["points"], image)
+        items.append((None, np.asarray(body["points"], float), float(body["width_px"])))
+    else:
+        stmt = select(Annotation).where(Annotation.image_id == image_id).order_by(Annotation.id)
+        if body.get("annotation_ids"):
+            stmt = stmt.where(Annotation.id.in_(body["annotation_ids"]))
+        rows = list(session.execute(stmt).scalars())
+        if body.get("annotation_ids") and len(rows) != len(set(body["annotation_ids"])):
+            raise field_error("annotation_ids", "some annotations are not in this image")
+        items = [(a.id, np.asarray(a.points, float), a.width_px) for a in rows]
+    corrector = get_corrector(runtime) if body.get("correction", "cnn") == "cnn" else None
+    pixels = decode_rgb(read_bytes(runtime.settings.images_dir, image.storage_key)) if corrector else None
+    out = []
+    for k, (ann_id, uv, width) in enumerate(items):
+        centrelines: list[np.ndarray] = []
+
+        def recording(img: np.ndarray, cl: np.ndarray, w: np.ndarray) -> Any:
+            result = corrector(img, cl, w)
+            centrelines.append(np.asarray(result[0], float))
+            return result
+
+        masks = label_image(image_shape=(image.height, image.width), intr=None, T_robot_camera=None,
+                            instances=[], annotations=[Annotation2D(id=k, uv=uv, width_px=width)],
+                            image=pixels, correct=recording if corrector else None)
+        line = centrelines[0] if centrelines else smooth_polyline(uv, spacing_px=1.0)
+        step = max(1, len(line) // 200)
+        entry: dict[str, Any] = {"annotation_id": ann_id, "points": line[::step].round(2).tolist(),
+                                 "rle": None, "score": None, "area": 0, "bbox": [0, 0, 0, 0]}
+        if masks:
+            rle = encode_rle(masks[0].mask)
+            entry.update(rle=rle, score=float(masks[0].score), area=rle_area(rle), bbox=rle_bbox(rle))
+        out.append(entry)
+    model = getattr(corrector, "model_name", None) if corrector else None
+    sha = getattr(corrector, "weights_sha256", None) if corrector else None
+    if body.get("save"):
+        for entry in out:
+            if entry["annotation_id"] is None or entry["rle"] is None:
+                continue
+            ann = session.get(Annotation, entry["annotation_id"])
+            session.execute(delete(Mask).where(Mask.annotation_id == ann.id, Mask.origin == "machine"))
+            session.add(Mask(project_id=project_id, image_id=image_id, source="annotation",
+                             annotation_id=ann.id, category=ann.category, origin="machine",
+                             rle=entry["rle"], area=entry["area"], bbox=entry["bbox"],
+                             score=entry["score"], correction="cnn" if corrector else "none",
+                             model=model, weights_sha256=sha))
+        session.commit()
+    return {"masks": out, "correction": "cnn" if corrector else "none", "model": model,
+            "weights_sha256": sha, "seconds": round(time.perf_counter() - t0, 4)}

@@ -1,0 +1,304 @@
+"""Planning use cases: simulate, predict, estimate, best action, perceive, and sessions."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from backend.auth import Principal
+from backend.errors import NotFound, field_error
+from backend.orm import PlanningSession, PlanningStep
+from backend.runtime import Runtime
+from backend.services.common import paginate
+from models.shapes import arc_length, resample_polyline, shape_error
+
+N_NODES = 16
+LENGTH_TOLERANCE = 0.10
+SIMULATOR_INFO = {"name": "mass-spring simulator (models.simulator)", "kind": "simulator",
+                  "weights_sha256": None}
+
+
+def planning_model(runtime: Runtime) -> tuple[Any, dict[str, Any]]:
+    """The process's planning model (neural when its weights load), loaded once."""
+    if "planning_model" not in runtime.cache:
+        from workers.planning.model import load_planning_model
+
+        model, info = load_planning_model("auto")
+        manifest = info.get("manifest") or {}
+        runtime.cache["planning_model"] = (model, {
+            "name": manifest.get("model_name", "dlolab-dynamics") if info["kind"] == "neural"
+            else SIMULATOR_INFO["name"],
+            "kind": info["kind"], "weights_sha256": manifest.get("weights_sha256")})
+    return runtime.cache["planning_model"]
+
+
+def neural_model(runtime: Runtime) -> tuple[Any, dict[str, Any]]:
+    """The neural model; 503-like error when no weights ship."""
+    model, info = planning_model(runtime)
+    if info["kind"] != "neural":
+        from backend.errors import ServiceError
+
+        class Unavailable(ServiceError):
+            status_code = 503
+
+        raise Unavailable("the neural DLO model has no shipped weights")
+    return model, info
+
+
+def checked_shape(points: list[list[float]], field: str, *, length: float | None = None) -> np.ndarray:
+    """A polyline (N >= 2, 2) m -> 16 nodes by equal arc length; 422 naming the field."""
+    for k, p in enumerate(points):
+        if len(p) != 2:
+            raise field_error(f"{field}.{k}", f"expected [x, y], got {len(p)} numbers")
+    P = np.asarray(points, dtype=np.float64)
+    if not np.isfinite(P).all():
+        raise field_error(field, "contains non-finite numbers")
+    L = float(arc_length(P))
+    if L <= 1e-6:
+        raise field_error(field, "has zero length")
+    if length is not None and abs(L - length) > LENGTH_TOLERANCE * length:
+        raise field_error(field, f"arc length {L:.4f} m differs from params.length {length:.4f} m "
+                          "by more than 10 %")
+    return resample_polyline(P, N_NODES)
+
+
+def checked_action(action: dict[str, Any], field: str = "action") -> dict[str, Any]:
+    """Contract bounds on an action: |(dx, dy)| <= 0.10 m, |dtheta| <= pi/4."""
+    dx, dy, dth = (float(action[k]) for k in ("dx", "dy", "dtheta"))
+    if not all(math.isfinite(v) for v in (dx, dy, dth)):
+        raise field_error(field, "dx, dy, dtheta must be finite")
+    if math.hypot(dx, dy) > 0.10 + 1e-12:
+        raise field_error(f"{field}.dx", f"displacement {math.hypot(dx, dy):.4f} m exceeds 0.10 m")
+    if abs(dth) > math.pi / 4 + 1e-12:
+        raise field_error(f"{field}.dtheta", f"|dtheta| = {abs(dth):.4f} rad exceeds pi/4")
+    return {"edge": int(action["edge"]), "dx": dx, "dy": dy, "dtheta": dth}
+
+
+def _params_vec(p: dict[str, Any]) -> np.ndarray:
+    return np.array([p["kd"], p["kb"], p["length"], p["mass"]], dtype=np.float64)
+
+
+def _one(model: Any, shape: np.ndarray, action: dict[str, Any], params: np.ndarray,
+         dtype: torch.dtype) -> np.ndarray:
+    with torch.no_grad():
+        out = model(torch.as_tensor(shape, dtype=dtype)[None], torch.tensor([action["edge"]]),
+                    torch.tensor([[action["dx"], action["dy"], action["dtheta"]]], dtype=dtype),
+                    torch.as_tensor(params, dtype=dtype)[None])
+    return out[0].detach().to(torch.float64).numpy()
+
+
+def simulate(body: dict[str, Any]) -> dict[str, Any]:
+    """The analytical model's result of one action."""
+    from models.simulator import simulate as sim
+
+    shape = checked_shape(body["shape"], "shape", length=body["params"]["length"])
+    action = checked_action(body["action"])
+    params = _params_vec(body["params"])
+    out = sim(torch.as_tensor(shape)[None], torch.tensor([action["edge"]]),
+              torch.tensor([[action["dx"], action["dy"], action["dtheta"]]], dtype=torch.float64),
+              torch.as_tensor(params)[None])
+    return {"shape": out[0].numpy().tolist(), "model": SIMULATOR_INFO}
+
+
+def predict(runtime: Runtime, body: dict[str, Any]) -> dict[str, Any]:
+    """The neural model's prediction of one action."""
+    shape = checked_shape(body["shape"], "shape", length=body["params"]["length"])
+    action = checked_action(body["action"])
+    model, info = neural_model(runtime)
+    out = _one(model, shape, action, _params_vec(body["params"]), torch.float32)
+    return {"shape": out.tolist(), "model": info}
+
+
+def _observations(body_obs: list[dict[str, Any]], length: float) -> list[tuple]:
+    obs = []
+    for k, o in enumerate(body_obs):
+        initial = checked_shape(o["initial"], f"observations.{k}.initial", length=length)
+        final = checked_shape(o["final"], f"observations.{k}.final", length=length)
+        a = checked_action(o["action"], f"observations.{k}.action")
+        obs.append((initial, a["edge"], np.array([a["dx"], a["dy"], a["dtheta"]]), final))
+    return obs
+
+
+def estimate(runtime: Runtime, body: dict[str, Any]) -> dict[str, Any]:
+    """kd, kb (kb/kd and its uncertainty) that explain the observations best."""
+    from workers.planning.estimation import estimate_params
+
+    obs = _observations(body["observations"], body["length"])
+    model, info = planning_model(runtime)
+    est = estimate_params(obs, length=body["length"], mass=body["mass"], model=model,
+                          method=body.get("method", "gradient"))
+    return {"kd": est.kd, "kb": est.kb, "ratio": est.ratio,
+            "ratio_uncertainty": est.ratio_uncertainty, "ratio_interval": list(est.ratio_interval),
+            "loss": est.loss, "loss_curve": est.loss_curve, "method": est.method,
+            "split_rule": est.split_rule, "seconds": est.seconds, "model": info}
+
+
+def best_action(runtime: Runtime, body: dict[str, Any]) -> dict[str, Any]:
+    """The valid action whose predicted result is closest to the target."""
+    from workers.planning.actions import best_action as search
+
+    t0 = time.perf_counter()
+    length = body["params"]["length"]
+    shape = checked_shape(body["shape"], "shape", length=length)
+    target = checked_shape(body["target"], "target", length=length)
+    model, info = planning_model(runtime)
+    ba = search(shape, target, _params_vec(body["params"]), model=model,
+                restarts=body.get("restarts", 4), steps=body.get("steps", 50),
+                horizon=body.get("horizon", 1), seed=body.get("seed", 0))
+    out = ba.as_dict()
+    out["grasp_before"] = dict(zip(("x", "y", "yaw"), ba.grasp_before, strict=True))
+    out["grasp_after"] = dict(zip(("x", "y", "yaw"), ba.grasp_after, strict=True))
+    out["sequence_error"] = None if math.isnan(ba.sequence_error) else ba.sequence_error
+    out["model"] = info
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+# --- perception ----------------------------------------------------------------------------------
+def _perceive_meta(meta: dict[str, Any]) -> tuple[dict[str, Any], np.ndarray, float, np.ndarray | None]:
+    from workers.labeling.geometry import Intrinsics, as_transform
+
+    try:
+        intr = Intrinsics.from_dict(meta["intrinsics"]).to_dict()
+    except ValueError as exc:
+        raise field_error("meta." + str(exc).split(": ")[0], str(exc).partition(": ")[2]) from exc
+    try:
+        T = as_transform(meta["T_robot_camera"], name="T_robot_camera")
+    except ValueError as exc:
+        raise field_error("meta.T_robot_camera", str(exc).partition(": ")[2]) from exc
+    prev = meta.get("previous")
+    previous = checked_shape(prev, "meta.previous") if prev is not None else None
+    return intr, T, float(meta.get("table_z", 0.0)), previous
+
+
+def perceive(mask: np.ndarray, meta: dict[str, Any], *, all_dlos: bool) -> dict[str, Any]:
+    """Mask -> line graph(s) on the table: 16 nodes and measured length."""
+    from workers.planning.perception import perceive_all, perceive_mask
+
+    intr, T, table_z, previous = _perceive_meta(meta)
+    if mask.shape != (intr["height"], intr["width"]):
+        raise field_error("file", f"mask is {mask.shape[1]}x{mask.shape[0]} but the intrinsics "
+                          f"say {intr['width']}x{intr['height']}")
+    kw = dict(intrinsics=intr, T_robot_camera=T, table_z=table_z, previous=previous)
+    try:
+        if all_dlos:
+            found = perceive_all(mask, **kw)
+            return {"dlos": [_perceived(p) for p in found]}
+        return _perceived(perceive_mask(mask, **kw))
+    except ValueError as exc:
+        raise field_error("file", str(exc)) from exc
+
+
+def perceive_points(points: np.ndarray, meta: dict[str, Any], *, all_dlos: bool) -> dict[str, Any]:
+    """Point cloud (robot frame) -> table plane removed -> the same perception path."""
+    from workers.planning.pointcloud import perceive_cloud
+
+    intr, T, _, previous = _perceive_meta(meta)
+    try:
+        found = perceive_cloud(points, intrinsics=intr, T_robot_camera=T, previous=previous,
+                               all_dlos=all_dlos)
+    except ValueError as exc:
+        raise field_error("file", str(exc)) from exc
+    if all_dlos:
+        return {"dlos": [_perceived(p) for p in found]}
+    return _perceived(found)
+
+
+def _perceived(p: Any) -> dict[str, Any]:
+    return {"shape": np.asarray(p.shape).tolist(), "length": float(p.length),
+            "width_px": float(p.width_px),
+            "dense_px": np.asarray(p.dense_px)[:: max(1, len(p.dense_px) // 400)].round(2).tolist()}
+
+
+# --- sessions ------------------------------------------------------------------------------------
+def create_session(session: Session, principal: Principal, runtime: Runtime, *,
+                   body: dict[str, Any]) -> PlanningSession:
+    """A planning session: the DLO, its parameters (given, estimated or mid) and a target."""
+    from workers.planning.targets import target_shape
+
+    length, mass = body["length"], body["mass"]
+    estimation: dict[str, Any] = {}
+    if body.get("observations"):
+        est = estimate(runtime, {"observations": body["observations"], "length": length,
+                                 "mass": mass, "method": "gradient"})
+        kd, kb, source = est["kd"], est["kb"], "estimated"
+        estimation = {k: est[k] for k in ("ratio", "ratio_uncertainty", "loss", "method",
+                                          "split_rule", "loss_curve")}
+    elif body.get("kd") is not None and body.get("kb") is not None:
+        kd, kb, source = body["kd"], body["kb"], "given"
+    else:
+        kd, kb, source = 15.0, 0.75, "mid"
+    target = body["target"]
+    if isinstance(target, str):
+        centre = body.get("target_centre") or [0.45, 0.0]
+        nodes = target_shape(target, length, centre=tuple(centre), angle=body.get("target_angle", 0.0))
+        kind = target
+    else:
+        nodes = checked_shape(target, "target", length=length)
+        kind = "custom"
+    row = PlanningSession(owner_id=principal.user_id, name=body.get("name", ""), length=length,
+                          mass=mass, kd=kd, kb=kb, params_source=source, estimation=estimation,
+                          target_kind=kind, target=np.asarray(nodes).tolist(),
+                          options={"horizon": body.get("horizon", 1)})
+    session.add(row)
+    session.commit()
+    return row
+
+
+def get_session(session: Session, principal: Principal, *, session_id: int) -> PlanningSession:
+    """A planning session of the caller (admins see all)."""
+    row = session.get(PlanningSession, session_id)
+    if row is None or (not principal.is_admin and row.owner_id != principal.user_id):
+        raise NotFound(f"planning session {session_id} not found")
+    return row
+
+
+def list_sessions(session: Session, principal: Principal, *, offset: int, limit: int) -> dict[str, Any]:
+    """The caller's planning sessions."""
+    stmt = select(PlanningSession).order_by(PlanningSession.id)
+    if not principal.is_admin:
+        stmt = stmt.where(PlanningSession.owner_id == principal.user_id)
+    return paginate(session, stmt, offset=offset, limit=limit)
+
+
+def post_observation(session: Session, principal: Principal, runtime: Runtime, *, session_id: int,
+                     body: dict[str, Any]) -> PlanningStep:
+    """Record an observed shape, and plan the next action toward the target."""
+    from workers.planning.actions import best_action as search
+
+    row = get_session(session, principal, session_id=session_id)
+    if principal.role == "viewer":
+        from backend.errors import Forbidden
+
+        raise Forbidden("viewers cannot change planning sessions")
+    observed = checked_shape(body["shape"], "shape", length=row.length)
+    target = np.asarray(row.target)
+    err = float(shape_error(observed, target))
+    index = len(row.steps)
+    step = PlanningStep(session_id=row.id, index=index, observed=observed.tolist(), error=err)
+    if body.get("plan", True):
+        model, info = planning_model(runtime)
+        ba = search(observed, target, np.array([row.kd, row.kb, row.length, row.mass]),
+                    model=model, horizon=int(row.options.get("horizon", 1)), seed=index)
+        step.action = ba.action
+        step.predicted = np.asarray(ba.predicted).tolist()
+        step.predicted_error = float(ba.predicted_error)
+        step.info = {"grasp_before": dict(zip(("x", "y", "yaw"), ba.grasp_before, strict=True)),
+                     "grasp_after": dict(zip(("x", "y", "yaw"), ba.grasp_after, strict=True)),
+                     "model": info}
+    session.add(step)
+    session.commit()
+    return step
+
+
+def delete_session(session: Session, principal: Principal, *, session_id: int) -> None:
+    """Delete a session with its steps."""
+    row = get_session(session, principal, session_id=session_id)
+    session.delete(row)
+    session.commit()

@@ -1,0 +1,737 @@
+// dlolab annotators' app: token login, projects, images, label jobs, 2D annotation with masks.
+import { api, download, fetchBlob, getToken, listAll, setToken, ApiError } from "./api.js";
+import { countsFromString, countsToString, decodeRle, paintRle } from "./rle.js";
+import { eventToImage, imageToCanvas } from "./geometry.js";
+
+const $ = (sel, root = document) => root.querySelector(sel);
+const view = $("#view");
+
+// Everything a view starts (timers, listeners, blob URLs) is undone when the route changes.
+let cleanups = [];
+let routeSeq = 0;
+const state = { me: null, projects: new Map(), images: new Map() };
+
+// Exposed for tests and the console.
+window.dlolab = { state, decodeRle, countsFromString, countsToString };
+
+// ---------------------------------------------------------------------------------- messages
+/** Show an error (ApiError, Error or text) in the banner; 401 sends the user to sign in. */
+function showError(err) {
+  const text = err instanceof Error ? err.message : String(err);
+  $("#banner-text").textContent = text;
+  $("#banner").hidden = false;
+  console.error(err);
+  if (err instanceof ApiError && err.status === 401 && !$("#login-form")) {
+    state.me = null;
+    renderAuth();
+    renderLogin();
+  }
+}
+
+function clearError() {
+  $("#banner").hidden = true;
+  $("#banner-text").textContent = "";
+}
+
+let toastTimer = null;
+function toast(text) {
+  const el = $("#toast");
+  el.textContent = text;
+  el.hidden = false;
+  clearTimeout(toastTimer);
+  toastTimer = setTimeout(() => { el.hidden = true; }, 2500);
+}
+
+/** Run an async UI action: errors go to the banner, the button is disabled meanwhile. */
+async function guarded(fn, button) {
+  if (button) button.disabled = true;
+  try {
+    return await fn();
+  } catch (err) {
+    showError(err);
+    return undefined;
+  } finally {
+    if (button) button.disabled = false;
+  }
+}
+
+window.addEventListener("unhandledrejection", (ev) => showError(ev.reason));
+$("#banner-close").addEventListener("click", clearError);
+
+// ---------------------------------------------------------------------------------- helpers
+function el(tag, attrs = {}, ...children) {
+  const node = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === "class") node.className = v;
+    else if (k === "dataset") Object.assign(node.dataset, v);
+    else if (k.startsWith("on")) node.addEventListener(k.slice(2), v);
+    else if (v !== undefined && v !== null && v !== false) node.setAttribute(k, v === true ? "" : v);
+  }
+  for (const c of children) if (c !== null && c !== undefined) node.append(c);
+  return node;
+}
+
+function mount(tplId) {
+  view.replaceChildren($(tplId).content.cloneNode(true));
+}
+
+function crumbs(items) {
+  const nav = $("#crumbs");
+  nav.replaceChildren();
+  items.forEach(([label, href], i) => {
+    if (i) nav.append(el("span", { class: "sep" }, "/"));
+    nav.append(href ? el("a", { href }, label) : el("span", {}, label));
+  });
+}
+
+/** A distinct colour for index i: [r, g, b] 0..255. */
+function colour(i) {
+  const h = ((i * 137.508) % 360) / 360;
+  const s = 0.8;
+  const l = 0.52;
+  const f = (n) => {
+    const k = (n + h * 12) % 12;
+    const a = s * Math.min(l, 1 - l);
+    return Math.round(255 * (l - a * Math.max(-1, Math.min(k - 3, 9 - k, 1))));
+  };
+  return [f(0), f(8), f(4)];
+}
+const css = (rgb, a = 1) => `rgba(${rgb[0]},${rgb[1]},${rgb[2]},${a})`;
+
+function viewerUrl() {
+  const q = new URLSearchParams(location.search).get("viewer");
+  if (q) {
+    if (/^\d+$/.test(q)) return `${location.protocol}//${location.hostname}:${q}/`;
+    return q;
+  }
+  return `${location.protocol}//${location.hostname || "127.0.0.1"}:8080/`;
+}
+$("#viewer-link").href = viewerUrl();
+
+// ---------------------------------------------------------------------------------- auth
+function renderAuth() {
+  const who = $("#whoami");
+  if (state.me) {
+    who.textContent = `${state.me.name} · ${state.me.role}`;
+    who.hidden = false;
+    $("#logout").hidden = false;
+  } else {
+    who.hidden = true;
+    $("#logout").hidden = true;
+  }
+}
+
+$("#logout").addEventListener("click", () => {
+  setToken("");
+  state.me = null;
+  renderAuth();
+  location.hash = "#/";
+  route();
+});
+
+function renderLogin() {
+  runCleanups();
+  crumbs([["Sign in"]]);
+  mount("#tpl-login");
+  const input = $("#token-input");
+  input.focus();
+  $("#login-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const token = input.value.trim();
+    if (!token) return;
+    await guarded(async () => {
+      const me = await api("/users/me", { token });
+      setToken(token);
+      state.me = me;
+      clearError();
+      renderAuth();
+      toast(`Signed in as ${me.name}`);
+      if (location.hash === "#/login" || !location.hash) location.hash = "#/";
+      route();
+    }, $("#login-btn"));
+  });
+}
+
+// ---------------------------------------------------------------------------------- router
+function runCleanups() {
+  for (const fn of cleanups.splice(0)) {
+    try { fn(); } catch (err) { console.error(err); }
+  }
+}
+
+async function route() {
+  const seq = ++routeSeq;
+  runCleanups();
+  if (!getToken()) {
+    renderLogin();
+    return;
+  }
+  if (!state.me) {
+    try {
+      state.me = await api("/users/me");
+      renderAuth();
+    } catch (err) {
+      if (err instanceof ApiError && err.status === 401) setToken("");
+      showError(err);
+      renderLogin();
+      return;
+    }
+  }
+  if (seq !== routeSeq) return;
+  const hash = location.hash || "#/";
+  let m;
+  if ((m = /^#\/p\/(\d+)\/i\/(\d+)$/.exec(hash))) return renderImage(+m[1], +m[2], seq);
+  if ((m = /^#\/p\/(\d+)$/.exec(hash))) return renderProject(+m[1], seq);
+  return renderProjects(seq);
+}
+window.addEventListener("hashchange", route);
+
+// ---------------------------------------------------------------------------------- projects
+async function renderProjects(seq) {
+  crumbs([["Projects"]]);
+  mount("#tpl-projects");
+  const list = $("#project-list");
+  const load = async () => {
+    const projects = await listAll("/projects");
+    if (seq !== routeSeq) return;
+    list.replaceChildren();
+    for (const p of projects) {
+      state.projects.set(p.id, p);
+      list.append(el("li", { class: "project-item", dataset: { id: p.id } },
+        el("a", { href: `#/p/${p.id}`, class: "project-link" }, p.name),
+        el("span", { class: "tags" }, ...p.categories.map((c) => el("span", { class: "tag" }, c))),
+        el("span", { class: "muted small" }, p.description || ""),
+      ));
+    }
+    $("#project-empty").hidden = projects.length > 0;
+  };
+  $("#project-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const name = $("#project-name").value.trim();
+    const categories = $("#project-categories").value.split(",").map((s) => s.trim()).filter(Boolean);
+    const description = $("#project-description").value.trim();
+    await guarded(async () => {
+      const body = { name, description };
+      if (categories.length) body.categories = categories;
+      const p = await api("/projects", { method: "POST", json: body });
+      toast(`Project “${p.name}” created`);
+      location.hash = `#/p/${p.id}`;
+    }, $("#project-create"));
+  });
+  await guarded(load);
+}
+
+async function getProject(pid) {
+  const p = await api(`/projects/${pid}`);
+  state.projects.set(pid, p);
+  return p;
+}
+
+// ---------------------------------------------------------------------------------- project
+async function renderProject(pid, seq) {
+  mount("#tpl-project");
+  crumbs([["Projects", "#/"], [`project ${pid}`]]);
+  const blobUrls = [];
+  let alive = true;
+  let pollTimer = null;
+  cleanups.push(() => {
+    alive = false;
+    clearTimeout(pollTimer);
+    blobUrls.forEach((u) => URL.revokeObjectURL(u));
+  });
+
+  const project = await guarded(() => getProject(pid));
+  if (!project || seq !== routeSeq) return;
+  $("#project-title").textContent = project.name;
+  crumbs([["Projects", "#/"], [project.name]]);
+
+  async function loadStats(images) {
+    const [anns, inst] = await Promise.all([
+      listAll(`/projects/${pid}/annotations`),
+      api(`/projects/${pid}/instances?limit=1`),
+    ]);
+    const perImage = new Map();
+    for (const a of anns) perImage.set(a.image_id, (perImage.get(a.image_id) || 0) + 1);
+    const stats = $("#project-stats");
+    stats.replaceChildren(
+      el("span", { class: "stat", id: "stat-images" }, el("b", {}, String(images.length)), " images"),
+      el("span", { class: "stat", id: "stat-instances" }, el("b", {}, String(inst.total)), " 3D instances"),
+      el("span", { class: "stat", id: "stat-annotations" }, el("b", {}, String(anns.length)), " 2D annotations"),
+      el("span", { class: "tags" }, ...project.categories.map((c) => el("span", { class: "tag" }, c))),
+    );
+    return perImage;
+  }
+
+  async function loadImages() {
+    const images = await listAll(`/projects/${pid}/images`);
+    if (!alive) return;
+    state.images.set(pid, images);
+    const perImage = await loadStats(images);
+    if (!alive) return;
+    const grid = $("#image-grid");
+    grid.replaceChildren();
+    $("#image-empty").hidden = images.length > 0;
+    const thumbs = [];
+    for (const im of images) {
+      const img = el("img", { alt: im.file_name, loading: "lazy" });
+      const n = perImage.get(im.id) || 0;
+      grid.append(el("a", { class: "thumb", href: `#/p/${pid}/i/${im.id}`, dataset: { id: im.id } },
+        el("div", { class: "thumb-img" }, img),
+        el("div", { class: "thumb-meta" },
+          el("span", { class: "thumb-name", title: im.file_name }, im.file_name),
+          el("span", { class: "muted small" }, `${im.width}×${im.height} · ${n} annotation${n === 1 ? "" : "s"}`,
+            im.camera_id ? " · posed" : ""),
+        )));
+      thumbs.push([im, img]);
+    }
+    // Thumbnails need the Authorization header: fetch as blobs, a few at a time.
+    let next = 0;
+    const worker = async () => {
+      while (alive && next < thumbs.length) {
+        const [im, img] = thumbs[next++];
+        try {
+          const { blob } = await fetchBlob(`/projects/${pid}/images/${im.id}/file`);
+          if (!alive) return;
+          const url = URL.createObjectURL(blob);
+          blobUrls.push(url);
+          img.src = url;
+        } catch (err) {
+          showError(err);
+        }
+      }
+    };
+    await Promise.all([worker(), worker(), worker(), worker()]);
+  }
+
+  // upload
+  $("#upload-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const files = [...$("#upload-files").files];
+    const meta = $("#upload-meta").value.trim();
+    if (meta) {
+      try { JSON.parse(meta); } catch (err) { showError(`meta is not valid JSON: ${err.message}`); return; }
+    }
+    const status = $("#upload-status");
+    await guarded(async () => {
+      let done = 0;
+      for (const f of files) {
+        status.textContent = `Uploading ${f.name} (${done + 1}/${files.length})…`;
+        const form = new FormData();
+        form.append("file", f, f.name);
+        if (meta) form.append("meta", meta);
+        await api(`/projects/${pid}/images`, { method: "POST", form });
+        done += 1;
+      }
+      status.textContent = `Uploaded ${done} image${done === 1 ? "" : "s"}.`;
+      $("#upload-files").value = "";
+      toast(status.textContent);
+      await loadImages();
+    }, $("#upload-btn")).finally(() => {
+      if (status.textContent.startsWith("Uploading")) status.textContent = "Upload stopped.";
+    });
+  });
+
+  // jobs
+  function showJob(job) {
+    const box = $("#job-box");
+    box.hidden = false;
+    box.dataset.status = job.status;
+    box.dataset.jobId = job.id;
+    const pct = Math.round((job.status === "succeeded" ? 1 : job.progress || 0) * 100);
+    const bar = $("#job-bar");
+    bar.style.width = `${pct}%`;
+    bar.className = `progress-bar ${job.status}`;
+    bar.setAttribute("aria-valuenow", String(pct));
+    const pill = $("#job-status");
+    pill.textContent = job.status;
+    pill.className = `pill ${job.status}`;
+    $("#job-progress").textContent = `${pct}%`;
+    $("#job-message").textContent = `job ${job.id}${job.message ? " · " + job.message : ""}`;
+    const errBox = $("#job-error");
+    errBox.hidden = !job.error;
+    errBox.textContent = job.error || "";
+  }
+
+  async function poll(jobId) {
+    clearTimeout(pollTimer);
+    if (!alive) return;
+    let job;
+    try {
+      job = await api(`/jobs/${jobId}`);
+    } catch (err) {
+      showError(err);
+      return;
+    }
+    if (!alive) return;
+    showJob(job);
+    if (job.status === "queued" || job.status === "running") {
+      pollTimer = setTimeout(() => poll(jobId), 500);
+    } else {
+      if (job.status === "failed") showError(`Label job ${job.id} failed: ${job.error || "no error text"}`);
+      else if (job.status === "succeeded") toast(`Label job ${job.id} done`);
+      await guarded(loadJobs);
+      await guarded(loadImages);
+    }
+  }
+
+  async function loadJobs() {
+    const page = await api(`/projects/${pid}/jobs?limit=5`);
+    if (!alive) return page;
+    const list = $("#job-list");
+    list.replaceChildren();
+    for (const j of page.items) {
+      list.append(el("li", {},
+        el("span", { class: `pill ${j.status}` }, j.status),
+        ` #${j.id} ${j.kind}`,
+        el("span", { class: "muted small" }, ` ${j.params?.correction ? "· " + j.params.correction : ""} ${new Date(j.created_at).toLocaleString()}`),
+        j.error ? el("div", { class: "error-text small" }, j.error) : null,
+      ));
+    }
+    if (!page.items.length) list.append(el("li", { class: "muted small" }, "No jobs yet."));
+    return page;
+  }
+
+  $("#job-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    await guarded(async () => {
+      const job = await api(`/projects/${pid}/jobs`, {
+        method: "POST", json: { kind: "label", correction: $("#job-correction").value } });
+      showJob({ progress: 0, ...job });
+      await loadJobs();
+      poll(job.id);
+    }, $("#job-run"));
+  });
+
+  $("#export-coco").addEventListener("click", (ev) => guarded(async () => {
+    const name = await download(`/projects/${pid}/export/coco`, `project_${pid}_coco.json`);
+    toast(`Downloaded ${name}`);
+  }, ev.currentTarget));
+  $("#export-zip").addEventListener("click", (ev) => guarded(async () => {
+    const name = await download(`/projects/${pid}/export/zip`, `project_${pid}.zip`);
+    toast(`Downloaded ${name}`);
+  }, ev.currentTarget));
+
+  await guarded(async () => {
+    const page = await loadJobs();
+    const active = page.items.find((j) => j.status === "queued" || j.status === "running");
+    if (active) { showJob(active); poll(active.id); }
+  });
+  await guarded(loadImages);
+}
+
+// ---------------------------------------------------------------------------------- image view
+async function renderImage(pid, iid, seq) {
+  mount("#tpl-image");
+  crumbs([["Projects", "#/"], [`project ${pid}`, `#/p/${pid}`], [`image ${iid}`]]);
+  let alive = true;
+  let imgUrl = null;
+  const onKey = (ev) => keydown(ev);
+  document.addEventListener("keydown", onKey);
+  cleanups.push(() => {
+    alive = false;
+    document.removeEventListener("keydown", onKey);
+    if (imgUrl) URL.revokeObjectURL(imgUrl);
+  });
+
+  const canvas = $("#canvas");
+  const ctx = canvas.getContext("2d");
+  const s = {
+    project: null, image: null, img: null, masks: [], annotations: [], points: [],
+    correction: null, maskLayer: null, correctionLayer: null,
+  };
+  state.imageView = s;
+
+  const loaded = await guarded(async () => {
+    const [project, image, images] = await Promise.all([
+      getProject(pid),
+      api(`/projects/${pid}/images/${iid}`),
+      state.images.get(pid) ? Promise.resolve(state.images.get(pid)) : listAll(`/projects/${pid}/images`),
+    ]);
+    state.images.set(pid, images);
+    s.project = project;
+    s.image = image;
+    const { blob } = await fetchBlob(`/projects/${pid}/images/${iid}/file`);
+    imgUrl = URL.createObjectURL(blob);
+    s.img = await new Promise((resolve, reject) => {
+      const im = new Image();
+      im.onload = () => resolve(im);
+      im.onerror = () => reject(new Error("the image file could not be decoded by the browser"));
+      im.src = imgUrl;
+    });
+    return images;
+  });
+  if (!loaded || !alive || seq !== routeSeq) return;
+  const images = loaded;
+
+  crumbs([["Projects", "#/"], [s.project.name, `#/p/${pid}`], [s.image.file_name]]);
+  $("#image-title").textContent = `${s.image.file_name}`;
+  const idx = images.findIndex((im) => im.id === iid);
+  const prev = images[idx - 1];
+  const next = images[idx + 1];
+  const prevA = $("#prev-image");
+  const nextA = $("#next-image");
+  if (prev) prevA.href = `#/p/${pid}/i/${prev.id}`; else prevA.classList.add("disabled");
+  if (next) nextA.href = `#/p/${pid}/i/${next.id}`; else nextA.classList.add("disabled");
+
+  canvas.width = s.image.width;
+  canvas.height = s.image.height;
+  canvas.dataset.width = s.image.width;
+  canvas.dataset.height = s.image.height;
+
+  const cat = $("#category");
+  for (const c of s.project.categories) cat.append(el("option", { value: c }, c));
+
+  // controls
+  const widthInput = $("#width");
+  const opacity = $("#opacity");
+  widthInput.addEventListener("input", () => { $("#width-value").textContent = widthInput.value; draw(); });
+  opacity.addEventListener("input", () => { $("#opacity-value").textContent = opacity.value; draw(); });
+  for (const id of ["#show-masks", "#show-annotations", "#show-correction"]) $(id).addEventListener("change", draw);
+  $("#save-annotation").addEventListener("click", (ev) => saveAnnotation(ev.currentTarget));
+  $("#undo-point").addEventListener("click", undoPoint);
+  $("#clear-points").addEventListener("click", clearPoints);
+  $("#correct").addEventListener("click", (ev) => correct(ev.currentTarget));
+
+  canvas.addEventListener("click", (ev) => {
+    const [u, v] = eventToImage(canvas, ev.clientX, ev.clientY);
+    s.points.push([round2(u), round2(v)]);
+    updatePoints();
+  });
+  canvas.addEventListener("mousemove", (ev) => {
+    const [u, v] = eventToImage(canvas, ev.clientX, ev.clientY);
+    $("#cursor-info").textContent = `u ${u.toFixed(1)}, v ${v.toFixed(1)} px · ${s.points.length} points · Enter saves, Backspace removes the last point, Esc clears`;
+  });
+
+  function keydown(ev) {
+    const t = ev.target;
+    const typing = t instanceof HTMLTextAreaElement || t.isContentEditable ||
+      (t instanceof HTMLInputElement && !["range", "checkbox", "radio", "button"].includes(t.type)) ||
+      t instanceof HTMLSelectElement;
+    if (typing) return;
+    if (ev.key === "Enter") { ev.preventDefault(); saveAnnotation($("#save-annotation")); }
+    else if (ev.key === "Backspace") { ev.preventDefault(); undoPoint(); }
+    else if (ev.key === "Escape") { ev.preventDefault(); clearPoints(); }
+  }
+
+  function undoPoint() { s.points.pop(); updatePoints(); }
+  function clearPoints() { s.points = []; s.correction = null; s.correctionLayer = null; $("#correct-info").textContent = ""; updatePoints(); }
+  function updatePoints() {
+    $("#point-count").textContent = String(s.points.length);
+    canvas.dataset.points = String(s.points.length);
+    draw();
+  }
+
+  async function saveAnnotation(button) {
+    if (s.points.length < 2) { showError("An annotation needs at least 2 points: click along the DLO first."); return; }
+    await guarded(async () => {
+      const body = { category: cat.value, width_px: Number(widthInput.value), points: s.points };
+      const res = await api(`/projects/${pid}/images/${iid}/annotations`, { method: "POST", json: body });
+      toast(`Annotation ${res.id} saved`);
+      clearError();
+      clearPoints();
+      await loadAnnotations();
+    }, button);
+  }
+
+  async function correct(button) {
+    if (s.points.length < 2) { showError("Correct needs at least 2 points: click along the DLO first."); return; }
+    await guarded(async () => {
+      $("#correct-info").textContent = "Correcting…";
+      const res = await api(`/projects/${pid}/images/${iid}/correct`, {
+        method: "POST",
+        json: { points: s.points, width_px: Number(widthInput.value), correction: $("#correct-method").value },
+      });
+      s.correction = res;
+      s.correctionLayer = buildLayer(res.masks || [], () => CORRECTION_RGB);
+      const info = $("#correct-info");
+      info.replaceChildren(
+        `${(res.masks || []).length} mask(s) · model ${res.model || "none"}`,
+        res.weights_sha256 ? ` · ${res.weights_sha256.slice(0, 10)}…` : "",
+        typeof res.seconds === "number" ? ` · ${res.seconds.toFixed(2)} s` : "",
+        ...(res.masks || []).map((m) => ` · score ${m.score == null ? "–" : Number(m.score).toFixed(2)}, area ${m.area}`),
+      );
+      const first = (res.masks || [])[0];
+      if (first?.points?.length >= 2) {
+        info.append(" ", el("button", { class: "btn small", type: "button", id: "adopt-correction",
+          onclick: () => { s.points = first.points.map((p) => [round2(p[0]), round2(p[1])]); updatePoints(); } },
+        "Use corrected points"));
+      }
+      canvas.dataset.correction = String((res.masks || []).length);
+      draw();
+    }, button).finally(() => {
+      if ($("#correct-info").textContent === "Correcting…") $("#correct-info").textContent = "";
+    });
+  }
+
+  function keyOf(m) {
+    return m.annotation_id != null ? `a${m.annotation_id}` : m.instance_id != null ? `i${m.instance_id}` : `m${m.id}`;
+  }
+  const colourIndex = new Map();
+  function colourFor(key) {
+    if (!colourIndex.has(key)) colourIndex.set(key, colourIndex.size);
+    return colour(colourIndex.get(key));
+  }
+
+  function buildLayer(masks, pick) {
+    const { width: w, height: h } = s.image;
+    const layer = document.createElement("canvas");
+    layer.width = w;
+    layer.height = h;
+    const lctx = layer.getContext("2d");
+    const data = lctx.createImageData(w, h);
+    for (const m of masks) {
+      if (!m.rle) continue;
+      try {
+        paintRle(data, m.rle, pick(m));
+      } catch (err) {
+        showError(`mask ${m.id ?? ""} could not be drawn: ${err.message}`);
+      }
+    }
+    lctx.putImageData(data, 0, 0);
+    return layer;
+  }
+
+  async function loadMasks() {
+    const masks = await api(`/projects/${pid}/images/${iid}/masks`);
+    if (!alive) return;
+    // A person's edit wins over the machine's mask of the same DLO.
+    const human = new Set(masks.filter((m) => m.origin === "human").map(keyOf));
+    s.masks = masks.filter((m) => m.origin === "human" || !human.has(keyOf(m)));
+    s.maskLayer = buildLayer(s.masks, (m) => colourFor(keyOf(m)));
+    canvas.dataset.masks = String(s.masks.length);
+    const list = $("#mask-list");
+    list.replaceChildren();
+    for (const m of masks) {
+      const rgb = colourFor(keyOf(m));
+      list.append(el("li", { dataset: { id: m.id } },
+        el("span", { class: "swatch", style: `background:${css(rgb)}` }),
+        el("span", {}, `${m.category} · ${m.source} ${m.instance_id ?? m.annotation_id ?? ""}`),
+        el("span", { class: "muted small" }, ` ${m.origin}${m.score != null ? " · " + Number(m.score).toFixed(2) : ""} · ${m.area} px${m.model ? " · " + m.model : ""}`),
+        el("button", { class: "btn danger small", type: "button", title: "Delete this mask",
+          onclick: (ev) => guarded(async () => {
+            await api(`/projects/${pid}/masks/${m.id}`, { method: "DELETE" });
+            toast(`Mask ${m.id} deleted`);
+            await loadMasks();
+          }, ev.currentTarget) }, "×"),
+      ));
+    }
+    $("#mask-empty").hidden = masks.length > 0;
+    draw();
+  }
+
+  async function loadAnnotations() {
+    const anns = await listAll(`/projects/${pid}/images/${iid}/annotations`);
+    if (!alive) return;
+    s.annotations = anns;
+    const list = $("#annotation-list");
+    list.replaceChildren();
+    for (const a of anns) {
+      const rgb = colourFor(`a${a.id}`);
+      list.append(el("li", { class: "annotation-item", dataset: { id: a.id } },
+        el("span", { class: "swatch", style: `background:${css(rgb)}` }),
+        el("span", {}, `#${a.id} ${a.category}`),
+        el("span", { class: "muted small" }, ` ${a.points.length} pts · ${a.width_px} px`),
+        el("button", { class: "btn danger small delete-annotation", type: "button", title: "Delete this annotation and its masks",
+          onclick: (ev) => guarded(async () => {
+            await api(`/projects/${pid}/annotations/${a.id}`, { method: "DELETE" });
+            toast(`Annotation ${a.id} deleted`);
+            await Promise.all([loadAnnotations(), loadMasks()]);
+          }, ev.currentTarget) }, "Delete"),
+      ));
+    }
+    $("#annotation-empty").hidden = anns.length > 0;
+    canvas.dataset.annotations = String(anns.length);
+    draw();
+  }
+
+  function polyline(points, { stroke, lineWidth }) {
+    if (points.length < 1) return;
+    ctx.beginPath();
+    points.forEach(([u, v], i) => {
+      const [x, y] = imageToCanvas(u, v);
+      if (i) ctx.lineTo(x, y); else ctx.moveTo(x, y);
+    });
+    ctx.strokeStyle = stroke;
+    ctx.lineWidth = lineWidth;
+    ctx.lineJoin = "round";
+    ctx.lineCap = "round";
+    ctx.stroke();
+  }
+
+  function dots(points, { fill, r, outline }) {
+    for (const [u, v] of points) {
+      const [x, y] = imageToCanvas(u, v);
+      ctx.beginPath();
+      ctx.arc(x, y, r, 0, Math.PI * 2);
+      ctx.fillStyle = fill;
+      ctx.fill();
+      ctx.lineWidth = r / 2.5;
+      ctx.strokeStyle = outline;
+      ctx.stroke();
+    }
+  }
+
+  function draw() {
+    if (!s.img) return;
+    // Screen-constant sizes: one CSS pixel in canvas pixels.
+    const px = canvas.width / Math.max(1, canvas.clientWidth);
+    ctx.save();
+    ctx.globalAlpha = 1;
+    ctx.clearRect(0, 0, canvas.width, canvas.height);
+    ctx.imageSmoothingEnabled = false;
+    ctx.drawImage(s.img, 0, 0);
+    const alpha = Number(opacity.value) / 100;
+    if ($("#show-masks").checked && s.maskLayer) {
+      ctx.globalAlpha = alpha;
+      ctx.drawImage(s.maskLayer, 0, 0);
+      ctx.globalAlpha = 1;
+    }
+    if ($("#show-annotations").checked) {
+      for (const a of s.annotations) {
+        const rgb = colourFor(`a${a.id}`);
+        polyline(a.points, { stroke: css(rgb, 0.9), lineWidth: 2 * px });
+        dots(a.points, { fill: css(rgb), r: 2.5 * px, outline: "white" });
+      }
+    }
+    const showCorrection = $("#show-correction").checked && s.correction;
+    if (showCorrection && s.correctionLayer) {
+      ctx.globalAlpha = Math.max(0.25, alpha);
+      ctx.drawImage(s.correctionLayer, 0, 0);
+      ctx.globalAlpha = 1;
+    }
+    if (s.points.length) {
+      // The band shows the width the mask will have; hidden under a correction preview.
+      const w = Number(widthInput.value);
+      if (!showCorrection) polyline(s.points, { stroke: "rgba(255, 196, 0, 0.35)", lineWidth: w });
+      polyline(s.points, { stroke: "#ffc400", lineWidth: 1.5 * px });
+      dots(s.points, { fill: "#ff3d00", r: 4 * px, outline: "white" });
+    }
+    if (showCorrection) {
+      for (const m of s.correction.masks || []) {
+        if (m.points?.length) {
+          polyline(m.points, { stroke: "rgba(0,0,0,0.55)", lineWidth: 4 * px });
+          polyline(m.points, { stroke: css(CORRECTION_RGB), lineWidth: 2 * px });
+        }
+      }
+    }
+    ctx.restore();
+    canvas.dataset.drawn = String(Number(canvas.dataset.drawn || 0) + 1);
+  }
+
+  const onResize = () => draw();
+  window.addEventListener("resize", onResize);
+  cleanups.push(() => window.removeEventListener("resize", onResize));
+
+  draw();
+  await guarded(() => Promise.all([loadAnnotations(), loadMasks()]));
+  canvas.dataset.ready = "1";
+  canvas.focus({ preventScroll: true });
+}
+
+const CORRECTION_RGB = [0, 200, 255];
+
+function round2(x) {
+  return Math.round(x * 100) / 100;
+}
+
+route();

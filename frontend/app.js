@@ -303,10 +303,22 @@ async function renderProject(pid, seq) {
     await Promise.all([worker(), worker(), worker(), worker()]);
   }
 
-  // upload
-  $("#upload-form").addEventListener("submit", async (ev) => {
+  // upload (the file input, or files dropped on the upload card)
+  const uploadForm = $("#upload-form");
+  uploadForm.addEventListener("dragover", (ev) => { ev.preventDefault(); uploadForm.classList.add("drop"); });
+  uploadForm.addEventListener("dragleave", () => uploadForm.classList.remove("drop"));
+  uploadForm.addEventListener("drop", (ev) => {
     ev.preventDefault();
-    const files = [...$("#upload-files").files];
+    uploadForm.classList.remove("drop");
+    const files = [...ev.dataTransfer.files].filter((f) => /^image\/(png|jpeg)$/.test(f.type));
+    if (!files.length) { showError("Drop PNG or JPEG files to upload them."); return; }
+    upload(files);
+  });
+  uploadForm.addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    upload([...$("#upload-files").files]);
+  });
+  async function upload(files) {
     const meta = $("#upload-meta").value.trim();
     if (meta) {
       try { JSON.parse(meta); } catch (err) { showError(`meta is not valid JSON: ${err.message}`); return; }
@@ -329,7 +341,7 @@ async function renderProject(pid, seq) {
     }, $("#upload-btn")).finally(() => {
       if (status.textContent.startsWith("Uploading")) status.textContent = "Upload stopped.";
     });
-  });
+  }
 
   // jobs
   function showJob(job) {
@@ -718,10 +730,20 @@ async function renderImage(pid, iid, seq) {
     canvas.dataset.drawn = String(Number(canvas.dataset.drawn || 0) + 1);
   }
 
-  const onResize = () => draw();
+  // Fit the canvas into the stage and the window height, keeping the aspect ratio.
+  function fit() {
+    const wrap = canvas.parentElement;
+    const maxW = wrap.clientWidth;
+    const maxH = Math.max(240, window.innerHeight - 150);
+    const scale = Math.min(maxW / canvas.width, maxH / canvas.height);
+    canvas.style.width = `${Math.floor(canvas.width * scale)}px`;
+    canvas.style.height = `${Math.floor(canvas.height * scale)}px`;
+  }
+  const onResize = () => { fit(); draw(); };
   window.addEventListener("resize", onResize);
   cleanups.push(() => window.removeEventListener("resize", onResize));
 
+  fit();
   draw();
   await guarded(() => Promise.all([loadAnnotations(), loadMasks()]));
   canvas.dataset.ready = "1";

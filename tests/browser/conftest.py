@@ -20,8 +20,9 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 ADMIN = "browser-admin-token"
 CHROMIUM = os.environ.get("DLOLAB_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu",
+                 "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run"]
 
 
 @dataclass
@@ -51,7 +52,8 @@ def _free_port() -> int:
 
 
 def _env(settings: Any) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("DLOLAB_") and k != "DATABASE_URL"}
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith("DLOLAB_") and k != "DATABASE_URL"}
     env.update({
         "DLOLAB_DATA_DIR": str(settings.data_dir),
         "DLOLAB_ADMIN_TOKEN": ADMIN,

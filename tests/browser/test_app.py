@@ -40,7 +40,8 @@ def _login(page: Any, url: str, token: str) -> None:
 def _click_image(page: Any, u: float, v: float) -> None:
     """Click the canvas at image pixel (u, v) (centre of the top-left pixel = (0, 0))."""
     box = page.locator("#canvas").bounding_box()
-    page.mouse.click(box["x"] + (u + 0.5) * box["width"] / W, box["y"] + (v + 0.5) * box["height"] / H)
+    page.mouse.click(box["x"] + (u + 0.5) * box["width"] / W,
+                     box["y"] + (v + 0.5) * box["height"] / H)
 
 
 def _new_project(page: Any, name: str, categories: str = "cable, rope") -> int:
@@ -90,7 +91,7 @@ def test_login_errors_and_validation_banner(page: Any, server: Any) -> None:
 
 
 def test_rle_decoder_matches_pycocotools(page: Any, server: Any) -> None:
-    """The page's COCO compressed-RLE decoder gives pycocotools' masks (and its encoder the strings)."""
+    """The page's compressed-RLE decoder gives pycocotools' masks, its encoder the same strings."""
     page.goto(server.url + "/")
     rng = np.random.default_rng(3)
     cases = []
@@ -104,7 +105,8 @@ def test_rle_decoder_matches_pycocotools(page: Any, server: Any) -> None:
     rles = []
     for m in cases:
         rle = mask_utils.encode(np.asfortranarray(m))
-        rles.append({"size": [int(x) for x in rle["size"]], "counts": rle["counts"].decode("ascii")})
+        rles.append({"size": [int(x) for x in rle["size"]],
+                     "counts": rle["counts"].decode("ascii")})
     out = page.evaluate("""async (rles) => {
         const rle = await import('/rle.js');
         return rles.map((r) => ({
@@ -116,8 +118,23 @@ def test_rle_decoder_matches_pycocotools(page: Any, server: Any) -> None:
     for m, rle, got in zip(cases, rles, out, strict=True):
         expected = mask_utils.decode({"size": rle["size"], "counts": rle["counts"].encode()})
         np.testing.assert_array_equal(np.array(got["mask"], np.uint8).reshape(m.shape), expected)
-        np.testing.assert_array_equal(np.array(got["colmajor"], np.uint8), expected.ravel(order="F"))
+        np.testing.assert_array_equal(np.array(got["colmajor"], np.uint8),
+                                      expected.ravel(order="F"))
         assert got["again"] == rle["counts"]
+
+
+def test_display_to_image_mapping(page: Any, server: Any) -> None:
+    """Display positions map to stored-image pixels with the top-left pixel centre at (0, 0)."""
+    page.goto(server.url + "/")
+    got = page.evaluate("""async () => {
+        const g = await import('/geometry.js');
+        // a 100x50 image shown at 400x200 CSS px (4x) and at 25x12.5 (1/4x)
+        const f = g.displayToImage;
+        return [f(2, 2, 400, 200, 100, 50), f(0, 0, 400, 200, 100, 50),
+                f(398, 198, 400, 200, 100, 50), f(12.5, 6.25, 25, 12.5, 100, 50),
+                g.imageToCanvas(0, 0)];
+    }""")
+    np.testing.assert_allclose(got, [[0, 0], [-0.5, -0.5], [99, 49], [49.5, 24.5], [0.5, 0.5]])
 
 
 def test_annotate_label_and_overlay(page: Any, server: Any, worker: Any, tmp_path: Path) -> None:
@@ -238,4 +255,10 @@ def test_correct_draws_mask_and_centreline(page: Any, server: Any, tmp_path: Pat
     assert res["masks"][0]["rle"]["size"] == [H, W]
     assert len(res["masks"][0]["points"]) >= 2
     page.screenshot(path=str(SHOTS / "dlolab_correct.png"), full_page=True)
+    page.set_viewport_size({"width": 420, "height": 860})  # a phone: one column, canvas fits
+    page.wait_for_timeout(100)
+    box = page.locator("#canvas").bounding_box()
+    assert box["width"] <= 420 and abs(box["width"] / box["height"] - W / H) < 0.02
+    assert page.evaluate("document.documentElement.scrollWidth") <= 420  # no sideways scrolling
+    page.screenshot(path=str(SHOTS / "dlolab_narrow.png"), full_page=True)
     assert not page.errors, page.errors

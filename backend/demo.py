@@ -4,11 +4,69 @@ from __future__ import annotations
 
 import logging
 
+import numpy as np
+from sqlalchemy import select
+
+from backend.auth import Principal
+from backend.orm import PlanningSession, Project
+from backend.runtime import build_runtime
 from backend.settings import Settings
 
 log = logging.getLogger("dlolab.demo")
+DEMO_NAME = "demo: synthetic cables"
+SEED_PRINCIPAL = Principal(user_id=None, name="demo-seed", role="admin")
 
 
-def seed_demo(settings: Settings) -> None:
-    """Create the demo project once (filled in by the labelling and planning issues)."""
-    log.info("demo.skip (no demo content yet)")
+def seed_demo(settings: Settings, *, n_views: int = 8, seed: int = 7) -> int | None:
+    """Create the demo project and planning session once; returns the project id when created."""
+    from backend.services import jobs, labeling, projects
+    from workers.synth.scene import make_scene
+
+    runtime = build_runtime(settings)
+    with runtime.session_factory() as s:
+        if s.execute(select(Project.id).where(Project.name == DEMO_NAME)).first():
+            log.info("demo.exists")
+            return None
+        scene = make_scene(seed, n_dlos=3, n_views=n_views, diameter_range=(0.005, 0.010),
+                           operator_error_m=0.002, calib_error=(0.5, 0.003))
+        project = projects.create_project(s, SEED_PRINCIPAL, name=DEMO_NAME, categories=["cable"],
+                                          description="A synthetic scene: 3 cables seen from "
+                                          f"{n_views} eye-in-hand views, labelled once with the pen.")
+        intr = scene.intrinsics
+        camera = labeling.create_camera(s, SEED_PRINCIPAL, project_id=project.id, values={
+            "name": "eye-in-hand", **intr.to_dict()})
+        labeling.set_calibration(s, SEED_PRINCIPAL, project_id=project.id,
+                                 T_robot_tracker=scene.T_robot_tracker_believed.tolist(),
+                                 T_flange_camera=scene.T_flange_camera_believed.tolist(),
+                                 table_z=scene.table_z)
+        for i in range(scene.n_views):
+            labeling.add_image(s, SEED_PRINCIPAL, project_id=project.id, data=scene.image_png(i),
+                               file_name=f"view_{i:02d}.png",
+                               meta={"camera_id": camera.id,
+                                     "T_robot_flange": scene.T_robot_flange(i).tolist()},
+                               images_dir=settings.images_dir, max_pixels=settings.max_image_pixels)
+        for dlo in scene.dlos:
+            labeling.create_instance(s, SEED_PRINCIPAL, project_id=project.id, values={
+                "category": "cable", "diameter": dlo.diameter_m, "frame": "tracker",
+                "points": dlo.keypoints_tracker.tolist()})
+        job = jobs.submit_job(s, runtime, kind="label", project_id=project.id, created_by=None,
+                              params={"kind": "label", "correction": "cnn", "image_ids": None,
+                                      "refine": True})
+        _seed_planning(s, runtime)
+        log.info("demo.created project_id=%s label_job=%s", project.id, job.id)
+        return project.id
+
+
+def _seed_planning(s, runtime) -> None:
+    """A planning session toward a U with its first observation, ready to step through."""
+    from backend.services import planning
+
+    if s.execute(select(PlanningSession.id).where(PlanningSession.name == "demo: U")).first():
+        return
+    row = planning.create_session(s, SEED_PRINCIPAL, runtime, body={
+        "name": "demo: U", "length": 0.30, "mass": 0.05, "kd": 15.0, "kb": 0.75, "target": "U",
+        "target_centre": [0.45, 0.0], "horizon": 1})
+    straight = np.stack([np.linspace(0.30, 0.60, 16), np.zeros(16)], 1)
+    planning.post_observation(s, SEED_PRINCIPAL, runtime, session_id=row.id,
+                              body={"shape": straight.tolist(), "plan": True})
+    log.info("demo.planning session_id=%s", row.id)

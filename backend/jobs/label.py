@@ -13,26 +13,18 @@ from sqlalchemy import delete, select
 from backend.imaging import decode_rgb
 from backend.jobs.runner import JobContext, register
 from backend.orm import Annotation, Camera, Image, Instance, Mask, Project
+from backend.services.correction import get_corrector
 from backend.services.labeling import calibration_of, camera_intrinsics
 from backend.storage import read_bytes
 from workers.labeling.coco import encode_rle, rle_area, rle_bbox
-from workers.labeling.pipeline import Annotation2D, Instance3D, centreline_from_touch_points, label_image
+from workers.labeling.pipeline import (
+    Annotation2D,
+    Instance3D,
+    centreline_from_touch_points,
+    label_image,
+)
 
 log = logging.getLogger("dlolab.jobs.label")
-
-
-def load_corrector(ctx: JobContext) -> Any | None:
-    """The CNN corrector, loaded once per process; None when no weights are available."""
-    cache = ctx.runtime.cache
-    if "corrector" not in cache:
-        try:
-            from workers.labeling.correction import load_default_corrector
-
-            cache["corrector"] = load_default_corrector()
-        except (FileNotFoundError, ImportError, RuntimeError) as exc:
-            log.warning("label.no_corrector reason=%s", exc)
-            cache["corrector"] = None
-    return cache["corrector"]
 
 
 def instances_in_robot_frame(project: Project, rows: list[Instance]) -> list[Instance3D]:
@@ -72,7 +64,7 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
             annotations[a.image_id].append(Annotation2D(id=a.id, uv=np.asarray(a.points, float),
                                                         width_px=a.width_px))
             categories[-a.id] = a.category
-    corrector = load_corrector(ctx) if want == "cnn" else None
+    corrector = get_corrector(ctx.runtime) if want == "cnn" else None
     used = "cnn" if corrector is not None else "none"
     model = getattr(corrector, "model_name", None) if corrector else None
     sha = getattr(corrector, "weights_sha256", None) if corrector else None

@@ -8,6 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, File, Form, UploadFile, status
 from fastapi.responses import JSONResponse, Response
 
+from backend.auth import get_project_for
 from backend.deps import PagingDep, PrincipalDep, RuntimeDep, SessionDep, SettingsDep
 from backend.errors import field_error
 from backend.schemas import Page
@@ -38,7 +39,6 @@ from backend.schemas_labeling import (
     TrajectoryRequest,
     TrajectoryResult,
 )
-from backend.auth import get_project_for
 from backend.services import correction as correction_svc
 from backend.services import evaluation as evaluation_svc
 from backend.services import export as export_svc

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import Any
 
@@ -20,6 +21,8 @@ from workers.labeling.coco import encode_rle, rle_area, rle_bbox
 from workers.labeling.pipeline import Annotation2D, label_image
 from workers.labeling.spline import smooth_polyline
 
+log = logging.getLogger("dlolab.correction")
+
 
 def get_corrector(runtime: Runtime) -> Any | None:
     """The process's CNN corrector (loaded once), or None when no weights ship."""
@@ -28,7 +31,8 @@ def get_corrector(runtime: Runtime) -> Any | None:
             from workers.labeling.correction import load_default_corrector
 
             runtime.cache["corrector"] = load_default_corrector()
-        except (FileNotFoundError, ImportError, RuntimeError):
+        except (FileNotFoundError, ImportError, RuntimeError, ValueError) as exc:
+            log.warning("corrector.unavailable reason=%s", exc)
             runtime.cache["corrector"] = None
     return runtime.cache["corrector"]
 

@@ -17,9 +17,36 @@ DEMO_NAME = "demo: synthetic cables"
 SEED_PRINCIPAL = Principal(user_id=None, name="demo-seed", role="admin")
 
 
+def create_scene_project(s, settings: Settings, scene, *, name: str, description: str = "") -> int:
+    """A project holding a synthetic scene as a labeller would: camera, calibration, posed images
+    and the pen's 3D instances (in the tracker frame)."""
+    from backend.services import labeling, projects
+
+    project = projects.create_project(s, SEED_PRINCIPAL, name=name, categories=["cable"],
+                                      description=description)
+    intr = scene.intrinsics
+    camera = labeling.create_camera(s, SEED_PRINCIPAL, project_id=project.id,
+                                    values={"name": "eye-in-hand", **intr.to_dict()})
+    labeling.set_calibration(s, SEED_PRINCIPAL, project_id=project.id,
+                             T_robot_tracker=scene.T_robot_tracker_believed.tolist(),
+                             T_flange_camera=scene.T_flange_camera_believed.tolist(),
+                             table_z=scene.table_z)
+    for i in range(scene.n_views):
+        labeling.add_image(s, SEED_PRINCIPAL, project_id=project.id, data=scene.image_png(i),
+                           file_name=f"view_{i:02d}.png",
+                           meta={"camera_id": camera.id,
+                                 "T_robot_flange": scene.T_robot_flange(i).tolist()},
+                           images_dir=settings.images_dir, max_pixels=settings.max_image_pixels)
+    for dlo in scene.dlos:
+        labeling.create_instance(s, SEED_PRINCIPAL, project_id=project.id, values={
+            "category": "cable", "diameter": dlo.diameter_m, "frame": "tracker",
+            "points": dlo.keypoints_tracker.tolist()})
+    return project.id
+
+
 def seed_demo(settings: Settings, *, n_views: int = 8, seed: int = 7) -> int | None:
     """Create the demo project and planning session once; returns the project id when created."""
-    from backend.services import jobs, labeling, projects
+    from backend.services import jobs
     from workers.synth.scene import make_scene
 
     runtime = build_runtime(settings)
@@ -29,32 +56,16 @@ def seed_demo(settings: Settings, *, n_views: int = 8, seed: int = 7) -> int | N
             return None
         scene = make_scene(seed, n_dlos=3, n_views=n_views, diameter_range=(0.005, 0.010),
                            operator_error_m=0.002, calib_error=(0.5, 0.003))
-        project = projects.create_project(s, SEED_PRINCIPAL, name=DEMO_NAME, categories=["cable"],
-                                          description="A synthetic scene: 3 cables seen from "
-                                          f"{n_views} eye-in-hand views, labelled once with the pen.")
-        intr = scene.intrinsics
-        camera = labeling.create_camera(s, SEED_PRINCIPAL, project_id=project.id, values={
-            "name": "eye-in-hand", **intr.to_dict()})
-        labeling.set_calibration(s, SEED_PRINCIPAL, project_id=project.id,
-                                 T_robot_tracker=scene.T_robot_tracker_believed.tolist(),
-                                 T_flange_camera=scene.T_flange_camera_believed.tolist(),
-                                 table_z=scene.table_z)
-        for i in range(scene.n_views):
-            labeling.add_image(s, SEED_PRINCIPAL, project_id=project.id, data=scene.image_png(i),
-                               file_name=f"view_{i:02d}.png",
-                               meta={"camera_id": camera.id,
-                                     "T_robot_flange": scene.T_robot_flange(i).tolist()},
-                               images_dir=settings.images_dir, max_pixels=settings.max_image_pixels)
-        for dlo in scene.dlos:
-            labeling.create_instance(s, SEED_PRINCIPAL, project_id=project.id, values={
-                "category": "cable", "diameter": dlo.diameter_m, "frame": "tracker",
-                "points": dlo.keypoints_tracker.tolist()})
-        job = jobs.submit_job(s, runtime, kind="label", project_id=project.id, created_by=None,
+        project_id = create_scene_project(
+            s, settings, scene, name=DEMO_NAME,
+            description=f"A synthetic scene: 3 cables seen from {n_views} eye-in-hand views, "
+                        "labelled once with the tracker pen.")
+        job = jobs.submit_job(s, runtime, kind="label", project_id=project_id, created_by=None,
                               params={"kind": "label", "correction": "cnn", "image_ids": None,
                                       "refine": True})
         _seed_planning(s, runtime)
-        log.info("demo.created project_id=%s label_job=%s", project.id, job.id)
-        return project.id
+        log.info("demo.created project_id=%s label_job=%s", project_id, job.id)
+        return project_id
 
 
 def _seed_planning(s, runtime) -> None:

@@ -1,0 +1,112 @@
+"""`make bench`: the figures the issues name, as JSON (never asserted in tests)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+def bench_label_job(*, n_views: int = 12, seed: int = 2024) -> dict[str, Any]:
+    """images/s of the real label job (960x540, 3 DLOs), without and with the CNN."""
+    import torch
+
+    from backend.demo import create_scene_project
+    from backend.jobs.runner import execute_job
+    from backend.migrate import upgrade
+    from backend.orm import Job
+    from backend.runtime import build_runtime
+    from backend.settings import Settings
+    from workers.synth.scene import make_scene
+
+    torch.set_num_threads(1)
+    out: dict[str, Any] = {"images": n_views, "size": "960x540", "dlos": 3}
+    with tempfile.TemporaryDirectory() as tmp:
+        settings = Settings(data_dir=Path(tmp))
+        runtime = build_runtime(settings)
+        upgrade(settings, engine=runtime.engine)
+        scene = make_scene(seed, n_dlos=3, n_views=n_views, image_size=(960, 540),
+                           operator_error_m=0.002, calib_error=(0.6, 0.004))
+        with runtime.session_factory() as s:
+            pid = create_scene_project(s, settings, scene, name="bench")
+        for correction, refine in (("none", False), ("cnn", False), ("cnn", True)):
+            with runtime.session_factory.begin() as s:
+                job = Job(kind="label", project_id=pid, status="queued",
+                          params={"kind": "label", "correction": correction, "refine": refine,
+                                  "image_ids": None})
+                s.add(job)
+                s.flush()
+                jid = job.id
+            execute_job(runtime, jid)
+            with runtime.session_factory() as s:
+                job = s.get(Job, jid)
+                key = f"{correction}{'+refine' if refine else ''}"
+                out[key] = {"status": job.status, "images_per_s": job.result.get("images_per_s"),
+                            "correction_used": job.result.get("correction"),
+                            "error": job.error}
+        runtime.engine.dispose()
+    return out
+
+
+def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
+    def labeling() -> dict[str, Any]:
+        from workers.bench_labeling import bench
+
+        return bench()
+
+    def corrector() -> dict[str, Any]:
+        from workers.bench_corrector import bench
+
+        return bench()
+
+    def multiview() -> dict[str, Any]:
+        from workers.labeling.multiview_bench import bench_multiview
+
+        return bench_multiview()
+
+    def dynamics() -> dict[str, Any]:
+        from workers.bench_dynamics import bench
+
+        return bench()
+
+    def planning() -> dict[str, Any]:
+        from workers.bench_planning import bench
+
+        return bench()
+
+    return {"label_job": bench_label_job, "labeling": labeling, "corrector": corrector,
+            "multiview": multiview, "dynamics": dynamics, "planning": planning}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark sections and print one JSON document."""
+    sections = _sections()
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--only", default=",".join(sections), help="comma-separated sections")
+    parser.add_argument("--out", type=Path, default=Path("var/bench.json"))
+    args = parser.parse_args(argv)
+    results: dict[str, Any] = {}
+    for name in args.only.split(","):
+        t0 = time.perf_counter()
+        print(f"bench: {name} ...", file=sys.stderr, flush=True)
+        try:
+            results[name] = sections[name]()
+        except Exception as exc:  # noqa: BLE001 - one failing section must not hide the others
+            traceback.print_exc()
+            results[name] = {"error": f"{type(exc).__name__}: {exc}"}
+        results[name]["bench_seconds"] = round(time.perf_counter() - t0, 1)
+        print(json.dumps({name: results[name]}, default=float), file=sys.stderr, flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2, default=float))
+    print(json.dumps(results, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -88,6 +88,18 @@ def cmd_seed_demo(settings: Settings) -> None:
     seed_demo(settings)
 
 
+def cmd_evaluate(settings: Settings, project_id: int) -> None:
+    """Print IoU per image and instance of a project's masks against its ground truth."""
+    import json
+
+    from backend.db import make_engine, make_session_factory
+    from backend.services.evaluation import evaluate_project
+
+    factory = make_session_factory(make_engine(settings))
+    with factory() as session:
+        print(json.dumps(evaluate_project(session, project_id), indent=2))
+
+
 def cmd_run(settings: Settings) -> int:
     """Migrate, seed the demo, then run API + worker + viewer until Ctrl-C."""
     token = ensure_admin_token(settings)
@@ -155,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     u = sub.add_parser("create-user", help="create a user and print their token")
     u.add_argument("name")
     u.add_argument("--role", choices=["admin", "annotator", "viewer"], default="annotator")
+    e = sub.add_parser("evaluate", help="IoU of a project's masks against its ground truth")
+    e.add_argument("project_id", type=int)
     t = sub.add_parser("create-token", help="create another token for a user")
     t.add_argument("user_id", type=int)
     args = parser.parse_args(argv)
@@ -178,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
         print(ensure_admin_token(settings))
     elif args.command == "create-user":
         cmd_create_user(settings, args.name, args.role)
+    elif args.command == "evaluate":
+        cmd_evaluate(settings, args.project_id)
     elif args.command == "create-token":
         cmd_create_token(settings, args.user_id)
     return 0

@@ -39,10 +39,16 @@ class Server:
         """Headers of the admin token."""
         return {"Authorization": f"Bearer {ADMIN}"}
 
+    @property
+    def worker_log(self) -> Path:
+        """Where the worker's output goes (a file: a full pipe would block the worker)."""
+        return Path(self.settings.data_dir) / "worker.log"
+
     def start_worker(self) -> subprocess.Popen[bytes]:
         """A real job consumer on this server's database and queue."""
-        return subprocess.Popen([sys.executable, "-m", "backend.worker"], cwd=REPO, env=self.env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        with open(self.worker_log, "ab") as log:
+            return subprocess.Popen([sys.executable, "-m", "backend.worker"], cwd=REPO,
+                                    env=self.env, stdout=log, stderr=subprocess.STDOUT)
 
 
 def _free_port() -> int:

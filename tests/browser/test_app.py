@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from pycocotools import mask as mask_utils
 
-pytestmark = pytest.mark.browser
+# The worker starts with the first test so its imports overlap the other tests.
+pytestmark = [pytest.mark.browser, pytest.mark.usefixtures("worker")]
 
 W, H = 320, 240
 LINE = ((40, 60), (280, 180))  # the dark line's end points, px
@@ -181,8 +182,16 @@ def test_annotate_label_and_overlay(page: Any, server: Any, worker: Any, tmp_pat
     page.wait_for_selector("#job-form")
     page.select_option("#job-correction", "none")
     page.click("#job-run")
-    page.wait_for_selector("#job-box[data-status='succeeded'], #job-box[data-status='failed']",
-                           timeout=90000)
+    try:
+        page.wait_for_selector("#job-box[data-status='succeeded'], #job-box[data-status='failed']",
+                               timeout=150000)
+    except Exception as exc:  # noqa: BLE001 - say what the job and the worker were doing
+        job_id = page.locator("#job-box").get_attribute("data-job-id")
+        job = _api(server, "GET", f"/jobs/{job_id}")
+        alive = "running" if worker.poll() is None else f"exited {worker.returncode}"
+        log = server.worker_log.read_text(errors="replace")[-3000:]
+        raise AssertionError(f"label job not done in the page: {job}; worker {alive}:\n{log}") \
+            from exc
     assert page.locator("#job-box").get_attribute("data-status") == "succeeded", \
         page.locator("#job-error").inner_text()
     assert page.locator("#job-bar").evaluate("e => e.style.width") == "100%"
@@ -247,13 +256,17 @@ def test_correct_draws_mask_and_centreline(page: Any, server: Any, tmp_path: Pat
     page.wait_for_selector("#canvas[data-ready='1']")
     for u, v in _line_points(5):
         _click_image(page, u, v + 3)  # a little off the line: the corrector may pull it back
-    page.select_option("#correct-method", "none")
+    assert page.locator("#correct-method").input_value() == "cnn"  # the default
     page.click("#correct")
-    page.wait_for_selector("#canvas[data-correction]", timeout=60000)
+    page.wait_for_function("document.querySelector('#canvas').dataset.correction !== undefined"
+                           " || !document.querySelector('#banner').hidden", timeout=60000)
+    assert page.locator("#banner").is_hidden(), page.locator("#banner-text").inner_text()
     assert int(page.locator("#canvas").get_attribute("data-correction")) >= 1
     res = page.evaluate("() => window.dlolab.state.imageView.correction")
     assert res["masks"][0]["rle"]["size"] == [H, W]
     assert len(res["masks"][0]["points"]) >= 2
+    info = page.locator("#correct-info").inner_text()
+    assert "1 mask(s)" in info and f"model {res['model'] or 'none'}" in info
     page.screenshot(path=str(SHOTS / "dlolab_correct.png"), full_page=True)
     page.set_viewport_size({"width": 420, "height": 860})  # a phone: one column, canvas fits
     page.wait_for_timeout(100)

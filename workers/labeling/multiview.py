@@ -1,0 +1,544 @@
+"""Multi-view refinement of 3D DLO instances from per-view corrected 2D centrelines.
+
+After every view's projected centreline has been corrected in 2D (CNN, or any corrector), the
+3D instances and the calibration are re-estimated so that views where the correction failed are
+fixed by the views where it worked:
+
+(a) a robust rigid alignment: one robot-frame rigid correction G of all instances (what a
+    tracker calibration error does) and one camera-frame rigid correction D common to all views
+    (what a hand-eye error of T_flange_camera does: x_cam_true = D @ x_cam_believed), found by
+    IRLS Gauss-Newton on the point-to-curve distance (px, along the corrected curve's normal)
+    between projected 3D centreline samples and the confident corrected 2D points of every view;
+(b) a per-point 3D refinement: a smooth, bounded offset field (nodes every few mm along each
+    instance, linear in between) with the same robust loss, views whose residuals stay far above
+    the others (failed corrections) being left out. This removes the operator's per-touch error.
+
+Robust weights are Cauchy with a scale that shrinks over the iterations; correspondences are
+re-found every iteration (nearest confident corrected point; matches past an end or across a
+gap of the corrected line are dropped). When the data are too poor (too few matches, or an
+implausibly large correction) the input is returned unchanged (`RefineResult.fallback` says why).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import time
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import spsolve
+from scipy.spatial import cKDTree
+
+from workers.labeling.geometry import (
+    Intrinsics,
+    as_transform,
+    invert_transform,
+    make_transform,
+    rotation_angle_deg,
+    rotvec_to_matrix,
+    transform_points,
+)
+from workers.labeling.pipeline import Instance3D
+from workers.labeling.projection import fov_limits, monotonic_radius, project_camera_points
+from workers.labeling.spline import resample_polyline, smooth_polyline
+
+# per view: (T_robot_camera (4,4), intr, {instance_id: (centreline_px (K,2), confidence (K,))
+#            or a list of such runs})
+Observation = tuple[np.ndarray, Intrinsics, Mapping[int, object]]
+
+_FD_EPS = 1e-6  # m, finite-difference step of the projection derivative
+
+
+@dataclass
+class RefineResult:
+    """Output of refine_instances.
+
+    instances: refined Instance3D (same ids/order; dense centreline (N, 3) m robot frame).
+    T_correction: (4, 4) robot-frame rigid correction applied to every instance before the
+        per-point offsets (p_refined ~ T_correction @ p_input).
+    T_camera_correction: (4, 4) camera-frame correction common to all views
+        (x_cam_true ~ T_camera_correction @ x_cam_believed); identity if not estimated.
+    T_robot_camera: refined camera poses, T_robot_camera_i @ inv(T_camera_correction).
+    per_view_rms_px / per_view_rms_px_before: (V,) RMS of the inlier point-to-curve distances
+        after / before (NaN for views without matches); per_view_inlier_fraction (V,);
+    inlier_fraction: over all matches after refinement; view_used: (V,) bool, views used by the
+        per-point refinement; max_offset_m: largest per-point 3D offset; fallback: None, or why
+        the input was returned unchanged."""
+
+    instances: list[Instance3D]
+    T_correction: np.ndarray
+    T_camera_correction: np.ndarray
+    T_robot_camera: list[np.ndarray]
+    per_view_rms_px: np.ndarray
+    per_view_rms_px_before: np.ndarray
+    per_view_inlier_fraction: np.ndarray
+    inlier_fraction: float
+    view_used: np.ndarray
+    max_offset_m: float = 0.0
+    n_matches: int = 0
+    fallback: str | None = None
+    stats: dict = field(default_factory=dict)
+
+
+def _skew(a: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 3, 3) cross-product matrices."""
+    z = np.zeros(len(a))
+    return np.stack(
+        [
+            np.stack([z, -a[:, 2], a[:, 1]], 1),
+            np.stack([a[:, 2], z, -a[:, 0]], 1),
+            np.stack([-a[:, 1], a[:, 0], z], 1),
+        ],
+        1,
+    )
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation -> (3,) rotation vector (small-angle safe)."""
+    th = np.radians(rotation_angle_deg(R))
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    s = np.sin(th)
+    return w * (th / s) if s > 1e-12 else w
+
+
+class _Curve2D:
+    """Confident corrected 2D points of one instance in one view, for point-to-curve matching."""
+
+    def __init__(self, runs: list[tuple[np.ndarray, np.ndarray]], min_conf: float) -> None:
+        pts, nrm, tng = [], [], []
+        spacing = []
+        for cl, conf in runs:
+            cl = np.asarray(cl, float).reshape(-1, 2)
+            conf = np.broadcast_to(np.asarray(conf, float).reshape(-1), (len(cl),))
+            if len(cl) < 3:
+                continue
+            fin = np.all(np.isfinite(cl), 1) & np.isfinite(conf)
+            t = np.gradient(cl, axis=0)
+            tn = np.linalg.norm(t, axis=1, keepdims=True)
+            t = t / np.maximum(tn, 1e-12)
+            keep = fin & (conf >= min_conf) & (tn[:, 0] > 1e-9)
+            if keep.sum() < 5:
+                continue
+            pts.append(cl[keep])
+            tng.append(t[keep])
+            nrm.append(np.stack([-t[keep, 1], t[keep, 0]], 1))
+            spacing.append(np.median(np.linalg.norm(np.diff(cl, axis=0), axis=1)))
+        self.ok = bool(pts)
+        if self.ok:
+            self.pts = np.concatenate(pts)
+            self.nrm = np.concatenate(nrm)
+            self.tng = np.concatenate(tng)
+            self.tree = cKDTree(self.pts)
+            self.tan_tol = max(1.5, 1.5 * float(np.median(spacing)))
+
+    def match(self, uv: np.ndarray, gate_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(N, 2) px -> (valid (N,) bool, normal residual (N,) px, normals (N, 2))."""
+        d, j = self.tree.query(uv, k=1, distance_upper_bound=gate_px)
+        valid = np.isfinite(d)
+        j = np.minimum(j, len(self.pts) - 1)
+        e = uv - self.pts[j]
+        rn = np.einsum("ij,ij->i", e, self.nrm[j])
+        rt = np.einsum("ij,ij->i", e, self.tng[j])
+        valid &= np.abs(rt) <= self.tan_tol
+        return valid, rn, self.nrm[j]
+
+
+def _as_runs(v: object) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Observation value -> list of (centreline (K, 2), confidence (K,)) runs."""
+    if isinstance(v, tuple) and len(v) == 2 and np.asarray(v[0]).ndim == 2:
+        return [(np.asarray(v[0], float), np.asarray(v[1], float))]
+    return [(np.asarray(a, float), np.asarray(b, float)) for a, b in v]  # type: ignore[union-attr]
+
+
+class _Views:
+    """Per-view camera data and matching curves, in the form the solver needs."""
+
+    def __init__(self, observations: Sequence[Observation], ids: list[int], min_conf: float):
+        self.R_cr, self.t_cr, self.intr, self.curves = [], [], [], []
+        for vi, obs in enumerate(observations):
+            if len(obs) != 3:
+                raise ValueError(f"observations[{vi}]: expected (T_robot_camera, intr, dict)")
+            T, intr, det = obs
+            T = as_transform(T, name=f"observations[{vi}].T_robot_camera")
+            if not isinstance(intr, Intrinsics):
+                raise ValueError(f"observations[{vi}].intr: expected Intrinsics")
+            Tcr = invert_transform(T)
+            self.R_cr.append(Tcr[:3, :3])
+            self.t_cr.append(Tcr[:3, 3])
+            self.intr.append(intr)
+            cv = {}
+            for iid in ids:
+                if det is not None and iid in det and det[iid] is not None:
+                    c = _Curve2D(_as_runs(det[iid]), min_conf)
+                    if c.ok:
+                        cv[iid] = c
+            self.curves.append(cv)
+        self.n = len(observations)
+
+
+def _project_with_grad(Pc: np.ndarray, intr: Intrinsics):
+    """(N, 3) camera m -> uv (N, 2), d(uv)/d(Pc) (N, 2, 3) by forward differences, visible (N,)."""
+    n = len(Pc)
+    P4 = np.tile(Pc, (4, 1))
+    for a in range(3):
+        P4[(a + 1) * n : (a + 2) * n, a] += _FD_EPS
+    uv4, _ = project_camera_points(P4, intr)
+    uv = uv4[:n]
+    J = np.stack([(uv4[(a + 1) * n : (a + 2) * n] - uv) / _FD_EPS for a in range(3)], axis=2)
+    xmin, xmax, ymin, ymax = fov_limits(intr)
+    z = Pc[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        xn, yn = Pc[:, 0] / z, Pc[:, 1] / z
+        vis = (z > 0) & (xn >= xmin) & (xn <= xmax) & (yn >= ymin) & (yn <= ymax)
+        vis &= np.hypot(xn, yn) < monotonic_radius(intr.dist_coeffs)
+        vis &= (uv[:, 0] >= -0.5) & (uv[:, 0] <= intr.width - 0.5)
+        vis &= (uv[:, 1] >= -0.5) & (uv[:, 1] <= intr.height - 0.5)
+        vis &= np.all(np.isfinite(J.reshape(n, -1)), 1)
+    return uv, J, vis
+
+
+def _cauchy(r: np.ndarray, scale: float) -> np.ndarray:
+    return 1.0 / (1.0 + (r / scale) ** 2)
+
+
+def _residuals(views: _Views, pts: dict[int, np.ndarray], R_D, t_D, gate_px, *, grad=True):
+    """Match projected points of every instance in every view.
+
+    Returns a list of per-(view, instance) tuples
+    (view, iid, idx (n,), r (n,) px, g_cam (n, 3) dr/dx_cam, y (n, 3) = R_cr X + t_cr)."""
+    out = []
+    for vi in range(views.n):
+        keys = [k for k in views.curves[vi] if k in pts]
+        if not keys:
+            continue
+        X = np.concatenate([pts[k] for k in keys])
+        offs = np.cumsum([0] + [len(pts[k]) for k in keys])
+        y = X @ views.R_cr[vi].T + views.t_cr[vi]
+        Pc = y @ R_D.T + t_D
+        uv, J, vis = _project_with_grad(Pc, views.intr[vi])
+        for j, iid in enumerate(keys):
+            idx = np.flatnonzero(vis[offs[j] : offs[j + 1]])
+            if idx.size == 0:
+                continue
+            gi = idx + offs[j]
+            valid, rn, nrm = views.curves[vi][iid].match(uv[gi], gate_px)
+            idx, gi, rn, nrm = idx[valid], gi[valid], rn[valid], nrm[valid]
+            if idx.size == 0:
+                continue
+            g = np.einsum("ni,nij->nj", nrm, J[gi]) if grad else None
+            out.append((vi, iid, idx, rn, g, y[gi]))
+    return out
+
+
+def _view_rms(res, n_views: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-view RMS of inlier (|r| < 3 scale) residuals and inlier fraction."""
+    rms = np.full(n_views, np.nan)
+    frac = np.full(n_views, np.nan)
+    for vi in range(n_views):
+        r = np.concatenate([x[3] for x in res if x[0] == vi] or [np.zeros(0)])
+        if r.size == 0:
+            continue
+        inl = np.abs(r) < 3 * scale
+        frac[vi] = inl.mean()
+        rms[vi] = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float(np.abs(r).min())
+    return rms, frac
+
+
+def _table_weight(dz: np.ndarray, sigma: float) -> np.ndarray:
+    """IRLS weight of the table prior: full below the table height, Cauchy above it (a DLO
+    draped over another one is higher, never lower)."""
+    return np.where(dz < 0, 1.0, _cauchy(dz, 2.0 * sigma))
+
+
+def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, table_z, sample_spacing_m,
+                   node_spacing_m, offset_sigma_m, smooth_sigma_m, table_sigma_m, scale_px,
+                   gate_px, iterations, min_matches, max_offset_m):
+    """Joint IRLS of the per-instance smooth offset fields (robot frame, m) and, optionally, the
+    camera correction D -> ({iid: (S, 3) m}, R_D, t_D)."""
+    sub_views = _Views.__new__(_Views)
+    sub_views.n = views.n
+    sub_views.R_cr, sub_views.t_cr, sub_views.intr = views.R_cr, views.t_cr, views.intr
+    sub_views.curves = [c if view_used[vi] else {} for vi, c in enumerate(views.curves)]
+    keys = list(rig)
+    Wis, priors, col0, nns = {}, [], {}, {}
+    n_par = 0
+    for k in keys:
+        X0 = rig[k]
+        S = len(X0)
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X0, axis=0), axis=1))])
+        L = s[-1]
+        nn = max(int(np.ceil(L / node_spacing_m)), 1) + 1
+        h = L / (nn - 1) if L > 0 else 1.0
+        pos = s / h
+        i0 = np.clip(np.floor(pos).astype(int), 0, nn - 2)
+        fr = pos - i0
+        Wis[k] = sparse.csr_matrix(
+            (np.concatenate([1 - fr, fr]),
+             (np.concatenate([np.arange(S)] * 2), np.concatenate([i0, i0 + 1]))),
+            shape=(S, nn),
+        )
+        P1 = sparse.identity(nn) / offset_sigma_m**2
+        if nn > 2:
+            D2 = sparse.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(nn - 2, nn))
+            P1 = P1 + (D2.T @ D2) / smooth_sigma_m**2
+        priors += [P1, P1, P1]
+        col0[k], nns[k] = n_par, nn
+        n_par += 3 * nn
+    n_off = n_par
+    if estimate_camera:
+        priors.append(sparse.diags(np.array([1 / np.radians(2.0)] * 3 + [1 / 0.01] * 3) ** 2))
+        n_par += 6
+    Pfull = sparse.block_diag(priors).tocsc()
+    off = np.zeros(n_par)
+    R_D0, t_D0 = R_D, t_D
+
+    def _O(k, o):
+        c, nn = col0[k], nns[k]
+        return np.column_stack([Wis[k] @ o[c + j * nn : c + (j + 1) * nn] for j in range(3)])
+
+    for it in range(iterations):
+        cur = {k: rig[k] + _O(k, off) for k in keys}
+        if estimate_camera:
+            R_D = rotvec_to_matrix(off[n_off : n_off + 3]) @ R_D0
+            t_D = t_D0 + off[n_off + 3 : n_off + 6]
+        res = _residuals(sub_views, cur, R_D, t_D, gate_px)
+        if sum(len(x[3]) for x in res) < min_matches:
+            break
+        sc = max(scale_px, 3.0 * scale_px / (1 + it))
+        blocks, rr, ww, camJ = [], [], [], []
+        for vi, k, idx, r, g, y in res:
+            gX = g @ (R_D @ views.R_cr[vi])  # (n, 3) dr/dX_robot
+            Ws = Wis[k][idx]
+            A = sparse.hstack([Ws.multiply(gX[:, [j]]) for j in range(3)]).tocsr()
+            blocks.append((k, A))
+            if estimate_camera:
+                camJ.append(np.concatenate(
+                    [-np.einsum("nj,njk->nk", g, _skew(y @ R_D.T)), g], 1))
+            rr.append(r)
+            ww.append(_cauchy(r, sc))
+        if table_z is not None:
+            for k in keys:
+                z0 = table_z + diam[k] / 2.0
+                dz = cur[k][:, 2] - z0
+                rt = dz / table_sigma_m  # unit-variance residual, like a 1 px data residual
+                A = sparse.hstack([sparse.csr_matrix(Wis[k].shape), sparse.csr_matrix(
+                    Wis[k].shape), Wis[k] / table_sigma_m]).tocsr()
+                blocks.append((k, A))
+                rr.append(rt)
+                ww.append(_table_weight(dz, table_sigma_m))
+                if estimate_camera:
+                    camJ.append(np.zeros((len(rt), 6)))
+        r = np.concatenate(rr)
+        w = np.concatenate(ww)
+        rows = []
+        for k, A in blocks:
+            pad_l = sparse.csr_matrix((A.shape[0], col0[k]))
+            pad_r = sparse.csr_matrix((A.shape[0], n_off - col0[k] - A.shape[1]))
+            rows.append(sparse.hstack([pad_l, A, pad_r]))
+        A = sparse.vstack(rows)
+        if estimate_camera:
+            A = sparse.hstack([A, sparse.csr_matrix(np.concatenate(camJ))])
+        A = A.tocsr()
+        Hm = (A.T @ A.multiply(w[:, None]) + Pfull).tocsc()
+        bm = A.T @ (w * r) + Pfull @ off
+        d = spsolve(Hm, -bm)
+        if not np.all(np.isfinite(d)):
+            break
+        off = off + d
+        if np.max(np.abs(d)) < 1e-6:
+            break
+    if estimate_camera:
+        R_D = rotvec_to_matrix(off[n_off : n_off + 3]) @ R_D0
+        t_D = t_D0 + off[n_off + 3 : n_off + 6]
+    out = {}
+    for k in keys:
+        O = _O(k, off)
+        norm = np.linalg.norm(O, axis=1, keepdims=True)
+        out[k] = O * np.minimum(1.0, max_offset_m / np.maximum(norm, 1e-12))
+    return out, R_D, t_D
+
+
+def refine_instances(
+    observations: Sequence[Observation],
+    instances: Sequence[Instance3D],
+    *,
+    estimate_camera: bool = True,
+    refine_points: bool = True,
+    min_confidence: float = 0.5,
+    sample_spacing_m: float = 0.0025,
+    node_spacing_m: float = 0.005,
+    max_offset_m: float = 0.02,
+    max_rotation_deg: float = 5.0,
+    max_translation_m: float = 0.05,
+    scale_px: float = 1.5,
+    gate_px: float = 40.0,
+    rigid_iterations: int = 10,
+    point_iterations: int = 5,
+    offset_sigma_m: float = 0.006,
+    smooth_sigma_m: float = 0.0006,
+    min_matches: int = 40,
+    view_outlier_factor: float = 3.0,
+    table_z: float | None = None,
+    table_sigma_m: float = 0.001,
+) -> RefineResult:
+    """Re-estimate the 3D instances (and a common camera correction) from corrected 2D lines.
+
+    observations: per view (T_robot_camera (4, 4), intr, {instance_id: (centreline_px (K, 2),
+    confidence (K,)) or a list of such runs}); points with confidence < min_confidence are not
+    used. instances: Instance3D with (N, 3) m robot-frame centrelines. Returns a RefineResult
+    whose instances are dense (sample_spacing_m) refined centrelines; see the module docstring."""
+    insts = list(instances)
+    ids = [int(i.id) for i in insts]
+    if len(set(ids)) != len(ids):
+        raise ValueError("instances: ids must be unique")
+    for inst in insts:
+        C = np.asarray(inst.centreline_robot, float)
+        if C.ndim != 2 or C.shape[1] != 3 or len(C) < 2 or not np.all(np.isfinite(C)):
+            raise ValueError(f"instances[{inst.id}].centreline_robot: expected finite (N>=2, 3)")
+    if not 0 < sample_spacing_m <= node_spacing_m:
+        raise ValueError("sample_spacing_m: must be in (0, node_spacing_m]")
+    t_start = time.perf_counter()
+    views = _Views(observations, ids, min_confidence)
+    V = views.n
+    eye = np.eye(4)
+
+    def _unchanged(reason: str, rms_before=None, frac=None) -> RefineResult:
+        nan = np.full(V, np.nan)
+        return RefineResult(
+            [Instance3D(i.id, np.asarray(i.centreline_robot, float).copy(), i.diameter_m)
+             for i in insts],
+            eye.copy(), eye.copy(), [invert_transform(make_transform(R, t))
+                                     for R, t in zip(views.R_cr, views.t_cr, strict=True)],
+            nan if rms_before is None else rms_before, nan if rms_before is None else rms_before,
+            nan if frac is None else frac, float("nan"), np.zeros(V, bool), 0.0, 0, reason,
+        )
+
+    if not insts or V == 0:
+        return _unchanged("no instances or no views")
+    # dense samples of every instance (3D interpolating spline through the input points)
+    base = {}
+    for inst in insts:
+        C = np.asarray(inst.centreline_robot, float)
+        dense = smooth_polyline(C, spacing_px=sample_spacing_m) if len(C) > 2 else C
+        base[inst.id] = resample_polyline(dense, sample_spacing_m)
+    allp = np.concatenate(list(base.values()))
+    centre = allp.mean(0)
+
+    # ---------------------------------------------------------------- (a) rigid G and D
+    R_G, t_G = np.eye(3), np.zeros(3)
+    R_D, t_D = np.eye(3), np.zeros(3)
+    n_par = 12 if estimate_camera else 6
+    prior = np.array([1 / np.radians(2.0)] * 3 + [1 / 0.01] * 3 + [1 / np.radians(2.0)] * 3
+                     + [1 / 0.01] * 3)[:n_par] ** 2
+    stride = max(1, int(round(0.005 / sample_spacing_m)))  # rigid stage: ~5 mm samples
+    sub = {k: v[::stride] for k, v in base.items()}
+    scales = np.geomspace(10.0, scale_px, max(rigid_iterations - 2, 1))
+    scales = np.concatenate([scales, [scale_px] * (rigid_iterations - len(scales))])
+    res0 = _residuals(views, sub, R_D, t_D, gate_px, grad=False)
+    rms_before, _ = _view_rms(res0, V, max(scale_px, 3.0))
+    n0 = sum(len(x[3]) for x in res0)
+    if n0 < min_matches:
+        return _unchanged(f"too few matches ({n0} < {min_matches})", rms_before)
+    for sc in scales:
+        cur = {k: (v - centre) @ R_G.T + centre + t_G for k, v in sub.items()}
+        res = _residuals(views, cur, R_D, t_D, gate_px)
+        if sum(len(x[3]) for x in res) < min_matches:
+            break
+        H = np.diag(prior.copy())
+        th = np.concatenate([_rotvec(R_G), t_G, _rotvec(R_D), t_D])[:n_par]
+        b = prior * th
+        for vi, iid, idx, r, g, y in res:
+            Rcr = views.R_cr[vi]
+            a = (sub[iid][idx] - centre) @ R_G.T  # rotated offset from the centre
+            M = R_D @ Rcr  # dx_cam / dX_robot
+            gM = g @ M  # (n, 3) dr/dX
+            Jg_w = -np.einsum("nj,njk->nk", gM, _skew(a))  # dr/d omega_G
+            cols = [Jg_w, gM]
+            if estimate_camera:
+                bvec = y @ R_D.T
+                cols += [-np.einsum("nj,njk->nk", g, _skew(bvec)), g]
+            J = np.concatenate(cols, 1)
+            w = _cauchy(r, sc)
+            H += J.T @ (J * w[:, None])
+            b += J.T @ (w * r)
+        if table_z is not None:
+            for inst in insts:
+                a = (sub[inst.id] - centre) @ R_G.T
+                dz = cur[inst.id][:, 2] - (table_z + inst.diameter_m / 2.0)
+                J = np.zeros((len(a), n_par))
+                J[:, 0:3] = -_skew(a)[:, 2, :]
+                J[:, 5] = 1.0
+                J /= table_sigma_m
+                w = _table_weight(dz, table_sigma_m)
+                H += J.T @ (J * w[:, None])
+                b += J.T @ (w * dz / table_sigma_m)
+        try:
+            d = -np.linalg.solve(H, b)
+        except np.linalg.LinAlgError:
+            break
+        R_G = rotvec_to_matrix(d[0:3]) @ R_G
+        t_G = t_G + d[3:6]
+        if estimate_camera:
+            R_D = rotvec_to_matrix(d[6:9]) @ R_D
+            t_D = t_D + d[9:12]
+        if np.linalg.norm(d) < 1e-7:
+            break
+    if (rotation_angle_deg(R_G) > max_rotation_deg or rotation_angle_deg(R_D) > max_rotation_deg
+            or np.linalg.norm(t_G) > max_translation_m or np.linalg.norm(t_D) > max_translation_m):
+        return _unchanged("rigid correction beyond the allowed bounds", rms_before)
+    # G as a plain robot-frame transform: X -> R_G (X - c) + c + t_G
+    T_G = make_transform(R_G, centre - R_G @ centre + t_G)
+    T_D = make_transform(R_D, t_D)
+    rig = {k: transform_points(T_G, v) for k, v in base.items()}
+
+    # which views agree (failed corrections stay far off after the rigid fit)
+    res = _residuals(views, rig, R_D, t_D, gate_px, grad=False)
+    med = np.full(V, np.nan)
+    for vi in range(V):
+        r = np.concatenate([x[3] for x in res if x[0] == vi] or [np.zeros(0)])
+        if r.size >= 10:
+            med[vi] = np.median(np.abs(r))
+    gmed = np.nanmedian(med) if np.any(np.isfinite(med)) else np.nan
+    view_used = np.isfinite(med) & (med <= max(view_outlier_factor * gmed, 2.0 * scale_px))
+
+    # ---------------------------------------------------------------- (b) per-point offsets
+    offsets = {k: np.zeros_like(v) for k, v in rig.items()}
+    if refine_points:
+        offsets, R_D, t_D = _refine_points(
+            views, view_used, rig, {i.id: i.diameter_m for i in insts}, R_D, t_D,
+            estimate_camera=estimate_camera, table_z=table_z, sample_spacing_m=sample_spacing_m,
+            node_spacing_m=node_spacing_m,
+            offset_sigma_m=offset_sigma_m, smooth_sigma_m=smooth_sigma_m,
+            table_sigma_m=table_sigma_m, scale_px=scale_px, gate_px=min(gate_px, 15.0),
+            iterations=point_iterations, min_matches=min_matches, max_offset_m=max_offset_m,
+        )
+    out_insts = []
+    for inst in insts:
+        if refine_points:
+            C = rig[inst.id] + offsets[inst.id]
+        else:
+            C = transform_points(T_G, np.asarray(inst.centreline_robot, float))
+        out_insts.append(Instance3D(inst.id, C, inst.diameter_m))
+    final = {inst.id: np.asarray(c.centreline_robot) for inst, c in
+             zip(insts, out_insts, strict=True)}
+    res = _residuals(views, final, R_D, t_D, gate_px, grad=False)
+    rms_after, frac = _view_rms(res, V, max(scale_px, 3.0))
+    rall = np.concatenate([x[3] for x in res] or [np.zeros(0)])
+    inl = float(np.mean(np.abs(rall) < 3 * max(scale_px, 3.0))) if rall.size else float("nan")
+    T_D = make_transform(R_D, t_D)
+    iD = invert_transform(T_D)
+    poses = [invert_transform(make_transform(R, t)) @ iD
+             for R, t in zip(views.R_cr, views.t_cr, strict=True)]
+    maxoff = max((float(np.linalg.norm(o, axis=1).max()) for o in offsets.values() if len(o)),
+                 default=0.0)
+    return RefineResult(
+        out_insts, T_G, T_D, poses, rms_after, rms_before, frac, inl, view_used, maxoff,
+        int(rall.size), None,
+        {"rigid_rotation_deg": rotation_angle_deg(R_G),
+         "rigid_translation_m": float(np.linalg.norm(T_G[:3, 3] - (centre - R_G @ centre))),
+         "camera_rotation_deg": rotation_angle_deg(R_D),
+         "camera_translation_m": float(np.linalg.norm(t_D)),
+         "refine_ms": 1000 * (time.perf_counter() - t_start)},
+    )

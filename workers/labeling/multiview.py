@@ -106,8 +106,11 @@ def _rotvec(R: np.ndarray) -> np.ndarray:
 class _Curve2D:
     """Confident corrected 2D points of one instance in one view, for point-to-curve matching."""
 
-    def __init__(self, runs: list[tuple[np.ndarray, np.ndarray]], min_conf: float) -> None:
-        pts, nrm, tng = [], [], []
+    def __init__(
+        self, runs: list[tuple[np.ndarray, np.ndarray]], min_conf: float, intr: Intrinsics
+    ) -> None:
+        pts, nrm, tng, ends = [], [], [], []
+        border = 8.0
         spacing = []
         for cl, conf in runs:
             cl = np.asarray(cl, float).reshape(-1, 2)
@@ -121,7 +124,13 @@ class _Curve2D:
             keep = fin & (conf >= min_conf) & (tn[:, 0] > 1e-9)
             if keep.sum() < 5:
                 continue
-            pts.append(cl[keep])
+            kept = cl[keep]
+            for q in (kept[0], kept[-1]):  # a DLO end seen inside the image (not cut by it)
+                if border <= q[0] <= intr.width - 1 - border and (
+                    border <= q[1] <= intr.height - 1 - border
+                ):
+                    ends.append(q)
+            pts.append(kept)
             tng.append(t[keep])
             nrm.append(np.stack([-t[keep, 1], t[keep, 0]], 1))
             spacing.append(np.median(np.linalg.norm(np.diff(cl, axis=0), axis=1)))
@@ -132,6 +141,7 @@ class _Curve2D:
             self.tng = np.concatenate(tng)
             self.tree = cKDTree(self.pts)
             self.tan_tol = max(1.5, 1.5 * float(np.median(spacing)))
+            self.ends = np.array(ends).reshape(-1, 2)
 
     def match(self, uv: np.ndarray, gate_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(N, 2) px -> (valid (N,) bool, normal residual (N,) px, normals (N, 2))."""
@@ -171,7 +181,7 @@ class _Views:
             cv = {}
             for iid in ids:
                 if det is not None and iid in det and det[iid] is not None:
-                    c = _Curve2D(_as_runs(det[iid]), min_conf)
+                    c = _Curve2D(_as_runs(det[iid]), min_conf, intr)
                     if c.ok:
                         cv[iid] = c
             self.curves.append(cv)
@@ -254,7 +264,8 @@ def _table_weight(dz: np.ndarray, sigma: float) -> np.ndarray:
 
 def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, table_z, sample_spacing_m,
                    node_spacing_m, offset_sigma_m, smooth_sigma_m, table_sigma_m, scale_px,
-                   gate_px, iterations, min_matches, max_offset_m):
+                   gate_px, iterations, min_matches, max_offset_m, end_gate_px=25.0,
+                   end_weight=20.0):
     """Joint IRLS of the per-instance smooth offset fields (robot frame, m) and, optionally, the
     camera correction D -> ({iid: (S, 3) m}, R_D, t_D)."""
     sub_views = _Views.__new__(_Views)
@@ -288,7 +299,7 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
         n_par += 3 * nn
     n_off = n_par
     if estimate_camera:
-        priors.append(sparse.diags(np.array([1 / np.radians(2.0)] * 3 + [1 / 0.01] * 3) ** 2))
+        priors.append(sparse.diags(np.array([1 / np.radians(1.0)] * 3 + [1 / 0.003] * 3) ** 2))
         n_par += 6
     Pfull = sparse.block_diag(priors).tocsc()
     off = np.zeros(n_par)
@@ -318,6 +329,32 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
                     [-np.einsum("nj,njk->nk", g, _skew(y @ R_D.T)), g], 1))
             rr.append(r)
             ww.append(_cauchy(r, sc))
+        for vi in range(views.n):  # DLO ends seen in the image pull the 3D ends
+            if not view_used[vi]:
+                continue
+            for k, curve in views.curves[vi].items():
+                if k not in cur or len(curve.ends) == 0:
+                    continue
+                S = len(cur[k])
+                Xe = cur[k][[0, S - 1]]
+                Pc = (Xe @ views.R_cr[vi].T + views.t_cr[vi]) @ R_D.T + t_D
+                uv, J, vis = _project_with_grad(Pc, views.intr[vi])
+                for e, si in ((0, 0), (1, S - 1)):
+                    if not vis[e]:
+                        continue
+                    dd = np.linalg.norm(curve.ends - uv[e], axis=1)
+                    j = int(np.argmin(dd))
+                    if dd[j] > end_gate_px:
+                        continue
+                    r2 = uv[e] - curve.ends[j]
+                    gX = J[e] @ (R_D @ views.R_cr[vi])  # (2, 3)
+                    Ws = Wis[k][[si, si]]
+                    A = sparse.hstack([Ws.multiply(gX[:, [c]]) for c in range(3)]).tocsr()
+                    blocks.append((k, A))
+                    rr.append(r2)
+                    ww.append(np.full(2, end_weight) * _cauchy(np.linalg.norm(r2), 2 * sc))
+                    if estimate_camera:
+                        camJ.append(np.zeros((2, 6)))
         if table_z is not None:
             for k in keys:
                 z0 = table_z + diam[k] / 2.0
@@ -430,8 +467,8 @@ def refine_instances(
     R_G, t_G = np.eye(3), np.zeros(3)
     R_D, t_D = np.eye(3), np.zeros(3)
     n_par = 12 if estimate_camera else 6
-    prior = np.array([1 / np.radians(2.0)] * 3 + [1 / 0.01] * 3 + [1 / np.radians(2.0)] * 3
-                     + [1 / 0.01] * 3)[:n_par] ** 2
+    prior = np.array([1 / np.radians(2.0)] * 3 + [1 / 0.01] * 3 + [1 / np.radians(1.0)] * 3
+                     + [1 / 0.003] * 3)[:n_par] ** 2
     stride = max(1, int(round(0.005 / sample_spacing_m)))  # rigid stage: ~5 mm samples
     sub = {k: v[::stride] for k, v in base.items()}
     scales = np.geomspace(10.0, scale_px, max(rigid_iterations - 2, 1))

@@ -58,9 +58,28 @@ def scene_snapshot(session: Any) -> dict[str, Any]:
                          "instances": instances})
     sessions = []
     for ps in session.execute(select(PlanningSession).order_by(PlanningSession.id.desc()).limit(5)).scalars():
-        steps = [(st.index, np.asarray(st.observed), st.predicted) for st in ps.steps]
+        steps = [{"index": st.index, "observed": np.asarray(st.observed),
+                  "predicted": np.asarray(st.predicted) if st.predicted else None,
+                  "grasp_before": st.info.get("grasp_before"), "grasp_after": st.info.get("grasp_after")}
+                 for st in ps.steps]
         sessions.append({"id": ps.id, "target": np.asarray(ps.target), "steps": steps})
     return {"projects": projects, "sessions": sessions}
+
+
+def _fingerprint(snap: dict[str, Any]) -> str:
+    """A cheap change detector over everything drawn (repr of arrays elides their middle)."""
+    import hashlib
+
+    h = hashlib.sha1()
+    for proj in snap["projects"]:
+        h.update(repr((proj["id"], [(i, f, a) for i, _, f, a in proj["poses"]])).encode())
+        for _, T, _, _ in proj["poses"]:
+            h.update(np.ascontiguousarray(T).tobytes())
+        for inst_id, pts in proj["instances"]:
+            h.update(repr(inst_id).encode() + np.ascontiguousarray(pts).tobytes())
+    for ps in snap["sessions"]:
+        h.update(repr((ps["id"], len(ps["steps"]))).encode() + ps["target"].tobytes())
+    return h.hexdigest()
 
 
 def draw(server: Any, snap: dict[str, Any]) -> None:
@@ -87,10 +106,20 @@ def draw(server: Any, snap: dict[str, Any]) -> None:
         server.scene.add_spline_catmull_rom(f"{root}/target", positions=target, color=(40, 200, 40),
                                             line_width=3.0)
         if ps["steps"]:
-            idx, observed, predicted = ps["steps"][-1]
-            shape = np.hstack([observed, np.zeros((len(observed), 1))]) + base
-            server.scene.add_spline_catmull_rom(f"{root}/observed", positions=shape,
+            last = ps["steps"][-1]
+            lift = lambda xy: np.hstack([xy, np.zeros((len(xy), 1))]) + base  # noqa: E731
+            server.scene.add_spline_catmull_rom(f"{root}/observed", positions=lift(last["observed"]),
                                                 color=(220, 60, 60), line_width=3.0)
+            if last["predicted"] is not None:
+                server.scene.add_spline_catmull_rom(f"{root}/predicted",
+                                                    positions=lift(last["predicted"]),
+                                                    color=(240, 170, 40), line_width=2.0)
+            if last["grasp_before"] and last["grasp_after"]:
+                a, b = last["grasp_before"], last["grasp_after"]
+                seg = np.array([[[a["x"], a["y"], 0.01], [b["x"], b["y"], 0.01]]]) + base
+                server.scene.add_line_segments(f"{root}/grasp", points=seg,
+                                               colors=np.array([[[60, 60, 240], [60, 60, 240]]]),
+                                               line_width=4.0)
 
 
 def run_viewer(settings: Settings, *, refresh_s: float = 5.0, stop: threading.Event | None = None) -> None:
@@ -108,7 +137,7 @@ def run_viewer(settings: Settings, *, refresh_s: float = 5.0, stop: threading.Ev
         try:
             with factory() as session:
                 snap = scene_snapshot(session)
-            key = repr(snap)
+            key = _fingerprint(snap)
             if key != last:
                 draw(server, snap)
                 last = key

@@ -80,15 +80,24 @@ def create_app(settings: Settings, *, runtime: Runtime | None = None) -> FastAPI
     """Build the API app for these settings (the runtime may be shared, e.g. in tests)."""
     runtime = runtime or build_runtime(settings)
     settings.ensure_dirs()
-    app = FastAPI(title="dlolab", version="0.1.0",
-                  description="Weakly supervised DLO labelling and manipulation planning")
+    app = FastAPI(
+        title="dlolab",
+        version="0.1.0",
+        description="Weakly supervised DLO labelling and manipulation planning",
+    )
     app.state.runtime = runtime
     _install_error_handlers(app)
 
     from backend.routes import health, jobs, labeling, planning, projects, users
 
-    routers: list[Any] = [health.router, users.router, projects.router, jobs.router,
-                          labeling.router, planning.router]
+    routers: list[Any] = [
+        health.router,
+        users.router,
+        projects.router,
+        jobs.router,
+        labeling.router,
+        planning.router,
+    ]
     for router in routers:
         app.include_router(router, prefix=API_PREFIX)
     if FRONTEND_DIR.is_dir():

@@ -31,15 +31,29 @@ def bench_label_job(*, n_views: int = 12, seed: int = 2024) -> dict[str, Any]:
         settings = Settings(data_dir=Path(tmp))
         runtime = build_runtime(settings)
         upgrade(settings, engine=runtime.engine)
-        scene = make_scene(seed, n_dlos=3, n_views=n_views, image_size=(960, 540),
-                           operator_error_m=0.002, calib_error=(0.6, 0.004))
+        scene = make_scene(
+            seed,
+            n_dlos=3,
+            n_views=n_views,
+            image_size=(960, 540),
+            operator_error_m=0.002,
+            calib_error=(0.6, 0.004),
+        )
         with runtime.session_factory() as s:
             pid = create_scene_project(s, settings, scene, name="bench")
         for correction, refine in (("none", False), ("cnn", False), ("cnn", True)):
             with runtime.session_factory.begin() as s:
-                job = Job(kind="label", project_id=pid, status="queued",
-                          params={"kind": "label", "correction": correction, "refine": refine,
-                                  "image_ids": None})
+                job = Job(
+                    kind="label",
+                    project_id=pid,
+                    status="queued",
+                    params={
+                        "kind": "label",
+                        "correction": correction,
+                        "refine": refine,
+                        "image_ids": None,
+                    },
+                )
                 s.add(job)
                 s.flush()
                 jid = job.id
@@ -47,9 +61,12 @@ def bench_label_job(*, n_views: int = 12, seed: int = 2024) -> dict[str, Any]:
             with runtime.session_factory() as s:
                 job = s.get(Job, jid)
                 key = f"{correction}{'+refine' if refine else ''}"
-                out[key] = {"status": job.status, "images_per_s": job.result.get("images_per_s"),
-                            "correction_used": job.result.get("correction"),
-                            "error": job.error}
+                out[key] = {
+                    "status": job.status,
+                    "images_per_s": job.result.get("images_per_s"),
+                    "correction_used": job.result.get("correction"),
+                    "error": job.error,
+                }
         runtime.engine.dispose()
     return out
 
@@ -80,8 +97,14 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
 
         return bench()
 
-    return {"label_job": bench_label_job, "labeling": labeling, "corrector": corrector,
-            "multiview": multiview, "dynamics": dynamics, "planning": planning}
+    return {
+        "label_job": bench_label_job,
+        "labeling": labeling,
+        "corrector": corrector,
+        "multiview": multiview,
+        "dynamics": dynamics,
+        "planning": planning,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,4 @@
-"""Command line: `python -m backend.cli run|api|worker|viewer|migrate|create-user|create-token|seed-demo`."""
+"""Command line: `python -m backend.cli run|api|worker|viewer|migrate|create-user|...`."""
 
 from __future__ import annotations
 
@@ -104,8 +104,12 @@ def cmd_run(settings: Settings) -> int:
     """Migrate, seed the demo, then run API + worker + viewer until Ctrl-C."""
     token = ensure_admin_token(settings)
     cmd_migrate(settings)
-    env = dict(os.environ, DLOLAB_ADMIN_TOKEN=token, DLOLAB_DATA_DIR=str(settings.data_dir),
-               PYTHONUNBUFFERED="1")
+    env = dict(
+        os.environ,
+        DLOLAB_ADMIN_TOKEN=token,
+        DLOLAB_DATA_DIR=str(settings.data_dir),
+        PYTHONUNBUFFERED="1",
+    )
     py = sys.executable
     procs: dict[str, subprocess.Popen[bytes]] = {}
     for name, args in (("api", ["api"]), ("worker", ["worker"]), ("viewer", ["viewer"])):

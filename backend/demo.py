@@ -22,25 +22,44 @@ def create_scene_project(s, settings: Settings, scene, *, name: str, description
     and the pen's 3D instances (in the tracker frame)."""
     from backend.services import labeling, projects
 
-    project = projects.create_project(s, SEED_PRINCIPAL, name=name, categories=["cable"],
-                                      description=description)
+    project = projects.create_project(
+        s, SEED_PRINCIPAL, name=name, categories=["cable"], description=description
+    )
     intr = scene.intrinsics
-    camera = labeling.create_camera(s, SEED_PRINCIPAL, project_id=project.id,
-                                    values={"name": "eye-in-hand", **intr.to_dict()})
-    labeling.set_calibration(s, SEED_PRINCIPAL, project_id=project.id,
-                             T_robot_tracker=scene.T_robot_tracker_believed.tolist(),
-                             T_flange_camera=scene.T_flange_camera_believed.tolist(),
-                             table_z=scene.table_z)
+    camera = labeling.create_camera(
+        s, SEED_PRINCIPAL, project_id=project.id, values={"name": "eye-in-hand", **intr.to_dict()}
+    )
+    labeling.set_calibration(
+        s,
+        SEED_PRINCIPAL,
+        project_id=project.id,
+        T_robot_tracker=scene.T_robot_tracker_believed.tolist(),
+        T_flange_camera=scene.T_flange_camera_believed.tolist(),
+        table_z=scene.table_z,
+    )
     for i in range(scene.n_views):
-        labeling.add_image(s, SEED_PRINCIPAL, project_id=project.id, data=scene.image_png(i),
-                           file_name=f"view_{i:02d}.png",
-                           meta={"camera_id": camera.id,
-                                 "T_robot_flange": scene.T_robot_flange(i).tolist()},
-                           images_dir=settings.images_dir, max_pixels=settings.max_image_pixels)
+        labeling.add_image(
+            s,
+            SEED_PRINCIPAL,
+            project_id=project.id,
+            data=scene.image_png(i),
+            file_name=f"view_{i:02d}.png",
+            meta={"camera_id": camera.id, "T_robot_flange": scene.T_robot_flange(i).tolist()},
+            images_dir=settings.images_dir,
+            max_pixels=settings.max_image_pixels,
+        )
     for dlo in scene.dlos:
-        labeling.create_instance(s, SEED_PRINCIPAL, project_id=project.id, values={
-            "category": "cable", "diameter": dlo.diameter_m, "frame": "tracker",
-            "points": dlo.keypoints_tracker.tolist()})
+        labeling.create_instance(
+            s,
+            SEED_PRINCIPAL,
+            project_id=project.id,
+            values={
+                "category": "cable",
+                "diameter": dlo.diameter_m,
+                "frame": "tracker",
+                "points": dlo.keypoints_tracker.tolist(),
+            },
+        )
     return project.id
 
 
@@ -54,15 +73,30 @@ def seed_demo(settings: Settings, *, n_views: int = 8, seed: int = 7) -> int | N
         if s.execute(select(Project.id).where(Project.name == DEMO_NAME)).first():
             log.info("demo.exists")
             return None
-        scene = make_scene(seed, n_dlos=3, n_views=n_views, diameter_range=(0.005, 0.010),
-                           operator_error_m=0.002, calib_error=(0.5, 0.003))
+        scene = make_scene(
+            seed,
+            n_dlos=3,
+            n_views=n_views,
+            diameter_range=(0.005, 0.010),
+            operator_error_m=0.002,
+            calib_error=(0.5, 0.003),
+        )
         project_id = create_scene_project(
-            s, settings, scene, name=DEMO_NAME,
+            s,
+            settings,
+            scene,
+            name=DEMO_NAME,
             description=f"A synthetic scene: 3 cables seen from {n_views} eye-in-hand views, "
-                        "labelled once with the tracker pen.")
-        job = jobs.submit_job(s, runtime, kind="label", project_id=project_id, created_by=None,
-                              params={"kind": "label", "correction": "cnn", "image_ids": None,
-                                      "refine": True})
+            "labelled once with the tracker pen.",
+        )
+        job = jobs.submit_job(
+            s,
+            runtime,
+            kind="label",
+            project_id=project_id,
+            created_by=None,
+            params={"kind": "label", "correction": "cnn", "image_ids": None, "refine": True},
+        )
         _seed_planning(s, runtime)
         log.info("demo.created project_id=%s label_job=%s", project_id, job.id)
         return project_id
@@ -74,10 +108,27 @@ def _seed_planning(s, runtime) -> None:
 
     if s.execute(select(PlanningSession.id).where(PlanningSession.name == "demo: U")).first():
         return
-    row = planning.create_session(s, SEED_PRINCIPAL, runtime, body={
-        "name": "demo: U", "length": 0.30, "mass": 0.05, "kd": 15.0, "kb": 0.75, "target": "U",
-        "target_centre": [0.45, 0.0], "horizon": 1})
+    row = planning.create_session(
+        s,
+        SEED_PRINCIPAL,
+        runtime,
+        body={
+            "name": "demo: U",
+            "length": 0.30,
+            "mass": 0.05,
+            "kd": 15.0,
+            "kb": 0.75,
+            "target": "U",
+            "target_centre": [0.45, 0.0],
+            "horizon": 1,
+        },
+    )
     straight = np.stack([np.linspace(0.30, 0.60, 16), np.zeros(16)], 1)
-    planning.post_observation(s, SEED_PRINCIPAL, runtime, session_id=row.id,
-                              body={"shape": straight.tolist(), "plan": True})
+    planning.post_observation(
+        s,
+        SEED_PRINCIPAL,
+        runtime,
+        session_id=row.id,
+        body={"shape": straight.tolist(), "plan": True},
+    )
     log.info("demo.planning session_id=%s", row.id)

@@ -58,8 +58,10 @@ def check_image(data: bytes, *, max_pixels: int) -> tuple[str, int, int]:
     if w <= 0 or h <= 0:
         raise ImageRejected(f"file: bad image size {w}x{h}")
     if w * h > max_pixels:
-        raise ImageRejected(f"file: image of {w}x{h} pixels exceeds the limit of {max_pixels} "
-                            "pixels", too_large=True)
+        raise ImageRejected(
+            f"file: image of {w}x{h} pixels exceeds the limit of {max_pixels} pixels",
+            too_large=True,
+        )
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ImageRejected("file: the image does not decode")

@@ -79,7 +79,9 @@ class Membership(Base):
     project_id: Mapped[int] = mapped_column(
         ForeignKey("projects.id", ondelete="CASCADE"), primary_key=True
     )
-    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), primary_key=True)
+    user_id: Mapped[int] = mapped_column(
+        ForeignKey("users.id", ondelete="CASCADE"), primary_key=True
+    )
     role: Mapped[str] = mapped_column(String(20))
 
 
@@ -112,7 +114,9 @@ class Job(TimestampMixin, Base):
 class Camera(TimestampMixin, Base):
     __tablename__ = "cameras"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
+    project_id: Mapped[int] = mapped_column(
+        ForeignKey("projects.id", ondelete="CASCADE"), index=True
+    )
     name: Mapped[str] = mapped_column(String(200), default="")
     width: Mapped[int] = mapped_column(Integer)
     height: Mapped[int] = mapped_column(Integer)
@@ -126,7 +130,9 @@ class Camera(TimestampMixin, Base):
 class Image(TimestampMixin, Base):
     __tablename__ = "images"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
+    project_id: Mapped[int] = mapped_column(
+        ForeignKey("projects.id", ondelete="CASCADE"), index=True
+    )
     camera_id: Mapped[int | None] = mapped_column(
         ForeignKey("cameras.id", ondelete="SET NULL"), nullable=True
     )
@@ -142,7 +148,9 @@ class Image(TimestampMixin, Base):
 class Instance(TimestampMixin, Base):
     __tablename__ = "instances"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
+    project_id: Mapped[int] = mapped_column(
+        ForeignKey("projects.id", ondelete="CASCADE"), index=True
+    )
     category: Mapped[str] = mapped_column(String(200))
     diameter: Mapped[float] = mapped_column(Float)
     frame: Mapped[str] = mapped_column(String(20))
@@ -152,7 +160,9 @@ class Instance(TimestampMixin, Base):
 class Annotation(TimestampMixin, Base):
     __tablename__ = "annotations"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
+    project_id: Mapped[int] = mapped_column(
+        ForeignKey("projects.id", ondelete="CASCADE"), index=True
+    )
     image_id: Mapped[int] = mapped_column(ForeignKey("images.id", ondelete="CASCADE"), index=True)
     category: Mapped[str] = mapped_column(String(200))
     width_px: Mapped[float] = mapped_column(Float)
@@ -165,7 +175,9 @@ class Mask(TimestampMixin, Base):
     __tablename__ = "masks"
     __table_args__ = (Index("ix_masks_image_origin", "image_id", "origin"),)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
+    project_id: Mapped[int] = mapped_column(
+        ForeignKey("projects.id", ondelete="CASCADE"), index=True
+    )
     image_id: Mapped[int] = mapped_column(ForeignKey("images.id", ondelete="CASCADE"))
     source: Mapped[str] = mapped_column(String(20))  # "instance" | "annotation"
     instance_id: Mapped[int | None] = mapped_column(
@@ -194,7 +206,9 @@ class GroundTruthMask(TimestampMixin, Base):
 
     __tablename__ = "gt_masks"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
+    project_id: Mapped[int] = mapped_column(
+        ForeignKey("projects.id", ondelete="CASCADE"), index=True
+    )
     image_id: Mapped[int] = mapped_column(ForeignKey("images.id", ondelete="CASCADE"), index=True)
     category: Mapped[str] = mapped_column(String(200))
     rle: Mapped[dict[str, Any]] = mapped_column(JSON)

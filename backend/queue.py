@@ -1,4 +1,4 @@
-"""The huey queue: SQLite storage in the data dir by default, Redis when DLOLAB_BROKER_URL says so."""
+"""The huey queue: SQLite in the data dir by default, Redis when DLOLAB_BROKER_URL says so."""
 
 from __future__ import annotations
 

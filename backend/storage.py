@@ -35,7 +35,9 @@ def delete_project_files(images_dir: Path, keys: list[str], *, session: Any) -> 
     from backend.orm import Image
 
     for key in set(keys):
-        still_used = session.execute(select(Image.id).where(Image.storage_key == key).limit(1)).first()
+        still_used = session.execute(
+            select(Image.id).where(Image.storage_key == key).limit(1)
+        ).first()
         if not still_used:
             try:
                 (images_dir / key).unlink()

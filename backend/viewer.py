@@ -37,31 +37,50 @@ def scene_snapshot(session: Any) -> dict[str, Any]:
     for project in session.execute(select(Project).order_by(Project.id)).scalars():
         T_fc = np.array(project.T_flange_camera) if project.T_flange_camera else np.eye(4)
         T_rt = np.array(project.T_robot_tracker) if project.T_robot_tracker else np.eye(4)
-        cams = {c.id: c for c in session.execute(
-            select(Camera).where(Camera.project_id == project.id)).scalars()}
+        cams = {
+            c.id: c
+            for c in session.execute(
+                select(Camera).where(Camera.project_id == project.id)
+            ).scalars()
+        }
         poses = []
         for image in session.execute(
-            select(Image).where(Image.project_id == project.id, Image.T_robot_flange.is_not(None))
-            .order_by(Image.id).limit(500)
+            select(Image)
+            .where(Image.project_id == project.id, Image.T_robot_flange.is_not(None))
+            .order_by(Image.id)
+            .limit(500)
         ).scalars():
             cam = cams.get(image.camera_id) if image.camera_id else None
             fov = 2 * np.arctan2(cam.height / 2, cam.fy) if cam else 0.8
             aspect = cam.width / cam.height if cam else 4 / 3
-            poses.append((image.id, np.array(image.T_robot_flange) @ T_fc, float(fov), float(aspect)))
+            poses.append(
+                (image.id, np.array(image.T_robot_flange) @ T_fc, float(fov), float(aspect))
+            )
         instances = []
-        for inst in session.execute(select(Instance).where(Instance.project_id == project.id)).scalars():
+        for inst in session.execute(
+            select(Instance).where(Instance.project_id == project.id)
+        ).scalars():
             pts = np.asarray(inst.points, dtype=float)
             if inst.frame == "tracker":
                 pts = (T_rt[:3, :3] @ pts.T).T + T_rt[:3, 3]
             instances.append((inst.id, pts))
-        projects.append({"id": project.id, "name": project.name, "poses": poses,
-                         "instances": instances})
+        projects.append(
+            {"id": project.id, "name": project.name, "poses": poses, "instances": instances}
+        )
     sessions = []
-    for ps in session.execute(select(PlanningSession).order_by(PlanningSession.id.desc()).limit(5)).scalars():
-        steps = [{"index": st.index, "observed": np.asarray(st.observed),
-                  "predicted": np.asarray(st.predicted) if st.predicted else None,
-                  "grasp_before": st.info.get("grasp_before"), "grasp_after": st.info.get("grasp_after")}
-                 for st in ps.steps]
+    for ps in session.execute(
+        select(PlanningSession).order_by(PlanningSession.id.desc()).limit(5)
+    ).scalars():
+        steps = [
+            {
+                "index": st.index,
+                "observed": np.asarray(st.observed),
+                "predicted": np.asarray(st.predicted) if st.predicted else None,
+                "grasp_before": st.info.get("grasp_before"),
+                "grasp_after": st.info.get("grasp_after"),
+            }
+            for st in ps.steps
+        ]
         sessions.append({"id": ps.id, "target": np.asarray(ps.target), "steps": steps})
     return {"projects": projects, "sessions": sessions}
 
@@ -90,39 +109,60 @@ def draw(server: Any, snap: dict[str, Any]) -> None:
         offset = np.array([k * 1.5, 0.0, 0.0])
         for image_id, T, fov, aspect in proj["poses"]:
             server.scene.add_camera_frustum(
-                f"{root}/cameras/img{image_id}", fov=fov, aspect=aspect, scale=0.03,
-                wxyz=rotation_to_wxyz(T[:3, :3]), position=tuple(T[:3, 3] + offset),
-                color=(120, 120, 120))
+                f"{root}/cameras/img{image_id}",
+                fov=fov,
+                aspect=aspect,
+                scale=0.03,
+                wxyz=rotation_to_wxyz(T[:3, :3]),
+                position=tuple(T[:3, 3] + offset),
+                color=(120, 120, 120),
+            )
         for j, (inst_id, pts) in enumerate(proj["instances"]):
             color = palette[j % len(palette)]
             server.scene.add_point_cloud(
-                f"{root}/instances/i{inst_id}", points=(pts + offset).astype(np.float32),
-                colors=np.tile(np.array(color, dtype=np.uint8), (len(pts), 1)), point_size=0.006)
+                f"{root}/instances/i{inst_id}",
+                points=(pts + offset).astype(np.float32),
+                colors=np.tile(np.array(color, dtype=np.uint8), (len(pts), 1)),
+                point_size=0.006,
+            )
     for k, ps in enumerate(snap["sessions"]):
         root = f"/planning/s{ps['id']}"
         z = np.zeros((len(ps["target"]), 1))
         base = np.array([0.0, -1.0 - 0.6 * k, 0.0])
         target = np.hstack([ps["target"], z]) + base
-        server.scene.add_spline_catmull_rom(f"{root}/target", positions=target, color=(40, 200, 40),
-                                            line_width=3.0)
+        server.scene.add_spline_catmull_rom(
+            f"{root}/target", positions=target, color=(40, 200, 40), line_width=3.0
+        )
         if ps["steps"]:
             last = ps["steps"][-1]
-            lift = lambda xy: np.hstack([xy, np.zeros((len(xy), 1))]) + base  # noqa: E731
-            server.scene.add_spline_catmull_rom(f"{root}/observed", positions=lift(last["observed"]),
-                                                color=(220, 60, 60), line_width=3.0)
+            lift = lambda xy, base=base: np.hstack([xy, np.zeros((len(xy), 1))]) + base  # noqa: E731
+            server.scene.add_spline_catmull_rom(
+                f"{root}/observed",
+                positions=lift(last["observed"]),
+                color=(220, 60, 60),
+                line_width=3.0,
+            )
             if last["predicted"] is not None:
-                server.scene.add_spline_catmull_rom(f"{root}/predicted",
-                                                    positions=lift(last["predicted"]),
-                                                    color=(240, 170, 40), line_width=2.0)
+                server.scene.add_spline_catmull_rom(
+                    f"{root}/predicted",
+                    positions=lift(last["predicted"]),
+                    color=(240, 170, 40),
+                    line_width=2.0,
+                )
             if last["grasp_before"] and last["grasp_after"]:
                 a, b = last["grasp_before"], last["grasp_after"]
                 seg = np.array([[[a["x"], a["y"], 0.01], [b["x"], b["y"], 0.01]]]) + base
-                server.scene.add_line_segments(f"{root}/grasp", points=seg,
-                                               colors=np.array([[[60, 60, 240], [60, 60, 240]]]),
-                                               line_width=4.0)
+                server.scene.add_line_segments(
+                    f"{root}/grasp",
+                    points=seg,
+                    colors=np.array([[[60, 60, 240], [60, 60, 240]]]),
+                    line_width=4.0,
+                )
 
 
-def run_viewer(settings: Settings, *, refresh_s: float = 5.0, stop: threading.Event | None = None) -> None:
+def run_viewer(
+    settings: Settings, *, refresh_s: float = 5.0, stop: threading.Event | None = None
+) -> None:
     """Serve the 3D view, redrawing from the database every `refresh_s` seconds."""
     import viser
 

@@ -32,7 +32,11 @@ def run_worker(settings: Settings, *, workers: int = 1) -> None:
     stop = threading.Event()
     threading.Thread(target=_reaper_loop, args=(runtime, stop), daemon=True).start()
     consumer = runtime.huey.create_consumer(
-        workers=workers, worker_type="thread", periodic=False, initial_delay=0.05, backoff=1.2,
+        workers=workers,
+        worker_type="thread",
+        periodic=False,
+        initial_delay=0.05,
+        backoff=1.2,
         max_delay=0.5,
     )
     log.info("worker.started queue=%s storage=%s", settings.queue_name, type(runtime.huey).__name__)

@@ -62,11 +62,22 @@ class Stack:
     def start_consumer(self, **overrides: str) -> subprocess.Popen[bytes]:
         """A real huey consumer process on this stack's database and queue."""
         env = dict(self.env, **overrides)
-        return subprocess.Popen([sys.executable, "-m", "backend.worker"], cwd=REPO, env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        return subprocess.Popen(
+            [sys.executable, "-m", "backend.worker"],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
 
-    def wait_job(self, job_id: int, *, until: tuple[str, ...] = ("succeeded", "failed", "cancelled"),
-                 timeout: float = 120.0, headers: dict[str, str] | None = None) -> dict[str, Any]:
+    def wait_job(
+        self,
+        job_id: int,
+        *,
+        until: tuple[str, ...] = ("succeeded", "failed", "cancelled"),
+        timeout: float = 120.0,
+        headers: dict[str, str] | None = None,
+    ) -> dict[str, Any]:
         """Poll GET /jobs/{id} until its status is in `until`."""
         deadline = time.time() + timeout
         while True:
@@ -79,16 +90,20 @@ class Stack:
 
 
 def _stack_env(settings: Any) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("DLOLAB_") and k != "DATABASE_URL"}
-    env.update({
-        "DLOLAB_DATA_DIR": str(settings.data_dir),
-        "DLOLAB_ADMIN_TOKEN": ADMIN,
-        "DLOLAB_QUEUE_NAME": settings.queue_name,
-        "DLOLAB_JOB_HEARTBEAT_S": str(settings.job_heartbeat_s),
-        "DLOLAB_JOB_STALE_S": str(settings.job_stale_s),
-        "DLOLAB_REAPER_INTERVAL_S": str(settings.reaper_interval_s),
-        "PYTHONPATH": str(REPO),
-    })
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith("DLOLAB_") and k != "DATABASE_URL"
+    }
+    env.update(
+        {
+            "DLOLAB_DATA_DIR": str(settings.data_dir),
+            "DLOLAB_ADMIN_TOKEN": ADMIN,
+            "DLOLAB_QUEUE_NAME": settings.queue_name,
+            "DLOLAB_JOB_HEARTBEAT_S": str(settings.job_heartbeat_s),
+            "DLOLAB_JOB_STALE_S": str(settings.job_stale_s),
+            "DLOLAB_REAPER_INTERVAL_S": str(settings.reaper_interval_s),
+            "PYTHONPATH": str(REPO),
+        }
+    )
     if settings.database_url:
         env["DATABASE_URL"] = settings.database_url
     if settings.broker_url:
@@ -97,7 +112,9 @@ def _stack_env(settings: Any) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgres"])
-def stack(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+def stack(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[Stack]:
     """A migrated service on SQLite + huey-SQLite, or PostgreSQL + huey-Redis (both for real)."""
     from fastapi.testclient import TestClient
 
@@ -108,21 +125,35 @@ def stack(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFacto
 
     data_dir = tmp_path_factory.mktemp(f"data-{request.param}")
     queue = f"dlolab-test-{uuid.uuid4().hex[:8]}"
-    common = dict(data_dir=data_dir, admin_token=ADMIN, queue_name=queue, job_heartbeat_s=0.5,
-                  job_stale_s=3.0, reaper_interval_s=0.5)
+    common = dict(
+        data_dir=data_dir,
+        admin_token=ADMIN,
+        queue_name=queue,
+        job_heartbeat_s=0.5,
+        job_stale_s=3.0,
+        reaper_interval_s=0.5,
+    )
     pg_name = None
     if request.param == "postgres":
         pg_name = _pg_create()
-        settings = Settings(database_url=f"postgresql+psycopg2://postgres@127.0.0.1:5432/{pg_name}",
-                            broker_url=REDIS_URL, **common)
+        settings = Settings(
+            database_url=f"postgresql+psycopg2://postgres@127.0.0.1:5432/{pg_name}",
+            broker_url=REDIS_URL,
+            **common,
+        )
     else:
         settings = Settings(**common)
     runtime = build_runtime(settings)
     upgrade(settings, engine=runtime.engine)
     app = create_app(settings, runtime=runtime)
     with TestClient(app) as client:
-        yield Stack(kind=request.param, settings=settings, runtime=runtime, client=client,
-                    env=_stack_env(settings))
+        yield Stack(
+            kind=request.param,
+            settings=settings,
+            runtime=runtime,
+            client=client,
+            env=_stack_env(settings),
+        )
     if request.param == "postgres":
         try:
             runtime.huey.storage.flush_queue()
@@ -154,8 +185,11 @@ def stop_process(proc: subprocess.Popen[bytes]) -> None:
 
 def make_user(stack: Stack, name: str, role: str = "annotator") -> tuple[dict[str, str], int]:
     """Create a user (unique name); returns the auth headers of their token and their id."""
-    r = stack.client.post("/api/v1/users", json={"name": f"{name}-{uuid.uuid4().hex[:6]}",
-                                                 "role": role}, headers=stack.admin)
+    r = stack.client.post(
+        "/api/v1/users",
+        json={"name": f"{name}-{uuid.uuid4().hex[:6]}", "role": role},
+        headers=stack.admin,
+    )
     assert r.status_code == 201, r.text
     body = r.json()
     return {"Authorization": f"Bearer {body['token']}"}, body["id"]

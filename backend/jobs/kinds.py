@@ -38,13 +38,22 @@ def parse_job_params(body: dict[str, Any], kinds: dict[str, type[BaseModel]]) ->
     """Validate a job request against its kind's model; 422 naming the bad field."""
     kind = body.get("kind")
     if kind not in kinds:
-        raise Unprocessable([{"loc": ["body", "kind"], "type": "value_error",
-                              "msg": f"unknown job kind {kind!r}; one of {sorted(kinds)}"}])
+        raise Unprocessable(
+            [
+                {
+                    "loc": ["body", "kind"],
+                    "type": "value_error",
+                    "msg": f"unknown job kind {kind!r}; one of {sorted(kinds)}",
+                }
+            ]
+        )
     try:
         params = kinds[kind].model_validate(body)
     except ValidationError as exc:
-        raise Unprocessable([
-            {"loc": ["body", *map(str, e["loc"])], "msg": e["msg"], "type": e["type"]}
-            for e in exc.errors()
-        ]) from exc
+        raise Unprocessable(
+            [
+                {"loc": ["body", *map(str, e["loc"])], "msg": e["msg"], "type": e["type"]}
+                for e in exc.errors()
+            ]
+        ) from exc
     return params.model_dump()

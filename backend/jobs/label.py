@@ -53,16 +53,22 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         if ctx.params.get("image_ids"):
             stmt = stmt.where(Image.id.in_(ctx.params["image_ids"]))
         images = list(s.execute(stmt).scalars())
-        cameras = {c.id: camera_intrinsics(c) for c in s.execute(
-            select(Camera).where(Camera.project_id == project.id)).scalars()}
-        inst_rows = list(s.execute(select(Instance).where(Instance.project_id == project.id)
-                                   .order_by(Instance.id)).scalars())
+        cameras = {
+            c.id: camera_intrinsics(c)
+            for c in s.execute(select(Camera).where(Camera.project_id == project.id)).scalars()
+        }
+        inst_rows = list(
+            s.execute(
+                select(Instance).where(Instance.project_id == project.id).order_by(Instance.id)
+            ).scalars()
+        )
         instances = instances_in_robot_frame(project, inst_rows)
         categories = {i.id: i.category for i in inst_rows}
         annotations: dict[int, list[Annotation2D]] = defaultdict(list)
         for a in s.execute(select(Annotation).where(Annotation.project_id == project.id)).scalars():
-            annotations[a.image_id].append(Annotation2D(id=a.id, uv=np.asarray(a.points, float),
-                                                        width_px=a.width_px))
+            annotations[a.image_id].append(
+                Annotation2D(id=a.id, uv=np.asarray(a.points, float), width_px=a.width_px)
+            )
             categories[-a.id] = a.category
     corrector = get_corrector(ctx.runtime) if want == "cnn" else None
     used = "cnn" if corrector is not None else "none"
@@ -79,29 +85,57 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         anns = annotations.get(image.id, [])
         if (posed and instances) or anns:
             pixels = decode_rgb(read_bytes(images_dir, image.storage_key)) if corrector else None
-            masks = label_image(image_shape=(image.height, image.width), intr=intr if posed else None,
-                                T_robot_camera=T_rc, instances=instances if posed else [],
-                                annotations=anns, image=pixels, correct=corrector)
+            masks = label_image(
+                image_shape=(image.height, image.width),
+                intr=intr if posed else None,
+                T_robot_camera=T_rc,
+                instances=instances if posed else [],
+                annotations=anns,
+                image=pixels,
+                correct=corrector,
+            )
             for m in masks:
                 rle = encode_rle(m.mask)
                 key = m.source_id if m.source == "instance" else -m.source_id
-                rows.append(dict(
-                    project_id=project.id, image_id=image.id, source=m.source,
-                    instance_id=m.source_id if m.source == "instance" else None,
-                    annotation_id=m.source_id if m.source == "annotation" else None,
-                    category=categories[key], origin="machine", rle=rle, area=rle_area(rle),
-                    bbox=rle_bbox(rle), score=float(m.score), correction=used, model=model,
-                    weights_sha256=sha, job_id=ctx.job_id,
-                    info={"depth_m": m.depth} if m.depth is not None else {}))
+                rows.append(
+                    dict(
+                        project_id=project.id,
+                        image_id=image.id,
+                        source=m.source,
+                        instance_id=m.source_id if m.source == "instance" else None,
+                        annotation_id=m.source_id if m.source == "annotation" else None,
+                        category=categories[key],
+                        origin="machine",
+                        rle=rle,
+                        area=rle_area(rle),
+                        bbox=rle_bbox(rle),
+                        score=float(m.score),
+                        correction=used,
+                        model=model,
+                        weights_sha256=sha,
+                        job_id=ctx.job_id,
+                        info={"depth_m": m.depth} if m.depth is not None else {},
+                    )
+                )
         ctx.progress((k + 1) / n * 0.99, f"image {k + 1}/{len(images)}")
     # One transaction: the new masks replace the machine masks of these images, or nothing changes.
     with ctx.runtime.session_factory.begin() as s:
         ids = [im.id for im in images]
         for chunk in range(0, len(ids), 500):
-            s.execute(delete(Mask).where(Mask.image_id.in_(ids[chunk:chunk + 500]),
-                                         Mask.origin == "machine"))
+            s.execute(
+                delete(Mask).where(
+                    Mask.image_id.in_(ids[chunk : chunk + 500]), Mask.origin == "machine"
+                )
+            )
         s.add_all([Mask(**row) for row in rows])
     seconds = time.perf_counter() - t0
-    return {"images": len(images), "masks": len(rows), "correction": used,
-            "correction_requested": want, "model": model, "weights_sha256": sha,
-            "seconds": round(seconds, 3), "images_per_s": round(len(images) / max(seconds, 1e-9), 2)}
+    return {
+        "images": len(images),
+        "masks": len(rows),
+        "correction": used,
+        "correction_requested": want,
+        "model": model,
+        "weights_sha256": sha,
+        "seconds": round(seconds, 3),
+        "images_per_s": round(len(images) / max(seconds, 1e-9), 2),
+    }

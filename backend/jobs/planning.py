@@ -17,11 +17,20 @@ def run_dataset(ctx: JobContext) -> dict[str, Any]:
 
     p = ctx.params
     out = ctx.runtime.settings.data_dir / "datasets" / f"dataset_{p['dataset_id']:05d}"
-    manifest = write_shards(out, p["n"], seed=p["seed"], shard_size=p["shard_size"],
-                            shard_indices=p["shard_indices"],
-                            progress=lambda f: ctx.progress(f, "generating"))
-    return {"path": str(out), "shards": p["shard_indices"], "complete": manifest["complete"],
-            "seconds": manifest.get("seconds")}
+    manifest = write_shards(
+        out,
+        p["n"],
+        seed=p["seed"],
+        shard_size=p["shard_size"],
+        shard_indices=p["shard_indices"],
+        progress=lambda f: ctx.progress(f, "generating"),
+    )
+    return {
+        "path": str(out),
+        "shards": p["shard_indices"],
+        "complete": manifest["complete"],
+        "seconds": manifest.get("seconds"),
+    }
 
 
 @register("experiment")
@@ -31,15 +40,25 @@ def run_experiment_job(ctx: JobContext) -> dict[str, Any]:
 
     p = ctx.params
     model, info = planning_model(ctx.runtime)
-    result = run_experiment(lengths=tuple(p["lengths"]), shapes=p["shapes"], steps=p["steps"],
-                            seed=p["seed"], model=model,
-                            planner={"horizon": p.get("horizon", 1)} if info["kind"] == "neural" else None,
-                            progress=lambda f, m: ctx.progress(f, m))
+    result = run_experiment(
+        lengths=tuple(p["lengths"]),
+        shapes=p["shapes"],
+        steps=p["steps"],
+        seed=p["seed"],
+        model=model,
+        planner={"horizon": p.get("horizon", 1)} if info["kind"] == "neural" else None,
+        progress=lambda f, m: ctx.progress(f, m),
+    )
     out = ctx.runtime.settings.data_dir / "experiments" / f"job_{ctx.job_id:06d}"
     out.mkdir(parents=True, exist_ok=True)
     (out / "experiment.json").write_text(json.dumps(result, indent=1, default=float))
     plot_experiment(result, Path(out / "experiment.png"))
-    return {"summary": result["summary"], "model": info, "json": str(out / "experiment.json"),
-            "plot": str(out / "experiment.png"),
-            "final_errors": [{k: r[k] for k in ("length", "shape", "params", "final_error")}
-                             for r in result["runs"]]}
+    return {
+        "summary": result["summary"],
+        "model": info,
+        "json": str(out / "experiment.json"),
+        "plot": str(out / "experiment.png"),
+        "final_errors": [
+            {k: r[k] for k in ("length", "shape", "params", "final_error")} for r in result["runs"]
+        ],
+    }

@@ -156,7 +156,7 @@ def execute_job(runtime: Runtime, job_id: int) -> None:
 
 
 def reap_stale_jobs(runtime: Runtime) -> list[int]:
-    """Re-queue (bounded) or fail running jobs whose worker stopped beating; returns re-queued ids."""
+    """Re-queue (bounded) or fail running jobs whose worker stopped beating; returns their ids."""
     stale_before = utcnow() - timedelta(seconds=runtime.settings.job_stale_s)
     requeued: list[int] = []
     with runtime.session_factory.begin() as s:
@@ -191,9 +191,11 @@ def reap_stale_jobs(runtime: Runtime) -> list[int]:
         # A consumer killed after taking a message but before claiming its job loses the
         # message; resend for jobs queued that long. Duplicates are harmless: only one claim wins.
         resend_before = utcnow() - timedelta(seconds=4 * runtime.settings.job_stale_s)
-        lost_messages = list(s.execute(
-            select(Job.id).where(Job.status == "queued", Job.enqueued_at < resend_before)
-        ).scalars())
+        lost_messages = list(
+            s.execute(
+                select(Job.id).where(Job.status == "queued", Job.enqueued_at < resend_before)
+            ).scalars()
+        )
     for job_id in requeued:
         log.warning("job.requeued job_id=%s", job_id)
         runtime.enqueue(job_id)

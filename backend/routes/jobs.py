@@ -20,26 +20,49 @@ class ServiceUnavailable(ServiceError):
     status_code = 503
 
 
-@router.post("/projects/{project_id}/jobs", status_code=status.HTTP_202_ACCEPTED,
-             response_model=JobPublic)
-def submit_job(project_id: int, body: JobCreate, session: SessionDep, principal: PrincipalDep,
-               runtime: RuntimeDep) -> object:
+@router.post(
+    "/projects/{project_id}/jobs", status_code=status.HTTP_202_ACCEPTED, response_model=JobPublic
+)
+def submit_job(
+    project_id: int,
+    body: JobCreate,
+    session: SessionDep,
+    principal: PrincipalDep,
+    runtime: RuntimeDep,
+) -> object:
     """Queue a job of the project; progress and result on GET /jobs/{id}."""
     get_project_for(session, principal, project_id, write=True)
     params = parse_job_params(body.model_dump(), PROJECT_JOB_KINDS)
     try:
-        return svc.submit_job(session, runtime, kind=params["kind"], params=params,
-                              project_id=project_id, created_by=principal.user_id)
+        return svc.submit_job(
+            session,
+            runtime,
+            kind=params["kind"],
+            params=params,
+            project_id=project_id,
+            created_by=principal.user_id,
+        )
     except svc.QueueUnavailable as exc:
         raise ServiceUnavailable(f"the job queue is unavailable: {exc}") from exc
 
 
 @router.get("/projects/{project_id}/jobs", response_model=Page[JobPublic])
-def list_jobs(project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep,
-              kind: Annotated[str | None, Query()] = None) -> dict:
+def list_jobs(
+    project_id: int,
+    session: SessionDep,
+    principal: PrincipalDep,
+    paging: PagingDep,
+    kind: Annotated[str | None, Query()] = None,
+) -> dict:
     """Jobs of the project, newest first."""
-    return svc.list_project_jobs(session, principal, project_id=project_id, offset=paging.offset,
-                                 limit=paging.limit, kind=kind)
+    return svc.list_project_jobs(
+        session,
+        principal,
+        project_id=project_id,
+        offset=paging.offset,
+        limit=paging.limit,
+        kind=kind,
+    )
 
 
 @router.get("/jobs/{job_id}", response_model=JobPublic)

@@ -50,52 +50,72 @@ router = APIRouter(prefix="/projects/{project_id}", tags=["labelling"])
 
 # cameras
 @router.post("/cameras", status_code=status.HTTP_201_CREATED, response_model=CameraPublic)
-def create_camera(project_id: int, body: CameraCreate, session: SessionDep,
-                  principal: PrincipalDep) -> object:
+def create_camera(
+    project_id: int, body: CameraCreate, session: SessionDep, principal: PrincipalDep
+) -> object:
     """Add a camera (intrinsics JSON)."""
-    return svc.create_camera(session, principal, project_id=project_id,
-                             values=body.model_dump(exclude_none=True))
+    return svc.create_camera(
+        session, principal, project_id=project_id, values=body.model_dump(exclude_none=True)
+    )
 
 
 @router.get("/cameras", response_model=Page[CameraPublic])
-def list_cameras(project_id: int, session: SessionDep, principal: PrincipalDep,
-                 paging: PagingDep) -> dict:
+def list_cameras(
+    project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+) -> dict:
     """Cameras of the project."""
-    return svc.list_cameras(session, principal, project_id=project_id, offset=paging.offset,
-                            limit=paging.limit)
+    return svc.list_cameras(
+        session, principal, project_id=project_id, offset=paging.offset, limit=paging.limit
+    )
 
 
 @router.get("/cameras/{camera_id}", response_model=CameraPublic)
-def get_camera(project_id: int, camera_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+def get_camera(
+    project_id: int, camera_id: int, session: SessionDep, principal: PrincipalDep
+) -> object:
     """One camera."""
     return svc.get_camera(session, principal, project_id=project_id, camera_id=camera_id)
 
 
 @router.patch("/cameras/{camera_id}", response_model=CameraPublic)
-def update_camera(project_id: int, camera_id: int, body: CameraUpdate, session: SessionDep,
-                  principal: PrincipalDep) -> object:
+def update_camera(
+    project_id: int,
+    camera_id: int,
+    body: CameraUpdate,
+    session: SessionDep,
+    principal: PrincipalDep,
+) -> object:
     """Change a camera."""
-    return svc.update_camera(session, principal, project_id=project_id, camera_id=camera_id,
-                             changes=body.model_dump(exclude_unset=True))
+    return svc.update_camera(
+        session,
+        principal,
+        project_id=project_id,
+        camera_id=camera_id,
+        changes=body.model_dump(exclude_unset=True),
+    )
 
 
 @router.delete("/cameras/{camera_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_camera(project_id: int, camera_id: int, session: SessionDep, principal: PrincipalDep) -> None:
+def delete_camera(
+    project_id: int, camera_id: int, session: SessionDep, principal: PrincipalDep
+) -> None:
     """Delete a camera."""
     svc.delete_camera(session, principal, project_id=project_id, camera_id=camera_id)
 
 
 @router.post("/cameras/calibrate", status_code=status.HTTP_201_CREATED)
-def calibrate_camera(project_id: int, body: IntrinsicsRequest, session: SessionDep,
-                     principal: PrincipalDep) -> dict:
+def calibrate_camera(
+    project_id: int, body: IntrinsicsRequest, session: SessionDep, principal: PrincipalDep
+) -> dict:
     """Intrinsics from checkerboard corners (cv2.calibrateCamera), stored as a new camera."""
     return svc.calibrate_camera(session, principal, project_id=project_id, body=body.model_dump())
 
 
 # calibration
 @router.put("/calibration", response_model=CalibrationPublic)
-def put_calibration(project_id: int, body: CalibrationSet, session: SessionDep,
-                    principal: PrincipalDep) -> dict:
+def put_calibration(
+    project_id: int, body: CalibrationSet, session: SessionDep, principal: PrincipalDep
+) -> dict:
     """Replace the whole calibration."""
     return svc.set_calibration(session, principal, project_id=project_id, **body.model_dump())
 
@@ -107,26 +127,37 @@ def get_calibration(project_id: int, session: SessionDep, principal: PrincipalDe
 
 
 @router.post("/calibration/tracker", response_model=TrackerCalibrationResult)
-def calibrate_tracker(project_id: int, body: TrackerCalibrationRequest, session: SessionDep,
-                      principal: PrincipalDep) -> dict:
+def calibrate_tracker(
+    project_id: int, body: TrackerCalibrationRequest, session: SessionDep, principal: PrincipalDep
+) -> dict:
     """Estimate T_robot_tracker from point pairs and store it."""
-    return svc.estimate_tracker_calibration(session, principal, project_id=project_id,
-                                            tracker_points=body.tracker_points,
-                                            robot_points=body.robot_points)
+    return svc.estimate_tracker_calibration(
+        session,
+        principal,
+        project_id=project_id,
+        tracker_points=body.tracker_points,
+        robot_points=body.robot_points,
+    )
 
 
 @router.post("/calibration/hand-eye", response_model=HandEyeResult)
-def calibrate_hand_eye(project_id: int, body: HandEyeRequest, session: SessionDep,
-                       principal: PrincipalDep) -> dict:
+def calibrate_hand_eye(
+    project_id: int, body: HandEyeRequest, session: SessionDep, principal: PrincipalDep
+) -> dict:
     """Estimate T_flange_camera from board views and store it."""
-    return svc.estimate_hand_eye(session, principal, project_id=project_id,
-                                 T_robot_flange=body.T_robot_flange,
-                                 T_camera_board=body.T_camera_board)
+    return svc.estimate_hand_eye(
+        session,
+        principal,
+        project_id=project_id,
+        T_robot_flange=body.T_robot_flange,
+        T_camera_board=body.T_camera_board,
+    )
 
 
 @router.post("/trajectory", response_model=TrajectoryResult)
-def trajectory(project_id: int, body: TrajectoryRequest, session: SessionDep,
-               principal: PrincipalDep) -> dict:
+def trajectory(
+    project_id: int, body: TrajectoryRequest, session: SessionDep, principal: PrincipalDep
+) -> dict:
     """Poses of the ellipsoidal recording trajectory."""
     return svc.trajectory(session, principal, project_id=project_id, body=body.model_dump())
 
@@ -151,173 +182,273 @@ def _parse_meta(meta: str | None) -> dict[str, Any]:
 
 
 @router.post("/images", status_code=status.HTTP_201_CREATED, response_model=ImagePublic)
-async def upload_image(project_id: int, session: SessionDep, principal: PrincipalDep,
-                       settings: SettingsDep, file: Annotated[UploadFile, File()],
-                       meta: Annotated[str | None, Form()] = None) -> object:
+async def upload_image(
+    project_id: int,
+    session: SessionDep,
+    principal: PrincipalDep,
+    settings: SettingsDep,
+    file: Annotated[UploadFile, File()],
+    meta: Annotated[str | None, Form()] = None,
+) -> object:
     """Upload a PNG/JPEG with optional camera and pose."""
     data = await file.read()
-    return svc.add_image(session, principal, project_id=project_id, data=data,
-                         file_name=file.filename or "image", meta=_parse_meta(meta),
-                         images_dir=settings.images_dir, max_pixels=settings.max_image_pixels)
+    return svc.add_image(
+        session,
+        principal,
+        project_id=project_id,
+        data=data,
+        file_name=file.filename or "image",
+        meta=_parse_meta(meta),
+        images_dir=settings.images_dir,
+        max_pixels=settings.max_image_pixels,
+    )
 
 
 @router.post("/images/import", status_code=status.HTTP_201_CREATED, response_model=ImportResult)
-async def import_images(project_id: int, session: SessionDep, principal: PrincipalDep,
-                        settings: SettingsDep, file: Annotated[UploadFile, File()]) -> dict:
+async def import_images(
+    project_id: int,
+    session: SessionDep,
+    principal: PrincipalDep,
+    settings: SettingsDep,
+    file: Annotated[UploadFile, File()],
+) -> dict:
     """Bulk import of a recording: a zip of images with poses.json."""
     data = await file.read()
-    images = svc.import_recording(session, principal, project_id=project_id, data=data,
-                                  images_dir=settings.images_dir,
-                                  max_pixels=settings.max_image_pixels,
-                                  max_bytes=settings.max_upload_bytes)
+    images = svc.import_recording(
+        session,
+        principal,
+        project_id=project_id,
+        data=data,
+        images_dir=settings.images_dir,
+        max_pixels=settings.max_image_pixels,
+        max_bytes=settings.max_upload_bytes,
+    )
     return {"images": images}
 
 
 @router.get("/images", response_model=Page[ImagePublic])
-def list_images(project_id: int, session: SessionDep, principal: PrincipalDep,
-                paging: PagingDep) -> dict:
+def list_images(
+    project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+) -> dict:
     """Images of the project."""
-    return svc.list_images(session, principal, project_id=project_id, offset=paging.offset,
-                           limit=paging.limit)
+    return svc.list_images(
+        session, principal, project_id=project_id, offset=paging.offset, limit=paging.limit
+    )
 
 
 @router.get("/images/{image_id}", response_model=ImagePublic)
-def get_image(project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+def get_image(
+    project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep
+) -> object:
     """One image's metadata."""
     return svc.get_image(session, principal, project_id=project_id, image_id=image_id)
 
 
 @router.get("/images/{image_id}/file")
-def get_image_file(project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep,
-                   settings: SettingsDep) -> Response:
+def get_image_file(
+    project_id: int,
+    image_id: int,
+    session: SessionDep,
+    principal: PrincipalDep,
+    settings: SettingsDep,
+) -> Response:
     """The image bytes as uploaded."""
     image = svc.get_image(session, principal, project_id=project_id, image_id=image_id)
     return Response(read_bytes(settings.images_dir, image.storage_key), media_type=image.media_type)
 
 
 @router.patch("/images/{image_id}", response_model=ImagePublic)
-def update_image(project_id: int, image_id: int, body: ImageUpdate, session: SessionDep,
-                 principal: PrincipalDep) -> object:
+def update_image(
+    project_id: int, image_id: int, body: ImageUpdate, session: SessionDep, principal: PrincipalDep
+) -> object:
     """Set an image's camera or pose."""
-    return svc.update_image(session, principal, project_id=project_id, image_id=image_id,
-                            changes=body.model_dump(exclude_unset=True))
+    return svc.update_image(
+        session,
+        principal,
+        project_id=project_id,
+        image_id=image_id,
+        changes=body.model_dump(exclude_unset=True),
+    )
 
 
 @router.delete("/images/{image_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_image(project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep,
-                 settings: SettingsDep) -> None:
+def delete_image(
+    project_id: int,
+    image_id: int,
+    session: SessionDep,
+    principal: PrincipalDep,
+    settings: SettingsDep,
+) -> None:
     """Delete an image with its annotations and masks."""
-    svc.delete_image(session, principal, project_id=project_id, image_id=image_id,
-                     images_dir=settings.images_dir)
+    svc.delete_image(
+        session, principal, project_id=project_id, image_id=image_id, images_dir=settings.images_dir
+    )
 
 
 # 3D instances
 @router.post("/instances", status_code=status.HTTP_201_CREATED, response_model=InstancePublic)
-def create_instance(project_id: int, body: InstanceCreate, session: SessionDep,
-                    principal: PrincipalDep) -> object:
+def create_instance(
+    project_id: int, body: InstanceCreate, session: SessionDep, principal: PrincipalDep
+) -> object:
     """A DLO labelled once in 3D with the tracker pen."""
     return svc.create_instance(session, principal, project_id=project_id, values=body.model_dump())
 
 
 @router.get("/instances", response_model=Page[InstancePublic])
-def list_instances(project_id: int, session: SessionDep, principal: PrincipalDep,
-                   paging: PagingDep) -> dict:
+def list_instances(
+    project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+) -> dict:
     """3D instances of the project."""
-    return svc.list_instances(session, principal, project_id=project_id, offset=paging.offset,
-                              limit=paging.limit)
+    return svc.list_instances(
+        session, principal, project_id=project_id, offset=paging.offset, limit=paging.limit
+    )
 
 
 @router.get("/instances/{instance_id}", response_model=InstancePublic)
-def get_instance(project_id: int, instance_id: int, session: SessionDep,
-                 principal: PrincipalDep) -> object:
+def get_instance(
+    project_id: int, instance_id: int, session: SessionDep, principal: PrincipalDep
+) -> object:
     """One 3D instance."""
     return svc.get_instance(session, principal, project_id=project_id, instance_id=instance_id)
 
 
 @router.patch("/instances/{instance_id}", response_model=InstancePublic)
-def update_instance(project_id: int, instance_id: int, body: InstanceUpdate, session: SessionDep,
-                    principal: PrincipalDep) -> object:
+def update_instance(
+    project_id: int,
+    instance_id: int,
+    body: InstanceUpdate,
+    session: SessionDep,
+    principal: PrincipalDep,
+) -> object:
     """Change a 3D instance."""
-    return svc.update_instance(session, principal, project_id=project_id, instance_id=instance_id,
-                               changes=body.model_dump(exclude_unset=True))
+    return svc.update_instance(
+        session,
+        principal,
+        project_id=project_id,
+        instance_id=instance_id,
+        changes=body.model_dump(exclude_unset=True),
+    )
 
 
 @router.delete("/instances/{instance_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_instance(project_id: int, instance_id: int, session: SessionDep,
-                    principal: PrincipalDep) -> None:
+def delete_instance(
+    project_id: int, instance_id: int, session: SessionDep, principal: PrincipalDep
+) -> None:
     """Delete a 3D instance and its masks."""
     svc.delete_instance(session, principal, project_id=project_id, instance_id=instance_id)
 
 
 # 2D annotations
-@router.post("/images/{image_id}/annotations", status_code=status.HTTP_201_CREATED,
-             response_model=AnnotationPublic)
-def create_annotation(project_id: int, image_id: int, body: AnnotationCreate, session: SessionDep,
-                      principal: PrincipalDep) -> object:
+@router.post(
+    "/images/{image_id}/annotations",
+    status_code=status.HTTP_201_CREATED,
+    response_model=AnnotationPublic,
+)
+def create_annotation(
+    project_id: int,
+    image_id: int,
+    body: AnnotationCreate,
+    session: SessionDep,
+    principal: PrincipalDep,
+) -> object:
     """A DLO clicked in one image."""
-    return svc.create_annotation(session, principal, project_id=project_id, image_id=image_id,
-                                 values=body.model_dump())
+    return svc.create_annotation(
+        session, principal, project_id=project_id, image_id=image_id, values=body.model_dump()
+    )
 
 
 @router.get("/images/{image_id}/annotations", response_model=Page[AnnotationPublic])
-def list_image_annotations(project_id: int, image_id: int, session: SessionDep,
-                           principal: PrincipalDep, paging: PagingDep) -> dict:
+def list_image_annotations(
+    project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+) -> dict:
     """2D annotations of one image."""
     svc.get_image(session, principal, project_id=project_id, image_id=image_id)
-    return svc.list_annotations(session, principal, project_id=project_id, image_id=image_id,
-                                offset=paging.offset, limit=paging.limit)
+    return svc.list_annotations(
+        session,
+        principal,
+        project_id=project_id,
+        image_id=image_id,
+        offset=paging.offset,
+        limit=paging.limit,
+    )
 
 
 @router.get("/annotations", response_model=Page[AnnotationPublic])
-def list_annotations(project_id: int, session: SessionDep, principal: PrincipalDep,
-                     paging: PagingDep) -> dict:
+def list_annotations(
+    project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+) -> dict:
     """2D annotations of the project."""
-    return svc.list_annotations(session, principal, project_id=project_id, image_id=None,
-                                offset=paging.offset, limit=paging.limit)
+    return svc.list_annotations(
+        session,
+        principal,
+        project_id=project_id,
+        image_id=None,
+        offset=paging.offset,
+        limit=paging.limit,
+    )
 
 
 @router.get("/annotations/{annotation_id}", response_model=AnnotationPublic)
-def get_annotation(project_id: int, annotation_id: int, session: SessionDep,
-                   principal: PrincipalDep) -> object:
+def get_annotation(
+    project_id: int, annotation_id: int, session: SessionDep, principal: PrincipalDep
+) -> object:
     """One 2D annotation."""
-    return svc.get_annotation(session, principal, project_id=project_id,
-                              annotation_id=annotation_id)
+    return svc.get_annotation(
+        session, principal, project_id=project_id, annotation_id=annotation_id
+    )
 
 
 @router.patch("/annotations/{annotation_id}", response_model=AnnotationPublic)
-def update_annotation(project_id: int, annotation_id: int, body: AnnotationUpdate,
-                      session: SessionDep, principal: PrincipalDep) -> object:
+def update_annotation(
+    project_id: int,
+    annotation_id: int,
+    body: AnnotationUpdate,
+    session: SessionDep,
+    principal: PrincipalDep,
+) -> object:
     """Change a 2D annotation."""
-    return svc.update_annotation(session, principal, project_id=project_id,
-                                 annotation_id=annotation_id,
-                                 changes=body.model_dump(exclude_unset=True))
+    return svc.update_annotation(
+        session,
+        principal,
+        project_id=project_id,
+        annotation_id=annotation_id,
+        changes=body.model_dump(exclude_unset=True),
+    )
 
 
 @router.delete("/annotations/{annotation_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_annotation(project_id: int, annotation_id: int, session: SessionDep,
-                      principal: PrincipalDep) -> None:
+def delete_annotation(
+    project_id: int, annotation_id: int, session: SessionDep, principal: PrincipalDep
+) -> None:
     """Delete a 2D annotation and its masks."""
     svc.delete_annotation(session, principal, project_id=project_id, annotation_id=annotation_id)
 
 
 # masks
 @router.get("/images/{image_id}/masks", response_model=list[MaskPublic])
-def list_masks(project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+def list_masks(
+    project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep
+) -> object:
     """Masks of an image (machine and human)."""
     return svc.list_masks(session, principal, project_id=project_id, image_id=image_id)
 
 
-@router.post("/images/{image_id}/masks", status_code=status.HTTP_201_CREATED,
-             response_model=MaskPublic)
-def save_mask(project_id: int, image_id: int, body: MaskEdit, session: SessionDep,
-              principal: PrincipalDep) -> object:
+@router.post(
+    "/images/{image_id}/masks", status_code=status.HTTP_201_CREATED, response_model=MaskPublic
+)
+def save_mask(
+    project_id: int, image_id: int, body: MaskEdit, session: SessionDep, principal: PrincipalDep
+) -> object:
     """A person's mask for one DLO (RLE or polygon); it wins over the machine's."""
-    return svc.save_human_mask(session, principal, project_id=project_id, image_id=image_id,
-                               body=body.model_dump())
+    return svc.save_human_mask(
+        session, principal, project_id=project_id, image_id=image_id, body=body.model_dump()
+    )
 
 
 @router.delete("/masks/{mask_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_mask(project_id: int, mask_id: int, session: SessionDep, principal: PrincipalDep) -> None:
+def delete_mask(
+    project_id: int, mask_id: int, session: SessionDep, principal: PrincipalDep
+) -> None:
     """Delete a mask."""
     svc.delete_mask(session, principal, project_id=project_id, mask_id=mask_id)
 
@@ -330,27 +461,48 @@ def export_coco(project_id: int, session: SessionDep, principal: PrincipalDep) -
 
 
 @router.get("/export/zip")
-def export_zip(project_id: int, session: SessionDep, principal: PrincipalDep,
-               settings: SettingsDep) -> Response:
+def export_zip(
+    project_id: int, session: SessionDep, principal: PrincipalDep, settings: SettingsDep
+) -> Response:
     """Images plus annotations.json in one zip."""
-    data = export_svc.build_zip(session, principal, project_id=project_id,
-                                images_dir=settings.images_dir)
-    return Response(data, media_type="application/zip",
-                    headers={"Content-Disposition": f'attachment; filename="project_{project_id}.zip"'})
+    data = export_svc.build_zip(
+        session, principal, project_id=project_id, images_dir=settings.images_dir
+    )
+    return Response(
+        data,
+        media_type="application/zip",
+        headers={"Content-Disposition": f'attachment; filename="project_{project_id}.zip"'},
+    )
 
 
 # interactive correction and evaluation
 @router.post("/images/{image_id}/correct")
-def correct(project_id: int, image_id: int, body: CorrectRequest, session: SessionDep,
-            principal: PrincipalDep, runtime: RuntimeDep) -> dict:
+def correct(
+    project_id: int,
+    image_id: int,
+    body: CorrectRequest,
+    session: SessionDep,
+    principal: PrincipalDep,
+    runtime: RuntimeDep,
+) -> dict:
     """Correct this image's 2D annotations (or given clicks) now and return their masks."""
-    return correction_svc.correct_image(session, principal, runtime, project_id=project_id,
-                                        image_id=image_id, body=body.model_dump())
+    return correction_svc.correct_image(
+        session,
+        principal,
+        runtime,
+        project_id=project_id,
+        image_id=image_id,
+        body=body.model_dump(),
+    )
 
 
 @router.put("/ground-truth")
-async def import_ground_truth(project_id: int, session: SessionDep, principal: PrincipalDep,
-                              file: Annotated[UploadFile, File()]) -> dict:
+async def import_ground_truth(
+    project_id: int,
+    session: SessionDep,
+    principal: PrincipalDep,
+    file: Annotated[UploadFile, File()],
+) -> dict:
     """Replace the project's ground truth with a COCO file (for the evaluate job)."""
     try:
         coco = json.loads(await file.read())

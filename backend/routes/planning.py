@@ -85,22 +85,28 @@ def _mask(data: bytes) -> np.ndarray:
 
 
 @router.post("/planning/perceive")
-async def perceive(_: PrincipalDep, file: Annotated[UploadFile, File()],
-                   meta: Annotated[str, Form()]) -> dict:
+async def perceive(
+    _: PrincipalDep, file: Annotated[UploadFile, File()], meta: Annotated[str, Form()]
+) -> dict:
     """Binary mask PNG -> the largest DLO's 16 nodes on the table and its length."""
     return svc.perceive(_mask(await file.read()), _meta(meta), all_dlos=False)
 
 
 @router.post("/planning/perceive-all")
-async def perceive_all(_: PrincipalDep, file: Annotated[UploadFile, File()],
-                       meta: Annotated[str, Form()]) -> dict:
+async def perceive_all(
+    _: PrincipalDep, file: Annotated[UploadFile, File()], meta: Annotated[str, Form()]
+) -> dict:
     """Binary mask PNG -> every DLO (longest first), each with its measured length."""
     return svc.perceive(_mask(await file.read()), _meta(meta), all_dlos=True)
 
 
 @router.post("/planning/perceive-cloud")
-async def perceive_cloud(_: PrincipalDep, file: Annotated[UploadFile, File()],
-                         meta: Annotated[str, Form()], all: Annotated[bool, Form()] = False) -> dict:
+async def perceive_cloud(
+    _: PrincipalDep,
+    file: Annotated[UploadFile, File()],
+    meta: Annotated[str, Form()],
+    all: Annotated[bool, Form()] = False,
+) -> dict:
     """Point cloud (PLY or JSON, robot frame) -> table removed -> the same perception path."""
     from workers.planning.pointcloud import read_points
 
@@ -112,9 +118,12 @@ async def perceive_cloud(_: PrincipalDep, file: Annotated[UploadFile, File()],
 
 
 # sessions
-@router.post("/planning/sessions", status_code=status.HTTP_201_CREATED, response_model=SessionPublic)
-def create_session(body: SessionCreate, session: SessionDep, principal: PrincipalDep,
-                   runtime: RuntimeDep) -> object:
+@router.post(
+    "/planning/sessions", status_code=status.HTTP_201_CREATED, response_model=SessionPublic
+)
+def create_session(
+    body: SessionCreate, session: SessionDep, principal: PrincipalDep, runtime: RuntimeDep
+) -> object:
     """A planning session: DLO, parameters (given, estimated from observations, or mid), target."""
     if principal.role == "viewer":
         raise Forbidden("viewers cannot create planning sessions")
@@ -139,13 +148,22 @@ def delete_session(session_id: int, session: SessionDep, principal: PrincipalDep
     svc.delete_session(session, principal, session_id=session_id)
 
 
-@router.post("/planning/sessions/{session_id}/observations", status_code=status.HTTP_201_CREATED,
-             response_model=StepPublic)
-def post_observation(session_id: int, body: ObservationPost, session: SessionDep,
-                     principal: PrincipalDep, runtime: RuntimeDep) -> object:
+@router.post(
+    "/planning/sessions/{session_id}/observations",
+    status_code=status.HTTP_201_CREATED,
+    response_model=StepPublic,
+)
+def post_observation(
+    session_id: int,
+    body: ObservationPost,
+    session: SessionDep,
+    principal: PrincipalDep,
+    runtime: RuntimeDep,
+) -> object:
     """Record the observed shape and get the next action (in the step's `action`)."""
-    return svc.post_observation(session, principal, runtime, session_id=session_id,
-                                body=body.model_dump())
+    return svc.post_observation(
+        session, principal, runtime, session_id=session_id, body=body.model_dump()
+    )
 
 
 @router.get("/planning/sessions/{session_id}/steps", response_model=list[StepPublic])
@@ -155,15 +173,23 @@ def list_steps(session_id: int, session: SessionDep, principal: PrincipalDep) ->
 
 
 # the deliverable's experiment as a job
-@router.post("/planning/experiments", status_code=status.HTTP_202_ACCEPTED, response_model=JobPublic)
-def run_experiment(body: ExperimentCreate, session: SessionDep, principal: PrincipalDep,
-                   runtime: RuntimeDep) -> object:
+@router.post(
+    "/planning/experiments", status_code=status.HTTP_202_ACCEPTED, response_model=JobPublic
+)
+def run_experiment(
+    body: ExperimentCreate, session: SessionDep, principal: PrincipalDep, runtime: RuntimeDep
+) -> object:
     """Ropes from straight, parameters from 5 random actions, targets I/L/S/U: estimated vs mid."""
     if principal.role == "viewer":
         raise Forbidden("viewers cannot start jobs")
-    return jobs_svc.submit_job(session, runtime, kind="experiment",
-                               params={"kind": "experiment", **body.model_dump()},
-                               project_id=None, created_by=principal.user_id)
+    return jobs_svc.submit_job(
+        session,
+        runtime,
+        kind="experiment",
+        params={"kind": "experiment", **body.model_dump()},
+        project_id=None,
+        created_by=principal.user_id,
+    )
 
 
 @router.get("/planning/experiments/{job_id}/plot.png")
@@ -178,8 +204,9 @@ def experiment_plot(job_id: int, session: SessionDep, principal: PrincipalDep) -
 
 # simulated datasets
 @router.post("/datasets", status_code=status.HTTP_202_ACCEPTED, response_model=DatasetPublic)
-def create_dataset(body: DatasetCreate, session: SessionDep, principal: PrincipalDep,
-                   runtime: RuntimeDep) -> object:
+def create_dataset(
+    body: DatasetCreate, session: SessionDep, principal: PrincipalDep, runtime: RuntimeDep
+) -> object:
     """Generate N simulated samples in shards, fanned out over `chunks` queue tasks."""
     if principal.role == "viewer":
         raise Forbidden("viewers cannot start jobs")

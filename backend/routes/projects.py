@@ -22,8 +22,9 @@ router = APIRouter(tags=["projects"])
 @router.post("/projects", status_code=status.HTTP_201_CREATED, response_model=ProjectPublic)
 def create_project(body: ProjectCreate, session: SessionDep, principal: PrincipalDep) -> object:
     """A new project owned by the caller."""
-    return svc.create_project(session, principal, name=body.name, categories=body.categories,
-                              description=body.description)
+    return svc.create_project(
+        session, principal, name=body.name, categories=body.categories, description=body.description
+    )
 
 
 @router.get("/projects", response_model=Page[ProjectPublic])
@@ -39,27 +40,38 @@ def get_project(project_id: int, session: SessionDep, principal: PrincipalDep) -
 
 
 @router.patch("/projects/{project_id}", response_model=ProjectPublic)
-def update_project(project_id: int, body: ProjectUpdate, session: SessionDep,
-                   principal: PrincipalDep) -> object:
+def update_project(
+    project_id: int, body: ProjectUpdate, session: SessionDep, principal: PrincipalDep
+) -> object:
     """Change name, description or categories."""
-    return svc.update_project(session, principal, project_id=project_id,
-                              changes=body.model_dump(exclude_unset=True, exclude_none=True))
+    return svc.update_project(
+        session,
+        principal,
+        project_id=project_id,
+        changes=body.model_dump(exclude_unset=True, exclude_none=True),
+    )
 
 
 @router.delete("/projects/{project_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_project(project_id: int, session: SessionDep, principal: PrincipalDep,
-                   settings: SettingsDep) -> None:
+def delete_project(
+    project_id: int, session: SessionDep, principal: PrincipalDep, settings: SettingsDep
+) -> None:
     """Delete a project and everything in it."""
     svc.delete_project(session, principal, project_id=project_id, images_dir=settings.images_dir)
 
 
-@router.post("/projects/{project_id}/members", status_code=status.HTTP_201_CREATED,
-             response_model=MemberPublic)
-def add_member(project_id: int, body: MemberCreate, session: SessionDep,
-               principal: PrincipalDep) -> object:
+@router.post(
+    "/projects/{project_id}/members",
+    status_code=status.HTTP_201_CREATED,
+    response_model=MemberPublic,
+)
+def add_member(
+    project_id: int, body: MemberCreate, session: SessionDep, principal: PrincipalDep
+) -> object:
     """Give a user access to the project."""
-    return svc.add_member(session, principal, project_id=project_id, user_id=body.user_id,
-                          role=body.role)
+    return svc.add_member(
+        session, principal, project_id=project_id, user_id=body.user_id, role=body.role
+    )
 
 
 @router.get("/projects/{project_id}/members", response_model=list[MemberPublic])
@@ -69,6 +81,8 @@ def list_members(project_id: int, session: SessionDep, principal: PrincipalDep) 
 
 
 @router.delete("/projects/{project_id}/members/{user_id}", status_code=status.HTTP_204_NO_CONTENT)
-def remove_member(project_id: int, user_id: int, session: SessionDep, principal: PrincipalDep) -> None:
+def remove_member(
+    project_id: int, user_id: int, session: SessionDep, principal: PrincipalDep
+) -> None:
     """Take a user's access away."""
     svc.remove_member(session, principal, project_id=project_id, user_id=user_id)

@@ -24,7 +24,9 @@ def create_user(body: UserCreate, session: SessionDep, _: AdminDep) -> UserCreat
 @router.get("/users", response_model=Page[UserPublic])
 def list_users(session: SessionDep, _: AdminDep, paging: PagingDep) -> dict:
     """All users (admin)."""
-    return paginate(session, select(User).order_by(User.id), offset=paging.offset, limit=paging.limit)
+    return paginate(
+        session, select(User).order_by(User.id), offset=paging.offset, limit=paging.limit
+    )
 
 
 @router.get("/users/me", response_model=Me)
@@ -33,7 +35,9 @@ def me(principal: PrincipalDep) -> Me:
     return Me(id=principal.user_id, name=principal.name, role=principal.role)
 
 
-@router.post("/users/{user_id}/tokens", status_code=status.HTTP_201_CREATED, response_model=TokenCreated)
+@router.post(
+    "/users/{user_id}/tokens", status_code=status.HTTP_201_CREATED, response_model=TokenCreated
+)
 def create_token(user_id: int, session: SessionDep, principal: PrincipalDep) -> TokenCreated:
     """Another token for a user."""
     return TokenCreated(user_id=user_id, token=svc.add_token(session, principal, user_id=user_id))

@@ -37,12 +37,20 @@ def get_corrector(runtime: Runtime) -> Any | None:
     return runtime.cache["corrector"]
 
 
-def correct_image(session: Session, principal: Principal, runtime: Runtime, *, project_id: int,
-                  image_id: int, body: dict[str, Any]) -> dict[str, Any]:
+def correct_image(
+    session: Session,
+    principal: Principal,
+    runtime: Runtime,
+    *,
+    project_id: int,
+    image_id: int,
+    body: dict[str, Any],
+) -> dict[str, Any]:
     """Correct the image's annotations (or ad-hoc clicks) and return their masks."""
     t0 = time.perf_counter()
-    image = get_image(session, principal, project_id=project_id, image_id=image_id,
-                      write=bool(body.get("save")))
+    image = get_image(
+        session, principal, project_id=project_id, image_id=image_id, write=bool(body.get("save"))
+    )
     items: list[tuple[int | None, np.ndarray, float]] = []
     if body.get("points") is not None:
         if body.get("width_px") is None:
@@ -60,26 +68,46 @@ def correct_image(session: Session, principal: Principal, runtime: Runtime, *, p
             raise field_error("annotation_ids", "some annotations are not in this image")
         items = [(a.id, np.asarray(a.points, float), a.width_px) for a in rows]
     corrector = get_corrector(runtime) if body.get("correction", "cnn") == "cnn" else None
-    pixels = decode_rgb(read_bytes(runtime.settings.images_dir, image.storage_key)) if corrector else None
+    pixels = (
+        decode_rgb(read_bytes(runtime.settings.images_dir, image.storage_key))
+        if corrector
+        else None
+    )
     out = []
     for k, (ann_id, uv, width) in enumerate(items):
         centrelines: list[np.ndarray] = []
 
-        def recording(img: np.ndarray, cl: np.ndarray, w: np.ndarray) -> Any:
+        def recording(
+            img: np.ndarray, cl: np.ndarray, w: np.ndarray, centrelines: list = centrelines
+        ) -> Any:
             result = corrector(img, cl, w)
             centrelines.append(np.asarray(result[0], float))
             return result
 
-        masks = label_image(image_shape=(image.height, image.width), intr=None, T_robot_camera=None,
-                            instances=[], annotations=[Annotation2D(id=k, uv=uv, width_px=width)],
-                            image=pixels, correct=recording if corrector else None)
+        masks = label_image(
+            image_shape=(image.height, image.width),
+            intr=None,
+            T_robot_camera=None,
+            instances=[],
+            annotations=[Annotation2D(id=k, uv=uv, width_px=width)],
+            image=pixels,
+            correct=recording if corrector else None,
+        )
         line = centrelines[0] if centrelines else smooth_polyline(uv, spacing_px=1.0)
         step = max(1, len(line) // 200)
-        entry: dict[str, Any] = {"annotation_id": ann_id, "points": line[::step].round(2).tolist(),
-                                 "rle": None, "score": None, "area": 0, "bbox": [0, 0, 0, 0]}
+        entry: dict[str, Any] = {
+            "annotation_id": ann_id,
+            "points": line[::step].round(2).tolist(),
+            "rle": None,
+            "score": None,
+            "area": 0,
+            "bbox": [0, 0, 0, 0],
+        }
         if masks:
             rle = encode_rle(masks[0].mask)
-            entry.update(rle=rle, score=float(masks[0].score), area=rle_area(rle), bbox=rle_bbox(rle))
+            entry.update(
+                rle=rle, score=float(masks[0].score), area=rle_area(rle), bbox=rle_bbox(rle)
+            )
         out.append(entry)
     model = getattr(corrector, "model_name", None) if corrector else None
     sha = getattr(corrector, "weights_sha256", None) if corrector else None
@@ -88,12 +116,31 @@ def correct_image(session: Session, principal: Principal, runtime: Runtime, *, p
             if entry["annotation_id"] is None or entry["rle"] is None:
                 continue
             ann = session.get(Annotation, entry["annotation_id"])
-            session.execute(delete(Mask).where(Mask.annotation_id == ann.id, Mask.origin == "machine"))
-            session.add(Mask(project_id=project_id, image_id=image_id, source="annotation",
-                             annotation_id=ann.id, category=ann.category, origin="machine",
-                             rle=entry["rle"], area=entry["area"], bbox=entry["bbox"],
-                             score=entry["score"], correction="cnn" if corrector else "none",
-                             model=model, weights_sha256=sha))
+            session.execute(
+                delete(Mask).where(Mask.annotation_id == ann.id, Mask.origin == "machine")
+            )
+            session.add(
+                Mask(
+                    project_id=project_id,
+                    image_id=image_id,
+                    source="annotation",
+                    annotation_id=ann.id,
+                    category=ann.category,
+                    origin="machine",
+                    rle=entry["rle"],
+                    area=entry["area"],
+                    bbox=entry["bbox"],
+                    score=entry["score"],
+                    correction="cnn" if corrector else "none",
+                    model=model,
+                    weights_sha256=sha,
+                )
+            )
         session.commit()
-    return {"masks": out, "correction": "cnn" if corrector else "none", "model": model,
-            "weights_sha256": sha, "seconds": round(time.perf_counter() - t0, 4)}
+    return {
+        "masks": out,
+        "correction": "cnn" if corrector else "none",
+        "model": model,
+        "weights_sha256": sha,
+        "seconds": round(time.perf_counter() - t0, 4),
+    }

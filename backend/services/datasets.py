@@ -15,14 +15,22 @@ from backend.services.common import paginate
 from backend.services.jobs import submit_job
 
 
-def create_dataset(session: Session, principal: Principal, runtime: Runtime, *,
-                   body: dict[str, Any]) -> Dataset:
+def create_dataset(
+    session: Session, principal: Principal, runtime: Runtime, *, body: dict[str, Any]
+) -> Dataset:
     """A dataset row and `chunks` jobs, each writing its own seeded shards."""
     n, shard_size = body["n"], body["shard_size"]
     n_shards = -(-n // shard_size)
     chunks = min(body["chunks"], n_shards)
-    row = Dataset(owner_id=principal.user_id, name=body.get("name", ""), n_samples=n,
-                  seed=body["seed"], shard_size=shard_size, path="", status="queued")
+    row = Dataset(
+        owner_id=principal.user_id,
+        name=body.get("name", ""),
+        n_samples=n,
+        seed=body["seed"],
+        shard_size=shard_size,
+        path="",
+        status="queued",
+    )
     session.add(row)
     session.flush()
     row.path = str(runtime.settings.data_dir / "datasets" / f"dataset_{row.id:05d}")
@@ -30,11 +38,23 @@ def create_dataset(session: Session, principal: Principal, runtime: Runtime, *,
     jobs = []
     for c in range(chunks):
         shards = list(range(c, n_shards, chunks))
-        jobs.append(submit_job(session, runtime, kind="dataset", project_id=None,
-                               created_by=principal.user_id,
-                               params={"kind": "dataset", "dataset_id": row.id, "n": n,
-                                       "seed": body["seed"], "shard_size": shard_size,
-                                       "shard_indices": shards}))
+        jobs.append(
+            submit_job(
+                session,
+                runtime,
+                kind="dataset",
+                project_id=None,
+                created_by=principal.user_id,
+                params={
+                    "kind": "dataset",
+                    "dataset_id": row.id,
+                    "n": n,
+                    "seed": body["seed"],
+                    "shard_size": shard_size,
+                    "shard_indices": shards,
+                },
+            )
+        )
     row.job_id = jobs[0].id
     row.manifest = {"jobs": [j.id for j in jobs], "n_shards": n_shards}
     session.commit()
@@ -48,7 +68,9 @@ def _get(session: Session, principal: Principal, dataset_id: int) -> Dataset:
     return row
 
 
-def list_datasets(session: Session, principal: Principal, *, offset: int, limit: int) -> dict[str, Any]:
+def list_datasets(
+    session: Session, principal: Principal, *, offset: int, limit: int
+) -> dict[str, Any]:
     """The caller's datasets."""
     stmt = select(Dataset).order_by(Dataset.id)
     if not principal.is_admin:
@@ -60,7 +82,9 @@ def dataset_status(session: Session, principal: Principal, *, dataset_id: int) -
     """The dataset with progress and status combined over its jobs."""
     row = _get(session, principal, dataset_id)
     job_ids = row.manifest.get("jobs", [])
-    jobs = list(session.execute(select(Job).where(Job.id.in_(job_ids))).scalars()) if job_ids else []
+    jobs = (
+        list(session.execute(select(Job).where(Job.id.in_(job_ids))).scalars()) if job_ids else []
+    )
     statuses = {j.status for j in jobs}
     if statuses and statuses <= {"succeeded"}:
         status = "succeeded"
@@ -73,8 +97,17 @@ def dataset_status(session: Session, principal: Principal, *, dataset_id: int) -
     else:
         status = "queued"
     progress = sum(j.progress for j in jobs) / len(jobs) if jobs else 0.0
-    return {"id": row.id, "name": row.name, "n_samples": row.n_samples, "seed": row.seed,
-            "shard_size": row.shard_size, "path": row.path, "status": status,
-            "progress": progress, "jobs": [{"id": j.id, "status": j.status, "progress": j.progress,
-                                            "error": j.error} for j in jobs],
-            "manifest": row.manifest}
+    return {
+        "id": row.id,
+        "name": row.name,
+        "n_samples": row.n_samples,
+        "seed": row.seed,
+        "shard_size": row.shard_size,
+        "path": row.path,
+        "status": status,
+        "progress": progress,
+        "jobs": [
+            {"id": j.id, "status": j.status, "progress": j.progress, "error": j.error} for j in jobs
+        ],
+        "manifest": row.manifest,
+    }

@@ -16,8 +16,9 @@ from workers.labeling.coco import decode_rle, encode_rle, rle_area
 from workers.labeling.evaluate import match_instances
 
 
-def import_ground_truth(session: Session, principal: Principal, *, project_id: int,
-                        coco: dict[str, Any]) -> dict[str, Any]:
+def import_ground_truth(
+    session: Session, principal: Principal, *, project_id: int, coco: dict[str, Any]
+) -> dict[str, Any]:
     """Replace the project's ground truth with a COCO dict (images matched by file_name or id)."""
     from pycocotools import mask as mask_utils
 
@@ -44,10 +45,19 @@ def import_ground_truth(session: Session, principal: Principal, *, project_id: i
         seg = ann.get("segmentation")
         try:
             if isinstance(seg, dict):
-                rle = seg if isinstance(seg.get("counts"), str) else \
-                    mask_utils.frPyObjects(seg, im.height, im.width)
-                mask = decode_rle({"size": rle["size"], "counts": rle["counts"]
-                                   if isinstance(rle["counts"], str) else rle["counts"].decode()})
+                rle = (
+                    seg
+                    if isinstance(seg.get("counts"), str)
+                    else mask_utils.frPyObjects(seg, im.height, im.width)
+                )
+                mask = decode_rle(
+                    {
+                        "size": rle["size"],
+                        "counts": rle["counts"]
+                        if isinstance(rle["counts"], str)
+                        else rle["counts"].decode(),
+                    }
+                )
             else:
                 parts = mask_utils.frPyObjects(seg, im.height, im.width)
                 mask = mask_utils.decode(mask_utils.merge(parts)).astype(bool)
@@ -56,9 +66,16 @@ def import_ground_truth(session: Session, principal: Principal, *, project_id: i
         if mask.shape != (im.height, im.width):
             raise field_error(f"annotations.{k}.segmentation", "size differs from the image")
         enc = encode_rle(mask)
-        rows.append(GroundTruthMask(project_id=project_id, image_id=im.id,
-                                    category=cats.get(ann.get("category_id"), "dlo"), rle=enc,
-                                    area=rle_area(enc), external_id=ann.get("id")))
+        rows.append(
+            GroundTruthMask(
+                project_id=project_id,
+                image_id=im.id,
+                category=cats.get(ann.get("category_id"), "dlo"),
+                rle=enc,
+                area=rle_area(enc),
+                external_id=ann.get("id"),
+            )
+        )
     session.execute(delete(GroundTruthMask).where(GroundTruthMask.project_id == project_id))
     session.add_all(rows)
     session.commit()
@@ -68,8 +85,11 @@ def import_ground_truth(session: Session, principal: Principal, *, project_id: i
 def evaluate_project(session: Session, project_id: int) -> dict[str, Any]:
     """IoU per image and GT instance of the current masks (one-to-one matching per image)."""
     gts: dict[int, list[GroundTruthMask]] = {}
-    for g in session.execute(select(GroundTruthMask).where(
-            GroundTruthMask.project_id == project_id).order_by(GroundTruthMask.id)).scalars():
+    for g in session.execute(
+        select(GroundTruthMask)
+        .where(GroundTruthMask.project_id == project_id)
+        .order_by(GroundTruthMask.id)
+    ).scalars():
         gts.setdefault(g.image_id, []).append(g)
     preds: dict[int, list[Any]] = {}
     for m in current_masks(session, project_id):
@@ -78,18 +98,31 @@ def evaluate_project(session: Session, project_id: int) -> dict[str, Any]:
     all_ious = []
     for image_id, gt_rows in sorted(gts.items()):
         pred_rows = preds.get(image_id, [])
-        matches = match_instances([decode_rle(p.rle) for p in pred_rows],
-                                  [decode_rle(g.rle) for g in gt_rows])
+        matches = match_instances(
+            [decode_rle(p.rle) for p in pred_rows], [decode_rle(g.rle) for g in gt_rows]
+        )
         instances = []
         for mt in matches:
             p = pred_rows[mt.pred_index] if mt.pred_index is not None else None
-            instances.append({"gt_id": gt_rows[mt.gt_index].external_id, "iou": mt.iou,
-                              "mask_id": p.id if p else None,
-                              "source": p.source if p else None,
-                              "source_id": (p.instance_id or p.annotation_id) if p else None})
+            instances.append(
+                {
+                    "gt_id": gt_rows[mt.gt_index].external_id,
+                    "iou": mt.iou,
+                    "mask_id": p.id if p else None,
+                    "source": p.source if p else None,
+                    "source_id": (p.instance_id or p.annotation_id) if p else None,
+                }
+            )
             all_ious.append(mt.iou)
-        per_image.append({"image_id": image_id,
-                          "mean_iou": float(np.mean([i["iou"] for i in instances])),
-                          "instances": instances})
-    return {"mean_iou": float(np.mean(all_ious)) if all_ious else None,
-            "instances": len(all_ious), "images": per_image}
+        per_image.append(
+            {
+                "image_id": image_id,
+                "mean_iou": float(np.mean([i["iou"] for i in instances])),
+                "instances": instances,
+            }
+        )
+    return {
+        "mean_iou": float(np.mean(all_ious)) if all_ious else None,
+        "instances": len(all_ious),
+        "images": per_image,
+    }

@@ -1,4 +1,4 @@
-"""COCO instance-segmentation export of the current masks (a person's edit wins over the machine's)."""
+"""COCO instance-segmentation export of the current masks (a person's edit wins)."""
 
 from __future__ import annotations
 
@@ -35,46 +35,70 @@ def current_masks(session: Session, project_id: int) -> list[Mask]:
 def build_coco(session: Session, principal: Principal, *, project_id: int) -> dict[str, Any]:
     """The COCO dict of CONTRACT section 3, validated before it leaves."""
     project = get_project_for(session, principal, project_id)
-    categories = [{"id": i + 1, "name": name, "supercategory": "dlo"}
-                  for i, name in enumerate(project.categories or [])]
+    categories = [
+        {"id": i + 1, "name": name, "supercategory": "dlo"}
+        for i, name in enumerate(project.categories or [])
+    ]
     cat_id = {c["name"]: c["id"] for c in categories}
-    images = list(session.execute(
-        select(Image).where(Image.project_id == project_id).order_by(Image.id)).scalars())
-    coco_images = [{"id": im.id, "file_name": im.file_name, "width": im.width, "height": im.height}
-                   for im in images]
+    images = list(
+        session.execute(
+            select(Image).where(Image.project_id == project_id).order_by(Image.id)
+        ).scalars()
+    )
+    coco_images = [
+        {"id": im.id, "file_name": im.file_name, "width": im.width, "height": im.height}
+        for im in images
+    ]
     annotations = []
     for mask in current_masks(session, project_id):
         if mask.category not in cat_id:
             # A category removed from the project after labelling: keep the data exportable.
             cat_id[mask.category] = len(categories) + 1
-            categories.append({"id": cat_id[mask.category], "name": mask.category,
-                               "supercategory": "dlo"})
-        annotations.append({
-            "id": mask.id, "image_id": mask.image_id, "category_id": cat_id[mask.category],
-            "segmentation": {"size": list(mask.rle["size"]), "counts": mask.rle["counts"]},
-            "area": int(mask.area), "bbox": [float(v) for v in mask.bbox], "iscrowd": 0,
-            "score": mask.score, "dlolab_source": mask.source,
-            "dlolab_instance_id": mask.instance_id if mask.source == "instance" else mask.annotation_id,
-            "dlolab_origin": mask.origin, "dlolab_correction": mask.correction,
-            "dlolab_model": mask.model, "dlolab_weights_sha256": mask.weights_sha256,
-            "dlolab_job_id": mask.job_id,
-        })
+            categories.append(
+                {"id": cat_id[mask.category], "name": mask.category, "supercategory": "dlo"}
+            )
+        annotations.append(
+            {
+                "id": mask.id,
+                "image_id": mask.image_id,
+                "category_id": cat_id[mask.category],
+                "segmentation": {"size": list(mask.rle["size"]), "counts": mask.rle["counts"]},
+                "area": int(mask.area),
+                "bbox": [float(v) for v in mask.bbox],
+                "iscrowd": 0,
+                "score": mask.score,
+                "dlolab_source": mask.source,
+                "dlolab_instance_id": mask.instance_id
+                if mask.source == "instance"
+                else mask.annotation_id,
+                "dlolab_origin": mask.origin,
+                "dlolab_correction": mask.correction,
+                "dlolab_model": mask.model,
+                "dlolab_weights_sha256": mask.weights_sha256,
+                "dlolab_job_id": mask.job_id,
+            }
+        )
     dataset = {
-        "info": {"description": f"dlolab project {project.id}: {project.name}",
-                 "version": "1.0"},
-        "images": coco_images, "annotations": annotations, "categories": categories,
+        "info": {"description": f"dlolab project {project.id}: {project.name}", "version": "1.0"},
+        "images": coco_images,
+        "annotations": annotations,
+        "categories": categories,
     }
     validate_coco(dataset)
     return dataset
 
 
-def build_zip(session: Session, principal: Principal, *, project_id: int, images_dir: Path) -> bytes:
+def build_zip(
+    session: Session, principal: Principal, *, project_id: int, images_dir: Path
+) -> bytes:
     """A zip of images/ (as stored) and annotations.json (the COCO export)."""
     import json
 
     dataset = build_coco(session, principal, project_id=project_id)
-    images = {im.id: im for im in session.execute(
-        select(Image).where(Image.project_id == project_id)).scalars()}
+    images = {
+        im.id: im
+        for im in session.execute(select(Image).where(Image.project_id == project_id)).scalars()
+    }
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
         for entry in dataset["images"]:

@@ -21,11 +21,24 @@ class QueueUnavailable(Exception):
     """The queue did not take the message (the job row is marked failed)."""
 
 
-def submit_job(session: Session, runtime: Runtime, *, kind: str, params: dict[str, Any],
-               project_id: int | None, created_by: int | None) -> Job:
+def submit_job(
+    session: Session,
+    runtime: Runtime,
+    *,
+    kind: str,
+    params: dict[str, Any],
+    project_id: int | None,
+    created_by: int | None,
+) -> Job:
     """Write the job row, commit, then enqueue its id; a lost enqueue fails the row visibly."""
-    job = Job(kind=kind, params=params, project_id=project_id, created_by=created_by,
-              status="queued", max_attempts=runtime.settings.job_max_attempts)
+    job = Job(
+        kind=kind,
+        params=params,
+        project_id=project_id,
+        created_by=created_by,
+        status="queued",
+        max_attempts=runtime.settings.job_max_attempts,
+    )
     session.add(job)
     session.commit()
     try:
@@ -52,8 +65,15 @@ def get_job_for(session: Session, principal: Principal, *, job_id: int, write: b
     return job
 
 
-def list_project_jobs(session: Session, principal: Principal, *, project_id: int, offset: int,
-                      limit: int, kind: str | None = None) -> dict[str, Any]:
+def list_project_jobs(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    offset: int,
+    limit: int,
+    kind: str | None = None,
+) -> dict[str, Any]:
     """Jobs of a project, newest first."""
     get_project_for(session, principal, project_id)
     stmt = select(Job).where(Job.project_id == project_id).order_by(Job.id.desc())

@@ -1,4 +1,4 @@
-"""Labelling resources: cameras, calibration, trajectory, images, 3D instances, 2D annotations, masks."""
+"""Labelling resources: cameras, calibration, trajectory, images, instances, annotations, masks."""
 
 from __future__ import annotations
 
@@ -46,9 +46,17 @@ def _matrix(value: Any, name: str) -> list[list[float]]:
 # --- cameras -----------------------------------------------------------------------------------
 def camera_intrinsics(camera: Camera) -> Intrinsics:
     """The pipeline's Intrinsics of a stored camera."""
-    return Intrinsics.from_dict({"width": camera.width, "height": camera.height, "fx": camera.fx,
-                                 "fy": camera.fy, "cx": camera.cx, "cy": camera.cy,
-                                 "dist": camera.dist or None})
+    return Intrinsics.from_dict(
+        {
+            "width": camera.width,
+            "height": camera.height,
+            "fx": camera.fx,
+            "fy": camera.fy,
+            "cx": camera.cx,
+            "cy": camera.cy,
+            "dist": camera.dist or None,
+        }
+    )
 
 
 def _checked_intrinsics(values: dict[str, Any]) -> dict[str, Any]:
@@ -59,12 +67,20 @@ def _checked_intrinsics(values: dict[str, Any]) -> dict[str, Any]:
     K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1]])
     if abs(np.linalg.det(K)) < 1e-9:
         raise field_error("fx", "K is singular")
-    return {"width": intr.width, "height": intr.height, "fx": intr.fx, "fy": intr.fy,
-            "cx": intr.cx, "cy": intr.cy, "dist": list(intr.dist_coeffs)}
+    return {
+        "width": intr.width,
+        "height": intr.height,
+        "fx": intr.fx,
+        "fy": intr.fy,
+        "cx": intr.cx,
+        "cy": intr.cy,
+        "dist": list(intr.dist_coeffs),
+    }
 
 
-def create_camera(session: Session, principal: Principal, *, project_id: int,
-                  values: dict[str, Any]) -> Camera:
+def create_camera(
+    session: Session, principal: Principal, *, project_id: int, values: dict[str, Any]
+) -> Camera:
     """Add a camera (intrinsics JSON of CONTRACT section 1)."""
     get_project_for(session, principal, project_id, write=True)
     name = values.pop("name", "")
@@ -74,8 +90,9 @@ def create_camera(session: Session, principal: Principal, *, project_id: int,
     return camera
 
 
-def get_camera(session: Session, principal: Principal, *, project_id: int, camera_id: int,
-               write: bool = False) -> Camera:
+def get_camera(
+    session: Session, principal: Principal, *, project_id: int, camera_id: int, write: bool = False
+) -> Camera:
     """A camera of a project the caller may see."""
     get_project_for(session, principal, project_id, write=write)
     camera = session.get(Camera, camera_id)
@@ -84,14 +101,22 @@ def get_camera(session: Session, principal: Principal, *, project_id: int, camer
     return camera
 
 
-def update_camera(session: Session, principal: Principal, *, project_id: int, camera_id: int,
-                  changes: dict[str, Any]) -> Camera:
+def update_camera(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    camera_id: int,
+    changes: dict[str, Any],
+) -> Camera:
     """Change a camera's name or intrinsics."""
     camera = get_camera(session, principal, project_id=project_id, camera_id=camera_id, write=True)
     if "name" in changes:
         camera.name = changes.pop("name")
     if changes:
-        current = {k: getattr(camera, k) for k in ("width", "height", "fx", "fy", "cx", "cy", "dist")}
+        current = {
+            k: getattr(camera, k) for k in ("width", "height", "fx", "fy", "cx", "cy", "dist")
+        }
         current.update(changes)
         for key, value in _checked_intrinsics(current).items():
             setattr(camera, key, value)
@@ -99,15 +124,18 @@ def update_camera(session: Session, principal: Principal, *, project_id: int, ca
     return camera
 
 
-def list_cameras(session: Session, principal: Principal, *, project_id: int, offset: int,
-                 limit: int) -> dict[str, Any]:
+def list_cameras(
+    session: Session, principal: Principal, *, project_id: int, offset: int, limit: int
+) -> dict[str, Any]:
     """Cameras of a project."""
     get_project_for(session, principal, project_id)
     stmt = select(Camera).where(Camera.project_id == project_id).order_by(Camera.id)
     return paginate(session, stmt, offset=offset, limit=limit)
 
 
-def delete_camera(session: Session, principal: Principal, *, project_id: int, camera_id: int) -> None:
+def delete_camera(
+    session: Session, principal: Principal, *, project_id: int, camera_id: int
+) -> None:
     """Remove a camera (its images keep their bytes and lose the camera)."""
     camera = get_camera(session, principal, project_id=project_id, camera_id=camera_id, write=True)
     session.delete(camera)
@@ -117,19 +145,31 @@ def delete_camera(session: Session, principal: Principal, *, project_id: int, ca
 # --- calibration -------------------------------------------------------------------------------
 def calibration_of(project: Project) -> dict[str, Any]:
     """The stored calibration with defaults filled in."""
-    return {"T_robot_tracker": project.T_robot_tracker or IDENTITY,
-            "T_flange_camera": project.T_flange_camera or IDENTITY,
-            "table_z": float(project.table_z or 0.0), "info": project.calibration_info or {}}
+    return {
+        "T_robot_tracker": project.T_robot_tracker or IDENTITY,
+        "T_flange_camera": project.T_flange_camera or IDENTITY,
+        "table_z": float(project.table_z or 0.0),
+        "info": project.calibration_info or {},
+    }
 
 
-def set_calibration(session: Session, principal: Principal, *, project_id: int,
-                    T_robot_tracker: Any, T_flange_camera: Any, table_z: float) -> dict[str, Any]:
+def set_calibration(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    T_robot_tracker: Any,
+    T_flange_camera: Any,
+    table_z: float,
+) -> dict[str, Any]:
     """Replace the whole calibration (left-out fields reset to identity / 0)."""
     project = get_project_for(session, principal, project_id, write=True)
-    project.T_robot_tracker = _matrix(T_robot_tracker if T_robot_tracker is not None else IDENTITY,
-                                      "T_robot_tracker")
-    project.T_flange_camera = _matrix(T_flange_camera if T_flange_camera is not None else IDENTITY,
-                                      "T_flange_camera")
+    project.T_robot_tracker = _matrix(
+        T_robot_tracker if T_robot_tracker is not None else IDENTITY, "T_robot_tracker"
+    )
+    project.T_flange_camera = _matrix(
+        T_flange_camera if T_flange_camera is not None else IDENTITY, "T_flange_camera"
+    )
     if not np.isfinite(table_z):
         raise field_error("table_z", "must be finite")
     project.table_z = float(table_z)
@@ -138,9 +178,14 @@ def set_calibration(session: Session, principal: Principal, *, project_id: int,
     return calibration_of(project)
 
 
-def estimate_tracker_calibration(session: Session, principal: Principal, *, project_id: int,
-                                 tracker_points: list[list[float]],
-                                 robot_points: list[list[float]]) -> dict[str, Any]:
+def estimate_tracker_calibration(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    tracker_points: list[list[float]],
+    robot_points: list[list[float]],
+) -> dict[str, Any]:
     """Fit T_robot_tracker to point pairs (Kabsch) and store it."""
     project = get_project_for(session, principal, project_id, write=True)
     names = {"points_src": "tracker_points", "points_dst": "robot_points"}
@@ -159,8 +204,14 @@ def estimate_tracker_calibration(session: Session, principal: Principal, *, proj
     return {"T_robot_tracker": project.T_robot_tracker, "rms_error": fit.rms_error_m}
 
 
-def estimate_hand_eye(session: Session, principal: Principal, *, project_id: int,
-                      T_robot_flange: list[Any], T_camera_board: list[Any]) -> dict[str, Any]:
+def estimate_hand_eye(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    T_robot_flange: list[Any],
+    T_camera_board: list[Any],
+) -> dict[str, Any]:
     """Hand-eye calibration (cv2.calibrateHandEye) from board views; stores T_flange_camera."""
     from workers.labeling.calibration import calibrate_hand_eye
 
@@ -175,17 +226,23 @@ def estimate_hand_eye(session: Session, principal: Principal, *, project_id: int
         raise value_error(exc) from exc
     project.T_flange_camera = np.asarray(result.T_flange_camera).tolist()
     info = dict(project.calibration_info or {})
-    info["hand_eye"] = {"rotation_error_deg": result.rotation_error_deg,
-                        "translation_error_m": result.translation_error_m, "views": len(flange)}
+    info["hand_eye"] = {
+        "rotation_error_deg": result.rotation_error_deg,
+        "translation_error_m": result.translation_error_m,
+        "views": len(flange),
+    }
     project.calibration_info = info
     session.commit()
-    return {"T_flange_camera": project.T_flange_camera,
-            "rotation_error_deg": result.rotation_error_deg,
-            "translation_error_m": result.translation_error_m}
+    return {
+        "T_flange_camera": project.T_flange_camera,
+        "rotation_error_deg": result.rotation_error_deg,
+        "translation_error_m": result.translation_error_m,
+    }
 
 
-def calibrate_camera(session: Session, principal: Principal, *, project_id: int,
-                     body: dict[str, Any]) -> dict[str, Any]:
+def calibrate_camera(
+    session: Session, principal: Principal, *, project_id: int, body: dict[str, Any]
+) -> dict[str, Any]:
     """Intrinsics from checkerboard corner detections (cv2.calibrateCamera); adds a camera."""
     from workers.labeling.calibration import BoardSpec, calibrate_intrinsics
 
@@ -193,30 +250,55 @@ def calibrate_camera(session: Session, principal: Principal, *, project_id: int,
     try:
         corners = [np.asarray(c, dtype=np.float64) for c in body["corners_px"]]
         result = calibrate_intrinsics(
-            corners, BoardSpec(body["board_cols"], body["board_rows"], body["square_m"]),
-            (body["width"], body["height"]))
+            corners,
+            BoardSpec(body["board_cols"], body["board_rows"], body["square_m"]),
+            (body["width"], body["height"]),
+        )
     except ValueError as exc:
         raise value_error(exc, prefix="corners_px") from exc
     intr = result.intrinsics
-    camera = Camera(project_id=project_id, name="calibrated", width=intr.width, height=intr.height,
-                    fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy, dist=list(intr.dist_coeffs))
+    camera = Camera(
+        project_id=project_id,
+        name="calibrated",
+        width=intr.width,
+        height=intr.height,
+        fx=intr.fx,
+        fy=intr.fy,
+        cx=intr.cx,
+        cy=intr.cy,
+        dist=list(intr.dist_coeffs),
+    )
     session.add(camera)
     session.commit()
     return {"camera_id": camera.id, "rms_px": result.rms_px, **intr.__dict__}
 
 
-def trajectory(session: Session, principal: Principal, *, project_id: int,
-               body: dict[str, Any]) -> dict[str, Any]:
+def trajectory(
+    session: Session, principal: Principal, *, project_id: int, body: dict[str, Any]
+) -> dict[str, Any]:
     """Ellipsoidal trajectory poses with the project's hand-eye calibration."""
     project = get_project_for(session, principal, project_id)
     T_fc = np.array(calibration_of(project)["T_flange_camera"])
     try:
-        poses = ellipsoid_trajectory(body["center"], body["axes"], body["zenith"], body["azimuth"],
-                                     body["count"], T_flange_camera=T_fc)
+        poses = ellipsoid_trajectory(
+            body["center"],
+            body["axes"],
+            body["zenith"],
+            body["azimuth"],
+            body["count"],
+            T_flange_camera=T_fc,
+        )
     except ValueError as exc:
         raise value_error(exc) from exc
-    return {"poses": [{"T_robot_camera": p.T_robot_camera.tolist(),
-                       "T_robot_flange": p.T_robot_flange.tolist()} for p in poses]}
+    return {
+        "poses": [
+            {
+                "T_robot_camera": p.T_robot_camera.tolist(),
+                "T_robot_flange": p.T_robot_flange.tolist(),
+            }
+            for p in poses
+        ]
+    }
 
 
 # --- images ------------------------------------------------------------------------------------
@@ -230,8 +312,9 @@ def _check_bytes(data: bytes, *, max_pixels: int, field: str = "file") -> tuple[
         raise field_error(field, message) from exc
 
 
-def _image_meta(session: Session, project_id: int, meta: dict[str, Any], prefix: str = "meta"
-                ) -> tuple[int | None, list[list[float]] | None]:
+def _image_meta(
+    session: Session, project_id: int, meta: dict[str, Any], prefix: str = "meta"
+) -> tuple[int | None, list[list[float]] | None]:
     camera_id = meta.get("camera_id")
     if camera_id is not None:
         camera = session.get(Camera, camera_id)
@@ -246,8 +329,17 @@ def _image_meta(session: Session, project_id: int, meta: dict[str, Any], prefix:
     return camera_id, pose
 
 
-def add_image(session: Session, principal: Principal, *, project_id: int, data: bytes,
-              file_name: str, meta: dict[str, Any], images_dir: Path, max_pixels: int) -> Image:
+def add_image(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    data: bytes,
+    file_name: str,
+    meta: dict[str, Any],
+    images_dir: Path,
+    max_pixels: int,
+) -> Image:
     """Store an uploaded PNG/JPEG (checked by decoding) with its optional camera and pose."""
     get_project_for(session, principal, project_id, write=True)
     media, w, h = _check_bytes(data, max_pixels=max_pixels)
@@ -255,19 +347,37 @@ def add_image(session: Session, principal: Principal, *, project_id: int, data: 
     if camera_id is not None:
         camera = session.get(Camera, camera_id)
         if (camera.width, camera.height) != (w, h):
-            raise field_error("meta.camera_id", f"camera {camera_id} is {camera.width}x"
-                              f"{camera.height} but the image is {w}x{h}")
+            raise field_error(
+                "meta.camera_id",
+                f"camera {camera_id} is {camera.width}x{camera.height} but the image is {w}x{h}",
+            )
     key, digest = store_bytes(images_dir, data, suffix=".png" if media == "image/png" else ".jpg")
-    image = Image(project_id=project_id, camera_id=camera_id, file_name=meta.get("file_name") or file_name,
-                  storage_key=key, media_type=media, width=w, height=h, sha256=digest,
-                  T_robot_flange=pose)
+    image = Image(
+        project_id=project_id,
+        camera_id=camera_id,
+        file_name=meta.get("file_name") or file_name,
+        storage_key=key,
+        media_type=media,
+        width=w,
+        height=h,
+        sha256=digest,
+        T_robot_flange=pose,
+    )
     session.add(image)
     session.commit()
     return image
 
 
-def import_recording(session: Session, principal: Principal, *, project_id: int, data: bytes,
-                     images_dir: Path, max_pixels: int, max_bytes: int) -> list[Image]:
+def import_recording(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    data: bytes,
+    images_dir: Path,
+    max_pixels: int,
+    max_bytes: int,
+) -> list[Image]:
     """A zip of images plus `poses.json`; all of it is checked before anything is stored."""
     get_project_for(session, principal, project_id, write=True)
     try:
@@ -300,27 +410,42 @@ def import_recording(session: Session, principal: Principal, *, project_id: int,
             raise field_error(f"poses.json.images.{k}.file", "missing")
         name = entry["file"] if base in ("", ".") else f"{base}/{entry['file']}"
         if name not in by_name:
-            raise field_error(f"poses.json.images.{k}.file", f"{entry['file']!r} is not in the archive")
+            raise field_error(
+                f"poses.json.images.{k}.file", f"{entry['file']!r} is not in the archive"
+            )
         blob = archive.read(by_name[name])
         media, w, h = _check_bytes(blob, max_pixels=max_pixels, field=f"poses.json.images.{k}.file")
-        meta = {"camera_id": entry.get("camera_id", default_camera),
-                "T_robot_flange": entry.get("T_robot_flange")}
+        meta = {
+            "camera_id": entry.get("camera_id", default_camera),
+            "T_robot_flange": entry.get("T_robot_flange"),
+        }
         camera_id, pose = _image_meta(session, project_id, meta, prefix=f"poses.json.images.{k}")
         prepared.append((entry["file"], blob, media, w, h, camera_id, pose))
     images = []
     for file_name, blob, media, w, h, camera_id, pose in prepared:
-        key, digest = store_bytes(images_dir, blob, suffix=".png" if media == "image/png" else ".jpg")
-        image = Image(project_id=project_id, camera_id=camera_id, file_name=file_name,
-                      storage_key=key, media_type=media, width=w, height=h, sha256=digest,
-                      T_robot_flange=pose)
+        key, digest = store_bytes(
+            images_dir, blob, suffix=".png" if media == "image/png" else ".jpg"
+        )
+        image = Image(
+            project_id=project_id,
+            camera_id=camera_id,
+            file_name=file_name,
+            storage_key=key,
+            media_type=media,
+            width=w,
+            height=h,
+            sha256=digest,
+            T_robot_flange=pose,
+        )
         session.add(image)
         images.append(image)
     session.commit()
     return images
 
 
-def get_image(session: Session, principal: Principal, *, project_id: int, image_id: int,
-              write: bool = False) -> Image:
+def get_image(
+    session: Session, principal: Principal, *, project_id: int, image_id: int, write: bool = False
+) -> Image:
     """An image of a project the caller may see."""
     get_project_for(session, principal, project_id, write=write)
     image = session.get(Image, image_id)
@@ -329,16 +454,23 @@ def get_image(session: Session, principal: Principal, *, project_id: int, image_
     return image
 
 
-def list_images(session: Session, principal: Principal, *, project_id: int, offset: int,
-                limit: int) -> dict[str, Any]:
+def list_images(
+    session: Session, principal: Principal, *, project_id: int, offset: int, limit: int
+) -> dict[str, Any]:
     """Images of a project."""
     get_project_for(session, principal, project_id)
     stmt = select(Image).where(Image.project_id == project_id).order_by(Image.id)
     return paginate(session, stmt, offset=offset, limit=limit)
 
 
-def update_image(session: Session, principal: Principal, *, project_id: int, image_id: int,
-                 changes: dict[str, Any]) -> Image:
+def update_image(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    image_id: int,
+    changes: dict[str, Any],
+) -> Image:
     """Set an image's camera or pose."""
     image = get_image(session, principal, project_id=project_id, image_id=image_id, write=True)
     camera_id, pose = _image_meta(session, project_id, changes, prefix="body")
@@ -350,8 +482,9 @@ def update_image(session: Session, principal: Principal, *, project_id: int, ima
     return image
 
 
-def delete_image(session: Session, principal: Principal, *, project_id: int, image_id: int,
-                 images_dir: Path) -> None:
+def delete_image(
+    session: Session, principal: Principal, *, project_id: int, image_id: int, images_dir: Path
+) -> None:
     """Delete an image with its annotations and masks."""
     image = get_image(session, principal, project_id=project_id, image_id=image_id, write=True)
     key = image.storage_key
@@ -363,8 +496,9 @@ def delete_image(session: Session, principal: Principal, *, project_id: int, ima
 # --- instances and annotations -----------------------------------------------------------------
 def _category(project: Project, category: str) -> str:
     if category not in (project.categories or []):
-        raise field_error("category", f"{category!r} is not a category of the project "
-                          f"({project.categories})")
+        raise field_error(
+            "category", f"{category!r} is not a category of the project ({project.categories})"
+        )
     return category
 
 
@@ -379,8 +513,9 @@ def _points(points: list[list[float]], dim: int) -> np.ndarray:
     return P
 
 
-def create_instance(session: Session, principal: Principal, *, project_id: int,
-                    values: dict[str, Any]) -> Instance:
+def create_instance(
+    session: Session, principal: Principal, *, project_id: int, values: dict[str, Any]
+) -> Instance:
     """A DLO labelled once in 3D (tracker pen points on its top)."""
     project = get_project_for(session, principal, project_id, write=True)
     _category(project, values["category"])
@@ -391,8 +526,14 @@ def create_instance(session: Session, principal: Principal, *, project_id: int,
     return instance
 
 
-def get_instance(session: Session, principal: Principal, *, project_id: int, instance_id: int,
-                 write: bool = False) -> Instance:
+def get_instance(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    instance_id: int,
+    write: bool = False,
+) -> Instance:
     """A 3D instance of the project."""
     get_project_for(session, principal, project_id, write=write)
     instance = session.get(Instance, instance_id)
@@ -401,11 +542,18 @@ def get_instance(session: Session, principal: Principal, *, project_id: int, ins
     return instance
 
 
-def update_instance(session: Session, principal: Principal, *, project_id: int, instance_id: int,
-                    changes: dict[str, Any]) -> Instance:
+def update_instance(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    instance_id: int,
+    changes: dict[str, Any],
+) -> Instance:
     """Change a 3D instance."""
-    instance = get_instance(session, principal, project_id=project_id, instance_id=instance_id,
-                            write=True)
+    instance = get_instance(
+        session, principal, project_id=project_id, instance_id=instance_id, write=True
+    )
     project = session.get(Project, project_id)
     if "category" in changes:
         _category(project, changes["category"])
@@ -417,35 +565,50 @@ def update_instance(session: Session, principal: Principal, *, project_id: int, 
     return instance
 
 
-def list_instances(session: Session, principal: Principal, *, project_id: int, offset: int,
-                   limit: int) -> dict[str, Any]:
+def list_instances(
+    session: Session, principal: Principal, *, project_id: int, offset: int, limit: int
+) -> dict[str, Any]:
     """3D instances of the project."""
     get_project_for(session, principal, project_id)
     stmt = select(Instance).where(Instance.project_id == project_id).order_by(Instance.id)
     return paginate(session, stmt, offset=offset, limit=limit)
 
 
-def delete_instance(session: Session, principal: Principal, *, project_id: int,
-                    instance_id: int) -> None:
+def delete_instance(
+    session: Session, principal: Principal, *, project_id: int, instance_id: int
+) -> None:
     """Delete a 3D instance and its masks."""
-    instance = get_instance(session, principal, project_id=project_id, instance_id=instance_id,
-                            write=True)
+    instance = get_instance(
+        session, principal, project_id=project_id, instance_id=instance_id, write=True
+    )
     session.delete(instance)
     session.commit()
 
 
 def _check_uv(points: list[list[float]], image: Image) -> None:
     P = _points(points, 2)
-    outside = np.flatnonzero((P[:, 0] < -0.5) | (P[:, 0] > image.width - 0.5)
-                             | (P[:, 1] < -0.5) | (P[:, 1] > image.height - 0.5))
+    outside = np.flatnonzero(
+        (P[:, 0] < -0.5)
+        | (P[:, 0] > image.width - 0.5)
+        | (P[:, 1] < -0.5)
+        | (P[:, 1] > image.height - 0.5)
+    )
     if outside.size:
         k = int(outside[0])
-        raise field_error(f"points.{k}", f"({P[k, 0]:g}, {P[k, 1]:g}) is outside the "
-                          f"{image.width}x{image.height} image")
+        raise field_error(
+            f"points.{k}",
+            f"({P[k, 0]:g}, {P[k, 1]:g}) is outside the {image.width}x{image.height} image",
+        )
 
 
-def create_annotation(session: Session, principal: Principal, *, project_id: int, image_id: int,
-                      values: dict[str, Any]) -> Annotation:
+def create_annotation(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    image_id: int,
+    values: dict[str, Any],
+) -> Annotation:
     """A DLO clicked in one image (2D keypoints in px, width in px)."""
     image = get_image(session, principal, project_id=project_id, image_id=image_id, write=True)
     _category(session.get(Project, project_id), values["category"])
@@ -456,8 +619,14 @@ def create_annotation(session: Session, principal: Principal, *, project_id: int
     return annotation
 
 
-def get_annotation(session: Session, principal: Principal, *, project_id: int, annotation_id: int,
-                   write: bool = False) -> Annotation:
+def get_annotation(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    annotation_id: int,
+    write: bool = False,
+) -> Annotation:
     """A 2D annotation of the project."""
     get_project_for(session, principal, project_id, write=write)
     annotation = session.get(Annotation, annotation_id)
@@ -466,11 +635,18 @@ def get_annotation(session: Session, principal: Principal, *, project_id: int, a
     return annotation
 
 
-def update_annotation(session: Session, principal: Principal, *, project_id: int,
-                      annotation_id: int, changes: dict[str, Any]) -> Annotation:
+def update_annotation(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    annotation_id: int,
+    changes: dict[str, Any],
+) -> Annotation:
     """Change a 2D annotation."""
-    annotation = get_annotation(session, principal, project_id=project_id,
-                                annotation_id=annotation_id, write=True)
+    annotation = get_annotation(
+        session, principal, project_id=project_id, annotation_id=annotation_id, write=True
+    )
     if "category" in changes:
         _category(session.get(Project, project_id), changes["category"])
     if "points" in changes:
@@ -481,8 +657,15 @@ def update_annotation(session: Session, principal: Principal, *, project_id: int
     return annotation
 
 
-def list_annotations(session: Session, principal: Principal, *, project_id: int,
-                     image_id: int | None, offset: int, limit: int) -> dict[str, Any]:
+def list_annotations(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    image_id: int | None,
+    offset: int,
+    limit: int,
+) -> dict[str, Any]:
     """2D annotations of the project (or of one image)."""
     get_project_for(session, principal, project_id)
     stmt = select(Annotation).where(Annotation.project_id == project_id).order_by(Annotation.id)
@@ -491,26 +674,31 @@ def list_annotations(session: Session, principal: Principal, *, project_id: int,
     return paginate(session, stmt, offset=offset, limit=limit)
 
 
-def delete_annotation(session: Session, principal: Principal, *, project_id: int,
-                      annotation_id: int) -> None:
+def delete_annotation(
+    session: Session, principal: Principal, *, project_id: int, annotation_id: int
+) -> None:
     """Delete a 2D annotation and its masks."""
-    annotation = get_annotation(session, principal, project_id=project_id,
-                                annotation_id=annotation_id, write=True)
+    annotation = get_annotation(
+        session, principal, project_id=project_id, annotation_id=annotation_id, write=True
+    )
     session.delete(annotation)
     session.commit()
 
 
 # --- masks -------------------------------------------------------------------------------------
-def list_masks(session: Session, principal: Principal, *, project_id: int, image_id: int
-               ) -> list[Mask]:
+def list_masks(
+    session: Session, principal: Principal, *, project_id: int, image_id: int
+) -> list[Mask]:
     """Every mask of an image (machine and human)."""
     get_image(session, principal, project_id=project_id, image_id=image_id)
-    return list(session.execute(
-        select(Mask).where(Mask.image_id == image_id).order_by(Mask.id)).scalars())
+    return list(
+        session.execute(select(Mask).where(Mask.image_id == image_id).order_by(Mask.id)).scalars()
+    )
 
 
-def save_human_mask(session: Session, principal: Principal, *, project_id: int, image_id: int,
-                    body: dict[str, Any]) -> Mask:
+def save_human_mask(
+    session: Session, principal: Principal, *, project_id: int, image_id: int, body: dict[str, Any]
+) -> Mask:
     """A person's mask for one DLO in one image (replaces their earlier edit of it)."""
     import cv2
 
@@ -541,15 +729,30 @@ def save_human_mask(session: Session, principal: Principal, *, project_id: int, 
         if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3 or not np.isfinite(poly).all():
             raise field_error("polygon", "expected at least 3 finite [u, v] points")
         canvas = np.zeros((image.height, image.width), np.uint8)
-        cv2.fillPoly(canvas, [np.round(poly * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+        cv2.fillPoly(
+            canvas, [np.round(poly * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4
+        )
         mask = canvas.astype(bool)
     rle = encode_rle(mask)
     id_field = "instance_id" if source == "instance" else "annotation_id"
-    session.execute(delete(Mask).where(Mask.image_id == image_id, Mask.origin == "human",
-                                       getattr(Mask, id_field) == source_id))
-    row = Mask(project_id=project_id, image_id=image_id, source=source, category=owner.category,
-               origin="human", rle=rle, area=rle_area(rle), bbox=rle_bbox(rle), score=None,
-               correction="human", **{id_field: source_id})
+    session.execute(
+        delete(Mask).where(
+            Mask.image_id == image_id, Mask.origin == "human", getattr(Mask, id_field) == source_id
+        )
+    )
+    row = Mask(
+        project_id=project_id,
+        image_id=image_id,
+        source=source,
+        category=owner.category,
+        origin="human",
+        rle=rle,
+        area=rle_area(rle),
+        bbox=rle_bbox(rle),
+        score=None,
+        correction="human",
+        **{id_field: source_id},
+    )
     session.add(row)
     session.commit()
     return row

@@ -20,8 +20,11 @@ from models.shapes import arc_length, resample_polyline, shape_error
 
 N_NODES = 16
 LENGTH_TOLERANCE = 0.10
-SIMULATOR_INFO = {"name": "mass-spring simulator (models.simulator)", "kind": "simulator",
-                  "weights_sha256": None}
+SIMULATOR_INFO = {
+    "name": "mass-spring simulator (models.simulator)",
+    "kind": "simulator",
+    "weights_sha256": None,
+}
 
 
 def planning_model(runtime: Runtime) -> tuple[Any, dict[str, Any]]:
@@ -31,10 +34,16 @@ def planning_model(runtime: Runtime) -> tuple[Any, dict[str, Any]]:
 
         model, info = load_planning_model("auto")
         manifest = info.get("manifest") or {}
-        runtime.cache["planning_model"] = (model, {
-            "name": manifest.get("model_name", "dlolab-dynamics") if info["kind"] == "neural"
-            else SIMULATOR_INFO["name"],
-            "kind": info["kind"], "weights_sha256": manifest.get("weights_sha256")})
+        runtime.cache["planning_model"] = (
+            model,
+            {
+                "name": manifest.get("model_name", "dlolab-dynamics")
+                if info["kind"] == "neural"
+                else SIMULATOR_INFO["name"],
+                "kind": info["kind"],
+                "weights_sha256": manifest.get("weights_sha256"),
+            },
+        )
     return runtime.cache["planning_model"]
 
 
@@ -51,7 +60,9 @@ def neural_model(runtime: Runtime) -> tuple[Any, dict[str, Any]]:
     return model, info
 
 
-def checked_shape(points: list[list[float]], field: str, *, length: float | None = None) -> np.ndarray:
+def checked_shape(
+    points: list[list[float]], field: str, *, length: float | None = None
+) -> np.ndarray:
     """A polyline (N >= 2, 2) m -> 16 nodes by equal arc length; 422 naming the field."""
     for k, p in enumerate(points):
         if len(p) != 2:
@@ -63,8 +74,10 @@ def checked_shape(points: list[list[float]], field: str, *, length: float | None
     if L <= 1e-6:
         raise field_error(field, "has zero length")
     if length is not None and abs(L - length) > LENGTH_TOLERANCE * length:
-        raise field_error(field, f"arc length {L:.4f} m differs from params.length {length:.4f} m "
-                          "by more than 10 %")
+        raise field_error(
+            field,
+            f"arc length {L:.4f} m differs from params.length {length:.4f} m by more than 10 %",
+        )
     return resample_polyline(P, N_NODES)
 
 
@@ -84,12 +97,16 @@ def _params_vec(p: dict[str, Any]) -> np.ndarray:
     return np.array([p["kd"], p["kb"], p["length"], p["mass"]], dtype=np.float64)
 
 
-def _one(model: Any, shape: np.ndarray, action: dict[str, Any], params: np.ndarray,
-         dtype: torch.dtype) -> np.ndarray:
+def _one(
+    model: Any, shape: np.ndarray, action: dict[str, Any], params: np.ndarray, dtype: torch.dtype
+) -> np.ndarray:
     with torch.no_grad():
-        out = model(torch.as_tensor(shape, dtype=dtype)[None], torch.tensor([action["edge"]]),
-                    torch.tensor([[action["dx"], action["dy"], action["dtheta"]]], dtype=dtype),
-                    torch.as_tensor(params, dtype=dtype)[None])
+        out = model(
+            torch.as_tensor(shape, dtype=dtype)[None],
+            torch.tensor([action["edge"]]),
+            torch.tensor([[action["dx"], action["dy"], action["dtheta"]]], dtype=dtype),
+            torch.as_tensor(params, dtype=dtype)[None],
+        )
     return out[0].detach().to(torch.float64).numpy()
 
 
@@ -100,9 +117,12 @@ def simulate(body: dict[str, Any]) -> dict[str, Any]:
     shape = checked_shape(body["shape"], "shape", length=body["params"]["length"])
     action = checked_action(body["action"])
     params = _params_vec(body["params"])
-    out = sim(torch.as_tensor(shape)[None], torch.tensor([action["edge"]]),
-              torch.tensor([[action["dx"], action["dy"], action["dtheta"]]], dtype=torch.float64),
-              torch.as_tensor(params)[None])
+    out = sim(
+        torch.as_tensor(shape)[None],
+        torch.tensor([action["edge"]]),
+        torch.tensor([[action["dx"], action["dy"], action["dtheta"]]], dtype=torch.float64),
+        torch.as_tensor(params)[None],
+    )
     return {"shape": out[0].numpy().tolist(), "model": SIMULATOR_INFO}
 
 
@@ -131,12 +151,26 @@ def estimate(runtime: Runtime, body: dict[str, Any]) -> dict[str, Any]:
 
     obs = _observations(body["observations"], body["length"])
     model, info = planning_model(runtime)
-    est = estimate_params(obs, length=body["length"], mass=body["mass"], model=model,
-                          method=body.get("method", "gradient"))
-    return {"kd": est.kd, "kb": est.kb, "ratio": est.ratio,
-            "ratio_uncertainty": est.ratio_uncertainty, "ratio_interval": list(est.ratio_interval),
-            "loss": est.loss, "loss_curve": est.loss_curve, "method": est.method,
-            "split_rule": est.split_rule, "seconds": est.seconds, "model": info}
+    est = estimate_params(
+        obs,
+        length=body["length"],
+        mass=body["mass"],
+        model=model,
+        method=body.get("method", "gradient"),
+    )
+    return {
+        "kd": est.kd,
+        "kb": est.kb,
+        "ratio": est.ratio,
+        "ratio_uncertainty": est.ratio_uncertainty,
+        "ratio_interval": list(est.ratio_interval),
+        "loss": est.loss,
+        "loss_curve": est.loss_curve,
+        "method": est.method,
+        "split_rule": est.split_rule,
+        "seconds": est.seconds,
+        "model": info,
+    }
 
 
 def best_action(runtime: Runtime, body: dict[str, Any]) -> dict[str, Any]:
@@ -148,9 +182,16 @@ def best_action(runtime: Runtime, body: dict[str, Any]) -> dict[str, Any]:
     shape = checked_shape(body["shape"], "shape", length=length)
     target = checked_shape(body["target"], "target", length=length)
     model, info = planning_model(runtime)
-    ba = search(shape, target, _params_vec(body["params"]), model=model,
-                restarts=body.get("restarts", 4), steps=body.get("steps", 50),
-                horizon=body.get("horizon", 1), seed=body.get("seed", 0))
+    ba = search(
+        shape,
+        target,
+        _params_vec(body["params"]),
+        model=model,
+        restarts=body.get("restarts", 4),
+        steps=body.get("steps", 50),
+        horizon=body.get("horizon", 1),
+        seed=body.get("seed", 0),
+    )
     out = ba.as_dict()
     out["grasp_before"] = dict(zip(("x", "y", "yaw"), ba.grasp_before, strict=True))
     out["grasp_after"] = dict(zip(("x", "y", "yaw"), ba.grasp_after, strict=True))
@@ -161,7 +202,9 @@ def best_action(runtime: Runtime, body: dict[str, Any]) -> dict[str, Any]:
 
 
 # --- perception ----------------------------------------------------------------------------------
-def _perceive_meta(meta: dict[str, Any]) -> tuple[dict[str, Any], np.ndarray, float, np.ndarray | None]:
+def _perceive_meta(
+    meta: dict[str, Any],
+) -> tuple[dict[str, Any], np.ndarray, float, np.ndarray | None]:
     from workers.labeling.geometry import Intrinsics, as_transform
 
     try:
@@ -183,8 +226,11 @@ def perceive(mask: np.ndarray, meta: dict[str, Any], *, all_dlos: bool) -> dict[
 
     intr, T, table_z, previous = _perceive_meta(meta)
     if mask.shape != (intr["height"], intr["width"]):
-        raise field_error("file", f"mask is {mask.shape[1]}x{mask.shape[0]} but the intrinsics "
-                          f"say {intr['width']}x{intr['height']}")
+        raise field_error(
+            "file",
+            f"mask is {mask.shape[1]}x{mask.shape[0]} but the intrinsics "
+            f"say {intr['width']}x{intr['height']}",
+        )
     kw = dict(intrinsics=intr, T_robot_camera=T, table_z=table_z, previous=previous)
     try:
         if all_dlos:
@@ -201,8 +247,9 @@ def perceive_points(points: np.ndarray, meta: dict[str, Any], *, all_dlos: bool)
 
     intr, T, _, previous = _perceive_meta(meta)
     try:
-        found = perceive_cloud(points, intrinsics=intr, T_robot_camera=T, previous=previous,
-                               all_dlos=all_dlos)
+        found = perceive_cloud(
+            points, intrinsics=intr, T_robot_camera=T, previous=previous, all_dlos=all_dlos
+        )
     except ValueError as exc:
         raise field_error("file", str(exc)) from exc
     if all_dlos:
@@ -211,25 +258,38 @@ def perceive_points(points: np.ndarray, meta: dict[str, Any], *, all_dlos: bool)
 
 
 def _perceived(p: Any) -> dict[str, Any]:
-    return {"shape": np.asarray(p.shape).tolist(), "length": float(p.length),
-            "width_px": float(p.width_px),
-            "dense_px": np.asarray(p.dense_px)[:: max(1, len(p.dense_px) // 400)].round(2).tolist()}
+    return {
+        "shape": np.asarray(p.shape).tolist(),
+        "length": float(p.length),
+        "width_px": float(p.width_px),
+        "dense_px": np.asarray(p.dense_px)[:: max(1, len(p.dense_px) // 400)].round(2).tolist(),
+    }
 
 
 # --- sessions ------------------------------------------------------------------------------------
-def create_session(session: Session, principal: Principal, runtime: Runtime, *,
-                   body: dict[str, Any]) -> PlanningSession:
+def create_session(
+    session: Session, principal: Principal, runtime: Runtime, *, body: dict[str, Any]
+) -> PlanningSession:
     """A planning session: the DLO, its parameters (given, estimated or mid) and a target."""
     from workers.planning.targets import target_shape
 
     length, mass = body["length"], body["mass"]
     estimation: dict[str, Any] = {}
     if body.get("observations"):
-        est = estimate(runtime, {"observations": body["observations"], "length": length,
-                                 "mass": mass, "method": "gradient"})
+        est = estimate(
+            runtime,
+            {
+                "observations": body["observations"],
+                "length": length,
+                "mass": mass,
+                "method": "gradient",
+            },
+        )
         kd, kb, source = est["kd"], est["kb"], "estimated"
-        estimation = {k: est[k] for k in ("ratio", "ratio_uncertainty", "loss", "method",
-                                          "split_rule", "loss_curve")}
+        estimation = {
+            k: est[k]
+            for k in ("ratio", "ratio_uncertainty", "loss", "method", "split_rule", "loss_curve")
+        }
     elif body.get("kd") is not None and body.get("kb") is not None:
         kd, kb, source = body["kd"], body["kb"], "given"
     else:
@@ -237,15 +297,26 @@ def create_session(session: Session, principal: Principal, runtime: Runtime, *,
     target = body["target"]
     if isinstance(target, str):
         centre = body.get("target_centre") or [0.45, 0.0]
-        nodes = target_shape(target, length, centre=tuple(centre), angle=body.get("target_angle", 0.0))
+        nodes = target_shape(
+            target, length, centre=tuple(centre), angle=body.get("target_angle", 0.0)
+        )
         kind = target
     else:
         nodes = checked_shape(target, "target", length=length)
         kind = "custom"
-    row = PlanningSession(owner_id=principal.user_id, name=body.get("name", ""), length=length,
-                          mass=mass, kd=kd, kb=kb, params_source=source, estimation=estimation,
-                          target_kind=kind, target=np.asarray(nodes).tolist(),
-                          options={"horizon": body.get("horizon", 1)})
+    row = PlanningSession(
+        owner_id=principal.user_id,
+        name=body.get("name", ""),
+        length=length,
+        mass=mass,
+        kd=kd,
+        kb=kb,
+        params_source=source,
+        estimation=estimation,
+        target_kind=kind,
+        target=np.asarray(nodes).tolist(),
+        options={"horizon": body.get("horizon", 1)},
+    )
     session.add(row)
     session.commit()
     return row
@@ -259,7 +330,9 @@ def get_session(session: Session, principal: Principal, *, session_id: int) -> P
     return row
 
 
-def list_sessions(session: Session, principal: Principal, *, offset: int, limit: int) -> dict[str, Any]:
+def list_sessions(
+    session: Session, principal: Principal, *, offset: int, limit: int
+) -> dict[str, Any]:
     """The caller's planning sessions."""
     stmt = select(PlanningSession).order_by(PlanningSession.id)
     if not principal.is_admin:
@@ -267,8 +340,14 @@ def list_sessions(session: Session, principal: Principal, *, offset: int, limit:
     return paginate(session, stmt, offset=offset, limit=limit)
 
 
-def post_observation(session: Session, principal: Principal, runtime: Runtime, *, session_id: int,
-                     body: dict[str, Any]) -> PlanningStep:
+def post_observation(
+    session: Session,
+    principal: Principal,
+    runtime: Runtime,
+    *,
+    session_id: int,
+    body: dict[str, Any],
+) -> PlanningStep:
     """Record an observed shape, and plan the next action toward the target."""
     from workers.planning.actions import best_action as search
 
@@ -284,14 +363,22 @@ def post_observation(session: Session, principal: Principal, runtime: Runtime, *
     step = PlanningStep(session_id=row.id, index=index, observed=observed.tolist(), error=err)
     if body.get("plan", True):
         model, info = planning_model(runtime)
-        ba = search(observed, target, np.array([row.kd, row.kb, row.length, row.mass]),
-                    model=model, horizon=int(row.options.get("horizon", 1)), seed=index)
+        ba = search(
+            observed,
+            target,
+            np.array([row.kd, row.kb, row.length, row.mass]),
+            model=model,
+            horizon=int(row.options.get("horizon", 1)),
+            seed=index,
+        )
         step.action = ba.action
         step.predicted = np.asarray(ba.predicted).tolist()
         step.predicted_error = float(ba.predicted_error)
-        step.info = {"grasp_before": dict(zip(("x", "y", "yaw"), ba.grasp_before, strict=True)),
-                     "grasp_after": dict(zip(("x", "y", "yaw"), ba.grasp_after, strict=True)),
-                     "model": info}
+        step.info = {
+            "grasp_before": dict(zip(("x", "y", "yaw"), ba.grasp_before, strict=True)),
+            "grasp_after": dict(zip(("x", "y", "yaw"), ba.grasp_after, strict=True)),
+            "model": info,
+        }
     session.add(step)
     session.commit()
     return step

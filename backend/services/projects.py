@@ -14,19 +14,28 @@ from backend.services.common import paginate
 from backend.storage import delete_project_files
 
 
-def create_project(session: Session, principal: Principal, *, name: str, categories: list[str],
-                   description: str = "") -> Project:
+def create_project(
+    session: Session,
+    principal: Principal,
+    *,
+    name: str,
+    categories: list[str],
+    description: str = "",
+) -> Project:
     """A new project owned by the caller (viewers cannot create)."""
     if principal.role == "viewer":
         raise Forbidden("viewers cannot create projects")
-    project = Project(name=name, categories=categories, description=description,
-                      owner_id=principal.user_id)
+    project = Project(
+        name=name, categories=categories, description=description, owner_id=principal.user_id
+    )
     session.add(project)
     session.commit()
     return project
 
 
-def list_projects(session: Session, principal: Principal, *, offset: int, limit: int) -> dict[str, Any]:
+def list_projects(
+    session: Session, principal: Principal, *, offset: int, limit: int
+) -> dict[str, Any]:
     """The projects the caller may see."""
     stmt = select(Project).order_by(Project.id)
     if not principal.is_admin:
@@ -35,8 +44,9 @@ def list_projects(session: Session, principal: Principal, *, offset: int, limit:
     return paginate(session, stmt, offset=offset, limit=limit)
 
 
-def update_project(session: Session, principal: Principal, *, project_id: int,
-                   changes: dict[str, Any]) -> Project:
+def update_project(
+    session: Session, principal: Principal, *, project_id: int, changes: dict[str, Any]
+) -> Project:
     """Change a project's name, description or categories."""
     project = get_project_for(session, principal, project_id, write=True)
     for key, value in changes.items():
@@ -45,20 +55,24 @@ def update_project(session: Session, principal: Principal, *, project_id: int,
     return project
 
 
-def delete_project(session: Session, principal: Principal, *, project_id: int,
-                   images_dir: Any) -> None:
+def delete_project(
+    session: Session, principal: Principal, *, project_id: int, images_dir: Any
+) -> None:
     """Delete a project with everything in it (rows cascade; image files after commit)."""
     project = get_project_for(session, principal, project_id, write=True)
     from backend.orm import Image
 
-    keys = list(session.execute(select(Image.storage_key).where(Image.project_id == project_id)).scalars())
+    keys = list(
+        session.execute(select(Image.storage_key).where(Image.project_id == project_id)).scalars()
+    )
     session.delete(project)
     session.commit()
     delete_project_files(images_dir, keys, session=session)
 
 
-def add_member(session: Session, principal: Principal, *, project_id: int, user_id: int,
-               role: str) -> Membership:
+def add_member(
+    session: Session, principal: Principal, *, project_id: int, user_id: int, role: str
+) -> Membership:
     """Give a user access to a project (owner or admin)."""
     project = get_project_for(session, principal, project_id, write=True)
     if not principal.is_admin and project.owner_id != principal.user_id:
@@ -78,9 +92,13 @@ def add_member(session: Session, principal: Principal, *, project_id: int, user_
 def list_members(session: Session, principal: Principal, *, project_id: int) -> list[Membership]:
     """Members of a project."""
     get_project_for(session, principal, project_id)
-    return list(session.execute(
-        select(Membership).where(Membership.project_id == project_id).order_by(Membership.user_id)
-    ).scalars())
+    return list(
+        session.execute(
+            select(Membership)
+            .where(Membership.project_id == project_id)
+            .order_by(Membership.user_id)
+        ).scalars()
+    )
 
 
 def remove_member(session: Session, principal: Principal, *, project_id: int, user_id: int) -> None:

@@ -33,7 +33,9 @@ def test_tokens_are_stored_hashed(stack):
     headers, user_id = make_user(stack, "hashed")
     token = headers["Authorization"].split()[1]
     with stack.runtime.session_factory() as s:
-        hashes = list(s.execute(select(ApiToken.token_hash).where(ApiToken.user_id == user_id)).scalars())
+        hashes = list(
+            s.execute(select(ApiToken.token_hash).where(ApiToken.user_id == user_id)).scalars()
+        )
     assert hashes == [hash_token(token)] and token not in hashes
 
 
@@ -49,7 +51,9 @@ def test_project_crud_and_isolation(stack):
     c = stack.client
     alice, _ = make_user(stack, "alice")
     bob, bob_id = make_user(stack, "bob")
-    r = c.post(f"{API}/projects", json={"name": "cables", "categories": ["cable", "rope"]}, headers=alice)
+    r = c.post(
+        f"{API}/projects", json={"name": "cables", "categories": ["cable", "rope"]}, headers=alice
+    )
     assert r.status_code == 201, r.text
     pid = r.json()["id"]
     assert r.json()["categories"] == ["cable", "rope"]
@@ -58,7 +62,9 @@ def test_project_crud_and_isolation(stack):
     assert pid not in [p["id"] for p in c.get(f"{API}/projects", headers=bob).json()["items"]]
     assert c.patch(f"{API}/projects/{pid}", json={"name": "x"}, headers=bob).status_code == 404
     # Alice adds Bob as a viewer: he sees it but cannot write.
-    r = c.post(f"{API}/projects/{pid}/members", json={"user_id": bob_id, "role": "viewer"}, headers=alice)
+    r = c.post(
+        f"{API}/projects/{pid}/members", json={"user_id": bob_id, "role": "viewer"}, headers=alice
+    )
     assert r.status_code == 201, r.text
     assert c.get(f"{API}/projects/{pid}", headers=bob).status_code == 200
     assert c.patch(f"{API}/projects/{pid}", json={"name": "x"}, headers=bob).status_code == 403
@@ -79,7 +85,9 @@ def test_project_crud_and_isolation(stack):
 
 def test_viewer_cannot_create_projects(stack):
     viewer, _ = make_user(stack, "viewer", role="viewer")
-    assert stack.client.post(f"{API}/projects", json={"name": "v"}, headers=viewer).status_code == 403
+    assert (
+        stack.client.post(f"{API}/projects", json={"name": "v"}, headers=viewer).status_code == 403
+    )
 
 
 def test_bad_bodies_are_422_naming_the_field(stack):
@@ -88,8 +96,11 @@ def test_bad_bodies_are_422_naming_the_field(stack):
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "name"
     r = c.post(f"{API}/projects", json={"name": "a", "categories": ["x", "x"]}, headers=stack.admin)
     assert r.status_code == 422 and "categories" in r.json()["detail"][0]["loc"]
-    r = c.post(f"{API}/projects", content=b"{not json", headers={**stack.admin,
-                                                                  "content-type": "application/json"})
+    r = c.post(
+        f"{API}/projects",
+        content=b"{not json",
+        headers={**stack.admin, "content-type": "application/json"},
+    )
     assert r.status_code == 422
     assert c.get(f"{API}/projects?limit=0", headers=stack.admin).status_code == 422
 
@@ -97,8 +108,9 @@ def test_bad_bodies_are_422_naming_the_field(stack):
 def test_upload_limit_is_413(stack):
     limit = stack.settings.max_upload_bytes
     body = b"x" * (limit + 200 * 1024)
-    r = stack.client.post(f"{API}/projects", content=body,
-                          headers={**stack.admin, "content-type": "application/json"})
+    r = stack.client.post(
+        f"{API}/projects", content=body, headers={**stack.admin, "content-type": "application/json"}
+    )
     assert r.status_code == 413 and "detail" in r.json()
 
 

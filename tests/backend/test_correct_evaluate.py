@@ -17,17 +17,28 @@ API = "/api/v1"
 
 
 def _scene_image(stack):
-    rgb, masks, scene = make_single_image(5, n_dlos=1, image_size=(640, 360),
-                                          diameter_range=(0.008, 0.010))
+    rgb, masks, scene = make_single_image(
+        5, n_dlos=1, image_size=(640, 360), diameter_range=(0.008, 0.010)
+    )
     ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     c, h = stack.client, stack.admin
-    pid = c.post(f"{API}/projects", json={"name": "correct", "categories": ["cable"]},
-                 headers=h).json()["id"]
-    img = c.post(f"{API}/projects/{pid}/images", headers=h,
-                 files={"file": ("v.png", png.tobytes(), "image/png")}).json()
+    pid = c.post(
+        f"{API}/projects", json={"name": "correct", "categories": ["cable"]}, headers=h
+    ).json()["id"]
+    img = c.post(
+        f"{API}/projects/{pid}/images",
+        headers=h,
+        files={"file": ("v.png", png.tobytes(), "image/png")},
+    ).json()
     dlo = scene.dlos[0]
     uv, depth = project_points(dlo.centreline_robot, scene.T_robot_camera(0), scene.intrinsics)
-    inside = np.isfinite(uv).all(1) & (uv[:, 0] > 5) & (uv[:, 0] < 635) & (uv[:, 1] > 5) & (uv[:, 1] < 355)
+    inside = (
+        np.isfinite(uv).all(1)
+        & (uv[:, 0] > 5)
+        & (uv[:, 0] < 635)
+        & (uv[:, 1] > 5)
+        & (uv[:, 1] < 355)
+    )
     uv = uv[inside]
     width = float(masks[0].sum() / np.linalg.norm(np.diff(uv, axis=0), axis=1).sum())
     return pid, img["id"], uv, width, masks[0]
@@ -43,9 +54,11 @@ def test_correct_clicks_returns_masks_now(stack):
     shifted = np.clip(clicks + 4.0 * normal, 0, [639, 359])
     results = {}
     for correction in ("none", "cnn"):
-        r = stack.client.post(f"{API}/projects/{pid}/images/{iid}/correct", headers=stack.admin,
-                              json={"points": shifted.tolist(), "width_px": width,
-                                    "correction": correction})
+        r = stack.client.post(
+            f"{API}/projects/{pid}/images/{iid}/correct",
+            headers=stack.admin,
+            json={"points": shifted.tolist(), "width_px": width, "correction": correction},
+        )
         assert r.status_code == 200, r.text
         body = r.json()
         assert len(body["masks"]) == 1 and body["seconds"] < 60
@@ -58,28 +71,51 @@ def test_correct_clicks_returns_masks_now(stack):
     assert "none" in results
     if "cnn" in results:  # shipped weights: the CNN must move the clicks back onto the cable
         assert results["cnn"] > results["none"] + 0.1, results
-    bad = stack.client.post(f"{API}/projects/{pid}/images/{iid}/correct", headers=stack.admin,
-                            json={"points": [[1, 1], [900, 5]], "width_px": 4})
+    bad = stack.client.post(
+        f"{API}/projects/{pid}/images/{iid}/correct",
+        headers=stack.admin,
+        json={"points": [[1, 1], [900, 5]], "width_px": 4},
+    )
     assert bad.status_code == 422 and bad.json()["detail"][0]["loc"][-2:] == ["points", "1"]
-    bad = stack.client.post(f"{API}/projects/{pid}/images/{iid}/correct", headers=stack.admin,
-                            json={"points": [[1, 1], [9, 5]]})
+    bad = stack.client.post(
+        f"{API}/projects/{pid}/images/{iid}/correct",
+        headers=stack.admin,
+        json={"points": [[1, 1], [9, 5]]},
+    )
     assert bad.status_code == 422 and "width_px" in bad.json()["detail"][0]["loc"]
 
 
 def test_ground_truth_and_evaluate_job(stack, consumer):
     pid, iid, uv, width, gt = _scene_image(stack)
     c, h = stack.client, stack.admin
-    r = c.post(f"{API}/projects/{pid}/images/{iid}/annotations", headers=h,
-               json={"category": "cable", "width_px": width, "points": uv[::20].tolist()})
+    r = c.post(
+        f"{API}/projects/{pid}/images/{iid}/annotations",
+        headers=h,
+        json={"category": "cable", "width_px": width, "points": uv[::20].tolist()},
+    )
     assert r.status_code == 201, r.text
-    job = c.post(f"{API}/projects/{pid}/jobs", json={"kind": "label", "correction": "none"}, headers=h)
+    job = c.post(
+        f"{API}/projects/{pid}/jobs", json={"kind": "label", "correction": "none"}, headers=h
+    )
     assert stack.wait_job(job.json()["id"])["status"] == "succeeded"
-    coco = {"images": [{"id": 77, "file_name": "v.png", "width": 640, "height": 360}],
-            "categories": [{"id": 1, "name": "cable"}],
-            "annotations": [{"id": 5, "image_id": 77, "category_id": 1, "iscrowd": 0,
-                             "segmentation": encode_rle(gt)}]}
-    r = c.put(f"{API}/projects/{pid}/ground-truth", headers=h,
-              files={"file": ("gt.json", io.BytesIO(json.dumps(coco).encode()), "application/json")})
+    coco = {
+        "images": [{"id": 77, "file_name": "v.png", "width": 640, "height": 360}],
+        "categories": [{"id": 1, "name": "cable"}],
+        "annotations": [
+            {
+                "id": 5,
+                "image_id": 77,
+                "category_id": 1,
+                "iscrowd": 0,
+                "segmentation": encode_rle(gt),
+            }
+        ],
+    }
+    r = c.put(
+        f"{API}/projects/{pid}/ground-truth",
+        headers=h,
+        files={"file": ("gt.json", io.BytesIO(json.dumps(coco).encode()), "application/json")},
+    )
     assert r.status_code == 200 and r.json() == {"images": 1, "annotations": 1}, r.text
     job = c.post(f"{API}/projects/{pid}/jobs", json={"kind": "evaluate"}, headers=h).json()
     result = stack.wait_job(job["id"])
@@ -90,6 +126,9 @@ def test_ground_truth_and_evaluate_job(stack, consumer):
     assert inst["gt_id"] == 5 and inst["source"] == "annotation" and inst["iou"] > 0.8
     # Ground truth naming an image the project does not have is refused whole.
     coco["images"][0]["file_name"] = "missing.png"
-    r = c.put(f"{API}/projects/{pid}/ground-truth", headers=h,
-              files={"file": ("gt.json", io.BytesIO(json.dumps(coco).encode()), "application/json")})
+    r = c.put(
+        f"{API}/projects/{pid}/ground-truth",
+        headers=h,
+        files={"file": ("gt.json", io.BytesIO(json.dumps(coco).encode()), "application/json")},
+    )
     assert r.status_code == 422

@@ -18,8 +18,11 @@ def _project(stack, headers=None) -> int:
 
 def test_job_runs_with_progress(stack, consumer):
     pid = _project(stack)
-    r = stack.client.post(f"{API}/projects/{pid}/jobs", json={"kind": "sleep", "seconds": 1.0,
-                                                              "steps": 5}, headers=stack.admin)
+    r = stack.client.post(
+        f"{API}/projects/{pid}/jobs",
+        json={"kind": "sleep", "seconds": 1.0, "steps": 5},
+        headers=stack.admin,
+    )
     assert r.status_code == 202, r.text
     job = r.json()
     assert job["status"] == "queued"
@@ -40,9 +43,11 @@ def test_job_runs_with_progress(stack, consumer):
 
 def test_cancel_running_job(stack, consumer):
     pid = _project(stack)
-    jid = stack.client.post(f"{API}/projects/{pid}/jobs", json={"kind": "sleep", "seconds": 30,
-                                                                "steps": 300},
-                            headers=stack.admin).json()["id"]
+    jid = stack.client.post(
+        f"{API}/projects/{pid}/jobs",
+        json={"kind": "sleep", "seconds": 30, "steps": 300},
+        headers=stack.admin,
+    ).json()["id"]
     stack.wait_job(jid, until=("running",))
     r = stack.client.post(f"{API}/jobs/{jid}/cancel", headers=stack.admin)
     assert r.status_code == 200
@@ -56,7 +61,9 @@ def test_bad_job_requests(stack):
     c = stack.client
     r = c.post(f"{API}/projects/{pid}/jobs", json={"kind": "teleport"}, headers=stack.admin)
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "kind"]
-    r = c.post(f"{API}/projects/{pid}/jobs", json={"kind": "sleep", "seconds": -1}, headers=stack.admin)
+    r = c.post(
+        f"{API}/projects/{pid}/jobs", json={"kind": "sleep", "seconds": -1}, headers=stack.admin
+    )
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "seconds"
     assert c.get(f"{API}/jobs/999999", headers=stack.admin).status_code == 404
 
@@ -65,8 +72,9 @@ def test_other_users_jobs_are_hidden(stack):
     alice, _ = make_user(stack, "ja")
     bob, _ = make_user(stack, "jb")
     pid = _project(stack, alice)
-    jid = stack.client.post(f"{API}/projects/{pid}/jobs", json={"kind": "sleep", "seconds": 0},
-                            headers=alice).json()["id"]
+    jid = stack.client.post(
+        f"{API}/projects/{pid}/jobs", json={"kind": "sleep", "seconds": 0}, headers=alice
+    ).json()["id"]
     assert stack.client.get(f"{API}/jobs/{jid}", headers=bob).status_code == 404
     assert stack.client.get(f"{API}/projects/{pid}/jobs", headers=bob).status_code == 404
     assert stack.client.post(f"{API}/jobs/{jid}/cancel", headers=bob).status_code == 404
@@ -78,15 +86,19 @@ def test_killed_worker_job_is_retried_then_succeeds(stack, consumer):
     pid = _project(stack)
     victim = stack.start_consumer()
     try:
-        jid = stack.client.post(f"{API}/projects/{pid}/jobs",
-                                json={"kind": "sleep", "seconds": 4, "steps": 40},
-                                headers=stack.admin).json()["id"]
+        jid = stack.client.post(
+            f"{API}/projects/{pid}/jobs",
+            json={"kind": "sleep", "seconds": 4, "steps": 40},
+            headers=stack.admin,
+        ).json()["id"]
         stack.wait_job(jid, until=("running",), timeout=60)
         time.sleep(0.5)
         victim.send_signal(signal.SIGKILL)
         victim.wait()
         # The row still says running: nobody told it the worker died.
-        assert stack.client.get(f"{API}/jobs/{jid}", headers=stack.admin).json()["status"] == "running"
+        assert (
+            stack.client.get(f"{API}/jobs/{jid}", headers=stack.admin).json()["status"] == "running"
+        )
         rescuer = stack.start_consumer()
         try:
             job = stack.wait_job(jid, timeout=90)
@@ -110,9 +122,11 @@ def _wait_attempt(stack, jid, attempt, timeout=60.0):
 
 def test_job_fails_with_reason_after_bounded_retries(stack):
     pid = _project(stack)
-    jid = stack.client.post(f"{API}/projects/{pid}/jobs",
-                            json={"kind": "sleep", "seconds": 60, "steps": 600},
-                            headers=stack.admin).json()["id"]
+    jid = stack.client.post(
+        f"{API}/projects/{pid}/jobs",
+        json={"kind": "sleep", "seconds": 60, "steps": 600},
+        headers=stack.admin,
+    ).json()["id"]
     # Every consumer dies mid-job; the next one's reaper re-queues it until max_attempts.
     for attempt in range(1, stack.settings.job_max_attempts + 1):
         worker = stack.start_consumer()

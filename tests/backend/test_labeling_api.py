@@ -26,37 +26,68 @@ def _png(h=20, w=30) -> bytes:
 
 def _setup_scene_project(stack, scene, *, name="scene") -> tuple[int, list[int], list[int]]:
     c, h = stack.client, stack.admin
-    pid = c.post(f"{API}/projects", json={"name": name, "categories": ["cable"]}, headers=h).json()["id"]
+    pid = c.post(f"{API}/projects", json={"name": name, "categories": ["cable"]}, headers=h).json()[
+        "id"
+    ]
     intr = scene.intrinsics
-    cam = c.post(f"{API}/projects/{pid}/cameras", headers=h, json={
-        "width": intr.width, "height": intr.height, "fx": intr.fx, "fy": intr.fy, "cx": intr.cx,
-        "cy": intr.cy, "dist": list(intr.dist_coeffs)})
+    cam = c.post(
+        f"{API}/projects/{pid}/cameras",
+        headers=h,
+        json={
+            "width": intr.width,
+            "height": intr.height,
+            "fx": intr.fx,
+            "fy": intr.fy,
+            "cx": intr.cx,
+            "cy": intr.cy,
+            "dist": list(intr.dist_coeffs),
+        },
+    )
     assert cam.status_code == 201, cam.text
-    r = c.put(f"{API}/projects/{pid}/calibration", headers=h, json={
-        "T_robot_tracker": scene.T_robot_tracker_believed.tolist(),
-        "T_flange_camera": scene.T_flange_camera_believed.tolist(), "table_z": scene.table_z})
+    r = c.put(
+        f"{API}/projects/{pid}/calibration",
+        headers=h,
+        json={
+            "T_robot_tracker": scene.T_robot_tracker_believed.tolist(),
+            "T_flange_camera": scene.T_flange_camera_believed.tolist(),
+            "table_z": scene.table_z,
+        },
+    )
     assert r.status_code == 200, r.text
     image_ids = []
     for i in range(scene.n_views):
         meta = {"camera_id": cam.json()["id"], "T_robot_flange": scene.T_robot_flange(i).tolist()}
-        r = c.post(f"{API}/projects/{pid}/images", headers=h,
-                   files={"file": (f"view{i}.png", scene.image_png(i), "image/png")},
-                   data={"meta": json.dumps(meta)})
+        r = c.post(
+            f"{API}/projects/{pid}/images",
+            headers=h,
+            files={"file": (f"view{i}.png", scene.image_png(i), "image/png")},
+            data={"meta": json.dumps(meta)},
+        )
         assert r.status_code == 201, r.text
         image_ids.append(r.json()["id"])
     inst_ids = []
     for dlo in scene.dlos:
-        r = c.post(f"{API}/projects/{pid}/instances", headers=h, json={
-            "category": "cable", "diameter": dlo.diameter_m, "frame": "tracker",
-            "points": dlo.keypoints_tracker.tolist()})
+        r = c.post(
+            f"{API}/projects/{pid}/instances",
+            headers=h,
+            json={
+                "category": "cable",
+                "diameter": dlo.diameter_m,
+                "frame": "tracker",
+                "points": dlo.keypoints_tracker.tolist(),
+            },
+        )
         assert r.status_code == 201, r.text
         inst_ids.append(r.json()["id"])
     return pid, image_ids, inst_ids
 
 
 def _label_and_score(stack, scene, pid, image_ids, inst_ids) -> tuple[float, dict]:
-    r = stack.client.post(f"{API}/projects/{pid}/jobs", json={"kind": "label", "correction": "none"},
-                          headers=stack.admin)
+    r = stack.client.post(
+        f"{API}/projects/{pid}/jobs",
+        json={"kind": "label", "correction": "none"},
+        headers=stack.admin,
+    )
     assert r.status_code == 202, r.text
     job = stack.wait_job(r.json()["id"], timeout=300)
     assert job["status"] == "succeeded", job
@@ -72,28 +103,42 @@ def _label_and_score(stack, scene, pid, image_ids, inst_ids) -> tuple[float, dic
                 continue
             anns = [a for a in coco.imgToAnns[image_id] if a["dlolab_instance_id"] == inst_id]
             assert len(anns) <= 1
-            pred = mask_utils.decode(anns[0]["segmentation"]).astype(bool) if anns else np.zeros_like(gt[k])
+            pred = (
+                mask_utils.decode(anns[0]["segmentation"]).astype(bool)
+                if anns
+                else np.zeros_like(gt[k])
+            )
             ious.append(mask_iou(pred, gt[k]))
     return float(np.mean(ious)), coco_json
 
 
 def test_label_end_to_end_exact_and_perturbed(stack, consumer):
-    exact = make_scene(11, n_dlos=3, n_views=4, diameter_range=(0.006, 0.012),
-                       keypoint_spacing_m=0.02)
+    exact = make_scene(
+        11, n_dlos=3, n_views=4, diameter_range=(0.006, 0.012), keypoint_spacing_m=0.02
+    )
     pid, image_ids, inst_ids = _setup_scene_project(stack, exact, name="exact")
     iou_exact, coco_json = _label_and_score(stack, exact, pid, image_ids, inst_ids)
     assert iou_exact >= 0.85, iou_exact
     # Every image is in the export, every annotation references a real image and category.
     assert {im["id"] for im in coco_json["images"]} == set(image_ids)
-    assert all(a["dlolab_source"] == "instance" and a["iscrowd"] == 0 for a in coco_json["annotations"])
+    assert all(
+        a["dlolab_source"] == "instance" and a["iscrowd"] == 0 for a in coco_json["annotations"]
+    )
     n_first = len(coco_json["annotations"])
     # Re-running replaces the masks: no duplicates.
     iou_again, coco_again = _label_and_score(stack, exact, pid, image_ids, inst_ids)
     assert len(coco_again["annotations"]) == n_first and iou_again == pytest.approx(iou_exact)
 
-    noisy = make_scene(11, n_dlos=3, n_views=4, diameter_range=(0.006, 0.012),
-                       keypoint_spacing_m=0.02, operator_error_m=0.003, calib_error=(0.8, 0.004),
-                       perturb_hand_eye=True)
+    noisy = make_scene(
+        11,
+        n_dlos=3,
+        n_views=4,
+        diameter_range=(0.006, 0.012),
+        keypoint_spacing_m=0.02,
+        operator_error_m=0.003,
+        calib_error=(0.8, 0.004),
+        perturb_hand_eye=True,
+    )
     pid2, image_ids2, inst_ids2 = _setup_scene_project(stack, noisy, name="noisy")
     iou_noisy, _ = _label_and_score(stack, noisy, pid2, image_ids2, inst_ids2)
     # The large drop the CNN corrector has to win back.
@@ -102,22 +147,42 @@ def test_label_end_to_end_exact_and_perturbed(stack, consumer):
 
 def test_annotations_masks_and_human_edits(stack, consumer):
     c, h = stack.client, stack.admin
-    pid = c.post(f"{API}/projects", json={"name": "ann", "categories": ["cable"]}, headers=h).json()["id"]
-    img = c.post(f"{API}/projects/{pid}/images", headers=h,
-                 files={"file": ("a.png", _png(60, 80), "image/png")}).json()
-    r = c.post(f"{API}/projects/{pid}/images/{img['id']}/annotations", headers=h,
-               json={"category": "cable", "width_px": 6, "points": [[5, 30], [40, 25], [75, 35]]})
+    pid = c.post(
+        f"{API}/projects", json={"name": "ann", "categories": ["cable"]}, headers=h
+    ).json()["id"]
+    img = c.post(
+        f"{API}/projects/{pid}/images",
+        headers=h,
+        files={"file": ("a.png", _png(60, 80), "image/png")},
+    ).json()
+    r = c.post(
+        f"{API}/projects/{pid}/images/{img['id']}/annotations",
+        headers=h,
+        json={"category": "cable", "width_px": 6, "points": [[5, 30], [40, 25], [75, 35]]},
+    )
     assert r.status_code == 201, r.text
     ann_id = r.json()["id"]
-    job = c.post(f"{API}/projects/{pid}/jobs", json={"kind": "label", "correction": "none"}, headers=h)
+    job = c.post(
+        f"{API}/projects/{pid}/jobs", json={"kind": "label", "correction": "none"}, headers=h
+    )
     assert stack.wait_job(job.json()["id"])["status"] == "succeeded"
     masks = c.get(f"{API}/projects/{pid}/images/{img['id']}/masks", headers=h).json()
-    assert len(masks) == 1 and masks[0]["source"] == "annotation" and masks[0]["annotation_id"] == ann_id
+    assert (
+        len(masks) == 1
+        and masks[0]["source"] == "annotation"
+        and masks[0]["annotation_id"] == ann_id
+    )
     assert masks[0]["area"] > 6 * 60
     # A person's polygon wins over the machine's mask in the export.
-    r = c.post(f"{API}/projects/{pid}/images/{img['id']}/masks", headers=h,
-               json={"source": "annotation", "source_id": ann_id,
-                     "polygon": [[0, 0], [10, 0], [10, 10], [0, 10]]})
+    r = c.post(
+        f"{API}/projects/{pid}/images/{img['id']}/masks",
+        headers=h,
+        json={
+            "source": "annotation",
+            "source_id": ann_id,
+            "polygon": [[0, 0], [10, 0], [10, 10], [0, 10]],
+        },
+    )
     assert r.status_code == 201, r.text
     coco = c.get(f"{API}/projects/{pid}/export/coco", headers=h).json()
     assert len(coco["annotations"]) == 1
@@ -143,8 +208,11 @@ def test_tracker_calibration_route(stack):
     angle = 0.3
     R = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
     robot = tracker @ R.T + [0.1, -0.2, 0.3]
-    r = c.post(f"{API}/projects/{pid}/calibration/tracker", headers=h,
-               json={"tracker_points": tracker.tolist(), "robot_points": robot.tolist()})
+    r = c.post(
+        f"{API}/projects/{pid}/calibration/tracker",
+        headers=h,
+        json={"tracker_points": tracker.tolist(), "robot_points": robot.tolist()},
+    )
     assert r.status_code == 200, r.text
     T = np.array(r.json()["T_robot_tracker"])
     assert np.allclose(T[:3, :3], R, atol=1e-9) and r.json()["rms_error"] < 1e-9
@@ -153,27 +221,41 @@ def test_tracker_calibration_route(stack):
     assert np.allclose(stored["T_flange_camera"], np.eye(4))
     # Collinear pairs and too few pairs: 422 naming the field.
     line = [[0, 0, 0], [1, 1, 1], [2, 2, 2], [3, 3, 3]]
-    r = c.post(f"{API}/projects/{pid}/calibration/tracker", headers=h,
-               json={"tracker_points": line, "robot_points": line})
+    r = c.post(
+        f"{API}/projects/{pid}/calibration/tracker",
+        headers=h,
+        json={"tracker_points": line, "robot_points": line},
+    )
     assert r.status_code == 422 and "collinear" in r.json()["detail"][0]["msg"]
-    r = c.post(f"{API}/projects/{pid}/calibration/tracker", headers=h,
-               json={"tracker_points": line[:2], "robot_points": line[:2]})
+    r = c.post(
+        f"{API}/projects/{pid}/calibration/tracker",
+        headers=h,
+        json={"tracker_points": line[:2], "robot_points": line[:2]},
+    )
     assert r.status_code == 422
 
 
 def test_trajectory_route_matches_contract(stack):
     c, h = stack.client, stack.admin
     pid = c.post(f"{API}/projects", json={"name": "traj"}, headers=h).json()["id"]
-    body = {"center": [0.5, 0.0, 0.0], "axes": [0.4, 0.3, 0.5], "zenith": [0.2, 0.6],
-            "azimuth": [0.0, 3.0], "count": 5}
+    body = {
+        "center": [0.5, 0.0, 0.0],
+        "axes": [0.4, 0.3, 0.5],
+        "zenith": [0.2, 0.6],
+        "azimuth": [0.0, 3.0],
+        "count": 5,
+    }
     poses = c.post(f"{API}/projects/{pid}/trajectory", json=body, headers=h).json()["poses"]
     assert len(poses) == 5
     for i, p in enumerate(poses):
         t = i / 4
         zen, az = 0.2 + 0.4 * t, 3.0 * t
         T = np.array(p["T_robot_camera"])
-        expect = [0.4 * np.sin(zen) * np.sin(az) + 0.5, -0.3 * np.sin(zen) * np.cos(az),
-                  0.5 * np.cos(zen)]
+        expect = [
+            0.4 * np.sin(zen) * np.sin(az) + 0.5,
+            -0.3 * np.sin(zen) * np.cos(az),
+            0.5 * np.cos(zen),
+        ]
         assert np.allclose(T[:3, 3], expect, atol=1e-9)
         z_axis = T[:3, 2]
         to_centre = np.array([0.5, 0, 0]) - T[:3, 3]
@@ -181,11 +263,14 @@ def test_trajectory_route_matches_contract(stack):
         assert abs(T[2, 0]) < 1e-9  # camera x is horizontal
 
 
-@pytest.mark.parametrize("matrix,why", [
-    ([[1, 0, 0], [0, 1, 0], [0, 0, 1]], "4, 4"),
-    ([[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "orthonormal"),
-    ([[-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "determinant"),
-])
+@pytest.mark.parametrize(
+    "matrix,why",
+    [
+        ([[1, 0, 0], [0, 1, 0], [0, 0, 1]], "4, 4"),
+        ([[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "orthonormal"),
+        ([[-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "determinant"),
+    ],
+)
 def test_bad_matrices_are_422(stack, matrix, why):
     c, h = stack.client, stack.admin
     pid = c.post(f"{API}/projects", json={"name": "m"}, headers=h).json()["id"]
@@ -197,48 +282,97 @@ def test_bad_matrices_are_422(stack, matrix, why):
 
 def test_bad_labelling_inputs(stack):
     c, h = stack.client, stack.admin
-    pid = c.post(f"{API}/projects", json={"name": "bad", "categories": ["cable"]}, headers=h).json()["id"]
+    pid = c.post(
+        f"{API}/projects", json={"name": "bad", "categories": ["cable"]}, headers=h
+    ).json()["id"]
     # Singular K.
-    r = c.post(f"{API}/projects/{pid}/cameras", headers=h,
-               json={"width": 640, "height": 480, "fx": 0, "fy": 500, "cx": 320, "cy": 240})
+    r = c.post(
+        f"{API}/projects/{pid}/cameras",
+        headers=h,
+        json={"width": 640, "height": 480, "fx": 0, "fy": 500, "cx": 320, "cy": 240},
+    )
     assert r.status_code == 422 and "fx" in r.json()["detail"][0]["loc"]
     # Not an image / a decompression bomb / a truncated PNG.
-    r = c.post(f"{API}/projects/{pid}/images", headers=h, files={"file": ("x.png", b"hello", "image/png")})
+    r = c.post(
+        f"{API}/projects/{pid}/images", headers=h, files={"file": ("x.png", b"hello", "image/png")}
+    )
     assert r.status_code == 422 and "file" in r.json()["detail"][0]["loc"]
     import struct
     import zlib
+
     ihdr = struct.pack(">IIBBBBB", 100000, 100000, 8, 2, 0, 0, 0)
-    bomb = (b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + ihdr
-            + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr)))
-    r = c.post(f"{API}/projects/{pid}/images", headers=h, files={"file": ("b.png", bomb, "image/png")})
+    bomb = (
+        b"\x89PNG\r\n\x1a\n"
+        + struct.pack(">I", 13)
+        + b"IHDR"
+        + ihdr
+        + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    )
+    r = c.post(
+        f"{API}/projects/{pid}/images", headers=h, files={"file": ("b.png", bomb, "image/png")}
+    )
     assert r.status_code == 413 and "pixels" in r.json()["detail"]
-    r = c.post(f"{API}/projects/{pid}/images", headers=h,
-               files={"file": ("t.png", _png()[:40], "image/png")})
+    r = c.post(
+        f"{API}/projects/{pid}/images",
+        headers=h,
+        files={"file": ("t.png", _png()[:40], "image/png")},
+    )
     assert r.status_code == 422
     # Bad meta.
-    r = c.post(f"{API}/projects/{pid}/images", headers=h, files={"file": ("a.png", _png(), "image/png")},
-               data={"meta": json.dumps({"camera_id": 999})})
+    r = c.post(
+        f"{API}/projects/{pid}/images",
+        headers=h,
+        files={"file": ("a.png", _png(), "image/png")},
+        data={"meta": json.dumps({"camera_id": 999})},
+    )
     assert r.status_code == 422 and "camera_id" in r.json()["detail"][0]["loc"]
-    r = c.post(f"{API}/projects/{pid}/images", headers=h, files={"file": ("a.png", _png(), "image/png")},
-               data={"meta": "{oops"})
+    r = c.post(
+        f"{API}/projects/{pid}/images",
+        headers=h,
+        files={"file": ("a.png", _png(), "image/png")},
+        data={"meta": "{oops"},
+    )
     assert r.status_code == 422
     # Instances: fewer than 2 points, NaN-like, unknown category.
-    r = c.post(f"{API}/projects/{pid}/instances", headers=h,
-               json={"category": "cable", "diameter": 0.005, "frame": "robot", "points": [[0, 0, 0]]})
+    r = c.post(
+        f"{API}/projects/{pid}/instances",
+        headers=h,
+        json={"category": "cable", "diameter": 0.005, "frame": "robot", "points": [[0, 0, 0]]},
+    )
     assert r.status_code == 422 and "points" in r.json()["detail"][0]["loc"]
-    r = c.post(f"{API}/projects/{pid}/instances", headers=h,
-               json={"category": "rope", "diameter": 0.005, "frame": "robot",
-                     "points": [[0, 0, 0], [1, 0, 0]]})
+    r = c.post(
+        f"{API}/projects/{pid}/instances",
+        headers=h,
+        json={
+            "category": "rope",
+            "diameter": 0.005,
+            "frame": "robot",
+            "points": [[0, 0, 0], [1, 0, 0]],
+        },
+    )
     assert r.status_code == 422 and "category" in r.json()["detail"][0]["loc"]
-    r = c.post(f"{API}/projects/{pid}/instances", headers=h,
-               json={"category": "cable", "diameter": 0.005, "frame": "robot",
-                     "points": [[0, 0], [1, 0, 0]]})
+    r = c.post(
+        f"{API}/projects/{pid}/instances",
+        headers=h,
+        json={
+            "category": "cable",
+            "diameter": 0.005,
+            "frame": "robot",
+            "points": [[0, 0], [1, 0, 0]],
+        },
+    )
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-2:] == ["points", "0"]
     # 2D point outside the image.
-    img = c.post(f"{API}/projects/{pid}/images", headers=h,
-                 files={"file": ("a.png", _png(20, 30), "image/png")}).json()
-    r = c.post(f"{API}/projects/{pid}/images/{img['id']}/annotations", headers=h,
-               json={"category": "cable", "width_px": 3, "points": [[1, 1], [45, 5]]})
+    img = c.post(
+        f"{API}/projects/{pid}/images",
+        headers=h,
+        files={"file": ("a.png", _png(20, 30), "image/png")},
+    ).json()
+    r = c.post(
+        f"{API}/projects/{pid}/images/{img['id']}/annotations",
+        headers=h,
+        json={"category": "cable", "width_px": 3, "points": [[1, 1], [45, 5]]},
+    )
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-2:] == ["points", "1"]
     # Nothing half-written stayed behind.
     assert c.get(f"{API}/projects/{pid}/images", headers=h).json()["total"] == 1
@@ -248,8 +382,11 @@ def test_bad_labelling_inputs(stack):
 def test_bulk_import_is_all_or_nothing(stack):
     c, h = stack.client, stack.admin
     pid = c.post(f"{API}/projects", json={"name": "zip"}, headers=h).json()["id"]
-    cam = c.post(f"{API}/projects/{pid}/cameras", headers=h,
-                 json={"width": 30, "height": 20, "fx": 50, "fy": 50, "cx": 15, "cy": 10}).json()
+    cam = c.post(
+        f"{API}/projects/{pid}/cameras",
+        headers=h,
+        json={"width": 30, "height": 20, "fx": 50, "fy": 50, "cx": 15, "cy": 10},
+    ).json()
     pose = np.eye(4).tolist()
 
     def make_zip(entries, files):
@@ -260,15 +397,25 @@ def test_bulk_import_is_all_or_nothing(stack):
                 z.writestr(f"rec/{name}", data)
         return buf.getvalue()
 
-    good = make_zip([{"file": "a.png", "T_robot_flange": pose}, {"file": "b.png", "T_robot_flange": pose}],
-                    {"a.png": _png(), "b.png": _png()})
-    r = c.post(f"{API}/projects/{pid}/images/import", headers=h,
-               files={"file": ("rec.zip", good, "application/zip")})
+    good = make_zip(
+        [{"file": "a.png", "T_robot_flange": pose}, {"file": "b.png", "T_robot_flange": pose}],
+        {"a.png": _png(), "b.png": _png()},
+    )
+    r = c.post(
+        f"{API}/projects/{pid}/images/import",
+        headers=h,
+        files={"file": ("rec.zip", good, "application/zip")},
+    )
     assert r.status_code == 201, r.text
     assert [im["camera_id"] for im in r.json()["images"]] == [cam["id"], cam["id"]]
-    bad = make_zip([{"file": "a.png", "T_robot_flange": pose}, {"file": "c.png", "T_robot_flange": pose}],
-                   {"a.png": _png(), "c.png": b"broken"})
-    r = c.post(f"{API}/projects/{pid}/images/import", headers=h,
-               files={"file": ("rec.zip", bad, "application/zip")})
+    bad = make_zip(
+        [{"file": "a.png", "T_robot_flange": pose}, {"file": "c.png", "T_robot_flange": pose}],
+        {"a.png": _png(), "c.png": b"broken"},
+    )
+    r = c.post(
+        f"{API}/projects/{pid}/images/import",
+        headers=h,
+        files={"file": ("rec.zip", bad, "application/zip")},
+    )
     assert r.status_code == 422 and "images" in r.json()["detail"][0]["loc"]
     assert c.get(f"{API}/projects/{pid}/images", headers=h).json()["total"] == 2

@@ -36,12 +36,23 @@ def _get(url: str, token: str | None = None, timeout: float = 5.0) -> tuple[int,
 
 
 def _start(data_dir: Path, api: int, viewer: int, log: Path) -> subprocess.Popen:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("DLOLAB_") and k != "DATABASE_URL"}
-    env.update(DLOLAB_DATA_DIR=str(data_dir), DLOLAB_API_PORT=str(api),
-               DLOLAB_VIEWER_PORT=str(viewer), PYTHONPATH=str(REPO))
-    return subprocess.Popen([sys.executable, "-m", "backend.cli", "run"], cwd=REPO, env=env,
-                            stdout=log.open("wb"), stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith("DLOLAB_") and k != "DATABASE_URL"
+    }
+    env.update(
+        DLOLAB_DATA_DIR=str(data_dir),
+        DLOLAB_API_PORT=str(api),
+        DLOLAB_VIEWER_PORT=str(viewer),
+        PYTHONPATH=str(REPO),
+    )
+    return subprocess.Popen(
+        [sys.executable, "-m", "backend.cli", "run"],
+        cwd=REPO,
+        env=env,
+        stdout=log.open("wb"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
 
 
 def _wait(pred, timeout: float, what: str):
@@ -70,11 +81,22 @@ def test_run_serves_health_demo_viewer_and_keeps_data(tmp_path):
     proc = _start(tmp_path / "data", api, viewer, log)
     try:
         base = f"http://127.0.0.1:{api}/api/v1"
-        _wait(lambda: _get(f"{base}/health", timeout=1)[0] == 200 if proc.poll() is None else
-              pytest.fail(log.read_text()), 60, "health")
-        token = _wait(lambda: re.search(r"admin token\s*:\s*(\S+)", log.read_text()), 10,
-                      "the printed admin token").group(1)
+        _wait(
+            lambda: (
+                _get(f"{base}/health", timeout=1)[0] == 200
+                if proc.poll() is None
+                else pytest.fail(log.read_text())
+            ),
+            60,
+            "health",
+        )
+        token = _wait(
+            lambda: re.search(r"admin token\s*:\s*(\S+)", log.read_text()),
+            10,
+            "the printed admin token",
+        ).group(1)
         assert _get(f"{base}/projects")[0] == 401
+
         def demo():
             status, body = _get(f"{base}/projects", token)
             items = json.loads(body)["items"] if status == 200 else []
@@ -86,8 +108,13 @@ def test_run_serves_health_demo_viewer_and_keeps_data(tmp_path):
         instances = json.loads(_get(f"{base}/projects/{project['id']}/instances", token)[1])
         assert instances["total"] == 3
         first = images["items"][0]["id"]
-        masks = _wait(lambda: json.loads(_get(
-            f"{base}/projects/{project['id']}/images/{first}/masks", token)[1]), 240, "demo masks")
+        masks = _wait(
+            lambda: json.loads(
+                _get(f"{base}/projects/{project['id']}/images/{first}/masks", token)[1]
+            ),
+            240,
+            "demo masks",
+        )
         assert masks and masks[0]["source"] == "instance"
         assert _get(f"http://127.0.0.1:{viewer}/", timeout=5)[0] == 200
         assert _get(f"http://127.0.0.1:{api}/")[0] == 200  # the web page
@@ -97,8 +124,11 @@ def test_run_serves_health_demo_viewer_and_keeps_data(tmp_path):
     # Restart: same data, same token, no second demo.
     proc = _start(tmp_path / "data", api, viewer, tmp_path / "run2.log")
     try:
-        _wait(lambda: _get(f"http://127.0.0.1:{api}/api/v1/health", timeout=1)[0] == 200, 60,
-              "health after restart")
+        _wait(
+            lambda: _get(f"http://127.0.0.1:{api}/api/v1/health", timeout=1)[0] == 200,
+            60,
+            "health after restart",
+        )
         time.sleep(3)
         status, body = _get(f"http://127.0.0.1:{api}/api/v1/projects", token)
         assert status == 200

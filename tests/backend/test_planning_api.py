@@ -23,14 +23,20 @@ def straight(length=0.3, n=16, y=0.0):
 
 
 def test_simulate_matches_the_model(stack):
-    body = {"shape": straight(), "action": {"edge": 7, "dx": 0.03, "dy": 0.05, "dtheta": 0.3},
-            "params": PARAMS}
+    body = {
+        "shape": straight(),
+        "action": {"edge": 7, "dx": 0.03, "dy": 0.05, "dtheta": 0.3},
+        "params": PARAMS,
+    }
     r = stack.client.post(f"{API}/planning/simulate", json=body, headers=stack.admin)
     assert r.status_code == 200, r.text
     got = np.array(r.json()["shape"])
-    want = simulate(torch.tensor([straight()], dtype=torch.float64), torch.tensor([7]),
-                    torch.tensor([[0.03, 0.05, 0.3]], dtype=torch.float64),
-                    torch.tensor([[10.0, 0.5, 0.3, 0.05]], dtype=torch.float64))[0].numpy()
+    want = simulate(
+        torch.tensor([straight()], dtype=torch.float64),
+        torch.tensor([7]),
+        torch.tensor([[0.03, 0.05, 0.3]], dtype=torch.float64),
+        torch.tensor([[10.0, 0.5, 0.3, 0.05]], dtype=torch.float64),
+    )[0].numpy()
     assert got.shape == (16, 2) and np.allclose(got, want, atol=1e-9)
     # The grasped edge's midpoint moved by (dx, dy).
     mid0 = (np.array(straight()[7]) + np.array(straight()[8])) / 2
@@ -39,29 +45,39 @@ def test_simulate_matches_the_model(stack):
 
 
 def test_any_polyline_is_resampled(stack):
-    body = {"shape": [[0.3, 0.0], [0.6, 0.0]], "action": {"edge": 0, "dx": 0.0, "dy": 0.0,
-                                                         "dtheta": 0.0}, "params": PARAMS}
+    body = {
+        "shape": [[0.3, 0.0], [0.6, 0.0]],
+        "action": {"edge": 0, "dx": 0.0, "dy": 0.0, "dtheta": 0.0},
+        "params": PARAMS,
+    }
     r = stack.client.post(f"{API}/planning/simulate", json=body, headers=stack.admin)
     assert r.status_code == 200, r.text
     shape = np.array(r.json()["shape"])
     assert shape.shape == (16, 2) and np.allclose(shape[:, 0], np.linspace(0.3, 0.6, 16), atol=2e-3)
 
 
-@pytest.mark.parametrize("change,field", [
-    ({"params": {**PARAMS, "kd": 31}}, "kd"),
-    ({"params": {**PARAMS, "kb": 0.01}}, "kb"),
-    ({"params": {**PARAMS, "length": 0.6}}, "length"),
-    ({"params": {**PARAMS, "mass": 0.2}}, "mass"),
-    ({"action": {"edge": 15, "dx": 0, "dy": 0, "dtheta": 0}}, "edge"),
-    ({"action": {"edge": 3, "dx": 0.08, "dy": 0.08, "dtheta": 0}}, "dx"),
-    ({"action": {"edge": 3, "dx": 0, "dy": 0, "dtheta": 0.9}}, "dtheta"),
-    ({"shape": straight(0.4)}, "shape"),
-    ({"shape": [[0.1, 0.2]]}, "shape"),
-    ({"shape": [[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]]}, "0"),
-])
+@pytest.mark.parametrize(
+    "change,field",
+    [
+        ({"params": {**PARAMS, "kd": 31}}, "kd"),
+        ({"params": {**PARAMS, "kb": 0.01}}, "kb"),
+        ({"params": {**PARAMS, "length": 0.6}}, "length"),
+        ({"params": {**PARAMS, "mass": 0.2}}, "mass"),
+        ({"action": {"edge": 15, "dx": 0, "dy": 0, "dtheta": 0}}, "edge"),
+        ({"action": {"edge": 3, "dx": 0.08, "dy": 0.08, "dtheta": 0}}, "dx"),
+        ({"action": {"edge": 3, "dx": 0, "dy": 0, "dtheta": 0.9}}, "dtheta"),
+        ({"shape": straight(0.4)}, "shape"),
+        ({"shape": [[0.1, 0.2]]}, "shape"),
+        ({"shape": [[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]]}, "0"),
+    ],
+)
 def test_contract_ranges_are_422(stack, change, field):
-    body = {"shape": straight(), "action": {"edge": 7, "dx": 0.03, "dy": 0.0, "dtheta": 0.0},
-            "params": PARAMS, **change}
+    body = {
+        "shape": straight(),
+        "action": {"edge": 7, "dx": 0.03, "dy": 0.0, "dtheta": 0.0},
+        "params": PARAMS,
+        **change,
+    }
     for route in ("simulate", "predict"):
         r = stack.client.post(f"{API}/planning/{route}", json=body, headers=stack.admin)
         assert r.status_code == 422, (route, r.text)
@@ -74,9 +90,16 @@ def test_planning_needs_auth(stack):
 
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="dynamics weights not shipped")
 def test_predict_is_close_to_simulate(stack):
-    body = {"shape": straight(), "action": {"edge": 4, "dx": 0.02, "dy": 0.06, "dtheta": -0.4},
-            "params": PARAMS}
-    sim = np.array(stack.client.post(f"{API}/planning/simulate", json=body, headers=stack.admin).json()["shape"])
+    body = {
+        "shape": straight(),
+        "action": {"edge": 4, "dx": 0.02, "dy": 0.06, "dtheta": -0.4},
+        "params": PARAMS,
+    }
+    sim = np.array(
+        stack.client.post(f"{API}/planning/simulate", json=body, headers=stack.admin).json()[
+            "shape"
+        ]
+    )
     r = stack.client.post(f"{API}/planning/predict", json=body, headers=stack.admin)
     assert r.status_code == 200, r.text
     assert r.json()["model"]["kind"] == "neural" and len(r.json()["model"]["weights_sha256"]) == 64
@@ -90,11 +113,18 @@ def _observations(kd, kb, length=0.3, n=5, seed=0):
     for _ in range(n):
         ang = rng.uniform(-math.pi, math.pi)
         mag = rng.uniform(0.04, 0.09)
-        a = {"edge": int(rng.integers(0, 15)), "dx": mag * math.cos(ang), "dy": mag * math.sin(ang),
-             "dtheta": float(rng.uniform(-0.7, 0.7))}
-        final = simulate(torch.tensor(shape[None]), torch.tensor([a["edge"]]),
-                         torch.tensor([[a["dx"], a["dy"], a["dtheta"]]]),
-                         torch.tensor([[kd, kb, length, 0.05]], dtype=torch.float64))[0].numpy()
+        a = {
+            "edge": int(rng.integers(0, 15)),
+            "dx": mag * math.cos(ang),
+            "dy": mag * math.sin(ang),
+            "dtheta": float(rng.uniform(-0.7, 0.7)),
+        }
+        final = simulate(
+            torch.tensor(shape[None]),
+            torch.tensor([a["edge"]]),
+            torch.tensor([[a["dx"], a["dy"], a["dtheta"]]]),
+            torch.tensor([[kd, kb, length, 0.05]], dtype=torch.float64),
+        )[0].numpy()
         obs.append({"initial": shape.tolist(), "action": a, "final": final.tolist()})
         shape = final
     return obs
@@ -102,8 +132,11 @@ def _observations(kd, kb, length=0.3, n=5, seed=0):
 
 def test_estimate_returns_ratio_and_rule(stack):
     obs = _observations(8.0, 0.6, n=3)
-    r = stack.client.post(f"{API}/planning/estimate", headers=stack.admin,
-                          json={"observations": obs, "length": 0.3, "mass": 0.05, "method": "grid"})
+    r = stack.client.post(
+        f"{API}/planning/estimate",
+        headers=stack.admin,
+        json={"observations": obs, "length": 0.3, "mass": 0.05, "method": "grid"},
+    )
     assert r.status_code == 200, r.text
     est = r.json()
     assert 1 <= est["kd"] <= 30 and 0.05 <= est["kb"] <= 1.5
@@ -111,14 +144,25 @@ def test_estimate_returns_ratio_and_rule(stack):
     assert abs(est["ratio"] / (0.6 / 8.0) - 1) < 0.25, est["ratio"]
     assert "split_rule" in est and est["loss_curve"]
     bad = {"observations": obs, "length": 0.3, "mass": 0.05, "method": "magic"}
-    assert stack.client.post(f"{API}/planning/estimate", json=bad, headers=stack.admin).status_code == 422
+    assert (
+        stack.client.post(f"{API}/planning/estimate", json=bad, headers=stack.admin).status_code
+        == 422
+    )
 
 
 def test_best_action_is_valid_with_grasp_poses(stack):
     target = target_shape("U", 0.3, centre=(0.45, 0.0))
-    r = stack.client.post(f"{API}/planning/best-action", headers=stack.admin, json={
-        "shape": straight(), "target": target.tolist(), "params": PARAMS, "restarts": 2,
-        "steps": 10})
+    r = stack.client.post(
+        f"{API}/planning/best-action",
+        headers=stack.admin,
+        json={
+            "shape": straight(),
+            "target": target.tolist(),
+            "params": PARAMS,
+            "restarts": 2,
+            "steps": 10,
+        },
+    )
     assert r.status_code == 200, r.text
     out = r.json()
     a = out["action"]
@@ -126,7 +170,9 @@ def test_best_action_is_valid_with_grasp_poses(stack):
     assert abs(a["dtheta"]) <= math.pi / 4 + 1e-9
     s = np.array(straight())
     mid = (s[a["edge"]] + s[a["edge"] + 1]) / 2
-    assert out["grasp_before"]["x"] == pytest.approx(mid[0]) and out["grasp_before"]["yaw"] == pytest.approx(0)
+    assert out["grasp_before"]["x"] == pytest.approx(mid[0]) and out["grasp_before"][
+        "yaw"
+    ] == pytest.approx(0)
     assert out["grasp_after"]["x"] == pytest.approx(mid[0] + a["dx"])
     assert out["predicted_error"] < float(np.linalg.norm(s - target, axis=1).mean())
 
@@ -149,8 +195,12 @@ def _render_rope_mask():
 def test_perceive_mask(stack):
     png, intr, T, xy = _render_rope_mask()
     meta = {"intrinsics": intr, "T_robot_camera": T.tolist(), "table_z": 0.0}
-    r = stack.client.post(f"{API}/planning/perceive", headers=stack.admin,
-                          files={"file": ("m.png", png, "image/png")}, data={"meta": json.dumps(meta)})
+    r = stack.client.post(
+        f"{API}/planning/perceive",
+        headers=stack.admin,
+        files={"file": ("m.png", png, "image/png")},
+        data={"meta": json.dumps(meta)},
+    )
     assert r.status_code == 200, r.text
     shape = np.array(r.json()["shape"])
     assert shape.shape == (16, 2) and shape[0, 0] < shape[-1, 0]  # node 0: the smaller x end
@@ -158,27 +208,52 @@ def test_perceive_mask(stack):
     assert r.json()["length"] == pytest.approx(true_len, rel=0.05)
     # Reversed order when `previous` says so.
     meta["previous"] = shape[::-1].tolist()
-    r2 = stack.client.post(f"{API}/planning/perceive", headers=stack.admin,
-                           files={"file": ("m.png", png, "image/png")}, data={"meta": json.dumps(meta)})
+    r2 = stack.client.post(
+        f"{API}/planning/perceive",
+        headers=stack.admin,
+        files={"file": ("m.png", png, "image/png")},
+        data={"meta": json.dumps(meta)},
+    )
     assert np.allclose(np.array(r2.json()["shape"]), shape[::-1], atol=1e-6)
-    r3 = stack.client.post(f"{API}/planning/perceive-all", headers=stack.admin,
-                           files={"file": ("m.png", png, "image/png")}, data={"meta": json.dumps(meta)})
+    r3 = stack.client.post(
+        f"{API}/planning/perceive-all",
+        headers=stack.admin,
+        files={"file": ("m.png", png, "image/png")},
+        data={"meta": json.dumps(meta)},
+    )
     assert len(r3.json()["dlos"]) == 1
-    bad = stack.client.post(f"{API}/planning/perceive", headers=stack.admin,
-                            files={"file": ("m.png", b"nope", "image/png")}, data={"meta": json.dumps(meta)})
+    bad = stack.client.post(
+        f"{API}/planning/perceive",
+        headers=stack.admin,
+        files={"file": ("m.png", b"nope", "image/png")},
+        data={"meta": json.dumps(meta)},
+    )
     assert bad.status_code == 422
     meta["T_robot_camera"] = [[1, 0], [0, 1]]
-    bad = stack.client.post(f"{API}/planning/perceive", headers=stack.admin,
-                            files={"file": ("m.png", png, "image/png")}, data={"meta": json.dumps(meta)})
+    bad = stack.client.post(
+        f"{API}/planning/perceive",
+        headers=stack.admin,
+        files={"file": ("m.png", png, "image/png")},
+        data={"meta": json.dumps(meta)},
+    )
     assert bad.status_code == 422 and "T_robot_camera" in bad.json()["detail"][0]["loc"]
 
 
 def test_session_closed_loop(stack):
     from workers.planning.simsystem import SimulatedRope
 
-    r = stack.client.post(f"{API}/planning/sessions", headers=stack.admin, json={
-        "length": 0.3, "mass": 0.05, "kd": 10.0, "kb": 0.5, "target": "U",
-        "target_centre": [0.45, 0.0]})
+    r = stack.client.post(
+        f"{API}/planning/sessions",
+        headers=stack.admin,
+        json={
+            "length": 0.3,
+            "mass": 0.05,
+            "kd": 10.0,
+            "kb": 0.5,
+            "target": "U",
+            "target_centre": [0.45, 0.0],
+        },
+    )
     assert r.status_code == 201, r.text
     sid = r.json()["id"]
     assert r.json()["params_source"] == "given" and len(r.json()["target"]) == 16
@@ -186,8 +261,11 @@ def test_session_closed_loop(stack):
     errors = []
     obs = rope.observe()
     for _ in range(3):
-        step = stack.client.post(f"{API}/planning/sessions/{sid}/observations", headers=stack.admin,
-                                 json={"shape": obs.tolist()})
+        step = stack.client.post(
+            f"{API}/planning/sessions/{sid}/observations",
+            headers=stack.admin,
+            json={"shape": obs.tolist()},
+        )
         assert step.status_code == 201, step.text
         errors.append(step.json()["error"])
         obs = rope.execute(step.json()["action"])
@@ -195,12 +273,20 @@ def test_session_closed_loop(stack):
     assert [s["index"] for s in steps] == [0, 1, 2]
     final = float(np.linalg.norm(rope.state - np.array(r.json()["target"]), axis=1).mean())
     assert final < errors[0] * 0.9, (errors, final)
-    assert stack.client.get(f"{API}/planning/sessions/{sid}", headers={"Authorization": "Bearer x"}).status_code == 401
+    assert (
+        stack.client.get(
+            f"{API}/planning/sessions/{sid}", headers={"Authorization": "Bearer x"}
+        ).status_code
+        == 401
+    )
 
 
 def test_dataset_job_writes_shards(stack, consumer):
-    r = stack.client.post(f"{API}/datasets", headers=stack.admin,
-                          json={"n": 300, "seed": 3, "shard_size": 100, "chunks": 2})
+    r = stack.client.post(
+        f"{API}/datasets",
+        headers=stack.admin,
+        json={"n": 300, "seed": 3, "shard_size": 100, "chunks": 2},
+    )
     assert r.status_code == 202, r.text
     ds = r.json()
     for jid in ds["manifest"]["jobs"]:

@@ -63,11 +63,15 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
-@pytest.mark.parametrize("package,forbidden", [("models", {"workers", "backend"}),
-                                               ("workers", {"backend"})])
+@pytest.mark.parametrize(
+    "package,forbidden", [("models", {"workers", "backend"}), ("workers", {"backend"})]
+)
 def test_imports_point_one_way(package, forbidden):
-    bad = {str(p.relative_to(REPO)): _imports(p) & forbidden
-           for p in (REPO / package).rglob("*.py") if _imports(p) & forbidden}
+    bad = {
+        str(p.relative_to(REPO)): _imports(p) & forbidden
+        for p in (REPO / package).rglob("*.py")
+        if _imports(p) & forbidden
+    }
     assert not bad, bad
 
 
@@ -77,7 +81,12 @@ def test_settings_read_environment_not_at_import(tmp_path):
         "os.environ['DLOLAB_API_PORT']='9123';"
         "print(backend.settings.Settings().api_port)"
     )
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
-                         env={"PATH": "/usr/bin", "PYTHONPATH": str(REPO),
-                              "DLOLAB_DATA_DIR": str(tmp_path)}, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        env={"PATH": "/usr/bin", "PYTHONPATH": str(REPO), "DLOLAB_DATA_DIR": str(tmp_path)},
+        check=True,
+    )
     assert out.stdout.strip() == "9123"

@@ -35,22 +35,51 @@ def test_snapshot_and_draw(tmp_path):
         p = Project(name="v", categories=["cable"], T_robot_tracker=T_rt.tolist())
         s.add(p)
         s.flush()
-        cam = Camera(project_id=p.id, width=640, height=480, fx=500, fy=500, cx=320, cy=240, dist=[])
+        cam = Camera(
+            project_id=p.id, width=640, height=480, fx=500, fy=500, cx=320, cy=240, dist=[]
+        )
         s.add(cam)
         s.flush()
-        s.add(Image(project_id=p.id, camera_id=cam.id, file_name="a", storage_key="k",
-                    media_type="image/png", width=640, height=480, sha256="0" * 64,
-                    T_robot_flange=np.eye(4).tolist()))
-        s.add(Instance(project_id=p.id, category="cable", diameter=0.005, frame="tracker",
-                       points=[[0, 0, 0], [0.1, 0, 0]]))
-        ps = PlanningSession(name="s", length=0.3, mass=0.05, kd=15, kb=0.75,
-                             target=np.zeros((16, 2)).tolist())
+        s.add(
+            Image(
+                project_id=p.id,
+                camera_id=cam.id,
+                file_name="a",
+                storage_key="k",
+                media_type="image/png",
+                width=640,
+                height=480,
+                sha256="0" * 64,
+                T_robot_flange=np.eye(4).tolist(),
+            )
+        )
+        s.add(
+            Instance(
+                project_id=p.id,
+                category="cable",
+                diameter=0.005,
+                frame="tracker",
+                points=[[0, 0, 0], [0.1, 0, 0]],
+            )
+        )
+        ps = PlanningSession(
+            name="s", length=0.3, mass=0.05, kd=15, kb=0.75, target=np.zeros((16, 2)).tolist()
+        )
         s.add(ps)
         s.flush()
-        s.add(PlanningStep(session_id=ps.id, index=0, observed=np.ones((16, 2)).tolist(), error=0.1,
-                           predicted=np.ones((16, 2)).tolist(),
-                           info={"grasp_before": {"x": 0, "y": 0, "yaw": 0},
-                                 "grasp_after": {"x": 0.1, "y": 0, "yaw": 0.2}}))
+        s.add(
+            PlanningStep(
+                session_id=ps.id,
+                index=0,
+                observed=np.ones((16, 2)).tolist(),
+                error=0.1,
+                predicted=np.ones((16, 2)).tolist(),
+                info={
+                    "grasp_before": {"x": 0, "y": 0, "yaw": 0},
+                    "grasp_after": {"x": 0.1, "y": 0, "yaw": 0.2},
+                },
+            )
+        )
     with runtime.session_factory() as s:
         snap = scene_snapshot(s)
     proj = snap["projects"][0]

@@ -21,10 +21,9 @@ implausibly large correction) the input is returned unchanged (`RefineResult.fal
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-
-import time
 
 import numpy as np
 from scipy import sparse
@@ -262,8 +261,8 @@ def _table_weight(dz: np.ndarray, sigma: float) -> np.ndarray:
     return np.where(dz < 0, 1.0, _cauchy(dz, 2.0 * sigma))
 
 
-def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, table_z, sample_spacing_m,
-                   node_spacing_m, offset_sigma_m, smooth_sigma_m, table_sigma_m, scale_px,
+def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, table_z,
+                   sample_spacing_m, node_spacing_m, offset_sigma_m, smooth_sigma_m, table_sigma_m, scale_px,
                    gate_px, iterations, min_matches, max_offset_m, end_gate_px=25.0,
                    end_weight=20.0):
     """Joint IRLS of the per-instance smooth offset fields (robot frame, m) and, optionally, the
@@ -391,9 +390,9 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
         t_D = t_D0 + off[n_off + 3 : n_off + 6]
     out = {}
     for k in keys:
-        O = _O(k, off)
-        norm = np.linalg.norm(O, axis=1, keepdims=True)
-        out[k] = O * np.minimum(1.0, max_offset_m / np.maximum(norm, 1e-12))
+        ok_ = _O(k, off)
+        norm = np.linalg.norm(ok_, axis=1, keepdims=True)
+        out[k] = ok_ * np.minimum(1.0, max_offset_m / np.maximum(norm, 1e-12))
     return out, R_D, t_D
 
 

@@ -1,0 +1,126 @@
+"""Multi-view refinement: oracle corrector from ground truth that fails in 1/3 of the views."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from workers.labeling.multiview import refine_instances
+from workers.labeling.multiview_bench import OracleCorrector, scene_views, view_ious
+from workers.labeling.pipeline import Instance3D, label_image
+from workers.labeling.views import (
+    ViewData,
+    correct_views,
+    label_views,
+    label_views_with_refinement,
+)
+from workers.synth.scene import make_scene
+
+KW = dict(n_dlos=3, n_views=12, image_size=(640, 360), diameter_range=(0.005, 0.012))
+ERR = dict(operator_error_m=0.003, calib_error=(0.8, 0.004), perturb_hand_eye=True)
+FAIL = [1, 4, 7, 10]
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    sc = make_scene(21, **KW, **ERR)
+    views, insts = scene_views(sc)
+    corr = OracleCorrector(sc, [v.image for v in views], fail_views=FAIL)
+    return sc, views, insts, corr
+
+
+def _err_mm(sc, k, C):
+    d, _ = cKDTree(sc.dlos[k].centreline_robot).query(np.asarray(C))
+    return 1000 * float(d.mean())
+
+
+def _mean(rows):
+    return float(np.mean([x for r in rows for x in r]))
+
+
+def test_refinement_fixes_failed_views(noisy):
+    sc, views, insts, corr = noisy
+    pv = label_views(views, insts, correct=corr, refine=False)
+    rf, res = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z)
+    assert res is not None and res.fallback is None
+    a, b = view_ious(sc, pv), view_ious(sc, rf)
+    fa, fb = _mean([a[i] for i in FAIL]), _mean([b[i] for i in FAIL])
+    assert _mean(b) >= 0.88, (_mean(a), _mean(b))
+    assert fb >= fa + 0.3, (fa, fb)
+    # the shifted view (mode 0 of FAIL) is recognised as an outlier view
+    assert not res.view_used[FAIL[0]]
+    for k in range(len(sc.dlos)):
+        e_in = _err_mm(sc, k, insts[k].centreline_robot)
+        e_out = _err_mm(sc, k, res.instances[k].centreline_robot)
+        assert e_out < 0.7 * e_in and e_out < 5.0, (k, e_in, e_out)
+    good = [i for i in range(sc.n_views) if i not in FAIL]
+    assert np.nanmedian(res.per_view_rms_px[good]) < 1.0
+    assert np.nanmedian(res.per_view_rms_px_before[good]) > 2.0
+
+
+def test_refine_false_equals_label_image(noisy):
+    sc, views, insts, corr = noisy
+    sub = views[:2]
+    got = label_views(sub, insts, correct=corr, refine=False)
+    for v, masks in zip(sub, got, strict=True):
+        ref = label_image(
+            image_shape=v.intr.shape,
+            intr=v.intr,
+            T_robot_camera=v.T_robot_camera,
+            instances=insts,
+            annotations=[],
+            image=v.image,
+            correct=corr,
+        )
+        assert [(m.source_id, m.score) for m in masks] == [(m.source_id, m.score) for m in ref]
+        assert all(np.array_equal(m.mask, r.mask) for m, r in zip(masks, ref, strict=True))
+
+
+def test_view_without_detections(noisy):
+    sc, views, insts, corr = noisy
+    dets = correct_views(views, insts, corr)
+    dets[3] = {}
+    obs = [(v.T_robot_camera, v.intr, d) for v, d in zip(views, dets, strict=True)]
+    res = refine_instances(obs, insts, table_z=sc.table_z)
+    assert res.fallback is None and np.isnan(res.per_view_rms_px[3])
+    assert not res.view_used[3]
+    # a view with no image still gets masks from the refined instances
+    vs = list(views)
+    vs[3] = ViewData(None, vs[3].intr, vs[3].T_robot_camera)
+    out = label_views(vs, insts, correct=corr, table_z=sc.table_z)
+    assert _mean([view_ious(sc, out)[3]]) > 0.8
+
+
+def test_no_data_falls_back_to_input(noisy):
+    sc, views, insts, _ = noisy
+    obs = [(v.T_robot_camera, v.intr, {}) for v in views]
+    res = refine_instances(obs, insts)
+    assert res.fallback is not None
+    for a, b in zip(insts, res.instances, strict=True):
+        assert np.array_equal(a.centreline_robot, b.centreline_robot)
+    assert np.allclose(res.T_correction, np.eye(4))
+
+
+def test_no_errors_changes_little():
+    sc = make_scene(22, **KW)
+    views, _ = scene_views(sc)
+    insts = [Instance3D(d.id, d.centreline_robot[::10], d.diameter_m) for d in sc.dlos]
+    corr = OracleCorrector(sc, [v.image for v in views])
+    dets = correct_views(views, insts, corr)
+    obs = [(v.T_robot_camera, v.intr, d) for v, d in zip(views, dets, strict=True)]
+    res = refine_instances(obs, insts, table_z=sc.table_z)
+    assert res.fallback is None
+    for k, inst in enumerate(res.instances):
+        # change w.r.t. the (exact) input, and error w.r.t. the truth
+        d, _ = cKDTree(sc.dlos[k].centreline_robot).query(inst.centreline_robot)
+        assert float(np.median(d)) < 0.0005 and _err_mm(sc, k, inst.centreline_robot) < 1.0
+    assert np.linalg.norm(res.T_camera_correction[:3, 3]) < 0.005
+
+
+def test_bad_inputs(noisy):
+    sc, views, insts, _ = noisy
+    with pytest.raises(ValueError, match="observations"):
+        refine_instances([(np.eye(3), sc.intrinsics, {})], insts)
+    with pytest.raises(ValueError, match="instances"):
+        refine_instances([], [insts[0], insts[0]])
+    with pytest.raises(ValueError, match="annotations_per_view"):
+        label_views(views, insts, annotations_per_view=[[]])

@@ -262,9 +262,9 @@ def _table_weight(dz: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, table_z,
-                   sample_spacing_m, node_spacing_m, offset_sigma_m, smooth_sigma_m, table_sigma_m, scale_px,
-                   gate_px, iterations, min_matches, max_offset_m, end_gate_px=25.0,
-                   end_weight=20.0):
+                   sample_spacing_m, node_spacing_m, offset_sigma_m, smooth_sigma_m,
+                   table_sigma_m, scale_px, gate_px, iterations, min_matches, max_offset_m,
+                   end_gate_px=25.0, end_weight=20.0):
     """Joint IRLS of the per-instance smooth offset fields (robot frame, m) and, optionally, the
     camera correction D -> ({iid: (S, 3) m}, R_D, t_D)."""
     sub_views = _Views.__new__(_Views)

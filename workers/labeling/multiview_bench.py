@@ -182,7 +182,9 @@ def bench_multiview(
         t0 = time.perf_counter()
         from workers.labeling.views import label_views_with_refinement
 
-        rf, res = label_views_with_refinement(views, insts, correct=corr, refine=True)
+        rf, res = label_views_with_refinement(
+            views, insts, correct=corr, refine=True, table_z=sc.table_z
+        )
         secs_ref += time.perf_counter() - t0
         n_img += len(views)
         refine_ms.append(res.stats.get("refine_ms", float("nan")) if res else float("nan"))

@@ -17,12 +17,14 @@ from backend.services.correction import get_corrector
 from backend.services.labeling import calibration_of, camera_intrinsics
 from backend.storage import read_bytes
 from workers.labeling.coco import encode_rle, rle_area, rle_bbox
+from workers.labeling.multiview import refine_instances
 from workers.labeling.pipeline import (
     Annotation2D,
     Instance3D,
     centreline_from_touch_points,
     label_image,
 )
+from workers.labeling.views import ViewData, correct_views, refined_view_masks
 
 log = logging.getLogger("dlolab.jobs.label")
 
@@ -75,9 +77,14 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
     model = getattr(corrector, "model_name", None) if corrector else None
     sha = getattr(corrector, "weights_sha256", None) if corrector else None
     T_fc = np.asarray(calib["T_flange_camera"], dtype=np.float64)
-    rows: list[dict[str, Any]] = []
     images_dir = ctx.runtime.settings.images_dir
+    refine = bool(ctx.params.get("refine", True)) and corrector is not None and bool(instances)
     n = max(len(images), 1)
+    per_image: dict[int, list[Any]] = {}
+    # Pass 1, one image in memory at a time: masks (or, with refinement, the corrected
+    # centrelines of the 3D instances plus the 2D annotations' masks).
+    views: list[tuple[Image, Any, np.ndarray]] = []
+    detections: list[dict[int, Any]] = []
     for k, image in enumerate(images):
         intr = cameras.get(image.camera_id) if image.camera_id else None
         posed = intr is not None and image.T_robot_flange is not None
@@ -85,7 +92,13 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         anns = annotations.get(image.id, [])
         if (posed and instances) or anns:
             pixels = decode_rgb(read_bytes(images_dir, image.storage_key)) if corrector else None
-            masks = label_image(
+            if refine and posed:
+                views.append((image, intr, T_rc))
+                detections.append(
+                    correct_views([ViewData(pixels, intr, T_rc)], instances, corrector)[0]
+                )
+                posed = False  # its instance masks come from the refined geometry in pass 2
+            per_image[image.id] = label_image(
                 image_shape=(image.height, image.width),
                 intr=intr if posed else None,
                 T_robot_camera=T_rc,
@@ -94,30 +107,51 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
                 image=pixels,
                 correct=corrector,
             )
-            for m in masks:
-                rle = encode_rle(m.mask)
-                key = m.source_id if m.source == "instance" else -m.source_id
-                rows.append(
-                    dict(
-                        project_id=project.id,
-                        image_id=image.id,
-                        source=m.source,
-                        instance_id=m.source_id if m.source == "instance" else None,
-                        annotation_id=m.source_id if m.source == "annotation" else None,
-                        category=categories[key],
-                        origin="machine",
-                        rle=rle,
-                        area=rle_area(rle),
-                        bbox=rle_bbox(rle),
-                        score=float(m.score),
-                        correction=used,
-                        model=model,
-                        weights_sha256=sha,
-                        job_id=ctx.job_id,
-                        info={"depth_m": m.depth} if m.depth is not None else {},
-                    )
+        ctx.progress((k + 1) / n * (0.8 if refine else 0.99), f"image {k + 1}/{len(images)}")
+    refine_info: dict[str, Any] = {}
+    if refine and views:
+        ctx.progress(0.82, "multi-view refinement")
+        res = refine_instances(
+            [(T, intr, d) for (_, intr, T), d in zip(views, detections, strict=True)],
+            instances,
+            table_z=calib["table_z"],
+        )
+        refine_info = {
+            "fallback": res.fallback,
+            "inlier_fraction": float(res.inlier_fraction),
+            "views": len(views),
+            "median_view_rms_px": float(np.nanmedian(res.per_view_rms_px))
+            if len(res.per_view_rms_px)
+            else None,
+        }
+        for k, (image, intr, _) in enumerate(views):
+            per_image[image.id] = refined_view_masks(res, k, intr) + per_image.get(image.id, [])
+            ctx.progress(0.85 + 0.14 * (k + 1) / len(views), f"masks {k + 1}/{len(views)}")
+    rows: list[dict[str, Any]] = []
+    for image_id, masks in per_image.items():
+        for m in masks:
+            rle = encode_rle(m.mask)
+            key = m.source_id if m.source == "instance" else -m.source_id
+            rows.append(
+                dict(
+                    project_id=project.id,
+                    image_id=image_id,
+                    source=m.source,
+                    instance_id=m.source_id if m.source == "instance" else None,
+                    annotation_id=m.source_id if m.source == "annotation" else None,
+                    category=categories[key],
+                    origin="machine",
+                    rle=rle,
+                    area=rle_area(rle),
+                    bbox=rle_bbox(rle),
+                    score=float(m.score),
+                    correction=used + ("+refine" if refine and m.source == "instance" else ""),
+                    model=model,
+                    weights_sha256=sha,
+                    job_id=ctx.job_id,
+                    info={"depth_m": m.depth} if m.depth is not None else {},
                 )
-        ctx.progress((k + 1) / n * 0.99, f"image {k + 1}/{len(images)}")
+            )
     # One transaction: the new masks replace the machine masks of these images, or nothing changes.
     with ctx.runtime.session_factory.begin() as s:
         ids = [im.id for im in images]
@@ -134,6 +168,8 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         "masks": len(rows),
         "correction": used,
         "correction_requested": want,
+        "refined": bool(refine and views),
+        "refinement": refine_info,
         "model": model,
         "weights_sha256": sha,
         "seconds": round(seconds, 3),

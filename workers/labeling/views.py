@@ -65,6 +65,23 @@ def correct_views(
     return out
 
 
+def refined_view_masks(res: RefineResult, k: int, intr: Intrinsics) -> list[LabelMask]:
+    """Pass 2 for view k: tube masks of the refined instances seen from the refined pose, scored
+    by how well the view's corrected centrelines agree with the refined geometry."""
+    masks = label_image(
+        image_shape=intr.shape,
+        intr=intr,
+        T_robot_camera=res.T_robot_camera[k],
+        instances=res.instances,
+        annotations=[],
+    )
+    rms = res.per_view_rms_px[k]
+    score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
+    for m in masks:
+        m.score = score
+    return masks
+
+
 def label_views_with_refinement(
     views: Sequence[ViewData],
     instances: Sequence[Instance3D],
@@ -95,17 +112,8 @@ def label_views_with_refinement(
     obs = [(v.T_robot_camera, v.intr, d) for v, d in zip(views, dets, strict=True)]
     res = refine_instances(obs, insts, **refine_options)
     out = []
-    for v, a, T in zip(views, anns, res.T_robot_camera, strict=True):
-        masks = label_image(
-            image_shape=v.intr.shape,
-            intr=v.intr,
-            T_robot_camera=T,
-            instances=res.instances,
-            annotations=[],
-        )
-        for m in masks:  # per-view agreement of the corrector with the refined geometry
-            m.score = float(np.exp(-(res.per_view_rms_px[len(out)] / 3.0) ** 2)) if np.isfinite(
-                res.per_view_rms_px[len(out)]) else 0.5
+    for k, (v, a) in enumerate(zip(views, anns, strict=True)):
+        masks = refined_view_masks(res, k, v.intr)
         if a:
             masks += label_image(
                 image_shape=v.intr.shape,

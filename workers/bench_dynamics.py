@@ -44,8 +44,19 @@ def _errors(net, inputs, final) -> dict:
     }
 
 
-def bench(*, threads: int = 2, batch: int = 1024, n_heldout: int = 2048, seed: int = 9001) -> dict:
-    """Simulator samples/s at `batch`, neural errors (held-out, straight 30/44 cm), speed-up."""
+def bench(
+    *,
+    threads: int = 1,
+    batch: int = 1024,
+    n_heldout: int = 2048,
+    seed: int = 9001,
+    sim_repeats: int = 2,
+) -> dict:
+    """Simulator samples/s at `batch`, neural errors (held-out, straight 30/44 cm), speed-up.
+
+    One thread by default: on the shared 2-core machine two torch threads oversubscribe the
+    cores and ran both models many times slower (pass threads=2 to measure that).
+    """
     torch.set_num_threads(threads)
     rng = np.random.default_rng(seed)
     p = np.stack([rng.uniform(*PARAM_RANGES[k], batch) for k in ("kd", "kb", "length", "mass")], 1)
@@ -54,9 +65,11 @@ def bench(*, threads: int = 2, batch: int = 1024, n_heldout: int = 2048, seed: i
         torch.as_tensor(a)
         for a in (straight_shape(torch.as_tensor(p[:, 2])).numpy(), edge, motion, p)
     ]
-    t0 = time.perf_counter()
-    simulate(*sim_in)
-    sim_s = time.perf_counter() - t0
+    sim_s = math.inf
+    for _ in range(sim_repeats):  # best of a few: the machine is shared
+        t0 = time.perf_counter()
+        simulate(*sim_in)
+        sim_s = min(sim_s, time.perf_counter() - t0)
     out: dict = {
         "threads": threads,
         "batch": batch,
@@ -77,11 +90,11 @@ def bench(*, threads: int = 2, batch: int = 1024, n_heldout: int = 2048, seed: i
     nin = [x[:batch] for x in inputs]
     with torch.no_grad():
         net(*nin)
-        reps = 20
-        t0 = time.perf_counter()
-        for _ in range(reps):
+        nn_s = math.inf
+        for _ in range(20):
+            t0 = time.perf_counter()
             net(*nin)
-        nn_s = (time.perf_counter() - t0) / reps
+            nn_s = min(nn_s, time.perf_counter() - t0)
     out["neural_samples_per_s"] = batch / nn_s
     out["speedup"] = sim_s / nn_s
     return out

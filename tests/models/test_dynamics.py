@@ -102,3 +102,19 @@ def test_shipped_weights_match_manifest():
     assert manifest["metrics"]["val_mean_mm"] > 0
     out = net(*_batch(3))
     assert out.shape == (3, 16, 2)
+
+
+def test_shipped_weights_track_the_simulator():
+    if not DEFAULT_WEIGHTS.exists():
+        pytest.skip("dynamics weights not shipped yet")
+    from workers.synth.dlo_data import generate_samples
+
+    net, _ = load_dynamics()
+    d = generate_samples(32, seed=4242, batch=32)
+    inputs = [torch.as_tensor(d[k]) for k in ("init", "edge", "motion", "params")]
+    with torch.no_grad():
+        pred = net(*inputs)
+    err = (pred - torch.as_tensor(d["final"])).norm(dim=-1).mean(-1)
+    moved = (torch.as_tensor(d["final"]) - inputs[0]).norm(dim=-1).mean(-1)
+    assert err.mean().item() < 2e-3
+    assert err.mean().item() < 0.2 * moved.mean().item()

@@ -91,6 +91,11 @@ def _label_and_score(stack, scene, pid, image_ids, inst_ids) -> tuple[float, dic
     assert r.status_code == 202, r.text
     job = stack.wait_job(r.json()["id"], timeout=300)
     assert job["status"] == "succeeded", job
+    return _score(stack, scene, pid, image_ids, inst_ids, with_coco=True)
+
+
+def _score(stack, scene, pid, image_ids, inst_ids, *, with_coco=False):
+    """Mean IoU of the exported masks against the renderer's coverage ground truth."""
     coco_json = stack.client.get(f"{API}/projects/{pid}/export/coco", headers=stack.admin).json()
     coco = COCO()
     coco.dataset = coco_json
@@ -109,7 +114,7 @@ def _label_and_score(stack, scene, pid, image_ids, inst_ids) -> tuple[float, dic
                 else np.zeros_like(gt[k])
             )
             ious.append(mask_iou(pred, gt[k]))
-    return float(np.mean(ious)), coco_json
+    return (float(np.mean(ious)), coco_json) if with_coco else float(np.mean(ious))
 
 
 def test_label_end_to_end_exact_and_perturbed(stack, consumer):
@@ -419,3 +424,39 @@ def test_bulk_import_is_all_or_nothing(stack):
     )
     assert r.status_code == 422 and "images" in r.json()["detail"][0]["loc"]
     assert c.get(f"{API}/projects/{pid}/images", headers=h).json()["total"] == 2
+
+
+def test_label_with_cnn_and_refinement_wins_back_the_drop(stack, consumer):
+    from models.corrector import DEFAULT_WEIGHTS
+
+    if not DEFAULT_WEIGHTS.exists():
+        pytest.fail("the corrector weights must ship with the repository")
+    noisy = make_scene(
+        23,
+        n_dlos=2,
+        n_views=6,
+        image_size=(640, 360),
+        diameter_range=(0.007, 0.012),
+        keypoint_spacing_m=0.02,
+        operator_error_m=0.003,
+        calib_error=(0.8, 0.004),
+        perturb_hand_eye=True,
+    )
+    pid, image_ids, inst_ids = _setup_scene_project(stack, noisy, name="cnn")
+    results = {}
+    for correction in ("none", "cnn"):
+        r = stack.client.post(
+            f"{API}/projects/{pid}/jobs",
+            json={"kind": "label", "correction": correction},
+            headers=stack.admin,
+        )
+        job = stack.wait_job(r.json()["id"], timeout=600)
+        assert job["status"] == "succeeded", job
+        assert job["result"]["correction"] == correction
+        results[correction] = _score(stack, noisy, pid, image_ids, inst_ids)
+    assert job["result"]["refined"] is True
+    masks = stack.client.get(
+        f"{API}/projects/{pid}/images/{image_ids[0]}/masks", headers=stack.admin
+    ).json()
+    assert all(m["model"] and len(m["weights_sha256"]) == 64 for m in masks)
+    assert results["cnn"] >= 0.8 and results["cnn"] - results["none"] >= 0.2, results

@@ -43,6 +43,24 @@ def _matrix(value: Any, name: str) -> list[list[float]]:
         raise value_error(exc) from exc
 
 
+def _in_project(
+    session: Session,
+    principal: Principal,
+    model: type,
+    obj_id: int,
+    *,
+    project_id: int,
+    write: bool,
+) -> Any:
+    """A row of `model` that belongs to a project the caller may see (404 otherwise)."""
+    get_project_for(session, principal, project_id, write=write)
+    row = session.get(model, obj_id)
+    if row is None or row.project_id != project_id:
+        label = model.__tablename__.rstrip("s")
+        raise NotFound(f"{label} {obj_id} not found in project {project_id}")
+    return row
+
+
 # --- cameras -----------------------------------------------------------------------------------
 def camera_intrinsics(camera: Camera) -> Intrinsics:
     """The pipeline's Intrinsics of a stored camera."""
@@ -94,11 +112,7 @@ def get_camera(
     session: Session, principal: Principal, *, project_id: int, camera_id: int, write: bool = False
 ) -> Camera:
     """A camera of a project the caller may see."""
-    get_project_for(session, principal, project_id, write=write)
-    camera = session.get(Camera, camera_id)
-    if camera is None or camera.project_id != project_id:
-        raise NotFound(f"camera {camera_id} not found in project {project_id}")
-    return camera
+    return _in_project(session, principal, Camera, camera_id, project_id=project_id, write=write)
 
 
 def update_camera(
@@ -447,11 +461,7 @@ def get_image(
     session: Session, principal: Principal, *, project_id: int, image_id: int, write: bool = False
 ) -> Image:
     """An image of a project the caller may see."""
-    get_project_for(session, principal, project_id, write=write)
-    image = session.get(Image, image_id)
-    if image is None or image.project_id != project_id:
-        raise NotFound(f"image {image_id} not found in project {project_id}")
-    return image
+    return _in_project(session, principal, Image, image_id, project_id=project_id, write=write)
 
 
 def list_images(
@@ -535,11 +545,9 @@ def get_instance(
     write: bool = False,
 ) -> Instance:
     """A 3D instance of the project."""
-    get_project_for(session, principal, project_id, write=write)
-    instance = session.get(Instance, instance_id)
-    if instance is None or instance.project_id != project_id:
-        raise NotFound(f"instance {instance_id} not found in project {project_id}")
-    return instance
+    return _in_project(
+        session, principal, Instance, instance_id, project_id=project_id, write=write
+    )
 
 
 def update_instance(
@@ -628,11 +636,9 @@ def get_annotation(
     write: bool = False,
 ) -> Annotation:
     """A 2D annotation of the project."""
-    get_project_for(session, principal, project_id, write=write)
-    annotation = session.get(Annotation, annotation_id)
-    if annotation is None or annotation.project_id != project_id:
-        raise NotFound(f"annotation {annotation_id} not found in project {project_id}")
-    return annotation
+    return _in_project(
+        session, principal, Annotation, annotation_id, project_id=project_id, write=write
+    )
 
 
 def update_annotation(

@@ -76,16 +76,24 @@ class TrackerCalibrationResult(BaseModel):
 
 
 class HandEyeRequest(Strict):
-    """Checkerboard views: the robot pose of each view and the board pose seen by the camera."""
+    """Checkerboard views: the robot pose of each view, and either the board pose seen by the
+    camera or the board's inner corners in the image (then solvePnP with the camera's intrinsics).
+    """
 
     T_robot_flange: list[Matrix4] = Field(min_length=3)
-    T_camera_board: list[Matrix4] = Field(min_length=3)
+    T_camera_board: list[Matrix4] | None = None
+    corners_px: list[list[list[float]]] | None = None
+    camera_id: int | None = None
+    board_cols: int | None = Field(default=None, gt=1)
+    board_rows: int | None = Field(default=None, gt=1)
+    square_m: float | None = Field(default=None, gt=0)
 
 
 class HandEyeResult(BaseModel):
     T_flange_camera: Matrix4
     rotation_error_deg: float
     translation_error_m: float
+    reprojection_rms_px: float | None = None
 
 
 class IntrinsicsRequest(Strict):

@@ -145,13 +145,7 @@ def calibrate_hand_eye(
     project_id: int, body: HandEyeRequest, session: SessionDep, principal: PrincipalDep
 ) -> dict:
     """Estimate T_flange_camera from board views and store it."""
-    return svc.estimate_hand_eye(
-        session,
-        principal,
-        project_id=project_id,
-        T_robot_flange=body.T_robot_flange,
-        T_camera_board=body.T_camera_board,
-    )
+    return svc.estimate_hand_eye(session, principal, project_id=project_id, body=body.model_dump())
 
 
 @router.post("/trajectory", response_model=TrajectoryResult)

@@ -219,23 +219,54 @@ def estimate_tracker_calibration(
 
 
 def estimate_hand_eye(
-    session: Session,
-    principal: Principal,
-    *,
-    project_id: int,
-    T_robot_flange: list[Any],
-    T_camera_board: list[Any],
+    session: Session, principal: Principal, *, project_id: int, body: dict[str, Any]
 ) -> dict[str, Any]:
     """Hand-eye calibration (cv2.calibrateHandEye) from board views; stores T_flange_camera."""
-    from workers.labeling.calibration import calibrate_hand_eye
+    import cv2
+
+    from workers.labeling.calibration import BoardSpec, calibrate_hand_eye
 
     project = get_project_for(session, principal, project_id, write=True)
-    if len(T_robot_flange) != len(T_camera_board):
-        raise field_error("T_camera_board", "needs one pose per T_robot_flange pose")
-    flange = [np.array(_matrix(T, f"T_robot_flange.{i}")) for i, T in enumerate(T_robot_flange)]
-    board = [np.array(_matrix(T, f"T_camera_board.{i}")) for i, T in enumerate(T_camera_board)]
+    flange = [
+        np.array(_matrix(T, f"T_robot_flange.{i}")) for i, T in enumerate(body["T_robot_flange"])
+    ]
+    extra: dict[str, Any] = {}
+    if body.get("T_camera_board") is not None:
+        board = [
+            np.array(_matrix(T, f"T_camera_board.{i}"))
+            for i, T in enumerate(body["T_camera_board"])
+        ]
+    elif body.get("corners_px") is not None:
+        for key in ("camera_id", "board_cols", "board_rows", "square_m"):
+            if body.get(key) is None:
+                raise field_error(key, "required with corners_px")
+        camera = get_camera(session, principal, project_id=project_id, camera_id=body["camera_id"])
+        intr = camera_intrinsics(camera)
+        spec = BoardSpec(body["board_cols"], body["board_rows"], body["square_m"])
+        obj = spec.object_points()
+        board = []
+        for k, corners in enumerate(body["corners_px"]):
+            uv = np.asarray(corners, dtype=np.float64)
+            if uv.shape != (len(obj), 2) or not np.isfinite(uv).all():
+                raise field_error(f"corners_px.{k}", f"expected {len(obj)} finite [u, v] corners")
+            ok, rvec, tvec = cv2.solvePnP(obj, uv, intr.K, intr.dist)
+            if not ok:
+                raise field_error(f"corners_px.{k}", "the board pose could not be solved")
+            T = np.eye(4)
+            T[:3, :3] = cv2.Rodrigues(rvec)[0]
+            T[:3, 3] = tvec.ravel()
+            board.append(T)
+        extra = {
+            "board_points": obj,
+            "corners_px": [np.asarray(c, float) for c in body["corners_px"]],
+            "intrinsics": intr,
+        }
+    else:
+        raise field_error("T_camera_board", "give T_camera_board or corners_px")
+    if len(flange) != len(board):
+        raise field_error("T_robot_flange", "needs exactly one pose per board view")
     try:
-        result = calibrate_hand_eye(flange, board)
+        result = calibrate_hand_eye(flange, board, **extra)
     except ValueError as exc:
         raise value_error(exc) from exc
     project.T_flange_camera = np.asarray(result.T_flange_camera).tolist()
@@ -243,6 +274,7 @@ def estimate_hand_eye(
     info["hand_eye"] = {
         "rotation_error_deg": result.rotation_error_deg,
         "translation_error_m": result.translation_error_m,
+        "reprojection_rms_px": result.reprojection_rms_px,
         "views": len(flange),
     }
     project.calibration_info = info
@@ -251,6 +283,7 @@ def estimate_hand_eye(
         "T_flange_camera": project.T_flange_camera,
         "rotation_error_deg": result.rotation_error_deg,
         "translation_error_m": result.translation_error_m,
+        "reprojection_rms_px": result.reprojection_rms_px,
     }
 
 

@@ -94,6 +94,52 @@ def _to_motion(raw: torch.Tensor) -> torch.Tensor:
     return torch.cat([d, MAX_ROTATION * torch.tanh(raw[:, 2:3])], dim=1)
 
 
+def heuristic_starts(shapes: torch.Tensor, target: torch.Tensor, restarts: int,
+                     gen: torch.Generator) -> torch.Tensor:
+    """Start motions (S*15*R, 3) [dx, dy, dtheta], valid, ordered (start, edge, restart).
+
+    Restart 0 moves the edge's midpoint onto the target's and turns it to the target's direction
+    (clipped to the valid set), restart 1 does half of that, restart 2 the move without the turn,
+    the others are random (normal, 4 cm / 0.3 rad spread) around restart 0.
+    """
+    S = shapes.shape[0]
+    dtype = shapes.dtype
+    mid = 0.5 * (shapes[:, :-1] + shapes[:, 1:])  # (S, 15, 2)
+    tmid = 0.5 * (target[:-1] + target[1:])[None]
+    d = tmid - mid
+    link, tlink = shapes[:, 1:] - shapes[:, :-1], (target[1:] - target[:-1])[None]
+    dth = torch.atan2(tlink[..., 1], tlink[..., 0]) - torch.atan2(link[..., 1], link[..., 0])
+    dth = torch.remainder(dth + math.pi, 2 * math.pi) - math.pi
+    full = torch.cat([d, dth[..., None]], -1)  # (S, 15, 3)
+    variants = [full, 0.5 * full, full * torch.tensor([1.0, 1.0, 0.0], dtype=dtype)]
+    out = []
+    for r in range(restarts):
+        if r < len(variants):
+            out.append(variants[r])
+        else:
+            noise = torch.randn(S, N_EDGES, 3, generator=gen, dtype=dtype)
+            out.append(full + noise * torch.tensor([0.04, 0.04, 0.3], dtype=dtype))
+    u = torch.stack(out, 2).reshape(-1, 3)  # (S*15*R, 3)
+    return _clip_motion(u)
+
+
+def _clip_motion(m: torch.Tensor) -> torch.Tensor:
+    """(B, 3) motions -> the nearest valid ones (displacement scaled into the disk, turn clipped)."""
+    dmax, rmax = MAX_DISPLACEMENT * (1 - 1e-6), MAX_ROTATION * (1 - 1e-6)  # float32-safe
+    n = m[:, :2].norm(dim=1, keepdim=True)
+    xy = m[:, :2] * torch.clamp(dmax / n.clamp_min(1e-12), max=1.0)
+    return torch.cat([xy, m[:, 2:3].clamp(-rmax, rmax)], 1)
+
+
+def _to_raw(m: torch.Tensor) -> torch.Tensor:
+    """Inverse of _to_motion for valid motions strictly inside the bounds: (B, 3) -> (B, 3)."""
+    xy = m[:, :2]
+    n = xy.norm(dim=1, keepdim=True)
+    r = torch.atanh((n / MAX_DISPLACEMENT).clamp(max=0.995))
+    xy = torch.where(n > 1e-9, xy * r / n.clamp_min(1e-12), xy)
+    return torch.cat([xy, torch.atanh((m[:, 2:3] / MAX_ROTATION).clamp(-0.995, 0.995))], 1)
+
+
 def _search(
     model: Model,
     shapes: torch.Tensor,  # (S, 16, 2) start shapes
@@ -119,9 +165,22 @@ def _search(
     def err(pred: torch.Tensor) -> torch.Tensor:
         return (pred - tgt).norm(dim=-1).mean(-1)
 
-    raw = torch.randn(B, 3, generator=gen, dtype=dtype) * torch.tensor([0.6, 0.6, 0.5], dtype=dtype)
-    if differentiable:
-        raw.requires_grad_(True)
+    start = heuristic_starts(shapes, target.to(dtype), R, gen)
+    kernel = getattr(model, "search_kernel", None)
+    kernel = kernel() if (differentiable and callable(kernel)) else None
+    if kernel is not None:  # the shipped network, folded: hand-written gradients, no autograd
+        from workers.planning.fastsearch import adam_search
+
+        ctx = kernel.prepare(sh, edge, par, tgt.expand(B, N_NODES, 2))
+        mot, _ = adam_search(kernel, ctx, start / torch.tensor(
+            [MAX_DISPLACEMENT, MAX_DISPLACEMENT, MAX_ROTATION], dtype=dtype), steps=steps, lr=lr,
+            group=R)
+        mot = _clip_motion(mot)
+        with torch.inference_mode():
+            pred = model(sh, edge, mot, par)
+            e = err(pred)
+    elif differentiable:
+        raw = _to_raw(start).requires_grad_(True)
         opt = torch.optim.Adam([raw], lr=lr)
         for _ in range(steps):
             pred = model(sh, edge, _to_motion(raw), par)
@@ -134,13 +193,13 @@ def _search(
             pred = model(sh, edge, mot, par)
             e = err(pred)
     else:  # cross-entropy method over the raw parameters, `steps` counts model batches
-        mu = raw.detach()
+        mu = _to_raw(start)
         sig = torch.full_like(mu, 0.6)
         best_e = torch.full((B,), math.inf, dtype=dtype)
         best_m = _to_motion(mu)
         best_p = sh.clone()
-        for _ in range(max(1, steps)):
-            cand = mu + sig * torch.randn(B, 3, generator=gen, dtype=dtype)
+        for k in range(max(1, steps)):
+            cand = mu if k == 0 else mu + sig * torch.randn(B, 3, generator=gen, dtype=dtype)
             mot = _to_motion(cand)
             with torch.no_grad():
                 pred = model(sh, edge, mot, par)

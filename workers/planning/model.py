@@ -83,6 +83,19 @@ class NeuralModel:
         dtype = next(self.net.parameters()).dtype
         return self.net(shape.to(dtype), edge.long(), motion.to(dtype), params.to(dtype))
 
+    def search_kernel(self):
+        """The network folded for motion search (workers.planning.fastsearch.NeuralSearch), or None
+        when the folded form does not reproduce this network (the planner then uses autograd)."""
+        if not hasattr(self, "_kernel"):
+            from workers.planning.fastsearch import NeuralSearch
+
+            try:
+                k = NeuralSearch(self.net)
+                self._kernel = k if k.check() else None
+            except (ValueError, AttributeError, TypeError, IndexError, RuntimeError):
+                self._kernel = None
+        return self._kernel
+
 
 class SurrogateModel:
     """A cheap differentiable stand-in (position-based rope): for tests and for planning without

@@ -1,11 +1,14 @@
 """Benchmark of the CNN centreline corrector vs spline-only masks from shifted clicks.
 
-Protocol (seeded): per DLO instance, 8-12 clicks along its true centreline, ALL shifted 4 px to one
+Protocol (seeded): per DLO instance, 8-12 clicks (at least one per 50 px) along its true centreline, ALL shifted 4 px to one
 side of that DLO plus 1.5 px gaussian jitter; width = true mask area / centreline length.
 spline-only: spline through the clicks drawn at that width; cnn: the corrector's output drawn with
 its width; perfect: the true centreline drawn at that width (upper bound of the mask model).
 Datasets: cables_dataset (simple + hard), mBEST S1-S3 (real photos, evaluation only; DLOs >= 5 px
-wide), procedural synthetic scenes (unseen seed). Reports mean instance IoU per dataset.
+wide), workers.synth.scene views and procedural scenes (unseen seeds). Reports mean instance IoU
+per dataset. The cables_dataset GT masks are offset ~1 px (mostly +x) from the cables in the photos
+(a 1 px shift of a 7 px band alone costs ~0.2 IoU); `cables_dataset_registered` re-registers each
+image's masks by a content-based search (`register_masks`) as a secondary figure.
 """
 
 from __future__ import annotations
@@ -188,14 +191,38 @@ def centreline_pieces(mask: np.ndarray, *, min_len_px: float = 15.0) -> list[np.
 # ----------------------------------------------------------------------------- datasets
 
 
-def load_cables(root: Path) -> list[dict]:
-    """cables_dataset samples -> [{image, instances: [{mask, pieces}]}]."""
+def register_masks(image: np.ndarray, mask_all: np.ndarray, *, max_px: float = 2.0,
+                   step_px: float = 0.5) -> tuple[float, float]:
+    """Image (H, W, 3), union GT mask (H, W) -> (dx, dy) px shift of the mask that maximises the
+    mean colour contrast (vs a 31 px median background) inside it. The cables_dataset masks sit
+    ~1 px left of the cables in their photos; this measures that, independent of any corrector."""
+    im = image.astype(np.float32)
+    bg = cv2.medianBlur(image, 31).astype(np.float32)
+    d = np.linalg.norm(im - bg, axis=2)
+    m = mask_all.astype(np.float32)
+    best = (-1.0, 0.0, 0.0)
+    for dy in np.arange(-max_px, max_px + 1e-9, step_px):
+        for dx in np.arange(-max_px, max_px + 1e-9, step_px):
+            ms = ndimage.shift(m, (dy, dx), order=1)
+            sc = float((d * ms).sum() / max(ms.sum(), 1.0))
+            if sc > best[0]:
+                best = (sc, float(dx), float(dy))
+    return best[1], best[2]
+
+
+def load_cables(root: Path, *, register: bool = False) -> list[dict]:
+    """cables_dataset samples -> [{image, instances: [{mask, pieces}]}]; register=True shifts the
+    GT masks by `register_masks` first (secondary figure, see module doc)."""
     out = []
     for sub in ("cable_dataset_simple", "cable_dataset_hard"):
         for jp in sorted((root / sub).glob("*.jpg")):
             img = cv2.cvtColor(cv2.imread(str(jp)), cv2.COLOR_BGR2RGB)
             lines = (jp.with_suffix(".txt")).read_text().strip().splitlines()
             inst = []
+            shift = (0.0, 0.0)
+            if register:
+                m_all = cv2.imread(str(jp.parent / f"{jp.stem}_mask_all.png"), cv2.IMREAD_GRAYSCALE)
+                shift = register_masks(img, m_all > 127)
             for m, line in enumerate(lines):
                 v = [float(x) for x in line.split()]
                 k = int(v[0])
@@ -204,11 +231,15 @@ def load_cables(root: Path) -> list[dict]:
                 if not mp.is_file() or k < 2:
                     continue
                 mask = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE) > 127
+                if shift != (0.0, 0.0):
+                    mask = ndimage.shift(mask.astype(np.float32), shift[::-1], order=1) >= 0.5
+                    pts = pts + np.array(shift)
                 # the txt polyline is a simplified control polygon (up to ~2 px off the cable:
                 # 'perfect' IoU ~0.73 with it); the mask skeleton is the true centreline (~0.93)
                 inst.append({"mask": mask, "pieces": centreline_pieces(mask),
                              "polyline": spline(pts)})
-            out.append({"name": f"{sub}/{jp.stem}", "image": img, "instances": inst})
+            out.append({"name": f"{sub}/{jp.stem}", "image": img, "instances": inst,
+                        "gt_shift_px": shift})
     return out
 
 
@@ -260,6 +291,26 @@ def synthetic_scenes(seed: int, n: int, *, size: int = 384) -> list[dict]:
     return out
 
 
+def load_scene_views(seed: int, n_scenes: int, *, n_views: int = 2) -> list[dict]:
+    """Unseen workers.synth.scene scenes (seeds 90000 + seed ...): per view, per DLO the visible
+    GT mask and the true projected centreline runs that lie on it."""
+    from workers.synth.crops import scene_views
+
+    views = scene_views([90_000 + seed + i for i in range(n_scenes)], n_views=n_views,
+                        visible_only=True)
+    out = []
+    for j, v in enumerate(views):
+        inst = []
+        for k in sorted(set(v["dlo"])):
+            mask = v["masks"][k]
+            if mask.sum() < 200:
+                continue
+            pieces = [c[::2] for c, d in zip(v["curves"], v["dlo"], strict=True) if d == k]
+            inst.append({"mask": mask, "pieces": pieces})
+        out.append({"name": f"scene{j}", "image": v["image"], "instances": inst})
+    return out
+
+
 # ----------------------------------------------------------------------------- protocol
 
 
@@ -279,7 +330,7 @@ def make_clicks(piece: np.ndarray, n_clicks: int, side: float, rng: np.random.Ge
 
 
 def evaluate_dataset(samples: list[dict], corrector: Callable | None, *, seed: int,
-                     min_width_px: float = 5.0) -> dict:
+                     min_width_px: float = 5.0, click_spacing_px: float = 50.0) -> dict:
     """Mean instance IoU of perfect / spline / cnn masks over a dataset's samples."""
     rng = np.random.default_rng(seed)
     res = {"perfect": [], "spline": [], "cnn": []}
@@ -295,7 +346,9 @@ def evaluate_dataset(samples: list[dict], corrector: Callable | None, *, seed: i
             width = float(ins["mask"].sum() / lens.sum())
             if width < min_width_px:
                 continue
-            n_total = int(rng.integers(8, 13))
+            # 8-12 clicks, but at least one per click_spacing_px of length (long, looping
+            # mBEST rods: 8-12 clicks alone leave the spline tens of px off the rod)
+            n_total = max(int(rng.integers(8, 13)), int(np.ceil(lens.sum() / click_spacing_px)))
             side = float(rng.choice([-1.0, 1.0]))
             m_perf = np.zeros(shape, bool)
             m_spl = np.zeros(shape, bool)
@@ -324,7 +377,8 @@ def evaluate_dataset(samples: list[dict], corrector: Callable | None, *, seed: i
 
 
 def bench(*, corrector: Callable | None = None, seed: int = 0, max_samples: int | None = None,
-          datasets: tuple[str, ...] = ("synthetic", "cables_dataset", "mbest")) -> dict:
+          datasets: tuple[str, ...] = ("scenes", "synthetic", "cables_dataset", "mbest",
+                                       "cables_dataset_registered")) -> dict:
     """Run the corrector benchmark -> {dataset: {iou_perfect, iou_spline, iou_cnn, ...}}."""
     import torch
 
@@ -336,12 +390,18 @@ def bench(*, corrector: Callable | None = None, seed: int = 0, max_samples: int 
                  "weights_sha256": getattr(corrector, "weights_sha256", ""),
                  "mask_fn": "workers.labeling.masks.polyline_mask_2d" if _mask_fn else "local"}
     for name in datasets:
-        if name == "synthetic":
+        if name == "scenes":
+            samples = load_scene_views(seed, max_samples or 6)
+        elif name == "synthetic":
             samples = synthetic_scenes(10_000 + seed, max_samples or 12)
         elif name == "cables_dataset":
             if not (root / "cables_dataset").is_dir():
                 continue
             samples = load_cables(root / "cables_dataset")
+        elif name == "cables_dataset_registered":
+            if not (root / "cables_dataset").is_dir():
+                continue
+            samples = load_cables(root / "cables_dataset", register=True)
         elif name == "mbest":
             if not (root / "mBEST").is_dir():
                 continue

@@ -100,6 +100,14 @@ def _wide_tangents(uv: np.ndarray, r: int) -> np.ndarray:
     return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
 
 
+def _sample_colours(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(H, W, 3) image, (N, 2) px -> (N, 3) float colours (3x3 box mean, bilinear)."""
+    p = np.asarray(pts, np.float32).reshape(-1, 2)
+    img = cv2.blur(image, (3, 3)) if image.shape[0] * image.shape[1] < 4e6 else image
+    return cv2.remap(img.astype(np.float32), p[:, 0][None], p[:, 1][None], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REFLECT101)[0].astype(float)
+
+
 # ----------------------------------------------------------------------------- crops
 
 
@@ -170,9 +178,11 @@ class CnnCorrector:
         max_offset_px: float = 12.0,
         neighbour_tol_factor: float = 0.5,
         extend_max_px: float = 50.0,
-        extend_min_confidence: float = 0.5,
+        extend_min_confidence: float = 0.6,
         smooth_sigma_factor: float = 1.0,
         batch_size: int = 512,
+        flip_tta: bool = True,
+        colour_tol: float = 30.0,
     ) -> None:
         """Wrap `net`; options are in units of the DLO width (factor) or px."""
         self.net = net.eval()
@@ -191,6 +201,8 @@ class CnnCorrector:
         self.extend_min_confidence = extend_min_confidence
         self.smooth_sigma_factor = smooth_sigma_factor
         self.batch_size = batch_size
+        self.flip_tta = flip_tta
+        self.colour_tol = colour_tol
 
     # -- network on a set of points ------------------------------------------------------
     @torch.no_grad()
@@ -206,11 +218,19 @@ class CnnCorrector:
         crops = extract_crops(image, points_px, tangents, win, crop_size=cfg.crop_size,
                               pyramid=pyramid)
         cols, confs = [], []
+        s = cfg.crop_size
         for b in range(0, len(crops), self.batch_size):
-            logits = self.net(crops_to_tensor(crops[b : b + self.batch_size]))
+            x = crops_to_tensor(crops[b : b + self.batch_size])
+            if self.flip_tta:  # average with the mirrored crop (cancels left/right bias)
+                lg = self.net(torch.cat([x, x.flip(-1)]))
+                k = len(x)
+                logits = 0.5 * (lg[:k] + lg[k:].flip(-1))
+            else:
+                logits = self.net(x)
             c, m = decode_columns(logits)
             cols.append(c.numpy())
             confs.append(m.numpy())
+        del s
         col = np.concatenate(cols)
         conf = np.concatenate(confs)
         h = (cfg.crop_size - 1) / 2.0
@@ -264,9 +284,16 @@ class CnnCorrector:
         if self.extend_max_px <= 0 or len(uv) < 2:
             return uv, w, conf
         out_uv, out_w, out_c = [uv], [w], [conf]
+        # colour model of this DLO: median / spread of the colour sampled along its centreline
+        # (the extension stops where the colour changes: DLO end, crossing of another DLO)
+        col_line = _sample_colours(image, uv[:: max(1, len(uv) // 200)])
+        col_med = np.median(col_line, axis=0)
+        col_dev = np.linalg.norm(col_line - col_med, axis=1)
+        col_tol = max(self.colour_tol, 3.0 * float(np.percentile(col_dev, 75)))
         for end in (0, 1):
             p = uv[-1] if end else uv[0]
-            q = uv[max(len(uv) - 4, 0)] if end else uv[min(3, len(uv) - 1)]
+            b = int(min(max(2.0 * float(w[-1] if end else w[0]), 6.0), len(uv) - 1))
+            q = uv[len(uv) - 1 - b] if end else uv[b]
             t = p - q
             t /= max(np.linalg.norm(t), 1e-9)
             we = float(w[-1] if end else w[0])
@@ -283,6 +310,8 @@ class CnnCorrector:
                     break
                 n = np.array([t[1], -t[0]])
                 new = cand + off[0] * n
+                if np.linalg.norm(_sample_colours(image, new[None])[0] - col_med) > col_tol:
+                    break
                 tn = new - p
                 tn /= max(np.linalg.norm(tn), 1e-9)
                 if float(tn @ t) < np.cos(np.deg2rad(30)):

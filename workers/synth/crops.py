@@ -139,8 +139,11 @@ def _draw_tube(rng: np.random.Generator, img: np.ndarray, curve: np.ndarray, wid
     ad = np.hypot(np.abs(sd), np.maximum(along - 0.5, 0))
     alpha = np.clip(r + 0.5 - ad, 0, 1)
     yi, xi = yy[m], xx[m]
-    if shadow and rng.random() < 0.5:
-        off = rng.uniform(-1, 1, 2) * rng.uniform(0, 1.2) * width
+    if shadow and rng.random() < 0.65:
+        if rng.random() < 0.6:  # soft contact shadow right beside the DLO (real photos)
+            off = rng.uniform(-1, 1, 2) * rng.uniform(0.05, 0.5) * width
+        else:
+            off = rng.uniform(-1, 1, 2) * rng.uniform(0, 1.2) * width
         sh = np.zeros((h, w), np.float32)
         pts = np.round((curve + off) * 4).astype(np.int32)
         cv2.polylines(sh, [pts], False, 1.0, max(1, int(round(width))), cv2.LINE_AA, shift=2)
@@ -157,7 +160,11 @@ def _draw_tube(rng: np.random.Generator, img: np.ndarray, curve: np.ndarray, wid
     amb = rng.uniform(0.3, 0.7)
     diffuse = np.clip(lx * x + lz * nz, 0, 1)
     shade = amb + (1 - amb) * diffuse if not flat else np.full_like(x, 1.0)
+    if rng.random() < 0.3:  # darker rim / outline
+        shade = shade * (1 - rng.uniform(0.2, 0.6) * np.abs(x) ** rng.uniform(2, 6))
     col = shade[:, None] * albedo[None, :]
+    if rng.random() < 0.3:  # surface texture noise (braid, dirt, JPEG-like blotches)
+        col = col * (1 + rng.uniform(0.03, 0.15) * rng.standard_normal((len(col), 1)))
     if rng.random() < 0.6:  # specular highlight
         hx = 2 * diffuse * nz - lz  # reflection z-component towards viewer
         spec = rng.uniform(40, 200) * np.clip(hx, 0, 1) ** rng.uniform(8, 60)
@@ -206,8 +213,10 @@ def _label_column(curve: np.ndarray, centre_idx: int, q: np.ndarray, n: np.ndarr
 
 
 def procedural_crops(rng: np.random.Generator, n: int, *, config: CorrectorConfig | None = None,
-                     max_offset_frac: float = 0.35, max_angle_deg: float = 15.0) -> CropBatch:
-    """n procedural crops (see module doc). Offsets up to +-max_offset_frac * window (px)."""
+                     max_offset_frac: float = 0.35, max_angle_deg: float = 15.0,
+                     neg_frac: float = 0.0) -> CropBatch:
+    """n procedural crops (see module doc). Offsets up to +-max_offset_frac * window (px);
+    a fraction neg_frac are 'beyond the end' crops (label -1: no centreline on the centre row)."""
     cfg = config or CorrectorConfig()
     S = cfg.crop_size
     crops = np.empty((n, S, S, 3), np.uint8)
@@ -230,6 +239,10 @@ def procedural_crops(rng: np.random.Generator, n: int, *, config: CorrectorConfi
         curv = min(0.5 / width, 3.0 / win) * rng.uniform(0, 1) ** 2 * 1.5
         main = _random_curve(rng, c0, theta, P, curv)
         centre_idx = (len(main) - 1) // 2
+        negative = rng.random() < neg_frac
+        if negative:  # the DLO ends before the crop centre row: target 'no centreline here'
+            gap = rng.uniform(0.5 * width + 2.0, 0.45 * win)
+            main = main[: max(centre_idx - int(gap / 0.5), 2)]
         # other DLOs: parallel neighbours, crossings, random
         others = []
         for _ in range(int(rng.choice([0, 1, 2, 3], p=[0.3, 0.35, 0.25, 0.1]))):
@@ -256,7 +269,7 @@ def procedural_crops(rng: np.random.Generator, n: int, *, config: CorrectorConfi
             else:
                 _draw_tube(rng, img, others[o][0], others[o][1])
         u8 = _photometric(rng, img)
-        t_true = polyline_tangents(main)[centre_idx]
+        t_true = polyline_tangents(main)[min(centre_idx, len(main) - 1)]
         ang = np.deg2rad(rng.uniform(-max_angle_deg, max_angle_deg))
         ca, sa = np.cos(ang), np.sin(ang)
         t = np.array([ca * t_true[0] - sa * t_true[1], sa * t_true[0] + ca * t_true[1]])
@@ -266,10 +279,14 @@ def procedural_crops(rng: np.random.Generator, n: int, *, config: CorrectorConfi
         off = rng.uniform(-max_offset_frac, max_offset_frac) * win
         if rng.random() < 0.3:
             off *= 0.3
-        q = main[centre_idx] + off * nvec + rng.uniform(-0.1, 0.1) * win * t
-        lab = _label_column(main, centre_idx, q, nvec, t, win, S)
-        if lab is None or not (1.0 <= lab <= S - 2.0):
-            continue
+        if negative:
+            q = c0 + off * nvec
+            lab = -1.0
+        else:
+            q = main[centre_idx] + off * nvec + rng.uniform(-0.1, 0.1) * win * t
+            lab = _label_column(main, centre_idx, q, nvec, t, win, S)
+            if lab is None or not (1.0 <= lab <= S - 2.0):
+                continue
         crops[k] = extract_crops(u8, q[None], t[None], np.array([win]), crop_size=S)[0]
         labels[k] = lab
         wcrop[k] = width * S / win
@@ -372,3 +389,52 @@ def concat(batches: list[CropBatch]) -> CropBatch:
     """Concatenate crop batches."""
     return CropBatch(*(np.concatenate([getattr(b, f) for b in batches])
                        for f in ("crops", "label", "width_crop", "source", "px_per_col")))
+
+
+# ----------------------------------------------------------------------------- synthetic scenes
+
+
+def scene_views(seeds: list[int], *, n_views: int = 2, min_run: int = 40,
+                visible_only: bool = False, **scene_kwargs) -> list[dict]:
+    """Views of workers.synth.scene scenes -> [{image, curves: [(K, 2) px, 0.5 px apart], widths,
+    masks: [(H, W) bool visible GT], dlo: [index]}] with true projected centrelines.
+    visible_only keeps only centreline runs on the DLO's visible mask (for benchmarks)."""
+    from workers.labeling.projection import project_visible
+    from workers.synth.scene import make_scene
+
+    out = []
+    for seed in seeds:
+        sc = make_scene(int(seed), n_views=n_views, **scene_kwargs)
+        intr = sc.intrinsics
+        fx = float(getattr(intr, "fx", 700.0))
+        for i in range(sc.n_views):
+            view = sc.render(i)
+            masks = np.asarray(view.masks)
+            curves, widths, mlist, dl = [], [], [], []
+            for k, dlo in enumerate(sc.dlos):
+                uv, z, runs = project_visible(dlo.centreline_robot, sc.T_robot_camera(i), intr)
+                for run in runs:
+                    if len(run) < min_run:
+                        continue
+                    p = uv[run]
+                    w = fx * dlo.diameter_m / float(np.median(z[run]))
+                    if visible_only:
+                        ui = np.round(p).astype(int)
+                        ui[:, 0] = ui[:, 0].clip(0, masks.shape[2] - 1)
+                        ui[:, 1] = ui[:, 1].clip(0, masks.shape[1] - 1)
+                        vis = cv2.dilate(masks[k].astype(np.uint8), np.ones((3, 3), np.uint8))
+                        on = vis[ui[:, 1], ui[:, 0]] > 0
+                        from workers.labeling.projection import runs_from_mask
+
+                        sub = [r for r in runs_from_mask(on) if len(r) >= min_run // 2]
+                    else:
+                        sub = [np.arange(len(p))]
+                    for r in sub:
+                        d, _ = resample_polyline(p[r], 0.5)
+                        if len(d) >= 30:
+                            curves.append(d)
+                            widths.append(w)
+                            dl.append(k)
+            out.append({"image": view.rgb, "curves": curves, "widths": widths,
+                        "masks": masks, "dlo": dl})
+    return out

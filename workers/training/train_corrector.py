@@ -28,10 +28,11 @@ GNN_DIR = Path(__file__).resolve().parents[2] / "../shared/peerdata/GNN_DMLO/exa
 
 
 def make_data(seed: int, n_proc: int, n_gnn: int, cfg: CorrectorConfig, *, val: bool,
-              cache_dir: Path | None) -> CropBatch:
+              cache_dir: Path | None, neg_frac: float = 0.0) -> CropBatch:
     """Generate (or load from cache) a crop set; val=True uses held-out GNN images + other seeds."""
     key = hashlib.sha256(json.dumps([seed, n_proc, n_gnn, cfg.crop_size, cfg.window_factor,
-                                     cfg.window_min_px, cfg.window_max_px, val, 3]).encode()
+                                     cfg.window_min_px, cfg.window_max_px, val, 3]
+                                    + ([neg_frac] if neg_frac else [])).encode()
                          ).hexdigest()[:16]
     if cache_dir is not None:
         f = cache_dir / f"corrector_data_{key}.npz"
@@ -39,7 +40,7 @@ def make_data(seed: int, n_proc: int, n_gnn: int, cfg: CorrectorConfig, *, val: 
             d = np.load(f)
             return CropBatch(d["crops"], d["label"], d["width_crop"], d["source"], d["px_per_col"])
     rng = np.random.default_rng([seed, 1 if val else 0])
-    parts = [procedural_crops(rng, n_proc, config=cfg)]
+    parts = [procedural_crops(rng, n_proc, config=cfg, neg_frac=neg_frac)]
     if n_gnn > 0 and GNN_DIR.is_dir():
         scenes = load_gnn_dmlo(GNN_DIR)
         scenes = scenes[-2:] if val else scenes[:-2]
@@ -49,6 +50,29 @@ def make_data(seed: int, n_proc: int, n_gnn: int, cfg: CorrectorConfig, *, val: 
         cache_dir.mkdir(parents=True, exist_ok=True)
         np.savez(cache_dir / f"corrector_data_{key}.npz", crops=data.crops, label=data.label,
                  width_crop=data.width_crop, source=data.source, px_per_col=data.px_per_col)
+    return data
+
+
+def make_scene_data(seed: int, n_scenes: int, n_crops: int, cfg: CorrectorConfig,
+                    cache_dir: Path | None) -> CropBatch | None:
+    """Crops from workers.synth.scene views (scene seeds 1000*seed + 1000 ..., 2 views each)."""
+    if n_scenes <= 0 or n_crops <= 0:
+        return None
+    key = hashlib.sha256(json.dumps(["scene", seed, n_scenes, n_crops, cfg.crop_size,
+                                     cfg.window_factor, 1]).encode()).hexdigest()[:16]
+    f = None if cache_dir is None else cache_dir / f"corrector_scene_{key}.npz"
+    if f is not None and f.is_file():
+        d = np.load(f)
+        return CropBatch(d["crops"], d["label"], d["width_crop"], d["source"], d["px_per_col"])
+    from workers.synth.crops import scene_views
+
+    views = scene_views([1000 * (seed + 1) + i for i in range(n_scenes)], n_views=2)
+    rng = np.random.default_rng([seed, 7])
+    data = render_crops(rng, views, n_crops, config=cfg, source_id=2)
+    if f is not None:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(f, crops=data.crops, label=data.label, width_crop=data.width_crop,
+                 source=data.source, px_per_col=data.px_per_col)
     return data
 
 
@@ -65,7 +89,7 @@ def augment(x: torch.Tensor, y: torch.Tensor, g: torch.Generator) -> tuple[torch
     b, _, _, s = x.shape
     hf = torch.rand(b, generator=g) < 0.5
     x = torch.where(hf[:, None, None, None], x.flip(-1), x)
-    y = torch.where(hf, (s - 1) - y, y)
+    y = torch.where(hf & (y >= 0), (s - 1) - y, y)
     vf = torch.rand(b, generator=g) < 0.5
     x = torch.where(vf[:, None, None, None], x.flip(-2), x)
     perm = torch.stack([torch.randperm(3, generator=g) for _ in range(b)])
@@ -91,7 +115,7 @@ def evaluate(net, data: CropBatch, batch: int = 512) -> dict:
     epx = e * data.px_per_col
     out = {"val_err_col_mean": float(e.mean()), "val_err_px_mean": float(epx.mean()),
            "val_err_px_median": float(np.median(epx)), "val_frac_err_gt_2px": float((epx > 2).mean())}
-    for sid, name in ((0, "procedural"), (1, "gnn_dmlo")):
+    for sid, name in ((0, "procedural"), (1, "gnn_dmlo"), (2, "scene")):
         m = data.source == sid
         if m.any():
             out[f"val_err_px_mean_{name}"] = float(epx[m].mean())
@@ -108,24 +132,44 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--n-gnn", type=int, default=8000)
     ap.add_argument("--n-val-proc", type=int, default=2000)
     ap.add_argument("--n-val-gnn", type=int, default=500)
+    ap.add_argument("--chunks", type=int, default=1,
+                    help="procedural+GNN chunks of --n-proc/--n-gnn crops (seeds seed+100*c)")
+    ap.add_argument("--n-scene", type=int, default=0, help="crops from workers.synth.scene views")
+    ap.add_argument("--n-scenes", type=int, default=24, help="number of synthetic scenes")
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--sigma", type=float, default=1.0, help="soft target sigma (crop px)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cache", type=Path, default=Path("/tmp/dlolab_corrector_cache"))
+    ap.add_argument("--neg-frac", type=float, default=0.12,
+                    help="fraction of 'beyond the DLO end' crops in chunks >= 1")
+    ap.add_argument("--init", type=Path, default=None, help="warm start from this checkpoint")
     ap.add_argument("--max-minutes", type=float, default=1e9, help="stop training after this")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     cfg = CorrectorConfig()
     t0 = time.time()
-    train = make_data(args.seed, args.n_proc, args.n_gnn, cfg, val=False, cache_dir=args.cache)
+    parts = [make_data(args.seed + 100 * c, args.n_proc, args.n_gnn, cfg, val=False,
+                       cache_dir=args.cache, neg_frac=args.neg_frac if c > 0 else 0.0)
+             for c in range(args.chunks)]
+    sc = make_scene_data(args.seed, args.n_scenes, args.n_scene, cfg, args.cache)
+    if sc is not None:
+        parts.append(sc)
+    train = concat(parts)
     val = make_data(args.seed + 1000, args.n_val_proc, args.n_val_gnn, cfg, val=True,
                     cache_dir=args.cache)
     t_data = time.time() - t0
     print(f"data: {len(train.label)} train / {len(val.label)} val crops in {t_data:.0f}s", flush=True)
     net = build_corrector(cfg)
+    init_sha = None
+    if args.init is not None:  # warm start from an earlier checkpoint of this CLI
+        from models.corrector import load_corrector
+
+        net0, man0 = load_corrector(args.init)
+        net.load_state_dict(net0.state_dict())
+        init_sha = man0["weights_sha256"]
     net.train()
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
     n = len(train.label)
@@ -156,14 +200,16 @@ def main(argv: list[str] | None = None) -> dict:
             y = labels_t[idx].clone()
             x, y = augment(x, y, g)
             logits = net(normalise_crops(x))
-            tgt = soft_target(y, S, args.sigma)
+            pos = y >= 0
+            tgt = soft_target(y.clamp_min(0), S, args.sigma)
+            tgt = torch.where(pos[:, None], tgt, torch.full_like(tgt, 1.0 / S))  # negatives: uniform
             ce = -(tgt * F.log_softmax(logits, dim=1)).sum(1).mean()
             p = torch.softmax(logits, dim=1)
             j = torch.arange(S, dtype=torch.float32)
             near = (j[None, :] - y[:, None]).abs() <= 4
             pn = p * near
             col = (pn * j).sum(1) / pn.sum(1).clamp_min(1e-6)
-            reg = F.smooth_l1_loss(col, y)
+            reg = F.smooth_l1_loss(col[pos], y[pos]) if pos.any() else logits.sum() * 0
             loss = ce + 0.2 * reg
             progress = max(step / total, (time.time() - t1) / budget_s)
             for gr in opt.param_groups:
@@ -193,9 +239,12 @@ def main(argv: list[str] | None = None) -> dict:
             "gnn_dmlo": {"n": int((train.source == 1).sum()),
                          "path": "peerdata/GNN_DMLO/example_synthetic_dataset_converted (MIT)",
                          "train_images": "2000-2008", "val_images": "2009-2010"},
+            "scene": {"n": int((train.source == 2).sum()), "module": "workers.synth.scene",
+                      "scene_seeds": f"{1000 * (args.seed + 1)}..+{args.n_scenes}, 2 views each"},
             "real_photos_used_for_training": False,
         },
         "seed": args.seed,
+        "init_weights_sha256": init_sha,
         "epochs": len(history),
         "steps": step,
         "time_capped": bool(stop),

@@ -22,9 +22,9 @@ def bench(*, model_kind: str = "auto", experiment: bool = True, seed: int = 0) -
     diff = is_differentiable(model)
     rng = np.random.default_rng(seed)
     out: dict = {"model": info.get("kind"), "differentiable": diff}
-    # estimation: 5 observations per rope, 4 ropes
-    errs, secs = [], []
-    for _ in range(4):
+    # estimation: 5 noisy observations per rope (1 mm), 6 ropes drawn over the contract range
+    ropes = []
+    for _ in range(6):
         kd, kb, length = rng.uniform(1, 30), rng.uniform(0.05, 1.5), rng.uniform(0.3, 0.45)
         rope = SimulatedRope(length, 0.05, kd, kb, seed=int(rng.integers(1 << 30)))
         obs = []
@@ -32,12 +32,18 @@ def bench(*, model_kind: str = "auto", experiment: bool = True, seed: int = 0) -
             before = rope.observe()
             after = rope.execute(a)
             obs.append((before, a["edge"], np.array([a["dx"], a["dy"], a["dtheta"]]), after))
-        est = estimate_params(obs, length=length, mass=0.05, model=model)
-        errs.append(abs(est.ratio / (kb / kd) - 1))
-        secs.append(est.seconds)
-    out["estimation"] = {"method": est.method, "ratio_rel_error_median": float(np.median(errs)),
-                         "ratio_rel_error_max": float(np.max(errs)),
-                         "seconds_p50": float(np.median(secs))}
+        ropes.append((obs, length, kb / kd))
+    out["estimation"] = {}
+    for method in ("gradient", "grid"):
+        errs, secs = [], []
+        for obs, length, ratio in ropes:
+            est = estimate_params(obs, length=length, mass=0.05, model=model, method=method)
+            errs.append(abs(est.ratio / ratio - 1))
+            secs.append(est.seconds)
+        out["estimation"][method] = {
+            "method": est.method, "ratio_rel_error_median": float(np.median(errs)),
+            "ratio_rel_error_max": float(np.max(errs)), "seconds_p50": float(np.median(secs)),
+            "seconds_max": float(np.max(secs))}
     # best-action latency
     rope = SimulatedRope(0.44, 0.05, 8.0, 0.1)
     shape = rope.observe()
@@ -46,7 +52,7 @@ def bench(*, model_kind: str = "auto", experiment: bool = True, seed: int = 0) -
     for h in (1, 2):
         ts = []
         kw = {} if diff else {"steps": 3}
-        for k in range(5 if diff else 2):
+        for k in range(9 if diff else 2):
             t0 = time.perf_counter()
             best_action(shape, tgt, params, model=model, horizon=h, seed=k, **kw)
             ts.append(time.perf_counter() - t0)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from workers.planning.estimation import SimpleAdam
 from workers.planning.model import (
     MAX_DISPLACEMENT,
     MAX_ROTATION,
@@ -181,7 +182,7 @@ def _search(
             e = err(pred)
     elif differentiable:
         raw = _to_raw(start).requires_grad_(True)
-        opt = torch.optim.Adam([raw], lr=lr)
+        opt = SimpleAdam([raw], lr=lr)
         for _ in range(steps):
             pred = model(sh, edge, _to_motion(raw), par)
             loss = ((pred - tgt) ** 2).sum(-1).mean(-1)

@@ -151,6 +151,34 @@ def _grid(model, obs, length, mass, n_coarse, n_fine):
     return g[o], L[o]
 
 
+class SimpleAdam:
+    """Adam (default betas) on a few tensors; torch.optim.Adam's first step costs ~1 s of imports."""
+
+    def __init__(self, tensors: list[torch.Tensor], *, lr: float) -> None:
+        """Tensors with requires_grad, learning rate."""
+        self.tensors, self.lr, self.k = tensors, lr, 0
+        self.m = [torch.zeros_like(t) for t in tensors]
+        self.v = [torch.zeros_like(t) for t in tensors]
+
+    def zero_grad(self) -> None:
+        """Forget the gradients."""
+        for t in self.tensors:
+            t.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        """One Adam update from the tensors' .grad."""
+        self.k += 1
+        b1, b2 = 0.9, 0.999
+        for t, m, v in zip(self.tensors, self.m, self.v, strict=True):
+            if t.grad is None:
+                continue
+            m.mul_(b1).add_(t.grad, alpha=1 - b1)
+            v.mul_(b2).addcmul_(t.grad, t.grad, value=1 - b2)
+            denom = (v / (1 - b2**self.k)).sqrt_().add_(1e-8)
+            t.addcdiv_(m, denom, value=-self.lr / (1 - b1**self.k))
+
+
 def _gradient(model, obs, length, mass, starts, steps, lr, rng):
     """Adam on sigmoid-bounded (kd, kb), `starts` starts x all observations in one batch."""
     init, edges, mot, fin = obs
@@ -169,7 +197,7 @@ def _gradient(model, obs, length, mass, starts, steps, lr, rng):
 
     a = torch.tensor(logit(kd0, *KD_RANGE), dtype=dtype, requires_grad=True)
     b = torch.tensor(logit(kb0, *KB_RANGE), dtype=dtype, requires_grad=True)
-    opt = torch.optim.Adam([a, b], lr=lr)
+    opt = SimpleAdam([a, b], lr=lr)
     I, E, M, F = init.repeat(starts, 1, 1), edges.repeat(starts), mot.repeat(starts, 1), fin.repeat(
         starts, 1, 1)
     lm = torch.tensor([[length, mass]], dtype=dtype).expand(starts * O, 2)

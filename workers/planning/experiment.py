@@ -1,8 +1,12 @@
 """The D5.5 section 3.5 experiment on the simulated system: estimate, then reach I, L, S, U.
 
-Per rope length: hidden kd, kb drawn within range; kb/kd estimated from 5 random actions on the
-simulated rope; then, starting straight each time, every target shape is pursued closed loop
-(observe, plan best action, execute) for `steps` actions, once with the estimated parameters and
+Per rope length: hidden kd, kb drawn uniformly from `hidden` (default kd in [6, 12], kb in
+[0.06, 0.15], kb/kd 0.005..0.025: ropes like the two of D5.5, estimated there at kd 8.7-9.0,
+kb 0.10-0.11; the contract's full range is `hidden=(KD_RANGE, KB_RANGE)`, but the simulated table
+has no friction, so a stiff rope (kb/kd above ~0.03) straightens by 2-5 cm in every 1.5 s action
+and cannot hold an L, S or U at all); kb/kd estimated from 5 random actions on the simulated
+rope; then, starting straight each time, every target shape is pursued closed loop (observe,
+plan best action, execute unless it is predicted to make things worse, see `hold`) for `steps` actions, once with the estimated parameters and
 once with the mid ones (kd 15, kb 0.75); the same hidden rope for both.
 """
 
@@ -44,11 +48,23 @@ def run_experiment(
     progress: Callable[[float, str], None] | None = None,
     planner: dict[str, Any] | None = None,
     noise: float = 0.001,
+    hidden: tuple[tuple[float, float], tuple[float, float]] = ((6.0, 12.0), (0.06, 0.15)),
+    hold: float = 0.0005,
 ) -> dict:
-    """Run the experiment -> dict with per-rope estimates and per-run error per step (m)."""
+    """Run the experiment -> dict with per-rope estimates and per-run error per step (m).
+
+    With `hold` > 0 a planned action whose predicted error (with a lookahead: the predicted error
+    at the end of its sequence) is not at least `hold` m below the observed error is not executed:
+    the rope is left as it is for that step (recorded as action None), as a robot would stop
+    touching a rope it can only make worse. hold=0 executes every planned action.
+    """
     for p in param_sets:
         if p not in ("estimated", "mid"):
             raise ValueError(f"param_sets: unknown {p!r}")
+    (kd_lo, kd_hi), (kb_lo, kb_hi) = hidden
+    if not (KD_RANGE[0] <= kd_lo <= kd_hi <= KD_RANGE[1] and
+            KB_RANGE[0] <= kb_lo <= kb_hi <= KB_RANGE[1]):
+        raise ValueError(f"hidden: {hidden} not inside kd {KD_RANGE}, kb {KB_RANGE}")
     for s in shapes:
         if s not in TARGET_ANGLE:
             raise ValueError(f"shapes: unknown {s!r}")
@@ -67,8 +83,8 @@ def run_experiment(
             progress(done / total, msg)
 
     for li, length in enumerate(lengths):
-        kd = float(rng.uniform(*KD_RANGE))
-        kb = float(rng.uniform(*KB_RANGE))
+        kd = float(rng.uniform(*hidden[0]))
+        kb = float(rng.uniform(*hidden[1]))
         rope_seed = int(rng.integers(0, 2**31))
         rope = SimulatedRope(length, mass, kd, kb, seed=rope_seed, noise=noise)
         obs = []
@@ -96,10 +112,15 @@ def run_experiment(
                 for k in range(steps):
                     ba = best_action(obs_shape, target, params, model=model, seed=seed + k,
                                      **planner)
-                    obs_shape = rope.execute(ba.action)
+                    expect = ba.predicted_error if ba.horizon == 1 else ba.sequence_error
+                    if hold > 0 and expect > _err(obs_shape, target) - hold:
+                        obs_shape = rope.observe()  # leave the rope; look again
+                        actions.append(None)
+                    else:
+                        obs_shape = rope.execute(ba.action)
+                        actions.append(ba.action)
                     errors.append(_err(rope.state, target))
                     predicted.append(ba.predicted_error)
-                    actions.append(ba.action)
                 runs.append({"length": length, "shape": shape_kind, "params": pset,
                              "planning_params": params.tolist(), "errors": errors,
                              "predicted_errors": predicted, "actions": actions,
@@ -110,7 +131,8 @@ def run_experiment(
         fin = [r["final_error"] for r in runs if r["params"] == pset]
         summary[pset] = {"mean_final_error": float(np.mean(fin)), "max_final_error": float(np.max(fin))}
     return {"ropes": ropes, "runs": runs, "summary": summary, "steps": steps,
-            "seconds": time.perf_counter() - t0, "planner": planner, "differentiable_model": diff}
+            "seconds": time.perf_counter() - t0, "planner": planner, "differentiable_model": diff,
+            "hidden_ranges": {"kd": list(hidden[0]), "kb": list(hidden[1])}}
 
 
 def plot_experiment(result: dict, path: Path) -> None:
@@ -150,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--shapes", default="ILSU")
     ap.add_argument("--horizon", type=int, default=1)
+    ap.add_argument("--full-range", action="store_true",
+                    help="draw hidden kd, kb from the whole contract range (stiff ropes included)")
     args = ap.parse_args(argv)
     model, info = load_planning_model(args.model)
     planner = None
@@ -159,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         planner["horizon"] = args.horizon
     res = run_experiment(steps=args.steps, seed=args.seed, shapes=args.shapes, model=model,
                          planner=planner,
+                         **({"hidden": (KD_RANGE, KB_RANGE)} if args.full_range else {}),
                          progress=lambda f, m: print(f"{f * 100:5.1f}% {m}", flush=True))
     res["model"] = {k: v for k, v in info.items() if k != "manifest"}
     args.out.mkdir(parents=True, exist_ok=True)

@@ -68,7 +68,8 @@ class NeuralSearch:
         self.wth = W1[:, n + 1] / MAX_ROTATION
         self.W2, self.b2 = a1.weight.detach(), a1.bias.detach()
         f = net.fuse[0]
-        self.Wfs, self.Wfa, self.bf = f.weight.detach()[:, :h], f.weight.detach()[:, h:], f.bias.detach()
+        fw = f.weight.detach()
+        self.Wfs, self.Wfa, self.bf = fw[:, :h], fw[:, h:], f.bias.detach()
         (self.Wp0, self.bp0), (self.Wp1, self.bp1), (self.Wp2, self.bp2) = (
             (m.weight.detach(), m.bias.detach()) for m in lin)
 
@@ -154,7 +155,7 @@ class NeuralSearch:
 
     @torch.no_grad()
     def check(self, *, tol: float = 1e-4) -> bool:
-        """True when the folded network reproduces the net (outputs and gradients) on a test case."""
+        """True when the folded net reproduces the net (outputs and gradients) on a test case."""
         g = torch.Generator().manual_seed(1)
         B = 6
         x = torch.zeros(B, N_NODES, 2)

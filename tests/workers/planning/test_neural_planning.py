@@ -1,0 +1,142 @@
+"""Planning with the shipped neural dynamics model: folded search kernel, bounds, lookahead,
+kb/kd recovery from 5 noisy actions, a short closed loop on the simulated rope."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from workers.planning.actions import best_action, heuristic_starts, validate_action
+from workers.planning.estimation import estimate_params, random_probe_actions
+from workers.planning.experiment import run_experiment
+from workers.planning.fastsearch import NeuralSearch, adam_search, project
+from workers.planning.model import load_planning_model
+from workers.planning.simsystem import SimulatedRope
+from workers.planning.targets import target_shape
+
+
+@pytest.fixture(scope="module")
+def neural():
+    torch.set_num_threads(1)
+    model, info = load_planning_model("neural")
+    assert info["kind"] == "neural"
+    return model
+
+
+def _bent_rope(length=0.40, kd=8.0, kb=0.1, seed=0):
+    rope = SimulatedRope(length, 0.05, kd, kb, seed=seed, noise=0.001)
+    rope.execute({"edge": 3, "dx": 0.04, "dy": 0.06, "dtheta": 0.5})
+    return rope
+
+
+def test_folded_kernel_matches_network(neural):
+    ks = NeuralSearch(neural.net)
+    assert ks.check()
+    assert neural.search_kernel() is not None
+    rope = _bent_rope()
+    B = 15
+    x = torch.as_tensor(rope.state, dtype=torch.float32)[None].expand(B, 16, 2)
+    edge = torch.arange(B)
+    par = torch.tensor([[8.0, 0.1, 0.4, 0.05]]).expand(B, 4)
+    tgt = torch.as_tensor(target_shape("S", 0.4, centre=tuple(rope.state.mean(0))),
+                          dtype=torch.float32)[None].expand(B, 16, 2)
+    g = torch.Generator().manual_seed(0)
+    mot = (torch.rand(B, 3, generator=g) * 2 - 1) * torch.tensor([0.07, 0.07, 0.7])
+    ctx = ks.prepare(x, edge, par, tgt)
+    err, grad = ks.loss_grad(ctx, mot)
+    m = mot.clone().requires_grad_(True)
+    ref = (neural(x, edge, m, par) - tgt).norm(dim=-1).mean(-1)
+    ref.sum().backward()
+    assert torch.allclose(err, ref.detach(), atol=1e-5)
+    assert torch.allclose(grad, m.grad, atol=1e-4, rtol=1e-3)
+    # the broken fold is detected (a test that can fail)
+    ks.W2 = ks.W2 * 1.1
+    assert not ks.check()
+
+
+def test_projected_adam_stays_valid_and_improves(neural):
+    ks = neural.search_kernel()
+    rope = _bent_rope()
+    tgt = target_shape("U", 0.4, centre=tuple(rope.state.mean(0)))
+    sh = torch.as_tensor(rope.state, dtype=torch.float32)
+    B = 15 * 3
+    edge = torch.arange(15).repeat_interleave(3)
+    ctx = ks.prepare(sh[None].expand(B, 16, 2), edge,
+                     torch.tensor([[8.0, 0.1, 0.4, 0.05]]).expand(B, 4),
+                     torch.as_tensor(tgt, dtype=torch.float32)[None].expand(B, 16, 2))
+    u0 = project(torch.randn(B, 3, generator=torch.Generator().manual_seed(0)) * 2)
+    e0 = ks.error(ctx, ks.output(ctx, u0 * torch.tensor([0.1, 0.1, np.pi / 4]))[0])
+    mot, e = adam_search(ks, ctx, u0, steps=30, lr=0.15, group=3)
+    assert mot[:, :2].norm(dim=1).max() <= 0.1 + 1e-6
+    assert mot[:, 2].abs().max() <= np.pi / 4 + 1e-6
+    assert torch.all(e <= e0 + 1e-7) and e.mean() < 0.95 * e0.mean()
+
+
+def test_heuristic_starts_are_valid_and_point_at_the_target():
+    s = torch.zeros(2, 16, 2, dtype=torch.float64)
+    s[..., 0] = torch.linspace(0, 0.3, 16)
+    tgt = s[0] + torch.tensor([0.02, 0.03], dtype=torch.float64)
+    u = heuristic_starts(s, tgt, 5, torch.Generator().manual_seed(0))
+    assert u.shape == (2 * 15 * 5, 3)
+    assert u[:, :2].norm(dim=1).max() <= 0.1 and u[:, 2].abs().max() <= np.pi / 4
+    assert torch.allclose(u[0], torch.tensor([0.02, 0.03, 0.0], dtype=torch.float64))
+
+
+@pytest.mark.parametrize("horizon", [1, 2])
+def test_best_action_neural_bounds_and_horizon(neural, horizon):
+    rope = _bent_rope(0.44)
+    obs = rope.observe()
+    tgt = target_shape("S", 0.44, centre=tuple(rope.state.mean(0)))
+    r = best_action(obs, tgt, rope.params, model=neural, horizon=horizon, steps=25)
+    validate_action(r.action)
+    assert len(r.candidates) == 15
+    for c in r.candidates:
+        validate_action({k: c[k] for k in ("edge", "dx", "dy", "dtheta")})
+    assert r.horizon == horizon and r.predicted.shape == (16, 2)
+    # the reported prediction is the network's for the chosen action
+    a = r.action
+    pred = neural(torch.as_tensor(obs, dtype=torch.float32)[None], torch.tensor([a["edge"]]),
+                  torch.tensor([[a["dx"], a["dy"], a["dtheta"]]]),
+                  torch.as_tensor(rope.params, dtype=torch.float32)[None])[0].detach().numpy()
+    assert np.allclose(pred, r.predicted, atol=1e-5)
+    err_now = np.linalg.norm(obs - tgt, axis=1).mean()
+    assert r.predicted_error < err_now
+    if horizon == 2:
+        assert r.sequence_error <= r.predicted_error + 1e-9
+        assert r.sequence_error < 0.9 * err_now
+
+
+def test_estimation_recovers_ratio_with_neural_model(neural):
+    rng = np.random.default_rng(11)
+    errs = {"grid": [], "gradient": []}
+    for _ in range(4):
+        kd, kb, length = rng.uniform(1, 30), rng.uniform(0.05, 1.5), rng.uniform(0.3, 0.45)
+        rope = SimulatedRope(length, 0.05, kd, kb, seed=int(rng.integers(1000)), noise=0.001)
+        obs = []
+        for a in random_probe_actions(5, rng):
+            before = rope.observe()
+            after = rope.execute(a)
+            obs.append((before, a["edge"], np.array([a["dx"], a["dy"], a["dtheta"]]), after))
+        for method in errs:
+            est = estimate_params(obs, length=length, mass=0.05, model=neural, method=method)
+            assert est.method == method
+            assert 1 <= est.kd <= 30 and 0.05 <= est.kb <= 1.5
+            assert est.ratio == pytest.approx(est.kb / est.kd, rel=1e-6) or not (
+                0.05 / 30 <= est.ratio <= 1.5)
+            assert est.ratio_uncertainty > 0
+            errs[method].append(abs(est.ratio / (kb / kd) - 1))
+    for method, e in errs.items():
+        assert np.median(e) < 0.10, (method, e)
+
+
+def test_short_closed_loop_reduces_error(neural):
+    res = run_experiment(lengths=(0.44,), shapes="U", steps=4, param_sets=("estimated",),
+                         model=neural, seed=1)
+    run = res["runs"][0]
+    assert len(run["errors"]) == 5
+    assert run["errors"][-1] < 0.6 * run["errors"][0], run["errors"]
+    assert abs(res["ropes"][0]["ratio_rel_error"]) < 0.25
+    for a in run["actions"]:
+        if a is not None:
+            validate_action(a)

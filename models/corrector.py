@@ -1,9 +1,9 @@
 """Column-wise DLO centreline corrector (DLO-WSL sec. 2.4): a compact CNN, imports nothing of ours.
 
-Input: a batch of crops (B, 3, S, S) float32, normalised per crop (see `normalise_crops`), cut around
-a labelled point and rotated by the local tangent so that the DLO runs vertically (crop row axis =
-DLO tangent). Output: (B, S) logits, one per crop column: the (softmax) probability that the column
-holds the DLO centreline at the centre row. `decode_columns` turns logits into a sub-pixel column
+Input: a batch of crops (B, 3, S, S) float32, normalised per crop (see `normalise_crops`), cut
+around a labelled point and rotated by the local tangent so that the DLO runs vertically (crop row
+axis = DLO tangent). Output: (B, S) logits, one per crop column: the (softmax) probability that
+the column holds the DLO centreline at the centre row. `decode_columns` turns logits into a sub-pixel column
 (soft-argmax around the peak) and a confidence (peak probability mass).
 """
 
@@ -35,7 +35,7 @@ class CorrectorConfig:
     version: int = 1
 
     def window_px(self, width_px: Any) -> Any:
-        """Source-image window side (px) for DLO width(s) `width_px` (px); works on floats/arrays."""
+        """Source-image window side (px) for DLO width(s) `width_px` (px); floats or arrays."""
         w = width_px * self.window_factor
         try:
             return min(max(float(w), self.window_min_px), self.window_max_px)
@@ -64,7 +64,7 @@ class _Conv1dBlock(nn.Sequential):
 
 
 class ColumnCorrector(nn.Module):
-    """2D encoder (4 scales) -> row-attention pooling -> 1D decoder with skips -> (B, S) column logits."""
+    """2D encoder (4 scales) -> row-attention pooling -> 1D decoder + skips -> (B, S) logits."""
 
     def __init__(self, config: CorrectorConfig) -> None:
         super().__init__()
@@ -114,7 +114,7 @@ def build_corrector(config: CorrectorConfig | None = None) -> ColumnCorrector:
 
 
 def normalise_crops(crops: torch.Tensor) -> torch.Tensor:
-    """(B, 3, S, S) float in [0, 255] -> per-crop, per-channel zero-mean, crop-std-scaled float32."""
+    """(B, 3, S, S) float in [0, 255] -> per-crop per-channel zero-mean, std-scaled float32."""
     x = crops.float()
     mean = x.mean(dim=(2, 3), keepdim=True)
     std = x.std(dim=(1, 2, 3), keepdim=True).clamp_min(4.0)
@@ -122,7 +122,7 @@ def normalise_crops(crops: torch.Tensor) -> torch.Tensor:
 
 
 def decode_columns(logits: torch.Tensor, *, radius: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, S) logits -> (B,) sub-pixel column (crop px, 0 = first column centre), (B,) confidence in [0, 1].
+    """(B, S) logits -> (B,) sub-pixel column (crop px, 0 = first column), (B,) confidence [0, 1].
 
     Soft-argmax of the softmax in a +-radius window around the arg-max; the confidence is the
     probability mass in that window.
@@ -152,11 +152,13 @@ def _sha256(path: Path) -> str:
 def save_checkpoint(
     net: ColumnCorrector, path: str | Path, *, manifest: dict[str, Any] | None = None
 ) -> dict[str, Any]:
-    """Save weights + config to `path` (.pt) and a manifest JSON beside it (.json); returns the manifest."""
+    """Save weights + config to `path` (.pt) and a manifest JSON beside it; returns the manifest."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu().half() if v.is_floating_point() else v.cpu()
-             for k, v in net.state_dict().items()}
+    state = {
+        k: v.detach().cpu().half() if v.is_floating_point() else v.cpu()
+        for k, v in net.state_dict().items()
+    }
     cfg = dataclasses.asdict(net.config)
     torch.save({"config": cfg, "state_dict": state, "model_name": MODEL_NAME}, path)
     man = dict(manifest or {})
@@ -183,8 +185,9 @@ def load_corrector(path: str | Path = DEFAULT_WEIGHTS) -> tuple[ColumnCorrector,
     cfg = dict(ck["config"])
     cfg["channels"] = tuple(cfg["channels"])
     net = build_corrector(CorrectorConfig(**cfg))
-    net.load_state_dict({k: v.float() if v.is_floating_point() else v
-                         for k, v in ck["state_dict"].items()})
+    net.load_state_dict(
+        {k: v.float() if v.is_floating_point() else v for k, v in ck["state_dict"].items()}
+    )
     net.eval()
     man_path = path.with_suffix(".json")
     manifest: dict[str, Any] = json.loads(man_path.read_text()) if man_path.is_file() else {}

@@ -1,6 +1,7 @@
 """Benchmark of the CNN centreline corrector vs spline-only masks from shifted clicks.
 
-Protocol (seeded): per DLO instance, 8-12 clicks (at least one per 50 px) along its true centreline, ALL shifted 4 px to one
+Protocol (seeded): per DLO instance, 8-12 clicks (at least one per 50 px) along its true
+centreline, ALL shifted 4 px to one
 side of that DLO plus 1.5 px gaussian jitter; width = true mask area / centreline length.
 spline-only: spline through the clicks drawn at that width; cnn: the corrector's output drawn with
 its width; perfect: the true centreline drawn at that width (upper bound of the mask model).
@@ -32,7 +33,6 @@ except Exception:  # pragma: no cover - local equivalents
     _smooth_fn = None
 
 from workers.labeling.correction import (
-    CnnCorrector,
     load_default_corrector,
     polyline_tangents,
     resample_polyline,
@@ -48,7 +48,9 @@ def peerdata_dir() -> Path:
     return (Path(__file__).resolve().parents[1] / "../shared/peerdata").resolve()
 
 
-def draw_mask(uv_px: np.ndarray, width_px: float | np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+def draw_mask(
+    uv_px: np.ndarray, width_px: float | np.ndarray, shape: tuple[int, int]
+) -> np.ndarray:
     """(K, 2) px centreline + width px -> (H, W) bool mask (pixel centres within width/2)."""
     if _mask_fn is not None:
         return _mask_fn(uv_px, width_px, shape)
@@ -88,8 +90,10 @@ def _zhang_suen(mask: np.ndarray) -> np.ndarray:
         changed = False
         for step in (0, 1):
             p = img
-            n = [np.roll(np.roll(p, dy, 0), dx, 1) for dy, dx in
-                 ((1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1))]
+            n = [
+                np.roll(np.roll(p, dy, 0), dx, 1)
+                for dy, dx in ((1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1))
+            ]
             # neighbours P2..P9 clockwise from north: roll(+1,0) brings the pixel above down
             P2, P3, P4, P5, P6, P7, P8, P9 = n[0], n[1], n[2], n[3], n[4], n[5], n[6], n[7]
             B = sum(n)
@@ -112,8 +116,10 @@ def _zhang_suen(mask: np.ndarray) -> np.ndarray:
 def _crossing_number(skel: np.ndarray) -> np.ndarray:
     """Bool skeleton -> (H, W) number of 0->1 transitions around each pixel's 8-neighbourhood."""
     p = np.pad(skel.astype(np.int8), 1)
-    seq = [np.roll(np.roll(p, dy, 0), dx, 1)[1:-1, 1:-1] for dy, dx in
-           ((1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0))]
+    seq = [
+        np.roll(np.roll(p, dy, 0), dx, 1)[1:-1, 1:-1]
+        for dy, dx in ((1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0))
+    ]
     return sum(((seq[i] == 0) & (seq[i + 1] == 1)).astype(np.int8) for i in range(8))
 
 
@@ -182,8 +188,13 @@ def centreline_pieces(mask: np.ndarray, *, min_len_px: float = 15.0) -> list[np.
                 # light smoothing of the pixel staircase
                 k_ = np.ones(5) / 5
                 if len(p) > 7:
-                    p = np.stack([np.convolve(np.pad(p[:, i], 2, mode="edge"), k_, "valid")
-                                  for i in range(2)], 1)
+                    p = np.stack(
+                        [
+                            np.convolve(np.pad(p[:, i], 2, mode="edge"), k_, "valid")
+                            for i in range(2)
+                        ],
+                        1,
+                    )
                 out.append(p)
     return out
 
@@ -191,8 +202,9 @@ def centreline_pieces(mask: np.ndarray, *, min_len_px: float = 15.0) -> list[np.
 # ----------------------------------------------------------------------------- datasets
 
 
-def register_masks(image: np.ndarray, mask_all: np.ndarray, *, max_px: float = 2.0,
-                   step_px: float = 0.5) -> tuple[float, float]:
+def register_masks(
+    image: np.ndarray, mask_all: np.ndarray, *, max_px: float = 2.0, step_px: float = 0.5
+) -> tuple[float, float]:
     """Image (H, W, 3), union GT mask (H, W) -> (dx, dy) px shift of the mask that maximises the
     mean colour contrast (vs a 31 px median background) inside it. The cables_dataset masks sit
     ~1 px left of the cables in their photos; this measures that, independent of any corrector."""
@@ -236,10 +248,12 @@ def load_cables(root: Path, *, register: bool = False) -> list[dict]:
                     pts = pts + np.array(shift)
                 # the txt polyline is a simplified control polygon (up to ~2 px off the cable:
                 # 'perfect' IoU ~0.73 with it); the mask skeleton is the true centreline (~0.93)
-                inst.append({"mask": mask, "pieces": centreline_pieces(mask),
-                             "polyline": spline(pts)})
-            out.append({"name": f"{sub}/{jp.stem}", "image": img, "instances": inst,
-                        "gt_shift_px": shift})
+                inst.append(
+                    {"mask": mask, "pieces": centreline_pieces(mask), "polyline": spline(pts)}
+                )
+            out.append(
+                {"name": f"{sub}/{jp.stem}", "image": img, "instances": inst, "gt_shift_px": shift}
+            )
     return out
 
 
@@ -273,14 +287,19 @@ def synthetic_scenes(seed: int, n: int, *, size: int = 384) -> list[dict]:
         for k in range(int(rng.integers(3, 6))):
             width = float(rng.uniform(5, 16))
             p0 = rng.uniform(0.25, 0.75, 2) * size
-            curve = C._random_curve(rng, p0, rng.uniform(0, 2 * np.pi), size * rng.uniform(0.3, 0.6),
-                                    0.6 / size * rng.uniform(1, 6))
+            curve = C._random_curve(
+                rng,
+                p0,
+                rng.uniform(0, 2 * np.pi),
+                size * rng.uniform(0.3, 0.6),
+                0.6 / size * rng.uniform(1, 6),
+            )
             C._draw_tube(rng, img, curve, width, shadow=False)
             lab[draw_mask(curve, width, (size, size))] = k + 1  # later DLOs occlude earlier ones
             curves.append((curve, width))
         u8 = C._photometric(rng, img)
         inst = []
-        for k, (curve, width) in enumerate(curves):
+        for k, (curve, _width) in enumerate(curves):
             mask = lab == k + 1
             inside = (curve >= 0).all(1) & (curve <= size - 1).all(1)
             if mask.sum() < 100 or inside.sum() < 20:
@@ -296,8 +315,9 @@ def load_scene_views(seed: int, n_scenes: int, *, n_views: int = 2) -> list[dict
     GT mask and the true projected centreline runs that lie on it."""
     from workers.synth.crops import scene_views
 
-    views = scene_views([90_000 + seed + i for i in range(n_scenes)], n_views=n_views,
-                        visible_only=True)
+    views = scene_views(
+        [90_000 + seed + i for i in range(n_scenes)], n_views=n_views, visible_only=True
+    )
     out = []
     for j, v in enumerate(views):
         inst = []
@@ -314,8 +334,15 @@ def load_scene_views(seed: int, n_scenes: int, *, n_views: int = 2) -> list[dict
 # ----------------------------------------------------------------------------- protocol
 
 
-def make_clicks(piece: np.ndarray, n_clicks: int, side: float, rng: np.random.Generator, *,
-                shift_px: float = 4.0, jitter_px: float = 1.5) -> np.ndarray:
+def make_clicks(
+    piece: np.ndarray,
+    n_clicks: int,
+    side: float,
+    rng: np.random.Generator,
+    *,
+    shift_px: float = 4.0,
+    jitter_px: float = 1.5,
+) -> np.ndarray:
     """(K, 2) px true centreline -> (n, 2) clicks: equal arc spacing, shifted `shift_px` towards
     `side` (+1/-1) along the normal, plus gaussian jitter."""
     seg = np.linalg.norm(np.diff(piece, axis=0), axis=1)
@@ -329,8 +356,14 @@ def make_clicks(piece: np.ndarray, n_clicks: int, side: float, rng: np.random.Ge
     return p + side * shift_px * nrm + rng.normal(0, jitter_px, p.shape)
 
 
-def evaluate_dataset(samples: list[dict], corrector: Callable | None, *, seed: int,
-                     min_width_px: float = 5.0, click_spacing_px: float = 50.0) -> dict:
+def evaluate_dataset(
+    samples: list[dict],
+    corrector: Callable | None,
+    *,
+    seed: int,
+    min_width_px: float = 5.0,
+    click_spacing_px: float = 50.0,
+) -> dict:
     """Mean instance IoU of perfect / spline / cnn masks over a dataset's samples."""
     rng = np.random.default_rng(seed)
     res = {"perfect": [], "spline": [], "cnn": []}
@@ -376,9 +409,19 @@ def evaluate_dataset(samples: list[dict], corrector: Callable | None, *, seed: i
     return out
 
 
-def bench(*, corrector: Callable | None = None, seed: int = 0, max_samples: int | None = None,
-          datasets: tuple[str, ...] = ("scenes", "synthetic", "cables_dataset", "mbest",
-                                       "cables_dataset_registered")) -> dict:
+def bench(
+    *,
+    corrector: Callable | None = None,
+    seed: int = 0,
+    max_samples: int | None = None,
+    datasets: tuple[str, ...] = (
+        "scenes",
+        "synthetic",
+        "cables_dataset",
+        "mbest",
+        "cables_dataset_registered",
+    ),
+) -> dict:
     """Run the corrector benchmark -> {dataset: {iou_perfect, iou_spline, iou_cnn, ...}}."""
     import torch
 
@@ -386,9 +429,11 @@ def bench(*, corrector: Callable | None = None, seed: int = 0, max_samples: int 
     if corrector is None:
         corrector = load_default_corrector()
     root = peerdata_dir()
-    out: dict = {"model": getattr(corrector, "model_name", ""),
-                 "weights_sha256": getattr(corrector, "weights_sha256", ""),
-                 "mask_fn": "workers.labeling.masks.polyline_mask_2d" if _mask_fn else "local"}
+    out: dict = {
+        "model": getattr(corrector, "model_name", ""),
+        "weights_sha256": getattr(corrector, "weights_sha256", ""),
+        "mask_fn": "workers.labeling.masks.polyline_mask_2d" if _mask_fn else "local",
+    }
     for name in datasets:
         if name == "scenes":
             samples = load_scene_views(seed, max_samples or 6)
@@ -409,7 +454,9 @@ def bench(*, corrector: Callable | None = None, seed: int = 0, max_samples: int 
         else:
             raise ValueError(f"datasets: unknown {name}")
         if max_samples:
-            idx = np.linspace(0, len(samples) - 1, min(max_samples, len(samples))).round().astype(int)
+            idx = (
+                np.linspace(0, len(samples) - 1, min(max_samples, len(samples))).round().astype(int)
+            )
             samples = [samples[i] for i in sorted(set(idx))]
         out[name] = evaluate_dataset(samples, corrector, seed=seed)
     return out

@@ -1,4 +1,4 @@
-"""Tests of the column corrector network: shapes, decoding, checkpoint round trip, shipped weights."""
+"""Tests of the column corrector network: shapes, decoding, checkpoints, shipped weights."""
 
 import hashlib
 import json

@@ -39,9 +39,10 @@ __all__ = [
 # ----------------------------------------------------------------------------- geometry helpers
 
 
-def resample_polyline(uv_px: np.ndarray, step_px: float, *, values: np.ndarray | None = None
-                      ) -> tuple[np.ndarray, np.ndarray | None]:
-    """(M, 2) px polyline -> (K, 2) px points every `step_px` of arc length (ends kept), + values (K,)."""
+def resample_polyline(
+    uv_px: np.ndarray, step_px: float, *, values: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """(M, 2) px polyline -> (K, 2) px points every `step_px` of arc (ends kept), + values (K,)."""
     uv = np.asarray(uv_px, float)
     seg = np.linalg.norm(np.diff(uv, axis=0), axis=1)
     keep = np.concatenate([[True], seg > 1e-9])
@@ -67,10 +68,15 @@ def polyline_tangents(uv_px: np.ndarray) -> np.ndarray:
     return d / np.maximum(n, 1e-9)
 
 
-def smooth_resample(uv_px: np.ndarray, width_px: np.ndarray, *, step_px: float = 1.0,
-                    sigma_px: float = 3.0, conf: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Smooth a (K, 2) px polyline by arc-length gaussian filtering (ends pinned softly), resample at
+def smooth_resample(
+    uv_px: np.ndarray,
+    width_px: np.ndarray,
+    *,
+    step_px: float = 1.0,
+    sigma_px: float = 3.0,
+    conf: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Smooth a (K, 2) px polyline by arc-length gaussian filtering (ends pinned), resample at
     `step_px`; widths (K,) and optional confidences (K,) are interpolated alongside."""
     uv, w = resample_polyline(uv_px, step_px, values=width_px)
     c = None
@@ -104,8 +110,13 @@ def _sample_colours(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """(H, W, 3) image, (N, 2) px -> (N, 3) float colours (3x3 box mean, bilinear)."""
     p = np.asarray(pts, np.float32).reshape(-1, 2)
     img = cv2.blur(image, (3, 3)) if image.shape[0] * image.shape[1] < 4e6 else image
-    return cv2.remap(img.astype(np.float32), p[:, 0][None], p[:, 1][None], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REFLECT101)[0].astype(float)
+    return cv2.remap(
+        img.astype(np.float32),
+        p[:, 0][None],
+        p[:, 1][None],
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT101,
+    )[0].astype(float)
 
 
 # ----------------------------------------------------------------------------- crops
@@ -120,12 +131,19 @@ def _pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
     return pyr
 
 
-def extract_crops(image: np.ndarray, points_px: np.ndarray, tangents: np.ndarray,
-                  window_px: np.ndarray, *, crop_size: int = 48,
-                  pyramid: list[np.ndarray] | None = None) -> np.ndarray:
+def extract_crops(
+    image: np.ndarray,
+    points_px: np.ndarray,
+    tangents: np.ndarray,
+    window_px: np.ndarray,
+    *,
+    crop_size: int = 48,
+    pyramid: list[np.ndarray] | None = None,
+) -> np.ndarray:
     """Tangent-aligned crops: image (H, W, 3) uint8, points (N, 2) px, unit tangents (N, 2), window
     sides (N,) px -> (N, crop_size, crop_size, 3) uint8. Crop row axis = tangent, column axis =
-    normal n = (t_y, -t_x); crop pixel (c, r) samples p + ((c - h) n + (r - h) t) * window / crop_size
+    normal n = (t_y, -t_x); crop pixel (c, r) samples
+    p + ((c - h) n + (r - h) t) * window / crop_size
     with h = (crop_size - 1) / 2. A pyramid level is used so the sampling step stays <= 1.5 px."""
     pts = np.asarray(points_px, float).reshape(-1, 2)
     tg = np.asarray(tangents, float).reshape(-1, 2)
@@ -144,11 +162,17 @@ def extract_crops(image: np.ndarray, points_px: np.ndarray, tangents: np.ndarray
         nx, ny = ty, -tx
         px, py = pts[i] / (2**lev)
         a = np.array(
-            [[sl * nx, sl * tx, px - sl * (nx + tx) * h], [sl * ny, sl * ty, py - sl * (ny + ty) * h]]
+            [
+                [sl * nx, sl * tx, px - sl * (nx + tx) * h],
+                [sl * ny, sl * ty, py - sl * (ny + ty) * h],
+            ]
         )
         out[i] = cv2.warpAffine(
-            pyr[lev], a, (crop_size, crop_size),
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT101,
+            pyr[lev],
+            a,
+            (crop_size, crop_size),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REFLECT101,
         )
     return out
 
@@ -206,17 +230,24 @@ class CnnCorrector:
 
     # -- network on a set of points ------------------------------------------------------
     @torch.no_grad()
-    def predict_offsets(self, image: np.ndarray, points_px: np.ndarray, tangents: np.ndarray,
-                        width_px: np.ndarray, *, pyramid: list[np.ndarray] | None = None
-                        ) -> tuple[np.ndarray, np.ndarray]:
+    def predict_offsets(
+        self,
+        image: np.ndarray,
+        points_px: np.ndarray,
+        tangents: np.ndarray,
+        width_px: np.ndarray,
+        *,
+        pyramid: list[np.ndarray] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(N, 2) px points, (N, 2) tangents, (N,) widths -> signed offsets (N,) px along the
         normal n = (t_y, -t_x) to the predicted centreline, confidences (N,) in [0, 1]."""
         if len(points_px) == 0:
             return np.zeros(0), np.zeros(0)
         cfg = self.config
         win = np.asarray(cfg.window_px(np.asarray(width_px, float)), float)
-        crops = extract_crops(image, points_px, tangents, win, crop_size=cfg.crop_size,
-                              pyramid=pyramid)
+        crops = extract_crops(
+            image, points_px, tangents, win, crop_size=cfg.crop_size, pyramid=pyramid
+        )
         cols, confs = [], []
         s = cfg.crop_size
         for b in range(0, len(crops), self.batch_size):
@@ -304,8 +335,9 @@ class CnnCorrector:
                 cand = p + step * t
                 if not (0 <= cand[0] <= wid - 1 and 0 <= cand[1] <= hgt - 1):
                     break
-                off, c = self.predict_offsets(image, cand[None], t[None], np.array([we]),
-                                              pyramid=pyr)
+                off, c = self.predict_offsets(
+                    image, cand[None], t[None], np.array([we]), pyramid=pyr
+                )
                 if c[0] < self.extend_min_confidence or abs(off[0]) > 0.5 * we + 1.0:
                     break
                 n = np.array([t[1], -t[0]])
@@ -334,8 +366,9 @@ class CnnCorrector:
         return np.concatenate(out_uv), np.concatenate(out_w), np.concatenate(out_c)
 
     # -- public call -------------------------------------------------------------------
-    def __call__(self, image: np.ndarray, centreline_px: np.ndarray, width_px: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def __call__(
+        self, image: np.ndarray, centreline_px: np.ndarray, width_px: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """image (H, W, 3) uint8 RGB, centreline (M, 2) px, width (M,) px -> corrected dense
         centreline (K, 2) px (~1 px spacing), width (K,) px (input width interpolated),
         confidence (K,) in [0, 1] (0 where the spline position was kept)."""
@@ -359,8 +392,15 @@ class CnnCorrector:
 
     correct = __call__
 
-    def refine_width(self, image: np.ndarray, centreline_px: np.ndarray, width_px: np.ndarray,
-                     *, min_scale: float = 0.6, max_scale: float = 1.6) -> np.ndarray:
+    def refine_width(
+        self,
+        image: np.ndarray,
+        centreline_px: np.ndarray,
+        width_px: np.ndarray,
+        *,
+        min_scale: float = 0.6,
+        max_scale: float = 1.6,
+    ) -> np.ndarray:
         """Per-point width (K,) px measured from the image profile across the centreline
         (half-maximum of the colour contrast to the local background), clamped to
         [min_scale, max_scale] x the input width; falls back to the input width."""
@@ -374,8 +414,13 @@ class CnnCorrector:
             r = 1.5 * w[i]
             ts = np.arange(-r, r + 0.25, 0.25)
             pts = uv[i] + ts[:, None] * n[i]
-            prof = cv2.remap(img, pts[:, 0].astype(np.float32)[None], pts[:, 1].astype(np.float32)[None],
-                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)[0]
+            prof = cv2.remap(
+                img,
+                pts[:, 0].astype(np.float32)[None],
+                pts[:, 1].astype(np.float32)[None],
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REFLECT101,
+            )[0]
             bg = 0.5 * (prof[:4].mean(0) + prof[-4:].mean(0))
             d = np.linalg.norm(prof - bg, axis=1)
             if d.max() < 15:
@@ -403,12 +448,16 @@ def load_default_corrector(path: str | None = None, **options: Any) -> CnnCorrec
     return CnnCorrector(net, manifest=man, **options)
 
 
-def correct_clicks(corrector: Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]],
-                   image: np.ndarray, clicks_px: np.ndarray, width_px: float, *,
-                   smooth: Callable[[np.ndarray], np.ndarray] | None = None
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def correct_clicks(
+    corrector: Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]],
+    image: np.ndarray,
+    clicks_px: np.ndarray,
+    width_px: float,
+    *,
+    smooth: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """2D interactive case: clicked points (M, 2) px + one width (px) -> spline through the clicks
-    (optional `smooth`, default a Catmull-Rom-like dense interpolation), then the corrector's call."""
+    (optional `smooth`, default a chord-length cubic spline), then the corrector's call."""
     clicks = np.asarray(clicks_px, float)
     if clicks.ndim != 2 or clicks.shape[1] != 2 or len(clicks) < 2:
         raise ValueError("clicks_px: expected (M, 2) px with M >= 2")
@@ -419,7 +468,7 @@ def correct_clicks(corrector: Callable[..., tuple[np.ndarray, np.ndarray, np.nda
 
 
 def spline_through(points_px: np.ndarray, *, step_px: float = 1.0) -> np.ndarray:
-    """(M, 2) px points -> (K, 2) px dense interpolating spline (chord-length cubic), ~step_px apart."""
+    """(M, 2) px points -> (K, 2) px dense chord-length cubic spline, ~step_px apart."""
     from scipy.interpolate import CubicSpline
 
     p = np.asarray(points_px, float)

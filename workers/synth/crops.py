@@ -45,8 +45,10 @@ def _noise_field(rng: np.random.Generator, h: int, w: int, scale: float) -> np.n
 
 
 def _background(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    kind = rng.choice(["flat", "noise", "board", "dark", "stripes", "clutter"],
-                      p=[0.12, 0.25, 0.18, 0.15, 0.1, 0.2])
+    kind = rng.choice(
+        ["flat", "noise", "board", "dark", "stripes", "clutter"],
+        p=[0.12, 0.25, 0.18, 0.15, 0.1, 0.2],
+    )
     base = rng.uniform(0, 255, 3).astype(np.float32)
     if kind == "board":
         base = rng.uniform(170, 255) + rng.uniform(-15, 15, 3)
@@ -87,8 +89,14 @@ def _background(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return img
 
 
-def _random_curve(rng: np.random.Generator, p0: np.ndarray, theta: float, length: float,
-                  curv_max: float, step: float = 0.5) -> np.ndarray:
+def _random_curve(
+    rng: np.random.Generator,
+    p0: np.ndarray,
+    theta: float,
+    length: float,
+    curv_max: float,
+    step: float = 0.5,
+) -> np.ndarray:
     """Curve through p0 with direction theta at p0, arc length 2*length, smooth random curvature."""
     n = int(length / step)
     s = np.arange(-n, n + 1) * step
@@ -105,9 +113,15 @@ def _random_curve(rng: np.random.Generator, p0: np.ndarray, theta: float, length
     return pts + p0
 
 
-def _draw_tube(rng: np.random.Generator, img: np.ndarray, curve: np.ndarray, width: float,
-               *, shadow: bool = True) -> None:
-    """Tube-shaded DLO of `width` px along `curve` (N, 2) drawn into img (H, W, 3) float in place."""
+def _draw_tube(
+    rng: np.random.Generator,
+    img: np.ndarray,
+    curve: np.ndarray,
+    width: float,
+    *,
+    shadow: bool = True,
+) -> None:
+    """Tube-shaded DLO of `width` px along `curve` (N, 2) drawn into img (H, W, 3) float."""
     h, w = img.shape[:2]
     r = width / 2.0
     lo = np.floor(curve.min(0) - r - 3).astype(int).clip(0, [w - 1, h - 1])
@@ -120,8 +134,15 @@ def _draw_tube(rng: np.random.Generator, img: np.ndarray, curve: np.ndarray, wid
     k0, k1 = np.flatnonzero(keep)[[0, -1]]
     curve = curve[k0 : k1 + 1]
     band = np.zeros((h, w), np.uint8)
-    cv2.polylines(band, [np.round(curve * 4).astype(np.int32)], False, 1,
-                  int(np.ceil(width)) + 5, cv2.LINE_8, shift=2)
+    cv2.polylines(
+        band,
+        [np.round(curve * 4).astype(np.int32)],
+        False,
+        1,
+        int(np.ceil(width)) + 5,
+        cv2.LINE_8,
+        shift=2,
+    )
     yy, xx = np.nonzero(band)
     if len(yy) == 0:
         return
@@ -195,8 +216,15 @@ def _photometric(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     return out
 
 
-def _label_column(curve: np.ndarray, centre_idx: int, q: np.ndarray, n: np.ndarray, t: np.ndarray,
-                  win: float, crop: int) -> float | None:
+def _label_column(
+    curve: np.ndarray,
+    centre_idx: int,
+    q: np.ndarray,
+    n: np.ndarray,
+    t: np.ndarray,
+    win: float,
+    crop: int,
+) -> float | None:
     """Crop column where `curve` crosses the crop centre row (nearest crossing to centre_idx)."""
     rel = curve - q
     along = rel @ t
@@ -212,9 +240,15 @@ def _label_column(curve: np.ndarray, centre_idx: int, q: np.ndarray, n: np.ndarr
     return float(col)
 
 
-def procedural_crops(rng: np.random.Generator, n: int, *, config: CorrectorConfig | None = None,
-                     max_offset_frac: float = 0.35, max_angle_deg: float = 15.0,
-                     neg_frac: float = 0.0) -> CropBatch:
+def procedural_crops(
+    rng: np.random.Generator,
+    n: int,
+    *,
+    config: CorrectorConfig | None = None,
+    max_offset_frac: float = 0.35,
+    max_angle_deg: float = 15.0,
+    neg_frac: float = 0.0,
+) -> CropBatch:
     """n procedural crops (see module doc). Offsets up to +-max_offset_frac * window (px);
     a fraction neg_frac are 'beyond the end' crops (label -1: no centreline on the centre row)."""
     cfg = config or CorrectorConfig()
@@ -246,8 +280,11 @@ def procedural_crops(rng: np.random.Generator, n: int, *, config: CorrectorConfi
         # other DLOs: parallel neighbours, crossings, random
         others = []
         for _ in range(int(rng.choice([0, 1, 2, 3], p=[0.3, 0.35, 0.25, 0.1]))):
-            w2 = f * float(np.exp(rng.uniform(np.log(2.0), np.log(20.0)))) if rng.random() < 0.5 \
+            w2 = (
+                f * float(np.exp(rng.uniform(np.log(2.0), np.log(20.0))))
+                if rng.random() < 0.5
                 else width * rng.uniform(0.7, 1.3)
+            )
             mode = rng.random()
             nrm = np.array([np.sin(theta), -np.cos(theta)])
             if mode < 0.45:  # parallel neighbour at a gap
@@ -260,7 +297,9 @@ def procedural_crops(rng: np.random.Generator, n: int, *, config: CorrectorConfi
             else:
                 p = rng.uniform(0, P, 2)
                 th = rng.uniform(0, 2 * np.pi)
-            others.append((_random_curve(rng, p, th, P, min(0.5 / w2, 3.0 / win) * rng.random()), w2))
+            others.append(
+                (_random_curve(rng, p, th, P, min(0.5 / w2, 3.0 / win) * rng.random()), w2)
+            )
         order = list(range(len(others) + 1))
         rng.shuffle(order)
         for o in order:
@@ -295,12 +334,11 @@ def procedural_crops(rng: np.random.Generator, n: int, *, config: CorrectorConfi
     return CropBatch(crops, labels, wcrop, np.zeros(n, np.int64), ppc)
 
 
-
 # ----------------------------------------------------------------------------- GNN_DMLO renders
 
 
 def load_gnn_dmlo(root: Path) -> list[dict]:
-    """Load the converted GNN_DMLO synthetic renders: list of {image, curves: [(K,2) px], widths}."""
+    """Converted GNN_DMLO synthetic renders -> [{image, curves: [(K, 2) px], widths}]."""
     out = []
     for cp in sorted(Path(root).glob("*_color.png")):
         stem = cp.name[: -len("_color.png")]
@@ -320,8 +358,12 @@ def load_gnn_dmlo(root: Path) -> list[dict]:
             uv = (GNN_K @ pc.T).T
             uv = uv[:, :2] / uv[:, 2:3]
             dense, _ = resample_polyline(uv, 0.5)
-            inside = (dense[:, 0] >= 0) & (dense[:, 0] < img.shape[1] - 1) & \
-                     (dense[:, 1] >= 0) & (dense[:, 1] < img.shape[0] - 1)
+            inside = (
+                (dense[:, 0] >= 0)
+                & (dense[:, 0] < img.shape[1] - 1)
+                & (dense[:, 1] >= 0)
+                & (dense[:, 1] < img.shape[0] - 1)
+            )
             if inside.sum() < 20:
                 continue
             ui = np.round(dense[inside]).astype(int)
@@ -335,9 +377,16 @@ def load_gnn_dmlo(root: Path) -> list[dict]:
     return out
 
 
-def render_crops(rng: np.random.Generator, scenes: list[dict], n: int, *,
-                 config: CorrectorConfig | None = None, max_offset_frac: float = 0.35,
-                 max_angle_deg: float = 15.0, source_id: int = 1) -> CropBatch:
+def render_crops(
+    rng: np.random.Generator,
+    scenes: list[dict],
+    n: int,
+    *,
+    config: CorrectorConfig | None = None,
+    max_offset_frac: float = 0.35,
+    max_angle_deg: float = 15.0,
+    source_id: int = 1,
+) -> CropBatch:
     """n crops from rendered scenes ({image, curves (K,2) px dense, widths}) with photometric
     augmentation of each crop's neighbourhood."""
     cfg = config or CorrectorConfig()
@@ -377,7 +426,9 @@ def render_crops(rng: np.random.Generator, scenes: list[dict], n: int, *,
         if x1 - x0 < 8 or y1 - y0 < 8:
             continue
         patch = _photometric(rng, img0[y0:y1, x0:x1].astype(np.float32))
-        crops[k] = extract_crops(patch, (q - [x0, y0])[None], t[None], np.array([win]), crop_size=S)[0]
+        crops[k] = extract_crops(
+            patch, (q - [x0, y0])[None], t[None], np.array([win]), crop_size=S
+        )[0]
         labels[k] = lab
         wcrop[k] = width * S / win
         ppc[k] = win / S
@@ -387,15 +438,25 @@ def render_crops(rng: np.random.Generator, scenes: list[dict], n: int, *,
 
 def concat(batches: list[CropBatch]) -> CropBatch:
     """Concatenate crop batches."""
-    return CropBatch(*(np.concatenate([getattr(b, f) for b in batches])
-                       for f in ("crops", "label", "width_crop", "source", "px_per_col")))
+    return CropBatch(
+        *(
+            np.concatenate([getattr(b, f) for b in batches])
+            for f in ("crops", "label", "width_crop", "source", "px_per_col")
+        )
+    )
 
 
 # ----------------------------------------------------------------------------- synthetic scenes
 
 
-def scene_views(seeds: list[int], *, n_views: int = 2, min_run: int = 40,
-                visible_only: bool = False, **scene_kwargs) -> list[dict]:
+def scene_views(
+    seeds: list[int],
+    *,
+    n_views: int = 2,
+    min_run: int = 40,
+    visible_only: bool = False,
+    **scene_kwargs,
+) -> list[dict]:
     """Views of workers.synth.scene scenes -> [{image, curves: [(K, 2) px, 0.5 px apart], widths,
     masks: [(H, W) bool visible GT], dlo: [index]}] with true projected centrelines.
     visible_only keeps only centreline runs on the DLO's visible mask (for benchmarks)."""
@@ -410,7 +471,7 @@ def scene_views(seeds: list[int], *, n_views: int = 2, min_run: int = 40,
         for i in range(sc.n_views):
             view = sc.render(i)
             masks = np.asarray(view.masks)
-            curves, widths, mlist, dl = [], [], [], []
+            curves, widths, dl = [], [], []
             for k, dlo in enumerate(sc.dlos):
                 uv, z, runs = project_visible(dlo.centreline_robot, sc.T_robot_camera(i), intr)
                 for run in runs:
@@ -435,6 +496,7 @@ def scene_views(seeds: list[int], *, n_views: int = 2, min_run: int = 40,
                             curves.append(d)
                             widths.append(w)
                             dl.append(k)
-            out.append({"image": view.rgb, "curves": curves, "widths": widths,
-                        "masks": masks, "dlo": dl})
+            out.append(
+                {"image": view.rgb, "curves": curves, "widths": widths, "masks": masks, "dlo": dl}
+            )
     return out

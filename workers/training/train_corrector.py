@@ -24,16 +24,39 @@ from torch.nn import functional as F
 from models.corrector import CorrectorConfig, build_corrector, normalise_crops, save_checkpoint
 from workers.synth.crops import CropBatch, concat, load_gnn_dmlo, procedural_crops, render_crops
 
-GNN_DIR = Path(__file__).resolve().parents[2] / "../shared/peerdata/GNN_DMLO/example_synthetic_dataset_converted"
+GNN_DIR = (
+    Path(__file__).resolve().parents[2]
+    / "../shared/peerdata/GNN_DMLO/example_synthetic_dataset_converted"
+)
 
 
-def make_data(seed: int, n_proc: int, n_gnn: int, cfg: CorrectorConfig, *, val: bool,
-              cache_dir: Path | None, neg_frac: float = 0.0) -> CropBatch:
+def make_data(
+    seed: int,
+    n_proc: int,
+    n_gnn: int,
+    cfg: CorrectorConfig,
+    *,
+    val: bool,
+    cache_dir: Path | None,
+    neg_frac: float = 0.0,
+) -> CropBatch:
     """Generate (or load from cache) a crop set; val=True uses held-out GNN images + other seeds."""
-    key = hashlib.sha256(json.dumps([seed, n_proc, n_gnn, cfg.crop_size, cfg.window_factor,
-                                     cfg.window_min_px, cfg.window_max_px, val, 3]
-                                    + ([neg_frac] if neg_frac else [])).encode()
-                         ).hexdigest()[:16]
+    key = hashlib.sha256(
+        json.dumps(
+            [
+                seed,
+                n_proc,
+                n_gnn,
+                cfg.crop_size,
+                cfg.window_factor,
+                cfg.window_min_px,
+                cfg.window_max_px,
+                val,
+                3,
+            ]
+            + ([neg_frac] if neg_frac else [])
+        ).encode()
+    ).hexdigest()[:16]
     if cache_dir is not None:
         f = cache_dir / f"corrector_data_{key}.npz"
         if f.is_file():
@@ -48,18 +71,26 @@ def make_data(seed: int, n_proc: int, n_gnn: int, cfg: CorrectorConfig, *, val: 
     data = concat(parts)
     if cache_dir is not None:
         cache_dir.mkdir(parents=True, exist_ok=True)
-        np.savez(cache_dir / f"corrector_data_{key}.npz", crops=data.crops, label=data.label,
-                 width_crop=data.width_crop, source=data.source, px_per_col=data.px_per_col)
+        np.savez(
+            cache_dir / f"corrector_data_{key}.npz",
+            crops=data.crops,
+            label=data.label,
+            width_crop=data.width_crop,
+            source=data.source,
+            px_per_col=data.px_per_col,
+        )
     return data
 
 
-def make_scene_data(seed: int, n_scenes: int, n_crops: int, cfg: CorrectorConfig,
-                    cache_dir: Path | None) -> CropBatch | None:
+def make_scene_data(
+    seed: int, n_scenes: int, n_crops: int, cfg: CorrectorConfig, cache_dir: Path | None
+) -> CropBatch | None:
     """Crops from workers.synth.scene views (scene seeds 1000*seed + 1000 ..., 2 views each)."""
     if n_scenes <= 0 or n_crops <= 0:
         return None
-    key = hashlib.sha256(json.dumps(["scene", seed, n_scenes, n_crops, cfg.crop_size,
-                                     cfg.window_factor, 1]).encode()).hexdigest()[:16]
+    key = hashlib.sha256(
+        json.dumps(["scene", seed, n_scenes, n_crops, cfg.crop_size, cfg.window_factor, 1]).encode()
+    ).hexdigest()[:16]
     f = None if cache_dir is None else cache_dir / f"corrector_scene_{key}.npz"
     if f is not None and f.is_file():
         d = np.load(f)
@@ -71,8 +102,14 @@ def make_scene_data(seed: int, n_scenes: int, n_crops: int, cfg: CorrectorConfig
     data = render_crops(rng, views, n_crops, config=cfg, source_id=2)
     if f is not None:
         f.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(f, crops=data.crops, label=data.label, width_crop=data.width_crop,
-                 source=data.source, px_per_col=data.px_per_col)
+        np.savez(
+            f,
+            crops=data.crops,
+            label=data.label,
+            width_crop=data.width_crop,
+            source=data.source,
+            px_per_col=data.px_per_col,
+        )
     return data
 
 
@@ -83,7 +120,9 @@ def soft_target(label: torch.Tensor, n_cols: int, sigma: float) -> torch.Tensor:
     return t / t.sum(dim=1, keepdim=True)
 
 
-def augment(x: torch.Tensor, y: torch.Tensor, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def augment(
+    x: torch.Tensor, y: torch.Tensor, g: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Batch augmentation on uint8->float crops (B, 3, S, S) and labels (B,): flips, channel
     permutation, colour inversion, per-channel gains."""
     b, _, _, s = x.shape
@@ -113,8 +152,12 @@ def evaluate(net, data: CropBatch, batch: int = 512) -> dict:
             errs.append(np.abs(col.numpy() - data.label[i : i + batch]))
     e = np.concatenate(errs)
     epx = e * data.px_per_col
-    out = {"val_err_col_mean": float(e.mean()), "val_err_px_mean": float(epx.mean()),
-           "val_err_px_median": float(np.median(epx)), "val_frac_err_gt_2px": float((epx > 2).mean())}
+    out = {
+        "val_err_col_mean": float(e.mean()),
+        "val_err_px_mean": float(epx.mean()),
+        "val_err_px_median": float(np.median(epx)),
+        "val_frac_err_gt_2px": float((epx > 2).mean()),
+    }
     for sid, name in ((0, "procedural"), (1, "gnn_dmlo"), (2, "scene")):
         m = data.source == sid
         if m.any():
@@ -132,8 +175,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--n-gnn", type=int, default=8000)
     ap.add_argument("--n-val-proc", type=int, default=2000)
     ap.add_argument("--n-val-gnn", type=int, default=500)
-    ap.add_argument("--chunks", type=int, default=1,
-                    help="procedural+GNN chunks of --n-proc/--n-gnn crops (seeds seed+100*c)")
+    ap.add_argument(
+        "--chunks",
+        type=int,
+        default=1,
+        help="procedural+GNN chunks of --n-proc/--n-gnn crops (seeds seed+100*c)",
+    )
     ap.add_argument("--n-scene", type=int, default=0, help="crops from workers.synth.scene views")
     ap.add_argument("--n-scenes", type=int, default=24, help="number of synthetic scenes")
     ap.add_argument("--epochs", type=int, default=6)
@@ -142,8 +189,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--sigma", type=float, default=1.0, help="soft target sigma (crop px)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cache", type=Path, default=Path("/tmp/dlolab_corrector_cache"))
-    ap.add_argument("--neg-frac", type=float, default=0.12,
-                    help="fraction of 'beyond the DLO end' crops in chunks >= 1")
+    ap.add_argument(
+        "--neg-frac",
+        type=float,
+        default=0.12,
+        help="fraction of 'beyond the DLO end' crops in chunks >= 1",
+    )
     ap.add_argument("--init", type=Path, default=None, help="warm start from this checkpoint")
     ap.add_argument("--max-minutes", type=float, default=1e9, help="stop training after this")
     args = ap.parse_args(argv)
@@ -151,17 +202,29 @@ def main(argv: list[str] | None = None) -> dict:
     torch.manual_seed(args.seed)
     cfg = CorrectorConfig()
     t0 = time.time()
-    parts = [make_data(args.seed + 100 * c, args.n_proc, args.n_gnn, cfg, val=False,
-                       cache_dir=args.cache, neg_frac=args.neg_frac if c > 0 else 0.0)
-             for c in range(args.chunks)]
+    parts = [
+        make_data(
+            args.seed + 100 * c,
+            args.n_proc,
+            args.n_gnn,
+            cfg,
+            val=False,
+            cache_dir=args.cache,
+            neg_frac=args.neg_frac if c > 0 else 0.0,
+        )
+        for c in range(args.chunks)
+    ]
     sc = make_scene_data(args.seed, args.n_scenes, args.n_scene, cfg, args.cache)
     if sc is not None:
         parts.append(sc)
     train = concat(parts)
-    val = make_data(args.seed + 1000, args.n_val_proc, args.n_val_gnn, cfg, val=True,
-                    cache_dir=args.cache)
+    val = make_data(
+        args.seed + 1000, args.n_val_proc, args.n_val_gnn, cfg, val=True, cache_dir=args.cache
+    )
     t_data = time.time() - t0
-    print(f"data: {len(train.label)} train / {len(val.label)} val crops in {t_data:.0f}s", flush=True)
+    print(
+        f"data: {len(train.label)} train / {len(val.label)} val crops in {t_data:.0f}s", flush=True
+    )
     net = build_corrector(cfg)
     init_sha = None
     if args.init is not None:  # warm start from an earlier checkpoint of this CLI
@@ -183,6 +246,7 @@ def main(argv: list[str] | None = None) -> dict:
             return args.lr * (0.1 + 0.9 * progress / 0.05)
         q = (progress - 0.05) / 0.95
         return args.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(q, 1.0))))
+
     g = torch.Generator().manual_seed(args.seed)
     S = cfg.crop_size
     crops_t = torch.from_numpy(train.crops)  # (N, S, S, 3) uint8
@@ -202,7 +266,9 @@ def main(argv: list[str] | None = None) -> dict:
             logits = net(normalise_crops(x))
             pos = y >= 0
             tgt = soft_target(y.clamp_min(0), S, args.sigma)
-            tgt = torch.where(pos[:, None], tgt, torch.full_like(tgt, 1.0 / S))  # negatives: uniform
+            tgt = torch.where(
+                pos[:, None], tgt, torch.full_like(tgt, 1.0 / S)
+            )  # negatives: uniform
             ce = -(tgt * F.log_softmax(logits, dim=1)).sum(1).mean()
             p = torch.softmax(logits, dim=1)
             j = torch.arange(S, dtype=torch.float32)
@@ -220,14 +286,23 @@ def main(argv: list[str] | None = None) -> dict:
             step += 1
             run_loss += loss.item()
             if step % 50 == 0:
-                print(f"ep {ep} step {step}/{total} loss {run_loss / (bi + 1):.4f} "
-                      f"{time.time() - t1:.0f}s", flush=True)
+                print(
+                    f"ep {ep} step {step}/{total} loss {run_loss / (bi + 1):.4f} "
+                    f"{time.time() - t1:.0f}s",
+                    flush=True,
+                )
             if (time.time() - t1) >= budget_s:
                 stop = True  # time-capped run (then not bit-reproducible: steps depend on load)
                 break
         ev = evaluate(net, val)
-        ev.update({"epoch": ep + 1, "step": step, "train_loss": run_loss / max(bi + 1, 1),
-                   "time_s": time.time() - t1})
+        ev.update(
+            {
+                "epoch": ep + 1,
+                "step": step,
+                "train_loss": run_loss / max(bi + 1, 1),
+                "time_s": time.time() - t1,
+            }
+        )
         history.append(ev)
         print(json.dumps(ev), flush=True)
         if stop:
@@ -236,11 +311,17 @@ def main(argv: list[str] | None = None) -> dict:
     manifest = {
         "data_sources": {
             "procedural": {"n": int((train.source == 0).sum()), "module": "workers.synth.crops"},
-            "gnn_dmlo": {"n": int((train.source == 1).sum()),
-                         "path": "peerdata/GNN_DMLO/example_synthetic_dataset_converted (MIT)",
-                         "train_images": "2000-2008", "val_images": "2009-2010"},
-            "scene": {"n": int((train.source == 2).sum()), "module": "workers.synth.scene",
-                      "scene_seeds": f"{1000 * (args.seed + 1)}..+{args.n_scenes}, 2 views each"},
+            "gnn_dmlo": {
+                "n": int((train.source == 1).sum()),
+                "path": "peerdata/GNN_DMLO/example_synthetic_dataset_converted (MIT)",
+                "train_images": "2000-2008",
+                "val_images": "2009-2010",
+            },
+            "scene": {
+                "n": int((train.source == 2).sum()),
+                "module": "workers.synth.scene",
+                "scene_seeds": f"{1000 * (args.seed + 1)}..+{args.n_scenes}, 2 views each",
+            },
             "real_photos_used_for_training": False,
         },
         "seed": args.seed,
@@ -258,7 +339,8 @@ def main(argv: list[str] | None = None) -> dict:
         "train_time_s": round(t_train, 1),
         "metrics": history[-1] if history else {},
         "history": history,
-        "command": "python -m workers.training.train_corrector " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python -m workers.training.train_corrector "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
     }
     man = save_checkpoint(net, args.out / "corrector.pt", manifest=manifest)
     try:

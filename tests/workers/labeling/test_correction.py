@@ -1,4 +1,4 @@
-"""Tests of the CNN centreline correction (geometry with an oracle net; shipped weights on a render)."""
+"""Tests of the CNN centreline correction (oracle net geometry; shipped weights on a render)."""
 
 import numpy as np
 import pytest

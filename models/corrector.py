@@ -3,7 +3,8 @@
 Input: a batch of crops (B, 3, S, S) float32, normalised per crop (see `normalise_crops`), cut
 around a labelled point and rotated by the local tangent so that the DLO runs vertically (crop row
 axis = DLO tangent). Output: (B, S) logits, one per crop column: the (softmax) probability that
-the column holds the DLO centreline at the centre row. `decode_columns` turns logits into a sub-pixel column
+the column holds the DLO centreline at the centre row. `decode_columns` turns logits into a
+sub-pixel column
 (soft-argmax around the peak) and a confidence (peak probability mass).
 """
 

@@ -4,8 +4,7 @@ Input: a batch of crops (B, 3, S, S) float32, normalised per crop (see `normalis
 around a labelled point and rotated by the local tangent so that the DLO runs vertically (crop row
 axis = DLO tangent). Output: (B, S) logits, one per crop column: the (softmax) probability that
 the column holds the DLO centreline at the centre row. `decode_columns` turns logits into a
-sub-pixel column
-(soft-argmax around the peak) and a confidence (peak probability mass).
+sub-pixel column (soft-argmax around the peak) and a confidence (peak probability mass).
 """
 
 from __future__ import annotations

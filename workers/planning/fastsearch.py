@@ -196,14 +196,15 @@ def adam_search(
     steps: int,
     lr: float,
     group: int = 1,
-    tol: float = 2e-5,
+    tol: float = 5e-5,
+    halve: tuple[float, float] = (0.1, 0.25),
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Projected Adam from normalised starts u0 (B,3) -> best valid motion seen (B,3) m/rad, error.
 
     The learning rate decays by a cosine to a tenth; every iterate is projected onto the valid set
     (|(dx, dy)| <= 0.10 m, |dtheta| <= pi/4), and the best iterate per candidate is kept. Rows
-    come in consecutive groups of `group` restarts of one search: after a fifth of the steps only
-    the better half of each group goes on, after half of the steps only the best one (successive
+    come in consecutive groups of `group` restarts of one search: after a fraction halve[0] of the
+    steps only the better half of each group goes on, after halve[1] only the best one (successive
     halving; the others keep their best iterate so far). The search stops early once the mean
     best error of the searches still running improved by less than `tol` m over 10 steps.
     """
@@ -221,8 +222,8 @@ def adam_search(
     c = ctx
     keep_at = {}
     if group > 1 and steps >= 5:
-        keep_at[max(1, steps // 5)] = max(1, group // 2)
-        keep_at[max(2, steps // 2)] = 1
+        keep_at[max(1, int(steps * halve[0]))] = max(1, group // 2)
+        keep_at[max(2, int(steps * halve[1]))] = 1
     width = group
     last = math.inf
     for k in range(steps):

@@ -194,3 +194,26 @@ def load_corrector(path: str | Path = DEFAULT_WEIGHTS) -> tuple[ColumnCorrector,
     manifest["weights_sha256"] = _sha256(path)
     manifest.setdefault("model_name", ck.get("model_name", MODEL_NAME))
     return net, manifest
+
+
+def fold_batchnorm(net: nn.Module) -> nn.Module:
+    """An inference copy of `net` with every Conv -> BatchNorm pair folded into one conv.
+
+    Same outputs in eval mode (to float rounding), fewer passes over the activations."""
+    import copy
+
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    folded = copy.deepcopy(net).eval()
+    for module in folded.modules():
+        if not isinstance(module, nn.Sequential):
+            continue
+        names = list(module._modules)
+        for a, b in zip(names, names[1:], strict=False):
+            conv, bn = module._modules[a], module._modules[b]
+            if isinstance(conv, nn.Conv1d | nn.Conv2d) and isinstance(
+                bn, nn.BatchNorm1d | nn.BatchNorm2d
+            ):
+                module._modules[a] = fuse_conv_bn_eval(conv, bn)
+                module._modules[b] = nn.Identity()
+    return folded

@@ -21,6 +21,7 @@ from models.corrector import (
     ColumnCorrector,
     CorrectorConfig,
     decode_columns,
+    fold_batchnorm,
     load_corrector,
     normalise_crops,
 )
@@ -209,7 +210,8 @@ class CnnCorrector:
         colour_tol: float = 30.0,
     ) -> None:
         """Wrap `net`; options are in units of the DLO width (factor) or px."""
-        self.net = net.eval()
+        # Inference copy: BatchNorm folded into the convs, channels-last activations (1.5x on CPU).
+        self.net = fold_batchnorm(net.eval()).to(memory_format=torch.channels_last)
         self.config: CorrectorConfig = net.config
         self.manifest = dict(manifest or {})
         self.model_name = str(self.manifest.get("model_name", "dlolab-column-corrector"))
@@ -229,7 +231,7 @@ class CnnCorrector:
         self.colour_tol = colour_tol
 
     # -- network on a set of points ------------------------------------------------------
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict_offsets(
         self,
         image: np.ndarray,
@@ -251,7 +253,9 @@ class CnnCorrector:
         cols, confs = [], []
         s = cfg.crop_size
         for b in range(0, len(crops), self.batch_size):
-            x = crops_to_tensor(crops[b : b + self.batch_size])
+            x = crops_to_tensor(crops[b : b + self.batch_size]).contiguous(
+                memory_format=torch.channels_last
+            )
             if self.flip_tta:  # average with the mirrored crop (cancels left/right bias)
                 lg = self.net(torch.cat([x, x.flip(-1)]))
                 k = len(x)

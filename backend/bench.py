@@ -13,7 +13,9 @@ from pathlib import Path
 from typing import Any
 
 
-def bench_label_job(*, n_views: int = 12, seed: int = 2024) -> dict[str, Any]:
+def bench_label_job(
+    *, n_views: int = 12, seed: int = 2024, corrector_options: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """images/s of the real label job (960x540, 3 DLOs), without and with the CNN."""
     import torch
 
@@ -41,7 +43,16 @@ def bench_label_job(*, n_views: int = 12, seed: int = 2024) -> dict[str, Any]:
         )
         with runtime.session_factory() as s:
             pid = create_scene_project(s, settings, scene, name="bench")
-        for correction, refine in (("none", False), ("cnn", False), ("cnn", True)):
+        if corrector_options:
+            from workers.labeling.correction import load_default_corrector
+
+            runtime.cache["corrector"] = load_default_corrector(**corrector_options)
+        for correction, refine, refine_views in (
+            ("none", False, 0),
+            ("cnn", False, 0),
+            ("cnn", True, 0),
+            ("cnn", True, 8),
+        ):
             with runtime.session_factory.begin() as s:
                 job = Job(
                     kind="label",
@@ -51,6 +62,7 @@ def bench_label_job(*, n_views: int = 12, seed: int = 2024) -> dict[str, Any]:
                         "kind": "label",
                         "correction": correction,
                         "refine": refine,
+                        "refine_views": refine_views,
                         "image_ids": None,
                     },
                 )
@@ -60,15 +72,54 @@ def bench_label_job(*, n_views: int = 12, seed: int = 2024) -> dict[str, Any]:
             execute_job(runtime, jid)
             with runtime.session_factory() as s:
                 job = s.get(Job, jid)
-                key = f"{correction}{'+refine' if refine else ''}"
+                iou = _job_iou(s, pid, scene)
+                key = correction + (f"+refine(views={refine_views or 'all'})" if refine else "")
                 out[key] = {
                     "status": job.status,
                     "images_per_s": job.result.get("images_per_s"),
                     "correction_used": job.result.get("correction"),
+                    "mean_iou": iou,
                     "error": job.error,
                 }
         runtime.engine.dispose()
     return out
+
+
+def _job_iou(session: Any, project_id: int, scene: Any) -> float:
+    """Mean instance IoU of a project's machine masks against the scene's coverage ground truth."""
+    import numpy as np
+    from sqlalchemy import select
+
+    from backend.orm import Image, Instance, Mask
+    from workers.labeling.coco import decode_rle
+    from workers.labeling.masks import mask_iou
+
+    images = list(
+        session.execute(
+            select(Image.id).where(Image.project_id == project_id).order_by(Image.id)
+        ).scalars()
+    )
+    instances = list(
+        session.execute(
+            select(Instance.id).where(Instance.project_id == project_id).order_by(Instance.id)
+        ).scalars()
+    )
+    ious = []
+    for view, image_id in enumerate(images):
+        gt = scene.gt_masks(view)
+        masks = {
+            m.instance_id: m
+            for m in session.execute(
+                select(Mask).where(Mask.image_id == image_id, Mask.source == "instance")
+            ).scalars()
+        }
+        for k, inst_id in enumerate(instances):
+            if gt[k].sum() < 50:
+                continue
+            m = masks.get(inst_id)
+            pred = decode_rle(m.rle) if m is not None else np.zeros_like(gt[k])
+            ious.append(mask_iou(pred, gt[k]))
+    return round(float(np.mean(ious)), 4)
 
 
 def _sections() -> dict[str, Callable[[], dict[str, Any]]]:

@@ -18,6 +18,13 @@ class LabelJobParams(BaseModel):
     correction: Literal["cnn", "none"] = "cnn"
     image_ids: list[int] | None = Field(default=None, description="only these images")
     refine: bool = Field(default=True, description="multi-view refinement (with cnn)")
+    refine_views: int = Field(
+        default=8,
+        ge=0,
+        le=100000,
+        description="with refinement, run the CNN on at most this many views spread over the "
+        "recording (0: all); every view's masks come from the refined geometry",
+    )
 
 
 class EvaluateJobParams(BaseModel):

@@ -43,6 +43,14 @@ def instances_in_robot_frame(project: Project, rows: list[Instance]) -> list[Ins
     return out
 
 
+def spread_views(indices: list[int], limit: int) -> list[int]:
+    """At most `limit` of `indices`, evenly spread along the recording (all when limit <= 0)."""
+    if limit <= 0 or len(indices) <= limit:
+        return list(indices)
+    picks = np.unique(np.round(np.linspace(0, len(indices) - 1, limit)).astype(int))
+    return [indices[i] for i in picks]
+
+
 @register("label")
 def run_label(ctx: JobContext) -> dict[str, Any]:
     """Label the project's images; masks of earlier label jobs on these images are replaced."""
@@ -85,17 +93,34 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
     # centrelines of the 3D instances plus the 2D annotations' masks).
     views: list[tuple[Image, Any, np.ndarray]] = []
     detections: list[dict[int, Any]] = []
+    is_posed = [im.camera_id in cameras and im.T_robot_flange is not None for im in images]
+    # With refinement the CNN runs on an even spread of at most `refine_views` posed views;
+    # every view's instance masks then come from the refined geometry.
+    chosen = (
+        set(
+            spread_views(
+                [k for k, p in enumerate(is_posed) if p], int(ctx.params.get("refine_views", 8))
+            )
+        )
+        if refine
+        else set()
+    )
     for k, image in enumerate(images):
         intr = cameras.get(image.camera_id) if image.camera_id else None
-        posed = intr is not None and image.T_robot_flange is not None
+        posed = is_posed[k]
         T_rc = np.asarray(image.T_robot_flange, float) @ T_fc if posed else None
         anns = annotations.get(image.id, [])
         if (posed and instances) or anns:
-            pixels = decode_rgb(read_bytes(images_dir, image.storage_key)) if corrector else None
+            needs_pixels = corrector is not None and (
+                bool(anns) or k in chosen or (posed and not refine)
+            )
+            pixels = decode_rgb(read_bytes(images_dir, image.storage_key)) if needs_pixels else None
             if refine and posed:
                 views.append((image, intr, T_rc))
                 detections.append(
                     correct_views([ViewData(pixels, intr, T_rc)], instances, corrector)[0]
+                    if k in chosen
+                    else {}
                 )
                 posed = False  # its instance masks come from the refined geometry in pass 2
             per_image[image.id] = label_image(
@@ -105,7 +130,7 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
                 instances=instances if posed else [],
                 annotations=anns,
                 image=pixels,
-                correct=corrector,
+                correct=corrector if pixels is not None else None,
             )
         ctx.progress((k + 1) / n * (0.8 if refine else 0.99), f"image {k + 1}/{len(images)}")
     refine_info: dict[str, Any] = {}

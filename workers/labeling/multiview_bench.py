@@ -139,7 +139,7 @@ def _mean(rows) -> float:
 
 
 def bench_multiview(
-    *, seeds: Sequence[int] = (1000, 1001, 1002, 1003, 1004), n_views: int = 12
+    *, seeds: Sequence[int] = (70000, 70001, 70002, 70003, 70004), n_views: int = 12
 ) -> dict:
     """Mean instance IoU of spline-only, CNN per view and CNN + multi-view refinement on
     perturbed synthetic scenes (960x540, 3 DLOs), and images/s of label_views with refinement."""

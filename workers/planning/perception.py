@@ -25,6 +25,8 @@ MERGE_WIDTHS = 3.0  # junctions joined by a segment shorter than this form one c
 DIR_NEAR_WIDTHS = 0.5  # branch direction measured from this far along the branch ...
 DIR_FAR_WIDTHS = 2.5  # ... to this far
 MIN_CHAIN_WIDTHS = 2.0  # chains shorter than this are noise
+JOIN_GAP_WIDTHS = 3.0  # chain ends closer than this (a crossing left unpaired) may be joined ...
+JOIN_MAX_BEND = math.radians(45)  # ... when one continues the other within this angle
 
 
 # ----------------------------------------------------------------------------- camera helpers
@@ -472,6 +474,48 @@ def _best_pairing(
     return pairs
 
 
+def _join_chain_ends(chains: list[np.ndarray], width: float, near: float, far: float
+                     ) -> list[np.ndarray]:
+    """Join chains (M, 2) (row, col) whose ends meet and continue each other smoothly.
+
+    A shallow crossing can leave both halves of one DLO unpaired at a junction (the pairing saw
+    the overlap as one branch); two chain ends within JOIN_GAP_WIDTHS widths whose end tangents
+    continue each other within JOIN_MAX_BEND are one DLO. Best (least bending) pairs first.
+    """
+    chains = [c for c in chains if len(c) >= 2]
+    while True:
+        ends = []
+        for ci, ch in enumerate(chains):
+            for side in (0, 1):
+                px = ch if side == 0 else ch[::-1]
+                ends.append((ci, side, px[0], -_branch_dir(px, near, far)))  # outward tangent
+        best = None
+        for a in range(len(ends)):
+            ca, sa, pa, oa = ends[a]
+            for b in range(a + 1, len(ends)):
+                cb, sb, pb, ob = ends[b]
+                if ca == cb or not oa.any() or not ob.any():
+                    continue
+                gap = pb - pa
+                dist = float(np.linalg.norm(gap))
+                if dist > JOIN_GAP_WIDTHS * width:
+                    continue
+                bend = math.acos(float(np.clip(-np.dot(oa, ob), -1.0, 1.0)))
+                if dist > 0.5 * width:  # the gap itself must follow both tangents
+                    g = gap / dist
+                    bend = max(bend, math.acos(float(np.clip(np.dot(oa, g), -1, 1))),
+                               math.acos(float(np.clip(-np.dot(ob, g), -1, 1))))
+                if bend < JOIN_MAX_BEND and (best is None or bend < best[0]):
+                    best = (bend, ca, sa, cb, sb)
+        if best is None:
+            return chains
+        _, ca, sa, cb, sb = best
+        A = chains[ca] if sa == 1 else chains[ca][::-1]  # ends at the joint
+        B = chains[cb] if sb == 0 else chains[cb][::-1]  # starts at the joint
+        joined = np.concatenate([A, _densify(np.stack([A[-1], B[0]]), 1.0)[1:-1], B], axis=0)
+        chains = [c for k, c in enumerate(chains) if k not in (ca, cb)] + [joined]
+
+
 @dataclass(frozen=True)
 class LineGraph:
     """One DLO found in a mask: dense ordered centreline (M, 2) px as (u, v) and its width in px."""
@@ -613,13 +657,16 @@ def extract_line_graphs(
         if s.alive and not internal[i] and not visited[i]:
             chains.append(walk(i, 0))
 
+    chains = _join_chain_ends(chains, width_all, near, far)
     out: list[LineGraph] = []
     for ch in chains:
         uv = ch[:, ::-1].copy()  # (row, col) -> (u, v)
         if polyline_length(uv) < MIN_CHAIN_WIDTHS * width_all:
             continue
         rr, cc = ch[:, 0].astype(int), ch[:, 1].astype(int)
-        w = float(max(1.0, 2.0 * np.median(dt[rr, cc]) - 1.0))  # dt at the centre is (w + 1) / 2
+        # the skeleton runs on pixel centres up to half a pixel off the true centreline, so the
+        # median distance to the background is about half the width (unbiased on rendered bands)
+        w = float(max(1.0, 2.0 * np.median(dt[rr, cc])))
         uv = _smooth(uv, max(3, int(round(w / 2)) | 1))
         uv = _extend_end(uv, m, w)
         uv = _extend_end(uv[::-1], m, w)[::-1]

@@ -96,7 +96,7 @@ def ransac_plane(
     if inl.sum() >= 3:  # least-squares refit on the inliers
         Q = P[inl]
         c = Q.mean(axis=0)
-        n = np.linalg.svd(Q - c)[2][-1]
+        n = np.linalg.svd(Q - c, full_matrices=False)[2][-1]  # not the (N, N) U
         d = -n @ c
     if n[2] < 0:
         n, d = -n, -d

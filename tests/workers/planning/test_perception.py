@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 
 from workers.planning.perception import (
     extract_line_graphs,
@@ -121,31 +122,65 @@ def test_perceive_all_two_ropes_crossing():
         perceive_mask(np.zeros((10, 10), bool), intrinsics=INTR, T_robot_camera=T)
 
 
+def _band(shape: tuple[int, int], dense_uv: np.ndarray, width: float) -> np.ndarray:
+    """Pixels whose centre lies within width/2 of the (u, v) polyline: the line drawn at the
+    DLO width (cv2.polylines' thickness t paints t+1..t+2 px, so it is not used here)."""
+    d = np.ones(shape, np.uint8)
+    cv2.polylines(d, [np.round(dense_uv).astype(np.int32).reshape(-1, 1, 2)], False, 0, 1)
+    near = cv2.distanceTransform(d, cv2.DIST_L2, 5) <= width / 2 + 1.5
+    length = np.linalg.norm(np.diff(dense_uv, axis=0), axis=1).sum()
+    P = resample_polyline(dense_uv, max(2, int(length / 0.2)))
+    vv, uu = np.nonzero(near)
+    dist, _ = cKDTree(P).query(np.stack([uu, vv], 1).astype(np.float64))
+    out = np.zeros(shape, bool)
+    ok = dist <= width / 2
+    out[vv[ok], uu[ok]] = True
+    return out
+
+
+def test_band_has_the_asked_width():
+    t = np.linspace(0, 1, 500)
+    pts = np.stack([20 + 300 * t, 100 + 40 * np.sin(5 * t)], 1)
+    length = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
+    for w in (5.0, 8.0, 9.0):
+        assert abs(_band((200, 340), pts, w).sum() / length - w) < 0.3
+
+
 def _instance_ious(label: np.ndarray) -> np.ndarray:
     k = int(label.max())
     lgs = extract_line_graphs(label > 0)
     iou = np.zeros((k, max(1, len(lgs))))
     for j, lg in enumerate(lgs):
-        d = np.zeros(label.shape, np.uint8)
-        pts = np.round(lg.dense_px).astype(np.int32).reshape(-1, 1, 2)
-        cv2.polylines(d, [pts], False, 1, max(1, int(round(lg.width_px))))
+        d = _band(label.shape, lg.dense_px, lg.width_px)
         for a in range(k):
             g = label == a + 1
-            iou[a, j] = (g & (d > 0)).sum() / (g | (d > 0)).sum()
+            iou[a, j] = (g & d).sum() / (g | d).sum()
     r, c = linear_sum_assignment(-iou)
     out = np.zeros(k)
     out[r] = iou[r, c]
     return out
 
 
+@pytest.mark.parametrize("width", [5.0, 8.0, 11.0])
+def test_rendered_band_width_and_cover(width):
+    t = np.linspace(0, 1, 2000)
+    pts = np.stack([60 + 500 * t, 300 + 120 * np.sin(2 * np.pi * 1.3 * t)], 1)
+    mask = _band((600, 640), pts, width)
+    (lg,) = extract_line_graphs(mask)
+    assert abs(lg.width_px - width) < 0.8
+    d = _band(mask.shape, lg.dense_px, lg.width_px)
+    assert (mask & d).sum() / (mask | d).sum() > 0.85
+
+
 @pytest.mark.skipif(not MBEST.exists(), reason="peerdata/mBEST absent")
 def test_mbest_instances_covered():
     ious = []
     for s in ("S1", "S2", "S3"):
-        for i in range(0, 20, 2):
+        for i in range(20):
             label = cv2.imread(str(MBEST / s / "labels_png" / f"img{i}.png"), cv2.IMREAD_GRAYSCALE)
             ious.extend(_instance_ious(label))
     ious = np.array(ious)
     print(f"mBEST IoU mean {ious.mean():.3f} min {ious.min():.3f} n {len(ious)}")
-    assert ious.mean() >= 0.85
-    assert np.mean(ious >= 0.8) >= 0.9
+    assert len(ious) == 120
+    assert ious.mean() >= 0.88
+    assert ious.min() >= 0.8  # shallow crossings (S2 7, 8, 12, S3 9, 10, 18) included

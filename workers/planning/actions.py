@@ -1,11 +1,16 @@
 """Best-action search (D5.5 section 3.4.2): n-1 = 15 edge optimisations in one batch.
 
-Every edge gets `restarts` starts; the continuous part (dx, dy, dtheta) follows Adam through a
-differentiable model on an unconstrained reparametrisation that maps into the valid set
-((dx, dy) = 0.10 * tanh(|q|) q / |q|, dtheta = pi/4 * tanh(w)), so every iterate is valid. With a
-model without gradients (the analytical simulator) a cross-entropy search replaces Adam. With
-horizon 2 or 3 the first actions of the best few candidates are expanded by the same search from
-their predicted shapes (a beam), and the first action of the best sequence is returned.
+Every edge gets `restarts` starts: the heuristic move of the edge onto its place in the target
+(full, half, without the turn) and random ones around it (`heuristic_starts`). With the shipped
+network (NeuralModel.search_kernel) the continuous part (dx, dy, dtheta) follows projected Adam
+on the folded network with hand-written gradients (workers.planning.fastsearch: no autograd,
+successive halving of the restarts, early stop); every iterate is valid. Another differentiable
+model gets Adam through autograd on an unconstrained reparametrisation that maps into the valid
+set ((dx, dy) = 0.10 * tanh(|q|) q / |q|, dtheta = pi/4 * tanh(w)). With a model without
+gradients (the analytical simulator) a cross-entropy search replaces Adam. The chosen motions are
+re-evaluated with the model itself (inference mode). With horizon 2 or 3 the first actions of the
+best few candidates are expanded by the same search from their predicted shapes (a beam), and
+the first action of the best sequence is returned.
 """
 
 from __future__ import annotations

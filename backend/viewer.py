@@ -131,23 +131,29 @@ def draw(server: Any, snap: dict[str, Any]) -> None:
         base = np.array([0.0, -1.0 - 0.6 * k, 0.0])
         target = np.hstack([ps["target"], z]) + base
         server.scene.add_spline_catmull_rom(
-            f"{root}/target", positions=target, color=(40, 200, 40), line_width=3.0
+            f"{root}/target",
+            points=target,
+            color=(40, 200, 40),
+            thickness=3.0,
+            thickness_units="screen",
         )
         if ps["steps"]:
             last = ps["steps"][-1]
             lift = lambda xy, base=base: np.hstack([xy, np.zeros((len(xy), 1))]) + base  # noqa: E731
             server.scene.add_spline_catmull_rom(
                 f"{root}/observed",
-                positions=lift(last["observed"]),
+                points=lift(last["observed"]),
                 color=(220, 60, 60),
-                line_width=3.0,
+                thickness=3.0,
+                thickness_units="screen",
             )
             if last["predicted"] is not None:
                 server.scene.add_spline_catmull_rom(
                     f"{root}/predicted",
-                    positions=lift(last["predicted"]),
+                    points=lift(last["predicted"]),
                     color=(240, 170, 40),
-                    line_width=2.0,
+                    thickness=2.0,
+                    thickness_units="screen",
                 )
             if last["grasp_before"] and last["grasp_after"]:
                 a, b = last["grasp_before"], last["grasp_after"]
@@ -156,7 +162,8 @@ def draw(server: Any, snap: dict[str, Any]) -> None:
                     f"{root}/grasp",
                     points=seg,
                     colors=np.array([[[60, 60, 240], [60, 60, 240]]]),
-                    line_width=4.0,
+                    thickness=4.0,
+                    thickness_units="screen",
                 )
 
 

@@ -18,6 +18,12 @@ class LabelJobParams(BaseModel):
     correction: Literal["cnn", "none"] = "cnn"
     image_ids: list[int] | None = Field(default=None, description="only these images")
     refine: bool = Field(default=True, description="multi-view refinement (with cnn)")
+    refine_rounds: int = Field(
+        default=2,
+        ge=1,
+        le=5,
+        description="correct-and-refine rounds (later rounds correct the refined projections)",
+    )
     refine_views: int = Field(
         default=8,
         ge=0,

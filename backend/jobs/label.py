@@ -17,14 +17,13 @@ from backend.services.correction import get_corrector
 from backend.services.labeling import calibration_of, camera_intrinsics
 from backend.storage import read_bytes
 from workers.labeling.coco import encode_rle, rle_area, rle_bbox
-from workers.labeling.multiview import refine_instances
 from workers.labeling.pipeline import (
     Annotation2D,
     Instance3D,
     centreline_from_touch_points,
     label_image,
 )
-from workers.labeling.views import ViewData, correct_views, refined_view_masks
+from workers.labeling.views import LazyView, correct_and_refine, refined_view_masks
 
 log = logging.getLogger("dlolab.jobs.label")
 
@@ -92,7 +91,7 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
     # Pass 1, one image in memory at a time: masks (or, with refinement, the corrected
     # centrelines of the 3D instances plus the 2D annotations' masks).
     views: list[tuple[Image, Any, np.ndarray]] = []
-    detections: list[dict[int, Any]] = []
+    loaders: list[Any] = []
     is_posed = [im.camera_id in cameras and im.T_robot_flange is not None for im in images]
     # With refinement the CNN runs on an even spread of at most `refine_views` posed views;
     # every view's instance masks then come from the refined geometry.
@@ -111,16 +110,14 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         T_rc = np.asarray(image.T_robot_flange, float) @ T_fc if posed else None
         anns = annotations.get(image.id, [])
         if (posed and instances) or anns:
-            needs_pixels = corrector is not None and (
-                bool(anns) or k in chosen or (posed and not refine)
-            )
+            needs_pixels = corrector is not None and (bool(anns) or (posed and not refine))
             pixels = decode_rgb(read_bytes(images_dir, image.storage_key)) if needs_pixels else None
             if refine and posed:
                 views.append((image, intr, T_rc))
-                detections.append(
-                    correct_views([ViewData(pixels, intr, T_rc)], instances, corrector)[0]
+                loaders.append(
+                    (lambda key=image.storage_key: decode_rgb(read_bytes(images_dir, key)))
                     if k in chosen
-                    else {}
+                    else None
                 )
                 posed = False  # its instance masks come from the refined geometry in pass 2
             per_image[image.id] = label_image(
@@ -132,14 +129,17 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
                 image=pixels,
                 correct=corrector if pixels is not None else None,
             )
-        ctx.progress((k + 1) / n * (0.8 if refine else 0.99), f"image {k + 1}/{len(images)}")
+        ctx.progress((k + 1) / n * (0.2 if refine else 0.99), f"image {k + 1}/{len(images)}")
     refine_info: dict[str, Any] = {}
     if refine and views:
-        ctx.progress(0.82, "multi-view refinement")
-        res = refine_instances(
-            [(T, intr, d) for (_, intr, T), d in zip(views, detections, strict=True)],
+        rounds = int(ctx.params.get("refine_rounds", 2))
+        res = correct_and_refine(
+            [LazyView(intr, T, load) for (_, intr, T), load in zip(views, loaders, strict=True)],
             instances,
+            corrector,
+            rounds=rounds,
             table_z=calib["table_z"],
+            progress=lambda f: ctx.progress(0.2 + 0.65 * f, "correcting and refining views"),
         )
         refine_info = {
             "fallback": res.fallback,

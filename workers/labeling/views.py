@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,6 +65,52 @@ def correct_views(
     return out
 
 
+@dataclass
+class LazyView:
+    """A view for refinement whose image is loaded only when the CNN looks at it (load None:
+    the CNN skips this view; it still gets masks from the refined geometry)."""
+
+    intr: Intrinsics
+    T_robot_camera: np.ndarray
+    load: Callable[[], np.ndarray] | None
+
+
+def correct_and_refine(
+    views: Sequence[LazyView],
+    instances: Sequence[Instance3D],
+    correct: Corrector,
+    *,
+    rounds: int = 2,
+    progress: Callable[[float], None] | None = None,
+    **refine_options,
+) -> RefineResult:
+    """Correct every view with a loader, refine across views; repeat from the refined geometry.
+
+    Round 1 brings the projections within the corrector's capture range; later rounds correct
+    the re-projected, refined centrelines again (sub-pixel) and refine once more."""
+    if rounds < 1:
+        raise ValueError("rounds: must be >= 1")
+    T = [np.asarray(v.T_robot_camera, float) for v in views]
+    insts = list(instances)
+    res: RefineResult | None = None
+    for r in range(rounds):
+        dets = []
+        for k, v in enumerate(views):
+            if v.load is None:
+                dets.append({})
+            else:
+                dets.append(correct_views([ViewData(v.load(), v.intr, T[k])], insts, correct)[0])
+            if progress is not None:
+                progress((r + (k + 1) / max(len(views), 1)) / rounds)
+        res = refine_instances(
+            [(T[k], v.intr, d) for k, (v, d) in enumerate(zip(views, dets, strict=True))],
+            insts,
+            **refine_options,
+        )
+        T, insts = list(res.T_robot_camera), list(res.instances)
+    return res
+
+
 def refined_view_masks(res: RefineResult, k: int, intr: Intrinsics) -> list[LabelMask]:
     """Pass 2 for view k: tube masks of the refined instances seen from the refined pose, scored
     by how well the view's corrected centrelines agree with the refined geometry."""
@@ -89,6 +135,7 @@ def label_views_with_refinement(
     correct: Corrector | None = None,
     refine: bool = True,
     annotations_per_view: Sequence[Sequence[Annotation2D]] | None = None,
+    rounds: int = 2,
     **refine_options,
 ) -> tuple[list[list[LabelMask]], RefineResult | None]:
     """label_views, also returning the RefineResult (None when nothing was refined)."""
@@ -108,9 +155,11 @@ def label_views_with_refinement(
             )
             for v, a in zip(views, anns, strict=True)
         ], None
-    dets = correct_views(views, insts, correct)
-    obs = [(v.T_robot_camera, v.intr, d) for v, d in zip(views, dets, strict=True)]
-    res = refine_instances(obs, insts, **refine_options)
+    lazy = [
+        LazyView(v.intr, v.T_robot_camera, None if v.image is None else (lambda im=v.image: im))
+        for v in views
+    ]
+    res = correct_and_refine(lazy, insts, correct, rounds=rounds, **refine_options)
     out = []
     for k, (v, a) in enumerate(zip(views, anns, strict=True)):
         masks = refined_view_masks(res, k, v.intr)

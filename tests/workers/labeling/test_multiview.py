@@ -40,7 +40,7 @@ def _mean(rows):
 def test_refinement_fixes_failed_views(noisy):
     sc, views, insts, corr = noisy
     pv = label_views(views, insts, correct=corr, refine=False)
-    rf, res = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z)
+    rf, res = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=1)
     assert res is not None and res.fallback is None
     a, b = view_ious(sc, pv), view_ious(sc, rf)
     fa, fb = _mean([a[i] for i in FAIL]), _mean([b[i] for i in FAIL])
@@ -124,3 +124,13 @@ def test_bad_inputs(noisy):
         refine_instances([], [insts[0], insts[0]])
     with pytest.raises(ValueError, match="annotations_per_view"):
         label_views(views, insts, annotations_per_view=[[]])
+
+
+def test_second_round_keeps_or_improves(noisy):
+    sc, views, insts, corr = noisy
+    one, _ = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=1)
+    two, res = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=2)
+    assert _mean(view_ious(sc, two)) >= _mean(view_ious(sc, one)) - 0.01
+    # the second round starts from the refined geometry: its views fit sub-pixel already
+    good = [i for i in range(sc.n_views) if i not in FAIL]
+    assert np.nanmedian(res.per_view_rms_px_before[good]) < 1.5

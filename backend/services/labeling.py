@@ -132,6 +132,14 @@ def update_camera(
             k: getattr(camera, k) for k in ("width", "height", "fx", "fy", "cx", "cy", "dist")
         }
         current.update(changes)
+        if (current["width"], current["height"]) != (camera.width, camera.height):
+            used = session.execute(
+                select(Image.id).where(Image.camera_id == camera.id).limit(1)
+            ).first()
+            if used:
+                raise field_error(
+                    "width", f"images of camera {camera.id} are {camera.width}x{camera.height}"
+                )
         for key, value in _checked_intrinsics(current).items():
             setattr(camera, key, value)
     session.commit()
@@ -376,6 +384,19 @@ def _image_meta(
     return camera_id, pose
 
 
+def _check_camera_size(
+    session: Session, camera_id: int | None, w: int, h: int, *, field: str
+) -> None:
+    """422 when the camera's image size is not the image's."""
+    if camera_id is None:
+        return
+    camera = session.get(Camera, camera_id)
+    if (camera.width, camera.height) != (w, h):
+        raise field_error(
+            field, f"camera {camera_id} is {camera.width}x{camera.height} but the image is {w}x{h}"
+        )
+
+
 def add_image(
     session: Session,
     principal: Principal,
@@ -391,13 +412,8 @@ def add_image(
     get_project_for(session, principal, project_id, write=True)
     media, w, h = _check_bytes(data, max_pixels=max_pixels)
     camera_id, pose = _image_meta(session, project_id, meta)
-    if camera_id is not None:
-        camera = session.get(Camera, camera_id)
-        if (camera.width, camera.height) != (w, h):
-            raise field_error(
-                "meta.camera_id",
-                f"camera {camera_id} is {camera.width}x{camera.height} but the image is {w}x{h}",
-            )
+    _check_camera_size(session, camera_id, w, h, field="meta.camera_id")
+
     key, digest = store_bytes(images_dir, data, suffix=".png" if media == "image/png" else ".jpg")
     image = Image(
         project_id=project_id,
@@ -518,6 +534,7 @@ def update_image(
     image = get_image(session, principal, project_id=project_id, image_id=image_id, write=True)
     camera_id, pose = _image_meta(session, project_id, changes, prefix="body")
     if "camera_id" in changes:
+        _check_camera_size(session, camera_id, image.width, image.height, field="camera_id")
         image.camera_id = camera_id
     if "T_robot_flange" in changes:
         image.T_robot_flange = pose

@@ -460,3 +460,32 @@ def test_label_with_cnn_and_refinement_wins_back_the_drop(stack, consumer):
     ).json()
     assert all(m["model"] and len(m["weights_sha256"]) == 64 for m in masks)
     assert results["cnn"] >= 0.8 and results["cnn"] - results["none"] >= 0.2, results
+
+
+def test_camera_and_image_sizes_stay_consistent(stack):
+    c, h = stack.client, stack.admin
+    pid = c.post(f"{API}/projects", json={"name": "sizes"}, headers=h).json()["id"]
+    cam = c.post(
+        f"{API}/projects/{pid}/cameras",
+        headers=h,
+        json={"width": 30, "height": 20, "fx": 50, "fy": 50, "cx": 15, "cy": 10},
+    ).json()
+    other = c.post(
+        f"{API}/projects/{pid}/cameras",
+        headers=h,
+        json={"width": 64, "height": 48, "fx": 50, "fy": 50, "cx": 32, "cy": 24},
+    ).json()
+    img = c.post(
+        f"{API}/projects/{pid}/images",
+        headers=h,
+        files={"file": ("a.png", _png(20, 30), "image/png")},
+        data={"meta": json.dumps({"camera_id": cam["id"]})},
+    ).json()
+    r = c.patch(
+        f"{API}/projects/{pid}/images/{img['id']}", headers=h, json={"camera_id": other["id"]}
+    )
+    assert r.status_code == 422 and "camera_id" in r.json()["detail"][0]["loc"]
+    r = c.patch(f"{API}/projects/{pid}/cameras/{cam['id']}", headers=h, json={"width": 40})
+    assert r.status_code == 422 and "width" in r.json()["detail"][0]["loc"]
+    r = c.patch(f"{API}/projects/{pid}/cameras/{cam['id']}", headers=h, json={"fx": 55})
+    assert r.status_code == 200 and r.json()["fx"] == 55

@@ -69,6 +69,16 @@ def require_admin(principal: PrincipalDep) -> Principal:
 AdminDep = Annotated[Principal, Depends(require_admin)]
 
 
+def require_writer(principal: PrincipalDep) -> Principal:
+    """Admins and annotators pass; viewers never write."""
+    if principal.role == "viewer":
+        raise Forbidden("viewers cannot change anything")
+    return principal
+
+
+WriterDep = Annotated[Principal, Depends(require_writer)]
+
+
 class Paging:
     """?offset=&limit= for every list route."""
 

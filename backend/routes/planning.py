@@ -12,8 +12,8 @@ from fastapi import APIRouter, File, Form, UploadFile, status
 from fastapi.responses import Response
 from pydantic import ValidationError
 
-from backend.deps import PagingDep, PrincipalDep, RuntimeDep, SessionDep
-from backend.errors import Forbidden, NotFound, field_error
+from backend.deps import PagingDep, PrincipalDep, RuntimeDep, SessionDep, WriterDep
+from backend.errors import NotFound, field_error
 from backend.schemas import JobPublic, Page
 from backend.schemas_planning import (
     BestActionRequest,
@@ -122,11 +122,9 @@ async def perceive_cloud(
     "/planning/sessions", status_code=status.HTTP_201_CREATED, response_model=SessionPublic
 )
 def create_session(
-    body: SessionCreate, session: SessionDep, principal: PrincipalDep, runtime: RuntimeDep
+    body: SessionCreate, session: SessionDep, principal: WriterDep, runtime: RuntimeDep
 ) -> object:
     """A planning session: DLO, parameters (given, estimated from observations, or mid), target."""
-    if principal.role == "viewer":
-        raise Forbidden("viewers cannot create planning sessions")
     return svc.create_session(session, principal, runtime, body=body.model_dump())
 
 
@@ -177,11 +175,9 @@ def list_steps(session_id: int, session: SessionDep, principal: PrincipalDep) ->
     "/planning/experiments", status_code=status.HTTP_202_ACCEPTED, response_model=JobPublic
 )
 def run_experiment(
-    body: ExperimentCreate, session: SessionDep, principal: PrincipalDep, runtime: RuntimeDep
+    body: ExperimentCreate, session: SessionDep, principal: WriterDep, runtime: RuntimeDep
 ) -> object:
     """Ropes from straight, parameters from 5 random actions, targets I/L/S/U: estimated vs mid."""
-    if principal.role == "viewer":
-        raise Forbidden("viewers cannot start jobs")
     return jobs_svc.submit_job(
         session,
         runtime,
@@ -205,11 +201,9 @@ def experiment_plot(job_id: int, session: SessionDep, principal: PrincipalDep) -
 # simulated datasets
 @router.post("/datasets", status_code=status.HTTP_202_ACCEPTED, response_model=DatasetPublic)
 def create_dataset(
-    body: DatasetCreate, session: SessionDep, principal: PrincipalDep, runtime: RuntimeDep
+    body: DatasetCreate, session: SessionDep, principal: WriterDep, runtime: RuntimeDep
 ) -> object:
     """Generate N simulated samples in shards, fanned out over `chunks` queue tasks."""
-    if principal.role == "viewer":
-        raise Forbidden("viewers cannot start jobs")
     return datasets_svc.create_dataset(session, principal, runtime, body=body.model_dump())
 
 

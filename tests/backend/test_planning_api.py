@@ -297,3 +297,28 @@ def test_dataset_job_writes_shards(stack, consumer):
 
     data, manifest = load_shards(status["path"])
     assert manifest["complete"] and data["init"].shape == (300, 16, 2)
+
+
+def test_viewers_cannot_start_planning_work(stack):
+    from tests.conftest import make_user
+
+    viewer, _ = make_user(stack, "pviewer", role="viewer")
+    body = {"length": 0.3, "mass": 0.05, "target": "I"}
+    assert (
+        stack.client.post(f"{API}/planning/sessions", json=body, headers=viewer).status_code == 403
+    )
+    r = stack.client.post(f"{API}/datasets", json={"n": 100}, headers=viewer)
+    assert r.status_code == 403
+    r = stack.client.post(f"{API}/planning/experiments", json={}, headers=viewer)
+    assert r.status_code == 403
+    # Reading the models is fine for a viewer.
+    r = stack.client.post(
+        f"{API}/planning/simulate",
+        headers=viewer,
+        json={
+            "shape": straight(),
+            "action": {"edge": 1, "dx": 0.01, "dy": 0, "dtheta": 0},
+            "params": PARAMS,
+        },
+    )
+    assert r.status_code == 200

@@ -17,6 +17,9 @@ from typing import Any
 import cv2
 import numpy as np
 
+from models.shapes import arc_length, resample_polyline
+from workers.labeling.geometry import as_transform
+
 N_NODES = 16
 
 # Tuning, in units of the DLO pixel width (measured on the mask).
@@ -47,23 +50,12 @@ def _camera_matrix(intrinsics: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     return K, dist
 
 
-def _check_transform(T: Any, name: str) -> np.ndarray:
-    """Validate a rigid (4, 4) transform."""
-    M = np.asarray(T, dtype=np.float64)
-    if M.shape != (4, 4) or not np.all(np.isfinite(M)):
-        raise ValueError(f"{name}: expected a finite (4, 4) matrix")
-    R = M[:3, :3]
-    if np.max(np.abs(R.T @ R - np.eye(3))) > 1e-4 or abs(np.linalg.det(R) - 1.0) > 1e-4:
-        raise ValueError(f"{name}: rotation is not orthonormal with det +1")
-    return M
-
-
 def project_points(
     points_robot: np.ndarray, *, intrinsics: dict[str, Any], T_robot_camera: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) m robot -> ((N, 2) px distorted, (N,) bool in front of the camera)."""
     K, dist = _camera_matrix(intrinsics)
-    T = _check_transform(T_robot_camera, "T_robot_camera")
+    T = as_transform(T_robot_camera, name="T_robot_camera")
     P = np.asarray(points_robot, dtype=np.float64).reshape(-1, 3)
     Tcr = np.linalg.inv(T)
     Pc = P @ Tcr[:3, :3].T + Tcr[:3, 3]
@@ -84,7 +76,7 @@ def backproject_to_plane(
 ) -> np.ndarray:
     """(N, 2) px distorted -> (N, 3) m robot: ray through the undistorted pixel meets z = table_z."""
     K, dist = _camera_matrix(intrinsics)
-    T = _check_transform(T_robot_camera, "T_robot_camera")
+    T = as_transform(T_robot_camera, name="T_robot_camera")
     uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
     if uv.shape[0] == 0:
         return np.zeros((0, 3))
@@ -102,25 +94,6 @@ def backproject_to_plane(
 
 
 # ----------------------------------------------------------------------------- polylines
-
-
-def resample_polyline(points: np.ndarray, n: int = N_NODES) -> np.ndarray:
-    """(M, D) polyline -> (n, D) nodes at equal arc length (ends kept)."""
-    P = np.asarray(points, dtype=np.float64)
-    if P.ndim != 2 or P.shape[0] < 2:
-        raise ValueError("points: need a (M>=2, D) polyline")
-    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] <= 0:
-        return np.repeat(P[:1], n, axis=0)
-    t = np.linspace(0.0, s[-1], n)
-    return np.stack([np.interp(t, s, P[:, d]) for d in range(P.shape[1])], axis=1)
-
-
-def polyline_length(points: np.ndarray) -> float:
-    """(M, D) polyline -> arc length."""
-    P = np.asarray(points, dtype=np.float64)
-    return float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum()) if len(P) > 1 else 0.0
 
 
 def _smooth(P: np.ndarray, win: int) -> np.ndarray:
@@ -211,7 +184,7 @@ class _Seg:
     @property
     def length(self) -> float:
         """Arc length in px."""
-        return polyline_length(self.px.astype(np.float64)) + 1.0
+        return arc_length(self.px.astype(np.float64)) + 1.0
 
 
 @dataclass
@@ -526,7 +499,7 @@ class LineGraph:
     @property
     def length_px(self) -> float:
         """Arc length of the dense polyline in px."""
-        return polyline_length(self.dense_px)
+        return arc_length(self.dense_px)
 
 
 def _extend_end(P: np.ndarray, mask: np.ndarray, width: float) -> np.ndarray:
@@ -661,7 +634,7 @@ def extract_line_graphs(
     out: list[LineGraph] = []
     for ch in chains:
         uv = ch[:, ::-1].copy()  # (row, col) -> (u, v)
-        if polyline_length(uv) < MIN_CHAIN_WIDTHS * width_all:
+        if arc_length(uv) < MIN_CHAIN_WIDTHS * width_all:
             continue
         rr, cc = ch[:, 0].astype(int), ch[:, 1].astype(int)
         # the skeleton runs on pixel centres up to half a pixel off the true centreline, so the
@@ -724,7 +697,7 @@ def _perceive_graph(
     dense_robot = dense_robot[::-1].copy() if flipped else dense_robot
     return Perceived(
         shape=oriented,
-        length=polyline_length(dense_robot),
+        length=arc_length(dense_robot),
         dense_px=dense_px,
         width_px=lg.width_px,
         dense_robot=dense_robot,

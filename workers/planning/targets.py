@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from workers.planning.perception import resample_polyline
+from models.shapes import resample_polyline
 
 SHAPES = ("I", "L", "S", "U")
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workers.planning.perception import resample_polyline
+from models.shapes import resample_polyline
 from workers.planning.pointcloud import perceive_cloud, ransac_plane, read_points
 
 _spec = importlib.util.spec_from_file_location(

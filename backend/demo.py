@@ -14,6 +14,9 @@ from backend.settings import Settings
 
 log = logging.getLogger("dlolab.demo")
 DEMO_NAME = "demo: synthetic cables"
+# The demo is built under this name and renamed once complete, so nobody sees half of it and a
+# seed killed midway is cleared and redone on the next start.
+SEEDING_NAME = "(seeding) demo: synthetic cables"
 SEED_PRINCIPAL = Principal(user_id=None, name="demo-seed", role="admin")
 
 
@@ -65,7 +68,7 @@ def create_scene_project(s, settings: Settings, scene, *, name: str, description
 
 def seed_demo(settings: Settings, *, n_views: int = 8, seed: int = 7) -> int | None:
     """Create the demo project and planning session once; returns the project id when created."""
-    from backend.services import jobs
+    from backend.services import jobs, projects
     from workers.synth.scene import make_scene
 
     runtime = build_runtime(settings)
@@ -73,6 +76,11 @@ def seed_demo(settings: Settings, *, n_views: int = 8, seed: int = 7) -> int | N
         if s.execute(select(Project.id).where(Project.name == DEMO_NAME)).first():
             log.info("demo.exists")
             return None
+        for leftover in s.execute(select(Project.id).where(Project.name == SEEDING_NAME)).scalars():
+            log.info("demo.clear_partial project_id=%s", leftover)
+            projects.delete_project(
+                s, SEED_PRINCIPAL, project_id=leftover, images_dir=settings.images_dir
+            )
         scene = make_scene(
             seed,
             n_dlos=3,
@@ -85,9 +93,12 @@ def seed_demo(settings: Settings, *, n_views: int = 8, seed: int = 7) -> int | N
             s,
             settings,
             scene,
-            name=DEMO_NAME,
+            name=SEEDING_NAME,
             description=f"A synthetic scene: 3 cables seen from {n_views} eye-in-hand views, "
             "labelled once with the tracker pen.",
+        )
+        projects.update_project(
+            s, SEED_PRINCIPAL, project_id=project_id, changes={"name": DEMO_NAME}
         )
         job = jobs.submit_job(
             s,

@@ -1,6 +1,6 @@
 """Column-wise DLO centreline corrector (DLO-WSL sec. 2.4): a compact CNN, imports nothing of ours.
 
-Input: a batch of crops (B, 3, S, S) float32, normalised per crop (see `normalise_crops`), cut
+Input: a batch of crops (B, 3, R, S) float32, normalised per crop (see `normalise_crops`), cut
 around a labelled point and rotated by the local tangent so that the DLO runs vertically (crop row
 axis = DLO tangent). Output: (B, S) logits, one per crop column: the (softmax) probability that
 the column holds the DLO centreline at the centre row. `decode_columns` turns logits into a
@@ -33,6 +33,14 @@ class CorrectorConfig:
     window_max_px: float = 192.0
     channels: tuple[int, ...] = (16, 32, 64, 96)
     version: int = 1
+    # Rows kept around the centre row (along the DLO); 0 = crop_size (square crops). Fewer rows
+    # cost proportionally less compute; the window still spans crop_size columns across.
+    crop_rows: int = 0
+
+    @property
+    def rows(self) -> int:
+        """Crop rows (along the DLO) the network sees."""
+        return self.crop_rows or self.crop_size
 
     def window_px(self, width_px: Any) -> Any:
         """Source-image window side (px) for DLO width(s) `width_px` (px); floats or arrays."""
@@ -77,7 +85,7 @@ class ColumnCorrector(nn.Module):
             c_prev = c
         # Per-scale row weights: which rows matter (centre rows most, learned), softmax over rows.
         self.row_logits = nn.ParameterList(
-            [nn.Parameter(torch.zeros(config.crop_size // (2**i))) for i in range(len(ch))]
+            [nn.Parameter(torch.zeros(config.rows // (2**i))) for i in range(len(ch))]
         )
         self.dec = nn.ModuleList()
         for i in range(len(ch) - 1, 0, -1):
@@ -86,10 +94,10 @@ class ColumnCorrector(nn.Module):
 
     def _pool_rows(self, f: torch.Tensor, i: int) -> torch.Tensor:
         w = torch.softmax(self.row_logits[i], dim=0)  # (H,)
-        return torch.einsum("bchw,h->bcw", f, w)
+        return (f * w.view(1, 1, -1, 1)).sum(2)  # 2x faster than einsum on channels-last
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, 3, S, S) normalised crops -> (B, S) column logits."""
+        """(B, 3, R, S) normalised crops (R = config.rows) -> (B, S) column logits."""
         feats = []
         f = x
         for i, block in enumerate(self.enc):
@@ -108,13 +116,18 @@ class ColumnCorrector(nn.Module):
 def build_corrector(config: CorrectorConfig | None = None) -> ColumnCorrector:
     """A fresh (randomly initialised) corrector network for `config` (default CorrectorConfig())."""
     config = config or CorrectorConfig()
-    if config.crop_size % (2 ** (len(config.channels) - 1)) != 0:
-        raise ValueError("config: crop_size must be divisible by 2**(len(channels)-1)")
+    div = 2 ** (len(config.channels) - 1)
+    if config.crop_size % div != 0 or config.rows % div != 0:
+        raise ValueError(
+            "config: crop_size and crop_rows must be divisible by 2**(len(channels) - 1)"
+        )
+    if config.rows > config.crop_size:
+        raise ValueError("config: crop_rows must be <= crop_size")
     return ColumnCorrector(config)
 
 
 def normalise_crops(crops: torch.Tensor) -> torch.Tensor:
-    """(B, 3, S, S) float in [0, 255] -> per-crop per-channel zero-mean, std-scaled float32."""
+    """(B, 3, R, S) float in [0, 255] -> per-crop per-channel zero-mean, std-scaled float32."""
     x = crops.float()
     mean = x.mean(dim=(2, 3), keepdim=True)
     std = x.std(dim=(1, 2, 3), keepdim=True).clamp_min(4.0)

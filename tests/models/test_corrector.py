@@ -82,3 +82,21 @@ def test_shipped_weights_match_manifest():
     net, man2 = load_corrector()
     assert man2["weights_sha256"] == sha
     assert man2["data_sources"]["real_photos_used_for_training"] is False
+
+
+def test_rows_config_shapes_and_round_trip(tmp_path):
+    """A network that sees only the centre rows (what ships): (B, 3, R, S) -> (B, S), saved and
+    loaded with its row count."""
+    cfg = CorrectorConfig(channels=(8, 16, 32, 48), crop_rows=24)
+    net = build_corrector(cfg).eval()
+    x = normalise_crops(torch.rand(4, 3, 24, cfg.crop_size) * 255)
+    with torch.no_grad():
+        y = net(x)
+    assert y.shape == (4, cfg.crop_size)
+    save_checkpoint(net, tmp_path / "r.pt")
+    net2, _ = load_corrector(tmp_path / "r.pt")
+    assert net2.config.rows == 24 and net2.config.channels == (8, 16, 32, 48)
+    with torch.no_grad():
+        assert (net2(x).argmax(1) == y.argmax(1)).all()
+    with pytest.raises(ValueError, match="crop_rows"):
+        build_corrector(CorrectorConfig(crop_rows=20))

@@ -113,6 +113,21 @@ def make_scene_data(
     return data
 
 
+def centre_rows(data: CropBatch, rows: int) -> CropBatch:
+    """The `rows` centre rows of square crops (the data is cut square, crop_size x crop_size)."""
+    s = data.crops.shape[1]
+    if rows >= s:
+        return data
+    r0 = (s - rows) // 2
+    return CropBatch(
+        np.ascontiguousarray(data.crops[:, r0 : r0 + rows]),
+        data.label,
+        data.width_crop,
+        data.source,
+        data.px_per_col,
+    )
+
+
 def soft_target(label: torch.Tensor, n_cols: int, sigma: float) -> torch.Tensor:
     """(B,) sub-pixel columns -> (B, n_cols) gaussian target distributions."""
     j = torch.arange(n_cols, dtype=torch.float32)
@@ -195,12 +210,18 @@ def main(argv: list[str] | None = None) -> dict:
         default=0.12,
         help="fraction of 'beyond the DLO end' crops in chunks >= 1",
     )
+    ap.add_argument(
+        "--channels", type=str, default="12,24,48,64", help="encoder channels per scale"
+    )
+    ap.add_argument("--rows", type=int, default=24, help="crop rows along the DLO the network sees")
     ap.add_argument("--init", type=Path, default=None, help="warm start from this checkpoint")
     ap.add_argument("--max-minutes", type=float, default=1e9, help="stop training after this")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    cfg = CorrectorConfig()
+    cfg = CorrectorConfig(
+        channels=tuple(int(c) for c in args.channels.split(",")), crop_rows=args.rows
+    )
     t0 = time.time()
     parts = [
         make_data(
@@ -221,6 +242,7 @@ def main(argv: list[str] | None = None) -> dict:
     val = make_data(
         args.seed + 1000, args.n_val_proc, args.n_val_gnn, cfg, val=True, cache_dir=args.cache
     )
+    train, val = centre_rows(train, cfg.rows), centre_rows(val, cfg.rows)
     t_data = time.time() - t0
     print(
         f"data: {len(train.label)} train / {len(val.label)} val crops in {t_data:.0f}s", flush=True

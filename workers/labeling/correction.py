@@ -9,6 +9,7 @@ their position), iterate, smooth + resample, and extend both ends while the netw
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable
 from typing import Any
 
@@ -107,17 +108,22 @@ def _wide_tangents(uv: np.ndarray, r: int) -> np.ndarray:
     return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
 
 
-def _sample_colours(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """(H, W, 3) image, (N, 2) px -> (N, 3) float colours (3x3 box mean, bilinear)."""
+def _sample_colours(blurred: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(H, W, 3) 3x3-box-blurred image (see `_blurred`), (N, 2) px -> (N, 3) float colours
+    (bilinear)."""
     p = np.asarray(pts, np.float32).reshape(-1, 2)
-    img = cv2.blur(image, (3, 3)) if image.shape[0] * image.shape[1] < 4e6 else image
     return cv2.remap(
-        img.astype(np.float32),
+        blurred,
         p[:, 0][None],
         p[:, 1][None],
         cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_REFLECT101,
     )[0].astype(float)
+
+
+def _blurred(image: np.ndarray) -> np.ndarray:
+    """float32 3x3 box mean of an image, for colour sampling."""
+    return cv2.blur(image, (3, 3)).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- crops
@@ -139,20 +145,24 @@ def extract_crops(
     window_px: np.ndarray,
     *,
     crop_size: int = 48,
+    rows: int | None = None,
     pyramid: list[np.ndarray] | None = None,
 ) -> np.ndarray:
     """Tangent-aligned crops: image (H, W, 3) uint8, points (N, 2) px, unit tangents (N, 2), window
-    sides (N,) px -> (N, crop_size, crop_size, 3) uint8. Crop row axis = tangent, column axis =
-    normal n = (t_y, -t_x); crop pixel (c, r) samples
-    p + ((c - h) n + (r - h) t) * window / crop_size
-    with h = (crop_size - 1) / 2. A pyramid level is used so the sampling step stays <= 1.5 px."""
+    sides (N,) px -> (N, rows, crop_size, 3) uint8 (rows defaults to crop_size). Crop row axis =
+    tangent, column axis = normal n = (t_y, -t_x); crop pixel (c, r) samples
+    p + ((c - h) n + (r - hr) t) * window / crop_size
+    with h = (crop_size - 1) / 2, hr = (rows - 1) / 2: the centre rows of the square crop. A
+    pyramid level is used so the sampling step stays <= 1.5 px."""
     pts = np.asarray(points_px, float).reshape(-1, 2)
     tg = np.asarray(tangents, float).reshape(-1, 2)
     win = np.broadcast_to(np.asarray(window_px, float), (len(pts),))
     n_lev = int(np.ceil(np.log2(max(float(win.max(initial=1.0)) / crop_size / 1.5, 1.0)))) + 1
     pyr = pyramid if pyramid is not None else _pyramid(image, n_lev)
-    out = np.empty((len(pts), crop_size, crop_size, 3), np.uint8)
+    n_rows = crop_size if rows is None else int(rows)
+    out = np.empty((len(pts), n_rows, crop_size, 3), np.uint8)
     h = (crop_size - 1) / 2.0
+    hr = (n_rows - 1) / 2.0
     for i in range(len(pts)):
         s = win[i] / crop_size
         lev = 0
@@ -164,14 +174,14 @@ def extract_crops(
         px, py = pts[i] / (2**lev)
         a = np.array(
             [
-                [sl * nx, sl * tx, px - sl * (nx + tx) * h],
-                [sl * ny, sl * ty, py - sl * (ny + ty) * h],
+                [sl * nx, sl * tx, px - sl * (nx * h + tx * hr)],
+                [sl * ny, sl * ty, py - sl * (ny * h + ty * hr)],
             ]
         )
         out[i] = cv2.warpAffine(
             pyr[lev],
             a,
-            (crop_size, crop_size),
+            (crop_size, n_rows),
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_REFLECT101,
         )
@@ -179,7 +189,7 @@ def extract_crops(
 
 
 def crops_to_tensor(crops: np.ndarray) -> torch.Tensor:
-    """(N, S, S, 3) uint8 -> (N, 3, S, S) normalised float32 tensor."""
+    """(N, R, S, 3) uint8 -> (N, 3, R, S) normalised float32 tensor."""
     t = torch.from_numpy(np.ascontiguousarray(crops)).permute(0, 3, 1, 2).float()
     return normalise_crops(t)
 
@@ -195,7 +205,8 @@ class CnnCorrector:
         net: ColumnCorrector,
         *,
         manifest: dict[str, Any] | None = None,
-        step_factor: float = 0.7,
+        step_factor: float = 1.5,
+        later_step_factor: float | None = 0.7,
         min_step_px: float = 2.0,
         iterations: int = 2,
         min_confidence: float = 0.35,
@@ -206,8 +217,10 @@ class CnnCorrector:
         extend_min_confidence: float = 0.6,
         smooth_sigma_factor: float = 1.0,
         batch_size: int = 512,
-        flip_tta: bool = True,
+        flip_tta: bool = False,
         colour_tol: float = 30.0,
+        locate_ends: bool = True,
+        end_contrast: float = 25.0,
     ) -> None:
         """Wrap `net`; options are in units of the DLO width (factor) or px."""
         # Inference copy: BatchNorm folded into the convs, channels-last activations (1.5x on CPU).
@@ -217,6 +230,8 @@ class CnnCorrector:
         self.model_name = str(self.manifest.get("model_name", "dlolab-column-corrector"))
         self.weights_sha256 = str(self.manifest.get("weights_sha256", ""))
         self.step_factor = step_factor
+        # passes after the first start close to the DLO: their samples may be sparser
+        self.later_step_factor = step_factor if later_step_factor is None else later_step_factor
         self.min_step_px = min_step_px
         self.iterations = iterations
         self.min_confidence = min_confidence
@@ -229,6 +244,10 @@ class CnnCorrector:
         self.batch_size = batch_size
         self.flip_tta = flip_tta
         self.colour_tol = colour_tol
+        self.locate_ends = locate_ends
+        self._pyr_cache: tuple[Any, list[np.ndarray]] | None = None
+        self._blur_cache: tuple[Any, np.ndarray] | None = None
+        self.end_contrast = end_contrast
 
     # -- network on a set of points ------------------------------------------------------
     @torch.inference_mode()
@@ -248,7 +267,7 @@ class CnnCorrector:
         cfg = self.config
         win = np.asarray(cfg.window_px(np.asarray(width_px, float)), float)
         crops = extract_crops(
-            image, points_px, tangents, win, crop_size=cfg.crop_size, pyramid=pyramid
+            image, points_px, tangents, win, crop_size=cfg.crop_size, rows=cfg.rows, pyramid=pyramid
         )
         cols, confs = [], []
         s = cfg.crop_size
@@ -272,17 +291,39 @@ class CnnCorrector:
         return (col - h) * win / cfg.crop_size, conf
 
     def _pyr(self, image: np.ndarray, width_px: np.ndarray) -> list[np.ndarray]:
+        """The image pyramid the crops sample; reused while the same image array comes back
+        (every DLO of one image)."""
         wmax = float(self.config.window_px(float(np.max(width_px))))
         n_lev = int(np.ceil(np.log2(max(wmax / self.config.crop_size / 1.5, 1.0)))) + 1
-        return _pyramid(image, n_lev)
+        cached = self._pyr_cache
+        if cached is not None and cached[0]() is image and len(cached[1]) >= n_lev:
+            return cached[1]
+        pyr = _pyramid(image, n_lev)
+        try:
+            self._pyr_cache = (weakref.ref(image), pyr)
+        except TypeError:  # not weak-referenceable (a view of a foreign buffer): no cache
+            self._pyr_cache = None
+        return pyr
+
+    def _blur(self, image: np.ndarray) -> np.ndarray:
+        """`_blurred(image)`, reused while the same image array comes back."""
+        cached = self._blur_cache
+        if cached is not None and cached[0]() is image:
+            return cached[1]
+        out = _blurred(image)
+        try:
+            self._blur_cache = (weakref.ref(image), out)
+        except TypeError:
+            self._blur_cache = None
+        return out
 
     # -- one correction pass -------------------------------------------------------------
-    def _pass(self, image, pyr, uv, w):
+    def _pass(self, image, pyr, uv, w, step_factor):
         """One pass: dense 1 px polyline, net offsets at samples every ~step, filtered offsets
         interpolated + lightly smoothed along the arc, dense points moved along their normals."""
         dense, wd = resample_polyline(uv, 1.0, values=w)
         tg = _wide_tangents(dense, 3)
-        step = max(self.min_step_px, self.step_factor * float(np.median(wd)))
+        step = max(self.min_step_px, step_factor * float(np.median(wd)))
         n_s = max(int(round((len(dense) - 1) / step)), 1)
         si = np.unique(np.round(np.linspace(0, len(dense) - 1, n_s + 1)).astype(int))
         off, conf = self.predict_offsets(image, dense[si], tg[si], wd[si], pyramid=pyr)
@@ -321,7 +362,8 @@ class CnnCorrector:
         out_uv, out_w, out_c = [uv], [w], [conf]
         # colour model of this DLO: median / spread of the colour sampled along its centreline
         # (the extension stops where the colour changes: DLO end, crossing of another DLO)
-        col_line = _sample_colours(image, uv[:: max(1, len(uv) // 200)])
+        blurred = self._blur(image)
+        col_line = _sample_colours(blurred, uv[:: max(1, len(uv) // 200)])
         col_med = np.median(col_line, axis=0)
         col_dev = np.linalg.norm(col_line - col_med, axis=1)
         col_tol = max(self.colour_tol, 3.0 * float(np.percentile(col_dev, 75)))
@@ -346,7 +388,7 @@ class CnnCorrector:
                     break
                 n = np.array([t[1], -t[0]])
                 new = cand + off[0] * n
-                if np.linalg.norm(_sample_colours(image, new[None])[0] - col_med) > col_tol:
+                if np.linalg.norm(_sample_colours(blurred, new[None])[0] - col_med) > col_tol:
                     break
                 tn = new - p
                 tn /= max(np.linalg.norm(tn), 1e-9)
@@ -387,12 +429,76 @@ class CnnCorrector:
             raise ValueError("width_px: expected (M,) positive px")
         pyr = self._pyr(image, w)
         conf = np.zeros(len(uv))
-        for _ in range(max(self.iterations, 1)):
-            uv, w, conf = self._pass(image, pyr, uv, w)
+        for it in range(max(self.iterations, 1)):
+            factor = self.step_factor if it == 0 else self.later_step_factor
+            uv, w, conf = self._pass(image, pyr, uv, w, factor)
             uv, w, conf = smooth_resample(uv, w, step_px=1.0, sigma_px=1.0, conf=conf)
         uv, w, conf = self._extend(image, pyr, uv, w, conf)
         uv, w, conf = smooth_resample(uv, w, step_px=1.0, sigma_px=1.0, conf=conf)
+        if self.locate_ends:
+            uv, w, conf = self._locate_ends(image, uv, w, conf)
         return uv, w, np.clip(conf, 0.0, 1.0)
+
+    def _locate_ends(self, image, uv, w, conf):
+        """Move each end of a ~1 px spaced centreline to where the DLO's colour ends along its
+        axis (the half-contrast crossing between the DLO's own colour and what lies beyond),
+        minus half a width: masks have round caps, so the cap then stops at the DLO's tip.
+        The network scores the centreline across the DLO, not where it stops; without this the
+        extension overshoots the tip by up to a step. Ends without a clear contrast (cut by the
+        image border, lying on another DLO of the same colour) are left as they are."""
+        if len(uv) < 8:
+            return uv, w, conf
+        blurred = self._blur(image)
+        hgt, wid = image.shape[:2]
+        col_line = _sample_colours(blurred, uv[:: max(1, len(uv) // 200)])
+        col_med = np.median(col_line, axis=0)
+        inside_level = float(np.median(np.linalg.norm(col_line - col_med, axis=1)))
+        out = [uv, w, conf]
+        for end in (1, 0):
+            cuv, cw, cc = (a if end else a[::-1] for a in out)
+            we = float(cw[-1])
+            back = int(min(max(2.0 * we, 6.0), len(cuv) - 1))
+            tng = cuv[-1] - cuv[-1 - back]
+            tng /= max(np.linalg.norm(tng), 1e-9)
+            s = np.arange(-2.0 * we, 3.5 * we + 0.25, 0.5)
+            pts = cuv[-1] + s[:, None] * tng
+            inside = (pts >= 1).all(1) & (pts[:, 0] <= wid - 2) & (pts[:, 1] <= hgt - 2)
+            if not inside.all():  # near the image border: the samples up to it
+                stop = int(np.argmin(inside)) if inside[0] else 0
+                s, pts = s[:stop], pts[:stop]
+            far = s >= 2.25 * we  # past a tip up to 1.5 w beyond the current end
+            if far.sum() < 3 or s[0] > -1.5 * we:
+                continue
+            d = np.linalg.norm(_sample_colours(blurred, pts) - col_med, axis=1)
+            beyond = float(np.median(d[far]))
+            if beyond - inside_level < self.end_contrast:
+                continue
+            thr = 0.5 * (inside_level + beyond)
+            above = np.flatnonzero(d >= thr)
+            if len(above) == 0 or d[0] >= thr:
+                continue
+            i = int(above[0])
+            f = (thr - d[i - 1]) / max(d[i] - d[i - 1], 1e-9)
+            edge = s[i - 1] + f * (s[i] - s[i - 1])
+            shift = float(np.clip(edge - 0.5 * we, -1.5 * we, 1.5 * we))
+            if shift < 0:  # trim: keep the arc up to the new end
+                arc = np.concatenate(
+                    [[0.0], np.cumsum(np.linalg.norm(np.diff(cuv, axis=0), axis=1))]
+                )
+                keep = arc <= arc[-1] + shift
+                if keep.sum() < 4:
+                    continue
+                new_end = cuv[-1] + shift * tng
+                cuv = np.vstack([cuv[keep], new_end])
+                cw = np.append(cw[keep], cw[keep][-1])
+                cc = np.append(cc[keep], cc[keep][-1])
+            elif shift > 0.5:
+                add = cuv[-1] + np.arange(1.0, shift + 1e-9, 1.0)[:, None] * tng
+                cuv = np.vstack([cuv, add])
+                cw = np.append(cw, np.full(len(add), cw[-1]))
+                cc = np.append(cc, np.full(len(add), cc[-1]))
+            out = [cuv, cw, cc] if end else [cuv[::-1], cw[::-1], cc[::-1]]
+        return out[0], out[1], out[2]
 
     correct = __call__
 

@@ -129,3 +129,40 @@ def test_shipped_weights_correct_rendered_dlo(seed, width):
     uv, w, conf = corr(img, shifted, np.full(len(shifted), width))
     assert _mean_dist(uv, curve) < 1.5
     assert conf.max() > 0.5
+
+
+def test_extract_crops_rows_are_the_centre_rows_of_the_square_crop():
+    img, curve = _scene(textured=True)
+    pts = curve[[100, 200, 300]]
+    tg = polyline_tangents(curve)[[100, 200, 300]]
+    win = np.array([40.0, 56.0, 70.0])
+    square = extract_crops(img, pts, tg, win, crop_size=48)
+    narrow = extract_crops(img, pts, tg, win, crop_size=48, rows=24)
+    assert narrow.shape == (3, 24, 48, 3)
+    diff = np.abs(narrow.astype(int) - square[:, 12:36].astype(int))
+    assert diff.max() <= 1  # the same samples (interpolation rounding aside)
+
+
+@pytest.mark.parametrize("overshoot", [10.0, -8.0])
+def test_ends_are_located_where_the_dlo_stops(overshoot):
+    """A centreline running 10 px past the DLO's tip (or stopping 8 px short of it) ends, after
+    correction, where the DLO's round cap ends: the tip minus half a width."""
+    size, width = 200, 7.0
+    x = np.linspace(30.0, 150.0, 241)
+    curve = np.stack([x, 90 + 0.004 * (x - 30) ** 2], 1)  # gently bent, ~straight at the tip
+    yy, xx = np.mgrid[0:size, 0:size]
+    dist, _ = cKDTree(curve).query(np.stack([xx.ravel(), yy.ravel()], 1))
+    a = np.clip(width / 2 + 0.5 - dist, 0, 1).reshape(size, size)
+    img = (225 * (1 - a) + 50 * a)[..., None].repeat(3, 2).clip(0, 255).astype(np.uint8)
+    end = curve[-1]
+    t_end = (curve[-1] - curve[-3]) / np.linalg.norm(curve[-1] - curve[-3])
+    if overshoot > 0:
+        line = np.vstack([curve, end + np.arange(1, overshoot + 1)[:, None] * t_end])
+    else:
+        line = curve[curve[:, 0] <= end[0] + overshoot]
+    corr = CnnCorrector(OracleNet(), extend_max_px=0)
+    uv, _, _ = corr(img, line, np.full(len(line), 7.0))
+    assert np.linalg.norm(uv[-1] - end) <= 1.5, (uv[-1], end)
+    off = CnnCorrector(OracleNet(), extend_max_px=0, locate_ends=False)
+    uv_off, _, _ = off(img, line, np.full(len(line), 7.0))
+    assert np.linalg.norm(uv_off[-1] - end) > 4.0  # without it the end stays where it was

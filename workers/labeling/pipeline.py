@@ -73,24 +73,49 @@ def instance_centreline_px(
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Project an instance, split where it leaves the view, spline-smooth each run in 2D.
 
-    Returns per run (centreline (M, 2) px, width (M,) px = fx*diameter/depth, depth (M,) m)."""
+    Returns per run (centreline (M, 2) px, width (M,) px, depth (M,) m). The width is the DLO's
+    silhouette: the distance between the projections of its two border lines, +-diameter/2
+    perpendicular to its direction and to the viewing ray (as the 3D tube masks draw it; off
+    the optical axis this is wider than fx * diameter / depth)."""
     C = np.asarray(inst.centreline_robot, dtype=np.float64).reshape(-1, 3)
     Pc = camera_points(C, T_robot_camera)
     uv, z = project_camera_points(Pc, intr)
     ok = in_view_mask(Pc, intr, margin_px=_mask_margin(intr))
+    width = _silhouette_width_px(Pc, inst.diameter_m, intr)
     out = []
     for run in runs_from_mask(ok):
         if len(run) < 2:
             continue
-        u_r, z_r = uv[run], z[run]
+        u_r, z_r, w_r = uv[run], z[run], width[run]
         keep = np.concatenate([[True], np.linalg.norm(np.diff(u_r, axis=0), axis=1) > 1e-9])
-        u_r, z_r = u_r[keep], z_r[keep]
+        u_r, z_r, w_r = u_r[keep], z_r[keep], w_r[keep]
         if len(u_r) < 2:
             continue
         dense, par = smooth_polyline(u_r, spacing_px=spacing_px, return_param=True)
-        zi = np.interp(par, np.arange(len(z_r), dtype=np.float64), z_r)
-        out.append((dense, intr.fx * inst.diameter_m / zi, zi))
+        knots = np.arange(len(z_r), dtype=np.float64)
+        zi = np.interp(par, knots, z_r)
+        wi = np.interp(par, knots, w_r)
+        out.append((dense, wi, zi))
     return out
+
+
+def _silhouette_width_px(Pc: np.ndarray, diameter_m: float, intr: Intrinsics) -> np.ndarray:
+    """(N, 3) camera-frame centreline -> (N,) projected width (px) of a tube of `diameter_m`;
+    fx * diameter / depth where the border direction is degenerate."""
+    z = Pc[:, 2]
+    naive = intr.fx * diameter_m / np.maximum(z, 1e-9)
+    if len(Pc) < 2:
+        return naive
+    n = np.cross(np.gradient(Pc, axis=0), Pc)
+    nn = np.linalg.norm(n, axis=1, keepdims=True)
+    good = (nn[:, 0] > 1e-12) & (z > 1e-6)
+    n = n / np.maximum(nn, 1e-12)
+    r = 0.5 * diameter_m
+    a, _ = project_camera_points(Pc + r * n, intr)
+    b, _ = project_camera_points(Pc - r * n, intr)
+    w = np.linalg.norm(a - b, axis=1)
+    good &= np.isfinite(w) & (w > 0) & (w < 4 * naive)
+    return np.where(good, w, naive)
 
 
 def _smooth_3d(C: np.ndarray, T_robot_camera: np.ndarray, intr: Intrinsics) -> np.ndarray:

@@ -47,11 +47,11 @@ def bench_label_job(
             from workers.labeling.correction import load_default_corrector
 
             runtime.cache["corrector"] = load_default_corrector(**corrector_options)
-        for correction, refine, refine_views in (
-            ("none", False, 0),
-            ("cnn", False, 0),
-            ("cnn", True, 0),
-            ("cnn", True, 8),
+        for correction, refine, refine_views, polish in (
+            ("none", False, 0, False),
+            ("cnn", False, 0, False),
+            ("cnn", True, 8, False),
+            ("cnn", True, 8, True),
         ):
             with runtime.session_factory.begin() as s:
                 job = Job(
@@ -63,6 +63,7 @@ def bench_label_job(
                         "correction": correction,
                         "refine": refine,
                         "refine_views": refine_views,
+                        "polish": polish,
                         "image_ids": None,
                     },
                 )
@@ -74,6 +75,7 @@ def bench_label_job(
                 job = s.get(Job, jid)
                 iou = _job_iou(s, pid, scene)
                 key = correction + (f"+refine(views={refine_views or 'all'})" if refine else "")
+                key += "+polish" if polish else ""
                 out[key] = {
                     "status": job.status,
                     "images_per_s": job.result.get("images_per_s"),

@@ -31,6 +31,11 @@ class LabelJobParams(BaseModel):
         description="with refinement, run the CNN on at most this many views spread over the "
         "recording (0: all); every view's masks come from the refined geometry",
     )
+    polish: bool = Field(
+        default=True,
+        description="with refinement, correct every view once more by the CNN from the refined "
+        "geometry and draw its masks from that (false: the refined 3D tube masks)",
+    )
 
 
 class EvaluateJobParams(BaseModel):

@@ -149,9 +149,16 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
             if len(res.per_view_rms_px)
             else None,
         }
+        # Polish: one more CNN pass in every posed view from the refined geometry (within a
+        # pixel or two of the DLO now); off, the masks are the refined 3D tubes.
+        polish = bool(ctx.params.get("polish", True))
         for k, (image, intr, _) in enumerate(views):
-            per_image[image.id] = refined_view_masks(res, k, intr) + per_image.get(image.id, [])
+            pixels = decode_rgb(read_bytes(images_dir, image.storage_key)) if polish else None
+            per_image[image.id] = refined_view_masks(
+                res, k, intr, image=pixels, correct=corrector if polish else None
+            ) + per_image.get(image.id, [])
             ctx.progress(0.85 + 0.14 * (k + 1) / len(views), f"masks {k + 1}/{len(views)}")
+        refine_info["polished"] = polish
     rows: list[dict[str, Any]] = []
     for image_id, masks in per_image.items():
         for m in masks:

@@ -13,7 +13,7 @@ from workers.labeling.masks import mask_iou
 from workers.labeling.pipeline import Instance3D
 from workers.labeling.projection import camera_points, in_view_mask, project_camera_points
 from workers.labeling.spline import resample_polyline
-from workers.labeling.views import ViewData, label_views
+from workers.labeling.views import ViewData, label_views, refined_view_masks
 
 FAIL_MODES = ("shift", "garbage", "low")
 
@@ -165,9 +165,9 @@ def bench_multiview(
         calib_error=(0.8, 0.004),
         perturb_hand_eye=True,
     )
-    rows = {"spline": [], "per_view": [], "refined": []}
+    rows = {"spline": [], "per_view": [], "refined": [], "polished": []}
     failed_rows = {"per_view": [], "refined": []}
-    secs_pv = secs_ref = 0.0
+    secs_pv = secs_ref = secs_pol = 0.0
     n_img = 0
     refine_ms = []
     for s in seeds:
@@ -183,14 +183,24 @@ def bench_multiview(
         from workers.labeling.views import label_views_with_refinement
 
         rf, res = label_views_with_refinement(
-            views, insts, correct=corr, refine=True, table_z=sc.table_z
+            views, insts, correct=corr, refine=True, polish=False, table_z=sc.table_z
         )
         secs_ref += time.perf_counter() - t0
+        # polish: one more CNN pass per view from the refined geometry (what the label job does)
+        t0 = time.perf_counter()
+        pol = [
+            refined_view_masks(res, k, v.intr, image=v.image, correct=corr)
+            if res is not None
+            else rf[k]
+            for k, v in enumerate(views)
+        ]
+        secs_pol += time.perf_counter() - t0
         n_img += len(views)
         refine_ms.append(res.stats.get("refine_ms", float("nan")) if res else float("nan"))
         a, b = view_ious(sc, pv), view_ious(sc, rf)
         rows["per_view"] += a
         rows["refined"] += b
+        rows["polished"] += view_ious(sc, pol)
         if cnn is None:
             failed_rows["per_view"] += [a[i] for i in fail]
             failed_rows["refined"] += [b[i] for i in fail]
@@ -199,15 +209,20 @@ def bench_multiview(
         "iou_spline_only": _mean(rows["spline"]),
         "iou_cnn_per_view": _mean(rows["per_view"]),
         "iou_cnn_refined": _mean(rows["refined"]),
+        "iou_cnn_refined_polished": _mean(rows["polished"]),
         "images_per_s_cnn_refined": n_img / secs_ref,
+        "images_per_s_cnn_refined_polished": n_img / (secs_ref + secs_pol),
         "images_per_s_cnn_per_view": n_img / secs_pv,
         "refine_ms_per_scene": float(np.nanmean(refine_ms)),
         "seeds": list(seeds),
         "n_views": n_views,
         "image_size": [960, 540],
         "n_dlos": 3,
-        "perturbation": {"operator_error_m": 0.003, "calib_error": [0.8, 0.004],
-                         "hand_eye_perturbed": True},
+        "perturbation": {
+            "operator_error_m": 0.003,
+            "calib_error": [0.8, 0.004],
+            "hand_eye_perturbed": True,
+        },
     }
     if cnn is None:
         out["iou_failed_views_per_view"] = _mean(failed_rows["per_view"])

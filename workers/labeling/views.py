@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from workers.labeling.geometry import Intrinsics, as_transform
+from workers.labeling.masks import mask_iou
 from workers.labeling.multiview import RefineResult, refine_instances
 from workers.labeling.pipeline import (
     Annotation2D,
@@ -111,9 +112,26 @@ def correct_and_refine(
     return res
 
 
-def refined_view_masks(res: RefineResult, k: int, intr: Intrinsics) -> list[LabelMask]:
-    """Pass 2 for view k: tube masks of the refined instances seen from the refined pose, scored
-    by how well the view's corrected centrelines agree with the refined geometry."""
+def refined_view_masks(
+    res: RefineResult,
+    k: int,
+    intr: Intrinsics,
+    *,
+    image: np.ndarray | None = None,
+    correct: Corrector | None = None,
+    min_agreement: float = 0.6,
+) -> list[LabelMask]:
+    """Pass 2 for view k: masks of the refined instances seen from the refined pose, scored by
+    how well the view's corrected centrelines agree with the refined geometry.
+
+    Without `image`/`correct`: the 3D tube masks of the refined geometry. With both (polish):
+    the refined projection is corrected once more by the CNN in this view, now that it starts
+    within a pixel or two of the DLO (sub-pixel centreline, ends located in the image), and the
+    mask is drawn from that; the score also carries the CNN's confidence. A view the
+    refinement left out as an outlier, and any instance whose polished mask disagrees with the
+    refined tube (IoU < min_agreement: the CNN failed here), keep the refined tube mask."""
+    rms = res.per_view_rms_px[k]
+    score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
     masks = label_image(
         image_shape=intr.shape,
         intr=intr,
@@ -121,11 +139,34 @@ def refined_view_masks(res: RefineResult, k: int, intr: Intrinsics) -> list[Labe
         instances=res.instances,
         annotations=[],
     )
-    rms = res.per_view_rms_px[k]
-    score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
     for m in masks:
         m.score = score
-    return masks
+    # an outlier: a view with observations that the refinement left out (views the CNN did
+    # not look at have no residual and are polished like the others)
+    outlier = not bool(res.view_used[k]) and bool(np.isfinite(rms))
+    if image is None or correct is None or outlier or res.fallback is not None:
+        return masks
+    polished = {
+        m.source_id: m
+        for m in label_image(
+            image_shape=intr.shape,
+            intr=intr,
+            T_robot_camera=res.T_robot_camera[k],
+            instances=res.instances,
+            annotations=[],
+            image=image,
+            correct=correct,
+        )
+    }
+    out = []
+    for m in masks:
+        p = polished.get(m.source_id)
+        if p is not None and mask_iou(p.mask, m.mask) >= min_agreement:
+            p.score = score * p.score
+            out.append(p)
+        else:
+            out.append(m)
+    return out
 
 
 def label_views_with_refinement(
@@ -136,9 +177,11 @@ def label_views_with_refinement(
     refine: bool = True,
     annotations_per_view: Sequence[Sequence[Annotation2D]] | None = None,
     rounds: int = 2,
+    polish: bool = True,
     **refine_options,
 ) -> tuple[list[list[LabelMask]], RefineResult | None]:
-    """label_views, also returning the RefineResult (None when nothing was refined)."""
+    """label_views, also returning the RefineResult (None when nothing was refined); polish:
+    views with an image get a last CNN pass from the refined geometry (`refined_view_masks`)."""
     _check(views, annotations_per_view)
     anns = annotations_per_view or [[] for _ in views]
     insts = list(instances)
@@ -162,7 +205,13 @@ def label_views_with_refinement(
     res = correct_and_refine(lazy, insts, correct, rounds=rounds, **refine_options)
     out = []
     for k, (v, a) in enumerate(zip(views, anns, strict=True)):
-        masks = refined_view_masks(res, k, v.intr)
+        masks = refined_view_masks(
+            res,
+            k,
+            v.intr,
+            image=v.image if polish else None,
+            correct=correct if polish else None,
+        )
         if a:
             masks += label_image(
                 image_shape=v.intr.shape,
@@ -184,11 +233,13 @@ def label_views(
     correct: Corrector | None = None,
     refine: bool = True,
     annotations_per_view: Sequence[Sequence[Annotation2D]] | None = None,
+    polish: bool = True,
     **refine_options,
 ) -> list[list[LabelMask]]:
     """Masks of every view: pass 1 projects + corrects each instance per view, the instances
     and a common camera correction are refined across views (multiview.refine_instances), and
-    pass 2 draws the 3D tube masks of the refined instances with the refined poses.
+    pass 2 draws the masks of the refined instances with the refined poses (polish=True: after a
+    last CNN pass in each view with an image; False: the 3D tube masks).
 
     With refine=False (or correct=None) it is exactly per-view label_image(..., correct=correct).
     Views without an image take part in pass 2 only. Returns per view a list of LabelMask."""
@@ -198,5 +249,6 @@ def label_views(
         correct=correct,
         refine=refine,
         annotations_per_view=annotations_per_view,
+        polish=polish,
         **refine_options,
     )[0]

@@ -134,3 +134,26 @@ def test_second_round_keeps_or_improves(noisy):
     # the second round starts from the refined geometry: its views fit sub-pixel already
     good = [i for i in range(sc.n_views) if i not in FAIL]
     assert np.nanmedian(res.per_view_rms_px_before[good]) < 1.5
+
+
+def test_polish_corrects_good_views_and_keeps_tubes_where_the_corrector_failed(noisy):
+    from workers.labeling.views import refined_view_masks
+
+    sc, views, insts, corr = noisy
+    _, res = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=1)
+    tubes = [refined_view_masks(res, k, v.intr) for k, v in enumerate(views)]
+    polished = [
+        refined_view_masks(res, k, v.intr, image=v.image, correct=corr)
+        for k, v in enumerate(views)
+    ]
+    good = [k for k in range(len(views)) if k not in FAIL]
+    t_good = _mean([view_ious(sc, tubes)[k] for k in good])
+    p_good = _mean([view_ious(sc, polished)[k] for k in good])
+    assert p_good >= t_good + 0.005, (t_good, p_good)  # the oracle's true lines beat the tubes
+    # the 12 px 'shift' view is a rejected outlier: its masks stay the refined tubes
+    assert not res.view_used[FAIL[0]]
+    for a, b in zip(tubes[FAIL[0]], polished[FAIL[0]], strict=True):
+        assert np.array_equal(a.mask, b.mask)
+    # 'garbage' views (smooth offsets of up to ~15 px at confidence 0.9) do no harm overall
+    bad = [view_ious(sc, polished)[k] for k in FAIL]
+    assert _mean(bad) >= _mean([view_ious(sc, tubes)[k] for k in FAIL]) - 0.05

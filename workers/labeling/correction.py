@@ -245,8 +245,7 @@ class CnnCorrector:
         self.flip_tta = flip_tta
         self.colour_tol = colour_tol
         self.locate_ends = locate_ends
-        self._pyr_cache: tuple[Any, list[np.ndarray]] | None = None
-        self._blur_cache: tuple[Any, np.ndarray] | None = None
+        self._image_cache: dict[str, tuple[Any, Any]] = {}
         self.end_contrast = end_contrast
 
     # -- network on a set of points ------------------------------------------------------
@@ -290,32 +289,30 @@ class CnnCorrector:
         h = (cfg.crop_size - 1) / 2.0
         return (col - h) * win / cfg.crop_size, conf
 
+    def _per_image(self, key: str, image: np.ndarray, make: Callable[[], Any], ok=None) -> Any:
+        """`make()` for this image array, reused while the same array comes back (every DLO
+        of one image); `ok(value)` may reject a cached value."""
+        cached = self._image_cache.get(key)
+        if cached is not None and cached[0]() is image and (ok is None or ok(cached[1])):
+            return cached[1]
+        value = make()
+        try:
+            self._image_cache[key] = (weakref.ref(image), value)
+        except TypeError:  # not weak-referenceable (a view of a foreign buffer): no cache
+            self._image_cache.pop(key, None)
+        return value
+
     def _pyr(self, image: np.ndarray, width_px: np.ndarray) -> list[np.ndarray]:
-        """The image pyramid the crops sample; reused while the same image array comes back
-        (every DLO of one image)."""
+        """The image pyramid the crops sample (enough levels for the widest window)."""
         wmax = float(self.config.window_px(float(np.max(width_px))))
         n_lev = int(np.ceil(np.log2(max(wmax / self.config.crop_size / 1.5, 1.0)))) + 1
-        cached = self._pyr_cache
-        if cached is not None and cached[0]() is image and len(cached[1]) >= n_lev:
-            return cached[1]
-        pyr = _pyramid(image, n_lev)
-        try:
-            self._pyr_cache = (weakref.ref(image), pyr)
-        except TypeError:  # not weak-referenceable (a view of a foreign buffer): no cache
-            self._pyr_cache = None
-        return pyr
+        return self._per_image(
+            "pyramid", image, lambda: _pyramid(image, n_lev), ok=lambda p: len(p) >= n_lev
+        )
 
     def _blur(self, image: np.ndarray) -> np.ndarray:
-        """`_blurred(image)`, reused while the same image array comes back."""
-        cached = self._blur_cache
-        if cached is not None and cached[0]() is image:
-            return cached[1]
-        out = _blurred(image)
-        try:
-            self._blur_cache = (weakref.ref(image), out)
-        except TypeError:
-            self._blur_cache = None
-        return out
+        """`_blurred(image)`, per image."""
+        return self._per_image("blur", image, lambda: _blurred(image))
 
     # -- one correction pass -------------------------------------------------------------
     def _pass(self, image, pyr, uv, w, step_factor):

@@ -186,6 +186,13 @@ class _Views:
             self.curves.append(cv)
         self.n = len(observations)
 
+    def only(self, used: np.ndarray) -> _Views:
+        """The same views with the curves of views not `used` removed."""
+        out = _Views.__new__(_Views)
+        out.n, out.R_cr, out.t_cr, out.intr = self.n, self.R_cr, self.t_cr, self.intr
+        out.curves = [c if used[vi] else {} for vi, c in enumerate(self.curves)]
+        return out
+
 
 def _project_with_grad(Pc: np.ndarray, intr: Intrinsics):
     """(N, 3) camera m -> uv (N, 2), d(uv)/d(Pc) (N, 2, 3) by forward differences, visible (N,)."""
@@ -267,10 +274,7 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
                    end_gate_px=25.0, end_weight=20.0):
     """Joint IRLS of the per-instance smooth offset fields (robot frame, m) and, optionally, the
     camera correction D -> ({iid: (S, 3) m}, R_D, t_D)."""
-    sub_views = _Views.__new__(_Views)
-    sub_views.n = views.n
-    sub_views.R_cr, sub_views.t_cr, sub_views.intr = views.R_cr, views.t_cr, views.intr
-    sub_views.curves = [c if view_used[vi] else {} for vi, c in enumerate(views.curves)]
+    sub_views = views.only(view_used)
     keys = list(rig)
     Wis, priors, col0, nns = {}, [], {}, {}
     n_par = 0
@@ -303,6 +307,13 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
     Pfull = sparse.block_diag(priors).tocsc()
     off = np.zeros(n_par)
     R_D0, t_D0 = R_D, t_D
+    # the camera prior is on the whole correction D (zero = the calibration as believed), not on
+    # its change from the rigid fit: with a converging trajectory, moving every camera along its
+    # axis and scaling the scene look alike in the images, and a prior on the change alone lets
+    # the rigid fit's D (pushed by the operator's touch errors) stay and scale the DLOs
+    anchor = np.zeros(n_par)
+    if estimate_camera:
+        anchor[n_off:] = np.concatenate([_rotvec(R_D0), t_D0])
 
     def _O(k, o):
         c, nn = col0[k], nns[k]
@@ -378,7 +389,7 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
             A = sparse.hstack([A, sparse.csr_matrix(np.concatenate(camJ))])
         A = A.tocsr()
         Hm = (A.T @ A.multiply(w[:, None]) + Pfull).tocsc()
-        bm = A.T @ (w * r) + Pfull @ off
+        bm = A.T @ (w * r) + Pfull @ (off + anchor)
         d = spsolve(Hm, -bm)
         if not np.all(np.isfinite(d)):
             break
@@ -394,6 +405,58 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
         norm = np.linalg.norm(ok_, axis=1, keepdims=True)
         out[k] = ok_ * np.minimum(1.0, max_offset_m / np.maximum(norm, 1e-12))
     return out, R_D, t_D
+
+
+def _fit_rigid(views, sub, insts, centre, R_G, t_G, R_D, t_D, *, scales, prior, n_par,
+               estimate_camera, gate_px, min_matches, table_z, table_sigma_m):
+    """IRLS Gauss-Newton of the rigid corrections G (robot frame, about `centre`) and D (camera
+    frame) over the robust point-to-curve residuals, one iteration per Cauchy scale in
+    `scales`; the prior is on the whole corrections (zero = the calibration as believed)."""
+    for sc in scales:
+        cur = {k: (v - centre) @ R_G.T + centre + t_G for k, v in sub.items()}
+        res = _residuals(views, cur, R_D, t_D, gate_px)
+        if sum(len(x[3]) for x in res) < min_matches:
+            break
+        H = np.diag(prior.copy())
+        th = np.concatenate([_rotvec(R_G), t_G, _rotvec(R_D), t_D])[:n_par]
+        b = prior * th
+        for vi, iid, idx, r, g, y in res:
+            Rcr = views.R_cr[vi]
+            a = (sub[iid][idx] - centre) @ R_G.T  # rotated offset from the centre
+            M = R_D @ Rcr  # dx_cam / dX_robot
+            gM = g @ M  # (n, 3) dr/dX
+            Jg_w = -np.einsum("nj,njk->nk", gM, _skew(a))  # dr/d omega_G
+            cols = [Jg_w, gM]
+            if estimate_camera:
+                bvec = y @ R_D.T
+                cols += [-np.einsum("nj,njk->nk", g, _skew(bvec)), g]
+            J = np.concatenate(cols, 1)
+            w = _cauchy(r, sc)
+            H += J.T @ (J * w[:, None])
+            b += J.T @ (w * r)
+        if table_z is not None:
+            for inst in insts:
+                a = (sub[inst.id] - centre) @ R_G.T
+                dz = cur[inst.id][:, 2] - (table_z + inst.diameter_m / 2.0)
+                J = np.zeros((len(a), n_par))
+                J[:, 0:3] = -_skew(a)[:, 2, :]
+                J[:, 5] = 1.0
+                J /= table_sigma_m
+                w = _table_weight(dz, table_sigma_m)
+                H += J.T @ (J * w[:, None])
+                b += J.T @ (w * dz / table_sigma_m)
+        try:
+            d = -np.linalg.solve(H, b)
+        except np.linalg.LinAlgError:
+            break
+        R_G = rotvec_to_matrix(d[0:3]) @ R_G
+        t_G = t_G + d[3:6]
+        if estimate_camera:
+            R_D = rotvec_to_matrix(d[6:9]) @ R_D
+            t_D = t_D + d[9:12]
+        if np.linalg.norm(d) < 1e-7:
+            break
+    return R_G, t_G, R_D, t_D
 
 
 def refine_instances(
@@ -477,50 +540,33 @@ def refine_instances(
     n0 = sum(len(x[3]) for x in res0)
     if n0 < min_matches:
         return _unchanged(f"too few matches ({n0} < {min_matches})", rms_before)
-    for sc in scales:
+    fit = dict(insts=insts, centre=centre, prior=prior, n_par=n_par,
+               estimate_camera=estimate_camera, gate_px=gate_px, min_matches=min_matches,
+               table_z=table_z, table_sigma_m=table_sigma_m)
+    R_G, t_G, R_D, t_D = _fit_rigid(views, sub, R_G=R_G, t_G=t_G, R_D=R_D, t_D=t_D,
+                                    scales=scales, **fit)
+
+    def _agreeing(R_G, t_G, R_D, t_D) -> np.ndarray:
+        """(V,) bool: views whose median residual after the rigid fit is not far above the
+        others' (a failed correction stays far off)."""
         cur = {k: (v - centre) @ R_G.T + centre + t_G for k, v in sub.items()}
-        res = _residuals(views, cur, R_D, t_D, gate_px)
-        if sum(len(x[3]) for x in res) < min_matches:
-            break
-        H = np.diag(prior.copy())
-        th = np.concatenate([_rotvec(R_G), t_G, _rotvec(R_D), t_D])[:n_par]
-        b = prior * th
-        for vi, iid, idx, r, g, y in res:
-            Rcr = views.R_cr[vi]
-            a = (sub[iid][idx] - centre) @ R_G.T  # rotated offset from the centre
-            M = R_D @ Rcr  # dx_cam / dX_robot
-            gM = g @ M  # (n, 3) dr/dX
-            Jg_w = -np.einsum("nj,njk->nk", gM, _skew(a))  # dr/d omega_G
-            cols = [Jg_w, gM]
-            if estimate_camera:
-                bvec = y @ R_D.T
-                cols += [-np.einsum("nj,njk->nk", g, _skew(bvec)), g]
-            J = np.concatenate(cols, 1)
-            w = _cauchy(r, sc)
-            H += J.T @ (J * w[:, None])
-            b += J.T @ (w * r)
-        if table_z is not None:
-            for inst in insts:
-                a = (sub[inst.id] - centre) @ R_G.T
-                dz = cur[inst.id][:, 2] - (table_z + inst.diameter_m / 2.0)
-                J = np.zeros((len(a), n_par))
-                J[:, 0:3] = -_skew(a)[:, 2, :]
-                J[:, 5] = 1.0
-                J /= table_sigma_m
-                w = _table_weight(dz, table_sigma_m)
-                H += J.T @ (J * w[:, None])
-                b += J.T @ (w * dz / table_sigma_m)
-        try:
-            d = -np.linalg.solve(H, b)
-        except np.linalg.LinAlgError:
-            break
-        R_G = rotvec_to_matrix(d[0:3]) @ R_G
-        t_G = t_G + d[3:6]
-        if estimate_camera:
-            R_D = rotvec_to_matrix(d[6:9]) @ R_D
-            t_D = t_D + d[9:12]
-        if np.linalg.norm(d) < 1e-7:
-            break
+        res = _residuals(views, cur, R_D, t_D, gate_px, grad=False)
+        med = np.full(V, np.nan)
+        for vi in range(V):
+            r = np.concatenate([x[3] for x in res if x[0] == vi] or [np.zeros(0)])
+            if r.size >= 10:
+                med[vi] = np.median(np.abs(r))
+        gmed = np.nanmedian(med) if np.any(np.isfinite(med)) else np.nan
+        return np.isfinite(med) & (med <= max(view_outlier_factor * gmed, 2.0 * scale_px))
+
+    view_used = _agreeing(R_G, t_G, R_D, t_D)
+    if not view_used.all() and view_used.sum() >= 2:
+        # refit on the agreeing views only: failed views pull coherently (all their DLOs
+        # mislocked the same way), enough to bias D along the scene-scale ambiguity
+        R_G, t_G, R_D, t_D = _fit_rigid(
+            views.only(view_used), sub, R_G=R_G, t_G=t_G, R_D=R_D, t_D=t_D,
+            scales=[scale_px] * max(rigid_iterations // 2, 1), **fit)
+        view_used = _agreeing(R_G, t_G, R_D, t_D)
     if (rotation_angle_deg(R_G) > max_rotation_deg or rotation_angle_deg(R_D) > max_rotation_deg
             or np.linalg.norm(t_G) > max_translation_m or np.linalg.norm(t_D) > max_translation_m):
         return _unchanged("rigid correction beyond the allowed bounds", rms_before)
@@ -528,16 +574,6 @@ def refine_instances(
     T_G = make_transform(R_G, centre - R_G @ centre + t_G)
     T_D = make_transform(R_D, t_D)
     rig = {k: transform_points(T_G, v) for k, v in base.items()}
-
-    # which views agree (failed corrections stay far off after the rigid fit)
-    res = _residuals(views, rig, R_D, t_D, gate_px, grad=False)
-    med = np.full(V, np.nan)
-    for vi in range(V):
-        r = np.concatenate([x[3] for x in res if x[0] == vi] or [np.zeros(0)])
-        if r.size >= 10:
-            med[vi] = np.median(np.abs(r))
-    gmed = np.nanmedian(med) if np.any(np.isfinite(med)) else np.nan
-    view_used = np.isfinite(med) & (med <= max(view_outlier_factor * gmed, 2.0 * scale_px))
 
     # ---------------------------------------------------------------- (b) per-point offsets
     offsets = {k: np.zeros_like(v) for k, v in rig.items()}

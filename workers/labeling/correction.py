@@ -9,6 +9,7 @@ their position), iterate, smooth + resample, and extend both ends while the netw
 
 from __future__ import annotations
 
+import warnings
 import weakref
 from collections.abc import Callable
 from typing import Any
@@ -30,6 +31,7 @@ from models.corrector import (
 __all__ = [
     "CnnCorrector",
     "extract_crops",
+    "snap_to_edges",
     "load_default_corrector",
     "correct_clicks",
     "resample_polyline",
@@ -124,6 +126,117 @@ def _sample_colours(blurred: np.ndarray, pts: np.ndarray) -> np.ndarray:
 def _blurred(image: np.ndarray) -> np.ndarray:
     """float32 3x3 box mean of an image, for colour sampling."""
     return cv2.blur(image, (3, 3)).astype(np.float32)
+
+
+def _local_median(x: np.ndarray, ok: np.ndarray, r: int) -> np.ndarray:
+    """(N,) median of the `ok` values of x within +-r samples of each sample (0 where none)."""
+    pad = np.pad(np.where(ok, x, np.nan), r, constant_values=np.nan)
+    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * r + 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows: no neighbours
+        return np.nan_to_num(np.nanmedian(win, axis=1))
+
+
+def snap_to_edges(
+    image_f32: np.ndarray,
+    uv: np.ndarray,
+    w: np.ndarray,
+    *,
+    step_px: float = 1.0,
+    search: float = 0.2,
+    width_tol: float = 0.12,
+    shift_tol: float = 0.1,
+    min_grad: float = 4.0,
+    smooth_factor: float = 0.25,
+    dt: float = 0.25,
+    fade_in_px: tuple[float, float] = (9.0, 14.0),
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel silhouette centring of a dense (~1 px) centreline already within ~0.1 width of
+    the DLO: across the DLO at every step_px, the colour-gradient peaks within search * w of
+    -w/2 and +w/2 are its two edges; where both are found, with opposite colour steps, a
+    separation within width_tol of w and a midpoint within shift_tol * w (+0.5 px), the point
+    moves to the midpoint (robust local median, smoothed over smooth_factor * w; elsewhere it
+    stays). The network sees every DLO 6 crop px wide, so past ~12 px it resolves the centre to
+    2 px or worse and follows the shading (an off-centre highlight, a dark limb); the silhouette
+    does not move with the lighting. Thin DLOs, whose two blurred edges and dark limbs bias the
+    gradient peaks, keep the network's position: the move fades in over widths fade_in_px.
+
+    image_f32: (H, W, 3) float32, lightly blurred. Returns (moved uv (K, 2), (K,) bool: moved)."""
+    K = len(uv)
+    moved = np.zeros(K, bool)
+    if K < 5:
+        return uv, moved
+    tg = _wide_tangents(uv, 3)
+    nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
+    si = np.unique(np.round(np.linspace(0, K - 1, max(int((K - 1) / step_px), 1) + 1)).astype(int))
+    ww = np.asarray(w, float)[si]
+    wm = float(np.median(ww))
+    half = 0.5 * wm + max(search * wm, 1.5) + 2 * dt
+    ts = np.arange(-half, half + 1e-9, dt)
+    along = np.array([-1.5, 0.0, 1.5])  # profiles averaged over 3 px along the DLO
+    p, n, t = uv[si], nrm[si], tg[si]
+    N, L = len(si), len(ts)
+    X = p[:, None, None, 0] + along[None, :, None] * t[:, None, None, 0] + ts * n[:, None, None, 0]
+    Y = p[:, None, None, 1] + along[None, :, None] * t[:, None, None, 1] + ts * n[:, None, None, 1]
+    prof = (
+        cv2.remap(
+            image_f32,
+            X.reshape(N * 3, L).astype(np.float32),
+            Y.reshape(N * 3, L).astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        .reshape(N, 3, L, -1)
+        .mean(1)
+    )
+    grad = np.zeros_like(prof)
+    grad[:, 1:-1] = (prof[:, 2:] - prof[:, :-2]) / (2 * dt)
+    gmag = np.linalg.norm(grad, axis=2)
+    r = np.maximum(search * ww, 1.5)[:, None]
+    rows = np.arange(N)
+
+    def _peak(centre: np.ndarray):
+        g = np.where(np.abs(ts[None, :] - centre[:, None]) <= r, gmag, -1.0)
+        j = np.clip(np.argmax(g, 1), 1, L - 2)
+        g0, g1, g2 = g[rows, j - 1], g[rows, j], g[rows, j + 1]
+        den = g0 - 2 * g1 + g2
+        sub = np.where(
+            (den < 0) & (g0 >= 0) & (g2 >= 0), 0.5 * (g0 - g2) / np.minimum(den, -1e-9), 0
+        )
+        return ts[j] + np.clip(sub, -0.5, 0.5) * dt, g1, grad[rows, j]
+
+    tl, gl, dl = _peak(-0.5 * ww)
+    tr, gr, dr = _peak(0.5 * ww)
+    mid, sep = 0.5 * (tl + tr), tr - tl
+    opposite = (dl * dr).sum(1) < -0.3 * np.linalg.norm(dl, axis=1) * np.linalg.norm(dr, axis=1)
+    ok = (gl >= min_grad) & (gr >= min_grad) & opposite
+    ok &= (np.abs(sep - ww) <= width_tol * ww + 1.0) & (np.abs(mid) <= shift_tol * ww + 0.5)
+    if ok.sum() < 3:
+        return uv, moved
+    # robust local median of the accepted midpoints (+-3 samples); outliers are dropped
+    ok &= np.abs(mid - _local_median(mid, ok, 3)) <= 0.1 * ww + 0.5
+    if ok.sum() < 3:
+        return uv, moved
+    arc = np.arange(K, dtype=float)
+    off = np.interp(arc, si[ok].astype(float), mid[ok])
+    gain = np.clip((ww - fade_in_px[0]) / max(fade_in_px[1] - fade_in_px[0], 1e-9), 0.0, 1.0)
+    okd = np.interp(arc, si.astype(float), ok.astype(float))
+    gd = np.interp(arc, si.astype(float), gain)
+    sig = max(smooth_factor * wm, 2.0)
+    rad = int(np.ceil(2.5 * sig))
+    k = np.exp(-0.5 * (np.arange(-rad, rad + 1) / sig) ** 2)
+    k /= k.sum()
+    num = np.convolve(np.pad(off * okd, rad, mode="edge"), k, "valid")
+    den = np.convolve(np.pad(okd, rad, mode="edge"), k, "valid")
+    # fades out over stretches without an edge pair (they keep the network's position)
+    off = np.where(den > 0.2, num / np.maximum(den, 1e-9), 0.0) * np.clip(den / 0.5, 0.0, 1.0) * gd
+    moved = den > 0.2
+    return uv + off[:, None] * nrm, moved
+
+
+def _edge_image(image: np.ndarray) -> np.ndarray:
+    """float32 lightly blurred image for `snap_to_edges` (sigma 0.7 px: noise, not the edges)."""
+    return cv2.GaussianBlur(image.astype(np.float32), (0, 0), 0.7)
 
 
 # ----------------------------------------------------------------------------- crops
@@ -221,6 +334,7 @@ class CnnCorrector:
         colour_tol: float = 30.0,
         locate_ends: bool = True,
         end_contrast: float = 25.0,
+        edge_snap: bool = True,
     ) -> None:
         """Wrap `net`; options are in units of the DLO width (factor) or px."""
         # Inference copy: BatchNorm folded into the convs, channels-last activations (1.5x on CPU).
@@ -247,6 +361,7 @@ class CnnCorrector:
         self.locate_ends = locate_ends
         self._image_cache: dict[str, tuple[Any, Any]] = {}
         self.end_contrast = end_contrast
+        self.edge_snap = edge_snap
 
     # -- network on a set of points ------------------------------------------------------
     @torch.inference_mode()
@@ -329,12 +444,7 @@ class CnnCorrector:
         ok = (conf >= self.min_confidence) & (np.abs(off) <= lim)
         # consistency with neighbours: robust local median of accepted offsets
         if ok.sum() >= 3:
-            idx = np.flatnonzero(ok)
-            med = np.empty(len(off))
-            r = 3
-            for i in range(len(off)):
-                j = idx[(idx >= i - r) & (idx <= i + r)]
-                med[i] = np.median(off[j]) if len(j) else 0.0
+            med = _local_median(off, ok, 3)
             tol = np.maximum(self.neighbour_tol_factor * ww, 1.5)
             ok &= np.abs(off - med) <= tol
         arc = np.arange(len(dense), dtype=float)
@@ -434,6 +544,9 @@ class CnnCorrector:
         uv, w, conf = smooth_resample(uv, w, step_px=1.0, sigma_px=1.0, conf=conf)
         if self.locate_ends:
             uv, w, conf = self._locate_ends(image, uv, w, conf)
+        if self.edge_snap:
+            edges = self._per_image("edges", image, lambda: _edge_image(image))
+            uv, _ = snap_to_edges(edges, uv, w)
         return uv, w, np.clip(conf, 0.0, 1.0)
 
     def _locate_ends(self, image, uv, w, conf):

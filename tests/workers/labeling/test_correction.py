@@ -1,5 +1,6 @@
 """Tests of the CNN centreline correction (oracle net geometry; shipped weights on a render)."""
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -13,6 +14,7 @@ from workers.labeling.correction import (
     extract_crops,
     load_default_corrector,
     polyline_tangents,
+    snap_to_edges,
 )
 from workers.synth import crops as C
 
@@ -166,3 +168,80 @@ def test_ends_are_located_where_the_dlo_stops(overshoot):
     off = CnnCorrector(OracleNet(), extend_max_px=0, locate_ends=False)
     uv_off, _, _ = off(img, line, np.full(len(line), 7.0))
     assert np.linalg.norm(uv_off[-1] - end) > 4.0  # without it the end stays where it was
+
+
+def _shaded_tube(width: float, size: int = 220, seed: int = 0):
+    """A DLO lit from one side: dark limb on the left, highlight right of centre, on a
+    background of another hue; (image uint8, true centreline (K, 2) px)."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 1, 600)
+    curve = np.stack([25 + 170 * t, 110 + 25 * np.sin(1.5 * t * np.pi)], 1)
+    yy, xx = np.mgrid[0:size, 0:size]
+    q = np.stack([xx.ravel(), yy.ravel()], 1).astype(float)
+    d, j = cKDTree(curve).query(q)
+    tg = polyline_tangents(curve)
+    nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
+    s = np.clip(((q - curve[j]) * nrm[j]).sum(1) / (width / 2), -1, 1)  # signed, across
+    nz = np.sqrt(1 - s**2)
+    lam = np.clip(0.6 * nz + 0.45 * s, 0, 1)
+    spec = 90 * np.exp(-(((s - 0.45) / 0.2) ** 2))
+    col = np.array([200.0, 70, 60])[None] * (0.25 + 0.75 * lam)[:, None] + spec[:, None]
+    a = np.clip(width / 2 + 0.5 - d, 0, 1)[:, None]
+    bg = np.array([90.0, 150, 100])[None]
+    img = (bg * (1 - a) + col * a).reshape(size, size, 3)
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    img += rng.normal(0, 2.0, img.shape).astype(np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8), curve
+
+
+def _signed_offset(uv, curve, margin=20):
+    tg = polyline_tangents(curve)
+    nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
+    _, j = cKDTree(curve).query(uv)
+    off = ((uv - curve[j]) * nrm[j]).sum(1)
+    return off[margin:-margin]
+
+
+def test_snap_to_edges_centres_a_thick_shaded_dlo_on_its_silhouette():
+    """A centreline 1.2 px off the centre of a 16 px DLO (where shading pulls a network) moves
+    to the midpoint between the two silhouette edges, within 0.25 px."""
+    width = 16.0
+    img, curve = _shaded_tube(width)
+    edges = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    start = _shift(curve, 1.2)
+    uv, moved = snap_to_edges(edges, start, np.full(len(start), width))
+    assert moved.mean() > 0.8
+    off = _signed_offset(uv, curve)
+    assert np.abs(off).mean() < 0.25, np.abs(off).mean()
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["thin", "far", "no edges"],
+)
+def test_snap_to_edges_leaves_what_it_cannot_trust(case):
+    """Thin DLOs (the network resolves them better), lines further off than the shift gate,
+    and images without a DLO keep the input position."""
+    width = 6.0 if case == "thin" else 16.0
+    img, curve = _shaded_tube(width)
+    if case == "no edges":
+        img = np.full_like(img, 120)
+    edges = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    start = _shift(curve, 4.0 if case == "far" else 1.0)
+    uv, _ = snap_to_edges(edges, start, np.full(len(start), width))
+    assert np.abs(uv - start).max() < 0.05
+
+
+def test_corrector_ends_with_the_silhouette_step():
+    """The corrector's last step is the silhouette centring: with a network that has no
+    opinion (flat scores: every point keeps its position), a line 1.2 px off a thick DLO ends
+    on its centre with edge_snap and stays off without it."""
+    width = 18.0
+    img, curve = _shaded_tube(width)
+    start = _shift(curve, 1.2)
+    kw = dict(extend_max_px=0, locate_ends=False)
+    ws = np.full(len(start), width)
+    plain, _, _ = CnnCorrector(OracleNet(flat=True), edge_snap=False, **kw)(img, start, ws)
+    snapped, _, _ = CnnCorrector(OracleNet(flat=True), **kw)(img, start, ws)
+    assert abs(np.abs(_signed_offset(plain, curve)).mean() - 1.2) < 0.2
+    assert np.abs(_signed_offset(snapped, curve)).mean() < 0.3

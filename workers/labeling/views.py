@@ -85,14 +85,16 @@ def correct_and_refine(
     progress: Callable[[float], None] | None = None,
     **refine_options,
 ) -> RefineResult:
-    """Correct every view with a loader, refine across views; repeat from the refined geometry.
+    """Correct every view with a loader, refine across views; repeat, correcting from the
+    refined geometry.
 
     Round 1 brings the projections within the corrector's capture range; later rounds correct
-    the re-projected, refined centrelines again (sub-pixel) and refine once more."""
+    the re-projected, refined centrelines again (sub-pixel) and refine once more, from the
+    calibration and instances as believed, so the priors never drift with the rounds."""
     if rounds < 1:
         raise ValueError("rounds: must be >= 1")
-    T = [np.asarray(v.T_robot_camera, float) for v in views]
-    insts = list(instances)
+    T0 = [np.asarray(v.T_robot_camera, float) for v in views]
+    T, insts = list(T0), list(instances)
     res: RefineResult | None = None
     for r in range(rounds):
         dets = []
@@ -103,9 +105,11 @@ def correct_and_refine(
                 dets.append(correct_views([ViewData(v.load(), v.intr, T[k])], insts, correct)[0])
             if progress is not None:
                 progress((r + (k + 1) / max(len(views), 1)) / rounds)
+        # every round refines from the calibration and the instances as believed (their priors
+        # stay where the operator put them); only the observations improve from round to round
         res = refine_instances(
-            [(T[k], v.intr, d) for k, (v, d) in enumerate(zip(views, dets, strict=True))],
-            insts,
+            [(T0[k], v.intr, d) for k, (v, d) in enumerate(zip(views, dets, strict=True))],
+            list(instances),
             **refine_options,
         )
         T, insts = list(res.T_robot_camera), list(res.instances)

@@ -128,12 +128,15 @@ def test_bad_inputs(noisy):
 
 def test_second_round_keeps_or_improves(noisy):
     sc, views, insts, corr = noisy
-    one, _ = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=1)
-    two, res = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=2)
+    one, r1 = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=1)
+    two, r2 = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=2)
     assert _mean(view_ious(sc, two)) >= _mean(view_ious(sc, one)) - 0.01
-    # the second round starts from the refined geometry: its views fit sub-pixel already
+    # the second round refines from the believed calibration again (same start, same priors),
+    # with observations corrected from the refined geometry: the good views fit as well or better
     good = [i for i in range(sc.n_views) if i not in FAIL]
-    assert np.nanmedian(res.per_view_rms_px_before[good]) < 1.5
+    assert np.nanmedian(r2.per_view_rms_px_before[good]) > 2.0  # it did start from the belief
+    assert np.nanmedian(r2.per_view_rms_px[good]) <= np.nanmedian(r1.per_view_rms_px[good]) + 0.05
+    assert np.nanmedian(r2.per_view_rms_px[good]) < 1.0
 
 
 def test_polish_corrects_good_views_and_keeps_tubes_where_the_corrector_failed(noisy):
@@ -143,8 +146,7 @@ def test_polish_corrects_good_views_and_keeps_tubes_where_the_corrector_failed(n
     _, res = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=1)
     tubes = [refined_view_masks(res, k, v.intr) for k, v in enumerate(views)]
     polished = [
-        refined_view_masks(res, k, v.intr, image=v.image, correct=corr)
-        for k, v in enumerate(views)
+        refined_view_masks(res, k, v.intr, image=v.image, correct=corr) for k, v in enumerate(views)
     ]
     good = [k for k in range(len(views)) if k not in FAIL]
     t_good = _mean([view_ious(sc, tubes)[k] for k in good])

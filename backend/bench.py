@@ -138,7 +138,13 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
     def multiview() -> dict[str, Any]:
         from workers.labeling.multiview_bench import bench_multiview
 
-        return bench_multiview()
+        # 70000-70004 is the bench's seed range; 71000-71004 a second unseen range, reported
+        # beside it (no parameter was chosen on it)
+        out = bench_multiview()
+        second = bench_multiview(seeds=(71000, 71001, 71002, 71003, 71004))
+        out["second_seed_range"] = {k: v for k, v in second.items() if k.startswith("iou")}
+        out["second_seed_range"]["seeds"] = second["seeds"]
+        return out
 
     def dynamics() -> dict[str, Any]:
         from workers.bench_dynamics import bench

@@ -137,6 +137,9 @@ def _local_median(x: np.ndarray, ok: np.ndarray, r: int) -> np.ndarray:
         return np.nan_to_num(np.nanmedian(win, axis=1))
 
 
+SNAP_FADE_PX = (9.0, 14.0)  # widths over which the silhouette centring fades in
+
+
 def snap_to_edges(
     image_f32: np.ndarray,
     uv: np.ndarray,
@@ -149,22 +152,23 @@ def snap_to_edges(
     min_grad: float = 4.0,
     smooth_factor: float = 0.25,
     dt: float = 0.25,
-    fade_in_px: tuple[float, float] = (9.0, 14.0),
+    fade_in_px: tuple[float, float] = SNAP_FADE_PX,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel silhouette centring of a dense (~1 px) centreline already within ~0.1 width of
     the DLO: across the DLO at every step_px, the colour-gradient peaks within search * w of
     -w/2 and +w/2 are its two edges; where both are found, with opposite colour steps, a
     separation within width_tol of w and a midpoint within shift_tol * w (+0.5 px), the point
     moves to the midpoint (robust local median, smoothed over smooth_factor * w; elsewhere it
-    stays). The network sees every DLO 6 crop px wide, so past ~12 px it resolves the centre to
-    2 px or worse and follows the shading (an off-centre highlight, a dark limb); the silhouette
-    does not move with the lighting. Thin DLOs, whose two blurred edges and dark limbs bias the
-    gradient peaks, keep the network's position: the move fades in over widths fade_in_px.
+    stays). The network sees every DLO 6 crop px wide, so past ~12 px one crop px is 2 image px
+    or more, and it follows the shading (an off-centre highlight, a dark limb) by up to ~1 px;
+    the silhouette does not move with the lighting. Thin DLOs, whose two blurred edges and dark
+    limbs bias the gradient peaks, keep the network's position: the move fades in over widths
+    fade_in_px.
 
     image_f32: (H, W, 3) float32, lightly blurred. Returns (moved uv (K, 2), (K,) bool: moved)."""
     K = len(uv)
     moved = np.zeros(K, bool)
-    if K < 5:
+    if K < 5 or float(np.max(w)) <= fade_in_px[0]:
         return uv, moved
     tg = _wide_tangents(uv, 3)
     nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
@@ -230,7 +234,7 @@ def snap_to_edges(
     den = np.convolve(np.pad(okd, rad, mode="edge"), k, "valid")
     # fades out over stretches without an edge pair (they keep the network's position)
     off = np.where(den > 0.2, num / np.maximum(den, 1e-9), 0.0) * np.clip(den / 0.5, 0.0, 1.0) * gd
-    moved = den > 0.2
+    moved = (den > 0.2) & (gd > 0)
     return uv + off[:, None] * nrm, moved
 
 
@@ -544,7 +548,7 @@ class CnnCorrector:
         uv, w, conf = smooth_resample(uv, w, step_px=1.0, sigma_px=1.0, conf=conf)
         if self.locate_ends:
             uv, w, conf = self._locate_ends(image, uv, w, conf)
-        if self.edge_snap:
+        if self.edge_snap and float(np.max(w)) > SNAP_FADE_PX[0]:
             edges = self._per_image("edges", image, lambda: _edge_image(image))
             uv, _ = snap_to_edges(edges, uv, w)
         return uv, w, np.clip(conf, 0.0, 1.0)

@@ -57,11 +57,8 @@ def make_data(
             + ([neg_frac] if neg_frac else [])
         ).encode()
     ).hexdigest()[:16]
-    if cache_dir is not None:
-        f = cache_dir / f"corrector_data_{key}.npz"
-        if f.is_file():
-            d = np.load(f)
-            return CropBatch(d["crops"], d["label"], d["width_crop"], d["source"], d["px_per_col"])
+    if cache_dir is not None and (cache_dir / f"corrector_data_{key}.npz").is_file():
+        return _load_batch(cache_dir / f"corrector_data_{key}.npz")
     rng = np.random.default_rng([seed, 1 if val else 0])
     parts = [procedural_crops(rng, n_proc, config=cfg, neg_frac=neg_frac)]
     if n_gnn > 0 and GNN_DIR.is_dir():
@@ -70,15 +67,7 @@ def make_data(
         parts.append(render_crops(rng, scenes, n_gnn, config=cfg, source_id=1))
     data = concat(parts)
     if cache_dir is not None:
-        cache_dir.mkdir(parents=True, exist_ok=True)
-        np.savez(
-            cache_dir / f"corrector_data_{key}.npz",
-            crops=data.crops,
-            label=data.label,
-            width_crop=data.width_crop,
-            source=data.source,
-            px_per_col=data.px_per_col,
-        )
+        _save_batch(cache_dir / f"corrector_data_{key}.npz", data)
     return data
 
 
@@ -93,24 +82,34 @@ def make_scene_data(
     ).hexdigest()[:16]
     f = None if cache_dir is None else cache_dir / f"corrector_scene_{key}.npz"
     if f is not None and f.is_file():
-        d = np.load(f)
-        return CropBatch(d["crops"], d["label"], d["width_crop"], d["source"], d["px_per_col"])
+        return _load_batch(f)
     from workers.synth.crops import scene_views
 
     views = scene_views([1000 * (seed + 1) + i for i in range(n_scenes)], n_views=2)
     rng = np.random.default_rng([seed, 7])
     data = render_crops(rng, views, n_crops, config=cfg, source_id=2)
     if f is not None:
-        f.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(
-            f,
-            crops=data.crops,
-            label=data.label,
-            width_crop=data.width_crop,
-            source=data.source,
-            px_per_col=data.px_per_col,
-        )
+        _save_batch(f, data)
     return data
+
+
+def _save_batch(path: Path, data: CropBatch) -> None:
+    """Cache a crop set as .npz (`_load_batch` reads it back)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(
+        path,
+        crops=data.crops,
+        label=data.label,
+        width_crop=data.width_crop,
+        source=data.source,
+        px_per_col=data.px_per_col,
+    )
+
+
+def _load_batch(path: Path) -> CropBatch:
+    """A crop set cached by `_save_batch`."""
+    d = np.load(path)
+    return CropBatch(d["crops"], d["label"], d["width_crop"], d["source"], d["px_per_col"])
 
 
 def centre_rows(data: CropBatch, rows: int) -> CropBatch:

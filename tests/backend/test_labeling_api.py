@@ -384,14 +384,20 @@ def test_bad_labelling_inputs(stack):
     assert c.get(f"{API}/projects/{pid}/instances", headers=h).json()["total"] == 0
 
 
-def test_bulk_import_is_all_or_nothing(stack):
-    c, h = stack.client, stack.admin
-    pid = c.post(f"{API}/projects", json={"name": "zip"}, headers=h).json()["id"]
+def _project_with_small_camera(c, h, name):
+    """A new project and its 30x20 px camera -> (project id, camera JSON)."""
+    pid = c.post(f"{API}/projects", json={"name": name}, headers=h).json()["id"]
     cam = c.post(
         f"{API}/projects/{pid}/cameras",
         headers=h,
         json={"width": 30, "height": 20, "fx": 50, "fy": 50, "cx": 15, "cy": 10},
     ).json()
+    return pid, cam
+
+
+def test_bulk_import_is_all_or_nothing(stack):
+    c, h = stack.client, stack.admin
+    pid, cam = _project_with_small_camera(c, h, "zip")
     pose = np.eye(4).tolist()
 
     def make_zip(entries, files):
@@ -464,12 +470,7 @@ def test_label_with_cnn_and_refinement_wins_back_the_drop(stack, consumer):
 
 def test_camera_and_image_sizes_stay_consistent(stack):
     c, h = stack.client, stack.admin
-    pid = c.post(f"{API}/projects", json={"name": "sizes"}, headers=h).json()["id"]
-    cam = c.post(
-        f"{API}/projects/{pid}/cameras",
-        headers=h,
-        json={"width": 30, "height": 20, "fx": 50, "fy": 50, "cx": 15, "cy": 10},
-    ).json()
+    pid, cam = _project_with_small_camera(c, h, "sizes")
     other = c.post(
         f"{API}/projects/{pid}/cameras",
         headers=h,

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import warnings
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import cv2
@@ -98,6 +98,11 @@ def smooth_resample(
             ext = np.concatenate([pad_l, uv, pad_r])
             uv = np.stack([np.convolve(ext[:, i], k, mode="valid") for i in range(2)], axis=1)
     return uv, w, c
+
+
+def _smooth3(line: tuple[np.ndarray, np.ndarray, np.ndarray]):
+    """`smooth_resample` of a (centreline, width, confidence) line at 1 px, sigma 1 px."""
+    return smooth_resample(line[0], line[1], step_px=1.0, sigma_px=1.0, conf=line[2])
 
 
 def _wide_tangents(uv: np.ndarray, r: int) -> np.ndarray:
@@ -434,15 +439,20 @@ class CnnCorrector:
         return self._per_image("blur", image, lambda: _blurred(image))
 
     # -- one correction pass -------------------------------------------------------------
-    def _pass(self, image, pyr, uv, w, step_factor):
-        """One pass: dense 1 px polyline, net offsets at samples every ~step, filtered offsets
-        interpolated + lightly smoothed along the arc, dense points moved along their normals."""
+    def _samples(self, uv, w, step_factor):
+        """A pass's sample points on one line: dense 1 px polyline, its tangents, the indices of
+        the samples every ~step (step_factor x the median width)."""
         dense, wd = resample_polyline(uv, 1.0, values=w)
         tg = _wide_tangents(dense, 3)
         step = max(self.min_step_px, step_factor * float(np.median(wd)))
         n_s = max(int(round((len(dense) - 1) / step)), 1)
         si = np.unique(np.round(np.linspace(0, len(dense) - 1, n_s + 1)).astype(int))
-        off, conf = self.predict_offsets(image, dense[si], tg[si], wd[si], pyramid=pyr)
+        return dense, wd, tg, si, step
+
+    def _apply(self, samples, off, conf):
+        """The net's offsets at a line's samples -> filtered offsets interpolated and lightly
+        smoothed along the arc, dense points moved along their normals."""
+        dense, wd, tg, si, step = samples
         ww = wd[si]
         lim = np.minimum(self.max_offset_factor * ww, self.max_offset_px)
         ok = (conf >= self.min_confidence) & (np.abs(off) <= lim)
@@ -466,61 +476,103 @@ class CnnCorrector:
         n = np.stack([tg[:, 1], -tg[:, 0]], axis=1)
         return dense + off_d[:, None] * n, wd, conf_d
 
-    def _extend(self, image, pyr, uv, w, conf):
-        """Extend both ends along the DLO while the net stays confident (up to extend_max_px)."""
-        if self.extend_max_px <= 0 or len(uv) < 2:
-            return uv, w, conf
-        out_uv, out_w, out_c = [uv], [w], [conf]
-        # colour model of this DLO: median / spread of the colour sampled along its centreline
-        # (the extension stops where the colour changes: DLO end, crossing of another DLO)
+    def _passes(self, image, pyr, lines):
+        """The correction passes over all lines of one image, each pass one batch of crops."""
+        for it in range(max(self.iterations, 1)):
+            factor = self.step_factor if it == 0 else self.later_step_factor
+            samples = [self._samples(uv, w, factor) for uv, w, _ in lines]
+            off, conf = self.predict_offsets(
+                image,
+                np.concatenate([d[si] for d, _, _, si, _ in samples]),
+                np.concatenate([t[si] for _, _, t, si, _ in samples]),
+                np.concatenate([wd[si] for _, wd, _, si, _ in samples]),
+                pyramid=pyr,
+            )
+            cuts = np.cumsum([len(sm[3]) for sm in samples])[:-1]
+            lines = [
+                _smooth3(self._apply(sm, o, c))
+                for sm, o, c in zip(samples, np.split(off, cuts), np.split(conf, cuts), strict=True)
+            ]
+        return lines
+
+    def _extend(self, image, pyr, lines):
+        """Extend both ends of every line along the DLO while the net stays confident (up to
+        extend_max_px), all ends stepping together: one batch of crops per step."""
+        if self.extend_max_px <= 0:
+            return lines
         blurred = self._blur(image)
-        col_line = _sample_colours(blurred, uv[:: max(1, len(uv) // 200)])
-        col_med = np.median(col_line, axis=0)
-        col_dev = np.linalg.norm(col_line - col_med, axis=1)
-        col_tol = max(self.colour_tol, 3.0 * float(np.percentile(col_dev, 75)))
-        for end in (0, 1):
-            p = uv[-1] if end else uv[0]
-            b = int(min(max(2.0 * float(w[-1] if end else w[0]), 6.0), len(uv) - 1))
-            q = uv[len(uv) - 1 - b] if end else uv[b]
-            t = p - q
-            t /= max(np.linalg.norm(t), 1e-9)
-            we = float(w[-1] if end else w[0])
-            step = max(self.min_step_px, self.step_factor * we)
-            added, total = [], 0.0
-            hgt, wid = image.shape[:2]
-            while total + step <= self.extend_max_px:
+        hgt, wid = image.shape[:2]
+        ends = []  # per end: [line, end, p, t, width, step, colour median, colour tol, added]
+        for i, (uv, w, _) in enumerate(lines):
+            if len(uv) < 2:
+                continue
+            # colour model of this DLO: median / spread of the colour sampled along its
+            # centreline (the extension stops where the colour changes: DLO end, crossing)
+            col_line = _sample_colours(blurred, uv[:: max(1, len(uv) // 200)])
+            col_med = np.median(col_line, axis=0)
+            col_dev = np.linalg.norm(col_line - col_med, axis=1)
+            col_tol = max(self.colour_tol, 3.0 * float(np.percentile(col_dev, 75)))
+            for end in (0, 1):
+                p = uv[-1] if end else uv[0]
+                we = float(w[-1] if end else w[0])
+                b = int(min(max(2.0 * we, 6.0), len(uv) - 1))
+                q = uv[len(uv) - 1 - b] if end else uv[b]
+                t = (p - q) / max(np.linalg.norm(p - q), 1e-9)
+                step = max(self.min_step_px, self.step_factor * we)
+                ends.append([i, end, p, t, we, step, col_med, col_tol, []])
+        active = list(range(len(ends)))
+        while active:
+            live = []
+            for j in active:
+                _, _, p, t, _, step, _, _, added = ends[j]
                 cand = p + step * t
-                if not (0 <= cand[0] <= wid - 1 and 0 <= cand[1] <= hgt - 1):
-                    break
-                off, c = self.predict_offsets(
-                    image, cand[None], t[None], np.array([we]), pyramid=pyr
-                )
-                if c[0] < self.extend_min_confidence or abs(off[0]) > 0.5 * we + 1.0:
-                    break
-                n = np.array([t[1], -t[0]])
-                new = cand + off[0] * n
+                if (len(added) + 1) * step <= self.extend_max_px and (
+                    0 <= cand[0] <= wid - 1 and 0 <= cand[1] <= hgt - 1
+                ):
+                    live.append((j, cand))
+            if not live:
+                break
+            off, conf = self.predict_offsets(
+                image,
+                np.array([c for _, c in live]),
+                np.array([ends[j][3] for j, _ in live]),
+                np.array([ends[j][4] for j, _ in live]),
+                pyramid=pyr,
+            )
+            active = []
+            for (j, cand), o, c in zip(live, off, conf, strict=True):
+                _, _, p, t, we, _, col_med, col_tol, added = ends[j]
+                if c < self.extend_min_confidence or abs(o) > 0.5 * we + 1.0:
+                    continue
+                new = cand + o * np.array([t[1], -t[0]])
                 if np.linalg.norm(_sample_colours(blurred, new[None])[0] - col_med) > col_tol:
-                    break
-                tn = new - p
-                tn /= max(np.linalg.norm(tn), 1e-9)
+                    continue
+                tn = (new - p) / max(np.linalg.norm(new - p), 1e-9)
                 if float(tn @ t) < np.cos(np.deg2rad(30)):
-                    break
-                t = tn
-                p = new
-                added.append((new, c[0]))
-                total += step
-            if added:
-                pts = np.array([a[0] for a in added])
-                cs = np.array([a[1] for a in added])
-                if end:
-                    out_uv.append(pts)
-                    out_w.append(np.full(len(pts), we))
-                    out_c.append(cs)
-                else:
-                    out_uv.insert(0, pts[::-1])
-                    out_w.insert(0, np.full(len(pts), we))
-                    out_c.insert(0, cs[::-1])
-        return np.concatenate(out_uv), np.concatenate(out_w), np.concatenate(out_c)
+                    continue
+                ends[j][2], ends[j][3] = new, tn
+                added.append((new, c))
+                active.append(j)
+        out = [list(line) for line in lines]
+        for i, end, _, _, we, _, _, _, added in ends:
+            if not added:
+                continue
+            pts = np.array([a[0] for a in added])
+            cs = np.array([a[1] for a in added])
+            uv, w, cf = out[i]
+            if end:
+                out[i] = [
+                    np.vstack([uv, pts]),
+                    np.append(w, np.full(len(pts), we)),
+                    np.append(cf, cs),
+                ]
+            else:
+                out[i] = [
+                    np.vstack([pts[::-1], uv]),
+                    np.append(np.full(len(pts), we), w),
+                    np.append(cs[::-1], cf),
+                ]
+        return [tuple(line) for line in out]
 
     # -- public call -------------------------------------------------------------------
     def __call__(
@@ -529,29 +581,42 @@ class CnnCorrector:
         """image (H, W, 3) uint8 RGB, centreline (M, 2) px, width (M,) px -> corrected dense
         centreline (K, 2) px (~1 px spacing), width (K,) px (input width interpolated),
         confidence (K,) in [0, 1] (0 where the spline position was kept)."""
+        return self.correct_many(image, [(centreline_px, width_px)])[0]
+
+    def correct_many(
+        self, image: np.ndarray, lines: Sequence[tuple[np.ndarray, np.ndarray]]
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Every line [(centreline (M, 2) px, width (M,) px)] of one image at once (each pass
+        one batch of crops over all of them) -> [(centreline, width, confidence)] as
+        `__call__` returns them, in order."""
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError("image: expected (H, W, 3) uint8 RGB")
-        uv = np.asarray(centreline_px, float)
-        if uv.ndim != 2 or uv.shape[1] != 2 or len(uv) < 2 or not np.isfinite(uv).all():
-            raise ValueError("centreline_px: expected (M, 2) finite px with M >= 2")
-        w = np.broadcast_to(np.asarray(width_px, float), (len(uv),)).copy()
-        if not np.isfinite(w).all() or (w <= 0).any():
-            raise ValueError("width_px: expected (M,) positive px")
-        pyr = self._pyr(image, w)
-        conf = np.zeros(len(uv))
-        for it in range(max(self.iterations, 1)):
-            factor = self.step_factor if it == 0 else self.later_step_factor
-            uv, w, conf = self._pass(image, pyr, uv, w, factor)
-            uv, w, conf = smooth_resample(uv, w, step_px=1.0, sigma_px=1.0, conf=conf)
-        uv, w, conf = self._extend(image, pyr, uv, w, conf)
-        uv, w, conf = smooth_resample(uv, w, step_px=1.0, sigma_px=1.0, conf=conf)
-        if self.locate_ends:
-            uv, w, conf = self._locate_ends(image, uv, w, conf)
-        if self.edge_snap and float(np.max(w)) > SNAP_FADE_PX[0]:
-            edges = self._per_image("edges", image, lambda: _edge_image(image))
-            uv, _ = snap_to_edges(edges, uv, w)
-        return uv, w, np.clip(conf, 0.0, 1.0)
+        states = []
+        for k, (centreline_px, width_px) in enumerate(lines):
+            name = "centreline_px" if len(lines) == 1 else f"lines[{k}].centreline_px"
+            uv = np.asarray(centreline_px, float)
+            if uv.ndim != 2 or uv.shape[1] != 2 or len(uv) < 2 or not np.isfinite(uv).all():
+                raise ValueError(f"{name}: expected (M, 2) finite px with M >= 2")
+            w = np.broadcast_to(np.asarray(width_px, float), (len(uv),)).copy()
+            if not np.isfinite(w).all() or (w <= 0).any():
+                wname = "width_px" if len(lines) == 1 else f"lines[{k}].width_px"
+                raise ValueError(f"{wname}: expected (M,) positive px")
+            states.append((uv, w, np.zeros(len(uv))))
+        if not states:
+            return []
+        pyr = self._pyr(image, np.concatenate([w for _, w, _ in states]))
+        states = self._passes(image, pyr, states)
+        states = [_smooth3(s) for s in self._extend(image, pyr, states)]
+        out = []
+        for uv, w, conf in states:
+            if self.locate_ends:
+                uv, w, conf = self._locate_ends(image, uv, w, conf)
+            if self.edge_snap and float(np.max(w)) > SNAP_FADE_PX[0]:
+                edges = self._per_image("edges", image, lambda: _edge_image(image))
+                uv, _ = snap_to_edges(edges, uv, w)
+            out.append((uv, w, np.clip(conf, 0.0, 1.0)))
+        return out
 
     def _locate_ends(self, image, uv, w, conf):
         """Move each end of a ~1 px spaced centreline to where the DLO's colour ends along its

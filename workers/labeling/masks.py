@@ -90,11 +90,20 @@ def polyline_mask_2d(
     else:
         D, rD, vD = P, r, vals
     rmax = float(rD.max())
-    # candidate pixels: thick polyline superset of the band
-    band = np.zeros((H, W), dtype=np.uint8)
+    # candidate pixels: a thick polyline (superset of the band), drawn in the line's bounding
+    # box only (a full-image raster per DLO cost more than the distances)
     thick = int(np.ceil(2 * rmax)) + 3
-    pts = _fx(D[:: max(1, int(round(2.0 / sample_px)))] if len(D) > 2 else D)
-    pts = np.concatenate([pts, _fx(D[-1:])])
+    pad = thick // 2 + 2
+    u0 = max(int(np.floor(D[:, 0].min())) - pad, 0)
+    v0 = max(int(np.floor(D[:, 1].min())) - pad, 0)
+    u1 = min(int(np.ceil(D[:, 0].max())) + pad + 1, W)
+    v1 = min(int(np.ceil(D[:, 1].max())) + pad + 1, H)
+    if u1 <= u0 or v1 <= v0:
+        return _ret()
+    band = np.zeros((v1 - v0, u1 - u0), dtype=np.uint8)
+    Dl = D - [u0, v0]
+    pts = _fx(Dl[:: max(1, int(round(2.0 / sample_px)))] if len(Dl) > 2 else Dl)
+    pts = np.concatenate([pts, _fx(Dl[-1:])])
     if len(pts) == 1:
         cv2.circle(
             band, tuple(int(x) for x in pts[0]), thick * _ONE // 2 + _ONE, 1, -1, cv2.LINE_8, SHIFT
@@ -104,20 +113,25 @@ def polyline_mask_2d(
     vv, uu = np.nonzero(band)
     if len(vv) == 0:
         return _ret()
+    vv, uu = vv + v0, uu + u0
     q = np.stack([uu, vv], axis=1).astype(np.float64)
     tree = cKDTree(D)
+    dist, nearest = tree.query(q, k=1, distance_upper_bound=rmax + 1.0)
     if np.ptp(rD) < 1e-9:
-        dist, nearest = tree.query(q, k=1, distance_upper_bound=rmax + 1.0)
         inside = dist <= rmax
     else:
-        # variable width: pixel inside if within r_j of some sample j (check a few nearest)
-        k = min(8, len(D))
-        dist, idx = tree.query(q, k=k, distance_upper_bound=rmax + 1.0)
-        dist = dist.reshape(len(q), -1)
-        idx = idx.reshape(len(q), -1)
-        rr = np.where(idx < len(D), rD[np.minimum(idx, len(D) - 1)], -1.0)
-        inside = np.any(dist <= rr, axis=1)
-        nearest = idx[:, 0]
+        # variable width: pixel inside if within r_j of some sample j. The nearest sample
+        # decides most pixels; those between its radius and the largest one check a few
+        # nearest samples
+        near_r = rD[np.minimum(nearest, len(D) - 1)]
+        inside = dist <= near_r
+        unsure = np.flatnonzero(~inside & (dist <= rmax))
+        if len(unsure):
+            k = min(8, len(D))
+            d_k, i_k = tree.query(q[unsure], k=k, distance_upper_bound=rmax + 1.0)
+            d_k, i_k = d_k.reshape(len(unsure), -1), i_k.reshape(len(unsure), -1)
+            rr = np.where(i_k < len(D), rD[np.minimum(i_k, len(D) - 1)], -1.0)
+            inside[unsure] = np.any(d_k <= rr, axis=1)
     mask[vv[inside], uu[inside]] = True
     if vmap is not None and vD is not None:
         vmap[vv[inside], uu[inside]] = vD[nearest[inside]]

@@ -24,6 +24,24 @@ Corrector = Callable[
 ]
 
 
+def correct_lines(
+    correct: Corrector, image: np.ndarray, lines: Sequence[tuple[np.ndarray, np.ndarray]]
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Correct every (centreline, width) line of one image: in one go where the corrector
+    batches them (`correct.correct_many`, e.g. CnnCorrector: one batch of crops per pass),
+    else one call per line. Outputs are flattened to (K, 2), (K,), (K,) float arrays."""
+    many = getattr(correct, "correct_many", None)
+    raw = many(image, lines) if many is not None else [correct(image, c, w) for c, w in lines]
+    return [
+        (
+            np.asarray(c, float).reshape(-1, 2),
+            np.asarray(w, float).reshape(-1),
+            np.asarray(f, float).reshape(-1),
+        )
+        for c, w, f in raw
+    ]
+
+
 @dataclass(frozen=True)
 class Instance3D:
     """A 3D-labelled DLO: centreline in the robot frame (already lowered by diameter/2), m."""
@@ -160,18 +178,24 @@ def label_image(
                 raise ValueError(
                     f"instances[{inst.id}].centreline_robot: expected finite (N>=2, 3)"
                 )
+        if correct is not None:  # every visible run of every instance, corrected in one go
+            runs = [
+                (k, cl, wpx, zd)
+                for k, inst in enumerate(instances)
+                for cl, wpx, zd in instance_centreline_px(inst, T, intr)
+            ]
+            fixed = correct_lines(correct, image, [(cl, wpx) for _, cl, wpx, _ in runs])
+        for k, inst in enumerate(instances):
             if correct is None:
+                C = np.asarray(inst.centreline_robot, dtype=np.float64)
                 m, dmap = tube_mask_3d(_smooth_3d(C, T, intr), inst.diameter_m, T, intr)
                 score = 1.0
             else:
                 m = np.zeros((H, W), dtype=bool)
                 dmap = np.full((H, W), np.nan, dtype=np.float32)
                 confs = []
-                for cl, wpx, zd in instance_centreline_px(inst, T, intr):
-                    cl2, w2, conf = correct(image, cl, wpx)
-                    cl2 = np.asarray(cl2, float).reshape(-1, 2)
-                    w2 = np.asarray(w2, float).reshape(-1)
-                    if len(cl2) == 0:
+                for (kr, _cl, _w, zd), (cl2, w2, conf) in zip(runs, fixed, strict=True):
+                    if kr != k or len(cl2) == 0:
                         continue
                     # depth along the corrected line: resample the original depth profile
                     zc = np.interp(np.linspace(0, 1, len(cl2)), np.linspace(0, 1, len(zd)), zd)
@@ -179,7 +203,7 @@ def label_image(
                     new = mk & ~m
                     dmap[new] = dk[new]
                     m |= mk
-                    confs.append(np.asarray(conf, float).reshape(-1))
+                    confs.append(conf)
                 score = float(np.mean(np.concatenate(confs))) if confs else 0.0
             if not m.any():
                 continue
@@ -196,6 +220,7 @@ def label_image(
             results.append(
                 LabelMask("instance", iid, m, score, float(d.mean()) if d.size else None)
             )
+    lines = []
     for ann in annotations:
         uv = np.asarray(ann.uv, dtype=np.float64)
         if uv.ndim != 2 or uv.shape[1] != 2 or len(uv) < 2 or not np.all(np.isfinite(uv)):
@@ -203,14 +228,15 @@ def label_image(
         if not (np.isfinite(ann.width_px) and ann.width_px > 0):
             raise ValueError(f"annotations[{ann.id}].width_px: must be > 0")
         cl = smooth_polyline(uv, spacing_px=1.0)
-        wpx = np.full(len(cl), float(ann.width_px))
-        score = 1.0
-        if correct is not None:
-            cl, wpx, conf = correct(image, cl, wpx)
-            cl = np.asarray(cl, float).reshape(-1, 2)
-            wpx = np.asarray(wpx, float).reshape(-1)
-            conf = np.asarray(conf, float).reshape(-1)
-            score = float(conf.mean()) if conf.size else 0.0
+        lines.append((cl, np.full(len(cl), float(ann.width_px))))
+    if correct is not None and lines:
+        scored = [
+            (c, w, float(f.mean()) if f.size else 0.0)
+            for c, w, f in correct_lines(correct, image, lines)
+        ]
+    else:
+        scored = [(c, w, 1.0) for c, w in lines]
+    for ann, (cl, wpx, score) in zip(annotations, scored, strict=True):
         if len(cl) == 0:
             continue
         m = polyline_mask_2d(cl, wpx, (H, W))

@@ -15,6 +15,7 @@ from workers.labeling.pipeline import (
     Corrector,
     Instance3D,
     LabelMask,
+    correct_lines,
     instance_centreline_px,
     label_image,
 )
@@ -52,16 +53,15 @@ def correct_views(
         det: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
         if v.image is not None:
             T = np.asarray(v.T_robot_camera, float)
-            for inst in instances:
-                runs = []
-                for cl, wpx, _z in instance_centreline_px(inst, T, v.intr):
-                    cl2, _w2, conf = correct(v.image, cl, wpx)
-                    cl2 = np.asarray(cl2, float).reshape(-1, 2)
-                    conf = np.asarray(conf, float).reshape(-1)
-                    if len(cl2) >= 2 and conf.shape == (len(cl2),):
-                        runs.append((cl2, conf))
-                if runs:
-                    det[inst.id] = runs
+            lines = [
+                (inst.id, cl, wpx)
+                for inst in instances
+                for cl, wpx, _z in instance_centreline_px(inst, T, v.intr)
+            ]
+            fixed = correct_lines(correct, v.image, [(cl, wpx) for _, cl, wpx in lines])
+            for (iid, _, _), (cl2, _w2, conf) in zip(lines, fixed, strict=True):
+                if len(cl2) >= 2 and conf.shape == (len(cl2),):
+                    det.setdefault(iid, []).append((cl2, conf))
         out.append(det)
     return out
 

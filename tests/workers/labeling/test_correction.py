@@ -245,3 +245,29 @@ def test_corrector_ends_with_the_silhouette_step():
     snapped, _, _ = CnnCorrector(OracleNet(flat=True), **kw)(img, start, ws)
     assert abs(np.abs(_signed_offset(plain, curve)).mean() - 1.2) < 0.2
     assert np.abs(_signed_offset(snapped, curve)).mean() < 0.3
+
+
+def test_correct_many_is_one_call_per_line_batched():
+    """All lines of an image at once: the same result as one call per line, in fewer batches."""
+    img, curve = _scene()
+    corr = CnnCorrector(OracleNet())
+    calls = []
+    orig = corr.predict_offsets
+
+    def counting(*a, **k):
+        calls.append(len(a[1]))
+        return orig(*a, **k)
+
+    corr.predict_offsets = counting
+    lines = [(_shift(curve, 4.0), np.full(len(curve), 7.0)), (_shift(curve[::-1], 3.0), 7.0)]
+    singles = [corr(img, cl, w) for cl, w in lines]
+    n_single = len(calls)
+    calls.clear()
+    many = corr.correct_many(img, lines)
+    assert len(many) == 2 and len(calls) < n_single
+    for (u1, w1, c1), (u2, w2, c2) in zip(singles, many, strict=True):
+        assert u1.shape == u2.shape and np.allclose(u1, u2, atol=1e-4)
+        assert np.allclose(w1, w2) and np.allclose(c1, c2, atol=1e-5)
+    assert corr.correct_many(img, []) == []
+    with pytest.raises(ValueError, match=r"lines\[1\].width_px"):
+        corr.correct_many(img, [lines[0], (curve, -1.0)])

@@ -1,1 +1,4 @@
-"""DLO models: analytical mass-spring simulator, dynamics network, corrector CNN. Imports nothing of ours."""
+"""DLO models: analytical mass-spring simulator, dynamics network, corrector CNN.
+
+Imports nothing of ours.
+"""

@@ -34,7 +34,10 @@ from workers.planning.model import (
 
 
 def validate_action(action: Any) -> dict:
-    """{"edge", "dx", "dy", "dtheta"} -> the same dict normalised; ValueError naming the bad field."""
+    """{"edge", "dx", "dy", "dtheta"} -> the same dict normalised.
+
+    Raises ValueError naming the bad field.
+    """
     if not isinstance(action, dict):
         raise ValueError("action: expected a dict with edge, dx, dy, dtheta")
     try:
@@ -130,7 +133,10 @@ def heuristic_starts(shapes: torch.Tensor, target: torch.Tensor, restarts: int,
 
 
 def _clip_motion(m: torch.Tensor) -> torch.Tensor:
-    """(B, 3) motions -> the nearest valid ones (displacement scaled into the disk, turn clipped)."""
+    """(B, 3) motions -> the nearest valid ones.
+
+    Displacement scaled into the disk, turn clipped.
+    """
     dmax, rmax = MAX_DISPLACEMENT * (1 - 1e-6), MAX_ROTATION * (1 - 1e-6)  # float32-safe
     n = m[:, :2].norm(dim=1, keepdim=True)
     xy = m[:, :2] * torch.clamp(dmax / n.clamp_min(1e-12), max=1.0)

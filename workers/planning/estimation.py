@@ -50,7 +50,8 @@ class Estimate:
         """JSON-able dict."""
         return {
             "kd": self.kd, "kb": self.kb, "ratio": self.ratio,
-            "ratio_uncertainty": self.ratio_uncertainty, "ratio_interval": list(self.ratio_interval),
+            "ratio_uncertainty": self.ratio_uncertainty,
+            "ratio_interval": list(self.ratio_interval),
             "loss": self.loss, "loss_curve": self.loss_curve, "method": self.method,
             "seconds": self.seconds, "split_rule": self.split_rule,
             "profile": [list(p) for p in self.profile],
@@ -98,15 +99,15 @@ def _stack(observations: Sequence[Observation], length: float, mass: float, dtyp
 def _per_obs_loss(model: Model, ratios: np.ndarray, obs, length: float, mass: float) -> np.ndarray:
     """Mean node distance (G, O) m of every observation at every ratio (split rule applied)."""
     init, edges, mot, fin = obs
-    G, O = len(ratios), init.shape[0]
+    G, n_obs = len(ratios), init.shape[0]
     kdkb = np.array([split_ratio(r) for r in ratios])
     params = torch.as_tensor(
-        np.concatenate([np.repeat(kdkb, O, axis=0),
-                        np.tile([[length, mass]], (G * O, 1))], axis=1), dtype=init.dtype)
+        np.concatenate([np.repeat(kdkb, n_obs, axis=0),
+                        np.tile([[length, mass]], (G * n_obs, 1))], axis=1), dtype=init.dtype)
     with torch.no_grad():
         pred = model(init.repeat(G, 1, 1), edges.repeat(G), mot.repeat(G, 1), params)
     d = (pred.detach() - fin.repeat(G, 1, 1)).norm(dim=-1).mean(dim=-1)
-    return d.reshape(G, O).double().numpy()
+    return d.reshape(G, n_obs).double().numpy()
 
 
 def _argmin_parabola(x: np.ndarray, y: np.ndarray) -> float:
@@ -125,15 +126,16 @@ def _argmin_parabola(x: np.ndarray, y: np.ndarray) -> float:
 
 def _bootstrap(logr: np.ndarray, L: np.ndarray, rng: np.random.Generator, n: int = 200):
     """Bootstrap over observations of the argmin of the mean profile -> (sigma log r, q05, q95)."""
-    O = L.shape[1]
-    if O < 2:
+    n_obs = L.shape[1]
+    if n_obs < 2:
         return math.nan, math.nan, math.nan
     est = []
     for _ in range(n):
-        idx = rng.integers(0, O, O)
+        idx = rng.integers(0, n_obs, n_obs)
         est.append(_argmin_parabola(logr, L[:, idx].mean(axis=1)))
     est = np.array(est)
-    return float(est.std()), float(np.exp(np.quantile(est, 0.05))), float(np.exp(np.quantile(est, 0.95)))
+    q05, q95 = np.exp(np.quantile(est, 0.05)), np.exp(np.quantile(est, 0.95))
+    return float(est.std()), float(q05), float(q95)
 
 
 def _grid(model, obs, length, mass, n_coarse, n_fine):
@@ -152,7 +154,10 @@ def _grid(model, obs, length, mass, n_coarse, n_fine):
 
 
 class SimpleAdam:
-    """Adam (default betas) on a few tensors; torch.optim.Adam's first step costs ~1 s of imports."""
+    """Adam (default betas) on a few tensors.
+
+    torch.optim.Adam's first step costs ~1 s of imports.
+    """
 
     def __init__(self, tensors: list[torch.Tensor], *, lr: float) -> None:
         """Tensors with requires_grad, learning rate."""
@@ -182,7 +187,7 @@ class SimpleAdam:
 def _gradient(model, obs, length, mass, starts, steps, lr, rng):
     """Adam on sigmoid-bounded (kd, kb), `starts` starts x all observations in one batch."""
     init, edges, mot, fin = obs
-    O = init.shape[0]
+    n_obs = init.shape[0]
     dtype = init.dtype
     # starts spread over log r
     lr0 = np.linspace(math.log(R_MIN) + 0.7, math.log(R_MAX) - 0.7, starts)
@@ -198,16 +203,16 @@ def _gradient(model, obs, length, mass, starts, steps, lr, rng):
     a = torch.tensor(logit(kd0, *KD_RANGE), dtype=dtype, requires_grad=True)
     b = torch.tensor(logit(kb0, *KB_RANGE), dtype=dtype, requires_grad=True)
     opt = SimpleAdam([a, b], lr=lr)
-    I, E, M, F = init.repeat(starts, 1, 1), edges.repeat(starts), mot.repeat(starts, 1), fin.repeat(
-        starts, 1, 1)
-    lm = torch.tensor([[length, mass]], dtype=dtype).expand(starts * O, 2)
+    init_b, E, M, F = (init.repeat(starts, 1, 1), edges.repeat(starts), mot.repeat(starts, 1),
+                       fin.repeat(starts, 1, 1))
+    lm = torch.tensor([[length, mass]], dtype=dtype).expand(starts * n_obs, 2)
     curve: list[float] = []
     for _ in range(steps):
         kd = KD_RANGE[0] + (KD_RANGE[1] - KD_RANGE[0]) * torch.sigmoid(a)
         kb = KB_RANGE[0] + (KB_RANGE[1] - KB_RANGE[0]) * torch.sigmoid(b)
-        params = torch.cat([torch.stack([kd, kb], 1).repeat_interleave(O, 0), lm], 1)
-        pred = model(I, E, M, params)
-        per = ((pred - F) ** 2).sum(-1).mean(-1).reshape(starts, O).mean(1)  # m^2 per start
+        params = torch.cat([torch.stack([kd, kb], 1).repeat_interleave(n_obs, 0), lm], 1)
+        pred = model(init_b, E, M, params)
+        per = ((pred - F) ** 2).sum(-1).mean(-1).reshape(starts, n_obs).mean(1)  # m^2 per start
         opt.zero_grad()
         per.sum().backward()
         opt.step()
@@ -280,5 +285,6 @@ def random_probe_actions(n: int, rng: np.random.Generator) -> list[dict]:
         d = rng.uniform(0.05, 0.10)
         phi = rng.uniform(-math.pi, math.pi)
         out.append({"edge": int(rng.integers(0, N_EDGES)), "dx": d * math.cos(phi),
-                    "dy": d * math.sin(phi), "dtheta": float(rng.uniform(-math.pi / 4, math.pi / 4))})
+                    "dy": d * math.sin(phi),
+                    "dtheta": float(rng.uniform(-math.pi / 4, math.pi / 4))})
     return out

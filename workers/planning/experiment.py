@@ -6,8 +6,9 @@ kb 0.10-0.11; the contract's full range is `hidden=(KD_RANGE, KB_RANGE)`, but th
 has no friction, so a stiff rope (kb/kd above ~0.03) straightens by 2-5 cm in every 1.5 s action
 and cannot hold an L, S or U at all); kb/kd estimated from 5 random actions on the simulated
 rope; then, starting straight each time, every target shape is pursued closed loop (observe,
-plan best action, execute unless it is predicted to make things worse, see `hold`) for `steps` actions, once with the estimated parameters and
-once with the mid ones (kd 15, kb 0.75); the same hidden rope for both.
+plan best action, execute unless it is predicted to make things worse, see `hold`) for `steps`
+actions, once with the estimated parameters and once with the mid ones (kd 15, kb 0.75); the
+same hidden rope for both.
 """
 
 from __future__ import annotations
@@ -69,7 +70,8 @@ def run_experiment(
         if s not in TARGET_ANGLE:
             raise ValueError(f"shapes: unknown {s!r}")
     diff = is_differentiable(model)
-    planner = dict(planner or ({"restarts": 4, "steps": 50} if diff else {"restarts": 4, "steps": 3}))
+    planner = dict(
+        planner or ({"restarts": 4, "steps": 50} if diff else {"restarts": 4, "steps": 3}))
     rng = np.random.default_rng(seed)
     total = len(lengths) * (1 + len(shapes) * len(param_sets))
     done = 0
@@ -129,7 +131,8 @@ def run_experiment(
     summary = {}
     for pset in param_sets:
         fin = [r["final_error"] for r in runs if r["params"] == pset]
-        summary[pset] = {"mean_final_error": float(np.mean(fin)), "max_final_error": float(np.max(fin))}
+        summary[pset] = {"mean_final_error": float(np.mean(fin)),
+                         "max_final_error": float(np.max(fin))}
     return {"ropes": ropes, "runs": runs, "summary": summary, "steps": steps,
             "seconds": time.perf_counter() - t0, "planner": planner, "differentiable_model": diff,
             "hidden_ranges": {"kd": list(hidden[0]), "kb": list(hidden[1])}}

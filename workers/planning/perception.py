@@ -74,7 +74,10 @@ def backproject_to_plane(
     T_robot_camera: np.ndarray,
     table_z: float = 0.0,
 ) -> np.ndarray:
-    """(N, 2) px distorted -> (N, 3) m robot: ray through the undistorted pixel meets z = table_z."""
+    """(N, 2) px distorted -> (N, 3) m robot.
+
+    The ray through the undistorted pixel meets z = table_z.
+    """
     K, dist = _camera_matrix(intrinsics)
     T = as_transform(T_robot_camera, name="T_robot_camera")
     uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
@@ -340,7 +343,9 @@ def _prune_spurs(g: _Graph, spur_px: float) -> None:
 
 
 def _contract_pass_through(g: _Graph) -> None:
-    """Join the two segments at every junction region with exactly 2 branches (thinning staircases)."""
+    """Join the two segments at every junction region with exactly 2 branches
+    (thinning staircases).
+    """
     while True:
         ends: dict[int, list[tuple[int, int]]] = {}
         for i, s in enumerate(g.segs):
@@ -533,7 +538,10 @@ def _extend_end(P: np.ndarray, mask: np.ndarray, width: float) -> np.ndarray:
 def extract_line_graphs(
     mask: np.ndarray, *, min_area_px: int = 30, merge_widths: float = MERGE_WIDTHS
 ) -> list[LineGraph]:
-    """(H, W) bool mask -> every DLO as a dense ordered (u, v) polyline with its width, longest first."""
+    """(H, W) bool mask -> every DLO as a dense ordered (u, v) polyline with its width.
+
+    Longest first.
+    """
     m = np.asarray(mask)
     if m.ndim != 2:
         raise ValueError(f"mask: expected a 2D array, got shape {m.shape}")

@@ -1,4 +1,6 @@
-"""Point cloud (robot frame) -> table plane removed -> DLO binary mask in the camera -> perception."""
+"""Point cloud (robot frame) -> table plane removed -> DLO binary mask in the camera
+-> perception.
+"""
 
 from __future__ import annotations
 

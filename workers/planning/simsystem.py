@@ -1,4 +1,7 @@
-"""A simulated manipulation system: the analytical rope with hidden parameters and noisy perception."""
+"""A simulated manipulation system.
+
+The analytical rope with hidden parameters and noisy perception.
+"""
 
 from __future__ import annotations
 

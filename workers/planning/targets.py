@@ -54,7 +54,10 @@ def target_shape(
     kind: str, length: float, *, centre: tuple[float, float] = (0.0, 0.0), angle: float = 0.0,
     n_nodes: int = 16,
 ) -> np.ndarray:
-    """kind in I, L, S, U; length m -> (n_nodes, 2) m, node centroid at `centre`, rotated `angle`."""
+    """kind in I, L, S, U; length m -> (n_nodes, 2) m.
+
+    Node centroid at `centre`, rotated `angle`.
+    """
     if not (0.05 <= length <= 2.0):
         raise ValueError(f"length: {length} m out of range")
     nodes = resample_polyline(_raw(kind, length), n_nodes)

@@ -36,15 +36,16 @@ def test_known_action_is_found_and_valid():
     s = _straight()
     params = np.array([8.0, 0.1, 0.4, 0.05])
     true = {"edge": 10, "dx": 0.03, "dy": 0.07, "dtheta": -0.4}
-    tgt = SUR(torch.as_tensor(s, dtype=torch.float32)[None], torch.tensor([10]),
-              torch.tensor([[0.03, 0.07, -0.4]]), torch.as_tensor(params, dtype=torch.float32)[None])
+    tgt = SUR(torch.as_tensor(s, dtype=torch.float32)[None], torch.tensor([true["edge"]]),
+              torch.tensor([[true["dx"], true["dy"], true["dtheta"]]]),
+              torch.as_tensor(params, dtype=torch.float32)[None])
     tgt = tgt[0].detach().double().numpy()
     assert np.linalg.norm(tgt - s, axis=1).mean() > 0.008
     r = best_action(s, tgt, params, model=SUR, restarts=2, steps=80, lr=0.1)
     validate_action(r.action)
     for c in r.candidates:
         validate_action({k: c[k] for k in ("edge", "dx", "dy", "dtheta")})
-    assert r.predicted_error < 0.003 and abs(r.action["edge"] - 10) <= 1
+    assert r.predicted_error < 0.003 and abs(r.action["edge"] - true["edge"]) <= 1
     assert r.predicted.shape == (16, 2)
     r2 = best_action(s, tgt, params, model=SUR, restarts=2, steps=20, horizon=2, beam=2)
     validate_action(r2.action)
@@ -55,7 +56,8 @@ def test_grasp_poses():
     s = _straight()
     before, after = grasp_poses(s, {"edge": 0, "dx": 0.01, "dy": 0.02, "dtheta": math.pi / 4})
     assert before[2] == pytest.approx(0.0) and after[2] == pytest.approx(math.pi / 4)
-    assert after[0] - before[0] == pytest.approx(0.01) and after[1] - before[1] == pytest.approx(0.02)
+    assert after[0] - before[0] == pytest.approx(0.01)
+    assert after[1] - before[1] == pytest.approx(0.02)
     _, a2 = grasp_poses(s[::-1].copy(), {"edge": 0, "dx": 0, "dy": 0, "dtheta": math.pi / 4})
     assert -math.pi <= a2[2] <= math.pi
 

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from workers.planning.estimation import R_MAX, R_MIN, estimate_params, random_probe_actions, split_ratio
+from workers.planning.estimation import (
+    R_MAX,
+    R_MIN,
+    estimate_params,
+    random_probe_actions,
+    split_ratio,
+)
 from workers.planning.model import SimulatorModel, SurrogateModel
 from workers.planning.simsystem import SimulatedRope
 

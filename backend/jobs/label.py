@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import closing
 from typing import Any
 
 import numpy as np
@@ -48,6 +51,20 @@ def spread_views(indices: list[int], limit: int) -> list[int]:
         return list(indices)
     picks = np.unique(np.round(np.linspace(0, len(indices) - 1, limit)).astype(int))
     return [indices[i] for i in picks]
+
+
+def prefetched(load: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
+    """load(item) for every item in order, the next one loaded in a background thread while
+    the caller works on this one (image decoding releases the GIL)."""
+    it, end = iter(items), object()
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dlolab-prefetch") as pool:
+        first = next(it, end)
+        pending = deque([] if first is end else [pool.submit(load, first)])
+        while pending:
+            nxt = next(it, end)
+            if nxt is not end:
+                pending.append(pool.submit(load, nxt))
+            yield pending.popleft().result()
 
 
 @register("label")
@@ -104,32 +121,40 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         if refine
         else set()
     )
-    for k, image in enumerate(images):
-        intr = cameras.get(image.camera_id) if image.camera_id else None
-        posed = is_posed[k]
-        T_rc = np.asarray(image.T_robot_flange, float) @ T_fc if posed else None
-        anns = annotations.get(image.id, [])
-        if (posed and instances) or anns:
-            needs_pixels = corrector is not None and (bool(anns) or (posed and not refine))
-            pixels = decode_rgb(read_bytes(images_dir, image.storage_key)) if needs_pixels else None
-            if refine and posed:
-                views.append((image, intr, T_rc))
-                loaders.append(
-                    (lambda key=image.storage_key: decode_rgb(read_bytes(images_dir, key)))
-                    if k in chosen
-                    else None
+
+    def load(key: str) -> np.ndarray:
+        return decode_rgb(read_bytes(images_dir, key))
+
+    needs_pixels = [
+        corrector is not None
+        and (bool(annotations.get(im.id)) or (p and bool(instances) and not refine))
+        for im, p in zip(images, is_posed, strict=True)
+    ]
+    keys = [im.storage_key for im, n in zip(images, needs_pixels, strict=True) if n]
+    with closing(prefetched(load, keys)) as stream:
+        for k, image in enumerate(images):
+            intr = cameras.get(image.camera_id) if image.camera_id else None
+            posed = is_posed[k]
+            T_rc = np.asarray(image.T_robot_flange, float) @ T_fc if posed else None
+            anns = annotations.get(image.id, [])
+            if (posed and instances) or anns:
+                pixels = next(stream) if needs_pixels[k] else None
+                if refine and posed:
+                    views.append((image, intr, T_rc))
+                    loaders.append(
+                        (lambda key=image.storage_key: load(key)) if k in chosen else None
+                    )
+                    posed = False  # its instance masks come from the refined geometry in pass 2
+                per_image[image.id] = label_image(
+                    image_shape=(image.height, image.width),
+                    intr=intr if posed else None,
+                    T_robot_camera=T_rc,
+                    instances=instances if posed else [],
+                    annotations=anns,
+                    image=pixels,
+                    correct=corrector if pixels is not None else None,
                 )
-                posed = False  # its instance masks come from the refined geometry in pass 2
-            per_image[image.id] = label_image(
-                image_shape=(image.height, image.width),
-                intr=intr if posed else None,
-                T_robot_camera=T_rc,
-                instances=instances if posed else [],
-                annotations=anns,
-                image=pixels,
-                correct=corrector if pixels is not None else None,
-            )
-        ctx.progress((k + 1) / n * (0.2 if refine else 0.99), f"image {k + 1}/{len(images)}")
+            ctx.progress((k + 1) / n * (0.2 if refine else 0.99), f"image {k + 1}/{len(images)}")
     refine_info: dict[str, Any] = {}
     if refine and views:
         rounds = int(ctx.params.get("refine_rounds", 2))
@@ -152,12 +177,14 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         # Polish: one more CNN pass in every posed view from the refined geometry (within a
         # pixel or two of the DLO now); off, the masks are the refined 3D tubes.
         polish = bool(ctx.params.get("polish", True))
-        for k, (image, intr, _) in enumerate(views):
-            pixels = decode_rgb(read_bytes(images_dir, image.storage_key)) if polish else None
-            per_image[image.id] = refined_view_masks(
-                res, k, intr, image=pixels, correct=corrector if polish else None
-            ) + per_image.get(image.id, [])
-            ctx.progress(0.85 + 0.14 * (k + 1) / len(views), f"masks {k + 1}/{len(views)}")
+        keys = [image.storage_key for image, _, _ in views] if polish else []
+        with closing(prefetched(load, keys)) as stream:
+            for k, (image, intr, _) in enumerate(views):
+                pixels = next(stream) if polish else None
+                per_image[image.id] = refined_view_masks(
+                    res, k, intr, image=pixels, correct=corrector if polish else None
+                ) + per_image.get(image.id, [])
+                ctx.progress(0.85 + 0.14 * (k + 1) / len(views), f"masks {k + 1}/{len(views)}")
         refine_info["polished"] = polish
     rows: list[dict[str, Any]] = []
     for image_id, masks in per_image.items():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -28,6 +29,7 @@ class Settings(BaseSettings):
     job_max_attempts: int = 3
     reaper_interval_s: float = 5.0
     torch_threads: int = 1
+    corrector_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
 
     @field_validator("data_dir")
     @classmethod

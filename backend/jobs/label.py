@@ -231,6 +231,7 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         "refinement": refine_info,
         "model": model,
         "weights_sha256": sha,
+        "network_dtype": str(getattr(corrector, "dtype", "")).removeprefix("torch.") or None,
         "seconds": round(seconds, 3),
         "images_per_s": round(len(images) / max(seconds, 1e-9), 2),
     }

@@ -30,7 +30,9 @@ def get_corrector(runtime: Runtime) -> Any | None:
         try:
             from workers.labeling.correction import load_default_corrector
 
-            runtime.cache["corrector"] = load_default_corrector()
+            runtime.cache["corrector"] = load_default_corrector(
+                dtype=runtime.settings.corrector_dtype
+            )
         except (FileNotFoundError, ImportError, RuntimeError, ValueError) as exc:
             log.warning("corrector.unavailable reason=%s", exc)
             runtime.cache["corrector"] = None

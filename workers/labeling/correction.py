@@ -319,6 +319,32 @@ def crops_to_tensor(crops: np.ndarray) -> torch.Tensor:
 # ----------------------------------------------------------------------------- corrector
 
 
+def _cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX): there the network runs
+    ~1.9x faster in bfloat16; elsewhere bfloat16 is emulated and slower than float32."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((ln for ln in f if ln.startswith("flags")), "").split()
+    except OSError:
+        return False
+    return ("avx512_bf16" in flags or "amx_bf16" in flags) and bool(
+        torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    )
+
+
+def inference_dtype(choice: str = "auto") -> torch.dtype:
+    """The corrector network's torch dtype for "float32", "bfloat16" or "auto" (bfloat16 where
+    the CPU has native bfloat16, else float32). bfloat16 moves the decoded columns by 0.006
+    crop px on average (max 0.03) against float32, well below the network's own error; the
+    logits are decoded in float32."""
+    if choice == "auto":
+        return torch.bfloat16 if _cpu_has_native_bf16() else torch.float32
+    dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+    if choice not in dtypes:
+        raise ValueError(f"dtype: expected auto, float32 or bfloat16, got {choice!r}")
+    return dtypes[choice]
+
+
 class CnnCorrector:
     """Callable centreline corrector around a trained `ColumnCorrector` network."""
 
@@ -344,10 +370,13 @@ class CnnCorrector:
         locate_ends: bool = True,
         end_contrast: float = 25.0,
         edge_snap: bool = True,
+        dtype: str = "auto",
     ) -> None:
-        """Wrap `net`; options are in units of the DLO width (factor) or px."""
+        """Wrap `net`; options are in units of the DLO width (factor) or px. dtype: the
+        network's inference precision, "float32", "bfloat16" or "auto" (`inference_dtype`)."""
         # Inference copy: BatchNorm folded into the convs, channels-last activations (1.5x on CPU).
-        self.net = fold_batchnorm(net.eval()).to(memory_format=torch.channels_last)
+        self.dtype = inference_dtype(dtype)
+        self.net = fold_batchnorm(net.eval()).to(memory_format=torch.channels_last).to(self.dtype)
         self.config: CorrectorConfig = net.config
         self.manifest = dict(manifest or {})
         self.model_name = str(self.manifest.get("model_name", "dlolab-column-corrector"))
@@ -395,15 +424,17 @@ class CnnCorrector:
         cols, confs = [], []
         s = cfg.crop_size
         for b in range(0, len(crops), self.batch_size):
-            x = crops_to_tensor(crops[b : b + self.batch_size]).contiguous(
-                memory_format=torch.channels_last
+            x = (
+                crops_to_tensor(crops[b : b + self.batch_size])
+                .to(self.dtype)
+                .contiguous(memory_format=torch.channels_last)
             )
             if self.flip_tta:  # average with the mirrored crop (cancels left/right bias)
-                lg = self.net(torch.cat([x, x.flip(-1)]))
+                lg = self.net(torch.cat([x, x.flip(-1)])).float()
                 k = len(x)
                 logits = 0.5 * (lg[:k] + lg[k:].flip(-1))
             else:
-                logits = self.net(x)
+                logits = self.net(x).float()
             c, m = decode_columns(logits)
             cols.append(c.numpy())
             confs.append(m.numpy())

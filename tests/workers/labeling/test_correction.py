@@ -271,3 +271,29 @@ def test_correct_many_is_one_call_per_line_batched():
     assert corr.correct_many(img, []) == []
     with pytest.raises(ValueError, match=r"lines\[1\].width_px"):
         corr.correct_many(img, [lines[0], (curve, -1.0)])
+
+
+def test_inference_dtype_choices():
+    from workers.labeling.correction import inference_dtype
+
+    assert inference_dtype("float32") is torch.float32
+    assert inference_dtype("bfloat16") is torch.bfloat16
+    assert inference_dtype("auto") in (torch.float32, torch.bfloat16)
+    with pytest.raises(ValueError, match="dtype"):
+        inference_dtype("float16")
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+def test_bfloat16_network_corrects_like_float32():
+    """The bfloat16 network (auto on CPUs with native bfloat16) lands within a small fraction
+    of a pixel of the float32 one, and both on the DLO."""
+    torch.set_num_threads(1)
+    img, curve = _scene(seed=5, width=10.0, textured=True)
+    shifted = _shift(curve, 4.0)
+    out = {}
+    for dt in ("float32", "bfloat16"):
+        corr = load_default_corrector(dtype=dt)
+        assert corr.dtype is getattr(torch, dt)
+        out[dt] = corr(img, shifted, np.full(len(shifted), 10.0))[0]
+    assert _mean_dist(out["float32"], curve) < 1.5 and _mean_dist(out["bfloat16"], curve) < 1.5
+    assert _mean_dist(out["bfloat16"], out["float32"]) < 0.15

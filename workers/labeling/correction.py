@@ -25,7 +25,6 @@ from models.corrector import (
     decode_columns,
     fold_batchnorm,
     load_corrector,
-    normalise_crops,
 )
 
 __all__ = [
@@ -311,9 +310,16 @@ def extract_crops(
 
 
 def crops_to_tensor(crops: np.ndarray) -> torch.Tensor:
-    """(N, R, S, 3) uint8 -> (N, 3, R, S) normalised float32 tensor."""
-    t = torch.from_numpy(np.ascontiguousarray(crops)).permute(0, 3, 1, 2).float()
-    return normalise_crops(t)
+    """(N, R, S, 3) uint8 -> (N, 3, R, S) float32 (channels-last memory), normalised as
+    `models.corrector.normalise_crops` does (per-crop per-channel mean, per-crop std), computed
+    on the contiguous (N, R*S, 3) layout: 2.3x faster than the strided reductions."""
+    t = torch.from_numpy(np.ascontiguousarray(crops)).float()
+    n = t.shape[0]
+    pix = t.view(n, -1, 3)
+    flat = t.view(n, -1)
+    var = (flat - flat.mean(1, keepdim=True)).square_().sum(1) / max(flat.shape[1] - 1, 1)
+    std = var.sqrt_().clamp_min_(4.0).view(n, 1, 1)
+    return ((pix - pix.mean(1, keepdim=True)) / std).view(t.shape).permute(0, 3, 1, 2)
 
 
 # ----------------------------------------------------------------------------- corrector
@@ -364,7 +370,7 @@ class CnnCorrector:
         extend_max_px: float = 50.0,
         extend_min_confidence: float = 0.6,
         smooth_sigma_factor: float = 1.0,
-        batch_size: int = 512,
+        batch_size: int = 64,
         flip_tta: bool = False,
         colour_tol: float = 30.0,
         locate_ends: bool = True,
@@ -421,24 +427,25 @@ class CnnCorrector:
         crops = extract_crops(
             image, points_px, tangents, win, crop_size=cfg.crop_size, rows=cfg.rows, pyramid=pyramid
         )
+        x_all = crops_to_tensor(crops)
         cols, confs = [], []
-        s = cfg.crop_size
         for b in range(0, len(crops), self.batch_size):
-            x = (
-                crops_to_tensor(crops[b : b + self.batch_size])
-                .to(self.dtype)
-                .contiguous(memory_format=torch.channels_last)
-            )
+            x = x_all[b : b + self.batch_size]
+            k = len(x)
+            # batches of a few fixed sizes (powers of two): oneDNN reuses its kernels for a
+            # shape it has seen; a new batch size each call costs ~1.5x (zero crops pad it)
+            size = min(1 << (k - 1).bit_length(), self.batch_size)
+            if size > k:
+                x = torch.cat([x, x.new_zeros((size - k, *x.shape[1:]))])
+            x = x.to(self.dtype).contiguous(memory_format=torch.channels_last)
             if self.flip_tta:  # average with the mirrored crop (cancels left/right bias)
                 lg = self.net(torch.cat([x, x.flip(-1)])).float()
-                k = len(x)
-                logits = 0.5 * (lg[:k] + lg[k:].flip(-1))
+                logits = 0.5 * (lg[:size] + lg[size:].flip(-1))
             else:
                 logits = self.net(x).float()
-            c, m = decode_columns(logits)
+            c, m = decode_columns(logits[:k])
             cols.append(c.numpy())
             confs.append(m.numpy())
-        del s
         col = np.concatenate(cols)
         conf = np.concatenate(confs)
         h = (cfg.crop_size - 1) / 2.0

@@ -297,3 +297,16 @@ def test_bfloat16_network_corrects_like_float32():
         out[dt] = corr(img, shifted, np.full(len(shifted), 10.0))[0]
     assert _mean_dist(out["float32"], curve) < 1.5 and _mean_dist(out["bfloat16"], curve) < 1.5
     assert _mean_dist(out["bfloat16"], out["float32"]) < 0.15
+
+
+def test_crops_to_tensor_normalises_like_the_training():
+    from models.corrector import normalise_crops
+    from workers.labeling.correction import crops_to_tensor
+
+    rng = np.random.default_rng(0)
+    crops = rng.integers(0, 256, (7, 24, 48, 3)).astype(np.uint8)
+    crops[3] = 128  # flat crop: the std floor
+    want = normalise_crops(torch.from_numpy(crops).permute(0, 3, 1, 2).float())
+    got = crops_to_tensor(crops)
+    assert got.shape == want.shape == (7, 3, 24, 48)
+    assert torch.allclose(got, want, atol=1e-5)

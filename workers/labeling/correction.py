@@ -1,6 +1,7 @@
 """CNN-based centreline correction of projected / clicked DLO keypoints (DLO-WSL sec. 2.4).
 
-`CnnCorrector(net)(image, centreline_px, width_px) -> (centreline_px, width_px, confidence)`:
+`CnnCorrector(net)(image, centreline_px, width_px) -> (centreline_px, width_px, confidence)`
+(`.correct_many(image, lines)`: every line of one image at once, one batch of crops per pass):
 densify the (spline) centreline, cut tangent-aligned crops around every sample point (the DLO runs
 vertically in the crop), let the column network predict where the centreline crosses the centre
 row, move every point along its normal by that offset (low-confidence / inconsistent points keep
@@ -314,9 +315,9 @@ def crops_to_tensor(crops: np.ndarray) -> torch.Tensor:
     `models.corrector.normalise_crops` does (per-crop per-channel mean, per-crop std), computed
     on the contiguous (N, R*S, 3) layout: 2.3x faster than the strided reductions."""
     t = torch.from_numpy(np.ascontiguousarray(crops)).float()
-    n = t.shape[0]
-    pix = t.view(n, -1, 3)
-    flat = t.view(n, -1)
+    n, r, c, _ = t.shape
+    pix = t.view(n, r * c, 3)
+    flat = t.view(n, r * c * 3)
     var = (flat - flat.mean(1, keepdim=True)).square_().sum(1) / max(flat.shape[1] - 1, 1)
     std = var.sqrt_().clamp_min_(4.0).view(n, 1, 1)
     return ((pix - pix.mean(1, keepdim=True)) / std).view(t.shape).permute(0, 3, 1, 2)
@@ -333,9 +334,12 @@ def _cpu_has_native_bf16() -> bool:
             flags = next((ln for ln in f if ln.startswith("flags")), "").split()
     except OSError:
         return False
-    return ("avx512_bf16" in flags or "amx_bf16" in flags) and bool(
-        torch.ops.mkldnn._is_mkldnn_bf16_supported()
-    )
+    if "avx512_bf16" not in flags and "amx_bf16" not in flags:
+        return False
+    try:  # and this torch build's oneDNN uses it
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 def inference_dtype(choice: str = "auto") -> torch.dtype:

@@ -145,7 +145,13 @@ def _local_median(x: np.ndarray, ok: np.ndarray, r: int) -> np.ndarray:
 SNAP_FADE_PX = (9.0, 14.0)  # widths over which the silhouette centring fades in
 
 
-def snap_to_edges(
+def snap_to_edges(image_f32: np.ndarray, uv: np.ndarray, w: np.ndarray, **options):
+    """Sub-pixel silhouette centring (`silhouette`) -> (moved uv (K, 2), (K,) bool: moved)."""
+    out, moved, _ = silhouette(image_f32, uv, w, **options)
+    return out, moved
+
+
+def silhouette(
     image_f32: np.ndarray,
     uv: np.ndarray,
     w: np.ndarray,
@@ -170,11 +176,16 @@ def snap_to_edges(
     limbs bias the gradient peaks, keep the network's position: the move fades in over widths
     fade_in_px.
 
-    image_f32: (H, W, 3) float32, lightly blurred. Returns (moved uv (K, 2), (K,) bool: moved)."""
+    Also measures the DLO's width: the median ratio of the two edges' separation to w over
+    the accepted points (NaN unless at least max(5, 30 %) of the points were accepted), the
+    part of it to apply faded in like the move (1.0 = keep w), clipped to [0.85, 1.15].
+
+    image_f32: (H, W, 3) float32, lightly blurred. Returns (moved uv (K, 2), (K,) bool: moved,
+    width factor)."""
     K = len(uv)
     moved = np.zeros(K, bool)
     if K < 5 or float(np.max(w)) <= fade_in_px[0]:
-        return uv, moved
+        return uv, moved, 1.0
     tg = _wide_tangents(uv, 3)
     nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
     si = np.unique(np.round(np.linspace(0, K - 1, max(int((K - 1) / step_px), 1) + 1)).astype(int))
@@ -221,11 +232,16 @@ def snap_to_edges(
     ok = (gl >= min_grad) & (gr >= min_grad) & opposite
     ok &= (np.abs(sep - ww) <= width_tol * ww + 1.0) & (np.abs(mid) <= shift_tol * ww + 0.5)
     if ok.sum() < 3:
-        return uv, moved
+        return uv, moved, 1.0
     # robust local median of the accepted midpoints (+-3 samples); outliers are dropped
     ok &= np.abs(mid - _local_median(mid, ok, 3)) <= 0.1 * ww + 0.5
     if ok.sum() < 3:
-        return uv, moved
+        return uv, moved, 1.0
+    fade = float(np.clip((wm - fade_in_px[0]) / max(fade_in_px[1] - fade_in_px[0], 1e-9), 0, 1))
+    width_factor = 1.0
+    if ok.sum() >= max(5, 0.3 * N):
+        ratio = float(np.clip(np.median(sep[ok] / ww[ok]), 0.85, 1.15))
+        width_factor = 1.0 + fade * (ratio - 1.0)
     arc = np.arange(K, dtype=float)
     off = np.interp(arc, si[ok].astype(float), mid[ok])
     gain = np.clip((ww - fade_in_px[0]) / max(fade_in_px[1] - fade_in_px[0], 1e-9), 0.0, 1.0)
@@ -240,7 +256,7 @@ def snap_to_edges(
     # fades out over stretches without an edge pair (they keep the network's position)
     off = np.where(den > 0.2, num / np.maximum(den, 1e-9), 0.0) * np.clip(den / 0.5, 0.0, 1.0) * gd
     moved = (den > 0.2) & (gd > 0)
-    return uv + off[:, None] * nrm, moved
+    return uv + off[:, None] * nrm, moved, width_factor
 
 
 def _edge_image(image: np.ndarray) -> np.ndarray:
@@ -381,9 +397,14 @@ class CnnCorrector:
         end_contrast: float = 25.0,
         edge_snap: bool = True,
         dtype: str = "auto",
+        snap_width: bool = True,
     ) -> None:
         """Wrap `net`; options are in units of the DLO width (factor) or px. dtype: the
-        network's inference precision, "float32", "bfloat16" or "auto" (`inference_dtype`)."""
+        network's inference precision, "float32", "bfloat16" or "auto" (`inference_dtype`).
+        edge_snap: end with the silhouette centring (`silhouette`); snap_width: also take the
+        width of DLOs wider than ~9 px from their silhouette (the given width comes from the
+        calibrated geometry, whose depth can be off by a few %; a 5 % narrow mask of a 15 px
+        DLO costs ~0.05 IoU)."""
         # Inference copy: BatchNorm folded into the convs, channels-last activations (1.5x on CPU).
         self.dtype = inference_dtype(dtype)
         self.net = fold_batchnorm(net.eval()).to(memory_format=torch.channels_last)
@@ -414,6 +435,7 @@ class CnnCorrector:
         self._image_cache: dict[str, tuple[Any, Any]] = {}
         self.end_contrast = end_contrast
         self.edge_snap = edge_snap
+        self.snap_width = snap_width
 
     # -- network on a set of points ------------------------------------------------------
     @torch.inference_mode()
@@ -660,7 +682,9 @@ class CnnCorrector:
                 uv, w, conf = self._locate_ends(image, uv, w, conf)
             if self.edge_snap and float(np.max(w)) > SNAP_FADE_PX[0]:
                 edges = self._per_image("edges", image, lambda: _edge_image(image))
-                uv, _ = snap_to_edges(edges, uv, w)
+                uv, _, width_factor = silhouette(edges, uv, w)
+                if self.snap_width:
+                    w = w * width_factor
             out.append((uv, w, np.clip(conf, 0.0, 1.0)))
         return out
 

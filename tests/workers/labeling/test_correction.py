@@ -310,3 +310,37 @@ def test_crops_to_tensor_normalises_like_the_training():
     got = crops_to_tensor(crops)
     assert got.shape == want.shape == (7, 3, 24, 48)
     assert torch.allclose(got, want, atol=1e-5)
+
+
+@pytest.mark.parametrize("believed", [15.0, 17.0, 16.0])
+def test_silhouette_measures_the_width_of_a_thick_dlo(believed):
+    """A 16 px shaded DLO believed 15 or 17 px wide (the refined geometry's depth off by ~6 %):
+    the width factor brings the believed width to the silhouette's within 0.4 px."""
+    from workers.labeling.correction import silhouette
+
+    img, curve = _shaded_tube(16.0)
+    edges = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    _, _, factor = silhouette(edges, _shift(curve, 0.5), np.full(len(curve), believed))
+    assert abs(believed * factor - 16.0) < 0.4, believed * factor
+
+
+def test_silhouette_keeps_the_width_it_cannot_measure():
+    """Thin DLOs and images without edges keep their width (factor 1)."""
+    from workers.labeling.correction import silhouette
+
+    img, curve = _shaded_tube(6.0)
+    edges = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    assert silhouette(edges, curve, np.full(len(curve), 6.5))[2] == 1.0
+    flat = np.full_like(edges, 120.0)
+    assert silhouette(flat, curve, np.full(len(curve), 16.0))[2] == 1.0
+
+
+def test_corrector_rescales_the_width_to_the_silhouette():
+    """An 18 px DLO believed 17 px wide: the corrector's width follows the silhouette (and
+    keeps the belief with snap_width=False)."""
+    img, curve = _shaded_tube(18.0)
+    kw = dict(extend_max_px=0, locate_ends=False)
+    ws = np.full(len(curve), 17.0)
+    _, w_on, _ = CnnCorrector(OracleNet(flat=True), **kw)(img, curve, ws)
+    _, w_off, _ = CnnCorrector(OracleNet(flat=True), snap_width=False, **kw)(img, curve, ws)
+    assert np.allclose(w_off, 17.0) and abs(float(np.median(w_on)) - 18.0) < 0.4

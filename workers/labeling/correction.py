@@ -177,15 +177,16 @@ def silhouette(
     fade_in_px.
 
     Also measures the DLO's width: the median ratio of the two edges' separation to w over
-    the accepted points (NaN unless at least max(5, 30 %) of the points were accepted), the
-    part of it to apply faded in like the move (1.0 = keep w), clipped to [0.85, 1.15].
+    the accepted points, clipped to [0.85, 1.15] and faded in like the move (the width
+    factor; NaN where it was not measured: fewer than max(5, 30 %) of the points accepted,
+    or a DLO thinner than the fade-in).
 
     image_f32: (H, W, 3) float32, lightly blurred. Returns (moved uv (K, 2), (K,) bool: moved,
     width factor)."""
     K = len(uv)
     moved = np.zeros(K, bool)
     if K < 5 or float(np.max(w)) <= fade_in_px[0]:
-        return uv, moved, 1.0
+        return uv, moved, float("nan")
     tg = _wide_tangents(uv, 3)
     nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
     si = np.unique(np.round(np.linspace(0, K - 1, max(int((K - 1) / step_px), 1) + 1)).astype(int))
@@ -232,14 +233,14 @@ def silhouette(
     ok = (gl >= min_grad) & (gr >= min_grad) & opposite
     ok &= (np.abs(sep - ww) <= width_tol * ww + 1.0) & (np.abs(mid) <= shift_tol * ww + 0.5)
     if ok.sum() < 3:
-        return uv, moved, 1.0
+        return uv, moved, float("nan")
     # robust local median of the accepted midpoints (+-3 samples); outliers are dropped
     ok &= np.abs(mid - _local_median(mid, ok, 3)) <= 0.1 * ww + 0.5
     if ok.sum() < 3:
-        return uv, moved, 1.0
+        return uv, moved, float("nan")
     fade = float(np.clip((wm - fade_in_px[0]) / max(fade_in_px[1] - fade_in_px[0], 1e-9), 0, 1))
-    width_factor = 1.0
-    if ok.sum() >= max(5, 0.3 * N):
+    width_factor = float("nan")
+    if ok.sum() >= max(5, 0.3 * N) and fade > 0:
         ratio = float(np.clip(np.median(sep[ok] / ww[ok]), 0.85, 1.15))
         width_factor = 1.0 + fade * (ratio - 1.0)
     arc = np.arange(K, dtype=float)
@@ -652,11 +653,17 @@ class CnnCorrector:
         return self.correct_many(image, [(centreline_px, width_px)])[0]
 
     def correct_many(
-        self, image: np.ndarray, lines: Sequence[tuple[np.ndarray, np.ndarray]]
+        self,
+        image: np.ndarray,
+        lines: Sequence[tuple[np.ndarray, np.ndarray]],
+        *,
+        shared_width: bool = False,
     ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Every line [(centreline (M, 2) px, width (M,) px)] of one image at once (each pass
         one batch of crops over all of them) -> [(centreline, width, confidence)] as
-        `__call__` returns them, in order."""
+        `__call__` returns them, in order. shared_width: the widths all come from one camera
+        geometry (projected 3D instances), so lines too thin for a silhouette width take the
+        width factor measured on the wide ones."""
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError("image: expected (H, W, 3) uint8 RGB")
@@ -676,16 +683,30 @@ class CnnCorrector:
         pyr = self._pyr(image, np.concatenate([w for _, w, _ in states]))
         states = self._passes(image, pyr, states)
         states = [_smooth3(s) for s in self._extend(image, pyr, states)]
-        out = []
+        out, factors, full = [], [], []
         for uv, w, conf in states:
             if self.locate_ends:
                 uv, w, conf = self._locate_ends(image, uv, w, conf)
+            factor = float("nan")
             if self.edge_snap and float(np.max(w)) > SNAP_FADE_PX[0]:
                 edges = self._per_image("edges", image, lambda: _edge_image(image))
-                uv, _, width_factor = silhouette(edges, uv, w)
-                if self.snap_width:
-                    w = w * width_factor
+                uv, _, factor = silhouette(edges, uv, w)
+            factors.append(factor)
+            full.append(np.isfinite(factor) and float(np.median(w)) >= SNAP_FADE_PX[1])
             out.append((uv, w, np.clip(conf, 0.0, 1.0)))
+        if not self.snap_width:
+            return out
+        # lines whose widths come from one camera geometry share its depth error: DLOs too
+        # thin to measure take the factor measured on the wide ones (median)
+        shared = (
+            float(np.median([f for f, ok in zip(factors, full, strict=True) if ok]))
+            if shared_width and any(full)
+            else float("nan")
+        )
+        for i, ((uv, w, conf), f, ok) in enumerate(zip(out, factors, full, strict=True)):
+            use = f if ok or not np.isfinite(shared) else shared
+            if np.isfinite(use):
+                out[i] = (uv, w * use, conf)
         return out
 
     def _locate_ends(self, image, uv, w, conf):

@@ -25,13 +25,22 @@ Corrector = Callable[
 
 
 def correct_lines(
-    correct: Corrector, image: np.ndarray, lines: Sequence[tuple[np.ndarray, np.ndarray]]
+    correct: Corrector,
+    image: np.ndarray,
+    lines: Sequence[tuple[np.ndarray, np.ndarray]],
+    *,
+    shared_width: bool = False,
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Correct every (centreline, width) line of one image: in one go where the corrector
     batches them (`correct.correct_many`, e.g. CnnCorrector: one batch of crops per pass),
-    else one call per line. Outputs are flattened to (K, 2), (K,), (K,) float arrays."""
+    else one call per line. shared_width: the widths come from one camera geometry (see
+    CnnCorrector.correct_many). Outputs are flattened to (K, 2), (K,), (K,) float arrays."""
     many = getattr(correct, "correct_many", None)
-    raw = many(image, lines) if many is not None else [correct(image, c, w) for c, w in lines]
+    raw = (
+        many(image, lines, shared_width=shared_width)
+        if many is not None
+        else [correct(image, c, w) for c, w in lines]
+    )
     return [
         (
             np.asarray(c, float).reshape(-1, 2),
@@ -184,7 +193,9 @@ def label_image(
                 for k, inst in enumerate(instances)
                 for cl, wpx, zd in instance_centreline_px(inst, T, intr)
             ]
-            fixed = correct_lines(correct, image, [(cl, wpx) for _, cl, wpx, _ in runs])
+            fixed = correct_lines(
+                correct, image, [(cl, wpx) for _, cl, wpx, _ in runs], shared_width=True
+            )
         for k, inst in enumerate(instances):
             if correct is None:
                 C = np.asarray(inst.centreline_robot, dtype=np.float64)

@@ -325,14 +325,35 @@ def test_silhouette_measures_the_width_of_a_thick_dlo(believed):
 
 
 def test_silhouette_keeps_the_width_it_cannot_measure():
-    """Thin DLOs and images without edges keep their width (factor 1)."""
+    """Thin DLOs and images without edges get no width factor (NaN: keep the width)."""
     from workers.labeling.correction import silhouette
 
     img, curve = _shaded_tube(6.0)
     edges = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
-    assert silhouette(edges, curve, np.full(len(curve), 6.5))[2] == 1.0
+    assert np.isnan(silhouette(edges, curve, np.full(len(curve), 6.5))[2])
     flat = np.full_like(edges, 120.0)
-    assert silhouette(flat, curve, np.full(len(curve), 16.0))[2] == 1.0
+    assert np.isnan(silhouette(flat, curve, np.full(len(curve), 16.0))[2])
+    img, curve = _shaded_tube(6.0)
+    kw = dict(extend_max_px=0, locate_ends=False)
+    _, w, _ = CnnCorrector(OracleNet(flat=True), **kw)(img, curve, np.full(len(curve), 6.5))
+    assert np.allclose(w, 6.5)
+
+
+def test_thin_lines_share_the_width_factor_of_wide_ones_from_one_geometry():
+    """Projected instances of one view share its depth error: with shared_width a thin line
+    takes the factor measured on a wide one; without it (clicked lines) it keeps its width."""
+    wide, c_wide = _shaded_tube(18.0)
+    thin, c_thin = _shaded_tube(6.0)
+    img = np.concatenate([wide, thin], axis=0)  # the thin DLO's image below the wide one's
+    c_thin = c_thin + [0.0, wide.shape[0]]
+    corr = CnnCorrector(OracleNet(flat=True), extend_max_px=0, locate_ends=False)
+    lines = [(c_wide, np.full(len(c_wide), 17.0)), (c_thin, np.full(len(c_thin), 6.0))]
+    (_, w_wide, _), (_, w_thin, _) = corr.correct_many(img, lines, shared_width=True)
+    factor = float(np.median(w_wide)) / 17.0
+    assert factor > 1.02
+    assert np.allclose(w_thin, 6.0 * factor)
+    (_, _, _), (_, w_alone, _) = corr.correct_many(img, lines)
+    assert np.allclose(w_alone, 6.0)
 
 
 def test_corrector_rescales_the_width_to_the_silhouette():

@@ -32,6 +32,7 @@ __all__ = [
     "CnnCorrector",
     "extract_crops",
     "snap_to_edges",
+    "silhouette",
     "load_default_corrector",
     "correct_clicks",
     "resample_polyline",
@@ -145,7 +146,9 @@ def _local_median(x: np.ndarray, ok: np.ndarray, r: int) -> np.ndarray:
 SNAP_FADE_PX = (9.0, 14.0)  # widths over which the silhouette centring fades in
 
 
-def snap_to_edges(image_f32: np.ndarray, uv: np.ndarray, w: np.ndarray, **options):
+def snap_to_edges(
+    image_f32: np.ndarray, uv: np.ndarray, w: np.ndarray, **options: Any
+) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel silhouette centring (`silhouette`) -> (moved uv (K, 2), (K,) bool: moved)."""
     out, moved, _ = silhouette(image_f32, uv, w, **options)
     return out, moved
@@ -164,7 +167,7 @@ def silhouette(
     smooth_factor: float = 0.25,
     dt: float = 0.25,
     fade_in_px: tuple[float, float] = SNAP_FADE_PX,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Sub-pixel silhouette centring of a dense (~1 px) centreline already within ~0.1 width of
     the DLO: across the DLO at every step_px, the colour-gradient peaks within search * w of
     -w/2 and +w/2 are its two edges; where both are found, with opposite colour steps, a

@@ -143,6 +143,44 @@ def _local_median(x: np.ndarray, ok: np.ndarray, r: int) -> np.ndarray:
         return np.nan_to_num(np.nanmedian(win, axis=1))
 
 
+def _bridge_gaps(uv: np.ndarray, si: np.ndarray, ok: np.ndarray, max_len_px: float) -> np.ndarray:
+    """Short runs of rejected samples between accepted ones -> a cubic Hermite bridge from the
+    corrected point and tangent before the run to those after it.
+
+    uv: (K, 2) corrected 1 px polyline; si: (S,) its sample indices; ok: (S,) accepted samples.
+    Interpolated offsets keep whatever bump the input line had there, and the next pass's crops,
+    rotated by that bump's tangent, see the DLO askew and fail again: the bridge follows the
+    DLO's own direction on both sides. Runs whose ends lie over max_len_px apart, or turning by
+    more than 60 degrees, are left as they are."""
+    acc = np.flatnonzero(ok)
+    if len(acc) < 2 or len(uv) < 8:
+        return uv
+    out = uv.copy()
+    cos60 = 0.5
+    r = max(int(round(0.25 * max_len_px)), 3)  # tangents from the accepted side only
+    for i0, i1 in zip(acc[:-1], acc[1:], strict=True):
+        if i1 - i0 < 2:
+            continue
+        a, b = int(si[i0]), int(si[i1])
+        pa, pb = uv[a], uv[b]
+        chord = pb - pa
+        c = float(np.linalg.norm(chord))
+        if b - a < 3 or c > max_len_px or c < 1e-6:
+            continue
+        ta, tb = pa - uv[max(a - r, 0)], uv[min(b + r, len(uv) - 1)] - pb
+        if min(np.linalg.norm(ta), np.linalg.norm(tb)) < 2.0:
+            continue
+        ta, tb = ta / np.linalg.norm(ta), tb / np.linalg.norm(tb)
+        ch = chord / c
+        if min(float(ta @ ch), float(tb @ ch), float(ta @ tb)) < cos60:
+            continue
+        s = np.linspace(0.0, 1.0, b - a + 1)[:, None]
+        h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+        h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+        out[a : b + 1] = h00 * pa + h10 * c * ta + h01 * pb + h11 * c * tb
+    return out
+
+
 SNAP_FADE_PX = (9.0, 14.0)  # widths over which the silhouette centring fades in
 
 
@@ -402,13 +440,16 @@ class CnnCorrector:
         edge_snap: bool = True,
         dtype: str = "auto",
         snap_width: bool = True,
+        bridge_factor: float = 6.0,
     ) -> None:
         """Wrap `net`; options are in units of the DLO width (factor) or px. dtype: the
         network's inference precision, "float32", "bfloat16" or "auto" (`inference_dtype`).
         edge_snap: end with the silhouette centring (`silhouette`); snap_width: also take the
         width of DLOs wider than ~9 px from their silhouette (the given width comes from the
         calibrated geometry, whose depth can be off by a few %; a 5 % narrow mask of a 15 px
-        DLO costs ~0.05 IoU)."""
+        DLO costs ~0.05 IoU). bridge_factor: runs of rejected samples whose accepted ends lie
+        within max(bridge_factor x width, 40) px are bridged for the next pass
+        (`_bridge_gaps`); 0 turns it off."""
         # Inference copy: BatchNorm folded into the convs, channels-last activations (1.5x on CPU).
         self.dtype = inference_dtype(dtype)
         self.net = fold_batchnorm(net.eval()).to(memory_format=torch.channels_last)
@@ -440,6 +481,7 @@ class CnnCorrector:
         self.end_contrast = end_contrast
         self.edge_snap = edge_snap
         self.snap_width = snap_width
+        self.bridge_factor = bridge_factor
 
     # -- network on a set of points ------------------------------------------------------
     @torch.inference_mode()
@@ -546,7 +588,11 @@ class CnnCorrector:
             off_d = np.zeros(len(dense))
             conf_d = np.zeros(len(dense))
         n = np.stack([tg[:, 1], -tg[:, 0]], axis=1)
-        return dense + off_d[:, None] * n, wd, conf_d
+        moved = dense + off_d[:, None] * n
+        if self.bridge_factor > 0 and ok.any():
+            reach = max(self.bridge_factor * float(np.median(ww)), 40.0)
+            moved = _bridge_gaps(moved, si, ok, reach)
+        return moved, wd, conf_d
 
     def _passes(self, image, pyr, lines):
         """The correction passes over all lines of one image, each pass one batch of crops."""

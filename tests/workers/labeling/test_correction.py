@@ -365,3 +365,39 @@ def test_corrector_rescales_the_width_to_the_silhouette():
     _, w_on, _ = CnnCorrector(OracleNet(flat=True), **kw)(img, curve, ws)
     _, w_off, _ = CnnCorrector(OracleNet(flat=True), snap_width=False, **kw)(img, curve, ws)
     assert np.allclose(w_off, 17.0) and abs(float(np.median(w_on)) - 18.0) < 0.4
+
+
+def test_short_gaps_are_bridged_along_the_dlo_direction():
+    from workers.labeling.correction import _bridge_gaps
+
+    x = np.arange(200.0)
+    uv = np.stack([x, 50 + 12 * np.exp(-0.5 * ((x - 100) / 6) ** 2)], 1)  # a 12 px bump
+    si = np.arange(0, 200, 10)
+    ok = np.abs(x[si] - 100) > 15  # the crops on the bump failed
+    out = _bridge_gaps(uv, si, ok, 60.0)
+    assert np.abs(out[80:121, 1] - 50).max() < 0.1 and np.array_equal(out[:80], uv[:80])
+    # too long a gap (ends > 30 px apart), or a turn of over 60 degrees: left as it is
+    assert np.array_equal(_bridge_gaps(uv, si, ok, 30.0), uv)
+    bent = np.where(x[:, None] < 100, uv, np.stack([np.full(200, 100.0), x], 1))
+    assert np.array_equal(_bridge_gaps(bent, si, ok, 60.0)[85:115], bent[85:115])
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+def test_shipped_weights_correct_a_sharp_bump_of_the_prior():
+    """A 14 px wiggle of the projected line (an operator's bad touch): its crops see the DLO
+    askew and fail; bridged from both sides, the next pass lands on the DLO."""
+    torch.set_num_threads(1)
+    img, curve = _scene(seed=3, width=12.0, textured=True)
+    s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])
+    bump = 14.0 * np.exp(-0.5 * ((s - 93) / 10.0) ** 2)  # arc px, where the DLO is straight
+    line = _shift(curve, 1.0) + bump[:, None] * np.stack(
+        [polyline_tangents(curve)[:, 1], -polyline_tangents(curve)[:, 0]], 1
+    )
+    near = np.abs(s - 93) < 30
+    errs = {}
+    for factor in (6.0, 0.0):
+        corr = load_default_corrector(bridge_factor=factor)
+        uv, _, _ = corr(img, line, np.full(len(line), 12.0))
+        d, _ = cKDTree(uv).query(curve[near])
+        errs[factor] = float(d.max())
+    assert errs[6.0] < 2.0 < errs[0.0]

@@ -232,12 +232,22 @@ def tube_mask_3d(
 
 
 def resolve_overlaps(
-    masks: Sequence[np.ndarray], depths: Sequence[np.ndarray | float]
+    masks: Sequence[np.ndarray],
+    depths: Sequence[np.ndarray | float],
+    *,
+    image: np.ndarray | None = None,
+    min_margin: float = 12.0,
 ) -> list[np.ndarray]:
     """Give each pixel claimed by several masks to the nearest one.
 
     masks: list of (H, W) bool; depths: per mask a scalar m or an (H, W) depth map (NaN where
-    unknown -> the mask's mean depth). Returns new (H, W) bool masks, disjoint."""
+    unknown -> the mask's mean depth). Returns new (H, W) bool masks, disjoint.
+
+    image (H, W, 3) uint8: where the masks lie on their DLOs (corrected centrelines), each
+    overlap region (a crossing) first goes whole to the DLO whose colour it shows
+    (`owners_by_appearance`); the depths decide only where the colours do not (same-coloured
+    DLOs). Depth from a calibrated geometry is a few mm off, about what one DLO lying on
+    another lifts it: at a shallow crossing it gives long stretches to the DLO underneath."""
     if len(masks) != len(depths):
         raise ValueError("depths: must have one entry per mask")
     if not masks:
@@ -261,6 +271,9 @@ def resolve_overlaps(
                 vals = np.where(np.isfinite(vals), vals, mean)
         Z[k] = np.where(m[cv_, cu_], vals, np.inf)
     owner = np.argmin(Z, axis=0)
+    if image is not None:
+        by_colour = owners_by_appearance(image, M, conflict, min_margin=min_margin)
+        owner = np.where(by_colour[cv_, cu_] >= 0, by_colour[cv_, cu_], owner)
     out = []
     for k in range(len(masks)):
         mk = M[k].copy()
@@ -277,3 +290,46 @@ def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
         raise ValueError(f"b: shape {b.shape} differs from a {a.shape}")
     union = np.count_nonzero(a | b)
     return 1.0 if union == 0 else float(np.count_nonzero(a & b) / union)
+
+
+_FAR = 1e9  # colour distance of a claimant that does not claim a pixel
+
+
+def owners_by_appearance(
+    image: np.ndarray, masks: np.ndarray, conflict: np.ndarray, *, min_margin: float = 12.0
+) -> np.ndarray:
+    """(H, W, 3) uint8 image, (N, H, W) bool masks, (H, W) bool pixels claimed by several ->
+    (H, W) int: each such pixel's claimant whose own colour (the median over its unshared
+    pixels near that overlap region) the pixel's neighbourhood (5x5 mean colour distance) is
+    closest to, -1 where no claimant wins by min_margin (RGB units) or one shows too few
+    pixels of its own."""
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[:2] != conflict.shape:
+        raise ValueError("image: expected (H, W, 3) of the masks' size")
+    out = np.full(conflict.shape, -1, np.int64)
+    n_lab, lab, stats, _ = cv2.connectedComponentsWithStats(conflict.astype(np.uint8), 8)
+    H, W = conflict.shape
+    only = masks & (masks.sum(0) == 1)[None]
+    for c in range(1, n_lab):
+        x, y, w, h, area = (int(v) for v in stats[c])
+        # a neighbourhood of the region: the claimants' own colour near the crossing (shading
+        # changes along a DLO)
+        pad = max(w, h) // 2 + 12
+        y0, y1, x0, x1 = max(y - pad, 0), min(y + h + pad, H), max(x - pad, 0), min(x + w + pad, W)
+        reg = lab[y0:y1, x0:x1] == c
+        sub = img[y0:y1, x0:x1].astype(np.float32)
+        claim = [k for k in range(len(masks)) if masks[k, y0:y1, x0:x1][reg].any()]
+        dist = np.full((len(claim), *reg.shape), _FAR, np.float32)
+        for i, k in enumerate(claim):
+            own = sub[only[k, y0:y1, x0:x1]]
+            if len(own) < max(10, area // 4):
+                dist = None
+                break
+            d = np.linalg.norm(sub - np.median(own, axis=0), axis=2)
+            dist[i] = np.where(masks[k, y0:y1, x0:x1], cv2.blur(d, (5, 5)), _FAR)
+        if dist is None:
+            continue
+        srt = np.sort(dist, axis=0)
+        win = reg & (srt[1] < _FAR) & (srt[1] - srt[0] >= min_margin)
+        out[y0:y1, x0:x1][win] = np.asarray(claim)[np.argmin(dist, axis=0)[win]]
+    return out

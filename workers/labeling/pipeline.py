@@ -222,7 +222,12 @@ def label_image(
             inst_depths.append(dmap)
             inst_meta.append((inst.id, score))
         for m, dmap, (iid, score) in zip(
-            resolve_overlaps(inst_masks, inst_depths), inst_depths, inst_meta, strict=True
+            resolve_overlaps(
+                inst_masks, inst_depths, image=image if correct is not None else None
+            ),
+            inst_depths,
+            inst_meta,
+            strict=True,
         ):
             if not m.any():
                 continue

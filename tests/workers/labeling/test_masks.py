@@ -98,3 +98,32 @@ def test_mask_iou():
     b[1:3] = True
     assert mask_iou(a, b) == pytest.approx(1 / 3)
     assert mask_iou(np.zeros((2, 2), bool), np.zeros((2, 2), bool)) == 1.0
+
+
+def _crossing(top_colour, under_colour):
+    """Two 9 px bands crossing at right angles; the vertical one is drawn on top."""
+    img = np.full((60, 60, 3), 200, np.uint8)
+    a = np.zeros((60, 60), bool)
+    a[26:35, :] = True  # horizontal, underneath
+    b = np.zeros((60, 60), bool)
+    b[:, 26:35] = True  # vertical, on top
+    img[a] = under_colour
+    img[b] = top_colour
+    return img, a, b
+
+
+def test_resolve_overlaps_gives_a_crossing_to_the_dlo_it_shows():
+    img, a, b = _crossing((40, 40, 200), (200, 40, 40))
+    # the depths (a few mm off) say the one underneath is nearer
+    ra, rb = resolve_overlaps([a, b], [0.40, 0.41], image=img)
+    assert rb[30, 30] and not ra[30, 30] and (rb & a).sum() == 81
+    ra, rb = resolve_overlaps([a, b], [0.40, 0.41])
+    assert ra[30, 30] and not rb[30, 30]
+
+
+def test_resolve_overlaps_same_colour_falls_back_to_depth():
+    img, a, b = _crossing((40, 40, 40), (44, 40, 40))
+    ra, rb = resolve_overlaps([a, b], [0.40, 0.41], image=img)
+    assert ra[30, 30] and not rb[30, 30]
+    with pytest.raises(ValueError, match="image"):
+        resolve_overlaps([a, b], [0.40, 0.41], image=img[:10])

@@ -205,6 +205,7 @@ def silhouette(
     smooth_factor: float = 0.25,
     dt: float = 0.25,
     fade_in_px: tuple[float, float] = SNAP_FADE_PX,
+    max_spread: float = 0.06,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Sub-pixel silhouette centring of a dense (~1 px) centreline already within ~0.1 width of
     the DLO: across the DLO at every step_px, the colour-gradient peaks within search * w of
@@ -220,7 +221,8 @@ def silhouette(
     Also measures the DLO's width: the median ratio of the two edges' separation to w over
     the accepted points, clipped to [0.85, 1.15] and faded in like the move (the width
     factor; NaN where it was not measured: fewer than max(5, 30 %) of the points accepted,
-    or a DLO thinner than the fade-in).
+    their ratios spread wider than max_spread (interquartile range), or a DLO thinner than
+    the fade-in).
 
     image_f32: (H, W, 3) float32, lightly blurred. Returns (moved uv (K, 2), (K,) bool: moved,
     width factor)."""
@@ -282,8 +284,11 @@ def silhouette(
     fade = float(np.clip((wm - fade_in_px[0]) / max(fade_in_px[1] - fade_in_px[0], 1e-9), 0, 1))
     width_factor = float("nan")
     if ok.sum() >= max(5, 0.3 * N) and fade > 0:
-        ratio = float(np.clip(np.median(sep[ok] / ww[ok]), 0.85, 1.15))
-        width_factor = 1.0 + fade * (ratio - 1.0)
+        q25, q50, q75 = np.percentile(sep[ok] / ww[ok], [25, 50, 75])
+        # one DLO has one width: a spread of ratios means some accepted pairs are other
+        # edges (shading inside a pale DLO, a neighbour), and their median means nothing
+        if q75 - q25 <= max_spread:
+            width_factor = 1.0 + fade * (float(np.clip(q50, 0.85, 1.15)) - 1.0)
     arc = np.arange(K, dtype=float)
     off = np.interp(arc, si[ok].astype(float), mid[ok])
     gain = np.clip((ww - fade_in_px[0]) / max(fade_in_px[1] - fade_in_px[0], 1e-9), 0.0, 1.0)

@@ -165,9 +165,12 @@ def label_image(
     annotations: Sequence[Annotation2D],
     image: np.ndarray | None = None,
     correct: Corrector | None = None,
+    overlaps_by_colour: bool | None = None,
 ) -> list[LabelMask]:
-    """Label one image: masks of the visible 3D instances (overlaps go to the nearer DLO) and of
-    its 2D annotations; empty masks are left out."""
+    """Label one image: masks of the visible 3D instances (overlaps go to the DLO whose colour
+    they show, else the nearer one) and of its 2D annotations; empty masks are left out.
+    overlaps_by_colour (needs `image`): None = when correcting (masks from uncorrected
+    projections lie off their DLOs, and their colours mean nothing)."""
     if len(image_shape) < 2 or int(image_shape[0]) <= 0 or int(image_shape[1]) <= 0:
         raise ValueError("image_shape: expected (H, W)")
     H, W = int(image_shape[0]), int(image_shape[1])
@@ -176,6 +179,9 @@ def label_image(
     if image is not None and tuple(np.asarray(image).shape[:2]) != (H, W):
         raise ValueError("image: shape differs from image_shape")
     results: list[LabelMask] = []
+    by_colour = (correct is not None if overlaps_by_colour is None else overlaps_by_colour) and (
+        image is not None
+    )
     if intr is not None and T_robot_camera is not None and instances:
         if (intr.height, intr.width) != (H, W):
             raise ValueError(f"intr: size {intr.width}x{intr.height} differs from image {W}x{H}")
@@ -222,9 +228,7 @@ def label_image(
             inst_depths.append(dmap)
             inst_meta.append((inst.id, score))
         for m, dmap, (iid, score) in zip(
-            resolve_overlaps(
-                inst_masks, inst_depths, image=image if correct is not None else None
-            ),
+            resolve_overlaps(inst_masks, inst_depths, image=image if by_colour else None),
             inst_depths,
             inst_meta,
             strict=True,

@@ -136,12 +136,14 @@ def refined_view_masks(
     refined tube (IoU < min_agreement: the CNN failed here), keep the refined tube mask."""
     rms = res.per_view_rms_px[k]
     score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
-    masks = label_image(
+    masks = label_image(  # the refined tubes lie on their DLOs: their colours order overlaps
         image_shape=intr.shape,
         intr=intr,
         T_robot_camera=res.T_robot_camera[k],
         instances=res.instances,
         annotations=[],
+        image=image,
+        overlaps_by_colour=res.fallback is None,
     )
     for m in masks:
         m.score = score

@@ -237,7 +237,25 @@ def make_scene_cached(seed: int, kw: dict):
     return make_scene(seed, **kw)
 
 
+def parse_seeds(text: str) -> list[int]:
+    """'70000-70004,75000' -> [70000, ..., 70004, 75000]."""
+    out: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.strip().partition("-")
+        try:
+            a, b = int(lo), int(hi or lo)
+        except ValueError:
+            raise ValueError(f"seeds: expected ranges like 70000-70004, got {part!r}") from None
+        if b < a:
+            raise ValueError(f"seeds: empty range {part!r}")
+        out += list(range(a, b + 1))
+    return out
+
+
 if __name__ == "__main__":  # pragma: no cover
+    import argparse
     import json
 
-    print(json.dumps(bench_multiview(), indent=2))
+    ap = argparse.ArgumentParser(description="multi-view refinement benchmark")
+    ap.add_argument("--seeds", default="70000-70004", help="scene seeds, e.g. 74000-74009,75000")
+    print(json.dumps(bench_multiview(seeds=parse_seeds(ap.parse_args().seeds)), indent=2))

@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from workers.labeling.multiview import refine_instances
-from workers.labeling.multiview_bench import OracleCorrector, scene_views, view_ious
+from workers.labeling.multiview_bench import OracleCorrector, parse_seeds, scene_views, view_ious
 from workers.labeling.pipeline import Instance3D, label_image
 from workers.labeling.views import (
     ViewData,
@@ -159,3 +159,10 @@ def test_polish_corrects_good_views_and_keeps_tubes_where_the_corrector_failed(n
     # 'garbage' views (smooth offsets of up to ~15 px at confidence 0.9) do no harm overall
     bad = [view_ious(sc, polished)[k] for k in FAIL]
     assert _mean(bad) >= _mean([view_ious(sc, tubes)[k] for k in FAIL]) - 0.05
+
+
+def test_parse_seeds():
+    assert parse_seeds("70000-70002,75000") == [70000, 70001, 70002, 75000]
+    for bad in ("7000x", "5-3"):
+        with pytest.raises(ValueError, match="seeds"):
+            parse_seeds(bad)

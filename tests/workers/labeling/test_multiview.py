@@ -144,7 +144,8 @@ def test_polish_corrects_good_views_and_keeps_tubes_where_the_corrector_failed(n
 
     sc, views, insts, corr = noisy
     _, res = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=1)
-    tubes = [refined_view_masks(res, k, v.intr) for k, v in enumerate(views)]
+    # the tubes, their overlaps ordered by the view's colours as in the polished views
+    tubes = [refined_view_masks(res, k, v.intr, image=v.image) for k, v in enumerate(views)]
     polished = [
         refined_view_masks(res, k, v.intr, image=v.image, correct=corr) for k, v in enumerate(views)
     ]

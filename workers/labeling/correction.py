@@ -10,6 +10,7 @@ their position), iterate, smooth + resample, and extend both ends while the netw
 
 from __future__ import annotations
 
+import copy
 import warnings
 import weakref
 from collections.abc import Callable, Sequence
@@ -825,6 +826,15 @@ class CnnCorrector:
         return out[0], out[1], out[2]
 
     correct = __call__
+
+    def limited(self, *, max_offset_factor: float, max_offset_px: float) -> CnnCorrector:
+        """The same network with tighter offset limits per pass (a polish from a geometry that
+        is already within a pixel or two: a larger move is the network wandering off a
+        low-contrast DLO, not the DLO)."""
+        out = copy.copy(self)
+        out.max_offset_factor = min(self.max_offset_factor, max_offset_factor)
+        out.max_offset_px = min(self.max_offset_px, max_offset_px)
+        return out
 
     def refine_width(
         self,

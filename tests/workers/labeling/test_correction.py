@@ -401,3 +401,16 @@ def test_shipped_weights_correct_a_sharp_bump_of_the_prior():
         d, _ = cKDTree(uv).query(curve[near])
         errs[factor] = float(d.max())
     assert errs[6.0] < 2.0 < errs[0.0]
+
+
+def test_limited_corrector_moves_points_by_at_most_its_limit():
+    img, curve = _scene()
+    corr = CnnCorrector(OracleNet(), extend_max_px=0)
+    tight = corr.limited(max_offset_factor=0.25, max_offset_px=1e9)
+    assert tight.net is corr.net and corr.max_offset_factor == 1.5
+    assert tight.max_offset_factor == 0.25 and tight.max_offset_px == corr.max_offset_px
+    near, far = _shift(curve, 1.0), _shift(curve, 4.0)  # 0.14 and 0.57 widths off
+    uv, _, _ = tight(img, near, np.full(len(near), 7.0))
+    assert _mean_dist(uv, curve) < 0.5
+    uv, _, conf = tight(img, far, np.full(len(far), 7.0))
+    assert _mean_dist(uv, far) < 0.5 and np.all(conf == 0)  # every move rejected: kept

@@ -124,6 +124,7 @@ def refined_view_masks(
     image: np.ndarray | None = None,
     correct: Corrector | None = None,
     min_agreement: float = 0.6,
+    polish_max_offset: float = 0.4,
 ) -> list[LabelMask]:
     """Pass 2 for view k: masks of the refined instances seen from the refined pose, scored by
     how well the view's corrected centrelines agree with the refined geometry.
@@ -133,7 +134,10 @@ def refined_view_masks(
     within a pixel or two of the DLO (sub-pixel centreline, ends located in the image), and the
     mask is drawn from that; the score also carries the CNN's confidence. A view the
     refinement left out as an outlier, and any instance whose polished mask disagrees with the
-    refined tube (IoU < min_agreement: the CNN failed here), keep the refined tube mask."""
+    refined tube (IoU < min_agreement: the CNN failed here), keep the refined tube mask. The
+    polish moves each pass's samples by at most polish_max_offset x the DLO width (corrector
+    `limited`): on a low-contrast DLO a confident larger move is the network wandering off it,
+    which the agreement check alone lets through."""
     rms = res.per_view_rms_px[k]
     score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
     masks = label_image(  # the refined tubes lie on their DLOs: their colours order overlaps
@@ -152,6 +156,8 @@ def refined_view_masks(
     outlier = not bool(res.view_used[k]) and bool(np.isfinite(rms))
     if image is None or correct is None or outlier or res.fallback is not None:
         return masks
+    if hasattr(correct, "limited"):
+        correct = correct.limited(max_offset_factor=polish_max_offset, max_offset_px=1e9)
     polished = {
         m.source_id: m
         for m in label_image(

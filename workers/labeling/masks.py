@@ -243,8 +243,8 @@ def resolve_overlaps(
     masks: list of (H, W) bool; depths: per mask a scalar m or an (H, W) depth map (NaN where
     unknown -> the mask's mean depth). Returns new (H, W) bool masks, disjoint.
 
-    image (H, W, 3) uint8: where the masks lie on their DLOs (corrected centrelines), each
-    overlap region (a crossing) first goes whole to the DLO whose colour it shows
+    image (H, W, 3) uint8: where the masks lie on their DLOs (corrected centrelines), a pixel
+    of an overlap (a crossing) first goes to the claimant whose colour its neighbourhood shows
     (`owners_by_appearance`); the depths decide only where the colours do not (same-coloured
     DLOs). Depth from a calibrated geometry is a few mm off, about what one DLO lying on
     another lifts it: at a shallow crossing it gives long stretches to the DLO underneath."""

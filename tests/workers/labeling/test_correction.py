@@ -414,3 +414,18 @@ def test_limited_corrector_moves_points_by_at_most_its_limit():
     assert _mean_dist(uv, curve) < 0.5
     uv, _, conf = tight(img, far, np.full(len(far), 7.0))
     assert _mean_dist(uv, far) < 0.5 and np.all(conf == 0)  # every move rejected: kept
+
+
+def test_silhouette_gives_no_width_where_the_edge_pairs_disagree():
+    """Half the DLO's length 18 px between its edges, half 16 px (edges of something else in
+    one half): the ratios to the believed 17 px spread, and their median is no width."""
+    from workers.labeling.correction import silhouette
+
+    a, curve = _shaded_tube(18.0)
+    b, _ = _shaded_tube(16.0)
+    img = np.concatenate([a[:, :110], b[:, 110:]], axis=1)
+    edges = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    w = np.full(len(curve), 17.0)
+    assert np.isnan(silhouette(edges, curve, w)[2])
+    assert np.isfinite(silhouette(edges, curve, w, max_spread=1.0)[2])
+    assert np.isfinite(silhouette(cv2.GaussianBlur(a.astype(np.float32), (0, 0), 0.7), curve, w)[2])

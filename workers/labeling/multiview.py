@@ -276,7 +276,7 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
     camera correction D -> ({iid: (S, 3) m}, R_D, t_D)."""
     sub_views = views.only(view_used)
     keys = list(rig)
-    Wis, priors, col0, nns = {}, [], {}, {}
+    Wis, priors, col0, nns, interp = {}, [], {}, {}, {}
     n_par = 0
     for k in keys:
         X0 = rig[k]
@@ -288,6 +288,7 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
         pos = s / h
         i0 = np.clip(np.floor(pos).astype(int), 0, nn - 2)
         fr = pos - i0
+        interp[k] = (i0, fr)  # sample i = (1 - fr) node i0 + fr node i0 + 1
         Wis[k] = sparse.csr_matrix(
             (np.concatenate([1 - fr, fr]),
              (np.concatenate([np.arange(S)] * 2), np.concatenate([i0, i0 + 1]))),
@@ -319,6 +320,35 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
         c, nn = col0[k], nns[k]
         return np.column_stack([Wis[k] @ o[c + j * nn : c + (j + 1) * nn] for j in range(3)])
 
+    class _Rows:
+        """The Jacobian's rows as COO triplets (one sparse matrix built per iteration)."""
+
+        def __init__(self):
+            self.r, self.c, self.v, self.n = [], [], [], 0
+
+        def add(self, k, idx, gX, cam=None):
+            """Rows for samples idx (n,) of instance k with dr/dX_robot gX (n, 3); cam: the
+            rows' camera-correction derivatives (n, 6) or None."""
+            i0, fr = interp[k][0][idx], interp[k][1][idx]
+            n = len(idx)
+            rows = self.n + np.arange(n)
+            for j in range(3):
+                base = col0[k] + j * nns[k] + i0
+                self.r += [rows, rows]
+                self.c += [base, base + 1]
+                self.v += [gX[:, j] * (1 - fr), gX[:, j] * fr]
+            if cam is not None:
+                self.r.append(np.repeat(rows, 6))
+                self.c.append(np.tile(n_off + np.arange(6), n))
+                self.v.append(cam.ravel())
+            self.n += n
+
+        def matrix(self):
+            return sparse.coo_matrix(
+                (np.concatenate(self.v), (np.concatenate(self.r), np.concatenate(self.c))),
+                shape=(self.n, n_par),
+            ).tocsr()
+
     for it in range(iterations):
         cur = {k: rig[k] + _O(k, off) for k in keys}
         if estimate_camera:
@@ -328,15 +358,15 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
         if sum(len(x[3]) for x in res) < min_matches:
             break
         sc = max(scale_px, 3.0 * scale_px / (1 + it))
-        blocks, rr, ww, camJ = [], [], [], []
+        jac, rr, ww = _Rows(), [], []
         for vi, k, idx, r, g, y in res:
             gX = g @ (R_D @ views.R_cr[vi])  # (n, 3) dr/dX_robot
-            Ws = Wis[k][idx]
-            A = sparse.hstack([Ws.multiply(gX[:, [j]]) for j in range(3)]).tocsr()
-            blocks.append((k, A))
-            if estimate_camera:
-                camJ.append(np.concatenate(
-                    [-np.einsum("nj,njk->nk", g, _skew(y @ R_D.T)), g], 1))
+            cam = (
+                np.concatenate([-np.einsum("nj,njk->nk", g, _skew(y @ R_D.T)), g], 1)
+                if estimate_camera
+                else None
+            )
+            jac.add(k, idx, gX, cam)
             rr.append(r)
             ww.append(_cauchy(r, sc))
         for vi in range(views.n):  # DLO ends seen in the image pull the 3D ends
@@ -358,36 +388,22 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
                         continue
                     r2 = uv[e] - curve.ends[j]
                     gX = J[e] @ (R_D @ views.R_cr[vi])  # (2, 3)
-                    Ws = Wis[k][[si, si]]
-                    A = sparse.hstack([Ws.multiply(gX[:, [c]]) for c in range(3)]).tocsr()
-                    blocks.append((k, A))
+                    jac.add(k, np.array([si, si]), gX)  # no camera term
                     rr.append(r2)
                     ww.append(np.full(2, end_weight) * _cauchy(np.linalg.norm(r2), 2 * sc))
-                    if estimate_camera:
-                        camJ.append(np.zeros((2, 6)))
         if table_z is not None:
             for k in keys:
                 z0 = table_z + diam[k] / 2.0
                 dz = cur[k][:, 2] - z0
                 rt = dz / table_sigma_m  # unit-variance residual, like a 1 px data residual
-                A = sparse.hstack([sparse.csr_matrix(Wis[k].shape), sparse.csr_matrix(
-                    Wis[k].shape), Wis[k] / table_sigma_m]).tocsr()
-                blocks.append((k, A))
+                gz = np.zeros((len(dz), 3))
+                gz[:, 2] = 1.0 / table_sigma_m
+                jac.add(k, np.arange(len(dz)), gz)
                 rr.append(rt)
                 ww.append(_table_weight(dz, table_sigma_m))
-                if estimate_camera:
-                    camJ.append(np.zeros((len(rt), 6)))
         r = np.concatenate(rr)
         w = np.concatenate(ww)
-        rows = []
-        for k, A in blocks:
-            pad_l = sparse.csr_matrix((A.shape[0], col0[k]))
-            pad_r = sparse.csr_matrix((A.shape[0], n_off - col0[k] - A.shape[1]))
-            rows.append(sparse.hstack([pad_l, A, pad_r]))
-        A = sparse.vstack(rows)
-        if estimate_camera:
-            A = sparse.hstack([A, sparse.csr_matrix(np.concatenate(camJ))])
-        A = A.tocsr()
+        A = jac.matrix()
         Hm = (A.T @ A.multiply(w[:, None]) + Pfull).tocsc()
         bm = A.T @ (w * r) + Pfull @ (off + anchor)
         d = spsolve(Hm, -bm)

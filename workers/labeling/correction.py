@@ -836,6 +836,16 @@ class CnnCorrector:
         out.max_offset_px = min(self.max_offset_px, max_offset_px)
         return out
 
+    def single_pass(self) -> CnnCorrector:
+        """The same network for lines that already start within a pixel or two of their DLO (a
+        later refinement round, the polish): one pass at the later passes' sample spacing
+        instead of a coarse pass and a fine one (on seeds 72000-73004 as good: 0.9394 vs
+        0.9392 mean IoU polished, for ~30 % fewer crops)."""
+        out = copy.copy(self)
+        out.iterations = 1
+        out.step_factor = self.later_step_factor
+        return out
+
     def refine_width(
         self,
         image: np.ndarray,

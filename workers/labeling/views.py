@@ -89,20 +89,23 @@ def correct_and_refine(
     refined geometry.
 
     Round 1 brings the projections within the corrector's capture range; later rounds correct
-    the re-projected, refined centrelines again (sub-pixel) and refine once more, from the
-    calibration and instances as believed, so the priors never drift with the rounds."""
+    the re-projected, refined centrelines again (sub-pixel, in one pass: `single_pass`) and
+    refine once more, from the calibration and instances as believed, so the priors never
+    drift with the rounds."""
     if rounds < 1:
         raise ValueError("rounds: must be >= 1")
     T0 = [np.asarray(v.T_robot_camera, float) for v in views]
     T, insts = list(T0), list(instances)
     res: RefineResult | None = None
     for r in range(rounds):
+        # later rounds start from the refined geometry, within a pixel or two of the DLOs
+        corr = correct.single_pass() if r > 0 and hasattr(correct, "single_pass") else correct
         dets = []
         for k, v in enumerate(views):
             if v.load is None:
                 dets.append({})
             else:
-                dets.append(correct_views([ViewData(v.load(), v.intr, T[k])], insts, correct)[0])
+                dets.append(correct_views([ViewData(v.load(), v.intr, T[k])], insts, corr)[0])
             if progress is not None:
                 progress((r + (k + 1) / max(len(views), 1)) / rounds)
         # every round refines from the calibration and the instances as believed (their priors
@@ -131,13 +134,13 @@ def refined_view_masks(
 
     Without `image`/`correct`: the 3D tube masks of the refined geometry. With both (polish):
     the refined projection is corrected once more by the CNN in this view, now that it starts
-    within a pixel or two of the DLO (sub-pixel centreline, ends located in the image), and the
-    mask is drawn from that; the score also carries the CNN's confidence. A view the
-    refinement left out as an outlier, and any instance whose polished mask disagrees with the
-    refined tube (IoU < min_agreement: the CNN failed here), keep the refined tube mask. The
-    polish moves each pass's samples by at most polish_max_offset x the DLO width (corrector
-    `limited`): on a low-contrast DLO a confident larger move is the network wandering off it,
-    which the agreement check alone lets through."""
+    within a pixel or two of the DLO (one pass, `single_pass`: sub-pixel centreline, ends
+    located in the image), and the mask is drawn from that; the score also carries the CNN's
+    confidence. A view the refinement left out as an outlier, and any instance whose polished
+    mask disagrees with the refined tube (IoU < min_agreement: the CNN failed here), keep the
+    refined tube mask. The polish moves its samples by at most polish_max_offset x the DLO
+    width (corrector `limited`): on a low-contrast DLO a confident larger move is the network
+    wandering off it, which the agreement check alone lets through."""
     rms = res.per_view_rms_px[k]
     score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
     masks = label_image(  # the refined tubes lie on their DLOs: their colours order overlaps
@@ -156,6 +159,8 @@ def refined_view_masks(
     outlier = not bool(res.view_used[k]) and bool(np.isfinite(rms))
     if image is None or correct is None or outlier or res.fallback is not None:
         return masks
+    if hasattr(correct, "single_pass"):
+        correct = correct.single_pass()
     if hasattr(correct, "limited"):
         correct = correct.limited(max_offset_factor=polish_max_offset, max_offset_px=1e9)
     polished = {

@@ -429,3 +429,14 @@ def test_silhouette_gives_no_width_where_the_edge_pairs_disagree():
     assert np.isnan(silhouette(edges, curve, w)[2])
     assert np.isfinite(silhouette(edges, curve, w, max_spread=1.0)[2])
     assert np.isfinite(silhouette(cv2.GaussianBlur(a.astype(np.float32), (0, 0), 0.7), curve, w)[2])
+
+
+def test_single_pass_corrector_is_one_fine_pass_of_the_same_network():
+    img, curve = _scene()
+    corr = CnnCorrector(OracleNet(), extend_max_px=0)
+    one = corr.single_pass()
+    assert one.net is corr.net and corr.iterations == 2
+    assert one.iterations == 1 and one.step_factor == corr.later_step_factor
+    near = _shift(curve, 1.5)
+    uv, _, _ = one(img, near, np.full(len(near), 7.0))
+    assert _mean_dist(uv, curve) < 0.5

@@ -307,9 +307,19 @@ def owners_by_appearance(
     if img.ndim != 3 or img.shape[:2] != conflict.shape:
         raise ValueError("image: expected (H, W, 3) of the masks' size")
     out = np.full(conflict.shape, -1, np.int64)
-    n_lab, lab, stats, _ = cv2.connectedComponentsWithStats(conflict.astype(np.uint8), 8)
+    vv, uu = np.nonzero(conflict)
+    if len(vv) == 0:
+        return out
+    # the overlap regions' components, labelled in their bounding box only
+    by, bx = int(vv.min()), int(uu.min())
+    n_lab, lab_box, stats, _ = cv2.connectedComponentsWithStats(
+        np.ascontiguousarray(conflict[by : vv.max() + 1, bx : uu.max() + 1], dtype=np.uint8), 8
+    )
     H, W = conflict.shape
-    only = masks & (masks.sum(0) == 1)[None]
+    lab = np.zeros(conflict.shape, np.int32)
+    lab[by : vv.max() + 1, bx : uu.max() + 1] = lab_box
+    stats[:, 0] += bx
+    stats[:, 1] += by
     for c in range(1, n_lab):
         x, y, w, h, area = (int(v) for v in stats[c])
         # a neighbourhood of the region: the claimants' own colour near the crossing (shading
@@ -318,15 +328,17 @@ def owners_by_appearance(
         y0, y1, x0, x1 = max(y - pad, 0), min(y + h + pad, H), max(x - pad, 0), min(x + w + pad, W)
         reg = lab[y0:y1, x0:x1] == c
         sub = img[y0:y1, x0:x1].astype(np.float32)
-        claim = [k for k in range(len(masks)) if masks[k, y0:y1, x0:x1][reg].any()]
+        box = masks[:, y0:y1, x0:x1]
+        single = box.sum(0) == 1
+        claim = [k for k in range(len(masks)) if box[k][reg].any()]
         dist = np.full((len(claim), *reg.shape), _FAR, np.float32)
         for i, k in enumerate(claim):
-            own = sub[only[k, y0:y1, x0:x1]]
+            own = sub[box[k] & single]
             if len(own) < max(10, area // 4):
                 dist = None
                 break
             d = np.linalg.norm(sub - np.median(own, axis=0), axis=2)
-            dist[i] = np.where(masks[k, y0:y1, x0:x1], cv2.blur(d, (5, 5)), _FAR)
+            dist[i] = np.where(box[k], cv2.blur(d, (5, 5)), _FAR)
         if dist is None:
             continue
         srt = np.sort(dist, axis=0)

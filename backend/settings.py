@@ -29,6 +29,8 @@ class Settings(BaseSettings):
     job_max_attempts: int = 3
     reaper_interval_s: float = 5.0
     torch_threads: int = 1
+    # threads one label job works on images with (0: one per CPU core, at most 4)
+    job_threads: int = Field(default=0, ge=0, le=64)
     corrector_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
 
     @field_validator("data_dir")

@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import defaultdict, deque
-from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ThreadPoolExecutor
-from contextlib import closing
+from collections import defaultdict
 from typing import Any
 
 import numpy as np
@@ -26,6 +23,7 @@ from workers.labeling.pipeline import (
     centreline_from_touch_points,
     label_image,
 )
+from workers.labeling.threads import default_threads, ordered_map
 from workers.labeling.views import LazyView, correct_and_refine, refined_view_masks
 
 log = logging.getLogger("dlolab.jobs.label")
@@ -51,20 +49,6 @@ def spread_views(indices: list[int], limit: int) -> list[int]:
         return list(indices)
     picks = np.unique(np.round(np.linspace(0, len(indices) - 1, limit)).astype(int))
     return [indices[i] for i in picks]
-
-
-def prefetched(load: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
-    """load(item) for every item in order, the next one loaded in a background thread while
-    the caller works on this one (image decoding releases the GIL)."""
-    it, end = iter(items), object()
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dlolab-prefetch") as pool:
-        first = next(it, end)
-        pending = deque([] if first is end else [pool.submit(load, first)])
-        while pending:
-            nxt = next(it, end)
-            if nxt is not end:
-                pending.append(pool.submit(load, nxt))
-            yield pending.popleft().result()
 
 
 @register("label")
@@ -103,97 +87,18 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
     T_fc = np.asarray(calib["T_flange_camera"], dtype=np.float64)
     images_dir = ctx.runtime.settings.images_dir
     refine = bool(ctx.params.get("refine", True)) and corrector is not None and bool(instances)
-    n = max(len(images), 1)
-    per_image: dict[int, list[Any]] = {}
-    # Pass 1, one image in memory at a time: masks (or, with refinement, the corrected
-    # centrelines of the 3D instances plus the 2D annotations' masks).
-    views: list[tuple[Image, Any, np.ndarray]] = []
-    loaders: list[Any] = []
-    is_posed = [im.camera_id in cameras and im.T_robot_flange is not None for im in images]
-    # With refinement the CNN runs on an even spread of at most `refine_views` posed views;
-    # every view's instance masks then come from the refined geometry.
-    chosen = (
-        set(
-            spread_views(
-                [k for k, p in enumerate(is_posed) if p], int(ctx.params.get("refine_views", 8))
-            )
-        )
-        if refine
-        else set()
-    )
+    threads = ctx.runtime.settings.job_threads or default_threads()
+    project_id = project.id
 
-    def load(key: str) -> np.ndarray:
-        return decode_rgb(read_bytes(images_dir, key))
-
-    needs_pixels = [
-        corrector is not None
-        and (bool(annotations.get(im.id)) or (p and bool(instances) and not refine))
-        for im, p in zip(images, is_posed, strict=True)
-    ]
-    keys = [im.storage_key for im, n in zip(images, needs_pixels, strict=True) if n]
-    with closing(prefetched(load, keys)) as stream:
-        for k, image in enumerate(images):
-            intr = cameras.get(image.camera_id) if image.camera_id else None
-            posed = is_posed[k]
-            T_rc = np.asarray(image.T_robot_flange, float) @ T_fc if posed else None
-            anns = annotations.get(image.id, [])
-            if (posed and instances) or anns:
-                pixels = next(stream) if needs_pixels[k] else None
-                if refine and posed:
-                    views.append((image, intr, T_rc))
-                    loaders.append(
-                        (lambda key=image.storage_key: load(key)) if k in chosen else None
-                    )
-                    posed = False  # its instance masks come from the refined geometry in pass 2
-                per_image[image.id] = label_image(
-                    image_shape=(image.height, image.width),
-                    intr=intr if posed else None,
-                    T_robot_camera=T_rc,
-                    instances=instances if posed else [],
-                    annotations=anns,
-                    image=pixels,
-                    correct=corrector if pixels is not None else None,
-                )
-            ctx.progress((k + 1) / n * (0.2 if refine else 0.99), f"image {k + 1}/{len(images)}")
-    refine_info: dict[str, Any] = {}
-    if refine and views:
-        rounds = int(ctx.params.get("refine_rounds", 2))
-        res = correct_and_refine(
-            [LazyView(intr, T, load) for (_, intr, T), load in zip(views, loaders, strict=True)],
-            instances,
-            corrector,
-            rounds=rounds,
-            table_z=calib["table_z"],
-            progress=lambda f: ctx.progress(0.2 + 0.65 * f, "correcting and refining views"),
-        )
-        refine_info = {
-            "fallback": res.fallback,
-            "inlier_fraction": float(res.inlier_fraction),
-            "views": len(views),
-            "median_view_rms_px": float(np.nanmedian(res.per_view_rms_px))
-            if len(res.per_view_rms_px)
-            else None,
-        }
-        # Polish: one more CNN pass in every posed view from the refined geometry (within a
-        # pixel or two of the DLO now); off, the masks are the refined 3D tubes.
-        polish = bool(ctx.params.get("polish", True))
-        keys = [image.storage_key for image, _, _ in views] if polish else []
-        with closing(prefetched(load, keys)) as stream:
-            for k, (image, intr, _) in enumerate(views):
-                pixels = next(stream) if polish else None
-                per_image[image.id] = refined_view_masks(
-                    res, k, intr, image=pixels, correct=corrector if polish else None
-                ) + per_image.get(image.id, [])
-                ctx.progress(0.85 + 0.14 * (k + 1) / len(views), f"masks {k + 1}/{len(views)}")
-        refine_info["polished"] = polish
-    rows: list[dict[str, Any]] = []
-    for image_id, masks in per_image.items():
+    def rows_of(image_id: int, masks: list[Any]) -> list[dict[str, Any]]:
+        """Masks -> Mask rows (RLE-encoded where they are made, in the worker threads)."""
+        out = []
         for m in masks:
             rle = encode_rle(m.mask)
             key = m.source_id if m.source == "instance" else -m.source_id
-            rows.append(
+            out.append(
                 dict(
-                    project_id=project.id,
+                    project_id=project_id,
                     image_id=image_id,
                     source=m.source,
                     instance_id=m.source_id if m.source == "instance" else None,
@@ -211,6 +116,109 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
                     info={"depth_m": m.depth} if m.depth is not None else {},
                 )
             )
+        return out
+
+    def load(key: str) -> np.ndarray:
+        return decode_rgb(read_bytes(images_dir, key))
+
+    per_image: dict[int, list[dict[str, Any]]] = {}
+    # Pass 1: masks (or, with refinement, the 2D annotations' masks; the 3D instances of posed
+    # views are corrected and refined across views below).
+    views: list[tuple[int, str, Any, np.ndarray]] = []  # (image id, key, intr, T_robot_camera)
+    loaders: list[Any] = []
+    is_posed = [im.camera_id in cameras and im.T_robot_flange is not None for im in images]
+    # With refinement the CNN runs on an even spread of at most `refine_views` posed views;
+    # every view's instance masks then come from the refined geometry.
+    chosen = (
+        set(
+            spread_views(
+                [k for k, p in enumerate(is_posed) if p], int(ctx.params.get("refine_views", 8))
+            )
+        )
+        if refine
+        else set()
+    )
+    tasks: list[tuple[int, str | None, dict[str, Any]]] = []  # (image id, key to load, args)
+    for k, image in enumerate(images):
+        intr = cameras.get(image.camera_id) if image.camera_id else None
+        posed = is_posed[k]
+        T_rc = np.asarray(image.T_robot_flange, float) @ T_fc if posed else None
+        anns = annotations.get(image.id, [])
+        if refine and posed and instances:
+            views.append((image.id, image.storage_key, intr, T_rc))
+            loaders.append((lambda key=image.storage_key: load(key)) if k in chosen else None)
+            posed = False  # its instance masks come from the refined geometry in pass 2
+        if (posed and instances) or anns:
+            wants_pixels = corrector is not None
+            tasks.append(
+                (
+                    image.id,
+                    image.storage_key if wants_pixels else None,
+                    dict(
+                        image_shape=(image.height, image.width),
+                        intr=intr if posed else None,
+                        T_robot_camera=T_rc,
+                        instances=instances if posed else [],
+                        annotations=anns,
+                    ),
+                )
+            )
+
+    def label_one(task: tuple[int, str | None, dict[str, Any]]) -> list[dict[str, Any]]:
+        image_id, key, args = task
+        pixels = load(key) if key is not None else None
+        masks = label_image(**args, image=pixels, correct=corrector if pixels is not None else None)
+        return rows_of(image_id, masks)
+
+    for j, (task, rows_j) in enumerate(
+        zip(tasks, ordered_map(label_one, tasks, threads=threads), strict=True)
+    ):
+        per_image[task[0]] = rows_j
+        ctx.progress((j + 1) / len(tasks) * (0.2 if views else 0.99), f"image {j + 1}/{len(tasks)}")
+    stages = {"load_and_pass_one": time.perf_counter() - t0}
+    refine_info: dict[str, Any] = {}
+    if views:
+        t1 = time.perf_counter()
+        rounds = int(ctx.params.get("refine_rounds", 2))
+        res = correct_and_refine(
+            [LazyView(intr, T, ld) for (_, _, intr, T), ld in zip(views, loaders, strict=True)],
+            instances,
+            corrector,
+            rounds=rounds,
+            table_z=calib["table_z"],
+            progress=lambda f: ctx.progress(0.2 + 0.65 * f, "correcting and refining views"),
+            threads=threads,
+        )
+        refine_info = {
+            "fallback": res.fallback,
+            "inlier_fraction": float(res.inlier_fraction),
+            "views": len(views),
+            "median_view_rms_px": float(np.nanmedian(res.per_view_rms_px))
+            if len(res.per_view_rms_px)
+            else None,
+        }
+        stages["correct_and_refine"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        # Polish: one more CNN pass in every posed view from the refined geometry (within a
+        # pixel or two of the DLO now); off, the masks are the refined 3D tubes.
+        polish = bool(ctx.params.get("polish", True))
+
+        def pass_two(k: int) -> list[dict[str, Any]]:
+            image_id, key, intr, _ = views[k]
+            pixels = load(key) if polish else None
+            masks = refined_view_masks(
+                res, k, intr, image=pixels, correct=corrector if polish else None
+            )
+            return rows_of(image_id, masks)
+
+        for k, rows_k in enumerate(ordered_map(pass_two, range(len(views)), threads=threads)):
+            image_id = views[k][0]
+            per_image[image_id] = rows_k + per_image.get(image_id, [])
+            ctx.progress(0.85 + 0.14 * (k + 1) / len(views), f"masks {k + 1}/{len(views)}")
+        refine_info["polished"] = polish
+        stages["polish" if polish else "tube_masks"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    rows = [row for image_rows in per_image.values() for row in image_rows]
     # One transaction: the new masks replace the machine masks of these images, or nothing changes.
     with ctx.runtime.session_factory.begin() as s:
         ids = [im.id for im in images]
@@ -221,17 +229,20 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
                 )
             )
         s.add_all([Mask(**row) for row in rows])
+    stages["write"] = time.perf_counter() - t1
     seconds = time.perf_counter() - t0
     return {
         "images": len(images),
         "masks": len(rows),
         "correction": used,
         "correction_requested": want,
-        "refined": bool(refine and views),
+        "refined": bool(views),
         "refinement": refine_info,
         "model": model,
         "weights_sha256": sha,
         "network_dtype": str(getattr(corrector, "dtype", "")).removeprefix("torch.") or None,
         "seconds": round(seconds, 3),
         "images_per_s": round(len(images) / max(seconds, 1e-9), 2),
+        "threads": threads,
+        "stage_seconds": {k: round(v, 3) for k, v in stages.items()},
     }

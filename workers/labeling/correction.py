@@ -11,6 +11,7 @@ their position), iterate, smooth + resample, and extend both ends while the netw
 from __future__ import annotations
 
 import copy
+import threading
 import warnings
 import weakref
 from collections.abc import Callable, Sequence
@@ -483,7 +484,8 @@ class CnnCorrector:
         self.flip_tta = flip_tta
         self.colour_tol = colour_tol
         self.locate_ends = locate_ends
-        self._image_cache: dict[str, tuple[Any, Any]] = {}
+        # per thread (views are corrected in parallel threads): {key: (weakref(image), value)}
+        self._local = threading.local()
         self.end_contrast = end_contrast
         self.edge_snap = edge_snap
         self.snap_width = snap_width
@@ -535,15 +537,16 @@ class CnnCorrector:
 
     def _per_image(self, key: str, image: np.ndarray, make: Callable[[], Any], ok=None) -> Any:
         """`make()` for this image array, reused while the same array comes back (every DLO
-        of one image); `ok(value)` may reject a cached value."""
-        cached = self._image_cache.get(key)
+        of one image, in this thread); `ok(value)` may reject a cached value."""
+        cache = self._local.__dict__.setdefault("images", {})
+        cached = cache.get(key)
         if cached is not None and cached[0]() is image and (ok is None or ok(cached[1])):
             return cached[1]
         value = make()
         try:
-            self._image_cache[key] = (weakref.ref(image), value)
+            cache[key] = (weakref.ref(image), value)
         except TypeError:  # not weak-referenceable (a view of a foreign buffer): no cache
-            self._image_cache.pop(key, None)
+            cache.pop(key, None)
         return value
 
     def _pyr(self, image: np.ndarray, width_px: np.ndarray) -> list[np.ndarray]:

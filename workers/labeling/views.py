@@ -19,6 +19,7 @@ from workers.labeling.pipeline import (
     instance_centreline_px,
     label_image,
 )
+from workers.labeling.threads import ordered_map
 
 
 @dataclass
@@ -83,6 +84,7 @@ def correct_and_refine(
     *,
     rounds: int = 2,
     progress: Callable[[float], None] | None = None,
+    threads: int = 1,
     **refine_options,
 ) -> RefineResult:
     """Correct every view with a loader, refine across views; repeat, correcting from the
@@ -91,7 +93,7 @@ def correct_and_refine(
     Round 1 brings the projections within the corrector's capture range; later rounds correct
     the re-projected, refined centrelines again (sub-pixel, in one pass: `single_pass`) and
     refine once more, from the calibration and instances as believed, so the priors never
-    drift with the rounds."""
+    drift with the rounds. threads: views corrected at once (`ordered_map`)."""
     if rounds < 1:
         raise ValueError("rounds: must be >= 1")
     T0 = [np.asarray(v.T_robot_camera, float) for v in views]
@@ -100,12 +102,16 @@ def correct_and_refine(
     for r in range(rounds):
         # later rounds start from the refined geometry, within a pixel or two of the DLOs
         corr = correct.single_pass() if r > 0 and hasattr(correct, "single_pass") else correct
-        dets = []
-        for k, v in enumerate(views):
+
+        def detect(k: int, T=T, insts=insts, corr=corr) -> dict:
+            v = views[k]
             if v.load is None:
-                dets.append({})
-            else:
-                dets.append(correct_views([ViewData(v.load(), v.intr, T[k])], insts, corr)[0])
+                return {}
+            return correct_views([ViewData(v.load(), v.intr, T[k])], insts, corr)[0]
+
+        dets = []
+        for k, det in enumerate(ordered_map(detect, range(len(views)), threads=threads)):
+            dets.append(det)
             if progress is not None:
                 progress((r + (k + 1) / max(len(views), 1)) / rounds)
         # every round refines from the calibration and the instances as believed (their priors

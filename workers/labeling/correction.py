@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import copy
 import threading
-import warnings
 import weakref
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -140,9 +139,11 @@ def _local_median(x: np.ndarray, ok: np.ndarray, r: int) -> np.ndarray:
     """(N,) median of the `ok` values of x within +-r samples of each sample (0 where none)."""
     pad = np.pad(np.where(ok, x, np.nan), r, constant_values=np.nan)
     win = np.lib.stride_tricks.sliding_window_view(pad, 2 * r + 1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows: no neighbours
-        return np.nan_to_num(np.nanmedian(win, axis=1))
+    out = np.zeros(len(x))
+    some = np.isfinite(win).any(axis=1)  # (no warnings filter: not thread-safe)
+    if some.any():
+        out[some] = np.nanmedian(win[some], axis=1)
+    return out
 
 
 def _bridge_gaps(uv: np.ndarray, si: np.ndarray, ok: np.ndarray, max_len_px: float) -> np.ndarray:

@@ -12,11 +12,23 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+LABEL_VARIANTS = (  # (correction, refine, refine_views, polish)
+    ("none", False, 0, False),
+    ("cnn", False, 0, False),
+    ("cnn", True, 8, False),
+    ("cnn", True, 8, True),
+)
+
 
 def bench_label_job(
-    *, n_views: int = 12, seed: int = 2024, corrector_options: dict[str, Any] | None = None
+    *,
+    n_views: int = 12,
+    seed: int = 2024,
+    corrector_options: dict[str, Any] | None = None,
+    variants: tuple[tuple[str, bool, int, bool], ...] = LABEL_VARIANTS,
 ) -> dict[str, Any]:
-    """images/s of the real label job (960x540, 3 DLOs), without and with the CNN."""
+    """images/s of the real label job (960x540, 3 DLOs), without and with the CNN, with the
+    settings' job threads (DLOLAB_JOB_THREADS; default one per core, at most 4)."""
     import torch
 
     from backend.demo import create_scene_project
@@ -47,12 +59,7 @@ def bench_label_job(
             from workers.labeling.correction import load_default_corrector
 
             runtime.cache["corrector"] = load_default_corrector(**corrector_options)
-        for correction, refine, refine_views, polish in (
-            ("none", False, 0, False),
-            ("cnn", False, 0, False),
-            ("cnn", True, 8, False),
-            ("cnn", True, 8, True),
-        ):
+        for correction, refine, refine_views, polish in variants:
             with runtime.session_factory.begin() as s:
                 job = Job(
                     kind="label",
@@ -81,6 +88,8 @@ def bench_label_job(
                     "images_per_s": job.result.get("images_per_s"),
                     "correction_used": job.result.get("correction"),
                     "mean_iou": iou,
+                    "threads": job.result.get("threads"),
+                    "stage_seconds": job.result.get("stage_seconds"),
                     "error": job.error,
                 }
         runtime.engine.dispose()
@@ -156,8 +165,14 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
 
         return bench()
 
+    def label_job() -> dict[str, Any]:
+        out = bench_label_job()
+        # a longer recording: the refinement's CNN still looks at 8 views, the polish at all
+        out["recording_of_48_views"] = bench_label_job(n_views=48, variants=LABEL_VARIANTS[-1:])
+        return out
+
     return {
-        "label_job": bench_label_job,
+        "label_job": label_job,
         "labeling": labeling,
         "corrector": corrector,
         "multiview": multiview,

@@ -167,3 +167,23 @@ def test_parse_seeds():
     for bad in ("7000x", "5-3"):
         with pytest.raises(ValueError, match="seeds"):
             parse_seeds(bad)
+
+
+def test_correct_and_refine_gives_the_same_result_in_threads(noisy):
+    """The CNN in two threads (each view's correction in one of them): the same refinement."""
+    from models.corrector import DEFAULT_WEIGHTS
+    from workers.labeling.correction import load_default_corrector
+    from workers.labeling.views import LazyView, correct_and_refine
+
+    if not DEFAULT_WEIGHTS.is_file():
+        pytest.skip("no shipped weights")
+    sc, views, insts, _ = noisy
+    cnn = load_default_corrector()
+    lazy = [LazyView(v.intr, v.T_robot_camera, lambda im=v.image: im) for v in views[:6]]
+    one, two = (
+        correct_and_refine(lazy, insts, cnn, table_z=sc.table_z, threads=t) for t in (1, 2)
+    )
+    assert one.fallback is None and two.fallback is None
+    for a, b in zip(one.instances, two.instances, strict=True):
+        assert np.array_equal(a.centreline_robot, b.centreline_robot)
+    assert np.array_equal(one.T_camera_correction, two.T_camera_correction)

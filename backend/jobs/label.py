@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import defaultdict
+from contextlib import closing
 from typing import Any
 
 import numpy as np
@@ -170,11 +171,13 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         masks = label_image(**args, image=pixels, correct=corrector if pixels is not None else None)
         return rows_of(image_id, masks)
 
-    for j, (task, rows_j) in enumerate(
-        zip(tasks, ordered_map(label_one, tasks, threads=threads), strict=True)
-    ):
-        per_image[task[0]] = rows_j
-        ctx.progress((j + 1) / len(tasks) * (0.2 if views else 0.99), f"image {j + 1}/{len(tasks)}")
+    # (closing: a cancelled job's exception stops the threads' pending work at once)
+    with closing(ordered_map(label_one, tasks, threads=threads)) as done:
+        for j, (task, rows_j) in enumerate(zip(tasks, done, strict=True)):
+            per_image[task[0]] = rows_j
+            ctx.progress(
+                (j + 1) / len(tasks) * (0.2 if views else 0.99), f"image {j + 1}/{len(tasks)}"
+            )
     stages = {"load_and_pass_one": time.perf_counter() - t0}
     refine_info: dict[str, Any] = {}
     if views:
@@ -211,10 +214,11 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
             )
             return rows_of(image_id, masks)
 
-        for k, rows_k in enumerate(ordered_map(pass_two, range(len(views)), threads=threads)):
-            image_id = views[k][0]
-            per_image[image_id] = rows_k + per_image.get(image_id, [])
-            ctx.progress(0.85 + 0.14 * (k + 1) / len(views), f"masks {k + 1}/{len(views)}")
+        with closing(ordered_map(pass_two, range(len(views)), threads=threads)) as done:
+            for k, rows_k in enumerate(done):
+                image_id = views[k][0]
+                per_image[image_id] = rows_k + per_image.get(image_id, [])
+                ctx.progress(0.85 + 0.14 * (k + 1) / len(views), f"masks {k + 1}/{len(views)}")
         refine_info["polished"] = polish
         stages["polish" if polish else "tube_masks"] = time.perf_counter() - t1
     t1 = time.perf_counter()

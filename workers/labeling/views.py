@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from contextlib import closing
 from dataclasses import dataclass
 
 import numpy as np
@@ -110,10 +111,11 @@ def correct_and_refine(
             return correct_views([ViewData(v.load(), v.intr, T[k])], insts, corr)[0]
 
         dets = []
-        for k, det in enumerate(ordered_map(detect, range(len(views)), threads=threads)):
-            dets.append(det)
-            if progress is not None:
-                progress((r + (k + 1) / max(len(views), 1)) / rounds)
+        with closing(ordered_map(detect, range(len(views)), threads=threads)) as done:
+            for k, det in enumerate(done):
+                dets.append(det)
+                if progress is not None:  # (may raise: a cancelled job)
+                    progress((r + (k + 1) / max(len(views), 1)) / rounds)
         # every round refines from the calibration and the instances as believed (their priors
         # stay where the operator put them); only the observations improve from round to round
         res = refine_instances(

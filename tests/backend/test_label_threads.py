@@ -1,0 +1,93 @@
+"""The label job in threads: the same masks as in one thread, and a cancel mid-way stops it
+without touching the masks an earlier job made."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+from sqlalchemy import select, update
+
+from models.corrector import DEFAULT_WEIGHTS
+
+pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+
+
+def _setup(tmp_path, threads):
+    from backend.demo import create_scene_project
+    from backend.migrate import upgrade
+    from backend.runtime import build_runtime
+    from backend.settings import Settings
+    from workers.synth.scene import make_scene
+
+    settings = Settings(data_dir=tmp_path, job_threads=threads, queue_name=f"t{threads}")
+    runtime = build_runtime(settings)
+    upgrade(settings, engine=runtime.engine)
+    scene = make_scene(5, n_dlos=2, n_views=5, image_size=(480, 270), operator_error_m=0.002)
+    with runtime.session_factory() as s:
+        pid = create_scene_project(s, settings, scene, name="threads")
+    return runtime, pid
+
+
+def _run(runtime, pid, **params):
+    from backend.jobs.runner import execute_job
+    from backend.orm import Job
+
+    with runtime.session_factory.begin() as s:
+        job = Job(kind="label", project_id=pid, status="queued", params={"kind": "label", **params})
+        s.add(job)
+        s.flush()
+        jid = job.id
+    execute_job(runtime, jid)
+    with runtime.session_factory() as s:
+        job = s.get(Job, jid)
+        return job.status, job.result
+
+
+def _masks(runtime):
+    from backend.orm import Mask
+
+    with runtime.session_factory() as s:
+        return sorted(
+            (m.image_id, m.instance_id, str(m.rle["counts"]), m.job_id)
+            for m in s.execute(select(Mask)).scalars()
+        )
+
+
+def test_label_job_gives_the_same_masks_in_one_and_two_threads(tmp_path):
+    got = {}
+    for threads in (1, 2):
+        runtime, pid = _setup(tmp_path / str(threads), threads)
+        status, result = _run(runtime, pid, correction="cnn", refine_views=3)
+        assert status == "succeeded" and result["threads"] == threads and result["refined"]
+        assert set(result["stage_seconds"]) >= {"correct_and_refine", "polish", "write"}
+        got[threads] = [m[:3] for m in _masks(runtime)]
+        runtime.engine.dispose()
+    assert len(got[1]) == 10 and got[1] == got[2]
+
+
+def test_cancelling_a_threaded_label_job_keeps_the_earlier_masks(tmp_path, monkeypatch):
+    from backend.jobs.runner import JobContext
+    from backend.orm import Job
+
+    runtime, pid = _setup(tmp_path, 2)
+    assert _run(runtime, pid, correction="none")[0] == "succeeded"
+    before = _masks(runtime)
+    calls = []
+    original = JobContext.progress
+
+    def progress(self, fraction, message=""):
+        calls.append(message)
+        if message.startswith("correcting") and len(calls) >= 3:  # mid-way through round 1
+            with self.runtime.session_factory.begin() as s:
+                s.execute(update(Job).where(Job.id == self.job_id).values(cancel_requested=True))
+        return original(self, fraction, message)
+
+    monkeypatch.setattr(JobContext, "progress", progress)
+    alive = threading.active_count()
+    status, _ = _run(runtime, pid, correction="cnn")
+    assert status == "cancelled"
+    assert not any(m.startswith("masks") for m in calls)  # it stopped before the polish
+    assert _masks(runtime) == before  # nothing the earlier job made was lost
+    assert threading.active_count() <= alive + 1  # (the heartbeat thread may still be ending)
+    runtime.engine.dispose()

@@ -52,6 +52,36 @@ def spread_views(indices: list[int], limit: int) -> list[int]:
     return [indices[i] for i in picks]
 
 
+def mask_row(
+    m: Any,
+    image_id: int,
+    categories: dict[int, str],
+    common: dict[str, Any],
+    *,
+    correction: str,
+    refined: bool,
+) -> dict[str, Any]:
+    """One LabelMask -> the column values of its Mask row: `common` (project, job, model...)
+    plus this mask's; `categories` by instance id (2D annotations: by -id); refined: the
+    instance masks come from the multi-view refinement."""
+    rle = encode_rle(m.mask)
+    inst = m.source == "instance"
+    return dict(
+        common,
+        image_id=image_id,
+        source=m.source,
+        instance_id=m.source_id if inst else None,
+        annotation_id=None if inst else m.source_id,
+        category=categories[m.source_id if inst else -m.source_id],
+        rle=rle,
+        area=rle_area(rle),
+        bbox=rle_bbox(rle),
+        score=float(m.score),
+        correction=correction + ("+refine" if refined and inst else ""),
+        info={"depth_m": m.depth} if m.depth is not None else {},
+    )
+
+
 @register("label")
 def run_label(ctx: JobContext) -> dict[str, Any]:
     """Label the project's images; masks of earlier label jobs on these images are replaced."""
@@ -89,35 +119,17 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
     images_dir = ctx.runtime.settings.images_dir
     refine = bool(ctx.params.get("refine", True)) and corrector is not None and bool(instances)
     threads = ctx.runtime.settings.job_threads or default_threads()
-    project_id = project.id
+
+    common = dict(
+        project_id=project.id, origin="machine", model=model, weights_sha256=sha, job_id=ctx.job_id
+    )
 
     def rows_of(image_id: int, masks: list[Any]) -> list[dict[str, Any]]:
         """Masks -> Mask rows (RLE-encoded where they are made, in the worker threads)."""
-        out = []
-        for m in masks:
-            rle = encode_rle(m.mask)
-            key = m.source_id if m.source == "instance" else -m.source_id
-            out.append(
-                dict(
-                    project_id=project_id,
-                    image_id=image_id,
-                    source=m.source,
-                    instance_id=m.source_id if m.source == "instance" else None,
-                    annotation_id=m.source_id if m.source == "annotation" else None,
-                    category=categories[key],
-                    origin="machine",
-                    rle=rle,
-                    area=rle_area(rle),
-                    bbox=rle_bbox(rle),
-                    score=float(m.score),
-                    correction=used + ("+refine" if refine and m.source == "instance" else ""),
-                    model=model,
-                    weights_sha256=sha,
-                    job_id=ctx.job_id,
-                    info={"depth_m": m.depth} if m.depth is not None else {},
-                )
-            )
-        return out
+        return [
+            mask_row(m, image_id, categories, common, correction=used, refined=refine)
+            for m in masks
+        ]
 
     def load(key: str) -> np.ndarray:
         return decode_rgb(read_bytes(images_dir, key))

@@ -55,6 +55,8 @@ def _masks(runtime):
 
 
 def test_label_job_gives_the_same_masks_in_one_and_two_threads(tmp_path):
+    from backend.orm import Mask
+
     got = {}
     for threads in (1, 2):
         runtime, pid = _setup(tmp_path / str(threads), threads)
@@ -62,6 +64,12 @@ def test_label_job_gives_the_same_masks_in_one_and_two_threads(tmp_path):
         assert status == "succeeded" and result["threads"] == threads and result["refined"]
         assert set(result["stage_seconds"]) >= {"correct_and_refine", "polish", "write"}
         got[threads] = [m[:3] for m in _masks(runtime)]
+        with runtime.session_factory() as s:
+            rows = list(s.execute(select(Mask)).scalars())
+        assert {(m.correction, m.source, m.origin) for m in rows} == {
+            ("cnn+refine", "instance", "machine")
+        }
+        assert all(m.weights_sha256 and m.job_id and m.info.get("depth_m") for m in rows)
         runtime.engine.dispose()
     assert len(got[1]) == 10 and got[1] == got[2]
 

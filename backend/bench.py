@@ -32,9 +32,8 @@ def bench_label_job(
     import torch
 
     from backend.demo import create_scene_project
-    from backend.jobs.runner import execute_job
+    from backend.jobs.runner import run_here
     from backend.migrate import upgrade
-    from backend.orm import Job
     from backend.runtime import build_runtime
     from backend.settings import Settings
     from workers.synth.scene import make_scene
@@ -60,26 +59,16 @@ def bench_label_job(
 
             runtime.cache["corrector"] = load_default_corrector(**corrector_options)
         for correction, refine, refine_views, polish in variants:
-            with runtime.session_factory.begin() as s:
-                job = Job(
-                    kind="label",
-                    project_id=pid,
-                    status="queued",
-                    params={
-                        "kind": "label",
-                        "correction": correction,
-                        "refine": refine,
-                        "refine_views": refine_views,
-                        "polish": polish,
-                        "image_ids": None,
-                    },
-                )
-                s.add(job)
-                s.flush()
-                jid = job.id
-            execute_job(runtime, jid)
+            params = {
+                "kind": "label",
+                "correction": correction,
+                "refine": refine,
+                "refine_views": refine_views,
+                "polish": polish,
+                "image_ids": None,
+            }
+            job = run_here(runtime, pid, params)
             with runtime.session_factory() as s:
-                job = s.get(Job, jid)
                 iou = _job_iou(s, pid, scene)
                 key = correction + (f"+refine(views={refine_views or 'all'})" if refine else "")
                 key += "+polish" if polish else ""

@@ -155,6 +155,19 @@ def execute_job(runtime: Runtime, job_id: int) -> None:
         stop.set()
 
 
+def run_here(runtime: Runtime, project_id: int, params: dict[str, Any]) -> Job:
+    """Create a job from `params` (its "kind" included) and run it in this process, now (the
+    bench, tests); returns the finished row (detached)."""
+    with runtime.session_factory.begin() as s:
+        job = Job(kind=params["kind"], project_id=project_id, status="queued", params=params)
+        s.add(job)
+        s.flush()
+        job_id = job.id
+    execute_job(runtime, job_id)
+    with runtime.session_factory() as s:
+        return s.get(Job, job_id)
+
+
 def reap_stale_jobs(runtime: Runtime) -> list[int]:
     """Re-queue (bounded) or fail running jobs whose worker stopped beating; returns their ids."""
     stale_before = utcnow() - timedelta(seconds=runtime.settings.job_stale_s)

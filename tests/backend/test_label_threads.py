@@ -30,18 +30,10 @@ def _setup(tmp_path, threads):
 
 
 def _run(runtime, pid, **params):
-    from backend.jobs.runner import execute_job
-    from backend.orm import Job
+    from backend.jobs.runner import run_here
 
-    with runtime.session_factory.begin() as s:
-        job = Job(kind="label", project_id=pid, status="queued", params={"kind": "label", **params})
-        s.add(job)
-        s.flush()
-        jid = job.id
-    execute_job(runtime, jid)
-    with runtime.session_factory() as s:
-        job = s.get(Job, jid)
-        return job.status, job.result
+    job = run_here(runtime, pid, {"kind": "label", **params})
+    return job.status, job.result
 
 
 def _masks(runtime):

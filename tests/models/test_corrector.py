@@ -100,3 +100,26 @@ def test_rows_config_shapes_and_round_trip(tmp_path):
         assert (net2(x).argmax(1) == y.argmax(1)).all()
     with pytest.raises(ValueError, match="crop_rows"):
         build_corrector(CorrectorConfig(crop_rows=20))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_inference_ops_match_training_ops(dtype, channels_last):
+    """In eval mode the row pooling and the max pooling take faster routes (a matrix product,
+    element-wise maxima of strided views); they give the training-mode ops' logits."""
+    from models.corrector import fold_batchnorm
+
+    net, _ = load_corrector()
+    net = fold_batchnorm(net)  # BatchNorm folded: train() changes nothing but the routes
+    net.enc.to(dtype)
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(7, 3, net.config.rows, net.config.crop_size, generator=g).to(dtype)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        fast = net.eval()(x)
+        reference = net.train()(x)
+    assert fast.shape == reference.shape == (7, net.config.crop_size)
+    assert fast.dtype == reference.dtype == torch.float32
+    torch.testing.assert_close(fast, reference, rtol=1e-5, atol=1e-5)
+    assert not torch.equal(fast, torch.zeros_like(fast))

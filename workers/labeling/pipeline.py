@@ -156,6 +156,94 @@ def _smooth_3d(C: np.ndarray, T_robot_camera: np.ndarray, intr: Intrinsics) -> n
     return smooth_polyline(C, spacing_px=step)
 
 
+@dataclass
+class InstanceLayer:
+    """One instance's mask in one image before overlaps are resolved: (H, W) bool mask,
+    (H, W) float32 depth map (m, NaN where unknown) and score."""
+
+    instance_id: int
+    mask: np.ndarray
+    depth: np.ndarray
+    score: float
+
+
+def instance_layers(
+    shape: tuple[int, int],
+    intr: Intrinsics,
+    T_robot_camera: np.ndarray,
+    instances: Sequence[Instance3D],
+    *,
+    image: np.ndarray | None = None,
+    correct: Corrector | None = None,
+) -> list[InstanceLayer]:
+    """The visible instances' masks in one view, overlaps not resolved (empty ones left out):
+    3D tube masks, or with `correct` (needs `image`) masks drawn from the corrected
+    centrelines of every visible run (corrected in one go)."""
+    H, W = shape
+    if (intr.height, intr.width) != (H, W):
+        raise ValueError(f"intr: size {intr.width}x{intr.height} differs from image {W}x{H}")
+    T = as_transform(T_robot_camera, name="T_robot_camera")
+    for inst in instances:
+        C = np.asarray(inst.centreline_robot, dtype=np.float64)
+        if C.ndim != 2 or C.shape[1] != 3 or len(C) < 2 or not np.all(np.isfinite(C)):
+            raise ValueError(f"instances[{inst.id}].centreline_robot: expected finite (N>=2, 3)")
+    if image is not None and tuple(np.asarray(image).shape[:2]) != (H, W):
+        raise ValueError("image: shape differs from the intrinsics")
+    if correct is not None:  # every visible run of every instance, corrected in one go
+        if image is None:
+            raise ValueError("image: required when correct is given")
+        runs = [
+            (k, cl, wpx, zd)
+            for k, inst in enumerate(instances)
+            for cl, wpx, zd in instance_centreline_px(inst, T, intr)
+        ]
+        fixed = correct_lines(
+            correct, image, [(cl, wpx) for _, cl, wpx, _ in runs], shared_width=True
+        )
+    out = []
+    for k, inst in enumerate(instances):
+        if correct is None:
+            C = np.asarray(inst.centreline_robot, dtype=np.float64)
+            m, dmap = tube_mask_3d(_smooth_3d(C, T, intr), inst.diameter_m, T, intr)
+            score = 1.0
+        else:
+            m = np.zeros((H, W), dtype=bool)
+            dmap = np.full((H, W), np.nan, dtype=np.float32)
+            confs = []
+            for (kr, _cl, _w, zd), (cl2, w2, conf) in zip(runs, fixed, strict=True):
+                if kr != k or len(cl2) == 0:
+                    continue
+                # depth along the corrected line: resample the original depth profile
+                zc = np.interp(np.linspace(0, 1, len(cl2)), np.linspace(0, 1, len(zd)), zd)
+                mk, dk = polyline_mask_2d(cl2, w2, (H, W), values=zc)
+                new = mk & ~m
+                dmap[new] = dk[new]
+                m |= mk
+                confs.append(conf)
+            score = float(np.mean(np.concatenate(confs))) if confs else 0.0
+        if m.any():
+            out.append(InstanceLayer(inst.id, m, dmap, score))
+    return out
+
+
+def resolved_instance_masks(
+    layers: Sequence[InstanceLayer], *, image: np.ndarray | None = None
+) -> list[LabelMask]:
+    """Layers -> disjoint instance LabelMasks (`resolve_overlaps`; with `image`, overlaps go
+    to the DLO whose colour they show first), each with its mean depth; empty ones left out."""
+    out = []
+    masks = resolve_overlaps([ly.mask for ly in layers], [ly.depth for ly in layers], image=image)
+    for m, ly in zip(masks, layers, strict=True):
+        if not m.any():
+            continue
+        d = ly.depth[m]
+        d = d[np.isfinite(d)]
+        out.append(
+            LabelMask("instance", ly.instance_id, m, ly.score, float(d.mean()) if d.size else None)
+        )
+    return out
+
+
 def label_image(
     *,
     image_shape: Sequence[int],
@@ -183,63 +271,10 @@ def label_image(
         image is not None
     )
     if intr is not None and T_robot_camera is not None and instances:
-        if (intr.height, intr.width) != (H, W):
-            raise ValueError(f"intr: size {intr.width}x{intr.height} differs from image {W}x{H}")
-        T = as_transform(T_robot_camera, name="T_robot_camera")
-        inst_masks, inst_depths, inst_meta = [], [], []
-        for inst in instances:
-            C = np.asarray(inst.centreline_robot, dtype=np.float64)
-            if C.ndim != 2 or C.shape[1] != 3 or len(C) < 2 or not np.all(np.isfinite(C)):
-                raise ValueError(
-                    f"instances[{inst.id}].centreline_robot: expected finite (N>=2, 3)"
-                )
-        if correct is not None:  # every visible run of every instance, corrected in one go
-            runs = [
-                (k, cl, wpx, zd)
-                for k, inst in enumerate(instances)
-                for cl, wpx, zd in instance_centreline_px(inst, T, intr)
-            ]
-            fixed = correct_lines(
-                correct, image, [(cl, wpx) for _, cl, wpx, _ in runs], shared_width=True
-            )
-        for k, inst in enumerate(instances):
-            if correct is None:
-                C = np.asarray(inst.centreline_robot, dtype=np.float64)
-                m, dmap = tube_mask_3d(_smooth_3d(C, T, intr), inst.diameter_m, T, intr)
-                score = 1.0
-            else:
-                m = np.zeros((H, W), dtype=bool)
-                dmap = np.full((H, W), np.nan, dtype=np.float32)
-                confs = []
-                for (kr, _cl, _w, zd), (cl2, w2, conf) in zip(runs, fixed, strict=True):
-                    if kr != k or len(cl2) == 0:
-                        continue
-                    # depth along the corrected line: resample the original depth profile
-                    zc = np.interp(np.linspace(0, 1, len(cl2)), np.linspace(0, 1, len(zd)), zd)
-                    mk, dk = polyline_mask_2d(cl2, w2, (H, W), values=zc)
-                    new = mk & ~m
-                    dmap[new] = dk[new]
-                    m |= mk
-                    confs.append(conf)
-                score = float(np.mean(np.concatenate(confs))) if confs else 0.0
-            if not m.any():
-                continue
-            inst_masks.append(m)
-            inst_depths.append(dmap)
-            inst_meta.append((inst.id, score))
-        for m, dmap, (iid, score) in zip(
-            resolve_overlaps(inst_masks, inst_depths, image=image if by_colour else None),
-            inst_depths,
-            inst_meta,
-            strict=True,
-        ):
-            if not m.any():
-                continue
-            d = dmap[m]
-            d = d[np.isfinite(d)]
-            results.append(
-                LabelMask("instance", iid, m, score, float(d.mean()) if d.size else None)
-            )
+        layers = instance_layers(
+            (H, W), intr, T_robot_camera, instances, image=image, correct=correct
+        )
+        results += resolved_instance_masks(layers, image=image if by_colour else None)
     lines = []
     for ann in annotations:
         uv = np.asarray(ann.uv, dtype=np.float64)

@@ -18,7 +18,9 @@ from workers.labeling.pipeline import (
     LabelMask,
     correct_lines,
     instance_centreline_px,
+    instance_layers,
     label_image,
+    resolved_instance_masks,
 )
 from workers.labeling.threads import ordered_map
 
@@ -151,47 +153,36 @@ def refined_view_masks(
     wandering off it, which the agreement check alone lets through."""
     rms = res.per_view_rms_px[k]
     score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
-    masks = label_image(  # the refined tubes lie on their DLOs: their colours order overlaps
-        image_shape=intr.shape,
-        intr=intr,
-        T_robot_camera=res.T_robot_camera[k],
-        instances=res.instances,
-        annotations=[],
-        image=image,
-        overlaps_by_colour=res.fallback is None,
-    )
-    for m in masks:
-        m.score = score
+    T = res.T_robot_camera[k]
+    tubes = instance_layers(intr.shape, intr, T, res.instances)
+    for ly in tubes:
+        ly.score = score
+    # the refined tubes lie on their DLOs: their colours order overlaps
+    by_colour = image if res.fallback is None else None
     # an outlier: a view with observations that the refinement left out (views the CNN did
     # not look at have no residual and are polished like the others)
     outlier = not bool(res.view_used[k]) and bool(np.isfinite(rms))
     if image is None or correct is None or outlier or res.fallback is not None:
-        return masks
+        return resolved_instance_masks(tubes, image=by_colour)
     if hasattr(correct, "single_pass"):
         correct = correct.single_pass()
     if hasattr(correct, "limited"):
         correct = correct.limited(max_offset_factor=polish_max_offset, max_offset_px=1e9)
     polished = {
-        m.source_id: m
-        for m in label_image(
-            image_shape=intr.shape,
-            intr=intr,
-            T_robot_camera=res.T_robot_camera[k],
-            instances=res.instances,
-            annotations=[],
-            image=image,
-            correct=correct,
-        )
+        ly.instance_id: ly
+        for ly in instance_layers(intr.shape, intr, T, res.instances, image=image, correct=correct)
     }
-    out = []
-    for m in masks:
-        p = polished.get(m.source_id)
-        if p is not None and mask_iou(p.mask, m.mask) >= min_agreement:
+    # each instance's polished mask where it agrees with its tube, then the overlaps of the
+    # chosen masks resolved once (the agreement is judged before either loses a crossing)
+    chosen = []
+    for ly in tubes:
+        p = polished.get(ly.instance_id)
+        if p is not None and mask_iou(p.mask, ly.mask) >= min_agreement:
             p.score = score * p.score
-            out.append(p)
+            chosen.append(p)
         else:
-            out.append(m)
-    return out
+            chosen.append(ly)
+    return resolved_instance_masks(chosen, image=by_colour)
 
 
 def label_views_with_refinement(

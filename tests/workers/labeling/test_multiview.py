@@ -160,6 +160,9 @@ def test_polish_corrects_good_views_and_keeps_tubes_where_the_corrector_failed(n
     # 'garbage' views (smooth offsets of up to ~15 px at confidence 0.9) do no harm overall
     bad = [view_ious(sc, polished)[k] for k in FAIL]
     assert _mean(bad) >= _mean([view_ious(sc, tubes)[k] for k in FAIL]) - 0.05
+    # polished and fallback tube masks mix in a view; their overlaps are resolved once
+    for masks in polished:
+        assert sum(m.mask.astype(int) for m in masks).max() <= 1
 
 
 def test_parse_seeds():

@@ -29,6 +29,8 @@ from workers.labeling.views import LazyView, correct_and_refine, refined_view_ma
 
 log = logging.getLogger("dlolab.jobs.label")
 
+DECODED_CACHE_BYTES = 512 << 20  # decoded images a label job keeps for reuse, at most
+
 
 def instances_in_robot_frame(project: Project, rows: list[Instance]) -> list[Instance3D]:
     """Pen points -> robot frame -> centreline (diameter/2 below the touched tops)."""
@@ -131,8 +133,16 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
             for m in masks
         ]
 
+    decoded: dict[str, np.ndarray] = {}  # the refinement's views: the CNN looks at them 3 times
+    keep_decoded: set[str] = set()
+
     def load(key: str) -> np.ndarray:
-        return decode_rgb(read_bytes(images_dir, key))
+        img = decoded.get(key)
+        if img is None:
+            img = decode_rgb(read_bytes(images_dir, key))
+            if key in keep_decoded:
+                decoded[key] = img
+        return img
 
     per_image: dict[int, list[dict[str, Any]]] = {}
     # Pass 1: masks (or, with refinement, the 2D annotations' masks; the 3D instances of posed
@@ -151,6 +161,13 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         if refine
         else set()
     )
+    # decoded once for all the refinement rounds and the polish, up to DECODED_CACHE_BYTES
+    budget = DECODED_CACHE_BYTES
+    for k in sorted(chosen):
+        budget -= images[k].width * images[k].height * 3
+        if budget < 0:
+            break
+        keep_decoded.add(images[k].storage_key)
     tasks: list[tuple[int, str | None, dict[str, Any]]] = []  # (image id, key to load, args)
     for k, image in enumerate(images):
         intr = cameras.get(image.camera_id) if image.camera_id else None
@@ -231,6 +248,7 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
                 image_id = views[k][0]
                 per_image[image_id] = rows_k + per_image.get(image_id, [])
                 ctx.progress(0.85 + 0.14 * (k + 1) / len(views), f"masks {k + 1}/{len(views)}")
+        decoded.clear()
         refine_info["polished"] = polish
         stages["polish" if polish else "tube_masks"] = time.perf_counter() - t1
     t1 = time.perf_counter()

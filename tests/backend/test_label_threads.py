@@ -91,3 +91,22 @@ def test_cancelling_a_threaded_label_job_keeps_the_earlier_masks(tmp_path, monke
     assert _masks(runtime) == before  # nothing the earlier job made was lost
     assert threading.active_count() <= alive + 1  # (the heartbeat thread may still be ending)
     runtime.engine.dispose()
+
+
+def test_a_refined_label_job_decodes_each_image_once(tmp_path, monkeypatch):
+    """The refinement's views are looked at in both rounds and the polish: decoded once."""
+    import backend.jobs.label as label
+
+    runtime, pid = _setup(tmp_path, 2)
+    decoded = []
+    original = label.decode_rgb
+
+    def counting(data):
+        img = original(data)
+        decoded.append(img.shape)
+        return img
+
+    monkeypatch.setattr(label, "decode_rgb", counting)
+    status, result = _run(runtime, pid, correction="cnn", refine_views=3, refine_rounds=2)
+    assert status == "succeeded" and result["refinement"]["polished"]
+    assert len(decoded) == 5  # 5 images; 3 of them corrected in 2 rounds and polished

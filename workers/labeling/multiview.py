@@ -26,7 +26,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import sparse
+from scipy import linalg, sparse
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
@@ -268,6 +268,36 @@ def _table_weight(dz: np.ndarray, sigma: float) -> np.ndarray:
     return np.where(dz < 0, 1.0, _cauchy(dz, 2.0 * sigma))
 
 
+def _solve_banded_arrow(H: sparse.spmatrix, b: np.ndarray, order: np.ndarray, n_band: int):
+    """Solve H x = b for a symmetric positive definite H that, its unknowns taken in `order`,
+    is banded in its first n_band unknowns and dense in the rest (the point offsets of the
+    DLOs, node by node, and the camera correction): banded Cholesky and a Schur complement,
+    ~20x faster than a general sparse LU. None when H is not positive definite."""
+    Hp = H.tocsr()[order][:, order]
+    A = Hp[:n_band, :n_band].tocoo()
+    low = A.row >= A.col
+    rows, cols, vals = A.row[low], A.col[low], A.data[low]
+    bw = int((rows - cols).max(initial=0))
+    ab = np.zeros((bw + 1, n_band))
+    np.add.at(ab, (rows - cols, cols), vals)
+    bp = np.asarray(b, float)[order]
+    try:
+        chol = linalg.cholesky_banded(ab, lower=True)
+        if n_band == len(bp):
+            xp = linalg.cho_solve_banded((chol, True), bp)
+        else:
+            B = Hp[:n_band, n_band:].toarray()
+            C = Hp[n_band:, n_band:].toarray()
+            Y = linalg.cho_solve_banded((chol, True), np.column_stack([bp[:n_band], B]))
+            xc = np.linalg.solve(C - B.T @ Y[:, 1:], bp[n_band:] - B.T @ Y[:, 0])
+            xp = np.concatenate([Y[:, 0] - Y[:, 1:] @ xc, xc])
+    except np.linalg.LinAlgError:
+        return None
+    x = np.empty_like(xp)
+    x[order] = xp
+    return x
+
+
 def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, table_z,
                    sample_spacing_m, node_spacing_m, offset_sigma_m, smooth_sigma_m,
                    table_sigma_m, scale_px, gate_px, iterations, min_matches, max_offset_m,
@@ -302,6 +332,13 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
         col0[k], nns[k] = n_par, nn
         n_par += 3 * nn
     n_off = n_par
+    # the solver's order: node by node (x, y, z) along each DLO, then the camera: banded
+    blocks = [
+        col0[k] + np.add.outer(np.arange(nns[k]), np.arange(3) * nns[k]).ravel() for k in keys
+    ]
+    if estimate_camera:
+        blocks.append(np.arange(n_off, n_off + 6))
+    order = np.concatenate(blocks)
     if estimate_camera:
         priors.append(sparse.diags(np.array([1 / np.radians(1.0)] * 3 + [1 / 0.003] * 3) ** 2))
         n_par += 6
@@ -406,7 +443,9 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
         A = jac.matrix()
         Hm = (A.T @ A.multiply(w[:, None]) + Pfull).tocsc()
         bm = A.T @ (w * r) + Pfull @ (off + anchor)
-        d = spsolve(Hm, -bm)
+        d = _solve_banded_arrow(Hm, -bm, order, n_off)
+        if d is None:
+            d = spsolve(Hm, -bm)
         if not np.all(np.isfinite(d)):
             break
         off = off + d

@@ -190,3 +190,25 @@ def test_correct_and_refine_gives_the_same_result_in_threads(noisy):
     for a, b in zip(one.instances, two.instances, strict=True):
         assert np.array_equal(a.centreline_robot, b.centreline_robot)
     assert np.array_equal(one.T_camera_correction, two.T_camera_correction)
+
+
+def test_banded_arrow_solver_matches_a_dense_solve():
+    from scipy import sparse
+
+    from workers.labeling.multiview import _solve_banded_arrow
+
+    rng = np.random.default_rng(4)
+    n_band, n = 30, 36
+    L = np.tril(np.triu(rng.normal(size=(n_band, n_band)), -4))  # lower, half-bandwidth 4
+    A = L @ L.T + np.eye(n_band)
+    B = rng.normal(size=(n_band, n - n_band))
+    C = B.T @ np.linalg.solve(A, B) + 2 * np.eye(n - n_band)  # positive definite Schur part
+    H = np.block([[A, B], [B.T, C]])
+    order = rng.permutation(n)  # unknown p of the solver's order is stored at order[p]
+    Hs = np.empty_like(H)
+    Hs[np.ix_(order, order)] = H
+    b = rng.normal(size=n)
+    x = _solve_banded_arrow(sparse.csr_matrix(Hs), b, order, n_band)
+    np.testing.assert_allclose(Hs @ x, b, atol=1e-8)
+    np.testing.assert_allclose(x, np.linalg.solve(Hs, b), atol=1e-8)
+    assert _solve_banded_arrow(sparse.csr_matrix(-Hs), b, order, n_band) is None

@@ -438,6 +438,7 @@ class CnnCorrector:
         max_offset_px: float = 12.0,
         neighbour_tol_factor: float = 0.5,
         extend_max_px: float = 50.0,
+        extend_max_factor: float = float("inf"),
         extend_min_confidence: float = 0.6,
         smooth_sigma_factor: float = 1.0,
         batch_size: int = 64,
@@ -479,6 +480,7 @@ class CnnCorrector:
         self.max_offset_px = max_offset_px
         self.neighbour_tol_factor = neighbour_tol_factor
         self.extend_max_px = extend_max_px
+        self.extend_max_factor = extend_max_factor
         self.extend_min_confidence = extend_min_confidence
         self.smooth_sigma_factor = smooth_sigma_factor
         self.batch_size = batch_size
@@ -625,7 +627,8 @@ class CnnCorrector:
 
     def _extend(self, image, pyr, lines):
         """Extend both ends of every line along the DLO while the net stays confident (up to
-        extend_max_px), all ends stepping together: one batch of crops per step."""
+        extend_max_px, and extend_max_factor x the DLO width), all ends stepping together: one
+        batch of crops per step."""
         if self.extend_max_px <= 0:
             return lines
         blurred = self._blur(image)
@@ -654,7 +657,8 @@ class CnnCorrector:
             for j in active:
                 _, _, p, t, _, step, _, _, added = ends[j]
                 cand = p + step * t
-                if (len(added) + 1) * step <= self.extend_max_px and (
+                reach = min(self.extend_max_px, self.extend_max_factor * ends[j][4])
+                if (len(added) + 1) * step <= reach and (
                     0 <= cand[0] <= wid - 1 and 0 <= cand[1] <= hgt - 1
                 ):
                     live.append((j, cand))
@@ -831,13 +835,22 @@ class CnnCorrector:
 
     correct = __call__
 
-    def limited(self, *, max_offset_factor: float, max_offset_px: float) -> CnnCorrector:
+    def limited(
+        self,
+        *,
+        max_offset_factor: float,
+        max_offset_px: float,
+        extend_max_factor: float = float("inf"),
+    ) -> CnnCorrector:
         """The same network with tighter offset limits per pass (a polish from a geometry that
         is already within a pixel or two: a larger move is the network wandering off a
-        low-contrast DLO, not the DLO)."""
+        low-contrast DLO, not the DLO), and ends extended by at most extend_max_factor x the
+        DLO width (from ends the views agree on, a long extension is the line running on
+        along something DLO-like beyond its end)."""
         out = copy.copy(self)
         out.max_offset_factor = min(self.max_offset_factor, max_offset_factor)
         out.max_offset_px = min(self.max_offset_px, max_offset_px)
+        out.extend_max_factor = min(self.extend_max_factor, extend_max_factor)
         return out
 
     def single_pass(self) -> CnnCorrector:

@@ -138,6 +138,7 @@ def refined_view_masks(
     correct: Corrector | None = None,
     min_agreement: float = 0.6,
     polish_max_offset: float = 0.4,
+    polish_max_extension: float = 1.5,
 ) -> list[LabelMask]:
     """Pass 2 for view k: masks of the refined instances seen from the refined pose, scored by
     how well the view's corrected centrelines agree with the refined geometry.
@@ -150,7 +151,11 @@ def refined_view_masks(
     mask disagrees with the refined tube (IoU < min_agreement: the CNN failed here), keep the
     refined tube mask. The polish moves its samples by at most polish_max_offset x the DLO
     width (corrector `limited`): on a low-contrast DLO a confident larger move is the network
-    wandering off it, which the agreement check alone lets through."""
+    wandering off it, which the agreement check alone lets through; and it extends the ends by
+    at most polish_max_extension x the width: the refined ends are where the views agree, and
+    a longer run beyond them is the line following something DLO-like on past the end (seen on
+    seed 71003: 45 px along a dark streak of the table; on the selection seeds the cap changes
+    the mean IoU by +0.0002)."""
     rms = res.per_view_rms_px[k]
     score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
     T = res.T_robot_camera[k]
@@ -167,7 +172,11 @@ def refined_view_masks(
     if hasattr(correct, "single_pass"):
         correct = correct.single_pass()
     if hasattr(correct, "limited"):
-        correct = correct.limited(max_offset_factor=polish_max_offset, max_offset_px=1e9)
+        correct = correct.limited(
+            max_offset_factor=polish_max_offset,
+            max_offset_px=1e9,
+            extend_max_factor=polish_max_extension,
+        )
     polished = {
         ly.instance_id: ly
         for ly in instance_layers(intr.shape, intr, T, res.instances, image=image, correct=correct)

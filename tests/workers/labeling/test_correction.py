@@ -416,6 +416,23 @@ def test_limited_corrector_moves_points_by_at_most_its_limit():
     assert _mean_dist(uv, far) < 0.5 and np.all(conf == 0)  # every move rejected: kept
 
 
+def test_limited_corrector_extends_the_ends_by_at_most_its_factor():
+    size, width = 200, 7.0
+    curve = np.stack([np.linspace(20.0, 180.0, 321), np.full(321, 100.0)], 1)
+    yy, xx = np.mgrid[0:size, 0:size]
+    dist, _ = cKDTree(curve).query(np.stack([xx.ravel(), yy.ravel()], 1))
+    a = np.clip(width / 2 + 0.5 - dist, 0, 1).reshape(size, size)
+    img = (225 * (1 - a) + 50 * a)[..., None].repeat(3, 2).clip(0, 255).astype(np.uint8)
+    line = curve[curve[:, 0] <= 100]  # the DLO runs on for 80 px
+    corr = CnnCorrector(OracleNet(), locate_ends=False)
+    capped = corr.limited(max_offset_factor=1.5, max_offset_px=1e9, extend_max_factor=1.5)
+    assert corr.extend_max_factor == float("inf") and capped.extend_max_factor == 1.5
+    free, _, _ = corr(img, line, np.full(len(line), 7.0))
+    short, _, _ = capped(img, line, np.full(len(line), 7.0))
+    assert free[:, 0].max() > 130  # up to extend_max_px (50 px) along the DLO
+    assert 104 < short[:, 0].max() <= 100 + 1.5 * 7.0 + 1.0
+
+
 def test_silhouette_gives_no_width_where_the_edge_pairs_disagree():
     """Half the DLO's length 18 px between its edges, half 16 px (edges of something else in
     one half): the ratios to the believed 17 px spread, and their median is no width."""

@@ -154,8 +154,8 @@ def refined_view_masks(
     wandering off it, which the agreement check alone lets through; and it extends the ends by
     at most polish_max_extension x the width: the refined ends are where the views agree, and
     a longer run beyond them is the line following something DLO-like on past the end (seen on
-    seed 71003: 45 px along a dark streak of the table; on the selection seeds the cap changes
-    the mean IoU by +0.0002)."""
+    seed 71003: 45 px along a dark streak of the table; on the 15 selection seeds the cap moves
+    3 seeds by -0.0001 to +0.0004 and leaves the mean IoU unchanged)."""
     rms = res.per_view_rms_px[k]
     score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
     T = res.T_robot_camera[k]

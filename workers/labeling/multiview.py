@@ -272,7 +272,7 @@ def _solve_banded_arrow(H: sparse.spmatrix, b: np.ndarray, order: np.ndarray, n_
     """Solve H x = b for a symmetric positive definite H that, its unknowns taken in `order`,
     is banded in its first n_band unknowns and dense in the rest (the point offsets of the
     DLOs, node by node, and the camera correction): banded Cholesky and a Schur complement,
-    ~20x faster than a general sparse LU. None when H is not positive definite."""
+    ~10x faster than a general sparse LU. None when H is not positive definite."""
     Hp = H.tocsr()[order][:, order]
     A = Hp[:n_band, :n_band].tocoo()
     low = A.row >= A.col

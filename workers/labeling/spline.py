@@ -10,6 +10,8 @@ def _dedupe(P: np.ndarray, tol: float) -> np.ndarray:
     """Drop consecutive points closer than tol."""
     if len(P) < 2:
         return P
+    if np.all(np.linalg.norm(np.diff(P, axis=0), axis=1) > tol):
+        return P  # nothing to drop (the common case; the loop below is per point)
     keep = [0]
     for i in range(1, len(P)):
         if np.linalg.norm(P[i] - P[keep[-1]]) > tol:

@@ -50,3 +50,12 @@ def test_bad_input():
         smooth_polyline(np.array([[0.0, np.nan], [1.0, 1.0]]))
     with pytest.raises(ValueError, match="spacing"):
         resample_polyline(np.zeros((2, 2)), 0)
+
+
+def test_dedupe_drops_points_closer_than_tol_to_the_last_kept_one():
+    from workers.labeling.spline import _dedupe
+
+    P = np.array([[0.0, 0], [0, 0], [1, 0], [1, 1e-12], [1, 2e-12], [2, 0]])
+    np.testing.assert_array_equal(_dedupe(P, 1e-9), P[[0, 2, 5]])
+    Q = np.array([[0.0, 0], [1, 0], [2, 0]])
+    assert _dedupe(Q, 1e-9) is Q  # nothing to drop

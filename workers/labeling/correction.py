@@ -655,9 +655,9 @@ class CnnCorrector:
         while active:
             live = []
             for j in active:
-                _, _, p, t, _, step, _, _, added = ends[j]
+                _, _, p, t, we, step, _, _, added = ends[j]
                 cand = p + step * t
-                reach = min(self.extend_max_px, self.extend_max_factor * ends[j][4])
+                reach = min(self.extend_max_px, self.extend_max_factor * we)
                 if (len(added) + 1) * step <= reach and (
                     0 <= cand[0] <= wid - 1 and 0 <= cand[1] <= hgt - 1
                 ):

@@ -10,6 +10,12 @@ wide), workers.synth.scene views and procedural scenes (unseen seeds). Reports m
 per dataset. The cables_dataset GT masks are offset ~1 px (mostly +x) from the cables in the photos
 (a 1 px shift of a 7 px band alone costs ~0.2 IoU); `cables_dataset_registered` re-registers each
 image's masks by a content-based search (`register_masks`) as a secondary figure.
+
+A check of the ground truth itself, independent of it and of the corrector: `*_to_image_centre_px`
+is the median distance from the ground-truth (gt) and the corrected (cnn) centrelines to the DLO
+centre the photo shows (`image_centre_offsets`). Measured: exact synthetic ground truth 0.35-0.56
+(the measure's own floor), mBEST gt 0.27 / cnn 0.20, cables_dataset gt 0.98 / cnn 0.52: there
+the masks lie twice as far from the cables as the corrected lines do.
 """
 
 from __future__ import annotations
@@ -222,6 +228,36 @@ def register_masks(
     return best[1], best[2]
 
 
+def contrast_map(image: np.ndarray, *, background_px: int = 31) -> np.ndarray:
+    """Image (H, W, 3) uint8 -> (H, W) float32 colour distance from a median-filtered
+    background: high on a DLO, ~0 on the table around it."""
+    bg = cv2.medianBlur(image, background_px).astype(np.float32)
+    return np.linalg.norm(image.astype(np.float32) - bg, axis=2)
+
+
+def image_centre_offsets(
+    contrast: np.ndarray, centreline_px: np.ndarray, width_px: float, *, step_px: float = 0.25
+) -> np.ndarray:
+    """Signed distances (K,) px along the normal from each point of a centreline to the centre
+    of the DLO as the photo shows it: the centroid of `contrast_map` across a +-width window
+    (its minimum there subtracted). Independent of any ground truth and of the corrector; NaN
+    where the window shows no contrast. Meaningful within about half a width of the DLO."""
+    uv = np.asarray(centreline_px, float)
+    if len(uv) < 2:
+        return np.full(len(uv), np.nan)
+    tg = polyline_tangents(uv)
+    nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
+    offs = np.arange(-width_px, width_px + 1e-9, step_px)
+    pts = uv[:, None, :] + offs[None, :, None] * nrm[:, None, :]
+    prof = ndimage.map_coordinates(
+        contrast, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=1, mode="nearest"
+    ).reshape(pts.shape[:2])
+    prof = prof - prof.min(axis=1, keepdims=True)
+    tot = prof.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(tot > 1e-6, (prof * offs).sum(axis=1) / tot, np.nan)
+
+
 def load_cables(root: Path, *, register: bool = False) -> list[dict]:
     """cables_dataset samples -> [{image, instances: [{mask, pieces}]}]; register=True shifts the
     GT masks by `register_masks` first (secondary figure, see module doc)."""
@@ -364,13 +400,17 @@ def evaluate_dataset(
     min_width_px: float = 5.0,
     click_spacing_px: float = 50.0,
 ) -> dict:
-    """Mean instance IoU of perfect / spline / cnn masks over a dataset's samples."""
+    """Mean instance IoU of perfect / spline / cnn masks over a dataset's samples, and how far
+    the ground-truth and the CNN centrelines lie from the DLO centres the photos show
+    (`image_centre_offsets`, median |px|): a check of the ground truth itself."""
     rng = np.random.default_rng(seed)
     res = {"perfect": [], "spline": [], "cnn": []}
+    offsets = {"gt": [], "cnn": []}
     t_cnn = 0.0
     for smp in samples:
         img = smp["image"]
         shape = img.shape[:2]
+        contrast = contrast_map(img)
         for ins in smp["instances"]:
             pieces = [p for p in ins["pieces"] if len(p) >= 2]
             if not pieces:
@@ -392,11 +432,13 @@ def evaluate_dataset(
                 dense = spline(clicks)
                 m_perf |= draw_mask(p, width, shape)
                 m_spl |= draw_mask(dense, width, shape)
+                offsets["gt"].append(image_centre_offsets(contrast, p, width))
                 if corrector is not None:
                     t0 = time.time()
                     uv, w, _ = corrector(img, dense, np.full(len(dense), width))
                     t_cnn += time.time() - t0
                     m_cnn |= draw_mask(uv, w, shape)
+                    offsets["cnn"].append(image_centre_offsets(contrast, uv, width))
             res["perfect"].append(iou(m_perf, ins["mask"]))
             res["spline"].append(iou(m_spl, ins["mask"]))
             if corrector is not None:
@@ -406,6 +448,11 @@ def evaluate_dataset(
     out["cnn_seconds"] = round(t_cnn, 2)
     if res["cnn"]:
         out["iou_gain"] = out["iou_cnn"] - out["iou_spline"]
+    for k, v in offsets.items():
+        if v:
+            out[f"{k}_to_image_centre_px"] = round(
+                float(np.nanmedian(np.abs(np.concatenate(v)))), 3
+            )
     return out
 
 

@@ -1,0 +1,37 @@
+"""The corrector benchmark's image-evidence check of ground-truth centrelines."""
+
+import numpy as np
+
+from workers.bench_corrector import contrast_map, image_centre_offsets
+
+
+def _tube_image(centre_v: float, width: float) -> np.ndarray:
+    """A grey board with a dark horizontal cable of `width` px centred at row centre_v
+    (anti-aliased)."""
+    img = np.full((120, 200, 3), 200, np.uint8)
+    vv = np.arange(120)[:, None] + 0.0 * np.arange(200)[None, :]
+    cover = np.clip(width / 2 + 0.5 - np.abs(vv - centre_v), 0, 1)
+    img[:] = (200 - 170 * cover[..., None]).astype(np.uint8)
+    return img
+
+
+def test_centre_offsets_measure_how_far_a_line_lies_from_the_dlo_in_the_photo():
+    width = 8.0
+    contrast = contrast_map(_tube_image(60.3, width))
+    u = np.arange(30.0, 170.0)
+    on = image_centre_offsets(contrast, np.stack([u, np.full_like(u, 60.3)], 1), width)
+    assert np.nanmedian(np.abs(on)) < 0.15
+    # a line 1.5 px below the cable: the cable's centre lies 1.5 px along the normal (-v here)
+    below = image_centre_offsets(contrast, np.stack([u, np.full_like(u, 61.8)], 1), width)
+    assert abs(np.nanmedian(below) - 1.5) < 0.2
+    # reversed direction flips the normal and the sign
+    back = image_centre_offsets(contrast, np.stack([u[::-1], np.full_like(u, 61.8)], 1), width)
+    assert abs(np.nanmedian(back) + 1.5) < 0.2
+
+
+def test_centre_offsets_are_nan_where_the_photo_shows_nothing():
+    flat = contrast_map(np.full((80, 80, 3), 128, np.uint8))
+    u = np.arange(10.0, 70.0)
+    off = image_centre_offsets(flat, np.stack([u, np.full_like(u, 40.0)], 1), 6.0)
+    assert np.isnan(off).all()
+    assert image_centre_offsets(flat, np.array([[5.0, 5.0]]), 6.0).shape == (1,)

@@ -85,6 +85,111 @@ def bench_label_job(
     return out
 
 
+def bench_correct_request(*, seed: int = 2025, repeats: int = 5) -> dict[str, Any]:
+    """Latency of `POST .../images/{iid}/correct` through the real app (SQLite, in process) on a
+    960x540 image with 3 DLOs: 10 clicks per DLO shifted 4 px to one side plus 1.5 px jitter
+    (the corrector bench's protocol); one DLO's clicks per request (a person clicking), and the
+    image's 3 saved annotations in one request. Target: within a second."""
+    import cv2
+    import numpy as np
+    import torch
+    from fastapi.testclient import TestClient
+
+    from backend.app import create_app
+    from backend.migrate import upgrade
+    from backend.runtime import build_runtime
+    from backend.settings import Settings
+    from workers.labeling.coco import decode_rle
+    from workers.labeling.correction import polyline_tangents
+    from workers.labeling.masks import mask_iou
+    from workers.labeling.projection import project_points
+    from workers.synth.scene import make_single_image
+
+    torch.set_num_threads(1)
+    api, token = "/api/v1", "bench-admin"
+    h = {"Authorization": f"Bearer {token}"}
+    rgb, gt, scene = make_single_image(
+        seed, n_dlos=3, image_size=(960, 540), diameter_range=(0.005, 0.012)
+    )
+    rng = np.random.default_rng(seed)
+    clicks, widths = [], []
+    for k, dlo in enumerate(scene.dlos):
+        uv, _ = project_points(dlo.centreline_robot, scene.T_robot_camera(0), scene.intrinsics)
+        uv = uv[np.isfinite(uv).all(1) & (uv > 8).all(1) & (uv < [951, 531]).all(1)]
+        if len(uv) < 10 or gt[k].sum() < 200:
+            continue
+        length = float(np.linalg.norm(np.diff(uv, axis=0), axis=1).sum())
+        pick = uv[np.linspace(0, len(uv) - 1, 10).round().astype(int)]
+        tg = polyline_tangents(pick)
+        shifted = pick + 4.0 * np.stack([tg[:, 1], -tg[:, 0]], 1) + rng.normal(0, 1.5, pick.shape)
+        clicks.append((k, np.clip(shifted, 0, [959, 539])))
+        widths.append(float(gt[k].sum()) / length)
+    out: dict[str, Any] = {"size": "960x540", "dlos": len(clicks), "clicks_per_dlo": 10}
+    with tempfile.TemporaryDirectory() as tmp:
+        settings = Settings(data_dir=Path(tmp), admin_token=token)
+        runtime = build_runtime(settings)
+        upgrade(settings, engine=runtime.engine)
+        with TestClient(create_app(settings, runtime=runtime)) as c:
+            pid = c.post(
+                f"{api}/projects", json={"name": "bench", "categories": ["cable"]}, headers=h
+            ).json()["id"]
+            _, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            iid = c.post(
+                f"{api}/projects/{pid}/images",
+                headers=h,
+                files={"file": ("v.png", png.tobytes(), "image/png")},
+            ).json()["id"]
+            for (_, pts), w in zip(clicks, widths, strict=True):
+                c.post(
+                    f"{api}/projects/{pid}/images/{iid}/annotations",
+                    headers=h,
+                    json={"category": "cable", "width_px": w, "points": pts.tolist()},
+                ).raise_for_status()
+            url = f"{api}/projects/{pid}/images/{iid}/correct"
+
+            def post(body: dict[str, Any]) -> tuple[float, dict[str, Any]]:
+                t0 = time.perf_counter()
+                r = c.post(url, headers=h, json=body)
+                r.raise_for_status()
+                return time.perf_counter() - t0, r.json()
+
+            # the first request loads the network
+            first, _ = post({"points": clicks[0][1].tolist(), "width_px": widths[0]})
+            one, ious = [], []
+            for _ in range(repeats):
+                for (k, pts), w in zip(clicks, widths, strict=True):
+                    s, body = post({"points": pts.tolist(), "width_px": w})
+                    one.append(s)
+                    ious.append(mask_iou(decode_rle(body["masks"][0]["rle"]), gt[k]))
+            spline_ious = [
+                mask_iou(
+                    decode_rle(
+                        post({"points": p.tolist(), "width_px": w, "correction": "none"})[1][
+                            "masks"
+                        ][0]["rle"]
+                    ),
+                    gt[k],
+                )
+                for (k, p), w in zip(clicks, widths, strict=True)
+            ]
+            every = [post({})[0] for _ in range(repeats)]
+        runtime.engine.dispose()
+
+    def ms(seconds: float) -> float:
+        return round(1000 * float(seconds), 1)
+
+    out.update(
+        first_request_ms=ms(first),
+        one_dlo_ms_p50=ms(np.median(one)),
+        one_dlo_ms_max=ms(np.max(one)),
+        image_annotations_ms_p50=ms(np.median(every)),
+        image_annotations_ms_max=ms(np.max(every)),
+        mean_iou_cnn=round(float(np.mean(ious)), 4),
+        mean_iou_spline=round(float(np.mean(spline_ious)), 4),
+    )
+    return out
+
+
 def _job_iou(session: Any, project_id: int, scene: Any) -> float:
     """Mean instance IoU of a project's machine masks against the scene's coverage ground truth."""
     import numpy as np
@@ -158,6 +263,7 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
         out = bench_label_job()
         # a longer recording: the refinement's CNN still looks at 8 views, the polish at all
         out["recording_of_48_views"] = bench_label_job(n_views=48, variants=LABEL_VARIANTS[-1:])
+        out["correct_request"] = bench_correct_request()
         return out
 
     return {

@@ -126,10 +126,10 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         project_id=project.id, origin="machine", model=model, weights_sha256=sha, job_id=ctx.job_id
     )
 
-    def rows_of(image_id: int, masks: list[Any]) -> list[dict[str, Any]]:
+    def rows_of(image_id: int, masks: list[Any], *, refined: bool = False) -> list[dict[str, Any]]:
         """Masks -> Mask rows (RLE-encoded where they are made, in the worker threads)."""
         return [
-            mask_row(m, image_id, categories, common, correction=used, refined=refine)
+            mask_row(m, image_id, categories, common, correction=used, refined=refined)
             for m in masks
         ]
 
@@ -234,14 +234,17 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         # Polish: one more CNN pass in every posed view from the refined geometry (within a
         # pixel or two of the DLO now); off, the masks are the refined 3D tubes.
         polish = bool(ctx.params.get("polish", True))
+        # a refinement that fell back refined nothing: each view gets its own CNN correction
+        own_cnn = polish or res.fallback is not None
+        refined_masks = res.fallback is None
 
         def pass_two(k: int) -> list[dict[str, Any]]:
             image_id, key, intr, _ = views[k]
-            pixels = load(key) if polish else None
+            pixels = load(key) if own_cnn else None
             masks = refined_view_masks(
-                res, k, intr, image=pixels, correct=corrector if polish else None
+                res, k, intr, image=pixels, correct=corrector if own_cnn else None
             )
-            return rows_of(image_id, masks)
+            return rows_of(image_id, masks, refined=refined_masks)
 
         with closing(ordered_map(pass_two, range(len(views)), threads=threads)) as done:
             for k, rows_k in enumerate(done):

@@ -110,3 +110,29 @@ def test_a_refined_label_job_decodes_each_image_once(tmp_path, monkeypatch):
     status, result = _run(runtime, pid, correction="cnn", refine_views=3, refine_rounds=2)
     assert status == "succeeded" and result["refinement"]["polished"]
     assert len(decoded) == 5  # 5 images; 3 of them corrected in 2 rounds and polished
+
+
+def test_a_label_job_whose_refinement_falls_back_keeps_the_per_view_cnn_masks(
+    tmp_path, monkeypatch
+):
+    """Refinement that refines nothing: every view's masks are its own CNN correction (what
+    the job gives without refinement), marked as not refined, polish on or off."""
+    import workers.labeling.views as views
+    from backend.orm import Mask
+
+    runtime, pid = _setup(tmp_path, 1)
+    status, result = _run(runtime, pid, correction="cnn", refine=False)
+    assert status == "succeeded"
+    per_view = sorted(m[:3] for m in _masks(runtime))
+    original = views.refine_instances
+    monkeypatch.setattr(
+        views,
+        "refine_instances",
+        lambda obs, insts, **kw: original(obs, insts, **{**kw, "min_matches": 10**9}),
+    )
+    for polish in (True, False):
+        status, result = _run(runtime, pid, correction="cnn", polish=polish)
+        assert status == "succeeded" and result["refinement"]["fallback"], result
+        assert sorted(m[:3] for m in _masks(runtime)) == per_view
+        with runtime.session_factory() as s:
+            assert {m.correction for m in s.execute(select(Mask)).scalars()} == {"cnn"}

@@ -462,6 +462,21 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
     return out, R_D, t_D
 
 
+def _beyond_bounds(points, centre, R_G, t_G, R_D, t_D, max_rotation_deg, max_translation_m):
+    """Whether a rigid fit is implausible: the camera correction D turns by more than
+    max_rotation_deg or shifts by more than max_translation_m, or the instance correction G
+    (about `centre`) moves one of `points` (N, 3) by more than max_translation_m. G is judged
+    by how far it moves the instances, not by its angle: about the long axis of a single,
+    nearly straight DLO a rotation is barely observed and barely matters (seed 76002, one
+    0.27 m DLO: 5.3 degrees moved it ~2 cm, and the refusal left 0.24 mean IoU)."""
+    moved = np.linalg.norm((points - centre) @ (R_G - np.eye(3)).T + t_G, axis=1)
+    return bool(
+        float(moved.max(initial=0.0)) > max_translation_m
+        or rotation_angle_deg(R_D) > max_rotation_deg
+        or np.linalg.norm(t_D) > max_translation_m
+    )
+
+
 def _fit_rigid(views, sub, insts, centre, R_G, t_G, R_D, t_D, *, scales, prior, n_par,
                estimate_camera, gate_px, min_matches, table_z, table_sigma_m):
     """IRLS Gauss-Newton of the rigid corrections G (robot frame, about `centre`) and D (camera
@@ -542,7 +557,10 @@ def refine_instances(
     observations: per view (T_robot_camera (4, 4), intr, {instance_id: (centreline_px (K, 2),
     confidence (K,)) or a list of such runs}); points with confidence < min_confidence are not
     used. instances: Instance3D with (N, 3) m robot-frame centrelines. Returns a RefineResult
-    whose instances are dense (sample_spacing_m) refined centrelines; see the module docstring."""
+    whose instances are dense (sample_spacing_m) refined centrelines; see the module docstring.
+    The rigid stage falls back (input unchanged) when the camera correction D turns by more than
+    max_rotation_deg or shifts by more than max_translation_m, or when the instance correction G
+    moves some instance point by more than max_translation_m (`_beyond_bounds`)."""
     insts = list(instances)
     ids = [int(i.id) for i in insts]
     if len(set(ids)) != len(ids):
@@ -622,8 +640,7 @@ def refine_instances(
             views.only(view_used), sub, R_G=R_G, t_G=t_G, R_D=R_D, t_D=t_D,
             scales=[scale_px] * max(rigid_iterations // 2, 1), **fit)
         view_used = _agreeing(R_G, t_G, R_D, t_D)
-    if (rotation_angle_deg(R_G) > max_rotation_deg or rotation_angle_deg(R_D) > max_rotation_deg
-            or np.linalg.norm(t_G) > max_translation_m or np.linalg.norm(t_D) > max_translation_m):
+    if _beyond_bounds(allp, centre, R_G, t_G, R_D, t_D, max_rotation_deg, max_translation_m):
         return _unchanged("rigid correction beyond the allowed bounds", rms_before)
     # G as a plain robot-frame transform: X -> R_G (X - c) + c + t_G
     T_G = make_transform(R_G, centre - R_G @ centre + t_G)

@@ -143,6 +143,12 @@ def refined_view_masks(
     """Pass 2 for view k: masks of the refined instances seen from the refined pose, scored by
     how well the view's corrected centrelines agree with the refined geometry.
 
+    A refinement that fell back (`RefineResult.fallback`: nothing refined) gives the view its
+    own CNN correction from the calibration as believed, as without refinement, where `image`
+    and `correct` are given: its tubes are only the uncorrected projection (seed 76002, one DLO,
+    fell back before `_beyond_bounds` judged G by its displacement: 0.24 mean IoU with the
+    tubes, 0.63 with the per-view CNN).
+
     Without `image`/`correct`: the 3D tube masks of the refined geometry. With both (polish):
     the refined projection is corrected once more by the CNN in this view, now that it starts
     within a pixel or two of the DLO (one pass, `single_pass`: sub-pixel centreline, ends
@@ -156,18 +162,27 @@ def refined_view_masks(
     a longer run beyond them is the line following something DLO-like on past the end (seen on
     seed 71003: 45 px along a dark streak of the table; on the 15 selection seeds the cap moves
     3 seeds by -0.0001 to +0.0004 and leaves the mean IoU unchanged)."""
+    T = res.T_robot_camera[k]
+    if res.fallback is not None:
+        # nothing was refined (too few matches, an implausible correction): the geometry is
+        # the calibration as believed, so the view gets its own CNN correction, as it would
+        # without refinement, where it has an image; the believed tubes otherwise
+        fix = correct if image is not None else None
+        layers = instance_layers(
+            intr.shape, intr, T, res.instances, image=image if fix else None, correct=fix
+        )
+        return resolved_instance_masks(layers, image=image if fix else None)
     rms = res.per_view_rms_px[k]
     score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
-    T = res.T_robot_camera[k]
     tubes = instance_layers(intr.shape, intr, T, res.instances)
     for ly in tubes:
         ly.score = score
     # the refined tubes lie on their DLOs: their colours order overlaps
-    by_colour = image if res.fallback is None else None
+    by_colour = image
     # an outlier: a view with observations that the refinement left out (views the CNN did
     # not look at have no residual and are polished like the others)
     outlier = not bool(res.view_used[k]) and bool(np.isfinite(rms))
-    if image is None or correct is None or outlier or res.fallback is not None:
+    if image is None or correct is None or outlier:
         return resolved_instance_masks(tubes, image=by_colour)
     if hasattr(correct, "single_pass"):
         correct = correct.single_pass()
@@ -234,8 +249,8 @@ def label_views_with_refinement(
             res,
             k,
             v.intr,
-            image=v.image if polish else None,
-            correct=correct if polish else None,
+            image=v.image if polish or res.fallback is not None else None,
+            correct=correct if polish or res.fallback is not None else None,
         )
         if a:
             masks += label_image(

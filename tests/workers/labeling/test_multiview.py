@@ -100,6 +100,63 @@ def test_no_data_falls_back_to_input(noisy):
     assert np.allclose(res.T_correction, np.eye(4))
 
 
+def test_a_refinement_that_fell_back_leaves_each_view_its_own_cnn_masks(noisy):
+    from workers.labeling.views import refined_view_masks
+
+    sc, views, insts, corr = noisy
+    res = refine_instances([(v.T_robot_camera, v.intr, {}) for v in views], insts)
+    assert res.fallback is not None
+    for k in (0, 1):
+        v = views[k]
+        got = refined_view_masks(res, k, v.intr, image=v.image, correct=corr)
+        ref = label_image(
+            image_shape=v.intr.shape,
+            intr=v.intr,
+            T_robot_camera=v.T_robot_camera,
+            instances=insts,
+            annotations=[],
+            image=v.image,
+            correct=corr,
+        )
+        assert [m.source_id for m in got] == [m.source_id for m in ref]
+        assert all(np.array_equal(m.mask, r.mask) for m, r in zip(got, ref, strict=True))
+    # without pixels: the believed tubes, as label_image without a corrector
+    tubes = refined_view_masks(res, 0, views[0].intr)
+    ref = label_image(
+        image_shape=views[0].intr.shape,
+        intr=views[0].intr,
+        T_robot_camera=views[0].T_robot_camera,
+        instances=insts,
+        annotations=[],
+    )
+    assert all(np.array_equal(m.mask, r.mask) for m, r in zip(tubes, ref, strict=True))
+    # label_views_with_refinement with polish off still corrects the views when it falls back
+    out, res2 = label_views_with_refinement(
+        views[:2], insts, correct=corr, polish=False, min_matches=10**9
+    )
+    assert res2 is not None and res2.fallback is not None
+    per_view = label_views(views[:2], insts, correct=corr, refine=False)
+    for a, b in zip(out, per_view, strict=True):
+        assert all(np.array_equal(m.mask, r.mask) for m, r in zip(a, b, strict=True))
+
+
+def test_rigid_bounds_judge_how_far_g_moves_the_instances():
+    from workers.labeling.geometry import rotvec_to_matrix
+    from workers.labeling.multiview import _beyond_bounds
+
+    line = np.stack([np.linspace(-0.15, 0.15, 31), np.zeros(31), np.zeros(31)], 1)
+    eye, zero = np.eye(3), np.zeros(3)
+    about_axis = rotvec_to_matrix(np.radians([8.0, 0.0, 0.0]))  # the line's own axis
+    across = rotvec_to_matrix(np.radians([0.0, 0.0, 8.0]))
+    assert not _beyond_bounds(line, zero, about_axis, zero, eye, zero, 5.0, 0.05)
+    assert not _beyond_bounds(line, zero, across, zero, eye, zero, 5.0, 0.05)  # ends: 2.1 cm
+    assert _beyond_bounds(line * 3, zero, across, zero, eye, zero, 5.0, 0.05)  # ends: 6.3 cm
+    assert _beyond_bounds(line, zero, eye, np.array([0.0, 0.06, 0.0]), eye, zero, 5.0, 0.05)
+    # the camera correction keeps its angle and shift limits
+    assert _beyond_bounds(line, zero, eye, zero, across, zero, 5.0, 0.05)
+    assert _beyond_bounds(line, zero, eye, zero, eye, np.array([0.0, 0.0, 0.06]), 5.0, 0.05)
+
+
 def test_no_errors_changes_little():
     sc = make_scene(22, **KW)
     views, _ = scene_views(sc)

@@ -139,10 +139,14 @@ def _mean(rows) -> float:
 
 
 def bench_multiview(
-    *, seeds: Sequence[int] = (70000, 70001, 70002, 70003, 70004), n_views: int = 12
+    *,
+    seeds: Sequence[int] = (70000, 70001, 70002, 70003, 70004),
+    n_views: int = 12,
+    n_dlos: int = 3,
 ) -> dict:
     """Mean instance IoU of spline-only, CNN per view and CNN + multi-view refinement on
-    perturbed synthetic scenes (960x540, 3 DLOs), and images/s of label_views with refinement."""
+    perturbed synthetic scenes (960x540, n_dlos DLOs), and images/s of label_views with
+    refinement."""
     import cv2
     import torch
 
@@ -157,7 +161,7 @@ def bench_multiview(
         cnn = None
         corrector = f"oracle with failures in 1/3 of the views (no CNN weights: {exc!s:.80})"
     kw = dict(
-        n_dlos=3,
+        n_dlos=n_dlos,
         n_views=n_views,
         image_size=(960, 540),
         diameter_range=(0.005, 0.012),
@@ -217,7 +221,7 @@ def bench_multiview(
         "seeds": list(seeds),
         "n_views": n_views,
         "image_size": [960, 540],
-        "n_dlos": 3,
+        "n_dlos": n_dlos,
         "perturbation": {
             "operator_error_m": 0.003,
             "calib_error": [0.8, 0.004],
@@ -258,4 +262,6 @@ if __name__ == "__main__":  # pragma: no cover
 
     ap = argparse.ArgumentParser(description="multi-view refinement benchmark")
     ap.add_argument("--seeds", default="70000-70004", help="scene seeds, e.g. 74000-74009,75000")
-    print(json.dumps(bench_multiview(seeds=parse_seeds(ap.parse_args().seeds)), indent=2))
+    ap.add_argument("--dlos", type=int, default=3, help="DLOs per scene")
+    args = ap.parse_args()
+    print(json.dumps(bench_multiview(seeds=parse_seeds(args.seeds), n_dlos=args.dlos), indent=2))

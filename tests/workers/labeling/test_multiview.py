@@ -33,6 +33,19 @@ def _err_mm(sc, k, C):
     return 1000 * float(d.mean())
 
 
+def _label_view(v, insts, corr):
+    """label_image of one view's instances (corrected with `corr` when it is not None)."""
+    return label_image(
+        image_shape=v.intr.shape,
+        intr=v.intr,
+        T_robot_camera=v.T_robot_camera,
+        instances=insts,
+        annotations=[],
+        image=v.image if corr is not None else None,
+        correct=corr,
+    )
+
+
 def _mean(rows):
     return float(np.mean([x for r in rows for x in r]))
 
@@ -62,15 +75,7 @@ def test_refine_false_equals_label_image(noisy):
     sub = views[:2]
     got = label_views(sub, insts, correct=corr, refine=False)
     for v, masks in zip(sub, got, strict=True):
-        ref = label_image(
-            image_shape=v.intr.shape,
-            intr=v.intr,
-            T_robot_camera=v.T_robot_camera,
-            instances=insts,
-            annotations=[],
-            image=v.image,
-            correct=corr,
-        )
+        ref = _label_view(v, insts, corr)
         assert [(m.source_id, m.score) for m in masks] == [(m.source_id, m.score) for m in ref]
         assert all(np.array_equal(m.mask, r.mask) for m, r in zip(masks, ref, strict=True))
 
@@ -109,26 +114,12 @@ def test_a_refinement_that_fell_back_leaves_each_view_its_own_cnn_masks(noisy):
     for k in (0, 1):
         v = views[k]
         got = refined_view_masks(res, k, v.intr, image=v.image, correct=corr)
-        ref = label_image(
-            image_shape=v.intr.shape,
-            intr=v.intr,
-            T_robot_camera=v.T_robot_camera,
-            instances=insts,
-            annotations=[],
-            image=v.image,
-            correct=corr,
-        )
+        ref = _label_view(v, insts, corr)
         assert [m.source_id for m in got] == [m.source_id for m in ref]
         assert all(np.array_equal(m.mask, r.mask) for m, r in zip(got, ref, strict=True))
     # without pixels: the believed tubes, as label_image without a corrector
     tubes = refined_view_masks(res, 0, views[0].intr)
-    ref = label_image(
-        image_shape=views[0].intr.shape,
-        intr=views[0].intr,
-        T_robot_camera=views[0].T_robot_camera,
-        instances=insts,
-        annotations=[],
-    )
+    ref = _label_view(views[0], insts, None)
     assert all(np.array_equal(m.mask, r.mask) for m, r in zip(tubes, ref, strict=True))
     # label_views_with_refinement with polish off still corrects the views when it falls back
     out, res2 = label_views_with_refinement(

@@ -168,10 +168,9 @@ def refined_view_masks(
         # the calibration as believed, so the view gets its own CNN correction, as it would
         # without refinement, where it has an image; the believed tubes otherwise
         fix = correct if image is not None else None
-        layers = instance_layers(
-            intr.shape, intr, T, res.instances, image=image if fix else None, correct=fix
-        )
-        return resolved_instance_masks(layers, image=image if fix else None)
+        pixels = image if fix is not None else None
+        layers = instance_layers(intr.shape, intr, T, res.instances, image=pixels, correct=fix)
+        return resolved_instance_masks(layers, image=pixels)
     rms = res.per_view_rms_px[k]
     score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
     tubes = instance_layers(intr.shape, intr, T, res.instances)

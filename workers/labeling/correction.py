@@ -760,10 +760,13 @@ class CnnCorrector:
         if not self.snap_width:
             return out
         # lines whose widths come from one camera geometry share its depth error: DLOs too
-        # thin to measure take the factor measured on the wide ones (median)
+        # thin to measure take the factor measured on the wide ones (median), when at least
+        # half of the wide ones measured one (where most found no consistent edge pair, the
+        # one that did is as likely misled: chroma-subsampled JPEG renders, seed 76003)
+        wide = sum(float(np.median(w)) >= SNAP_FADE_PX[1] for _, w, _ in out)
         shared = (
             float(np.median([f for f, ok in zip(factors, full, strict=True) if ok]))
-            if shared_width and any(full)
+            if shared_width and any(full) and 2 * sum(full) >= wide
             else float("nan")
         )
         for i, ((uv, w, conf), f, ok) in enumerate(zip(out, factors, full, strict=True)):

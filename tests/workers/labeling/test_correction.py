@@ -356,6 +356,33 @@ def test_thin_lines_share_the_width_factor_of_wide_ones_from_one_geometry():
     assert np.allclose(w_alone, 6.0)
 
 
+def test_a_width_factor_is_shared_only_when_most_wide_lines_measured_one():
+    """Where most of a view's wide lines find no consistent edge pair, the one that did is as
+    likely misled (chroma-subsampled JPEG renders): the thin lines keep their widths."""
+    wide, c_wide = _shaded_tube(18.0)
+    thin, c_thin = _shaded_tube(6.0)
+    flat = np.full_like(wide, int(np.median(wide)))
+    corr = CnnCorrector(OracleNet(flat=True), extend_max_px=0, locate_ends=False)
+
+    def widths(n_flat):
+        img = np.concatenate([wide] + [flat] * n_flat + [thin], axis=0)
+        lines = [(c_wide, np.full(len(c_wide), 17.0))]
+        lines += [
+            (c_wide + [0.0, (k + 1) * wide.shape[0]], np.full(len(c_wide), 17.0))
+            for k in range(n_flat)
+        ]
+        lines.append((c_thin + [0.0, (n_flat + 1) * wide.shape[0]], np.full(len(c_thin), 6.0)))
+        return [w for _, w, _ in corr.correct_many(img, lines, shared_width=True)]
+
+    one_of_two = widths(1)
+    factor = float(np.median(one_of_two[0])) / 17.0
+    assert factor > 1.02
+    assert np.allclose(one_of_two[-1], 6.0 * factor)  # half of the wide lines measured: shared
+    one_of_three = widths(2)
+    assert np.allclose(one_of_three[0], one_of_two[0])  # its own measurement stays
+    assert np.allclose(one_of_three[-1], 6.0) and np.allclose(one_of_three[1], 17.0)
+
+
 def test_corrector_rescales_the_width_to_the_silhouette():
     """An 18 px DLO believed 17 px wide: the corrector's width follows the silhouette (and
     keeps the belief with snap_width=False)."""

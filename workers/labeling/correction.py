@@ -760,13 +760,16 @@ class CnnCorrector:
         if not self.snap_width:
             return out
         # lines whose widths come from one camera geometry share its depth error: DLOs too
-        # thin to measure take the factor measured on the wide ones (median), when at least
-        # half of the wide ones measured one (where most found no consistent edge pair, the
-        # one that did is as likely misled: chroma-subsampled JPEG renders, seed 76003)
+        # thin to measure take the factor measured on the wide ones (median). Where fewer than
+        # half of the wide ones measured one, the ones that did are as likely misled, and no
+        # line takes a factor (chroma-subsampled JPEG renders, seed 76003: one DLO's 0.86
+        # instead of 0.94 narrowed every mask of the view)
         wide = sum(float(np.median(w)) >= SNAP_FADE_PX[1] for _, w, _ in out)
+        if shared_width and 2 * sum(full) < wide:
+            return out
         shared = (
             float(np.median([f for f, ok in zip(factors, full, strict=True) if ok]))
-            if shared_width and any(full) and 2 * sum(full) >= wide
+            if shared_width and any(full)
             else float("nan")
         )
         for i, ((uv, w, conf), f, ok) in enumerate(zip(out, factors, full, strict=True)):

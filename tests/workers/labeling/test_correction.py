@@ -358,7 +358,7 @@ def test_thin_lines_share_the_width_factor_of_wide_ones_from_one_geometry():
 
 def test_a_width_factor_is_shared_only_when_most_wide_lines_measured_one():
     """Where most of a view's wide lines find no consistent edge pair, the one that did is as
-    likely misled (chroma-subsampled JPEG renders): the thin lines keep their widths."""
+    likely misled (chroma-subsampled JPEG renders): every line keeps its width."""
     wide, c_wide = _shaded_tube(18.0)
     thin, c_thin = _shaded_tube(6.0)
     flat = np.full_like(wide, int(np.median(wide)))
@@ -379,8 +379,8 @@ def test_a_width_factor_is_shared_only_when_most_wide_lines_measured_one():
     assert factor > 1.02
     assert np.allclose(one_of_two[-1], 6.0 * factor)  # half of the wide lines measured: shared
     one_of_three = widths(2)
-    assert np.allclose(one_of_three[0], one_of_two[0])  # its own measurement stays
-    assert np.allclose(one_of_three[-1], 6.0) and np.allclose(one_of_three[1], 17.0)
+    want = (17.0, 17.0, 17.0, 6.0)
+    assert all(np.allclose(w, b) for w, b in zip(one_of_three, want, strict=True))
 
 
 def test_corrector_rescales_the_width_to_the_silhouette():

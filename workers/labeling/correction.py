@@ -726,7 +726,8 @@ class CnnCorrector:
         one batch of crops over all of them) -> [(centreline, width, confidence)] as
         `__call__` returns them, in order. shared_width: the widths all come from one camera
         geometry (projected 3D instances), so lines too thin for a silhouette width take the
-        width factor measured on the wide ones."""
+        width factor measured on the wide ones, and none takes one where fewer than half of
+        the wide ones measured it."""
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError("image: expected (H, W, 3) uint8 RGB")

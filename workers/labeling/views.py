@@ -168,21 +168,26 @@ def refined_view_masks(
         # the calibration as believed, so the view gets its own CNN correction, as it would
         # without refinement, where it has an image; the believed tubes otherwise
         fix = correct if image is not None else None
-        pixels = image if fix is not None else None
-        layers = instance_layers(intr.shape, intr, T, res.instances, image=pixels, correct=fix)
-        return resolved_instance_masks(layers, image=pixels)
+        return label_image(
+            image_shape=intr.shape,
+            intr=intr,
+            T_robot_camera=T,
+            instances=res.instances,
+            annotations=[],
+            image=image if fix is not None else None,
+            correct=fix,
+        )
     rms = res.per_view_rms_px[k]
     score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
     tubes = instance_layers(intr.shape, intr, T, res.instances)
     for ly in tubes:
         ly.score = score
-    # the refined tubes lie on their DLOs: their colours order overlaps
-    by_colour = image
     # an outlier: a view with observations that the refinement left out (views the CNN did
     # not look at have no residual and are polished like the others)
     outlier = not bool(res.view_used[k]) and bool(np.isfinite(rms))
     if image is None or correct is None or outlier:
-        return resolved_instance_masks(tubes, image=by_colour)
+        # the refined tubes lie on their DLOs: their colours order overlaps
+        return resolved_instance_masks(tubes, image=image)
     if hasattr(correct, "single_pass"):
         correct = correct.single_pass()
     if hasattr(correct, "limited"):
@@ -205,7 +210,7 @@ def refined_view_masks(
             chosen.append(p)
         else:
             chosen.append(ly)
-    return resolved_instance_masks(chosen, image=by_colour)
+    return resolved_instance_masks(chosen, image=image)
 
 
 def label_views_with_refinement(

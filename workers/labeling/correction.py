@@ -209,10 +209,13 @@ def silhouette(
     dt: float = 0.25,
     fade_in_px: tuple[float, float] = SNAP_FADE_PX,
     max_spread: float = 0.06,
+    outer_fraction: float = 0.5,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Sub-pixel silhouette centring of a dense (~1 px) centreline already within ~0.1 width of
     the DLO: across the DLO at every step_px, the colour-gradient peaks within search * w of
-    -w/2 and +w/2 are its two edges; where both are found, with opposite colour steps, a
+    -w/2 and +w/2 are its two edges (the outermost gradient peak there of at least
+    outer_fraction x the strongest: a dark limb next to a highlight is often the stronger step,
+    inside the DLO; 0: the strongest); where both are found, with opposite colour steps, a
     separation within width_tol of w and a midpoint within shift_tol * w (+0.5 px), the point
     moves to the midpoint (robust local median, smoothed over smooth_factor * w; elsewhere it
     stays). The network sees every DLO 6 crop px wide, so past ~12 px one crop px is 2 image px
@@ -265,6 +268,12 @@ def silhouette(
     def _peak(centre: np.ndarray):
         g = np.where(np.abs(ts[None, :] - centre[:, None]) <= r, gmag, -1.0)
         j = np.clip(np.argmax(g, 1), 1, L - 2)
+        if outer_fraction > 0:  # the outermost local maximum of >= outer_fraction x the peak
+            loc = np.zeros_like(g, bool)
+            loc[:, 1:-1] = (g[:, 1:-1] >= g[:, :-2]) & (g[:, 1:-1] >= g[:, 2:])
+            loc &= g >= outer_fraction * g[rows, j][:, None]
+            outward = np.where(loc, np.sign(centre)[:, None] * ts[None, :], -np.inf)
+            j = np.where(loc.any(1), np.clip(np.argmax(outward, 1), 1, L - 2), j)
         g0, g1, g2 = g[rows, j - 1], g[rows, j], g[rows, j + 1]
         den = g0 - 2 * g1 + g2
         sub = np.where(

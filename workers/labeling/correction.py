@@ -213,13 +213,15 @@ def silhouette(
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Sub-pixel silhouette centring of a dense (~1 px) centreline already within ~0.1 width of
     the DLO: across the DLO at every step_px, the colour-gradient peaks within search * w of
-    -w/2 and +w/2 are its two edges (the outermost gradient peak there of at least
-    outer_fraction x the strongest: a dark limb next to a highlight is often the stronger step,
-    inside the DLO; 0: the strongest); where both are found, with opposite colour steps, a
-    separation within width_tol of w and a midpoint within shift_tol * w (+0.5 px), the point
-    moves to the midpoint (robust local median, smoothed over smooth_factor * w; elsewhere it
-    stays). The network sees every DLO 6 crop px wide, so past ~12 px one crop px is 2 image px
-    or more, and it follows the shading (an off-centre highlight, a dark limb) by up to ~1 px;
+    -w/2 and +w/2 are its two edges (on each side the strongest peak or the outermost one of
+    at least outer_fraction x the strongest, the pair whose separation is nearest w: a dim limb
+    beside a highlight is often the stronger step, inside the DLO, and a cast shadow adds an
+    outer one beyond it; outer_fraction 0: the strongest); where both are found, with opposite
+    colour steps, a separation within width_tol of w and a midpoint within shift_tol * w
+    (+0.5 px), the point moves to the midpoint (robust local median, smoothed over
+    smooth_factor * w; elsewhere it stays). The network sees every DLO 6 crop px wide, so past
+    ~12 px one crop px is 2 image px or more, and it follows the shading (an off-centre
+    highlight, a dark limb) by up to ~1 px;
     the silhouette does not move with the lighting. Thin DLOs, whose two blurred edges and dark
     limbs bias the gradient peaks, keep the network's position: the move fades in over widths
     fade_in_px.
@@ -265,15 +267,8 @@ def silhouette(
     r = np.maximum(search * ww, 1.5)[:, None]
     rows = np.arange(N)
 
-    def _peak(centre: np.ndarray):
-        g = np.where(np.abs(ts[None, :] - centre[:, None]) <= r, gmag, -1.0)
-        j = np.clip(np.argmax(g, 1), 1, L - 2)
-        if outer_fraction > 0:  # the outermost local maximum of >= outer_fraction x the peak
-            loc = np.zeros_like(g, bool)
-            loc[:, 1:-1] = (g[:, 1:-1] >= g[:, :-2]) & (g[:, 1:-1] >= g[:, 2:])
-            loc &= g >= outer_fraction * g[rows, j][:, None]
-            outward = np.where(loc, np.sign(centre)[:, None] * ts[None, :], -np.inf)
-            j = np.where(loc.any(1), np.clip(np.argmax(outward, 1), 1, L - 2), j)
+    def _refine(g: np.ndarray, j: np.ndarray):
+        """Sub-pixel position, magnitude and colour gradient of the peaks at columns j."""
         g0, g1, g2 = g[rows, j - 1], g[rows, j], g[rows, j + 1]
         den = g0 - 2 * g1 + g2
         sub = np.where(
@@ -281,8 +276,30 @@ def silhouette(
         )
         return ts[j] + np.clip(sub, -0.5, 0.5) * dt, g1, grad[rows, j]
 
-    tl, gl, dl = _peak(-0.5 * ww)
-    tr, gr, dr = _peak(0.5 * ww)
+    def _peaks(centre: np.ndarray):
+        """The strongest and the outermost gradient peak near `centre` (one per sample)."""
+        g = np.where(np.abs(ts[None, :] - centre[:, None]) <= r, gmag, -1.0)
+        j = np.clip(np.argmax(g, 1), 1, L - 2)
+        j_out = j
+        if outer_fraction > 0:  # the outermost local maximum of >= outer_fraction x the peak
+            loc = np.zeros_like(g, bool)
+            loc[:, 1:-1] = (g[:, 1:-1] >= g[:, :-2]) & (g[:, 1:-1] >= g[:, 2:])
+            loc &= g >= outer_fraction * g[rows, j][:, None]
+            outward = np.where(loc, np.sign(centre)[:, None] * ts[None, :], -np.inf)
+            j_out = np.where(loc.any(1), np.clip(np.argmax(outward, 1), 1, L - 2), j)
+        return _refine(g, j), _refine(g, j_out)
+
+    # each side's edge: its strongest or its outermost peak, the pair whose separation is
+    # nearest the expected width (a dim limb inside the silhouette makes the strongest pair
+    # too narrow, a cast shadow beside it the outermost pair too wide)
+    left, right = _peaks(-0.5 * ww), _peaks(0.5 * ww)
+    pairs = [(lp, rp) for lp in left for rp in right]  # the strongest pair first: ties
+    pick = np.argmin(np.stack([np.abs(rp[0] - lp[0] - ww) for lp, rp in pairs]), 0)
+
+    def _chosen(side: int, item: int) -> np.ndarray:
+        return np.stack([pair[side][item] for pair in pairs])[pick, rows]
+
+    (tl, gl, dl), (tr, gr, dr) = ([_chosen(sd, i) for i in range(3)] for sd in (0, 1))
     mid, sep = 0.5 * (tl + tr), tr - tl
     opposite = (dl * dr).sum(1) < -0.3 * np.linalg.norm(dl, axis=1) * np.linalg.norm(dr, axis=1)
     ok = (gl >= min_grad) & (gr >= min_grad) & opposite

@@ -486,10 +486,20 @@ def test_single_pass_corrector_is_one_fine_pass_of_the_same_network():
     assert _mean_dist(uv, curve) < 0.5
 
 
-def _limbed_tube(width: float, size: int = 220):
+def _limbed_tube(
+    width: float,
+    size: int = 220,
+    *,
+    limb: float = 120.0,
+    background: float = 60.0,
+    shadow_px: float = 0.0,
+    shadow: float = 10.0,
+):
     """A DLO whose left side is a thin dim limb (0.2 x the width, the shaded side) before a
     bright highlight: the limb-to-highlight step inside the DLO is stronger than the step from
-    the background to the limb, its silhouette; (image uint8, true centreline (K, 2) px)."""
+    the background to the limb, its silhouette; shadow_px: a shadow that wide on the table
+    beside the other side; grey levels limb, background, shadow (highlight 220, rest of the DLO
+    200); (image uint8, true centreline (K, 2) px)."""
     t = np.linspace(0, 1, 600)
     curve = np.stack([25 + 170 * t, 110 + 25 * np.sin(1.5 * t * np.pi)], 1)
     yy, xx = np.mgrid[0:size, 0:size]
@@ -498,9 +508,10 @@ def _limbed_tube(width: float, size: int = 220):
     tg = polyline_tangents(curve)
     nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
     s = ((q - curve[j]) * nrm[j]).sum(1) / (width / 2)  # signed, across: -1 .. 1 on the DLO
-    col = np.where(s < -0.6, 120.0, np.where(s < 0.1, 220.0, 200.0))
+    col = np.where(s < -0.6, limb, np.where(s < 0.1, 220.0, 200.0))
     a = np.clip(width / 2 + 0.5 - d, 0, 1)
-    img = (60.0 * (1 - a) + col * a).reshape(size, size)
+    bg = np.where((s > 1) & (s < 1 + shadow_px / (width / 2)), shadow, background)
+    img = (bg * (1 - a) + col * a).reshape(size, size)
     img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
     return np.clip(np.repeat(img[..., None], 3, 2), 0, 255).astype(np.uint8), curve
 
@@ -522,3 +533,19 @@ def test_silhouette_takes_the_outer_edge_of_a_dlo_with_a_dim_limb():
     assert abs(factor - 1.0) < 0.03
     uv0, moved0, _ = silhouette(edges, start, np.full(len(start), width), outer_fraction=0.0)
     assert moved0.mean() < 0.3 and np.abs(_signed_offset(uv0, curve)).mean() > 0.6
+
+
+def test_silhouette_keeps_a_cast_shadow_out_of_the_width():
+    """A dark shadow beside a DLO on a pale table adds an outer gradient peak past its
+    silhouette, over half the DLO's own step: the pair of edges nearest the expected width is
+    the silhouette's, so the DLO is centred and its width measured as without the shadow."""
+    from workers.labeling.correction import silhouette
+
+    width = 18.0
+    img, curve = _limbed_tube(width, limb=220.0, background=150.0, shadow_px=3.0, shadow=40.0)
+    edges = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    start = _shift(curve, 0.8)
+    uv, moved, factor = silhouette(edges, start, np.full(len(start), width))
+    assert moved.mean() > 0.8
+    assert np.abs(_signed_offset(uv, curve)).mean() < 0.25
+    assert abs(factor - 1.0) < 0.03

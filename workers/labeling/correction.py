@@ -209,7 +209,7 @@ def silhouette(
     dt: float = 0.25,
     fade_in_px: tuple[float, float] = SNAP_FADE_PX,
     max_spread: float = 0.06,
-    outer_fraction: float = 0.5,
+    outer_fraction: float = 0.3,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Sub-pixel silhouette centring of a dense (~1 px) centreline already within ~0.1 width of
     the DLO: across the DLO at every step_px, the colour-gradient peaks within search * w of

@@ -170,10 +170,9 @@ def test_ends_are_located_where_the_dlo_stops(overshoot):
     assert np.linalg.norm(uv_off[-1] - end) > 4.0  # without it the end stays where it was
 
 
-def _shaded_tube(width: float, size: int = 220, seed: int = 0):
-    """A DLO lit from one side: dark limb on the left, highlight right of centre, on a
-    background of another hue; (image uint8, true centreline (K, 2) px)."""
-    rng = np.random.default_rng(seed)
+def _tube_coords(width: float, size: int):
+    """A curved DLO's true centreline (K, 2) px and, per pixel of a size x size image, its
+    distance to it (px) and its signed position across it (-1 .. 1 on the DLO)."""
     t = np.linspace(0, 1, 600)
     curve = np.stack([25 + 170 * t, 110 + 25 * np.sin(1.5 * t * np.pi)], 1)
     yy, xx = np.mgrid[0:size, 0:size]
@@ -181,7 +180,15 @@ def _shaded_tube(width: float, size: int = 220, seed: int = 0):
     d, j = cKDTree(curve).query(q)
     tg = polyline_tangents(curve)
     nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
-    s = np.clip(((q - curve[j]) * nrm[j]).sum(1) / (width / 2), -1, 1)  # signed, across
+    return curve, d, ((q - curve[j]) * nrm[j]).sum(1) / (width / 2)
+
+
+def _shaded_tube(width: float, size: int = 220, seed: int = 0):
+    """A DLO lit from one side: dark limb on the left, highlight right of centre, on a
+    background of another hue; (image uint8, true centreline (K, 2) px)."""
+    rng = np.random.default_rng(seed)
+    curve, d, s = _tube_coords(width, size)
+    s = np.clip(s, -1, 1)
     nz = np.sqrt(1 - s**2)
     lam = np.clip(0.6 * nz + 0.45 * s, 0, 1)
     spec = 90 * np.exp(-(((s - 0.45) / 0.2) ** 2))
@@ -500,14 +507,7 @@ def _limbed_tube(
     the background to the limb, its silhouette; shadow_px: a shadow that wide on the table
     beside the other side; grey levels limb, background, shadow (highlight 220, rest of the DLO
     200); (image uint8, true centreline (K, 2) px)."""
-    t = np.linspace(0, 1, 600)
-    curve = np.stack([25 + 170 * t, 110 + 25 * np.sin(1.5 * t * np.pi)], 1)
-    yy, xx = np.mgrid[0:size, 0:size]
-    q = np.stack([xx.ravel(), yy.ravel()], 1).astype(float)
-    d, j = cKDTree(curve).query(q)
-    tg = polyline_tangents(curve)
-    nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
-    s = ((q - curve[j]) * nrm[j]).sum(1) / (width / 2)  # signed, across: -1 .. 1 on the DLO
+    curve, d, s = _tube_coords(width, size)
     col = np.where(s < -0.6, limb, np.where(s < 0.1, 220.0, 200.0))
     a = np.clip(width / 2 + 0.5 - d, 0, 1)
     bg = np.where((s > 1) & (s < 1 + shadow_px / (width / 2)), shadow, background)
@@ -517,7 +517,7 @@ def _limbed_tube(
 
 
 def test_silhouette_takes_the_outer_edge_of_a_dlo_with_a_dim_limb():
-    """The edge is the outermost gradient peak of at least half the strongest: an 18 px DLO
+    """The edge may be the outermost gradient peak of >= 0.3 x the strongest: an 18 px DLO
     with a dim limb is centred within 0.25 px and its width measured; taking the strongest step
     (outer_fraction 0) finds the limb's inner side, a pair too narrow to trust, and leaves the
     line 0.8 px off."""

@@ -221,10 +221,9 @@ def silhouette(
     (+0.5 px), the point moves to the midpoint (robust local median, smoothed over
     smooth_factor * w; elsewhere it stays). The network sees every DLO 6 crop px wide, so past
     ~12 px one crop px is 2 image px or more, and it follows the shading (an off-centre
-    highlight, a dark limb) by up to ~1 px;
-    the silhouette does not move with the lighting. Thin DLOs, whose two blurred edges and dark
-    limbs bias the gradient peaks, keep the network's position: the move fades in over widths
-    fade_in_px.
+    highlight, a dark limb) by up to ~2 px; the silhouette does not move with the lighting.
+    Thin DLOs, whose two blurred edges and dark limbs bias the gradient peaks, keep the
+    network's position: the move fades in over widths fade_in_px.
 
     Also measures the DLO's width: the median ratio of the two edges' separation to w over
     the accepted points, clipped to [0.85, 1.15] and faded in like the move (the width

@@ -516,6 +516,20 @@ def _limbed_tube(
     return np.clip(np.repeat(img[..., None], 3, 2), 0, 255).astype(np.uint8), curve
 
 
+def _centred_on_its_silhouette(img, curve, width):
+    """Assert that a line 0.8 px off the DLO is centred within 0.25 px and its width measured
+    within 3 %; returns (the edge image, that line)."""
+    from workers.labeling.correction import silhouette
+
+    edges = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    start = _shift(curve, 0.8)
+    uv, moved, factor = silhouette(edges, start, np.full(len(start), width))
+    assert moved.mean() > 0.8
+    assert np.abs(_signed_offset(uv, curve)).mean() < 0.25
+    assert abs(factor - 1.0) < 0.03
+    return edges, start
+
+
 def test_silhouette_takes_the_outer_edge_of_a_dlo_with_a_dim_limb():
     """The edge may be the outermost gradient peak of >= 0.3 x the strongest: an 18 px DLO
     with a dim limb is centred within 0.25 px and its width measured; taking the strongest step
@@ -523,15 +537,9 @@ def test_silhouette_takes_the_outer_edge_of_a_dlo_with_a_dim_limb():
     line 0.8 px off."""
     from workers.labeling.correction import silhouette
 
-    width = 18.0
-    img, curve = _limbed_tube(width)
-    edges = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
-    start = _shift(curve, 0.8)
-    uv, moved, factor = silhouette(edges, start, np.full(len(start), width))
-    assert moved.mean() > 0.8
-    assert np.abs(_signed_offset(uv, curve)).mean() < 0.25
-    assert abs(factor - 1.0) < 0.03
-    uv0, moved0, _ = silhouette(edges, start, np.full(len(start), width), outer_fraction=0.0)
+    img, curve = _limbed_tube(18.0)
+    edges, start = _centred_on_its_silhouette(img, curve, 18.0)
+    uv0, moved0, _ = silhouette(edges, start, np.full(len(start), 18.0), outer_fraction=0.0)
     assert moved0.mean() < 0.3 and np.abs(_signed_offset(uv0, curve)).mean() > 0.6
 
 
@@ -539,13 +547,5 @@ def test_silhouette_keeps_a_cast_shadow_out_of_the_width():
     """A dark shadow beside a DLO on a pale table adds an outer gradient peak past its
     silhouette, over half the DLO's own step: the pair of edges nearest the expected width is
     the silhouette's, so the DLO is centred and its width measured as without the shadow."""
-    from workers.labeling.correction import silhouette
-
-    width = 18.0
-    img, curve = _limbed_tube(width, limb=220.0, background=150.0, shadow_px=3.0, shadow=40.0)
-    edges = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
-    start = _shift(curve, 0.8)
-    uv, moved, factor = silhouette(edges, start, np.full(len(start), width))
-    assert moved.mean() > 0.8
-    assert np.abs(_signed_offset(uv, curve)).mean() < 0.25
-    assert abs(factor - 1.0) < 0.03
+    img, curve = _limbed_tube(18.0, limb=220.0, background=150.0, shadow_px=3.0, shadow=40.0)
+    _centred_on_its_silhouette(img, curve, 18.0)

@@ -867,6 +867,24 @@ class CnnCorrector:
 
     correct = __call__
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Picklable (a copy for a worker process, `workers.labeling.processes`): everything
+        but the per-thread image caches."""
+        state = dict(self.__dict__)
+        state.pop("_local", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._local = threading.local()
+
+    def __copy__(self) -> CnnCorrector:
+        """A shallow copy that shares the per-thread image caches (`limited`, `single_pass`:
+        the views' pyramids and edge images are reused across the rounds)."""
+        out = self.__class__.__new__(self.__class__)
+        out.__dict__.update(self.__dict__)
+        return out
+
     def limited(
         self,
         *,

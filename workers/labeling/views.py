@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from contextlib import closing
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -88,6 +89,7 @@ def correct_and_refine(
     rounds: int = 2,
     progress: Callable[[float], None] | None = None,
     threads: int = 1,
+    processes: Any = None,
     **refine_options,
 ) -> RefineResult:
     """Correct every view with a loader, refine across views; repeat, correcting from the
@@ -96,9 +98,12 @@ def correct_and_refine(
     Round 1 brings the projections within the corrector's capture range; later rounds correct
     the re-projected, refined centrelines again (sub-pixel, in one pass: `single_pass`) and
     refine once more, from the calibration and instances as believed, so the priors never
-    drift with the rounds. threads: views corrected at once (`ordered_map`)."""
+    drift with the rounds. threads: views corrected at once (`ordered_map`); processes: a
+    `processes.CorrectorProcesses` of `correct` that corrects them instead (same results)."""
     if rounds < 1:
         raise ValueError("rounds: must be >= 1")
+    if processes is not None and not processes.serves(correct):
+        raise ValueError("processes: a pool of another corrector")
     T0 = [np.asarray(v.T_robot_camera, float) for v in views]
     T, insts = list(T0), list(instances)
     res: RefineResult | None = None
@@ -112,8 +117,15 @@ def correct_and_refine(
                 return {}
             return correct_views([ViewData(v.load(), v.intr, T[k])], insts, corr)[0]
 
+        if processes is not None:
+            work = processes.detections(
+                (None if v.load is None else v.load(), v.intr, T[k], insts, r > 0)
+                for k, v in enumerate(views)
+            )
+        else:
+            work = ordered_map(detect, range(len(views)), threads=threads)
         dets = []
-        with closing(ordered_map(detect, range(len(views)), threads=threads)) as done:
+        with closing(work) as done:
             for k, det in enumerate(done):
                 dets.append(det)
                 if progress is not None:  # (may raise: a cancelled job)

@@ -28,10 +28,12 @@ def bench_label_job(
     variants: tuple[tuple[str, bool, int, bool], ...] = LABEL_VARIANTS,
 ) -> dict[str, Any]:
     """images/s of the real label job (960x540, 3 DLOs), without and with the CNN, with the
-    settings' job threads (DLOLAB_JOB_THREADS; default one per core, at most 4)."""
+    settings' job workers (DLOLAB_JOB_THREADS; default one per core, at most 4) in worker
+    processes (DLOLAB_JOB_POOL; started before the jobs, `processes_start_s`) or threads."""
     import torch
 
     from backend.demo import create_scene_project
+    from backend.jobs.label import start_label_processes
     from backend.jobs.runner import run_here
     from backend.migrate import upgrade
     from backend.runtime import build_runtime
@@ -58,6 +60,10 @@ def bench_label_job(
             from workers.labeling.correction import load_default_corrector
 
             runtime.cache["corrector"] = load_default_corrector(**corrector_options)
+        # the jobs' worker processes start once per process (a worker starts them at start-up)
+        t0 = time.perf_counter()
+        start_label_processes(runtime)
+        out["processes_start_s"] = round(time.perf_counter() - t0, 2)
         for correction, refine, refine_views, polish in variants:
             params = {
                 "kind": "label",
@@ -78,6 +84,7 @@ def bench_label_job(
                     "correction_used": job.result.get("correction"),
                     "mean_iou": iou,
                     "threads": job.result.get("threads"),
+                    "pool": job.result.get("pool"),
                     "stage_seconds": job.result.get("stage_seconds"),
                     "error": job.error,
                 }

@@ -31,6 +31,9 @@ class Settings(BaseSettings):
     torch_threads: int = 1
     # threads one label job works on images with (0: one per CPU core, at most 4)
     job_threads: int = Field(default=0, ge=0, le=64)
+    # what those run in: worker processes (each its own GIL; started once per process and kept)
+    # or threads of the job's process
+    job_pool: Literal["processes", "threads"] = "processes"
     corrector_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
 
     @field_validator("data_dir")

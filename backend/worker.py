@@ -23,6 +23,15 @@ def _reaper_loop(runtime: Runtime, stop: threading.Event) -> None:
             return
 
 
+def _start_label_processes(runtime: Runtime) -> None:
+    from backend.jobs.label import start_label_processes
+
+    try:
+        start_label_processes(runtime)
+    except Exception:  # noqa: BLE001 - a job starts them itself when it needs them
+        log.exception("worker.label_processes_failed")
+
+
 def run_worker(settings: Settings, *, workers: int = 1) -> None:
     """Consume jobs until interrupted (SIGINT/SIGTERM stop it gracefully)."""
     import torch
@@ -31,6 +40,7 @@ def run_worker(settings: Settings, *, workers: int = 1) -> None:
     runtime = build_runtime(settings)
     stop = threading.Event()
     threading.Thread(target=_reaper_loop, args=(runtime, stop), daemon=True).start()
+    threading.Thread(target=_start_label_processes, args=(runtime,), daemon=True).start()
     consumer = runtime.huey.create_consumer(
         workers=workers,
         worker_type="thread",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import defaultdict
+from collections.abc import Callable, Iterator
 from contextlib import closing
 from typing import Any
 
@@ -24,6 +25,7 @@ from workers.labeling.pipeline import (
     centreline_from_touch_points,
     label_image,
 )
+from workers.labeling.processes import CorrectorProcesses, shared_processes
 from workers.labeling.threads import default_threads, ordered_map
 from workers.labeling.views import LazyView, correct_and_refine, refined_view_masks
 
@@ -84,6 +86,34 @@ def mask_row(
     )
 
 
+def label_processes(runtime: Any, corrector: Any | None, threads: int) -> CorrectorProcesses | None:
+    """The worker processes a label job runs its CNN work in, started once per process (on 2
+    cores two processes do 2x the work of one, two threads 1.3-1.5x: the GIL); None (threads)
+    with DLOLAB_JOB_POOL=threads, one worker, no corrector, or where processes cannot start."""
+    if corrector is None or threads < 2 or runtime.settings.job_pool != "processes":
+        return None
+    try:
+        return shared_processes(corrector, threads)
+    except (RuntimeError, OSError) as exc:
+        log.info("label.processes_unavailable reason=%s; using threads", exc)
+        return None
+
+
+def start_label_processes(runtime: Any) -> None:
+    """Start the label jobs' worker processes now (a worker at start-up: its first job then
+    does not wait the ~2-3 s they take)."""
+    if runtime.settings.job_pool == "processes":
+        threads = runtime.settings.job_threads or default_threads()
+        label_processes(runtime, get_corrector(runtime) if threads > 1 else None, threads)
+
+
+def _mapped(results: Iterator[Any], fn: Callable[[int, Any], Any]) -> Iterator[Any]:
+    """fn(i, result) for each of `results`; closing this closes `results` (cancels its work)."""
+    with closing(results):
+        for i, r in enumerate(results):
+            yield fn(i, r)
+
+
 @register("label")
 def run_label(ctx: JobContext) -> dict[str, Any]:
     """Label the project's images; masks of earlier label jobs on these images are replaced."""
@@ -121,6 +151,7 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
     images_dir = ctx.runtime.settings.images_dir
     refine = bool(ctx.params.get("refine", True)) and corrector is not None and bool(instances)
     threads = ctx.runtime.settings.job_threads or default_threads()
+    procs = label_processes(ctx.runtime, corrector, threads)
 
     common = dict(
         project_id=project.id, origin="machine", model=model, weights_sha256=sha, job_id=ctx.job_id
@@ -200,8 +231,15 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         masks = label_image(**args, image=pixels, correct=corrector if pixels is not None else None)
         return rows_of(image_id, masks)
 
-    # (closing: a cancelled job's exception stops the threads' pending work at once)
-    with closing(ordered_map(label_one, tasks, threads=threads)) as done:
+    if procs is not None:
+        work = _mapped(
+            procs.labelled((args, None if key is None else load(key)) for _, key, args in tasks),
+            lambda j, masks: rows_of(tasks[j][0], masks),
+        )
+    else:
+        work = ordered_map(label_one, tasks, threads=threads)
+    # (closing: a cancelled job's exception stops the pending work at once)
+    with closing(work) as done:
         for j, (task, rows_j) in enumerate(zip(tasks, done, strict=True)):
             per_image[task[0]] = rows_j
             ctx.progress(
@@ -220,6 +258,7 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
             table_z=calib["table_z"],
             progress=lambda f: ctx.progress(0.2 + 0.65 * f, "correcting and refining views"),
             threads=threads,
+            processes=procs,
         )
         refine_info = {
             "fallback": res.fallback,
@@ -246,7 +285,18 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
             )
             return rows_of(image_id, masks, refined=refined_masks)
 
-        with closing(ordered_map(pass_two, range(len(views)), threads=threads)) as done:
+        if procs is not None:
+            items = (
+                (res, k, intr, load(key) if own_cnn else None, own_cnn)
+                for k, (_, key, intr, _) in enumerate(views)
+            )
+            work = _mapped(
+                procs.refined_masks(items),
+                lambda k, masks: rows_of(views[k][0], masks, refined=refined_masks),
+            )
+        else:
+            work = ordered_map(pass_two, range(len(views)), threads=threads)
+        with closing(work) as done:
             for k, rows_k in enumerate(done):
                 image_id = views[k][0]
                 per_image[image_id] = rows_k + per_image.get(image_id, [])
@@ -281,5 +331,6 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         "seconds": round(seconds, 3),
         "images_per_s": round(len(images) / max(seconds, 1e-9), 2),
         "threads": threads,
+        "pool": "processes" if procs is not None else "threads",
         "stage_seconds": {k: round(v, 3) for k, v in stages.items()},
     }

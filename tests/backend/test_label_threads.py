@@ -1,5 +1,5 @@
-"""The label job in threads: the same masks as in one thread, and a cancel mid-way stops it
-without touching the masks an earlier job made."""
+"""The label job in threads and in worker processes: the same masks as in one thread, and a
+cancel mid-way stops it without touching the masks an earlier job made."""
 
 from __future__ import annotations
 
@@ -13,14 +13,16 @@ from models.corrector import DEFAULT_WEIGHTS
 pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
 
 
-def _setup(tmp_path, threads):
+def _setup(tmp_path, threads, pool="threads"):
     from backend.demo import create_scene_project
     from backend.migrate import upgrade
     from backend.runtime import build_runtime
     from backend.settings import Settings
     from workers.synth.scene import make_scene
 
-    settings = Settings(data_dir=tmp_path, job_threads=threads, queue_name=f"t{threads}")
+    settings = Settings(
+        data_dir=tmp_path, job_threads=threads, job_pool=pool, queue_name=f"t{threads}"
+    )
     runtime = build_runtime(settings)
     upgrade(settings, engine=runtime.engine)
     scene = make_scene(5, n_dlos=2, n_views=5, image_size=(480, 270), operator_error_m=0.002)
@@ -66,11 +68,52 @@ def test_label_job_gives_the_same_masks_in_one_and_two_threads(tmp_path):
     assert len(got[1]) == 10 and got[1] == got[2]
 
 
-def test_cancelling_a_threaded_label_job_keeps_the_earlier_masks(tmp_path, monkeypatch):
+def test_label_job_gives_the_same_masks_in_worker_processes_as_in_threads(tmp_path):
+    """The CNN work of every stage (per-view labelling, both refinement rounds, the polish)
+    in two worker processes: the masks of two threads, bit for bit (one torch thread each, as
+    in a worker)."""
+    import torch
+
+    n_torch = torch.get_num_threads()
+    torch.set_num_threads(1)
+    got = {}
+    for pool in ("threads", "processes"):
+        runtime, pid = _setup(tmp_path / pool, 2, pool)
+        for params in (dict(refine=False), dict(refine_views=3)):
+            status, result = _run(runtime, pid, correction="cnn", **params)
+            assert status == "succeeded" and result["pool"] == pool, result
+            got[pool, str(params)] = [m[:3] for m in _masks(runtime)]
+        runtime.engine.dispose()
+    torch.set_num_threads(n_torch)
+    for params in (dict(refine=False), dict(refine_views=3)):
+        assert len(got["threads", str(params)]) == 10
+        assert got["threads", str(params)] == got["processes", str(params)]
+
+
+def test_a_label_job_uses_threads_where_worker_processes_cannot_start(tmp_path, monkeypatch):
+    import backend.jobs.label as label
+
+    def cannot(*_a):
+        raise OSError("no processes here")
+
+    monkeypatch.setattr(label, "shared_processes", cannot)
+    runtime, pid = _setup(tmp_path, 2, "processes")
+    status, result = _run(runtime, pid, correction="cnn", refine_views=3)
+    assert status == "succeeded" and result["pool"] == "threads" and result["threads"] == 2
+    assert len(_masks(runtime)) == 10
+    runtime.engine.dispose()
+
+
+@pytest.mark.parametrize("pool", ["threads", "processes"])
+def test_cancelling_a_label_job_in_parallel_keeps_the_earlier_masks(tmp_path, monkeypatch, pool):
     from backend.jobs.runner import JobContext
     from backend.orm import Job
 
-    runtime, pid = _setup(tmp_path, 2)
+    runtime, pid = _setup(tmp_path, 2, pool)
+    if pool == "processes":  # started before: its manager thread is no thread of the job
+        from backend.jobs.label import start_label_processes
+
+        start_label_processes(runtime)
     assert _run(runtime, pid, correction="none")[0] == "succeeded"
     before = _masks(runtime)
     calls = []
@@ -93,11 +136,12 @@ def test_cancelling_a_threaded_label_job_keeps_the_earlier_masks(tmp_path, monke
     runtime.engine.dispose()
 
 
-def test_a_refined_label_job_decodes_each_image_once(tmp_path, monkeypatch):
+@pytest.mark.parametrize("pool", ["threads", "processes"])
+def test_a_refined_label_job_decodes_each_image_once(tmp_path, monkeypatch, pool):
     """The refinement's views are looked at in both rounds and the polish: decoded once."""
     import backend.jobs.label as label
 
-    runtime, pid = _setup(tmp_path, 2)
+    runtime, pid = _setup(tmp_path, 2, pool)
     decoded = []
     original = label.decode_rgb
 

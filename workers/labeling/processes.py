@@ -2,10 +2,11 @@
 
 Threads (`workers.labeling.threads`) share one GIL: the Python and NumPy steps between the
 kernels hold it, so on this 2-core machine two label threads do 1.3-1.5x the work of one.
-Two processes do 2x (the polish of 12 views: 1.4 s alone, 1.4-1.5 s each when two run at
-once). A pool costs ~3 s to start (a fresh interpreter importing torch, OpenCV, SciPy, loading
-the corrector) and ~300 MB a process, so it is started once and kept for every job of the same
-corrector (`shared_processes`).
+Two processes do 2x (the polish of 12 views: 1.37-1.51 s alone, 1.36-1.54 s each when two
+run at once). A pool costs ~2-3 s to start (a fresh interpreter importing torch, OpenCV, SciPy,
+loading the corrector) and ~300 MB a process, so it is started once and kept for every job of
+the same corrector (`shared_processes`). A worker's image caches live for one task (its image
+arrives pickled), so a view's pyramid is built again in each round: ~1 % of the work.
 
 The tasks are this module's top-level functions; they take and return plain data (images,
 geometry, LabelMasks) and run the same pure steps as the threads, with the same results."""
@@ -47,6 +48,8 @@ class _PopenWithoutMain(popen_spawn_posix.Popen):
     functions), so the main module's entries are left out of the child's start-up data."""
 
     def _launch(self, process_obj: Any) -> None:
+        # (the start-up data is read from a module function: replaced for this launch only,
+        # under a lock; the pool starts its processes once, in `warm`)
         with _launch_lock:
             full = spawn.get_preparation_data
 

@@ -77,14 +77,16 @@ def test_label_job_gives_the_same_masks_in_worker_processes_as_in_threads(tmp_pa
     n_torch = torch.get_num_threads()
     torch.set_num_threads(1)
     got = {}
-    for pool in ("threads", "processes"):
-        runtime, pid = _setup(tmp_path / pool, 2, pool)
-        for params in (dict(refine=False), dict(refine_views=3)):
-            status, result = _run(runtime, pid, correction="cnn", **params)
-            assert status == "succeeded" and result["pool"] == pool, result
-            got[pool, str(params)] = [m[:3] for m in _masks(runtime)]
-        runtime.engine.dispose()
-    torch.set_num_threads(n_torch)
+    try:
+        for pool in ("threads", "processes"):
+            runtime, pid = _setup(tmp_path / pool, 2, pool)
+            for params in (dict(refine=False), dict(refine_views=3)):
+                status, result = _run(runtime, pid, correction="cnn", **params)
+                assert status == "succeeded" and result["pool"] == pool, result
+                got[pool, str(params)] = [m[:3] for m in _masks(runtime)]
+            runtime.engine.dispose()
+    finally:
+        torch.set_num_threads(n_torch)
     for params in (dict(refine=False), dict(refine_views=3)):
         assert len(got["threads", str(params)]) == 10
         assert got["threads", str(params)] == got["processes", str(params)]

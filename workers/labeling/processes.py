@@ -22,7 +22,6 @@ import os
 import pickle
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -34,6 +33,7 @@ import numpy as np
 from workers.labeling.geometry import Intrinsics
 from workers.labeling.multiview import RefineResult
 from workers.labeling.pipeline import Corrector, Instance3D, LabelMask, label_image
+from workers.labeling.threads import in_order
 from workers.labeling.views import ViewData, correct_views, refined_view_masks
 
 _launch_lock = threading.Lock()
@@ -113,28 +113,13 @@ class CorrectorProcesses:
         per process, so none waits while this one is used); an item whose fn raised raises
         where it is yielded; closing the iterator early cancels the items not started. A
         process that died raises WorkerDied (and this pool is not used again)."""
-        it, end = iter(items), object()
-        pending: deque[Any] = deque()
-
-        def fill() -> None:
-            while len(pending) < 2 * self.workers:
-                nxt = next(it, end)
-                if nxt is end:
-                    return
-                pending.append(self._pool.submit(fn, *nxt))
-
         try:
-            fill()
-            while pending:
-                fut = pending.popleft()
-                fill()
-                yield fut.result()
+            yield from in_order(
+                lambda item: self._pool.submit(fn, *item), items, ahead=2 * self.workers
+            )
         except BrokenProcessPool as exc:
             self.broken = True
             raise WorkerDied(f"a label worker process died: {exc}") from exc
-        finally:
-            for fut in pending:
-                fut.cancel()
 
     def detections(self, items: Iterable[Sequence[Any]]) -> Iterator[dict]:
         """`detect_view(*item)` per item, in order (`correct_and_refine`'s per-view step)."""

@@ -8,8 +8,8 @@ from __future__ import annotations
 import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ThreadPoolExecutor
-from typing import Any, TypeVar
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import TypeVar
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -26,6 +26,32 @@ def default_threads() -> int:
     return max(1, min(n, MAX_THREADS))
 
 
+def in_order(submit: Callable[[T], Future[R]], items: Iterable[T], *, ahead: int) -> Iterator[R]:
+    """submit(item) -> Future for every item, at most `ahead` pending while the caller uses a
+    result, results yielded in order. An item whose work raised raises where it is yielded;
+    closing the iterator early cancels the items not started (threads and worker processes,
+    `workers.labeling.processes`, share this)."""
+    it, end = iter(items), object()
+    pending: deque[Future[R]] = deque()
+
+    def fill() -> None:
+        while len(pending) < ahead:
+            nxt = next(it, end)
+            if nxt is end:
+                return
+            pending.append(submit(nxt))
+
+    try:
+        fill()
+        while pending:
+            fut = pending.popleft()
+            fill()
+            yield fut.result()
+    finally:
+        for fut in pending:
+            fut.cancel()
+
+
 def ordered_map(
     fn: Callable[[T], R], items: Iterable[T], *, threads: int = 1, name: str = "dlolab-work"
 ) -> Iterator[R]:
@@ -34,23 +60,5 @@ def ordered_map(
     raises where it is yielded; closing the iterator early cancels the items not started."""
     if threads < 1:
         raise ValueError("threads: must be >= 1")
-    it, end = iter(items), object()
-    pending: deque[Any] = deque()
     with ThreadPoolExecutor(max_workers=threads, thread_name_prefix=name) as pool:
-        try:
-
-            def fill() -> None:
-                while len(pending) < threads:
-                    nxt = next(it, end)
-                    if nxt is end:
-                        return
-                    pending.append(pool.submit(fn, nxt))
-
-            fill()
-            while pending:
-                fut = pending.popleft()
-                fill()
-                yield fut.result()
-        finally:
-            for fut in pending:
-                fut.cancel()
+        yield from in_order(lambda x: pool.submit(fn, x), items, ahead=threads)

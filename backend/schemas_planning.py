@@ -13,7 +13,8 @@ Shape = list[list[float]]
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # NaN and infinities (JSON extensions that the parser accepts) are 422 at their field
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class Params(Strict):

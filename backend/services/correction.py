@@ -55,6 +55,10 @@ def correct_image(
     )
     items: list[tuple[int | None, np.ndarray, float]] = []
     if body.get("points") is not None:
+        if body.get("annotation_ids") is not None:
+            raise field_error(
+                "annotation_ids", "give points (with width_px) or annotation_ids, not both"
+            )
         if body.get("width_px") is None:
             raise field_error("width_px", "required with points")
         if len(body["points"]) < 2:

@@ -570,6 +570,10 @@ def _points(points: list[list[float]], dim: int) -> np.ndarray:
     bad = np.flatnonzero(~np.isfinite(P).all(1))
     if bad.size:
         raise field_error(f"points.{bad[0]}", "not finite")
+    if len(P) and float(np.ptp(P, axis=0).max()) <= 1e-9:
+        # a line needs two places (a double click, a pen touched once): no direction to correct
+        # along and no mask to draw but a dot
+        raise field_error("points", "all points lie at one place: give at least 2 distinct points")
     return P
 
 

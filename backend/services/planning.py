@@ -87,7 +87,7 @@ def checked_action(action: dict[str, Any], field: str = "action") -> dict[str, A
     if not all(math.isfinite(v) for v in (dx, dy, dth)):
         raise field_error(field, "dx, dy, dtheta must be finite")
     if math.hypot(dx, dy) > 0.10 + 1e-12:
-        raise field_error(f"{field}.dx", f"displacement {math.hypot(dx, dy):.4f} m exceeds 0.10 m")
+        raise field_error(f"{field}.dx", f"displacement {math.hypot(dx, dy):.4g} m exceeds 0.10 m")
     if abs(dth) > math.pi / 4 + 1e-12:
         raise field_error(f"{field}.dtheta", f"|dtheta| = {abs(dth):.4f} rad exceeds pi/4")
     return {"edge": int(action["edge"]), "dx": dx, "dy": dy, "dtheta": dth}

@@ -83,6 +83,25 @@ def test_correct_clicks_returns_masks_now(stack):
         json={"points": [[1, 1], [9, 5]]},
     )
     assert bad.status_code == 422 and "width_px" in bad.json()["detail"][0]["loc"]
+    for body, field, words in (
+        ({"points": [[5, 5], [5, 5], [5, 5]], "width_px": 4}, "points", "one place"),
+        (
+            {"points": [[1, 1], [9, 5]], "width_px": 4, "annotation_ids": [1]},
+            "annotation_ids",
+            "not both",
+        ),
+    ):
+        bad = stack.client.post(
+            f"{API}/projects/{pid}/images/{iid}/correct", headers=stack.admin, json=body
+        )
+        assert bad.status_code == 422, bad.text
+        assert field in bad.json()["detail"][0]["loc"] and words in bad.json()["detail"][0]["msg"]
+    bad = stack.client.post(
+        f"{API}/projects/{pid}/images/{iid}/correct",
+        headers={**stack.admin, "content-type": "application/json"},
+        content='{"points": [[1, 1], [9, 5]], "width_px": NaN}',
+    )
+    assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["body", "width_px"]
 
 
 def test_ground_truth_and_evaluate_job(stack, consumer):

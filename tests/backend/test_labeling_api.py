@@ -367,6 +367,30 @@ def test_bad_labelling_inputs(stack):
         },
     )
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-2:] == ["points", "0"]
+    # All points at one place (a pen touched once): no line to label.
+    r = c.post(
+        f"{API}/projects/{pid}/instances",
+        headers=h,
+        json={"category": "cable", "diameter": 0.005, "points": [[0.1, 0, 0]] * 3},
+    )
+    assert r.status_code == 422 and "one place" in r.json()["detail"][0]["msg"]
+    # NaN and infinities (accepted by the JSON parser) name their field.
+    for bad in ("NaN", "Infinity"):
+        r = c.post(
+            f"{API}/projects/{pid}/instances",
+            headers={**h, "content-type": "application/json"},
+            content='{"category": "cable", "diameter": 0.005, "points": [[0, 0, 0], [1, '
+            + bad
+            + ", 0]]}",
+        )
+        assert r.status_code == 422, r.text
+        assert r.json()["detail"][0]["loc"][-3:] == ["points", 1, 1]
+    r = c.put(
+        f"{API}/projects/{pid}/calibration",
+        headers={**h, "content-type": "application/json"},
+        content='{"table_z": NaN}',
+    )
+    assert r.status_code == 422 and "table_z" in r.json()["detail"][0]["loc"]
     # 2D point outside the image.
     img = c.post(
         f"{API}/projects/{pid}/images",
@@ -379,6 +403,13 @@ def test_bad_labelling_inputs(stack):
         json={"category": "cable", "width_px": 3, "points": [[1, 1], [45, 5]]},
     )
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-2:] == ["points", "1"]
+    # A double click: both points at one place.
+    r = c.post(
+        f"{API}/projects/{pid}/images/{img['id']}/annotations",
+        headers=h,
+        json={"category": "cable", "width_px": 3, "points": [[4, 5], [4, 5]]},
+    )
+    assert r.status_code == 422 and "one place" in r.json()["detail"][0]["msg"]
     # Nothing half-written stayed behind.
     assert c.get(f"{API}/projects/{pid}/images", headers=h).json()["total"] == 1
     assert c.get(f"{API}/projects/{pid}/instances", headers=h).json()["total"] == 0

@@ -142,3 +142,38 @@ def test_bad_inputs():
             annotations=[],
             correct=lambda *a: a,
         )
+
+
+def test_annotation_clicked_at_one_place_is_a_dot_not_a_crash():
+    """Stored clicks all at one place (before the API rejected them) smooth to one point: the
+    corrector is not asked (it needs a line), the mask is a dot with score 0 when correcting,
+    and the image's other annotations are corrected as usual."""
+    calls = []
+
+    def correct(image, cl, w):
+        assert len(cl) >= 2
+        calls.append(len(cl))
+        return cl, w, np.full(len(cl), 0.7)
+
+    anns = [
+        Annotation2D(1, np.array([[30.0, 30.0], [30.0, 30.0]]), 6.0),
+        Annotation2D(2, np.array([[10.0, 60.0], [90.0, 70.0]]), 6.0),
+    ]
+    image = np.full((100, 120, 3), 200, np.uint8)
+    plain = label_image(
+        image_shape=(100, 120), intr=None, T_robot_camera=None, instances=[], annotations=anns
+    )
+    out = label_image(
+        image_shape=(100, 120),
+        intr=None,
+        T_robot_camera=None,
+        instances=[],
+        annotations=anns,
+        image=image,
+        correct=correct,
+    )
+    assert len(calls) == 1
+    by = {o.source_id: o for o in out}
+    assert set(by) == {1, 2} and by[1].mask[30, 30] and 0 < by[1].mask.sum() < 60
+    assert np.array_equal(by[1].mask, {o.source_id: o for o in plain}[1].mask)
+    assert by[1].score == 0.0 and by[2].score == pytest.approx(0.7)

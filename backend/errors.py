@@ -45,3 +45,13 @@ def field_error(field: str, message: str) -> Unprocessable:
     """A 422 naming the field, in FastAPI's own error-list shape."""
     loc = ["body", *field.split(".")]
     return Unprocessable([{"loc": loc, "msg": message, "type": "value_error"}])
+
+
+def validation_failed(exc: object, *prefix: str) -> Unprocessable:
+    """A pydantic ValidationError -> a 422 listing its errors, each located under body.prefix."""
+    return Unprocessable(
+        [
+            {"loc": ["body", *prefix, *map(str, e["loc"])], "msg": e["msg"], "type": e["type"]}
+            for e in exc.errors()  # type: ignore[attr-defined]
+        ]
+    )

@@ -233,3 +233,34 @@ class CorrectRequest(Strict):
     width_px: float | None = Field(default=None, gt=0, le=1000)
     correction: Literal["cnn", "none"] = "cnn"
     save: bool = False
+
+
+class _CocoPart(BaseModel):
+    model_config = ConfigDict(extra="allow")  # COCO files carry more than is read here
+
+
+class CocoImage(_CocoPart):
+    id: int
+    file_name: str | None = None
+    width: int
+    height: int
+
+
+class CocoCategory(_CocoPart):
+    id: int
+    name: str
+
+
+class CocoAnnotation(_CocoPart):
+    id: int | None = None
+    image_id: int
+    category_id: int | None = None
+    segmentation: Any = None  # polygons or RLE: decoded (and judged) by the import
+
+
+class CocoGroundTruth(_CocoPart):
+    """The parts of a COCO instance-segmentation file that a ground-truth import reads."""
+
+    images: list[CocoImage] = []
+    categories: list[CocoCategory] = []
+    annotations: list[CocoAnnotation]

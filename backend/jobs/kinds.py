@@ -6,7 +6,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from backend.errors import Unprocessable
+from backend.errors import Unprocessable, validation_failed
 from backend.schemas import SleepJobParams
 
 
@@ -68,10 +68,5 @@ def parse_job_params(body: dict[str, Any], kinds: dict[str, type[BaseModel]]) ->
     try:
         params = kinds[kind].model_validate(body)
     except ValidationError as exc:
-        raise Unprocessable(
-            [
-                {"loc": ["body", *map(str, e["loc"])], "msg": e["msg"], "type": e["type"]}
-                for e in exc.errors()
-            ]
-        ) from exc
+        raise validation_failed(exc) from exc
     return params.model_dump()

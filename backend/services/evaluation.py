@@ -5,12 +5,14 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
 from backend.auth import Principal, get_project_for
-from backend.errors import field_error
+from backend.errors import field_error, validation_failed
 from backend.orm import GroundTruthMask, Image
+from backend.schemas_labeling import CocoGroundTruth
 from backend.services.export import current_masks
 from workers.labeling.coco import decode_rle, encode_rle, rle_area
 from workers.labeling.evaluate import match_instances
@@ -25,24 +27,28 @@ def import_ground_truth(
     get_project_for(session, principal, project_id, write=True)
     if not isinstance(coco, dict) or not isinstance(coco.get("annotations"), list):
         raise field_error("annotations", "expected a COCO dict with an annotations list")
+    try:
+        gt = CocoGroundTruth.model_validate(coco)
+    except ValidationError as exc:
+        raise validation_failed(exc) from exc
     images = list(session.execute(select(Image).where(Image.project_id == project_id)).scalars())
     by_name = {im.file_name: im for im in images}
     by_id = {im.id: im for im in images}
-    cats = {c["id"]: c["name"] for c in coco.get("categories", []) if "id" in c}
+    cats = {c.id: c.name for c in gt.categories}
     target: dict[int, Image] = {}
-    for k, entry in enumerate(coco.get("images", [])):
-        im = by_name.get(entry.get("file_name")) or by_id.get(entry.get("id"))
+    for k, entry in enumerate(gt.images):
+        im = by_name.get(entry.file_name) or by_id.get(entry.id)
         if im is None:
-            raise field_error(f"images.{k}", f"no image {entry.get('file_name')!r} in the project")
-        if (entry.get("width"), entry.get("height")) != (im.width, im.height):
+            raise field_error(f"images.{k}", f"no image {entry.file_name!r} in the project")
+        if (entry.width, entry.height) != (im.width, im.height):
             raise field_error(f"images.{k}", "width/height differ from the stored image")
-        target[entry["id"]] = im
+        target[entry.id] = im
     rows = []
-    for k, ann in enumerate(coco["annotations"]):
-        im = target.get(ann.get("image_id"))
+    for k, ann in enumerate(gt.annotations):
+        im = target.get(ann.image_id)
         if im is None:
             raise field_error(f"annotations.{k}.image_id", "unknown image")
-        seg = ann.get("segmentation")
+        seg = ann.segmentation
         try:
             if isinstance(seg, dict):
                 rle = (
@@ -70,10 +76,10 @@ def import_ground_truth(
             GroundTruthMask(
                 project_id=project_id,
                 image_id=im.id,
-                category=cats.get(ann.get("category_id"), "dlo"),
+                category=cats.get(ann.category_id, "dlo"),
                 rle=enc,
                 area=rle_area(enc),
-                external_id=ann.get("id"),
+                external_id=ann.id,
             )
         )
     session.execute(delete(GroundTruthMask).where(GroundTruthMask.project_id == project_id))

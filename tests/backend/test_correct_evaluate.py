@@ -151,3 +151,54 @@ def test_ground_truth_and_evaluate_job(stack, consumer):
         files={"file": ("gt.json", io.BytesIO(json.dumps(coco).encode()), "application/json")},
     )
     assert r.status_code == 422
+
+
+def test_malformed_ground_truth_is_422_naming_the_part(stack):
+    """COCO parts of the wrong type (an image that is a number, an id that is a list, a
+    missing id) are 422s that name the part, and the ground truth already imported stays."""
+    c, h = stack.client, stack.admin
+    pid = c.post(f"{API}/projects", json={"name": "gt", "categories": ["cable"]}, headers=h).json()[
+        "id"
+    ]
+    ok, png = cv2.imencode(".png", np.zeros((20, 30, 3), np.uint8))
+    c.post(
+        f"{API}/projects/{pid}/images",
+        headers=h,
+        files={"file": ("a.png", png.tobytes(), "image/png")},
+    )
+    image = {"id": 5, "file_name": "a.png", "width": 30, "height": 20}
+    square = [[1, 1, 10, 1, 10, 10, 1, 10]]
+
+    def put(coco):
+        body = json.dumps(coco).encode()
+        return c.put(
+            f"{API}/projects/{pid}/ground-truth",
+            headers=h,
+            files={"file": ("gt.json", io.BytesIO(body), "application/json")},
+        )
+
+    good = {"images": [image], "annotations": [{"id": 1, "image_id": 5, "segmentation": square}]}
+    assert put(good).json() == {"images": 1, "annotations": 1}
+    for coco, loc in (
+        ({"images": [7], "annotations": []}, ["images", "0"]),
+        ({"images": 7, "annotations": []}, ["images"]),
+        (
+            {"images": [{"file_name": "a.png", "width": 30, "height": 20}], "annotations": []},
+            ["images", "0", "id"],
+        ),
+        ({"images": [image], "categories": [3], "annotations": []}, ["categories", "0"]),
+        ({"images": [image], "annotations": [4]}, ["annotations", "0"]),
+        (
+            {"images": [image], "annotations": [{"image_id": [5], "segmentation": square}]},
+            ["annotations", "0", "image_id"],
+        ),
+        (
+            {"images": [image], "annotations": [{"image_id": 5, "segmentation": "x"}]},
+            ["annotations", "0", "segmentation"],
+        ),
+    ):
+        r = put(coco)
+        assert r.status_code == 422, (coco, r.text)
+        assert r.json()["detail"][0]["loc"] == ["body", *loc], r.text
+    job = c.post(f"{API}/projects/{pid}/jobs", json={"kind": "evaluate"}, headers=h).json()
+    assert stack.wait_job(job["id"])["result"]["instances"] == 1  # the good import stayed

@@ -54,6 +54,8 @@ def test_a_pickled_corrector_corrects_as_the_original():
 
 
 def test_equal_correctors_share_a_fingerprint_and_different_ones_do_not():
+    import torch
+
     from workers.labeling.correction import load_default_corrector
     from workers.labeling.processes import _fingerprint
 
@@ -62,7 +64,9 @@ def test_equal_correctors_share_a_fingerprint_and_different_ones_do_not():
     assert _fingerprint(a, 2) == _fingerprint(b, 2)
     assert _fingerprint(a, 2) != _fingerprint(a, 3)
     assert _fingerprint(a, 2) != _fingerprint(a.single_pass(), 2)
-    assert _fingerprint(a, 2) != _fingerprint(load_default_corrector(dtype="float32"), 2)
+    # the other precision than "auto" chose on this CPU (bfloat16 where it is native)
+    other = "float32" if a.dtype == torch.bfloat16 else "bfloat16"
+    assert _fingerprint(a, 2) != _fingerprint(load_default_corrector(dtype=other), 2)
 
 
 def test_worker_processes_map_in_order_raise_at_the_item_and_report_a_dead_worker():

@@ -459,18 +459,25 @@ def import_recording(
     except (ValueError, UnicodeDecodeError) as exc:
         raise field_error("poses.json", f"not valid JSON: {exc}") from exc
     base = str(PurePosixPath(poses_name).parent)
-    if isinstance(poses, dict) and "images" in poses:
+    if not isinstance(poses, dict):
+        raise field_error(
+            "poses.json",
+            'expected an object: {"camera_id": int, "images": [...]} or {file: 4x4}',
+        )
+    if "images" in poses:
         default_camera = poses.get("camera_id")
         entries = poses["images"]
     else:
         default_camera = None
-        entries = [{"file": k, "T_robot_flange": v} for k, v in (poses or {}).items()]
+        entries = [{"file": k, "T_robot_flange": v} for k, v in poses.items()]
     if not isinstance(entries, list) or not entries:
         raise field_error("poses.json.images", "expected a non-empty list")
     prepared = []
     for k, entry in enumerate(entries):
-        if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
-            raise field_error(f"poses.json.images.{k}.file", "missing")
+        if not isinstance(entry, dict):
+            raise field_error(f"poses.json.images.{k}", 'expected {"file", "T_robot_flange"}')
+        if not isinstance(entry.get("file"), str):
+            raise field_error(f"poses.json.images.{k}.file", "missing (a file name in the archive)")
         name = entry["file"] if base in ("", ".") else f"{base}/{entry['file']}"
         if name not in by_name:
             raise field_error(

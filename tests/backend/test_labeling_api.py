@@ -460,6 +460,18 @@ def test_bulk_import_is_all_or_nothing(stack):
         files={"file": ("rec.zip", bad, "application/zip")},
     )
     assert r.status_code == 422 and "images" in r.json()["detail"][0]["loc"]
+    # poses.json of the wrong shape: a list, an entry that is not an object
+    for poses, loc in (([1, 2], ["poses", "json"]), ({"images": [5]}, ["images", "0"])):
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as z:
+            z.writestr("poses.json", json.dumps(poses))
+            z.writestr("a.png", _png())
+        r = c.post(
+            f"{API}/projects/{pid}/images/import",
+            headers=h,
+            files={"file": ("rec.zip", buf.getvalue(), "application/zip")},
+        )
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"][-2:] == loc, r.text
     assert c.get(f"{API}/projects/{pid}/images", headers=h).json()["total"] == 2
 
 

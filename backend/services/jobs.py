@@ -9,8 +9,8 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from backend.auth import Principal, get_project_for
-from backend.errors import Conflict, NotFound
-from backend.orm import Job, utcnow
+from backend.errors import Conflict, NotFound, field_error
+from backend.orm import Image, Job, utcnow
 from backend.runtime import Runtime
 from backend.services.common import paginate
 
@@ -19,6 +19,21 @@ log = logging.getLogger("dlolab.jobs")
 
 class QueueUnavailable(Exception):
     """The queue did not take the message (the job row is marked failed)."""
+
+
+def _check_images(session: Session, project_id: int | None, image_ids: Any) -> None:
+    """image_ids of a project job must all be images of that project (a 422 naming them)."""
+    if not image_ids:
+        return
+    found = set(
+        session.execute(
+            select(Image.id).where(Image.project_id == project_id, Image.id.in_(set(image_ids)))
+        ).scalars()
+    )
+    missing = sorted(set(image_ids) - found)
+    if missing:
+        shown = ", ".join(map(str, missing[:10])) + (" ..." if len(missing) > 10 else "")
+        raise field_error("image_ids", f"not images of project {project_id}: {shown}")
 
 
 def submit_job(
@@ -31,6 +46,7 @@ def submit_job(
     created_by: int | None,
 ) -> Job:
     """Write the job row, commit, then enqueue its id; a lost enqueue fails the row visibly."""
+    _check_images(session, project_id, params.get("image_ids"))
     job = Job(
         kind=kind,
         params=params,

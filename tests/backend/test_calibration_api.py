@@ -71,3 +71,24 @@ def test_intrinsics_then_hand_eye_from_corners(stack):
         "T_robot_flange": flanges[:-1], "corners_px": corners, "camera_id": cam["camera_id"],
         "board_cols": board.cols, "board_rows": board.rows, "square_m": board.square_m})
     assert r.status_code == 422
+
+
+def test_hand_eye_without_informative_rotations_is_422(stack):
+    """Views whose flange poses only translate, or only turn about one axis, leave the hand-eye
+    transform undetermined (OpenCV returns a guess): a 422 saying what motion is missing."""
+    c, h = stack.client, stack.admin
+    pid = c.post(f"{API}/projects", json={"name": "he"}, headers=h).json()["id"]
+    boards = [make_transform(rotvec_to_matrix([0.1 * k, 0, 0]), [0, 0, 0.5]) for k in range(4)]
+    for rotvecs in ([[0, 0, 0]] * 4, [[0, 0, 0.3 * k] for k in range(4)]):
+        flanges = [
+            make_transform(rotvec_to_matrix(rv), [0.1 * k, 0.02 * k, 0.4]).tolist()
+            for k, rv in enumerate(rotvecs)
+        ]
+        r = c.post(
+            f"{API}/projects/{pid}/calibration/hand-eye",
+            headers=h,
+            json={"T_robot_flange": flanges, "T_camera_board": [b.tolist() for b in boards]},
+        )
+        assert r.status_code == 422, r.text
+        detail = r.json()["detail"][0]
+        assert "T_robot_flange" in detail["loc"] and "two different axes" in detail["msg"]

@@ -66,6 +66,15 @@ def test_bad_job_requests(stack):
     )
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "seconds"
     assert c.get(f"{API}/jobs/999999", headers=stack.admin).status_code == 404
+    # a label job of images that are not the project's: refused, no job row
+    r = c.post(
+        f"{API}/projects/{pid}/jobs",
+        json={"kind": "label", "image_ids": [999998, 999999]},
+        headers=stack.admin,
+    )
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "image_ids"]
+    assert "999998, 999999" in r.json()["detail"][0]["msg"]
+    assert c.get(f"{API}/projects/{pid}/jobs", headers=stack.admin).json()["total"] == 0
 
 
 def test_other_users_jobs_are_hidden(stack):

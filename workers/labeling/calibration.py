@@ -42,7 +42,7 @@ def fit_rigid(points_src: np.ndarray, points_dst: np.ndarray) -> RigidFit:
     A = _points(points_src, "points_src")
     B = _points(points_dst, "points_dst")
     if A.shape != B.shape:
-        raise ValueError(f"points_src and points_dst: shapes differ {A.shape} vs {B.shape}")
+        raise ValueError(f"points_dst: shape {B.shape} differs from points_src's {A.shape}")
     if A.shape[0] < 3:
         raise ValueError(f"points_src: need at least 3 point pairs, got {A.shape[0]}")
     ca, cb = A.mean(0), B.mean(0)
@@ -147,6 +147,25 @@ class HandEyeCalibration:
     reprojection_rms_px: float | None
 
 
+def _rotates_about_two_axes(
+    rotations: Sequence[np.ndarray], *, min_angle_deg: float = 2.0, min_between_deg: float = 5.0
+) -> bool:
+    """Whether the relative rotations between some pairs of `rotations` (>= min_angle_deg)
+    turn about two axes at least min_between_deg apart: what hand-eye calibration needs."""
+    axes = []
+    for i in range(len(rotations)):
+        for j in range(i + 1, len(rotations)):
+            rv = cv2.Rodrigues(np.asarray(rotations[i]).T @ np.asarray(rotations[j]))[0].ravel()
+            angle = float(np.linalg.norm(rv))
+            if np.degrees(angle) >= min_angle_deg:
+                axes.append(rv / angle)
+    if len(axes) < 2:
+        return False
+    # all axes parallel (up to sign) iff all are parallel to one of them
+    cross = np.linalg.norm(np.cross(axes[0], np.array(axes[1:])), axis=1)
+    return bool(cross.max() >= np.sin(np.radians(min_between_deg)))
+
+
 def calibrate_hand_eye(
     T_robot_flange: Sequence[np.ndarray],
     T_camera_board: Sequence[np.ndarray],
@@ -164,6 +183,12 @@ def calibrate_hand_eye(
         raise ValueError("T_robot_flange: need at least 3 poses")
     Tf = [as_transform(T, name=f"T_robot_flange[{k}]") for k, T in enumerate(T_robot_flange)]
     Tc = [as_transform(T, name=f"T_camera_board[{k}]") for k, T in enumerate(T_camera_board)]
+    if not _rotates_about_two_axes([T[:3, :3] for T in Tf]):
+        # AX = XB leaves X undetermined (OpenCV only logs this and returns a guess)
+        raise ValueError(
+            "T_robot_flange: the robot's motions between the views must include rotations "
+            "about at least two different axes (of 2 degrees or more)"
+        )
     try:
         R, t = cv2.calibrateHandEye(
             [T[:3, :3] for T in Tf],

@@ -150,15 +150,16 @@ class HandEyeCalibration:
 def _rotates_about_two_axes(
     rotations: Sequence[np.ndarray], *, min_angle_deg: float = 2.0, min_between_deg: float = 5.0
 ) -> bool:
-    """Whether the relative rotations between some pairs of `rotations` (>= min_angle_deg)
-    turn about two axes at least min_between_deg apart: what hand-eye calibration needs."""
+    """Whether the rotations relative to the first of `rotations` (those of >= min_angle_deg)
+    turn about two axes at least min_between_deg apart: what hand-eye calibration needs. (Were
+    they all about one axis, so would every pair's relative rotation be.)"""
     axes = []
-    for i in range(len(rotations)):
-        for j in range(i + 1, len(rotations)):
-            rv = cv2.Rodrigues(np.asarray(rotations[i]).T @ np.asarray(rotations[j]))[0].ravel()
-            angle = float(np.linalg.norm(rv))
-            if np.degrees(angle) >= min_angle_deg:
-                axes.append(rv / angle)
+    R0 = np.asarray(rotations[0])
+    for R in rotations[1:]:
+        rv = cv2.Rodrigues(R0.T @ np.asarray(R))[0].ravel()
+        angle = float(np.linalg.norm(rv))
+        if np.degrees(angle) >= min_angle_deg:
+            axes.append(rv / angle)
     if len(axes) < 2:
         return False
     # all axes parallel (up to sign) iff all are parallel to one of them

@@ -284,12 +284,10 @@ def label_image(
             raise ValueError(f"annotations[{ann.id}].width_px: must be > 0")
         cl = smooth_polyline(uv, spacing_px=1.0)
         lines.append((cl, np.full(len(cl), float(ann.width_px))))
-    scored = [(c, w, 1.0) for c, w in lines]
     # clicks all at one place smooth to a single point: nothing to correct along, a dot mask
     # (score 0 when correcting: the position is the clicks', as where the CNN is unsure)
+    scored = [(c, w, 1.0 if correct is None else 0.0) for c, w in lines]
     fix = [k for k, (c, _) in enumerate(lines) if len(c) >= 2] if correct is not None else []
-    if correct is not None:
-        scored = [(c, w, 0.0) for c, w in lines]
     if fix:
         fixed = correct_lines(correct, image, [lines[k] for k in fix])
         for k, (c, w, f) in zip(fix, fixed, strict=True):

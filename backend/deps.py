@@ -84,7 +84,7 @@ class Paging:
 
     def __init__(
         self,
-        offset: Annotated[int, Query(ge=0)] = 0,
+        offset: Annotated[int, Query(ge=0, le=10**9)] = 0,  # (a database's integers end)
         limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     ) -> None:
         self.offset = offset

@@ -370,15 +370,16 @@ def _check_bytes(data: bytes, *, max_pixels: int, field: str = "file") -> tuple[
 def _image_meta(
     session: Session, project_id: int, meta: dict[str, Any], prefix: str = "meta"
 ) -> tuple[int | None, list[list[float]] | None]:
+    at = f"{prefix}." if prefix else ""  # "" for a JSON body's own fields
     camera_id = meta.get("camera_id")
     if camera_id is not None:
         camera = session.get(Camera, camera_id)
         if camera is None or camera.project_id != project_id:
-            raise field_error(f"{prefix}.camera_id", f"camera {camera_id} is not in this project")
+            raise field_error(f"{at}camera_id", f"camera {camera_id} is not in this project")
     pose = meta.get("T_robot_flange")
     if pose is not None:
         try:
-            pose = as_transform(pose, name=f"{prefix}.T_robot_flange").tolist()
+            pose = as_transform(pose, name=f"{at}T_robot_flange").tolist()
         except ValueError as exc:
             raise value_error(exc) from exc
     return camera_id, pose
@@ -539,7 +540,7 @@ def update_image(
 ) -> Image:
     """Set an image's camera or pose."""
     image = get_image(session, principal, project_id=project_id, image_id=image_id, write=True)
-    camera_id, pose = _image_meta(session, project_id, changes, prefix="body")
+    camera_id, pose = _image_meta(session, project_id, changes, prefix="")
     if "camera_id" in changes:
         _check_camera_size(session, camera_id, image.width, image.height, field="camera_id")
         image.camera_id = camera_id

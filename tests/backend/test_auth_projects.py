@@ -76,6 +76,9 @@ def test_project_crud_and_isolation(stack):
         c.post(f"{API}/projects", json={"name": f"p{i}"}, headers=alice)
     page = c.get(f"{API}/projects?offset=1&limit=2", headers=alice).json()
     assert page["total"] == 4 and len(page["items"]) == 2 and page["offset"] == 1
+    # an offset past any database's integers: a 422, not the database's overflow
+    r = c.get(f"{API}/projects?offset={10**20}", headers=alice)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "offset"]
     # Admin sees everything.
     assert c.get(f"{API}/projects/{pid}", headers=stack.admin).status_code == 200
     # Delete with everything in it.

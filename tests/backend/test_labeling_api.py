@@ -403,6 +403,13 @@ def test_bad_labelling_inputs(stack):
         json={"category": "cable", "width_px": 3, "points": [[1, 1], [45, 5]]},
     )
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-2:] == ["points", "1"]
+    # An image's pose or camera changed to something wrong: 422 at the body's own field.
+    for change, field in (
+        ({"T_robot_flange": [[1]]}, "T_robot_flange"),
+        ({"camera_id": 999}, "camera_id"),
+    ):
+        r = c.patch(f"{API}/projects/{pid}/images/{img['id']}", headers=h, json=change)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", field], r.text
     # A double click: both points at one place.
     r = c.post(
         f"{API}/projects/{pid}/images/{img['id']}/annotations",

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -162,7 +162,9 @@ class DatasetPublic(Public):
 
 
 class ExperimentCreate(Strict):
-    lengths: list[float] = Field(default_factory=lambda: [0.30, 0.44], min_length=1, max_length=4)
+    lengths: list[Annotated[float, Field(ge=0.15, le=0.50)]] = Field(
+        default_factory=lambda: [0.30, 0.44], min_length=1, max_length=4, description="m"
+    )
     shapes: str = Field(default="ILSU", pattern="^[ILSU]{1,4}$")
     steps: int = Field(default=10, ge=1, le=50)
     seed: int = 0

@@ -15,20 +15,40 @@ from workers.planning.perception import Perceived, perceive_all, perceive_mask, 
 
 
 def read_points(data: bytes | str | list) -> np.ndarray:
-    """PLY (ascii or binary little/big endian, float/double x y z first) or JSON [[x,y,z],...]
-    -> (N, 3) m."""
+    """PLY (ascii or binary little/big endian, float/double x y z first), JSON [[x,y,z],...]
+    or XYZ text (a line of x y z numbers per point, blank and # lines skipped) -> (N, 3) m."""
     if isinstance(data, list):
         P = np.asarray(data, dtype=np.float64)
     else:
         raw = data.encode() if isinstance(data, str) else bytes(data)
-        if raw[:3] != b"ply":
-            P = np.asarray(json.loads(raw.decode()), dtype=np.float64)
-        else:
+        if raw[:3] == b"ply":
             P = _read_ply(raw)
+        elif raw.lstrip()[:1] in (b"[", b"{"):
+            try:
+                P = np.asarray(json.loads(raw.decode()), dtype=np.float64)
+            except (ValueError, TypeError) as exc:
+                raise ValueError(f"points: not a JSON list of [x, y, z] points ({exc})") from exc
+        else:
+            P = _read_xyz(raw)
     if P.ndim != 2 or P.shape[1] < 3:
         raise ValueError(f"points: expected (N, 3), got {P.shape}")
     P = P[:, :3]
     return P[np.all(np.isfinite(P), axis=1)]
+
+
+def _read_xyz(raw: bytes) -> np.ndarray:
+    """Points of an XYZ text file (x y z, optionally more columns, spaces or commas)."""
+    try:
+        rows = [
+            line.replace(",", " ").split()
+            for line in raw.decode("ascii").splitlines()
+            if line.strip() and not line.lstrip().startswith("#")
+        ]
+        return np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise ValueError(
+            "points: expected a PLY file, a JSON list [[x, y, z], ...] or XYZ text (x y z a line)"
+        ) from exc
 
 
 _PLY_TYPES = {"float": "f", "float32": "f", "double": "d", "float64": "d", "uchar": "B",

@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from models.shapes import resample_polyline
 from workers.planning.pointcloud import perceive_cloud, ransac_plane, read_points
@@ -45,6 +46,11 @@ def test_ply_and_json_readers_roundtrip():
     rec["x"], rec["y"], rec["z"] = P.T
     assert np.allclose(read_points(hdr + rec.tobytes()), P)
     assert np.allclose(read_points(P.tolist()), P)
+    xyz = "# x y z\n" + "\n".join(",".join(f"{v:.6f}" for v in p) + " 255" for p in P) + "\n\n"
+    assert np.allclose(read_points(xyz), P, atol=1e-5)  # XYZ text, extra columns dropped
+    for bad in (b"", b"\x93NUMPY\x01\x00", b"1 2 3\n4 5\n", b"[[1, 2, 3], [4, 5]]"):
+        with pytest.raises(ValueError, match="points: "):
+            read_points(bad)
 
 
 def test_ransac_finds_table():

@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse, Response
 
 from backend.auth import get_project_for
 from backend.deps import PagingDep, PrincipalDep, RuntimeDep, SessionDep, SettingsDep
-from backend.errors import field_error
+from backend.errors import field_error, validation_failed
 from backend.schemas import Page
 from backend.schemas_labeling import (
     AnnotationCreate,
@@ -171,8 +171,7 @@ def _parse_meta(meta: str | None) -> dict[str, Any]:
     try:
         return ImageMeta.model_validate(raw).model_dump(exclude_none=True)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        raise field_error("meta." + ".".join(map(str, err["loc"])), err["msg"]) from exc
+        raise validation_failed(exc, "meta") from exc
 
 
 @router.post("/images", status_code=status.HTTP_201_CREATED, response_model=ImagePublic)

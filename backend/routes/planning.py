@@ -13,7 +13,7 @@ from fastapi.responses import Response
 from pydantic import ValidationError
 
 from backend.deps import PagingDep, PrincipalDep, RuntimeDep, SessionDep, WriterDep
-from backend.errors import NotFound, field_error
+from backend.errors import NotFound, field_error, validation_failed
 from backend.schemas import JobPublic, Page
 from backend.schemas_planning import (
     BestActionRequest,
@@ -69,8 +69,7 @@ def _meta(meta: str) -> dict[str, Any]:
     try:
         return PerceiveMeta.model_validate(raw).model_dump()
     except ValidationError as exc:
-        err = exc.errors()[0]
-        raise field_error("meta." + ".".join(map(str, err["loc"])), err["msg"]) from exc
+        raise validation_failed(exc, "meta") from exc
 
 
 def _mask(data: bytes) -> np.ndarray:

@@ -48,6 +48,7 @@ from workers.labeling.spline import resample_polyline, smooth_polyline
 Observation = tuple[np.ndarray, Intrinsics, Mapping[int, object]]
 
 _FD_EPS = 1e-6  # m, finite-difference step of the projection derivative
+_CURVE_SEP_PX = 1e7  # `_CurveIndex`: the distance between any two curves' points
 
 
 @dataclass
@@ -81,17 +82,13 @@ class RefineResult:
     stats: dict = field(default_factory=dict)
 
 
-def _skew(a: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (N, 3, 3) cross-product matrices."""
-    z = np.zeros(len(a))
-    return np.stack(
-        [
-            np.stack([z, -a[:, 2], a[:, 1]], 1),
-            np.stack([a[:, 2], z, -a[:, 0]], 1),
-            np.stack([-a[:, 1], a[:, 0], z], 1),
-        ],
-        1,
-    )
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 3) x (N, 3) -> (N, 3) row-wise cross products a x b (the same as -g @ [a]x per row,
+    the derivative of g . (R a) with respect to a small rotation of a; numpy's np.cross costs
+    ~4x more on these short arrays)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], 1)
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:
@@ -103,7 +100,8 @@ def _rotvec(R: np.ndarray) -> np.ndarray:
 
 
 class _Curve2D:
-    """Confident corrected 2D points of one instance in one view, for point-to-curve matching."""
+    """Confident corrected 2D points of one instance in one view, with their normals and
+    tangents, for point-to-curve matching (`_CurveIndex`)."""
 
     def __init__(
         self, runs: list[tuple[np.ndarray, np.ndarray]], min_conf: float, intr: Intrinsics
@@ -138,20 +136,8 @@ class _Curve2D:
             self.pts = np.concatenate(pts)
             self.nrm = np.concatenate(nrm)
             self.tng = np.concatenate(tng)
-            self.tree = cKDTree(self.pts)
             self.tan_tol = max(1.5, 1.5 * float(np.median(spacing)))
             self.ends = np.array(ends).reshape(-1, 2)
-
-    def match(self, uv: np.ndarray, gate_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(N, 2) px -> (valid (N,) bool, normal residual (N,) px, normals (N, 2))."""
-        d, j = self.tree.query(uv, k=1, distance_upper_bound=gate_px)
-        valid = np.isfinite(d)
-        j = np.minimum(j, len(self.pts) - 1)
-        e = uv - self.pts[j]
-        rn = np.einsum("ij,ij->i", e, self.nrm[j])
-        rt = np.einsum("ij,ij->i", e, self.tng[j])
-        valid &= np.abs(rt) <= self.tan_tol
-        return valid, rn, self.nrm[j]
 
 
 def _as_runs(v: object) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -185,12 +171,20 @@ class _Views:
                         cv[iid] = c
             self.curves.append(cv)
         self.n = len(observations)
+        self._index: _CurveIndex | None = None
+
+    def index(self) -> _CurveIndex:
+        """Every curve of every view in one `_CurveIndex` (built on first use)."""
+        if self._index is None:
+            self._index = _CurveIndex(self.curves)
+        return self._index
 
     def only(self, used: np.ndarray) -> _Views:
         """The same views with the curves of views not `used` removed."""
         out = _Views.__new__(_Views)
         out.n, out.R_cr, out.t_cr, out.intr = self.n, self.R_cr, self.t_cr, self.intr
         out.curves = [c if used[vi] else {} for vi, c in enumerate(self.curves)]
+        out._index = None
         return out
 
 
@@ -219,32 +213,102 @@ def _cauchy(r: np.ndarray, scale: float) -> np.ndarray:
     return 1.0 / (1.0 + (r / scale) ** 2)
 
 
+class _CurveIndex:
+    """The confident corrected points of every (view, instance) curve in one KD-tree, so that
+    one query per solver iteration matches the projected points of all views and instances
+    (one per curve cost ~0.2 ms each in call overhead: 24 per iteration with 8 views and 3
+    DLOs). Each curve's points get a third coordinate, the curve's number x `_CURVE_SEP_PX`,
+    and so do the points queried against it: another curve lies >= 1e7 px away, beyond any
+    gate, and the distance to the own curve is the 2D one."""
+
+    def __init__(self, curves: Sequence[Mapping[int, _Curve2D]]) -> None:
+        self.code = {}  # (view, instance id) -> curve number
+        pts, nrm, tng, tol = [], [], [], []
+        for vi, cv in enumerate(curves):
+            for iid, c in cv.items():
+                k = len(self.code)
+                self.code[(vi, iid)] = k
+                pts.append(np.column_stack([c.pts, np.full(len(c.pts), k * _CURVE_SEP_PX)]))
+                nrm.append(c.nrm)
+                tng.append(c.tng)
+                tol.append(np.full(len(c.pts), c.tan_tol))
+        self.n_pts = sum(len(p) for p in pts)
+        if self.code:
+            self.pts = np.concatenate(pts)
+            self.nrm = np.concatenate(nrm)
+            self.tng = np.concatenate(tng)
+            self.tan_tol = np.concatenate(tol)
+            self.tree = cKDTree(self.pts)
+
+    def match(self, uv: np.ndarray, code: np.ndarray, gate_px: float):
+        """(N, 2) px projected points, (N,) their curves' numbers -> (valid (N,) bool, normal
+        residual (N,) px, normals (N, 2)): the nearest point of the own curve within gate_px,
+        and no farther along its tangent than the curve's tan_tol."""
+        q = np.column_stack([uv, code * _CURVE_SEP_PX])
+        d, j = self.tree.query(q, k=1, distance_upper_bound=gate_px)
+        valid = np.isfinite(d)
+        j = np.minimum(j, self.n_pts - 1)
+        e = uv - self.pts[j, :2]
+        rn = np.einsum("ij,ij->i", e, self.nrm[j])
+        rt = np.einsum("ij,ij->i", e, self.tng[j])
+        valid &= np.abs(rt) <= self.tan_tol[j]
+        return valid, rn, self.nrm[j]
+
+
 def _residuals(views: _Views, pts: dict[int, np.ndarray], R_D, t_D, gate_px, *, grad=True):
     """Match projected points of every instance in every view.
 
     Returns a list of per-(view, instance) tuples
-    (view, iid, idx (n,), r (n,) px, g_cam (n, 3) dr/dx_cam, y (n, 3) = R_cr X + t_cr)."""
-    out = []
+    (view, iid, idx (n,), r (n,) px, g_cam (n, 3) dr/dx_cam, y (n, 3) = R_cr X + t_cr).
+    All views are projected (views of one camera together) and matched (`_CurveIndex`) at
+    once; the per-(view, instance) results are the rows of each block."""
+    index = views.index()
+    blocks, ys, pcs = [], [], []  # (view, iid, first row, rows)
+    row = 0
     for vi in range(views.n):
         keys = [k for k in views.curves[vi] if k in pts]
         if not keys:
             continue
         X = np.concatenate([pts[k] for k in keys])
-        offs = np.cumsum([0] + [len(pts[k]) for k in keys])
         y = X @ views.R_cr[vi].T + views.t_cr[vi]
-        Pc = y @ R_D.T + t_D
-        uv, J, vis = _project_with_grad(Pc, views.intr[vi])
-        for j, iid in enumerate(keys):
-            idx = np.flatnonzero(vis[offs[j] : offs[j + 1]])
-            if idx.size == 0:
-                continue
-            gi = idx + offs[j]
-            valid, rn, nrm = views.curves[vi][iid].match(uv[gi], gate_px)
-            idx, gi, rn, nrm = idx[valid], gi[valid], rn[valid], nrm[valid]
-            if idx.size == 0:
-                continue
-            g = np.einsum("ni,nij->nj", nrm, J[gi]) if grad else None
-            out.append((vi, iid, idx, rn, g, y[gi]))
+        ys.append(y)
+        pcs.append(y @ R_D.T + t_D)
+        for k in keys:
+            blocks.append((vi, k, row, len(pts[k])))
+            row += len(pts[k])
+    if not blocks:
+        return []
+    y = np.concatenate(ys)
+    Pc = np.concatenate(pcs)
+    uv = np.empty((row, 2))
+    J = np.empty((row, 2, 3))
+    vis = np.empty(row, bool)
+    by_camera: dict[Intrinsics, list[np.ndarray]] = {}
+    view_rows = {}
+    for vi, _k, r0, n in blocks:
+        a, _ = view_rows.get(vi, (r0, 0))
+        view_rows[vi] = (a, r0 + n)
+    for vi, (a, b) in view_rows.items():
+        by_camera.setdefault(views.intr[vi], []).append(np.arange(a, b))
+    for intr, rows in by_camera.items():
+        r = np.concatenate(rows)
+        uv[r], J[r], vis[r] = _project_with_grad(Pc[r], intr)
+    code = np.empty(row)
+    for vi, k, r0, n in blocks:
+        code[r0 : r0 + n] = index.code[(vi, k)]
+    gi = np.flatnonzero(vis)
+    valid, rn, nrm = index.match(uv[gi], code[gi], gate_px)
+    gi, rn, nrm = gi[valid], rn[valid], nrm[valid]
+    g = np.einsum("ni,nij->nj", nrm, J[gi]) if grad else None
+    yg = y[gi]
+    starts = np.searchsorted(gi, [r0 for _, _, r0, _ in blocks] + [row])
+    out = []
+    for b, (vi, k, r0, _n) in enumerate(blocks):
+        s0, s1 = starts[b], starts[b + 1]
+        if s1 > s0:
+            out.append(
+                (vi, k, gi[s0:s1] - r0, rn[s0:s1], None if g is None else g[s0:s1], yg[s0:s1])
+            )
     return out
 
 
@@ -399,35 +463,51 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
         for vi, k, idx, r, g, y in res:
             gX = g @ (R_D @ views.R_cr[vi])  # (n, 3) dr/dX_robot
             cam = (
-                np.concatenate([-np.einsum("nj,njk->nk", g, _skew(y @ R_D.T)), g], 1)
+                np.concatenate([_cross(y @ R_D.T, g), g], 1)
                 if estimate_camera
                 else None
             )
             jac.add(k, idx, gX, cam)
             rr.append(r)
             ww.append(_cauchy(r, sc))
-        for vi in range(views.n):  # DLO ends seen in the image pull the 3D ends
-            if not view_used[vi]:
-                continue
-            for k, curve in views.curves[vi].items():
-                if k not in cur or len(curve.ends) == 0:
+        # DLO ends seen in the image pull the 3D ends: every (view, instance) with ends
+        # projected at once (per camera), then each end matched to the nearest seen end
+        ends = [
+            (vi, k, curve)
+            for vi in range(views.n)
+            if view_used[vi]
+            for k, curve in views.curves[vi].items()
+            if k in cur and len(curve.ends)
+        ]
+        if ends:
+            Pc = np.concatenate(
+                [
+                    (cur[k][[0, len(cur[k]) - 1]] @ views.R_cr[vi].T + views.t_cr[vi]) @ R_D.T
+                    + t_D
+                    for vi, k, _ in ends
+                ]
+            )
+            uv, J, vis = np.empty((len(Pc), 2)), np.empty((len(Pc), 2, 3)), np.empty(len(Pc), bool)
+            cams: dict[Intrinsics, list[int]] = {}
+            for b, (vi, _, _) in enumerate(ends):
+                cams.setdefault(views.intr[vi], []).extend((2 * b, 2 * b + 1))
+            for intr, rows in cams.items():
+                uv[rows], J[rows], vis[rows] = _project_with_grad(Pc[rows], intr)
+        for b, (vi, k, curve) in enumerate(ends):
+            S = len(cur[k])
+            for e, si in ((0, 0), (1, S - 1)):
+                q = 2 * b + e
+                if not vis[q]:
                     continue
-                S = len(cur[k])
-                Xe = cur[k][[0, S - 1]]
-                Pc = (Xe @ views.R_cr[vi].T + views.t_cr[vi]) @ R_D.T + t_D
-                uv, J, vis = _project_with_grad(Pc, views.intr[vi])
-                for e, si in ((0, 0), (1, S - 1)):
-                    if not vis[e]:
-                        continue
-                    dd = np.linalg.norm(curve.ends - uv[e], axis=1)
-                    j = int(np.argmin(dd))
-                    if dd[j] > end_gate_px:
-                        continue
-                    r2 = uv[e] - curve.ends[j]
-                    gX = J[e] @ (R_D @ views.R_cr[vi])  # (2, 3)
-                    jac.add(k, np.array([si, si]), gX)  # no camera term
-                    rr.append(r2)
-                    ww.append(np.full(2, end_weight) * _cauchy(np.linalg.norm(r2), 2 * sc))
+                dd = np.linalg.norm(curve.ends - uv[q], axis=1)
+                j = int(np.argmin(dd))
+                if dd[j] > end_gate_px:
+                    continue
+                r2 = uv[q] - curve.ends[j]
+                gX = J[q] @ (R_D @ views.R_cr[vi])  # (2, 3)
+                jac.add(k, np.array([si, si]), gX)  # no camera term
+                rr.append(r2)
+                ww.append(np.full(2, end_weight) * _cauchy(np.linalg.norm(r2), 2 * sc))
         if table_z is not None:
             for k in keys:
                 z0 = table_z + diam[k] / 2.0
@@ -490,26 +570,27 @@ def _fit_rigid(views, sub, insts, centre, R_G, t_G, R_D, t_D, *, scales, prior, 
         H = np.diag(prior.copy())
         th = np.concatenate([_rotvec(R_G), t_G, _rotvec(R_D), t_D])[:n_par]
         b = prior * th
-        for vi, iid, idx, r, g, y in res:
-            Rcr = views.R_cr[vi]
-            a = (sub[iid][idx] - centre) @ R_G.T  # rotated offset from the centre
-            M = R_D @ Rcr  # dx_cam / dX_robot
-            gM = g @ M  # (n, 3) dr/dX
-            Jg_w = -np.einsum("nj,njk->nk", gM, _skew(a))  # dr/d omega_G
-            cols = [Jg_w, gM]
-            if estimate_camera:
-                bvec = y @ R_D.T
-                cols += [-np.einsum("nj,njk->nk", g, _skew(bvec)), g]
-            J = np.concatenate(cols, 1)
-            w = _cauchy(r, sc)
-            H += J.T @ (J * w[:, None])
-            b += J.T @ (w * r)
+        # every match's Jacobian row, all (view, instance) blocks stacked
+        a = np.concatenate([sub[iid][idx] for _, iid, idx, *_ in res]) - centre
+        a = a @ R_G.T  # rotated offsets from the centre
+        # dr/dX_robot: the camera derivative through dx_cam / dX_robot = R_D R_cr of each view
+        gM = np.concatenate([g @ (R_D @ views.R_cr[vi]) for vi, _, _, _, g, _ in res])
+        cols = [_cross(a, gM), gM]  # dr/d omega_G, dr/d t_G
+        if estimate_camera:
+            g = np.concatenate([x[4] for x in res])
+            bvec = np.concatenate([x[5] for x in res]) @ R_D.T
+            cols += [_cross(bvec, g), g]
+        J = np.concatenate(cols, 1)
+        r = np.concatenate([x[3] for x in res])
+        w = _cauchy(r, sc)
+        H += J.T @ (J * w[:, None])
+        b += J.T @ (w * r)
         if table_z is not None:
             for inst in insts:
                 a = (sub[inst.id] - centre) @ R_G.T
                 dz = cur[inst.id][:, 2] - (table_z + inst.diameter_m / 2.0)
                 J = np.zeros((len(a), n_par))
-                J[:, 0:3] = -_skew(a)[:, 2, :]
+                J[:, 0:2] = np.column_stack([a[:, 1], -a[:, 0]])
                 J[:, 5] = 1.0
                 J /= table_sigma_m
                 w = _table_weight(dz, table_sigma_m)

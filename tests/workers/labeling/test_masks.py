@@ -3,7 +3,13 @@ import pytest
 from scipy.spatial import cKDTree
 
 from workers.labeling.geometry import Intrinsics, make_transform
-from workers.labeling.masks import mask_iou, polyline_mask_2d, resolve_overlaps, tube_mask_3d
+from workers.labeling.masks import (
+    mask_iou,
+    nonzero_2d,
+    polyline_mask_2d,
+    resolve_overlaps,
+    tube_mask_3d,
+)
 from workers.labeling.projection import project_points
 from workers.labeling.trajectory import look_at_rotation
 
@@ -127,3 +133,28 @@ def test_resolve_overlaps_same_colour_falls_back_to_depth():
     assert ra[30, 30] and not rb[30, 30]
     with pytest.raises(ValueError, match="image"):
         resolve_overlaps([a, b], [0.40, 0.41], image=img[:10])
+
+
+def test_resolve_overlaps_by_colour_whatever_the_order_and_number_of_claimants():
+    img, a, b = _crossing((40, 40, 200), (200, 40, 40))
+    rb, ra = resolve_overlaps([b, a], [0.41, 0.40], image=img)  # the top one listed first
+    assert rb[30, 30] and not ra[30, 30] and (rb & a).sum() == 81
+    # a third DLO (green, diagonal band) over the same crossing: each overlap pixel goes to
+    # the claimant whose colour it shows (the three-claimant path)
+    c = np.abs(np.subtract.outer(np.arange(60), np.arange(60))) <= 4
+    img[c] = (40, 200, 40)
+    ra, rb, rc = resolve_overlaps([a, b, c], [0.40, 0.41, 0.42], image=img)
+    assert rc[30, 30] and not (ra[30, 30] or rb[30, 30])
+    assert rb[27, 33] and not rc[27, 33]  # in b's band, outside c's
+    assert not ((ra & rb) | (ra & rc) | (rb & rc)).any() and ((ra | rb | rc) == (a | b | c)).all()
+
+
+def test_nonzero_2d_is_np_nonzero():
+    rng = np.random.default_rng(3)
+    for shape in ((1, 1), (7, 13), (54, 96)):
+        a = rng.random(shape) < 0.2
+        got, want = nonzero_2d(a), np.nonzero(a)
+        assert all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))
+    assert all(len(x) == 0 for x in nonzero_2d(np.zeros((3, 4), bool)))
+    with pytest.raises(ValueError, match="2D"):
+        nonzero_2d(np.zeros(5, bool))

@@ -138,11 +138,16 @@ def _blurred(image: np.ndarray) -> np.ndarray:
 def _local_median(x: np.ndarray, ok: np.ndarray, r: int) -> np.ndarray:
     """(N,) median of the `ok` values of x within +-r samples of each sample (0 where none)."""
     pad = np.pad(np.where(ok, x, np.nan), r, constant_values=np.nan)
-    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * r + 1)
+    # each window sorted (NaNs last), the median of its n finite values picked by index: what
+    # np.nanmedian gives, ~10x faster on these short windows
+    win = np.sort(np.lib.stride_tricks.sliding_window_view(pad, 2 * r + 1), axis=1)
+    n = np.isfinite(win).sum(axis=1)
+    some = n > 0
+    rows = np.flatnonzero(some)
+    lo = win[rows, (n[rows] - 1) // 2]
+    hi = win[rows, n[rows] // 2]
     out = np.zeros(len(x))
-    some = np.isfinite(win).any(axis=1)  # (no warnings filter: not thread-safe)
-    if some.any():
-        out[some] = np.nanmedian(win[some], axis=1)
+    out[rows] = np.where(n[rows] % 2 == 1, hi, (lo + hi) / 2)
     return out
 
 

@@ -10,6 +10,7 @@ from torch import nn
 from models.corrector import DEFAULT_WEIGHTS, CorrectorConfig
 from workers.labeling.correction import (
     CnnCorrector,
+    _local_median,
     correct_clicks,
     extract_crops,
     load_default_corrector,
@@ -549,3 +550,18 @@ def test_silhouette_keeps_a_cast_shadow_out_of_the_width():
     the silhouette's, so the DLO is centred and its width measured as without the shadow."""
     img, curve = _limbed_tube(18.0, limb=220.0, background=150.0, shadow_px=3.0, shadow=40.0)
     _centred_on_its_silhouette(img, curve, 18.0)
+
+
+def test_local_median_is_the_nanmedian_of_each_window():
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        n = int(rng.integers(1, 120))
+        x, ok = rng.normal(0, 3, n), rng.random(n) < rng.random()
+        for r in (1, 3):
+            pad = np.pad(np.where(ok, x, np.nan), r, constant_values=np.nan)
+            win = np.lib.stride_tricks.sliding_window_view(pad, 2 * r + 1)
+            some = np.isfinite(win).any(axis=1)
+            want = np.zeros(n)
+            if some.any():
+                want[some] = np.nanmedian(win[some], axis=1)
+            assert np.array_equal(_local_median(x, ok, r), want)

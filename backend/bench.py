@@ -26,10 +26,18 @@ def bench_label_job(
     seed: int = 2024,
     corrector_options: dict[str, Any] | None = None,
     variants: tuple[tuple[str, bool, int, bool], ...] = LABEL_VARIANTS,
+    repeats: int = 3,
 ) -> dict[str, Any]:
     """images/s of the real label job (960x540, 3 DLOs), without and with the CNN, with the
     settings' job workers (DLOLAB_JOB_THREADS; default one per core, at most 4) in worker
-    processes (DLOLAB_JOB_POOL; started before the jobs, `processes_start_s`) or threads."""
+    processes (DLOLAB_JOB_POOL; started before the jobs, `processes_start_s`) or threads.
+
+    Each variant runs `repeats` times in turn (variant by variant, round after round):
+    images_per_s is the median, images_per_s_runs every run, stage_seconds the median run's.
+    A shared machine's speed swings by a third from minute to minute; one run each ranked the
+    variants by the minute they ran in."""
+    if repeats < 1:
+        raise ValueError("repeats: must be >= 1")
     import torch
 
     from backend.demo import create_scene_project
@@ -64,30 +72,41 @@ def bench_label_job(
         t0 = time.perf_counter()
         start_label_processes(runtime)
         out["processes_start_s"] = round(time.perf_counter() - t0, 2)
-        for correction, refine, refine_views, polish in variants:
-            params = {
-                "kind": "label",
-                "correction": correction,
-                "refine": refine,
-                "refine_views": refine_views,
-                "polish": polish,
-                "image_ids": None,
-            }
-            job = run_here(runtime, pid, params)
-            with runtime.session_factory() as s:
-                iou = _job_iou(s, pid, scene)
+        runs: dict[str, list[dict[str, Any]]] = {}
+        for _ in range(repeats):
+            for correction, refine, refine_views, polish in variants:
+                params = {
+                    "kind": "label",
+                    "correction": correction,
+                    "refine": refine,
+                    "refine_views": refine_views,
+                    "polish": polish,
+                    "image_ids": None,
+                }
+                job = run_here(runtime, pid, params)
+                with runtime.session_factory() as s:
+                    iou = _job_iou(s, pid, scene)
                 key = correction + (f"+refine(views={refine_views or 'all'})" if refine else "")
                 key += "+polish" if polish else ""
-                out[key] = {
-                    "status": job.status,
-                    "images_per_s": job.result.get("images_per_s"),
-                    "correction_used": job.result.get("correction"),
-                    "mean_iou": iou,
-                    "threads": job.result.get("threads"),
-                    "pool": job.result.get("pool"),
-                    "stage_seconds": job.result.get("stage_seconds"),
-                    "error": job.error,
-                }
+                runs.setdefault(key, []).append(
+                    {
+                        "status": job.status,
+                        "images_per_s": job.result.get("images_per_s"),
+                        "correction_used": job.result.get("correction"),
+                        "mean_iou": iou,
+                        "threads": job.result.get("threads"),
+                        "pool": job.result.get("pool"),
+                        "stage_seconds": job.result.get("stage_seconds"),
+                        "error": job.error,
+                    }
+                )
+        for key, rs in runs.items():
+            ok = [r for r in rs if r["images_per_s"] is not None]
+            ok.sort(key=lambda r: r["images_per_s"])
+            mid = ok[(len(ok) - 1) // 2] if ok else rs[-1]  # (the lower median: a run's own)
+            out[key] = dict(mid, images_per_s_runs=[r["images_per_s"] for r in rs])
+            # the masks are the same in every run: a difference would be a bug worth seeing
+            out[key]["mean_iou_runs_differ"] = len({r["mean_iou"] for r in rs}) > 1
         runtime.engine.dispose()
     return out
 
@@ -269,7 +288,9 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
     def label_job() -> dict[str, Any]:
         out = bench_label_job()
         # a longer recording: the refinement's CNN still looks at 8 views, the polish at all
-        out["recording_of_48_views"] = bench_label_job(n_views=48, variants=LABEL_VARIANTS[-1:])
+        out["recording_of_48_views"] = bench_label_job(
+            n_views=48, variants=LABEL_VARIANTS[-1:], repeats=2
+        )
         out["correct_request"] = bench_correct_request()
         return out
 

@@ -83,9 +83,9 @@ class RefineResult:
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, 3) x (N, 3) -> (N, 3) row-wise cross products a x b (the same as -g @ [a]x per row,
-    the derivative of g . (R a) with respect to a small rotation of a; numpy's np.cross costs
-    ~4x more on these short arrays)."""
+    """(N, 3) x (N, 3) -> (N, 3) row-wise cross products a x b, i.e. -(b @ [a]x) per row: the
+    derivative of b . (R a) with respect to a small rotation R of a (np.cross costs ~4x more
+    on these short arrays)."""
     a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
     b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], 1)
@@ -518,6 +518,8 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
                 jac.add(k, np.arange(len(dz)), gz)
                 rr.append(rt)
                 ww.append(_table_weight(dz, table_sigma_m))
+        if not rr:  # no match, no end and no table (min_matches=0): nothing to fit
+            break
         r = np.concatenate(rr)
         w = np.concatenate(ww)
         A = jac.matrix()
@@ -570,21 +572,21 @@ def _fit_rigid(views, sub, insts, centre, R_G, t_G, R_D, t_D, *, scales, prior, 
         H = np.diag(prior.copy())
         th = np.concatenate([_rotvec(R_G), t_G, _rotvec(R_D), t_D])[:n_par]
         b = prior * th
-        # every match's Jacobian row, all (view, instance) blocks stacked
-        a = np.concatenate([sub[iid][idx] for _, iid, idx, *_ in res]) - centre
-        a = a @ R_G.T  # rotated offsets from the centre
-        # dr/dX_robot: the camera derivative through dx_cam / dX_robot = R_D R_cr of each view
-        gM = np.concatenate([g @ (R_D @ views.R_cr[vi]) for vi, _, _, _, g, _ in res])
-        cols = [_cross(a, gM), gM]  # dr/d omega_G, dr/d t_G
-        if estimate_camera:
-            g = np.concatenate([x[4] for x in res])
-            bvec = np.concatenate([x[5] for x in res]) @ R_D.T
-            cols += [_cross(bvec, g), g]
-        J = np.concatenate(cols, 1)
-        r = np.concatenate([x[3] for x in res])
-        w = _cauchy(r, sc)
-        H += J.T @ (J * w[:, None])
-        b += J.T @ (w * r)
+        if res:  # every match's Jacobian row, all (view, instance) blocks stacked
+            a = np.concatenate([sub[iid][idx] for _, iid, idx, *_ in res]) - centre
+            a = a @ R_G.T  # rotated offsets from the centre
+            # dr/dX_robot: the camera derivative through dx_cam / dX_robot = R_D R_cr
+            gM = np.concatenate([g @ (R_D @ views.R_cr[vi]) for vi, _, _, _, g, _ in res])
+            cols = [_cross(a, gM), gM]  # dr/d omega_G, dr/d t_G
+            if estimate_camera:
+                g = np.concatenate([x[4] for x in res])
+                bvec = np.concatenate([x[5] for x in res]) @ R_D.T
+                cols += [_cross(bvec, g), g]
+            J = np.concatenate(cols, 1)
+            r = np.concatenate([x[3] for x in res])
+            w = _cauchy(r, sc)
+            H += J.T @ (J * w[:, None])
+            b += J.T @ (w * r)
         if table_z is not None:
             for inst in insts:
                 a = (sub[inst.id] - centre) @ R_G.T

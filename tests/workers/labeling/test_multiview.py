@@ -103,6 +103,11 @@ def test_no_data_falls_back_to_input(noisy):
     for a, b in zip(insts, res.instances, strict=True):
         assert np.array_equal(a.centreline_robot, b.centreline_robot)
     assert np.allclose(res.T_correction, np.eye(4))
+    # no match allowed by min_matches=0: the priors alone, nothing moves
+    res = refine_instances(obs, insts, min_matches=0)
+    assert res.fallback is None and res.n_matches == 0
+    assert np.allclose(res.T_correction, np.eye(4))
+    assert np.allclose(res.T_camera_correction, np.eye(4))
 
 
 def test_a_refinement_that_fell_back_leaves_each_view_its_own_cnn_masks(noisy):

@@ -139,11 +139,10 @@ def _local_median(x: np.ndarray, ok: np.ndarray, r: int) -> np.ndarray:
     """(N,) median of the `ok` values of x within +-r samples of each sample (0 where none)."""
     pad = np.pad(np.where(ok, x, np.nan), r, constant_values=np.nan)
     # each window sorted (NaNs last), the median of its n finite values picked by index: what
-    # np.nanmedian gives, ~10x faster on these short windows
+    # np.nanmedian gives, ~3.7x faster on these short windows (0.12 vs 0.45 ms, 250 samples)
     win = np.sort(np.lib.stride_tricks.sliding_window_view(pad, 2 * r + 1), axis=1)
     n = np.isfinite(win).sum(axis=1)
-    some = n > 0
-    rows = np.flatnonzero(some)
+    rows = np.flatnonzero(n > 0)
     lo = win[rows, (n[rows] - 1) // 2]
     hi = win[rows, n[rows] // 2]
     out = np.zeros(len(x))

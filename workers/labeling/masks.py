@@ -42,6 +42,12 @@ def nonzero_2d(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.divmod(np.flatnonzero(a), a.shape[1])
 
 
+def _claims(masks: np.ndarray) -> np.ndarray:
+    """(N, H, W) bool -> (H, W) how many masks claim each pixel (summed in uint8 where N < 256:
+    a tenth of the time of numpy's default int64 sum on 960x540)."""
+    return masks.sum(0, dtype=np.uint8 if len(masks) < 256 else np.int64)
+
+
 def polyline_mask_2d(
     uv: np.ndarray,
     width_px: float | np.ndarray,
@@ -263,7 +269,7 @@ def resolve_overlaps(
     if not masks:
         return []
     M = np.stack([np.asarray(m, dtype=bool) for m in masks])
-    count = M.sum(0, dtype=np.uint8 if len(M) < 256 else np.int64)
+    count = _claims(M)
     if not np.any(count > 1):
         return [m.copy() for m in M]
     conflict = count > 1
@@ -339,7 +345,7 @@ def owners_by_appearance(
         reg = lab[y0:y1, x0:x1] == c
         sub = img[y0:y1, x0:x1].astype(np.float32)
         box = masks[:, y0:y1, x0:x1]
-        single = box.sum(0, dtype=np.uint8 if len(box) < 256 else np.int64) == 1
+        single = _claims(box) == 1
         claim = [k for k in range(len(masks)) if box[k][reg].any()]
         dist = np.full((len(claim), *reg.shape), _FAR, np.float32)
         for i, k in enumerate(claim):
@@ -348,7 +354,7 @@ def owners_by_appearance(
                 dist = None
                 break
             e = sub - np.median(own, axis=0)
-            d = np.sqrt(np.einsum("ijk,ijk->ij", e, e))  # the colour distance, 4x np.linalg.norm
+            d = np.sqrt(np.einsum("ijk,ijk->ij", e, e))  # = np.linalg.norm, ~3x faster
             dist[i] = np.where(box[k], cv2.blur(d, (5, 5)), _FAR)
         if dist is None:
             continue

@@ -209,6 +209,18 @@ def _project_with_grad(Pc: np.ndarray, intr: Intrinsics):
     return uv, J, vis
 
 
+def _project_per_camera(Pc: np.ndarray, rows: Mapping[Intrinsics, list[np.ndarray]]):
+    """`_project_with_grad` of (N, 3) camera points whose rows belong to different cameras,
+    each camera's rows ({intr: [row index arrays]}) projected at once -> uv (N, 2), J (N, 2, 3),
+    visible (N,) (rows of no camera: not visible)."""
+    n = len(Pc)
+    uv, J, vis = np.full((n, 2), np.nan), np.full((n, 2, 3), np.nan), np.zeros(n, bool)
+    for intr, parts in rows.items():
+        r = np.concatenate(parts)
+        uv[r], J[r], vis[r] = _project_with_grad(Pc[r], intr)
+    return uv, J, vis
+
+
 def _cauchy(r: np.ndarray, scale: float) -> np.ndarray:
     return 1.0 / (1.0 + (r / scale) ** 2)
 
@@ -264,6 +276,7 @@ def _residuals(views: _Views, pts: dict[int, np.ndarray], R_D, t_D, gate_px, *, 
     once; the per-(view, instance) results are the rows of each block."""
     index = views.index()
     blocks, ys, pcs = [], [], []  # (view, iid, first row, rows)
+    by_camera: dict[Intrinsics, list[np.ndarray]] = {}  # each camera's views' rows
     row = 0
     for vi in range(views.n):
         keys = [k for k in views.curves[vi] if k in pts]
@@ -273,26 +286,14 @@ def _residuals(views: _Views, pts: dict[int, np.ndarray], R_D, t_D, gate_px, *, 
         y = X @ views.R_cr[vi].T + views.t_cr[vi]
         ys.append(y)
         pcs.append(y @ R_D.T + t_D)
+        by_camera.setdefault(views.intr[vi], []).append(np.arange(row, row + len(X)))
         for k in keys:
             blocks.append((vi, k, row, len(pts[k])))
             row += len(pts[k])
     if not blocks:
         return []
     y = np.concatenate(ys)
-    Pc = np.concatenate(pcs)
-    uv = np.empty((row, 2))
-    J = np.empty((row, 2, 3))
-    vis = np.empty(row, bool)
-    by_camera: dict[Intrinsics, list[np.ndarray]] = {}
-    view_rows = {}
-    for vi, _k, r0, n in blocks:
-        a, _ = view_rows.get(vi, (r0, 0))
-        view_rows[vi] = (a, r0 + n)
-    for vi, (a, b) in view_rows.items():
-        by_camera.setdefault(views.intr[vi], []).append(np.arange(a, b))
-    for intr, rows in by_camera.items():
-        r = np.concatenate(rows)
-        uv[r], J[r], vis[r] = _project_with_grad(Pc[r], intr)
+    uv, J, vis = _project_per_camera(np.concatenate(pcs), by_camera)
     code = np.empty(row)
     for vi, k, r0, n in blocks:
         code[r0 : r0 + n] = index.code[(vi, k)]
@@ -487,12 +488,10 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
                     for vi, k, _ in ends
                 ]
             )
-            uv, J, vis = np.empty((len(Pc), 2)), np.empty((len(Pc), 2, 3)), np.empty(len(Pc), bool)
-            cams: dict[Intrinsics, list[int]] = {}
+            cams: dict[Intrinsics, list[np.ndarray]] = {}
             for b, (vi, _, _) in enumerate(ends):
-                cams.setdefault(views.intr[vi], []).extend((2 * b, 2 * b + 1))
-            for intr, rows in cams.items():
-                uv[rows], J[rows], vis[rows] = _project_with_grad(Pc[rows], intr)
+                cams.setdefault(views.intr[vi], []).append(np.array([2 * b, 2 * b + 1]))
+            uv, J, vis = _project_per_camera(Pc, cams)
         for b, (vi, k, curve) in enumerate(ends):
             S = len(cur[k])
             for e, si in ((0, 0), (1, S - 1)):

@@ -242,9 +242,8 @@ def tube_mask_3d(
             if rr > 0:
                 cv2.circle(mask8, c, rr, 1, -1, cv2.LINE_8, SHIFT)
                 cv2.circle(depth, c, rr, float(z[i]), -1, cv2.LINE_8, SHIFT)
-    mask = mask8.astype(bool)
-    depth[~mask] = np.nan
-    return mask, depth
+    # (the depth map was drawn with the mask's own calls: NaN exactly off the mask)
+    return mask8.view(bool), depth
 
 
 def resolve_overlaps(

@@ -207,8 +207,7 @@ def instance_layers(
             m, dmap = tube_mask_3d(_smooth_3d(C, T, intr), inst.diameter_m, T, intr)
             score = 1.0
         else:
-            m = np.zeros((H, W), dtype=bool)
-            dmap = np.full((H, W), np.nan, dtype=np.float32)
+            m = dmap = None
             confs = []
             for (kr, _cl, _w, zd), (cl2, w2, conf) in zip(runs, fixed, strict=True):
                 if kr != k or len(cl2) == 0:
@@ -216,10 +215,15 @@ def instance_layers(
                 # depth along the corrected line: resample the original depth profile
                 zc = np.interp(np.linspace(0, 1, len(cl2)), np.linspace(0, 1, len(zd)), zd)
                 mk, dk = polyline_mask_2d(cl2, w2, (H, W), values=zc)
-                new = mk & ~m
-                dmap[new] = dk[new]
-                m |= mk
+                if m is None:  # the first run's own arrays (a fresh 960x540 map costs ~1 ms)
+                    m, dmap = mk, dk
+                else:  # a later run keeps the depth of the runs before it where they meet
+                    new = mk & ~m
+                    dmap[new] = dk[new]
+                    m |= mk
                 confs.append(conf)
+            if m is None:  # no run of this instance in view
+                continue
             score = float(np.mean(np.concatenate(confs))) if confs else 0.0
         if m.any():
             out.append(InstanceLayer(inst.id, m, dmap, score))

@@ -67,6 +67,27 @@ def test_tube_mask_matches_2d_width_and_depth():
     assert np.nanmean(depth) == pytest.approx(0.5, abs=0.002) and np.isnan(depth[~m]).all()
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_tube_mask_depth_defined_exactly_on_the_mask(seed):
+    """The depth map is drawn with the mask's own calls: finite on it, NaN off it (quads,
+    caps, thin and wide tubes, curves that leave the image)."""
+    rng = np.random.default_rng(seed)
+    intr = Intrinsics(320, 240, 300.0, 300.0, 159.5, 119.5, (-0.1, 0.02, 0.0, 0.0, 0.0))
+    T = _cam([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.3, 0.6)])
+    s = np.linspace(0, 1, 40)
+    C = np.stack(
+        [
+            rng.uniform(-0.3, 0.0) + rng.uniform(0.2, 0.6) * s,
+            rng.uniform(0.01, 0.1) * np.sin(rng.uniform(2, 12) * s),
+            np.zeros_like(s),
+        ],
+        1,
+    )
+    m, depth = tube_mask_3d(C, rng.uniform(0.001, 0.02), T, intr)
+    assert m.dtype == bool and m.any()
+    assert np.array_equal(np.isnan(depth), ~m)
+
+
 def test_tube_mask_leaving_image_not_bridged():
     intr = Intrinsics(200, 100, 200.0, 200.0, 99.5, 49.5)
     T = _cam([0.0, 0.0, 0.5])

@@ -253,6 +253,42 @@ def _job_iou(session: Any, project_id: int, scene: Any) -> float:
     return round(float(np.mean(ious)), 4)
 
 
+def machine() -> dict[str, Any]:
+    """What ran the bench: its figures swing with the CPU (the corrector's encoder runs in
+    bfloat16 only where the CPU has it natively, ~1.9x faster) and its cores."""
+    import os
+    import platform
+
+    import torch
+
+    from workers.labeling.correction import inference_dtype
+
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    model = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                    break
+    except OSError:
+        pass
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return {
+        "cpu": model,
+        "cores": cores,
+        "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "corrector_dtype": str(inference_dtype("auto")).removeprefix("torch."),
+    }
+
+
 def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
     def labeling() -> dict[str, Any]:
         from workers.bench_labeling import bench
@@ -311,8 +347,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default=",".join(sections), help="comma-separated sections")
     parser.add_argument("--out", type=Path, default=Path("var/bench.json"))
     args = parser.parse_args(argv)
-    results: dict[str, Any] = {}
-    for name in args.only.split(","):
+    names = [n.strip() for n in args.only.split(",") if n.strip()]
+    unknown = [n for n in names if n not in sections]
+    if unknown or not names:
+        parser.error(
+            f"--only: unknown section(s) {', '.join(unknown) or '(none given)'}; "
+            f"expected some of {', '.join(sections)}"
+        )
+    results: dict[str, Any] = {"machine": machine()}
+    for name in names:
         t0 = time.perf_counter()
         print(f"bench: {name} ...", file=sys.stderr, flush=True)
         try:

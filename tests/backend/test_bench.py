@@ -20,3 +20,39 @@ def test_label_job_bench_reports_the_median_of_its_runs():
     assert v["status"] == "succeeded" and len(v["images_per_s_runs"]) == 3
     assert v["images_per_s"] == sorted(v["images_per_s_runs"])[1]
     assert v["mean_iou"] > 0 and v["mean_iou_runs_differ"] is False
+
+
+def test_bench_output_names_the_machine_it_ran_on(tmp_path, capsys, monkeypatch):
+    import json
+
+    import backend.bench as bench
+    from workers.labeling.correction import inference_dtype
+
+    # (the real sections take minutes: one stand-in section, and one that fails)
+    def broken():
+        raise RuntimeError("no data")
+
+    monkeypatch.setattr(
+        bench, "_sections", lambda: {"quick": lambda: {"figure": 1.0}, "broken": broken}
+    )
+    out = tmp_path / "bench.json"
+    assert bench.main(["--only", "quick,broken", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    m = doc["machine"]
+    assert m["cpu"] and m["cores"] >= 1 and m["torch"].startswith("2.13.0")
+    assert set(m["isa"]) <= {"avx2", "avx512f", "avx512_bf16", "amx_bf16"}
+    assert m["corrector_dtype"] == str(inference_dtype("auto")).removeprefix("torch.")
+    # a failing section is reported; the others still run
+    assert doc["quick"]["figure"] == 1.0 and "RuntimeError: no data" in doc["broken"]["error"]
+    assert json.loads(capsys.readouterr().out) == doc
+
+
+def test_bench_rejects_an_unknown_section(capsys):
+    import pytest
+
+    from backend.bench import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--only", "label_job,labelling"])
+    assert exc.value.code == 2
+    assert "unknown section(s) labelling" in capsys.readouterr().err

@@ -143,10 +143,12 @@ def bench_multiview(
     seeds: Sequence[int] = (70000, 70001, 70002, 70003, 70004),
     n_views: int = 12,
     n_dlos: int = 3,
+    image_size: tuple[int, int] = (960, 540),
+    diameter_range: tuple[float, float] = (0.005, 0.012),
 ) -> dict:
     """Mean instance IoU of spline-only, CNN per view and CNN + multi-view refinement on
-    perturbed synthetic scenes (960x540, n_dlos DLOs), and images/s of label_views with
-    refinement."""
+    perturbed synthetic scenes (image_size (W, H); the focal length scales with W; n_dlos DLOs
+    of diameter_range m), and images/s of label_views with refinement."""
     import cv2
     import torch
 
@@ -163,8 +165,8 @@ def bench_multiview(
     kw = dict(
         n_dlos=n_dlos,
         n_views=n_views,
-        image_size=(960, 540),
-        diameter_range=(0.005, 0.012),
+        image_size=tuple(image_size),
+        diameter_range=tuple(diameter_range),
         operator_error_m=0.003,
         calib_error=(0.8, 0.004),
         perturb_hand_eye=True,
@@ -220,8 +222,9 @@ def bench_multiview(
         "refine_ms_per_scene": float(np.nanmean(refine_ms)),
         "seeds": list(seeds),
         "n_views": n_views,
-        "image_size": [960, 540],
+        "image_size": list(image_size),
         "n_dlos": n_dlos,
+        "diameter_range_m": list(diameter_range),
         "perturbation": {
             "operator_error_m": 0.003,
             "calib_error": [0.8, 0.004],
@@ -256,6 +259,28 @@ def parse_seeds(text: str) -> list[int]:
     return out
 
 
+def parse_size(text: str) -> tuple[int, int]:
+    """'1920x1080' -> (1920, 1080)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size: expected WxH like 1920x1080, got {text!r}") from None
+    if min(w, h) < 64:
+        raise ValueError(f"size: at least 64x64, got {text!r}")
+    return w, h
+
+
+def parse_diameters_mm(text: str) -> tuple[float, float]:
+    """'3,4.5' (mm) -> (0.003, 0.0045) m."""
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"diameter-mm: expected LO,HI like 3,4.5, got {text!r}") from None
+    if not 0 < lo <= hi:
+        raise ValueError(f"diameter-mm: expected 0 < LO <= HI, got {text!r}")
+    return lo / 1000, hi / 1000
+
+
 if __name__ == "__main__":  # pragma: no cover
     import argparse
     import json
@@ -263,5 +288,16 @@ if __name__ == "__main__":  # pragma: no cover
     ap = argparse.ArgumentParser(description="multi-view refinement benchmark")
     ap.add_argument("--seeds", default="70000-70004", help="scene seeds, e.g. 74000-74009,75000")
     ap.add_argument("--dlos", type=int, default=3, help="DLOs per scene")
+    ap.add_argument("--size", default="960x540", help="image size WxH, e.g. 1920x1080")
+    ap.add_argument("--diameter-mm", default="5,12", help="DLO diameters drawn from LO,HI mm")
     args = ap.parse_args()
-    print(json.dumps(bench_multiview(seeds=parse_seeds(args.seeds), n_dlos=args.dlos), indent=2))
+    try:
+        kw = dict(
+            seeds=parse_seeds(args.seeds),
+            image_size=parse_size(args.size),
+            diameter_range=parse_diameters_mm(args.diameter_mm),
+        )
+    except ValueError as exc:
+        ap.error(str(exc))
+    out = bench_multiview(n_dlos=args.dlos, **kw)
+    print(json.dumps(out, indent=2))

@@ -5,7 +5,14 @@ import pytest
 from scipy.spatial import cKDTree
 
 from workers.labeling.multiview import refine_instances
-from workers.labeling.multiview_bench import OracleCorrector, parse_seeds, scene_views, view_ious
+from workers.labeling.multiview_bench import (
+    OracleCorrector,
+    parse_diameters_mm,
+    parse_seeds,
+    parse_size,
+    scene_views,
+    view_ious,
+)
 from workers.labeling.pipeline import Instance3D, label_image
 from workers.labeling.views import (
     ViewData,
@@ -223,6 +230,17 @@ def test_parse_seeds():
     for bad in ("7000x", "5-3"):
         with pytest.raises(ValueError, match="seeds"):
             parse_seeds(bad)
+
+
+def test_parse_size_and_diameters():
+    assert parse_size("1920x1080") == (1920, 1080) and parse_size("640X360") == (640, 360)
+    for bad in ("1920", "axb", "32x32", "1x2x3"):
+        with pytest.raises(ValueError, match="size"):
+            parse_size(bad)
+    assert parse_diameters_mm("3,4.5") == pytest.approx((0.003, 0.0045))
+    for bad in ("3", "5,3", "0,2", "a,b"):
+        with pytest.raises(ValueError, match="diameter-mm"):
+            parse_diameters_mm(bad)
 
 
 def test_correct_and_refine_gives_the_same_result_in_threads(noisy):

@@ -276,8 +276,8 @@ def parse_diameters_mm(text: str) -> tuple[float, float]:
         lo, hi = (float(v) for v in text.split(","))
     except ValueError:
         raise ValueError(f"diameter-mm: expected LO,HI like 3,4.5, got {text!r}") from None
-    if not 0 < lo <= hi:
-        raise ValueError(f"diameter-mm: expected 0 < LO <= HI, got {text!r}")
+    if not 0 < lo <= hi < float("inf"):
+        raise ValueError(f"diameter-mm: expected 0 < LO <= HI (finite), got {text!r}")
     return lo / 1000, hi / 1000
 
 

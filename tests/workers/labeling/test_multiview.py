@@ -238,7 +238,7 @@ def test_parse_size_and_diameters():
         with pytest.raises(ValueError, match="size"):
             parse_size(bad)
     assert parse_diameters_mm("3,4.5") == pytest.approx((0.003, 0.0045))
-    for bad in ("3", "5,3", "0,2", "a,b"):
+    for bad in ("3", "5,3", "0,2", "a,b", "nan,2", "1,inf"):
         with pytest.raises(ValueError, match="diameter-mm"):
             parse_diameters_mm(bad)
 

@@ -256,32 +256,17 @@ def _job_iou(session: Any, project_id: int, scene: Any) -> float:
 def machine() -> dict[str, Any]:
     """What ran the bench: its figures swing with the CPU (the corrector's encoder runs in
     bfloat16 only where the CPU has it natively, ~1.9x faster) and its cores."""
-    import os
     import platform
 
     import torch
 
-    from workers.labeling.correction import inference_dtype
+    from workers.labeling.correction import cpu_info, inference_dtype
+    from workers.labeling.threads import available_cores
 
-    model, flags = platform.processor() or platform.machine(), set()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key.strip() == "model name":
-                    model = value.strip()
-                elif key.strip() == "flags":
-                    flags = set(value.split())
-                    break
-    except OSError:
-        pass
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
+    model, flags = cpu_info()
     return {
-        "cpu": model,
-        "cores": cores,
+        "cpu": model or platform.processor() or platform.machine(),
+        "cores": available_cores(),
         "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
         "python": platform.python_version(),
         "torch": torch.__version__,

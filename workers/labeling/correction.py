@@ -421,14 +421,28 @@ def crops_to_tensor(crops: np.ndarray) -> torch.Tensor:
 # ----------------------------------------------------------------------------- corrector
 
 
+def cpu_info() -> tuple[str, set[str]]:
+    """(model name, ISA flags) of this CPU from /proc/cpuinfo (its first core; ("", set())
+    where there is none: not Linux)."""
+    model, flags = "", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    model = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                    break
+    except OSError:
+        pass
+    return model, flags
+
+
 def _cpu_has_native_bf16() -> bool:
     """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX): there the network runs
     ~1.9x faster in bfloat16; elsewhere bfloat16 is emulated and slower than float32."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next((ln for ln in f if ln.startswith("flags")), "").split()
-    except OSError:
-        return False
+    flags = cpu_info()[1]
     if "avx512_bf16" not in flags and "amx_bf16" not in flags:
         return False
     try:  # and this torch build's oneDNN uses it

@@ -224,7 +224,7 @@ def instance_layers(
                 confs.append(conf)
             if m is None:  # no run of this instance in view
                 continue
-            score = float(np.mean(np.concatenate(confs))) if confs else 0.0
+            score = float(np.mean(np.concatenate(confs)))
         if m.any():
             out.append(InstanceLayer(inst.id, m, dmap, score))
     return out

@@ -543,19 +543,29 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
     return out, R_D, t_D
 
 
-def _beyond_bounds(points, centre, R_G, t_G, R_D, t_D, max_rotation_deg, max_translation_m):
-    """Whether a rigid fit is implausible: the camera correction D turns by more than
-    max_rotation_deg or shifts by more than max_translation_m, or the instance correction G
-    (about `centre`) moves one of `points` (N, 3) by more than max_translation_m. G is judged
-    by how far it moves the instances, not by its angle: about the long axis of a single,
-    nearly straight DLO a rotation is barely observed and barely matters (seed 76002, one
-    0.27 m DLO: 5.3 degrees moved it ~2 cm, and the refusal left 0.24 mean IoU)."""
-    moved = np.linalg.norm((points - centre) @ (R_G - np.eye(3)).T + t_G, axis=1)
-    return bool(
-        float(moved.max(initial=0.0)) > max_translation_m
-        or rotation_angle_deg(R_D) > max_rotation_deg
-        or np.linalg.norm(t_D) > max_translation_m
-    )
+def _beyond_bounds(points, centre, R_G, t_G, R_D, t_D, R_cr, t_cr, max_translation_m):
+    """Whether a rigid fit is implausible: together, the instance correction G (about `centre`)
+    and the camera correction D move one of `points` (N, 3) by more than max_translation_m in
+    the camera frame of some view (R_cr, t_cr: robot -> camera of each). The images see only
+    this net motion, so it alone is judged:
+    - G and D are nearly interchangeable (the instances turned about the scene and every camera
+      turned back show the same views), and the fit can drift that way, both large, their sum
+      small. Seed 74010: G 5.3 and D 5.2 degrees, sub-pixel residuals in all 12 views; judged
+      one by one (5 degrees each) it fell back, 0.78 mean IoU instead of 0.96.
+    - A shift along the viewing rays barely shows either. Seed 75027: 5.2 cm net, residuals
+      0.12-0.35 px, 0.92 mean IoU; with the bound at 5 cm it fell back (0.76). On 41 unseen
+      seeds (75000-75039, 74010) the good fits moved the instances by 0.9-5.2 cm net: the
+      bound (10 cm in `refine_instances`) is twice the largest.
+    - About the long axis of a single, nearly straight DLO a rotation is barely observed and
+      barely matters (seed 76002, one 0.27 m DLO: 5.3 degrees moved it ~2 cm, and a refusal
+      by angle left 0.24 mean IoU)."""
+    g = (points - centre) @ R_G.T + centre + t_G
+    for R, t in zip(R_cr, t_cr, strict=True):
+        before = points @ R.T + t
+        after = (g @ R.T + t) @ R_D.T + t_D
+        if float(np.linalg.norm(after - before, axis=1).max(initial=0.0)) > max_translation_m:
+            return True
+    return False
 
 
 def _fit_rigid(views, sub, insts, centre, R_G, t_G, R_D, t_D, *, scales, prior, n_par,
@@ -621,8 +631,7 @@ def refine_instances(
     sample_spacing_m: float = 0.0025,
     node_spacing_m: float = 0.005,
     max_offset_m: float = 0.02,
-    max_rotation_deg: float = 5.0,
-    max_translation_m: float = 0.05,
+    max_translation_m: float = 0.10,
     scale_px: float = 1.5,
     gate_px: float = 40.0,
     rigid_iterations: int = 10,
@@ -640,9 +649,9 @@ def refine_instances(
     confidence (K,)) or a list of such runs}); points with confidence < min_confidence are not
     used. instances: Instance3D with (N, 3) m robot-frame centrelines. Returns a RefineResult
     whose instances are dense (sample_spacing_m) refined centrelines; see the module docstring.
-    The rigid stage falls back (input unchanged) when the camera correction D turns by more than
-    max_rotation_deg or shifts by more than max_translation_m, or when the instance correction G
-    moves some instance point by more than max_translation_m (`_beyond_bounds`)."""
+    The rigid stage falls back (input unchanged) when the instance and camera corrections G and
+    D together move some instance point by more than max_translation_m as a view's camera sees
+    it (`_beyond_bounds`)."""
     insts = list(instances)
     ids = [int(i.id) for i in insts]
     if len(set(ids)) != len(ids):
@@ -722,7 +731,8 @@ def refine_instances(
             views.only(view_used), sub, R_G=R_G, t_G=t_G, R_D=R_D, t_D=t_D,
             scales=[scale_px] * max(rigid_iterations // 2, 1), **fit)
         view_used = _agreeing(R_G, t_G, R_D, t_D)
-    if _beyond_bounds(allp, centre, R_G, t_G, R_D, t_D, max_rotation_deg, max_translation_m):
+    if _beyond_bounds(allp, centre, R_G, t_G, R_D, t_D, views.R_cr, views.t_cr,
+                      max_translation_m):
         return _unchanged("rigid correction beyond the allowed bounds", rms_before)
     # G as a plain robot-frame transform: X -> R_G (X - c) + c + t_G
     T_G = make_transform(R_G, centre - R_G @ centre + t_G)

@@ -143,21 +143,36 @@ def test_a_refinement_that_fell_back_leaves_each_view_its_own_cnn_masks(noisy):
         assert all(np.array_equal(m.mask, r.mask) for m, r in zip(a, b, strict=True))
 
 
-def test_rigid_bounds_judge_how_far_g_moves_the_instances():
+def test_rigid_bounds_judge_the_net_motion_the_cameras_see():
     from workers.labeling.geometry import rotvec_to_matrix
     from workers.labeling.multiview import _beyond_bounds
 
     line = np.stack([np.linspace(-0.15, 0.15, 31), np.zeros(31), np.zeros(31)], 1)
     eye, zero = np.eye(3), np.zeros(3)
+    cam = [eye], [np.array([0.0, 0.0, 0.5])]  # one view, 0.5 m in front of the line
+
+    def beyond(pts, R_G, t_G, R_D, t_D, bound=0.10):
+        return _beyond_bounds(pts, zero, R_G, t_G, R_D, t_D, *cam, bound)
+
     about_axis = rotvec_to_matrix(np.radians([8.0, 0.0, 0.0]))  # the line's own axis
     across = rotvec_to_matrix(np.radians([0.0, 0.0, 8.0]))
-    assert not _beyond_bounds(line, zero, about_axis, zero, eye, zero, 5.0, 0.05)
-    assert not _beyond_bounds(line, zero, across, zero, eye, zero, 5.0, 0.05)  # ends: 2.1 cm
-    assert _beyond_bounds(line * 3, zero, across, zero, eye, zero, 5.0, 0.05)  # ends: 6.3 cm
-    assert _beyond_bounds(line, zero, eye, np.array([0.0, 0.06, 0.0]), eye, zero, 5.0, 0.05)
-    # the camera correction keeps its angle and shift limits
-    assert _beyond_bounds(line, zero, eye, zero, across, zero, 5.0, 0.05)
-    assert _beyond_bounds(line, zero, eye, zero, eye, np.array([0.0, 0.0, 0.06]), 5.0, 0.05)
+    assert not beyond(line, about_axis, zero, eye, zero)
+    assert not beyond(line, across, zero, eye, zero)  # ends: 2.1 cm
+    assert beyond(line * 6, across, zero, eye, zero)  # ends: 12.6 cm
+    assert beyond(line * 3, across, zero, eye, zero, bound=0.05)  # ends: 6.3 cm
+    assert beyond(line, eye, np.array([0.0, 0.12, 0.0]), eye, zero)
+    # the camera correction alone: 8 degrees at 0.5 m moves the line 7 cm, 20 degrees 17 cm
+    assert not beyond(line, eye, zero, across, zero)
+    assert beyond(line, eye, zero, rotvec_to_matrix(np.radians([0.0, 20.0, 0.0])), zero)
+    assert beyond(line, eye, zero, eye, np.array([0.0, 0.0, 0.12]))
+    # G and D turned against each other (the scene turned about its centre, the camera back
+    # about the same point): large each, nothing moves as the camera sees it
+    turn = rotvec_to_matrix(np.radians([0.0, 20.0, 0.0]))
+    back = (np.eye(3) - turn.T) @ cam[1][0]
+    long = line * 3  # ends 0.45 m from the centre: each turn alone moves them 16 cm
+    assert not beyond(long, turn, zero, turn.T, back, bound=1e-9)
+    assert beyond(long, turn, zero, eye, zero)
+    assert beyond(long, eye, zero, turn.T, back)
 
 
 def test_no_errors_changes_little():

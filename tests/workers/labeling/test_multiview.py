@@ -161,7 +161,8 @@ def test_rigid_bounds_judge_the_net_motion_the_cameras_see():
     assert beyond(line * 6, across, zero, eye, zero)  # ends: 12.6 cm
     assert beyond(line * 3, across, zero, eye, zero, bound=0.05)  # ends: 6.3 cm
     assert beyond(line, eye, np.array([0.0, 0.12, 0.0]), eye, zero)
-    # the camera correction alone: 8 degrees at 0.5 m moves the line 7 cm, 20 degrees 17 cm
+    # the camera correction alone: 8 degrees about the optical axis moves the line's ends
+    # 2.1 cm; 20 degrees about the vertical moves it 17 cm at 0.5 m
     assert not beyond(line, eye, zero, across, zero)
     assert beyond(line, eye, zero, rotvec_to_matrix(np.radians([0.0, 20.0, 0.0])), zero)
     assert beyond(line, eye, zero, eye, np.array([0.0, 0.0, 0.12]))

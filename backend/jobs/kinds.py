@@ -24,6 +24,13 @@ class LabelJobParams(BaseModel):
         le=5,
         description="correct-and-refine rounds (later rounds correct the refined projections)",
     )
+    refine_extra_rounds: int = Field(
+        default=2,
+        ge=0,
+        le=5,
+        description="up to this many more rounds while the last one still moved the refined "
+        "projections by more than 3 px (90th percentile; large calibration or touch errors)",
+    )
     refine_views: int = Field(
         default=8,
         ge=0,

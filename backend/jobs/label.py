@@ -255,6 +255,7 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
             instances,
             corrector,
             rounds=rounds,
+            extra_rounds=int(ctx.params.get("refine_extra_rounds", 2)),
             table_z=calib["table_z"],
             progress=lambda f: ctx.progress(0.2 + 0.65 * f, "correcting and refining views"),
             threads=threads,
@@ -264,6 +265,7 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
             "fallback": res.fallback,
             "inlier_fraction": float(res.inlier_fraction),
             "views": len(views),
+            "rounds": int(res.stats.get("rounds", rounds)),
             "median_view_rms_px": float(np.nanmedian(res.per_view_rms_px))
             if len(res.per_view_rms_px)
             else None,

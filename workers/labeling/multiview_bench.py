@@ -145,10 +145,14 @@ def bench_multiview(
     n_dlos: int = 3,
     image_size: tuple[int, int] = (960, 540),
     diameter_range: tuple[float, float] = (0.005, 0.012),
+    operator_error_m: float = 0.003,
+    calib_error: tuple[float, float] = (0.8, 0.004),
 ) -> dict:
     """Mean instance IoU of spline-only, CNN per view and CNN + multi-view refinement on
     perturbed synthetic scenes (image_size (W, H); the focal length scales with W; n_dlos DLOs
-    of diameter_range m), and images/s of label_views with refinement."""
+    of diameter_range m; the operator's touches off by operator_error_m (std, m), the
+    tracker->robot and hand-eye calibrations each off by calib_error (deg, m)), and images/s of
+    label_views with refinement."""
     import cv2
     import torch
 
@@ -167,8 +171,8 @@ def bench_multiview(
         n_views=n_views,
         image_size=tuple(image_size),
         diameter_range=tuple(diameter_range),
-        operator_error_m=0.003,
-        calib_error=(0.8, 0.004),
+        operator_error_m=float(operator_error_m),
+        calib_error=(float(calib_error[0]), float(calib_error[1])),
         perturb_hand_eye=True,
     )
     rows = {"spline": [], "per_view": [], "refined": [], "polished": []}
@@ -226,8 +230,8 @@ def bench_multiview(
         "n_dlos": n_dlos,
         "diameter_range_m": list(diameter_range),
         "perturbation": {
-            "operator_error_m": 0.003,
-            "calib_error": [0.8, 0.004],
+            "operator_error_m": kw["operator_error_m"],
+            "calib_error": list(kw["calib_error"]),
             "hand_eye_perturbed": True,
         },
     }
@@ -270,6 +274,17 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def parse_calib_error(text: str) -> tuple[float, float]:
+    """'0.8,4' (deg, mm) -> (0.8, 0.004) (deg, m)."""
+    try:
+        deg, mm = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"calib-error: expected DEG,MM like 0.8,4, got {text!r}") from None
+    if not (0 <= deg < 90 and 0 <= mm < 1000):
+        raise ValueError(f"calib-error: expected 0 <= DEG < 90 and 0 <= MM < 1000, got {text!r}")
+    return deg, mm / 1000
+
+
 def parse_diameters_mm(text: str) -> tuple[float, float]:
     """'3,4.5' (mm) -> (0.003, 0.0045) m."""
     try:
@@ -290,13 +305,27 @@ if __name__ == "__main__":  # pragma: no cover
     ap.add_argument("--dlos", type=int, default=3, help="DLOs per scene")
     ap.add_argument("--size", default="960x540", help="image size WxH, e.g. 1920x1080")
     ap.add_argument("--diameter-mm", default="5,12", help="DLO diameters drawn from LO,HI mm")
+    ap.add_argument(
+        "--operator-error-mm", type=float, default=3.0, help="std of the touched points (mm)"
+    )
+    ap.add_argument(
+        "--calib-error",
+        default="0.8,4",
+        help="tracker->robot and hand-eye calibration errors DEG,MM (each)",
+    )
     args = ap.parse_args()
     try:
         kw = dict(
             seeds=parse_seeds(args.seeds),
             image_size=parse_size(args.size),
             diameter_range=parse_diameters_mm(args.diameter_mm),
+            calib_error=parse_calib_error(args.calib_error),
         )
+        if not 0 <= args.operator_error_mm < 1000:
+            raise ValueError(
+                f"operator-error-mm: expected 0 <= MM < 1000, got {args.operator_error_mm}"
+            )
+        kw["operator_error_m"] = args.operator_error_mm / 1000
     except ValueError as exc:
         ap.error(str(exc))
     out = bench_multiview(n_dlos=args.dlos, **kw)

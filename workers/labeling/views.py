@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from workers.labeling.geometry import Intrinsics, as_transform
 from workers.labeling.masks import mask_iou
@@ -23,6 +24,7 @@ from workers.labeling.pipeline import (
     label_image,
     resolved_instance_masks,
 )
+from workers.labeling.projection import camera_points, in_view_mask, project_camera_points
 from workers.labeling.threads import ordered_map
 
 
@@ -81,12 +83,39 @@ class LazyView:
     load: Callable[[], np.ndarray] | None
 
 
+def projection_shift_px(
+    views: Sequence[LazyView],
+    T_a: Sequence[np.ndarray],
+    insts_a: Sequence[Instance3D],
+    T_b: Sequence[np.ndarray],
+    insts_b: Sequence[Instance3D],
+) -> float:
+    """How far geometry b moved the instances' projections from geometry a, in the views with an
+    image: the 90th percentile over every in-view sample of a of its distance (px) to the
+    nearest in-view sample of the same instance in b (0.0 where nothing is in view)."""
+    d = []
+    for k, v in enumerate(views):
+        if v.load is None:
+            continue
+        for ia, ib in zip(insts_a, insts_b, strict=True):
+            uv = []
+            for T, inst in ((T_a[k], ia), (T_b[k], ib)):
+                Pc = camera_points(np.asarray(inst.centreline_robot, float), T)
+                p, _ = project_camera_points(Pc, v.intr)
+                uv.append(p[in_view_mask(Pc, v.intr)])
+            if len(uv[0]) and len(uv[1]):
+                d.append(cKDTree(uv[1]).query(uv[0])[0])
+    return float(np.percentile(np.concatenate(d), 90)) if d else 0.0
+
+
 def correct_and_refine(
     views: Sequence[LazyView],
     instances: Sequence[Instance3D],
     correct: Corrector,
     *,
     rounds: int = 2,
+    extra_rounds: int = 2,
+    settled_px: float = 3.0,
     progress: Callable[[float], None] | None = None,
     threads: int = 1,
     processes: Any = None,
@@ -98,18 +127,27 @@ def correct_and_refine(
     Round 1 brings the projections within the corrector's capture range; later rounds correct
     the re-projected, refined centrelines again (sub-pixel, in one pass: `single_pass`) and
     refine once more, from the calibration and instances as believed, so the priors never
-    drift with the rounds. threads: views corrected at once (`ordered_map`); processes: a
-    `processes.CorrectorProcesses` of `correct` that corrects them instead (same results)."""
+    drift with the rounds. After the `rounds`, up to `extra_rounds` more follow while the last
+    round, started from refined geometry, still moved the projections by more than settled_px
+    (`projection_shift_px`): a large calibration or touch error leaves parts of a DLO beyond the
+    corrector's reach after round 1, and each round brings more of it within reach (these
+    rounds correct with every pass, as round 1 does). threads: views corrected at once
+    (`ordered_map`); processes: a `processes.CorrectorProcesses` of `correct` that corrects
+    them instead (same results)."""
     if rounds < 1:
         raise ValueError("rounds: must be >= 1")
+    if extra_rounds < 0:
+        raise ValueError("extra_rounds: must be >= 0")
     if processes is not None and not processes.serves(correct):
         raise ValueError("processes: a pool of another corrector")
     T0 = [np.asarray(v.T_robot_camera, float) for v in views]
     T, insts = list(T0), list(instances)
     res: RefineResult | None = None
-    for r in range(rounds):
+    r, full, shifts = 0, True, []
+    while True:
         # later rounds start from the refined geometry, within a pixel or two of the DLOs
-        corr = correct.single_pass() if r > 0 and hasattr(correct, "single_pass") else correct
+        single = not full and hasattr(correct, "single_pass")
+        corr = correct.single_pass() if single else correct
 
         def detect(k: int, T=T, insts=insts, corr=corr) -> dict:
             v = views[k]
@@ -119,7 +157,7 @@ def correct_and_refine(
 
         if processes is not None:
             work = processes.detections(
-                (None if v.load is None else v.load(), v.intr, T[k], insts, r > 0)
+                (None if v.load is None else v.load(), v.intr, T[k], insts, single)
                 for k, v in enumerate(views)
             )
         else:
@@ -129,7 +167,7 @@ def correct_and_refine(
             for k, det in enumerate(done):
                 dets.append(det)
                 if progress is not None:  # (may raise: a cancelled job)
-                    progress((r + (k + 1) / max(len(views), 1)) / rounds)
+                    progress(_round_progress(r, (k + 1) / max(len(views), 1), rounds, extra_rounds))
         # every round refines from the calibration and the instances as believed (their priors
         # stay where the operator put them); only the observations improve from round to round
         res = refine_instances(
@@ -137,8 +175,29 @@ def correct_and_refine(
             list(instances),
             **refine_options,
         )
-        T, insts = list(res.T_robot_camera), list(res.instances)
+        T_new, insts_new = list(res.T_robot_camera), list(res.instances)
+        r += 1
+        if r >= rounds:
+            # round 1 always moves by the whole initial error: judge rounds from refined geometry
+            if r > 1 and res.fallback is None and r < rounds + extra_rounds:
+                shifts.append(projection_shift_px(views, T, insts, T_new, insts_new))
+                if shifts[-1] > settled_px:
+                    T, insts, full = T_new, insts_new, True
+                    continue
+            break
+        T, insts, full = T_new, insts_new, False
+    res.stats.update(rounds=r, round_shifts_px=shifts)
     return res
+
+
+def _round_progress(r: int, frac: float, rounds: int, extra_rounds: int) -> float:
+    """Progress (0-1) of round r (0-based) done to frac: the planned rounds share 0-0.8 where
+    extra rounds may follow (0-1 otherwise), extra round j (0-based) halves what is left."""
+    top = 0.8 if extra_rounds else 1.0
+    if r < rounds:
+        return top * (r + frac) / rounds
+    left = (1.0 - top) / 2 ** (r - rounds)
+    return 1.0 - left + left / 2 * frac
 
 
 def refined_view_masks(

@@ -215,6 +215,68 @@ def test_second_round_keeps_or_improves(noisy):
     assert np.nanmedian(r2.per_view_rms_px[good]) < 1.0
 
 
+def test_extra_rounds_follow_while_the_projections_still_move(noisy):
+    """A large touch and calibration error leaves parts of the DLOs beyond a corrector of short
+    reach after round 1: extra rounds, each from the last refined geometry, bring them within
+    reach. Where two rounds settle (the bench's errors, a corrector of long reach), none runs."""
+    from workers.labeling.views import LazyView, correct_and_refine
+
+    heavy = dict(operator_error_m=0.006, calib_error=(1.5, 0.008), perturb_hand_eye=True)
+    sc = make_scene(21, **KW, **heavy)
+    views, insts = scene_views(sc)
+    corr = OracleCorrector(sc, [v.image for v in views], reach_px=8.0)
+    lazy = [LazyView(v.intr, v.T_robot_camera, lambda im=v.image: im) for v in views]
+    err = {}
+    for extra in (0, 2):
+        res = correct_and_refine(lazy, insts, corr, table_z=sc.table_z, extra_rounds=extra)
+        assert res.fallback is None
+        err[extra] = np.mean(
+            [_err_mm(sc, k, i.centreline_robot) for k, i in enumerate(res.instances)]
+        )
+        assert res.stats["rounds"] == (4 if extra else 2)
+        assert len(res.stats["round_shifts_px"]) == (2 if extra else 0)
+    assert err[2] < err[0] - 1.0, err  # measured: 5.4 -> 3.4 mm
+    sc, views, insts, corr = noisy
+    lazy = [LazyView(v.intr, v.T_robot_camera, lambda im=v.image: im) for v in views]
+    res = correct_and_refine(lazy, insts, corr, table_z=sc.table_z)
+    assert res.stats["rounds"] == 2 and res.stats["round_shifts_px"][0] <= 3.0
+    with pytest.raises(ValueError, match="extra_rounds"):
+        correct_and_refine(lazy, insts, corr, extra_rounds=-1)
+
+
+def test_projection_shift_px_measures_the_sideways_move(noisy):
+    from workers.labeling.views import LazyView, _round_progress, projection_shift_px
+
+    sc, views, insts, _ = noisy
+    lazy = [LazyView(v.intr, v.T_robot_camera, lambda: None) for v in views]
+    T = [np.asarray(v.T_robot_camera, float) for v in views]
+    assert projection_shift_px(lazy, T, insts, T, insts) == 0.0
+    # every camera moved 5 mm along its own x axis: the scene moves by fx * 5 mm / depth in u
+    moved = []
+    for t in T:
+        m = t.copy()
+        m[:3, 3] -= 0.005 * t[:3, 0]
+        moved.append(m)
+    z = [
+        (np.linalg.inv(t) @ np.c_[i.centreline_robot, np.ones(len(i.centreline_robot))].T)[2]
+        for t in T
+        for i in insts
+    ]
+    most = views[0].intr.fx * 0.005 / np.min(np.concatenate(z))
+    shift = projection_shift_px(lazy, T, insts, moved, insts)
+    assert 0.3 * most < shift <= most + 1e-6
+    # views without an image do not count
+    assert (
+        projection_shift_px(
+            [LazyView(v.intr, v.T_robot_camera, None) for v in views], T, insts, moved, insts
+        )
+        == 0.0
+    )
+    # the rounds' progress only grows, to 1 at most
+    p = [_round_progress(r, f, 2, 2) for r in range(4) for f in (0.0, 0.5, 1.0)]
+    assert p == sorted(p) and p[-1] < 1.0 and _round_progress(1, 1.0, 2, 0) == 1.0
+
+
 def test_polish_corrects_good_views_and_keeps_tubes_where_the_corrector_failed(noisy):
     from workers.labeling.views import refined_view_masks
 
@@ -270,9 +332,7 @@ def test_correct_and_refine_gives_the_same_result_in_threads(noisy):
     sc, views, insts, _ = noisy
     cnn = load_default_corrector()
     lazy = [LazyView(v.intr, v.T_robot_camera, lambda im=v.image: im) for v in views[:6]]
-    one, two = (
-        correct_and_refine(lazy, insts, cnn, table_z=sc.table_z, threads=t) for t in (1, 2)
-    )
+    one, two = (correct_and_refine(lazy, insts, cnn, table_z=sc.table_z, threads=t) for t in (1, 2))
     assert one.fallback is None and two.fallback is None
     for a, b in zip(one.instances, two.instances, strict=True):
         assert np.array_equal(a.centreline_robot, b.centreline_robot)

@@ -213,14 +213,17 @@ def silhouette(
     dt: float = 0.25,
     fade_in_px: tuple[float, float] = SNAP_FADE_PX,
     max_spread: float = 0.06,
-    outer_fraction: float = 0.3,
+    outer_fraction: float = 0.15,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Sub-pixel silhouette centring of a dense (~1 px) centreline already within ~0.1 width of
     the DLO: across the DLO at every step_px, the colour-gradient peaks within search * w of
     -w/2 and +w/2 are its two edges (on each side the strongest peak or the outermost one of
     at least outer_fraction x the strongest, the pair whose separation is nearest w: a dim limb
     beside a highlight is often the stronger step, inside the DLO, and a cast shadow adds an
-    outer one beyond it; outer_fraction 0: the strongest); where both are found, with opposite
+    outer one beyond it; outer_fraction 0: the strongest. A pale DLO's shaded limb on a dark
+    table steps down to it by a fifth of its highlight's step or less: 0.3 missed it and left
+    seed 74008's mask ~1 px towards the lit side, 0.88 mean IoU polished, 0.89 at 0.15);
+    where both are found, with opposite
     colour steps, a separation within width_tol of w and a midpoint within shift_tol * w
     (+0.5 px), the point moves to the midpoint (robust local median, smoothed over
     smooth_factor * w; elsewhere it stays). The network sees every DLO 6 crop px wide, so past

@@ -532,7 +532,7 @@ def _centred_on_its_silhouette(img, curve, width):
 
 
 def test_silhouette_takes_the_outer_edge_of_a_dlo_with_a_dim_limb():
-    """The edge may be the outermost gradient peak of >= 0.3 x the strongest: an 18 px DLO
+    """The edge may be the outermost gradient peak of >= 0.15 x the strongest: an 18 px DLO
     with a dim limb is centred within 0.25 px and its width measured; taking the strongest step
     (outer_fraction 0) finds the limb's inner side, a pair too narrow to trust, and leaves the
     line 0.8 px off."""
@@ -542,6 +542,19 @@ def test_silhouette_takes_the_outer_edge_of_a_dlo_with_a_dim_limb():
     edges, start = _centred_on_its_silhouette(img, curve, 18.0)
     uv0, moved0, _ = silhouette(edges, start, np.full(len(start), 18.0), outer_fraction=0.0)
     assert moved0.mean() < 0.3 and np.abs(_signed_offset(uv0, curve)).mean() > 0.6
+
+
+def test_silhouette_finds_a_shaded_limb_on_a_dark_table():
+    """A pale DLO whose shaded limb is nearly the dark table's grey: the limb's outer step is
+    0.23 x its inner one (30 against 130 grey levels). The outermost peak of >= 0.15 x the
+    strongest finds it and the DLO is centred; at 0.3 only the inner step is a candidate, a pair
+    too narrow to trust, and the line stays 0.8 px off."""
+    from workers.labeling.correction import silhouette
+
+    img, curve = _limbed_tube(18.0, limb=90.0, background=60.0)
+    edges, start = _centred_on_its_silhouette(img, curve, 18.0)
+    uv3, moved3, _ = silhouette(edges, start, np.full(len(start), 18.0), outer_fraction=0.3)
+    assert moved3.mean() < 0.3 and np.abs(_signed_offset(uv3, curve)).mean() > 0.6
 
 
 def test_silhouette_keeps_a_cast_shadow_out_of_the_width():

@@ -7,6 +7,7 @@ from scipy.spatial import cKDTree
 from workers.labeling.multiview import refine_instances
 from workers.labeling.multiview_bench import (
     OracleCorrector,
+    parse_calib_error,
     parse_diameters_mm,
     parse_seeds,
     parse_size,
@@ -319,6 +320,10 @@ def test_parse_size_and_diameters():
     for bad in ("3", "5,3", "0,2", "a,b", "nan,2", "1,inf"):
         with pytest.raises(ValueError, match="diameter-mm"):
             parse_diameters_mm(bad)
+    assert parse_calib_error("1.5,8") == pytest.approx((1.5, 0.008))
+    for bad in ("1.5", "-1,2", "1,-2", "a,b", "nan,2", "90,1"):
+        with pytest.raises(ValueError, match="calib-error"):
+            parse_calib_error(bad)
 
 
 def test_correct_and_refine_gives_the_same_result_in_threads(noisy):

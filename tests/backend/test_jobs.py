@@ -65,6 +65,13 @@ def test_bad_job_requests(stack):
         f"{API}/projects/{pid}/jobs", json={"kind": "sleep", "seconds": -1}, headers=stack.admin
     )
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "seconds"
+    for bad in (-1, 6, "two"):
+        r = c.post(
+            f"{API}/projects/{pid}/jobs",
+            json={"kind": "label", "refine_extra_rounds": bad},
+            headers=stack.admin,
+        )
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "refine_extra_rounds"
     assert c.get(f"{API}/jobs/999999", headers=stack.admin).status_code == 404
     # a label job of images that are not the project's: refused, no job row
     r = c.post(

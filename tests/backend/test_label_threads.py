@@ -155,7 +155,8 @@ def test_a_refined_label_job_decodes_each_image_once(tmp_path, monkeypatch, pool
     monkeypatch.setattr(label, "decode_rgb", counting)
     status, result = _run(runtime, pid, correction="cnn", refine_views=3, refine_rounds=2)
     assert status == "succeeded" and result["refinement"]["polished"]
-    assert len(decoded) == 5  # 5 images; 3 of them corrected in 2 rounds and polished
+    assert 2 <= result["refinement"]["rounds"] <= 4  # (up to 2 extra rounds by default)
+    assert len(decoded) == 5  # 5 images; 3 of them corrected in 2 or more rounds and polished
 
 
 def test_a_label_job_whose_refinement_falls_back_keeps_the_per_view_cnn_masks(

@@ -222,13 +222,13 @@ def silhouette(
     beside a highlight is often the stronger step, inside the DLO, and a cast shadow adds an
     outer one beyond it; outer_fraction 0: the strongest. A pale DLO's shaded limb on a dark
     table steps down to it by a fifth of its highlight's step or less: 0.3 missed it and left
-    seed 74008's mask ~1 px towards the lit side, 0.88 mean IoU polished, 0.89 at 0.15);
-    where both are found, with opposite
-    colour steps, a separation within width_tol of w and a midpoint within shift_tol * w
-    (+0.5 px), the point moves to the midpoint (robust local median, smoothed over
-    smooth_factor * w; elsewhere it stays). The network sees every DLO 6 crop px wide, so past
-    ~12 px one crop px is 2 image px or more, and it follows the shading (an off-centre
-    highlight, a dark limb) by up to ~2 px; the silhouette does not move with the lighting.
+    seed 74008's mask ~1 px towards the lit side, 0.876 mean IoU polished, 0.895 at 0.15);
+    where both are found, with opposite colour steps, a separation within width_tol of w and a
+    midpoint within shift_tol * w (+0.5 px), the point moves to the midpoint (robust local
+    median, smoothed over smooth_factor * w; elsewhere it stays). The network sees every DLO 6
+    crop px wide, so past ~12 px one crop px is 2 image px or more, and it follows the shading
+    (an off-centre highlight, a dark limb) by up to ~2 px; the silhouette does not move with the
+    lighting.
     Thin DLOs, whose two blurred edges and dark limbs bias the gradient peaks, keep the
     network's position: the move fades in over widths fade_in_px.
 

@@ -127,11 +127,11 @@ def correct_and_refine(
     Round 1 brings the projections within the corrector's capture range; later rounds correct
     the re-projected, refined centrelines again (sub-pixel, in one pass: `single_pass`) and
     refine once more, from the calibration and instances as believed, so the priors never
-    drift with the rounds. After the `rounds`, up to `extra_rounds` more follow while the last
-    round, started from refined geometry, still moved the projections by more than settled_px
-    (`projection_shift_px`): a large calibration or touch error leaves parts of a DLO beyond the
-    corrector's reach after round 1, and each round brings more of it within reach (these
-    rounds correct with every pass, as round 1 does). threads: views corrected at once
+    drift with the rounds. After the `rounds` (2 or more), up to `extra_rounds` more follow while
+    the last round, started from refined geometry, still moved the projections by more than
+    settled_px (`projection_shift_px`): a large calibration or touch error leaves parts of a DLO
+    beyond the corrector's reach after round 1, and each round brings more of it within reach
+    (these rounds correct with every pass, as round 1 does). threads: views corrected at once
     (`ordered_map`); processes: a `processes.CorrectorProcesses` of `correct` that corrects
     them instead (same results)."""
     if rounds < 1:
@@ -192,8 +192,9 @@ def correct_and_refine(
 
 def _round_progress(r: int, frac: float, rounds: int, extra_rounds: int) -> float:
     """Progress (0-1) of round r (0-based) done to frac: the planned rounds share 0-0.8 where
-    extra rounds may follow (0-1 otherwise), extra round j (0-based) halves what is left."""
-    top = 0.8 if extra_rounds else 1.0
+    extra rounds may follow (0-1 otherwise: none, or a single planned round, which is never
+    judged), extra round j (0-based) halves what is left."""
+    top = 0.8 if extra_rounds and rounds > 1 else 1.0
     if r < rounds:
         return top * (r + frac) / rounds
     left = (1.0 - top) / 2 ** (r - rounds)

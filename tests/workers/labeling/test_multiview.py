@@ -276,6 +276,7 @@ def test_projection_shift_px_measures_the_sideways_move(noisy):
     # the rounds' progress only grows, to 1 at most
     p = [_round_progress(r, f, 2, 2) for r in range(4) for f in (0.0, 0.5, 1.0)]
     assert p == sorted(p) and p[-1] < 1.0 and _round_progress(1, 1.0, 2, 0) == 1.0
+    assert _round_progress(0, 1.0, 1, 2) == 1.0  # one planned round is never followed by more
 
 
 def test_polish_corrects_good_views_and_keeps_tubes_where_the_corrector_failed(noisy):

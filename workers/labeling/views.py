@@ -24,7 +24,7 @@ from workers.labeling.pipeline import (
     label_image,
     resolved_instance_masks,
 )
-from workers.labeling.projection import camera_points, in_view_mask, project_camera_points
+from workers.labeling.projection import project_visible
 from workers.labeling.threads import ordered_map
 
 
@@ -100,9 +100,8 @@ def projection_shift_px(
         for ia, ib in zip(insts_a, insts_b, strict=True):
             uv = []
             for T, inst in ((T_a[k], ia), (T_b[k], ib)):
-                Pc = camera_points(np.asarray(inst.centreline_robot, float), T)
-                p, _ = project_camera_points(Pc, v.intr)
-                uv.append(p[in_view_mask(Pc, v.intr)])
+                p, _, runs = project_visible(np.asarray(inst.centreline_robot, float), T, v.intr)
+                uv.append(p[np.concatenate(runs)] if runs else p[:0])
             if len(uv[0]) and len(uv[1]):
                 d.append(cKDTree(uv[1]).query(uv[0])[0])
     return float(np.percentile(np.concatenate(d), 90)) if d else 0.0

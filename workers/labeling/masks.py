@@ -6,7 +6,6 @@ from collections.abc import Sequence
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from workers.labeling.geometry import Intrinsics
 from workers.labeling.projection import (
@@ -48,23 +47,86 @@ def _claims(masks: np.ndarray) -> np.ndarray:
     return masks.sum(0, dtype=np.uint8 if len(masks) < 256 else np.int64)
 
 
+def _subdivide(P: np.ndarray, attrs: np.ndarray, step_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) polyline and (M, A) per-vertex attributes -> the same polyline with every segment
+    cut into equal parts of at most step_px (the vertices kept, corners exact), attributes
+    interpolated linearly along each segment."""
+    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    parts = np.maximum(np.ceil(seg / step_px), 1).astype(np.int64)
+    i = np.repeat(np.arange(len(seg)), parts)
+    f = (np.arange(len(i)) - np.repeat(np.cumsum(parts) - parts, parts)) / parts[i]
+    Q = np.concatenate([P[i] + f[:, None] * (P[i + 1] - P[i]), P[-1:]])
+    X = np.concatenate([attrs[i] + f[:, None] * (attrs[i + 1] - attrs[i]), attrs[-1:]])
+    return Q, X
+
+
+def _row_ranges(
+    P: np.ndarray, r: np.ndarray, rows: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The exact row intervals of the union of the discs (vertex j, radius r_j) and rectangles
+    (segment j -> j+1, half-width the ends' mean radius) of a polyline: (row, x_lo, x_hi, part)
+    per interval (float x bounds; part j >= 0 a disc, -1 - j a segment's rectangle), rows
+    [0, rows) only. Together: the pixel centres within r of the polyline (round joins and caps)."""
+    eps = 1e-9
+
+    def spans(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per part the integer rows [lo, hi] it covers -> (part index, row) per pair."""
+        a = np.maximum(np.ceil(lo - eps), 0).astype(np.int64)
+        n = np.maximum(np.minimum(np.floor(hi + eps), rows - 1).astype(np.int64) - a + 1, 0)
+        k = np.repeat(np.arange(len(lo)), n)
+        return k, np.arange(len(k)) - np.repeat(np.cumsum(n) - n, n) + a[k]
+
+    # discs
+    k, v = spans(P[:, 1] - r, P[:, 1] + r)
+    half = np.sqrt(np.maximum(r[k] ** 2 - (v - P[k, 1]) ** 2, 0.0))
+    out = [(v, P[k, 0] - half, P[k, 0] + half, k)]
+    # rectangles: 0 <= (x - Ax) ux + dy uy <= L and |(x - Ax) nx + dy ny| <= r on row v
+    d = np.diff(P, axis=0)
+    L = np.linalg.norm(d, axis=1)
+    seg = np.flatnonzero(L > 1e-12)
+    if len(seg):
+        A, L = P[seg], L[seg]
+        u = d[seg] / L[:, None]
+        rs = 0.5 * (r[seg] + r[seg + 1])
+        reach = rs * np.abs(u[:, 0])  # the rectangle's half-extent in y from the segment
+        k, v = spans(
+            np.minimum(A[:, 1], P[seg + 1, 1]) - reach, np.maximum(A[:, 1], P[seg + 1, 1]) + reach
+        )
+        dy = v - A[k, 1]
+        lo = np.full(len(k), -np.inf)
+        hi = np.full(len(k), np.inf)
+        for slope, c0, c1 in (
+            (u[k, 0], -dy * u[k, 1], L[k] - dy * u[k, 1]),
+            (-u[k, 1], -rs[k] - dy * u[k, 0], rs[k] - dy * u[k, 0]),
+        ):  # c0 <= (x - Ax) slope <= c1
+            flat = np.abs(slope) <= 1e-12
+            s = np.where(flat, 1.0, slope)
+            a, b = np.minimum(c0 / s, c1 / s), np.maximum(c0 / s, c1 / s)
+            inside = (c0 <= eps) & (c1 >= -eps)  # a flat slab holds the whole row or none of it
+            lo = np.maximum(lo, np.where(flat, np.where(inside, -np.inf, np.inf), a))
+            hi = np.minimum(hi, np.where(flat, np.where(inside, np.inf, -np.inf), b))
+        out.append((v, A[k, 0] + lo, A[k, 0] + hi, -1 - seg[k]))
+    return tuple(np.concatenate(c) for c in zip(*out, strict=True))
+
+
 def polyline_mask_2d(
     uv: np.ndarray,
     width_px: float | np.ndarray,
     shape: Sequence[int],
     *,
-    sample_px: float = 0.25,
+    sample_px: float = 1.0,
     values: np.ndarray | None = None,
 ):
     """(M, 2) px centreline, width px (scalar or (M,)) -> (H, W) bool mask.
 
     With values (M,), returns (mask, value_map (H, W) float32, NaN off-mask): each mask pixel
-    gets the value interpolated at its nearest centreline point (e.g. depth in m).
+    gets the mean value of the centreline parts that cover it, the value near its nearest
+    centreline point (e.g. depth in m; the mean of the two where a line crosses itself).
 
     A pixel belongs to the mask when its centre lies within width/2 of the centreline
-    (round joins and caps): the exact pixel-centre coverage of the swept disc. Candidate pixels
-    come from a thick cv2 polyline, distances from a KD-tree over the centreline densely
-    resampled every `sample_px` (error << 0.1 px)."""
+    (round joins and caps): the exact pixel-centre coverage of the swept disc, computed row by
+    row (`_row_ranges`). Where the width or the values vary, the segments are first cut to at
+    most `sample_px` (the width within a segment: the mean of its ends; error << 0.1 px)."""
     H, W = _shape(shape)
     P = np.asarray(uv, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 2 or P.shape[0] < 1:
@@ -86,72 +148,39 @@ def polyline_mask_2d(
     if vals is not None:
         vals = vals[good]
         vmap = np.full((H, W), np.nan, dtype=np.float32)
-
-    def _ret():
-        return mask if vmap is None else (mask, vmap)
-
     if len(P) == 0 or w.max() <= 0:
-        return _ret()
-    # dense resampling carrying the per-point radius as a third coordinate-like attribute
+        return mask if vmap is None else (mask, vmap)
     r = w / 2.0
-    if len(P) > 1:
-        seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
-        s = np.concatenate([[0.0], np.cumsum(seg)])
-        n = max(int(np.ceil(s[-1] / sample_px)), 1) + 1
-        t = np.linspace(0.0, s[-1], n)
-        keep = np.concatenate([[True], seg > 0])
-        D = np.stack([np.interp(t, s[keep], P[keep, 0]), np.interp(t, s[keep], P[keep, 1])], 1)
-        rD = np.interp(t, s[keep], r[keep])
-        vD = None if vals is None else np.interp(t, s[keep], vals[keep])
-    else:
-        D, rD, vD = P, r, vals
-    rmax = float(rD.max())
-    # candidate pixels: a thick polyline (superset of the band), drawn in the line's bounding
-    # box only (a full-image raster per DLO cost more than the distances)
-    thick = int(np.ceil(2 * rmax)) + 3
-    pad = thick // 2 + 2
-    u0 = max(int(np.floor(D[:, 0].min())) - pad, 0)
-    v0 = max(int(np.floor(D[:, 1].min())) - pad, 0)
-    u1 = min(int(np.ceil(D[:, 0].max())) + pad + 1, W)
-    v1 = min(int(np.ceil(D[:, 1].max())) + pad + 1, H)
-    if u1 <= u0 or v1 <= v0:
-        return _ret()
-    band = np.zeros((v1 - v0, u1 - u0), dtype=np.uint8)
-    Dl = D - [u0, v0]
-    pts = _fx(Dl[:: max(1, int(round(2.0 / sample_px)))] if len(Dl) > 2 else Dl)
-    pts = np.concatenate([pts, _fx(Dl[-1:])])
-    if len(pts) == 1:
-        cv2.circle(
-            band, tuple(int(x) for x in pts[0]), thick * _ONE // 2 + _ONE, 1, -1, cv2.LINE_8, SHIFT
-        )
-    else:
-        cv2.polylines(band, [pts.reshape(-1, 1, 2)], False, 1, thick, cv2.LINE_8, SHIFT)
-    vv, uu = nonzero_2d(band)
-    if len(vv) == 0:
-        return _ret()
-    vv, uu = vv + v0, uu + u0
-    q = np.stack([uu, vv], axis=1).astype(np.float64)
-    tree = cKDTree(D)
-    dist, nearest = tree.query(q, k=1, distance_upper_bound=rmax + 1.0)
-    if np.ptp(rD) < 1e-9:
-        inside = dist <= rmax
-    else:
-        # variable width: pixel inside if within r_j of some sample j. The nearest sample
-        # decides most pixels; those between its radius and the largest one check a few
-        # nearest samples
-        near_r = rD[np.minimum(nearest, len(D) - 1)]
-        inside = dist <= near_r
-        unsure = np.flatnonzero(~inside & (dist <= rmax))
-        if len(unsure):
-            k = min(8, len(D))
-            d_k, i_k = tree.query(q[unsure], k=k, distance_upper_bound=rmax + 1.0)
-            d_k, i_k = d_k.reshape(len(unsure), -1), i_k.reshape(len(unsure), -1)
-            rr = np.where(i_k < len(D), rD[np.minimum(i_k, len(D) - 1)], -1.0)
-            inside[unsure] = np.any(d_k <= rr, axis=1)
-    mask[vv[inside], uu[inside]] = True
-    if vmap is not None and vD is not None:
-        vmap[vv[inside], uu[inside]] = vD[nearest[inside]]
-    return _ret()
+    if len(P) > 1 and (vals is not None or np.ptp(r) > 1e-9):
+        X = np.stack([r] if vals is None else [r, vals], 1)
+        P, X = _subdivide(P, X, sample_px)
+        r, vals = X[:, 0], (None if vals is None else X[:, 1])
+    row, x_lo, x_hi, part = _row_ranges(P, r, H)
+    a = np.maximum(np.ceil(x_lo - 1e-9), 0).astype(np.int64)
+    n = np.minimum(np.floor(x_hi + 1e-9), W - 1).astype(np.int64) - a + 1
+    keep = n > 0
+    row, a, n, part = row[keep], a[keep], n[keep], part[keep]
+    if len(row) == 0:
+        return mask if vmap is None else (mask, vmap)
+    # every covered pixel, as flat indices into the line's bounding box
+    v0, u0 = int(row.min()), int(a.min())
+    bw = int((a + n).max()) - u0
+    start = (row - v0) * bw + (a - u0)
+    idx = np.repeat(start - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
+    box = (slice(v0, int(row.max()) + 1), slice(u0, u0 + bw))
+    flat = np.zeros((box[0].stop - v0) * bw, dtype=bool)
+    flat[idx] = True
+    mask[box] = flat.reshape(-1, bw)
+    if vmap is not None:
+        pv = np.where(part >= 0, vals[np.maximum(part, 0)], 0.0)
+        seg = np.maximum(-1 - part, 0)
+        pv = np.where(part >= 0, pv, 0.5 * (vals[seg] + vals[np.minimum(seg + 1, len(vals) - 1)]))
+        tot = np.bincount(idx, weights=np.repeat(pv, n), minlength=len(flat))
+        cnt = np.bincount(idx, minlength=len(flat))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            vb = (tot / cnt).astype(np.float32)
+        vmap[box] = np.where(flat, vb, np.nan).reshape(-1, bw)
+    return mask if vmap is None else (mask, vmap)
 
 
 def _tube_borders(C: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:

@@ -50,6 +50,53 @@ def test_polyline_mask_variable_width_and_values():
     assert np.isclose(vmap[30, 50], 1.5, atol=0.02) and np.isnan(vmap[0, 0])
 
 
+def _within_radius(uv, r, shape, step=0.01):
+    """Brute force: pixel centres within r (scalar or per vertex, linear along the line) of a
+    polyline sampled every `step` px: the union of the swept discs."""
+    H, W = shape
+    seg = np.linalg.norm(np.diff(uv, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.linspace(0, s[-1], int(s[-1] / step) + 2)
+    dense = np.stack([np.interp(t, s, uv[:, 0]), np.interp(t, s, uv[:, 1])], 1)
+    rd = np.interp(t, s, np.broadcast_to(r, (len(uv),)))
+    ys, xs = np.mgrid[0:H, 0:W]
+    q = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    best = np.full(len(q), np.inf)
+    for i in range(0, len(dense), 500):
+        d = np.linalg.norm(q[:, None] - dense[None, i : i + 500], axis=2) - rd[None, i : i + 500]
+        best = np.minimum(best, d.min(1))
+    return (best <= 1e-6).reshape(H, W)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_polyline_mask_is_exact_coverage_of_the_swept_disc(seed):
+    # random walks (sharp corners, folds), some on the pixel lattice; seeds 3-5 with widths
+    # varying along the line
+    rng = np.random.default_rng(seed)
+    uv = np.cumsum(rng.normal(0, 3, (int(rng.integers(2, 14)), 2)), 0) + [25.0, 20.0]
+    if seed == 1:
+        uv = np.round(uv)
+    w = (
+        float(rng.uniform(1, 12))
+        if seed < 3
+        else np.clip(rng.uniform(3, 12) + np.cumsum(rng.normal(0, 0.5, len(uv))), 1, None)
+    )
+    m = polyline_mask_2d(uv, w, (40, 50))
+    assert m.any()
+    assert np.array_equal(m, _within_radius(uv, np.asarray(w) / 2, (40, 50)))
+
+
+def test_polyline_mask_values_follow_the_nearest_centreline_point():
+    t = np.linspace(0, 1, 120)
+    uv = np.stack([20 + 160 * t, 50 + 30 * np.sin(5 * t)], 1)
+    z = 0.5 + 0.2 * t
+    m, vmap = polyline_mask_2d(uv, 10.0, (100, 200), values=z)
+    vv, uu = np.nonzero(m)
+    _, j = cKDTree(uv).query(np.stack([uu, vv], 1))
+    assert np.abs(vmap[vv, uu] - z[j]).max() < 0.004  # 2 % of the range, at the caps
+    assert np.isnan(vmap[~m]).all()
+
+
 def _cam(pos, target=(0, 0, 0)):
     return make_transform(look_at_rotation(np.array(pos, float), np.array(target, float)), pos)
 

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from workers.labeling.geometry import Intrinsics
 from workers.labeling.projection import (
@@ -45,6 +47,64 @@ def _claims(masks: np.ndarray) -> np.ndarray:
     """(N, H, W) bool -> (H, W) how many masks claim each pixel (summed in uint8 where N < 256:
     a tenth of the time of numpy's default int64 sum on 960x540)."""
     return masks.sum(0, dtype=np.uint8 if len(masks) < 256 else np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class LineDepth:
+    """A mask's depth as its centreline carries it: (K, 2) px points, their (K,) depths m and
+    the segments that join two runs (`breaks`, not part of the line). A pixel's depth is that
+    of its nearest centreline point (`at`). Resolving overlaps needs the depth only where masks
+    meet, a few hundred pixels: a KD query there instead of a depth map over every mask pixel."""
+
+    uv: np.ndarray
+    z: np.ndarray
+    breaks: tuple[int, ...] = ()
+    _tree: list = field(default_factory=list, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        uv = np.asarray(self.uv, dtype=np.float64).reshape(-1, 2)
+        z = np.asarray(self.z, dtype=np.float64).reshape(-1)
+        if len(uv) != len(z):
+            raise ValueError("z: expected one depth per centreline point")
+        if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(z))):
+            raise ValueError("uv, z: expected finite values")
+        object.__setattr__(self, "uv", uv)
+        object.__setattr__(self, "z", z)
+
+    @classmethod
+    def concat(cls, parts: Sequence[LineDepth]) -> LineDepth:
+        """The runs of one instance as one depth (a pixel's nearest point on any run)."""
+        parts = [p for p in parts if len(p.z)]
+        if not parts:
+            return cls(np.zeros((0, 2)), np.zeros(0))
+        ends = np.cumsum([len(p.z) for p in parts])
+        starts = ends - [len(p.z) for p in parts]
+        breaks = [int(s0) + b for s0, p in zip(starts, parts, strict=True) for b in p.breaks]
+        breaks += [int(n) - 1 for n in ends[:-1]]
+        return cls(
+            np.concatenate([p.uv for p in parts]),
+            np.concatenate([p.z for p in parts]),
+            tuple(sorted(breaks)),
+        )
+
+    def at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Depths m at pixels (rows, cols) (same shape); NaN where the line has no point."""
+        rows, cols = np.asarray(rows), np.asarray(cols)
+        if len(self.z) == 0:
+            return np.full(rows.shape, np.nan)
+        if not self._tree:
+            self._tree.append(cKDTree(self.uv))
+        _, j = self._tree[0].query(np.stack([cols, rows], -1).astype(np.float64))
+        return self.z[j]
+
+    def mean(self) -> float | None:
+        """The mean depth along the line, each sample weighted by the length it stands for."""
+        if len(self.z) == 0:
+            return None
+        seg = np.linalg.norm(np.diff(self.uv, axis=0), axis=1)
+        seg[list(self.breaks)] = 0.0
+        wt = np.concatenate([seg, [0.0]]) + np.concatenate([[0.0], seg])
+        return float(np.average(self.z, weights=wt)) if wt.sum() > 0 else float(self.z.mean())
 
 
 def _subdivide(P: np.ndarray, attrs: np.ndarray, step_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -206,8 +266,10 @@ def tube_mask_3d(
     *,
     spacing_px: float = 3.0,
     shrink_px: float = 0.5,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) robot m centreline, diameter m -> (mask (H, W) bool, depth (H, W) float32 m, NaN off).
+    depth_map: bool = True,
+) -> tuple[np.ndarray, np.ndarray | LineDepth]:
+    """(N, 3) robot m centreline, diameter m -> (mask (H, W) bool, depth (H, W) float32 m, NaN off;
+    with depth_map False the depth as the projected centreline carries it, a `LineDepth`).
 
     DLO-WSL polygon: the centreline is resampled (about spacing_px in the image), offset by
     +-diameter/2 perpendicular to its direction and to the viewing ray, both borders projected
@@ -223,11 +285,11 @@ def tube_mask_3d(
         raise ValueError("diameter_m: must be > 0")
     H, W = intr.height, intr.width
     mask8 = np.zeros((H, W), dtype=np.uint8)
-    depth = np.full((H, W), np.nan, dtype=np.float32)
+    depth = np.full((H, W), np.nan, dtype=np.float32) if depth_map else None
     Cc = camera_points(C, T_robot_camera)
     zpos = Cc[:, 2][Cc[:, 2] > 0]
     if len(zpos) == 0:
-        return mask8.astype(bool), depth
+        return mask8.view(bool), depth if depth_map else LineDepth(np.zeros((0, 2)), [])
     # resample in 3D so that consecutive samples are ~spacing_px apart in the image
     step_m = spacing_px * max(float(zpos.min()), 1e-3) / max(intr.fx, intr.fy)
     if len(Cc) > 1:
@@ -263,29 +325,35 @@ def tube_mask_3d(
         for i in range(s, e - 1):
             quad = np.array([Lf[i], Lf[i + 1], Rf[i + 1], Rf[i]], dtype=np.int32)
             cv2.fillConvexPoly(mask8, quad, 1, cv2.LINE_8, SHIFT)
-            cv2.fillConvexPoly(depth, quad, float(0.5 * (z[i] + z[i + 1])), cv2.LINE_8, SHIFT)
+            if depth is not None:
+                cv2.fillConvexPoly(depth, quad, float(0.5 * (z[i] + z[i + 1])), cv2.LINE_8, SHIFT)
         for i in {s, e - 1}:
             # round caps (a sphere projects to a disc)
             c = tuple(int(v) for v in _fx(uvc[i]))
             rr = int(round(rad_px[i] * _ONE))
             if rr > 0:
                 cv2.circle(mask8, c, rr, 1, -1, cv2.LINE_8, SHIFT)
-                cv2.circle(depth, c, rr, float(z[i]), -1, cv2.LINE_8, SHIFT)
+                if depth is not None:
+                    cv2.circle(depth, c, rr, float(z[i]), -1, cv2.LINE_8, SHIFT)
+    if depth is None:
+        return mask8.view(bool), LineDepth.concat(
+            [LineDepth(uvc[s:e], z[s:e]) for s, e in zip(starts, ends, strict=True)]
+        )
     # (the depth map was drawn with the mask's own calls: NaN exactly off the mask)
     return mask8.view(bool), depth
 
 
 def resolve_overlaps(
     masks: Sequence[np.ndarray],
-    depths: Sequence[np.ndarray | float],
+    depths: Sequence[np.ndarray | float | LineDepth],
     *,
     image: np.ndarray | None = None,
     min_margin: float = 12.0,
 ) -> list[np.ndarray]:
     """Give each pixel claimed by several masks to the nearest one.
 
-    masks: list of (H, W) bool; depths: per mask a scalar m or an (H, W) depth map (NaN where
-    unknown -> the mask's mean depth). Returns new (H, W) bool masks, disjoint.
+    masks: list of (H, W) bool; depths: per mask a scalar m, an (H, W) depth map (NaN where
+    unknown -> the mask's mean depth) or a `LineDepth`. Returns new (H, W) bool masks, disjoint.
 
     image (H, W, 3) uint8: where the masks lie on their DLOs (corrected centrelines), a pixel
     of an overlap (a crossing) first goes to the claimant whose colour its neighbourhood shows
@@ -304,6 +372,12 @@ def resolve_overlaps(
     cv_, cu_ = nonzero_2d(conflict)
     Z = np.full((len(masks), len(cv_)), np.inf)
     for k, (m, dk) in enumerate(zip(M, depths, strict=True)):
+        if isinstance(dk, LineDepth):
+            vals = dk.at(cv_, cu_)
+            mean = dk.mean()
+            vals = np.where(np.isfinite(vals), vals, np.inf if mean is None else mean)
+            Z[k] = np.where(m[cv_, cu_], vals, np.inf)
+            continue
         dk = np.asarray(dk, dtype=np.float64)
         if dk.ndim == 0:
             vals = np.full(len(cv_), float(dk))

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from workers.labeling.geometry import Intrinsics, as_transform
-from workers.labeling.masks import polyline_mask_2d, resolve_overlaps, tube_mask_3d
+from workers.labeling.masks import LineDepth, polyline_mask_2d, resolve_overlaps, tube_mask_3d
 from workers.labeling.projection import (
     camera_points,
     in_view_mask,
@@ -158,12 +158,13 @@ def _smooth_3d(C: np.ndarray, T_robot_camera: np.ndarray, intr: Intrinsics) -> n
 
 @dataclass
 class InstanceLayer:
-    """One instance's mask in one image before overlaps are resolved: (H, W) bool mask,
-    (H, W) float32 depth map (m, NaN where unknown) and score."""
+    """One instance's mask in one image before overlaps are resolved: (H, W) bool mask, its
+    depth (m: the centreline's, `LineDepth`, or an (H, W) float32 map, NaN where unknown) and
+    score."""
 
     instance_id: int
     mask: np.ndarray
-    depth: np.ndarray
+    depth: LineDepth | np.ndarray
     score: float
 
 
@@ -204,29 +205,28 @@ def instance_layers(
     for k, inst in enumerate(instances):
         if correct is None:
             C = np.asarray(inst.centreline_robot, dtype=np.float64)
-            m, dmap = tube_mask_3d(_smooth_3d(C, T, intr), inst.diameter_m, T, intr)
+            m, depth = tube_mask_3d(
+                _smooth_3d(C, T, intr), inst.diameter_m, T, intr, depth_map=False
+            )
             score = 1.0
         else:
-            m = dmap = None
-            confs = []
+            m = None
+            confs, depths = [], []
             for (kr, _cl, _w, zd), (cl2, w2, conf) in zip(runs, fixed, strict=True):
                 if kr != k or len(cl2) == 0:
                     continue
-                # depth along the corrected line: resample the original depth profile
+                mk = polyline_mask_2d(cl2, w2, (H, W))
+                m = mk if m is None else m | mk
+                # depth along the corrected line: the original depth profile resampled
                 zc = np.interp(np.linspace(0, 1, len(cl2)), np.linspace(0, 1, len(zd)), zd)
-                mk, dk = polyline_mask_2d(cl2, w2, (H, W), values=zc)
-                if m is None:  # the first run's own arrays (a fresh 960x540 map costs ~1 ms)
-                    m, dmap = mk, dk
-                else:  # a later run keeps the depth of the runs before it where they meet
-                    new = mk & ~m
-                    dmap[new] = dk[new]
-                    m |= mk
+                depths.append(LineDepth(cl2, zc))
                 confs.append(conf)
             if m is None:  # no run of this instance in view
                 continue
+            depth = LineDepth.concat(depths)
             score = float(np.mean(np.concatenate(confs)))
         if m.any():
-            out.append(InstanceLayer(inst.id, m, dmap, score))
+            out.append(InstanceLayer(inst.id, m, depth, score))
     return out
 
 
@@ -240,11 +240,13 @@ def resolved_instance_masks(
     for m, ly in zip(masks, layers, strict=True):
         if not m.any():
             continue
-        d = ly.depth[m]
-        d = d[np.isfinite(d)]
-        out.append(
-            LabelMask("instance", ly.instance_id, m, ly.score, float(d.mean()) if d.size else None)
-        )
+        if isinstance(ly.depth, LineDepth):
+            z = ly.depth.mean()
+        else:
+            d = ly.depth[m]
+            d = d[np.isfinite(d)]
+            z = float(d.mean()) if d.size else None
+        out.append(LabelMask("instance", ly.instance_id, m, ly.score, z))
     return out
 
 

@@ -4,6 +4,7 @@ from scipy.spatial import cKDTree
 
 from workers.labeling.geometry import Intrinsics, make_transform
 from workers.labeling.masks import (
+    LineDepth,
     mask_iou,
     nonzero_2d,
     polyline_mask_2d,
@@ -95,6 +96,48 @@ def test_polyline_mask_values_follow_the_nearest_centreline_point():
     _, j = cKDTree(uv).query(np.stack([uu, vv], 1))
     assert np.abs(vmap[vv, uu] - z[j]).max() < 0.004  # 2 % of the range, at the caps
     assert np.isnan(vmap[~m]).all()
+
+
+def test_line_depth_nearest_point_and_mean_over_runs():
+    a = LineDepth([[0.0, 0.0], [10.0, 0.0]], [1.0, 2.0])
+    b = LineDepth([[0.0, 5.0], [10.0, 5.0], [40.0, 5.0]], [3.0, 3.0, 6.0])
+    both = LineDepth.concat([a, LineDepth(np.zeros((0, 2)), []), b])
+    # (row, col): nearest point's depth
+    assert both.at(np.array([1, 4, 5]), np.array([9, 1, 39])).tolist() == [2.0, 3.0, 6.0]
+    # length-weighted, the jump from one run to the next is not part of the line
+    assert both.breaks == (1,)
+    assert both.mean() == pytest.approx((10 * 1.5 + 10 * 3.0 + 30 * 4.5) / 50)
+    assert LineDepth(np.zeros((0, 2)), []).mean() is None
+    with pytest.raises(ValueError, match="z"):
+        LineDepth([[0.0, 0.0]], [1.0, 2.0])
+
+
+def test_resolve_overlaps_with_line_depths_matches_depth_maps():
+    # two lines crossing at right angles at different depths: the crossing goes to the nearer
+    # one whether the depths come as maps or as centreline depths
+    h = np.stack([np.linspace(5, 55, 26), np.full(26, 30.0)], 1)
+    v = np.stack([np.full(26, 30.0), np.linspace(5, 55, 26)], 1)
+    zh, zv = np.linspace(0.40, 0.50, 26), np.full(26, 0.42)
+    (mh, dh), (mv, dv) = (
+        polyline_mask_2d(p, 8.0, (60, 60), values=z) for p, z in ((h, zh), (v, zv))
+    )
+    by_map = resolve_overlaps([mh, mv], [dh, dv])
+    by_line = resolve_overlaps([mh, mv], [LineDepth(h, zh), LineDepth(v, zv)])
+    assert by_line[1][30, 30] and not by_line[0][30, 30]  # 0.45 behind 0.42
+    assert all(np.array_equal(a, b) for a, b in zip(by_map, by_line, strict=True))
+
+
+def test_tube_mask_line_depth_follows_the_depth_map():
+    intr = Intrinsics(320, 240, 300.0, 300.0, 159.5, 119.5)
+    T = _cam([0.0, 0.05, 0.5])
+    s = np.linspace(0, 1, 40)
+    C = np.stack([-0.2 + 0.4 * s, 0.05 * np.sin(4 * s), 0.1 * s], 1)
+    m, dmap = tube_mask_3d(C, 0.01, T, intr)
+    m2, line = tube_mask_3d(C, 0.01, T, intr, depth_map=False)
+    assert np.array_equal(m, m2) and isinstance(line, LineDepth)
+    vv, uu = np.nonzero(m)
+    assert np.abs(line.at(vv, uu) - dmap[vv, uu]).max() < 0.005
+    assert line.mean() == pytest.approx(float(np.nanmean(dmap)), abs=0.005)
 
 
 def _cam(pos, target=(0, 0, 0)):

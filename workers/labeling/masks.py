@@ -372,11 +372,10 @@ def resolve_overlaps(
     cv_, cu_ = nonzero_2d(conflict)
     Z = np.full((len(masks), len(cv_)), np.inf)
     for k, (m, dk) in enumerate(zip(M, depths, strict=True)):
-        if isinstance(dk, LineDepth):
-            vals = dk.at(cv_, cu_)
-            mean = dk.mean()
-            vals = np.where(np.isfinite(vals), vals, np.inf if mean is None else mean)
-            Z[k] = np.where(m[cv_, cu_], vals, np.inf)
+        if isinstance(dk, LineDepth):  # queried at this mask's own contested pixels only
+            own = m[cv_, cu_]
+            z = dk.at(cv_[own], cu_[own])
+            Z[k, own] = np.where(np.isnan(z), np.inf, z)  # a line with no points: last
             continue
         dk = np.asarray(dk, dtype=np.float64)
         if dk.ndim == 0:

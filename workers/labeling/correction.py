@@ -381,30 +381,29 @@ def extract_crops(
     pyr = pyramid if pyramid is not None else _pyramid(image, n_lev)
     n_rows = crop_size if rows is None else int(rows)
     out = np.empty((len(pts), n_rows, crop_size, 3), np.uint8)
-    h = (crop_size - 1) / 2.0
-    hr = (n_rows - 1) / 2.0
-    for i in range(len(pts)):
-        s = win[i] / crop_size
-        lev = 0
-        while s / (2**lev) > 1.5 and lev + 1 < len(pyr):
-            lev += 1
-        sl = s / (2**lev)
-        tx, ty = tg[i]
-        nx, ny = ty, -tx
-        px, py = pts[i] / (2**lev)
-        a = np.array(
-            [
-                [sl * nx, sl * tx, px - sl * (nx * h + tx * hr)],
-                [sl * ny, sl * ty, py - sl * (ny * h + ty * hr)],
-            ]
-        )
-        out[i] = cv2.warpAffine(
-            pyr[lev],
-            a,
-            (crop_size, n_rows),
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-            borderMode=cv2.BORDER_REFLECT101,
-        )
+    step = win / crop_size
+    # each crop's pyramid level: the finest whose sampling step is <= 1.5 px (or the coarsest)
+    lev = np.clip(np.ceil(np.log2(np.maximum(step / 1.5, 1.0)) - 1e-9), 0, len(pyr) - 1)
+    # crop pixel (c, r) offsets from the centre in crop px, across (c) and along (r); float32
+    # maps (~1e-4 px at 4000 px; remap interpolates in 1/32 px)
+    f32 = np.float32
+    dc = (np.arange(crop_size) - (crop_size - 1) / 2.0).astype(f32)[None, None, :]
+    dr = (np.arange(n_rows) - (n_rows - 1) / 2.0).astype(f32)[None, :, None]
+    per_call = max(1, 32000 // n_rows)  # cv2.remap takes maps of fewer than 32767 rows
+    for level in np.unique(lev).astype(int):
+        on = np.flatnonzero(lev == level)
+        for idx in np.array_split(on, -(-len(on) // per_call)):
+            # the crops of one level as one remap: sampling maps (n * rows, crop_size); the
+            # tangent t scaled to one crop px, the normal n = (t_y, -t_x)
+            tx, ty = (tg[idx] * (step[idx] / 2.0**level)[:, None]).astype(f32).T[:, :, None, None]
+            px, py = (pts[idx] / 2.0**level).astype(f32).T[:, :, None, None]
+            out[idx] = cv2.remap(
+                pyr[level],
+                (px + ty * dc + tx * dr).reshape(-1, crop_size),
+                (py - tx * dc + ty * dr).reshape(-1, crop_size),
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REFLECT101,
+            ).reshape(len(idx), n_rows, crop_size, 3)
     return out
 
 

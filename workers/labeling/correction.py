@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import threading
+import warnings
 import weakref
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -466,6 +467,19 @@ def inference_dtype(choice: str = "auto") -> torch.dtype:
     return dtypes[choice]
 
 
+class _Frozen:
+    """A frozen TorchScript module run by the plain interpreter: the profiling executor's
+    first calls per batch shape cost 3-5x a call (161 ms at batch 64, against 48 ms with
+    `optimized_execution(False)`), and it made later calls no faster."""
+
+    def __init__(self, module: torch.jit.ScriptModule) -> None:
+        self.module = module
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        with torch.jit.optimized_execution(False):
+            return self.module(x)
+
+
 class CnnCorrector:
     """Callable centreline corrector around a trained `ColumnCorrector` network."""
 
@@ -495,6 +509,7 @@ class CnnCorrector:
         dtype: str = "auto",
         snap_width: bool = True,
         bridge_factor: float = 6.0,
+        frozen: bool = True,
     ) -> None:
         """Wrap `net`; options are in units of the DLO width (factor) or px. dtype: the
         network's inference precision, "float32", "bfloat16" or "auto" (`inference_dtype`).
@@ -503,7 +518,8 @@ class CnnCorrector:
         calibrated geometry, whose depth can be off by a few %; a 5 % narrow mask of a 15 px
         DLO costs ~0.05 IoU). bridge_factor: runs of rejected samples whose accepted ends lie
         within max(bridge_factor x width, 40) px are bridged for the next pass
-        (`_bridge_gaps`); 0 turns it off."""
+        (`_bridge_gaps`); 0 turns it off. frozen: run the network as a frozen TorchScript
+        trace of itself (`_freeze`; same outputs)."""
         # Inference copy: BatchNorm folded into the convs, channels-last activations (1.5x on CPU).
         self.dtype = inference_dtype(dtype)
         self.net = fold_batchnorm(net.eval()).to(memory_format=torch.channels_last)
@@ -512,6 +528,8 @@ class CnnCorrector:
         # ambiguous peaks: 0.03 crop px mean vs float32; encoder-only: 0.0014, same speed)
         getattr(self.net, "enc", self.net).to(self.dtype)
         self.config: CorrectorConfig = net.config
+        self.frozen = frozen
+        self._run = self._freeze()
         self.manifest = dict(manifest or {})
         self.model_name = str(self.manifest.get("model_name", "dlolab-column-corrector"))
         self.weights_sha256 = str(self.manifest.get("weights_sha256", ""))
@@ -571,10 +589,10 @@ class CnnCorrector:
                 x = torch.cat([x, x.new_zeros((size - k, *x.shape[1:]))])
             x = x.to(self.dtype).contiguous(memory_format=torch.channels_last)
             if self.flip_tta:  # average with the mirrored crop (cancels left/right bias)
-                lg = self.net(torch.cat([x, x.flip(-1)])).float()
+                lg = self._run(torch.cat([x, x.flip(-1)])).float()
                 logits = 0.5 * (lg[:size] + lg[size:].flip(-1))
             else:
-                logits = self.net(x).float()
+                logits = self._run(x).float()
             c, m = decode_columns(logits[:k])
             cols.append(c.numpy())
             confs.append(m.numpy())
@@ -887,16 +905,40 @@ class CnnCorrector:
 
     correct = __call__
 
+    def _freeze(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The network's forward: with `frozen`, a frozen TorchScript trace of the column
+        corrector (its modules' Python dispatch gone, the row weights' softmax folded into
+        constants: 8-14 % faster a batch of 64 on an AVX-512 Xeon, the same logits to the bit
+        on float32, tested);
+        else the module itself (and for networks that are not a `ColumnCorrector`)."""
+        if not (self.frozen and isinstance(self.net, ColumnCorrector)):
+            return self.net
+        cfg = self.config
+        example = torch.zeros((8, 3, cfg.rows, cfg.crop_size), dtype=self.dtype)
+        example = example.contiguous(memory_format=torch.channels_last)
+        try:
+            # torch 2.13 marks torch.jit.trace deprecated (torch is pinned; torch.export ran
+            # the same network only ~4 % faster than the module and took 1.8 s to export)
+            with warnings.catch_warnings(), torch.no_grad():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                traced = torch.jit.trace(self.net, example, check_trace=False)
+                return _Frozen(torch.jit.freeze(traced.eval()))
+        except Exception:  # pragma: no cover - a torch without TorchScript: the module
+            return self.net
+
     def __getstate__(self) -> dict[str, Any]:
         """Picklable (a copy for a worker process, `workers.labeling.processes`): everything
-        but the per-thread image caches."""
+        but the per-thread image caches and the frozen trace (made again on unpickling)."""
         state = dict(self.__dict__)
         state.pop("_local", None)
+        state.pop("_run", None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._local = threading.local()
+        self.__dict__.setdefault("frozen", True)
+        self._run = self._freeze()
 
     def __copy__(self) -> CnnCorrector:
         """A shallow copy that shares the per-thread image caches (`limited`, `single_pass`:

@@ -307,6 +307,30 @@ def test_bfloat16_network_corrects_like_float32():
     assert _mean_dist(out["bfloat16"], out["float32"]) < 0.15
 
 
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+def test_frozen_network_gives_the_modules_logits_and_survives_pickling():
+    import pickle
+
+    from workers.labeling.correction import crops_to_tensor
+
+    torch.set_num_threads(1)
+    corr = load_default_corrector(dtype="float32")
+    plain = load_default_corrector(dtype="float32", frozen=False)
+    assert isinstance(corr._run.module, torch.jit.ScriptModule) and plain._run is plain.net
+    rng = np.random.default_rng(1)
+    for n in (1, 5, 64):  # batch sizes other than the trace's
+        x = crops_to_tensor(rng.integers(0, 256, (n, 24, 48, 3)).astype(np.uint8))
+        x = x.contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            assert torch.equal(corr._run(x), plain.net(x))
+    copy_ = pickle.loads(pickle.dumps(corr))  # a worker process's copy traces its own
+    assert isinstance(copy_._run.module, torch.jit.ScriptModule) and copy_._run is not corr._run
+    img, curve = _scene(seed=5, width=10.0, textured=True)
+    shifted = _shift(curve, 4.0)
+    ws = np.full(len(shifted), 10.0)
+    assert np.array_equal(corr(img, shifted, ws)[0], plain(img, shifted, ws)[0])
+
+
 def test_crops_to_tensor_normalises_like_the_training():
     from models.corrector import normalise_crops
     from workers.labeling.correction import crops_to_tensor

@@ -909,8 +909,8 @@ class CnnCorrector:
         """The network's forward: with `frozen`, a frozen TorchScript trace of the column
         corrector (its modules' Python dispatch gone, the row weights' softmax folded into
         constants: 8-14 % faster a batch of 64 on an AVX-512 Xeon, the same logits to the bit
-        on float32, tested);
-        else the module itself (and for networks that are not a `ColumnCorrector`)."""
+        on float32, tested); else, and for networks that are not a `ColumnCorrector`, the
+        module itself."""
         if not (self.frozen and isinstance(self.net, ColumnCorrector)):
             return self.net
         cfg = self.config

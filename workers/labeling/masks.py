@@ -66,8 +66,12 @@ class LineDepth:
         z = np.asarray(self.z, dtype=np.float64).reshape(-1)
         if len(uv) != len(z):
             raise ValueError("z: expected one depth per centreline point")
-        if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(z))):
-            raise ValueError("uv, z: expected finite values")
+        keep = np.all(np.isfinite(uv), axis=1) & np.isfinite(z)
+        if not keep.all():  # points without a position or depth left out, the breaks kept
+            new = np.cumsum(keep) - 1
+            breaks = {int(new[b]) for b in self.breaks if 0 <= new[b] < keep.sum() - 1}
+            object.__setattr__(self, "breaks", tuple(sorted(breaks)))
+            uv, z = uv[keep], z[keep]
         object.__setattr__(self, "uv", uv)
         object.__setattr__(self, "z", z)
 

@@ -110,6 +110,9 @@ def test_line_depth_nearest_point_and_mean_over_runs():
     assert LineDepth(np.zeros((0, 2)), []).mean() is None
     with pytest.raises(ValueError, match="z"):
         LineDepth([[0.0, 0.0]], [1.0, 2.0])
+    # points without a position or a depth are left out
+    gaps = LineDepth([[0.0, 0.0], [np.nan, 1.0], [10.0, 0.0], [20.0, 0.0]], [1.0, 5.0, 2.0, np.nan])
+    assert gaps.z.tolist() == [1.0, 2.0] and gaps.at(np.array([0]), np.array([9])).tolist() == [2.0]
 
 
 def test_resolve_overlaps_with_line_depths_matches_depth_maps():

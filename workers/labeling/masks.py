@@ -111,14 +111,21 @@ class LineDepth:
         return float(np.average(self.z, weights=wt)) if wt.sum() > 0 else float(self.z.mean())
 
 
+def _ranges(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M,) counts -> (owner (sum n,), position within its own range (sum n,)): the ranges
+    0..n_i-1 of every i laid end to end, as flat arrays."""
+    owner = np.repeat(np.arange(len(n)), n)
+    return owner, np.arange(len(owner)) - np.repeat(np.cumsum(n) - n, n)
+
+
 def _subdivide(P: np.ndarray, attrs: np.ndarray, step_px: float) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2) polyline and (M, A) per-vertex attributes -> the same polyline with every segment
     cut into equal parts of at most step_px (the vertices kept, corners exact), attributes
     interpolated linearly along each segment."""
     seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
     parts = np.maximum(np.ceil(seg / step_px), 1).astype(np.int64)
-    i = np.repeat(np.arange(len(seg)), parts)
-    f = (np.arange(len(i)) - np.repeat(np.cumsum(parts) - parts, parts)) / parts[i]
+    i, j = _ranges(parts)
+    f = j / parts[i]
     Q = np.concatenate([P[i] + f[:, None] * (P[i + 1] - P[i]), P[-1:]])
     X = np.concatenate([attrs[i] + f[:, None] * (attrs[i + 1] - attrs[i]), attrs[-1:]])
     return Q, X
@@ -137,8 +144,8 @@ def _row_ranges(
         """Per part the integer rows [lo, hi] it covers -> (part index, row) per pair."""
         a = np.maximum(np.ceil(lo - eps), 0).astype(np.int64)
         n = np.maximum(np.minimum(np.floor(hi + eps), rows - 1).astype(np.int64) - a + 1, 0)
-        k = np.repeat(np.arange(len(lo)), n)
-        return k, np.arange(len(k)) - np.repeat(np.cumsum(n) - n, n) + a[k]
+        k, j = _ranges(n)
+        return k, a[k] + j
 
     # discs
     k, v = spans(P[:, 1] - r, P[:, 1] + r)
@@ -229,17 +236,21 @@ def polyline_mask_2d(
     # every covered pixel, as flat indices into the line's bounding box
     v0, u0 = int(row.min()), int(a.min())
     bw = int((a + n).max()) - u0
-    start = (row - v0) * bw + (a - u0)
-    idx = np.repeat(start - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
+    owner, j = _ranges(n)
+    idx = ((row - v0) * bw + (a - u0))[owner] + j
     box = (slice(v0, int(row.max()) + 1), slice(u0, u0 + bw))
     flat = np.zeros((box[0].stop - v0) * bw, dtype=bool)
     flat[idx] = True
     mask[box] = flat.reshape(-1, bw)
     if vmap is not None:
-        pv = np.where(part >= 0, vals[np.maximum(part, 0)], 0.0)
+        # a disc carries its vertex's value, a rectangle the mean of its segment's ends
         seg = np.maximum(-1 - part, 0)
-        pv = np.where(part >= 0, pv, 0.5 * (vals[seg] + vals[np.minimum(seg + 1, len(vals) - 1)]))
-        tot = np.bincount(idx, weights=np.repeat(pv, n), minlength=len(flat))
+        pv = np.where(
+            part >= 0,
+            vals[np.maximum(part, 0)],
+            0.5 * (vals[seg] + vals[np.minimum(seg + 1, len(vals) - 1)]),
+        )
+        tot = np.bincount(idx, weights=pv[owner], minlength=len(flat))
         cnt = np.bincount(idx, minlength=len(flat))
         with np.errstate(invalid="ignore", divide="ignore"):
             vb = (tot / cnt).astype(np.float32)

@@ -69,9 +69,14 @@ def cmd_api(settings: Settings) -> None:
     import uvicorn
 
     from backend.app import create_app
+    from backend.services.correction import warm_up
 
     torch.set_num_threads(settings.torch_threads)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.api_port, log_level="info")
+    app = create_app(settings)
+    # the corrector loaded and its path run once before serving: the first correct request
+    # is as fast as the others
+    log.info("api.warm_up seconds=%.2f", warm_up(app.state.runtime))
+    uvicorn.run(app, host=settings.host, port=settings.api_port, log_level="info")
 
 
 def cmd_viewer(settings: Settings) -> None:

@@ -39,6 +39,28 @@ def get_corrector(runtime: Runtime) -> Any | None:
     return runtime.cache["corrector"]
 
 
+def warm_up(runtime: Runtime) -> float:
+    """Load the corrector and correct one small synthetic line the way the route does, so the
+    first request pays neither the loading nor the lazy imports on its path (a fresh process's
+    first correction took 0.52 s, the next ones 0.04-0.05 s); returns the seconds it took."""
+    t0 = time.perf_counter()
+    corrector = get_corrector(runtime)
+    image = np.full((96, 160, 3), 200, np.uint8)
+    image[44:52] = (60, 60, 160)  # an 8 px wide horizontal band
+    clicks = np.array([[12.0, 50.0], [80.0, 46.0], [148.0, 50.0]])
+    label_image(
+        image_shape=image.shape[:2],
+        intr=None,
+        T_robot_camera=None,
+        instances=[],
+        annotations=[Annotation2D(id=0, uv=clicks, width_px=8.0)],
+        image=image if corrector else None,
+        correct=corrector,
+    )
+    smooth_polyline(clicks, spacing_px=1.0)
+    return time.perf_counter() - t0
+
+
 def correct_image(
     session: Session,
     principal: Principal,

@@ -202,3 +202,18 @@ def test_malformed_ground_truth_is_422_naming_the_part(stack):
         assert r.json()["detail"][0]["loc"] == ["body", *loc], r.text
     job = c.post(f"{API}/projects/{pid}/jobs", json={"kind": "evaluate"}, headers=h).json()
     assert stack.wait_job(job["id"])["result"]["instances"] == 1  # the good import stayed
+
+
+def test_warm_up_loads_the_corrector_that_the_route_then_uses(tmp_path):
+    from backend.runtime import build_runtime
+    from backend.services.correction import get_corrector, warm_up
+    from backend.settings import Settings
+
+    runtime = build_runtime(Settings(data_dir=tmp_path, queue_name="dlolab-test-warm"))
+    assert "corrector" not in runtime.cache
+    seconds = warm_up(runtime)
+    corrector = runtime.cache["corrector"]
+    assert corrector is not None and corrector.weights_sha256
+    assert seconds > 0
+    assert get_corrector(runtime) is corrector  # loaded once, not again on the first request
+    runtime.engine.dispose()

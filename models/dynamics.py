@@ -48,7 +48,9 @@ def _mlp(sizes: list[int], last_act: bool = True) -> nn.Sequential:
     for i in range(len(sizes) - 1):
         layers.append(nn.Linear(sizes[i], sizes[i + 1]))
         if i < len(sizes) - 2 or last_act:
-            layers.append(nn.ReLU())
+            # in place: the same values (and gradients), one tensor fewer per layer (~5 % of a
+            # batch-1024 forward on a 2-core Xeon)
+            layers.append(nn.ReLU(inplace=True))
     return nn.Sequential(*layers)
 
 

@@ -74,8 +74,11 @@ def cmd_api(settings: Settings) -> None:
     torch.set_num_threads(settings.torch_threads)
     app = create_app(settings)
     # the corrector loaded and its path run once before serving: the first correct request
-    # is as fast as the others
-    log.info("api.warm_up seconds=%.2f", warm_up(app.state.runtime))
+    # is as fast as the others (a failure here only costs that: the API serves regardless)
+    try:
+        log.info("api.warm_up seconds=%.2f", warm_up(app.state.runtime))
+    except Exception as exc:  # noqa: BLE001
+        log.warning("api.warm_up failed: %s", exc)
     uvicorn.run(app, host=settings.host, port=settings.api_port, log_level="info")
 
 

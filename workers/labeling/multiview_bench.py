@@ -147,12 +147,13 @@ def bench_multiview(
     diameter_range: tuple[float, float] = (0.005, 0.012),
     operator_error_m: float = 0.003,
     calib_error: tuple[float, float] = (0.8, 0.004),
+    touch_spacing_m: float = 0.02,
 ) -> dict:
     """Mean instance IoU of spline-only, CNN per view and CNN + multi-view refinement on
     perturbed synthetic scenes (image_size (W, H); the focal length scales with W; n_dlos DLOs
     of diameter_range m; the operator's touches off by operator_error_m (std, m), the
-    tracker->robot and hand-eye calibrations each off by calib_error (deg, m)), and images/s of
-    label_views with refinement."""
+    tracker->robot and hand-eye calibrations each off by calib_error (deg, m), touched every
+    touch_spacing_m along each DLO), and images/s of label_views with refinement."""
     import cv2
     import torch
 
@@ -174,12 +175,14 @@ def bench_multiview(
         operator_error_m=float(operator_error_m),
         calib_error=(float(calib_error[0]), float(calib_error[1])),
         perturb_hand_eye=True,
+        keypoint_spacing_m=float(touch_spacing_m),
     )
     rows = {"spline": [], "per_view": [], "refined": [], "polished": []}
     failed_rows = {"per_view": [], "refined": []}
     secs_pv = secs_ref = secs_pol = 0.0
     n_img = 0
     refine_ms = []
+    per_seed = []
     for s in seeds:
         sc = make_scene_cached(s, kw)
         views, insts = scene_views(sc)
@@ -211,6 +214,7 @@ def bench_multiview(
         rows["per_view"] += a
         rows["refined"] += b
         rows["polished"] += view_ious(sc, pol)
+        per_seed.append(round(_mean(view_ious(sc, pol)), 4))
         if cnn is None:
             failed_rows["per_view"] += [a[i] for i in fail]
             failed_rows["refined"] += [b[i] for i in fail]
@@ -225,7 +229,9 @@ def bench_multiview(
         "images_per_s_cnn_per_view": n_img / secs_pv,
         "refine_ms_per_scene": float(np.nanmean(refine_ms)),
         "seeds": list(seeds),
+        "iou_cnn_refined_polished_per_seed": per_seed,
         "n_views": n_views,
+        "touch_spacing_m": kw["keypoint_spacing_m"],
         "image_size": list(image_size),
         "n_dlos": n_dlos,
         "diameter_range_m": list(diameter_range),
@@ -313,6 +319,10 @@ if __name__ == "__main__":  # pragma: no cover
         default="0.8,4",
         help="tracker->robot and hand-eye calibration errors DEG,MM (each)",
     )
+    ap.add_argument("--views", type=int, default=12, help="views a scene (>= 2)")
+    ap.add_argument(
+        "--touch-spacing-mm", type=float, default=20.0, help="the touches' spacing along a DLO"
+    )
     args = ap.parse_args()
     try:
         kw = dict(
@@ -326,6 +336,14 @@ if __name__ == "__main__":  # pragma: no cover
                 f"operator-error-mm: expected 0 <= MM < 1000, got {args.operator_error_mm}"
             )
         kw["operator_error_m"] = args.operator_error_mm / 1000
+        if args.views < 2:
+            raise ValueError(f"views: expected >= 2, got {args.views}")
+        kw["n_views"] = args.views
+        if not 5 <= args.touch_spacing_mm <= 500:
+            raise ValueError(
+                f"touch-spacing-mm: expected 5 <= MM <= 500, got {args.touch_spacing_mm}"
+            )
+        kw["touch_spacing_m"] = args.touch_spacing_mm / 1000
     except ValueError as exc:
         ap.error(str(exc))
     out = bench_multiview(n_dlos=args.dlos, **kw)

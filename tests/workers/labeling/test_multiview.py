@@ -365,3 +365,21 @@ def test_banded_arrow_solver_matches_a_dense_solve():
     np.testing.assert_allclose(Hs @ x, b, atol=1e-8)
     np.testing.assert_allclose(x, np.linalg.solve(Hs, b), atol=1e-8)
     assert _solve_banded_arrow(sparse.csr_matrix(-Hs), b, order, n_band) is None
+
+
+def test_bench_scenes_take_the_views_and_touch_spacing_asked_for(monkeypatch):
+    from workers.labeling import multiview_bench
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def scene(seed, kw):
+        seen.update(kw, seed=seed)
+        raise Stop
+
+    monkeypatch.setattr(multiview_bench, "make_scene_cached", scene)
+    with pytest.raises(Stop):
+        multiview_bench.bench_multiview(seeds=[5], n_views=4, touch_spacing_m=0.05)
+    assert seen["seed"] == 5 and seen["n_views"] == 4 and seen["keypoint_spacing_m"] == 0.05

@@ -215,6 +215,8 @@ def silhouette(
     fade_in_px: tuple[float, float] = SNAP_FADE_PX,
     max_spread: float = 0.06,
     outer_fraction: float = 0.15,
+    shadow_chroma_tol: float = 0.04,
+    shadow_probe_px: float = 1.25,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Sub-pixel silhouette centring of a dense (~1 px) centreline already within ~0.1 width of
     the DLO: across the DLO at every step_px, the colour-gradient peaks within search * w of
@@ -224,12 +226,18 @@ def silhouette(
     outer one beyond it; outer_fraction 0: the strongest. A pale DLO's shaded limb on a dark
     table steps down to it by a fifth of its highlight's step or less: 0.3 missed it and left
     seed 74008's mask ~1 px towards the lit side, 0.876 mean IoU polished, 0.895 at 0.15);
-    where both are found, with opposite colour steps, a separation within width_tol of w and a
-    midpoint within shift_tol * w (+0.5 px), the point moves to the midpoint (robust local
+    a peak is no edge of the DLO where it is a cast shadow's (`_shadow_edges`: the colour just
+    inside it is the colour just outside it, darker, and the DLO's own colour is another; a
+    shadow_chroma_tol of 0 turns this off);
+    where both are found, with a separation within width_tol of w and a midpoint within
+    shift_tol * w (+0.5 px), the point moves to the midpoint (robust local
     median, smoothed over smooth_factor * w; elsewhere it stays). The network sees every DLO 6
     crop px wide, so past ~12 px one crop px is 2 image px or more, and it follows the shading
     (an off-centre highlight, a dark limb) by up to ~2 px; the silhouette does not move with the
-    lighting.
+    lighting. The two edges' colour steps need not be opposite: a lit side brighter than the
+    table and a shaded limb darker than it step the same way (requiring opposite steps, as
+    before 2026-12-17, left such DLOs to the network: selection seeds 72000-72004 / 73000-73009
+    polished 0.9511 -> 0.9568 mean together with the shadow rule, 0.9564 without it).
     Thin DLOs, whose two blurred edges and dark limbs bias the gradient peaks, keep the
     network's position: the move fades in over widths fade_in_px.
 
@@ -275,41 +283,50 @@ def silhouette(
     rows = np.arange(N)
 
     def _refine(g: np.ndarray, j: np.ndarray):
-        """Sub-pixel position, magnitude and colour gradient of the peaks at columns j."""
+        """Sub-pixel position and magnitude of the peaks at columns j."""
         g0, g1, g2 = g[rows, j - 1], g[rows, j], g[rows, j + 1]
         den = g0 - 2 * g1 + g2
         sub = np.where(
             (den < 0) & (g0 >= 0) & (g2 >= 0), 0.5 * (g0 - g2) / np.minimum(den, -1e-9), 0
         )
-        return ts[j] + np.clip(sub, -0.5, 0.5) * dt, g1, grad[rows, j]
+        return ts[j] + np.clip(sub, -0.5, 0.5) * dt, g1
 
-    def _peaks(centre: np.ndarray):
-        """The strongest and the outermost gradient peak near `centre` (one per sample)."""
+    def _peaks(centre: np.ndarray, side: int):
+        """The strongest and the outermost gradient peak near `centre` (one per sample) that
+        are not a cast shadow's edge (side: -1 left, +1 right of the centreline)."""
         g = np.where(np.abs(ts[None, :] - centre[:, None]) <= r, gmag, -1.0)
         j = np.clip(np.argmax(g, 1), 1, L - 2)
+        loc = np.zeros_like(g, bool)
+        loc[:, 1:-1] = (g[:, 1:-1] >= g[:, :-2]) & (g[:, 1:-1] >= g[:, 2:])
+        loc &= g >= outer_fraction * g[rows, j][:, None]
+        if shadow_chroma_tol > 0:
+            at = loc.copy()
+            at[rows, j] = True
+            probe = int(round(shadow_probe_px / dt))
+            shadow = _shadow_edges(prof, ts, side, wm, at, tol=shadow_chroma_tol, probe=probe)
+            loc &= ~shadow
+            # a shadow's edge that is the strongest gives way to the strongest other peak
+            alt = np.clip(np.argmax(np.where(loc, g, -1.0), 1), 1, L - 2)
+            j = np.where(shadow[rows, j] & loc.any(1), alt, j)
         j_out = j
         if outer_fraction > 0:  # the outermost local maximum of >= outer_fraction x the peak
-            loc = np.zeros_like(g, bool)
-            loc[:, 1:-1] = (g[:, 1:-1] >= g[:, :-2]) & (g[:, 1:-1] >= g[:, 2:])
-            loc &= g >= outer_fraction * g[rows, j][:, None]
-            outward = np.where(loc, np.sign(centre)[:, None] * ts[None, :], -np.inf)
+            outward = np.where(loc, side * ts[None, :], -np.inf)
             j_out = np.where(loc.any(1), np.clip(np.argmax(outward, 1), 1, L - 2), j)
         return _refine(g, j), _refine(g, j_out)
 
     # each side's edge: its strongest or its outermost peak, the pair whose separation is
     # nearest the expected width (a dim limb inside the silhouette makes the strongest pair
     # too narrow, a cast shadow beside it the outermost pair too wide)
-    left, right = _peaks(-0.5 * ww), _peaks(0.5 * ww)
+    left, right = _peaks(-0.5 * ww, -1), _peaks(0.5 * ww, 1)
     pairs = [(lp, rp) for lp in left for rp in right]  # the strongest pair first: ties
     pick = np.argmin(np.stack([np.abs(rp[0] - lp[0] - ww) for lp, rp in pairs]), 0)
 
     def _chosen(side: int, item: int) -> np.ndarray:
         return np.stack([pair[side][item] for pair in pairs])[pick, rows]
 
-    (tl, gl, dl), (tr, gr, dr) = ([_chosen(sd, i) for i in range(3)] for sd in (0, 1))
+    (tl, gl), (tr, gr) = ([_chosen(sd, i) for i in range(2)] for sd in (0, 1))
     mid, sep = 0.5 * (tl + tr), tr - tl
-    opposite = (dl * dr).sum(1) < -0.3 * np.linalg.norm(dl, axis=1) * np.linalg.norm(dr, axis=1)
-    ok = (gl >= min_grad) & (gr >= min_grad) & opposite
+    ok = (gl >= min_grad) & (gr >= min_grad)
     ok &= (np.abs(sep - ww) <= width_tol * ww + 1.0) & (np.abs(mid) <= shift_tol * ww + 0.5)
     if ok.sum() < 3:
         return uv, moved, float("nan")
@@ -340,6 +357,46 @@ def silhouette(
     off = np.where(den > 0.2, num / np.maximum(den, 1e-9), 0.0) * np.clip(den / 0.5, 0.0, 1.0) * gd
     moved = (den > 0.2) & (gd > 0)
     return uv + off[:, None] * nrm, moved, width_factor
+
+
+def _shadow_edges(
+    prof: np.ndarray,
+    ts: np.ndarray,
+    side: int,
+    width: float,
+    at: np.ndarray,
+    *,
+    tol: float,
+    probe: int,
+) -> np.ndarray:
+    """(N, L) bool: the profile columns of `at` (N, L) where a step is a cast shadow's edge,
+    not the DLO's.
+
+    prof: (N, L, 3) colours across the DLO at offsets ts (L,) px; side -1 / +1: the left /
+    right edge's side, inwards towards ts = 0. A shadow darkens the table it falls on without
+    changing its hue: a column is a shadow's edge where the colour `probe` columns inside it
+    has the chromaticity (rgb / sum, L1 within tol) of the colour `probe` columns outside it,
+    at 30-93 % of its brightness, and the DLO's own colour (the mean of its central 60 %)
+    differs from both by at least 2 tol: a grey DLO on a grey table cannot be told from a
+    shadow this way, and nothing is taken for one there."""
+    L = len(ts)
+    n, j = np.nonzero(at)
+    inner = prof[n, np.clip(j - side * probe, 0, L - 1)]
+    outer = prof[n, np.clip(j + side * probe, 0, L - 1)]
+    core = prof[:, np.abs(ts) <= 0.3 * width].mean(1)[n]
+
+    def _hue(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        total = c.sum(-1)
+        return c / np.maximum(total, 1e-6)[:, None], total
+
+    (c_in, s_in), (c_out, s_out), (c_dlo, _) = _hue(inner), _hue(outer), _hue(core)
+    same_hue = np.abs(c_in - c_out).sum(-1) <= tol
+    darker = (s_in >= 0.3 * s_out) & (s_in <= 0.93 * s_out) & (s_out >= 30.0)
+    # the inside is not the DLO's own colour in shade (a dim limb keeps the DLO's hue)
+    not_dlo = (np.abs(c_dlo - c_out).sum(-1) >= 2 * tol) & (np.abs(c_dlo - c_in).sum(-1) >= 2 * tol)
+    out = np.zeros(at.shape, bool)
+    out[n, j] = same_hue & darker & not_dlo
+    return out
 
 
 def _edge_image(image: np.ndarray) -> np.ndarray:

@@ -589,6 +589,40 @@ def test_silhouette_keeps_a_cast_shadow_out_of_the_width():
     _centred_on_its_silhouette(img, curve, 18.0)
 
 
+def _lit_tube_with_a_shadow(width: float, shadow_px: float, size: int = 220):
+    """A green DLO on a brown table, lit from its right: a lit side brighter than the table, a
+    shaded limb (its left 15 %, the same green in shade) darker than it, and the DLO's cast
+    shadow (the table at 70 %) shadow_px wide beside its right side; (image uint8, true
+    centreline (K, 2) px)."""
+    curve, d, s = _tube_coords(width, size)
+    table = np.array([130.0, 120.0, 90.0])
+    lit, limb = np.array([110.0, 190.0, 120.0]), np.array([60.0, 105.0, 66.0])
+    col = np.where((s < -0.7)[:, None], limb, lit)
+    a = np.clip(width / 2 + 0.5 - d, 0, 1)[:, None]
+    shade = ((s > 1) & (s < 1 + shadow_px / (width / 2)))[:, None]
+    bg = np.where(shade, 0.7 * table, table)
+    img = cv2.GaussianBlur(
+        (bg * (1 - a) + col * a).reshape(size, size, 3).astype(np.float32), (0, 0), 0.7
+    )
+    return np.clip(img, 0, 255).astype(np.uint8), curve
+
+
+def test_silhouette_centres_a_lit_dlo_beside_its_cast_shadow():
+    """Both silhouette steps of a lit tube go the same way (the lit side is brighter than the
+    table, the shaded limb darker): the edges need not have opposite steps (the code before
+    2026-12-17 asked for them and left the line 0.8 px off). The limb's inner step is the
+    strongest on its side and, 2.7 px beyond the other side, the shadow's outer edge makes the
+    wrong pair as wide as the DLO: it is known for a shadow's (the same hue inside and outside
+    it, darker inside, unlike the DLO) and left out; without that rule the line ends ~1.7 px
+    towards the shadow."""
+    from workers.labeling.correction import silhouette
+
+    img, curve = _lit_tube_with_a_shadow(18.0, 2.7)
+    edges, start = _centred_on_its_silhouette(img, curve, 18.0)
+    uv0, _, _ = silhouette(edges, start, np.full(len(start), 18.0), shadow_chroma_tol=0.0)
+    assert np.abs(_signed_offset(uv0, curve)).mean() > 1.0
+
+
 def test_local_median_is_the_nanmedian_of_each_window():
     rng = np.random.default_rng(5)
     for _ in range(300):

@@ -189,7 +189,10 @@ def _bridge_gaps(uv: np.ndarray, si: np.ndarray, ok: np.ndarray, max_len_px: flo
     return out
 
 
-SNAP_FADE_PX = (9.0, 14.0)  # widths over which the silhouette centring fades in
+# widths over which the silhouette centring fades in: (9, 14) px while the edges had to step
+# in opposite directions; since they need not (and cast shadows are told apart), (7, 12) on the
+# selection seeds 72000-72004 / 73000-73009: polished 0.9570 -> 0.9601 ((6, 10): 0.9598)
+SNAP_FADE_PX = (7.0, 12.0)
 
 
 def snap_to_edges(
@@ -571,7 +574,7 @@ class CnnCorrector:
         """Wrap `net`; options are in units of the DLO width (factor) or px. dtype: the
         network's inference precision, "float32", "bfloat16" or "auto" (`inference_dtype`).
         edge_snap: end with the silhouette centring (`silhouette`); snap_width: also take the
-        width of DLOs wider than ~9 px from their silhouette (the given width comes from the
+        width of DLOs wider than ~7 px from their silhouette (the given width comes from the
         calibrated geometry, whose depth can be off by a few %; a 5 % narrow mask of a 15 px
         DLO costs ~0.05 IoU). bridge_factor: runs of rejected samples whose accepted ends lie
         within max(bridge_factor x width, 40) px are bridged for the next pass

@@ -240,7 +240,7 @@ def silhouette(
     lighting. The two edges' colour steps need not be opposite: a lit side brighter than the
     table and a shaded limb darker than it step the same way (requiring opposite steps, as
     before 2026-12-17, left such DLOs to the network: selection seeds 72000-72004 / 73000-73009
-    polished 0.9511 -> 0.9568 mean together with the shadow rule, 0.9564 without it).
+    polished 0.9511 -> 0.9570 mean together with the shadow rule, 0.9564 without it).
     Thin DLOs, whose two blurred edges and dark limbs bias the gradient peaks, keep the
     network's position: the move fades in over widths fade_in_px.
 
@@ -386,7 +386,7 @@ def _shadow_edges(
     n, j = np.nonzero(at)
     inner = prof[n, np.clip(j - side * probe, 0, L - 1)]
     outer = prof[n, np.clip(j + side * probe, 0, L - 1)]
-    core = prof[:, np.abs(ts) <= 0.3 * width].mean(1)[n]
+    core = prof[:, np.abs(ts) <= max(0.3 * width, ts[1] - ts[0])].mean(1)[n]
 
     def _hue(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         total = c.sum(-1)

@@ -213,8 +213,9 @@ def bench_multiview(
         a, b = view_ious(sc, pv), view_ious(sc, rf)
         rows["per_view"] += a
         rows["refined"] += b
-        rows["polished"] += view_ious(sc, pol)
-        per_seed.append(round(_mean(view_ious(sc, pol)), 4))
+        c = view_ious(sc, pol)
+        rows["polished"] += c
+        per_seed.append(round(_mean(c), 4))
         if cnn is None:
             failed_rows["per_view"] += [a[i] for i in fail]
             failed_rows["refined"] += [b[i] for i in fail]

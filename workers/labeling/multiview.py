@@ -11,7 +11,8 @@ fixed by the views where it worked:
     between projected 3D centreline samples and the confident corrected 2D points of every view;
 (b) a per-point 3D refinement: a smooth, bounded offset field (nodes every few mm along each
     instance, linear in between) with the same robust loss, views whose residuals stay far above
-    the others (failed corrections) being left out. This removes the operator's per-touch error.
+    the others (failed corrections) being left out. This removes the operator's per-touch error;
+    a weak prior on the curve's own bending bridges stretches that no view observes.
 
 Robust weights are Cauchy with a scale that shrinks over the iterations; correspondences are
 re-found every iteration (nearest confident corrected point; matches past an end or across a
@@ -366,12 +367,14 @@ def _solve_banded_arrow(H: sparse.spmatrix, b: np.ndarray, order: np.ndarray, n_
 def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, table_z,
                    sample_spacing_m, node_spacing_m, offset_sigma_m, smooth_sigma_m,
                    table_sigma_m, scale_px, gate_px, iterations, min_matches, max_offset_m,
-                   end_gate_px=25.0, end_weight=20.0):
+                   bend_sigma_m=None, end_gate_px=25.0, end_weight=20.0):
     """Joint IRLS of the per-instance smooth offset fields (robot frame, m) and, optionally, the
-    camera correction D -> ({iid: (S, 3) m}, R_D, t_D)."""
+    camera correction D -> ({iid: (S, 3) m}, R_D, t_D). bend_sigma_m: also a prior on the
+    refined curve's own second differences at the nodes (its bending), not only the offsets'."""
     sub_views = views.only(view_used)
     keys = list(rig)
     Wis, priors, col0, nns, interp = {}, [], {}, {}, {}
+    bends, bend_at = [], []  # the bending prior's blocks and the curve at the nodes they act on
     n_par = 0
     for k in keys:
         X0 = rig[k]
@@ -390,10 +393,16 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
             shape=(S, nn),
         )
         P1 = sparse.identity(nn) / offset_sigma_m**2
+        PB = sparse.csr_matrix((nn, nn))
         if nn > 2:
             D2 = sparse.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(nn - 2, nn))
             P1 = P1 + (D2.T @ D2) / smooth_sigma_m**2
+            if bend_sigma_m is not None:
+                PB = (D2.T @ D2) / bend_sigma_m**2
         priors += [P1, P1, P1]
+        bends += [PB, PB, PB]
+        at = np.linspace(0.0, L, nn)
+        bend_at += [np.interp(at, s, X0[:, j]) for j in range(3)]
         col0[k], nns[k] = n_par, nn
         n_par += 3 * nn
     n_off = n_par
@@ -407,7 +416,12 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
     if estimate_camera:
         priors.append(sparse.diags(np.array([1 / np.radians(1.0)] * 3 + [1 / 0.003] * 3) ** 2))
         n_par += 6
-    Pfull = sparse.block_diag(priors).tocsc()
+    if estimate_camera:
+        bends.append(sparse.csr_matrix((6, 6)))
+        bend_at.append(np.zeros(6))
+    Pbend = sparse.block_diag(bends).tocsc()
+    bend_at = np.concatenate(bend_at)
+    Pfull = (sparse.block_diag(priors) + Pbend).tocsc()
     off = np.zeros(n_par)
     R_D0, t_D0 = R_D, t_D
     # the camera prior is on the whole correction D (zero = the calibration as believed), not on
@@ -523,7 +537,7 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
         w = np.concatenate(ww)
         A = jac.matrix()
         Hm = (A.T @ A.multiply(w[:, None]) + Pfull).tocsc()
-        bm = A.T @ (w * r) + Pfull @ (off + anchor)
+        bm = A.T @ (w * r) + Pfull @ (off + anchor) + Pbend @ bend_at
         d = _solve_banded_arrow(Hm, -bm, order, n_off)
         if d is None:
             d = spsolve(Hm, -bm)
@@ -642,6 +656,7 @@ def refine_instances(
     view_outlier_factor: float = 3.0,
     table_z: float | None = None,
     table_sigma_m: float = 0.001,
+    bend_sigma_m: float | None = 0.00025,
 ) -> RefineResult:
     """Re-estimate the 3D instances (and a common camera correction) from corrected 2D lines.
 
@@ -651,7 +666,17 @@ def refine_instances(
     whose instances are dense (sample_spacing_m) refined centrelines; see the module docstring.
     The rigid stage falls back (input unchanged) when the instance and camera corrections G and
     D together move some instance point by more than max_translation_m as a view's camera sees
-    it (`_beyond_bounds`)."""
+    it (`_beyond_bounds`).
+
+    The per-point stage's priors: each offset within offset_sigma_m of the rigidly corrected
+    instance, the offsets smooth (second differences at node_spacing_m within smooth_sigma_m),
+    and the refined curve itself little bent (its second differences within bend_sigma_m; None:
+    no such prior). Where no view observes a stretch of a DLO (its projections beyond the
+    corrector's reach in every view), the curve there bridges the observed stretches smoothly
+    instead of keeping the wiggles that the touches' errors give the spline through them. A DLO
+    bent at a 25 mm radius has second differences of 1 mm at 5 mm nodes."""
+    if bend_sigma_m is not None and not bend_sigma_m > 0:
+        raise ValueError("bend_sigma_m: must be > 0 or None")
     insts = list(instances)
     ids = [int(i.id) for i in insts]
     if len(set(ids)) != len(ids):
@@ -749,6 +774,7 @@ def refine_instances(
             offset_sigma_m=offset_sigma_m, smooth_sigma_m=smooth_sigma_m,
             table_sigma_m=table_sigma_m, scale_px=scale_px, gate_px=min(gate_px, 15.0),
             iterations=point_iterations, min_matches=min_matches, max_offset_m=max_offset_m,
+            bend_sigma_m=bend_sigma_m,
         )
     out_insts = []
     for inst in insts:

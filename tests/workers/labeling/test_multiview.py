@@ -203,6 +203,62 @@ def test_bad_inputs(noisy):
         label_views(views, insts, annotations_per_view=[[]])
 
 
+def test_stretches_no_view_observes_are_bridged_smoothly_not_along_the_touches():
+    """Touches 5 mm off the DLO to alternate sides, and the middle 30 % of every DLO observed
+    in no view: the refined curve bridges the gap close to the DLO (the bending prior), where
+    without that prior it keeps much of the touches' wiggle."""
+    from workers.labeling.projection import camera_points, in_view_mask, project_camera_points
+    from workers.labeling.spline import resample_polyline
+
+    sc = make_scene(21, **KW)
+    obs = []
+    for i in range(sc.n_views):
+        T = sc.T_robot_camera(i)
+        det = {}
+        for d in sc.dlos:
+            C = resample_polyline(d.centreline_robot, 0.001)
+            f = np.linspace(0, 1, len(C))
+            Pc = camera_points(C, T)
+            uv, _ = project_camera_points(Pc, sc.intrinsics)
+            seen = in_view_mask(Pc, sc.intrinsics) & ((f < 0.35) | (f > 0.65))
+            det[d.id] = [
+                (uv[seen & (f < 0.5)], np.ones(int((seen & (f < 0.5)).sum()))),
+                (uv[seen & (f > 0.5)], np.ones(int((seen & (f > 0.5)).sum()))),
+            ]
+        obs.append((T, sc.intrinsics, det))
+    insts, gaps = [], []
+    for d in sc.dlos:
+        C = resample_polyline(d.centreline_robot, 0.02)  # a touch every 20 mm
+        t = np.gradient(C[:, :2], axis=0)
+        n = np.stack([-t[:, 1], t[:, 0]], 1) / np.linalg.norm(t, axis=1, keepdims=True)
+        side = np.where(np.arange(len(C)) % 2 == 0, 1.0, -1.0)
+        touches = C.copy()
+        touches[:, :2] += 0.005 * side[:, None] * n
+        insts.append(Instance3D(d.id, touches, d.diameter_m))
+        dense = resample_polyline(d.centreline_robot, 0.001)
+        f = np.linspace(0, 1, len(dense))
+        gaps.append(dense[(f > 0.4) & (f < 0.6)])
+    err = {}
+    for bend in (0.00025, None):
+        res = refine_instances(obs, insts, table_z=sc.table_z, bend_sigma_m=bend)
+        assert res.fallback is None
+        # the refined curve near the gap's true middle: its largest distance to the true DLO
+        err[bend] = np.mean(
+            [
+                1000
+                * np.max(
+                    cKDTree(d.centreline_robot).query(
+                        r.centreline_robot[cKDTree(g).query(r.centreline_robot)[0] < 0.004]
+                    )[0]
+                )
+                for d, r, g in zip(sc.dlos, res.instances, gaps, strict=True)
+            ]
+        )
+    assert err[0.00025] < 3.0 and err[0.00025] < 0.7 * err[None], err  # measured: 2.4, 3.9 mm
+    with pytest.raises(ValueError, match="bend_sigma_m"):
+        refine_instances(obs, insts, bend_sigma_m=0.0)
+
+
 def test_second_round_keeps_or_improves(noisy):
     sc, views, insts, corr = noisy
     one, r1 = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=1)

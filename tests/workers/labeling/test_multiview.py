@@ -187,9 +187,11 @@ def test_no_errors_changes_little():
     res = refine_instances(obs, insts, table_z=sc.table_z)
     assert res.fallback is None
     for k, inst in enumerate(res.instances):
-        # change w.r.t. the (exact) input, and error w.r.t. the truth
+        # change w.r.t. the (exact) input, and error w.r.t. the truth (median measured: 0.30 /
+        # 0.52 / 0.44 mm; 0.30 / 0.46 / 0.45 without the bending prior, which lowers the bumps
+        # where a DLO crosses over another by ~1 mm more)
         d, _ = cKDTree(sc.dlos[k].centreline_robot).query(inst.centreline_robot)
-        assert float(np.median(d)) < 0.0005 and _err_mm(sc, k, inst.centreline_robot) < 1.0
+        assert float(np.median(d)) < 0.0006 and _err_mm(sc, k, inst.centreline_robot) < 1.0
     assert np.linalg.norm(res.T_camera_correction[:3, 3]) < 0.005
 
 

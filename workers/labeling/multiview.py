@@ -415,10 +415,9 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, ta
     order = np.concatenate(blocks)
     if estimate_camera:
         priors.append(sparse.diags(np.array([1 / np.radians(1.0)] * 3 + [1 / 0.003] * 3) ** 2))
-        n_par += 6
-    if estimate_camera:
-        bends.append(sparse.csr_matrix((6, 6)))
+        bends.append(sparse.csr_matrix((6, 6)))  # (the camera has no bending)
         bend_at.append(np.zeros(6))
+        n_par += 6
     Pbend = sparse.block_diag(bends).tocsc()
     bend_at = np.concatenate(bend_at)
     Pfull = (sparse.block_diag(priors) + Pbend).tocsc()

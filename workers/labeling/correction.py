@@ -20,6 +20,7 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from models.corrector import (
     DEFAULT_WEIGHTS,
@@ -149,6 +150,81 @@ def _local_median(x: np.ndarray, ok: np.ndarray, r: int) -> np.ndarray:
     out = np.zeros(len(x))
     out[rows] = np.where(n[rows] % 2 == 1, hi, (lo + hi) / 2)
     return out
+
+
+def _contested(
+    samples,
+    offs: list[np.ndarray],
+    confs: list[np.ndarray],
+    blurred: np.ndarray,
+    *,
+    min_confidence: float,
+    dist_factor: float = 0.5,
+    min_cos: float = 0.85,
+    colour_margin: float = 12.0,
+) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
+    """One pass's detections on the lines of one image -> per line, the samples that took a
+    neighbour's DLO, and where that neighbour lies there.
+
+    samples: per line `CnnCorrector._samples`; offs / confs: per line the net's (S,) offsets
+    and confidences. A sample is contested where its detection lies within dist_factor x the
+    thinner width across another line's confident detection, the two running the same way
+    (|cos| >= min_cos: a crossing at a steeper angle shares pixels legitimately). Its line
+    loses it where the colour there (`blurred`, 3x3 mean) is farther from the line's own
+    colour (the median at its uncontested confident detections) than from the neighbour's, by
+    more than colour_margin (RGB distance). Lines of one colour never lose: which of them owns
+    the band, no colour tells.
+
+    Returns (lost, taken): per line (S,) bool, and ((S, 2) px the neighbour's detection, (S,)
+    its width), NaN / 0 where not lost."""
+    n_l = len(samples)
+    det, tan, wid, good = [], [], [], []
+    for (dense, wd, tg, si, _), o, c in zip(samples, offs, confs, strict=True):
+        t = tg[si]
+        det.append(dense[si] + o[:, None] * np.stack([t[:, 1], -t[:, 0]], 1))
+        tan.append(t)
+        wid.append(wd[si])
+        good.append(c >= min_confidence)
+    trees = [cKDTree(d[g]) if g.any() else None for d, g in zip(det, good, strict=True)]
+    close: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+    any_close = [np.zeros(len(d), bool) for d in det]
+    for i in range(n_l):
+        for j in range(n_l):
+            if i == j or trees[j] is None:
+                continue
+            reach = 2.0 * float(np.max(wid[i]))
+            dist, idx = trees[j].query(det[i], distance_upper_bound=reach)
+            hit = np.isfinite(dist)
+            if not hit.any():
+                continue
+            k = np.flatnonzero(good[j])[np.where(hit, idx, 0)]
+            # the distance across j's line (its samples lie a few px apart along it)
+            dv = det[i] - det[j][k]
+            across = np.abs(dv[:, 0] * tan[j][k, 1] - dv[:, 1] * tan[j][k, 0])
+            cl = hit & (across < dist_factor * np.minimum(wid[i], wid[j][k]))
+            cl &= np.abs((tan[i] * tan[j][k]).sum(1)) >= min_cos
+            if cl.any():
+                close[i, j] = (cl, k)
+                any_close[i] |= cl
+    lost = [np.zeros(len(d), bool) for d in det]
+    taken = [(np.full_like(d, np.nan), np.zeros(len(d))) for d in det]
+    if not close:
+        return lost, taken
+    cols = [_sample_colours(blurred, d) for d in det]
+    own = [
+        np.median(c[g & ~a], axis=0) if (g & ~a).sum() >= 3 else None
+        for c, g, a in zip(cols, good, any_close, strict=True)
+    ]
+    for (i, j), (cl, k) in close.items():
+        if own[i] is None or own[j] is None:
+            continue
+        d_own = np.linalg.norm(cols[i] - own[i], axis=1)
+        d_other = np.linalg.norm(cols[i] - own[j], axis=1)
+        lose = cl & (d_own > d_other + colour_margin) & ~lost[i]
+        lost[i] |= lose
+        taken[i][0][lose] = det[j][k[lose]]
+        taken[i][1][lose] = wid[j][k[lose]]
+    return lost, taken
 
 
 def _bridge_gaps(uv: np.ndarray, si: np.ndarray, ok: np.ndarray, max_len_px: float) -> np.ndarray:
@@ -570,6 +646,7 @@ class CnnCorrector:
         snap_width: bool = True,
         bridge_factor: float = 6.0,
         frozen: bool = True,
+        exclusive: bool = True,
     ) -> None:
         """Wrap `net`; options are in units of the DLO width (factor) or px. dtype: the
         network's inference precision, "float32", "bfloat16" or "auto" (`inference_dtype`).
@@ -579,7 +656,9 @@ class CnnCorrector:
         DLO costs ~0.05 IoU). bridge_factor: runs of rejected samples whose accepted ends lie
         within max(bridge_factor x width, 40) px are bridged for the next pass
         (`_bridge_gaps`); 0 turns it off. frozen: run the network as a frozen TorchScript
-        trace of itself (`_freeze`; same outputs)."""
+        trace of itself (`_freeze`; same outputs). exclusive: where lines of one image are
+        corrected together, a line's detections on a neighbour of another colour move to the
+        crop's next best column away from it (`_exclusive`)."""
         # Inference copy: BatchNorm folded into the convs, channels-last activations (1.5x on CPU).
         self.dtype = inference_dtype(dtype)
         self.net = fold_batchnorm(net.eval()).to(memory_format=torch.channels_last)
@@ -616,6 +695,7 @@ class CnnCorrector:
         self.edge_snap = edge_snap
         self.snap_width = snap_width
         self.bridge_factor = bridge_factor
+        self.exclusive = exclusive
 
     # -- network on a set of points ------------------------------------------------------
     @torch.inference_mode()
@@ -627,10 +707,14 @@ class CnnCorrector:
         width_px: np.ndarray,
         *,
         pyramid: list[np.ndarray] | None = None,
+        logits_out: list | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(N, 2) px points, (N, 2) tangents, (N,) widths -> signed offsets (N,) px along the
-        normal n = (t_y, -t_x) to the predicted centreline, confidences (N,) in [0, 1]."""
+        normal n = (t_y, -t_x) to the predicted centreline, confidences (N,) in [0, 1].
+        logits_out: a list that receives the (N, S) float32 column logits."""
         if len(points_px) == 0:
+            if logits_out is not None:
+                logits_out.append(np.zeros((0, self.config.crop_size), np.float32))
             return np.zeros(0), np.zeros(0)
         cfg = self.config
         win = np.asarray(cfg.window_px(np.asarray(width_px, float)), float)
@@ -656,8 +740,12 @@ class CnnCorrector:
             c, m = decode_columns(logits[:k])
             cols.append(c.numpy())
             confs.append(m.numpy())
+            if logits_out is not None:
+                logits_out.append(logits[:k].numpy())
         col = np.concatenate(cols)
         conf = np.concatenate(confs)
+        if logits_out is not None:
+            logits_out[:] = [np.concatenate(logits_out)]
         h = (cfg.crop_size - 1) / 2.0
         return (col - h) * win / cfg.crop_size, conf
 
@@ -698,6 +786,40 @@ class CnnCorrector:
         si = np.unique(np.round(np.linspace(0, len(dense) - 1, n_s + 1)).astype(int))
         return dense, wd, tg, si, step
 
+    def _exclusive(self, image, samples, offs, confs, logits):
+        """Detections a line took from a neighbour of another colour (`_contested`) -> the
+        crop's best column away from that neighbour's band; its confidence is the mass the net
+        gave that column (in the softmax over all columns), 0 where it still lies on the band."""
+        lost, taken = _contested(
+            samples, offs, confs, self._blur(image), min_confidence=self.min_confidence
+        )
+        cfg = self.config
+        h = (cfg.crop_size - 1) / 2.0
+        columns = np.arange(cfg.crop_size)[None, :]
+        offs, confs = list(offs), list(confs)
+        for i, ((dense, wd, tg, si, _), lo, (p_nb, w_nb)) in enumerate(
+            zip(samples, lost, taken, strict=True)
+        ):
+            if not lo.any():
+                continue
+            idx = np.flatnonzero(lo)
+            scale = cfg.crop_size / np.asarray(cfg.window_px(wd[si][idx]), float)  # crop px / px
+            t = tg[si][idx]
+            nrm = np.stack([t[:, 1], -t[:, 0]], 1)
+            c_nb = h + ((p_nb[idx] - dense[si][idx]) * nrm).sum(1) * scale
+            half = 0.5 * w_nb[idx] * scale
+            band = np.abs(columns - c_nb[:, None]) <= (half + scale)[:, None]
+            lg = logits[i][idx]
+            col, _ = decode_columns(torch.from_numpy(np.where(band, -1e4, lg).astype(np.float32)))
+            col = col.numpy()
+            p = torch.softmax(torch.from_numpy(lg.astype(np.float32)), -1).numpy()
+            mass = (p * ((np.abs(columns - col[:, None]) <= 3) & ~band)).sum(1)
+            o, c = offs[i].copy(), confs[i].copy()
+            o[idx] = (col - h) / scale
+            c[idx] = np.where(np.abs(col - c_nb) > half, mass, 0.0)
+            offs[i], confs[i] = o, c
+        return offs, confs
+
     def _apply(self, samples, off, conf):
         """The net's offsets at a line's samples -> filtered offsets interpolated and lightly
         smoothed along the arc, dense points moved along their normals."""
@@ -734,17 +856,23 @@ class CnnCorrector:
         for it in range(max(self.iterations, 1)):
             factor = self.step_factor if it == 0 else self.later_step_factor
             samples = [self._samples(uv, w, factor) for uv, w, _ in lines]
+            exclusive = self.exclusive and len(samples) > 1
+            lg = [] if exclusive else None
             off, conf = self.predict_offsets(
                 image,
                 np.concatenate([d[si] for d, _, _, si, _ in samples]),
                 np.concatenate([t[si] for _, _, t, si, _ in samples]),
                 np.concatenate([wd[si] for _, wd, _, si, _ in samples]),
                 pyramid=pyr,
+                logits_out=lg,
             )
             cuts = np.cumsum([len(sm[3]) for sm in samples])[:-1]
+            offs, confs = np.split(off, cuts), np.split(conf, cuts)
+            if exclusive:
+                offs, confs = self._exclusive(image, samples, offs, confs, np.split(lg[0], cuts))
             lines = [
                 _smooth3(self._apply(sm, o, c))
-                for sm, o, c in zip(samples, np.split(off, cuts), np.split(conf, cuts), strict=True)
+                for sm, o, c in zip(samples, offs, confs, strict=True)
             ]
         return lines
 

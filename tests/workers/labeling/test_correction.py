@@ -636,3 +636,58 @@ def test_local_median_is_the_nanmedian_of_each_window():
             if some.any():
                 want[some] = np.nanmedian(win[some], axis=1)
             assert np.array_equal(_local_median(x, ok, r), want)
+
+
+def _side_by_side(colours, *, size=220, width=7.0, gap=8.0):
+    """Two DLOs of `colours` (RGB each) side by side, gap px centre to centre (touching), on a
+    grey board -> image, their centrelines a and b, and the normal n that points from a to b."""
+    t = np.linspace(0, 1, 500)
+    a = np.stack([20 + 180 * t, 100 + 18 * np.sin(1.5 * t * np.pi)], 1)
+    tg = polyline_tangents(a)
+    n = np.stack([tg[:, 1], -tg[:, 0]], 1)
+    b = a + gap * n
+    rng = np.random.default_rng(0)
+    img = np.full((size, size, 3), 200.0) + rng.normal(0, 3, (size, size, 3))
+    yy, xx = np.mgrid[0:size, 0:size]
+    q = np.stack([xx.ravel(), yy.ravel()], 1)
+    for curve, colour in zip((a, b), colours, strict=True):
+        d = cKDTree(curve).query(q)[0].reshape(size, size)
+        alpha = np.clip(width / 2 + 0.5 - d, 0, 1)[..., None]
+        shade = 0.8 + 0.2 * np.cos(np.clip(d / (width / 2), 0, 1) * np.pi / 2)[..., None]
+        img = img * (1 - alpha) + alpha * np.array(colour, float) * shade
+    return np.clip(img, 0, 255).astype(np.uint8), a, b, n
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+def test_a_line_gives_a_neighbour_of_another_colour_back():
+    """Clicks on a blue DLO that stray onto the red one beside it over the middle third: alone,
+    the net follows the red one there (8 px off the blue DLO); corrected with the red line, the
+    blue line's detections on red move to the crop's best column off the red band."""
+    torch.set_num_threads(1)
+    img, a, b, n = _side_by_side([(200, 40, 40), (40, 60, 190)])
+    s = np.linspace(0, 1, len(a))
+    onto_a = 8.0 * np.exp(-0.5 * ((s - 0.5) / 0.12) ** 2)
+    start_b = b - onto_a[:, None] * n
+    err = {}
+    for exclusive in (True, False):
+        corr = load_default_corrector(exclusive=exclusive)
+        (ua, _, _), (ub, _, _) = corr.correct_many(img, [(a, 7.0), (start_b, 7.0)])
+        mid = ub[len(ub) * 35 // 100 : len(ub) * 65 // 100]
+        err[exclusive] = float(cKDTree(b).query(mid)[0].mean())
+        assert cKDTree(a).query(ua[20:-20])[0].mean() < 1.0  # the red line keeps its DLO
+    assert err[True] < 1.0 and err[False] > 4.0
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+def test_lines_of_one_colour_keep_their_detections():
+    """No colour tells which of two grey DLOs a contested band belongs to: the lines are
+    corrected as if each were alone in the image."""
+    torch.set_num_threads(1)
+    img, a, b, n = _side_by_side([(60, 60, 60), (60, 60, 60)])
+    s = np.linspace(0, 1, len(a))
+    start_b = b - 8.0 * np.exp(-0.5 * ((s - 0.5) / 0.12) ** 2)[:, None] * n
+    lines = [(a, 7.0), (start_b, 7.0)]
+    got = load_default_corrector(exclusive=True).correct_many(img, lines)
+    ref = load_default_corrector(exclusive=False).correct_many(img, lines)
+    for (u1, w1, c1), (u2, w2, c2) in zip(got, ref, strict=True):
+        assert np.array_equal(u1, u2) and np.array_equal(w1, w2) and np.array_equal(c1, c2)

@@ -6,6 +6,8 @@ densify the (spline) centreline, cut tangent-aligned crops around every sample p
 vertically in the crop), let the column network predict where the centreline crosses the centre
 row, move every point along its normal by that offset (low-confidence / inconsistent points keep
 their position), iterate, smooth + resample, and extend both ends while the network stays confident.
+Lines corrected together keep to their own DLOs: a detection one line takes from a neighbour of
+another colour moves to its crop's best column off that neighbour (`_contested`).
 """
 
 from __future__ import annotations

@@ -6,7 +6,10 @@ side of that DLO plus 1.5 px gaussian jitter; width = true mask area / centrelin
 spline-only: spline through the clicks drawn at that width; cnn: the corrector's output drawn with
 its width; perfect: the true centreline drawn at that width (upper bound of the mask model).
 Datasets: cables_dataset (simple + hard), mBEST S1-S3 (real photos, evaluation only; DLOs >= 5 px
-wide), workers.synth.scene views and procedural scenes (unseen seeds). Reports mean instance IoU
+wide), workers.synth.scene views and procedural scenes (unseen seeds), and `toy_renders`: another
+project's cable renders (semantic_segmentation_toy, stone / grass / paper textures, research use,
+evaluation only), whose one semantic mask per image is split into instances by colour
+(`split_by_colour`; the image with two red cables is left out). Reports mean instance IoU
 per dataset. The cables_dataset GT masks are offset ~1 px (mostly +x) from the cables in the photos
 (a 1 px shift of a 7 px band alone costs ~0.2 IoU); `cables_dataset_registered` re-registers each
 image's masks by a content-based search (`register_masks`) as a secondary figure.
@@ -310,6 +313,71 @@ def load_mbest(root: Path) -> list[dict]:
     return out
 
 
+def split_by_colour(
+    image: np.ndarray, mask: np.ndarray, *, min_separation: float = 40.0, vote_px: int = 9
+) -> list[np.ndarray] | None:
+    """A semantic mask of two DLOs of different colours -> their two instance masks, or None
+    where their colours do not tell them apart. The mask's pixels are split in two by their
+    chroma (CIELAB a*, b*; 2-means from the ends of the chroma's main axis, deterministic), and
+    each pixel then takes the label most of its vote_px x vote_px neighbourhood has (a specular
+    highlight on a cable has little chroma). None where a part holds under a tenth of the
+    pixels or the parts' mean chroma lie under min_separation apart (two DLOs of one colour,
+    or one DLO split by its shading). Parts under 300 px are dropped."""
+    m = np.asarray(mask, bool)
+    lab = cv2.cvtColor(np.asarray(image, np.uint8), cv2.COLOR_RGB2LAB).astype(np.float64)
+    ab = lab[..., 1:][m] - 128.0
+    if len(ab) < 600:
+        return None
+    mean = ab.mean(0)
+    axis = np.linalg.svd(ab - mean, full_matrices=False)[2][0]
+    t = (ab - mean) @ axis
+    centres = np.stack(
+        [ab[t <= np.percentile(t, 5)].mean(0), ab[t >= np.percentile(t, 95)].mean(0)]
+    )
+    for _ in range(30):
+        lbl = np.linalg.norm(ab[:, None, :] - centres[None], axis=2).argmin(1)
+        if (lbl == 0).all() or (lbl == 1).all():
+            return None
+        new = np.stack([ab[lbl == k].mean(0) for k in (0, 1)])
+        if np.allclose(new, centres):
+            break
+        centres = new
+    full = np.full(m.shape, -1)
+    full[m] = lbl
+    votes = [
+        cv2.boxFilter((full == k).astype(np.float32), -1, (vote_px, vote_px), normalize=False)
+        for k in (0, 1)
+    ]
+    voted = np.where(m, np.argmax(np.stack(votes), 0), -1)
+    v = voted[m]
+    if min((v == 0).mean(), (v == 1).mean()) < 0.1:  # one colour and its highlights
+        return None
+    if np.linalg.norm(ab[v == 0].mean(0) - ab[v == 1].mean(0)) < min_separation:
+        return None
+    out = []
+    for k in (0, 1):
+        part, n = ndimage.label(voted == k, structure=np.ones((3, 3)))
+        sizes = ndimage.sum(np.ones_like(part), part, index=np.arange(1, n + 1))
+        out.append(np.isin(part, 1 + np.flatnonzero(sizes >= 300)))
+    return out
+
+
+def load_toy_renders(root: Path) -> list[dict]:
+    """semantic_segmentation_toy val renders (2-3 cables over stone, grass, paper textures; one
+    semantic mask each) -> [{image, instances: [{mask, pieces}]}], the instances split by colour
+    (`split_by_colour`); images whose cables share a colour are left out (0015: two red ones)."""
+    out = []
+    for p in sorted((root / "val" / "imgs").glob("*.png")):
+        img = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
+        sem = cv2.imread(str(root / "val" / "masks" / p.name), cv2.IMREAD_GRAYSCALE) > 127
+        parts = split_by_colour(img, sem)
+        if parts is None:
+            continue
+        inst = [{"mask": mk, "pieces": centreline_pieces(mk)} for mk in parts if mk.any()]
+        out.append({"name": p.stem, "image": img, "instances": inst})
+    return out
+
+
 def synthetic_scenes(seed: int, n: int, *, size: int = 384) -> list[dict]:
     """Unseen procedural scenes (workers.synth.crops renderer): 3-5 DLOs, visible-pixel GT masks."""
     from workers.synth import crops as C
@@ -467,6 +535,7 @@ def bench(
         "cables_dataset",
         "mbest",
         "cables_dataset_registered",
+        "toy_renders",
     ),
 ) -> dict:
     """Run the corrector benchmark -> {dataset: {iou_perfect, iou_spline, iou_cnn, ...}}."""
@@ -498,6 +567,10 @@ def bench(
             if not (root / "mBEST").is_dir():
                 continue
             samples = load_mbest(root / "mBEST")
+        elif name == "toy_renders":
+            if not (root / "semantic_segmentation_toy").is_dir():
+                continue
+            samples = load_toy_renders(root / "semantic_segmentation_toy")
         else:
             raise ValueError(f"datasets: unknown {name}")
         if max_samples:
@@ -505,7 +578,17 @@ def bench(
                 np.linspace(0, len(samples) - 1, min(max_samples, len(samples))).round().astype(int)
             )
             samples = [samples[i] for i in sorted(set(idx))]
-        out[name] = evaluate_dataset(samples, corrector, seed=seed)
+        if name == "toy_renders":  # 8 instances: the mean of 5 draws of the clicks
+            draws = [evaluate_dataset(samples, corrector, seed=seed + i) for i in range(5)]
+            res = {
+                k: float(np.mean([d[k] for d in draws])) if k.startswith("iou") else draws[0][k]
+                for k in draws[0]
+            }
+            res["cnn_seconds"] = round(sum(d["cnn_seconds"] for d in draws), 2)
+            res["iou_cnn_draws"] = [round(d["iou_cnn"], 4) for d in draws]
+            out[name] = res
+        else:
+            out[name] = evaluate_dataset(samples, corrector, seed=seed)
     return out
 
 

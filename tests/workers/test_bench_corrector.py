@@ -35,3 +35,35 @@ def test_centre_offsets_are_nan_where_the_photo_shows_nothing():
     off = image_centre_offsets(flat, np.stack([u, np.full_like(u, 40.0)], 1), 6.0)
     assert np.isnan(off).all()
     assert image_centre_offsets(flat, np.array([[5.0, 5.0]]), 6.0).shape == (1,)
+
+
+def _two_bands(colour_a, colour_b):
+    """A grey board with a horizontal band (colour_a, a white highlight along its middle) and a
+    vertical band over it (colour_b): the image, the semantic mask and the two true masks."""
+    img = np.full((160, 200, 3), 120, np.uint8)
+    a = np.zeros((160, 200), bool)
+    a[70:86, 10:190] = True
+    b = np.zeros((160, 200), bool)
+    b[10:150, 92:108] = True
+    img[a] = colour_a
+    img[74:76, 10:190] = (250, 250, 250)  # a specular highlight: no chroma
+    img[b] = colour_b
+    return img, a | b, a & ~b, b
+
+
+def test_split_by_colour_gives_each_of_two_coloured_dlos_its_own_mask():
+    from workers.bench_corrector import iou, split_by_colour
+
+    img, sem, a, b = _two_bands((200, 30, 30), (30, 40, 200))
+    parts = split_by_colour(img, sem)
+    assert parts is not None and len(parts) == 2
+    ious = sorted([max(iou(p, a), iou(p, b)) for p in parts])
+    assert ious[0] > 0.95
+    assert {int(np.argmax([iou(p, a), iou(p, b)])) for p in parts} == {0, 1}
+
+
+def test_split_by_colour_gives_up_on_dlos_of_one_colour():
+    from workers.bench_corrector import split_by_colour
+
+    img, sem, _, _ = _two_bands((200, 30, 30), (190, 35, 35))
+    assert split_by_colour(img, sem) is None

@@ -148,12 +148,14 @@ def bench_multiview(
     operator_error_m: float = 0.003,
     calib_error: tuple[float, float] = (0.8, 0.004),
     touch_spacing_m: float = 0.02,
+    pose_error: tuple[float, float] = (0.0, 0.0),
 ) -> dict:
     """Mean instance IoU of spline-only, CNN per view and CNN + multi-view refinement on
     perturbed synthetic scenes (image_size (W, H); the focal length scales with W; n_dlos DLOs
     of diameter_range m; the operator's touches off by operator_error_m (std, m), the
     tracker->robot and hand-eye calibrations each off by calib_error (deg, m), touched every
-    touch_spacing_m along each DLO), and images/s of label_views with refinement."""
+    touch_spacing_m along each DLO, each view's reported flange pose off by pose_error (deg,
+    m), each its own), and images/s of label_views with refinement."""
     import cv2
     import torch
 
@@ -177,6 +179,8 @@ def bench_multiview(
         perturb_hand_eye=True,
         keypoint_spacing_m=float(touch_spacing_m),
     )
+    if pose_error[0] or pose_error[1]:  # (absent otherwise: the scene cache's keys stay)
+        kw["pose_error"] = (float(pose_error[0]), float(pose_error[1]))
     rows = {"spline": [], "per_view": [], "refined": [], "polished": []}
     failed_rows = {"per_view": [], "refined": []}
     secs_pv = secs_ref = secs_pol = 0.0
@@ -239,6 +243,7 @@ def bench_multiview(
         "perturbation": {
             "operator_error_m": kw["operator_error_m"],
             "calib_error": list(kw["calib_error"]),
+            "pose_error": list(kw.get("pose_error", (0.0, 0.0))),
             "hand_eye_perturbed": True,
         },
     }
@@ -281,14 +286,14 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def parse_calib_error(text: str) -> tuple[float, float]:
-    """'0.8,4' (deg, mm) -> (0.8, 0.004) (deg, m)."""
+def parse_calib_error(text: str, *, name: str = "calib-error") -> tuple[float, float]:
+    """'0.8,4' (deg, mm) -> (0.8, 0.004) (deg, m); name: the option's, for the errors."""
     try:
         deg, mm = (float(v) for v in text.split(","))
     except ValueError:
-        raise ValueError(f"calib-error: expected DEG,MM like 0.8,4, got {text!r}") from None
+        raise ValueError(f"{name}: expected DEG,MM like 0.8,4, got {text!r}") from None
     if not (0 <= deg < 90 and 0 <= mm < 1000):
-        raise ValueError(f"calib-error: expected 0 <= DEG < 90 and 0 <= MM < 1000, got {text!r}")
+        raise ValueError(f"{name}: expected 0 <= DEG < 90 and 0 <= MM < 1000, got {text!r}")
     return deg, mm / 1000
 
 
@@ -320,6 +325,11 @@ if __name__ == "__main__":  # pragma: no cover
         default="0.8,4",
         help="tracker->robot and hand-eye calibration errors DEG,MM (each)",
     )
+    ap.add_argument(
+        "--pose-error",
+        default="0,0",
+        help="every view's reported flange pose off by DEG,MM (each view its own)",
+    )
     ap.add_argument("--views", type=int, default=12, help="views a scene (>= 2)")
     ap.add_argument(
         "--touch-spacing-mm", type=float, default=20.0, help="the touches' spacing along a DLO"
@@ -331,6 +341,7 @@ if __name__ == "__main__":  # pragma: no cover
             image_size=parse_size(args.size),
             diameter_range=parse_diameters_mm(args.diameter_mm),
             calib_error=parse_calib_error(args.calib_error),
+            pose_error=parse_calib_error(args.pose_error, name="pose-error"),
         )
         if not 0 <= args.operator_error_mm < 1000:
             raise ValueError(

@@ -195,10 +195,14 @@ def make_scene(
     distance_range: tuple[float, float] = (0.35, 0.6),
     distortion: bool = True,
     table_z: float = 0.0,
+    pose_error: tuple[float, float] = (0.0, 0.0),
 ) -> Scene:
     """Random scene: 1-4 DLOs on the table (may cross), ellipsoidal eye-in-hand views, operator
     keypoints every keypoint_spacing_m with isotropic gaussian error, believed calibrations off by
-    calib_error = (rot deg, trans m)."""
+    calib_error = (rot deg, trans m), and every view's flange pose as the robot reports it off
+    the true one by pose_error = (rot deg, trans m), each view its own (random axis and
+    direction, in the flange frame; drawn from a stream of their own, so a scene without them is
+    the scene it was)."""
     if n_views < 1:
         raise ValueError("n_views: must be >= 1")
     rng = np.random.default_rng(seed)
@@ -276,6 +280,16 @@ def make_scene(
         n_views,
         T_flange_camera=T_fc,
     )
+    if pose_error[0] or pose_error[1]:
+        prng = np.random.default_rng([seed, 7])
+        reported = []
+        for p in poses:
+            d = prng.normal(size=3)
+            dT = make_transform(
+                random_rotation(prng, pose_error[0]), d / np.linalg.norm(d) * pose_error[1]
+            )
+            reported.append(TrajectoryPose(p.T_robot_camera, p.T_robot_flange @ dT))
+        poses = reported
     light = {
         "dir": rng.normal(size=2),
         "ambient": rng.uniform(0.35, 0.5),

@@ -75,3 +75,19 @@ def test_gt_mask_matches_rendered_colour():
         rgb[far].astype(float) / max(col.max(), 1) - col / max(col.max(), 1), axis=1
     )
     assert np.median(d_in) < np.median(d_out)
+
+
+def test_reported_flange_poses_off_by_the_pose_error_each_view_its_own():
+    a = make_scene(8, n_dlos=2, n_views=4, calib_error=(0.5, 0.003))
+    b = make_scene(8, n_dlos=2, n_views=4, calib_error=(0.5, 0.003), pose_error=(0.3, 0.002))
+    # the scene itself (DLOs, true poses, calibrations) is the same; only the reports differ
+    assert np.array_equal(a.dlos[0].keypoints_tracker, b.dlos[0].keypoints_tracker)
+    assert np.array_equal(a.T_flange_camera_believed, b.T_flange_camera_believed)
+    errs = []
+    for i in range(4):
+        assert np.array_equal(a.T_robot_camera(i), b.T_robot_camera(i))
+        dT = invert_transform(a.T_robot_flange(i)) @ b.T_robot_flange(i)
+        assert abs(rotation_angle_deg(dT[:3, :3]) - 0.3) < 1e-6
+        assert abs(np.linalg.norm(dT[:3, 3]) - 0.002) < 1e-9
+        errs.append(dT)
+    assert not np.allclose(errs[0], errs[1])  # each view its own

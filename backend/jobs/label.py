@@ -269,6 +269,9 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
             "median_view_rms_px": float(np.nanmedian(res.per_view_rms_px))
             if len(res.per_view_rms_px)
             else None,
+            # the largest of the views' own pose corrections (the reported flange poses' errors)
+            "max_view_correction_deg": max(res.stats.get("view_rotation_deg") or [0.0]),
+            "max_view_correction_mm": 1000 * max(res.stats.get("view_translation_m") or [0.0]),
         }
         stages["correct_and_refine"] = time.perf_counter() - t1
         t1 = time.perf_counter()

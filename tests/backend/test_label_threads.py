@@ -156,6 +156,9 @@ def test_a_refined_label_job_decodes_each_image_once(tmp_path, monkeypatch, pool
     status, result = _run(runtime, pid, correction="cnn", refine_views=3, refine_rounds=2)
     assert status == "succeeded" and result["refinement"]["polished"]
     assert 2 <= result["refinement"]["rounds"] <= 4  # (up to 2 extra rounds by default)
+    # each view's own pose correction: small on a scene whose reported poses are exact
+    assert 0 < result["refinement"]["max_view_correction_deg"] < 0.5
+    assert 0 < result["refinement"]["max_view_correction_mm"] < 5
     assert len(decoded) == 5  # 5 images; 3 of them corrected in 2 or more rounds and polished
 
 

@@ -12,7 +12,11 @@ fixed by the views where it worked:
 (b) a per-point 3D refinement: a smooth, bounded offset field (nodes every few mm along each
     instance, linear in between) with the same robust loss, views whose residuals stay far above
     the others (failed corrections) being left out. This removes the operator's per-touch error;
-    a weak prior on the curve's own bending bridges stretches that no view observes.
+    a weak prior on the curve's own bending bridges stretches that no view observes;
+(c) per-view pose corrections E_v (`estimate_views`): each view's own small rigid correction
+    (what an error of the flange pose the robot reports for that image does, each image its
+    own), fitted against the curves of a short per-point refinement under a gaussian prior,
+    after which (b) runs again with them. G and D cannot take such errors.
 
 Robust weights are Cauchy with a scale that shrinks over the iterations; correspondences are
 re-found every iteration (nearest confident corrected point; matches past an end or across a
@@ -634,6 +638,87 @@ def _fit_rigid(views, sub, insts, centre, R_G, t_G, R_D, t_D, *, scales, prior, 
     return R_G, t_G, R_D, t_D
 
 
+def _fit_views(views, cur, R_D, t_D, *, scales, sigma_rot_deg, sigma_m, gate_px,
+               min_matches):
+    """Per-view rigid corrections E_v of the camera poses, each in its own believed camera
+    frame before D (x_cam = D (E_v (R_cr X + t_cr))): IRLS Gauss-Newton of each view's 6
+    parameters over its robust point-to-curve residuals against the curves `cur` ({iid: (S, 3)
+    m}), one iteration per Cauchy scale in `scales`, a gaussian prior of sigma_rot_deg /
+    sigma_m on each E_v (zero = the pose as believed: directions the view does not observe,
+    such as along a single straight DLO, stay put). Views with fewer than min_matches matches
+    keep their pose. Updates views.R_cr / views.t_cr in place; returns the (V,) E_v as
+    (R (3, 3), t (3,)) pairs."""
+    V = views.n
+    R0, t0 = list(views.R_cr), list(views.t_cr)
+    E = [(np.eye(3), np.zeros(3)) for _ in range(V)]
+    prior = np.array([1 / np.radians(sigma_rot_deg)] * 3 + [1 / sigma_m] * 3) ** 2
+    for sc in scales:
+        res = _residuals(views, cur, R_D, t_D, gate_px)
+        H = np.zeros((V, 6, 6))
+        b = np.zeros((V, 6))
+        n = np.zeros(V, int)
+        for vi, _k, _idx, r, g, y in res:
+            gR = g @ R_D  # (n, 3) dr/dy, y = R_cr X + t_cr (the believed camera frame)
+            J = np.concatenate([_cross(y, gR), gR], 1)
+            w = _cauchy(r, sc)
+            H[vi] += J.T @ (J * w[:, None])
+            b[vi] += J.T @ (w * r)
+            n[vi] += len(r)
+        for vi in np.flatnonzero(n >= min_matches):
+            th = np.concatenate([_rotvec(E[vi][0]), E[vi][1]])
+            try:
+                d = -np.linalg.solve(H[vi] + np.diag(prior), b[vi] + prior * th)
+            except np.linalg.LinAlgError:
+                continue
+            dR = rotvec_to_matrix(d[:3])
+            E[vi] = (dR @ E[vi][0], dR @ E[vi][1] + d[3:])
+            views.R_cr[vi] = E[vi][0] @ R0[vi]
+            views.t_cr[vi] = E[vi][0] @ t0[vi] + E[vi][1]
+    return E
+
+
+def refine_view_pose(
+    observation: Observation,
+    instances: Sequence[Instance3D],
+    *,
+    min_confidence: float = 0.5,
+    sample_spacing_m: float = 0.0025,
+    scale_px: float = 1.5,
+    gate_px: float = 15.0,
+    min_matches: int = 40,
+    view_sigma_deg: float = 0.1,
+    view_sigma_m: float = 0.001,
+) -> tuple[np.ndarray, float]:
+    """One view's own pose correction (`_fit_views`) against fixed 3D instances (already
+    refined): observation (T_robot_camera, intr, {instance id: (centreline px, confidence) or
+    runs}) -> (corrected T_robot_camera (4, 4), the 90th percentile of how far it moves the
+    instances' matched projections, px; 0.0 and the pose unchanged with fewer than
+    min_matches matches)."""
+    insts = list(instances)
+    views = _Views([observation], [int(i.id) for i in insts], min_confidence)
+    cur = {
+        i.id: resample_polyline(np.asarray(i.centreline_robot, float), sample_spacing_m)
+        for i in insts
+    }
+    eye = np.eye(3)
+    before = _residuals(views, cur, eye, np.zeros(3), gate_px, grad=False)
+    if sum(len(x[3]) for x in before) < min_matches:
+        return as_transform(observation[0]).copy(), 0.0
+    _fit_views(views, cur, eye, np.zeros(3), scales=np.geomspace(3.0, scale_px, 4),
+               sigma_rot_deg=view_sigma_deg, sigma_m=view_sigma_m, gate_px=gate_px,
+               min_matches=min_matches)
+    T = invert_transform(make_transform(views.R_cr[0], views.t_cr[0]))
+    T0 = as_transform(observation[0])
+    intr = observation[1]
+    moved = []
+    for _, iid, idx, *_ in before:
+        X = cur[iid][idx]
+        a, _ = project_camera_points(transform_points(invert_transform(T0), X), intr)
+        b, _ = project_camera_points(transform_points(invert_transform(T), X), intr)
+        moved.append(np.linalg.norm(a - b, axis=1))
+    return T, float(np.percentile(np.concatenate(moved), 90))
+
+
 def refine_instances(
     observations: Sequence[Observation],
     instances: Sequence[Instance3D],
@@ -656,6 +741,10 @@ def refine_instances(
     table_z: float | None = None,
     table_sigma_m: float = 0.001,
     bend_sigma_m: float | None = 0.00025,
+    estimate_views: bool = True,
+    view_sigma_deg: float = 0.1,
+    view_sigma_m: float = 0.001,
+    view_point_iterations: int = 2,
 ) -> RefineResult:
     """Re-estimate the 3D instances (and a common camera correction) from corrected 2D lines.
 
@@ -673,9 +762,20 @@ def refine_instances(
     no such prior). Where no view observes a stretch of a DLO (its projections beyond the
     corrector's reach in every view), the curve there bridges the observed stretches smoothly
     instead of keeping the wiggles that the touches' errors give the spline through them. A DLO
-    bent at a 25 mm radius has second differences of 1 mm at 5 mm nodes."""
+    bent at a 25 mm radius has second differences of 1 mm at 5 mm nodes.
+
+    estimate_views: also each view's own small pose correction E_v (`_fit_views`, a gaussian
+    prior of view_sigma_deg / view_sigma_m on each), fitted against the curves of a short
+    per-point refinement (view_point_iterations iterations), then the per-point stage again
+    with them; views left out as failed keep their poses. The flange pose a robot reports for
+    an image is off by its own error (accuracy, timing), which the shared G and D cannot take.
+    """
     if bend_sigma_m is not None and not bend_sigma_m > 0:
         raise ValueError("bend_sigma_m: must be > 0 or None")
+    if not (view_sigma_deg > 0 and view_sigma_m > 0):
+        raise ValueError("view_sigma_deg, view_sigma_m: must be > 0")
+    if view_point_iterations < 1:
+        raise ValueError("view_point_iterations: must be >= 1")
     insts = list(instances)
     ids = [int(i.id) for i in insts]
     if len(set(ids)) != len(ids):
@@ -762,19 +862,35 @@ def refine_instances(
     T_G = make_transform(R_G, centre - R_G @ centre + t_G)
     T_D = make_transform(R_D, t_D)
     rig = {k: transform_points(T_G, v) for k, v in base.items()}
+    E = [(np.eye(3), np.zeros(3))] * V
+    point_options = dict(
+        estimate_camera=estimate_camera, table_z=table_z, sample_spacing_m=sample_spacing_m,
+        node_spacing_m=node_spacing_m, offset_sigma_m=offset_sigma_m,
+        smooth_sigma_m=smooth_sigma_m, table_sigma_m=table_sigma_m, scale_px=scale_px,
+        gate_px=min(gate_px, 15.0), iterations=point_iterations, min_matches=min_matches,
+        max_offset_m=max_offset_m, bend_sigma_m=bend_sigma_m,
+    )
+    diam = {i.id: i.diameter_m for i in insts}
 
     # ---------------------------------------------------------------- (b) per-point offsets
     offsets = {k: np.zeros_like(v) for k, v in rig.items()}
     if refine_points:
-        offsets, R_D, t_D = _refine_points(
-            views, view_used, rig, {i.id: i.diameter_m for i in insts}, R_D, t_D,
-            estimate_camera=estimate_camera, table_z=table_z, sample_spacing_m=sample_spacing_m,
-            node_spacing_m=node_spacing_m,
-            offset_sigma_m=offset_sigma_m, smooth_sigma_m=smooth_sigma_m,
-            table_sigma_m=table_sigma_m, scale_px=scale_px, gate_px=min(gate_px, 15.0),
-            iterations=point_iterations, min_matches=min_matches, max_offset_m=max_offset_m,
-            bend_sigma_m=bend_sigma_m,
-        )
+
+        def _points(iterations: int):
+            opts = dict(point_options, iterations=iterations)
+            return _refine_points(views, view_used, rig, diam, R_D, t_D, **opts)
+
+        if estimate_views:
+            # (c) per-view pose corrections, fitted against the curves of a short per-point
+            # refinement (the touches' errors mostly gone; a full one also bends the curves
+            # towards the poses' errors, and the views' fits then leave more of them), then
+            # the offsets again, with them, from the rigid fit's D
+            pre, R_Dp, t_Dp = _points(view_point_iterations)
+            E = _fit_views(views.only(view_used), {k: rig[k] + pre[k] for k in rig}, R_Dp, t_Dp,
+                           scales=np.geomspace(3.0, scale_px, 4), sigma_rot_deg=view_sigma_deg,
+                           sigma_m=view_sigma_m, gate_px=min(gate_px, 15.0),
+                           min_matches=min_matches)
+        offsets, R_D, t_D = _points(point_iterations)
     out_insts = []
     for inst in insts:
         if refine_points:
@@ -801,5 +917,7 @@ def refine_instances(
          "rigid_translation_m": float(np.linalg.norm(T_G[:3, 3] - (centre - R_G @ centre))),
          "camera_rotation_deg": rotation_angle_deg(R_D),
          "camera_translation_m": float(np.linalg.norm(t_D)),
+         "view_rotation_deg": [rotation_angle_deg(R) for R, _ in E],
+         "view_translation_m": [float(np.linalg.norm(t)) for _, t in E],
          "refine_ms": 1000 * (time.perf_counter() - t_start)},
     )

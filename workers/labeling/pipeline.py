@@ -176,10 +176,12 @@ def instance_layers(
     *,
     image: np.ndarray | None = None,
     correct: Corrector | None = None,
+    detections: dict | None = None,
 ) -> list[InstanceLayer]:
     """The visible instances' masks in one view, overlaps not resolved (empty ones left out):
     3D tube masks, or with `correct` (needs `image`) masks drawn from the corrected
-    centrelines of every visible run (corrected in one go)."""
+    centrelines of every visible run (corrected in one go). detections: a dict that receives
+    {instance id: [(corrected centreline (K, 2) px, confidence (K,)), ...]} (with `correct`)."""
     H, W = shape
     if (intr.height, intr.width) != (H, W):
         raise ValueError(f"intr: size {intr.width}x{intr.height} differs from image {W}x{H}")
@@ -201,6 +203,10 @@ def instance_layers(
         fixed = correct_lines(
             correct, image, [(cl, wpx) for _, cl, wpx, _ in runs], shared_width=True
         )
+        if detections is not None:
+            for (kr, *_), (cl2, _w2, conf) in zip(runs, fixed, strict=True):
+                if len(cl2) >= 2:
+                    detections.setdefault(instances[kr].id, []).append((cl2, conf))
     out = []
     for k, inst in enumerate(instances):
         if correct is None:

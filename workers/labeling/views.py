@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 
 from workers.labeling.geometry import Intrinsics, as_transform
 from workers.labeling.masks import mask_iou
-from workers.labeling.multiview import RefineResult, refine_instances
+from workers.labeling.multiview import RefineResult, refine_instances, refine_view_pose
 from workers.labeling.pipeline import (
     Annotation2D,
     Corrector,
@@ -210,6 +210,7 @@ def refined_view_masks(
     min_agreement: float = 0.6,
     polish_max_offset: float = 0.4,
     polish_max_extension: float = 1.5,
+    repose_px: float = 1.0,
 ) -> list[LabelMask]:
     """Pass 2 for view k: masks of the refined instances seen from the refined pose, scored by
     how well the view's corrected centrelines agree with the refined geometry.
@@ -232,7 +233,10 @@ def refined_view_masks(
     at most polish_max_extension x the width: the refined ends are where the views agree, and
     a longer run beyond them is the line following something DLO-like on past the end (seen on
     seed 71003: 45 px along a dark streak of the table; on the 15 selection seeds the cap moves
-    3 seeds by -0.0001 to +0.0004 and leaves the mean IoU unchanged)."""
+    3 seeds by -0.0001 to +0.0004 and leaves the mean IoU unchanged). A view the refinement's
+    CNN did not look at gets its own pose correction from the polish's corrected lines
+    (`refine_view_pose`), and where that moves the projections by more than repose_px (90th
+    percentile) the polish runs again from the corrected pose."""
     T = res.T_robot_camera[k]
     if res.fallback is not None:
         # nothing was refined (too few matches, an implausible correction): the geometry is
@@ -267,10 +271,30 @@ def refined_view_masks(
             max_offset_px=1e9,
             extend_max_factor=polish_max_extension,
         )
+    # a view the refinement's CNN did not look at has no pose correction of its own: one from
+    # this pass's corrected lines, and the pass again from it where it moves the projections
+    # by more than repose_px (a reported flange pose off by its own error; on exact ones the
+    # fit moves them by less and nothing more is done)
+    own = {} if not np.isfinite(rms) else None
     polished = {
         ly.instance_id: ly
-        for ly in instance_layers(intr.shape, intr, T, res.instances, image=image, correct=correct)
+        for ly in instance_layers(
+            intr.shape, intr, T, res.instances, image=image, correct=correct, detections=own
+        )
     }
+    if own:
+        T2, moved = refine_view_pose((T, intr, own), res.instances)
+        if moved > repose_px:
+            T = T2
+            tubes = instance_layers(intr.shape, intr, T, res.instances)
+            for ly in tubes:
+                ly.score = score
+            polished = {
+                ly.instance_id: ly
+                for ly in instance_layers(
+                    intr.shape, intr, T, res.instances, image=image, correct=correct
+                )
+            }
     # each instance's polished mask where it agrees with its tube, then the overlaps of the
     # chosen masks resolved once (the agreement is judged before either loses a crossing)
     chosen = []

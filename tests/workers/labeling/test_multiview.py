@@ -278,23 +278,27 @@ def test_extra_rounds_follow_while_the_projections_still_move(noisy):
     """A large touch and calibration error leaves parts of the DLOs beyond a corrector of short
     reach after round 1: extra rounds, each from the last refined geometry, bring them within
     reach. Where two rounds settle (the bench's errors, a corrector of long reach), none runs."""
-    from workers.labeling.views import LazyView, correct_and_refine
+    from workers.labeling.views import LazyView, correct_and_refine, refined_view_masks
 
     heavy = dict(operator_error_m=0.006, calib_error=(1.5, 0.008), perturb_hand_eye=True)
     sc = make_scene(21, **KW, **heavy)
     views, insts = scene_views(sc)
     corr = OracleCorrector(sc, [v.image for v in views], reach_px=8.0)
     lazy = [LazyView(v.intr, v.T_robot_camera, lambda im=v.image: im) for v in views]
-    err = {}
+    err, iou = {}, {}
     for extra in (0, 2):
         res = correct_and_refine(lazy, insts, corr, table_z=sc.table_z, extra_rounds=extra)
         assert res.fallback is None
         err[extra] = np.mean(
             [_err_mm(sc, k, i.centreline_robot) for k, i in enumerate(res.instances)]
         )
+        tubes = [refined_view_masks(res, k, v.intr) for k, v in enumerate(views)]
+        iou[extra] = _mean(view_ious(sc, tubes))
         assert res.stats["rounds"] == (4 if extra else 2)
         assert len(res.stats["round_shifts_px"]) == (2 if extra else 0)
-    assert err[2] < err[0] - 1.0, err  # measured: 5.4 -> 3.4 mm
+    # measured: tubes 0.49 -> 0.95 mean IoU, 3.7 -> 3.4 mm (without the per-view pose
+    # corrections 0.38 -> 0.94, 5.3 -> 3.5 mm)
+    assert iou[2] > iou[0] + 0.3 and err[2] < err[0], (iou, err)
     sc, views, insts, corr = noisy
     lazy = [LazyView(v.intr, v.T_robot_camera, lambda im=v.image: im) for v in views]
     res = correct_and_refine(lazy, insts, corr, table_z=sc.table_z)
@@ -383,6 +387,65 @@ def test_parse_size_and_diameters():
     for bad in ("1.5", "-1,2", "1,-2", "a,b", "nan,2", "90,1"):
         with pytest.raises(ValueError, match="calib-error"):
             parse_calib_error(bad)
+    with pytest.raises(ValueError, match="pose-error"):
+        parse_calib_error("0.2", name="pose-error")
+
+
+def test_per_view_pose_corrections_fix_views_whose_reported_poses_are_off():
+    """Every view's reported flange pose off by 0.4 degrees / 2 mm, its own way: the shared
+    corrections G and D cannot take that; each view's own small pose correction can."""
+    from workers.labeling.views import refined_view_masks
+
+    sc = make_scene(21, **KW, **ERR, pose_error=(0.4, 0.002))
+    views, insts = scene_views(sc)
+    corr = OracleCorrector(sc, [v.image for v in views])
+    dets = correct_views(views, insts, corr)
+    obs = [(v.T_robot_camera, v.intr, d) for v, d in zip(views, dets, strict=True)]
+    got = {}
+    for per_view in (False, True):
+        res = refine_instances(obs, insts, table_z=sc.table_z, estimate_views=per_view)
+        assert res.fallback is None
+        tubes = [refined_view_masks(res, k, v.intr) for k, v in enumerate(views)]
+        got[per_view] = (_mean(view_ious(sc, tubes)), float(np.nanmedian(res.per_view_rms_px)))
+        rot = np.array(res.stats["view_rotation_deg"])
+        assert (rot > 0).any() == per_view
+    # measured: tubes 0.54 -> 0.85 mean IoU, residuals 2.6 -> 0.3 px (median view)
+    assert got[True][0] >= got[False][0] + 0.2, got
+    assert got[False][1] > 1.5 and got[True][1] < 0.6, got
+    assert np.all(rot < 1.5)  # within a few times the pose errors
+    with pytest.raises(ValueError, match="view_sigma"):
+        refine_instances(obs, insts, view_sigma_m=0.0)
+    with pytest.raises(ValueError, match="view_point_iterations"):
+        refine_instances(obs, insts, view_point_iterations=0)
+
+
+def test_the_polish_corrects_the_pose_of_a_view_the_refinement_did_not_look_at():
+    """Reported poses off by 0.4 degrees / 2 mm, each view its own; the refinement sees views
+    0-7 only. The polish of views 8-11 (the shipped network) fits each one's pose to its own
+    corrected lines and polishes again from there."""
+    from models.corrector import DEFAULT_WEIGHTS
+    from workers.labeling.correction import load_default_corrector
+    from workers.labeling.views import refined_view_masks
+
+    if not DEFAULT_WEIGHTS.is_file():
+        pytest.skip("no shipped weights")
+    sc = make_scene(21, **KW, **ERR, pose_error=(0.4, 0.002))
+    views, insts = scene_views(sc)
+    dets = correct_views(views[:8], insts, OracleCorrector(sc, [v.image for v in views]))
+    obs = [(v.T_robot_camera, v.intr, d) for v, d in zip(views, dets + [{}] * 4, strict=True)]
+    res = refine_instances(obs, insts, table_z=sc.table_z)
+    assert res.fallback is None and np.isnan(res.per_view_rms_px[8:]).all()
+    cnn = load_default_corrector()
+    got = {}
+    for repose in (float("inf"), 1.0):
+        masks = [
+            refined_view_masks(
+                res, k, views[k].intr, image=views[k].image, correct=cnn, repose_px=repose
+            )
+            for k in range(8, 12)
+        ]
+        got[repose] = _mean(view_ious(sc, [[]] * 8 + masks)[8:])
+    assert got[1.0] > got[float("inf")] + 0.2, got  # measured: 0.51 -> 0.87
 
 
 def test_correct_and_refine_gives_the_same_result_in_threads(noisy):

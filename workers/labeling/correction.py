@@ -298,6 +298,7 @@ def silhouette(
     outer_fraction: float = 0.15,
     shadow_chroma_tol: float = 0.04,
     shadow_probe_px: float = 1.25,
+    limb_chroma_tol: float = 0.04,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Sub-pixel silhouette centring of a dense (~1 px) centreline already within ~0.1 width of
     the DLO: across the DLO at every step_px, the colour-gradient peaks within search * w of
@@ -372,33 +373,42 @@ def silhouette(
         )
         return ts[j] + np.clip(sub, -0.5, 0.5) * dt, g1
 
+    probe = int(round(shadow_probe_px / dt))
+
     def _peaks(centre: np.ndarray, side: int):
         """The strongest and the outermost gradient peak near `centre` (one per sample) that
-        are not a cast shadow's edge (side: -1 left, +1 right of the centreline)."""
+        are not a cast shadow's edge nor a shaded limb's inside the DLO (side: -1 left, +1
+        right of the centreline), and (N,) bool: the side shows only a limb's peaks."""
         g = np.where(np.abs(ts[None, :] - centre[:, None]) <= r, gmag, -1.0)
         j = np.clip(np.argmax(g, 1), 1, L - 2)
         loc = np.zeros_like(g, bool)
         loc[:, 1:-1] = (g[:, 1:-1] >= g[:, :-2]) & (g[:, 1:-1] >= g[:, 2:])
         loc &= g >= outer_fraction * g[rows, j][:, None]
+        at = loc.copy()
+        at[rows, j] = True
+        drop = np.zeros_like(loc)
         if shadow_chroma_tol > 0:
-            at = loc.copy()
-            at[rows, j] = True
-            probe = int(round(shadow_probe_px / dt))
-            shadow = _shadow_edges(prof, ts, side, wm, at, tol=shadow_chroma_tol, probe=probe)
-            loc &= ~shadow
-            # a shadow's edge that is the strongest gives way to the strongest other peak
-            alt = np.clip(np.argmax(np.where(loc, g, -1.0), 1), 1, L - 2)
-            j = np.where(shadow[rows, j] & loc.any(1), alt, j)
+            drop |= _shadow_edges(prof, ts, side, wm, at, tol=shadow_chroma_tol, probe=probe)
+        limb = np.zeros_like(loc)
+        if limb_chroma_tol > 0:
+            limb = _limb_steps(prof, ts, side, wm, at, tol=limb_chroma_tol, probe=probe)
+            drop |= limb
+        loc &= ~drop
+        # a dropped peak that is the strongest gives way to the strongest other peak
+        alt = np.clip(np.argmax(np.where(loc, g, -1.0), 1), 1, L - 2)
+        j = np.where(drop[rows, j] & loc.any(1), alt, j)
+        only_limb = ~loc.any(1) & limb[rows, j]
         j_out = j
         if outer_fraction > 0:  # the outermost local maximum of >= outer_fraction x the peak
             outward = np.where(loc, side * ts[None, :], -np.inf)
             j_out = np.where(loc.any(1), np.clip(np.argmax(outward, 1), 1, L - 2), j)
-        return _refine(g, j), _refine(g, j_out)
+        return _refine(g, j), _refine(g, j_out), only_limb
 
     # each side's edge: its strongest or its outermost peak, the pair whose separation is
     # nearest the expected width (a dim limb inside the silhouette makes the strongest pair
     # too narrow, a cast shadow beside it the outermost pair too wide)
-    left, right = _peaks(-0.5 * ww, -1), _peaks(0.5 * ww, 1)
+    *left, limb_l = _peaks(-0.5 * ww, -1)
+    *right, limb_r = _peaks(0.5 * ww, 1)
     pairs = [(lp, rp) for lp in left for rp in right]  # the strongest pair first: ties
     pick = np.argmin(np.stack([np.abs(rp[0] - lp[0] - ww) for lp, rp in pairs]), 0)
 
@@ -406,6 +416,13 @@ def silhouette(
         return np.stack([pair[side][item] for pair in pairs])[pick, rows]
 
     (tl, gl), (tr, gr) = ([_chosen(sd, i) for i in range(2)] for sd in (0, 1))
+    # a side that shows only a shaded limb's step (its edge fades into a shadow or a dark
+    # table unseen): the edge of the other side and the expected width place the DLO
+    one_sided = limb_l ^ limb_r
+    tl = np.where(one_sided & limb_l, tr - ww, tl)
+    tr = np.where(one_sided & limb_r, tl + ww, tr)
+    gl = np.where(one_sided & limb_l, gr, gl)
+    gr = np.where(one_sided & limb_r, gl, gr)
     mid, sep = 0.5 * (tl + tr), tr - tl
     ok = (gl >= min_grad) & (gr >= min_grad)
     ok &= (np.abs(sep - ww) <= width_tol * ww + 1.0) & (np.abs(mid) <= shift_tol * ww + 0.5)
@@ -417,8 +434,9 @@ def silhouette(
         return uv, moved, float("nan")
     fade = float(np.clip((wm - fade_in_px[0]) / max(fade_in_px[1] - fade_in_px[0], 1e-9), 0, 1))
     width_factor = float("nan")
-    if ok.sum() >= max(5, 0.3 * N) and fade > 0:
-        q25, q50, q75 = np.percentile(sep[ok] / ww[ok], [25, 50, 75])
+    two = ok & ~one_sided  # one-sided pairs have the expected width by construction
+    if two.sum() >= max(5, 0.3 * N) and fade > 0:
+        q25, q50, q75 = np.percentile(sep[two] / ww[two], [25, 50, 75])
         # one DLO has one width: a spread of ratios means some accepted pairs are other
         # edges (shading inside a pale DLO, a neighbour), and their median means nothing
         if q75 - q25 <= max_spread:
@@ -477,6 +495,45 @@ def _shadow_edges(
     not_dlo = (np.abs(c_dlo - c_out).sum(-1) >= 2 * tol) & (np.abs(c_dlo - c_in).sum(-1) >= 2 * tol)
     out = np.zeros(at.shape, bool)
     out[n, j] = same_hue & darker & not_dlo
+    return out
+
+
+def _limb_steps(
+    prof: np.ndarray,
+    ts: np.ndarray,
+    side: int,
+    width: float,
+    at: np.ndarray,
+    *,
+    tol: float,
+    probe: int,
+) -> np.ndarray:
+    """(N, L) bool: the profile columns of `at` (N, L) where a step lies inside the DLO, from
+    its lit part down to its own shaded limb: the colour `probe` columns outside it has the
+    DLO's own chromaticity (the mean of its central 60 %; rgb / sum, L1 within tol), at 30-85 %
+    of the brightness inside it, and the table beyond the DLO (the profile's outer end) differs
+    from the DLO's hue by at least 3 tol (a DLO of the table's hue: nothing is taken for a
+    limb). On a dark table or a shadow the limb's own edge is often no step at all.
+
+    prof: (N, L, 3) colours across the DLO at offsets ts (L,) px; side -1 / +1: the left /
+    right edge's side."""
+    L = len(ts)
+    n, j = np.nonzero(at)
+    inner = prof[n, np.clip(j - side * probe, 0, L - 1)]
+    outer = prof[n, np.clip(j + side * probe, 0, L - 1)]
+    far = prof[n, 0 if side < 0 else L - 1]
+    core = prof[:, np.abs(ts) <= max(0.3 * width, ts[1] - ts[0])].mean(1)[n]
+
+    def _hue(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        total = c.sum(-1)
+        return c / np.maximum(total, 1e-6)[:, None], total
+
+    (c_in, s_in), (c_out, s_out), (c_far, _), (c_dlo, _) = map(_hue, (inner, outer, far, core))
+    dlo_hue = np.abs(c_out - c_dlo).sum(-1) <= tol
+    darker = (s_out >= 0.3 * s_in) & (s_out <= 0.85 * s_in) & (s_in >= 30.0)
+    table_other = np.abs(c_far - c_dlo).sum(-1) >= 3 * tol
+    out = np.zeros(at.shape, bool)
+    out[n, j] = dlo_hue & darker & table_other
     return out
 
 

@@ -613,14 +613,56 @@ def test_silhouette_centres_a_lit_dlo_beside_its_cast_shadow():
     2026-12-17 asked for them and left the line 0.8 px off). The limb's inner step is the
     strongest on its side and, 2.7 px beyond the other side, the shadow's outer edge makes the
     wrong pair as wide as the DLO: it is known for a shadow's (the same hue inside and outside
-    it, darker inside, unlike the DLO) and left out; without that rule the line ends ~1.7 px
-    towards the shadow."""
+    it, darker inside, unlike the DLO) and left out; without that rule and the shaded limb's
+    (`test_silhouette_places_a_dlo_whose_limb_fades_into_the_table_by_its_lit_edge`: either
+    alone centres it) the line ends ~1.7 px towards the shadow."""
     from workers.labeling.correction import silhouette
 
     img, curve = _lit_tube_with_a_shadow(18.0, 2.7)
     edges, start = _centred_on_its_silhouette(img, curve, 18.0)
-    uv0, _, _ = silhouette(edges, start, np.full(len(start), 18.0), shadow_chroma_tol=0.0)
+    w = np.full(len(start), 18.0)
+    for tol in ((0.0, 0.04), (0.04, 0.0)):  # either rule alone
+        uv1, _, _ = silhouette(edges, start, w, shadow_chroma_tol=tol[0], limb_chroma_tol=tol[1])
+        assert np.abs(_signed_offset(uv1, curve)).mean() < 0.25
+    uv0, _, _ = silhouette(edges, start, w, shadow_chroma_tol=0.0, limb_chroma_tol=0.0)
     assert np.abs(_signed_offset(uv0, curve)).mean() > 1.0
+
+
+def _tube_fading_into_a_dark_table(width: float, size: int = 220):
+    """A cyan DLO on a dark green table, lit from its right: its left 15 % is its shaded limb
+    (the same cyan at 30 %), nearly the table's brightness and colour, so the limb's own edge
+    is hardly a step (0.1 x the step inside the DLO down to the limb); (image uint8, true
+    centreline (K, 2) px)."""
+    curve, d, s = _tube_coords(width, size)
+    table, lit = np.array([20.0, 50.0, 45.0]), np.array([20.0, 192.0, 188.0])
+    col = np.where((s < -0.7)[:, None], 0.3 * lit, lit)
+    a = np.clip(width / 2 + 0.5 - d, 0, 1)[:, None]
+    img = cv2.GaussianBlur(
+        (table * (1 - a) + col * a).reshape(size, size, 3).astype(np.float32), (0, 0), 0.7
+    )
+    return np.clip(img, 0, 255).astype(np.uint8), curve
+
+
+def test_silhouette_places_a_dlo_whose_limb_fades_into_the_table_by_its_lit_edge():
+    """Where one side shows only the step inside the DLO down to its shaded limb (the colour
+    beyond it the DLO's own hue, darker, the table another hue), that step is no edge: the lit
+    side's edge and the expected width place the DLO, within 0.25 px from 0.8 px off on either
+    side, and the one-sided pairs measure no width. Taking the limb's step for the edge
+    (limb_chroma_tol 0, as before 2026-12-18) makes a pair 15 % narrow, within the width
+    tolerance: the line ends ~1.3 px towards the lit side and the width is measured 0.85 x."""
+    from workers.labeling.correction import silhouette
+
+    img, curve = _tube_fading_into_a_dark_table(18.0)
+    edges = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    w = np.full(len(curve), 18.0)
+    for off in (-0.8, 0.8):
+        start = _shift(curve, off)
+        uv, moved, factor = silhouette(edges, start, w)
+        assert moved.mean() > 0.8
+        assert np.abs(_signed_offset(uv, curve)).mean() < 0.25
+        assert np.isnan(factor)
+        uv0, _, factor0 = silhouette(edges, start, w, limb_chroma_tol=0.0)
+        assert np.abs(_signed_offset(uv0, curve)).mean() > 1.0 and factor0 < 0.9
 
 
 def test_local_median_is_the_nanmedian_of_each_window():

@@ -84,16 +84,24 @@ class DynamicsNet(nn.Module):
         self.fuse = _mlp([2 * h, h])
         self.pred_block = _mlp([h] * config.pred_layers + [2 * n], last_act=False)
 
-    def forward(
+    def check_inputs(
         self, shape: torch.Tensor, edge: torch.Tensor, motion: torch.Tensor, params: torch.Tensor
-    ) -> torch.Tensor:
-        """Predicted final shape in the world frame: (B,16,2) m."""
+    ) -> None:
+        """Raise ValueError unless the inputs have `forward`'s shapes."""
         n = self.n_nodes
         if shape.ndim != 3 or shape.shape[1:] != (n, 2):
             raise ValueError(f"shape must be (B, {n}, 2), got {tuple(shape.shape)}")
         bsz = shape.shape[0]
         if edge.shape != (bsz,) or motion.shape != (bsz, 3) or params.shape != (bsz, 4):
             raise ValueError("edge (B,), motion (B, 3) and params (B, 4) must match shape (B, ...)")
+
+    def forward(
+        self, shape: torch.Tensor, edge: torch.Tensor, motion: torch.Tensor, params: torch.Tensor
+    ) -> torch.Tensor:
+        """Predicted final shape in the world frame: (B,16,2) m."""
+        self.check_inputs(shape, edge, motion, params)
+        n = self.n_nodes
+        bsz = shape.shape[0]
         dtype = next(self.parameters()).dtype
         x = shape.to(dtype)
         motion = motion.to(dtype)

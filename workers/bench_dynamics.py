@@ -10,6 +10,7 @@ import torch
 
 from models.dynamics import DEFAULT_WEIGHTS, load_dynamics
 from models.simulator import PARAM_RANGES, simulate, straight_shape
+from workers.planning.model import NeuralModel
 from workers.synth.dlo_data import generate_samples, sample_actions
 
 
@@ -88,15 +89,20 @@ def bench(
         inp, fin = _straight_set(length, 200, rng)
         out[f"straight_{int(round(length * 100))}cm"] = _errors(net, inp, fin)
     nin = [x[:batch] for x in inputs]
+    # as the planners call it (NeuralModel: a frozen trace for calls without gradients), and
+    # the module itself, alternated
+    model = NeuralModel(net, manifest)
+    best = {"model": math.inf, "module": math.inf}
     with torch.no_grad():
-        net(*nin)
-        nn_s = math.inf
+        model(*nin), net(*nin)
         for _ in range(20):
-            t0 = time.perf_counter()
-            net(*nin)
-            nn_s = min(nn_s, time.perf_counter() - t0)
-    out["neural_samples_per_s"] = batch / nn_s
-    out["speedup"] = sim_s / nn_s
+            for name, fn in (("model", model), ("module", net)):
+                t0 = time.perf_counter()
+                fn(*nin)
+                best[name] = min(best[name], time.perf_counter() - t0)
+    out["neural_samples_per_s"] = batch / best["model"]
+    out["neural_module_samples_per_s"] = batch / best["module"]
+    out["speedup"] = sim_s / best["model"]
     return out
 
 

@@ -55,6 +55,34 @@ def test_folded_kernel_matches_network(neural):
     assert not ks.check()
 
 
+
+def test_forward_only_calls_run_a_frozen_trace_with_the_same_outputs(neural):
+    """Calls that need no gradient run a frozen TorchScript trace of the network (traced at
+    batch 4): the module's outputs to the bit at other batch sizes and on grasps on either half
+    (the canonical frame flips the node order there); a gradient wanted through the inputs uses
+    the module itself; bad shapes are still refused."""
+    g = torch.Generator().manual_seed(3)
+    for b in (1, 7, 300):
+        shape = torch.cumsum(torch.rand(b, 16, 2, generator=g) * 0.03, 1)
+        edge = torch.randint(0, 15, (b,), generator=g)
+        motion = (torch.rand(b, 3, generator=g) * 2 - 1) * torch.tensor([0.1, 0.1, 0.7])
+        par = torch.tensor([[8.0, 0.1, 0.4, 0.05]]).expand(b, 4)
+        with torch.no_grad():
+            got = neural(shape, edge, motion, par)
+            want = neural.net(shape, edge, motion, par)
+        assert torch.equal(got, want)
+    assert isinstance(neural._frozen, torch.jit.ScriptModule)
+    m = motion.clone().requires_grad_(True)
+    out = neural(shape, edge, m, par)
+    assert out.requires_grad
+    out.sum().backward()
+    assert m.grad is not None and torch.isfinite(m.grad).all()
+    with pytest.raises(ValueError, match="motion"):
+        neural(shape, edge, motion[:, :2], par)
+    with pytest.raises(ValueError, match="shape must be"):
+        neural(shape[:, :8], edge, motion, par)
+
+
 def test_projected_adam_stays_valid_and_improves(neural):
     ks = neural.search_kernel()
     rope = _bent_rope()

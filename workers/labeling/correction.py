@@ -498,6 +498,20 @@ def _shadow_edges(
     return out
 
 
+def _extension_px(before: np.ndarray, after: np.ndarray) -> tuple[float, float]:
+    """(start, end) px of arc that `CnnCorrector._extend` added to a line `before` (K, 2) to
+    make `after` (points prepended and appended, the rest unchanged)."""
+    if len(after) <= len(before):
+        return 0.0, 0.0
+    head = int(np.argmin(np.linalg.norm(after - before[0], axis=1)[: len(after) - len(before) + 1]))
+    tail = head + len(before) - 1
+
+    def _arc(p: np.ndarray) -> float:
+        return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+    return _arc(after[: head + 1]), _arc(after[tail:])
+
+
 def _limb_steps(
     prof: np.ndarray,
     ts: np.ndarray,
@@ -755,6 +769,8 @@ class CnnCorrector:
         self.snap_width = snap_width
         self.bridge_factor = bridge_factor
         self.exclusive = exclusive
+        # `_locate_ends` may trim the lines as given (off in a polish: `limited`)
+        self.trim_ends = True
 
     # -- network on a set of points ------------------------------------------------------
     @torch.inference_mode()
@@ -1056,11 +1072,18 @@ class CnnCorrector:
             return []
         pyr = self._pyr(image, np.concatenate([w for _, w, _ in states]))
         states = self._passes(image, pyr, states)
-        states = [_smooth3(s) for s in self._extend(image, pyr, states)]
+        extended = self._extend(image, pyr, states)
+        # how far each end was extended (px of arc): with trim_ends off the ends may be trimmed
+        # back by that much at most, never into the lines as given
+        reach = [
+            _extension_px(s[0], e[0]) if not self.trim_ends else (np.inf, np.inf)
+            for s, e in zip(states, extended, strict=True)
+        ]
+        states = [_smooth3(s) for s in extended]
         out, factors, full = [], [], []
-        for uv, w, conf in states:
+        for (uv, w, conf), max_trim in zip(states, reach, strict=True):
             if self.locate_ends:
-                uv, w, conf = self._locate_ends(image, uv, w, conf)
+                uv, w, conf = self._locate_ends(image, uv, w, conf, max_trim=max_trim)
             factor = float("nan")
             if self.edge_snap and float(np.max(w)) > SNAP_FADE_PX[0]:
                 edges = self._per_image("edges", image, lambda: _edge_image(image))
@@ -1089,13 +1112,14 @@ class CnnCorrector:
                 out[i] = (uv, w * use, conf)
         return out
 
-    def _locate_ends(self, image, uv, w, conf):
+    def _locate_ends(self, image, uv, w, conf, *, max_trim=(np.inf, np.inf)):
         """Move each end of a ~1 px spaced centreline to where the DLO's colour ends along its
         axis (the half-contrast crossing between the DLO's own colour and what lies beyond),
         minus half a width: masks have round caps, so the cap then stops at the DLO's tip.
         The network scores the centreline across the DLO, not where it stops; without this the
         extension overshoots the tip by up to a step. Ends without a clear contrast (cut by the
-        image border, lying on another DLO of the same colour) are left as they are."""
+        image border, lying on another DLO of the same colour) are left as they are. max_trim:
+        (start, end) px that each end may be trimmed at most."""
         if len(uv) < 8:
             return uv, w, conf
         blurred = self._blur(image)
@@ -1130,7 +1154,7 @@ class CnnCorrector:
             i = int(above[0])
             f = (thr - d[i - 1]) / max(d[i] - d[i - 1], 1e-9)
             edge = s[i - 1] + f * (s[i] - s[i - 1])
-            shift = float(np.clip(edge - 0.5 * we, -1.5 * we, 1.5 * we))
+            shift = float(np.clip(edge - 0.5 * we, -min(1.5 * we, max_trim[end]), 1.5 * we))
             if shift < 0:  # trim: keep the arc up to the new end
                 arc = np.concatenate(
                     [[0.0], np.cumsum(np.linalg.norm(np.diff(cuv, axis=0), axis=1))]
@@ -1185,6 +1209,7 @@ class CnnCorrector:
         self.__dict__.update(state)
         self._local = threading.local()
         self.__dict__.setdefault("frozen", True)
+        self.__dict__.setdefault("trim_ends", True)
         self._run = self._freeze()
 
     def __copy__(self) -> CnnCorrector:
@@ -1200,13 +1225,17 @@ class CnnCorrector:
         max_offset_factor: float,
         max_offset_px: float,
         extend_max_factor: float = float("inf"),
+        trim_ends: bool | None = None,
     ) -> CnnCorrector:
         """The same network with tighter offset limits per pass (a polish from a geometry that
         is already within a pixel or two: a larger move is the network wandering off a
         low-contrast DLO, not the DLO), and ends extended by at most extend_max_factor x the
         DLO width (from ends the views agree on, a long extension is the line running on
-        along something DLO-like beyond its end)."""
+        along something DLO-like beyond its end); trim_ends False: the ends located in the
+        image may trim back an extension but never the lines as given."""
         out = copy.copy(self)
+        if trim_ends is not None:
+            out.trim_ends = bool(trim_ends)
         out.max_offset_factor = min(self.max_offset_factor, max_offset_factor)
         out.max_offset_px = min(self.max_offset_px, max_offset_px)
         out.extend_max_factor = min(self.extend_max_factor, extend_max_factor)

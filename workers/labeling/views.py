@@ -210,6 +210,7 @@ def refined_view_masks(
     min_agreement: float = 0.6,
     polish_max_offset: float = 0.4,
     polish_max_extension: float = 1.5,
+    polish_trims: bool = False,
     repose_px: float = 1.0,
 ) -> list[LabelMask]:
     """Pass 2 for view k: masks of the refined instances seen from the refined pose, scored by
@@ -233,8 +234,11 @@ def refined_view_masks(
     at most polish_max_extension x the width: the refined ends are where the views agree, and
     a longer run beyond them is the line following something DLO-like on past the end (seen on
     seed 71003: 45 px along a dark streak of the table; on the 15 selection seeds the cap moves
-    3 seeds by -0.0001 to +0.0004 and leaves the mean IoU unchanged). A view the refinement's
-    CNN did not look at gets its own pose correction from the polish's corrected lines
+    3 seeds by -0.0001 to +0.0004 and leaves the mean IoU unchanged). Nor does it trim the
+    refined ends (polish_trims False): its end location may trim back its own extension only.
+    Along the DLO's axis a rounded end's colour turns before its tip, and trimmed ends came
+    back 1-6 px short (seed 76000: a braided DLO 0.89 refined, 0.84 polished). A view the
+    refinement's CNN did not look at gets its own pose correction from the polish's corrected lines
     (`refine_view_pose`), and where that moves the projections by more than repose_px (90th
     percentile) the polish runs again from the corrected pose."""
     T = res.T_robot_camera[k]
@@ -270,6 +274,7 @@ def refined_view_masks(
             max_offset_factor=polish_max_offset,
             max_offset_px=1e9,
             extend_max_factor=polish_max_extension,
+            trim_ends=polish_trims,
         )
     # a view the refinement's CNN did not look at has no pose correction of its own: one from
     # this pass's corrected lines, and the pass again from it where it moves the projections

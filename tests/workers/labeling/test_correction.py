@@ -475,6 +475,36 @@ def test_limited_corrector_moves_points_by_at_most_its_limit():
     assert _mean_dist(uv, far) < 0.5 and np.all(conf == 0)  # every move rejected: kept
 
 
+def test_a_polish_trims_back_its_own_extension_but_not_the_line_as_given():
+    """trim_ends False (`limited`, the polish): a line given 10 px past the DLO's tip keeps
+    its end (the default trims it to the tip); a line given 20 px short is extended along the
+    DLO, past its tip by up to a step, and that extension is trimmed back to the tip."""
+    from workers.labeling.correction import _extension_px
+
+    size, width = 200, 7.0
+    x = np.linspace(30.0, 150.0, 241)
+    curve = np.stack([x, np.full(241, 90.0)], 1)
+    yy, xx = np.mgrid[0:size, 0:size]
+    dist, _ = cKDTree(curve).query(np.stack([xx.ravel(), yy.ravel()], 1))
+    a = np.clip(width / 2 + 0.5 - dist, 0, 1).reshape(size, size)
+    img = (225 * (1 - a) + 50 * a)[..., None].repeat(3, 2).clip(0, 255).astype(np.uint8)
+    long = np.vstack([curve, [[150.0 + d, 90.0] for d in range(1, 11)]])
+    corr = CnnCorrector(OracleNet())
+    keep = corr.limited(max_offset_factor=1.5, max_offset_px=1e9, trim_ends=False)
+    assert corr.trim_ends and not keep.trim_ends
+    w = np.full(len(long), width)
+    assert abs(corr(img, long, w)[0][-1, 0] - 150.0) <= 1.5
+    assert keep(img, long, w)[0][-1, 0] >= 159.0
+    short = curve[curve[:, 0] <= 130.0]
+    uv, _, _ = keep(img, short, np.full(len(short), width))
+    assert abs(uv[-1, 0] - 150.0) <= 1.5
+    # the extension's length at each end
+    line = np.stack([np.arange(10.0, 20.0), np.zeros(10)], 1)
+    grown = np.vstack([[[7.0, 0.0], [8.5, 0.0]], line, [[21.0, 0.0]]])
+    assert _extension_px(line, grown) == pytest.approx((3.0, 2.0))
+    assert _extension_px(line, line) == (0.0, 0.0)
+
+
 def test_limited_corrector_extends_the_ends_by_at_most_its_factor():
     size, width = 200, 7.0
     curve = np.stack([np.linspace(20.0, 180.0, 321), np.full(321, 100.0)], 1)

@@ -458,6 +458,30 @@ def silhouette(
     return uv + off[:, None] * nrm, moved, width_factor
 
 
+def _step_colours(
+    prof: np.ndarray, ts: np.ndarray, side: int, width: float, at: np.ndarray, probe: int
+) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+    """The colours around the steps `at` (N, L) of the profiles `prof` (N, L, 3) across a DLO
+    (`_shadow_edges`, `_limb_steps`): the steps' rows n and columns j, and per step
+    (chromaticity rgb / sum, brightness sum) of the colour `probe` columns inside it, `probe`
+    columns outside it, of the DLO's core (the mean of its central 60 %) and of the profile's
+    outer end on the step's side."""
+    L = len(ts)
+    n, j = np.nonzero(at)
+    core = prof[:, np.abs(ts) <= max(0.3 * width, ts[1] - ts[0])].mean(1)
+    picks = (
+        prof[n, np.clip(j - side * probe, 0, L - 1)],
+        prof[n, np.clip(j + side * probe, 0, L - 1)],
+        core[n],
+        prof[n, 0 if side < 0 else L - 1],
+    )
+    out = []
+    for c in picks:
+        total = c.sum(-1)
+        out.append((c / np.maximum(total, 1e-6)[:, None], total))
+    return n, j, out
+
+
 def _shadow_edges(
     prof: np.ndarray,
     ts: np.ndarray,
@@ -478,17 +502,9 @@ def _shadow_edges(
     at 30-93 % of its brightness, and the DLO's own colour (the mean of its central 60 %)
     differs from both by at least 2 tol: a grey DLO on a grey table cannot be told from a
     shadow this way, and nothing is taken for one there."""
-    L = len(ts)
-    n, j = np.nonzero(at)
-    inner = prof[n, np.clip(j - side * probe, 0, L - 1)]
-    outer = prof[n, np.clip(j + side * probe, 0, L - 1)]
-    core = prof[:, np.abs(ts) <= max(0.3 * width, ts[1] - ts[0])].mean(1)[n]
-
-    def _hue(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        total = c.sum(-1)
-        return c / np.maximum(total, 1e-6)[:, None], total
-
-    (c_in, s_in), (c_out, s_out), (c_dlo, _) = _hue(inner), _hue(outer), _hue(core)
+    n, j, ((c_in, s_in), (c_out, s_out), (c_dlo, _), _) = _step_colours(
+        prof, ts, side, width, at, probe
+    )
     same_hue = np.abs(c_in - c_out).sum(-1) <= tol
     darker = (s_in >= 0.3 * s_out) & (s_in <= 0.93 * s_out) & (s_out >= 30.0)
     # the inside is not the DLO's own colour in shade (a dim limb keeps the DLO's hue)
@@ -531,18 +547,9 @@ def _limb_steps(
 
     prof: (N, L, 3) colours across the DLO at offsets ts (L,) px; side -1 / +1: the left /
     right edge's side."""
-    L = len(ts)
-    n, j = np.nonzero(at)
-    inner = prof[n, np.clip(j - side * probe, 0, L - 1)]
-    outer = prof[n, np.clip(j + side * probe, 0, L - 1)]
-    far = prof[n, 0 if side < 0 else L - 1]
-    core = prof[:, np.abs(ts) <= max(0.3 * width, ts[1] - ts[0])].mean(1)[n]
-
-    def _hue(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        total = c.sum(-1)
-        return c / np.maximum(total, 1e-6)[:, None], total
-
-    (c_in, s_in), (c_out, s_out), (c_far, _), (c_dlo, _) = map(_hue, (inner, outer, far, core))
+    n, j, ((c_in, s_in), (c_out, s_out), (c_dlo, _), (c_far, _)) = _step_colours(
+        prof, ts, side, width, at, probe
+    )
     dlo_hue = np.abs(c_out - c_dlo).sum(-1) <= tol
     darker = (s_out >= 0.3 * s_in) & (s_out <= 0.85 * s_in) & (s_in >= 30.0)
     table_other = np.abs(c_far - c_dlo).sum(-1) >= 3 * tol

@@ -93,7 +93,7 @@ class NeuralModel:
 
     def _forward_only(self):
         """The network for calls that need no gradient: a frozen TorchScript trace of it (its
-        modules' Python dispatch gone: 10-15 % faster a batch of 1024 on an AMX Xeon, the same
+        modules' Python dispatch gone: 6-13 % faster a batch of 1024 on an AMX Xeon, the same
         outputs to the bit, tested), made on first use; the module itself where it cannot be
         traced (another architecture, a torch without TorchScript)."""
         if getattr(self, "_frozen", None) is None:

@@ -347,22 +347,21 @@ def silhouette(
     N, L = len(si), len(ts)
     X = p[:, None, None, 0] + along[None, :, None] * t[:, None, None, 0] + ts * n[:, None, None, 0]
     Y = p[:, None, None, 1] + along[None, :, None] * t[:, None, None, 1] + ts * n[:, None, None, 1]
-    prof = (
-        cv2.remap(
-            image_f32,
-            X.reshape(N * 3, L).astype(np.float32),
-            Y.reshape(N * 3, L).astype(np.float32),
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_REPLICATE,
-        )
-        .reshape(N, 3, L, -1)
-        .mean(1)
-    )
+    three = cv2.remap(
+        image_f32,
+        X.reshape(N * 3, L).astype(np.float32),
+        Y.reshape(N * 3, L).astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    ).reshape(N, 3, L, -1)
+    prof = (three[:, 0] + three[:, 1] + three[:, 2]) / np.float32(3)
     grad = np.zeros_like(prof)
     grad[:, 1:-1] = (prof[:, 2:] - prof[:, :-2]) / (2 * dt)
-    gmag = np.linalg.norm(grad, axis=2)
+    gmag = np.sqrt(np.einsum("nlc,nlc->nl", grad, grad))
     r = np.maximum(search * ww, 1.5)[:, None]
     rows = np.arange(N)
+    # the DLO's own colour: the mean of its central 60 % (`_step_colours`)
+    core = prof[:, np.abs(ts) <= max(0.3 * wm, ts[1] - ts[0])].mean(1)
 
     def _refine(g: np.ndarray, j: np.ndarray):
         """Sub-pixel position and magnitude of the peaks at columns j."""
@@ -387,12 +386,14 @@ def silhouette(
         at = loc.copy()
         at[rows, j] = True
         drop = np.zeros_like(loc)
-        if shadow_chroma_tol > 0:
-            drop |= _shadow_edges(prof, ts, side, wm, at, tol=shadow_chroma_tol, probe=probe)
         limb = np.zeros_like(loc)
-        if limb_chroma_tol > 0:
-            limb = _limb_steps(prof, ts, side, wm, at, tol=limb_chroma_tol, probe=probe)
-            drop |= limb
+        if shadow_chroma_tol > 0 or limb_chroma_tol > 0:
+            steps = _step_colours(prof, side, core, at, probe)
+            if shadow_chroma_tol > 0:
+                drop |= _shadow_edges(steps, at.shape, tol=shadow_chroma_tol)
+            if limb_chroma_tol > 0:
+                limb = _limb_steps(steps, at.shape, tol=limb_chroma_tol)
+                drop |= limb
         loc &= ~drop
         # a dropped peak that is the strongest gives way to the strongest other peak
         alt = np.clip(np.argmax(np.where(loc, g, -1.0), 1), 1, L - 2)
@@ -459,16 +460,16 @@ def silhouette(
 
 
 def _step_colours(
-    prof: np.ndarray, ts: np.ndarray, side: int, width: float, at: np.ndarray, probe: int
+    prof: np.ndarray, side: int, core: np.ndarray, at: np.ndarray, probe: int
 ) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
     """The colours around the steps `at` (N, L) of the profiles `prof` (N, L, 3) across a DLO
-    (`_shadow_edges`, `_limb_steps`): the steps' rows n and columns j, and per step
+    (side -1 / +1: the left / right edge's side, inwards towards the profile's centre), for
+    `_shadow_edges` and `_limb_steps`: the steps' rows n and columns j, and per step
     (chromaticity rgb / sum, brightness sum) of the colour `probe` columns inside it, `probe`
-    columns outside it, of the DLO's core (the mean of its central 60 %) and of the profile's
-    outer end on the step's side."""
-    L = len(ts)
+    columns outside it, of the DLO's core (core (N, 3): its colour per profile) and of the
+    profile's outer end on the step's side."""
+    L = prof.shape[1]
     n, j = np.nonzero(at)
-    core = prof[:, np.abs(ts) <= max(0.3 * width, ts[1] - ts[0])].mean(1)
     picks = (
         prof[n, np.clip(j - side * probe, 0, L - 1)],
         prof[n, np.clip(j + side * probe, 0, L - 1)],
@@ -482,34 +483,21 @@ def _step_colours(
     return n, j, out
 
 
-def _shadow_edges(
-    prof: np.ndarray,
-    ts: np.ndarray,
-    side: int,
-    width: float,
-    at: np.ndarray,
-    *,
-    tol: float,
-    probe: int,
-) -> np.ndarray:
-    """(N, L) bool: the profile columns of `at` (N, L) where a step is a cast shadow's edge,
-    not the DLO's.
+def _shadow_edges(steps, shape: tuple[int, int], *, tol: float) -> np.ndarray:
+    """(N, L) bool: the steps (`_step_colours` of the profile columns at which they lie) that
+    are a cast shadow's edge, not the DLO's.
 
-    prof: (N, L, 3) colours across the DLO at offsets ts (L,) px; side -1 / +1: the left /
-    right edge's side, inwards towards ts = 0. A shadow darkens the table it falls on without
-    changing its hue: a column is a shadow's edge where the colour `probe` columns inside it
-    has the chromaticity (rgb / sum, L1 within tol) of the colour `probe` columns outside it,
-    at 30-93 % of its brightness, and the DLO's own colour (the mean of its central 60 %)
-    differs from both by at least 2 tol: a grey DLO on a grey table cannot be told from a
-    shadow this way, and nothing is taken for one there."""
-    n, j, ((c_in, s_in), (c_out, s_out), (c_dlo, _), _) = _step_colours(
-        prof, ts, side, width, at, probe
-    )
+    A shadow darkens the table it falls on without changing its hue: a step is a shadow's edge
+    where the colour `probe` columns inside it has the chromaticity (rgb / sum, L1 within tol)
+    of the colour `probe` columns outside it, at 30-93 % of its brightness, and the DLO's own
+    colour (the mean of its central 60 %) differs from both by at least 2 tol: a grey DLO on a
+    grey table cannot be told from a shadow this way, and nothing is taken for one there."""
+    n, j, ((c_in, s_in), (c_out, s_out), (c_dlo, _), _) = steps
     same_hue = np.abs(c_in - c_out).sum(-1) <= tol
     darker = (s_in >= 0.3 * s_out) & (s_in <= 0.93 * s_out) & (s_out >= 30.0)
     # the inside is not the DLO's own colour in shade (a dim limb keeps the DLO's hue)
     not_dlo = (np.abs(c_dlo - c_out).sum(-1) >= 2 * tol) & (np.abs(c_dlo - c_in).sum(-1) >= 2 * tol)
-    out = np.zeros(at.shape, bool)
+    out = np.zeros(shape, bool)
     out[n, j] = same_hue & darker & not_dlo
     return out
 
@@ -528,32 +516,19 @@ def _extension_px(before: np.ndarray, after: np.ndarray) -> tuple[float, float]:
     return _arc(after[: head + 1]), _arc(after[tail:])
 
 
-def _limb_steps(
-    prof: np.ndarray,
-    ts: np.ndarray,
-    side: int,
-    width: float,
-    at: np.ndarray,
-    *,
-    tol: float,
-    probe: int,
-) -> np.ndarray:
-    """(N, L) bool: the profile columns of `at` (N, L) where a step lies inside the DLO, from
-    its lit part down to its own shaded limb: the colour `probe` columns outside it has the
-    DLO's own chromaticity (the mean of its central 60 %; rgb / sum, L1 within tol), at 30-85 %
-    of the brightness inside it, and the table beyond the DLO (the profile's outer end) differs
-    from the DLO's hue by at least 3 tol (a DLO of the table's hue: nothing is taken for a
-    limb). On a dark table or a shadow the limb's own edge is often no step at all.
-
-    prof: (N, L, 3) colours across the DLO at offsets ts (L,) px; side -1 / +1: the left /
-    right edge's side."""
-    n, j, ((c_in, s_in), (c_out, s_out), (c_dlo, _), (c_far, _)) = _step_colours(
-        prof, ts, side, width, at, probe
-    )
+def _limb_steps(steps, shape: tuple[int, int], *, tol: float) -> np.ndarray:
+    """(N, L) bool: the steps (`_step_colours` of the profile columns at which they lie) that
+    lie inside the DLO, from its lit part down to its own shaded limb: the colour `probe`
+    columns outside the step has the DLO's own chromaticity (the mean of its central 60 %;
+    rgb / sum, L1 within tol), at 30-85 % of the brightness inside it, and the table beyond the
+    DLO (the profile's outer end) differs from the DLO's hue by at least 3 tol (a DLO of the
+    table's hue: nothing is taken for a limb). On a dark table or a shadow the limb's own edge
+    is often no step at all."""
+    n, j, ((c_in, s_in), (c_out, s_out), (c_dlo, _), (c_far, _)) = steps
     dlo_hue = np.abs(c_out - c_dlo).sum(-1) <= tol
     darker = (s_out >= 0.3 * s_in) & (s_out <= 0.85 * s_in) & (s_in >= 30.0)
     table_other = np.abs(c_far - c_dlo).sum(-1) >= 3 * tol
-    out = np.zeros(at.shape, bool)
+    out = np.zeros(shape, bool)
     out[n, j] = dlo_hue & darker & table_other
     return out
 

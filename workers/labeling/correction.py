@@ -681,6 +681,7 @@ class CnnCorrector:
         manifest: dict[str, Any] | None = None,
         step_factor: float = 1.5,
         later_step_factor: float | None = 0.7,
+        single_step_factor: float | None = 1.0,
         min_step_px: float = 2.0,
         iterations: int = 2,
         min_confidence: float = 0.35,
@@ -713,7 +714,8 @@ class CnnCorrector:
         (`_bridge_gaps`); 0 turns it off. frozen: run the network as a frozen TorchScript
         trace of itself (`_freeze`; same outputs). exclusive: where lines of one image are
         corrected together, a line's detections on a neighbour of another colour move to the
-        crop's next best column away from it (`_exclusive`)."""
+        crop's next best column away from it (`_exclusive`). single_step_factor: the sample
+        spacing of a `single_pass()` (None: later_step_factor)."""
         # Inference copy: BatchNorm folded into the convs, channels-last activations (1.5x on CPU).
         self.dtype = inference_dtype(dtype)
         self.net = fold_batchnorm(net.eval()).to(memory_format=torch.channels_last)
@@ -730,6 +732,12 @@ class CnnCorrector:
         self.step_factor = step_factor
         # passes after the first start close to the DLO: their samples may be sparser
         self.later_step_factor = step_factor if later_step_factor is None else later_step_factor
+        self.single_step_factor = (
+            self.later_step_factor if single_step_factor is None else single_step_factor
+        )
+        # the ends' extension steps (`_extend`): step_factor x the width, a single pass's
+        # later_step_factor
+        self.extend_step_factor = step_factor
         self.min_step_px = min_step_px
         self.iterations = iterations
         self.min_confidence = min_confidence
@@ -957,7 +965,7 @@ class CnnCorrector:
                 b = int(min(max(2.0 * we, 6.0), len(uv) - 1))
                 q = uv[len(uv) - 1 - b] if end else uv[b]
                 t = (p - q) / max(np.linalg.norm(p - q), 1e-9)
-                step = max(self.min_step_px, self.step_factor * we)
+                step = max(self.min_step_px, self.extend_step_factor * we)
                 ends.append([i, end, p, t, we, step, col_med, col_tol, []])
         active = list(range(len(ends)))
         while active:
@@ -1225,12 +1233,18 @@ class CnnCorrector:
 
     def single_pass(self) -> CnnCorrector:
         """The same network for lines that already start within a pixel or two of their DLO (a
-        later refinement round, the polish): one pass at the later passes' sample spacing
-        instead of a coarse pass and a fine one (on seeds 72000-73004 as good: 0.9394 vs
-        0.9392 mean IoU polished, for ~30 % fewer crops)."""
+        later refinement round, the polish): one pass, its samples every single_step_factor x
+        the width, instead of a coarse pass and a fine one (on seeds 72000-73004 as good: 0.9394
+        vs 0.9392 mean IoU polished, for ~30 % fewer crops); its ends extend in steps of
+        later_step_factor x the width. A single pass's samples every 1.0 width instead of 0.7
+        (2026-12-18, AMX): 30 % fewer of its crops, the bench's label job ~1.1x images/s; mean
+        IoU polished on the 25 selection and bench seeds 0.9586 -> 0.9585 (1.4 widths: 0.9582),
+        3-6 mm DLOs 0.9387 -> 0.9386, 1920x1080 0.9711 -> 0.9709, the label job's scene 0.9491
+        -> 0.9478."""
         out = copy.copy(self)
         out.iterations = 1
-        out.step_factor = self.later_step_factor
+        out.step_factor = self.single_step_factor
+        out.extend_step_factor = self.later_step_factor
         return out
 
     def refine_width(

@@ -542,7 +542,8 @@ def test_single_pass_corrector_is_one_fine_pass_of_the_same_network():
     corr = CnnCorrector(OracleNet(), extend_max_px=0)
     one = corr.single_pass()
     assert one.net is corr.net and corr.iterations == 2
-    assert one.iterations == 1 and one.step_factor == corr.later_step_factor
+    assert one.iterations == 1 and one.step_factor == corr.single_step_factor
+    assert one.extend_step_factor == corr.later_step_factor != corr.extend_step_factor
     near = _shift(curve, 1.5)
     uv, _, _ = one(img, near, np.full(len(near), 7.0))
     assert _mean_dist(uv, curve) < 0.5

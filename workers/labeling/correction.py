@@ -502,6 +502,17 @@ def _shadow_edges(steps, shape: tuple[int, int], *, tol: float) -> np.ndarray:
     return out
 
 
+def _crossing(s: np.ndarray, d: np.ndarray, thr: float) -> float | None:
+    """The first position s (sub-sample, linear) where the distances d (one per s) reach thr;
+    None where they start at or above it, or never reach it."""
+    above = np.flatnonzero(d >= thr)
+    if len(above) == 0 or d[0] >= thr:
+        return None
+    i = int(above[0])
+    f = (thr - d[i - 1]) / max(d[i] - d[i - 1], 1e-9)
+    return float(s[i - 1] + f * (s[i] - s[i - 1]))
+
+
 def _extension_px(before: np.ndarray, after: np.ndarray) -> tuple[float, float]:
     """(start, end) px of arc that `CnnCorrector._extend` added to a line `before` (K, 2) to
     make `after` (points prepended and appended, the rest unchanged)."""
@@ -697,6 +708,7 @@ class CnnCorrector:
         colour_tol: float = 30.0,
         locate_ends: bool = True,
         end_contrast: float = 25.0,
+        end_band: float = 0.25,
         edge_snap: bool = True,
         dtype: str = "auto",
         snap_width: bool = True,
@@ -715,7 +727,9 @@ class CnnCorrector:
         trace of itself (`_freeze`; same outputs). exclusive: where lines of one image are
         corrected together, a line's detections on a neighbour of another colour move to the
         crop's next best column away from it (`_exclusive`). single_step_factor: the sample
-        spacing of a `single_pass()` (None: later_step_factor)."""
+        spacing of a `single_pass()` (None: later_step_factor). end_band: the ends are also
+        sought along lines this fraction of the width to either side of the axis
+        (`_locate_ends`); 0: along the axis only."""
         # Inference copy: BatchNorm folded into the convs, channels-last activations (1.5x on CPU).
         self.dtype = inference_dtype(dtype)
         self.net = fold_batchnorm(net.eval()).to(memory_format=torch.channels_last)
@@ -761,6 +775,7 @@ class CnnCorrector:
         self.exclusive = exclusive
         # `_locate_ends` may trim the lines as given (off in a polish: `limited`)
         self.trim_ends = True
+        self.end_band = end_band
 
     # -- network on a set of points ------------------------------------------------------
     @torch.inference_mode()
@@ -1108,15 +1123,37 @@ class CnnCorrector:
         minus half a width: masks have round caps, so the cap then stops at the DLO's tip.
         The network scores the centreline across the DLO, not where it stops; without this the
         extension overshoots the tip by up to a step. Ends without a clear contrast (cut by the
-        image border, lying on another DLO of the same colour) are left as they are. max_trim:
-        (start, end) px that each end may be trimmed at most."""
+        image border, lying on another DLO of the same colour, running under an occluding
+        one) are left as they are. max_trim: (start, end) px that each end may be
+        trimmed at most.
+
+        The crossing is also sought along the two lines end_band x the width to either side of
+        the axis (each with its own colour along the DLO). Where both of them stand out from
+        what lies beyond more than the axis does, the end is their mean crossing minus their
+        cap length, sqrt(1/4 - end_band^2) w: a highlight along the axis often has nearly the
+        table's colour and fades before the cap, which stays dark, and along the axis alone
+        the end came back up to half a width short (seed 87002, a 16 px DLO: 6 px) or was not
+        found. One side alone does not count: it runs off a bending DLO, or on past an
+        occluding one (mBEST). 2026-12-18, AMX: mean IoU polished in the label job's setting,
+        the 25 selection and bench seeds 0.9585 -> 0.9600, unseen 87000-87009 0.9525 ->
+        0.9544; multi-view bench 1920x1080 0.9709 -> 0.9733, 3-6 mm DLOs 0.9386 -> 0.9385;
+        corrector bench scenes 0.9467 -> 0.9478, GNN_DMLO renders 0.9050 -> 0.9049, mBEST
+        0.9415 -> 0.9413, toy renders 0.8613 -> 0.8631, cables_dataset 0.6714 both."""
         if len(uv) < 8:
             return uv, w, conf
         blurred = self._blur(image)
         hgt, wid = image.shape[:2]
-        col_line = _sample_colours(blurred, uv[:: max(1, len(uv) // 200)])
-        col_med = np.median(col_line, axis=0)
-        inside_level = float(np.median(np.linalg.norm(col_line - col_med, axis=1)))
+        # the DLO's colour along lines at lateral offsets (fractions of the width) across it:
+        # each offset's median colour along the line and how far its samples stray from it
+        lateral = (0.0, -self.end_band, self.end_band) if self.end_band > 0 else (0.0,)
+        sub = slice(None, None, max(1, len(uv) // 200))
+        tl = _wide_tangents(uv, 3)[sub]
+        nl = np.stack([tl[:, 1], -tl[:, 0]], 1) * np.asarray(w, float)[sub, None]
+        models = []
+        for o in lateral:
+            col_line = _sample_colours(blurred, uv[sub] + o * nl)
+            col_med = np.median(col_line, axis=0)
+            models.append((col_med, float(np.median(np.linalg.norm(col_line - col_med, axis=1)))))
         out = [uv, w, conf]
         for end in (1, 0):
             cuv, cw, cc = (a if end else a[::-1] for a in out)
@@ -1133,18 +1170,31 @@ class CnnCorrector:
             far = s >= 2.25 * we  # past a tip up to 1.5 w beyond the current end
             if far.sum() < 3 or s[0] > -1.5 * we:
                 continue
-            d = np.linalg.norm(_sample_colours(blurred, pts) - col_med, axis=1)
-            beyond = float(np.median(d[far]))
-            if beyond - inside_level < self.end_contrast:
+            # per line (the axis first, then its two sides): (contrast, the crossing)
+            lines = []
+            for o, (col_med, inside_level) in zip(lateral, models, strict=True):
+                q = pts + (o * we) * np.array([tng[1], -tng[0]])
+                d = np.linalg.norm(_sample_colours(blurred, q) - col_med, axis=1)
+                beyond = float(np.median(d[far]))
+                lines.append(
+                    (beyond - inside_level, _crossing(s, d, 0.5 * (inside_level + beyond)))
+                )
+            # the sides count where both see the end (one side alone: the line runs off a
+            # bending DLO, or under an occluding one)
+            sides = min((c for c, _ in lines[1:]), default=-np.inf)
+            if max(lines[0][0], sides) < self.end_contrast:
                 continue
-            thr = 0.5 * (inside_level + beyond)
-            above = np.flatnonzero(d >= thr)
-            if len(above) == 0 or d[0] >= thr:
+            if sides > lines[0][0]:
+                edges = [e for _, e in lines[1:]]
+                # a round cap's tip at end_band x w beside the axis: sqrt(1/4 - end_band^2) w
+                # past the cap's centre
+                cap = float(np.sqrt(0.25 - self.end_band**2)) * we
+            else:
+                edges, cap = [lines[0][1]], 0.5 * we
+            if any(e is None for e in edges):
                 continue
-            i = int(above[0])
-            f = (thr - d[i - 1]) / max(d[i] - d[i - 1], 1e-9)
-            edge = s[i - 1] + f * (s[i] - s[i - 1])
-            shift = float(np.clip(edge - 0.5 * we, -min(1.5 * we, max_trim[end]), 1.5 * we))
+            edge = float(np.mean(edges))
+            shift = float(np.clip(edge - cap, -min(1.5 * we, max_trim[end]), 1.5 * we))
             if shift < 0:  # trim: keep the arc up to the new end
                 arc = np.concatenate(
                     [[0.0], np.cumsum(np.linalg.norm(np.diff(cuv, axis=0), axis=1))]

@@ -171,6 +171,32 @@ def test_ends_are_located_where_the_dlo_stops(overshoot):
     assert np.linalg.norm(uv_off[-1] - end) > 4.0  # without it the end stays where it was
 
 
+def test_an_end_is_located_by_the_dlo_body_beside_a_highlight_that_fades_before_the_cap():
+    """A dark 14 px DLO whose highlight along the axis has nearly the table's colour and stops
+    where the round cap begins: along the axis alone the end is found at the cap's start or,
+    as here, not at all (the highlight hardly differs from the table); the lines beside the
+    axis see where the cap ends."""
+    size, width = 200, 14.0
+    x = np.linspace(30.0, 140.0, 221)
+    curve = np.stack([x, 100 + 0.003 * (x - 30) ** 2], 1)
+    yy, xx = np.mgrid[0:size, 0:size]
+    dist, j = cKDTree(curve).query(np.stack([xx.ravel(), yy.ravel()], 1))
+    a = np.clip(width / 2 + 0.5 - dist, 0, 1).reshape(size, size)
+    shine = ((dist < 0.2 * width) & (j < len(curve) - 1)).reshape(size, size)
+    body = np.where(shine[..., None], [200, 215, 210], [40, 60, 90])
+    img = np.array([210, 220, 215]) * (1 - a[..., None]) + body * a[..., None]
+    img = cv2.GaussianBlur(img.clip(0, 255).astype(np.uint8), (0, 0), 0.8)
+    end = curve[-1]
+    t_end = (curve[-1] - curve[-3]) / np.linalg.norm(curve[-1] - curve[-3])
+    line = np.vstack([curve, end + np.arange(1, 11)[:, None] * t_end])  # 10 px past the tip
+    kw = dict(extend_max_px=0, edge_snap=False)  # (the oracle net keeps the line where it is)
+    uv, _, _ = CnnCorrector(OracleNet(flat=True), **kw)(img, line, np.full(len(line), width))
+    assert abs((uv[-1] - end) @ t_end) <= 1.5, (uv[-1], end)
+    axis = CnnCorrector(OracleNet(flat=True), end_band=0.0, **kw)
+    uv_axis, _, _ = axis(img, line, np.full(len(line), width))
+    assert abs((uv_axis[-1] - end) @ t_end) > 4.0, (uv_axis[-1], end)  # (it sees no end)
+
+
 def _tube_coords(width: float, size: int):
     """A curved DLO's true centreline (K, 2) px and, per pixel of a size x size image, its
     distance to it (px) and its signed position across it (-1 .. 1 on the DLO)."""

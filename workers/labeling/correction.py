@@ -730,6 +730,8 @@ class CnnCorrector:
         spacing of a `single_pass()` (None: later_step_factor). end_band: the ends are also
         sought along lines this fraction of the width to either side of the axis
         (`_locate_ends`); 0: along the axis only."""
+        if not 0.0 <= end_band < 0.5:
+            raise ValueError(f"end_band: expected 0 <= end_band < 0.5, got {end_band}")
         # Inference copy: BatchNorm folded into the convs, channels-last activations (1.5x on CPU).
         self.dtype = inference_dtype(dtype)
         self.net = fold_batchnorm(net.eval()).to(memory_format=torch.channels_last)

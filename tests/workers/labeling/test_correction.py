@@ -112,6 +112,8 @@ def test_validation_errors():
         corr(img, curve, np.full(len(curve), -1.0))
     with pytest.raises(ValueError, match="clicks_px"):
         correct_clicks(corr, img, curve[:1], 7.0)
+    with pytest.raises(ValueError, match="end_band"):
+        CnnCorrector(OracleNet(), end_band=0.5)
 
 
 def test_correct_clicks_2d_case():

@@ -1135,12 +1135,12 @@ class CnnCorrector:
         cap length, sqrt(1/4 - end_band^2) w: a highlight along the axis often has nearly the
         table's colour and fades before the cap, which stays dark, and along the axis alone
         the end came back up to half a width short (seed 87002, a 16 px DLO: 6 px) or was not
-        found. One side alone does not count: it runs off a bending DLO, or on past an
-        occluding one (mBEST). 2026-12-18, AMX: mean IoU polished in the label job's setting,
-        the 25 selection and bench seeds 0.9585 -> 0.9600, unseen 87000-87009 0.9525 ->
-        0.9544; multi-view bench 1920x1080 0.9709 -> 0.9733, 3-6 mm DLOs 0.9386 -> 0.9385;
-        corrector bench scenes 0.9467 -> 0.9478, GNN_DMLO renders 0.9050 -> 0.9049, mBEST
-        0.9415 -> 0.9413, toy renders 0.8613 -> 0.8631, cables_dataset 0.6714 both."""
+        found. One side alone does not count: on mBEST it ran on past an occluding rod.
+        2026-12-18, AMX: mean IoU polished in the label job's setting, the 25 selection and
+        bench seeds 0.9585 -> 0.9600, unseen 87000-87009 0.9525 -> 0.9544; multi-view bench
+        1920x1080 0.9709 -> 0.9733, 3-6 mm DLOs 0.9386 -> 0.9385; corrector bench scenes
+        0.9467 -> 0.9478, GNN_DMLO renders 0.9050 -> 0.9049, mBEST 0.9415 -> 0.9413, toy
+        renders 0.8613 -> 0.8631, cables_dataset 0.6714 both."""
         if len(uv) < 8:
             return uv, w, conf
         blurred = self._blur(image)
@@ -1181,8 +1181,8 @@ class CnnCorrector:
                 lines.append(
                     (beyond - inside_level, _crossing(s, d, 0.5 * (inside_level + beyond)))
                 )
-            # the sides count where both see the end (one side alone: the line runs off a
-            # bending DLO, or under an occluding one)
+            # the sides count where both see the end (one side alone ran on past an
+            # occluding rod on mBEST)
             sides = min((c for c, _ in lines[1:]), default=-np.inf)
             if max(lines[0][0], sides) < self.end_contrast:
                 continue

@@ -185,11 +185,14 @@ class _Views:
         return self._index
 
     def only(self, used: np.ndarray) -> _Views:
-        """The same views with the curves of views not `used` removed."""
+        """The same views with the curves of views not `used` removed. They share this one's
+        `index`: a query matches its own curve only, and no view left out asks (its curves are
+        gone), so the matches are those of an index of the remaining curves, without building
+        one (a KD-tree of every curve, built up to four times per refinement)."""
         out = _Views.__new__(_Views)
         out.n, out.R_cr, out.t_cr, out.intr = self.n, self.R_cr, self.t_cr, self.intr
         out.curves = [c if used[vi] else {} for vi, c in enumerate(self.curves)]
-        out._index = None
+        out._index = self.index()
         return out
 
 

@@ -260,7 +260,7 @@ def machine() -> dict[str, Any]:
 
     import torch
 
-    from workers.labeling.correction import cpu_info, inference_dtype
+    from workers.hardware import cpu_info, inference_dtype
     from workers.labeling.threads import available_cores
 
     model, flags = cpu_info()

@@ -35,6 +35,8 @@ class Settings(BaseSettings):
     # or threads of the job's process
     job_pool: Literal["processes", "threads"] = "processes"
     corrector_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
+    # the planning network's precision for calls without a gradient (NeuralModel)
+    dynamics_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
 
     @field_validator("data_dir")
     @classmethod

@@ -90,8 +90,12 @@ def bench(
         out[f"straight_{int(round(length * 100))}cm"] = _errors(net, inp, fin)
     nin = [x[:batch] for x in inputs]
     # as the planners call it (NeuralModel: a frozen trace for calls without gradients), and
-    # the module itself, alternated
+    # the module itself (float32), alternated
     model = NeuralModel(net, manifest)
+    # the speed-up is of calls without a gradient, in the precision they run in here (bfloat16
+    # hidden layers where the CPU has it natively): their own held-out error beside the module's
+    out["neural_forward_dtype"] = str(model.dtype).removeprefix("torch.")
+    out["heldout_forward_only"] = _errors(model, inputs, torch.as_tensor(d["final"]))
     best = {"model": math.inf, "module": math.inf}
     with torch.no_grad():
         model(*nin), net(*nin)

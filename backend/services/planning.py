@@ -32,7 +32,7 @@ def planning_model(runtime: Runtime) -> tuple[Any, dict[str, Any]]:
     if "planning_model" not in runtime.cache:
         from workers.planning.model import load_planning_model
 
-        model, info = load_planning_model("auto")
+        model, info = load_planning_model("auto", dtype=runtime.settings.dynamics_dtype)
         manifest = info.get("manifest") or {}
         runtime.cache["planning_model"] = (
             model,

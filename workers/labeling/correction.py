@@ -32,6 +32,7 @@ from models.corrector import (
     fold_batchnorm,
     load_corrector,
 )
+from workers.hardware import inference_dtype
 
 __all__ = [
     "CnnCorrector",
@@ -624,49 +625,6 @@ def crops_to_tensor(crops: np.ndarray) -> torch.Tensor:
 
 
 # ----------------------------------------------------------------------------- corrector
-
-
-def cpu_info() -> tuple[str, set[str]]:
-    """(model name, ISA flags) of this CPU from /proc/cpuinfo (its first core; ("", set())
-    where there is none: not Linux)."""
-    model, flags = "", set()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key.strip() == "model name":
-                    model = value.strip()
-                elif key.strip() == "flags":
-                    flags = set(value.split())
-                    break
-    except OSError:
-        pass
-    return model, flags
-
-
-def _cpu_has_native_bf16() -> bool:
-    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX): there the network runs
-    ~1.9x faster in bfloat16; elsewhere bfloat16 is emulated and slower than float32."""
-    flags = cpu_info()[1]
-    if "avx512_bf16" not in flags and "amx_bf16" not in flags:
-        return False
-    try:  # and this torch build's oneDNN uses it
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
-
-
-def inference_dtype(choice: str = "auto") -> torch.dtype:
-    """The corrector network's (encoder's) torch dtype for "float32", "bfloat16" or "auto"
-    (bfloat16 where the CPU has native bfloat16, else float32). With the encoder in bfloat16
-    the decoded columns move by 0.0014 crop px on average (max 0.03) against float32, and the
-    validation error is unchanged (1.504 px mean, 0.180 px median)."""
-    if choice == "auto":
-        return torch.bfloat16 if _cpu_has_native_bf16() else torch.float32
-    dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
-    if choice not in dtypes:
-        raise ValueError(f"dtype: expected auto, float32 or bfloat16, got {choice!r}")
-    return dtypes[choice]
 
 
 class _Frozen:

@@ -67,13 +67,55 @@ class SimulatorModel:
         return out.to(dtype)
 
 
+class _Bf16Linear(torch.nn.Module):
+    """A Linear layer that multiplies in bfloat16 (inputs and weights rounded to it; oneDNN sums
+    the products in float32) and returns float32, its bias added in float32."""
+
+    def __init__(self, lin: torch.nn.Linear) -> None:
+        super().__init__()
+        self.register_buffer("weight", lin.weight.detach().to(torch.bfloat16))
+        bias = None if lin.bias is None else lin.bias.detach().float().clone()
+        self.bias = None if bias is None else torch.nn.Parameter(bias, requires_grad=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        y = torch.nn.functional.linear(x.to(torch.bfloat16), self.weight).float()
+        return y if self.bias is None else y + self.bias
+
+
+def with_bf16_hidden_layers(net: torch.nn.Module) -> torch.nn.Module:
+    """A copy of `net` whose Linear layers, all but the last (the output's), multiply in
+    bfloat16 (`_Bf16Linear`); everything else (the canonical frame, the output layer, the
+    residual on the initial shape) stays in the network's float32."""
+    import copy
+
+    out = copy.deepcopy(net)
+    linears = [name for name, m in out.named_modules() if isinstance(m, torch.nn.Linear)]
+    for name in linears[:-1]:
+        parent_name, _, child = name.rpartition(".")
+        parent = out.get_submodule(parent_name) if parent_name else out
+        setattr(parent, child, _Bf16Linear(getattr(parent, child)))
+    return out.eval()
+
+
 class NeuralModel:
-    """The shipped dynamics network (models.dynamics.load_dynamics) as a Model."""
+    """The shipped dynamics network (models.dynamics.load_dynamics) as a Model.
+
+    dtype ("auto", "float32", "bfloat16"; `workers.hardware.inference_dtype`): the precision of
+    calls that need no gradient. bfloat16 (auto: where the CPU has it natively) multiplies the
+    hidden layers in bfloat16 (`with_bf16_hidden_layers`): a batch of 1024 ran 2.5x faster on a
+    Zen 5 EPYC with AVX512-BF16 (10.6 -> 4.2 ms), its predictions 0.08 mm from float32's on
+    average, the held-out error 0.5815 -> 0.5876 mm. Calls with a gradient (the planners'
+    descent, the estimation's) always run the float32 module."""
 
     differentiable = True
 
-    def __init__(self, net: torch.nn.Module, manifest: dict | None = None) -> None:
-        """Wrap a loaded dynamics network and its manifest."""
+    def __init__(
+        self, net: torch.nn.Module, manifest: dict | None = None, *, dtype: str = "auto"
+    ) -> None:
+        """Wrap a loaded dynamics network and its manifest; dtype: see the class."""
+        from workers.hardware import inference_dtype
+
+        self.dtype = inference_dtype(dtype)
         self.net = net.eval()
         self.manifest = manifest or {}
         for p in self.net.parameters():
@@ -85,17 +127,18 @@ class NeuralModel:
         if torch.is_grad_enabled() and any(a.requires_grad for a in args):
             return self.net(*args)  # a gradient through the network: the module itself
         run = self._forward_only()
-        if run is self.net:
-            return self.net(*args)
+        if not isinstance(run, torch.jit.ScriptModule):
+            return run(*args)  # (a module checks its inputs itself)
         self.net.check_inputs(*args)
         with torch.jit.optimized_execution(False):
             return run(*args)
 
     def _forward_only(self):
         """The network for calls that need no gradient: a frozen TorchScript trace of it (its
-        modules' Python dispatch gone: 6-13 % faster a batch of 1024 on an AMX Xeon, the same
-        outputs to the bit, tested), made on first use; the module itself where it cannot be
-        traced (another architecture, a torch without TorchScript)."""
+        modules' Python dispatch gone: 6-13 % faster a batch of 1024 on an AMX Xeon; in float32
+        the same outputs to the bit, tested), its hidden layers in bfloat16 where `dtype` says
+        so, made on first use; the module itself (in float32) where it cannot be traced
+        (another architecture, a torch without TorchScript)."""
         if getattr(self, "_frozen", None) is None:
             self._frozen = self.net
             if hasattr(self.net, "check_inputs"):
@@ -110,10 +153,15 @@ class NeuralModel:
                     torch.tensor([[5.0, 0.5, 0.3, 0.05]] * 4, dtype=dtype),
                 )
                 try:
+                    base = (
+                        with_bf16_hidden_layers(self.net)
+                        if self.dtype == torch.bfloat16
+                        else self.net
+                    )
                     # torch 2.13 marks torch.jit.trace deprecated (torch is pinned)
                     with warnings.catch_warnings(), torch.no_grad():
                         warnings.simplefilter("ignore")
-                        traced = torch.jit.trace(self.net, example, check_trace=False)
+                        traced = torch.jit.trace(base, example, check_trace=False)
                         self._frozen = torch.jit.freeze(traced.eval())
                 except Exception:  # noqa: BLE001 - pragma: no cover - the module then
                     self._frozen = self.net
@@ -192,17 +240,22 @@ class SurrogateModel:
         return x
 
 
-def load_planning_model(kind: str = "auto") -> tuple[Model, dict]:
+def load_planning_model(kind: str = "auto", *, dtype: str = "auto") -> tuple[Model, dict]:
     """kind "neural" | "simulator" | "surrogate" | "auto" (neural if its weights load, else the
-    simulator) -> (model, info dict with "kind" and the manifest when neural)."""
+    simulator) -> (model, info dict with "kind" and the manifest when neural). dtype: the
+    neural model's precision without gradients (`NeuralModel`)."""
     if kind not in ("auto", "neural", "simulator", "surrogate"):
         raise ValueError(f"kind: unknown model kind {kind!r}")
+    from workers.hardware import inference_dtype
+
+    inference_dtype(dtype)  # a bad dtype is refused, never a fall-back to the simulator
     if kind in ("auto", "neural"):
         try:
             from models.dynamics import load_dynamics
 
             net, manifest = load_dynamics()
-            return NeuralModel(net, manifest), {"kind": "neural", "manifest": manifest}
+            model = NeuralModel(net, manifest, dtype=dtype)
+            return model, {"kind": "neural", "manifest": manifest}
         except Exception as exc:  # noqa: BLE001 - fall back when no weights are shipped
             if kind == "neural":
                 raise

@@ -11,7 +11,7 @@ from workers.planning.actions import best_action, heuristic_starts, validate_act
 from workers.planning.estimation import estimate_params, random_probe_actions
 from workers.planning.experiment import run_experiment
 from workers.planning.fastsearch import NeuralSearch, adam_search, project
-from workers.planning.model import load_planning_model
+from workers.planning.model import NeuralModel, load_planning_model, with_bf16_hidden_layers
 from workers.planning.simsystem import SimulatedRope
 from workers.planning.targets import target_shape
 
@@ -56,31 +56,74 @@ def test_folded_kernel_matches_network(neural):
 
 
 
-def test_forward_only_calls_run_a_frozen_trace_with_the_same_outputs(neural):
-    """Calls that need no gradient run a frozen TorchScript trace of the network (traced at
-    batch 4): the module's outputs to the bit at other batch sizes and on grasps on either half
-    (the canonical frame flips the node order there); a gradient wanted through the inputs uses
-    the module itself; bad shapes are still refused."""
-    g = torch.Generator().manual_seed(3)
-    for b in (1, 7, 300):
+def _random_calls(seed, sizes=(1, 7, 300)):
+    g = torch.Generator().manual_seed(seed)
+    for b in sizes:
         shape = torch.cumsum(torch.rand(b, 16, 2, generator=g) * 0.03, 1)
         edge = torch.randint(0, 15, (b,), generator=g)
         motion = (torch.rand(b, 3, generator=g) * 2 - 1) * torch.tensor([0.1, 0.1, 0.7])
         par = torch.tensor([[8.0, 0.1, 0.4, 0.05]]).expand(b, 4)
+        yield shape, edge, motion, par
+
+
+def test_forward_only_calls_run_a_frozen_trace_with_the_same_outputs(neural):
+    """Calls that need no gradient run a frozen TorchScript trace of the network (traced at
+    batch 4): in float32 the module's outputs to the bit at other batch sizes and on grasps on
+    either half (the canonical frame flips the node order there); a gradient wanted through the
+    inputs uses the module itself; bad shapes are still refused."""
+    fp32 = NeuralModel(neural.net, neural.manifest, dtype="float32")
+    assert fp32.dtype is torch.float32
+    for shape, edge, motion, par in _random_calls(3):
         with torch.no_grad():
-            got = neural(shape, edge, motion, par)
-            want = neural.net(shape, edge, motion, par)
+            got = fp32(shape, edge, motion, par)
+            want = fp32.net(shape, edge, motion, par)
         assert torch.equal(got, want)
-    assert isinstance(neural._frozen, torch.jit.ScriptModule)
+    assert isinstance(fp32._frozen, torch.jit.ScriptModule)
     m = motion.clone().requires_grad_(True)
-    out = neural(shape, edge, m, par)
+    out = fp32(shape, edge, m, par)
     assert out.requires_grad
     out.sum().backward()
     assert m.grad is not None and torch.isfinite(m.grad).all()
     with pytest.raises(ValueError, match="motion"):
-        neural(shape, edge, motion[:, :2], par)
+        fp32(shape, edge, motion[:, :2], par)
     with pytest.raises(ValueError, match="shape must be"):
-        neural(shape[:, :8], edge, motion, par)
+        fp32(shape[:, :8], edge, motion, par)
+
+
+def test_bfloat16_forward_only_calls_stay_near_float32_and_gradients_stay_float32(neural):
+    """dtype="bfloat16" (auto's choice on CPUs with native bfloat16; emulated elsewhere, so
+    this runs on any CPU): calls without a gradient multiply the hidden layers in bfloat16,
+    within a millimetre of the float32 module per node (0.08 mm on average over held-out
+    samples); a call with a gradient is the float32 module's, to the bit; the output layer
+    and the module itself are not touched; a bad dtype is refused."""
+    bf = NeuralModel(neural.net, neural.manifest, dtype="bfloat16")
+    dev = []
+    for shape, edge, motion, par in _random_calls(5):
+        with torch.no_grad():
+            got = bf(shape, edge, motion, par)
+            want = bf.net(shape, edge, motion, par)
+        assert got.dtype == torch.float32 and got.shape == want.shape
+        d = (got - want).norm(dim=-1)
+        assert float(d.max()) < 1e-3
+        dev.append(d.flatten())
+        assert not torch.equal(got, want)  # (it does run in bfloat16)
+    assert float(torch.cat(dev).mean()) < 3e-4
+    assert isinstance(bf._frozen, torch.jit.ScriptModule)
+    assert all(p.dtype == torch.float32 for p in bf.net.parameters())
+    m = motion.clone().requires_grad_(True)
+    out = bf(shape, edge, m, par)
+    assert out.requires_grad
+    assert torch.equal(out.detach(), bf.net(shape, edge, motion, par))
+    # every Linear but the output layer is replaced, in a copy
+    half = with_bf16_hidden_layers(bf.net)
+    kinds = [type(mod).__name__ for _, mod in half.named_modules()]
+    assert kinds.count("_Bf16Linear") == 9 and kinds.count("Linear") == 1
+    assert sum(isinstance(mod, torch.nn.Linear) for mod in bf.net.modules()) == 10
+    with pytest.raises(ValueError, match="dtype"):
+        NeuralModel(neural.net, dtype="float16")
+    with pytest.raises(ValueError, match="dtype"):
+        load_planning_model("auto", dtype="half")
+    assert load_planning_model("neural", dtype="float32")[0].dtype is torch.float32
 
 
 def test_projected_adam_stays_valid_and_improves(neural):

@@ -1,0 +1,49 @@
+"""This CPU's instruction sets, and the precision the networks run in on it."""
+
+from __future__ import annotations
+
+import torch
+
+
+def cpu_info() -> tuple[str, set[str]]:
+    """(model name, ISA flags) of this CPU from /proc/cpuinfo (its first core; ("", set())
+    where there is none: not Linux)."""
+    model, flags = "", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    model = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                    break
+    except OSError:
+        pass
+    return model, flags
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX): there matrix products
+    run ~2-4x faster in bfloat16; elsewhere bfloat16 is emulated and slower than float32."""
+    flags = cpu_info()[1]
+    if "avx512_bf16" not in flags and "amx_bf16" not in flags:
+        return False
+    try:  # and this torch build's oneDNN uses it
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def inference_dtype(choice: str = "auto") -> torch.dtype:
+    """A network's inference dtype for "float32", "bfloat16" or "auto" (bfloat16 where the CPU
+    has native bfloat16, else float32). The corrector's encoder in bfloat16 moves the decoded
+    columns by 0.0014 crop px on average (max 0.03) against float32, its validation error
+    unchanged (1.504 px mean, 0.180 px median); the dynamics network's hidden layers in
+    bfloat16 move its predictions by 0.08 mm on average (`workers.planning.model.NeuralModel`)."""
+    if choice == "auto":
+        return torch.bfloat16 if cpu_has_native_bf16() else torch.float32
+    dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+    if choice not in dtypes:
+        raise ValueError(f"dtype: expected auto, float32 or bfloat16, got {choice!r}")
+    return dtypes[choice]

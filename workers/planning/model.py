@@ -13,6 +13,8 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
+from workers.hardware import inference_dtype
+
 N_NODES = 16
 N_EDGES = N_NODES - 1
 KD_RANGE = (1.0, 30.0)
@@ -113,8 +115,6 @@ class NeuralModel:
         self, net: torch.nn.Module, manifest: dict | None = None, *, dtype: str = "auto"
     ) -> None:
         """Wrap a loaded dynamics network and its manifest; dtype: see the class."""
-        from workers.hardware import inference_dtype
-
         self.dtype = inference_dtype(dtype)
         self.net = net.eval()
         self.manifest = manifest or {}
@@ -246,8 +246,6 @@ def load_planning_model(kind: str = "auto", *, dtype: str = "auto") -> tuple[Mod
     neural model's precision without gradients (`NeuralModel`)."""
     if kind not in ("auto", "neural", "simulator", "surrogate"):
         raise ValueError(f"kind: unknown model kind {kind!r}")
-    from workers.hardware import inference_dtype
-
     inference_dtype(dtype)  # a bad dtype is refused, never a fall-back to the simulator
     if kind in ("auto", "neural"):
         try:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -71,6 +72,32 @@ class _Conv1dBlock(nn.Sequential):
         )
 
 
+def _downsample(f: torch.Tensor, training: bool) -> torch.Tensor:
+    """2x2 max pooling (stride 2)."""
+    if training or f.is_quantized:  # the op the weights were trained with; int8 takes only it
+        return F.max_pool2d(f, 2)
+    # inference: the same values from two element-wise maxima of strided views, 3-6x faster
+    # than max_pool2d on channels-last bfloat16 activations
+    h, w = f.shape[-2] // 2 * 2, f.shape[-1] // 2 * 2
+    a = torch.maximum(f[:, :, 0:h:2, :w], f[:, :, 1:h:2, :w])
+    return torch.maximum(a[..., 0::2], a[..., 1::2])
+
+
+class Encoder(nn.ModuleList):
+    """The 2D encoder: a conv block per scale, 2x2 max pooling between the scales."""
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """(B, 3, R, S) -> each scale's activations [(B, C_i, R / 2**i, S / 2**i)]."""
+        out = []
+        f = x
+        for i, block in enumerate(self):
+            if i > 0:
+                f = _downsample(f, self.training)
+            f = block(f)
+            out.append(f)
+        return out
+
+
 class ColumnCorrector(nn.Module):
     """2D encoder (4 scales) -> row-attention pooling -> 1D decoder + skips -> (B, S) logits."""
 
@@ -78,11 +105,7 @@ class ColumnCorrector(nn.Module):
         super().__init__()
         self.config = config
         ch = list(config.channels)
-        self.enc = nn.ModuleList()
-        c_prev = 3
-        for c in ch:
-            self.enc.append(_conv_block(c_prev, c))
-            c_prev = c
+        self.enc = Encoder(_conv_block(c_in, c) for c_in, c in zip([3, *ch], ch, strict=False))
         # Per-scale row weights: which rows matter (centre rows most, learned), softmax over rows.
         self.row_logits = nn.ParameterList(
             [nn.Parameter(torch.zeros(config.rows // (2**i))) for i in range(len(ch))]
@@ -103,25 +126,9 @@ class ColumnCorrector(nn.Module):
         g = f.permute(0, 2, 3, 1).reshape(b, h, wd * c).to(w.dtype)
         return torch.matmul(w.view(1, 1, h), g).view(b, wd, c).permute(0, 2, 1)
 
-    def _downsample(self, f: torch.Tensor) -> torch.Tensor:
-        """2x2 max pooling (stride 2)."""
-        if self.training:
-            return F.max_pool2d(f, 2)
-        # inference: the same values from two element-wise maxima of strided views, 3-6x
-        # faster than max_pool2d on channels-last bfloat16 activations
-        h, w = f.shape[-2] // 2 * 2, f.shape[-1] // 2 * 2
-        a = torch.maximum(f[:, :, 0:h:2, :w], f[:, :, 1:h:2, :w])
-        return torch.maximum(a[..., 0::2], a[..., 1::2])
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3, R, S) normalised crops (R = config.rows) -> (B, S) column logits."""
-        feats = []
-        f = x
-        for i, block in enumerate(self.enc):
-            if i > 0:
-                f = self._downsample(f)
-            f = block(f)
-            feats.append(self._pool_rows(f, i))
+        feats = [self._pool_rows(f, i) for i, f in enumerate(self.enc(x))]
         g = feats[-1]
         for j, block in enumerate(self.dec):
             skip = feats[-2 - j]
@@ -247,3 +254,112 @@ def fold_batchnorm(net: nn.Module) -> nn.Module:
                 module._modules[a] = fuse_conv_bn_eval(conv, bn)
                 module._modules[b] = nn.Identity()
     return folded
+
+
+# ----------------------------------------------------------------------------- int8 encoder
+
+# Activations are quantised to 0..127 (7 bits, `reduce_range`): x86 CPUs without VNNI sum
+# pairs of uint8 x int8 products in int16, which 8-bit activations can overflow.
+INT8_ACTIVATION_MAX = 127
+
+
+def _conv_relu_pairs(block: nn.Sequential) -> list[nn.Conv2d]:
+    """The convs of a BatchNorm-folded conv block (Conv2d, Identity, ReLU, ...), each followed
+    by a ReLU; ValueError for any other layout."""
+    mods = [m for m in block if not isinstance(m, nn.Identity)]
+    ok = len(mods) % 2 == 0 and all(
+        isinstance(a, nn.Conv2d) and a.bias is not None and isinstance(b, nn.ReLU)
+        for a, b in zip(mods[0::2], mods[1::2], strict=True)
+    )
+    if not ok:
+        raise ValueError("enc: expected BatchNorm-folded blocks of Conv2d (with bias) + ReLU")
+    return list(mods[0::2])
+
+
+def int8_calibration(enc: Encoder, crops: torch.Tensor, *, batch: int = 512) -> dict[str, Any]:
+    """A BatchNorm-folded float `Encoder` and normalised calibration crops (N, 3, R, S) ->
+    the int8 quantisation parameters of its input and of each conv's (ReLU'd) output:
+    {"input": [scale, zero_point], "convs": [[scale, zero_point], ...]} (per-tensor affine,
+    uint8 0..INT8_ACTIVATION_MAX; each range chosen by torch's histogram observer, which
+    minimises the quantisation error of the calibration values)."""
+    from torch.ao.quantization.observer import HistogramObserver
+
+    convs = [c for block in enc for c in _conv_relu_pairs(block)]
+
+    def observer() -> HistogramObserver:
+        return HistogramObserver(dtype=torch.quint8, quant_min=0, quant_max=INT8_ACTIVATION_MAX)
+
+    obs_in, obs = observer(), [observer() for _ in convs]
+    relus = [m for block in enc for m in block if isinstance(m, nn.ReLU)]
+    hooks = [
+        r.register_forward_hook(lambda _m, _i, out, o=o: o(out.detach().float()))
+        for r, o in zip(relus, obs, strict=True)
+    ]
+    try:
+        with torch.no_grad():
+            enc = enc.eval()
+            for b in range(0, len(crops), batch):
+                x = crops[b : b + batch].float()
+                obs_in(x)
+                enc(x)
+    finally:
+        for h in hooks:
+            h.remove()
+
+    def qp(o: HistogramObserver) -> list[float | int]:
+        scale, zp = o.calculate_qparams()
+        return [float(scale), int(zp)]
+
+    return {"input": qp(obs_in), "convs": [qp(o) for o in obs]}
+
+
+class Int8Encoder(nn.Module):
+    """An int8 copy of a BatchNorm-folded float `Encoder`: per-tensor uint8 activations
+    (`int8_calibration`'s parameters), per-output-channel symmetric int8 weights, float32 bias.
+    Returns each scale's activations as float32, as the float encoder does."""
+
+    def __init__(self, enc: Encoder, qparams: dict[str, Any]) -> None:
+        super().__init__()
+        convs_per_block = [_conv_relu_pairs(block) for block in enc]
+        params = [tuple(p) for p in qparams["convs"]]
+        if sum(map(len, convs_per_block)) != len(params):
+            raise ValueError("qparams: expected one [scale, zero_point] per conv of the encoder")
+        self.in_scale, self.in_zero_point = float(qparams["input"][0]), int(qparams["input"][1])
+        it = iter(params)
+        self.blocks = nn.ModuleList()
+        with warnings.catch_warnings():  # torch 2.13 marks the int8 modules' API deprecated
+            warnings.simplefilter("ignore")
+            for convs in convs_per_block:
+                self.blocks.append(nn.Sequential(*(self._quantized(c, next(it)) for c in convs)))
+
+    @staticmethod
+    def _quantized(conv: nn.Conv2d, out_qparams: tuple[float, int]) -> nn.Module:
+        """A float conv (+ ReLU) -> its int8 ConvReLU2d with output scale / zero point."""
+        from torch.ao.nn.intrinsic.quantized import ConvReLU2d
+
+        q = ConvReLU2d(
+            conv.in_channels,
+            conv.out_channels,
+            conv.kernel_size,
+            stride=conv.stride,
+            padding=conv.padding,
+        )
+        w = conv.weight.detach().float()
+        w_scale = (w.abs().amax(dim=(1, 2, 3)) / 127.0).clamp_min(1e-12).double()
+        qw = torch.quantize_per_channel(
+            w, w_scale, torch.zeros(len(w_scale), dtype=torch.long), 0, torch.qint8
+        )
+        q.set_weight_bias(qw, conv.bias.detach().float())
+        q.scale, q.zero_point = float(out_qparams[0]), int(out_qparams[1])
+        return q
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """(B, 3, R, S) float crops -> each scale's activations (float32), as `Encoder`."""
+        q = torch.quantize_per_tensor(x.float(), self.in_scale, self.in_zero_point, torch.quint8)
+        out = []
+        for i, block in enumerate(self.blocks):
+            if i > 0:
+                q = F.max_pool2d(q, 2)
+            q = block(q)
+            out.append(q.dequantize())
+        return out

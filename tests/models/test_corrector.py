@@ -123,3 +123,41 @@ def test_inference_ops_match_training_ops(dtype, channels_last):
     assert fast.dtype == reference.dtype == torch.float32
     torch.testing.assert_close(fast, reference, rtol=1e-5, atol=1e-5)
     assert not torch.equal(fast, torch.zeros_like(fast))
+
+
+def test_int8_encoder_follows_the_float_encoder_and_refuses_what_it_cannot_take():
+    """int8_calibration -> Int8Encoder: each scale's activations close to float32's, the
+    network's columns close too; an encoder with its BatchNorms, or qparams of another
+    encoder, are refused."""
+    from models.corrector import Int8Encoder, fold_batchnorm, int8_calibration
+
+    if "x86" not in torch.backends.quantized.supported_engines:
+        pytest.skip("no int8 engine")
+    torch.manual_seed(0)
+    net = fold_batchnorm(build_corrector(CorrectorConfig(channels=(8, 16, 32, 48), crop_rows=24)))
+    x = normalise_crops(torch.rand(64, 3, 24, 48) * 255)
+    qp = int8_calibration(net.enc, x)
+    assert len(qp["convs"]) == 8 and all(s > 0 and 0 <= z <= 127 for s, z in qp["convs"])
+    assert qp == int8_calibration(net.enc, x)  # deterministic
+    q = Int8Encoder(net.enc, qp)
+    with torch.no_grad():
+        for a, b in zip(net.enc(x), q(x), strict=True):
+            assert a.shape == b.shape and b.dtype == torch.float32
+            assert (a - b).abs().mean() < 0.05 * a.abs().mean() + 1e-6
+    with pytest.raises(ValueError, match="BatchNorm"):
+        Int8Encoder(build_corrector(CorrectorConfig()).enc, qp)
+    with pytest.raises(ValueError, match="qparams"):
+        Int8Encoder(net.enc, {"input": qp["input"], "convs": qp["convs"][:-1]})
+
+
+def test_shipped_int8_calibration_is_recorded_with_its_validation():
+    man = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    int8 = man["int8"]
+    assert len(int8["convs"]) == 2 * len(man["config"]["channels"])
+    assert int8["calibration_crops"]["real_photos_used"] is False
+    v = int8["validation"]
+    # the int8 encoder's validation error is that of float32's (within 0.05 px)
+    assert abs(v["int8"]["val_err_px_mean"] - v["float32"]["val_err_px_mean"]) < 0.05
+    assert v["float32"]["val_err_px_mean"] == pytest.approx(
+        man["metrics"]["val_err_px_mean"], abs=0.01
+    )

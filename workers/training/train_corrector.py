@@ -4,7 +4,7 @@ python -m workers.training.train_corrector --out models/weights --seed 0 [--n-pr
 
 Data: procedural crops (workers.synth.crops) + GNN_DMLO synthetic renders (MIT; images 2000-2008
 train, 2009-2010 validation). No real photo is used. Writes corrector.pt, corrector.json (manifest)
-and corrector_curve.png into --out.
+and corrector_curve.png into --out, then calibrates the int8 encoder (`calibrate_int8`).
 """
 
 from __future__ import annotations
@@ -387,6 +387,15 @@ def main(argv: list[str] | None = None) -> dict:
         fig.savefig(args.out / "corrector_curve.png", dpi=80)
     except Exception as e:  # plotting is optional
         print("plot failed:", e)
+    # the int8 encoder's calibration, into the manifest (checked on this run's validation set)
+    from workers.training.calibrate_int8 import main as calibrate_int8
+
+    man["int8"] = calibrate_int8(
+        [
+            *("--weights", str(args.out / "corrector.pt"), "--val-seed", str(args.seed)),
+            *("--n-val-proc", str(args.n_val_proc), "--n-val-gnn", str(args.n_val_gnn)),
+        ]
+    )
     print(json.dumps(man["metrics"]))
     return man
 

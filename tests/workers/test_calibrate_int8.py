@@ -1,0 +1,23 @@
+"""The shipped int8 calibration is what its CLI makes (seeded, from synthetic crops only)."""
+
+import json
+
+import pytest
+
+from models.corrector import DEFAULT_WEIGHTS
+from workers.training.train_corrector import GNN_DIR
+
+
+@pytest.mark.skipif(not GNN_DIR.is_dir(), reason="no GNN_DMLO renders")
+def test_the_shipped_int8_calibration_is_reproduced_by_its_cli(capsys):
+    from workers.training.calibrate_int8 import main
+
+    shipped = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())["int8"]
+    got = main(["--dry-run"])  # the manifest is not written
+    assert json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())["int8"] == shipped
+    assert json.loads(capsys.readouterr().out) == got
+    pairs = [(got["input"], shipped["input"]), *zip(got["convs"], shipped["convs"], strict=True)]
+    for (s1, z1), (s2, z2) in pairs:
+        assert s1 == pytest.approx(s2, rel=1e-3) and abs(z1 - z2) <= 1
+    assert got["calibration_crops"] == shipped["calibration_crops"]
+    assert got["validation"]["int8"] == pytest.approx(shipped["validation"]["int8"], abs=2e-3)

@@ -34,7 +34,8 @@ class Settings(BaseSettings):
     # what those run in: worker processes (each its own GIL; started once per process and kept)
     # or threads of the job's process
     job_pool: Literal["processes", "threads"] = "processes"
-    corrector_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
+    # the corrector encoder's precision (workers.hardware.corrector_precision)
+    corrector_dtype: Literal["auto", "float32", "bfloat16", "int8"] = "auto"
     # the planning network's precision for calls without a gradient (NeuralModel)
     dynamics_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
 

@@ -47,3 +47,29 @@ def inference_dtype(choice: str = "auto") -> torch.dtype:
     if choice not in dtypes:
         raise ValueError(f"dtype: expected auto, float32 or bfloat16, got {choice!r}")
     return dtypes[choice]
+
+
+def cpu_has_int8_engine() -> bool:
+    """Whether this torch build runs int8 convolutions on this CPU (its x86 quantized engine:
+    fbgemm / oneDNN, AVX2 or newer)."""
+    return "x86" in torch.backends.quantized.supported_engines and "avx2" in cpu_info()[1]
+
+
+CORRECTOR_PRECISIONS = ("auto", "float32", "bfloat16", "int8")
+
+
+def corrector_precision(choice: str = "auto", *, int8_calibrated: bool = True) -> str:
+    """The corrector encoder's precision for `choice` ("auto", "float32", "bfloat16", "int8").
+    auto: int8 where this CPU has torch's int8 engine and the weights an int8 calibration
+    (`int8_calibrated`), else bfloat16 where the CPU has native bfloat16, else float32."""
+    if choice not in CORRECTOR_PRECISIONS:
+        raise ValueError(
+            f"dtype: expected one of {', '.join(CORRECTOR_PRECISIONS)}, got {choice!r}"
+        )
+    if choice == "int8" and not int8_calibrated:
+        raise ValueError("dtype: int8 needs the weights' int8 calibration (manifest key 'int8')")
+    if choice != "auto":
+        return choice
+    if int8_calibrated and cpu_has_int8_engine():
+        return "int8"
+    return "bfloat16" if cpu_has_native_bf16() else "float32"

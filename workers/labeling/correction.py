@@ -13,6 +13,7 @@ another colour moves to its crop's best column off that neighbour (`_contested`)
 from __future__ import annotations
 
 import copy
+import json
 import threading
 import warnings
 import weakref
@@ -28,11 +29,12 @@ from models.corrector import (
     DEFAULT_WEIGHTS,
     ColumnCorrector,
     CorrectorConfig,
+    Int8Encoder,
     decode_columns,
     fold_batchnorm,
     load_corrector,
 )
-from workers.hardware import inference_dtype
+from workers.hardware import corrector_precision
 
 __all__ = [
     "CnnCorrector",
@@ -675,7 +677,8 @@ class CnnCorrector:
         exclusive: bool = True,
     ) -> None:
         """Wrap `net`; options are in units of the DLO width (factor) or px. dtype: the
-        network's inference precision, "float32", "bfloat16" or "auto" (`inference_dtype`).
+        network encoder's precision, "float32", "bfloat16", "int8" or "auto"
+        (`corrector_precision`; int8 needs the manifest's "int8" calibration).
         edge_snap: end with the silhouette centring (`silhouette`); snap_width: also take the
         width of DLOs wider than ~7 px from their silhouette (the given width comes from the
         calibrated geometry, whose depth can be off by a few %; a 5 % narrow mask of a 15 px
@@ -690,17 +693,25 @@ class CnnCorrector:
         (`_locate_ends`); 0: along the axis only."""
         if not 0.0 <= end_band < 0.5:
             raise ValueError(f"end_band: expected 0 <= end_band < 0.5, got {end_band}")
+        self.manifest = dict(manifest or {})
         # Inference copy: BatchNorm folded into the convs, channels-last activations (1.5x on CPU).
-        self.dtype = inference_dtype(dtype)
         self.net = fold_batchnorm(net.eval()).to(memory_format=torch.channels_last)
-        # bfloat16: the 2D encoder only (nearly all the compute); the row-pooled features, the
-        # 1D decoder and the logits stay float32 (in full bfloat16 the rounded logits move some
-        # ambiguous peaks: 0.03 crop px mean vs float32; encoder-only: 0.0014, same speed)
-        getattr(self.net, "enc", self.net).to(self.dtype)
+        # bfloat16 / int8: the 2D encoder only (nearly all the compute); the row-pooled
+        # features, the 1D decoder and the logits stay float32 (in full bfloat16 the rounded
+        # logits move some ambiguous peaks: 0.03 crop px mean vs float32; encoder-only: 0.0014)
+        self.precision = corrector_precision(
+            dtype, int8_calibrated=isinstance(self.manifest.get("int8"), dict)
+        )
+        # the network's input dtype (int8: float32, quantised inside the encoder)
+        self.dtype = torch.bfloat16 if self.precision == "bfloat16" else torch.float32
+        if self.precision == "int8":  # (int8 modules do not pickle: `__getstate__`)
+            self._float_enc = self.net.enc
+            self.net.enc = Int8Encoder(self._float_enc, self.manifest["int8"])
+        else:
+            getattr(self.net, "enc", self.net).to(self.dtype)
         self.config: CorrectorConfig = net.config
         self.frozen = frozen
         self._run = self._freeze()
-        self.manifest = dict(manifest or {})
         self.model_name = str(self.manifest.get("model_name", "dlolab-column-corrector"))
         self.weights_sha256 = str(self.manifest.get("weights_sha256", ""))
         self.step_factor = step_factor
@@ -1203,6 +1214,9 @@ class CnnCorrector:
         state = dict(self.__dict__)
         state.pop("_local", None)
         state.pop("_run", None)
+        if "_float_enc" in state:  # the float encoder travels; its int8 copy is made again
+            state["net"] = copy.copy(self.net)
+            state["net"]._modules = dict(self.net._modules, enc=self._float_enc)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -1210,6 +1224,8 @@ class CnnCorrector:
         self._local = threading.local()
         self.__dict__.setdefault("frozen", True)
         self.__dict__.setdefault("trim_ends", True)
+        if "_float_enc" in state:
+            self.net.enc = Int8Encoder(self._float_enc, self.manifest["int8"])
         self._run = self._freeze()
 
     def __copy__(self) -> CnnCorrector:
@@ -1305,6 +1321,17 @@ class CnnCorrector:
             k = np.ones(5) / 5
             out = np.convolve(np.pad(out, 2, mode="edge"), k, mode="valid")
         return out
+
+
+def shipped_precision(dtype: str = "auto") -> str:
+    """The precision `load_default_corrector(dtype=dtype)` runs the shipped weights' encoder
+    in on this CPU (`corrector_precision`), without loading them."""
+    man_path = DEFAULT_WEIGHTS.with_suffix(".json")
+    try:
+        calibrated = isinstance(json.loads(man_path.read_text()).get("int8"), dict)
+    except (OSError, ValueError):
+        calibrated = False
+    return corrector_precision(dtype, int8_calibrated=calibrated)
 
 
 def load_default_corrector(path: str | None = None, **options: Any) -> CnnCorrector:

@@ -310,7 +310,7 @@ def test_correct_many_is_one_call_per_line_batched():
 
 
 def test_inference_dtype_choices():
-    from workers.labeling.correction import inference_dtype
+    from workers.hardware import inference_dtype
 
     assert inference_dtype("float32") is torch.float32
     assert inference_dtype("bfloat16") is torch.bfloat16
@@ -319,20 +319,83 @@ def test_inference_dtype_choices():
         inference_dtype("float16")
 
 
+def test_corrector_precision_choices(monkeypatch):
+    from workers import hardware
+
+    for dt in ("float32", "bfloat16", "int8"):
+        assert hardware.corrector_precision(dt) == dt
+    with pytest.raises(ValueError, match="dtype"):
+        hardware.corrector_precision("float16")
+    with pytest.raises(ValueError, match="int8 calibration"):
+        hardware.corrector_precision("int8", int8_calibrated=False)
+    # auto: int8 where the CPU runs it and the weights are calibrated, else bfloat16 where
+    # the CPU has it natively, else float32
+    for int8_cpu, bf16_cpu, calibrated, want in (
+        (True, True, True, "int8"),
+        (True, True, False, "bfloat16"),
+        (False, True, True, "bfloat16"),
+        (False, False, True, "float32"),
+        (True, False, False, "float32"),
+    ):
+        monkeypatch.setattr(hardware, "cpu_has_int8_engine", lambda v=int8_cpu: v)
+        monkeypatch.setattr(hardware, "cpu_has_native_bf16", lambda v=bf16_cpu: v)
+        assert hardware.corrector_precision("auto", int8_calibrated=calibrated) == want
+
+
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
-def test_bfloat16_network_corrects_like_float32():
-    """The bfloat16 network (auto on CPUs with native bfloat16) lands within a small fraction
-    of a pixel of the float32 one, and both on the DLO."""
+@pytest.mark.parametrize("dt", ["bfloat16", "int8"])
+def test_bfloat16_and_int8_networks_correct_like_float32(dt):
+    """The bfloat16 and int8 encoders land within a small fraction of a pixel of the float32
+    one, and all on the DLO."""
+    from workers.hardware import cpu_has_int8_engine
+
+    if dt == "int8" and not cpu_has_int8_engine():
+        pytest.skip("no int8 engine on this CPU")
     torch.set_num_threads(1)
     img, curve = _scene(seed=5, width=10.0, textured=True)
     shifted = _shift(curve, 4.0)
     out = {}
-    for dt in ("float32", "bfloat16"):
-        corr = load_default_corrector(dtype=dt)
-        assert corr.dtype is getattr(torch, dt)
-        out[dt] = corr(img, shifted, np.full(len(shifted), 10.0))[0]
-    assert _mean_dist(out["float32"], curve) < 1.5 and _mean_dist(out["bfloat16"], curve) < 1.5
-    assert _mean_dist(out["bfloat16"], out["float32"]) < 0.15
+    for d in ("float32", dt):
+        corr = load_default_corrector(dtype=d)
+        assert corr.precision == d
+        assert corr.dtype is (torch.bfloat16 if d == "bfloat16" else torch.float32)
+        out[d] = corr(img, shifted, np.full(len(shifted), 10.0))[0]
+    assert _mean_dist(out["float32"], curve) < 1.5 and _mean_dist(out[dt], curve) < 1.5
+    assert _mean_dist(out[dt], out["float32"]) < 0.15
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+def test_int8_corrector_survives_pickling_and_needs_a_calibration():
+    import pickle
+
+    from models.corrector import Encoder, Int8Encoder
+    from workers.hardware import cpu_has_int8_engine
+    from workers.labeling.correction import crops_to_tensor
+
+    if not cpu_has_int8_engine():
+        pytest.skip("no int8 engine on this CPU")
+    torch.set_num_threads(1)
+    corr = load_default_corrector(dtype="int8")
+    assert isinstance(corr.net.enc, Int8Encoder)
+    copy_ = pickle.loads(pickle.dumps(corr))  # (a worker process's copy: int8 made again)
+    assert isinstance(copy_.net.enc, Int8Encoder) and isinstance(copy_._float_enc, Encoder)
+    assert isinstance(corr.net.enc, Int8Encoder)  # pickling left the original as it was
+    x = crops_to_tensor(np.random.default_rng(2).integers(0, 256, (9, 24, 48, 3)).astype(np.uint8))
+    x = x.contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        assert torch.equal(corr._run(x), copy_._run(x))
+        assert torch.equal(corr._run(x), corr.net(x))  # the frozen trace, the module
+    net, man = load_corrector_and_manifest()
+    man.pop("int8")
+    with pytest.raises(ValueError, match="int8 calibration"):
+        CnnCorrector(net, manifest=man, dtype="int8")
+    assert CnnCorrector(net, manifest=man).precision in ("bfloat16", "float32")
+
+
+def load_corrector_and_manifest():
+    from models.corrector import load_corrector
+
+    return load_corrector(DEFAULT_WEIGHTS)
 
 
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")

@@ -54,8 +54,6 @@ def test_a_pickled_corrector_corrects_as_the_original():
 
 
 def test_equal_correctors_share_a_fingerprint_and_different_ones_do_not():
-    import torch
-
     from workers.labeling.correction import load_default_corrector
     from workers.labeling.processes import _fingerprint
 
@@ -64,8 +62,8 @@ def test_equal_correctors_share_a_fingerprint_and_different_ones_do_not():
     assert _fingerprint(a, 2) == _fingerprint(b, 2)
     assert _fingerprint(a, 2) != _fingerprint(a, 3)
     assert _fingerprint(a, 2) != _fingerprint(a.single_pass(), 2)
-    # the other precision than "auto" chose on this CPU (bfloat16 where it is native)
-    other = "float32" if a.dtype == torch.bfloat16 else "bfloat16"
+    # another precision than the one "auto" chose on this CPU
+    other = "float32" if a.precision != "float32" else "bfloat16"
     assert _fingerprint(a, 2) != _fingerprint(load_default_corrector(dtype=other), 2)
 
 

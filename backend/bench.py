@@ -254,24 +254,39 @@ def _job_iou(session: Any, project_id: int, scene: Any) -> float:
 
 
 def machine() -> dict[str, Any]:
-    """What ran the bench: its figures swing with the CPU (the corrector's encoder runs in
-    bfloat16 only where the CPU has it natively, ~1.9x faster) and its cores."""
+    """What ran the bench: its figures swing with the CPU (the precision the corrector's
+    encoder runs in, `workers.hardware`; the dynamics section names its network's) and its
+    cores."""
     import platform
 
     import torch
 
-    from workers.hardware import cpu_info, inference_dtype
+    from backend.settings import Settings
+    from workers.hardware import cpu_info
+    from workers.labeling.correction import shipped_precision
     from workers.labeling.threads import available_cores
 
+    settings = Settings()
     model, flags = cpu_info()
     return {
         "cpu": model or platform.processor() or platform.machine(),
         "cores": available_cores(),
-        "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
+        "isa": [
+            f
+            for f in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16")
+            if f in flags
+        ],
         "python": platform.python_version(),
         "torch": torch.__version__,
-        "corrector_dtype": str(inference_dtype("auto")).removeprefix("torch."),
+        "corrector_dtype": shipped_precision(settings.corrector_dtype),
     }
+
+
+def _corrector_dtype() -> str:
+    """DLOLAB_CORRECTOR_DTYPE (the settings'): every section's corrector runs in it."""
+    from backend.settings import Settings
+
+    return Settings().corrector_dtype
 
 
 def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
@@ -282,16 +297,18 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
 
     def corrector() -> dict[str, Any]:
         from workers.bench_corrector import bench
+        from workers.labeling.correction import load_default_corrector
 
-        return bench()
+        return bench(corrector=load_default_corrector(dtype=_corrector_dtype()))
 
     def multiview() -> dict[str, Any]:
         from workers.labeling.multiview_bench import bench_multiview
 
         # 70000-70004 is the bench's seed range; 71000-71004 a second unseen range, reported
         # beside it (no parameter was chosen on it)
-        out = bench_multiview()
-        second = bench_multiview(seeds=(71000, 71001, 71002, 71003, 71004))
+        dtype = _corrector_dtype()
+        out = bench_multiview(dtype=dtype)
+        second = bench_multiview(seeds=(71000, 71001, 71002, 71003, 71004), dtype=dtype)
         out["second_seed_range"] = {k: v for k, v in second.items() if k.startswith("iou")}
         out["second_seed_range"]["seeds"] = second["seeds"]
         return out

@@ -26,7 +26,7 @@ def test_bench_output_names_the_machine_it_ran_on(tmp_path, capsys, monkeypatch)
     import json
 
     import backend.bench as bench
-    from workers.labeling.correction import inference_dtype
+    from workers.labeling.correction import load_default_corrector
 
     # (the real sections take minutes: one stand-in section, and one that fails)
     def broken():
@@ -40,8 +40,18 @@ def test_bench_output_names_the_machine_it_ran_on(tmp_path, capsys, monkeypatch)
     doc = json.loads(out.read_text())
     m = doc["machine"]
     assert m["cpu"] and m["cores"] >= 1 and m["torch"].startswith("2.13.0")
-    assert set(m["isa"]) <= {"avx2", "avx512f", "avx512_bf16", "amx_bf16"}
-    assert m["corrector_dtype"] == str(inference_dtype("auto")).removeprefix("torch.")
+    assert set(m["isa"]) <= {
+        "avx2",
+        "avx512f",
+        "avx512_vnni",
+        "avx_vnni",
+        "avx512_bf16",
+        "amx_bf16",
+    }
+    # the precision the sections' corrector runs in (DLOLAB_CORRECTOR_DTYPE, auto)
+    assert m["corrector_dtype"] == load_default_corrector().precision
+    monkeypatch.setenv("DLOLAB_CORRECTOR_DTYPE", "float32")
+    assert bench.machine()["corrector_dtype"] == bench._corrector_dtype() == "float32"
     # a failing section is reported; the others still run
     assert doc["quick"]["figure"] == 1.0 and "RuntimeError: no data" in doc["broken"]["error"]
     assert json.loads(capsys.readouterr().out) == doc

@@ -149,13 +149,15 @@ def bench_multiview(
     calib_error: tuple[float, float] = (0.8, 0.004),
     touch_spacing_m: float = 0.02,
     pose_error: tuple[float, float] = (0.0, 0.0),
+    dtype: str = "auto",
 ) -> dict:
     """Mean instance IoU of spline-only, CNN per view and CNN + multi-view refinement on
     perturbed synthetic scenes (image_size (W, H); the focal length scales with W; n_dlos DLOs
     of diameter_range m; the operator's touches off by operator_error_m (std, m), the
     tracker->robot and hand-eye calibrations each off by calib_error (deg, m), touched every
     touch_spacing_m along each DLO, each view's reported flange pose off by pose_error (deg,
-    m), each its own), and images/s of label_views with refinement."""
+    m), each its own), and images/s of label_views with refinement. dtype: the corrector
+    encoder's precision (`load_default_corrector`)."""
     import cv2
     import torch
 
@@ -164,7 +166,7 @@ def bench_multiview(
     from workers.labeling import correction
 
     try:
-        cnn = correction.load_default_corrector()
+        cnn = correction.load_default_corrector(dtype=dtype)
         corrector = "cnn (models/weights/corrector.pt)"
     except Exception as exc:  # weights not shipped yet
         cnn = None

@@ -328,15 +328,18 @@ def test_corrector_precision_choices(monkeypatch):
         hardware.corrector_precision("float16")
     with pytest.raises(ValueError, match="int8 calibration"):
         hardware.corrector_precision("int8", int8_calibrated=False)
-    # auto: int8 where the CPU runs it and the weights are calibrated, else bfloat16 where
-    # the CPU has it natively, else float32
-    for int8_cpu, bf16_cpu, calibrated, want in (
-        (True, True, True, "int8"),
-        (True, True, False, "bfloat16"),
-        (False, True, True, "bfloat16"),
-        (False, False, True, "float32"),
-        (True, False, False, "float32"),
+    # auto: bfloat16 with AMX; else int8 where the CPU runs it and the weights are calibrated,
+    # else bfloat16 where the CPU has it natively, else float32
+    for amx, int8_cpu, bf16_cpu, calibrated, want in (
+        (False, True, True, True, "int8"),
+        (True, True, True, True, "bfloat16"),
+        (False, True, True, False, "bfloat16"),
+        (False, False, True, True, "bfloat16"),
+        (False, False, False, True, "float32"),
+        (False, True, False, False, "float32"),
     ):
+        flags = {"avx2", "avx512_bf16"} | ({"amx_bf16"} if amx else set())
+        monkeypatch.setattr(hardware, "cpu_info", lambda f=flags: ("a CPU", f))
         monkeypatch.setattr(hardware, "cpu_has_int8_engine", lambda v=int8_cpu: v)
         monkeypatch.setattr(hardware, "cpu_has_native_bf16", lambda v=bf16_cpu: v)
         assert hardware.corrector_precision("auto", int8_calibrated=calibrated) == want

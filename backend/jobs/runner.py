@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import logging
+import math
 import os
 import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import TYPE_CHECKING, Any
 
@@ -48,6 +49,11 @@ def worker_id() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
+# a job's progress is written at most this often (each write is a commit: ~3 ms on SQLite,
+# 36 of them were 5 % of a label job); a cancellation is checked at every call
+PROGRESS_INTERVAL_S = 0.25
+
+
 @dataclass
 class JobContext:
     """What a handler gets: its job's parameters and a way to report progress."""
@@ -58,10 +64,17 @@ class JobContext:
     project_id: int | None
     params: dict[str, Any]
     attempt: int
+    _written_at: float = field(default=-math.inf, init=False, repr=False)
 
     def progress(self, fraction: float, message: str = "") -> None:
-        """Store progress (0..1) on the job row; raises JobCancelled if it was cancelled."""
+        """Store progress (0..1) on the job row (at most every PROGRESS_INTERVAL_S, and at
+        1.0); raises JobCancelled if it was cancelled."""
         fraction = float(min(max(fraction, 0.0), 1.0))
+        now = time.monotonic()
+        if fraction < 1.0 and now - self._written_at < PROGRESS_INTERVAL_S:
+            self.check_cancelled()
+            return
+        self._written_at = now
         with self.runtime.session_factory.begin() as s:
             s.execute(
                 update(Job)

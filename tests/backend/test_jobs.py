@@ -159,3 +159,42 @@ def test_job_fails_with_reason_after_bounded_retries(stack):
     assert job["status"] == "failed", job
     assert "heartbeat" in job["error"] and "gave up after 3 attempts" in job["error"]
     assert job["attempts"] == stack.settings.job_max_attempts
+
+
+def test_progress_is_written_at_most_every_interval_and_a_cancel_is_seen_at_once(
+    tmp_path, monkeypatch
+):
+    """Each progress write is a commit: a burst of calls writes the first and the last (1.0)
+    only, yet the call after a cancellation raises."""
+    from sqlalchemy import update
+
+    from backend.jobs import runner
+    from backend.migrate import upgrade
+    from backend.orm import Job
+    from backend.runtime import build_runtime
+    from backend.settings import Settings
+
+    settings = Settings(data_dir=tmp_path, queue_name="progress")
+    runtime = build_runtime(settings)
+    upgrade(settings, engine=runtime.engine)
+    written: list[float] = []
+
+    def handler(ctx):
+        for i in range(50):
+            ctx.progress(i / 50, f"step {i}")
+            with runtime.session_factory() as s:
+                written.append(s.get(Job, ctx.job_id).progress)
+        ctx.progress(1.0, "done")
+        with runtime.session_factory() as s:
+            written.append(s.get(Job, ctx.job_id).progress)
+        with runtime.session_factory.begin() as s:
+            s.execute(update(Job).where(Job.id == ctx.job_id).values(cancel_requested=True))
+        ctx.progress(0.5, "after the cancel")  # (within the interval: not written)
+        raise AssertionError("a cancelled job went on")
+
+    monkeypatch.setitem(runner.HANDLERS, "burst", handler)
+    monkeypatch.setattr(runner, "PROGRESS_INTERVAL_S", 60.0)
+    job = runner.run_here(runtime, None, {"kind": "burst"})
+    assert job.status == "cancelled", job.error
+    assert set(written[:50]) == {0.0} and written[50] == 1.0
+    runtime.engine.dispose()

@@ -332,7 +332,8 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
         "refinement": refine_info,
         "model": model,
         "weights_sha256": sha,
-        "network_dtype": str(getattr(corrector, "dtype", "")).removeprefix("torch.") or None,
+        # the corrector encoder's precision: float32, bfloat16 or int8 (DLOLAB_CORRECTOR_DTYPE)
+        "network_dtype": getattr(corrector, "precision", None),
         "seconds": round(seconds, 3),
         "images_per_s": round(len(images) / max(seconds, 1e-9), 2),
         "threads": threads,

@@ -57,6 +57,9 @@ def test_label_job_gives_the_same_masks_in_one_and_two_threads(tmp_path):
         status, result = _run(runtime, pid, correction="cnn", refine_views=3)
         assert status == "succeeded" and result["threads"] == threads and result["refined"]
         assert set(result["stage_seconds"]) >= {"correct_and_refine", "polish", "write"}
+        # the precision the corrector's encoder ran in (auto here)
+        assert result["network_dtype"] == runtime.cache["corrector"].precision
+        assert result["network_dtype"] in ("float32", "bfloat16", "int8")
         got[threads] = [m[:3] for m in _masks(runtime)]
         with runtime.session_factory() as s:
             rows = list(s.execute(select(Mask)).scalars())

@@ -34,7 +34,7 @@ from models.corrector import (
     fold_batchnorm,
     load_corrector,
 )
-from workers.hardware import corrector_precision
+from workers.hardware import corrector_precision, cpu_has_native_bf16
 
 __all__ = [
     "CnnCorrector",
@@ -707,6 +707,12 @@ class CnnCorrector:
         if self.precision == "int8":  # (int8 modules do not pickle: `__getstate__`)
             self._float_enc = self.net.enc
             self.net.enc = Int8Encoder(self._float_enc, self.manifest["int8"])
+            if dtype == "auto" and not self._int8_agrees():
+                # a CPU whose int8 kernels misbehave: the next precision auto would take
+                self.precision = "bfloat16" if cpu_has_native_bf16() else "float32"
+                self.dtype = getattr(torch, self.precision)
+                self.net.enc = self._float_enc.to(self.dtype)
+                del self._float_enc
         else:
             getattr(self.net, "enc", self.net).to(self.dtype)
         self.config: CorrectorConfig = net.config
@@ -747,6 +753,26 @@ class CnnCorrector:
         # `_locate_ends` may trim the lines as given (off in a polish: `limited`)
         self.trim_ends = True
         self.end_band = end_band
+
+    @torch.inference_mode()
+    def _int8_agrees(self, tol_crop_px: float = 0.3) -> bool:
+        """Whether the int8 encoder finds the centre columns of 8 plain bands (dark on light,
+        3-8 px wide, across the crop) where the float32 one does, within tol_crop_px (the
+        shipped network: within 0.04). A 2 ms check that this CPU's int8 kernels work."""
+        cfg = self.net.config
+        j = np.arange(cfg.crop_size)
+        centres = np.linspace(0.3, 0.7, 8) * (cfg.crop_size - 1)
+        widths = np.array([3, 4, 5, 6, 7, 8, 5, 4])
+        a = np.clip(widths[:, None] / 2 + 0.5 - np.abs(j[None, :] - centres[:, None]), 0, 1)
+        crops = np.broadcast_to((200 - 150 * a)[:, None, :, None], (8, cfg.rows, cfg.crop_size, 3))
+        x = crops_to_tensor(crops.astype(np.uint8)).contiguous(memory_format=torch.channels_last)
+        cols_int8, conf = decode_columns(self.net(x))
+        int8_enc, self.net.enc = self.net.enc, self._float_enc
+        try:
+            cols_float, _ = decode_columns(self.net(x))
+        finally:
+            self.net.enc = int8_enc
+        return bool(((cols_int8 - cols_float).abs() < tol_crop_px).all() and (conf > 0.5).all())
 
     # -- network on a set of points ------------------------------------------------------
     @torch.inference_mode()

@@ -395,6 +395,30 @@ def test_int8_corrector_survives_pickling_and_needs_a_calibration():
     assert CnnCorrector(net, manifest=man).precision in ("bfloat16", "float32")
 
 
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+def test_auto_falls_back_from_an_int8_encoder_that_disagrees_with_float32():
+    """auto checks the int8 encoder on plain bands against float32 (`_int8_agrees`); where
+    it disagrees (here: activation scales 50x too coarse, as misbehaving kernels would) the
+    corrector runs in the precision auto takes without int8. An explicit int8 is kept."""
+    import copy
+
+    from workers.hardware import cpu_has_int8_engine, cpu_has_native_bf16
+
+    if not cpu_has_int8_engine():
+        pytest.skip("no int8 engine on this CPU")
+    net, man = load_corrector_and_manifest()
+    assert CnnCorrector(net, manifest=man)._int8_agrees()
+    bad = copy.deepcopy(man)
+    bad["int8"]["convs"] = [[50 * scale, zp] for scale, zp in bad["int8"]["convs"]]
+    auto = CnnCorrector(net, manifest=bad)
+    assert auto.precision == ("bfloat16" if cpu_has_native_bf16() else "float32")
+    assert not hasattr(auto, "_float_enc") and auto.dtype is getattr(torch, auto.precision)
+    img, curve = _scene(seed=5, width=10.0, textured=True)
+    shifted = _shift(curve, 4.0)
+    assert _mean_dist(auto(img, shifted, np.full(len(shifted), 10.0))[0], curve) < 1.5
+    assert CnnCorrector(net, manifest=bad, dtype="int8").precision == "int8"
+
+
 def load_corrector_and_manifest():
     from models.corrector import load_corrector
 

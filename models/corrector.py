@@ -356,10 +356,13 @@ class Int8Encoder(nn.Module):
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         """(B, 3, R, S) float crops -> each scale's activations (float32), as `Encoder`."""
         q = torch.quantize_per_tensor(x.float(), self.in_scale, self.in_zero_point, torch.quint8)
-        out = []
+        out: list[torch.Tensor] = []
         for i, block in enumerate(self.blocks):
             if i > 0:
-                q = F.max_pool2d(q, 2)
+                # 2x2 max pooling of the float copy, quantised again at its scale: the values
+                # of the int8 max_pool2d (the quantisation is monotonic), 5x faster than it
+                scale, zp = self.blocks[i - 1][-1].scale, self.blocks[i - 1][-1].zero_point
+                q = torch.quantize_per_tensor(_downsample(out[-1], False), scale, zp, torch.quint8)
             q = block(q)
             out.append(q.dequantize())
         return out

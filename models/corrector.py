@@ -74,7 +74,7 @@ class _Conv1dBlock(nn.Sequential):
 
 def _downsample(f: torch.Tensor, training: bool) -> torch.Tensor:
     """2x2 max pooling (stride 2)."""
-    if training or f.is_quantized:  # the op the weights were trained with; int8 takes only it
+    if training:  # the op the weights were trained with
         return F.max_pool2d(f, 2)
     # inference: the same values from two element-wise maxima of strided views, 3-6x faster
     # than max_pool2d on channels-last bfloat16 activations

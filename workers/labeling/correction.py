@@ -758,7 +758,7 @@ class CnnCorrector:
     def _int8_agrees(self, tol_crop_px: float = 0.3) -> bool:
         """Whether the int8 encoder finds the centre columns of 8 plain bands (dark on light,
         3-8 px wide, across the crop) where the float32 one does, within tol_crop_px (the
-        shipped network: within 0.04). A 2 ms check that this CPU's int8 kernels work."""
+        shipped network: within 0.04). A ~6 ms check that this CPU's int8 kernels work."""
         cfg = self.net.config
         j = np.arange(cfg.crop_size)
         centres = np.linspace(0.3, 0.7, 8) * (cfg.crop_size - 1)

@@ -706,9 +706,15 @@ class CnnCorrector:
         self.dtype = torch.bfloat16 if self.precision == "bfloat16" else torch.float32
         if self.precision == "int8":  # (int8 modules do not pickle: `__getstate__`)
             self._float_enc = self.net.enc
-            self.net.enc = Int8Encoder(self._float_enc, self.manifest["int8"])
-            if dtype == "auto" and not self._int8_agrees():
-                # a CPU whose int8 kernels misbehave: the next precision auto would take
+            try:
+                self.net.enc = Int8Encoder(self._float_enc, self.manifest["int8"])
+                works = self._int8_agrees()
+            except (RuntimeError, NotImplementedError):  # no int8 kernels here after all
+                if dtype != "auto":
+                    raise
+                works = False
+            if dtype == "auto" and not works:
+                # a CPU whose int8 kernels fail or misbehave: the next precision auto takes
                 self.precision = "bfloat16" if cpu_has_native_bf16() else "float32"
                 self.dtype = getattr(torch, self.precision)
                 self.net.enc = self._float_enc.to(self.dtype)

@@ -396,10 +396,11 @@ def test_int8_corrector_survives_pickling_and_needs_a_calibration():
 
 
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
-def test_auto_falls_back_from_an_int8_encoder_that_disagrees_with_float32():
+def test_auto_falls_back_from_an_int8_encoder_that_disagrees_or_fails(monkeypatch):
     """auto checks the int8 encoder on plain bands against float32 (`_int8_agrees`); where
     it disagrees (here: activation scales 50x too coarse, as misbehaving kernels would) the
-    corrector runs in the precision auto takes without int8. An explicit int8 is kept."""
+    corrector runs in the precision auto takes without int8, as where the int8 kernels fail.
+    An explicit int8 is kept, or its failure raised."""
     import copy
 
     from workers.hardware import cpu_has_int8_engine, cpu_has_native_bf16
@@ -417,6 +418,16 @@ def test_auto_falls_back_from_an_int8_encoder_that_disagrees_with_float32():
     shifted = _shift(curve, 4.0)
     assert _mean_dist(auto(img, shifted, np.full(len(shifted), 10.0))[0], curve) < 1.5
     assert CnnCorrector(net, manifest=bad, dtype="int8").precision == "int8"
+    # int8 kernels that fail outright: auto falls back, an explicit int8 raises
+    import workers.labeling.correction as correction
+
+    def no_kernels(*_a, **_k):
+        raise RuntimeError("Didn't find engine for operation quantized::conv2d_prepack")
+
+    monkeypatch.setattr(correction, "Int8Encoder", no_kernels)
+    assert CnnCorrector(net, manifest=man).precision == auto.precision
+    with pytest.raises(RuntimeError, match="engine"):
+        CnnCorrector(net, manifest=man, dtype="int8")
 
 
 def load_corrector_and_manifest():

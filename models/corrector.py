@@ -9,10 +9,12 @@ sub-pixel column (soft-argmax around the peak) and a confidence (peak probabilit
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -262,6 +264,27 @@ def fold_batchnorm(net: nn.Module) -> nn.Module:
 # pairs of uint8 x int8 products in int16, which 8-bit activations can overflow.
 INT8_ACTIVATION_MAX = 127
 
+# The int8 convs are packed for oneDNN: torch's default "x86" engine packs them for fbgemm on
+# CPUs without AVX512-VNNI, and fbgemm ran this encoder 3x slower than oneDNN on a Zen 5 (18
+# against 5.8 ms a batch of 64; 32 against 12 with both limited to AVX2).
+INT8_ENGINE = "onednn"
+
+
+@contextlib.contextmanager
+def int8_engine() -> Iterator[None]:
+    """torch's quantized engine set to INT8_ENGINE (where this build has it) for the block:
+    the convs packed in it (and a trace frozen in it) run its kernels whatever the engine is
+    later."""
+    engines = torch.backends.quantized
+    before = engines.engine
+    if INT8_ENGINE in engines.supported_engines and before != INT8_ENGINE:
+        engines.engine = INT8_ENGINE
+    try:
+        yield
+    finally:
+        if engines.engine != before:
+            engines.engine = before
+
 
 def _conv_relu_pairs(block: nn.Sequential) -> list[nn.Conv2d]:
     """The convs of a BatchNorm-folded conv block (Conv2d, Identity, ReLU, ...), each followed
@@ -327,7 +350,8 @@ class Int8Encoder(nn.Module):
         self.in_scale, self.in_zero_point = float(qparams["input"][0]), int(qparams["input"][1])
         it = iter(params)
         self.blocks = nn.ModuleList()
-        with warnings.catch_warnings():  # torch 2.13 marks the int8 modules' API deprecated
+        # (torch 2.13 marks the int8 modules' API deprecated)
+        with warnings.catch_warnings(), int8_engine():
             warnings.simplefilter("ignore")
             for convs in convs_per_block:
                 self.blocks.append(nn.Sequential(*(self._quantized(c, next(it)) for c in convs)))

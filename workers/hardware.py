@@ -50,9 +50,9 @@ def inference_dtype(choice: str = "auto") -> torch.dtype:
 
 
 def cpu_has_int8_engine() -> bool:
-    """Whether this torch build runs int8 convolutions on this CPU (its x86 quantized engine:
-    fbgemm / oneDNN, AVX2 or newer)."""
-    return "x86" in torch.backends.quantized.supported_engines and "avx2" in cpu_info()[1]
+    """Whether this torch build runs int8 convolutions on this CPU with oneDNN (AVX2 or
+    newer; `models.corrector.INT8_ENGINE`)."""
+    return "onednn" in torch.backends.quantized.supported_engines and "avx2" in cpu_info()[1]
 
 
 CORRECTOR_PRECISIONS = ("auto", "float32", "bfloat16", "int8")

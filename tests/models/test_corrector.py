@@ -161,3 +161,39 @@ def test_shipped_int8_calibration_is_recorded_with_its_validation():
     assert v["float32"]["val_err_px_mean"] == pytest.approx(
         man["metrics"]["val_err_px_mean"], abs=0.01
     )
+
+
+def test_int8_encoder_is_packed_for_onednn_whatever_the_global_engine():
+    """torch's "x86" engine packs int8 convs for fbgemm on CPUs without AVX512-VNNI (3x
+    slower here); Int8Encoder packs them for oneDNN and leaves the global engine as it was."""
+    from models.corrector import INT8_ENGINE, Int8Encoder, fold_batchnorm
+
+    engines = torch.backends.quantized
+    if not {INT8_ENGINE, "fbgemm"} <= set(engines.supported_engines):
+        pytest.skip("no oneDNN / fbgemm int8 engine")
+    net, man = load_corrector()
+    net = fold_batchnorm(net)
+    qp = man["int8"]
+    g = torch.Generator().manual_seed(1)  # smooth random crops (pixel noise: no difference)
+    x = torch.rand(64, 3, 6, 12, generator=g) * 255
+    x = normalise_crops(torch.nn.functional.interpolate(x, size=(24, 48), mode="bilinear"))
+    before = engines.engine
+    try:
+        engines.engine = INT8_ENGINE
+        reference = Int8Encoder(net.enc, qp)
+        engines.engine = "fbgemm"
+        ours = Int8Encoder(net.enc, qp)
+        assert engines.engine == "fbgemm"  # restored
+        import models.corrector as corrector
+
+        corrector.INT8_ENGINE = "fbgemm"
+        try:
+            fbgemm = Int8Encoder(net.enc, qp)
+        finally:
+            corrector.INT8_ENGINE = INT8_ENGINE
+    finally:
+        engines.engine = before
+    with torch.no_grad():
+        a, b, c = reference(x), ours(x), fbgemm(x)
+    assert all(torch.equal(u, v) for u, v in zip(a, b, strict=True))
+    assert not all(torch.equal(u, w) for u, w in zip(a, c, strict=True))  # (it can tell)

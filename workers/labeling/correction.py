@@ -32,6 +32,7 @@ from models.corrector import (
     Int8Encoder,
     decode_columns,
     fold_batchnorm,
+    int8_engine,
     load_corrector,
 )
 from workers.hardware import corrector_precision, cpu_has_native_bf16
@@ -1232,8 +1233,9 @@ class CnnCorrector:
         example = example.contiguous(memory_format=torch.channels_last)
         try:
             # torch 2.13 marks torch.jit.trace deprecated (torch is pinned; torch.export ran
-            # the same network only ~4 % faster than the module and took 1.8 s to export)
-            with warnings.catch_warnings(), torch.no_grad():
+            # the same network only ~4 % faster than the module and took 1.8 s to export);
+            # an int8 encoder's convs stay packed for its engine (`int8_engine`)
+            with warnings.catch_warnings(), torch.no_grad(), int8_engine():
                 warnings.simplefilter("ignore", DeprecationWarning)
                 traced = torch.jit.trace(self.net, example, check_trace=False)
                 return _Frozen(torch.jit.freeze(traced.eval()))

@@ -1358,8 +1358,9 @@ class CnnCorrector:
 
 
 def shipped_precision(dtype: str = "auto") -> str:
-    """The precision `load_default_corrector(dtype=dtype)` runs the shipped weights' encoder
-    in on this CPU (`corrector_precision`), without loading them."""
+    """The precision `load_default_corrector(dtype=dtype)` chooses for the shipped weights'
+    encoder on this CPU (`corrector_precision`), without loading them; its load-time int8
+    check (`CnnCorrector._int8_agrees`) may still fall back (the job's `network_dtype` says)."""
     man_path = DEFAULT_WEIGHTS.with_suffix(".json")
     try:
         calibrated = isinstance(json.loads(man_path.read_text()).get("int8"), dict)

@@ -7,7 +7,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import nn
 
-from models.corrector import DEFAULT_WEIGHTS, CorrectorConfig
+from models.corrector import DEFAULT_WEIGHTS, CorrectorConfig, load_corrector
 from workers.labeling.correction import (
     CnnCorrector,
     _local_median,
@@ -388,7 +388,7 @@ def test_int8_corrector_survives_pickling_and_needs_a_calibration():
     with torch.inference_mode():
         assert torch.equal(corr._run(x), copy_._run(x))
         assert torch.equal(corr._run(x), corr.net(x))  # the frozen trace, the module
-    net, man = load_corrector_and_manifest()
+    net, man = load_corrector(DEFAULT_WEIGHTS)
     man.pop("int8")
     with pytest.raises(ValueError, match="int8 calibration"):
         CnnCorrector(net, manifest=man, dtype="int8")
@@ -407,7 +407,7 @@ def test_auto_falls_back_from_an_int8_encoder_that_disagrees_or_fails(monkeypatc
 
     if not cpu_has_int8_engine():
         pytest.skip("no int8 engine on this CPU")
-    net, man = load_corrector_and_manifest()
+    net, man = load_corrector(DEFAULT_WEIGHTS)
     assert CnnCorrector(net, manifest=man)._int8_agrees()
     bad = copy.deepcopy(man)
     bad["int8"]["convs"] = [[50 * scale, zp] for scale, zp in bad["int8"]["convs"]]
@@ -428,12 +428,6 @@ def test_auto_falls_back_from_an_int8_encoder_that_disagrees_or_fails(monkeypatc
     assert CnnCorrector(net, manifest=man).precision == auto.precision
     with pytest.raises(RuntimeError, match="engine"):
         CnnCorrector(net, manifest=man, dtype="int8")
-
-
-def load_corrector_and_manifest():
-    from models.corrector import load_corrector
-
-    return load_corrector(DEFAULT_WEIGHTS)
 
 
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")

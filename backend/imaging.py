@@ -51,7 +51,8 @@ def sniff_image(data: bytes) -> tuple[str, int, int]:
 
 
 def check_image(data: bytes, *, max_pixels: int) -> tuple[str, int, int]:
-    """Validate bytes as a decodable PNG/JPEG of at most `max_pixels`; returns (type, w, h)."""
+    """Validate bytes as a decodable PNG/JPEG of at most `max_pixels`; returns (type, w, h)
+    of the image as shown (an EXIF orientation applied, as `decode_rgb` does)."""
     if not data:
         raise ImageRejected("file: empty")
     media, w, h = sniff_image(data)
@@ -62,16 +63,19 @@ def check_image(data: bytes, *, max_pixels: int) -> tuple[str, int, int]:
             f"file: image of {w}x{h} pixels exceeds the limit of {max_pixels} pixels",
             too_large=True,
         )
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    # decoded as `decode_rgb` decodes it: an EXIF orientation applied, as browsers, OpenCV's
+    # imread and annotation tools show the image (a phone photo's tag 6 turns it by 90 degrees;
+    # mBEST's S2/img8 is labelled so). Its width and height are those of that view.
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise ImageRejected("file: the image does not decode")
-    if image.shape[1] != w or image.shape[0] != h:
+    if image.shape[:2] not in ((h, w), (w, h)):
         raise ImageRejected("file: header size and decoded size differ")
-    return media, w, h
+    return media, image.shape[1], image.shape[0]
 
 
 def decode_rgb(data: bytes) -> np.ndarray:
-    """Decode stored bytes to (H, W, 3) uint8 RGB."""
+    """Decode stored bytes to (H, W, 3) uint8 RGB, an EXIF orientation applied (`check_image`)."""
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise ImageRejected("file: the image does not decode")

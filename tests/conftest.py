@@ -193,3 +193,34 @@ def make_user(stack: Stack, name: str, role: str = "annotator") -> tuple[dict[st
     assert r.status_code == 201, r.text
     body = r.json()
     return {"Authorization": f"Bearer {body['token']}"}, body["id"]
+
+
+def _exif_jpeg(image: Any, orientation: int, *, order: str = "MM") -> bytes:
+    """A JPEG of `image` (H, W, 3) BGR uint8 with an EXIF APP1 whose IFD0 holds one tag,
+    orientation (0x0112), in byte order "MM" or "II" (as phones and cameras write them)."""
+    import struct
+
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    assert ok
+    e = ">" if order == "MM" else "<"
+    head = b"MM\x00*" if order == "MM" else b"II*\x00"
+    tiff = (
+        head
+        + struct.pack(e + "I", 8)
+        + struct.pack(e + "H", 1)
+        + struct.pack(e + "HHI", 0x0112, 3, 1)
+        + struct.pack(e + "H", orientation)
+        + b"\x00\x00"
+        + struct.pack(e + "I", 0)
+    )
+    app1 = b"Exif\x00\x00" + tiff
+    data = buf.tobytes()
+    return data[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + data[2:]
+
+
+@pytest.fixture()
+def exif_jpeg() -> Any:
+    """`_exif_jpeg`: JPEG bytes with an EXIF orientation tag."""
+    return _exif_jpeg

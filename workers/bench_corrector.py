@@ -18,7 +18,13 @@ A check of the ground truth itself, independent of it and of the corrector: `*_t
 is the median distance from the ground-truth (gt) and the corrected (cnn) centrelines to the DLO
 centre the photo shows (`image_centre_offsets`). Measured: exact synthetic ground truth 0.35-0.56
 (the measure's own floor), mBEST gt 0.27 / cnn 0.20, cables_dataset gt 0.98 / cnn 0.52: there
-the masks lie twice as far from the cables as the corrected lines do.
+the masks lie twice as far from the cables as the corrected lines do. That centroid leans towards
+a DLO's shaded side and its cast shadow; `*_to_photo_edges_px` measures from the middle of the
+DLO's two edges in the photo instead (`photo_edge_offsets`, the strongest colour step on each
+side). Measured (2026-12-24): exact ground truth of the procedural renders 0.12 (its floor),
+mBEST gt 0.19 / cnn 0.06, toy renders 0.23 / 0.14, cables_dataset gt 0.93 / cnn 0.26. It misses
+where a DLO's strongest step lies inside it: the scene renders' specular tubes, exact ground
+truth 0.68 / cnn 0.68.
 """
 
 from __future__ import annotations
@@ -261,6 +267,55 @@ def image_centre_offsets(
         return np.where(tot > 1e-6, (prof * offs).sum(axis=1) / tot, np.nan)
 
 
+def photo_edge_offsets(
+    image: np.ndarray, centreline_px: np.ndarray, width_px: float, *, step_px: float = 0.25
+) -> np.ndarray:
+    """Signed distances (K,) px along the normal from each point of a centreline to the middle
+    of the DLO's two edges in the photo: on each side the strongest colour step across the
+    normal within half a width of where a DLO of width_px centred there has its edge (sub-pixel:
+    the step's centroid within 1.5 px of its peak). Unlike `image_centre_offsets` it does not
+    lean towards a DLO's shaded side or its cast shadow (their contrast is the highest, its
+    edge is not).
+    Independent of any ground truth and of the corrector; NaN where a side shows no step
+    (under 6 grey levels a px)."""
+    uv = np.asarray(centreline_px, float)
+    if len(uv) < 2:
+        return np.full(len(uv), np.nan)
+    tg = polyline_tangents(uv)
+    nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
+    half = width_px / 2
+    offs = np.arange(-2 * half, 2 * half + 1e-9, step_px)
+    pts = uv[:, None, :] + offs[None, :, None] * nrm[:, None, :]
+    im = np.asarray(image, np.float32)
+    prof = np.stack(
+        [
+            ndimage.map_coordinates(
+                im[..., c], [pts[..., 1].ravel(), pts[..., 0].ravel()], order=1, mode="nearest"
+            ).reshape(pts.shape[:2])
+            for c in range(im.shape[2])
+        ],
+        -1,
+    )
+    step = np.linalg.norm(np.gradient(prof, step_px, axis=1), axis=2)  # (K, S) levels / px
+    n1 = max(int(round(1.5 / step_px)), 1)
+    edges = []
+    for side in (-1.0, 1.0):
+        win = np.abs(offs - side * half) <= half
+        idx = np.flatnonzero(win)
+        sw = step[:, idx]
+        peak = sw.max(axis=1)
+        # the step's centroid within 1.5 px of the middle of its top (within 90 % of its
+        # peak): an anti-aliased or blurred edge's own position, where the peak sample alone
+        # sits at one end of a flat top
+        top = sw >= 0.9 * peak[:, None]
+        j = idx[0] + np.round((top * np.arange(len(idx))).sum(1) / top.sum(1)).astype(int)
+        near = np.clip(j[:, None] + np.arange(-n1, n1 + 1)[None, :], 0, len(offs) - 1)
+        wts = np.take_along_axis(step, near, axis=1)
+        at = (wts * offs[near]).sum(1) / np.maximum(wts.sum(1), 1e-9)
+        edges.append(np.where(peak >= 6.0, at, np.nan))
+    return (edges[0] + edges[1]) / 2
+
+
 def load_cables(root: Path, *, register: bool = False) -> list[dict]:
     """cables_dataset samples -> [{image, instances: [{mask, pieces}]}]; register=True shifts the
     GT masks by `register_masks` first (secondary figure, see module doc)."""
@@ -469,11 +524,13 @@ def evaluate_dataset(
     click_spacing_px: float = 50.0,
 ) -> dict:
     """Mean instance IoU of perfect / spline / cnn masks over a dataset's samples, and how far
-    the ground-truth and the CNN centrelines lie from the DLO centres the photos show
-    (`image_centre_offsets`, median |px|): a check of the ground truth itself."""
+    the ground-truth and the CNN centrelines lie from the DLO centres the photos show (median
+    |px|): from the contrast's centroid (`image_centre_offsets`) and from the photo's two edges
+    (`photo_edge_offsets`): a check of the ground truth itself."""
     rng = np.random.default_rng(seed)
     res = {"perfect": [], "spline": [], "cnn": []}
     offsets = {"gt": [], "cnn": []}
+    edge_offsets = {"gt": [], "cnn": []}
     t_cnn = 0.0
     for smp in samples:
         img = smp["image"]
@@ -501,12 +558,14 @@ def evaluate_dataset(
                 m_perf |= draw_mask(p, width, shape)
                 m_spl |= draw_mask(dense, width, shape)
                 offsets["gt"].append(image_centre_offsets(contrast, p, width))
+                edge_offsets["gt"].append(photo_edge_offsets(img, p, width))
                 if corrector is not None:
                     t0 = time.time()
                     uv, w, _ = corrector(img, dense, np.full(len(dense), width))
                     t_cnn += time.time() - t0
                     m_cnn |= draw_mask(uv, w, shape)
                     offsets["cnn"].append(image_centre_offsets(contrast, uv, width))
+                    edge_offsets["cnn"].append(photo_edge_offsets(img, uv, width))
             res["perfect"].append(iou(m_perf, ins["mask"]))
             res["spline"].append(iou(m_spl, ins["mask"]))
             if corrector is not None:
@@ -521,6 +580,9 @@ def evaluate_dataset(
             out[f"{k}_to_image_centre_px"] = round(
                 float(np.nanmedian(np.abs(np.concatenate(v)))), 3
             )
+    for k, v in edge_offsets.items():
+        if v:
+            out[f"{k}_to_photo_edges_px"] = round(float(np.nanmedian(np.abs(np.concatenate(v)))), 3)
     return out
 
 

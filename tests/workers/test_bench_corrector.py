@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from workers.bench_corrector import contrast_map, image_centre_offsets
+from workers.bench_corrector import contrast_map, image_centre_offsets, photo_edge_offsets
 
 
 def _tube_image(centre_v: float, width: float) -> np.ndarray:
@@ -35,6 +35,27 @@ def test_centre_offsets_are_nan_where_the_photo_shows_nothing():
     off = image_centre_offsets(flat, np.stack([u, np.full_like(u, 40.0)], 1), 6.0)
     assert np.isnan(off).all()
     assert image_centre_offsets(flat, np.array([[5.0, 5.0]]), 6.0).shape == (1,)
+
+
+def test_edge_offsets_find_the_dlo_between_its_edges_shaded_side_and_shadow_too():
+    width = 8.0
+    img = _tube_image(60.3, width)
+    u = np.arange(30.0, 170.0)
+    for v in (60.3, 61.8, 59.0):  # along the normal (0, -1): the cable lies v - 60.3 px away
+        off = photo_edge_offsets(img, np.stack([u, np.full_like(u, v)], 1), width)
+        assert abs(np.nanmedian(off) - (v - 60.3)) < 0.05
+    # its lower half in shade and a shadow cast below it: the contrast's centroid leans
+    # towards them, the edges do not
+    shaded = img.astype(float)
+    vv = np.arange(120)[:, None] + 0.0 * np.arange(200)[None, :]
+    shaded[(vv > 60.3) & (vv < 64.3)] *= 0.5
+    shaded[(vv >= 64.8) & (vv < 68)] -= 60
+    shaded = shaded.clip(0, 255).astype(np.uint8)
+    line = np.stack([u, np.full_like(u, 60.3)], 1)
+    assert abs(np.nanmedian(photo_edge_offsets(shaded, line, width))) < 0.1
+    assert abs(np.nanmedian(image_centre_offsets(contrast_map(shaded), line, width))) > 0.5
+    flat = np.full((80, 80, 3), 128, np.uint8)
+    assert np.isnan(photo_edge_offsets(flat, line[:20] - [0, 30], width)).all()
 
 
 def _two_bands(colour_a, colour_b):

@@ -180,6 +180,11 @@ def _row_ranges(
     return tuple(np.concatenate(c) for c in zip(*out, strict=True))
 
 
+# covered pixels counted with their overlaps up to this many times the line's bounding box are
+# laid out one by one (thin DLOs: the fast way); beyond it, each row's intervals are summed
+_EXPAND_FACTOR = 4
+
+
 def polyline_mask_2d(
     uv: np.ndarray,
     width_px: float | np.ndarray,
@@ -233,15 +238,12 @@ def polyline_mask_2d(
     row, a, n, part = row[keep], a[keep], n[keep], part[keep]
     if len(row) == 0:
         return mask if vmap is None else (mask, vmap)
-    # every covered pixel, as flat indices into the line's bounding box
     v0, u0 = int(row.min()), int(a.min())
     bw = int((a + n).max()) - u0
-    owner, j = _ranges(n)
-    idx = ((row - v0) * bw + (a - u0))[owner] + j
     box = (slice(v0, int(row.max()) + 1), slice(u0, u0 + bw))
-    flat = np.zeros((box[0].stop - v0) * bw, dtype=bool)
-    flat[idx] = True
-    mask[box] = flat.reshape(-1, bw)
+    size = (box[0].stop - v0) * bw
+    start = (row - v0) * bw + (a - u0)  # each interval's first pixel, flat in the box
+    pv = None
     if vmap is not None:
         # a disc carries its vertex's value, a rectangle the mean of its segment's ends
         seg = np.maximum(-1 - part, 0)
@@ -250,8 +252,29 @@ def polyline_mask_2d(
             vals[np.maximum(part, 0)],
             0.5 * (vals[seg] + vals[np.minimum(seg + 1, len(vals) - 1)]),
         )
-        tot = np.bincount(idx, weights=pv[owner], minlength=len(flat))
-        cnt = np.bincount(idx, minlength=len(flat))
+    if int(n.sum()) <= _EXPAND_FACTOR * size:
+        # every covered pixel of every interval, as flat indices into the line's bounding box
+        owner, j = _ranges(n)
+        idx = start[owner] + j
+        cnt = np.bincount(idx, minlength=size)
+        tot = None if pv is None else np.bincount(idx, weights=pv[owner], minlength=size)
+    else:
+        # the intervals overlap many times over (a wide DLO, its discs ~1 px apart: ~width
+        # deep): their starts and ends counted, and summed along each row, the same counts
+        # without laying out every pixel (a 999 px wide line took 14 s and GBs that way)
+        start = start + (row - v0)  # in rows of bw + 1: an interval ends within its row
+        end = start + n
+        wide = size + (box[0].stop - v0)
+
+        def summed(weights: np.ndarray | None) -> np.ndarray:
+            d = np.bincount(start, weights, minlength=wide) - np.bincount(end, weights, wide)
+            return np.cumsum(d).reshape(-1, bw + 1)[:, :bw].ravel()
+
+        cnt = summed(None)
+        tot = None if pv is None else summed(pv)
+    flat = cnt > 0
+    mask[box] = flat.reshape(-1, bw)
+    if vmap is not None:
         with np.errstate(invalid="ignore", divide="ignore"):
             vb = (tot / cnt).astype(np.float32)
         vmap[box] = np.where(flat, vb, np.nan).reshape(-1, bw)

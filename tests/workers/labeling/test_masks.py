@@ -87,6 +87,37 @@ def test_polyline_mask_is_exact_coverage_of_the_swept_disc(seed):
     assert np.array_equal(m, _within_radius(uv, np.asarray(w) / 2, (40, 50)))
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_polyline_mask_of_many_overlaps_is_the_same_coverage(seed, monkeypatch):
+    """Intervals summed row by row (the way for wide DLOs, forced here) give the same exact
+    coverage as the pixels laid out one by one."""
+    import workers.labeling.masks as masks
+
+    monkeypatch.setattr(masks, "_EXPAND_FACTOR", 0)
+    rng = np.random.default_rng(seed)
+    uv = np.cumsum(rng.normal(0, 3, (int(rng.integers(2, 14)), 2)), 0) + [25.0, 20.0]
+    w = float(rng.uniform(1, 12)) if seed < 3 else rng.uniform(1, 12, len(uv))
+    m = polyline_mask_2d(uv, w, (40, 50))
+    assert m.any()
+    assert np.array_equal(m, _within_radius(uv, np.asarray(w) / 2, (40, 50)))
+
+
+def test_a_wide_dense_line_is_drawn_the_same_either_way(monkeypatch):
+    import workers.labeling.masks as masks
+
+    t = np.linspace(0, 1, 400)
+    uv = np.stack([-30 + 260 * t, 80 + 40 * np.sin(4 * t)], 1)  # ~1 px apart, off the left
+    w = 90 + 40 * t
+    z = 0.5 + 0.3 * t
+    wide = polyline_mask_2d(uv, w, (150, 200), values=z)  # ~100 overlaps deep: summed
+    monkeypatch.setattr(masks, "_EXPAND_FACTOR", 10**9)
+    laid = polyline_mask_2d(uv, w, (150, 200), values=z)
+    assert wide[0].sum() > 10_000
+    assert np.array_equal(wide[0], laid[0])
+    assert np.allclose(wide[1][wide[0]], laid[1][laid[0]], atol=1e-6)
+    assert np.isnan(wide[1][~wide[0]]).all()
+
+
 def test_polyline_mask_values_follow_the_nearest_centreline_point():
     t = np.linspace(0, 1, 120)
     uv = np.stack([20 + 160 * t, 50 + 30 * np.sin(5 * t)], 1)

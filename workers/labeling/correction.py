@@ -13,6 +13,7 @@ another colour moves to its crop's best column off that neighbour (`_contested`)
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import threading
 import warnings
@@ -676,6 +677,7 @@ class CnnCorrector:
         bridge_factor: float = 6.0,
         frozen: bool = True,
         exclusive: bool = True,
+        window_max_px: float = 1024.0,
     ) -> None:
         """Wrap `net`; options are in units of the DLO width (factor) or px. dtype: the
         network encoder's precision, "float32", "bfloat16", "int8" or "auto"
@@ -691,7 +693,8 @@ class CnnCorrector:
         crop's next best column away from it (`_exclusive`). single_step_factor: the sample
         spacing of a `single_pass()` (None: later_step_factor). end_band: the ends are also
         sought along lines this fraction of the width to either side of the axis
-        (`_locate_ends`); 0: along the axis only."""
+        (`_locate_ends`); 0: along the axis only. window_max_px: the largest crop window (px;
+        the network's own cap where that is larger)."""
         if not 0.0 <= end_band < 0.5:
             raise ValueError(f"end_band: expected 0 <= end_band < 0.5, got {end_band}")
         self.manifest = dict(manifest or {})
@@ -722,7 +725,15 @@ class CnnCorrector:
                 del self._float_enc
         else:
             getattr(self.net, "enc", self.net).to(self.dtype)
-        self.config: CorrectorConfig = net.config
+        # The crop window is window_factor x the width, so that the DLO spans the same crop
+        # columns whatever its width, as in training. Training capped it at 192 px (DLO-WSL's
+        # window), reached only by DLOs wider than 24 px, which it hardly had. Capped so, a
+        # wider DLO filled more of the crop than the network ever saw, and its corrected mask
+        # came out worse than the spline's. The cap here is window_max_px instead (1024: DLOs
+        # up to 128 px wide).
+        self.config: CorrectorConfig = dataclasses.replace(
+            net.config, window_max_px=max(float(net.config.window_max_px), float(window_max_px))
+        )
         self.frozen = frozen
         self._run = self._freeze()
         self.model_name = str(self.manifest.get("model_name", "dlolab-column-corrector"))

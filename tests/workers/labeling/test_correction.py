@@ -136,6 +136,29 @@ def test_shipped_weights_correct_rendered_dlo(seed, width):
     assert conf.max() > 0.5
 
 
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+def test_shipped_weights_correct_a_dlo_wider_than_the_training_window_cap():
+    """A 45 px DLO: its crop window (8 x the width) is larger than the 192 px the training
+    capped it at, so that the DLO spans the crop columns the network was trained on (capped at
+    192, the corrected line lay 0.51 px off and the mask's IoU was 0.977 here)."""
+    from workers.labeling.masks import mask_iou, polyline_mask_2d
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(2)
+    size, width = 600, 45.0
+    img = C._background(rng, size, size)
+    t = np.linspace(0, 1, 1200)
+    curve = np.stack([90 + 420 * t, 300 + 105 * np.sin(2.5 * t * np.pi)], 1)
+    C._draw_tube(rng, img, curve, width, shadow=False)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    corr = load_default_corrector()
+    shifted = _shift(curve, 6.0)
+    uv, w, _ = corr(img, shifted, np.full(len(shifted), width))
+    assert _mean_dist(uv, curve, margin=60) < 0.3
+    truth = polyline_mask_2d(curve, width, (size, size))
+    assert mask_iou(polyline_mask_2d(uv, w, (size, size)), truth) > 0.99
+
+
 def test_extract_crops_rows_are_the_centre_rows_of_the_square_crop():
     img, curve = _scene(textured=True)
     pts = curve[[100, 200, 300]]

@@ -256,8 +256,13 @@ def polyline_mask_2d(
         # every covered pixel of every interval, as flat indices into the line's bounding box
         owner, j = _ranges(n)
         idx = start[owner] + j
-        cnt = np.bincount(idx, minlength=size)
-        tot = None if pv is None else np.bincount(idx, weights=pv[owner], minlength=size)
+        if pv is None:
+            cnt = np.zeros(size, dtype=bool)
+            cnt[idx] = True
+            tot = None
+        else:
+            cnt = np.bincount(idx, minlength=size)
+            tot = np.bincount(idx, weights=pv[owner], minlength=size)
     else:
         # the intervals overlap many times over (a wide DLO, its discs ~1 px apart: ~width
         # deep): their starts and ends counted, and summed along each row, the same counts

@@ -79,7 +79,10 @@ def _mask(data: bytes) -> np.ndarray:
         check_image(data, max_pixels=40_000_000)
     except ImageRejected as exc:
         raise field_error("file", str(exc).removeprefix("file: ")) from exc
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    # as stored: an EXIF orientation is not applied (as for every image)
+    img = cv2.imdecode(
+        np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION
+    )
     return img > 0
 
 

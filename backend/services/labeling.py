@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 
 from backend.auth import Principal, get_project_for
 from backend.errors import NotFound, PayloadTooLarge, Unprocessable, field_error
-from backend.imaging import ImageRejected, check_image
+from backend.imaging import ImageRejected, check_image, without_orientation
 from backend.orm import Annotation, Camera, Image, Instance, Mask, Project
 from backend.services.common import paginate
 from backend.storage import delete_project_files, store_bytes
@@ -415,7 +415,10 @@ def add_image(
     camera_id, pose = _image_meta(session, project_id, meta)
     _check_camera_size(session, camera_id, w, h, field="meta.camera_id")
 
-    key, digest = store_bytes(images_dir, data, suffix=".png" if media == "image/png" else ".jpg")
+    # (stored as its pixels are: an EXIF orientation tag set to 1, `without_orientation`)
+    key, digest = store_bytes(
+        images_dir, without_orientation(data)[0], suffix=".png" if media == "image/png" else ".jpg"
+    )
     image = Image(
         project_id=project_id,
         camera_id=camera_id,
@@ -495,7 +498,9 @@ def import_recording(
     images = []
     for file_name, blob, media, w, h, camera_id, pose in prepared:
         key, digest = store_bytes(
-            images_dir, blob, suffix=".png" if media == "image/png" else ".jpg"
+            images_dir,
+            without_orientation(blob)[0],
+            suffix=".png" if media == "image/png" else ".jpg",
         )
         image = Image(
             project_id=project_id,

@@ -277,18 +277,16 @@ def test_correct_draws_mask_and_centreline(page: Any, server: Any, tmp_path: Pat
     assert not page.errors, page.errors
 
 
-
-def test_exif_tagged_photo_is_shown_as_labelled(
+def test_exif_tagged_photo_is_shown_as_stored(
     page: Any, server: Any, tmp_path: Path, exif_jpeg: Any
 ) -> None:
-    """A phone photo tagged 'turn 90 degrees' (6) is drawn upright, the tag applied, on a
-    canvas of the size the API gives it: the frame of its clicks and masks."""
-    stored = np.zeros((H, W, 3), np.uint8)
-    stored[:, : W // 2] = 255  # white left half, black right half
-    stored[:40] = 128  # a grey top band
-    shown = cv2.rotate(stored, cv2.ROTATE_90_CLOCKWISE)
+    """A phone photo tagged 'turn 90 degrees' (6) is drawn as stored: the canvas shows the
+    image's own pixel grid, where its clicks and masks are (the contract's coordinates)."""
+    img = np.zeros((H, W, 3), np.uint8)
+    img[:, : W // 2] = 255  # white left half, black right half
+    img[:40] = 128  # a grey top band
     path = tmp_path / "phone.jpg"
-    path.write_bytes(exif_jpeg(stored, 6))
+    path.write_bytes(exif_jpeg(img, 6))
     _login(page, server.url, server.token)
     page.wait_for_selector("#project-form")
     pid = _new_project(page, "browser-exif", "cable")
@@ -296,7 +294,6 @@ def test_exif_tagged_photo_is_shown_as_labelled(
     page.click("#upload-btn")
     page.wait_for_selector("#image-grid .thumb img[src^='blob:']")
     iid = int(page.locator("#image-grid .thumb").first.get_attribute("data-id"))
-    assert _api(server, "GET", f"/projects/{pid}/images/{iid}")["width"] == H
     page.goto(f"{server.url}/#/p/{pid}/i/{iid}")
     page.wait_for_selector("#canvas[data-ready='1']")
     w, h, data = page.evaluate("""() => {
@@ -304,7 +301,7 @@ def test_exif_tagged_photo_is_shown_as_labelled(
         return [c.width, c.height,
                 Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data)];
     }""")
-    assert (w, h) == (H, W)
-    rgb = np.array(data, np.int16).reshape(h, w, 4)[..., :3]
-    assert np.abs(rgb - shown[..., ::-1]).mean() < 6
+    assert (w, h) == (W, H)
+    rgb = np.array(data, np.int16).reshape(H, W, 4)[..., :3]
+    assert np.abs(rgb - img[..., ::-1]).mean() < 6  # as stored, not turned
     assert not page.errors, page.errors

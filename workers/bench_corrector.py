@@ -244,6 +244,22 @@ def contrast_map(image: np.ndarray, *, background_px: int = 31) -> np.ndarray:
     return np.linalg.norm(image.astype(np.float32) - bg, axis=2)
 
 
+def _across(values: np.ndarray, uv: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    """(H, W, C) values sampled (bilinear) across a centreline (K, 2) px, along its normals at
+    the offsets (S,) px -> (K, S, C)."""
+    tg = polyline_tangents(uv)
+    nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
+    pts = uv[:, None, :] + offs[None, :, None] * nrm[:, None, :]
+    at = [pts[..., 1].ravel(), pts[..., 0].ravel()]
+    return np.stack(
+        [
+            ndimage.map_coordinates(values[..., c], at, order=1, mode="nearest")
+            for c in range(values.shape[2])
+        ],
+        -1,
+    ).reshape(*pts.shape[:2], values.shape[2])
+
+
 def image_centre_offsets(
     contrast: np.ndarray, centreline_px: np.ndarray, width_px: float, *, step_px: float = 0.25
 ) -> np.ndarray:
@@ -254,13 +270,8 @@ def image_centre_offsets(
     uv = np.asarray(centreline_px, float)
     if len(uv) < 2:
         return np.full(len(uv), np.nan)
-    tg = polyline_tangents(uv)
-    nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
     offs = np.arange(-width_px, width_px + 1e-9, step_px)
-    pts = uv[:, None, :] + offs[None, :, None] * nrm[:, None, :]
-    prof = ndimage.map_coordinates(
-        contrast, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=1, mode="nearest"
-    ).reshape(pts.shape[:2])
+    prof = _across(contrast[..., None], uv, offs)[..., 0]
     prof = prof - prof.min(axis=1, keepdims=True)
     tot = prof.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -281,21 +292,9 @@ def photo_edge_offsets(
     uv = np.asarray(centreline_px, float)
     if len(uv) < 2:
         return np.full(len(uv), np.nan)
-    tg = polyline_tangents(uv)
-    nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
     half = width_px / 2
     offs = np.arange(-2 * half, 2 * half + 1e-9, step_px)
-    pts = uv[:, None, :] + offs[None, :, None] * nrm[:, None, :]
-    im = np.asarray(image, np.float32)
-    prof = np.stack(
-        [
-            ndimage.map_coordinates(
-                im[..., c], [pts[..., 1].ravel(), pts[..., 0].ravel()], order=1, mode="nearest"
-            ).reshape(pts.shape[:2])
-            for c in range(im.shape[2])
-        ],
-        -1,
-    )
+    prof = _across(np.asarray(image, np.float32), uv, offs)
     step = np.linalg.norm(np.gradient(prof, step_px, axis=1), axis=2)  # (K, S) levels / px
     n1 = max(int(round(1.5 / step_px)), 1)
     edges = []

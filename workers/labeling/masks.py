@@ -257,7 +257,7 @@ def polyline_mask_2d(
         owner, j = _ranges(n)
         idx = start[owner] + j
         if pv is None:
-            cnt = np.zeros(size, dtype=bool)
+            cnt = np.zeros(size, dtype=bool)  # (covered or not: all a mask needs)
             cnt[idx] = True
             tot = None
         else:

@@ -176,16 +176,22 @@ class InstancePublic(Public):
     points: list[Point3]
 
 
+UV_POINTS = (
+    "[u, v] px in the image's stored grid; a point may lie up to a tenth of the image's larger "
+    "side (at least 32 px) outside it, and at least one inside it"
+)
+
+
 class AnnotationCreate(Strict):
     category: str
     width_px: float = Field(gt=0, le=1000)
-    points: list[list[float]] = Field(min_length=2)
+    points: list[list[float]] = Field(min_length=2, description=UV_POINTS)
 
 
 class AnnotationUpdate(Strict):
     category: str | None = None
     width_px: float | None = Field(default=None, gt=0, le=1000)
-    points: list[list[float]] | None = Field(default=None, min_length=2)
+    points: list[list[float]] | None = Field(default=None, min_length=2, description=UV_POINTS)
 
 
 class AnnotationPublic(Public):
@@ -229,7 +235,7 @@ class CorrectRequest(Strict):
     """Interactive correction: annotation ids of the image (default all), or ad-hoc clicks."""
 
     annotation_ids: list[int] | None = None
-    points: list[list[float]] | None = None
+    points: list[list[float]] | None = Field(default=None, description=UV_POINTS)
     width_px: float | None = Field(default=None, gt=0, le=1000)
     correction: Literal["cnn", "none"] = "cnn"
     save: bool = False

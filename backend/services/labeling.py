@@ -660,20 +660,38 @@ def delete_instance(
     session.commit()
 
 
+def uv_margin_px(width: int, height: int) -> float:
+    """How far outside an image a 2D point may lie: a tenth of its larger side, at least 32 px.
+    A DLO runs off the image's edge, and clicks beside it near the edge, or a centreline a
+    script projected, lie a few px outside; a point farther out is a mistake (u and v swapped,
+    another image's size)."""
+    return max(32.0, 0.1 * max(width, height))
+
+
 def _check_uv(points: list[list[float]], image: Image) -> None:
     P = _points(points, 2)
+    margin = uv_margin_px(image.width, image.height)
     outside = np.flatnonzero(
-        (P[:, 0] < -0.5)
-        | (P[:, 0] > image.width - 0.5)
-        | (P[:, 1] < -0.5)
-        | (P[:, 1] > image.height - 0.5)
+        (P[:, 0] < -0.5 - margin)
+        | (P[:, 0] > image.width - 0.5 + margin)
+        | (P[:, 1] < -0.5 - margin)
+        | (P[:, 1] > image.height - 0.5 + margin)
     )
     if outside.size:
         k = int(outside[0])
         raise field_error(
             f"points.{k}",
-            f"({P[k, 0]:g}, {P[k, 1]:g}) is outside the {image.width}x{image.height} image",
+            f"({P[k, 0]:g}, {P[k, 1]:g}) lies more than {margin:g} px outside the "
+            f"{image.width}x{image.height} image",
         )
+    inside = (
+        (P[:, 0] >= -0.5)
+        & (P[:, 0] <= image.width - 0.5)
+        & (P[:, 1] >= -0.5)
+        & (P[:, 1] <= image.height - 0.5)
+    )
+    if not inside.any():
+        raise field_error("points", f"no point lies inside the {image.width}x{image.height} image")
 
 
 def create_annotation(

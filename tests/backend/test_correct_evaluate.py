@@ -217,3 +217,69 @@ def test_warm_up_loads_the_corrector_that_the_route_then_uses(tmp_path):
     assert seconds > 0
     assert get_corrector(runtime) is corrector  # loaded once, not again on the first request
     runtime.engine.dispose()
+
+
+def test_clicks_beside_a_dlo_that_runs_off_the_image_are_corrected(stack):
+    """Clicks 4 px beside a DLO that leaves the image: near the edge some lie a few px outside
+    it. They are accepted (as the label job's projected points are), the CNN corrects them, and
+    the mask is the DLO's up to the edge; a point far outside is still a 422 naming it."""
+    from pycocotools import mask as mask_utils
+
+    from workers.labeling.correction import polyline_tangents
+    from workers.labeling.masks import polyline_mask_2d
+    from workers.synth import crops as C
+
+    rng = np.random.default_rng(7)
+    h, w, width = 240, 320, 8.0
+    img = C._background(rng, h, w)
+    t = np.linspace(0, 1, 800)
+    curve = np.stack([60 + 300 * t, 150 - 60 * t + 12 * np.sin(3 * t * np.pi)], 1)
+    C._draw_tube(rng, img, curve, width, shadow=False)
+    bgr = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
+    ok, png = cv2.imencode(".png", bgr)
+    truth = polyline_mask_2d(curve, width, (h, w))
+    c, hd = stack.client, stack.admin
+    pid = c.post(
+        f"{API}/projects", json={"name": "edge", "categories": ["cable"]}, headers=hd
+    ).json()["id"]
+    iid = c.post(
+        f"{API}/projects/{pid}/images",
+        headers=hd,
+        files={"file": ("edge.png", png.tobytes(), "image/png")},
+    ).json()["id"]
+    on = curve[curve[:, 0] <= w + 2.0]
+    idx = np.linspace(0, len(on) - 1, 10).round().astype(int)
+    tg = polyline_tangents(on)[idx]
+    clicks = on[idx] + 4.0 * np.stack([tg[:, 1], -tg[:, 0]], 1)
+    assert (clicks[:, 0] > w - 0.5).any()  # the last clicks lie outside the image
+    ious = {}
+    for correction in ("none", "cnn"):
+        r = c.post(
+            f"{API}/projects/{pid}/images/{iid}/correct",
+            headers=hd,
+            json={"points": clicks.tolist(), "width_px": width, "correction": correction},
+        )
+        assert r.status_code == 200, r.text
+        m = r.json()["masks"][0]
+        ious[r.json()["correction"]] = mask_iou(mask_utils.decode(m["rle"]).astype(bool), truth)
+    if "cnn" in ious:
+        assert ious["cnn"] > 0.85 and ious["cnn"] > ious["none"] + 0.2, ious
+    r = c.post(
+        f"{API}/projects/{pid}/images/{iid}/annotations",
+        headers=hd,
+        json={"category": "cable", "width_px": width, "points": clicks.tolist()},
+    )
+    assert r.status_code == 201, r.text
+    for points, loc, words in (
+        ([[10, 10], [w + 40, 10]], ["points", "1"], "more than 32 px outside the 320x240"),
+        ([[-5, 10], [-10, 60]], ["points"], "no point lies inside the 320x240 image"),
+    ):
+        for route, extra in (("correct", {}), ("annotations", {"category": "cable"})):
+            r = c.post(
+                f"{API}/projects/{pid}/images/{iid}/{route}",
+                headers=hd,
+                json={"points": points, "width_px": 4, **extra},
+            )
+            assert r.status_code == 422, r.text
+            detail = r.json()["detail"][0]
+            assert detail["loc"][-len(loc) :] == loc and words in detail["msg"], detail

@@ -400,9 +400,10 @@ def test_bad_labelling_inputs(stack):
     r = c.post(
         f"{API}/projects/{pid}/images/{img['id']}/annotations",
         headers=h,
-        json={"category": "cable", "width_px": 3, "points": [[1, 1], [45, 5]]},
+        json={"category": "cable", "width_px": 3, "points": [[1, 1], [75, 5]]},
     )
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-2:] == ["points", "1"]
+    assert "more than 32 px outside the 30x20 image" in r.json()["detail"][0]["msg"]
     # An image's pose or camera changed to something wrong: 422 at the body's own field.
     for change, field in (
         ({"T_robot_flange": [[1]]}, "T_robot_flange"),

@@ -16,20 +16,25 @@ from workers.synth.scene import make_single_image
 API = "/api/v1"
 
 
+def _project_with_image(stack, name: str, rgb: np.ndarray, file_name: str) -> tuple[int, int]:
+    """A new project with one category, "cable", and this RGB image -> (project id, image id)."""
+    ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    c, h = stack.client, stack.admin
+    pid = c.post(f"{API}/projects", json={"name": name, "categories": ["cable"]}, headers=h)
+    pid = pid.json()["id"]
+    img = c.post(
+        f"{API}/projects/{pid}/images",
+        headers=h,
+        files={"file": (file_name, png.tobytes(), "image/png")},
+    )
+    return pid, img.json()["id"]
+
+
 def _scene_image(stack):
     rgb, masks, scene = make_single_image(
         5, n_dlos=1, image_size=(640, 360), diameter_range=(0.008, 0.010)
     )
-    ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    c, h = stack.client, stack.admin
-    pid = c.post(
-        f"{API}/projects", json={"name": "correct", "categories": ["cable"]}, headers=h
-    ).json()["id"]
-    img = c.post(
-        f"{API}/projects/{pid}/images",
-        headers=h,
-        files={"file": ("v.png", png.tobytes(), "image/png")},
-    ).json()
+    pid, iid = _project_with_image(stack, "correct", rgb, "v.png")
     dlo = scene.dlos[0]
     uv, depth = project_points(dlo.centreline_robot, scene.T_robot_camera(0), scene.intrinsics)
     inside = (
@@ -41,7 +46,7 @@ def _scene_image(stack):
     )
     uv = uv[inside]
     width = float(masks[0].sum() / np.linalg.norm(np.diff(uv, axis=0), axis=1).sum())
-    return pid, img["id"], uv, width, masks[0]
+    return pid, iid, uv, width, masks[0]
 
 
 def test_correct_clicks_returns_masks_now(stack):
@@ -235,18 +240,9 @@ def test_clicks_beside_a_dlo_that_runs_off_the_image_are_corrected(stack):
     t = np.linspace(0, 1, 800)
     curve = np.stack([60 + 300 * t, 150 - 60 * t + 12 * np.sin(3 * t * np.pi)], 1)
     C._draw_tube(rng, img, curve, width, shadow=False)
-    bgr = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
-    ok, png = cv2.imencode(".png", bgr)
+    pid, iid = _project_with_image(stack, "edge", np.clip(img, 0, 255).astype(np.uint8), "edge.png")
     truth = polyline_mask_2d(curve, width, (h, w))
     c, hd = stack.client, stack.admin
-    pid = c.post(
-        f"{API}/projects", json={"name": "edge", "categories": ["cable"]}, headers=hd
-    ).json()["id"]
-    iid = c.post(
-        f"{API}/projects/{pid}/images",
-        headers=hd,
-        files={"file": ("edge.png", png.tobytes(), "image/png")},
-    ).json()["id"]
     on = curve[curve[:, 0] <= w + 2.0]
     idx = np.linspace(0, len(on) - 1, 10).round().astype(int)
     tg = polyline_tangents(on)[idx]

@@ -253,10 +253,17 @@ def _job_iou(session: Any, project_id: int, scene: Any) -> float:
     return round(float(np.mean(ious)), 4)
 
 
+ISA_LIMITS = ("ONEDNN_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY", "OPENCV_CPU_DISABLE")
+
+
 def machine() -> dict[str, Any]:
     """What ran the bench: its figures swing with the CPU (the precision the corrector's
     encoder runs in, `workers.hardware`; the dynamics section names its network's) and its
-    cores."""
+    cores. `isa_limits` names the variables set that keep oneDNN, torch's own kernels or
+    OpenCV below this CPU's instruction sets (`ONEDNN_MAX_CPU_ISA=AVX2
+    ATEN_CPU_CAPABILITY=avx2` measures an AVX2-only CPU's kernels on a newer one);
+    `aten_capability` is what torch's kernels run at."""
+    import os
     import platform
 
     import torch
@@ -279,6 +286,8 @@ def machine() -> dict[str, Any]:
         "python": platform.python_version(),
         "torch": torch.__version__,
         "corrector_dtype": shipped_precision(settings.corrector_dtype),
+        "aten_capability": torch.backends.cpu.get_cpu_capability(),
+        "isa_limits": {k: os.environ[k] for k in ISA_LIMITS if os.environ.get(k)},
     }
 
 

@@ -52,6 +52,13 @@ def test_bench_output_names_the_machine_it_ran_on(tmp_path, capsys, monkeypatch)
     assert m["corrector_dtype"] == load_default_corrector().precision
     monkeypatch.setenv("DLOLAB_CORRECTOR_DTYPE", "float32")
     assert bench.machine()["corrector_dtype"] == bench._corrector_dtype() == "float32"
+    # an instruction-set limit set for the run (an AVX2-only CPU's kernels on a newer one)
+    for name in bench.ISA_LIMITS:
+        monkeypatch.delenv(name, raising=False)
+    assert m["aten_capability"] in {"DEFAULT", "AVX2", "AVX512", "ZVECTOR", "VSX", "SVE256"}
+    assert bench.machine()["isa_limits"] == {}
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    assert bench.machine()["isa_limits"] == {"ONEDNN_MAX_CPU_ISA": "AVX2"}
     # a failing section is reported; the others still run
     assert doc["quick"]["figure"] == 1.0 and "RuntimeError: no data" in doc["broken"]["error"]
     assert json.loads(capsys.readouterr().out) == doc

@@ -269,7 +269,7 @@ def machine() -> dict[str, Any]:
     import torch
 
     from backend.settings import Settings
-    from workers.hardware import cpu_info
+    from workers.hardware import cpu_info, dynamics_precision
     from workers.labeling.correction import shipped_precision
     from workers.labeling.threads import available_cores
 
@@ -286,6 +286,7 @@ def machine() -> dict[str, Any]:
         "python": platform.python_version(),
         "torch": torch.__version__,
         "corrector_dtype": shipped_precision(settings.corrector_dtype),
+        "dynamics_dtype": dynamics_precision(settings.dynamics_dtype),
         "aten_capability": torch.backends.cpu.get_cpu_capability(),
         "isa_limits": {k: os.environ[k] for k in ISA_LIMITS if os.environ.get(k)},
     }
@@ -296,6 +297,13 @@ def _corrector_dtype() -> str:
     from backend.settings import Settings
 
     return Settings().corrector_dtype
+
+
+def _dynamics_dtype() -> str:
+    """DLOLAB_DYNAMICS_DTYPE (the settings'): the planning sections' network runs in it."""
+    from backend.settings import Settings
+
+    return Settings().dynamics_dtype
 
 
 def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
@@ -325,12 +333,12 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
     def dynamics() -> dict[str, Any]:
         from workers.bench_dynamics import bench
 
-        return bench()
+        return bench(dtype=_dynamics_dtype())
 
     def planning() -> dict[str, Any]:
         from workers.bench_planning import bench
 
-        return bench()
+        return bench(dtype=_dynamics_dtype())
 
     def label_job() -> dict[str, Any]:
         out = bench_label_job()

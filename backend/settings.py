@@ -37,7 +37,7 @@ class Settings(BaseSettings):
     # the corrector encoder's precision (workers.hardware.corrector_precision)
     corrector_dtype: Literal["auto", "float32", "bfloat16", "int8"] = "auto"
     # the planning network's precision for calls without a gradient (NeuralModel)
-    dynamics_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
+    dynamics_dtype: Literal["auto", "float32", "bfloat16", "int8"] = "auto"
 
     @field_validator("data_dir")
     @classmethod

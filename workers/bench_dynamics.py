@@ -52,8 +52,10 @@ def bench(
     n_heldout: int = 2048,
     seed: int = 9001,
     sim_repeats: int = 2,
+    dtype: str = "auto",
 ) -> dict:
-    """Simulator samples/s at `batch`, neural errors (held-out, straight 30/44 cm), speed-up.
+    """Simulator samples/s at `batch`, neural errors (held-out, straight 30/44 cm), speed-up;
+    the network's calls without a gradient in `dtype` (`NeuralModel`).
 
     One thread by default: on the shared 2-core machine two torch threads oversubscribe the
     cores and ran both models many times slower (pass threads=2 to measure that).
@@ -91,11 +93,12 @@ def bench(
     nin = [x[:batch] for x in inputs]
     # as the planners call it (NeuralModel: a frozen trace for calls without gradients), and
     # the module itself (float32), alternated
-    model = NeuralModel(net, manifest)
+    model = NeuralModel(net, manifest, dtype=dtype)
     # the speed-up is of calls without a gradient, in the precision they run in here (bfloat16
-    # hidden layers where the CPU has it natively): their own held-out error beside the module's
-    out["neural_forward_dtype"] = str(model.dtype).removeprefix("torch.")
+    # hidden layers where the CPU has it natively, else int8 ones where it can): their own
+    # held-out error beside the module's
     out["heldout_forward_only"] = _errors(model, inputs, torch.as_tensor(d["final"]))
+    out["neural_forward_dtype"] = model.precision  # (after a call: float32 where it fell back)
     best = {"model": math.inf, "module": math.inf}
     with torch.no_grad():
         model(*nin), net(*nin)

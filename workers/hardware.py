@@ -55,6 +55,31 @@ def cpu_has_int8_engine() -> bool:
     return "onednn" in torch.backends.quantized.supported_engines and "avx2" in cpu_info()[1]
 
 
+def cpu_has_int8_linear() -> bool:
+    """Whether this torch build multiplies int8 Linear layers on this CPU with its x86 engine
+    (fbgemm or oneDNN, AVX2 or newer; `workers.planning.model.with_int8_hidden_layers`)."""
+    engines = torch.backends.quantized.supported_engines
+    return ("x86" in engines or "fbgemm" in engines) and "avx2" in cpu_info()[1]
+
+
+DYNAMICS_PRECISIONS = ("auto", "float32", "bfloat16", "int8")
+
+
+def dynamics_precision(choice: str = "auto") -> str:
+    """The planning network's precision for calls without a gradient, for `choice` ("auto",
+    "float32", "bfloat16", "int8"): auto = bfloat16 where the CPU has it natively, else int8
+    where it has torch's x86 int8 engine (`cpu_has_int8_linear`), else float32. On a Zen 5 EPYC,
+    one thread, a batch of 1024: float32 65 000-80 000 samples/s, int8 130 000-150 000,
+    bfloat16 ~290 000."""
+    if choice not in DYNAMICS_PRECISIONS:
+        raise ValueError(f"dtype: expected one of {', '.join(DYNAMICS_PRECISIONS)}, got {choice!r}")
+    if choice != "auto":
+        return choice
+    if cpu_has_native_bf16():
+        return "bfloat16"
+    return "int8" if cpu_has_int8_linear() else "float32"
+
+
 CORRECTOR_PRECISIONS = ("auto", "float32", "bfloat16", "int8")
 
 

@@ -52,6 +52,10 @@ def test_bench_output_names_the_machine_it_ran_on(tmp_path, capsys, monkeypatch)
     assert m["corrector_dtype"] == load_default_corrector().precision
     monkeypatch.setenv("DLOLAB_CORRECTOR_DTYPE", "float32")
     assert bench.machine()["corrector_dtype"] == bench._corrector_dtype() == "float32"
+    # and the planning network's (DLOLAB_DYNAMICS_DTYPE, auto)
+    assert m["dynamics_dtype"] in {"float32", "bfloat16", "int8"}
+    monkeypatch.setenv("DLOLAB_DYNAMICS_DTYPE", "int8")
+    assert bench.machine()["dynamics_dtype"] == bench._dynamics_dtype() == "int8"
     # an instruction-set limit set for the run (an AVX2-only CPU's kernels on a newer one)
     for name in bench.ISA_LIMITS:
         monkeypatch.delenv(name, raising=False)

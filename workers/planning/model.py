@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-from workers.hardware import inference_dtype
+from workers.hardware import dynamics_precision
 
 N_NODES = 16
 N_EDGES = N_NODES - 1
@@ -63,8 +63,11 @@ class SimulatorModel:
     def __call__(self, shape, edge, motion, params):  # noqa: D102 - see Model
         dtype = shape.dtype
         out = self._simulate(
-            shape.detach().to(torch.float64), edge.long(), motion.detach().to(torch.float64),
-            params.detach().to(torch.float64), dt=self.dt,
+            shape.detach().to(torch.float64),
+            edge.long(),
+            motion.detach().to(torch.float64),
+            params.detach().to(torch.float64),
+            dt=self.dt,
         )
         return out.to(dtype)
 
@@ -99,15 +102,48 @@ def with_bf16_hidden_layers(net: torch.nn.Module) -> torch.nn.Module:
     return out.eval()
 
 
+# The dynamics network's Linear layers that int8 costs least (each alone in int8, the held-out
+# error from 0.5815 mm: shape_block.2 0.583, param_block.0 0.589, param_block.2 0.584,
+# action_block.2 0.608, fuse.0 0.621; the layers on the network's inputs and the prediction
+# block's cost more: action_block.0 1.11, pred_block.0 0.79, shape_block.0 0.67). Together
+# they hold 64 % of its multiplications.
+INT8_LAYERS = ("shape_block.2", "action_block.2", "param_block.0", "param_block.2", "fuse.0")
+
+
+def with_int8_hidden_layers(
+    net: torch.nn.Module, layers: tuple[str, ...] = INT8_LAYERS
+) -> torch.nn.Module:
+    """A copy of `net` whose Linear layers named in `layers` multiply in int8 (torch's dynamic
+    quantization: weights per output channel, each call's activations per tensor; sums in
+    int32, outputs in float32); everything else stays in the network's float32. ValueError
+    where the network has none of them (another architecture)."""
+    import copy
+    import warnings
+
+    present = {n for n, m in net.named_modules() if isinstance(m, torch.nn.Linear)}
+    chosen = [n for n in layers if n in present]
+    if not chosen:
+        raise ValueError(f"none of the layers {layers} is a Linear layer of this network")
+    qconfig = torch.ao.quantization.per_channel_dynamic_qconfig
+    with warnings.catch_warnings():  # (torch 2.13 marks eager quantization deprecated; pinned)
+        warnings.simplefilter("ignore")
+        return torch.ao.quantization.quantize_dynamic(
+            copy.deepcopy(net).eval(), {n: qconfig for n in chosen}, dtype=torch.qint8
+        )
+
+
 class NeuralModel:
     """The shipped dynamics network (models.dynamics.load_dynamics) as a Model.
 
-    dtype ("auto", "float32", "bfloat16"; `workers.hardware.inference_dtype`): the precision of
-    calls that need no gradient. bfloat16 (auto: where the CPU has it natively) multiplies the
-    hidden layers in bfloat16 (`with_bf16_hidden_layers`): a batch of 1024 ran 2.5x faster on a
-    Zen 5 EPYC with AVX512-BF16 (10.6 -> 4.2 ms), its predictions 0.08 mm from float32's on
-    average, the held-out error 0.5815 -> 0.5876 mm. Calls with a gradient (the planners'
-    descent, the estimation's) always run the float32 module."""
+    dtype ("auto", "float32", "bfloat16", "int8"; `workers.hardware.dynamics_precision`): the
+    precision of calls that need no gradient (`precision`). bfloat16 (auto: where the CPU has it
+    natively) multiplies the hidden layers in bfloat16 (`with_bf16_hidden_layers`): a batch of
+    1024 ran 2.5x faster on a Zen 5 EPYC with AVX512-BF16 (10.6 -> 4.2 ms), its predictions
+    0.08 mm from float32's on average, the held-out error 0.5815 -> 0.5876 mm. int8 (auto:
+    elsewhere, where torch's x86 int8 engine runs) multiplies five hidden layers in int8
+    (`with_int8_hidden_layers`): 2.1x float32's samples/s on that EPYC, its predictions 0.27 mm
+    from float32's on average, the held-out error 0.5815 -> 0.656 mm. Calls with a gradient (the
+    planners' descent, the estimation's) always run the float32 module."""
 
     differentiable = True
 
@@ -115,7 +151,7 @@ class NeuralModel:
         self, net: torch.nn.Module, manifest: dict | None = None, *, dtype: str = "auto"
     ) -> None:
         """Wrap a loaded dynamics network and its manifest; dtype: see the class."""
-        self.dtype = inference_dtype(dtype)
+        self.precision = dynamics_precision(dtype)
         self.net = net.eval()
         self.manifest = manifest or {}
         for p in self.net.parameters():
@@ -136,9 +172,10 @@ class NeuralModel:
     def _forward_only(self):
         """The network for calls that need no gradient: a frozen TorchScript trace of it (its
         modules' Python dispatch gone: 6-13 % faster a batch of 1024 on an AMX Xeon; in float32
-        the same outputs to the bit, tested), its hidden layers in bfloat16 where `dtype` says
-        so, made on first use; the module itself (in float32) where it cannot be traced
-        (another architecture, a torch without TorchScript)."""
+        the same outputs to the bit, tested), its hidden layers in bfloat16 or int8 where
+        `precision` says so, made on first use; the module itself (in float32, `precision`
+        then says so) where it cannot be traced or quantized (another architecture, a torch
+        without TorchScript)."""
         if getattr(self, "_frozen", None) is None:
             self._frozen = self.net
             if hasattr(self.net, "check_inputs"):
@@ -153,11 +190,10 @@ class NeuralModel:
                     torch.tensor([[5.0, 0.5, 0.3, 0.05]] * 4, dtype=dtype),
                 )
                 try:
-                    base = (
-                        with_bf16_hidden_layers(self.net)
-                        if self.dtype == torch.bfloat16
-                        else self.net
-                    )
+                    base = {
+                        "bfloat16": with_bf16_hidden_layers,
+                        "int8": with_int8_hidden_layers,
+                    }.get(self.precision, lambda net: net)(self.net)
                     # torch 2.13 marks torch.jit.trace deprecated (torch is pinned)
                     with warnings.catch_warnings(), torch.no_grad():
                         warnings.simplefilter("ignore")
@@ -165,6 +201,7 @@ class NeuralModel:
                         self._frozen = torch.jit.freeze(traced.eval())
                 except Exception:  # noqa: BLE001 - pragma: no cover - the module then
                     self._frozen = self.net
+                    self.precision = "float32"
         return self._frozen
 
     def __getstate__(self) -> dict:
@@ -204,8 +241,11 @@ class SurrogateModel:
             d = x[:, 1:] - x[:, :-1]
             n = d.norm(dim=-1, keepdim=True).clamp_min(1e-9)
             corr = 0.5 * (n - l0[:, None, None]) * d / n
-            x = x + torch.nn.functional.pad(corr, (0, 0, 0, 1)) - torch.nn.functional.pad(
-                corr, (0, 0, 1, 0))
+            x = (
+                x
+                + torch.nn.functional.pad(corr, (0, 0, 0, 1))
+                - torch.nn.functional.pad(corr, (0, 0, 1, 0))
+            )
         return x
 
     def __call__(self, shape, edge, motion, params):  # noqa: D102 - see Model
@@ -227,8 +267,13 @@ class SurrogateModel:
                 s = (k + 1) / self.substeps
                 th = s * motion[:, 2]
                 c, sn = torch.cos(th), torch.sin(th)
-                r = torch.stack([c[:, None] * rel[..., 0] - sn[:, None] * rel[..., 1],
-                                 sn[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]], dim=-1)
+                r = torch.stack(
+                    [
+                        c[:, None] * rel[..., 0] - sn[:, None] * rel[..., 1],
+                        sn[:, None] * rel[..., 0] + c[:, None] * rel[..., 1],
+                    ],
+                    dim=-1,
+                )
                 tgt = mid[:, None] + s * motion[:, None, :2] + r
             lap = torch.nn.functional.pad(0.5 * (x[:, :-2] + x[:, 2:]) - x[:, 1:-1], (0, 0, 1, 1))
             x = self._lengths(x + alpha * lap, l0)
@@ -246,7 +291,7 @@ def load_planning_model(kind: str = "auto", *, dtype: str = "auto") -> tuple[Mod
     neural model's precision without gradients (`NeuralModel`)."""
     if kind not in ("auto", "neural", "simulator", "surrogate"):
         raise ValueError(f"kind: unknown model kind {kind!r}")
-    inference_dtype(dtype)  # a bad dtype is refused, never a fall-back to the simulator
+    dynamics_precision(dtype)  # a bad dtype is refused, never a fall-back to the simulator
     if kind in ("auto", "neural"):
         try:
             from models.dynamics import load_dynamics

@@ -11,7 +11,13 @@ from workers.planning.actions import best_action, heuristic_starts, validate_act
 from workers.planning.estimation import estimate_params, random_probe_actions
 from workers.planning.experiment import run_experiment
 from workers.planning.fastsearch import NeuralSearch, adam_search, project
-from workers.planning.model import NeuralModel, load_planning_model, with_bf16_hidden_layers
+from workers.planning.model import (
+    INT8_LAYERS,
+    NeuralModel,
+    load_planning_model,
+    with_bf16_hidden_layers,
+    with_int8_hidden_layers,
+)
 from workers.planning.simsystem import SimulatedRope
 from workers.planning.targets import target_shape
 
@@ -39,8 +45,9 @@ def test_folded_kernel_matches_network(neural):
     x = torch.as_tensor(rope.state, dtype=torch.float32)[None].expand(B, 16, 2)
     edge = torch.arange(B)
     par = torch.tensor([[8.0, 0.1, 0.4, 0.05]]).expand(B, 4)
-    tgt = torch.as_tensor(target_shape("S", 0.4, centre=tuple(rope.state.mean(0))),
-                          dtype=torch.float32)[None].expand(B, 16, 2)
+    tgt = torch.as_tensor(
+        target_shape("S", 0.4, centre=tuple(rope.state.mean(0))), dtype=torch.float32
+    )[None].expand(B, 16, 2)
     g = torch.Generator().manual_seed(0)
     mot = (torch.rand(B, 3, generator=g) * 2 - 1) * torch.tensor([0.07, 0.07, 0.7])
     ctx = ks.prepare(x, edge, par, tgt)
@@ -53,7 +60,6 @@ def test_folded_kernel_matches_network(neural):
     # the broken fold is detected (a test that can fail)
     ks.W2 = ks.W2 * 1.1
     assert not ks.check()
-
 
 
 def _random_calls(seed, sizes=(1, 7, 300)):
@@ -72,7 +78,7 @@ def test_forward_only_calls_run_a_frozen_trace_with_the_same_outputs(neural):
     either half (the canonical frame flips the node order there); a gradient wanted through the
     inputs uses the module itself; bad shapes are still refused."""
     fp32 = NeuralModel(neural.net, neural.manifest, dtype="float32")
-    assert fp32.dtype is torch.float32
+    assert fp32.precision == "float32"
     for shape, edge, motion, par in _random_calls(3):
         with torch.no_grad():
             got = fp32(shape, edge, motion, par)
@@ -88,6 +94,61 @@ def test_forward_only_calls_run_a_frozen_trace_with_the_same_outputs(neural):
         fp32(shape, edge, motion[:, :2], par)
     with pytest.raises(ValueError, match="shape must be"):
         fp32(shape[:, :8], edge, motion, par)
+
+
+def test_int8_forward_only_calls_stay_near_float32_and_gradients_stay_float32(neural):
+    """dtype="int8" (auto's choice on x86 CPUs without native bfloat16): calls without a
+    gradient multiply five hidden layers in int8, within a few millimetres of the float32 module
+    per node (0.25 mm on average here; 1.8 mm at most); a call with a gradient is the float32
+    module's, to the bit; the module itself is not touched."""
+    from workers.hardware import cpu_has_int8_linear
+
+    if not cpu_has_int8_linear():
+        pytest.skip("no x86 int8 engine on this CPU")
+    q8 = NeuralModel(neural.net, neural.manifest, dtype="int8")
+    dev = []
+    for shape, edge, motion, par in _random_calls(5):
+        with torch.no_grad():
+            got = q8(shape, edge, motion, par)
+            want = q8.net(shape, edge, motion, par)
+        assert got.dtype == torch.float32 and got.shape == want.shape
+        d = (got - want).norm(dim=-1)
+        assert float(d.max()) < 4e-3
+        dev.append(d.flatten())
+        assert not torch.equal(got, want)  # (it does run in int8)
+    assert float(torch.cat(dev).mean()) < 5e-4
+    assert isinstance(q8._frozen, torch.jit.ScriptModule) and q8.precision == "int8"
+    m = motion.clone().requires_grad_(True)
+    out = q8(shape, edge, m, par)
+    assert out.requires_grad
+    assert torch.equal(out.detach(), q8.net(shape, edge, motion, par))
+    # the five layers, in a copy; the module keeps its float32 Linear layers
+    quant = with_int8_hidden_layers(q8.net)
+    kinds = {name: type(mod).__module__ for name, mod in quant.named_modules()}
+    dynamic = {n for n, k in kinds.items() if k.startswith("torch.ao.nn.quantized.dynamic")}
+    assert dynamic == set(INT8_LAYERS)
+    assert sum(isinstance(mod, torch.nn.Linear) for mod in q8.net.modules()) == 10
+    with pytest.raises(ValueError, match="none of the layers"):
+        with_int8_hidden_layers(q8.net, ("no_such_block.0",))
+
+
+def test_dynamics_precision_choices(monkeypatch):
+    """auto: bfloat16 where the CPU has it natively, else int8 where torch's x86 int8 engine
+    runs, else float32; an explicit choice is kept; anything else is refused."""
+    from workers import hardware
+
+    for dt in ("float32", "bfloat16", "int8"):
+        assert hardware.dynamics_precision(dt) == dt
+    with pytest.raises(ValueError, match="dtype"):
+        hardware.dynamics_precision("float16")
+    for bf16_cpu, int8_cpu, want in (
+        (True, True, "bfloat16"),
+        (False, True, "int8"),
+        (False, False, "float32"),
+    ):
+        monkeypatch.setattr(hardware, "cpu_has_native_bf16", lambda v=bf16_cpu: v)
+        monkeypatch.setattr(hardware, "cpu_has_int8_linear", lambda v=int8_cpu: v)
+        assert hardware.dynamics_precision("auto") == want
 
 
 def test_bfloat16_forward_only_calls_stay_near_float32_and_gradients_stay_float32(neural):
@@ -123,7 +184,7 @@ def test_bfloat16_forward_only_calls_stay_near_float32_and_gradients_stay_float3
         NeuralModel(neural.net, dtype="float16")
     with pytest.raises(ValueError, match="dtype"):
         load_planning_model("auto", dtype="half")
-    assert load_planning_model("neural", dtype="float32")[0].dtype is torch.float32
+    assert load_planning_model("neural", dtype="float32")[0].precision == "float32"
 
 
 def test_projected_adam_stays_valid_and_improves(neural):
@@ -133,9 +194,12 @@ def test_projected_adam_stays_valid_and_improves(neural):
     sh = torch.as_tensor(rope.state, dtype=torch.float32)
     B = 15 * 3
     edge = torch.arange(15).repeat_interleave(3)
-    ctx = ks.prepare(sh[None].expand(B, 16, 2), edge,
-                     torch.tensor([[8.0, 0.1, 0.4, 0.05]]).expand(B, 4),
-                     torch.as_tensor(tgt, dtype=torch.float32)[None].expand(B, 16, 2))
+    ctx = ks.prepare(
+        sh[None].expand(B, 16, 2),
+        edge,
+        torch.tensor([[8.0, 0.1, 0.4, 0.05]]).expand(B, 4),
+        torch.as_tensor(tgt, dtype=torch.float32)[None].expand(B, 16, 2),
+    )
     u0 = project(torch.randn(B, 3, generator=torch.Generator().manual_seed(0)) * 2)
     e0 = ks.error(ctx, ks.output(ctx, u0 * torch.tensor([0.1, 0.1, np.pi / 4]))[0])
     mot, e = adam_search(ks, ctx, u0, steps=30, lr=0.15, group=3)
@@ -167,9 +231,16 @@ def test_best_action_neural_bounds_and_horizon(neural, horizon):
     assert r.horizon == horizon and r.predicted.shape == (16, 2)
     # the reported prediction is the network's for the chosen action
     a = r.action
-    pred = neural(torch.as_tensor(obs, dtype=torch.float32)[None], torch.tensor([a["edge"]]),
-                  torch.tensor([[a["dx"], a["dy"], a["dtheta"]]]),
-                  torch.as_tensor(rope.params, dtype=torch.float32)[None])[0].detach().numpy()
+    pred = (
+        neural(
+            torch.as_tensor(obs, dtype=torch.float32)[None],
+            torch.tensor([a["edge"]]),
+            torch.tensor([[a["dx"], a["dy"], a["dtheta"]]]),
+            torch.as_tensor(rope.params, dtype=torch.float32)[None],
+        )[0]
+        .detach()
+        .numpy()
+    )
     assert np.allclose(pred, r.predicted, atol=1e-5)
     err_now = np.linalg.norm(obs - tgt, axis=1).mean()
     assert r.predicted_error < err_now
@@ -194,7 +265,8 @@ def test_estimation_recovers_ratio_with_neural_model(neural):
             assert est.method == method
             assert 1 <= est.kd <= 30 and 0.05 <= est.kb <= 1.5
             assert est.ratio == pytest.approx(est.kb / est.kd, rel=1e-6) or not (
-                0.05 / 30 <= est.ratio <= 1.5)
+                0.05 / 30 <= est.ratio <= 1.5
+            )
             assert est.ratio_uncertainty > 0
             errs[method].append(abs(est.ratio / (kb / kd) - 1))
     for method, e in errs.items():
@@ -202,8 +274,9 @@ def test_estimation_recovers_ratio_with_neural_model(neural):
 
 
 def test_short_closed_loop_reduces_error(neural):
-    res = run_experiment(lengths=(0.44,), shapes="U", steps=4, param_sets=("estimated",),
-                         model=neural, seed=1)
+    res = run_experiment(
+        lengths=(0.44,), shapes="U", steps=4, param_sets=("estimated",), model=neural, seed=1
+    )
     run = res["runs"][0]
     assert len(run["errors"]) == 5
     assert run["errors"][-1] < 0.6 * run["errors"][0], run["errors"]

@@ -69,8 +69,8 @@ def dynamics_precision(choice: str = "auto") -> str:
     """The planning network's precision for calls without a gradient, for `choice` ("auto",
     "float32", "bfloat16", "int8"): auto = bfloat16 where the CPU has it natively, else int8
     where it has torch's x86 int8 engine (`cpu_has_int8_linear`), else float32. On a Zen 5 EPYC,
-    one thread, a batch of 1024: float32 65 000-80 000 samples/s, int8 130 000-150 000,
-    bfloat16 ~290 000."""
+    one thread, a batch of 1024 (the machine's speed swings by hour): float32 75 000-115 000
+    samples/s, int8 137 000-214 000, bfloat16 181 000-299 000."""
     if choice not in DYNAMICS_PRECISIONS:
         raise ValueError(f"dtype: expected one of {', '.join(DYNAMICS_PRECISIONS)}, got {choice!r}")
     if choice != "auto":

@@ -63,11 +63,8 @@ class SimulatorModel:
     def __call__(self, shape, edge, motion, params):  # noqa: D102 - see Model
         dtype = shape.dtype
         out = self._simulate(
-            shape.detach().to(torch.float64),
-            edge.long(),
-            motion.detach().to(torch.float64),
-            params.detach().to(torch.float64),
-            dt=self.dt,
+            shape.detach().to(torch.float64), edge.long(), motion.detach().to(torch.float64),
+            params.detach().to(torch.float64), dt=self.dt,
         )
         return out.to(dtype)
 
@@ -141,9 +138,9 @@ class NeuralModel:
     1024 ran 2.5x faster on a Zen 5 EPYC with AVX512-BF16 (10.6 -> 4.2 ms), its predictions
     0.08 mm from float32's on average, the held-out error 0.5815 -> 0.5876 mm. int8 (auto:
     elsewhere, where torch's x86 int8 engine runs) multiplies five hidden layers in int8
-    (`with_int8_hidden_layers`): 2.1x float32's samples/s on that EPYC, its predictions 0.27 mm
-    from float32's on average, the held-out error 0.5815 -> 0.656 mm. Calls with a gradient (the
-    planners' descent, the estimation's) always run the float32 module."""
+    (`with_int8_hidden_layers`): 1.8-2.1x float32's samples/s on that EPYC, its predictions
+    0.27 mm from float32's on average, the held-out error 0.5815 -> 0.656 mm. Calls with a
+    gradient (the planners' descent, the estimation's) always run the float32 module."""
 
     differentiable = True
 
@@ -241,11 +238,8 @@ class SurrogateModel:
             d = x[:, 1:] - x[:, :-1]
             n = d.norm(dim=-1, keepdim=True).clamp_min(1e-9)
             corr = 0.5 * (n - l0[:, None, None]) * d / n
-            x = (
-                x
-                + torch.nn.functional.pad(corr, (0, 0, 0, 1))
-                - torch.nn.functional.pad(corr, (0, 0, 1, 0))
-            )
+            x = x + torch.nn.functional.pad(corr, (0, 0, 0, 1)) - torch.nn.functional.pad(
+                corr, (0, 0, 1, 0))
         return x
 
     def __call__(self, shape, edge, motion, params):  # noqa: D102 - see Model
@@ -267,13 +261,8 @@ class SurrogateModel:
                 s = (k + 1) / self.substeps
                 th = s * motion[:, 2]
                 c, sn = torch.cos(th), torch.sin(th)
-                r = torch.stack(
-                    [
-                        c[:, None] * rel[..., 0] - sn[:, None] * rel[..., 1],
-                        sn[:, None] * rel[..., 0] + c[:, None] * rel[..., 1],
-                    ],
-                    dim=-1,
-                )
+                r = torch.stack([c[:, None] * rel[..., 0] - sn[:, None] * rel[..., 1],
+                                 sn[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]], dim=-1)
                 tgt = mid[:, None] + s * motion[:, None, :2] + r
             lap = torch.nn.functional.pad(0.5 * (x[:, :-2] + x[:, 2:]) - x[:, 1:-1], (0, 0, 1, 1))
             x = self._lengths(x + alpha * lap, l0)

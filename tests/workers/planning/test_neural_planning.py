@@ -130,6 +130,24 @@ def test_int8_forward_only_calls_stay_near_float32_and_gradients_stay_float32(ne
     assert sum(isinstance(mod, torch.nn.Linear) for mod in q8.net.modules()) == 10
     with pytest.raises(ValueError, match="none of the layers"):
         with_int8_hidden_layers(q8.net, ("no_such_block.0",))
+    # int8 scales each call's activations by its batch: the best action's reported prediction
+    # is the one a call for that action alone makes (`/planning/predict`), not the search's
+    rope = _bent_rope(0.44)
+    obs = rope.observe()
+    tgt = target_shape("S", 0.44, centre=tuple(rope.state.mean(0)))
+    r = best_action(obs, tgt, rope.params, model=q8, steps=5)
+    a = r.action
+    with torch.no_grad():
+        alone = q8(
+            torch.as_tensor(obs, dtype=torch.float32)[None],
+            torch.tensor([a["edge"]]),
+            torch.tensor([[a["dx"], a["dy"], a["dtheta"]]]),
+            torch.as_tensor(rope.params, dtype=torch.float32)[None],
+        )[0]
+    assert np.array_equal(alone.double().numpy(), r.predicted)
+    assert r.predicted_error == pytest.approx(
+        float((alone - torch.as_tensor(tgt)).norm(dim=-1).mean())
+    )
 
 
 def test_dynamics_precision_choices(monkeypatch):

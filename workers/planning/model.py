@@ -112,8 +112,10 @@ def with_int8_hidden_layers(
 ) -> torch.nn.Module:
     """A copy of `net` whose Linear layers named in `layers` multiply in int8 (torch's dynamic
     quantization: weights per output channel, each call's activations per tensor; sums in
-    int32, outputs in float32); everything else stays in the network's float32. ValueError
-    where the network has none of them (another architecture)."""
+    int32, outputs in float32); everything else stays in the network's float32. The
+    activations' scale is the whole batch's, so a sample's prediction moves a little (~0.1 mm)
+    with the rest of its batch. ValueError where the network has none of them (another
+    architecture)."""
     import copy
     import warnings
 

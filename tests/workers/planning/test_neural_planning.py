@@ -96,6 +96,24 @@ def test_forward_only_calls_run_a_frozen_trace_with_the_same_outputs(neural):
         fp32(shape[:, :8], edge, motion, par)
 
 
+def _check_near_the_module(model, *, max_m, mean_m):
+    """Calls without a gradient: float32 out, every node within max_m m of the float32
+    module's, mean_m m on average, and not its outputs to the bit (it does run in the other
+    precision). -> the last call's inputs."""
+    dev = []
+    for shape, edge, motion, par in _random_calls(5):
+        with torch.no_grad():
+            got = model(shape, edge, motion, par)
+            want = model.net(shape, edge, motion, par)
+        assert got.dtype == torch.float32 and got.shape == want.shape
+        d = (got - want).norm(dim=-1)
+        assert float(d.max()) < max_m
+        dev.append(d.flatten())
+        assert not torch.equal(got, want)
+    assert float(torch.cat(dev).mean()) < mean_m
+    return shape, edge, motion, par
+
+
 def test_int8_forward_only_calls_stay_near_float32_and_gradients_stay_float32(neural):
     """dtype="int8" (auto's choice on x86 CPUs without native bfloat16): calls without a
     gradient multiply five hidden layers in int8, within a few millimetres of the float32 module
@@ -106,17 +124,7 @@ def test_int8_forward_only_calls_stay_near_float32_and_gradients_stay_float32(ne
     if not cpu_has_int8_linear():
         pytest.skip("no x86 int8 engine on this CPU")
     q8 = NeuralModel(neural.net, neural.manifest, dtype="int8")
-    dev = []
-    for shape, edge, motion, par in _random_calls(5):
-        with torch.no_grad():
-            got = q8(shape, edge, motion, par)
-            want = q8.net(shape, edge, motion, par)
-        assert got.dtype == torch.float32 and got.shape == want.shape
-        d = (got - want).norm(dim=-1)
-        assert float(d.max()) < 4e-3
-        dev.append(d.flatten())
-        assert not torch.equal(got, want)  # (it does run in int8)
-    assert float(torch.cat(dev).mean()) < 5e-4
+    shape, edge, motion, par = _check_near_the_module(q8, max_m=4e-3, mean_m=5e-4)
     assert isinstance(q8._frozen, torch.jit.ScriptModule) and q8.precision == "int8"
     m = motion.clone().requires_grad_(True)
     out = q8(shape, edge, m, par)
@@ -176,17 +184,7 @@ def test_bfloat16_forward_only_calls_stay_near_float32_and_gradients_stay_float3
     samples); a call with a gradient is the float32 module's, to the bit; the output layer
     and the module itself are not touched; a bad dtype is refused."""
     bf = NeuralModel(neural.net, neural.manifest, dtype="bfloat16")
-    dev = []
-    for shape, edge, motion, par in _random_calls(5):
-        with torch.no_grad():
-            got = bf(shape, edge, motion, par)
-            want = bf.net(shape, edge, motion, par)
-        assert got.dtype == torch.float32 and got.shape == want.shape
-        d = (got - want).norm(dim=-1)
-        assert float(d.max()) < 1e-3
-        dev.append(d.flatten())
-        assert not torch.equal(got, want)  # (it does run in bfloat16)
-    assert float(torch.cat(dev).mean()) < 3e-4
+    shape, edge, motion, par = _check_near_the_module(bf, max_m=1e-3, mean_m=3e-4)
     assert isinstance(bf._frozen, torch.jit.ScriptModule)
     assert all(p.dtype == torch.float32 for p in bf.net.parameters())
     m = motion.clone().requires_grad_(True)

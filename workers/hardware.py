@@ -65,19 +65,22 @@ def cpu_has_int8_linear() -> bool:
 DYNAMICS_PRECISIONS = ("auto", "float32", "bfloat16", "int8")
 
 
-def dynamics_precision(choice: str = "auto") -> str:
+def dynamics_precision(choice: str = "auto", *, int8_calibrated: bool = True) -> str:
     """The planning network's precision for calls without a gradient, for `choice` ("auto",
     "float32", "bfloat16", "int8"): auto = bfloat16 where the CPU has it natively, else int8
-    where it has torch's x86 int8 engine (`cpu_has_int8_linear`), else float32. On a Zen 5 EPYC,
-    one thread, a batch of 1024 (the machine's speed swings by hour): float32 75 000-115 000
-    samples/s, int8 137 000-214 000, bfloat16 181 000-299 000."""
+    where it has torch's x86 int8 engine (`cpu_has_int8_linear`) and the weights an int8
+    calibration (`int8_calibrated`), else float32. On a Zen 5 EPYC, one thread, a batch of 1024
+    (the machine's speed swings by hour): float32 75 000-115 000 samples/s, int8 about 1.8x
+    that, bfloat16 181 000-299 000."""
     if choice not in DYNAMICS_PRECISIONS:
         raise ValueError(f"dtype: expected one of {', '.join(DYNAMICS_PRECISIONS)}, got {choice!r}")
+    if choice == "int8" and not int8_calibrated:
+        raise ValueError("dtype: int8 needs the weights' int8 calibration (manifest key 'int8')")
     if choice != "auto":
         return choice
     if cpu_has_native_bf16():
         return "bfloat16"
-    return "int8" if cpu_has_int8_linear() else "float32"
+    return "int8" if int8_calibrated and cpu_has_int8_linear() else "float32"
 
 
 CORRECTOR_PRECISIONS = ("auto", "float32", "bfloat16", "int8")

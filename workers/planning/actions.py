@@ -291,20 +291,9 @@ def best_action(
     action = {"edge": first, "dx": float(mot[first, 0]), "dy": float(mot[first, 1]),
               "dtheta": float(mot[first, 2])}
     action = validate_action(action)
-    # the chosen action's prediction on its own, as `/planning/predict` makes it (a network
-    # in int8 scales its activations per batch: within the search's batch it lies ~0.1 mm off)
-    with torch.no_grad():
-        alone = model(
-            shape_t,
-            torch.tensor([first]),
-            torch.tensor([[action["dx"], action["dy"], action["dtheta"]]], dtype=dtype),
-            params_t[None],
-        )[0]
-    alone_err = float((alone - target_t).norm(dim=-1).mean())
-    seq_err = min(seq_err, alone_err)  # (a sequence may stop after its first action)
     before, after = grasp_poses(S0, action)
     cands = [{"edge": e, "dx": float(mot[e, 0]), "dy": float(mot[e, 1]),
               "dtheta": float(mot[e, 2]), "predicted_error": float(err[e])} for e in range(N_EDGES)]
-    return BestAction(action=action, predicted=alone.double().numpy(),
-                      predicted_error=alone_err, grasp_before=before, grasp_after=after,
+    return BestAction(action=action, predicted=pred[first].double().numpy(),
+                      predicted_error=float(err[first]), grasp_before=before, grasp_after=after,
                       candidates=cands, horizon=horizon, sequence_error=seq_err)

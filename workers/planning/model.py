@@ -100,35 +100,83 @@ def with_bf16_hidden_layers(net: torch.nn.Module) -> torch.nn.Module:
 
 
 # The dynamics network's Linear layers that int8 costs least (each alone in int8, the held-out
-# error from 0.5815 mm: shape_block.2 0.583, param_block.0 0.589, param_block.2 0.584,
-# action_block.2 0.608, fuse.0 0.621; the layers on the network's inputs and the prediction
-# block's cost more: action_block.0 1.11, pred_block.0 0.79, shape_block.0 0.67). Together
-# they hold 64 % of its multiplications.
-INT8_LAYERS = ("shape_block.2", "action_block.2", "param_block.0", "param_block.2", "fuse.0")
+# error from 0.5815 mm: shape_block.2 0.583, param_block.2 0.584, action_block.2 0.608, fuse.0
+# 0.621; the layers on the network's inputs and the prediction block's cost more:
+# action_block.0 1.11, pred_block.0 0.79, shape_block.0 0.67). Together they hold 64 % of its
+# multiplications. Their inputs are ReLU outputs: a range [0, hi] calibrates each.
+INT8_LAYERS = ("shape_block.2", "action_block.2", "param_block.2", "fuse.0")
+
+
+class _FixedRangeInt8Linear(torch.nn.Module):
+    """A Linear layer in int8 (torch's dynamic quantization: weights per output channel, sums in
+    int32, outputs in float32) whose activations always get one calibrated scale: the inputs are
+    clamped to [lo, hi] and one row holding lo and hi is appended, so the range torch measures
+    per call is always [lo, hi]. A sample's output then does not depend on its batch."""
+
+    def __init__(self, quantized: torch.nn.Module, lo: float, hi: float) -> None:
+        super().__init__()
+        self.quantized = quantized
+        self.lo, self.hi = float(lo), float(hi)
+        anchor = torch.full((1, quantized.in_features), self.hi)
+        anchor[0, 0] = self.lo
+        self.register_buffer("anchor", anchor)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        x = x.clamp(self.lo, self.hi)
+        return self.quantized(torch.cat([x, self.anchor]))[:-1]
+
+
+def int8_input_ranges(
+    net: torch.nn.Module, inputs: tuple, layers: tuple[str, ...] = INT8_LAYERS
+) -> dict[str, tuple[float, float]]:
+    """The float32 network's input range (min, max) at each of `layers` over one call on
+    `inputs` (the calibration of `with_int8_hidden_layers`)."""
+    seen: dict[str, tuple[float, float]] = {}
+    hooks = []
+    for name, mod in net.named_modules():
+        if name in layers:
+
+            def record(_mod, args, _out, name=name) -> None:
+                seen[name] = (float(args[0].min()), float(args[0].max()))
+
+            hooks.append(mod.register_forward_hook(record))
+    try:
+        with torch.no_grad():
+            net(*inputs)
+    finally:
+        for h in hooks:
+            h.remove()
+    missing = [n for n in layers if n not in seen]
+    if missing:
+        raise ValueError(f"layers: {missing} are not layers of this network")
+    return seen
 
 
 def with_int8_hidden_layers(
-    net: torch.nn.Module, layers: tuple[str, ...] = INT8_LAYERS
+    net: torch.nn.Module, ranges: dict[str, list[float] | tuple[float, float]]
 ) -> torch.nn.Module:
-    """A copy of `net` whose Linear layers named in `layers` multiply in int8 (torch's dynamic
-    quantization: weights per output channel, each call's activations per tensor; sums in
-    int32, outputs in float32); everything else stays in the network's float32. The
-    activations' scale is the whole batch's, so a sample's prediction moves a little (~0.1 mm)
-    with the rest of its batch. ValueError where the network has none of them (another
-    architecture)."""
+    """A copy of `net` whose Linear layers named in `ranges` multiply in int8, each with its
+    calibrated input range [lo, hi] (`_FixedRangeInt8Linear`; the manifest's "int8" section,
+    `workers.training.calibrate_dynamics_int8`); everything else stays in the network's
+    float32. ValueError where a name is no Linear layer of it (another architecture)."""
     import copy
     import warnings
 
-    present = {n for n, m in net.named_modules() if isinstance(m, torch.nn.Linear)}
-    chosen = [n for n in layers if n in present]
-    if not chosen:
-        raise ValueError(f"none of the layers {layers} is a Linear layer of this network")
+    linears = {n for n, m in net.named_modules() if isinstance(m, torch.nn.Linear)}
+    unknown = [n for n in ranges if n not in linears]
+    if unknown or not ranges:
+        raise ValueError(f"ranges: {unknown or 'none'} are no Linear layers of this network")
     qconfig = torch.ao.quantization.per_channel_dynamic_qconfig
     with warnings.catch_warnings():  # (torch 2.13 marks eager quantization deprecated; pinned)
         warnings.simplefilter("ignore")
-        return torch.ao.quantization.quantize_dynamic(
-            copy.deepcopy(net).eval(), {n: qconfig for n in chosen}, dtype=torch.qint8
+        out = torch.ao.quantization.quantize_dynamic(
+            copy.deepcopy(net).eval(), {n: qconfig for n in ranges}, dtype=torch.qint8
         )
+    for name, (lo, hi) in ranges.items():
+        parent_name, _, child = name.rpartition(".")
+        parent = out.get_submodule(parent_name) if parent_name else out
+        setattr(parent, child, _FixedRangeInt8Linear(getattr(parent, child), lo, hi))
+    return out.eval()
 
 
 class NeuralModel:
@@ -139,10 +187,11 @@ class NeuralModel:
     natively) multiplies the hidden layers in bfloat16 (`with_bf16_hidden_layers`): a batch of
     1024 ran 2.5x faster on a Zen 5 EPYC with AVX512-BF16 (10.6 -> 4.2 ms), its predictions
     0.08 mm from float32's on average, the held-out error 0.5815 -> 0.5876 mm. int8 (auto:
-    elsewhere, where torch's x86 int8 engine runs) multiplies five hidden layers in int8
-    (`with_int8_hidden_layers`): 1.8-2.1x float32's samples/s on that EPYC, its predictions
-    0.27 mm from float32's on average, the held-out error 0.5815 -> 0.656 mm. Calls with a
-    gradient (the planners' descent, the estimation's) always run the float32 module."""
+    elsewhere, where torch's x86 int8 engine runs and the manifest has an int8 calibration)
+    multiplies four hidden layers in int8 with calibrated activation ranges
+    (`with_int8_hidden_layers`; the same output whatever the batch): figures in the manifest's
+    "int8" section. Calls with a gradient (the planners' descent, the estimation's) always run
+    the float32 module."""
 
     differentiable = True
 
@@ -150,9 +199,10 @@ class NeuralModel:
         self, net: torch.nn.Module, manifest: dict | None = None, *, dtype: str = "auto"
     ) -> None:
         """Wrap a loaded dynamics network and its manifest; dtype: see the class."""
-        self.precision = dynamics_precision(dtype)
-        self.net = net.eval()
         self.manifest = manifest or {}
+        self.int8_ranges = (self.manifest.get("int8") or {}).get("layers")
+        self.precision = dynamics_precision(dtype, int8_calibrated=bool(self.int8_ranges))
+        self.net = net.eval()
         for p in self.net.parameters():
             p.requires_grad_(False)
 
@@ -191,7 +241,7 @@ class NeuralModel:
                 try:
                     base = {
                         "bfloat16": with_bf16_hidden_layers,
-                        "int8": with_int8_hidden_layers,
+                        "int8": lambda net: with_int8_hidden_layers(net, self.int8_ranges),
                     }.get(self.precision, lambda net: net)(self.net)
                     # torch 2.13 marks torch.jit.trace deprecated (torch is pinned)
                     with warnings.catch_warnings(), torch.no_grad():
@@ -288,13 +338,12 @@ def load_planning_model(kind: str = "auto", *, dtype: str = "auto") -> tuple[Mod
             from models.dynamics import load_dynamics
 
             net, manifest = load_dynamics()
-            model = NeuralModel(net, manifest, dtype=dtype)
-            return model, {"kind": "neural", "manifest": manifest}
         except Exception as exc:  # noqa: BLE001 - fall back when no weights are shipped
             if kind == "neural":
                 raise
-            info_err = repr(exc)
-        return SimulatorModel(), {"kind": "simulator", "neural_error": info_err}
+            return SimulatorModel(), {"kind": "simulator", "neural_error": repr(exc)}
+        model = NeuralModel(net, manifest, dtype=dtype)  # (int8 without its calibration: refused)
+        return model, {"kind": "neural", "manifest": manifest}
     if kind == "simulator":
         return SimulatorModel(), {"kind": "simulator"}
     return SurrogateModel(), {"kind": "surrogate"}

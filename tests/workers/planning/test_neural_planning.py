@@ -114,32 +114,43 @@ def _check_near_the_module(model, *, max_m, mean_m):
     return shape, edge, motion, par
 
 
-def test_int8_forward_only_calls_stay_near_float32_and_gradients_stay_float32(neural):
+def test_int8_forward_only_calls_stay_near_float32_do_not_depend_on_the_batch(neural):
     """dtype="int8" (auto's choice on x86 CPUs without native bfloat16): calls without a
-    gradient multiply five hidden layers in int8, within a few millimetres of the float32 module
-    per node (0.25 mm on average here; 1.8 mm at most); a call with a gradient is the float32
-    module's, to the bit; the module itself is not touched."""
+    gradient multiply four hidden layers in int8 with the manifest's calibrated input ranges,
+    within a few millimetres of the float32 module per node (0.35 mm on average here, 1.6 mm
+    at most); a sample's prediction is the same alone as in any batch; a call with a gradient
+    is the float32 module's, to the bit; the module itself is not touched."""
     from workers.hardware import cpu_has_int8_linear
 
     if not cpu_has_int8_linear():
         pytest.skip("no x86 int8 engine on this CPU")
     q8 = NeuralModel(neural.net, neural.manifest, dtype="int8")
-    shape, edge, motion, par = _check_near_the_module(q8, max_m=4e-3, mean_m=5e-4)
+    shape, edge, motion, par = _check_near_the_module(q8, max_m=4e-3, mean_m=6e-4)
     assert isinstance(q8._frozen, torch.jit.ScriptModule) and q8.precision == "int8"
+    with torch.no_grad():
+        batch = q8(shape, edge, motion, par)
+        for i in (0, 17, 299):
+            alone = q8(shape[i : i + 1], edge[i : i + 1], motion[i : i + 1], par[i : i + 1])
+            assert float((alone[0] - batch[i]).abs().max()) < 1e-6
     m = motion.clone().requires_grad_(True)
     out = q8(shape, edge, m, par)
     assert out.requires_grad
     assert torch.equal(out.detach(), q8.net(shape, edge, motion, par))
-    # the five layers, in a copy; the module keeps its float32 Linear layers
-    quant = with_int8_hidden_layers(q8.net)
-    kinds = {name: type(mod).__module__ for name, mod in quant.named_modules()}
-    dynamic = {n for n, k in kinds.items() if k.startswith("torch.ao.nn.quantized.dynamic")}
-    assert dynamic == set(INT8_LAYERS)
+    # the calibrated layers, in a copy; the module keeps its float32 Linear layers
+    ranges = neural.manifest["int8"]["layers"]
+    assert set(ranges) == set(INT8_LAYERS)
+    quant = with_int8_hidden_layers(q8.net, ranges)
+    fixed = {n for n, mod in quant.named_modules() if type(mod).__name__ == "_FixedRangeInt8Linear"}
+    assert fixed == set(INT8_LAYERS)
     assert sum(isinstance(mod, torch.nn.Linear) for mod in q8.net.modules()) == 10
-    with pytest.raises(ValueError, match="none of the layers"):
-        with_int8_hidden_layers(q8.net, ("no_such_block.0",))
-    # int8 scales each call's activations by its batch: the best action's reported prediction
-    # is the one a call for that action alone makes (`/planning/predict`), not the search's
+    with pytest.raises(ValueError, match="no Linear layers"):
+        with_int8_hidden_layers(q8.net, {"no_such_block.0": [0.0, 1.0]})
+    # weights without the calibration: int8 refused, auto never picks it
+    bare = {k: v for k, v in neural.manifest.items() if k != "int8"}
+    with pytest.raises(ValueError, match="int8 calibration"):
+        NeuralModel(neural.net, bare, dtype="int8")
+    assert NeuralModel(neural.net, bare).precision in ("float32", "bfloat16")
+    # so the best action's prediction, made in the search's batch, is what a call alone makes
     rope = _bent_rope(0.44)
     obs = rope.observe()
     tgt = target_shape("S", 0.44, centre=tuple(rope.state.mean(0)))
@@ -152,29 +163,30 @@ def test_int8_forward_only_calls_stay_near_float32_and_gradients_stay_float32(ne
             torch.tensor([[a["dx"], a["dy"], a["dtheta"]]]),
             torch.as_tensor(rope.params, dtype=torch.float32)[None],
         )[0]
-    assert np.array_equal(alone.double().numpy(), r.predicted)
-    assert r.predicted_error == pytest.approx(
-        float((alone - torch.as_tensor(tgt)).norm(dim=-1).mean())
-    )
+    assert np.allclose(alone.numpy(), r.predicted, atol=1e-6)
 
 
 def test_dynamics_precision_choices(monkeypatch):
     """auto: bfloat16 where the CPU has it natively, else int8 where torch's x86 int8 engine
-    runs, else float32; an explicit choice is kept; anything else is refused."""
+    runs and the weights have an int8 calibration, else float32; an explicit choice is kept;
+    anything else, or int8 without the calibration, is refused."""
     from workers import hardware
 
     for dt in ("float32", "bfloat16", "int8"):
         assert hardware.dynamics_precision(dt) == dt
     with pytest.raises(ValueError, match="dtype"):
         hardware.dynamics_precision("float16")
-    for bf16_cpu, int8_cpu, want in (
-        (True, True, "bfloat16"),
-        (False, True, "int8"),
-        (False, False, "float32"),
+    with pytest.raises(ValueError, match="calibration"):
+        hardware.dynamics_precision("int8", int8_calibrated=False)
+    for bf16_cpu, int8_cpu, calibrated, want in (
+        (True, True, True, "bfloat16"),
+        (False, True, True, "int8"),
+        (False, True, False, "float32"),
+        (False, False, True, "float32"),
     ):
         monkeypatch.setattr(hardware, "cpu_has_native_bf16", lambda v=bf16_cpu: v)
         monkeypatch.setattr(hardware, "cpu_has_int8_linear", lambda v=int8_cpu: v)
-        assert hardware.dynamics_precision("auto") == want
+        assert hardware.dynamics_precision("auto", int8_calibrated=calibrated) == want
 
 
 def test_bfloat16_forward_only_calls_stay_near_float32_and_gradients_stay_float32(neural):

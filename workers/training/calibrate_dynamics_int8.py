@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ import torch
 from models.dynamics import DEFAULT_WEIGHTS, load_dynamics
 from workers.planning.model import INT8_LAYERS, int8_input_ranges, with_int8_hidden_layers
 from workers.synth.dlo_data import generate_samples
+from workers.training.manifests import write_section
 
 CALIBRATION_SEED = 7_000_000  # + --seed: far from the training shards (0 + shard) and 9001
 VALIDATION_SEED = 9_002  # the bench's held-out set is seed 9001
@@ -90,14 +90,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     torch.set_num_threads(1)
     net, manifest = load_dynamics(args.weights)
     section = calibrate(net, seed=args.seed, n=args.n, margin=args.margin, n_val=args.n_val)
-    section_out = json.dumps(section, indent=2)
-    print(section_out)
+    if args.weights.resolve() != DEFAULT_WEIGHTS:
+        section["command"] = section["command"].replace(
+            "calibrate_dynamics_int8 ", f"calibrate_dynamics_int8 --weights {args.weights} ", 1
+        )
     if not args.dry_run:
-        path = args.weights.with_suffix(".json")
-        manifest = json.loads(path.read_text())
-        manifest["int8"] = section
-        path.write_text(json.dumps(manifest, indent=2) + "\n")
-        print(f"written to {path}", file=sys.stderr)
+        write_section(args.weights, manifest["weights_sha256"], "int8", section, sort_keys=False)
+    print(json.dumps(section, indent=2))
     return section
 
 

@@ -30,6 +30,7 @@ from models.corrector import (
     normalise_crops,
 )
 from workers.synth.crops import CropBatch, concat
+from workers.training.manifests import write_section
 from workers.training.train_corrector import centre_rows, evaluate, make_data, make_scene_data
 
 
@@ -121,12 +122,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "time_s": round(time.time() - t0, 1),
     }
     if not args.dry_run:
-        man_path = Path(args.weights).with_suffix(".json")
-        man = json.loads(man_path.read_text())
-        if man.get("weights_sha256") != manifest["weights_sha256"]:
-            raise SystemExit(f"{man_path}: its weights_sha256 is not that of {args.weights}")
-        man["int8"] = section
-        man_path.write_text(json.dumps(man, indent=2, sort_keys=True))
+        write_section(args.weights, manifest["weights_sha256"], "int8", section, sort_keys=True)
     print(json.dumps(section, indent=2))
     return section
 

@@ -25,6 +25,16 @@ side). Measured (2026-12-24): exact ground truth of the procedural renders 0.12 
 mBEST gt 0.19 / cnn 0.06, toy renders 0.23 / 0.14, cables_dataset gt 0.93 / cnn 0.26. It misses
 where a DLO's strongest step lies inside it: the scene renders' specular tubes, exact ground
 truth 0.68 / cnn 0.68.
+
+Two figures built on it (2026-12-24, evening). `iou_photo`: each ground-truth centreline moved
+onto the middle of the photo's two edges (`photo_centreline`) and drawn at the true width, the
+score of a corrector that finds every DLO exactly where the photo shows it. Measured: mBEST
+0.927 (perfect 0.921), toy renders 0.862 (0.874), GNN_DMLO renders 0.871 (0.911), but
+cables_dataset 0.755 (0.920): against those masks even a line on the cable itself stays far
+under 0.85. `gt_to_photo_edges_after_affine_px`: the ground truth's edge offsets left after the
+best affine map of each image (`affine_residuals`): mBEST 0.158, toy renders 0.183, GNN_DMLO
+0.123, the scene renders 0.151 (their specular bias is a shift), cables_dataset 0.71: its masks'
+errors are local (an annotator's hand), not a registration any shift or scale could undo.
 """
 
 from __future__ import annotations
@@ -315,6 +325,53 @@ def photo_edge_offsets(
     return (edges[0] + edges[1]) / 2
 
 
+def photo_centreline(
+    centreline_px: np.ndarray, edge_offsets: np.ndarray, *, smooth_pts: int = 9
+) -> np.ndarray:
+    """A centreline (K, 2) px and its `photo_edge_offsets` (K,) -> the centreline moved along
+    its normals onto the middle of the photo's two edges (NaN offsets interpolated from their
+    neighbours, then a running mean over smooth_pts points): the DLO where the photo shows it.
+    Unchanged where fewer than two offsets are known."""
+    uv = np.asarray(centreline_px, float)
+    d = np.asarray(edge_offsets, float)
+    ok = np.isfinite(d)
+    if ok.sum() < 2:
+        return uv.copy()
+    k = np.arange(len(d))
+    d = ndimage.uniform_filter1d(np.interp(k, k[ok], d[ok]), smooth_pts, mode="nearest")
+    tg = polyline_tangents(uv)
+    return uv + d[:, None] * np.stack([tg[:, 1], -tg[:, 0]], 1)
+
+
+def affine_residuals(
+    centrelines_px: list[np.ndarray], edge_offsets: list[np.ndarray], shape: tuple[int, int]
+) -> np.ndarray:
+    """One image's centrelines [(K, 2) px] and their `photo_edge_offsets` [(K,)] -> what is
+    left of the offsets (M,) after the best affine map of the image (robust least squares of
+    the offsets' normal components; known offsets only). What no registration of a
+    ground truth to its photo (a shift, a scale, a shear) explains: its local errors."""
+    pts, nrm, off = [], [], []
+    for uv, d in zip(centrelines_px, edge_offsets, strict=True):
+        if len(uv) < 2:
+            continue
+        tg = polyline_tangents(np.asarray(uv, float))
+        ok = np.isfinite(d)
+        pts.append(np.asarray(uv, float)[ok])
+        nrm.append(np.stack([tg[:, 1], -tg[:, 0]], 1)[ok])
+        off.append(np.asarray(d, float)[ok])
+    if not off or sum(len(o) for o in off) < 12:
+        return np.zeros(0)
+    p, n, d = np.concatenate(pts), np.concatenate(nrm), np.concatenate(off)
+    q = (p - [shape[1] / 2, shape[0] / 2]) / 100.0
+    x = np.column_stack([n, n[:, :1] * q, n[:, 1:] * q])  # n . (A q + b)
+    w = np.ones(len(d))
+    for _ in range(10):  # iteratively reweighted: a far-off stretch does not pull the map
+        beta = np.linalg.lstsq(x * w[:, None], d * w, rcond=None)[0]
+        r = d - x @ beta
+        w = 1.0 / np.sqrt(np.maximum(np.abs(r), 0.3))
+    return r
+
+
 def load_cables(root: Path, *, register: bool = False) -> list[dict]:
     """cables_dataset samples -> [{image, instances: [{mask, pieces}]}]; register=True shifts the
     GT masks by `register_masks` first (secondary figure, see module doc)."""
@@ -525,16 +582,23 @@ def evaluate_dataset(
     """Mean instance IoU of perfect / spline / cnn masks over a dataset's samples, and how far
     the ground-truth and the CNN centrelines lie from the DLO centres the photos show (median
     |px|): from the contrast's centroid (`image_centre_offsets`) and from the photo's two edges
-    (`photo_edge_offsets`): a check of the ground truth itself."""
+    (`photo_edge_offsets`): a check of the ground truth itself. Two more checks of it:
+    `iou_photo`, the ground truth's centreline moved onto the middle of the photo's two edges
+    (`photo_centreline`) and drawn at the true width, what a corrector that found each DLO
+    exactly where the photo shows it would score against this ground truth; and
+    `gt_to_photo_edges_after_affine_px`, the ground truth's edge offsets left after the best
+    affine map of each image (`affine_residuals`): what no registration explains."""
     rng = np.random.default_rng(seed)
-    res = {"perfect": [], "spline": [], "cnn": []}
+    res = {"perfect": [], "photo": [], "spline": [], "cnn": []}
     offsets = {"gt": [], "cnn": []}
     edge_offsets = {"gt": [], "cnn": []}
+    affine_left = []
     t_cnn = 0.0
     for smp in samples:
         img = smp["image"]
         shape = img.shape[:2]
         contrast = contrast_map(img)
+        gt_lines, gt_edges = [], []
         for ins in smp["instances"]:
             pieces = [p for p in ins["pieces"] if len(p) >= 2]
             if not pieces:
@@ -548,6 +612,7 @@ def evaluate_dataset(
             n_total = max(int(rng.integers(8, 13)), int(np.ceil(lens.sum() / click_spacing_px)))
             side = float(rng.choice([-1.0, 1.0]))
             m_perf = np.zeros(shape, bool)
+            m_photo = np.zeros(shape, bool)
             m_spl = np.zeros(shape, bool)
             m_cnn = np.zeros(shape, bool)
             for p, L in zip(pieces, lens, strict=True):
@@ -558,6 +623,9 @@ def evaluate_dataset(
                 m_spl |= draw_mask(dense, width, shape)
                 offsets["gt"].append(image_centre_offsets(contrast, p, width))
                 edge_offsets["gt"].append(photo_edge_offsets(img, p, width))
+                gt_lines.append(p)
+                gt_edges.append(edge_offsets["gt"][-1])
+                m_photo |= draw_mask(photo_centreline(p, gt_edges[-1]), width, shape)
                 if corrector is not None:
                     t0 = time.time()
                     uv, w, _ = corrector(img, dense, np.full(len(dense), width))
@@ -566,9 +634,11 @@ def evaluate_dataset(
                     offsets["cnn"].append(image_centre_offsets(contrast, uv, width))
                     edge_offsets["cnn"].append(photo_edge_offsets(img, uv, width))
             res["perfect"].append(iou(m_perf, ins["mask"]))
+            res["photo"].append(iou(m_photo, ins["mask"]))
             res["spline"].append(iou(m_spl, ins["mask"]))
             if corrector is not None:
                 res["cnn"].append(iou(m_cnn, ins["mask"]))
+        affine_left.append(affine_residuals(gt_lines, gt_edges, shape))
     out = {f"iou_{k}": float(np.mean(v)) for k, v in res.items() if v}
     out["n_instances"] = len(res["spline"])
     out["cnn_seconds"] = round(t_cnn, 2)
@@ -582,6 +652,9 @@ def evaluate_dataset(
     for k, v in edge_offsets.items():
         if v:
             out[f"{k}_to_photo_edges_px"] = round(float(np.nanmedian(np.abs(np.concatenate(v)))), 3)
+    left = np.concatenate(affine_left) if affine_left else np.zeros(0)
+    if len(left):
+        out["gt_to_photo_edges_after_affine_px"] = round(float(np.median(np.abs(left))), 3)
     return out
 
 

@@ -2,7 +2,14 @@
 
 import numpy as np
 
-from workers.bench_corrector import contrast_map, image_centre_offsets, photo_edge_offsets
+from workers.bench_corrector import (
+    affine_residuals,
+    contrast_map,
+    image_centre_offsets,
+    photo_centreline,
+    photo_edge_offsets,
+)
+from workers.labeling.correction import polyline_tangents
 
 
 def _tube_image(centre_v: float, width: float) -> np.ndarray:
@@ -56,6 +63,57 @@ def test_edge_offsets_find_the_dlo_between_its_edges_shaded_side_and_shadow_too(
     assert abs(np.nanmedian(image_centre_offsets(contrast_map(shaded), line, width))) > 0.5
     flat = np.full((80, 80, 3), 128, np.uint8)
     assert np.isnan(photo_edge_offsets(flat, line[:20] - [0, 30], width)).all()
+
+
+def test_photo_centreline_moves_a_line_onto_the_dlo_the_photo_shows():
+    width = 8.0
+    img = _tube_image(60.3, width)
+    u = np.arange(30.0, 170.0)
+    line = np.stack([u, np.full_like(u, 61.8)], 1)
+    moved = photo_centreline(line, photo_edge_offsets(img, line, width))
+    assert np.abs(moved[:, 1] - 60.3).max() < 0.05
+    np.testing.assert_allclose(moved[:, 0], u)
+    # NaN offsets are filled from their neighbours; with under two known, the line stays
+    d = np.full(len(u), np.nan)
+    d[[10, 100]] = 1.5  # along the normal (0, -1)
+    np.testing.assert_allclose(photo_centreline(line, d)[:, 1], 60.3, atol=1e-9)
+    d[10] = np.nan
+    np.testing.assert_array_equal(photo_centreline(line, d), line)
+
+
+def _offsets_of_an_affine_map(lines, a, b, shape):
+    """The normal components of the displacement A q + b (q: px from the image centre / 100)
+    at every point of the lines."""
+    out = []
+    for uv in lines:
+        tg = polyline_tangents(uv)
+        n = np.stack([tg[:, 1], -tg[:, 0]], 1)
+        q = (uv - [shape[1] / 2, shape[0] / 2]) / 100.0
+        out.append(((q @ np.asarray(a).T + b) * n).sum(1))
+    return out
+
+
+def test_affine_residuals_leave_what_no_registration_explains():
+    shape = (480, 640)
+    t = np.linspace(0, 1, 200)[:, None]
+    lines = [
+        np.hstack([60 + 500 * t, 100 + 40 * np.sin(6 * t)]),
+        np.hstack([300 + 80 * np.cos(4 * t), 60 + 380 * t]),
+        np.hstack([600 - 520 * t, 420 - 300 * t**2]),
+    ]
+    a, b = [[0.02, -0.01], [0.015, 0.03]], [0.9, -0.4]
+    offs = _offsets_of_an_affine_map(lines, a, b, shape)
+    assert np.median(np.abs(np.concatenate(offs))) > 0.3
+    assert np.abs(affine_residuals(lines, offs, shape)).max() < 1e-6
+    # a local bump of 1.5 px on one line is what stays; the map is not pulled by it
+    offs[1] = offs[1] + np.where(np.abs(t[:, 0] - 0.5) < 0.1, 1.5, 0.0)
+    offs[0][:5] = np.nan
+    left = affine_residuals(lines, offs, shape)
+    assert len(left) == 3 * 200 - 5
+    bump = np.abs(left[195 + np.flatnonzero(np.abs(t[:, 0] - 0.5) < 0.1)])
+    assert np.median(bump) > 1.3
+    assert np.median(np.abs(left)) < 0.05
+    assert len(affine_residuals([lines[2][:8]], [offs[2][:8]], shape)) == 0  # too few
 
 
 def _two_bands(colour_a, colour_b):

@@ -254,11 +254,16 @@ def contrast_map(image: np.ndarray, *, background_px: int = 31) -> np.ndarray:
     return np.linalg.norm(image.astype(np.float32) - bg, axis=2)
 
 
+def _normals(uv: np.ndarray) -> np.ndarray:
+    """A centreline's (K, 2) px unit normals (K, 2): its tangents turned by -90 degrees."""
+    tg = polyline_tangents(np.asarray(uv, float))
+    return np.stack([tg[:, 1], -tg[:, 0]], 1)
+
+
 def _across(values: np.ndarray, uv: np.ndarray, offs: np.ndarray) -> np.ndarray:
     """(H, W, C) values sampled (bilinear) across a centreline (K, 2) px, along its normals at
     the offsets (S,) px -> (K, S, C)."""
-    tg = polyline_tangents(uv)
-    nrm = np.stack([tg[:, 1], -tg[:, 0]], 1)
+    nrm = _normals(uv)
     pts = uv[:, None, :] + offs[None, :, None] * nrm[:, None, :]
     at = [pts[..., 1].ravel(), pts[..., 0].ravel()]
     return np.stack(
@@ -339,8 +344,7 @@ def photo_centreline(
         return uv.copy()
     k = np.arange(len(d))
     d = ndimage.uniform_filter1d(np.interp(k, k[ok], d[ok]), smooth_pts, mode="nearest")
-    tg = polyline_tangents(uv)
-    return uv + d[:, None] * np.stack([tg[:, 1], -tg[:, 0]], 1)
+    return uv + d[:, None] * _normals(uv)
 
 
 def affine_residuals(
@@ -354,10 +358,9 @@ def affine_residuals(
     for uv, d in zip(centrelines_px, edge_offsets, strict=True):
         if len(uv) < 2:
             continue
-        tg = polyline_tangents(np.asarray(uv, float))
         ok = np.isfinite(d)
         pts.append(np.asarray(uv, float)[ok])
-        nrm.append(np.stack([tg[:, 1], -tg[:, 0]], 1)[ok])
+        nrm.append(_normals(uv)[ok])
         off.append(np.asarray(d, float)[ok])
     if not off or sum(len(o) for o in off) < 12:
         return np.zeros(0)

@@ -26,15 +26,18 @@ mBEST gt 0.19 / cnn 0.06, toy renders 0.23 / 0.14, cables_dataset gt 0.93 / cnn 
 where a DLO's strongest step lies inside it: the scene renders' specular tubes, exact ground
 truth 0.68 / cnn 0.68.
 
-Two figures built on it (2026-12-24, evening). `iou_photo`: each ground-truth centreline moved
-onto the middle of the photo's two edges (`photo_centreline`) and drawn at the true width, the
-score of a corrector that finds every DLO exactly where the photo shows it. Measured: mBEST
-0.927 (perfect 0.921), toy renders 0.862 (0.874), GNN_DMLO renders 0.871 (0.911), but
-cables_dataset 0.755 (0.920): against those masks even a line on the cable itself stays far
-under 0.85. `gt_to_photo_edges_after_affine_px`: the ground truth's edge offsets left after the
-best affine map of each image (`affine_residuals`): mBEST 0.158, toy renders 0.183, GNN_DMLO
-0.123, the scene renders 0.151 (their specular bias is a shift), cables_dataset 0.71: its masks'
-errors are local (an annotator's hand), not a registration any shift or scale could undo.
+Two figures built on it (2026-12-24, a later session). `iou_photo`: each ground-truth
+centreline moved onto the middle of the photo's two edges (`photo_centreline`) and drawn at the
+true width: about what a corrector that finds every DLO exactly where the photo shows it would
+score, less the measure's own scatter. Where the ground truth is exact, that scatter costs
+0.04-0.065 (the procedural renders, `synthetic`, seeds 0-2: 0.871 / 0.820 / 0.842 against
+perfect 0.911 / 0.885 / 0.898; the scene renders' specular tubes 0.09). On real photos:
+mBEST 0.927 (perfect 0.921), toy renders 0.862 (0.874), but cables_dataset 0.755 (0.920):
+against those masks a line on the cable itself stays near 0.76-0.82, under 0.85.
+`gt_to_photo_edges_after_affine_px`: the ground truth's edge offsets left after the best affine
+map of each image (`affine_residuals`): mBEST 0.158, toy renders 0.183, the procedural renders
+0.123, the scene renders 0.151 (their specular bias is a shift), cables_dataset 0.71: its
+masks' errors are local (an annotator's hand), not a registration any shift or scale undoes.
 """
 
 from __future__ import annotations

@@ -591,7 +591,8 @@ def evaluate_dataset(
     (`photo_edge_offsets`): a check of the ground truth itself. Two more checks of it:
     `iou_photo`, the ground truth's centreline moved onto the middle of the photo's two edges
     (`photo_centreline`) and drawn at the true width, what a corrector that found each DLO
-    exactly where the photo shows it would score against this ground truth; and
+    exactly where the photo shows it would score against this ground truth, less the edge
+    measure's own scatter (module doc); and
     `gt_to_photo_edges_after_affine_px`, the ground truth's edge offsets left after the best
     affine map of each image (`affine_residuals`): what no registration explains."""
     rng = np.random.default_rng(seed)

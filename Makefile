@@ -14,7 +14,7 @@ test: bootstrap services
 	@.venv/bin/python -m pytest -p no:cacheprovider tests
 
 bench: bootstrap
-	@.venv/bin/python -m backend.bench
+	@.venv/bin/python -m bench
 
 lint: bootstrap
 	@.venv/bin/python -m ruff check backend workers models tests

@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from workers.labeling.multiview import refine_instances
-from workers.labeling.multiview_bench import (
+from bench.multiview import (
     OracleCorrector,
     parse_calib_error,
     parse_diameters_mm,
@@ -489,7 +489,7 @@ def test_banded_arrow_solver_matches_a_dense_solve():
 
 
 def test_bench_scenes_take_the_views_and_touch_spacing_asked_for(monkeypatch):
-    from workers.labeling import multiview_bench
+    from bench import multiview as multiview_bench
 
     seen = {}
 

@@ -97,7 +97,7 @@ def test_the_shared_pool_serves_equal_correctors_and_detects_in_the_workers(one_
     pool = shared_processes(a, 2)
     assert shared_processes(b, 2) is pool and pool.serves(b) and not pool.serves(a.single_pass())
     scene = make_scene(3, n_dlos=2, n_views=4, image_size=(480, 270), operator_error_m=0.002)
-    from workers.labeling.multiview_bench import scene_views
+    from bench.multiview import scene_views
 
     views, insts = scene_views(scene)
     lazy = [LazyView(v.intr, v.T_robot_camera, lambda im=v.image: im) for v in views]

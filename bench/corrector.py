@@ -53,19 +53,9 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import shortest_path
 
-try:  # the labelling pipeline's own drawing / spline (preferred, same as production)
-    from workers.labeling.masks import polyline_mask_2d as _mask_fn
-    from workers.labeling.spline import smooth_polyline as _smooth_fn
-except Exception:  # pragma: no cover - local equivalents
-    _mask_fn = None
-    _smooth_fn = None
-
-from workers.labeling.correction import (
-    load_default_corrector,
-    polyline_tangents,
-    resample_polyline,
-    spline_through,
-)
+from workers.labeling.correction import load_default_corrector, polyline_tangents, resample_polyline
+from workers.labeling.masks import polyline_mask_2d
+from workers.labeling.spline import smooth_polyline
 
 
 def peerdata_dir() -> Path:
@@ -80,26 +70,12 @@ def draw_mask(
     uv_px: np.ndarray, width_px: float | np.ndarray, shape: tuple[int, int]
 ) -> np.ndarray:
     """(K, 2) px centreline + width px -> (H, W) bool mask (pixel centres within width/2)."""
-    if _mask_fn is not None:
-        return _mask_fn(uv_px, width_px, shape)
-    from scipy.spatial import cKDTree
-
-    d, w = resample_polyline(uv_px, 0.25, values=np.broadcast_to(width_px, (len(uv_px),)))
-    h, wd = shape
-    yy, xx = np.mgrid[0:h, 0:wd]
-    q = np.stack([xx.ravel(), yy.ravel()], 1)
-    dist, idx = cKDTree(d).query(q, distance_upper_bound=float(w.max()) / 2 + 1)
-    ok = np.isfinite(dist)
-    inside = np.zeros(len(q), bool)
-    inside[ok] = dist[ok] <= w[idx[ok]] / 2
-    return inside.reshape(h, wd)
+    return polyline_mask_2d(uv_px, width_px, shape)
 
 
 def spline(points_px: np.ndarray) -> np.ndarray:
-    """(M, 2) clicks -> (K, 2) dense interpolating spline (~1 px)."""
-    if _smooth_fn is not None:
-        return np.asarray(_smooth_fn(points_px, spacing_px=1.0))
-    return spline_through(points_px)
+    """(M, 2) clicks -> (K, 2) dense spline (~1 px): the labelling pipeline's own."""
+    return np.asarray(smooth_polyline(points_px, spacing_px=1.0))
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -689,7 +665,7 @@ def bench(
     out: dict = {
         "model": getattr(corrector, "model_name", ""),
         "weights_sha256": getattr(corrector, "weights_sha256", ""),
-        "mask_fn": "workers.labeling.masks.polyline_mask_2d" if _mask_fn else "local",
+        "mask_fn": "workers.labeling.masks.polyline_mask_2d",
     }
     for name in datasets:
         if name == "scenes":

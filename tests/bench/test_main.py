@@ -1,6 +1,6 @@
 """`make bench` sections that run the real app: they must keep working (figures not asserted)."""
 
-from backend.bench import bench_correct_request
+from bench.label_job import bench_correct_request
 
 
 def test_correct_request_bench_measures_every_dlo_and_the_whole_image():
@@ -13,7 +13,7 @@ def test_correct_request_bench_measures_every_dlo_and_the_whole_image():
 
 
 def test_label_job_bench_reports_the_median_of_its_runs():
-    from backend.bench import bench_label_job
+    from bench.label_job import bench_label_job
 
     out = bench_label_job(n_views=2, variants=(("none", False, 0, False),), repeats=3)
     v = out["none"]
@@ -25,7 +25,7 @@ def test_label_job_bench_reports_the_median_of_its_runs():
 def test_bench_output_names_the_machine_it_ran_on(tmp_path, capsys, monkeypatch):
     import json
 
-    import backend.bench as bench
+    import bench.run as bench
     from workers.labeling.correction import load_default_corrector
 
     # (the real sections take minutes: one stand-in section, and one that fails)
@@ -71,7 +71,7 @@ def test_bench_output_names_the_machine_it_ran_on(tmp_path, capsys, monkeypatch)
 def test_bench_rejects_an_unknown_section(capsys):
     import pytest
 
-    from backend.bench import main
+    from bench.run import main
 
     with pytest.raises(SystemExit) as exc:
         main(["--only", "label_job,labelling"])

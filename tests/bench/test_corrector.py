@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from workers.bench_corrector import (
+from bench.corrector import (
     affine_residuals,
     contrast_map,
     image_centre_offsets,
@@ -131,7 +131,7 @@ def _two_bands(colour_a, colour_b):
 
 
 def test_split_by_colour_gives_each_of_two_coloured_dlos_its_own_mask():
-    from workers.bench_corrector import iou, split_by_colour
+    from bench.corrector import iou, split_by_colour
 
     img, sem, a, b = _two_bands((200, 30, 30), (30, 40, 200))
     parts = split_by_colour(img, sem)
@@ -142,7 +142,7 @@ def test_split_by_colour_gives_each_of_two_coloured_dlos_its_own_mask():
 
 
 def test_split_by_colour_gives_up_on_dlos_of_one_colour():
-    from workers.bench_corrector import split_by_colour
+    from bench.corrector import split_by_colour
 
     img, sem, _, _ = _two_bands((200, 30, 30), (190, 35, 35))
     assert split_by_colour(img, sem) is None

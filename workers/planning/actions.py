@@ -23,14 +23,8 @@ import numpy as np
 import torch
 
 from workers.planning.estimation import SimpleAdam
-from workers.planning.model import (
-    MAX_DISPLACEMENT,
-    MAX_ROTATION,
-    N_EDGES,
-    N_NODES,
-    Model,
-    is_differentiable,
-)
+from workers.planning.limits import MAX_DISPLACEMENT, MAX_ROTATION, N_EDGES, N_NODES
+from workers.planning.model import Model, is_differentiable
 
 
 def validate_action(action: Any) -> dict:

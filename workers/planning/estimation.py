@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from workers.planning.model import KB_RANGE, KD_RANGE, N_EDGES, N_NODES, Model, is_differentiable
+from workers.planning.limits import KB_RANGE, KD_RANGE, N_EDGES, N_NODES
+from workers.planning.model import Model, is_differentiable
 
 R_MIN = KB_RANGE[0] / KD_RANGE[1]
 R_MAX = KB_RANGE[1] / KD_RANGE[0]

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from models.shapes import canonical_frame
-from workers.planning.model import MAX_DISPLACEMENT, MAX_ROTATION, N_NODES
+from workers.planning.limits import MAX_DISPLACEMENT, MAX_ROTATION, N_NODES
 
 SCALE = 0.1  # m: the network's coordinate unit (models.dynamics.SCALE)
 

@@ -8,19 +8,12 @@ carries no gradient (the analytical simulator) gets derivative-free search inste
 
 from __future__ import annotations
 
-import math
 from typing import Protocol, runtime_checkable
 
 import torch
 
 from workers.hardware import dynamics_precision
-
-N_NODES = 16
-N_EDGES = N_NODES - 1
-KD_RANGE = (1.0, 30.0)
-KB_RANGE = (0.05, 1.5)
-MAX_DISPLACEMENT = 0.10
-MAX_ROTATION = math.pi / 4
+from workers.planning.limits import N_NODES
 
 
 @runtime_checkable

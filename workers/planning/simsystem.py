@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from workers.planning.actions import validate_action
-from workers.planning.model import N_NODES
+from workers.planning.limits import N_NODES
 
 
 class SimulatedRope:

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from models.corrector import DEFAULT_WEIGHTS
-from workers.training.train_corrector import GNN_DIR
+from workers.training.corrector_data import GNN_DIR
 
 
 @pytest.mark.skipif(not GNN_DIR.is_dir(), reason="no GNN_DMLO renders")

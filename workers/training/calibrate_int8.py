@@ -30,8 +30,8 @@ from models.corrector import (
     normalise_crops,
 )
 from workers.synth.crops import CropBatch, concat
+from workers.training.corrector_data import centre_rows, evaluate, make_data, make_scene_data
 from workers.training.manifests import write_section
-from workers.training.train_corrector import centre_rows, evaluate, make_data, make_scene_data
 
 
 def normalised(data: CropBatch) -> torch.Tensor:

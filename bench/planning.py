@@ -44,9 +44,12 @@ def bench(
             errs.append(abs(est.ratio / ratio - 1))
             secs.append(est.seconds)
         out["estimation"][method] = {
-            "method": est.method, "ratio_rel_error_median": float(np.median(errs)),
-            "ratio_rel_error_max": float(np.max(errs)), "seconds_p50": float(np.median(secs)),
-            "seconds_max": float(np.max(secs))}
+            "method": est.method,
+            "ratio_rel_error_median": float(np.median(errs)),
+            "ratio_rel_error_max": float(np.max(errs)),
+            "seconds_p50": float(np.median(secs)),
+            "seconds_max": float(np.max(secs)),
+        }
     # best-action latency
     rope = SimulatedRope(0.44, 0.05, 8.0, 0.1)
     shape = rope.observe()
@@ -64,8 +67,10 @@ def bench(
         res = run_experiment(model=model, seed=seed)
         out["experiment"] = {
             "summary": res["summary"],
-            "final_error_mm": {f'{r["length"]:.2f}/{r["shape"]}/{r["params"]}':
-                               round(r["final_error"] * 1000, 2) for r in res["runs"]},
+            "final_error_mm": {
+                f"{r['length']:.2f}/{r['shape']}/{r['params']}": round(r["final_error"] * 1000, 2)
+                for r in res["runs"]
+            },
             "ratio_rel_error": [r["ratio_rel_error"] for r in res["ropes"]],
             "seconds": res["seconds"],
         }

@@ -45,15 +45,33 @@ def test_intrinsics_then_hand_eye_from_corners(stack):
     c, h = stack.client, stack.admin
     pid = c.post(f"{API}/projects", json={"name": "calib"}, headers=h).json()["id"]
     intr, board, X, flanges, corners = _views()
-    r = c.post(f"{API}/projects/{pid}/cameras/calibrate", headers=h, json={
-        "corners_px": corners, "board_cols": board.cols, "board_rows": board.rows,
-        "square_m": board.square_m, "width": 960, "height": 540})
+    r = c.post(
+        f"{API}/projects/{pid}/cameras/calibrate",
+        headers=h,
+        json={
+            "corners_px": corners,
+            "board_cols": board.cols,
+            "board_rows": board.rows,
+            "square_m": board.square_m,
+            "width": 960,
+            "height": 540,
+        },
+    )
     assert r.status_code == 201, r.text
     cam = r.json()
     assert cam["rms_px"] < 0.3 and abs(cam["fx"] - 700) < 5 and abs(cam["cy"] - 268) < 5
-    r = c.post(f"{API}/projects/{pid}/calibration/hand-eye", headers=h, json={
-        "T_robot_flange": flanges, "corners_px": corners, "camera_id": cam["camera_id"],
-        "board_cols": board.cols, "board_rows": board.rows, "square_m": board.square_m})
+    r = c.post(
+        f"{API}/projects/{pid}/calibration/hand-eye",
+        headers=h,
+        json={
+            "T_robot_flange": flanges,
+            "corners_px": corners,
+            "camera_id": cam["camera_id"],
+            "board_cols": board.cols,
+            "board_rows": board.rows,
+            "square_m": board.square_m,
+        },
+    )
     assert r.status_code == 200, r.text
     T = np.array(r.json()["T_flange_camera"])
     assert rotation_angle_deg(T[:3, :3].T @ X[:3, :3]) < 0.5
@@ -63,13 +81,25 @@ def test_intrinsics_then_hand_eye_from_corners(stack):
     assert np.allclose(stored["T_flange_camera"], T)
     assert stored["info"]["hand_eye"]["views"] == len(flanges)
     # Missing board spec with corners: 422 naming the field.
-    r = c.post(f"{API}/projects/{pid}/calibration/hand-eye", headers=h,
-               json={"T_robot_flange": flanges, "corners_px": corners})
+    r = c.post(
+        f"{API}/projects/{pid}/calibration/hand-eye",
+        headers=h,
+        json={"T_robot_flange": flanges, "corners_px": corners},
+    )
     assert r.status_code == 422 and "camera_id" in r.json()["detail"][0]["loc"]
     # One pose too few.
-    r = c.post(f"{API}/projects/{pid}/calibration/hand-eye", headers=h, json={
-        "T_robot_flange": flanges[:-1], "corners_px": corners, "camera_id": cam["camera_id"],
-        "board_cols": board.cols, "board_rows": board.rows, "square_m": board.square_m})
+    r = c.post(
+        f"{API}/projects/{pid}/calibration/hand-eye",
+        headers=h,
+        json={
+            "T_robot_flange": flanges[:-1],
+            "corners_px": corners,
+            "camera_id": cam["camera_id"],
+            "board_cols": board.cols,
+            "board_rows": board.rows,
+            "square_m": board.square_m,
+        },
+    )
     assert r.status_code == 422
 
 

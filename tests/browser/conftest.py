@@ -20,9 +20,15 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 ADMIN = "browser-admin-token"
 CHROMIUM = os.environ.get("DLOLAB_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu",
-                 "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run"]
+CHROMIUM_ARGS = [
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 
 
 @dataclass
@@ -47,8 +53,13 @@ class Server:
     def start_worker(self) -> subprocess.Popen[bytes]:
         """A real job consumer on this server's database and queue."""
         with open(self.worker_log, "ab") as log:
-            return subprocess.Popen([sys.executable, "-m", "backend.worker"], cwd=REPO,
-                                    env=self.env, stdout=log, stderr=subprocess.STDOUT)
+            return subprocess.Popen(
+                [sys.executable, "-m", "backend.worker"],
+                cwd=REPO,
+                env=self.env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
 
 
 def _free_port() -> int:
@@ -58,17 +69,20 @@ def _free_port() -> int:
 
 
 def _env(settings: Any) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith("DLOLAB_") and k != "DATABASE_URL"}
-    env.update({
-        "DLOLAB_DATA_DIR": str(settings.data_dir),
-        "DLOLAB_ADMIN_TOKEN": ADMIN,
-        "DLOLAB_QUEUE_NAME": settings.queue_name,
-        "DLOLAB_JOB_HEARTBEAT_S": str(settings.job_heartbeat_s),
-        "DLOLAB_JOB_STALE_S": str(settings.job_stale_s),
-        "DLOLAB_REAPER_INTERVAL_S": str(settings.reaper_interval_s),
-        "PYTHONPATH": str(REPO),
-    })
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith("DLOLAB_") and k != "DATABASE_URL"
+    }
+    env.update(
+        {
+            "DLOLAB_DATA_DIR": str(settings.data_dir),
+            "DLOLAB_ADMIN_TOKEN": ADMIN,
+            "DLOLAB_QUEUE_NAME": settings.queue_name,
+            "DLOLAB_JOB_HEARTBEAT_S": str(settings.job_heartbeat_s),
+            "DLOLAB_JOB_STALE_S": str(settings.job_stale_s),
+            "DLOLAB_REAPER_INTERVAL_S": str(settings.reaper_interval_s),
+            "PYTHONPATH": str(REPO),
+        }
+    )
     return env
 
 
@@ -83,9 +97,14 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     from backend.settings import Settings
 
     data_dir = tmp_path_factory.mktemp("browser-data")
-    settings = Settings(data_dir=data_dir, admin_token=ADMIN,
-                        queue_name=f"dlolab-browser-{uuid.uuid4().hex[:8]}", job_heartbeat_s=0.5,
-                        job_stale_s=30.0, reaper_interval_s=0.5)
+    settings = Settings(
+        data_dir=data_dir,
+        admin_token=ADMIN,
+        queue_name=f"dlolab-browser-{uuid.uuid4().hex[:8]}",
+        job_heartbeat_s=0.5,
+        job_stale_s=30.0,
+        reaper_interval_s=0.5,
+    )
     runtime = build_runtime(settings)
     upgrade(settings, engine=runtime.engine)
     app = create_app(settings, runtime=runtime)

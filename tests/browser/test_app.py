@@ -41,8 +41,9 @@ def _login(page: Any, url: str, token: str) -> None:
 def _click_image(page: Any, u: float, v: float) -> None:
     """Click the canvas at image pixel (u, v) (centre of the top-left pixel = (0, 0))."""
     box = page.locator("#canvas").bounding_box()
-    page.mouse.click(box["x"] + (u + 0.5) * box["width"] / W,
-                     box["y"] + (v + 0.5) * box["height"] / H)
+    page.mouse.click(
+        box["x"] + (u + 0.5) * box["width"] / W, box["y"] + (v + 0.5) * box["height"] / H
+    )
 
 
 def _new_project(page: Any, name: str, categories: str = "cable, rope") -> int:
@@ -84,8 +85,10 @@ def test_login_errors_and_validation_banner(page: Any, server: Any) -> None:
     page.fill("#project-name", "dupes")
     page.fill("#project-categories", "cable, cable")
     page.click("#project-create")
-    page.wait_for_function("!document.querySelector('#banner').hidden && "
-                           "document.querySelector('#banner-text').textContent.includes('unique')")
+    page.wait_for_function(
+        "!document.querySelector('#banner').hidden && "
+        "document.querySelector('#banner-text').textContent.includes('unique')"
+    )
     text = page.locator("#banner-text").inner_text()
     assert "422" in text and "categories" in text
     assert not page.errors
@@ -106,21 +109,26 @@ def test_rle_decoder_matches_pycocotools(page: Any, server: Any) -> None:
     rles = []
     for m in cases:
         rle = mask_utils.encode(np.asfortranarray(m))
-        rles.append({"size": [int(x) for x in rle["size"]],
-                     "counts": rle["counts"].decode("ascii")})
-    out = page.evaluate("""async (rles) => {
+        rles.append(
+            {"size": [int(x) for x in rle["size"]], "counts": rle["counts"].decode("ascii")}
+        )
+    out = page.evaluate(
+        """async (rles) => {
         const rle = await import('/rle.js');
         return rles.map((r) => ({
             mask: Array.from(rle.decodeRleRowMajor(r)),
             colmajor: Array.from(rle.decodeRle(r)),
             again: rle.countsToString(rle.countsFromString(r.counts)),
         }));
-    }""", rles)
+    }""",
+        rles,
+    )
     for m, rle, got in zip(cases, rles, out, strict=True):
         expected = mask_utils.decode({"size": rle["size"], "counts": rle["counts"].encode()})
         np.testing.assert_array_equal(np.array(got["mask"], np.uint8).reshape(m.shape), expected)
-        np.testing.assert_array_equal(np.array(got["colmajor"], np.uint8),
-                                      expected.ravel(order="F"))
+        np.testing.assert_array_equal(
+            np.array(got["colmajor"], np.uint8), expected.ravel(order="F")
+        )
         assert got["again"] == rle["counts"]
 
 
@@ -183,17 +191,20 @@ def test_annotate_label_and_overlay(page: Any, server: Any, worker: Any, tmp_pat
     page.select_option("#job-correction", "none")
     page.click("#job-run")
     try:
-        page.wait_for_selector("#job-box[data-status='succeeded'], #job-box[data-status='failed']",
-                               timeout=150000)
+        page.wait_for_selector(
+            "#job-box[data-status='succeeded'], #job-box[data-status='failed']", timeout=150000
+        )
     except Exception as exc:  # noqa: BLE001 - say what the job and the worker were doing
         job_id = page.locator("#job-box").get_attribute("data-job-id")
         job = _api(server, "GET", f"/jobs/{job_id}")
         alive = "running" if worker.poll() is None else f"exited {worker.returncode}"
         log = server.worker_log.read_text(errors="replace")[-3000:]
-        raise AssertionError(f"label job not done in the page: {job}; worker {alive}:\n{log}") \
-            from exc
-    assert page.locator("#job-box").get_attribute("data-status") == "succeeded", \
-        page.locator("#job-error").inner_text()
+        raise AssertionError(
+            f"label job not done in the page: {job}; worker {alive}:\n{log}"
+        ) from exc
+    assert page.locator("#job-box").get_attribute("data-status") == "succeeded", page.locator(
+        "#job-error"
+    ).inner_text()
     assert page.locator("#job-bar").evaluate("e => e.style.width") == "100%"
     page.wait_for_selector("#image-grid .thumb img[src^='blob:']")
     assert page.locator("#stat-annotations b").inner_text() == "1"
@@ -209,8 +220,9 @@ def test_annotate_label_and_overlay(page: Any, server: Any, worker: Any, tmp_pat
     page.wait_for_selector("#canvas[data-ready='1'][data-masks='1']")
     masks = _api(server, "GET", f"/projects/{pid}/images/{iid}/masks")
     assert len(masks) == 1
-    expected = mask_utils.decode({"size": masks[0]["rle"]["size"],
-                                  "counts": masks[0]["rle"]["counts"].encode()}).astype(bool)
+    expected = mask_utils.decode(
+        {"size": masks[0]["rle"]["size"], "counts": masks[0]["rle"]["counts"].encode()}
+    ).astype(bool)
     assert expected.sum() > 500
 
     def canvas_rgb() -> np.ndarray:
@@ -258,8 +270,11 @@ def test_correct_draws_mask_and_centreline(page: Any, server: Any, tmp_path: Pat
         _click_image(page, u, v + 3)  # a little off the line: the corrector may pull it back
     assert page.locator("#correct-method").input_value() == "cnn"  # the default
     page.click("#correct")
-    page.wait_for_function("document.querySelector('#canvas').dataset.correction !== undefined"
-                           " || !document.querySelector('#banner').hidden", timeout=60000)
+    page.wait_for_function(
+        "document.querySelector('#canvas').dataset.correction !== undefined"
+        " || !document.querySelector('#banner').hidden",
+        timeout=60000,
+    )
     assert page.locator("#banner").is_hidden(), page.locator("#banner-text").inner_text()
     assert int(page.locator("#canvas").get_attribute("data-correction")) >= 1
     res = page.evaluate("() => window.dlolab.state.imageView.correction")

@@ -64,15 +64,18 @@ def run_experiment(
         if p not in ("estimated", "mid"):
             raise ValueError(f"param_sets: unknown {p!r}")
     (kd_lo, kd_hi), (kb_lo, kb_hi) = hidden
-    if not (KD_RANGE[0] <= kd_lo <= kd_hi <= KD_RANGE[1] and
-            KB_RANGE[0] <= kb_lo <= kb_hi <= KB_RANGE[1]):
+    if not (
+        KD_RANGE[0] <= kd_lo <= kd_hi <= KD_RANGE[1]
+        and KB_RANGE[0] <= kb_lo <= kb_hi <= KB_RANGE[1]
+    ):
         raise ValueError(f"hidden: {hidden} not inside kd {KD_RANGE}, kb {KB_RANGE}")
     for s in shapes:
         if s not in TARGET_ANGLE:
             raise ValueError(f"shapes: unknown {s!r}")
     diff = is_differentiable(model)
     planner = dict(
-        planner or ({"restarts": 4, "steps": 50} if diff else {"restarts": 4, "steps": 3}))
+        planner or ({"restarts": 4, "steps": 50} if diff else {"restarts": 4, "steps": 3})
+    )
     rng = np.random.default_rng(seed)
     total = len(lengths) * (1 + len(shapes) * len(param_sets))
     done = 0
@@ -95,26 +98,48 @@ def run_experiment(
             before = rope.observe()
             after = rope.execute(a)
             obs.append((before, a["edge"], np.array([a["dx"], a["dy"], a["dtheta"]]), after))
-        est = estimate_params(obs, length=length, mass=mass, model=model,
-                              method="gradient" if diff else "grid", seed=seed + li)
-        ropes.append({"length": length, "mass": mass, "hidden_kd": kd, "hidden_kb": kb,
-                      "hidden_ratio": kb / kd, "estimate": est.as_dict(),
-                      "ratio_rel_error": est.ratio / (kb / kd) - 1.0})
+        est = estimate_params(
+            obs,
+            length=length,
+            mass=mass,
+            model=model,
+            method="gradient" if diff else "grid",
+            seed=seed + li,
+        )
+        ropes.append(
+            {
+                "length": length,
+                "mass": mass,
+                "hidden_kd": kd,
+                "hidden_kb": kb,
+                "hidden_ratio": kb / kd,
+                "estimate": est.as_dict(),
+                "ratio_rel_error": est.ratio / (kb / kd) - 1.0,
+            }
+        )
         tick(f"rope {length} estimated")
         for shape_kind in shapes:
             for pset in param_sets:
                 rope.reset()
                 start = rope.state.copy()
-                target = target_shape(shape_kind, length, centre=tuple(start.mean(axis=0)),
-                                      angle=TARGET_ANGLE[shape_kind])
-                params = np.array([est.kd, est.kb, length, mass] if pset == "estimated"
-                                  else [*MID_PARAMS, length, mass])
+                target = target_shape(
+                    shape_kind,
+                    length,
+                    centre=tuple(start.mean(axis=0)),
+                    angle=TARGET_ANGLE[shape_kind],
+                )
+                params = np.array(
+                    [est.kd, est.kb, length, mass]
+                    if pset == "estimated"
+                    else [*MID_PARAMS, length, mass]
+                )
                 errors = [_err(rope.state, target)]
                 predicted, actions = [], []
                 obs_shape = rope.observe()
                 for k in range(steps):
-                    ba = best_action(obs_shape, target, params, model=model, seed=seed + k,
-                                     **planner)
+                    ba = best_action(
+                        obs_shape, target, params, model=model, seed=seed + k, **planner
+                    )
                     expect = ba.predicted_error if ba.horizon == 1 else ba.sequence_error
                     if hold > 0 and expect > _err(obs_shape, target) - hold:
                         obs_shape = rope.observe()  # leave the rope; look again
@@ -124,19 +149,37 @@ def run_experiment(
                         actions.append(ba.action)
                     errors.append(_err(rope.state, target))
                     predicted.append(ba.predicted_error)
-                runs.append({"length": length, "shape": shape_kind, "params": pset,
-                             "planning_params": params.tolist(), "errors": errors,
-                             "predicted_errors": predicted, "actions": actions,
-                             "final_error": errors[-1], "best_error": min(errors)})
+                runs.append(
+                    {
+                        "length": length,
+                        "shape": shape_kind,
+                        "params": pset,
+                        "planning_params": params.tolist(),
+                        "errors": errors,
+                        "predicted_errors": predicted,
+                        "actions": actions,
+                        "final_error": errors[-1],
+                        "best_error": min(errors),
+                    }
+                )
                 tick(f"rope {length} {shape_kind} {pset}: {errors[-1] * 1000:.1f} mm")
     summary = {}
     for pset in param_sets:
         fin = [r["final_error"] for r in runs if r["params"] == pset]
-        summary[pset] = {"mean_final_error": float(np.mean(fin)),
-                         "max_final_error": float(np.max(fin))}
-    return {"ropes": ropes, "runs": runs, "summary": summary, "steps": steps,
-            "seconds": time.perf_counter() - t0, "planner": planner, "differentiable_model": diff,
-            "hidden_ranges": {"kd": list(hidden[0]), "kb": list(hidden[1])}}
+        summary[pset] = {
+            "mean_final_error": float(np.mean(fin)),
+            "max_final_error": float(np.max(fin)),
+        }
+    return {
+        "ropes": ropes,
+        "runs": runs,
+        "summary": summary,
+        "steps": steps,
+        "seconds": time.perf_counter() - t0,
+        "planner": planner,
+        "differentiable_model": diff,
+        "hidden_ranges": {"kd": list(hidden[0]), "kb": list(hidden[1])},
+    }
 
 
 def plot_experiment(result: dict, path: Path) -> None:
@@ -148,13 +191,18 @@ def plot_experiment(result: dict, path: Path) -> None:
 
     lengths = sorted({r["length"] for r in result["runs"]})
     shapes = sorted({r["shape"] for r in result["runs"]}, key="ILSU".index)
-    fig, axes = plt.subplots(len(lengths), len(shapes), figsize=(3.2 * len(shapes),
-                             2.8 * len(lengths)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(lengths), len(shapes), figsize=(3.2 * len(shapes), 2.8 * len(lengths)), squeeze=False
+    )
     for r in result["runs"]:
         ax = axes[lengths.index(r["length"])][shapes.index(r["shape"])]
-        ax.plot(np.array(r["errors"]) * 1000, "-o" if r["params"] == "estimated" else "--s",
-                ms=3, label=r["params"])
-        ax.set_title(f'{r["shape"]}, {r["length"] * 100:.0f} cm')
+        ax.plot(
+            np.array(r["errors"]) * 1000,
+            "-o" if r["params"] == "estimated" else "--s",
+            ms=3,
+            label=r["params"],
+        )
+        ax.set_title(f"{r['shape']}, {r['length'] * 100:.0f} cm")
         ax.set_xlabel("action")
         ax.set_ylabel("error [mm]")
         ax.grid(alpha=0.3)
@@ -176,19 +224,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--shapes", default="ILSU")
     ap.add_argument("--horizon", type=int, default=1)
-    ap.add_argument("--full-range", action="store_true",
-                    help="draw hidden kd, kb from the whole contract range (stiff ropes included)")
+    ap.add_argument(
+        "--full-range",
+        action="store_true",
+        help="draw hidden kd, kb from the whole contract range (stiff ropes included)",
+    )
     args = ap.parse_args(argv)
     model, info = load_planning_model(args.model)
     planner = None
     if args.horizon != 1:
-        planner = ({"restarts": 4, "steps": 50} if is_differentiable(model)
-                   else {"restarts": 4, "steps": 3})
+        planner = (
+            {"restarts": 4, "steps": 50}
+            if is_differentiable(model)
+            else {"restarts": 4, "steps": 3}
+        )
         planner["horizon"] = args.horizon
-    res = run_experiment(steps=args.steps, seed=args.seed, shapes=args.shapes, model=model,
-                         planner=planner,
-                         **({"hidden": (KD_RANGE, KB_RANGE)} if args.full_range else {}),
-                         progress=lambda f, m: print(f"{f * 100:5.1f}% {m}", flush=True))
+    res = run_experiment(
+        steps=args.steps,
+        seed=args.seed,
+        shapes=args.shapes,
+        model=model,
+        planner=planner,
+        **({"hidden": (KD_RANGE, KB_RANGE)} if args.full_range else {}),
+        progress=lambda f, m: print(f"{f * 100:5.1f}% {m}", flush=True),
+    )
     res["model"] = {k: v for k, v in info.items() if k != "manifest"}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "experiment.json").write_text(json.dumps(res, indent=1))

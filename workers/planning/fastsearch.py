@@ -39,8 +39,9 @@ class SearchContext:
 
     def select(self, idx: torch.Tensor) -> SearchContext:
         """The constants of candidates idx (K,) -> SearchContext of K candidates."""
-        return SearchContext(**{k: getattr(self, k)[idx] for k in
-                                ("C", "A", "P", "G", "F", "gain", "t")})
+        return SearchContext(
+            **{k: getattr(self, k)[idx] for k in ("C", "A", "P", "G", "F", "gain", "t")}
+        )
 
 
 class NeuralSearch:
@@ -71,7 +72,8 @@ class NeuralSearch:
         fw = f.weight.detach()
         self.Wfs, self.Wfa, self.bf = fw[:, :h], fw[:, h:], f.bias.detach()
         (self.Wp0, self.bp0), (self.Wp1, self.bp1), (self.Wp2, self.bp2) = (
-            (m.weight.detach(), m.bias.detach()) for m in lin)
+            (m.weight.detach(), m.bias.detach()) for m in lin
+        )
 
     @torch.no_grad()
     def prepare(
@@ -112,8 +114,14 @@ class NeuralSearch:
         """motion (B,3) -> network output (B,2N) and the activations the backward pass needs."""
         th = motion[:, 2:3]
         c, s = torch.cos(th), torch.sin(th)
-        pre1 = (ctx.C + (c - 1.0) * ctx.A + s * ctx.P + ctx.G[..., 0] * motion[:, 0:1]
-                + ctx.G[..., 1] * motion[:, 1:2] + self.wth * th)
+        pre1 = (
+            ctx.C
+            + (c - 1.0) * ctx.A
+            + s * ctx.P
+            + ctx.G[..., 0] * motion[:, 0:1]
+            + ctx.G[..., 1] * motion[:, 1:2]
+            + self.wth * th
+        )
         h1 = torch.relu(pre1)
         h2 = torch.relu(torch.addmm(self.b2, h1, self.W2.T))
         z0 = torch.relu(torch.addmm(ctx.F, h2, self.Wfa.T))
@@ -173,8 +181,9 @@ class NeuralSearch:
             pred = self.net(x, edge, m, params)
             ref = (pred - tgt).norm(dim=-1).mean(-1)
             ref.sum().backward()
-        ok = torch.allclose(err, ref, atol=tol) and torch.allclose(grad, m.grad, atol=1e-3,
-                                                                  rtol=1e-2)
+        ok = torch.allclose(err, ref, atol=tol) and torch.allclose(
+            grad, m.grad, atol=1e-3, rtol=1e-2
+        )
         return bool(ok)
 
 

@@ -56,8 +56,11 @@ class SimulatorModel:
     def __call__(self, shape, edge, motion, params):  # noqa: D102 - see Model
         dtype = shape.dtype
         out = self._simulate(
-            shape.detach().to(torch.float64), edge.long(), motion.detach().to(torch.float64),
-            params.detach().to(torch.float64), dt=self.dt,
+            shape.detach().to(torch.float64),
+            edge.long(),
+            motion.detach().to(torch.float64),
+            params.detach().to(torch.float64),
+            dt=self.dt,
         )
         return out.to(dtype)
 
@@ -283,8 +286,11 @@ class SurrogateModel:
             d = x[:, 1:] - x[:, :-1]
             n = d.norm(dim=-1, keepdim=True).clamp_min(1e-9)
             corr = 0.5 * (n - l0[:, None, None]) * d / n
-            x = x + torch.nn.functional.pad(corr, (0, 0, 0, 1)) - torch.nn.functional.pad(
-                corr, (0, 0, 1, 0))
+            x = (
+                x
+                + torch.nn.functional.pad(corr, (0, 0, 0, 1))
+                - torch.nn.functional.pad(corr, (0, 0, 1, 0))
+            )
         return x
 
     def __call__(self, shape, edge, motion, params):  # noqa: D102 - see Model
@@ -306,8 +312,13 @@ class SurrogateModel:
                 s = (k + 1) / self.substeps
                 th = s * motion[:, 2]
                 c, sn = torch.cos(th), torch.sin(th)
-                r = torch.stack([c[:, None] * rel[..., 0] - sn[:, None] * rel[..., 1],
-                                 sn[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]], dim=-1)
+                r = torch.stack(
+                    [
+                        c[:, None] * rel[..., 0] - sn[:, None] * rel[..., 1],
+                        sn[:, None] * rel[..., 0] + c[:, None] * rel[..., 1],
+                    ],
+                    dim=-1,
+                )
                 tgt = mid[:, None] + s * motion[:, None, :2] + r
             lap = torch.nn.functional.pad(0.5 * (x[:, :-2] + x[:, 2:]) - x[:, 1:-1], (0, 0, 1, 1))
             x = self._lengths(x + alpha * lap, l0)

@@ -51,9 +51,24 @@ def _read_xyz(raw: bytes) -> np.ndarray:
         ) from exc
 
 
-_PLY_TYPES = {"float": "f", "float32": "f", "double": "d", "float64": "d", "uchar": "B",
-              "uint8": "B", "char": "b", "int8": "b", "short": "h", "int16": "h", "ushort": "H",
-              "uint16": "H", "int": "i", "int32": "i", "uint": "I", "uint32": "I"}
+_PLY_TYPES = {
+    "float": "f",
+    "float32": "f",
+    "double": "d",
+    "float64": "d",
+    "uchar": "B",
+    "uint8": "B",
+    "char": "b",
+    "int8": "b",
+    "short": "h",
+    "int16": "h",
+    "ushort": "H",
+    "uint16": "H",
+    "int": "i",
+    "int32": "i",
+    "uint": "I",
+    "uint32": "I",
+}
 
 
 def _read_ply(raw: bytes) -> np.ndarray:
@@ -126,8 +141,14 @@ def ransac_plane(
 
 
 def cloud_to_mask(
-    points_robot: np.ndarray, *, intrinsics: dict[str, Any], T_robot_camera: np.ndarray,
-    threshold: float = 0.003, max_height: float = 0.05, close_px: int = 5, seed: int = 0,
+    points_robot: np.ndarray,
+    *,
+    intrinsics: dict[str, Any],
+    T_robot_camera: np.ndarray,
+    threshold: float = 0.003,
+    max_height: float = 0.05,
+    close_px: int = 5,
+    seed: int = 0,
 ) -> tuple[np.ndarray, float]:
     """(N, 3) m robot -> ((H, W) bool DLO mask, table_z m): the table plane and everything below
     it removed, the rest (up to max_height above it) projected into the camera, then closed."""
@@ -153,12 +174,23 @@ def cloud_to_mask(
 
 
 def perceive_cloud(
-    points_robot: np.ndarray, *, intrinsics: dict[str, Any], T_robot_camera: np.ndarray,
-    previous: np.ndarray | None = None, all_dlos: bool = False, **mask_kw: Any,
+    points_robot: np.ndarray,
+    *,
+    intrinsics: dict[str, Any],
+    T_robot_camera: np.ndarray,
+    previous: np.ndarray | None = None,
+    all_dlos: bool = False,
+    **mask_kw: Any,
 ) -> Perceived | list[Perceived]:
     """(N, 3) m robot cloud -> the largest DLO (or all) as 16 nodes on the fitted table plane."""
-    mask, table_z = cloud_to_mask(points_robot, intrinsics=intrinsics,
-                                  T_robot_camera=T_robot_camera, **mask_kw)
+    mask, table_z = cloud_to_mask(
+        points_robot, intrinsics=intrinsics, T_robot_camera=T_robot_camera, **mask_kw
+    )
     f = perceive_all if all_dlos else perceive_mask
-    return f(mask, intrinsics=intrinsics, T_robot_camera=T_robot_camera, table_z=table_z,
-             previous=previous)
+    return f(
+        mask,
+        intrinsics=intrinsics,
+        T_robot_camera=T_robot_camera,
+        table_z=table_z,
+        previous=previous,
+    )

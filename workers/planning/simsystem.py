@@ -16,8 +16,16 @@ class SimulatedRope:
     """A rope on the table with hidden kd, kb; `observe()` adds gaussian node noise (m)."""
 
     def __init__(
-        self, length: float, mass: float, kd: float, kb: float, *, seed: int = 0,
-        noise: float = 0.001, centre: tuple[float, float] = (0.45, 0.0), angle: float = 0.0,
+        self,
+        length: float,
+        mass: float,
+        kd: float,
+        kb: float,
+        *,
+        seed: int = 0,
+        noise: float = 0.001,
+        centre: tuple[float, float] = (0.45, 0.0),
+        angle: float = 0.0,
     ) -> None:
         """Straight rope of `length` m centred at `centre`, along `angle` rad."""
         if not (1.0 <= kd <= 30.0) or not (0.05 <= kb <= 1.5):

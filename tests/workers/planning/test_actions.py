@@ -24,10 +24,13 @@ def _straight(length=0.4):
 
 def test_validate_action():
     assert validate_action({"edge": 3, "dx": 0.06, "dy": -0.08, "dtheta": 0.7})["edge"] == 3
-    for bad in ({"edge": 15, "dx": 0, "dy": 0, "dtheta": 0},
-                {"edge": 2, "dx": 0.08, "dy": 0.07, "dtheta": 0},
-                {"edge": 2, "dx": 0, "dy": 0, "dtheta": 0.8}, {"edge": 1.5, "dx": 0, "dy": 0,
-                                                                "dtheta": 0}, [1, 2]):
+    for bad in (
+        {"edge": 15, "dx": 0, "dy": 0, "dtheta": 0},
+        {"edge": 2, "dx": 0.08, "dy": 0.07, "dtheta": 0},
+        {"edge": 2, "dx": 0, "dy": 0, "dtheta": 0.8},
+        {"edge": 1.5, "dx": 0, "dy": 0, "dtheta": 0},
+        [1, 2],
+    ):
         with pytest.raises(ValueError):
             validate_action(bad)
 
@@ -36,9 +39,12 @@ def test_known_action_is_found_and_valid():
     s = _straight()
     params = np.array([8.0, 0.1, 0.4, 0.05])
     true = {"edge": 10, "dx": 0.03, "dy": 0.07, "dtheta": -0.4}
-    tgt = SUR(torch.as_tensor(s, dtype=torch.float32)[None], torch.tensor([true["edge"]]),
-              torch.tensor([[true["dx"], true["dy"], true["dtheta"]]]),
-              torch.as_tensor(params, dtype=torch.float32)[None])
+    tgt = SUR(
+        torch.as_tensor(s, dtype=torch.float32)[None],
+        torch.tensor([true["edge"]]),
+        torch.tensor([[true["dx"], true["dy"], true["dtheta"]]]),
+        torch.as_tensor(params, dtype=torch.float32)[None],
+    )
     tgt = tgt[0].detach().double().numpy()
     assert np.linalg.norm(tgt - s, axis=1).mean() > 0.008
     r = best_action(s, tgt, params, model=SUR, restarts=2, steps=80, lr=0.1)

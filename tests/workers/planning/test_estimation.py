@@ -25,8 +25,12 @@ def _observations(model, kd, kb, length, mass, rng, n=5):
     out = []
     for a in random_probe_actions(n, rng):
         m = np.array([a["dx"], a["dy"], a["dtheta"]])
-        f = model(torch.as_tensor(s)[None], torch.tensor([a["edge"]]), torch.as_tensor(m)[None],
-                  torch.tensor([[kd, kb, length, mass]], dtype=torch.float64))
+        f = model(
+            torch.as_tensor(s)[None],
+            torch.tensor([a["edge"]]),
+            torch.as_tensor(m)[None],
+            torch.tensor([[kd, kb, length, mass]], dtype=torch.float64),
+        )
         f = f[0].detach().numpy()
         out.append((s, a["edge"], m, f))
         s = f
@@ -53,8 +57,9 @@ def test_grid_recovers_ratio_with_simulator():
             before = rope.observe()
             after = rope.execute(a)
             obs.append((before, a["edge"], np.array([a["dx"], a["dy"], a["dtheta"]]), after))
-        est = estimate_params(obs, length=length, mass=0.05, model=sim, method="gradient",
-                              n_coarse=11, n_fine=5)
+        est = estimate_params(
+            obs, length=length, mass=0.05, model=sim, method="gradient", n_coarse=11, n_fine=5
+        )
         assert est.method.startswith("grid")  # the simulator has no gradients
         assert 1 <= est.kd <= 30 and 0.05 <= est.kb <= 1.5
         errs.append(abs(est.ratio / (kb / kd) - 1))
@@ -68,8 +73,9 @@ def test_gradient_recovers_ratio_with_differentiable_model():
     for _ in range(3):
         kd, kb = rng.uniform(1, 30), rng.uniform(0.05, 1.5)
         obs = _observations(sur, kd, kb, 0.4, 0.05, rng)
-        est = estimate_params(obs, length=0.4, mass=0.05, model=sur, method="gradient",
-                              starts=3, steps=40)
+        est = estimate_params(
+            obs, length=0.4, mass=0.05, model=sur, method="gradient", starts=3, steps=40
+        )
         assert est.method == "gradient" and len(est.loss_curve) == 40
         assert est.loss_curve[-1] < est.loss_curve[0]
         errs.append(abs(est.ratio / (kb / kd) - 1))
@@ -80,5 +86,10 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="observations"):
         estimate_params([], length=0.4, mass=0.05, model=SurrogateModel())
     with pytest.raises(ValueError, match="method"):
-        estimate_params([(np.zeros((16, 2)), 0, np.zeros(3), np.zeros((16, 2)))], length=0.4,
-                        mass=0.05, model=SurrogateModel(), method="magic")
+        estimate_params(
+            [(np.zeros((16, 2)), 0, np.zeros(3), np.zeros((16, 2)))],
+            length=0.4,
+            mass=0.05,
+            model=SurrogateModel(),
+            method="magic",
+        )

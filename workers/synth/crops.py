@@ -95,6 +95,7 @@ def _random_curve(
     theta: float,
     length: float,
     curv_max: float,
+    *,
     step: float = 0.5,
 ) -> np.ndarray:
     """Curve through p0 with direction theta at p0, arc length 2*length, smooth random curvature."""
@@ -222,6 +223,7 @@ def _label_column(
     q: np.ndarray,
     n: np.ndarray,
     t: np.ndarray,
+    *,
     win: float,
     crop: int,
 ) -> float | None:
@@ -238,6 +240,42 @@ def _label_column(
     p = curve[i] + f * (curve[i + 1] - curve[i])
     col = ((p - q) @ n) * crop / win + (crop - 1) / 2.0
     return float(col)
+
+
+def _other_dlos(
+    rng: np.random.Generator,
+    c0: np.ndarray,
+    theta: float,
+    *,
+    size: int,
+    width: float,
+    win: float,
+    scale: float,
+) -> list[tuple[np.ndarray, float]]:
+    """0-3 other DLOs around the main one (centre c0 px, heading theta rad) on a size x size px
+    canvas: parallel neighbours, crossings, random -> [(curve (K, 2) px, width px)]."""
+    P, f = size, scale
+    others = []
+    for _ in range(int(rng.choice([0, 1, 2, 3], p=[0.3, 0.35, 0.25, 0.1]))):
+        w2 = (
+            f * float(np.exp(rng.uniform(np.log(2.0), np.log(20.0))))
+            if rng.random() < 0.5
+            else width * rng.uniform(0.7, 1.3)
+        )
+        mode = rng.random()
+        nrm = np.array([np.sin(theta), -np.cos(theta)])
+        if mode < 0.45:  # parallel neighbour at a gap
+            gap = rng.uniform(0.3, 3.0) * width + rng.uniform(0, 0.3) * win
+            p = c0 + rng.choice([-1, 1]) * (width / 2 + w2 / 2 + gap) * nrm
+            th = theta + rng.normal(0, 0.2)
+        elif mode < 0.75:  # crossing
+            p = c0 + rng.uniform(-0.5, 0.5) * win * np.array([np.cos(theta), np.sin(theta)])
+            th = theta + rng.uniform(0.4, np.pi - 0.4)
+        else:
+            p = rng.uniform(0, P, 2)
+            th = rng.uniform(0, 2 * np.pi)
+        others.append((_random_curve(rng, p, th, P, min(0.5 / w2, 3.0 / win) * rng.random()), w2))
+    return others
 
 
 def procedural_crops(
@@ -277,29 +315,7 @@ def procedural_crops(
         if negative:  # the DLO ends before the crop centre row: target 'no centreline here'
             gap = rng.uniform(0.5 * width + 2.0, 0.45 * win)
             main = main[: max(centre_idx - int(gap / 0.5), 2)]
-        # other DLOs: parallel neighbours, crossings, random
-        others = []
-        for _ in range(int(rng.choice([0, 1, 2, 3], p=[0.3, 0.35, 0.25, 0.1]))):
-            w2 = (
-                f * float(np.exp(rng.uniform(np.log(2.0), np.log(20.0))))
-                if rng.random() < 0.5
-                else width * rng.uniform(0.7, 1.3)
-            )
-            mode = rng.random()
-            nrm = np.array([np.sin(theta), -np.cos(theta)])
-            if mode < 0.45:  # parallel neighbour at a gap
-                gap = rng.uniform(0.3, 3.0) * width + rng.uniform(0, 0.3) * win
-                p = c0 + rng.choice([-1, 1]) * (width / 2 + w2 / 2 + gap) * nrm
-                th = theta + rng.normal(0, 0.2)
-            elif mode < 0.75:  # crossing
-                p = c0 + rng.uniform(-0.5, 0.5) * win * np.array([np.cos(theta), np.sin(theta)])
-                th = theta + rng.uniform(0.4, np.pi - 0.4)
-            else:
-                p = rng.uniform(0, P, 2)
-                th = rng.uniform(0, 2 * np.pi)
-            others.append(
-                (_random_curve(rng, p, th, P, min(0.5 / w2, 3.0 / win) * rng.random()), w2)
-            )
+        others = _other_dlos(rng, c0, theta, size=P, width=width, win=win, scale=f)
         order = list(range(len(others) + 1))
         rng.shuffle(order)
         for o in order:
@@ -323,7 +339,7 @@ def procedural_crops(
             lab = -1.0
         else:
             q = main[centre_idx] + off * nvec + rng.uniform(-0.1, 0.1) * win * t
-            lab = _label_column(main, centre_idx, q, nvec, t, win, S)
+            lab = _label_column(main, centre_idx, q, nvec, t, win=win, crop=S)
             if lab is None or not (1.0 <= lab <= S - 2.0):
                 continue
         crops[k] = extract_crops(u8, q[None], t[None], np.array([win]), crop_size=S)[0]
@@ -416,7 +432,7 @@ def render_crops(
         nvec = np.array([t[1], -t[0]])
         off = rng.uniform(-max_offset_frac, max_offset_frac) * win
         q = curve[ci] + off * nvec
-        lab = _label_column(curve, ci, q, nvec, t, win, S)
+        lab = _label_column(curve, ci, q, nvec, t, win=win, crop=S)
         if lab is None or not (1.0 <= lab <= S - 2.0):
             continue
         # local patch, augmented like the procedural crops

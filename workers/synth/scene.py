@@ -180,7 +180,7 @@ def _drape(
     return z + bump
 
 
-def make_scene(
+def make_scene(  # noqa: PLR0913 - a scene generator's knobs, each keyword-only with a default
     seed: int,
     *,
     n_dlos: int | None = None,

@@ -109,7 +109,7 @@ class DloRaster:
 
     __slots__ = ("pix_v", "pix_u", "coverage", "sigma", "depth", "along")
 
-    def __init__(self, pix_v, pix_u, coverage, sigma, depth, along):
+    def __init__(self, *, pix_v, pix_u, coverage, sigma, depth, along):
         self.pix_v, self.pix_u = pix_v, pix_u
         self.coverage, self.sigma, self.depth, self.along = coverage, sigma, depth, along
 
@@ -192,5 +192,14 @@ def raster_tube(
         side = np.sign(Td[ii, 0] * off[:, 1] - Td[ii, 1] * off[:, 0])
         sigma = np.clip(side * dd / np.maximum(Rd[ii], 1e-6), -1, 1)
         depth = Zd[ii] - radius_m * np.sqrt(np.clip(1 - sigma**2, 0, 1))
-        out.append(DloRaster(pv, pu, cov, sigma.astype(np.float32), depth, t[ii]))
+        out.append(
+            DloRaster(
+                pix_v=pv,
+                pix_u=pu,
+                coverage=cov,
+                sigma=sigma.astype(np.float32),
+                depth=depth,
+                along=t[ii],
+            )
+        )
     return out

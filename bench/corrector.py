@@ -53,7 +53,8 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from workers.labeling.correction import load_default_corrector, polyline_tangents, resample_polyline
+from models.polylines import polyline_tangents, resample_by_spacing
+from workers.labeling.correction import load_default_corrector
 from workers.labeling.masks import polyline_mask_2d
 from workers.labeling.spline import smooth_polyline
 
@@ -187,7 +188,7 @@ def centreline_pieces(mask: np.ndarray, *, min_len_px: float = 15.0) -> list[np.
             if len(p) < 2:
                 continue
             p = p + [sl[1].start, sl[0].start]
-            p, _ = resample_polyline(p, 1.0)
+            p = resample_by_spacing(p, 1.0)
             if len(p) >= 2 and np.linalg.norm(np.diff(p, axis=0), axis=1).sum() >= min_len_px:
                 # light smoothing of the pixel staircase
                 k_ = np.ones(5) / 5

@@ -120,8 +120,8 @@ def bench_correct_request(*, seed: int = 2025, repeats: int = 5) -> dict[str, An
     from backend.migrate import upgrade
     from backend.runtime import build_runtime
     from backend.settings import Settings
+    from models.polylines import polyline_tangents
     from workers.labeling.coco import decode_rle
-    from workers.labeling.correction import polyline_tangents
     from workers.labeling.masks import mask_iou
     from workers.labeling.projection import project_points
     from workers.synth.scene import make_single_image

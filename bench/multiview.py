@@ -9,10 +9,11 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from models.polylines import resample_by_spacing
 from workers.labeling.masks import mask_iou
 from workers.labeling.pipeline import Instance3D
 from workers.labeling.projection import camera_points, in_view_mask, project_camera_points
-from workers.labeling.spline import resample_polyline
+from workers.labeling.refine_options import RefineOptions
 from workers.labeling.views import ViewData, label_views, refined_view_masks
 
 FAIL_MODES = ("shift", "garbage", "low")
@@ -93,7 +94,7 @@ class OracleCorrector:
                 best_d, best = md, c[np.flatnonzero(near)[0] : np.flatnonzero(near)[-1] + 1]
         if best is None or len(best) < 2:
             return cl.copy(), w.copy(), np.zeros(len(cl))
-        out = resample_polyline(best, 1.0)
+        out = resample_by_spacing(best, 1.0)
         if mode == "shift":
             t = np.gradient(out, axis=0)
             t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
@@ -166,7 +167,7 @@ def bench_multiview(
     from workers.labeling import correction
 
     try:
-        cnn = correction.load_default_corrector(dtype=dtype)
+        cnn = correction.load_default_corrector(options=correction.CorrectorOptions(dtype=dtype))
         corrector = "cnn (models/weights/corrector.pt)"
     except Exception as exc:  # weights not shipped yet
         cnn = None
@@ -202,7 +203,12 @@ def bench_multiview(
         from workers.labeling.views import label_views_with_refinement
 
         rf, res = label_views_with_refinement(
-            views, insts, correct=corr, refine=True, polish=False, table_z=sc.table_z
+            views,
+            insts,
+            correct=corr,
+            refine=True,
+            polish=False,
+            options=RefineOptions(table_z=sc.table_z),
         )
         secs_ref += time.perf_counter() - t0
         # polish: one more CNN pass per view from the refined geometry (what the label job does)

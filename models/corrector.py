@@ -1,4 +1,4 @@
-"""Column-wise DLO centreline corrector (DLO-WSL sec. 2.4): a compact CNN, imports nothing of ours.
+"""Column-wise DLO centreline corrector (DLO-WSL sec. 2.4): a compact CNN (imports only models).
 
 Input: a batch of crops (B, 3, R, S) float32, normalised per crop (see `normalise_crops`), cut
 around a labelled point and rotated by the local tangent so that the DLO runs vertically (crop row
@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
-import json
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,6 +19,8 @@ from typing import Any
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from models import checkpoints
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "corrector.pt"
 MODEL_NAME = "dlolab-column-corrector"
@@ -180,39 +180,26 @@ def decode_columns(logits: torch.Tensor, *, radius: int = 3) -> tuple[torch.Tens
     return col, mass
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def save_checkpoint(
     net: ColumnCorrector, path: str | Path, *, manifest: dict[str, Any] | None = None
 ) -> dict[str, Any]:
-    """Save weights + config to `path` (.pt) and a manifest JSON beside it; returns the manifest."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Save float16 weights + config to `path` (.pt) and a manifest JSON beside it; -> manifest."""
     state = {
         k: v.detach().cpu().half() if v.is_floating_point() else v.cpu()
         for k, v in net.state_dict().items()
     }
-    cfg = dataclasses.asdict(net.config)
-    torch.save({"config": cfg, "state_dict": state, "model_name": MODEL_NAME}, path)
-    man = dict(manifest or {})
-    man.update(
-        {
+    return checkpoints.save_checkpoint(
+        path,
+        state,
+        dataclasses.asdict(net.config),
+        manifest=manifest,
+        extra={"model_name": MODEL_NAME},
+        info={
             "model_name": MODEL_NAME,
-            "config": cfg,
-            "weights_file": path.name,
-            "weights_bytes": path.stat().st_size,
-            "weights_sha256": _sha256(path),
             "n_parameters": int(sum(p.numel() for p in net.parameters())),
-        }
+        },
+        sort_keys=True,
     )
-    path.with_suffix(".json").write_text(json.dumps(man, indent=2, sort_keys=True))
-    return man
 
 
 def load_corrector(path: str | Path = DEFAULT_WEIGHTS) -> tuple[ColumnCorrector, dict[str, Any]]:
@@ -220,7 +207,7 @@ def load_corrector(path: str | Path = DEFAULT_WEIGHTS) -> tuple[ColumnCorrector,
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"path: no corrector checkpoint at {path}")
-    ck = torch.load(path, map_location="cpu", weights_only=True)
+    ck, manifest = checkpoints.load_checkpoint(path)
     cfg = dict(ck["config"])
     cfg["channels"] = tuple(cfg["channels"])
     net = build_corrector(CorrectorConfig(**cfg))
@@ -228,9 +215,6 @@ def load_corrector(path: str | Path = DEFAULT_WEIGHTS) -> tuple[ColumnCorrector,
         {k: v.float() if v.is_floating_point() else v for k, v in ck["state_dict"].items()}
     )
     net.eval()
-    man_path = path.with_suffix(".json")
-    manifest: dict[str, Any] = json.loads(man_path.read_text()) if man_path.is_file() else {}
-    manifest["weights_sha256"] = _sha256(path)
     manifest.setdefault("model_name", ck.get("model_name", MODEL_NAME))
     return net, manifest
 

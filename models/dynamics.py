@@ -15,8 +15,6 @@ through it) and batched.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -24,6 +22,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from models import checkpoints
 from models.shapes import canonical_frame
 
 N_NODES = 16
@@ -148,32 +147,12 @@ def build_dynamics(config: DynamicsConfig | None = None) -> DynamicsNet:
     return DynamicsNet(config or DynamicsConfig())
 
 
-def file_sha256(path: str | Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def save_checkpoint(path: str | Path, net: DynamicsNet, manifest: dict | None = None) -> dict:
     """Write weights + config to path (.pt), the manifest with weights_sha256 beside it (.json)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
-    torch.save({"config": asdict(net.config), "state_dict": state}, path)
-    manifest = dict(manifest or {})
-    manifest.update(
-        {
-            "model": "dynamics",
-            "config": asdict(net.config),
-            "weights_file": path.name,
-            "weights_sha256": file_sha256(path),
-        }
+    return checkpoints.save_checkpoint(
+        path, state, asdict(net.config), manifest=manifest, info={"model": "dynamics"}
     )
-    path.with_suffix(".json").write_text(json.dumps(manifest, indent=2))
-    return manifest
 
 
 def load_dynamics(path: str | Path = DEFAULT_WEIGHTS) -> tuple[DynamicsNet, dict]:
@@ -181,14 +160,8 @@ def load_dynamics(path: str | Path = DEFAULT_WEIGHTS) -> tuple[DynamicsNet, dict
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no dynamics weights at {path}")
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt, manifest = checkpoints.load_checkpoint(path)
     net = build_dynamics(DynamicsConfig(**ckpt["config"]))
     net.load_state_dict(ckpt["state_dict"])
     net.eval()
-    mpath = path.with_suffix(".json")
-    manifest = json.loads(mpath.read_text()) if mpath.exists() else {}
-    sha = file_sha256(path)
-    if manifest.get("weights_sha256") not in (None, sha):
-        raise ValueError(f"weights {path} do not match the sha256 in {mpath}")
-    manifest["weights_sha256"] = sha
     return net, manifest

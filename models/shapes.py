@@ -1,4 +1,4 @@
-"""DLO shape helpers: arc length, equal-arc-length resampling, canonical frame, shape error.
+"""DLO shape helpers: canonical frame, shape error (arc length and resampling: models.polylines).
 
 A DLO shape is an ordered polyline of nodes on the table plane, ``(N, 2)`` metres; the planning
 model uses ``N_NODES = 16`` nodes (shared/CONTRACT.md section 2). numpy and torch inputs are both
@@ -12,59 +12,6 @@ import torch
 
 N_NODES = 16
 N_EDGES = N_NODES - 1
-
-
-def _check_points(points: np.ndarray, name: str = "points") -> np.ndarray:
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] < 2:
-        raise ValueError(f"{name} must have shape (N>=2, 2), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite")
-    return arr
-
-
-def arc_length(points: np.ndarray | torch.Tensor) -> np.ndarray | float | torch.Tensor:
-    """Polyline length: (N, 2) m -> float m, or batched (..., N, 2) m -> (...,) m (numpy/torch)."""
-    if isinstance(points, torch.Tensor):
-        return torch.linalg.norm(points[..., 1:, :] - points[..., :-1, :], dim=-1).sum(-1)
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.ndim < 2 or arr.shape[-1] != 2:
-        raise ValueError(f"points must have shape (..., N, 2), got {arr.shape}")
-    out = np.linalg.norm(np.diff(arr, axis=-2), axis=-1).sum(-1)
-    return float(out) if out.ndim == 0 else out
-
-
-def resample_polyline(points: np.ndarray, n: int = N_NODES) -> np.ndarray:
-    """Resample a polyline by equal arc length: (N, 2) m -> (n, 2) m, both ends kept."""
-    arr = _check_points(points)
-    if n < 2:
-        raise ValueError(f"n must be >= 2, got {n}")
-    seg = np.linalg.norm(np.diff(arr, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-12])  # drop repeated points
-    arr = arr[keep]
-    if arr.shape[0] < 2:
-        raise ValueError("points must span a non-zero length")
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(arr, axis=0), axis=1))])
-    t = np.linspace(0.0, s[-1], n)
-    return np.stack([np.interp(t, s, arr[:, 0]), np.interp(t, s, arr[:, 1])], axis=1)
-
-
-def resample_polyline_torch(points: torch.Tensor, n: int = N_NODES) -> torch.Tensor:
-    """Batched equal-arc-length resampling: (B, N, 2) m -> (B, n, 2) m (differentiable a.e.)."""
-    if points.ndim != 3 or points.shape[-1] != 2 or points.shape[1] < 2:
-        raise ValueError(f"points must have shape (B, N>=2, 2), got {tuple(points.shape)}")
-    seg = torch.linalg.norm(points[:, 1:] - points[:, :-1], dim=-1)
-    s = torch.cat([torch.zeros_like(seg[:, :1]), torch.cumsum(seg, dim=1)], dim=1)  # (B, N)
-    t = torch.linspace(0.0, 1.0, n, dtype=points.dtype, device=points.device)[None] * s[:, -1:]
-    idx = torch.searchsorted(s.contiguous(), t.contiguous(), right=True).clamp(
-        1, points.shape[1] - 1
-    )
-    s0 = torch.gather(s, 1, idx - 1)
-    s1 = torch.gather(s, 1, idx)
-    w = ((t - s0) / (s1 - s0).clamp_min(1e-12)).clamp(0.0, 1.0)[..., None]
-    p0 = torch.gather(points, 1, (idx - 1)[..., None].expand(-1, -1, 2))
-    p1 = torch.gather(points, 1, idx[..., None].expand(-1, -1, 2))
-    return p0 + w * (p1 - p0)
 
 
 def shape_error(a: np.ndarray | torch.Tensor, b: np.ndarray | torch.Tensor):

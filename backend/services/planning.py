@@ -16,7 +16,9 @@ from backend.errors import NotFound, field_error
 from backend.orm import PlanningSession, PlanningStep
 from backend.runtime import Runtime
 from backend.services.common import paginate
-from models.shapes import arc_length, resample_polyline, shape_error
+from models.polylines import arc_length
+from models.polylines import resample_by_count as resample_polyline
+from models.shapes import shape_error
 
 N_NODES = 16
 LENGTH_TOLERANCE = 0.10

@@ -3,11 +3,11 @@ import math
 import pytest
 import torch
 
+from models.checkpoints import file_sha256
 from models.dynamics import (
     DEFAULT_WEIGHTS,
     DynamicsConfig,
     build_dynamics,
-    file_sha256,
     load_dynamics,
     save_checkpoint,
 )
@@ -118,3 +118,12 @@ def test_shipped_weights_track_the_simulator():
     moved = (torch.as_tensor(d["final"]) - inputs[0]).norm(dim=-1).mean(-1)
     assert err.mean().item() < 2e-3
     assert err.mean().item() < 0.2 * moved.mean().item()
+
+
+def test_load_rejects_weights_the_manifest_does_not_name(tmp_path):
+    path = tmp_path / "dyn.pt"
+    save_checkpoint(path, _net())
+    save_checkpoint(tmp_path / "other.pt", build_dynamics(DynamicsConfig(hidden=16)))
+    path.write_bytes((tmp_path / "other.pt").read_bytes())
+    with pytest.raises(ValueError, match="sha256"):
+        load_dynamics(path)

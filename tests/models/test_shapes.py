@@ -4,18 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from models.shapes import (
-    arc_length,
-    canonical_frame,
-    resample_polyline,
-    resample_polyline_torch,
-    shape_error,
-)
+from models.polylines import arc_length, resample_by_count, resample_by_count_torch
+from models.shapes import N_NODES, canonical_frame, shape_error
 
 
 def test_resample_equal_arc_length():
     pts = np.array([[0.0, 0.0], [0.1, 0.0], [0.1, 0.2]])
-    out = resample_polyline(pts)
+    out = resample_by_count(pts, N_NODES)
     assert out.shape == (16, 2)
     seg = np.linalg.norm(np.diff(out, axis=0), axis=1)
     np.testing.assert_allclose(seg[[0, 1, 2, 8, 9]], 0.3 / 15, rtol=1e-9)
@@ -26,13 +21,13 @@ def test_resample_equal_arc_length():
 def test_resample_torch_matches_numpy():
     rng = np.random.default_rng(0)
     pts = np.cumsum(rng.normal(size=(7, 2)), axis=0)
-    t = resample_polyline_torch(torch.tensor(pts)[None])[0].numpy()
-    np.testing.assert_allclose(t, resample_polyline(pts), atol=1e-9)
+    t = resample_by_count_torch(torch.tensor(pts)[None], N_NODES)[0].numpy()
+    np.testing.assert_allclose(t, resample_by_count(pts, N_NODES), atol=1e-9)
 
 
 def test_resample_rejects_bad_points():
     with pytest.raises(ValueError, match="points"):
-        resample_polyline(np.zeros((1, 2)))
+        resample_by_count(np.zeros((1, 2)), N_NODES)
 
 
 def test_shape_error_is_mean_node_distance():

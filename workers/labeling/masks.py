@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from models.polylines import resample_by_spacing
 from workers.labeling.geometry import Intrinsics
 from workers.labeling.projection import (
     camera_points,
@@ -16,7 +17,6 @@ from workers.labeling.projection import (
     monotonic_radius,
     project_camera_points,
 )
-from workers.labeling.spline import resample_polyline
 
 SHIFT = 4  # sub-pixel bits for cv2 drawing
 _ONE = 1 << SHIFT
@@ -336,7 +336,7 @@ def tube_mask_3d(
     # resample in 3D so that consecutive samples are ~spacing_px apart in the image
     step_m = spacing_px * max(float(zpos.min()), 1e-3) / max(intr.fx, intr.fy)
     if len(Cc) > 1:
-        Cc = resample_polyline(Cc, max(step_m, 1e-5))
+        Cc = resample_by_spacing(Cc, max(step_m, 1e-5))
     radius = diameter_m / 2.0
     left, right = _tube_borders(Cc, radius)
     uvc, z = project_camera_points(Cc, intr)

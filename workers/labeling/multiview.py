@@ -35,6 +35,7 @@ from scipy import linalg, sparse
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
+from models.polylines import resample_by_spacing as resample_polyline
 from workers.labeling.geometry import (
     Intrinsics,
     as_transform,
@@ -46,7 +47,7 @@ from workers.labeling.geometry import (
 )
 from workers.labeling.pipeline import Instance3D
 from workers.labeling.projection import fov_limits, monotonic_radius, project_camera_points
-from workers.labeling.spline import resample_polyline, smooth_polyline
+from workers.labeling.spline import smooth_polyline
 
 # per view: (T_robot_camera (4,4), intr, {instance_id: (centreline_px (K,2), confidence (K,))
 #            or a list of such runs})

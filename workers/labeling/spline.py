@@ -1,9 +1,22 @@
-"""Spline smoothing and equal-spacing resampling of polylines."""
+"""Spline smoothing of polylines (chord-length scipy splprep), and the labelling spline.
+
+`smooth_polyline` is the generic spline (any units; interpolating unless told otherwise);
+`label_spline` is the 2D labelling one: an approximating spline in pixel space whose smoothing
+factor follows the expected click noise (`CLICK_SIGMA_PX`). Resampling and arc length live in
+models.polylines.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 from scipy import interpolate
+
+from models.polylines import resample_by_spacing
+
+# Expected noise of a labelling point in the image, px (1 sigma, per coordinate): the synthetic
+# click protocol (bench/corrector.py) jitters clicks by 1.5 px, and a typical 2 mm pen error
+# projects to about 1.4 px at 0.7 m with fx = 500 px.
+CLICK_SIGMA_PX = 1.5
 
 
 def _dedupe(P: np.ndarray, tol: float) -> np.ndarray:
@@ -17,33 +30,6 @@ def _dedupe(P: np.ndarray, tol: float) -> np.ndarray:
         if np.linalg.norm(P[i] - P[keep[-1]]) > tol:
             keep.append(i)
     return P[keep]
-
-
-def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
-    """(N, D) polyline -> (M, D) points at equal arc-length spacing (<= spacing), ends kept."""
-    P = np.asarray(points, dtype=np.float64)
-    if P.ndim != 2 or P.shape[0] < 1:
-        raise ValueError(f"points: expected shape (N, D), got {P.shape}")
-    if not np.all(np.isfinite(P)):
-        raise ValueError("points: contains non-finite values")
-    if not spacing > 0:
-        raise ValueError("spacing: must be > 0")
-    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    L = s[-1]
-    if L <= 0:
-        return P[:1].copy()
-    m = max(int(np.ceil(L / spacing)), 1)
-    t = np.linspace(0.0, L, m + 1)
-    keep = np.concatenate([[True], seg > 0])
-    s_u, P_u = s[keep], P[keep]
-    return np.stack([np.interp(t, s_u, P_u[:, d]) for d in range(P.shape[1])], axis=1)
-
-
-def polyline_length(points: np.ndarray) -> float:
-    """Arc length of an (N, D) polyline."""
-    P = np.asarray(points, dtype=np.float64)
-    return float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1))) if len(P) > 1 else 0.0
 
 
 def smooth_polyline(
@@ -78,7 +64,7 @@ def smooth_polyline(
     s = np.concatenate([[0.0], np.cumsum(seg)])
     L = s[-1]
     if n == 2:
-        out = resample_polyline(P, spacing_px)
+        out = resample_by_spacing(P, spacing_px)
         if return_param:
             return out, np.linalg.norm(out - P[0], axis=1) / L
         return out
@@ -89,7 +75,7 @@ def smooth_polyline(
             P.T, u=u, k=k, s=0.0 if smoothing is None else float(smoothing)
         )
     except (ValueError, TypeError):
-        out = resample_polyline(P, spacing_px)
+        out = resample_by_spacing(P, spacing_px)
         if return_param:
             return out, np.interp(np.linspace(0, 1, len(out)), u, np.arange(n))
         return out
@@ -106,3 +92,26 @@ def smooth_polyline(
     if return_param:
         return out, np.interp(ut, u, np.arange(n, dtype=np.float64))
     return out
+
+
+def label_spline(
+    uv_px: np.ndarray,
+    *,
+    spacing_px: float = 1.0,
+    sigma_px: float | None = CLICK_SIGMA_PX,
+    return_param: bool = False,
+):
+    """(N, 2) px labelling points of one DLO -> (M, 2) px approximating spline, ~spacing_px apart.
+
+    The labelling spline (projected pen points in the label job, clicks in the correct route):
+    splprep's smoothing factor is s = N * sigma_px**2, the expected residual sum of squares for
+    points scattered by sigma_px px around the curve; sigma_px=None (or 0) interpolates (s = 0).
+    return_param as in `smooth_polyline`."""
+    P = np.asarray(uv_px, dtype=np.float64)
+    smoothing = None if not sigma_px else len(P) * float(sigma_px) ** 2
+    return smooth_polyline(P, spacing_px=spacing_px, smoothing=smoothing, return_param=return_param)
+
+
+# The equal-spacing resampler under its former name here, for workers/labeling/correction while it
+# switches to models.polylines.resample_by_spacing.
+resample_polyline = resample_by_spacing

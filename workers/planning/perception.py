@@ -17,7 +17,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from models.shapes import arc_length, resample_polyline
+from models.polylines import arc_length, resample_by_count
 from workers.labeling.geometry import as_transform
 
 N_NODES = 16
@@ -678,7 +678,7 @@ def orient_nodes(nodes: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
         if prev.ndim != 2 or prev.shape[1] != 2 or prev.shape[0] < 2:
             raise ValueError("previous: expected an (n, 2) shape")
         if prev.shape[0] != P.shape[0]:
-            prev = resample_polyline(prev, P.shape[0])
+            prev = resample_by_count(prev, P.shape[0])
         fwd = np.linalg.norm(P - prev, axis=1).mean()
         bwd = np.linalg.norm(P[::-1] - prev, axis=1).mean()
         return P if fwd <= bwd else P[::-1].copy()
@@ -698,7 +698,7 @@ def _perceive_graph(
     dense_robot = backproject_to_plane(
         lg.dense_px, intrinsics=intrinsics, T_robot_camera=T_robot_camera, table_z=table_z
     )[:, :2]
-    nodes = resample_polyline(dense_robot, n_nodes)
+    nodes = resample_by_count(dense_robot, n_nodes)
     oriented = orient_nodes(nodes, previous)
     flipped = not np.allclose(oriented[0], nodes[0])
     dense_px = lg.dense_px[::-1].copy() if flipped else lg.dense_px

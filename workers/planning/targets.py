@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from models.shapes import resample_polyline
+from models.polylines import resample_by_count
 
 SHAPES = ("I", "L", "S", "U")
 
@@ -60,7 +60,7 @@ def target_shape(
     """
     if not (0.05 <= length <= 2.0):
         raise ValueError(f"length: {length} m out of range")
-    nodes = resample_polyline(_raw(kind, length), n_nodes)
+    nodes = resample_by_count(_raw(kind, length), n_nodes)
     nodes = nodes - nodes.mean(axis=0)
     c, s = math.cos(angle), math.sin(angle)
     nodes = nodes @ np.array([[c, s], [-s, c]])

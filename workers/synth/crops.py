@@ -18,7 +18,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from models.corrector import CorrectorConfig
-from workers.labeling.correction import extract_crops, polyline_tangents, resample_polyline
+from models.polylines import polyline_tangents, resample_by_spacing
+from workers.labeling.correction import extract_crops
 
 GNN_K = np.array([[525.0, 0, 340.0], [0, 525.0, 230.0], [0, 0, 1]])
 
@@ -373,7 +374,7 @@ def load_gnn_dmlo(root: Path) -> list[dict]:
                 continue
             uv = (GNN_K @ pc.T).T
             uv = uv[:, :2] / uv[:, 2:3]
-            dense, _ = resample_polyline(uv, 0.5)
+            dense = resample_by_spacing(uv, 0.5)
             inside = (
                 (dense[:, 0] >= 0)
                 & (dense[:, 0] < img.shape[1] - 1)
@@ -507,7 +508,7 @@ def scene_views(
                     else:
                         sub = [np.arange(len(p))]
                     for r in sub:
-                        d, _ = resample_polyline(p[r], 0.5)
+                        d = resample_by_spacing(p[r], 0.5)
                         if len(d) >= 30:
                             curves.append(d)
                             widths.append(w)

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from workers.labeling.spline import polyline_length, resample_polyline, smooth_polyline
+from models.polylines import polyline_length, resample_by_spacing
+from workers.labeling.spline import smooth_polyline
 
 
 def test_two_points_straight_line():
@@ -40,16 +41,16 @@ def test_smoothing_reduces_noise():
 
 def test_resample_any_dim():
     P = np.array([[0, 0, 0], [0, 0, 1.0], [0, 1.0, 1.0]])
-    out = resample_polyline(P, 0.25)
+    out = resample_by_spacing(P, 0.25)
     assert out.shape == (9, 3) and np.allclose(out[4], [0, 0, 1])
-    assert resample_polyline(np.zeros((3, 3)), 0.1).shape == (1, 3)
+    assert resample_by_spacing(np.zeros((3, 3)), 0.1).shape == (1, 3)
 
 
 def test_bad_input():
     with pytest.raises(ValueError, match="uv"):
         smooth_polyline(np.array([[0.0, np.nan], [1.0, 1.0]]))
     with pytest.raises(ValueError, match="spacing"):
-        resample_polyline(np.zeros((2, 2)), 0)
+        resample_by_spacing(np.zeros((2, 2)), 0)
 
 
 def test_dedupe_drops_points_closer_than_tol_to_the_last_kept_one():

@@ -12,12 +12,12 @@ import pytest
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
+from models.polylines import resample_by_count
 from workers.planning.perception import (
     extract_line_graphs,
     perceive_all,
     perceive_mask,
     project_points,
-    resample_polyline,
     zhang_suen_thinning,
 )
 
@@ -86,7 +86,7 @@ def test_rendered_rope_nodes_within_2mm(kind):
     curve = rope_curve(kind)
     mask = render_rope(curve, diameter=0.008, T=T)
     p = perceive_mask(mask, intrinsics=INTR, T_robot_camera=T, table_z=0.0)
-    truth = resample_polyline(curve, 16)
+    truth = resample_by_count(curve, 16)
     truth = truth if truth[0, 0] <= truth[-1, 0] else truth[::-1]
     err = np.linalg.norm(p.shape - truth, axis=1)
     assert p.shape.shape == (16, 2)
@@ -99,7 +99,7 @@ def test_ordering_follows_previous():
     T = camera_pose()
     curve = rope_curve("arc")
     mask = render_rope(curve, diameter=0.008, T=T)
-    truth = resample_polyline(curve, 16)
+    truth = resample_by_count(curve, 16)
     prev = truth[::-1] if truth[0, 0] <= truth[-1, 0] else truth  # node 0 at the larger-x end
     p = perceive_mask(mask, intrinsics=INTR, T_robot_camera=T, previous=prev + 0.01)
     assert np.linalg.norm(p.shape[0] - prev[0]) < 0.01
@@ -129,7 +129,7 @@ def _band(shape: tuple[int, int], dense_uv: np.ndarray, width: float) -> np.ndar
     cv2.polylines(d, [np.round(dense_uv).astype(np.int32).reshape(-1, 1, 2)], False, 0, 1)
     near = cv2.distanceTransform(d, cv2.DIST_L2, 5) <= width / 2 + 1.5
     length = np.linalg.norm(np.diff(dense_uv, axis=0), axis=1).sum()
-    P = resample_polyline(dense_uv, max(2, int(length / 0.2)))
+    P = resample_by_count(dense_uv, max(2, int(length / 0.2)))
     vv, uu = np.nonzero(near)
     dist, _ = cKDTree(P).query(np.stack([uu, vv], 1).astype(np.float64))
     out = np.zeros(shape, bool)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models.shapes import resample_polyline
+from models.polylines import resample_by_count
 from workers.planning.pointcloud import perceive_cloud, ransac_plane, read_points
 
 _spec = importlib.util.spec_from_file_location(
@@ -67,7 +67,7 @@ def test_cloud_perception_matches_rope():
     curve = _h.rope_curve("s")
     cloud = synthetic_cloud(curve, table_z=0.0, radius=0.004, rng=rng)
     p = perceive_cloud(cloud, intrinsics=_h.INTR, T_robot_camera=T)
-    truth = resample_polyline(curve, 16)
+    truth = resample_by_count(curve, 16)
     truth = truth if truth[0, 0] <= truth[-1, 0] else truth[::-1]
     err = np.linalg.norm(p.shape - truth, axis=1).mean()
     assert err < 0.004, err

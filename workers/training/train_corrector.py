@@ -14,13 +14,15 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from torch import nn
 from torch.nn import functional as F
 
 from models.corrector import CorrectorConfig, build_corrector, normalise_crops, save_checkpoint
-from workers.synth.crops import concat
+from workers.synth.crops import CropBatch, concat
 from workers.training.corrector_data import centre_rows, evaluate, make_data, make_scene_data
 
 
@@ -52,6 +54,44 @@ def augment(
 
 def main(argv: list[str] | None = None) -> dict:
     """CLI entry point; returns the manifest."""
+    args = _parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    cfg = CorrectorConfig(
+        channels=tuple(int(c) for c in args.channels.split(",")), crop_rows=args.rows
+    )
+    train, val, t_data = _crop_sets(args, cfg)
+    net, init_sha = _initial_network(args, cfg)
+    history, step, stop, t_train = _train(net, train, val, args, cfg)
+    manifest = _manifest(
+        args,
+        train,
+        val,
+        history,
+        step=step,
+        stop=stop,
+        init_sha=init_sha,
+        t_data=t_data,
+        t_train=t_train,
+        argv=argv,
+    )
+    man = save_checkpoint(net, args.out / "corrector.pt", manifest=manifest)
+    _plot_curve(history, args.out / "corrector_curve.png")
+    # the int8 encoder's calibration, into the manifest (checked on this run's validation set)
+    from workers.training.calibrate_int8 import main as calibrate_int8
+
+    man["int8"] = calibrate_int8(
+        [
+            *("--weights", str(args.out / "corrector.pt"), "--val-seed", str(args.seed)),
+            *("--n-val-proc", str(args.n_val_proc), "--n-val-gnn", str(args.n_val_gnn)),
+        ]
+    )
+    print(json.dumps(man["metrics"]))
+    return man
+
+
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The CLI's options (see the module doc)."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", type=Path, default=Path("models/weights"))
     ap.add_argument("--seed", type=int, default=0)
@@ -85,12 +125,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--rows", type=int, default=24, help="crop rows along the DLO the network sees")
     ap.add_argument("--init", type=Path, default=None, help="warm start from this checkpoint")
     ap.add_argument("--max-minutes", type=float, default=1e9, help="stop training after this")
-    args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    cfg = CorrectorConfig(
-        channels=tuple(int(c) for c in args.channels.split(",")), crop_rows=args.rows
-    )
+    return ap.parse_args(argv)
+
+
+def _crop_sets(
+    args: argparse.Namespace, cfg: CorrectorConfig
+) -> tuple[CropBatch, CropBatch, float]:
+    """The training crops (--chunks procedural+GNN chunks, then --n-scene scene crops) and the
+    validation crops, both cut to the network's rows -> (train, val, seconds taken)."""
     t0 = time.time()
     parts = [
         make_data(
@@ -116,6 +158,13 @@ def main(argv: list[str] | None = None) -> dict:
     print(
         f"data: {len(train.label)} train / {len(val.label)} val crops in {t_data:.0f}s", flush=True
     )
+    return train, val, t_data
+
+
+def _initial_network(
+    args: argparse.Namespace, cfg: CorrectorConfig
+) -> tuple[nn.Module, str | None]:
+    """A fresh corrector, or --init's weights in it -> (network in train mode, --init's sha)."""
     net = build_corrector(cfg)
     init_sha = None
     if args.init is not None:  # warm start from an earlier checkpoint of this CLI
@@ -125,18 +174,55 @@ def main(argv: list[str] | None = None) -> dict:
         net.load_state_dict(net0.state_dict())
         init_sha = man0["weights_sha256"]
     net.train()
+    return net, init_sha
+
+
+def _lr_schedule(peak: float) -> Callable[[float], float]:
+    """Learning rate at progress in [0, 1]: warm-up 5 %, then cosine to 2 % of `peak`."""
+
+    def lr_at(progress: float) -> float:
+        # warm-up 5 %, then cosine to 2 % of the peak; progress = max(step / total, time / budget)
+        if progress < 0.05:
+            return peak * (0.1 + 0.9 * progress / 0.05)
+        q = (progress - 0.05) / 0.95
+        return peak * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(q, 1.0))))
+
+    return lr_at
+
+
+def _loss(logits: torch.Tensor, y: torch.Tensor, n_cols: int, sigma: float) -> torch.Tensor:
+    """(B, n_cols) logits, (B,) label columns (-1: no centreline) -> the training loss: cross
+    entropy on a gaussian target (uniform for negatives) + 0.2 x smooth-L1 of the column
+    decoded within 4 crop px of the label."""
+    S = n_cols
+    pos = y >= 0
+    tgt = soft_target(y.clamp_min(0), S, sigma)
+    tgt = torch.where(pos[:, None], tgt, torch.full_like(tgt, 1.0 / S))  # negatives: uniform
+    ce = -(tgt * F.log_softmax(logits, dim=1)).sum(1).mean()
+    p = torch.softmax(logits, dim=1)
+    j = torch.arange(S, dtype=torch.float32)
+    near = (j[None, :] - y[:, None]).abs() <= 4
+    pn = p * near
+    col = (pn * j).sum(1) / pn.sum(1).clamp_min(1e-6)
+    reg = F.smooth_l1_loss(col[pos], y[pos]) if pos.any() else logits.sum() * 0
+    return ce + 0.2 * reg
+
+
+def _train(
+    net: nn.Module,
+    train: CropBatch,
+    val: CropBatch,
+    args: argparse.Namespace,
+    cfg: CorrectorConfig,
+) -> tuple[list[dict], int, bool, float]:
+    """AdamW for --epochs (or until --max-minutes), validated after each epoch
+    -> (per-epoch metrics, steps, whether the time cap stopped it, seconds)."""
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
     n = len(train.label)
     steps_per_epoch = n // args.batch
     total = steps_per_epoch * args.epochs
     budget_s = args.max_minutes * 60.0
-
-    def lr_at(progress: float) -> float:
-        # warm-up 5 %, then cosine to 2 % of the peak; progress = max(step / total, time / budget)
-        if progress < 0.05:
-            return args.lr * (0.1 + 0.9 * progress / 0.05)
-        q = (progress - 0.05) / 0.95
-        return args.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(q, 1.0))))
+    lr_at = _lr_schedule(args.lr)
 
     g = torch.Generator().manual_seed(args.seed)
     S = cfg.crop_size
@@ -154,20 +240,7 @@ def main(argv: list[str] | None = None) -> dict:
             x = crops_t[idx].permute(0, 3, 1, 2).float()
             y = labels_t[idx].clone()
             x, y = augment(x, y, g)
-            logits = net(normalise_crops(x))
-            pos = y >= 0
-            tgt = soft_target(y.clamp_min(0), S, args.sigma)
-            tgt = torch.where(
-                pos[:, None], tgt, torch.full_like(tgt, 1.0 / S)
-            )  # negatives: uniform
-            ce = -(tgt * F.log_softmax(logits, dim=1)).sum(1).mean()
-            p = torch.softmax(logits, dim=1)
-            j = torch.arange(S, dtype=torch.float32)
-            near = (j[None, :] - y[:, None]).abs() <= 4
-            pn = p * near
-            col = (pn * j).sum(1) / pn.sum(1).clamp_min(1e-6)
-            reg = F.smooth_l1_loss(col[pos], y[pos]) if pos.any() else logits.sum() * 0
-            loss = ce + 0.2 * reg
+            loss = _loss(net(normalise_crops(x)), y, S, args.sigma)
             progress = max(step / total, (time.time() - t1) / budget_s)
             for gr in opt.param_groups:
                 gr["lr"] = lr_at(progress)
@@ -198,8 +271,25 @@ def main(argv: list[str] | None = None) -> dict:
         print(json.dumps(ev), flush=True)
         if stop:
             break
-    t_train = time.time() - t1
-    manifest = {
+    return history, step, stop, time.time() - t1
+
+
+def _manifest(
+    args: argparse.Namespace,
+    train: CropBatch,
+    val: CropBatch,
+    history: list[dict],
+    *,
+    step: int,
+    stop: bool,
+    init_sha: str | None,
+    t_data: float,
+    t_train: float,
+    argv: list[str] | None,
+) -> dict:
+    """The run's manifest (corrector.json): data sources, options, timings, metrics."""
+    n = len(train.label)
+    return {
         "data_sources": {
             "procedural": {"n": int((train.source == 0).sum()), "module": "workers.synth.crops"},
             "gnn_dmlo": {
@@ -233,7 +323,10 @@ def main(argv: list[str] | None = None) -> dict:
         "command": "python -m workers.training.train_corrector "
         + " ".join(argv if argv is not None else sys.argv[1:]),
     }
-    man = save_checkpoint(net, args.out / "corrector.pt", manifest=manifest)
+
+
+def _plot_curve(history: list[dict], path: Path) -> None:
+    """Training loss and validation error per epoch into `path` (optional: skipped on error)."""
     try:
         import matplotlib
 
@@ -254,20 +347,9 @@ def main(argv: list[str] | None = None) -> dict:
         ax[1].set_ylabel("val offset error (px)")
         ax[1].legend()
         fig.tight_layout()
-        fig.savefig(args.out / "corrector_curve.png", dpi=80)
+        fig.savefig(path, dpi=80)
     except Exception as e:  # plotting is optional
         print("plot failed:", e)
-    # the int8 encoder's calibration, into the manifest (checked on this run's validation set)
-    from workers.training.calibrate_int8 import main as calibrate_int8
-
-    man["int8"] = calibrate_int8(
-        [
-            *("--weights", str(args.out / "corrector.pt"), "--val-seed", str(args.seed)),
-            *("--n-val-proc", str(args.n_val_proc), "--n-val-gnn", str(args.n_val_gnn)),
-        ]
-    )
-    print(json.dumps(man["metrics"]))
-    return man
 
 
 if __name__ == "__main__":

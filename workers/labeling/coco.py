@@ -94,8 +94,18 @@ def validate_coco(dataset: dict[str, Any]) -> None:
     for key in ("images", "annotations", "categories"):
         if not isinstance(dataset.get(key), list):
             raise ValueError(f"dataset.{key}: missing or not a list")
+    images = _checked_images(dataset["images"])
+    cats = _checked_category_ids(dataset["categories"])
+    ann_ids: set[int] = set()
+    for a in dataset["annotations"]:
+        _check_annotation(a, images, cats, ann_ids)
+    _check_pycocotools_loads(dataset)
+
+
+def _checked_images(entries: list[Any]) -> dict[int, dict[str, Any]]:
+    """COCO images -> {id: image}; raises on a bad or duplicate id, size or missing file_name."""
     images: dict[int, dict[str, Any]] = {}
-    for im in dataset["images"]:
+    for im in entries:
         iid = im.get("id")
         if not isinstance(iid, int) or isinstance(iid, bool):
             raise ValueError(f"images: bad id {iid!r}")
@@ -107,8 +117,13 @@ def validate_coco(dataset: dict[str, Any]) -> None:
         if "file_name" not in im:
             raise ValueError(f"images[{iid}].file_name: missing")
         images[iid] = im
+    return images
+
+
+def _checked_category_ids(entries: list[Any]) -> set[int]:
+    """COCO categories -> their ids; raises on a bad or duplicate id or a missing name."""
     cats = set()
-    for c in dataset["categories"]:
+    for c in entries:
         cid = c.get("id")
         if not isinstance(cid, int) or isinstance(cid, bool):
             raise ValueError(f"categories: bad id {cid!r}")
@@ -117,43 +132,53 @@ def validate_coco(dataset: dict[str, Any]) -> None:
         if "name" not in c:
             raise ValueError(f"categories[{cid}].name: missing")
         cats.add(cid)
-    ann_ids = set()
-    for a in dataset["annotations"]:
-        aid = a.get("id")
-        if not isinstance(aid, int) or isinstance(aid, bool):
-            raise ValueError(f"annotations: bad id {aid!r}")
-        if aid in ann_ids:
-            raise ValueError(f"annotations: duplicate id {aid}")
-        ann_ids.add(aid)
-        if a.get("image_id") not in images:
-            raise ValueError(f"annotations[{aid}].image_id: unknown image {a.get('image_id')!r}")
-        if a.get("category_id") not in cats:
-            raise ValueError(f"annotations[{aid}].category_id: unknown {a.get('category_id')!r}")
-        if a.get("iscrowd", None) != 0:
-            raise ValueError(f"annotations[{aid}].iscrowd: must be 0")
-        seg = a.get("segmentation")
-        if not isinstance(seg, dict) or not isinstance(seg.get("counts"), str):
-            raise ValueError(f"annotations[{aid}].segmentation: must be RLE with string counts")
-        im = images[a["image_id"]]
-        if list(seg.get("size", [])) != [im["height"], im["width"]]:
-            raise ValueError(
-                f"annotations[{aid}].segmentation.size: {seg.get('size')} != "
-                f"[{im['height']}, {im['width']}] of image {im['id']}"
-            )
-        try:
-            m = decode_rle(seg)
-        except ValueError as exc:
-            raise ValueError(f"annotations[{aid}].segmentation: {exc}") from exc
-        area = int(m.sum())
-        if a.get("area") is None or abs(float(a["area"]) - area) > 0.5:
-            raise ValueError(f"annotations[{aid}].area: {a.get('area')} != mask area {area}")
-        bb = a.get("bbox")
-        if (
-            not isinstance(bb, list)
-            or len(bb) != 4
-            or np.max(np.abs(np.asarray(bb, float) - mask_bbox(m))) > 1e-6
-        ):
-            raise ValueError(f"annotations[{aid}].bbox: {bb} != mask bbox {mask_bbox(m)}")
+    return cats
+
+
+def _check_annotation(
+    a: dict[str, Any], images: dict[int, dict[str, Any]], cats: set[int], ann_ids: set[int]
+) -> None:
+    """One annotation against the images and categories; adds its id to `ann_ids`. Its RLE
+    must match its image's size, its area and bbox the decoded mask's."""
+    aid = a.get("id")
+    if not isinstance(aid, int) or isinstance(aid, bool):
+        raise ValueError(f"annotations: bad id {aid!r}")
+    if aid in ann_ids:
+        raise ValueError(f"annotations: duplicate id {aid}")
+    ann_ids.add(aid)
+    if a.get("image_id") not in images:
+        raise ValueError(f"annotations[{aid}].image_id: unknown image {a.get('image_id')!r}")
+    if a.get("category_id") not in cats:
+        raise ValueError(f"annotations[{aid}].category_id: unknown {a.get('category_id')!r}")
+    if a.get("iscrowd", None) != 0:
+        raise ValueError(f"annotations[{aid}].iscrowd: must be 0")
+    seg = a.get("segmentation")
+    if not isinstance(seg, dict) or not isinstance(seg.get("counts"), str):
+        raise ValueError(f"annotations[{aid}].segmentation: must be RLE with string counts")
+    im = images[a["image_id"]]
+    if list(seg.get("size", [])) != [im["height"], im["width"]]:
+        raise ValueError(
+            f"annotations[{aid}].segmentation.size: {seg.get('size')} != "
+            f"[{im['height']}, {im['width']}] of image {im['id']}"
+        )
+    try:
+        m = decode_rle(seg)
+    except ValueError as exc:
+        raise ValueError(f"annotations[{aid}].segmentation: {exc}") from exc
+    area = int(m.sum())
+    if a.get("area") is None or abs(float(a["area"]) - area) > 0.5:
+        raise ValueError(f"annotations[{aid}].area: {a.get('area')} != mask area {area}")
+    bb = a.get("bbox")
+    if (
+        not isinstance(bb, list)
+        or len(bb) != 4
+        or np.max(np.abs(np.asarray(bb, float) - mask_bbox(m))) > 1e-6
+    ):
+        raise ValueError(f"annotations[{aid}].bbox: {bb} != mask bbox {mask_bbox(m)}")
+
+
+def _check_pycocotools_loads(dataset: dict[str, Any]) -> None:
+    """pycocotools indexes the dataset and decodes every annotation's mask."""
     from pycocotools.coco import COCO
 
     coco = COCO()

@@ -63,8 +63,11 @@ def grasp_poses(shape: np.ndarray, action: dict) -> tuple[tuple[float, float, fl
     mid = 0.5 * (p0 + p1)
     yaw = math.atan2(p1[1] - p0[1], p1[0] - p0[0])
     before = (float(mid[0]), float(mid[1]), _wrap(yaw))
-    after = (float(mid[0] + action["dx"]), float(mid[1] + action["dy"]),
-             _wrap(yaw + float(action["dtheta"])))
+    after = (
+        float(mid[0] + action["dx"]),
+        float(mid[1] + action["dy"]),
+        _wrap(yaw + float(action["dtheta"])),
+    )
     return before, after
 
 
@@ -83,10 +86,16 @@ class BestAction:
 
     def as_dict(self) -> dict:
         """JSON-able dict."""
-        return {"action": self.action, "predicted": self.predicted.tolist(),
-                "predicted_error": self.predicted_error, "grasp_before": list(self.grasp_before),
-                "grasp_after": list(self.grasp_after), "candidates": self.candidates,
-                "horizon": self.horizon, "sequence_error": self.sequence_error}
+        return {
+            "action": self.action,
+            "predicted": self.predicted.tolist(),
+            "predicted_error": self.predicted_error,
+            "grasp_before": list(self.grasp_before),
+            "grasp_after": list(self.grasp_after),
+            "candidates": self.candidates,
+            "horizon": self.horizon,
+            "sequence_error": self.sequence_error,
+        }
 
 
 def _to_motion(raw: torch.Tensor) -> torch.Tensor:
@@ -97,8 +106,9 @@ def _to_motion(raw: torch.Tensor) -> torch.Tensor:
     return torch.cat([d, MAX_ROTATION * torch.tanh(raw[:, 2:3])], dim=1)
 
 
-def heuristic_starts(shapes: torch.Tensor, target: torch.Tensor, restarts: int,
-                     gen: torch.Generator) -> torch.Tensor:
+def heuristic_starts(
+    shapes: torch.Tensor, target: torch.Tensor, restarts: int, gen: torch.Generator
+) -> torch.Tensor:
     """Start motions (S*15*R, 3) [dx, dy, dtheta], valid, ordered (start, edge, restart).
 
     Restart 0 moves the edge's midpoint onto the target's and turns it to the target's direction
@@ -151,6 +161,7 @@ def _search(
     shapes: torch.Tensor,  # (S, 16, 2) start shapes
     target: torch.Tensor,  # (16, 2)
     params: torch.Tensor,  # (4,)
+    *,
     restarts: int,
     steps: int,
     lr: float,
@@ -178,9 +189,14 @@ def _search(
         from workers.planning.fastsearch import adam_search
 
         ctx = kernel.prepare(sh, edge, par, tgt.expand(B, N_NODES, 2))
-        mot, _ = adam_search(kernel, ctx, start / torch.tensor(
-            [MAX_DISPLACEMENT, MAX_DISPLACEMENT, MAX_ROTATION], dtype=dtype), steps=steps, lr=lr,
-            group=R)
+        mot, _ = adam_search(
+            kernel,
+            ctx,
+            start / torch.tensor([MAX_DISPLACEMENT, MAX_DISPLACEMENT, MAX_ROTATION], dtype=dtype),
+            steps=steps,
+            lr=lr,
+            group=R,
+        )
         mot = _clip_motion(mot)
         with torch.inference_mode():
             pred = model(sh, edge, mot, par)
@@ -220,8 +236,11 @@ def _search(
     e = e.reshape(S, E, R)
     k = e.argmin(dim=2)  # best restart per (start, edge)
     idx = (torch.arange(S)[:, None] * E * R + torch.arange(E)[None] * R + k).reshape(-1)
-    return (mot[idx].reshape(S, E, 3).detach(), pred[idx].reshape(S, E, N_NODES, 2).detach(),
-            e.gather(2, k[..., None])[..., 0].detach())
+    return (
+        mot[idx].reshape(S, E, 3).detach(),
+        pred[idx].reshape(S, E, N_NODES, 2).detach(),
+        e.gather(2, k[..., None])[..., 0].detach(),
+    )
 
 
 def best_action(
@@ -261,7 +280,17 @@ def best_action(
     shape_t = torch.as_tensor(S0, dtype=dtype)[None]
     target_t = torch.as_tensor(T0, dtype=dtype)
     params_t = torch.as_tensor(P0, dtype=dtype)
-    mot, pred, err = _search(model, shape_t, target_t, params_t, restarts, steps, lr, gen, diff)
+    mot, pred, err = _search(
+        model,
+        shape_t,
+        target_t,
+        params_t,
+        restarts=restarts,
+        steps=steps,
+        lr=lr,
+        gen=gen,
+        differentiable=diff,
+    )
     mot, pred, err = mot[0], pred[0], err[0]  # (15, 3), (15, 16, 2), (15,)
     first = int(err.argmin())
     seq_err = float(err[first])
@@ -271,7 +300,17 @@ def best_action(
         frontier, origin = pred[top], top.clone()  # (k, 16, 2), first-action edge of each
         cand_first, cand_err = [top], [err[top]]  # a sequence may also stop early
         for _ in range(horizon - 1):
-            _, p2, e2 = _search(model, frontier, target_t, params_t, restarts, steps, lr, gen, diff)
+            _, p2, e2 = _search(
+                model,
+                frontier,
+                target_t,
+                params_t,
+                restarts=restarts,
+                steps=steps,
+                lr=lr,
+                gen=gen,
+                differentiable=diff,
+            )
             flat = e2.reshape(-1)
             order = torch.argsort(flat)[:k]
             frontier = p2.reshape(-1, N_NODES, 2)[order]
@@ -282,12 +321,31 @@ def best_action(
         j = int(cand_err.argmin())
         first = int(cand_first[j])
         seq_err = float(cand_err[j])
-    action = {"edge": first, "dx": float(mot[first, 0]), "dy": float(mot[first, 1]),
-              "dtheta": float(mot[first, 2])}
+    action = {
+        "edge": first,
+        "dx": float(mot[first, 0]),
+        "dy": float(mot[first, 1]),
+        "dtheta": float(mot[first, 2]),
+    }
     action = validate_action(action)
     before, after = grasp_poses(S0, action)
-    cands = [{"edge": e, "dx": float(mot[e, 0]), "dy": float(mot[e, 1]),
-              "dtheta": float(mot[e, 2]), "predicted_error": float(err[e])} for e in range(N_EDGES)]
-    return BestAction(action=action, predicted=pred[first].double().numpy(),
-                      predicted_error=float(err[first]), grasp_before=before, grasp_after=after,
-                      candidates=cands, horizon=horizon, sequence_error=seq_err)
+    cands = [
+        {
+            "edge": e,
+            "dx": float(mot[e, 0]),
+            "dy": float(mot[e, 1]),
+            "dtheta": float(mot[e, 2]),
+            "predicted_error": float(err[e]),
+        }
+        for e in range(N_EDGES)
+    ]
+    return BestAction(
+        action=action,
+        predicted=pred[first].double().numpy(),
+        predicted_error=float(err[first]),
+        grasp_before=before,
+        grasp_after=after,
+        candidates=cands,
+        horizon=horizon,
+        sequence_error=seq_err,
+    )

@@ -50,11 +50,16 @@ class Estimate:
     def as_dict(self) -> dict:
         """JSON-able dict."""
         return {
-            "kd": self.kd, "kb": self.kb, "ratio": self.ratio,
+            "kd": self.kd,
+            "kb": self.kb,
+            "ratio": self.ratio,
             "ratio_uncertainty": self.ratio_uncertainty,
             "ratio_interval": list(self.ratio_interval),
-            "loss": self.loss, "loss_curve": self.loss_curve, "method": self.method,
-            "seconds": self.seconds, "split_rule": self.split_rule,
+            "loss": self.loss,
+            "loss_curve": self.loss_curve,
+            "method": self.method,
+            "seconds": self.seconds,
+            "split_rule": self.split_rule,
             "profile": [list(p) for p in self.profile],
         }
 
@@ -103,8 +108,11 @@ def _per_obs_loss(model: Model, ratios: np.ndarray, obs, length: float, mass: fl
     G, n_obs = len(ratios), init.shape[0]
     kdkb = np.array([split_ratio(r) for r in ratios])
     params = torch.as_tensor(
-        np.concatenate([np.repeat(kdkb, n_obs, axis=0),
-                        np.tile([[length, mass]], (G * n_obs, 1))], axis=1), dtype=init.dtype)
+        np.concatenate(
+            [np.repeat(kdkb, n_obs, axis=0), np.tile([[length, mass]], (G * n_obs, 1))], axis=1
+        ),
+        dtype=init.dtype,
+    )
     with torch.no_grad():
         pred = model(init.repeat(G, 1, 1), edges.repeat(G), mot.repeat(G, 1), params)
     d = (pred.detach() - fin.repeat(G, 1, 1)).norm(dim=-1).mean(dim=-1)
@@ -139,7 +147,7 @@ def _bootstrap(logr: np.ndarray, L: np.ndarray, rng: np.random.Generator, n: int
     return float(est.std()), float(q05), float(q95)
 
 
-def _grid(model, obs, length, mass, n_coarse, n_fine):
+def _grid(model, obs, length, mass, *, n_coarse, n_fine):
     """Coarse grid over the whole log r range, then a fine grid around the best cell."""
     lo, hi = math.log(R_MIN), math.log(R_MAX)
     g1 = np.linspace(lo, hi, n_coarse)
@@ -185,7 +193,7 @@ class SimpleAdam:
             t.addcdiv_(m, denom, value=-self.lr / (1 - b1**self.k))
 
 
-def _gradient(model, obs, length, mass, starts, steps, lr, rng):
+def _gradient(model, obs, length, mass, *, starts, steps, lr, rng):
     """Adam on sigmoid-bounded (kd, kb), `starts` starts x all observations in one batch."""
     init, edges, mot, fin = obs
     n_obs = init.shape[0]
@@ -204,8 +212,12 @@ def _gradient(model, obs, length, mass, starts, steps, lr, rng):
     a = torch.tensor(logit(kd0, *KD_RANGE), dtype=dtype, requires_grad=True)
     b = torch.tensor(logit(kb0, *KB_RANGE), dtype=dtype, requires_grad=True)
     opt = SimpleAdam([a, b], lr=lr)
-    init_b, E, M, F = (init.repeat(starts, 1, 1), edges.repeat(starts), mot.repeat(starts, 1),
-                       fin.repeat(starts, 1, 1))
+    init_b, E, M, F = (
+        init.repeat(starts, 1, 1),
+        edges.repeat(starts),
+        mot.repeat(starts, 1),
+        fin.repeat(starts, 1, 1),
+    )
     lm = torch.tensor([[length, mass]], dtype=dtype).expand(starts * n_obs, 2)
     curve: list[float] = []
     for _ in range(steps):
@@ -254,7 +266,9 @@ def estimate_params(
     if method == "gradient" and not is_differentiable(model):
         used = "grid (model has no gradients)"
     if used == "gradient":
-        ratios, curve = _gradient(model, obs, length, mass, starts, steps, lr, rng)
+        ratios, curve = _gradient(
+            model, obs, length, mass, starts=starts, steps=steps, lr=lr, rng=rng
+        )
         # profile around the candidates: picks the best start and gives the uncertainty
         cands = np.log(np.clip(ratios, R_MIN, R_MAX))
         Lc = _per_obs_loss(model, np.exp(cands), obs, length, mass)
@@ -265,7 +279,7 @@ def estimate_params(
         L = _per_obs_loss(model, np.exp(g), obs, length, mass)
         logr = _argmin_parabola(g, L.mean(axis=1)) if len(g) >= 3 else c
     else:
-        g, L = _grid(model, obs, length, mass, n_coarse, n_fine)
+        g, L = _grid(model, obs, length, mass, n_coarse=n_coarse, n_fine=n_fine)
         curve = [float(v) for v in L.mean(axis=1)]
         logr = _argmin_parabola(g, L.mean(axis=1))
     sigma, q05, q95 = _bootstrap(g, L, rng)
@@ -273,8 +287,15 @@ def estimate_params(
     kd, kb = split_ratio(ratio)
     loss = float(_per_obs_loss(model, np.array([ratio]), obs, length, mass).mean())
     return Estimate(
-        kd=kd, kb=kb, ratio=ratio, ratio_uncertainty=sigma, loss=loss, loss_curve=curve,
-        method=used, seconds=time.perf_counter() - t0, ratio_interval=(q05, q95),
+        kd=kd,
+        kb=kb,
+        ratio=ratio,
+        ratio_uncertainty=sigma,
+        loss=loss,
+        loss_curve=curve,
+        method=used,
+        seconds=time.perf_counter() - t0,
+        ratio_interval=(q05, q95),
         profile=[(float(math.exp(x)), float(y)) for x, y in zip(g, L.mean(axis=1), strict=True)],
     )
 
@@ -285,7 +306,12 @@ def random_probe_actions(n: int, rng: np.random.Generator) -> list[dict]:
     for _ in range(n):
         d = rng.uniform(0.05, 0.10)
         phi = rng.uniform(-math.pi, math.pi)
-        out.append({"edge": int(rng.integers(0, N_EDGES)), "dx": d * math.cos(phi),
-                    "dy": d * math.sin(phi),
-                    "dtheta": float(rng.uniform(-math.pi / 4, math.pi / 4))})
+        out.append(
+            {
+                "edge": int(rng.integers(0, N_EDGES)),
+                "dx": d * math.cos(phi),
+                "dy": d * math.sin(phi),
+                "dtheta": float(rng.uniform(-math.pi / 4, math.pi / 4)),
+            }
+        )
     return out

@@ -146,7 +146,10 @@ def test_display_to_image_mapping(page: Any, server: Any) -> None:
     np.testing.assert_allclose(got, [[0, 0], [-0.5, -0.5], [99, 49], [49.5, 24.5], [0.5, 0.5]])
 
 
-def test_annotate_label_and_overlay(page: Any, server: Any, worker: Any, tmp_path: Path) -> None:
+# one user journey, step by step: splitting it would hide the order the UI must allow
+def test_annotate_label_and_overlay(  # noqa: PLR0915
+    page: Any, server: Any, worker: Any, tmp_path: Path
+) -> None:
     """Log in, create a project, upload, click a DLO, save it, label it, and see the mask drawn."""
     _login(page, server.url, server.token)
     page.wait_for_selector("#project-form")

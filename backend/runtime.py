@@ -1,48 +1,23 @@
-"""Per-process wiring: settings, database engine, sessions, queue, and the one huey task."""
+"""Per-process wiring: build the Runtime (settings, database engine, sessions, queue) and
+register the one huey task, which runs a job by id."""
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
-from typing import Any
-
-from huey import Huey
-from sqlalchemy.engine import Engine
-from sqlalchemy.orm import Session, sessionmaker
 
 from backend.db import make_engine, make_session_factory
+from backend.jobs.runner import execute_job
 from backend.queue import make_huey
+from backend.runtime_core import Runtime
 from backend.settings import Settings
+
+__all__ = ["Runtime", "build_runtime"]
 
 log = logging.getLogger("dlolab")
 
 
-@dataclass
-class Runtime:
-    """What a process (API, worker, viewer) holds once: built at the edge, passed down."""
-
-    settings: Settings
-    engine: Engine
-    session_factory: sessionmaker[Session]
-    huey: Huey
-    run_job_task: Any = None
-    cache: dict[str, Any] = field(default_factory=dict)
-
-    def enqueue(self, job_id: int) -> None:
-        """Put a message for the job on the queue and note when (the reaper resends lost ones)."""
-        from sqlalchemy import update
-
-        from backend.orm import Job, utcnow
-
-        self.run_job_task(job_id)
-        with self.session_factory.begin() as s:
-            s.execute(update(Job).where(Job.id == job_id).values(enqueued_at=utcnow()))
-
-
 def build_runtime(settings: Settings) -> Runtime:
     """Build the process runtime and register the job task on its queue."""
-    from backend.jobs.runner import execute_job
-
     engine = make_engine(settings)
     runtime = Runtime(
         settings=settings,

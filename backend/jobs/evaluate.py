@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from backend.jobs.runner import JobContext, register
+from backend.jobs.context import JobContext
 from backend.services.evaluation import evaluate_project
 
 
-@register("evaluate")
 def run_evaluate(ctx: JobContext) -> dict[str, Any]:
     """Score the current masks of the job's project."""
     ctx.progress(0.05, "loading masks")

@@ -13,7 +13,7 @@ import numpy as np
 from sqlalchemy import delete, select
 
 from backend.imaging import decode_rgb
-from backend.jobs.runner import JobContext, register
+from backend.jobs.context import JobContext
 from backend.orm import Annotation, Camera, Image, Instance, Mask, Project
 from backend.services.correction import get_corrector
 from backend.services.labeling import calibration_of, camera_intrinsics
@@ -114,7 +114,6 @@ def _mapped(results: Iterator[Any], fn: Callable[[int, Any], Any]) -> Iterator[A
             yield fn(i, r)
 
 
-@register("label")
 def run_label(ctx: JobContext) -> dict[str, Any]:
     """Label the project's images; masks of earlier label jobs on these images are replaced."""
     t0 = time.perf_counter()

@@ -6,11 +6,10 @@ import json
 from pathlib import Path
 from typing import Any
 
-from backend.jobs.runner import JobContext, register
+from backend.jobs.context import JobContext
 from backend.services.planning import planning_model
 
 
-@register("dataset")
 def run_dataset(ctx: JobContext) -> dict[str, Any]:
     """Write this chunk's shards (seeded per shard, so chunks run anywhere independently)."""
     from workers.synth.dlo_data import write_shards
@@ -33,7 +32,6 @@ def run_dataset(ctx: JobContext) -> dict[str, Any]:
     }
 
 
-@register("experiment")
 def run_experiment_job(ctx: JobContext) -> dict[str, Any]:
     """Run the experiment with the process's planning model; JSON and PNG in the data dir."""
     from workers.planning.experiment import plot_experiment, run_experiment

@@ -3,45 +3,25 @@
 from __future__ import annotations
 
 import logging
-import math
 import os
 import socket
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import select, update
 
+from backend.jobs.context import JobCancelled, JobContext
+from backend.jobs.registry import HANDLERS
 from backend.orm import Job, utcnow
 
 if TYPE_CHECKING:
-    from backend.runtime import Runtime
+    from backend.runtime_core import Runtime
+
+__all__ = ["HANDLERS", "JobContext", "execute_job", "reap_stale_jobs", "run_here"]
 
 log = logging.getLogger("dlolab.jobs")
-
-Handler = Callable[["JobContext"], dict[str, Any]]
-HANDLERS: dict[str, Handler] = {}
-
-
-def register(kind: str) -> Callable[[Handler], Handler]:
-    """Register the handler that runs jobs of `kind`."""
-
-    def deco(fn: Handler) -> Handler:
-        HANDLERS[kind] = fn
-        return fn
-
-    return deco
-
-
-class JobCancelled(Exception):
-    """Raised inside a handler when someone cancelled its job."""
-
-
-class JobInputError(Exception):
-    """A job whose inputs are unusable: fails at once, without retries."""
 
 
 def worker_id() -> str:
@@ -52,46 +32,6 @@ def worker_id() -> str:
 # a job's progress is written at most this often (each write is a commit: ~3 ms on SQLite,
 # 36 of them were 5 % of a label job); a cancellation is checked at every call
 PROGRESS_INTERVAL_S = 0.25
-
-
-@dataclass
-class JobContext:
-    """What a handler gets: its job's parameters and a way to report progress."""
-
-    runtime: Runtime
-    job_id: int
-    kind: str
-    project_id: int | None
-    params: dict[str, Any]
-    attempt: int
-    _written_at: float = field(default=-math.inf, init=False, repr=False)
-
-    def progress(self, fraction: float, message: str = "") -> None:
-        """Store progress (0..1) on the job row (at most every PROGRESS_INTERVAL_S, and at
-        1.0); raises JobCancelled if it was cancelled."""
-        fraction = float(min(max(fraction, 0.0), 1.0))
-        now = time.monotonic()
-        if fraction < 1.0 and now - self._written_at < PROGRESS_INTERVAL_S:
-            self.check_cancelled()
-            return
-        self._written_at = now
-        with self.runtime.session_factory.begin() as s:
-            s.execute(
-                update(Job)
-                .where(Job.id == self.job_id)
-                .values(progress=fraction, message=message, heartbeat_at=utcnow())
-            )
-            cancelled = s.execute(
-                select(Job.cancel_requested).where(Job.id == self.job_id)
-            ).scalar_one()
-        if cancelled:
-            raise JobCancelled()
-
-    def check_cancelled(self) -> None:
-        """Raise JobCancelled when the job was cancelled."""
-        with self.runtime.session_factory() as s:
-            if s.execute(select(Job.cancel_requested).where(Job.id == self.job_id)).scalar_one():
-                raise JobCancelled()
 
 
 def _heartbeat(runtime: Runtime, job_id: int, stop: threading.Event) -> None:
@@ -117,9 +57,8 @@ def _finish(runtime: Runtime, job_id: int, **values: Any) -> None:
 
 
 def execute_job(runtime: Runtime, job_id: int) -> None:
-    """Claim the job (only a queued one), run its handler, and record how it ended."""
-    import backend.jobs.handlers  # noqa: F401 - registers the handlers
-
+    """Claim the job (only a queued one), run its handler (from the registry's HANDLERS), and
+    record how it ended."""
     with runtime.session_factory.begin() as s:
         claimed = s.execute(
             update(Job)
@@ -143,6 +82,7 @@ def execute_job(runtime: Runtime, job_id: int) -> None:
             project_id=job.project_id,
             params=dict(job.params or {}),
             attempt=job.attempts,
+            progress_interval_s=PROGRESS_INTERVAL_S,
         )
     handler = HANDLERS.get(ctx.kind)
     if handler is None:

@@ -14,7 +14,7 @@ from backend.auth import Principal
 from backend.errors import field_error
 from backend.imaging import decode_rgb
 from backend.orm import Annotation, Mask
-from backend.runtime import Runtime
+from backend.runtime_core import Runtime
 from backend.services.labeling import _check_uv, get_image
 from backend.storage import read_bytes
 from workers.labeling.coco import encode_rle, rle_area, rle_bbox

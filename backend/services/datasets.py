@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session
 from backend.auth import Principal
 from backend.errors import NotFound
 from backend.orm import Dataset, Job
-from backend.runtime import Runtime
+from backend.runtime_core import Runtime
 from backend.services.common import paginate
 from backend.services.jobs import submit_job
 

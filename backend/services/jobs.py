@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 from backend.auth import Principal, get_project_for
 from backend.errors import Conflict, NotFound, field_error
 from backend.orm import Image, Job, utcnow
-from backend.runtime import Runtime
+from backend.runtime_core import Runtime
 from backend.services.common import paginate
 
 log = logging.getLogger("dlolab.jobs")

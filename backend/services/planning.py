@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from backend.auth import Principal
 from backend.errors import NotFound, field_error
 from backend.orm import PlanningSession, PlanningStep
-from backend.runtime import Runtime
+from backend.runtime_core import Runtime
 from backend.services.common import paginate
 from models.polylines import arc_length
 from models.polylines import resample_by_count as resample_polyline

@@ -1,14 +1,13 @@
-"""Job kinds. Each handler loads its inputs, calls a pure pipeline, and returns a JSON result."""
+"""The `sleep` job: a demo that sleeps in counted steps, reporting progress."""
 
 from __future__ import annotations
 
 import time
 from typing import Any
 
-from backend.jobs.runner import JobContext, register
+from backend.jobs.context import JobContext
 
 
-@register("sleep")
 def run_sleep(ctx: JobContext) -> dict[str, Any]:
     """Demo job: sleep `seconds` in `steps` counted steps with progress."""
     seconds = float(ctx.params.get("seconds", 1.0))
@@ -17,7 +16,3 @@ def run_sleep(ctx: JobContext) -> dict[str, Any]:
         time.sleep(seconds / steps)
         ctx.progress((i + 1) / steps, f"step {i + 1}/{steps}")
     return {"slept": seconds, "steps": steps, "attempt": ctx.attempt}
-
-
-# Importing the modules registers their job kinds.
-from backend.jobs import evaluate, label, planning  # noqa: E402,F401

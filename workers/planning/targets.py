@@ -51,7 +51,11 @@ def _raw(kind: str, length: float) -> np.ndarray:
 
 
 def target_shape(
-    kind: str, length: float, *, centre: tuple[float, float] = (0.0, 0.0), angle: float = 0.0,
+    kind: str,
+    length: float,
+    *,
+    centre: tuple[float, float] = (0.0, 0.0),
+    angle: float = 0.0,
     n_nodes: int = 16,
 ) -> np.ndarray:
     """kind in I, L, S, U; length m -> (n_nodes, 2) m.

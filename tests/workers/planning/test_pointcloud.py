@@ -13,7 +13,8 @@ from models.polylines import resample_by_count
 from workers.planning.pointcloud import perceive_cloud, ransac_plane, read_points
 
 _spec = importlib.util.spec_from_file_location(
-    "_perc_helpers", Path(__file__).with_name("test_perception.py"))
+    "_perc_helpers", Path(__file__).with_name("test_perception.py")
+)
 _h = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_h)
 
@@ -37,11 +38,15 @@ def synthetic_cloud(curve: np.ndarray, *, table_z: float, radius: float, rng) ->
 
 def test_ply_and_json_readers_roundtrip():
     P = np.random.default_rng(0).normal(size=(20, 3))
-    txt = "ply\nformat ascii 1.0\nelement vertex 20\nproperty float x\nproperty float y\n" \
-          "property float z\nend_header\n" + "\n".join(" ".join(f"{v:.6f}" for v in p) for p in P)
+    txt = (
+        "ply\nformat ascii 1.0\nelement vertex 20\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n" + "\n".join(" ".join(f"{v:.6f}" for v in p) for p in P)
+    )
     assert np.allclose(read_points(txt), P, atol=1e-5)
-    hdr = b"ply\nformat binary_little_endian 1.0\nelement vertex 20\nproperty double x\n" \
-          b"property double y\nproperty double z\nproperty uchar red\nend_header\n"
+    hdr = (
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 20\nproperty double x\n"
+        b"property double y\nproperty double z\nproperty uchar red\nend_header\n"
+    )
     rec = np.zeros(20, dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("r", "u1")])
     rec["x"], rec["y"], rec["z"] = P.T
     assert np.allclose(read_points(hdr + rec.tobytes()), P)

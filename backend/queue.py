@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from huey import Huey, RedisHuey, SqliteHuey
 
 from backend.settings import Settings
@@ -14,7 +16,7 @@ def make_huey(settings: Settings) -> Huey:
         return RedisHuey(name=settings.queue_name, url=url, results=False)
     if url and not url.startswith("sqlite"):
         raise ValueError(f"DLOLAB_BROKER_URL must be redis://... or sqlite:///path, got {url!r}")
-    path = settings.queue_path
+    path: str | Path = settings.queue_path
     if url and url.startswith("sqlite:///"):
         path = url[len("sqlite:///") :]
     settings.ensure_dirs()

@@ -325,6 +325,7 @@ def simulate(
                 traj.append(x.clone())
         final = x.to(out_dtype)
         if return_trajectory:
+            assert traj is not None
             return final, torch.stack(traj, dim=1).to(out_dtype)
         return final
 

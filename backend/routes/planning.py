@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 import cv2
 import numpy as np
@@ -83,7 +83,7 @@ def _mask(data: bytes) -> np.ndarray:
     img = cv2.imdecode(
         np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION
     )
-    return img > 0
+    return cast(np.ndarray, img) > 0
 
 
 @router.post("/planning/perceive")

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 from fastapi import APIRouter, status
 from sqlalchemy import select
 
 from backend.deps import AdminDep, PagingDep, PrincipalDep, SessionDep
 from backend.orm import User
-from backend.schemas import Me, Page, TokenCreated, UserCreate, UserCreated, UserPublic
+from backend.schemas import Me, Page, Role, TokenCreated, UserCreate, UserCreated, UserPublic
 from backend.services import users as svc
 from backend.services.common import paginate
 
@@ -18,7 +20,7 @@ router = APIRouter(tags=["users"])
 def create_user(body: UserCreate, session: SessionDep, _: AdminDep) -> UserCreated:
     """Create a user; the token is shown once."""
     user, token = svc.add_user(session, name=body.name, role=body.role)
-    return UserCreated(id=user.id, name=user.name, role=user.role, token=token)
+    return UserCreated(id=user.id, name=user.name, role=cast(Role, user.role), token=token)
 
 
 @router.get("/users", response_model=Page[UserPublic])
@@ -32,7 +34,7 @@ def list_users(session: SessionDep, _: AdminDep, paging: PagingDep) -> dict:
 @router.get("/users/me", response_model=Me)
 def me(principal: PrincipalDep) -> Me:
     """Who the token belongs to."""
-    return Me(id=principal.user_id, name=principal.name, role=principal.role)
+    return Me(id=principal.user_id, name=principal.name, role=cast(Role, principal.role))
 
 
 @router.post(

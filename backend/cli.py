@@ -63,8 +63,8 @@ def cmd_create_token(settings: Settings, user_id: int) -> None:
         print(f"token: {token}")
 
 
-def cmd_api(settings: Settings) -> None:
-    """Serve the API (uvicorn) on DLOLAB_API_PORT."""
+def cmd_api(settings: Settings, *, log_level: str = "info") -> None:
+    """Serve the API (uvicorn) on DLOLAB_API_PORT; SIGINT/SIGTERM stop it within ~2 s."""
     import torch
     import uvicorn
 
@@ -79,7 +79,13 @@ def cmd_api(settings: Settings) -> None:
         log.info("api.warm_up seconds=%.2f", warm_up(app.state.runtime))
     except Exception as exc:  # noqa: BLE001
         log.warning("api.warm_up failed: %s", exc)
-    uvicorn.run(app, host=settings.host, port=settings.api_port, log_level="info")
+    uvicorn.run(
+        app,
+        host=settings.host,
+        port=settings.api_port,
+        log_level=log_level,
+        timeout_graceful_shutdown=2,
+    )
 
 
 def cmd_viewer(settings: Settings) -> None:
@@ -108,8 +114,78 @@ def cmd_evaluate(settings: Settings, project_id: int) -> None:
         print(json.dumps(evaluate_project(session, project_id), indent=2))
 
 
+STOP_GRACE_S = 3.0  # SIGTERM, then SIGKILL of whatever is left: everything stops within ~4 s
+CHILDREN = ("api", "worker", "viewer")
+
+
+def _die_with_parent() -> None:
+    """In a child before exec (Linux): SIGTERM when `run` dies, even by SIGKILL."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _spawn(args: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
+    """`python -m backend.cli --log-level warning <args>` in a session of its own: a terminal's
+    Ctrl-C reaches only `run`, which stops the children itself (no KeyboardInterrupt tracebacks
+    from them or their job processes)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "backend.cli", "--log-level", "warning", *args],
+        env=env,
+        start_new_session=True,
+        preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+    )
+
+
+def _stop_children(procs: list[subprocess.Popen[bytes]]) -> None:
+    """SIGTERM to each child, STOP_GRACE_S to exit, then SIGKILL to each child's process group
+    (the worker's job processes included)."""
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+    deadline = time.time() + STOP_GRACE_S
+    for proc in procs:
+        try:
+            proc.wait(timeout=max(deadline - time.time(), 0.05))
+        except subprocess.TimeoutExpired:
+            pass
+    for proc in procs:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        proc.wait()
+
+
+def _banner(settings: Settings, token: str) -> str:
+    base = f"http://{settings.host}:{settings.api_port}"
+    return (
+        "\n dlolab is starting\n"
+        f"   web page + API : {base}/  (docs {base}/docs, health {base}/api/v1/health)\n"
+        f"   3D viewer      : http://{settings.host}:{settings.viewer_port}/\n"
+        f"   data dir       : {settings.data_dir}\n"
+        f"   admin token    : {token}\n"
+        "   Ctrl-C stops everything.\n"
+    )
+
+
+def _api_up(settings: Settings) -> bool:
+    import urllib.request
+
+    url = f"http://{settings.host}:{settings.api_port}/api/v1/health"
+    try:
+        with urllib.request.urlopen(url, timeout=0.5) as r:
+            return r.status == 200
+    except OSError:
+        return False
+
+
 def cmd_run(settings: Settings) -> int:
-    """Migrate, seed the demo, then run API + worker + viewer until Ctrl-C."""
+    """Migrate, seed the demo, then run API + worker + viewer until Ctrl-C (SIGINT) or SIGTERM,
+    which stop every process within ~STOP_GRACE_S + 1 s."""
     token = ensure_admin_token(settings)
     cmd_migrate(settings)
     env = dict(
@@ -118,21 +194,9 @@ def cmd_run(settings: Settings) -> int:
         DLOLAB_DATA_DIR=str(settings.data_dir),
         PYTHONUNBUFFERED="1",
     )
-    py = sys.executable
-    procs: dict[str, subprocess.Popen[bytes]] = {}
-    for name, args in (("api", ["api"]), ("worker", ["worker"]), ("viewer", ["viewer"])):
-        procs[name] = subprocess.Popen([py, "-m", "backend.cli", *args], env=env)
-    seed = subprocess.Popen([py, "-m", "backend.cli", "seed-demo"], env=env)
-    base = f"http://{settings.host}:{settings.api_port}"
-    print(
-        "\n dlolab is starting\n"
-        f"   web page + API : {base}/  (docs {base}/docs, health {base}/api/v1/health)\n"
-        f"   3D viewer      : http://{settings.host}:{settings.viewer_port}/\n"
-        f"   data dir       : {settings.data_dir}\n"
-        f"   admin token    : {token}\n"
-        "   Ctrl-C stops everything.\n",
-        flush=True,
-    )
+    procs = {name: _spawn([name], env) for name in CHILDREN}
+    seed: subprocess.Popen[bytes] | None = _spawn(["seed-demo"], env)
+    print(_banner(settings, token), flush=True)
     stopping = False
 
     def _stop(*_: object) -> None:
@@ -141,7 +205,7 @@ def cmd_run(settings: Settings) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
-    code = 0
+    code, api_ready = 0, False
     try:
         while not stopping:
             for name, proc in procs.items():
@@ -149,17 +213,16 @@ def cmd_run(settings: Settings) -> int:
                     print(f"{name} exited with {proc.returncode}; stopping", flush=True)
                     code = proc.returncode or 1
                     stopping = True
-            time.sleep(0.5)
+            if not api_ready and not stopping and _api_up(settings):
+                api_ready = True
+                print(" API ready.", flush=True)
+            if seed is not None and seed.poll() is not None:
+                done = "ready" if seed.returncode == 0 else f"failed ({seed.returncode})"
+                print(f" demo project {done} (it labels itself in the background).", flush=True)
+                seed = None
+            time.sleep(0.25)
     finally:
-        for proc in [seed, *procs.values()]:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        deadline = time.time() + 15
-        for proc in [seed, *procs.values()]:
-            try:
-                proc.wait(timeout=max(deadline - time.time(), 0.1))
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        _stop_children([p for p in (seed, *procs.values()) if p is not None])
         print("dlolab stopped", flush=True)
     return code
 
@@ -167,6 +230,12 @@ def cmd_run(settings: Settings) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     parser = argparse.ArgumentParser(prog="dlolab", description=__doc__)
+    parser.add_argument(
+        "--log-level",
+        default="info",
+        choices=["debug", "info", "warning", "error"],
+        help="log level (run starts its processes at warning: a quiet first screen)",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("run", help="migrate, seed, start API + worker + viewer")
     sub.add_parser("api", help="serve the API")
@@ -184,16 +253,18 @@ def main(argv: list[str] | None = None) -> int:
     t = sub.add_parser("create-token", help="create another token for a user")
     t.add_argument("user_id", type=int)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    level = getattr(logging, args.log_level.upper())
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     settings = Settings()
     if args.command == "run":
         return cmd_run(settings)
     if args.command == "api":
-        cmd_api(settings)
+        cmd_api(settings, log_level=args.log_level)
     elif args.command == "worker":
-        from backend.worker import run_worker
+        from backend.worker import exit_now, run_worker
 
         run_worker(settings, workers=args.workers)
+        exit_now()
     elif args.command == "viewer":
         cmd_viewer(settings)
     elif args.command == "migrate":

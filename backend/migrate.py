@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
-from alembic import command
-from alembic.config import Config
-from sqlalchemy.engine import Engine
+# alembic's plugin and migration-step INFO lines are library chatter: its logger at WARNING
+logging.getLogger("alembic").setLevel(logging.WARNING)
 
-from backend.db import make_engine
-from backend.settings import Settings
+from alembic import command  # noqa: E402
+from alembic.config import Config  # noqa: E402
+from sqlalchemy.engine import Engine  # noqa: E402
+
+from backend.db import make_engine  # noqa: E402
+from backend.settings import Settings  # noqa: E402
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
+import signal
 import threading
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 from sqlalchemy import select
 
 from backend.db import make_engine, make_session_factory
@@ -16,17 +20,9 @@ log = logging.getLogger("dlolab.viewer")
 
 
 def rotation_to_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
-    """(3, 3) rotation -> unit quaternion (w, x, y, z)."""
-    m = np.asarray(R, dtype=float)
-    w = np.sqrt(max(0.0, 1.0 + m[0, 0] + m[1, 1] + m[2, 2])) / 2
-    x = np.sqrt(max(0.0, 1.0 + m[0, 0] - m[1, 1] - m[2, 2])) / 2
-    y = np.sqrt(max(0.0, 1.0 - m[0, 0] + m[1, 1] - m[2, 2])) / 2
-    z = np.sqrt(max(0.0, 1.0 - m[0, 0] - m[1, 1] + m[2, 2])) / 2
-    x = np.copysign(x, m[2, 1] - m[1, 2])
-    y = np.copysign(y, m[0, 2] - m[2, 0])
-    z = np.copysign(z, m[1, 0] - m[0, 1])
-    q = np.array([w, x, y, z])
-    return tuple(float(v) for v in q / np.linalg.norm(q))  # type: ignore[return-value]
+    """(3, 3) rotation -> unit quaternion (w, x, y, z) with w >= 0 (scipy's canonical form)."""
+    x, y, z, w = Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat(canonical=True)
+    return (float(w), float(x), float(y), float(z))
 
 
 def scene_snapshot(session: Any) -> dict[str, Any]:
@@ -170,14 +166,20 @@ def draw(server: Any, snap: dict[str, Any]) -> None:
 def run_viewer(
     settings: Settings, *, refresh_s: float = 5.0, stop: threading.Event | None = None
 ) -> None:
-    """Serve the 3D view, redrawing from the database every `refresh_s` seconds."""
+    """Serve the 3D view, redrawing from the database every `refresh_s` seconds, until `stop`
+    is set (or, without `stop`, SIGINT/SIGTERM: a clean stop, no traceback)."""
     import viser
 
-    server = viser.ViserServer(host=settings.host, port=settings.viewer_port)
+    if stop is None:
+        stop = threading.Event()
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(signum, lambda *_: stop.set())
+    with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: run prints the URL
+        server = viser.ViserServer(host=settings.host, port=settings.viewer_port, verbose=False)
     server.scene.add_grid("/table", width=2.0, height=2.0, cell_size=0.1)
     server.scene.add_frame("/robot", axes_length=0.15, axes_radius=0.004)
     factory = make_session_factory(make_engine(settings))
-    stop = stop or threading.Event()
     log.info("viewer.started port=%s", settings.viewer_port)
     last = None
     while not stop.is_set():
@@ -191,4 +193,5 @@ def run_viewer(
         except Exception:  # noqa: BLE001 - e.g. tables not migrated yet; retry next round
             log.exception("viewer.refresh_failed")
         stop.wait(refresh_s)
-    server.stop()
+    with contextlib.redirect_stdout(io.StringIO()):
+        server.stop()

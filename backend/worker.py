@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import sys
 import threading
 
 from backend.jobs.runner import reap_stale_jobs
@@ -56,6 +58,16 @@ def run_worker(settings: Settings, *, workers: int = 1) -> None:
         stop.set()
 
 
+def exit_now(code: int = 0) -> None:
+    """End the worker process at once, once its consumer has stopped: a job still running in
+    a thread or in the label processes would hold a normal exit until it ends (the label
+    processes follow their parent out; the reaper settles the interrupted job)."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 def main(argv: list[str] | None = None) -> None:
     """CLI entry: python -m backend.worker [--workers N]."""
     parser = argparse.ArgumentParser(description="dlolab job worker")
@@ -63,6 +75,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     run_worker(Settings(), workers=args.workers)
+    exit_now()
 
 
 if __name__ == "__main__":

@@ -135,3 +135,57 @@ def test_run_serves_health_demo_viewer_and_keeps_data(tmp_path):
         assert len([p for p in json.loads(body)["items"] if p["name"].startswith("demo")]) == 1
     finally:
         _stop(proc)
+
+
+@pytest.mark.slow
+def test_run_starts_quietly_and_stops_cleanly_on_sigint(tmp_path):
+    """The first screen is the banner (URLs, token), not library chatter; Ctrl-C (SIGINT to the
+    process group, as a terminal sends it) stops every process within 10 s, no traceback."""
+    api, viewer = _free_port(), _free_port()
+    log = tmp_path / "run.log"
+    proc = _start(tmp_path / "data", api, viewer, log)
+    try:
+        _wait(
+            lambda: (
+                _get(f"http://127.0.0.1:{api}/api/v1/health", timeout=1)[0] == 200
+                if proc.poll() is None
+                else pytest.fail(log.read_text())
+            ),
+            60,
+            "health",
+        )
+        _wait(lambda: "demo project" in log.read_text(), 120, "the demo seeded")
+        assert len(_processes_of(tmp_path / "data")) >= 3  # api, worker, viewer (+ job processes)
+        time.sleep(1)  # the demo's label job under way in the worker's job processes
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)
+        code = proc.wait(timeout=10)
+        stopped_s = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    text = log.read_text()
+    assert code == 0, text[-3000:]
+    assert stopped_s < 10, text[-3000:]
+    assert "Traceback" not in text and "KeyboardInterrupt" not in text, text[-3000:]
+    assert not re.search(r"INFO\s+alembic", text), text[:3000]
+    first_screen = text.splitlines()[:25]
+    assert any("admin token" in line for line in first_screen), text[:3000]
+    assert any(f":{viewer}/" in line for line in first_screen), text[:3000]
+    assert " INFO " not in text, text[:3000]  # the children log warnings only
+    assert text.rstrip().endswith("dlolab stopped")
+    assert _processes_of(tmp_path / "data") == [], "processes left behind"
+
+
+def _processes_of(data_dir: Path) -> list[int]:
+    """Live processes whose environment names `data_dir` (run's children, their job processes)."""
+    needle = f"DLOLAB_DATA_DIR={data_dir}".encode()
+    pids = []
+    for env in Path("/proc").glob("[0-9]*/environ"):
+        try:
+            if needle in env.read_bytes().split(b"\0"):
+                pids.append(int(env.parent.name))
+        except OSError:
+            pass
+    return pids

@@ -16,5 +16,8 @@ test: bootstrap services
 bench: bootstrap
 	@.venv/bin/python -m bench
 
+# ruff (style, complexity, argument counts), the formatter's check, mypy on backend and models.
 lint: bootstrap
-	@.venv/bin/python -m ruff check backend workers models tests
+	@.venv/bin/python -m ruff check backend workers models bench tests
+	@.venv/bin/python -m ruff format --check backend workers models bench tests
+	@.venv/bin/python -m mypy backend models

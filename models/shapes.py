@@ -1,7 +1,7 @@
 """DLO shape helpers: canonical frame, shape error (arc length and resampling: models.polylines).
 
 A DLO shape is an ordered polyline of nodes on the table plane, ``(N, 2)`` metres; the planning
-model uses ``N_NODES = 16`` nodes (shared/CONTRACT.md section 2). numpy and torch inputs are both
+model uses ``N_NODES = 16`` nodes (docs/CONTRACT.md section 2). numpy and torch inputs are both
 accepted where noted; torch versions keep gradients.
 """
 

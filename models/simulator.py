@@ -1,4 +1,4 @@
-"""Analytical DLO model (shared/CONTRACT.md section 2) as a batched torch simulator.
+"""Analytical DLO model (docs/CONTRACT.md section 2) as a batched torch simulator.
 
 Point masses ``mass / 16`` at the 16 nodes, axial springs of rest length ``length / 15``, bending
 energy ``E_b = kb / 2 * sum(beta_i^2)`` over the 14 interior nodes (``beta_i`` the signed angle

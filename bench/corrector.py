@@ -582,6 +582,8 @@ def evaluate_dataset(
         img = smp["image"]
         shape = img.shape[:2]
         contrast = contrast_map(img)
+        # every DLO of the image corrected from its image prepared once (`CnnCorrector.prepare`)
+        prepared = corrector.prepare(img) if hasattr(corrector, "prepare") else None
         gt_lines, gt_edges = [], []
         for ins in smp["instances"]:
             pieces = [p for p in ins["pieces"] if len(p) >= 2]
@@ -612,7 +614,12 @@ def evaluate_dataset(
                 m_photo |= draw_mask(photo_centreline(p, gt_edges[-1]), width, shape)
                 if corrector is not None:
                     t0 = time.time()
-                    uv, w, _ = corrector(img, dense, np.full(len(dense), width))
+                    line = (dense, np.full(len(dense), width))
+                    uv, w, _ = (
+                        corrector(img, *line)
+                        if prepared is None
+                        else corrector.correct(prepared, [line])[0]
+                    )
                     t_cnn += time.time() - t0
                     m_cnn |= draw_mask(uv, w, shape)
                     offsets["cnn"].append(image_centre_offsets(contrast, uv, width))

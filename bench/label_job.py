@@ -60,9 +60,10 @@ def bench_label_job(
         with runtime.session_factory() as s:
             pid = create_scene_project(s, settings, scene, name="bench")
         if corrector_options:
-            from workers.labeling.correction import load_default_corrector
+            from workers.labeling.correction import CorrectorOptions, load_default_corrector
 
-            runtime.cache["corrector"] = load_default_corrector(**corrector_options)
+            options = CorrectorOptions(**corrector_options)
+            runtime.cache["corrector"] = load_default_corrector(options=options)
         # the jobs' worker processes start once per process (a worker starts them at start-up)
         t0 = time.perf_counter()
         start_label_processes(runtime)

@@ -166,7 +166,7 @@ def bench_multiview(
     from workers.labeling import correction
 
     try:
-        cnn = correction.load_default_corrector(dtype=dtype)
+        cnn = correction.load_default_corrector(options=correction.CorrectorOptions(dtype=dtype))
         corrector = "cnn (models/weights/corrector.pt)"
     except Exception as exc:  # weights not shipped yet
         cnn = None

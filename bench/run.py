@@ -77,9 +77,10 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
 
     def corrector() -> dict[str, Any]:
         from bench.corrector import bench
-        from workers.labeling.correction import load_default_corrector
+        from workers.labeling.correction import CorrectorOptions, load_default_corrector
 
-        return bench(corrector=load_default_corrector(dtype=_corrector_dtype()))
+        options = CorrectorOptions(dtype=_corrector_dtype())
+        return bench(corrector=load_default_corrector(options=options))
 
     def multiview() -> dict[str, Any]:
         from bench.multiview import bench_multiview

@@ -28,10 +28,10 @@ def get_corrector(runtime: Runtime) -> Any | None:
     """The process's CNN corrector (loaded once), or None when no weights ship."""
     if "corrector" not in runtime.cache:
         try:
-            from workers.labeling.correction import load_default_corrector
+            from workers.labeling.correction import CorrectorOptions, load_default_corrector
 
             runtime.cache["corrector"] = load_default_corrector(
-                dtype=runtime.settings.corrector_dtype
+                options=CorrectorOptions(dtype=runtime.settings.corrector_dtype)
             )
         except (FileNotFoundError, ImportError, RuntimeError, ValueError) as exc:
             log.warning("corrector.unavailable reason=%s", exc)
@@ -101,6 +101,8 @@ def correct_image(
         if corrector
         else None
     )
+    # the image prepared once for every annotation's correction (its pyramid, blur, edges)
+    prepared = corrector.prepare(pixels) if corrector else None
     out = []
     for k, (ann_id, uv, width) in enumerate(items):
         centrelines: list[np.ndarray] = []
@@ -108,7 +110,7 @@ def correct_image(
         def recording(
             img: np.ndarray, cl: np.ndarray, w: np.ndarray, centrelines: list = centrelines
         ) -> Any:
-            result = corrector(img, cl, w)
+            result = corrector.correct(prepared, [(cl, w)])[0]
             centrelines.append(np.asarray(result[0], float))
             return result
 

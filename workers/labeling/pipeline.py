@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -24,23 +25,34 @@ Corrector = Callable[
 ]
 
 
+def prepare_image(correct: Corrector, image: np.ndarray) -> Any:
+    """What `correct_lines` takes for an image it corrects more than once: the corrector's
+    prepared image where it prepares images (`CnnCorrector.prepare`: the per-image work done
+    once), else the image."""
+    prepare = getattr(correct, "prepare", None)
+    return image if prepare is None else prepare(image)
+
+
 def correct_lines(
     correct: Corrector,
-    image: np.ndarray,
+    image: Any,
     lines: Sequence[tuple[np.ndarray, np.ndarray]],
     *,
     shared_width: bool = False,
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Correct every (centreline, width) line of one image: in one go where the corrector
-    batches them (`correct.correct_many`, e.g. CnnCorrector: one batch of crops per pass),
-    else one call per line. shared_width: the widths come from one camera geometry (see
-    CnnCorrector.correct_many). Outputs are flattened to (K, 2), (K,), (K,) float arrays."""
+    """Correct every (centreline, width) line of one image (an (H, W, 3) uint8 array, or its
+    `prepare_image`): in one go where the corrector batches them (`correct.correct`, e.g.
+    CnnCorrector: one batch of crops per pass; or `correct.correct_many`), else one call per
+    line. shared_width: the widths come from one camera geometry (see CnnCorrector.correct).
+    Outputs are flattened to (K, 2), (K,), (K,) float arrays."""
     many = getattr(correct, "correct_many", None)
-    raw = (
-        many(image, lines, shared_width=shared_width)
-        if many is not None
-        else [correct(image, c, w) for c, w in lines]
-    )
+    if hasattr(correct, "prepare"):
+        prepared = correct.prepare(image) if isinstance(image, np.ndarray) else image
+        raw = correct.correct(prepared, lines, shared_width=shared_width)
+    elif many is not None:
+        raw = many(image, lines, shared_width=shared_width)
+    else:
+        raw = [correct(image, c, w) for c, w in lines]
     return [
         (
             np.asarray(c, float).reshape(-1, 2),
@@ -177,11 +189,13 @@ def instance_layers(
     image: np.ndarray | None = None,
     correct: Corrector | None = None,
     detections: dict | None = None,
+    prepared: Any = None,
 ) -> list[InstanceLayer]:
     """The visible instances' masks in one view, overlaps not resolved (empty ones left out):
     3D tube masks, or with `correct` (needs `image`) masks drawn from the corrected
     centrelines of every visible run (corrected in one go). detections: a dict that receives
-    {instance id: [(corrected centreline (K, 2) px, confidence (K,)), ...]} (with `correct`)."""
+    {instance id: [(corrected centreline (K, 2) px, confidence (K,)), ...]} (with `correct`).
+    prepared: `prepare_image(correct, image)`, where the caller corrects this image again."""
     H, W = shape
     if (intr.height, intr.width) != (H, W):
         raise ValueError(f"intr: size {intr.width}x{intr.height} differs from image {W}x{H}")
@@ -200,8 +214,9 @@ def instance_layers(
             for k, inst in enumerate(instances)
             for cl, wpx, zd in instance_centreline_px(inst, T, intr)
         ]
+        source = image if prepared is None else prepared
         fixed = correct_lines(
-            correct, image, [(cl, wpx) for _, cl, wpx, _ in runs], shared_width=True
+            correct, source, [(cl, wpx) for _, cl, wpx, _ in runs], shared_width=True
         )
         if detections is not None:
             for (kr, *_), (cl2, _w2, conf) in zip(runs, fixed, strict=True):
@@ -282,9 +297,11 @@ def label_image(
     by_colour = (correct is not None if overlaps_by_colour is None else overlaps_by_colour) and (
         image is not None
     )
+    source = None  # the image prepared once for the instances and the annotations
     if intr is not None and T_robot_camera is not None and instances:
+        source = prepare_image(correct, image) if correct is not None else None
         layers = instance_layers(
-            (H, W), intr, T_robot_camera, instances, image=image, correct=correct
+            (H, W), intr, T_robot_camera, instances, image=image, correct=correct, prepared=source
         )
         results += resolved_instance_masks(layers, image=image if by_colour else None)
     lines = []
@@ -301,7 +318,8 @@ def label_image(
     scored = [(c, w, 1.0 if correct is None else 0.0) for c, w in lines]
     fix = [k for k, (c, _) in enumerate(lines) if len(c) >= 2] if correct is not None else []
     if fix:
-        fixed = correct_lines(correct, image, [lines[k] for k in fix])
+        source = prepare_image(correct, image) if source is None else source
+        fixed = correct_lines(correct, source, [lines[k] for k in fix])
         for k, (c, w, f) in zip(fix, fixed, strict=True):
             scored[k] = (c, w, float(f.mean()) if f.size else 0.0)
     for ann, (cl, wpx, score) in zip(annotations, scored, strict=True):

@@ -22,6 +22,7 @@ from workers.labeling.pipeline import (
     instance_centreline_px,
     instance_layers,
     label_image,
+    prepare_image,
     resolved_instance_masks,
 )
 from workers.labeling.projection import project_visible
@@ -281,11 +282,11 @@ def refined_view_masks(
     # by more than repose_px (a reported flange pose off by its own error; on exact ones the
     # fit moves them by less and nothing more is done)
     own = {} if not np.isfinite(rms) else None
+    # the image prepared once (the pass again corrects the same image)
+    fix = {"image": image, "correct": correct, "prepared": prepare_image(correct, image)}
     polished = {
         ly.instance_id: ly
-        for ly in instance_layers(
-            intr.shape, intr, T, res.instances, image=image, correct=correct, detections=own
-        )
+        for ly in instance_layers(intr.shape, intr, T, res.instances, detections=own, **fix)
     }
     if own:
         T2, moved = refine_view_pose((T, intr, own), res.instances)
@@ -294,12 +295,8 @@ def refined_view_masks(
             tubes = instance_layers(intr.shape, intr, T, res.instances)
             for ly in tubes:
                 ly.score = score
-            polished = {
-                ly.instance_id: ly
-                for ly in instance_layers(
-                    intr.shape, intr, T, res.instances, image=image, correct=correct
-                )
-            }
+            layers = instance_layers(intr.shape, intr, T, res.instances, **fix)
+            polished = {ly.instance_id: ly for ly in layers}
     # each instance's polished mask where it agrees with its tube, then the overlaps of the
     # chosen masks resolved once (the agreement is judged before either loses a crossing)
     chosen = []

@@ -10,13 +10,14 @@ from torch import nn
 from models.corrector import DEFAULT_WEIGHTS, CorrectorConfig, load_corrector
 from workers.labeling.correction import (
     CnnCorrector,
-    _local_median,
+    CorrectorOptions,
     correct_clicks,
     extract_crops,
     load_default_corrector,
     polyline_tangents,
     snap_to_edges,
 )
+from workers.labeling.correction.polylines import local_median as _local_median
 from workers.synth import crops as C
 
 
@@ -94,7 +95,7 @@ def test_oracle_correction_moves_points_back():
 
 def test_low_confidence_keeps_spline_position():
     img, curve = _scene()
-    corr = CnnCorrector(OracleNet(flat=True), extend_max_px=0)
+    corr = CnnCorrector(OracleNet(flat=True), options=CorrectorOptions(extend_max_px=0))
     shifted = _shift(curve, 4.0)
     uv, _, conf = corr(img, shifted, np.full(len(shifted), 7.0))
     assert np.all(conf == 0)
@@ -113,7 +114,7 @@ def test_validation_errors():
     with pytest.raises(ValueError, match="clicks_px"):
         correct_clicks(corr, img, curve[:1], 7.0)
     with pytest.raises(ValueError, match="end_band"):
-        CnnCorrector(OracleNet(), end_band=0.5)
+        CnnCorrector(OracleNet(), options=CorrectorOptions(end_band=0.5))
 
 
 def test_correct_clicks_2d_case():
@@ -188,10 +189,10 @@ def test_ends_are_located_where_the_dlo_stops(overshoot):
         line = np.vstack([curve, end + np.arange(1, overshoot + 1)[:, None] * t_end])
     else:
         line = curve[curve[:, 0] <= end[0] + overshoot]
-    corr = CnnCorrector(OracleNet(), extend_max_px=0)
+    corr = CnnCorrector(OracleNet(), options=CorrectorOptions(extend_max_px=0))
     uv, _, _ = corr(img, line, np.full(len(line), 7.0))
     assert np.linalg.norm(uv[-1] - end) <= 1.5, (uv[-1], end)
-    off = CnnCorrector(OracleNet(), extend_max_px=0, locate_ends=False)
+    off = CnnCorrector(OracleNet(), options=CorrectorOptions(extend_max_px=0, locate_ends=False))
     uv_off, _, _ = off(img, line, np.full(len(line), 7.0))
     assert np.linalg.norm(uv_off[-1] - end) > 4.0  # without it the end stays where it was
 
@@ -215,9 +216,11 @@ def test_an_end_is_located_by_the_dlo_body_beside_a_highlight_that_fades_before_
     t_end = (curve[-1] - curve[-3]) / np.linalg.norm(curve[-1] - curve[-3])
     line = np.vstack([curve, end + np.arange(1, 11)[:, None] * t_end])  # 10 px past the tip
     kw = dict(extend_max_px=0, edge_snap=False)  # (the oracle net keeps the line where it is)
-    uv, _, _ = CnnCorrector(OracleNet(flat=True), **kw)(img, line, np.full(len(line), width))
+    uv, _, _ = CnnCorrector(OracleNet(flat=True), options=CorrectorOptions(**kw))(
+        img, line, np.full(len(line), width)
+    )
     assert abs((uv[-1] - end) @ t_end) <= 1.5, (uv[-1], end)
-    axis = CnnCorrector(OracleNet(flat=True), end_band=0.0, **kw)
+    axis = CnnCorrector(OracleNet(flat=True), options=CorrectorOptions(end_band=0.0, **kw))
     uv_axis, _, _ = axis(img, line, np.full(len(line), width))
     assert abs((uv_axis[-1] - end) @ t_end) > 4.0, (uv_axis[-1], end)  # (it sees no end)
 
@@ -300,8 +303,12 @@ def test_corrector_ends_with_the_silhouette_step():
     start = _shift(curve, 1.2)
     kw = dict(extend_max_px=0, locate_ends=False)
     ws = np.full(len(start), width)
-    plain, _, _ = CnnCorrector(OracleNet(flat=True), edge_snap=False, **kw)(img, start, ws)
-    snapped, _, _ = CnnCorrector(OracleNet(flat=True), **kw)(img, start, ws)
+    plain, _, _ = CnnCorrector(
+        OracleNet(flat=True), options=CorrectorOptions(edge_snap=False, **kw)
+    )(img, start, ws)
+    snapped, _, _ = CnnCorrector(OracleNet(flat=True), options=CorrectorOptions(**kw))(
+        img, start, ws
+    )
     assert abs(np.abs(_signed_offset(plain, curve)).mean() - 1.2) < 0.2
     assert np.abs(_signed_offset(snapped, curve)).mean() < 0.3
 
@@ -382,7 +389,7 @@ def test_bfloat16_and_int8_networks_correct_like_float32(dt):
     shifted = _shift(curve, 4.0)
     out = {}
     for d in ("float32", dt):
-        corr = load_default_corrector(dtype=d)
+        corr = load_default_corrector(options=CorrectorOptions(dtype=d))
         assert corr.precision == d
         assert corr.dtype is (torch.bfloat16 if d == "bfloat16" else torch.float32)
         out[d] = corr(img, shifted, np.full(len(shifted), 10.0))[0]
@@ -401,7 +408,7 @@ def test_int8_corrector_survives_pickling_and_needs_a_calibration():
     if not cpu_has_int8_engine():
         pytest.skip("no int8 engine on this CPU")
     torch.set_num_threads(1)
-    corr = load_default_corrector(dtype="int8")
+    corr = load_default_corrector(options=CorrectorOptions(dtype="int8"))
     assert isinstance(corr.net.enc, Int8Encoder)
     copy_ = pickle.loads(pickle.dumps(corr))  # (a worker process's copy: int8 made again)
     assert isinstance(copy_.net.enc, Int8Encoder) and isinstance(copy_._float_enc, Encoder)
@@ -414,7 +421,7 @@ def test_int8_corrector_survives_pickling_and_needs_a_calibration():
     net, man = load_corrector(DEFAULT_WEIGHTS)
     man.pop("int8")
     with pytest.raises(ValueError, match="int8 calibration"):
-        CnnCorrector(net, manifest=man, dtype="int8")
+        CnnCorrector(net, manifest=man, options=CorrectorOptions(dtype="int8"))
     assert CnnCorrector(net, manifest=man).precision in ("bfloat16", "float32")
 
 
@@ -427,11 +434,13 @@ def test_auto_falls_back_from_an_int8_encoder_that_disagrees_or_fails(monkeypatc
     import copy
 
     from workers.hardware import cpu_has_int8_engine, cpu_has_native_bf16
+    from workers.labeling.correction.precision import int8_agrees
 
     if not cpu_has_int8_engine():
         pytest.skip("no int8 engine on this CPU")
     net, man = load_corrector(DEFAULT_WEIGHTS)
-    assert CnnCorrector(net, manifest=man)._int8_agrees()
+    ok = CnnCorrector(net, manifest=man)
+    assert int8_agrees(ok.net, ok._float_enc)
     bad = copy.deepcopy(man)
     bad["int8"]["convs"] = [[50 * scale, zp] for scale, zp in bad["int8"]["convs"]]
     auto = CnnCorrector(net, manifest=bad)
@@ -440,17 +449,19 @@ def test_auto_falls_back_from_an_int8_encoder_that_disagrees_or_fails(monkeypatc
     img, curve = _scene(seed=5, width=10.0, textured=True)
     shifted = _shift(curve, 4.0)
     assert _mean_dist(auto(img, shifted, np.full(len(shifted), 10.0))[0], curve) < 1.5
-    assert CnnCorrector(net, manifest=bad, dtype="int8").precision == "int8"
+    assert (
+        CnnCorrector(net, manifest=bad, options=CorrectorOptions(dtype="int8")).precision == "int8"
+    )
     # int8 kernels that fail outright: auto falls back, an explicit int8 raises
-    import workers.labeling.correction as correction
+    import workers.labeling.correction.precision as precision
 
     def no_kernels(*_a, **_k):
         raise RuntimeError("Didn't find engine for operation quantized::conv2d_prepack")
 
-    monkeypatch.setattr(correction, "Int8Encoder", no_kernels)
+    monkeypatch.setattr(precision, "Int8Encoder", no_kernels)
     assert CnnCorrector(net, manifest=man).precision == auto.precision
     with pytest.raises(RuntimeError, match="engine"):
-        CnnCorrector(net, manifest=man, dtype="int8")
+        CnnCorrector(net, manifest=man, options=CorrectorOptions(dtype="int8"))
 
 
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
@@ -460,8 +471,8 @@ def test_frozen_network_gives_the_modules_logits_and_survives_pickling():
     from workers.labeling.correction import crops_to_tensor
 
     torch.set_num_threads(1)
-    corr = load_default_corrector(dtype="float32")
-    plain = load_default_corrector(dtype="float32", frozen=False)
+    corr = load_default_corrector(options=CorrectorOptions(dtype="float32"))
+    plain = load_default_corrector(options=CorrectorOptions(dtype="float32", frozen=False))
     assert isinstance(corr._run.module, torch.jit.ScriptModule) and plain._run is plain.net
     rng = np.random.default_rng(1)
     for n in (1, 5, 64):  # batch sizes other than the trace's
@@ -513,7 +524,9 @@ def test_silhouette_keeps_the_width_it_cannot_measure():
     assert np.isnan(silhouette(flat, curve, np.full(len(curve), 16.0))[2])
     img, curve = _shaded_tube(6.0)
     kw = dict(extend_max_px=0, locate_ends=False)
-    _, w, _ = CnnCorrector(OracleNet(flat=True), **kw)(img, curve, np.full(len(curve), 6.5))
+    _, w, _ = CnnCorrector(OracleNet(flat=True), options=CorrectorOptions(**kw))(
+        img, curve, np.full(len(curve), 6.5)
+    )
     assert np.allclose(w, 6.5)
 
 
@@ -524,7 +537,9 @@ def test_thin_lines_share_the_width_factor_of_wide_ones_from_one_geometry():
     thin, c_thin = _shaded_tube(6.0)
     img = np.concatenate([wide, thin], axis=0)  # the thin DLO's image below the wide one's
     c_thin = c_thin + [0.0, wide.shape[0]]
-    corr = CnnCorrector(OracleNet(flat=True), extend_max_px=0, locate_ends=False)
+    corr = CnnCorrector(
+        OracleNet(flat=True), options=CorrectorOptions(extend_max_px=0, locate_ends=False)
+    )
     lines = [(c_wide, np.full(len(c_wide), 17.0)), (c_thin, np.full(len(c_thin), 6.0))]
     (_, w_wide, _), (_, w_thin, _) = corr.correct_many(img, lines, shared_width=True)
     factor = float(np.median(w_wide)) / 17.0
@@ -540,7 +555,9 @@ def test_a_width_factor_is_shared_only_when_most_wide_lines_measured_one():
     wide, c_wide = _shaded_tube(18.0)
     thin, c_thin = _shaded_tube(6.0)
     flat = np.full_like(wide, int(np.median(wide)))
-    corr = CnnCorrector(OracleNet(flat=True), extend_max_px=0, locate_ends=False)
+    corr = CnnCorrector(
+        OracleNet(flat=True), options=CorrectorOptions(extend_max_px=0, locate_ends=False)
+    )
 
     def widths(n_flat):
         img = np.concatenate([wide] + [flat] * n_flat + [thin], axis=0)
@@ -567,13 +584,15 @@ def test_corrector_rescales_the_width_to_the_silhouette():
     img, curve = _shaded_tube(18.0)
     kw = dict(extend_max_px=0, locate_ends=False)
     ws = np.full(len(curve), 17.0)
-    _, w_on, _ = CnnCorrector(OracleNet(flat=True), **kw)(img, curve, ws)
-    _, w_off, _ = CnnCorrector(OracleNet(flat=True), snap_width=False, **kw)(img, curve, ws)
+    _, w_on, _ = CnnCorrector(OracleNet(flat=True), options=CorrectorOptions(**kw))(img, curve, ws)
+    _, w_off, _ = CnnCorrector(
+        OracleNet(flat=True), options=CorrectorOptions(snap_width=False, **kw)
+    )(img, curve, ws)
     assert np.allclose(w_off, 17.0) and abs(float(np.median(w_on)) - 18.0) < 0.4
 
 
 def test_short_gaps_are_bridged_along_the_dlo_direction():
-    from workers.labeling.correction import _bridge_gaps
+    from workers.labeling.correction.columns import _bridge_gaps
 
     x = np.arange(200.0)
     uv = np.stack([x, 50 + 12 * np.exp(-0.5 * ((x - 100) / 6) ** 2)], 1)  # a 12 px bump
@@ -601,7 +620,7 @@ def test_shipped_weights_correct_a_sharp_bump_of_the_prior():
     near = np.abs(s - 93) < 30
     errs = {}
     for factor in (6.0, 0.0):
-        corr = load_default_corrector(bridge_factor=factor)
+        corr = load_default_corrector(options=CorrectorOptions(bridge_factor=factor))
         uv, _, _ = corr(img, line, np.full(len(line), 12.0))
         d, _ = cKDTree(uv).query(curve[near])
         errs[factor] = float(d.max())
@@ -610,10 +629,13 @@ def test_shipped_weights_correct_a_sharp_bump_of_the_prior():
 
 def test_limited_corrector_moves_points_by_at_most_its_limit():
     img, curve = _scene()
-    corr = CnnCorrector(OracleNet(), extend_max_px=0)
+    corr = CnnCorrector(OracleNet(), options=CorrectorOptions(extend_max_px=0))
     tight = corr.limited(max_offset_factor=0.25, max_offset_px=1e9)
-    assert tight.net is corr.net and corr.max_offset_factor == 1.5
-    assert tight.max_offset_factor == 0.25 and tight.max_offset_px == corr.max_offset_px
+    assert tight.net is corr.net and corr.options.max_offset_factor == 1.5
+    assert (
+        tight.options.max_offset_factor == 0.25
+        and tight.options.max_offset_px == corr.options.max_offset_px
+    )
     near, far = _shift(curve, 1.0), _shift(curve, 4.0)  # 0.14 and 0.57 widths off
     uv, _, _ = tight(img, near, np.full(len(near), 7.0))
     assert _mean_dist(uv, curve) < 0.5
@@ -625,7 +647,7 @@ def test_a_polish_trims_back_its_own_extension_but_not_the_line_as_given():
     """trim_ends False (`limited`, the polish): a line given 10 px past the DLO's tip keeps
     its end (the default trims it to the tip); a line given 20 px short is extended along the
     DLO, past its tip by up to a step, and that extension is trimmed back to the tip."""
-    from workers.labeling.correction import _extension_px
+    from workers.labeling.correction.extend import _extension_px
 
     size, width = 200, 7.0
     x = np.linspace(30.0, 150.0, 241)
@@ -637,7 +659,7 @@ def test_a_polish_trims_back_its_own_extension_but_not_the_line_as_given():
     long = np.vstack([curve, [[150.0 + d, 90.0] for d in range(1, 11)]])
     corr = CnnCorrector(OracleNet())
     keep = corr.limited(max_offset_factor=1.5, max_offset_px=1e9, trim_ends=False)
-    assert corr.trim_ends and not keep.trim_ends
+    assert corr.options.trim_ends and not keep.options.trim_ends
     w = np.full(len(long), width)
     assert abs(corr(img, long, w)[0][-1, 0] - 150.0) <= 1.5
     assert keep(img, long, w)[0][-1, 0] >= 159.0
@@ -659,9 +681,11 @@ def test_limited_corrector_extends_the_ends_by_at_most_its_factor():
     a = np.clip(width / 2 + 0.5 - dist, 0, 1).reshape(size, size)
     img = (225 * (1 - a) + 50 * a)[..., None].repeat(3, 2).clip(0, 255).astype(np.uint8)
     line = curve[curve[:, 0] <= 100]  # the DLO runs on for 80 px
-    corr = CnnCorrector(OracleNet(), locate_ends=False)
+    corr = CnnCorrector(OracleNet(), options=CorrectorOptions(locate_ends=False))
     capped = corr.limited(max_offset_factor=1.5, max_offset_px=1e9, extend_max_factor=1.5)
-    assert corr.extend_max_factor == float("inf") and capped.extend_max_factor == 1.5
+    assert (
+        corr.options.extend_max_factor == float("inf") and capped.options.extend_max_factor == 1.5
+    )
     free, _, _ = corr(img, line, np.full(len(line), 7.0))
     short, _, _ = capped(img, line, np.full(len(line), 7.0))
     assert free[:, 0].max() > 130  # up to extend_max_px (50 px) along the DLO
@@ -685,11 +709,17 @@ def test_silhouette_gives_no_width_where_the_edge_pairs_disagree():
 
 def test_single_pass_corrector_is_one_fine_pass_of_the_same_network():
     img, curve = _scene()
-    corr = CnnCorrector(OracleNet(), extend_max_px=0)
+    corr = CnnCorrector(OracleNet(), options=CorrectorOptions(extend_max_px=0))
     one = corr.single_pass()
-    assert one.net is corr.net and corr.iterations == 2
-    assert one.iterations == 1 and one.step_factor == corr.single_step_factor
-    assert one.extend_step_factor == corr.later_step_factor != corr.extend_step_factor
+    assert one.net is corr.net and corr.options.iterations == 2
+    assert (
+        one.options.iterations == 1 and one.options.step_factor == corr.options.single_step_factor
+    )
+    assert (
+        one.options.extend_step_factor
+        == corr.options.later_step_factor
+        != corr.options.extend_step_factor
+    )
     near = _shift(curve, 1.5)
     uv, _, _ = one(img, near, np.full(len(near), 7.0))
     assert _mean_dist(uv, curve) < 0.5
@@ -889,7 +919,7 @@ def test_a_line_gives_a_neighbour_of_another_colour_back():
     start_b = b - onto_a[:, None] * n
     err = {}
     for exclusive in (True, False):
-        corr = load_default_corrector(exclusive=exclusive)
+        corr = load_default_corrector(options=CorrectorOptions(exclusive=exclusive))
         (ua, _, _), (ub, _, _) = corr.correct_many(img, [(a, 7.0), (start_b, 7.0)])
         mid = ub[len(ub) * 35 // 100 : len(ub) * 65 // 100]
         err[exclusive] = float(cKDTree(b).query(mid)[0].mean())
@@ -906,7 +936,7 @@ def test_lines_of_one_colour_keep_their_detections():
     s = np.linspace(0, 1, len(a))
     start_b = b - 8.0 * np.exp(-0.5 * ((s - 0.5) / 0.12) ** 2)[:, None] * n
     lines = [(a, 7.0), (start_b, 7.0)]
-    got = load_default_corrector(exclusive=True).correct_many(img, lines)
-    ref = load_default_corrector(exclusive=False).correct_many(img, lines)
+    got = load_default_corrector(options=CorrectorOptions(exclusive=True)).correct_many(img, lines)
+    ref = load_default_corrector(options=CorrectorOptions(exclusive=False)).correct_many(img, lines)
     for (u1, w1, c1), (u2, w2, c2) in zip(got, ref, strict=True):
         assert np.array_equal(u1, u2) and np.array_equal(w1, w2) and np.array_equal(c1, c2)

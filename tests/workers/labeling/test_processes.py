@@ -50,11 +50,11 @@ def test_a_pickled_corrector_corrects_as_the_original():
     b = copy(rgb, uv, np.full(len(uv), 8.0))
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x, y)
-    assert copy.single_pass().iterations == 1 and copy.weights_sha256 == corr.weights_sha256
+    assert copy.single_pass().options.iterations == 1 and copy.weights_sha256 == corr.weights_sha256
 
 
 def test_equal_correctors_share_a_fingerprint_and_different_ones_do_not():
-    from workers.labeling.correction import load_default_corrector
+    from workers.labeling.correction import CorrectorOptions, load_default_corrector
     from workers.labeling.processes import _fingerprint
 
     a, b = load_default_corrector(), load_default_corrector()
@@ -64,7 +64,9 @@ def test_equal_correctors_share_a_fingerprint_and_different_ones_do_not():
     assert _fingerprint(a, 2) != _fingerprint(a.single_pass(), 2)
     # another precision than the one "auto" chose on this CPU
     other = "float32" if a.precision != "float32" else "bfloat16"
-    assert _fingerprint(a, 2) != _fingerprint(load_default_corrector(dtype=other), 2)
+    assert _fingerprint(a, 2) != _fingerprint(
+        load_default_corrector(options=CorrectorOptions(dtype=other)), 2
+    )
 
 
 def test_worker_processes_map_in_order_raise_at_the_item_and_report_a_dead_worker():

@@ -6,7 +6,10 @@ import logging
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
-from contextlib import closing
+from contextlib import closing, contextmanager
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,10 +18,13 @@ from sqlalchemy import delete, select
 from backend.imaging import decode_rgb
 from backend.jobs.context import JobContext
 from backend.orm import Annotation, Camera, Image, Instance, Mask, Project
+from backend.schemas_labeling import LabelJobParams
 from backend.services.correction import get_corrector
 from backend.services.labeling import calibration_of, camera_intrinsics
 from backend.storage import read_bytes
 from workers.labeling.coco import encode_rle, rle_area, rle_bbox
+from workers.labeling.geometry import Intrinsics
+from workers.labeling.multiview import RefineResult
 from workers.labeling.pipeline import (
     Annotation2D,
     Instance3D,
@@ -114,16 +120,33 @@ def _mapped(results: Iterator[Any], fn: Callable[[int, Any], Any]) -> Iterator[A
             yield fn(i, r)
 
 
-def run_label(ctx: JobContext) -> dict[str, Any]:
-    """Label the project's images; masks of earlier label jobs on these images are replaced."""
-    t0 = time.perf_counter()
-    want = ctx.params.get("correction", "cnn")
+Row = dict[str, Any]  # the column values of one Mask row
+Task = tuple[int, str | None, dict[str, Any]]  # pass 1: (image id, key to load, label_image args)
+View = tuple[int, str, Intrinsics, np.ndarray]  # refined: (image id, key, intr, T_robot_camera)
+
+
+@dataclass
+class LabelInputs:
+    """What a label job reads from the database, once: the images (in id order, or only
+    `image_ids`), their cameras' intrinsics, the 3D instances in the robot frame, the 2D
+    annotations by image id, and the category of each (instances by id, annotations by -id)."""
+
+    project_id: int
+    calib: dict[str, Any]
+    images: list[Image]
+    cameras: dict[int, Intrinsics]
+    instances: list[Instance3D]
+    annotations: dict[int, list[Annotation2D]]
+    categories: dict[int, str]
+
+
+def load_inputs(ctx: JobContext, params: LabelJobParams) -> LabelInputs:
+    """Read the job's project: images, cameras, instances and annotations."""
     with ctx.runtime.session_factory() as s:
         project = s.get(Project, ctx.project_id)
-        calib = calibration_of(project)
         stmt = select(Image).where(Image.project_id == project.id).order_by(Image.id)
-        if ctx.params.get("image_ids"):
-            stmt = stmt.where(Image.id.in_(ctx.params["image_ids"]))
+        if params.image_ids:
+            stmt = stmt.where(Image.id.in_(params.image_ids))
         images = list(s.execute(stmt).scalars())
         cameras = {
             c.id: camera_intrinsics(c)
@@ -134,7 +157,6 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
                 select(Instance).where(Instance.project_id == project.id).order_by(Instance.id)
             ).scalars()
         )
-        instances = instances_in_robot_frame(project, inst_rows)
         categories = {i.id: i.category for i in inst_rows}
         annotations: dict[int, list[Annotation2D]] = defaultdict(list)
         for a in s.execute(select(Annotation).where(Annotation.project_id == project.id)).scalars():
@@ -142,177 +164,264 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
                 Annotation2D(id=a.id, uv=np.asarray(a.points, float), width_px=a.width_px)
             )
             categories[-a.id] = a.category
-    corrector = get_corrector(ctx.runtime) if want == "cnn" else None
-    used = "cnn" if corrector is not None else "none"
-    model = getattr(corrector, "model_name", None) if corrector else None
-    sha = getattr(corrector, "weights_sha256", None) if corrector else None
-    T_fc = np.asarray(calib["T_flange_camera"], dtype=np.float64)
-    images_dir = ctx.runtime.settings.images_dir
-    refine = bool(ctx.params.get("refine", True)) and corrector is not None and bool(instances)
-    threads = ctx.runtime.settings.job_threads or default_threads()
-    procs = label_processes(ctx.runtime, corrector, threads)
+        return LabelInputs(
+            project_id=project.id,
+            calib=calibration_of(project),
+            images=images,
+            cameras=cameras,
+            instances=instances_in_robot_frame(project, inst_rows),
+            annotations=annotations,
+            categories=categories,
+        )
 
-    common = dict(
-        project_id=project.id, origin="machine", model=model, weights_sha256=sha, job_id=ctx.job_id
-    )
 
-    def rows_of(image_id: int, masks: list[Any], *, refined: bool = False) -> list[dict[str, Any]]:
+class ImageLoader:
+    """Decodes stored images by key -> (H, W, 3) uint8 RGB; keeps the decoded images whose keys
+    are in `keep` (the refinement's views: the CNN looks at them up to 3 times)."""
+
+    def __init__(self, images_dir: Path) -> None:
+        self.images_dir = images_dir
+        self.keep: set[str] = set()
+        self._decoded: dict[str, np.ndarray] = {}
+
+    def __call__(self, key: str) -> np.ndarray:
+        img = self._decoded.get(key)
+        if img is None:
+            img = decode_rgb(read_bytes(self.images_dir, key))
+            if key in self.keep:
+                self._decoded[key] = img
+        return img
+
+    def clear(self) -> None:
+        self._decoded.clear()
+
+
+@dataclass
+class LabelRun:
+    """One label job's inputs, options and means (corrector, threads or processes, image
+    loader), shared by its stages."""
+
+    ctx: JobContext
+    params: LabelJobParams
+    inputs: LabelInputs
+    corrector: Any | None
+    threads: int
+    procs: CorrectorProcesses | None
+    load: ImageLoader
+    refine: bool = field(init=False)
+    common: dict[str, Any] = field(init=False)  # the columns every Mask row of this job shares
+
+    def __post_init__(self) -> None:
+        self.refine = (
+            self.params.refine and self.corrector is not None and bool(self.inputs.instances)
+        )
+        self.common = dict(
+            project_id=self.inputs.project_id,
+            origin="machine",
+            model=self.model,
+            weights_sha256=self.weights_sha256,
+            job_id=self.ctx.job_id,
+        )
+
+    @property
+    def used(self) -> str:
+        """The correction the masks get: "cnn", or "none" (asked for, or no corrector)."""
+        return "cnn" if self.corrector is not None else "none"
+
+    @property
+    def model(self) -> str | None:
+        return getattr(self.corrector, "model_name", None) if self.corrector else None
+
+    @property
+    def weights_sha256(self) -> str | None:
+        return getattr(self.corrector, "weights_sha256", None) if self.corrector else None
+
+    def rows_of(self, image_id: int, masks: list[Any], *, refined: bool = False) -> list[Row]:
         """Masks -> Mask rows (RLE-encoded where they are made, in the worker threads)."""
         return [
-            mask_row(m, image_id, categories, common, correction=used, refined=refined)
+            mask_row(
+                m,
+                image_id,
+                self.inputs.categories,
+                self.common,
+                correction=self.used,
+                refined=refined,
+            )
             for m in masks
         ]
 
-    decoded: dict[str, np.ndarray] = {}  # the refinement's views: the CNN looks at them 3 times
-    keep_decoded: set[str] = set()
-
-    def load(key: str) -> np.ndarray:
-        img = decoded.get(key)
-        if img is None:
-            img = decode_rgb(read_bytes(images_dir, key))
-            if key in keep_decoded:
-                decoded[key] = img
-        return img
-
-    per_image: dict[int, list[dict[str, Any]]] = {}
-    # Pass 1: masks (or, with refinement, the 2D annotations' masks; the 3D instances of posed
-    # views are corrected and refined across views below).
-    views: list[tuple[int, str, Any, np.ndarray]] = []  # (image id, key, intr, T_robot_camera)
-    loaders: list[Any] = []
-    is_posed = [im.camera_id in cameras and im.T_robot_flange is not None for im in images]
-    # With refinement the CNN runs on an even spread of at most `refine_views` posed views;
-    # every view's instance masks then come from the refined geometry.
-    chosen = (
-        set(
-            spread_views(
-                [k for k, p in enumerate(is_posed) if p], int(ctx.params.get("refine_views", 8))
-            )
+    def label_task(self, task: Task) -> list[Row]:
+        """Pass 1 for one image (in a thread): label it, correcting where it has pixels."""
+        image_id, key, args = task
+        pixels = self.load(key) if key is not None else None
+        masks = label_image(
+            **args, image=pixels, correct=self.corrector if pixels is not None else None
         )
-        if refine
-        else set()
+        return self.rows_of(image_id, masks)
+
+
+def start_run(ctx: JobContext, params: LabelJobParams, inputs: LabelInputs) -> LabelRun:
+    """The corrector (with correction "cnn", where one loads) and the threads or processes."""
+    corrector = get_corrector(ctx.runtime) if params.correction == "cnn" else None
+    threads = ctx.runtime.settings.job_threads or default_threads()
+    return LabelRun(
+        ctx=ctx,
+        params=params,
+        inputs=inputs,
+        corrector=corrector,
+        threads=threads,
+        procs=label_processes(ctx.runtime, corrector, threads),
+        load=ImageLoader(ctx.runtime.settings.images_dir),
     )
-    # decoded once for all the refinement rounds and the polish, up to DECODED_CACHE_BYTES
+
+
+@dataclass
+class LabelPlan:
+    """What each image gets: pass-1 `tasks` (per-image labelling: the 2D annotations, and with
+    no refinement the 3D instances), and with refinement the posed `views` refined together,
+    each with a loader where the CNN looks at it (an even spread of `refine_views`)."""
+
+    tasks: list[Task]
+    views: list[View]
+    loaders: list[Callable[[], np.ndarray] | None]
+
+
+def plan_views(run: LabelRun) -> LabelPlan:
+    """Split the images into pass-1 tasks and refined views; mark the CNN's views to keep
+    decoded (for all the refinement rounds and the polish, up to DECODED_CACHE_BYTES)."""
+    images, cameras, instances = run.inputs.images, run.inputs.cameras, run.inputs.instances
+    T_fc = np.asarray(run.inputs.calib["T_flange_camera"], dtype=np.float64)
+    is_posed = [im.camera_id in cameras and im.T_robot_flange is not None for im in images]
+    posed_ids = [k for k, p in enumerate(is_posed) if p]
+    chosen = set(spread_views(posed_ids, run.params.refine_views)) if run.refine else set()
     budget = DECODED_CACHE_BYTES
     for k in sorted(chosen):
         budget -= images[k].width * images[k].height * 3
         if budget < 0:
             break
-        keep_decoded.add(images[k].storage_key)
-    tasks: list[tuple[int, str | None, dict[str, Any]]] = []  # (image id, key to load, args)
+        run.load.keep.add(images[k].storage_key)
+    plan = LabelPlan(tasks=[], views=[], loaders=[])
     for k, image in enumerate(images):
         intr = cameras.get(image.camera_id) if image.camera_id else None
         posed = is_posed[k]
         T_rc = np.asarray(image.T_robot_flange, float) @ T_fc if posed else None
-        anns = annotations.get(image.id, [])
-        if refine and posed and instances:
-            views.append((image.id, image.storage_key, intr, T_rc))
-            loaders.append((lambda key=image.storage_key: load(key)) if k in chosen else None)
-            posed = False  # its instance masks come from the refined geometry in pass 2
+        anns = run.inputs.annotations.get(image.id, [])
+        if run.refine and posed and instances:
+            plan.views.append((image.id, image.storage_key, intr, T_rc))
+            plan.loaders.append(partial(run.load, image.storage_key) if k in chosen else None)
+            posed = False  # its instance masks come from the refined geometry (polish_views)
         if (posed and instances) or anns:
-            wants_pixels = corrector is not None
-            tasks.append(
-                (
-                    image.id,
-                    image.storage_key if wants_pixels else None,
-                    dict(
-                        image_shape=(image.height, image.width),
-                        intr=intr if posed else None,
-                        T_robot_camera=T_rc,
-                        instances=instances if posed else [],
-                        annotations=anns,
-                    ),
-                )
+            args = dict(
+                image_shape=(image.height, image.width),
+                intr=intr if posed else None,
+                T_robot_camera=T_rc,
+                instances=instances if posed else [],
+                annotations=anns,
             )
+            key = image.storage_key if run.corrector is not None else None
+            plan.tasks.append((image.id, key, args))
+    return plan
 
-    def label_one(task: tuple[int, str | None, dict[str, Any]]) -> list[dict[str, Any]]:
-        image_id, key, args = task
-        pixels = load(key) if key is not None else None
-        masks = label_image(**args, image=pixels, correct=corrector if pixels is not None else None)
-        return rows_of(image_id, masks)
 
-    if procs is not None:
+def label_each_image(run: LabelRun, plan: LabelPlan) -> dict[int, list[Row]]:
+    """Pass 1: the tasks' masks (corrected by the CNN where there is one), by image id."""
+    tasks = plan.tasks
+    if run.procs is not None:
         work = _mapped(
-            procs.labelled((args, None if key is None else load(key)) for _, key, args in tasks),
-            lambda j, masks: rows_of(tasks[j][0], masks),
+            run.procs.labelled(
+                (args, None if key is None else run.load(key)) for _, key, args in tasks
+            ),
+            lambda j, masks: run.rows_of(tasks[j][0], masks),
         )
     else:
-        work = ordered_map(label_one, tasks, threads=threads)
+        work = ordered_map(run.label_task, tasks, threads=run.threads)
+    per_image: dict[int, list[Row]] = {}
     # (closing: a cancelled job's exception stops the pending work at once)
     with closing(work) as done:
         for j, (task, rows_j) in enumerate(zip(tasks, done, strict=True)):
             per_image[task[0]] = rows_j
-            ctx.progress(
-                (j + 1) / len(tasks) * (0.2 if views else 0.99), f"image {j + 1}/{len(tasks)}"
+            run.ctx.progress(
+                (j + 1) / len(tasks) * (0.2 if plan.views else 0.99), f"image {j + 1}/{len(tasks)}"
             )
-    stages = {"load_and_pass_one": time.perf_counter() - t0}
-    refine_info: dict[str, Any] = {}
-    if views:
-        t1 = time.perf_counter()
-        rounds = int(ctx.params.get("refine_rounds", 2))
-        res = correct_and_refine(
-            [LazyView(intr, T, ld) for (_, _, intr, T), ld in zip(views, loaders, strict=True)],
-            instances,
-            corrector,
-            rounds=rounds,
-            extra_rounds=int(ctx.params.get("refine_extra_rounds", 2)),
-            table_z=calib["table_z"],
-            progress=lambda f: ctx.progress(0.2 + 0.65 * f, "correcting and refining views"),
-            threads=threads,
-            processes=procs,
+    return per_image
+
+
+def refine_across_views(run: LabelRun, plan: LabelPlan) -> tuple[RefineResult, dict[str, Any]]:
+    """Correct the views the CNN looks at and refine the instances and poses across all views
+    (`correct_and_refine`); returns the result and the job result's "refinement" summary."""
+    p = run.params
+    res = correct_and_refine(
+        [
+            LazyView(intr, T, ld)
+            for (_, _, intr, T), ld in zip(plan.views, plan.loaders, strict=True)
+        ],
+        run.inputs.instances,
+        run.corrector,
+        rounds=p.refine_rounds,
+        extra_rounds=p.refine_extra_rounds,
+        table_z=run.inputs.calib["table_z"],
+        progress=lambda f: run.ctx.progress(0.2 + 0.65 * f, "correcting and refining views"),
+        threads=run.threads,
+        processes=run.procs,
+    )
+    info = {
+        "fallback": res.fallback,
+        "inlier_fraction": float(res.inlier_fraction),
+        "views": len(plan.views),
+        "rounds": int(res.stats.get("rounds", p.refine_rounds)),
+        "median_view_rms_px": float(np.nanmedian(res.per_view_rms_px))
+        if len(res.per_view_rms_px)
+        else None,
+        # the largest of the views' own pose corrections (the reported flange poses' errors)
+        "max_view_correction_deg": max(res.stats.get("view_rotation_deg") or [0.0]),
+        "max_view_correction_mm": 1000 * max(res.stats.get("view_translation_m") or [0.0]),
+    }
+    return res, info
+
+
+def polish_views(
+    run: LabelRun, plan: LabelPlan, res: RefineResult, per_image: dict[int, list[Row]]
+) -> None:
+    """Pass 2: every refined view's instance masks, put before its pass-1 rows in `per_image`.
+    Polish: one more CNN pass in every view from the refined geometry (within a pixel or two of
+    the DLO now); off, the masks are the refined 3D tubes. A refinement that fell back refined
+    nothing: each view then gets its own CNN correction."""
+    own_cnn = run.params.polish or res.fallback is not None
+    refined = res.fallback is None
+    views = plan.views
+
+    def view_rows(k: int) -> list[Row]:
+        image_id, key, intr, _ = views[k]
+        pixels = run.load(key) if own_cnn else None
+        correct = run.corrector if own_cnn else None
+        masks = refined_view_masks(res, k, intr, image=pixels, correct=correct)
+        return run.rows_of(image_id, masks, refined=refined)
+
+    if run.procs is not None:
+        items = (
+            (res, k, intr, run.load(key) if own_cnn else None, own_cnn)
+            for k, (_, key, intr, _) in enumerate(views)
         )
-        refine_info = {
-            "fallback": res.fallback,
-            "inlier_fraction": float(res.inlier_fraction),
-            "views": len(views),
-            "rounds": int(res.stats.get("rounds", rounds)),
-            "median_view_rms_px": float(np.nanmedian(res.per_view_rms_px))
-            if len(res.per_view_rms_px)
-            else None,
-            # the largest of the views' own pose corrections (the reported flange poses' errors)
-            "max_view_correction_deg": max(res.stats.get("view_rotation_deg") or [0.0]),
-            "max_view_correction_mm": 1000 * max(res.stats.get("view_translation_m") or [0.0]),
-        }
-        stages["correct_and_refine"] = time.perf_counter() - t1
-        t1 = time.perf_counter()
-        # Polish: one more CNN pass in every posed view from the refined geometry (within a
-        # pixel or two of the DLO now); off, the masks are the refined 3D tubes.
-        polish = bool(ctx.params.get("polish", True))
-        # a refinement that fell back refined nothing: each view gets its own CNN correction
-        own_cnn = polish or res.fallback is not None
-        refined_masks = res.fallback is None
+        work = _mapped(
+            run.procs.refined_masks(items),
+            lambda k, masks: run.rows_of(views[k][0], masks, refined=refined),
+        )
+    else:
+        work = ordered_map(view_rows, range(len(views)), threads=run.threads)
+    with closing(work) as done:
+        for k, rows_k in enumerate(done):
+            image_id = views[k][0]
+            per_image[image_id] = rows_k + per_image.get(image_id, [])
+            run.ctx.progress(0.85 + 0.14 * (k + 1) / len(views), f"masks {k + 1}/{len(views)}")
+    run.load.clear()
 
-        def pass_two(k: int) -> list[dict[str, Any]]:
-            image_id, key, intr, _ = views[k]
-            pixels = load(key) if own_cnn else None
-            masks = refined_view_masks(
-                res, k, intr, image=pixels, correct=corrector if own_cnn else None
-            )
-            return rows_of(image_id, masks, refined=refined_masks)
 
-        if procs is not None:
-            items = (
-                (res, k, intr, load(key) if own_cnn else None, own_cnn)
-                for k, (_, key, intr, _) in enumerate(views)
-            )
-            work = _mapped(
-                procs.refined_masks(items),
-                lambda k, masks: rows_of(views[k][0], masks, refined=refined_masks),
-            )
-        else:
-            work = ordered_map(pass_two, range(len(views)), threads=threads)
-        with closing(work) as done:
-            for k, rows_k in enumerate(done):
-                image_id = views[k][0]
-                per_image[image_id] = rows_k + per_image.get(image_id, [])
-                ctx.progress(0.85 + 0.14 * (k + 1) / len(views), f"masks {k + 1}/{len(views)}")
-        decoded.clear()
-        refine_info["polished"] = polish
-        stages["polish" if polish else "tube_masks"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
+def write_masks(run: LabelRun, per_image: dict[int, list[Row]]) -> int:
+    """In one transaction, the new masks replace the machine masks of the job's images (or
+    nothing changes); returns how many were written."""
     rows = [row for image_rows in per_image.values() for row in image_rows]
-    # One transaction: the new masks replace the machine masks of these images, or nothing changes.
-    with ctx.runtime.session_factory.begin() as s:
-        ids = [im.id for im in images]
+    with run.ctx.runtime.session_factory.begin() as s:
+        ids = [im.id for im in run.inputs.images]
         for chunk in range(0, len(ids), 500):
             s.execute(
                 delete(Mask).where(
@@ -320,22 +429,71 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
                 )
             )
         s.add_all([Mask(**row) for row in rows])
-    stages["write"] = time.perf_counter() - t1
-    seconds = time.perf_counter() - t0
+    return len(rows)
+
+
+def label_result(
+    run: LabelRun,
+    *,
+    masks: int,
+    refined: bool,
+    refinement: dict[str, Any],
+    seconds: float,
+    stages: dict[str, float],
+) -> dict[str, Any]:
+    """The job's JSON result: counts, what corrected and refined, and the timings."""
+    images = len(run.inputs.images)
     return {
-        "images": len(images),
-        "masks": len(rows),
-        "correction": used,
-        "correction_requested": want,
-        "refined": bool(views),
-        "refinement": refine_info,
-        "model": model,
-        "weights_sha256": sha,
+        "images": images,
+        "masks": masks,
+        "correction": run.used,
+        "correction_requested": run.params.correction,
+        "refined": refined,
+        "refinement": refinement,
+        "model": run.model,
+        "weights_sha256": run.weights_sha256,
         # the corrector encoder's precision: float32, bfloat16 or int8 (DLOLAB_CORRECTOR_DTYPE)
-        "network_dtype": getattr(corrector, "precision", None),
+        "network_dtype": getattr(run.corrector, "precision", None),
         "seconds": round(seconds, 3),
-        "images_per_s": round(len(images) / max(seconds, 1e-9), 2),
-        "threads": threads,
-        "pool": "processes" if procs is not None else "threads",
+        "images_per_s": round(images / max(seconds, 1e-9), 2),
+        "threads": run.threads,
+        "pool": "processes" if run.procs is not None else "threads",
         "stage_seconds": {k: round(v, 3) for k, v in stages.items()},
     }
+
+
+@contextmanager
+def timed(stages: dict[str, float], name: str, t0: float | None = None) -> Iterator[None]:
+    """stages[name] = the seconds the block took (from t0 where given)."""
+    start = time.perf_counter() if t0 is None else t0
+    yield
+    stages[name] = time.perf_counter() - start
+
+
+def run_label(ctx: JobContext) -> dict[str, Any]:
+    """Label the project's images; masks of earlier label jobs on these images are replaced."""
+    t0 = time.perf_counter()
+    stages: dict[str, float] = {}
+    refinement: dict[str, Any] = {}
+    with timed(stages, "load_and_pass_one", t0):
+        params = LabelJobParams.model_validate(ctx.params)
+        run = start_run(ctx, params, load_inputs(ctx, params))
+        plan = plan_views(run)
+        per_image = label_each_image(run, plan)
+    if plan.views:
+        with timed(stages, "correct_and_refine"):
+            res, refinement = refine_across_views(run, plan)
+        with timed(stages, "polish" if params.polish else "tube_masks"):
+            polish_views(run, plan, res, per_image)
+        refinement["polished"] = params.polish
+    with timed(stages, "write"):
+        masks = write_masks(run, per_image)
+    seconds = time.perf_counter() - t0
+    return label_result(
+        run,
+        masks=masks,
+        refined=bool(plan.views),
+        refinement=refinement,
+        seconds=seconds,
+        stages=stages,
+    )

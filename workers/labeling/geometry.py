@@ -183,3 +183,8 @@ class Intrinsics:
             (self.cy + 0.5) * s - 0.5,
             self.dist_coeffs,
         )
+
+
+def as_intrinsics(intrinsics: Intrinsics | dict[str, Any]) -> Intrinsics:
+    """The one camera type: an Intrinsics as is, a contract JSON dict via Intrinsics.from_dict."""
+    return intrinsics if isinstance(intrinsics, Intrinsics) else Intrinsics.from_dict(intrinsics)

@@ -110,8 +110,3 @@ def label_spline(
     P = np.asarray(uv_px, dtype=np.float64)
     smoothing = None if not sigma_px else len(P) * float(sigma_px) ** 2
     return smooth_polyline(P, spacing_px=spacing_px, smoothing=smoothing, return_param=return_param)
-
-
-# The equal-spacing resampler under its former name here, for workers/labeling/correction while it
-# switches to models.polylines.resample_by_spacing.
-resample_polyline = resample_by_spacing

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from models.polylines import arc_length, resample_by_count
-from workers.labeling.geometry import as_transform
+from workers.labeling.geometry import Intrinsics, as_intrinsics, as_transform
 
 N_NODES = 16
 
@@ -35,42 +35,10 @@ JOIN_MAX_BEND = math.radians(45)  # ... when one continues the other within this
 # ----------------------------------------------------------------------------- camera helpers
 
 
-def _camera_matrix(intrinsics: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """Intrinsics dict -> (K (3,3), dist (5,))."""
-    try:
-        fx, fy = float(intrinsics["fx"]), float(intrinsics["fy"])
-        cx, cy = float(intrinsics["cx"]), float(intrinsics["cy"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError("intrinsics: needs numeric fx, fy, cx, cy") from exc
-    dist = np.zeros(5)
-    d = intrinsics.get("dist") or []
-    d = np.asarray(d, dtype=np.float64).reshape(-1)
-    dist[: min(5, d.size)] = d[:5]
-    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    return K, dist
-
-
-def project_points(
-    points_robot: np.ndarray, *, intrinsics: dict[str, Any], T_robot_camera: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) m robot -> ((N, 2) px distorted, (N,) bool in front of the camera)."""
-    K, dist = _camera_matrix(intrinsics)
-    T = as_transform(T_robot_camera, name="T_robot_camera")
-    P = np.asarray(points_robot, dtype=np.float64).reshape(-1, 3)
-    Tcr = np.linalg.inv(T)
-    Pc = P @ Tcr[:3, :3].T + Tcr[:3, 3]
-    front = Pc[:, 2] > 1e-9
-    uv = np.full((P.shape[0], 2), np.nan)
-    if front.any():
-        img, _ = cv2.projectPoints(Pc[front].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)
-        uv[front] = img.reshape(-1, 2)
-    return uv, front
-
-
 def backproject_to_plane(
     uv_px: np.ndarray,
     *,
-    intrinsics: dict[str, Any],
+    intrinsics: Intrinsics | dict[str, Any],
     T_robot_camera: np.ndarray,
     table_z: float = 0.0,
 ) -> np.ndarray:
@@ -78,7 +46,8 @@ def backproject_to_plane(
 
     The ray through the undistorted pixel meets z = table_z.
     """
-    K, dist = _camera_matrix(intrinsics)
+    intr = as_intrinsics(intrinsics)
+    K, dist = intr.K, intr.dist
     T = as_transform(T_robot_camera, name="T_robot_camera")
     uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
     if uv.shape[0] == 0:
@@ -688,7 +657,7 @@ def orient_nodes(nodes: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
 def _perceive_graph(
     lg: LineGraph,
     *,
-    intrinsics: dict[str, Any],
+    intrinsics: Intrinsics | dict[str, Any],
     T_robot_camera: np.ndarray,
     table_z: float,
     previous: np.ndarray | None,
@@ -715,7 +684,7 @@ def _perceive_graph(
 def perceive_all(
     mask: np.ndarray,
     *,
-    intrinsics: dict[str, Any],
+    intrinsics: Intrinsics | dict[str, Any],
     T_robot_camera: np.ndarray,
     table_z: float = 0.0,
     previous: np.ndarray | None = None,
@@ -724,6 +693,7 @@ def perceive_all(
     """(H, W) bool mask -> every DLO, longest first: 16 nodes (16, 2) m robot xy and length m."""
     if n_nodes < 2:
         raise ValueError("n_nodes: must be >= 2")
+    intrinsics = as_intrinsics(intrinsics)
     return [
         _perceive_graph(lg, intrinsics=intrinsics, T_robot_camera=T_robot_camera,
                         table_z=table_z, previous=previous, n_nodes=n_nodes)
@@ -734,7 +704,7 @@ def perceive_all(
 def perceive_mask(
     mask: np.ndarray,
     *,
-    intrinsics: dict[str, Any],
+    intrinsics: Intrinsics | dict[str, Any],
     T_robot_camera: np.ndarray,
     table_z: float = 0.0,
     previous: np.ndarray | None = None,

@@ -11,7 +11,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from workers.planning.perception import Perceived, perceive_all, perceive_mask, project_points
+from workers.labeling.geometry import Intrinsics, as_intrinsics, as_transform
+from workers.labeling.projection import project_points
+from workers.planning.perception import Perceived, perceive_all, perceive_mask
 
 
 def read_points(data: bytes | str | list) -> np.ndarray:
@@ -143,7 +145,7 @@ def ransac_plane(
 def cloud_to_mask(
     points_robot: np.ndarray,
     *,
-    intrinsics: dict[str, Any],
+    intrinsics: Intrinsics | dict[str, Any],
     T_robot_camera: np.ndarray,
     threshold: float = 0.003,
     max_height: float = 0.05,
@@ -156,10 +158,11 @@ def cloud_to_mask(
     n, d = ransac_plane(P, threshold=threshold, seed=seed)
     h = P @ n + d  # signed height above the plane
     keep = (h > threshold) & (h < max_height)
-    W, H = int(intrinsics["width"]), int(intrinsics["height"])
+    intr = as_intrinsics(intrinsics)
+    W, H = intr.width, intr.height
     mask = np.zeros((H, W), np.uint8)
-    uv, front = project_points(P[keep], intrinsics=intrinsics, T_robot_camera=T_robot_camera)
-    uv = uv[front]
+    uv, depth = project_points(P[keep], as_transform(T_robot_camera, name="T_robot_camera"), intr)
+    uv = uv[depth > 1e-9]
     ij = np.round(uv).astype(int)
     ok = (ij[:, 0] >= 0) & (ij[:, 0] < W) & (ij[:, 1] >= 0) & (ij[:, 1] < H)
     mask[ij[ok, 1], ij[ok, 0]] = 1
@@ -176,7 +179,7 @@ def cloud_to_mask(
 def perceive_cloud(
     points_robot: np.ndarray,
     *,
-    intrinsics: dict[str, Any],
+    intrinsics: Intrinsics | dict[str, Any],
     T_robot_camera: np.ndarray,
     previous: np.ndarray | None = None,
     all_dlos: bool = False,

@@ -13,11 +13,12 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from models.polylines import resample_by_count
+from workers.labeling.geometry import Intrinsics
+from workers.labeling.projection import project_points
 from workers.planning.perception import (
     extract_line_graphs,
     perceive_all,
     perceive_mask,
-    project_points,
     zhang_suen_thinning,
 )
 
@@ -61,8 +62,8 @@ def render_rope(curve: np.ndarray, *, diameter: float, T: np.ndarray, table_z: f
     nrm = np.stack([-d[:, 1], d[:, 0]], axis=1)
     left, right = curve + nrm * diameter / 2, curve - nrm * diameter / 2
     z = np.full((len(curve), 1), table_z)
-    uvl, _ = project_points(np.hstack([left, z]), intrinsics=INTR, T_robot_camera=T)
-    uvr, _ = project_points(np.hstack([right, z]), intrinsics=INTR, T_robot_camera=T)
+    uvl, _ = project_points(np.hstack([left, z]), T, Intrinsics.from_dict(INTR))
+    uvr, _ = project_points(np.hstack([right, z]), T, Intrinsics.from_dict(INTR))
     mask = np.zeros((INTR["height"], INTR["width"]), np.uint8)
     sh = 4  # sub-pixel drawing
     for i in range(len(curve) - 1):

@@ -56,7 +56,7 @@ from scipy.sparse.csgraph import shortest_path
 from models.polylines import polyline_tangents, resample_by_spacing
 from workers.labeling.correction import load_default_corrector
 from workers.labeling.masks import polyline_mask_2d
-from workers.labeling.spline import smooth_polyline
+from workers.labeling.spline import label_spline
 
 
 def peerdata_dir() -> Path:
@@ -76,7 +76,7 @@ def draw_mask(
 
 def spline(points_px: np.ndarray) -> np.ndarray:
     """(M, 2) clicks -> (K, 2) dense spline (~1 px): the labelling pipeline's own."""
-    return np.asarray(smooth_polyline(points_px, spacing_px=1.0))
+    return np.asarray(label_spline(points_px, spacing_px=1.0))
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:

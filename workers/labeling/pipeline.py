@@ -16,7 +16,7 @@ from workers.labeling.projection import (
     project_camera_points,
     runs_from_mask,
 )
-from workers.labeling.spline import smooth_polyline
+from workers.labeling.spline import label_spline, smooth_polyline
 
 # correct(image (H,W,3) uint8, centreline_px (M,2), width_px (M,))
 #   -> (centreline (K,2) px, width (K,) px, confidence (K,))
@@ -130,7 +130,7 @@ def instance_centreline_px(
         u_r, z_r, w_r = u_r[keep], z_r[keep], w_r[keep]
         if len(u_r) < 2:
             continue
-        dense, par = smooth_polyline(u_r, spacing_px=spacing_px, return_param=True)
+        dense, par = label_spline(u_r, spacing_px=spacing_px, return_param=True)
         knots = np.arange(len(z_r), dtype=np.float64)
         zi = np.interp(par, knots, z_r)
         wi = np.interp(par, knots, w_r)
@@ -311,7 +311,7 @@ def label_image(
             raise ValueError(f"annotations[{ann.id}].uv: expected finite (N>=2, 2)")
         if not (np.isfinite(ann.width_px) and ann.width_px > 0):
             raise ValueError(f"annotations[{ann.id}].width_px: must be > 0")
-        cl = smooth_polyline(uv, spacing_px=1.0)
+        cl = label_spline(uv, spacing_px=1.0)
         lines.append((cl, np.full(len(cl), float(ann.width_px))))
     # clicks all at one place smooth to a single point: nothing to correct along, a dot mask
     # (score 0 when correcting: the position is the clicks', as where the CNN is unsure)

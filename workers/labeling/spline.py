@@ -1,9 +1,9 @@
 """Spline smoothing of polylines (chord-length scipy splprep), and the labelling spline.
 
 `smooth_polyline` is the generic spline (any units; interpolating unless told otherwise);
-`label_spline` is the 2D labelling one: an approximating spline in pixel space whose smoothing
-factor follows the expected click noise (`CLICK_SIGMA_PX`). Resampling and arc length live in
-models.polylines.
+`label_spline` is the 2D labelling one (pixel space), which can approximate its points with a
+smoothing factor set from the expected click noise (`CLICK_SIGMA_PX`). Resampling and arc length
+live in models.polylines.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from scipy import interpolate
 
 from models.polylines import resample_by_spacing
 
-# Expected noise of a labelling point in the image, px (1 sigma, per coordinate): the synthetic
-# click protocol (bench/corrector.py) jitters clicks by 1.5 px, and a typical 2 mm pen error
-# projects to about 1.4 px at 0.7 m with fx = 500 px.
+# Expected noise of a clicked point in the image, px (1 sigma, per coordinate): the synthetic
+# click protocol of bench/corrector.py jitters clicks by 1.5 px. (A 2 mm pen error is more in the
+# image: fx * 0.002 / depth, 2.7-4.6 px at the synthetic scenes' fx ~810 px and 0.35-0.6 m.)
 CLICK_SIGMA_PX = 1.5
 
 
@@ -98,15 +98,18 @@ def label_spline(
     uv_px: np.ndarray,
     *,
     spacing_px: float = 1.0,
-    sigma_px: float | None = CLICK_SIGMA_PX,
+    sigma_px: float | None = None,
     return_param: bool = False,
 ):
-    """(N, 2) px labelling points of one DLO -> (M, 2) px approximating spline, ~spacing_px apart.
+    """(N, 2) px labelling points of one DLO -> (M, 2) px spline, ~spacing_px apart.
 
-    The labelling spline (projected pen points in the label job, clicks in the correct route):
-    splprep's smoothing factor is s = N * sigma_px**2, the expected residual sum of squares for
-    points scattered by sigma_px px around the curve; sigma_px=None (or 0) interpolates (s = 0).
-    return_param as in `smooth_polyline`."""
+    The labelling spline (projected pen points in the label job, clicks in the correct route).
+    With sigma_px (the points' expected noise, px; `CLICK_SIGMA_PX` is the pipeline's click-noise
+    model) it approximates: splprep's smoothing factor s = N * sigma_px**2, the expected residual
+    sum of squares of points scattered by sigma_px around the curve. The default (None)
+    interpolates (s = 0): approximating with CLICK_SIGMA_PX lowered the CNN-corrected multi-view
+    IoU by more than 0.002 (measurements: docs/MEASUREMENTS.md). return_param as in
+    `smooth_polyline`."""
     P = np.asarray(uv_px, dtype=np.float64)
     smoothing = None if not sigma_px else len(P) * float(sigma_px) ** 2
     return smooth_polyline(P, spacing_px=spacing_px, smoothing=smoothing, return_param=return_param)

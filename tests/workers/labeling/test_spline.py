@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from models.polylines import polyline_length, resample_by_spacing
-from workers.labeling.spline import smooth_polyline
+from workers.labeling.spline import CLICK_SIGMA_PX, label_spline, smooth_polyline
 
 
 def test_two_points_straight_line():
@@ -60,3 +60,19 @@ def test_dedupe_drops_points_closer_than_tol_to_the_last_kept_one():
     np.testing.assert_array_equal(_dedupe(P, 1e-9), P[[0, 2, 5]])
     Q = np.array([[0.0, 0], [1, 0], [2, 0]])
     assert _dedupe(Q, 1e-9) is Q  # nothing to drop
+
+
+def test_label_spline_approximates_by_the_click_noise():
+    rng = np.random.default_rng(2)
+    x = np.linspace(0, 300, 16)
+    truth = np.stack([x, 100 + 0.002 * (x - 150) ** 2], 1)
+    P = truth + rng.normal(0, 1.5, truth.shape)
+    interp = label_spline(P)  # the default: interpolating (s = 0)
+    approx = label_spline(P, sigma_px=CLICK_SIGMA_PX)  # s = 16 * 1.5**2
+    assert np.array_equal(interp, smooth_polyline(P))
+    assert np.array_equal(approx, smooth_polyline(P, smoothing=len(P) * CLICK_SIGMA_PX**2))
+
+    def err(c):
+        return np.abs(c[:, 1] - (100 + 0.002 * (c[:, 0] - 150) ** 2)).mean()
+
+    assert err(approx) < err(interp)

@@ -220,6 +220,22 @@ def _exif_jpeg(image: Any, orientation: int, *, order: str = "MM") -> bytes:
     return data[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + data[2:]
 
 
+SHIPPED_WEIGHTS = (
+    REPO / "models" / "weights" / "corrector.pt",
+    REPO / "models" / "weights" / "corrector.json",
+    REPO / "models" / "weights" / "dynamics.pt",
+    REPO / "models" / "weights" / "dynamics.json",
+)
+
+
+@pytest.fixture(scope="session")
+def shipped_weights() -> None:
+    """The trained weights are in git (models/weights/): a test that needs them fails, never
+    skips, where one is missing."""
+    missing = [str(p.relative_to(REPO)) for p in SHIPPED_WEIGHTS if not p.is_file()]
+    assert not missing, f"shipped weights missing (they are in git): {missing}"
+
+
 @pytest.fixture()
 def exif_jpeg() -> Any:
     """`_exif_jpeg`: JPEG bytes with an EXIF orientation tag."""

@@ -8,9 +8,7 @@ import threading
 import pytest
 from sqlalchemy import select, update
 
-from models.corrector import DEFAULT_WEIGHTS
-
-pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+pytestmark = pytest.mark.usefixtures("shipped_weights")
 
 
 def _setup(tmp_path, threads, pool="threads"):

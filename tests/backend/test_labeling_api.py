@@ -285,140 +285,224 @@ def test_bad_matrices_are_422(stack, matrix, why):
     assert "T_flange_camera" in detail["loc"] and why in detail["msg"]
 
 
-def test_bad_labelling_inputs(stack):
-    c, h = stack.client, stack.admin
-    pid = c.post(
-        f"{API}/projects", json={"name": "bad", "categories": ["cable"]}, headers=h
-    ).json()["id"]
-    # Singular K.
-    r = c.post(
-        f"{API}/projects/{pid}/cameras",
-        headers=h,
-        json={"width": 640, "height": 480, "fx": 0, "fy": 500, "cx": 320, "cy": 240},
-    )
-    assert r.status_code == 422 and "fx" in r.json()["detail"][0]["loc"]
-    # Not an image / a decompression bomb / a truncated PNG.
-    r = c.post(
-        f"{API}/projects/{pid}/images", headers=h, files={"file": ("x.png", b"hello", "image/png")}
-    )
-    assert r.status_code == 422 and "file" in r.json()["detail"][0]["loc"]
+def _png_bomb() -> bytes:
+    """A PNG header claiming 100000 x 100000 px (a decompression bomb), no pixel data."""
     import struct
     import zlib
 
     ihdr = struct.pack(">IIBBBBB", 100000, 100000, 8, 2, 0, 0, 0)
-    bomb = (
-        b"\x89PNG\r\n\x1a\n"
-        + struct.pack(">I", 13)
-        + b"IHDR"
-        + ihdr
-        + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
-    )
-    r = c.post(
-        f"{API}/projects/{pid}/images", headers=h, files={"file": ("b.png", bomb, "image/png")}
-    )
-    assert r.status_code == 413 and "pixels" in r.json()["detail"]
-    r = c.post(
-        f"{API}/projects/{pid}/images",
-        headers=h,
-        files={"file": ("t.png", _png()[:40], "image/png")},
-    )
-    assert r.status_code == 422
-    # Bad meta.
-    r = c.post(
-        f"{API}/projects/{pid}/images",
-        headers=h,
-        files={"file": ("a.png", _png(), "image/png")},
-        data={"meta": json.dumps({"camera_id": 999})},
-    )
-    assert r.status_code == 422 and "camera_id" in r.json()["detail"][0]["loc"]
-    r = c.post(
-        f"{API}/projects/{pid}/images",
-        headers=h,
-        files={"file": ("a.png", _png(), "image/png")},
-        data={"meta": "{oops"},
-    )
-    assert r.status_code == 422
-    # Instances: fewer than 2 points, NaN-like, unknown category.
-    r = c.post(
-        f"{API}/projects/{pid}/instances",
-        headers=h,
-        json={"category": "cable", "diameter": 0.005, "frame": "robot", "points": [[0, 0, 0]]},
-    )
-    assert r.status_code == 422 and "points" in r.json()["detail"][0]["loc"]
-    r = c.post(
-        f"{API}/projects/{pid}/instances",
-        headers=h,
-        json={
-            "category": "rope",
-            "diameter": 0.005,
-            "frame": "robot",
-            "points": [[0, 0, 0], [1, 0, 0]],
+    crc = struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    return b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + ihdr + crc
+
+
+def _raw_json(text: str) -> dict:
+    """Request kwargs sending `text` as the JSON body (NaN, Infinity: the parser takes them)."""
+    return {"content": text, "headers": {"content-type": "application/json"}}
+
+
+def _png_file(name: str, data: bytes) -> dict:
+    return {"file": (name, data, "image/png")}
+
+
+INSTANCES, IMAGES = "/projects/{pid}/instances", "/projects/{pid}/images"
+ANNOTATIONS = "/projects/{pid}/images/{iid}/annotations"
+ONE_PLACE = {"category": "cable", "diameter": 0.005, "points": [[0.1, 0, 0]] * 3}
+NAN_POINTS = '{"category": "cable", "diameter": 0.005, "points": [[0, 0, 0], [1, %s, 0]]}'
+
+# (id, method, route, request kwargs, status, loc: a field in the first detail's loc (str) or
+# the loc's tail (list), text: in the first detail's msg (or in the detail when it is a string))
+BAD_LABELLING_INPUTS = [
+    (
+        "singular K",
+        "post",
+        "/projects/{pid}/cameras",
+        {"json": {"width": 640, "height": 480, "fx": 0, "fy": 500, "cx": 320, "cy": 240}},
+        422,
+        "fx",
+        None,
+    ),
+    ("not an image", "post", IMAGES, {"files": _png_file("x.png", b"hello")}, 422, "file", None),
+    (
+        "decompression bomb",
+        "post",
+        IMAGES,
+        {"files": _png_file("b.png", _png_bomb())},
+        413,
+        None,
+        "pixels",
+    ),
+    (
+        "truncated PNG",
+        "post",
+        IMAGES,
+        {"files": _png_file("t.png", _png()[:40])},
+        422,
+        "file",
+        None,
+    ),
+    (
+        "meta: unknown camera",
+        "post",
+        IMAGES,
+        {"files": _png_file("a.png", _png()), "data": {"meta": json.dumps({"camera_id": 999})}},
+        422,
+        "camera_id",
+        None,
+    ),
+    (
+        "meta: not JSON",
+        "post",
+        IMAGES,
+        {"files": _png_file("a.png", _png()), "data": {"meta": "{oops"}},
+        422,
+        "meta",
+        None,
+    ),
+    (
+        "instance: one point",
+        "post",
+        INSTANCES,
+        {"json": {"category": "cable", "diameter": 0.005, "frame": "robot", "points": [[0, 0, 0]]}},
+        422,
+        "points",
+        None,
+    ),
+    (
+        "instance: unknown category",
+        "post",
+        INSTANCES,
+        {
+            "json": {
+                "category": "rope",
+                "diameter": 0.005,
+                "frame": "robot",
+                "points": [[0, 0, 0], [1, 0, 0]],
+            }
         },
-    )
-    assert r.status_code == 422 and "category" in r.json()["detail"][0]["loc"]
-    r = c.post(
-        f"{API}/projects/{pid}/instances",
-        headers=h,
-        json={
-            "category": "cable",
-            "diameter": 0.005,
-            "frame": "robot",
-            "points": [[0, 0], [1, 0, 0]],
+        422,
+        "category",
+        None,
+    ),
+    (
+        "instance: a 2D point",
+        "post",
+        INSTANCES,
+        {
+            "json": {
+                "category": "cable",
+                "diameter": 0.005,
+                "frame": "robot",
+                "points": [[0, 0], [1, 0, 0]],
+            }
         },
-    )
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-2:] == ["points", "0"]
-    # All points at one place (a pen touched once): no line to label.
-    r = c.post(
-        f"{API}/projects/{pid}/instances",
-        headers=h,
-        json={"category": "cable", "diameter": 0.005, "points": [[0.1, 0, 0]] * 3},
-    )
-    assert r.status_code == 422 and "one place" in r.json()["detail"][0]["msg"]
-    # NaN and infinities (accepted by the JSON parser) name their field.
-    for bad in ("NaN", "Infinity"):
-        r = c.post(
-            f"{API}/projects/{pid}/instances",
-            headers={**h, "content-type": "application/json"},
-            content='{"category": "cable", "diameter": 0.005, "points": [[0, 0, 0], [1, '
-            + bad
-            + ", 0]]}",
-        )
-        assert r.status_code == 422, r.text
-        assert r.json()["detail"][0]["loc"][-3:] == ["points", 1, 1]
-    r = c.put(
-        f"{API}/projects/{pid}/calibration",
-        headers={**h, "content-type": "application/json"},
-        content='{"table_z": NaN}',
-    )
-    assert r.status_code == 422 and "table_z" in r.json()["detail"][0]["loc"]
-    # 2D point outside the image.
+        422,
+        ["points", "0"],
+        None,
+    ),
+    # all points at one place (a pen touched once): no line to label
+    ("instance: one place", "post", INSTANCES, {"json": ONE_PLACE}, 422, None, "one place"),
+    # NaN and infinities (accepted by the JSON parser) name their field
+    (
+        "instance: NaN",
+        "post",
+        INSTANCES,
+        _raw_json(NAN_POINTS % "NaN"),
+        422,
+        ["points", 1, 1],
+        None,
+    ),
+    (
+        "instance: Infinity",
+        "post",
+        INSTANCES,
+        _raw_json(NAN_POINTS % "Infinity"),
+        422,
+        ["points", 1, 1],
+        None,
+    ),
+    (
+        "calibration: NaN table_z",
+        "put",
+        "/projects/{pid}/calibration",
+        _raw_json('{"table_z": NaN}'),
+        422,
+        "table_z",
+        None,
+    ),
+    (
+        "annotation: point outside the image",
+        "post",
+        ANNOTATIONS,
+        {"json": {"category": "cable", "width_px": 3, "points": [[1, 1], [75, 5]]}},
+        422,
+        ["points", "1"],
+        "more than 32 px outside the 30x20 image",
+    ),
+    # an image's pose or camera changed to something wrong: 422 at the body's own field
+    (
+        "image: bad pose",
+        "patch",
+        "/projects/{pid}/images/{iid}",
+        {"json": {"T_robot_flange": [[1]]}},
+        422,
+        ["body", "T_robot_flange"],
+        None,
+    ),
+    (
+        "image: unknown camera",
+        "patch",
+        "/projects/{pid}/images/{iid}",
+        {"json": {"camera_id": 999}},
+        422,
+        ["body", "camera_id"],
+        None,
+    ),
+    # a double click: both points at one place
+    (
+        "annotation: one place",
+        "post",
+        ANNOTATIONS,
+        {"json": {"category": "cable", "width_px": 3, "points": [[4, 5], [4, 5]]}},
+        422,
+        None,
+        "one place",
+    ),
+]
+
+
+@pytest.fixture(scope="module")
+def bad_inputs_project(stack) -> tuple[int, int]:
+    """A project with one category and one 30x20 px image (no camera) -> (pid, image id)."""
+    c, h = stack.client, stack.admin
+    pid = c.post(
+        f"{API}/projects", json={"name": "bad", "categories": ["cable"]}, headers=h
+    ).json()["id"]
     img = c.post(
-        f"{API}/projects/{pid}/images",
-        headers=h,
-        files={"file": ("a.png", _png(20, 30), "image/png")},
+        f"{API}/projects/{pid}/images", headers=h, files=_png_file("a.png", _png(20, 30))
     ).json()
-    r = c.post(
-        f"{API}/projects/{pid}/images/{img['id']}/annotations",
-        headers=h,
-        json={"category": "cable", "width_px": 3, "points": [[1, 1], [75, 5]]},
-    )
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-2:] == ["points", "1"]
-    assert "more than 32 px outside the 30x20 image" in r.json()["detail"][0]["msg"]
-    # An image's pose or camera changed to something wrong: 422 at the body's own field.
-    for change, field in (
-        ({"T_robot_flange": [[1]]}, "T_robot_flange"),
-        ({"camera_id": 999}, "camera_id"),
-    ):
-        r = c.patch(f"{API}/projects/{pid}/images/{img['id']}", headers=h, json=change)
-        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", field], r.text
-    # A double click: both points at one place.
-    r = c.post(
-        f"{API}/projects/{pid}/images/{img['id']}/annotations",
-        headers=h,
-        json={"category": "cable", "width_px": 3, "points": [[4, 5], [4, 5]]},
-    )
-    assert r.status_code == 422 and "one place" in r.json()["detail"][0]["msg"]
-    # Nothing half-written stayed behind.
+    return pid, img["id"]
+
+
+@pytest.mark.parametrize(
+    "method,route,kwargs,status,loc,text",
+    [case[1:] for case in BAD_LABELLING_INPUTS],
+    ids=[case[0] for case in BAD_LABELLING_INPUTS],
+)
+def test_bad_labelling_input(stack, bad_inputs_project, method, route, kwargs, status, loc, text):
+    """A bad input gets its 4xx naming the field, and nothing half-written stays behind."""
+    c, h = stack.client, stack.admin
+    pid, iid = bad_inputs_project
+    kwargs = dict(kwargs, headers={**h, **kwargs.get("headers", {})})
+    r = c.request(method, API + route.format(pid=pid, iid=iid), **kwargs)
+    assert r.status_code == status, r.text
+    detail = r.json()["detail"]
+    first = detail if isinstance(detail, str) else detail[0]
+    if isinstance(loc, str):
+        assert loc in first["loc"], r.text
+    elif loc is not None:
+        assert first["loc"][-len(loc) :] == loc, r.text
+    if text is not None:
+        assert text in (first if isinstance(first, str) else first["msg"]), r.text
     assert c.get(f"{API}/projects/{pid}/images", headers=h).json()["total"] == 1
     assert c.get(f"{API}/projects/{pid}/instances", headers=h).json()["total"] == 0
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from models.dynamics import DEFAULT_WEIGHTS
 from models.simulator import simulate
+from workers.planning.estimation import split_ratio
 from workers.planning.targets import target_shape
 
 API = "/api/v1"
@@ -88,7 +88,7 @@ def test_planning_needs_auth(stack):
     assert stack.client.post(f"{API}/planning/simulate", json={}).status_code == 401
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="dynamics weights not shipped")
+@pytest.mark.usefixtures("shipped_weights")
 def test_predict_is_close_to_simulate(stack):
     body = {
         "shape": straight(),
@@ -139,7 +139,10 @@ def test_estimate_returns_ratio_and_rule(stack):
     )
     assert r.status_code == 200, r.text
     est = r.json()
-    assert 1 <= est["kd"] <= 30 and 0.05 <= est["kb"] <= 1.5
+    kd_exact, kb_exact = split_ratio(0.6 / 8.0)  # the split rule on the true ratio
+    assert est["kd"] == pytest.approx(kd_exact, rel=0.25) and est["kb"] == pytest.approx(
+        kb_exact, rel=0.25
+    ), est
     assert est["ratio"] == pytest.approx(est["kb"] / est["kd"], rel=1e-6)
     assert abs(est["ratio"] / (0.6 / 8.0) - 1) < 0.25, est["ratio"]
     assert "split_rule" in est and est["loss_curve"]

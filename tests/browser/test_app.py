@@ -254,15 +254,8 @@ def test_annotate_label_and_overlay(  # noqa: PLR0915
     assert not page.errors, page.errors
 
 
-def _has_correct_route(server: Any) -> bool:
-    paths = httpx.get(server.url + "/openapi.json", timeout=10).json()["paths"]
-    return "/api/v1/projects/{project_id}/images/{image_id}/correct" in paths
-
-
 def test_correct_draws_mask_and_centreline(page: Any, server: Any, tmp_path: Path) -> None:
     """Correct sends the clicks and draws the returned mask and corrected centreline."""
-    if not _has_correct_route(server):
-        pytest.skip("POST /projects/{pid}/images/{iid}/correct is not in backend/routes yet")
     _login(page, server.url, server.token)
     page.wait_for_selector("#project-form")
     pid = _new_project(page, "browser-correct", "cable")

@@ -73,7 +73,7 @@ def test_load_missing_raises(tmp_path):
         load_corrector(tmp_path / "nope.pt")
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+@pytest.mark.usefixtures("shipped_weights")
 def test_shipped_weights_match_manifest():
     man = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
     sha = hashlib.sha256(DEFAULT_WEIGHTS.read_bytes()).hexdigest()

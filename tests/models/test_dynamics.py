@@ -94,9 +94,8 @@ def test_rejects_bad_shape():
         )
 
 
+@pytest.mark.usefixtures("shipped_weights")
 def test_shipped_weights_match_manifest():
-    if not DEFAULT_WEIGHTS.exists():
-        pytest.skip("dynamics weights not shipped yet")
     net, manifest = load_dynamics()
     assert manifest["weights_sha256"] == file_sha256(DEFAULT_WEIGHTS)
     assert manifest["metrics"]["val_mean_mm"] > 0
@@ -104,9 +103,8 @@ def test_shipped_weights_match_manifest():
     assert out.shape == (3, 16, 2)
 
 
+@pytest.mark.usefixtures("shipped_weights")
 def test_shipped_weights_track_the_simulator():
-    if not DEFAULT_WEIGHTS.exists():
-        pytest.skip("dynamics weights not shipped yet")
     from workers.synth.dlo_data import generate_samples
 
     net, _ = load_dynamics()

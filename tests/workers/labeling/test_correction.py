@@ -124,7 +124,7 @@ def test_correct_clicks_2d_case():
     assert _mean_dist(uv, curve) < 1.0
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+@pytest.mark.usefixtures("shipped_weights")
 @pytest.mark.parametrize("seed,width", [(3, 7.0), (5, 10.0)])
 def test_shipped_weights_correct_rendered_dlo(seed, width):
     torch.set_num_threads(1)
@@ -137,7 +137,7 @@ def test_shipped_weights_correct_rendered_dlo(seed, width):
     assert conf.max() > 0.5
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+@pytest.mark.usefixtures("shipped_weights")
 def test_shipped_weights_correct_a_dlo_wider_than_the_training_window_cap():
     """A 45 px DLO: its crop window (8 x the width) is larger than the 192 px the training
     capped it at, so that the DLO spans the crop columns the network was trained on (capped at
@@ -375,7 +375,7 @@ def test_corrector_precision_choices(monkeypatch):
         assert hardware.corrector_precision("auto", int8_calibrated=calibrated) == want
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+@pytest.mark.usefixtures("shipped_weights")
 @pytest.mark.parametrize("dt", ["bfloat16", "int8"])
 def test_bfloat16_and_int8_networks_correct_like_float32(dt):
     """The bfloat16 and int8 encoders land within a small fraction of a pixel of the float32
@@ -397,7 +397,7 @@ def test_bfloat16_and_int8_networks_correct_like_float32(dt):
     assert _mean_dist(out[dt], out["float32"]) < 0.15
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+@pytest.mark.usefixtures("shipped_weights")
 def test_int8_corrector_survives_pickling_and_needs_a_calibration():
     import pickle
 
@@ -425,7 +425,7 @@ def test_int8_corrector_survives_pickling_and_needs_a_calibration():
     assert CnnCorrector(net, manifest=man).precision in ("bfloat16", "float32")
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+@pytest.mark.usefixtures("shipped_weights")
 def test_auto_falls_back_from_an_int8_encoder_that_disagrees_or_fails(monkeypatch):
     """auto checks the int8 encoder on plain bands against float32 (`_int8_agrees`); where
     it disagrees (here: activation scales 50x too coarse, as misbehaving kernels would) the
@@ -464,7 +464,7 @@ def test_auto_falls_back_from_an_int8_encoder_that_disagrees_or_fails(monkeypatc
         CnnCorrector(net, manifest=man, options=CorrectorOptions(dtype="int8"))
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+@pytest.mark.usefixtures("shipped_weights")
 def test_frozen_network_gives_the_modules_logits_and_survives_pickling():
     import pickle
 
@@ -606,7 +606,7 @@ def test_short_gaps_are_bridged_along_the_dlo_direction():
     assert np.array_equal(_bridge_gaps(bent, si, ok, 60.0)[85:115], bent[85:115])
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+@pytest.mark.usefixtures("shipped_weights")
 def test_shipped_weights_correct_a_sharp_bump_of_the_prior():
     """A 14 px wiggle of the projected line (an operator's bad touch): its crops see the DLO
     askew and fail; bridged from both sides, the next pass lands on the DLO."""
@@ -907,7 +907,7 @@ def _side_by_side(colours, *, size=220, width=7.0, gap=8.0):
     return np.clip(img, 0, 255).astype(np.uint8), a, b, n
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+@pytest.mark.usefixtures("shipped_weights")
 def test_a_line_gives_a_neighbour_of_another_colour_back():
     """Clicks on a blue DLO that stray onto the red one beside it over the middle third: alone,
     the net follows the red one there (8 px off the blue DLO); corrected with the red line, the
@@ -927,7 +927,7 @@ def test_a_line_gives_a_neighbour_of_another_colour_back():
     assert err[True] < 1.0 and err[False] > 4.0
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+@pytest.mark.usefixtures("shipped_weights")
 def test_lines_of_one_colour_keep_their_detections():
     """No colour tells which of two grey DLOs a contested band belongs to: the lines are
     corrected as if each were alone in the image."""

@@ -427,8 +427,7 @@ def test_the_polish_corrects_the_pose_of_a_view_the_refinement_did_not_look_at()
     from workers.labeling.correction import load_default_corrector
     from workers.labeling.views import refined_view_masks
 
-    if not DEFAULT_WEIGHTS.is_file():
-        pytest.skip("no shipped weights")
+    assert DEFAULT_WEIGHTS.is_file(), "the shipped weights (models/weights/, in git) are missing"
     sc = make_scene(21, **KW, **ERR, pose_error=(0.4, 0.002))
     views, insts = scene_views(sc)
     dets = correct_views(views[:8], insts, OracleCorrector(sc, [v.image for v in views]))
@@ -454,8 +453,7 @@ def test_correct_and_refine_gives_the_same_result_in_threads(noisy):
     from workers.labeling.correction import load_default_corrector
     from workers.labeling.views import LazyView, correct_and_refine
 
-    if not DEFAULT_WEIGHTS.is_file():
-        pytest.skip("no shipped weights")
+    assert DEFAULT_WEIGHTS.is_file(), "the shipped weights (models/weights/, in git) are missing"
     sc, views, insts, _ = noisy
     cnn = load_default_corrector()
     lazy = [LazyView(v.intr, v.T_robot_camera, lambda im=v.image: im) for v in views[:6]]

@@ -12,7 +12,7 @@ import pytest
 
 from models.corrector import DEFAULT_WEIGHTS
 
-pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+pytestmark = pytest.mark.usefixtures("shipped_weights")
 
 
 @pytest.fixture

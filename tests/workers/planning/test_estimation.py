@@ -61,7 +61,9 @@ def test_grid_recovers_ratio_with_simulator():
             obs, length=length, mass=0.05, model=sim, method="gradient", n_coarse=11, n_fine=5
         )
         assert est.method.startswith("grid")  # the simulator has no gradients
-        assert 1 <= est.kd <= 30 and 0.05 <= est.kb <= 1.5
+        kd_exact, kb_exact = split_ratio(kb / kd)  # what an exact ratio would give
+        assert est.kd == pytest.approx(kd_exact, rel=0.35), (est, kd, kb)
+        assert est.kb == pytest.approx(kb_exact, rel=0.35), (est, kd, kb)
         errs.append(abs(est.ratio / (kb / kd) - 1))
     assert np.median(errs) < 0.10, errs
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from workers.planning.actions import best_action, heuristic_starts, validate_action
-from workers.planning.estimation import estimate_params, random_probe_actions
+from workers.planning.estimation import estimate_params, random_probe_actions, split_ratio
 from workers.planning.experiment import run_experiment
 from workers.planning.fastsearch import NeuralSearch, adam_search, project
 from workers.planning.model import (
@@ -291,7 +291,9 @@ def test_estimation_recovers_ratio_with_neural_model(neural):
         for method in errs:
             est = estimate_params(obs, length=length, mass=0.05, model=neural, method=method)
             assert est.method == method
-            assert 1 <= est.kd <= 30 and 0.05 <= est.kb <= 1.5
+            kd_exact, kb_exact = split_ratio(kb / kd)  # what an exact ratio would give
+            assert est.kd == pytest.approx(kd_exact, rel=0.35), (method, est, kd, kb)
+            assert est.kb == pytest.approx(kb_exact, rel=0.35), (method, est, kd, kb)
             assert est.ratio == pytest.approx(est.kb / est.kd, rel=1e-6) or not (
                 0.05 / 30 <= est.ratio <= 1.5
             )

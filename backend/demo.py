@@ -23,45 +23,51 @@ SEED_PRINCIPAL = Principal(user_id=None, name="demo-seed", role="admin")
 def create_scene_project(s, settings: Settings, scene, *, name: str, description: str = "") -> int:
     """A project holding a synthetic scene as a labeller would: camera, calibration, posed images
     and the pen's 3D instances (in the tracker frame)."""
-    from backend.services import labeling, projects
+    from backend.schemas_labeling import CalibrationSet, CameraCreate, ImageMeta, InstanceCreate
+    from backend.services import calibration, cameras, images, instances, projects
 
     project = projects.create_project(
         s, SEED_PRINCIPAL, name=name, categories=["cable"], description=description
     )
     intr = scene.intrinsics
-    camera = labeling.create_camera(
-        s, SEED_PRINCIPAL, project_id=project.id, values={"name": "eye-in-hand", **intr.to_dict()}
-    )
-    labeling.set_calibration(
+    camera = cameras.create_camera(
         s,
         SEED_PRINCIPAL,
         project_id=project.id,
-        T_robot_tracker=scene.T_robot_tracker_believed.tolist(),
-        T_flange_camera=scene.T_flange_camera_believed.tolist(),
-        table_z=scene.table_z,
+        body=CameraCreate(name="eye-in-hand", **intr.to_dict()),
+    )
+    calibration.set_calibration(
+        s,
+        SEED_PRINCIPAL,
+        project_id=project.id,
+        body=CalibrationSet(
+            T_robot_tracker=scene.T_robot_tracker_believed.tolist(),
+            T_flange_camera=scene.T_flange_camera_believed.tolist(),
+            table_z=scene.table_z,
+        ),
     )
     for i in range(scene.n_views):
-        labeling.add_image(
+        images.add_image(
             s,
             SEED_PRINCIPAL,
             project_id=project.id,
             data=scene.image_png(i),
             file_name=f"view_{i:02d}.png",
-            meta={"camera_id": camera.id, "T_robot_flange": scene.T_robot_flange(i).tolist()},
+            meta=ImageMeta(camera_id=camera.id, T_robot_flange=scene.T_robot_flange(i).tolist()),
             images_dir=settings.images_dir,
             max_pixels=settings.max_image_pixels,
         )
     for dlo in scene.dlos:
-        labeling.create_instance(
+        instances.create_instance(
             s,
             SEED_PRINCIPAL,
             project_id=project.id,
-            values={
-                "category": "cable",
-                "diameter": dlo.diameter_m,
-                "frame": "tracker",
-                "points": dlo.keypoints_tracker.tolist(),
-            },
+            body=InstanceCreate(
+                category="cable",
+                diameter=dlo.diameter_m,
+                frame="tracker",
+                points=dlo.keypoints_tracker.tolist(),
+            ),
         )
     return project.id
 

@@ -19,8 +19,9 @@ from backend.imaging import decode_rgb
 from backend.jobs.context import JobContext
 from backend.orm import Annotation, Camera, Image, Instance, Mask, Project
 from backend.schemas_labeling import LabelJobParams
+from backend.services.calibration import calibration_of
+from backend.services.cameras import camera_intrinsics
 from backend.services.correction import get_corrector
-from backend.services.labeling import calibration_of, camera_intrinsics
 from backend.storage import read_bytes
 from workers.labeling.coco import encode_rle, rle_area, rle_bbox
 from workers.labeling.geometry import Intrinsics

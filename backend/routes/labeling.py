@@ -1,9 +1,10 @@
-"""Labelling routes (CONTRACT section 3): thin wrappers over backend.services.labeling."""
+"""Labelling routes (CONTRACT section 3): thin wrappers over one backend.services module per
+resource (cameras, calibration, recordings, images, instances, annotations, masks)."""
 
 from __future__ import annotations
 
 import json
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, File, Form, UploadFile, status
 from fastapi.responses import JSONResponse, Response
@@ -39,10 +40,16 @@ from backend.schemas_labeling import (
     TrajectoryRequest,
     TrajectoryResult,
 )
+from backend.services import annotations as annotations_svc
+from backend.services import calibration as calibration_svc
+from backend.services import cameras as cameras_svc
 from backend.services import correction as correction_svc
 from backend.services import evaluation as evaluation_svc
 from backend.services import export as export_svc
-from backend.services import labeling as svc
+from backend.services import images as images_svc
+from backend.services import instances as instances_svc
+from backend.services import masks as masks_svc
+from backend.services import recordings as recordings_svc
 from backend.storage import read_bytes
 
 router = APIRouter(prefix="/projects/{project_id}", tags=["labelling"])
@@ -54,9 +61,7 @@ def create_camera(
     project_id: int, body: CameraCreate, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """Add a camera (intrinsics JSON)."""
-    return svc.create_camera(
-        session, principal, project_id=project_id, values=body.model_dump(exclude_none=True)
-    )
+    return cameras_svc.create_camera(session, principal, project_id=project_id, body=body)
 
 
 @router.get("/cameras", response_model=Page[CameraPublic])
@@ -64,7 +69,7 @@ def list_cameras(
     project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
 ) -> dict:
     """Cameras of the project."""
-    return svc.list_cameras(
+    return cameras_svc.list_cameras(
         session, principal, project_id=project_id, offset=paging.offset, limit=paging.limit
     )
 
@@ -74,7 +79,7 @@ def get_camera(
     project_id: int, camera_id: int, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """One camera."""
-    return svc.get_camera(session, principal, project_id=project_id, camera_id=camera_id)
+    return cameras_svc.get_camera(session, principal, project_id=project_id, camera_id=camera_id)
 
 
 @router.patch("/cameras/{camera_id}", response_model=CameraPublic)
@@ -86,12 +91,8 @@ def update_camera(
     principal: PrincipalDep,
 ) -> object:
     """Change a camera."""
-    return svc.update_camera(
-        session,
-        principal,
-        project_id=project_id,
-        camera_id=camera_id,
-        changes=body.model_dump(exclude_unset=True),
+    return cameras_svc.update_camera(
+        session, principal, project_id=project_id, camera_id=camera_id, body=body
     )
 
 
@@ -100,7 +101,7 @@ def delete_camera(
     project_id: int, camera_id: int, session: SessionDep, principal: PrincipalDep
 ) -> None:
     """Delete a camera."""
-    svc.delete_camera(session, principal, project_id=project_id, camera_id=camera_id)
+    cameras_svc.delete_camera(session, principal, project_id=project_id, camera_id=camera_id)
 
 
 @router.post("/cameras/calibrate", status_code=status.HTTP_201_CREATED)
@@ -108,7 +109,7 @@ def calibrate_camera(
     project_id: int, body: IntrinsicsRequest, session: SessionDep, principal: PrincipalDep
 ) -> dict:
     """Intrinsics from checkerboard corners (cv2.calibrateCamera), stored as a new camera."""
-    return svc.calibrate_camera(session, principal, project_id=project_id, body=body.model_dump())
+    return cameras_svc.calibrate_camera(session, principal, project_id=project_id, body=body)
 
 
 # calibration
@@ -117,13 +118,13 @@ def put_calibration(
     project_id: int, body: CalibrationSet, session: SessionDep, principal: PrincipalDep
 ) -> dict:
     """Replace the whole calibration."""
-    return svc.set_calibration(session, principal, project_id=project_id, **body.model_dump())
+    return calibration_svc.set_calibration(session, principal, project_id=project_id, body=body)
 
 
 @router.get("/calibration", response_model=CalibrationPublic)
 def get_calibration(project_id: int, session: SessionDep, principal: PrincipalDep) -> dict:
     """The calibration (identity / 0 where never set)."""
-    return svc.calibration_of(get_project_for(session, principal, project_id))
+    return calibration_svc.calibration_of(get_project_for(session, principal, project_id))
 
 
 @router.post("/calibration/tracker", response_model=TrackerCalibrationResult)
@@ -131,12 +132,8 @@ def calibrate_tracker(
     project_id: int, body: TrackerCalibrationRequest, session: SessionDep, principal: PrincipalDep
 ) -> dict:
     """Estimate T_robot_tracker from point pairs and store it."""
-    return svc.estimate_tracker_calibration(
-        session,
-        principal,
-        project_id=project_id,
-        tracker_points=body.tracker_points,
-        robot_points=body.robot_points,
+    return calibration_svc.estimate_tracker_calibration(
+        session, principal, project_id=project_id, body=body
     )
 
 
@@ -145,7 +142,7 @@ def calibrate_hand_eye(
     project_id: int, body: HandEyeRequest, session: SessionDep, principal: PrincipalDep
 ) -> dict:
     """Estimate T_flange_camera from board views and store it."""
-    return svc.estimate_hand_eye(session, principal, project_id=project_id, body=body.model_dump())
+    return calibration_svc.estimate_hand_eye(session, principal, project_id=project_id, body=body)
 
 
 @router.post("/trajectory", response_model=TrajectoryResult)
@@ -153,13 +150,14 @@ def trajectory(
     project_id: int, body: TrajectoryRequest, session: SessionDep, principal: PrincipalDep
 ) -> dict:
     """Poses of the ellipsoidal recording trajectory."""
-    return svc.trajectory(session, principal, project_id=project_id, body=body.model_dump())
+    return recordings_svc.trajectory(session, principal, project_id=project_id, body=body)
 
 
 # images
-def _parse_meta(meta: str | None) -> dict[str, Any]:
+def _parse_meta(meta: str | None) -> ImageMeta:
+    """The upload's `meta` form field (a JSON string, optional) as ImageMeta; 422 naming it."""
     if meta is None or not meta.strip():
-        return {}
+        return ImageMeta()
     try:
         raw = json.loads(meta)
     except ValueError as exc:
@@ -169,7 +167,7 @@ def _parse_meta(meta: str | None) -> dict[str, Any]:
     from pydantic import ValidationError
 
     try:
-        return ImageMeta.model_validate(raw).model_dump(exclude_none=True)
+        return ImageMeta.model_validate(raw)
     except ValidationError as exc:
         raise validation_failed(exc, "meta") from exc
 
@@ -185,7 +183,7 @@ async def upload_image(
 ) -> object:
     """Upload a PNG/JPEG with optional camera and pose."""
     data = await file.read()
-    return svc.add_image(
+    return images_svc.add_image(
         session,
         principal,
         project_id=project_id,
@@ -207,7 +205,7 @@ async def import_images(
 ) -> dict:
     """Bulk import of a recording: a zip of images with poses.json."""
     data = await file.read()
-    images = svc.import_recording(
+    images = recordings_svc.import_recording(
         session,
         principal,
         project_id=project_id,
@@ -224,7 +222,7 @@ def list_images(
     project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
 ) -> dict:
     """Images of the project."""
-    return svc.list_images(
+    return images_svc.list_images(
         session, principal, project_id=project_id, offset=paging.offset, limit=paging.limit
     )
 
@@ -234,7 +232,7 @@ def get_image(
     project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """One image's metadata."""
-    return svc.get_image(session, principal, project_id=project_id, image_id=image_id)
+    return images_svc.get_image(session, principal, project_id=project_id, image_id=image_id)
 
 
 @router.get("/images/{image_id}/file")
@@ -246,7 +244,7 @@ def get_image_file(
     settings: SettingsDep,
 ) -> Response:
     """The image bytes as uploaded."""
-    image = svc.get_image(session, principal, project_id=project_id, image_id=image_id)
+    image = images_svc.get_image(session, principal, project_id=project_id, image_id=image_id)
     return Response(read_bytes(settings.images_dir, image.storage_key), media_type=image.media_type)
 
 
@@ -255,12 +253,8 @@ def update_image(
     project_id: int, image_id: int, body: ImageUpdate, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """Set an image's camera or pose."""
-    return svc.update_image(
-        session,
-        principal,
-        project_id=project_id,
-        image_id=image_id,
-        changes=body.model_dump(exclude_unset=True),
+    return images_svc.update_image(
+        session, principal, project_id=project_id, image_id=image_id, body=body
     )
 
 
@@ -273,7 +267,7 @@ def delete_image(
     settings: SettingsDep,
 ) -> None:
     """Delete an image with its annotations and masks."""
-    svc.delete_image(
+    images_svc.delete_image(
         session, principal, project_id=project_id, image_id=image_id, images_dir=settings.images_dir
     )
 
@@ -284,7 +278,7 @@ def create_instance(
     project_id: int, body: InstanceCreate, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """A DLO labelled once in 3D with the tracker pen."""
-    return svc.create_instance(session, principal, project_id=project_id, values=body.model_dump())
+    return instances_svc.create_instance(session, principal, project_id=project_id, body=body)
 
 
 @router.get("/instances", response_model=Page[InstancePublic])
@@ -292,7 +286,7 @@ def list_instances(
     project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
 ) -> dict:
     """3D instances of the project."""
-    return svc.list_instances(
+    return instances_svc.list_instances(
         session, principal, project_id=project_id, offset=paging.offset, limit=paging.limit
     )
 
@@ -302,7 +296,9 @@ def get_instance(
     project_id: int, instance_id: int, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """One 3D instance."""
-    return svc.get_instance(session, principal, project_id=project_id, instance_id=instance_id)
+    return instances_svc.get_instance(
+        session, principal, project_id=project_id, instance_id=instance_id
+    )
 
 
 @router.patch("/instances/{instance_id}", response_model=InstancePublic)
@@ -314,12 +310,8 @@ def update_instance(
     principal: PrincipalDep,
 ) -> object:
     """Change a 3D instance."""
-    return svc.update_instance(
-        session,
-        principal,
-        project_id=project_id,
-        instance_id=instance_id,
-        changes=body.model_dump(exclude_unset=True),
+    return instances_svc.update_instance(
+        session, principal, project_id=project_id, instance_id=instance_id, body=body
     )
 
 
@@ -328,7 +320,9 @@ def delete_instance(
     project_id: int, instance_id: int, session: SessionDep, principal: PrincipalDep
 ) -> None:
     """Delete a 3D instance and its masks."""
-    svc.delete_instance(session, principal, project_id=project_id, instance_id=instance_id)
+    instances_svc.delete_instance(
+        session, principal, project_id=project_id, instance_id=instance_id
+    )
 
 
 # 2D annotations
@@ -345,8 +339,8 @@ def create_annotation(
     principal: PrincipalDep,
 ) -> object:
     """A DLO clicked in one image."""
-    return svc.create_annotation(
-        session, principal, project_id=project_id, image_id=image_id, values=body.model_dump()
+    return annotations_svc.create_annotation(
+        session, principal, project_id=project_id, image_id=image_id, body=body
     )
 
 
@@ -355,8 +349,8 @@ def list_image_annotations(
     project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
 ) -> dict:
     """2D annotations of one image."""
-    svc.get_image(session, principal, project_id=project_id, image_id=image_id)
-    return svc.list_annotations(
+    images_svc.get_image(session, principal, project_id=project_id, image_id=image_id)
+    return annotations_svc.list_annotations(
         session,
         principal,
         project_id=project_id,
@@ -371,7 +365,7 @@ def list_annotations(
     project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
 ) -> dict:
     """2D annotations of the project."""
-    return svc.list_annotations(
+    return annotations_svc.list_annotations(
         session,
         principal,
         project_id=project_id,
@@ -386,7 +380,7 @@ def get_annotation(
     project_id: int, annotation_id: int, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """One 2D annotation."""
-    return svc.get_annotation(
+    return annotations_svc.get_annotation(
         session, principal, project_id=project_id, annotation_id=annotation_id
     )
 
@@ -400,12 +394,8 @@ def update_annotation(
     principal: PrincipalDep,
 ) -> object:
     """Change a 2D annotation."""
-    return svc.update_annotation(
-        session,
-        principal,
-        project_id=project_id,
-        annotation_id=annotation_id,
-        changes=body.model_dump(exclude_unset=True),
+    return annotations_svc.update_annotation(
+        session, principal, project_id=project_id, annotation_id=annotation_id, body=body
     )
 
 
@@ -414,7 +404,9 @@ def delete_annotation(
     project_id: int, annotation_id: int, session: SessionDep, principal: PrincipalDep
 ) -> None:
     """Delete a 2D annotation and its masks."""
-    svc.delete_annotation(session, principal, project_id=project_id, annotation_id=annotation_id)
+    annotations_svc.delete_annotation(
+        session, principal, project_id=project_id, annotation_id=annotation_id
+    )
 
 
 # masks
@@ -423,7 +415,7 @@ def list_masks(
     project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """Masks of an image (machine and human)."""
-    return svc.list_masks(session, principal, project_id=project_id, image_id=image_id)
+    return masks_svc.list_masks(session, principal, project_id=project_id, image_id=image_id)
 
 
 @router.post(
@@ -433,8 +425,8 @@ def save_mask(
     project_id: int, image_id: int, body: MaskEdit, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """A person's mask for one DLO (RLE or polygon); it wins over the machine's."""
-    return svc.save_human_mask(
-        session, principal, project_id=project_id, image_id=image_id, body=body.model_dump()
+    return masks_svc.save_human_mask(
+        session, principal, project_id=project_id, image_id=image_id, body=body
     )
 
 
@@ -443,7 +435,7 @@ def delete_mask(
     project_id: int, mask_id: int, session: SessionDep, principal: PrincipalDep
 ) -> None:
     """Delete a mask."""
-    svc.delete_mask(session, principal, project_id=project_id, mask_id=mask_id)
+    masks_svc.delete_mask(session, principal, project_id=project_id, mask_id=mask_id)
 
 
 # export
@@ -485,7 +477,7 @@ def correct(
         runtime,
         project_id=project_id,
         image_id=image_id,
-        body=body.model_dump(),
+        body=body,
     )
 
 

@@ -15,7 +15,9 @@ from backend.errors import field_error
 from backend.imaging import decode_rgb
 from backend.orm import Annotation, Mask
 from backend.runtime_core import Runtime
-from backend.services.labeling import _check_uv, get_image
+from backend.schemas_labeling import CorrectRequest
+from backend.services.annotations import check_uv
+from backend.services.images import get_image
 from backend.storage import read_bytes
 from workers.labeling.coco import encode_rle, rle_area, rle_bbox
 from workers.labeling.pipeline import Annotation2D, label_image
@@ -68,34 +70,32 @@ def correct_image(
     *,
     project_id: int,
     image_id: int,
-    body: dict[str, Any],
+    body: CorrectRequest,
 ) -> dict[str, Any]:
     """Correct the image's annotations (or ad-hoc clicks) and return their masks."""
     t0 = time.perf_counter()
-    image = get_image(
-        session, principal, project_id=project_id, image_id=image_id, write=bool(body.get("save"))
-    )
+    image = get_image(session, principal, project_id=project_id, image_id=image_id, write=body.save)
     items: list[tuple[int | None, np.ndarray, float]] = []
-    if body.get("points") is not None:
-        if body.get("annotation_ids") is not None:
+    if body.points is not None:
+        if body.annotation_ids is not None:
             raise field_error(
                 "annotation_ids", "give points (with width_px) or annotation_ids, not both"
             )
-        if body.get("width_px") is None:
+        if body.width_px is None:
             raise field_error("width_px", "required with points")
-        if len(body["points"]) < 2:
+        if len(body.points) < 2:
             raise field_error("points", "at least 2 points")
-        _check_uv(body["points"], image)
-        items.append((None, np.asarray(body["points"], float), float(body["width_px"])))
+        check_uv(body.points, image)
+        items.append((None, np.asarray(body.points, float), float(body.width_px)))
     else:
         stmt = select(Annotation).where(Annotation.image_id == image_id).order_by(Annotation.id)
-        if body.get("annotation_ids"):
-            stmt = stmt.where(Annotation.id.in_(body["annotation_ids"]))
+        if body.annotation_ids:
+            stmt = stmt.where(Annotation.id.in_(body.annotation_ids))
         rows = list(session.execute(stmt).scalars())
-        if body.get("annotation_ids") and len(rows) != len(set(body["annotation_ids"])):
+        if body.annotation_ids and len(rows) != len(set(body.annotation_ids)):
             raise field_error("annotation_ids", "some annotations are not in this image")
         items = [(a.id, np.asarray(a.points, float), a.width_px) for a in rows]
-    corrector = get_corrector(runtime) if body.get("correction", "cnn") == "cnn" else None
+    corrector = get_corrector(runtime) if body.correction == "cnn" else None
     pixels = (
         decode_rgb(read_bytes(runtime.settings.images_dir, image.storage_key))
         if corrector
@@ -141,7 +141,7 @@ def correct_image(
         out.append(entry)
     model = getattr(corrector, "model_name", None) if corrector else None
     sha = getattr(corrector, "weights_sha256", None) if corrector else None
-    if body.get("save"):
+    if body.save:
         for entry in out:
             if entry["annotation_id"] is None or entry["rle"] is None:
                 continue

@@ -1,0 +1,159 @@
+"""Cameras of a project: intrinsics (CONTRACT section 1) given, or calibrated from a board."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from backend.auth import Principal, get_project_for
+from backend.errors import field_error
+from backend.orm import Camera, Image
+from backend.schemas_labeling import CameraCreate, CameraUpdate, IntrinsicsRequest
+from backend.services.common import (
+    delete_row,
+    get_in_project,
+    list_in_project,
+    update_row,
+    value_error,
+)
+from workers.labeling.geometry import Intrinsics
+
+INTRINSICS = ("width", "height", "fx", "fy", "cx", "cy", "dist")  # a Camera's intrinsics columns
+
+
+def camera_intrinsics(camera: Camera) -> Intrinsics:
+    """The pipeline's Intrinsics of a stored camera."""
+    return Intrinsics.from_dict(
+        {
+            "width": camera.width,
+            "height": camera.height,
+            "fx": camera.fx,
+            "fy": camera.fy,
+            "cx": camera.cx,
+            "cy": camera.cy,
+            "dist": camera.dist or None,
+        }
+    )
+
+
+def _checked_intrinsics(values: dict[str, Any]) -> dict[str, Any]:
+    """Intrinsics JSON -> the Camera columns (dist filled in); 422 naming a bad field."""
+    try:
+        intr = Intrinsics.from_dict(values)
+    except ValueError as exc:
+        raise value_error(exc) from exc
+    K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1]])
+    if abs(np.linalg.det(K)) < 1e-9:
+        raise field_error("fx", "K is singular")
+    return {
+        "width": intr.width,
+        "height": intr.height,
+        "fx": intr.fx,
+        "fy": intr.fy,
+        "cx": intr.cx,
+        "cy": intr.cy,
+        "dist": list(intr.dist_coeffs),
+    }
+
+
+def create_camera(
+    session: Session, principal: Principal, *, project_id: int, body: CameraCreate
+) -> Camera:
+    """Add a camera (intrinsics JSON of CONTRACT section 1)."""
+    get_project_for(session, principal, project_id, write=True)
+    values = body.model_dump(exclude_none=True)
+    name = values.pop("name", "")
+    camera = Camera(project_id=project_id, name=name, **_checked_intrinsics(values))
+    session.add(camera)
+    session.commit()
+    return camera
+
+
+def get_camera(
+    session: Session, principal: Principal, *, project_id: int, camera_id: int, write: bool = False
+) -> Camera:
+    """A camera of a project the caller may see."""
+    return get_in_project(session, principal, Camera, camera_id, project_id=project_id, write=write)
+
+
+def update_camera(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    camera_id: int,
+    body: CameraUpdate,
+) -> Camera:
+    """Change a camera's name or intrinsics (not its image size while it has images)."""
+    camera = get_camera(session, principal, project_id=project_id, camera_id=camera_id, write=True)
+    changes = body.model_dump(exclude_unset=True)
+    if "name" in changes:
+        camera.name = changes.pop("name")
+    if not changes:
+        return update_row(session, camera, {})
+    current = {k: getattr(camera, k) for k in INTRINSICS}
+    current.update(changes)
+    if (current["width"], current["height"]) != (camera.width, camera.height):
+        used = session.execute(
+            select(Image.id).where(Image.camera_id == camera.id).limit(1)
+        ).first()
+        if used:
+            raise field_error(
+                "width", f"images of camera {camera.id} are {camera.width}x{camera.height}"
+            )
+    return update_row(session, camera, _checked_intrinsics(current))
+
+
+def list_cameras(
+    session: Session, principal: Principal, *, project_id: int, offset: int, limit: int
+) -> dict[str, Any]:
+    """Cameras of a project."""
+    return list_in_project(
+        session, principal, Camera, project_id=project_id, offset=offset, limit=limit
+    )
+
+
+def delete_camera(
+    session: Session, principal: Principal, *, project_id: int, camera_id: int
+) -> None:
+    """Remove a camera (its images keep their bytes and lose the camera)."""
+    delete_row(
+        session,
+        get_camera(session, principal, project_id=project_id, camera_id=camera_id, write=True),
+    )
+
+
+def calibrate_camera(
+    session: Session, principal: Principal, *, project_id: int, body: IntrinsicsRequest
+) -> dict[str, Any]:
+    """Intrinsics from checkerboard corner detections (cv2.calibrateCamera); adds a camera."""
+    from workers.labeling.calibration import BoardSpec, calibrate_intrinsics
+
+    get_project_for(session, principal, project_id, write=True)
+    try:
+        corners = [np.asarray(c, dtype=np.float64) for c in body.corners_px]
+        result = calibrate_intrinsics(
+            corners,
+            BoardSpec(body.board_cols, body.board_rows, body.square_m),
+            (body.width, body.height),
+        )
+    except ValueError as exc:
+        raise value_error(exc, prefix="corners_px") from exc
+    intr = result.intrinsics
+    camera = Camera(
+        project_id=project_id,
+        name="calibrated",
+        width=intr.width,
+        height=intr.height,
+        fx=intr.fx,
+        fy=intr.fy,
+        cx=intr.cx,
+        cy=intr.cy,
+        dist=list(intr.dist_coeffs),
+    )
+    session.add(camera)
+    session.commit()
+    return {"camera_id": camera.id, "rms_px": result.rms_px, **intr.__dict__}

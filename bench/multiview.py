@@ -13,6 +13,7 @@ from models.polylines import resample_by_spacing
 from workers.labeling.masks import mask_iou
 from workers.labeling.pipeline import Instance3D
 from workers.labeling.projection import camera_points, in_view_mask, project_camera_points
+from workers.labeling.refine_options import RefineOptions
 from workers.labeling.views import ViewData, label_views, refined_view_masks
 
 FAIL_MODES = ("shift", "garbage", "low")
@@ -202,7 +203,12 @@ def bench_multiview(
         from workers.labeling.views import label_views_with_refinement
 
         rf, res = label_views_with_refinement(
-            views, insts, correct=corr, refine=True, polish=False, table_z=sc.table_z
+            views,
+            insts,
+            correct=corr,
+            refine=True,
+            polish=False,
+            options=RefineOptions(table_z=sc.table_z),
         )
         secs_ref += time.perf_counter() - t0
         # polish: one more CNN pass per view from the refined geometry (what the label job does)

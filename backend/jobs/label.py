@@ -33,6 +33,7 @@ from workers.labeling.pipeline import (
     label_image,
 )
 from workers.labeling.processes import CorrectorProcesses, shared_processes
+from workers.labeling.refine_options import RefineOptions
 from workers.labeling.threads import default_threads, ordered_map
 from workers.labeling.views import LazyView, correct_and_refine, refined_view_masks
 
@@ -360,7 +361,7 @@ def refine_across_views(run: LabelRun, plan: LabelPlan) -> tuple[RefineResult, d
         run.corrector,
         rounds=p.refine_rounds,
         extra_rounds=p.refine_extra_rounds,
-        table_z=run.inputs.calib["table_z"],
+        options=RefineOptions(table_z=run.inputs.calib["table_z"]),
         progress=lambda f: run.ctx.progress(0.2 + 0.65 * f, "correcting and refining views"),
         threads=run.threads,
         processes=run.procs,

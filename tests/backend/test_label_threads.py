@@ -4,6 +4,7 @@ cancel mid-way stops it without touching the masks an earlier job made."""
 from __future__ import annotations
 
 import threading
+from dataclasses import replace
 
 import pytest
 from sqlalchemy import select, update
@@ -179,7 +180,7 @@ def test_a_label_job_whose_refinement_falls_back_keeps_the_per_view_cnn_masks(
     monkeypatch.setattr(
         views,
         "refine_instances",
-        lambda obs, insts, **kw: original(obs, insts, **{**kw, "min_matches": 10**9}),
+        lambda obs, insts, options: original(obs, insts, replace(options, min_matches=10**9)),
     )
     for polish in (True, False):
         status, result = _run(runtime, pid, correction="cnn", polish=polish)

@@ -47,6 +47,7 @@ from workers.labeling.geometry import (
 )
 from workers.labeling.pipeline import Instance3D
 from workers.labeling.projection import fov_limits, monotonic_radius, project_camera_points
+from workers.labeling.refine_options import DEFAULT_REFINE, RefineOptions
 from workers.labeling.spline import smooth_polyline
 
 # per view: (T_robot_camera (4,4), intr, {instance_id: (centreline_px (K,2), confidence (K,))
@@ -372,195 +373,260 @@ def _solve_banded_arrow(H: sparse.spmatrix, b: np.ndarray, order: np.ndarray, n_
     return x
 
 
-def _refine_points(views, view_used, rig, diam, R_D, t_D, *, estimate_camera, table_z,
-                   sample_spacing_m, node_spacing_m, offset_sigma_m, smooth_sigma_m,
-                   table_sigma_m, scale_px, gate_px, iterations, min_matches, max_offset_m,
-                   bend_sigma_m=None, end_gate_px=25.0, end_weight=20.0):
-    """Joint IRLS of the per-instance smooth offset fields (robot frame, m) and, optionally, the
-    camera correction D -> ({iid: (S, 3) m}, R_D, t_D). bend_sigma_m: also a prior on the
-    refined curve's own second differences at the nodes (its bending), not only the offsets'."""
-    sub_views = views.only(view_used)
-    keys = list(rig)
-    Wis, priors, col0, nns, interp = {}, [], {}, {}, {}
-    bends, bend_at = [], []  # the bending prior's blocks and the curve at the nodes they act on
+@dataclass
+class _OffsetModel:
+    """The unknowns of the per-point stage and their priors: per instance a smooth offset field
+    (robot frame, m; nn nodes along it, its x, y and z blocks of nn unknowns each from col0),
+    and, with estimate_camera, the camera correction D last (6: rotation vector, m)."""
+
+    interp: dict[int, tuple[np.ndarray, np.ndarray]]  # sample i = (1 - fr) node i0 + fr i0 + 1
+    W: dict[int, sparse.csr_matrix]  # (S, nn) node -> sample interpolation
+    col0: dict[int, int]
+    nns: dict[int, int]
+    n_off: int  # unknowns of the offsets (the camera's follow)
+    n_par: int
+    order: np.ndarray  # the solver's order: node by node along each DLO, then the camera
+    P: sparse.csc_matrix  # (n_par, n_par) every prior, bending included
+    Pbend: sparse.csc_matrix  # the bending prior alone
+    bend_at: np.ndarray  # (n_par,) the curve at the nodes the bending prior acts on
+    anchor: np.ndarray  # (n_par,) the camera prior's zero, relative to the fit's start
+
+    def offsets(self, k: int, x: np.ndarray) -> np.ndarray:
+        """Unknowns (n_par,) -> instance k's sample offsets (S, 3) m."""
+        c, nn = self.col0[k], self.nns[k]
+        return np.column_stack([self.W[k] @ x[c + j * nn : c + (j + 1) * nn] for j in range(3)])
+
+    def camera(self, x: np.ndarray, R_D0: np.ndarray, t_D0: np.ndarray):
+        """Unknowns (n_par,) -> the camera correction (R_D (3, 3), t_D (3,) m)."""
+        n = self.n_off
+        return rotvec_to_matrix(x[n : n + 3]) @ R_D0, t_D0 + x[n + 3 : n + 6]
+
+
+def _instance_nodes(X0: np.ndarray, o: RefineOptions):
+    """One instance's offset field: samples (S, 3) m -> (i0 (S,), fr (S,)), W (S, nn), its
+    per-axis prior (nn, nn), bending prior (nn, nn), and the curve at the nodes (3 x (nn,))."""
+    S = len(X0)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X0, axis=0), axis=1))])
+    L = s[-1]
+    nn = max(int(np.ceil(L / o.node_spacing_m)), 1) + 1
+    h = L / (nn - 1) if L > 0 else 1.0
+    pos = s / h
+    i0 = np.clip(np.floor(pos).astype(int), 0, nn - 2)
+    fr = pos - i0
+    W = sparse.csr_matrix(
+        (
+            np.concatenate([1 - fr, fr]),
+            (np.concatenate([np.arange(S)] * 2), np.concatenate([i0, i0 + 1])),
+        ),
+        shape=(S, nn),
+    )
+    P1 = sparse.identity(nn) / o.offset_sigma_m**2
+    PB = sparse.csr_matrix((nn, nn))
+    if nn > 2:
+        D2 = sparse.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(nn - 2, nn))
+        P1 = P1 + (D2.T @ D2) / o.smooth_sigma_m**2
+        if o.bend_sigma_m is not None:
+            PB = (D2.T @ D2) / o.bend_sigma_m**2
+    at = np.linspace(0.0, L, nn)
+    return (i0, fr), W, P1, PB, [np.interp(at, s, X0[:, j]) for j in range(3)]
+
+
+def _offset_model(rig: dict[int, np.ndarray], R_D0, t_D0, o: RefineOptions) -> _OffsetModel:
+    """The per-point stage's unknowns for instances rig ({iid: (S, 3) m}) and camera
+    correction (R_D0, t_D0) as the rigid stage left it (`_OffsetModel`)."""
+    interp, W, col0, nns = {}, {}, {}, {}
+    priors, bends, bend_at = [], [], []
     n_par = 0
-    for k in keys:
-        X0 = rig[k]
-        S = len(X0)
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X0, axis=0), axis=1))])
-        L = s[-1]
-        nn = max(int(np.ceil(L / node_spacing_m)), 1) + 1
-        h = L / (nn - 1) if L > 0 else 1.0
-        pos = s / h
-        i0 = np.clip(np.floor(pos).astype(int), 0, nn - 2)
-        fr = pos - i0
-        interp[k] = (i0, fr)  # sample i = (1 - fr) node i0 + fr node i0 + 1
-        Wis[k] = sparse.csr_matrix(
-            (np.concatenate([1 - fr, fr]),
-             (np.concatenate([np.arange(S)] * 2), np.concatenate([i0, i0 + 1]))),
-            shape=(S, nn),
-        )
-        P1 = sparse.identity(nn) / offset_sigma_m**2
-        PB = sparse.csr_matrix((nn, nn))
-        if nn > 2:
-            D2 = sparse.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(nn - 2, nn))
-            P1 = P1 + (D2.T @ D2) / smooth_sigma_m**2
-            if bend_sigma_m is not None:
-                PB = (D2.T @ D2) / bend_sigma_m**2
+    for k, X0 in rig.items():
+        interp[k], W[k], P1, PB, at = _instance_nodes(X0, o)
         priors += [P1, P1, P1]
         bends += [PB, PB, PB]
-        at = np.linspace(0.0, L, nn)
-        bend_at += [np.interp(at, s, X0[:, j]) for j in range(3)]
-        col0[k], nns[k] = n_par, nn
-        n_par += 3 * nn
+        bend_at += at
+        col0[k], nns[k] = n_par, P1.shape[0]
+        n_par += 3 * nns[k]
     n_off = n_par
-    # the solver's order: node by node (x, y, z) along each DLO, then the camera: banded
-    blocks = [
-        col0[k] + np.add.outer(np.arange(nns[k]), np.arange(3) * nns[k]).ravel() for k in keys
-    ]
-    if estimate_camera:
+    blocks = [col0[k] + np.add.outer(np.arange(nns[k]), np.arange(3) * nns[k]).ravel() for k in rig]
+    if o.estimate_camera:
         blocks.append(np.arange(n_off, n_off + 6))
-    order = np.concatenate(blocks)
-    if estimate_camera:
-        priors.append(sparse.diags(np.array([1 / np.radians(1.0)] * 3 + [1 / 0.003] * 3) ** 2))
+        sig = [1 / np.radians(o.camera_sigma_deg)] * 3 + [1 / o.camera_sigma_m] * 3
+        priors.append(sparse.diags(np.array(sig) ** 2))
         bends.append(sparse.csr_matrix((6, 6)))  # (the camera has no bending)
         bend_at.append(np.zeros(6))
         n_par += 6
     Pbend = sparse.block_diag(bends).tocsc()
-    bend_at = np.concatenate(bend_at)
-    Pfull = (sparse.block_diag(priors) + Pbend).tocsc()
-    off = np.zeros(n_par)
-    R_D0, t_D0 = R_D, t_D
     # the camera prior is on the whole correction D (zero = the calibration as believed), not on
     # its change from the rigid fit: with a converging trajectory, moving every camera along its
     # axis and scaling the scene look alike in the images, and a prior on the change alone lets
     # the rigid fit's D (pushed by the operator's touch errors) stay and scale the DLOs
     anchor = np.zeros(n_par)
-    if estimate_camera:
+    if o.estimate_camera:
         anchor[n_off:] = np.concatenate([_rotvec(R_D0), t_D0])
+    return _OffsetModel(
+        interp,
+        W,
+        col0,
+        nns,
+        n_off,
+        n_par,
+        np.concatenate(blocks),
+        (sparse.block_diag(priors) + Pbend).tocsc(),
+        Pbend,
+        np.concatenate(bend_at),
+        anchor,
+    )
 
-    def _O(k, o):
-        c, nn = col0[k], nns[k]
-        return np.column_stack([Wis[k] @ o[c + j * nn : c + (j + 1) * nn] for j in range(3)])
 
-    class _Rows:
-        """The Jacobian's rows as COO triplets (one sparse matrix built per iteration)."""
+class _Rows:
+    """The per-point stage's Jacobian rows as COO triplets (one sparse matrix an iteration)."""
 
-        def __init__(self):
-            self.r, self.c, self.v, self.n = [], [], [], 0
+    def __init__(self, model: _OffsetModel) -> None:
+        self.model = model
+        self.r, self.c, self.v, self.n = [], [], [], 0
 
-        def add(self, k, idx, gX, cam=None):
-            """Rows for samples idx (n,) of instance k with dr/dX_robot gX (n, 3); cam: the
-            rows' camera-correction derivatives (n, 6) or None."""
-            i0, fr = interp[k][0][idx], interp[k][1][idx]
-            n = len(idx)
-            rows = self.n + np.arange(n)
-            for j in range(3):
-                base = col0[k] + j * nns[k] + i0
-                self.r += [rows, rows]
-                self.c += [base, base + 1]
-                self.v += [gX[:, j] * (1 - fr), gX[:, j] * fr]
-            if cam is not None:
-                self.r.append(np.repeat(rows, 6))
-                self.c.append(np.tile(n_off + np.arange(6), n))
-                self.v.append(cam.ravel())
-            self.n += n
+    def add(self, k: int, idx: np.ndarray, gX: np.ndarray, cam: np.ndarray | None = None):
+        """Rows for samples idx (n,) of instance k with dr/dX_robot gX (n, 3); cam: the
+        rows' camera-correction derivatives (n, 6) or None."""
+        m = self.model
+        i0, fr = m.interp[k][0][idx], m.interp[k][1][idx]
+        n = len(idx)
+        rows = self.n + np.arange(n)
+        for j in range(3):
+            base = m.col0[k] + j * m.nns[k] + i0
+            self.r += [rows, rows]
+            self.c += [base, base + 1]
+            self.v += [gX[:, j] * (1 - fr), gX[:, j] * fr]
+        if cam is not None:
+            self.r.append(np.repeat(rows, 6))
+            self.c.append(np.tile(m.n_off + np.arange(6), n))
+            self.v.append(cam.ravel())
+        self.n += n
 
-        def matrix(self):
-            return sparse.coo_matrix(
-                (np.concatenate(self.v), (np.concatenate(self.r), np.concatenate(self.c))),
-                shape=(self.n, n_par),
-            ).tocsr()
+    def matrix(self) -> sparse.csr_matrix:
+        return sparse.coo_matrix(
+            (np.concatenate(self.v), (np.concatenate(self.r), np.concatenate(self.c))),
+            shape=(self.n, self.model.n_par),
+        ).tocsr()
 
-    for it in range(iterations):
-        cur = {k: rig[k] + _O(k, off) for k in keys}
-        if estimate_camera:
-            R_D = rotvec_to_matrix(off[n_off : n_off + 3]) @ R_D0
-            t_D = t_D0 + off[n_off + 3 : n_off + 6]
-        res = _residuals(sub_views, cur, R_D, t_D, gate_px)
-        if sum(len(x[3]) for x in res) < min_matches:
-            break
-        sc = max(scale_px, 3.0 * scale_px / (1 + it))
-        jac, rr, ww = _Rows(), [], []
-        for vi, k, idx, r, g, y in res:
-            gX = g @ (R_D @ views.R_cr[vi])  # (n, 3) dr/dX_robot
-            cam = (
-                np.concatenate([_cross(y @ R_D.T, g), g], 1)
-                if estimate_camera
-                else None
-            )
-            jac.add(k, idx, gX, cam)
-            rr.append(r)
-            ww.append(_cauchy(r, sc))
-        # DLO ends seen in the image pull the 3D ends: every (view, instance) with ends
-        # projected at once (per camera), then each end matched to the nearest seen end
-        ends = [
-            (vi, k, curve)
-            for vi in range(views.n)
-            if view_used[vi]
-            for k, curve in views.curves[vi].items()
-            if k in cur and len(curve.ends)
+
+def _curve_rows(jac, rr, ww, res, views, R_D, sc, estimate_camera):
+    """Append the point-to-curve matches `res` (`_residuals`) as rows: residual px, Cauchy
+    weight at scale sc px, dr/dX_robot and (estimate_camera) dr/dD."""
+    for vi, k, idx, r, g, y in res:
+        gX = g @ (R_D @ views.R_cr[vi])  # (n, 3) dr/dX_robot
+        cam = np.concatenate([_cross(y @ R_D.T, g), g], 1) if estimate_camera else None
+        jac.add(k, idx, gX, cam)
+        rr.append(r)
+        ww.append(_cauchy(r, sc))
+
+
+def _end_rows(jac, rr, ww, views, view_used, cur, R_D, t_D, sc, o: RefineOptions):
+    """Append rows pulling the 3D ends (cur: {iid: (S, 3) m}) to the DLO ends seen inside the
+    image (2 rows an end, px): every (view, instance) with seen ends projected at once (per
+    camera), each end matched to the nearest seen end within end_gate_px."""
+    ends = [
+        (vi, k, curve)
+        for vi in range(views.n)
+        if view_used[vi]
+        for k, curve in views.curves[vi].items()
+        if k in cur and len(curve.ends)
+    ]
+    if not ends:
+        return
+    Pc = np.concatenate(
+        [
+            (cur[k][[0, len(cur[k]) - 1]] @ views.R_cr[vi].T + views.t_cr[vi]) @ R_D.T + t_D
+            for vi, k, _ in ends
         ]
-        if ends:
-            Pc = np.concatenate(
-                [
-                    (cur[k][[0, len(cur[k]) - 1]] @ views.R_cr[vi].T + views.t_cr[vi]) @ R_D.T
-                    + t_D
-                    for vi, k, _ in ends
-                ]
-            )
-            cams: dict[Intrinsics, list[np.ndarray]] = {}
-            for b, (vi, _, _) in enumerate(ends):
-                cams.setdefault(views.intr[vi], []).append(np.array([2 * b, 2 * b + 1]))
-            uv, J, vis = _project_per_camera(Pc, cams)
-        for b, (vi, k, curve) in enumerate(ends):
-            S = len(cur[k])
-            for e, si in ((0, 0), (1, S - 1)):
-                q = 2 * b + e
-                if not vis[q]:
-                    continue
-                dd = np.linalg.norm(curve.ends - uv[q], axis=1)
-                j = int(np.argmin(dd))
-                if dd[j] > end_gate_px:
-                    continue
-                r2 = uv[q] - curve.ends[j]
-                gX = J[q] @ (R_D @ views.R_cr[vi])  # (2, 3)
-                jac.add(k, np.array([si, si]), gX)  # no camera term
-                rr.append(r2)
-                ww.append(np.full(2, end_weight) * _cauchy(np.linalg.norm(r2), 2 * sc))
-        if table_z is not None:
-            for k in keys:
-                z0 = table_z + diam[k] / 2.0
-                dz = cur[k][:, 2] - z0
-                rt = dz / table_sigma_m  # unit-variance residual, like a 1 px data residual
-                gz = np.zeros((len(dz), 3))
-                gz[:, 2] = 1.0 / table_sigma_m
-                jac.add(k, np.arange(len(dz)), gz)
-                rr.append(rt)
-                ww.append(_table_weight(dz, table_sigma_m))
-        if not rr:  # no match, no end and no table (min_matches=0): nothing to fit
-            break
-        r = np.concatenate(rr)
-        w = np.concatenate(ww)
-        A = jac.matrix()
-        Hm = (A.T @ A.multiply(w[:, None]) + Pfull).tocsc()
-        bm = A.T @ (w * r) + Pfull @ (off + anchor) + Pbend @ bend_at
-        d = _solve_banded_arrow(Hm, -bm, order, n_off)
+    )
+    cams: dict[Intrinsics, list[np.ndarray]] = {}
+    for b, (vi, _, _) in enumerate(ends):
+        cams.setdefault(views.intr[vi], []).append(np.array([2 * b, 2 * b + 1]))
+    uv, J, vis = _project_per_camera(Pc, cams)
+    for b, (vi, k, curve) in enumerate(ends):
+        S = len(cur[k])
+        for e, si in ((0, 0), (1, S - 1)):
+            q = 2 * b + e
+            if not vis[q]:
+                continue
+            dd = np.linalg.norm(curve.ends - uv[q], axis=1)
+            j = int(np.argmin(dd))
+            if dd[j] > o.end_gate_px:
+                continue
+            r2 = uv[q] - curve.ends[j]
+            gX = J[q] @ (R_D @ views.R_cr[vi])  # (2, 3)
+            jac.add(k, np.array([si, si]), gX)  # no camera term
+            rr.append(r2)
+            ww.append(np.full(2, o.end_weight) * _cauchy(np.linalg.norm(r2), 2 * sc))
+
+
+def _table_rows(jac, rr, ww, cur, diam, table_z: float, table_sigma_m: float):
+    """Append the table prior's rows: each sample's height (m) above the table plus its
+    instance's radius, in units of table_sigma_m (like a 1 px data residual)."""
+    for k in cur:
+        z0 = table_z + diam[k] / 2.0
+        dz = cur[k][:, 2] - z0
+        rt = dz / table_sigma_m
+        gz = np.zeros((len(dz), 3))
+        gz[:, 2] = 1.0 / table_sigma_m
+        jac.add(k, np.arange(len(dz)), gz)
+        rr.append(rt)
+        ww.append(_table_weight(dz, table_sigma_m))
+
+
+def _point_step(
+    model: _OffsetModel, views, sub_views, view_used, cur, x, R_D, t_D, diam, sc, o: RefineOptions
+):
+    """One IRLS Gauss-Newton step of the per-point stage from unknowns x (n_par,) with the
+    curves cur ({iid: (S, 3) m}) and camera correction (R_D, t_D) they give, at Cauchy scale
+    sc px -> the step (n_par,), or None when there is nothing to fit or it is not finite."""
+    res = _residuals(sub_views, cur, R_D, t_D, o.fine_gate_px)
+    if sum(len(x_[3]) for x_ in res) < o.min_matches:
+        return None
+    jac, rr, ww = _Rows(model), [], []
+    _curve_rows(jac, rr, ww, res, views, R_D, sc, o.estimate_camera)
+    _end_rows(jac, rr, ww, views, view_used, cur, R_D, t_D, sc, o)
+    if o.table_z is not None:
+        _table_rows(jac, rr, ww, cur, diam, o.table_z, o.table_sigma_m)
+    if not rr:  # no match, no end and no table (min_matches=0): nothing to fit
+        return None
+    r = np.concatenate(rr)
+    w = np.concatenate(ww)
+    A = jac.matrix()
+    Hm = (A.T @ A.multiply(w[:, None]) + model.P).tocsc()
+    bm = A.T @ (w * r) + model.P @ (x + model.anchor) + model.Pbend @ model.bend_at
+    d = _solve_banded_arrow(Hm, -bm, model.order, model.n_off)
+    if d is None:
+        d = spsolve(Hm, -bm)
+    return d if np.all(np.isfinite(d)) else None
+
+
+def _refine_points(views, view_used, rig, diam, R_D, t_D, o: RefineOptions, iterations: int):
+    """Joint IRLS of the per-instance smooth offset fields (robot frame, m) and, optionally
+    (estimate_camera), the camera correction D, over the views `view_used` (V,) bool: rig
+    ({iid: (S, 3) m} rigidly corrected samples), diam ({iid: m}) -> ({iid: (S, 3) m} offsets,
+    each at most max_offset_m, R_D (3, 3), t_D (3,) m)."""
+    model = _offset_model(rig, R_D, t_D, o)
+    sub_views = views.only(view_used)
+    R_D0, t_D0 = R_D, t_D
+    x = np.zeros(model.n_par)
+    for it in range(iterations):
+        cur = {k: rig[k] + model.offsets(k, x) for k in rig}
+        if o.estimate_camera:
+            R_D, t_D = model.camera(x, R_D0, t_D0)
+        sc = max(o.scale_px, 3.0 * o.scale_px / (1 + it))
+        d = _point_step(model, views, sub_views, view_used, cur, x, R_D, t_D, diam, sc, o)
         if d is None:
-            d = spsolve(Hm, -bm)
-        if not np.all(np.isfinite(d)):
             break
-        off = off + d
+        x = x + d
         if np.max(np.abs(d)) < 1e-6:
             break
-    if estimate_camera:
-        R_D = rotvec_to_matrix(off[n_off : n_off + 3]) @ R_D0
-        t_D = t_D0 + off[n_off + 3 : n_off + 6]
+    if o.estimate_camera:
+        R_D, t_D = model.camera(x, R_D0, t_D0)
     out = {}
-    for k in keys:
-        ok_ = _O(k, off)
+    for k in rig:
+        ok_ = model.offsets(k, x)
         norm = np.linalg.norm(ok_, axis=1, keepdims=True)
-        out[k] = ok_ * np.minimum(1.0, max_offset_m / np.maximum(norm, 1e-12))
+        out[k] = ok_ * np.minimum(1.0, o.max_offset_m / np.maximum(norm, 1e-12))
     return out, R_D, t_D
 
 
@@ -568,18 +634,11 @@ def _beyond_bounds(points, centre, R_G, t_G, R_D, t_D, R_cr, t_cr, max_translati
     """Whether a rigid fit is implausible: together, the instance correction G (about `centre`)
     and the camera correction D move one of `points` (N, 3) by more than max_translation_m in
     the camera frame of some view (R_cr, t_cr: robot -> camera of each). The images see only
-    this net motion, so it alone is judged:
-    - G and D are nearly interchangeable (the instances turned about the scene and every camera
-      turned back show the same views), and the fit can drift that way, both large, their sum
-      small. Seed 74010: G 5.3 and D 5.2 degrees, sub-pixel residuals in all 12 views; judged
-      one by one (5 degrees each) it fell back, 0.78 mean IoU instead of 0.96.
-    - A shift along the viewing rays barely shows either. Seed 75027: 5.2 cm net, residuals
-      0.12-0.35 px, 0.92 mean IoU; with the bound at 5 cm it fell back (0.76). On 41 unseen
-      seeds (75000-75039, 74010) the good fits moved the instances by 0.9-5.2 cm net: the
-      bound (10 cm in `refine_instances`) is twice the largest.
-    - About the long axis of a single, nearly straight DLO a rotation is barely observed and
-      barely matters (seed 76002, one 0.27 m DLO: 5.3 degrees moved it ~2 cm, and a refusal
-      by angle left 0.24 mean IoU)."""
+    this net motion, so it alone is judged: G and D are nearly interchangeable (the instances
+    turned about the scene and every camera turned back show the same views), a shift along
+    the viewing rays barely shows either, and a rotation about the long axis of a single,
+    nearly straight DLO is barely observed and barely matters (measurements:
+    docs/MEASUREMENTS.md)."""
     g = (points - centre) @ R_G.T + centre + t_G
     for R, t in zip(R_cr, t_cr, strict=True):
         before = points @ R.T + t
@@ -589,75 +648,193 @@ def _beyond_bounds(points, centre, R_G, t_G, R_D, t_D, R_cr, t_cr, max_translati
     return False
 
 
-def _fit_rigid(views, sub, insts, centre, R_G, t_G, R_D, t_D, *, scales, prior, n_par,
-               estimate_camera, gate_px, min_matches, table_z, table_sigma_m):
+@dataclass
+class _Rigid:
+    """The rigid corrections: G (robot frame, X -> R_G (X - centre) + centre + t_G, m) and D
+    (camera frame, x_cam_true = R_D x_cam + t_D, m)."""
+
+    centre: np.ndarray  # (3,) m
+    R_G: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t_G: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    R_D: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t_D: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def params(self, n_par: int) -> np.ndarray:
+        """(n_par,) rotation vectors and translations of G (and D), as the prior sees them."""
+        return np.concatenate([_rotvec(self.R_G), self.t_G, _rotvec(self.R_D), self.t_D])[:n_par]
+
+    def transform(self) -> np.ndarray:
+        """(4, 4) G as a plain robot-frame transform: X -> R_G (X - centre) + centre + t_G."""
+        return make_transform(self.R_G, self.centre - self.R_G @ self.centre + self.t_G)
+
+    def moved(self, pts: np.ndarray) -> np.ndarray:
+        """(N, 3) m -> (N, 3) m, G applied."""
+        return (pts - self.centre) @ self.R_G.T + self.centre + self.t_G
+
+
+def _rigid_normal_equations(views, sub, rig: _Rigid, res, sc, n_par, estimate_camera):
+    """The data terms of the rigid stage: matches res (`_residuals`) of the samples sub
+    ({iid: (S, 3) m}) -> (H (n_par, n_par), b (n_par,)) at Cauchy scale sc px."""
+    H, b = np.zeros((n_par, n_par)), np.zeros(n_par)
+    if not res:
+        return H, b
+    # every match's Jacobian row, all (view, instance) blocks stacked
+    a = np.concatenate([sub[iid][idx] for _, iid, idx, *_ in res]) - rig.centre
+    a = a @ rig.R_G.T  # rotated offsets from the centre
+    # dr/dX_robot: the camera derivative through dx_cam / dX_robot = R_D R_cr
+    gM = np.concatenate([g @ (rig.R_D @ views.R_cr[vi]) for vi, _, _, _, g, _ in res])
+    cols = [_cross(a, gM), gM]  # dr/d omega_G, dr/d t_G
+    if estimate_camera:
+        g = np.concatenate([x[4] for x in res])
+        bvec = np.concatenate([x[5] for x in res]) @ rig.R_D.T
+        cols += [_cross(bvec, g), g]
+    J = np.concatenate(cols, 1)
+    r = np.concatenate([x[3] for x in res])
+    w = _cauchy(r, sc)
+    return J.T @ (J * w[:, None]), J.T @ (w * r)
+
+
+def _rigid_table_terms(H, b, sub, cur, insts, rig: _Rigid, n_par, o: RefineOptions):
+    """Add the table prior's terms to the rigid stage's H (n_par, n_par) and b (n_par,) in
+    place: each sample's height (m) above the table plus its instance's radius."""
+    for inst in insts:
+        a = (sub[inst.id] - rig.centre) @ rig.R_G.T
+        dz = cur[inst.id][:, 2] - (o.table_z + inst.diameter_m / 2.0)
+        J = np.zeros((len(a), n_par))
+        J[:, 0:2] = np.column_stack([a[:, 1], -a[:, 0]])
+        J[:, 5] = 1.0
+        J /= o.table_sigma_m
+        w = _table_weight(dz, o.table_sigma_m)
+        H += J.T @ (J * w[:, None])
+        b += J.T @ (w * dz / o.table_sigma_m)
+
+
+def _fit_rigid(views, sub, insts, rig: _Rigid, scales, prior, o: RefineOptions) -> _Rigid:
     """IRLS Gauss-Newton of the rigid corrections G (robot frame, about `centre`) and D (camera
-    frame) over the robust point-to-curve residuals, one iteration per Cauchy scale in
-    `scales`; the prior is on the whole corrections (zero = the calibration as believed)."""
+    frame) over the robust point-to-curve residuals of the samples sub ({iid: (S, 3) m}), one
+    iteration per Cauchy scale in `scales` (px); the prior (n_par,) is on the whole
+    corrections (zero = the calibration as believed)."""
+    n_par = len(prior)
+    R_G, t_G, R_D, t_D = rig.R_G, rig.t_G, rig.R_D, rig.t_D
     for sc in scales:
-        cur = {k: (v - centre) @ R_G.T + centre + t_G for k, v in sub.items()}
-        res = _residuals(views, cur, R_D, t_D, gate_px)
-        if sum(len(x[3]) for x in res) < min_matches:
+        rig = _Rigid(rig.centre, R_G, t_G, R_D, t_D)
+        cur = {k: rig.moved(v) for k, v in sub.items()}
+        res = _residuals(views, cur, R_D, t_D, o.gate_px)
+        if sum(len(x[3]) for x in res) < o.min_matches:
             break
         H = np.diag(prior.copy())
-        th = np.concatenate([_rotvec(R_G), t_G, _rotvec(R_D), t_D])[:n_par]
-        b = prior * th
-        if res:  # every match's Jacobian row, all (view, instance) blocks stacked
-            a = np.concatenate([sub[iid][idx] for _, iid, idx, *_ in res]) - centre
-            a = a @ R_G.T  # rotated offsets from the centre
-            # dr/dX_robot: the camera derivative through dx_cam / dX_robot = R_D R_cr
-            gM = np.concatenate([g @ (R_D @ views.R_cr[vi]) for vi, _, _, _, g, _ in res])
-            cols = [_cross(a, gM), gM]  # dr/d omega_G, dr/d t_G
-            if estimate_camera:
-                g = np.concatenate([x[4] for x in res])
-                bvec = np.concatenate([x[5] for x in res]) @ R_D.T
-                cols += [_cross(bvec, g), g]
-            J = np.concatenate(cols, 1)
-            r = np.concatenate([x[3] for x in res])
-            w = _cauchy(r, sc)
-            H += J.T @ (J * w[:, None])
-            b += J.T @ (w * r)
-        if table_z is not None:
-            for inst in insts:
-                a = (sub[inst.id] - centre) @ R_G.T
-                dz = cur[inst.id][:, 2] - (table_z + inst.diameter_m / 2.0)
-                J = np.zeros((len(a), n_par))
-                J[:, 0:2] = np.column_stack([a[:, 1], -a[:, 0]])
-                J[:, 5] = 1.0
-                J /= table_sigma_m
-                w = _table_weight(dz, table_sigma_m)
-                H += J.T @ (J * w[:, None])
-                b += J.T @ (w * dz / table_sigma_m)
+        b = prior * rig.params(n_par)
+        if res:
+            Hd, bd = _rigid_normal_equations(views, sub, rig, res, sc, n_par, o.estimate_camera)
+            H += Hd
+            b += bd
+        if o.table_z is not None:
+            _rigid_table_terms(H, b, sub, cur, insts, rig, n_par, o)
         try:
             d = -np.linalg.solve(H, b)
         except np.linalg.LinAlgError:
             break
         R_G = rotvec_to_matrix(d[0:3]) @ R_G
         t_G = t_G + d[3:6]
-        if estimate_camera:
+        if o.estimate_camera:
             R_D = rotvec_to_matrix(d[6:9]) @ R_D
             t_D = t_D + d[9:12]
         if np.linalg.norm(d) < 1e-7:
             break
-    return R_G, t_G, R_D, t_D
+    return _Rigid(rig.centre, R_G, t_G, R_D, t_D)
 
 
-def _fit_views(views, cur, R_D, t_D, *, scales, sigma_rot_deg, sigma_m, gate_px,
-               min_matches):
+def _rigid_prior(o: RefineOptions) -> np.ndarray:
+    """(12,) or (6,) (without estimate_camera) inverse variances of the rigid stage's prior on
+    G's rotation vector (rad), translation (m), then D's."""
+    sig = (
+        [1 / np.radians(o.instance_sigma_deg)] * 3
+        + [1 / o.instance_sigma_m] * 3
+        + [1 / np.radians(o.camera_sigma_deg)] * 3
+        + [1 / o.camera_sigma_m] * 3
+    )
+    return np.array(sig)[: 12 if o.estimate_camera else 6] ** 2
+
+
+def _agreeing_views(views, sub, rig: _Rigid, o: RefineOptions) -> np.ndarray:
+    """(V,) bool: views whose median residual after the rigid fit is not far above the
+    others' (a failed correction stays far off)."""
+    cur = {k: rig.moved(v) for k, v in sub.items()}
+    res = _residuals(views, cur, rig.R_D, rig.t_D, o.gate_px, grad=False)
+    med = np.full(views.n, np.nan)
+    for vi in range(views.n):
+        r = np.concatenate([x[3] for x in res if x[0] == vi] or [np.zeros(0)])
+        if r.size >= 10:
+            med[vi] = np.median(np.abs(r))
+    gmed = np.nanmedian(med) if np.any(np.isfinite(med)) else np.nan
+    return np.isfinite(med) & (med <= max(o.view_outlier_factor * gmed, 2.0 * o.scale_px))
+
+
+@dataclass
+class _RigidStage:
+    """Stage (a)'s outcome: the corrections, the views that agree with them ((V,) bool), the
+    views' residual RMS before any correction ((V,) px), or why the input stands."""
+
+    rig: _Rigid
+    view_used: np.ndarray
+    rms_before: np.ndarray
+    fallback: str | None = None
+
+
+def _rigid_stage(views, insts, base, o: RefineOptions) -> _RigidStage:
+    """(a) G and D fitted on every view, then again on the agreeing views only (failed views
+    pull coherently, all their DLOs mislocked the same way, enough to bias D along the
+    scene-scale ambiguity): base ({iid: (S, 3) m} dense samples) -> `_RigidStage`."""
+    allp = np.concatenate(list(base.values()))
+    rig = _Rigid(allp.mean(0))
+    stride = max(1, int(round(o.rigid_sample_spacing_m / o.sample_spacing_m)))
+    sub = {k: v[::stride] for k, v in base.items()}
+    res0 = _residuals(views, sub, rig.R_D, rig.t_D, o.gate_px, grad=False)
+    rms_before, _ = _view_rms(res0, views.n, max(o.scale_px, 3.0))
+    n0 = sum(len(x[3]) for x in res0)
+    if n0 < o.min_matches:
+        fallback = f"too few matches ({n0} < {o.min_matches})"
+        return _RigidStage(rig, np.zeros(views.n, bool), rms_before, fallback)
+    scales = np.geomspace(10.0, o.scale_px, max(o.rigid_iterations - 2, 1))
+    scales = np.concatenate([scales, [o.scale_px] * (o.rigid_iterations - len(scales))])
+    prior = _rigid_prior(o)
+    rig = _fit_rigid(views, sub, insts, rig, scales, prior, o)
+    view_used = _agreeing_views(views, sub, rig, o)
+    if not view_used.all() and view_used.sum() >= 2:
+        refit = [o.scale_px] * max(o.rigid_iterations // 2, 1)
+        rig = _fit_rigid(views.only(view_used), sub, insts, rig, refit, prior, o)
+        view_used = _agreeing_views(views, sub, rig, o)
+    if _beyond_bounds(
+        allp,
+        rig.centre,
+        rig.R_G,
+        rig.t_G,
+        rig.R_D,
+        rig.t_D,
+        views.R_cr,
+        views.t_cr,
+        o.max_translation_m,
+    ):
+        fallback = "rigid correction beyond the allowed bounds"
+        return _RigidStage(rig, view_used, rms_before, fallback)
+    return _RigidStage(rig, view_used, rms_before)
+
+
+def _fit_views(views, cur, R_D, t_D, scales, o: RefineOptions):
     """Per-view rigid corrections E_v of the camera poses, each in its own believed camera
     frame before D (x_cam = D (E_v (R_cr X + t_cr))): IRLS Gauss-Newton of each view's 6
     parameters over its robust point-to-curve residuals against the curves `cur` ({iid: (S, 3)
-    m}), one iteration per Cauchy scale in `scales`, a gaussian prior of sigma_rot_deg /
-    sigma_m on each E_v (zero = the pose as believed: directions the view does not observe,
-    such as along a single straight DLO, stay put). Views with fewer than min_matches matches
-    keep their pose. Updates views.R_cr / views.t_cr in place; returns the (V,) E_v as
+    m}), one iteration per Cauchy scale in `scales` (px), a gaussian prior of view_sigma_deg /
+    view_sigma_m on each E_v (zero = the pose as believed: directions the view does not
+    observe, such as along a single straight DLO, stay put). Views with fewer than min_matches
+    matches keep their pose. Updates views.R_cr / views.t_cr in place; returns the (V,) E_v as
     (R (3, 3), t (3,)) pairs."""
     V = views.n
     R0, t0 = list(views.R_cr), list(views.t_cr)
     E = [(np.eye(3), np.zeros(3)) for _ in range(V)]
-    prior = np.array([1 / np.radians(sigma_rot_deg)] * 3 + [1 / sigma_m] * 3) ** 2
+    prior = np.array([1 / np.radians(o.view_sigma_deg)] * 3 + [1 / o.view_sigma_m] * 3) ** 2
     for sc in scales:
-        res = _residuals(views, cur, R_D, t_D, gate_px)
+        res = _residuals(views, cur, R_D, t_D, o.fine_gate_px)
         H = np.zeros((V, 6, 6))
         b = np.zeros((V, 6))
         n = np.zeros(V, int)
@@ -668,7 +845,7 @@ def _fit_views(views, cur, R_D, t_D, *, scales, sigma_rot_deg, sigma_m, gate_px,
             H[vi] += J.T @ (J * w[:, None])
             b[vi] += J.T @ (w * r)
             n[vi] += len(r)
-        for vi in np.flatnonzero(n >= min_matches):
+        for vi in np.flatnonzero(n >= o.min_matches):
             th = np.concatenate([_rotvec(E[vi][0]), E[vi][1]])
             try:
                 d = -np.linalg.solve(H[vi] + np.diag(prior), b[vi] + prior * th)
@@ -681,36 +858,33 @@ def _fit_views(views, cur, R_D, t_D, *, scales, sigma_rot_deg, sigma_m, gate_px,
     return E
 
 
+def _view_scales(o: RefineOptions) -> np.ndarray:
+    """(4,) px, the Cauchy scales of the per-view pose fit (3 px -> scale_px)."""
+    return np.geomspace(3.0, o.scale_px, 4)
+
+
 def refine_view_pose(
     observation: Observation,
     instances: Sequence[Instance3D],
-    *,
-    min_confidence: float = 0.5,
-    sample_spacing_m: float = 0.0025,
-    scale_px: float = 1.5,
-    gate_px: float = 15.0,
-    min_matches: int = 40,
-    view_sigma_deg: float = 0.1,
-    view_sigma_m: float = 0.001,
+    options: RefineOptions = DEFAULT_REFINE,
 ) -> tuple[np.ndarray, float]:
     """One view's own pose correction (`_fit_views`) against fixed 3D instances (already
     refined): observation (T_robot_camera, intr, {instance id: (centreline px, confidence) or
     runs}) -> (corrected T_robot_camera (4, 4), the 90th percentile of how far it moves the
     instances' matched projections, px; 0.0 and the pose unchanged with fewer than
-    min_matches matches)."""
+    min_matches matches). Uses options' matching and view_sigma_* fields."""
+    o = options
     insts = list(instances)
-    views = _Views([observation], [int(i.id) for i in insts], min_confidence)
+    views = _Views([observation], [int(i.id) for i in insts], o.min_confidence)
     cur = {
-        i.id: resample_polyline(np.asarray(i.centreline_robot, float), sample_spacing_m)
+        i.id: resample_polyline(np.asarray(i.centreline_robot, float), o.sample_spacing_m)
         for i in insts
     }
     eye = np.eye(3)
-    before = _residuals(views, cur, eye, np.zeros(3), gate_px, grad=False)
-    if sum(len(x[3]) for x in before) < min_matches:
+    before = _residuals(views, cur, eye, np.zeros(3), o.fine_gate_px, grad=False)
+    if sum(len(x[3]) for x in before) < o.min_matches:
         return as_transform(observation[0]).copy(), 0.0
-    _fit_views(views, cur, eye, np.zeros(3), scales=np.geomspace(3.0, scale_px, 4),
-               sigma_rot_deg=view_sigma_deg, sigma_m=view_sigma_m, gate_px=gate_px,
-               min_matches=min_matches)
+    _fit_views(views, cur, eye, np.zeros(3), _view_scales(o), o)
     T = invert_transform(make_transform(views.R_cr[0], views.t_cr[0]))
     T0 = as_transform(observation[0])
     intr = observation[1]
@@ -723,63 +897,9 @@ def refine_view_pose(
     return T, float(np.percentile(np.concatenate(moved), 90))
 
 
-def refine_instances(
-    observations: Sequence[Observation],
-    instances: Sequence[Instance3D],
-    *,
-    estimate_camera: bool = True,
-    refine_points: bool = True,
-    min_confidence: float = 0.5,
-    sample_spacing_m: float = 0.0025,
-    node_spacing_m: float = 0.005,
-    max_offset_m: float = 0.02,
-    max_translation_m: float = 0.10,
-    scale_px: float = 1.5,
-    gate_px: float = 40.0,
-    rigid_iterations: int = 10,
-    point_iterations: int = 5,
-    offset_sigma_m: float = 0.006,
-    smooth_sigma_m: float = 0.0006,
-    min_matches: int = 40,
-    view_outlier_factor: float = 3.0,
-    table_z: float | None = None,
-    table_sigma_m: float = 0.001,
-    bend_sigma_m: float | None = 0.00025,
-    estimate_views: bool = True,
-    view_sigma_deg: float = 0.1,
-    view_sigma_m: float = 0.001,
-    view_point_iterations: int = 2,
-) -> RefineResult:
-    """Re-estimate the 3D instances (and a common camera correction) from corrected 2D lines.
-
-    observations: per view (T_robot_camera (4, 4), intr, {instance_id: (centreline_px (K, 2),
-    confidence (K,)) or a list of such runs}); points with confidence < min_confidence are not
-    used. instances: Instance3D with (N, 3) m robot-frame centrelines. Returns a RefineResult
-    whose instances are dense (sample_spacing_m) refined centrelines; see the module docstring.
-    The rigid stage falls back (input unchanged) when the instance and camera corrections G and
-    D together move some instance point by more than max_translation_m as a view's camera sees
-    it (`_beyond_bounds`).
-
-    The per-point stage's priors: each offset within offset_sigma_m of the rigidly corrected
-    instance, the offsets smooth (second differences at node_spacing_m within smooth_sigma_m),
-    and the refined curve itself little bent (its second differences within bend_sigma_m; None:
-    no such prior). Where no view observes a stretch of a DLO (its projections beyond the
-    corrector's reach in every view), the curve there bridges the observed stretches smoothly
-    instead of keeping the wiggles that the touches' errors give the spline through them. A DLO
-    bent at a 25 mm radius has second differences of 1 mm at 5 mm nodes.
-
-    estimate_views: also each view's own small pose correction E_v (`_fit_views`, a gaussian
-    prior of view_sigma_deg / view_sigma_m on each), fitted against the curves of a short
-    per-point refinement (view_point_iterations iterations), then the per-point stage again
-    with them; views left out as failed keep their poses. The flange pose a robot reports for
-    an image is off by its own error (accuracy, timing), which the shared G and D cannot take.
-    """
-    if bend_sigma_m is not None and not bend_sigma_m > 0:
-        raise ValueError("bend_sigma_m: must be > 0 or None")
-    if not (view_sigma_deg > 0 and view_sigma_m > 0):
-        raise ValueError("view_sigma_deg, view_sigma_m: must be > 0")
-    if view_point_iterations < 1:
-        raise ValueError("view_point_iterations: must be >= 1")
+def _checked_instances(instances: Sequence[Instance3D]) -> list[Instance3D]:
+    """The instances as a list; ValueError for repeated ids or a centreline that is not a
+    finite (N >= 2, 3) array."""
     insts = list(instances)
     ids = [int(i.id) for i in insts]
     if len(set(ids)) != len(ids):
@@ -788,140 +908,168 @@ def refine_instances(
         C = np.asarray(inst.centreline_robot, float)
         if C.ndim != 2 or C.shape[1] != 3 or len(C) < 2 or not np.all(np.isfinite(C)):
             raise ValueError(f"instances[{inst.id}].centreline_robot: expected finite (N>=2, 3)")
-    if not 0 < sample_spacing_m <= node_spacing_m:
-        raise ValueError("sample_spacing_m: must be in (0, node_spacing_m]")
-    t_start = time.perf_counter()
-    views = _Views(observations, ids, min_confidence)
+    return insts
+
+
+def _unchanged(insts, views: _Views, reason: str, rms_before=None) -> RefineResult:
+    """The input as a RefineResult (a fallback): instances and poses as given, `reason`."""
     V = views.n
     eye = np.eye(4)
+    nan = np.full(V, np.nan)
+    rms = nan if rms_before is None else rms_before
+    return RefineResult(
+        [
+            Instance3D(i.id, np.asarray(i.centreline_robot, float).copy(), i.diameter_m)
+            for i in insts
+        ],
+        eye.copy(),
+        eye.copy(),
+        [
+            invert_transform(make_transform(R, t))
+            for R, t in zip(views.R_cr, views.t_cr, strict=True)
+        ],
+        rms,
+        rms,
+        nan,
+        float("nan"),
+        np.zeros(V, bool),
+        0.0,
+        0,
+        reason,
+    )
 
-    def _unchanged(reason: str, rms_before=None, frac=None) -> RefineResult:
-        nan = np.full(V, np.nan)
-        return RefineResult(
-            [Instance3D(i.id, np.asarray(i.centreline_robot, float).copy(), i.diameter_m)
-             for i in insts],
-            eye.copy(), eye.copy(), [invert_transform(make_transform(R, t))
-                                     for R, t in zip(views.R_cr, views.t_cr, strict=True)],
-            nan if rms_before is None else rms_before, nan if rms_before is None else rms_before,
-            nan if frac is None else frac, float("nan"), np.zeros(V, bool), 0.0, 0, reason,
-        )
 
-    if not insts or V == 0:
-        return _unchanged("no instances or no views")
-    # dense samples of every instance (3D interpolating spline through the input points)
+def _dense_samples(insts, spacing_m: float) -> dict[int, np.ndarray]:
+    """{iid: (S, 3) m} samples every spacing_m along a 3D interpolating spline through each
+    instance's (N, 3) m centreline points."""
     base = {}
     for inst in insts:
         C = np.asarray(inst.centreline_robot, float)
-        dense = smooth_polyline(C, spacing_px=sample_spacing_m) if len(C) > 2 else C
-        base[inst.id] = resample_polyline(dense, sample_spacing_m)
-    allp = np.concatenate(list(base.values()))
-    centre = allp.mean(0)
+        dense = smooth_polyline(C, spacing_px=spacing_m) if len(C) > 2 else C
+        base[inst.id] = resample_polyline(dense, spacing_m)
+    return base
 
-    # ---------------------------------------------------------------- (a) rigid G and D
-    R_G, t_G = np.eye(3), np.zeros(3)
-    R_D, t_D = np.eye(3), np.zeros(3)
-    n_par = 12 if estimate_camera else 6
-    prior = np.array([1 / np.radians(2.0)] * 3 + [1 / 0.01] * 3 + [1 / np.radians(1.0)] * 3
-                     + [1 / 0.003] * 3)[:n_par] ** 2
-    stride = max(1, int(round(0.005 / sample_spacing_m)))  # rigid stage: ~5 mm samples
-    sub = {k: v[::stride] for k, v in base.items()}
-    scales = np.geomspace(10.0, scale_px, max(rigid_iterations - 2, 1))
-    scales = np.concatenate([scales, [scale_px] * (rigid_iterations - len(scales))])
-    res0 = _residuals(views, sub, R_D, t_D, gate_px, grad=False)
-    rms_before, _ = _view_rms(res0, V, max(scale_px, 3.0))
-    n0 = sum(len(x[3]) for x in res0)
-    if n0 < min_matches:
-        return _unchanged(f"too few matches ({n0} < {min_matches})", rms_before)
-    fit = dict(insts=insts, centre=centre, prior=prior, n_par=n_par,
-               estimate_camera=estimate_camera, gate_px=gate_px, min_matches=min_matches,
-               table_z=table_z, table_sigma_m=table_sigma_m)
-    R_G, t_G, R_D, t_D = _fit_rigid(views, sub, R_G=R_G, t_G=t_G, R_D=R_D, t_D=t_D,
-                                    scales=scales, **fit)
 
-    def _agreeing(R_G, t_G, R_D, t_D) -> np.ndarray:
-        """(V,) bool: views whose median residual after the rigid fit is not far above the
-        others' (a failed correction stays far off)."""
-        cur = {k: (v - centre) @ R_G.T + centre + t_G for k, v in sub.items()}
-        res = _residuals(views, cur, R_D, t_D, gate_px, grad=False)
-        med = np.full(V, np.nan)
-        for vi in range(V):
-            r = np.concatenate([x[3] for x in res if x[0] == vi] or [np.zeros(0)])
-            if r.size >= 10:
-                med[vi] = np.median(np.abs(r))
-        gmed = np.nanmedian(med) if np.any(np.isfinite(med)) else np.nan
-        return np.isfinite(med) & (med <= max(view_outlier_factor * gmed, 2.0 * scale_px))
+def _point_stage(views, stage: _RigidStage, rig, diam, o: RefineOptions):
+    """(b), with (c) first where estimate_views: rig ({iid: (S, 3) m} rigidly corrected
+    samples) -> (offsets {iid: (S, 3) m}, R_D, t_D, the (V,) E_v (R, t) pairs). The E_v are
+    fitted against the curves of a short per-point refinement (the touches' errors mostly
+    gone; a full one also bends the curves towards the poses' errors, and the views' fits
+    then leave more of them), then the offsets again, with them, from the rigid fit's D;
+    views left out as failed keep their poses."""
+    R_D, t_D, used = stage.rig.R_D, stage.rig.t_D, stage.view_used
+    E = [(np.eye(3), np.zeros(3))] * views.n
+    if not o.refine_points:
+        return {k: np.zeros_like(v) for k, v in rig.items()}, R_D, t_D, E
+    if o.estimate_views:
+        pre, R_Dp, t_Dp = _refine_points(
+            views, used, rig, diam, R_D, t_D, o, o.view_point_iterations
+        )
+        cur = {k: rig[k] + pre[k] for k in rig}
+        E = _fit_views(views.only(used), cur, R_Dp, t_Dp, _view_scales(o), o)
+    offsets, R_D, t_D = _refine_points(views, used, rig, diam, R_D, t_D, o, o.point_iterations)
+    return offsets, R_D, t_D, E
 
-    view_used = _agreeing(R_G, t_G, R_D, t_D)
-    if not view_used.all() and view_used.sum() >= 2:
-        # refit on the agreeing views only: failed views pull coherently (all their DLOs
-        # mislocked the same way), enough to bias D along the scene-scale ambiguity
-        R_G, t_G, R_D, t_D = _fit_rigid(
-            views.only(view_used), sub, R_G=R_G, t_G=t_G, R_D=R_D, t_D=t_D,
-            scales=[scale_px] * max(rigid_iterations // 2, 1), **fit)
-        view_used = _agreeing(R_G, t_G, R_D, t_D)
-    if _beyond_bounds(allp, centre, R_G, t_G, R_D, t_D, views.R_cr, views.t_cr,
-                      max_translation_m):
-        return _unchanged("rigid correction beyond the allowed bounds", rms_before)
-    # G as a plain robot-frame transform: X -> R_G (X - c) + c + t_G
-    T_G = make_transform(R_G, centre - R_G @ centre + t_G)
-    T_D = make_transform(R_D, t_D)
-    rig = {k: transform_points(T_G, v) for k, v in base.items()}
-    E = [(np.eye(3), np.zeros(3))] * V
-    point_options = dict(
-        estimate_camera=estimate_camera, table_z=table_z, sample_spacing_m=sample_spacing_m,
-        node_spacing_m=node_spacing_m, offset_sigma_m=offset_sigma_m,
-        smooth_sigma_m=smooth_sigma_m, table_sigma_m=table_sigma_m, scale_px=scale_px,
-        gate_px=min(gate_px, 15.0), iterations=point_iterations, min_matches=min_matches,
-        max_offset_m=max_offset_m, bend_sigma_m=bend_sigma_m,
-    )
-    diam = {i.id: i.diameter_m for i in insts}
 
-    # ---------------------------------------------------------------- (b) per-point offsets
-    offsets = {k: np.zeros_like(v) for k, v in rig.items()}
-    if refine_points:
-
-        def _points(iterations: int):
-            opts = dict(point_options, iterations=iterations)
-            return _refine_points(views, view_used, rig, diam, R_D, t_D, **opts)
-
-        if estimate_views:
-            # (c) per-view pose corrections, fitted against the curves of a short per-point
-            # refinement (the touches' errors mostly gone; a full one also bends the curves
-            # towards the poses' errors, and the views' fits then leave more of them), then
-            # the offsets again, with them, from the rigid fit's D
-            pre, R_Dp, t_Dp = _points(view_point_iterations)
-            E = _fit_views(views.only(view_used), {k: rig[k] + pre[k] for k in rig}, R_Dp, t_Dp,
-                           scales=np.geomspace(3.0, scale_px, 4), sigma_rot_deg=view_sigma_deg,
-                           sigma_m=view_sigma_m, gate_px=min(gate_px, 15.0),
-                           min_matches=min_matches)
-        offsets, R_D, t_D = _points(point_iterations)
-    out_insts = []
+def _output_instances(insts, rig, offsets, T_G: np.ndarray, refine_points: bool):
+    """The refined Instance3D: the rigidly corrected samples rig plus their offsets ({iid:
+    (S, 3) m}), or without refine_points the input centrelines moved by G (T_G (4, 4))."""
+    out = []
     for inst in insts:
         if refine_points:
             C = rig[inst.id] + offsets[inst.id]
         else:
             C = transform_points(T_G, np.asarray(inst.centreline_robot, float))
-        out_insts.append(Instance3D(inst.id, C, inst.diameter_m))
-    final = {inst.id: np.asarray(c.centreline_robot) for inst, c in
-             zip(insts, out_insts, strict=True)}
-    res = _residuals(views, final, R_D, t_D, gate_px, grad=False)
-    rms_after, frac = _view_rms(res, V, max(scale_px, 3.0))
+        out.append(Instance3D(inst.id, C, inst.diameter_m))
+    return out
+
+
+def _refined_result(
+    views,
+    insts,
+    out_insts,
+    stage: _RigidStage,
+    T_G,
+    offsets,
+    R_D,
+    t_D,
+    E,
+    o: RefineOptions,
+    t_start: float,
+) -> RefineResult:
+    """The refined instances' RefineResult: residuals after, refined poses, the stats."""
+    scale = max(o.scale_px, 3.0)
+    final = {
+        inst.id: np.asarray(c.centreline_robot) for inst, c in zip(insts, out_insts, strict=True)
+    }
+    res = _residuals(views, final, R_D, t_D, o.gate_px, grad=False)
+    rms_after, frac = _view_rms(res, views.n, scale)
     rall = np.concatenate([x[3] for x in res] or [np.zeros(0)])
-    inl = float(np.mean(np.abs(rall) < 3 * max(scale_px, 3.0))) if rall.size else float("nan")
+    inl = float(np.mean(np.abs(rall) < 3 * scale)) if rall.size else float("nan")
     T_D = make_transform(R_D, t_D)
     iD = invert_transform(T_D)
-    poses = [invert_transform(make_transform(R, t)) @ iD
-             for R, t in zip(views.R_cr, views.t_cr, strict=True)]
-    maxoff = max((float(np.linalg.norm(o, axis=1).max()) for o in offsets.values() if len(o)),
-                 default=0.0)
-    return RefineResult(
-        out_insts, T_G, T_D, poses, rms_after, rms_before, frac, inl, view_used, maxoff,
-        int(rall.size), None,
-        {"rigid_rotation_deg": rotation_angle_deg(R_G),
-         "rigid_translation_m": float(np.linalg.norm(T_G[:3, 3] - (centre - R_G @ centre))),
-         "camera_rotation_deg": rotation_angle_deg(R_D),
-         "camera_translation_m": float(np.linalg.norm(t_D)),
-         "view_rotation_deg": [rotation_angle_deg(R) for R, _ in E],
-         "view_translation_m": [float(np.linalg.norm(t)) for _, t in E],
-         "refine_ms": 1000 * (time.perf_counter() - t_start)},
+    poses = [
+        invert_transform(make_transform(R, t)) @ iD
+        for R, t in zip(views.R_cr, views.t_cr, strict=True)
+    ]
+    maxoff = max(
+        (float(np.linalg.norm(o_, axis=1).max()) for o_ in offsets.values() if len(o_)), default=0.0
     )
+    rig = stage.rig
+    return RefineResult(
+        out_insts,
+        T_G,
+        T_D,
+        poses,
+        rms_after,
+        stage.rms_before,
+        frac,
+        inl,
+        stage.view_used,
+        maxoff,
+        int(rall.size),
+        None,
+        {
+            "rigid_rotation_deg": rotation_angle_deg(rig.R_G),
+            "rigid_translation_m": float(
+                np.linalg.norm(T_G[:3, 3] - (rig.centre - rig.R_G @ rig.centre))
+            ),
+            "camera_rotation_deg": rotation_angle_deg(R_D),
+            "camera_translation_m": float(np.linalg.norm(t_D)),
+            "view_rotation_deg": [rotation_angle_deg(R) for R, _ in E],
+            "view_translation_m": [float(np.linalg.norm(t)) for _, t in E],
+            "refine_ms": 1000 * (time.perf_counter() - t_start),
+        },
+    )
+
+
+def refine_instances(
+    observations: Sequence[Observation],
+    instances: Sequence[Instance3D],
+    options: RefineOptions = DEFAULT_REFINE,
+) -> RefineResult:
+    """Re-estimate the 3D instances (and a common camera correction) from corrected 2D lines.
+
+    observations: per view (T_robot_camera (4, 4), intr, {instance_id: (centreline_px (K, 2),
+    confidence (K,)) or a list of such runs}); points with confidence < min_confidence are not
+    used. instances: Instance3D with (N, 3) m robot-frame centrelines. Returns a RefineResult
+    whose instances are dense (sample_spacing_m) refined centrelines. The stages (module
+    docstring): dense samples -> (a) rigid G and D (`_rigid_stage`; the input stands when they
+    move some point by more than max_translation_m as a camera sees it) -> (c) per-view poses
+    and (b) per-point offsets (`_point_stage`) -> the residuals after (`_refined_result`)."""
+    o = options
+    insts = _checked_instances(instances)
+    t_start = time.perf_counter()
+    views = _Views(observations, [int(i.id) for i in insts], o.min_confidence)
+    if not insts or views.n == 0:
+        return _unchanged(insts, views, "no instances or no views")
+    base = _dense_samples(insts, o.sample_spacing_m)
+    stage = _rigid_stage(views, insts, base, o)
+    if stage.fallback is not None:
+        return _unchanged(insts, views, stage.fallback, stage.rms_before)
+    T_G = stage.rig.transform()
+    rig = {k: transform_points(T_G, v) for k, v in base.items()}
+    diam = {i.id: i.diameter_m for i in insts}
+    offsets, R_D, t_D, E = _point_stage(views, stage, rig, diam, o)
+    out_insts = _output_instances(insts, rig, offsets, T_G, o.refine_points)
+    return _refined_result(views, insts, out_insts, stage, T_G, offsets, R_D, t_D, E, o, t_start)

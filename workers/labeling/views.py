@@ -17,6 +17,7 @@ from workers.labeling.pipeline import (
     Annotation2D,
     Corrector,
     Instance3D,
+    InstanceLayer,
     LabelMask,
     correct_lines,
     instance_centreline_px,
@@ -26,6 +27,12 @@ from workers.labeling.pipeline import (
     resolved_instance_masks,
 )
 from workers.labeling.projection import project_visible
+from workers.labeling.refine_options import (
+    DEFAULT_POLISH,
+    DEFAULT_REFINE,
+    PolishOptions,
+    RefineOptions,
+)
 from workers.labeling.threads import ordered_map
 
 
@@ -108,6 +115,44 @@ def projection_shift_px(
     return float(np.percentile(np.concatenate(d), 90)) if d else 0.0
 
 
+def _corrected_round(
+    views: Sequence[LazyView],
+    T: Sequence[np.ndarray],
+    insts: Sequence[Instance3D],
+    correct: Corrector,
+    single: bool,
+    threads: int,
+    processes: Any,
+    progress: Callable[[float], None] | None,
+) -> list[dict]:
+    """One round's corrections: every view's instances projected with its pose T[k] (4, 4)
+    and corrected (`correct_views`; single: with `correct.single_pass()`), in threads or in
+    `processes` -> per view {instance_id: [(centreline_px (K, 2), confidence (K,)), ...]} ({}
+    for a view without a loader). progress(fraction of the views done) after each view."""
+    corr = correct.single_pass() if single else correct
+
+    def detect(k: int) -> dict:
+        v = views[k]
+        if v.load is None:
+            return {}
+        return correct_views([ViewData(v.load(), v.intr, T[k])], insts, corr)[0]
+
+    if processes is not None:
+        work = processes.detections(
+            (None if v.load is None else v.load(), v.intr, T[k], insts, single)
+            for k, v in enumerate(views)
+        )
+    else:
+        work = ordered_map(detect, range(len(views)), threads=threads)
+    dets = []
+    with closing(work) as done:
+        for k, det in enumerate(done):
+            dets.append(det)
+            if progress is not None:  # (may raise: a cancelled job)
+                progress((k + 1) / max(len(views), 1))
+    return dets
+
+
 def correct_and_refine(
     views: Sequence[LazyView],
     instances: Sequence[Instance3D],
@@ -119,10 +164,10 @@ def correct_and_refine(
     progress: Callable[[float], None] | None = None,
     threads: int = 1,
     processes: Any = None,
-    **refine_options,
+    options: RefineOptions = DEFAULT_REFINE,
 ) -> RefineResult:
-    """Correct every view with a loader, refine across views; repeat, correcting from the
-    refined geometry.
+    """Correct every view with a loader, refine across views (`refine_instances` with
+    `options`); repeat, correcting from the refined geometry.
 
     Round 1 brings the projections within the corrector's capture range; later rounds correct
     the re-projected, refined centrelines again (sub-pixel, in one pass: `single_pass`) and
@@ -142,39 +187,21 @@ def correct_and_refine(
         raise ValueError("processes: a pool of another corrector")
     T0 = [np.asarray(v.T_robot_camera, float) for v in views]
     T, insts = list(T0), list(instances)
-    res: RefineResult | None = None
     r, full, shifts = 0, True, []
     while True:
         # later rounds start from the refined geometry, within a pixel or two of the DLOs
         single = not full and hasattr(correct, "single_pass")
-        corr = correct.single_pass() if single else correct
 
-        def detect(k: int, T=T, insts=insts, corr=corr) -> dict:
-            v = views[k]
-            if v.load is None:
-                return {}
-            return correct_views([ViewData(v.load(), v.intr, T[k])], insts, corr)[0]
+        def step(f: float, r: int = r) -> None:
+            progress(_round_progress(r, f, rounds, extra_rounds))  # type: ignore[misc]
 
-        if processes is not None:
-            work = processes.detections(
-                (None if v.load is None else v.load(), v.intr, T[k], insts, single)
-                for k, v in enumerate(views)
-            )
-        else:
-            work = ordered_map(detect, range(len(views)), threads=threads)
-        dets = []
-        with closing(work) as done:
-            for k, det in enumerate(done):
-                dets.append(det)
-                if progress is not None:  # (may raise: a cancelled job)
-                    progress(_round_progress(r, (k + 1) / max(len(views), 1), rounds, extra_rounds))
+        dets = _corrected_round(
+            views, T, insts, correct, single, threads, processes, progress and step
+        )
         # every round refines from the calibration and the instances as believed (their priors
         # stay where the operator put them); only the observations improve from round to round
-        res = refine_instances(
-            [(T0[k], v.intr, d) for k, (v, d) in enumerate(zip(views, dets, strict=True))],
-            list(instances),
-            **refine_options,
-        )
+        obs = [(T0[k], v.intr, d) for k, (v, d) in enumerate(zip(views, dets, strict=True))]
+        res = refine_instances(obs, list(instances), options)
         T_new, insts_new = list(res.T_robot_camera), list(res.instances)
         r += 1
         if r >= rounds:
@@ -201,6 +228,65 @@ def _round_progress(r: int, frac: float, rounds: int, extra_rounds: int) -> floa
     return 1.0 - left + left / 2 * frac
 
 
+def _scored_tubes(intr: Intrinsics, T: np.ndarray, instances, score: float) -> list[InstanceLayer]:
+    """The 3D tube masks of the instances seen from pose T (4, 4), each scored `score`."""
+    tubes = instance_layers(intr.shape, intr, T, instances)
+    for ly in tubes:
+        ly.score = score
+    return tubes
+
+
+def _polish_corrector(correct: Corrector, options: PolishOptions) -> Corrector:
+    """The corrector of the polish: one pass (`single_pass`), its moves and end extensions
+    bounded by the DLO width (`limited`), where the corrector offers them."""
+    if hasattr(correct, "single_pass"):
+        correct = correct.single_pass()
+    if hasattr(correct, "limited"):
+        correct = correct.limited(
+            max_offset_factor=options.max_offset_factor,
+            max_offset_px=1e9,
+            extend_max_factor=options.max_extension_factor,
+            trim_ends=options.trim_ends,
+        )
+    return correct
+
+
+def _polished_layers(res, intr, T, image, correct, tubes, score, seen: bool, options):
+    """The polish's layers of every instance from pose T (4, 4) -> (tubes, {instance_id:
+    polished layer}). A view the refinement's CNN did not look at (not `seen`) has no pose
+    correction of its own: one from this pass's corrected lines (`refine_view_pose`), and the
+    pass again from it where it moves the projections by more than repose_px (a reported
+    flange pose off by its own error; on exact ones nothing more is done); the tubes are then
+    those from the corrected pose."""
+    own = None if seen else {}
+    # the image prepared once (the pass again corrects the same image)
+    fix = {"image": image, "correct": correct, "prepared": prepare_image(correct, image)}
+    layers = instance_layers(intr.shape, intr, T, res.instances, detections=own, **fix)
+    polished = {ly.instance_id: ly for ly in layers}
+    if own:
+        T2, moved = refine_view_pose((T, intr, own), res.instances)
+        if moved > options.repose_px:
+            tubes = _scored_tubes(intr, T2, res.instances, score)
+            layers = instance_layers(intr.shape, intr, T2, res.instances, **fix)
+            polished = {ly.instance_id: ly for ly in layers}
+    return tubes, polished
+
+
+def _agreeing_masks(tubes, polished, score: float, min_agreement: float, image):
+    """Each instance's polished mask where it agrees with its tube (IoU >= min_agreement; its
+    score then x the view's), its tube otherwise, then the overlaps of the chosen masks
+    resolved once (the agreement is judged before either loses a crossing)."""
+    chosen = []
+    for ly in tubes:
+        p = polished.get(ly.instance_id)
+        if p is not None and mask_iou(p.mask, ly.mask) >= min_agreement:
+            p.score = score * p.score
+            chosen.append(p)
+        else:
+            chosen.append(ly)
+    return resolved_instance_masks(chosen, image=image)
+
+
 def refined_view_masks(
     res: RefineResult,
     k: int,
@@ -208,40 +294,27 @@ def refined_view_masks(
     *,
     image: np.ndarray | None = None,
     correct: Corrector | None = None,
-    min_agreement: float = 0.6,
-    polish_max_offset: float = 0.4,
-    polish_max_extension: float = 1.5,
-    polish_trims: bool = False,
-    repose_px: float = 1.0,
+    options: PolishOptions = DEFAULT_POLISH,
 ) -> list[LabelMask]:
     """Pass 2 for view k: masks of the refined instances seen from the refined pose, scored by
     how well the view's corrected centrelines agree with the refined geometry.
 
     A refinement that fell back (`RefineResult.fallback`: nothing refined) gives the view its
     own CNN correction from the calibration as believed, as without refinement, where `image`
-    and `correct` are given: its tubes are only the uncorrected projection (seed 76002, one DLO,
-    fell back before `_beyond_bounds` judged G by its displacement: 0.24 mean IoU with the
-    tubes, 0.63 with the per-view CNN).
+    and `correct` are given: its tubes are only the uncorrected projection.
 
     Without `image`/`correct`: the 3D tube masks of the refined geometry. With both (polish):
     the refined projection is corrected once more by the CNN in this view, now that it starts
     within a pixel or two of the DLO (one pass, `single_pass`: sub-pixel centreline, ends
     located in the image), and the mask is drawn from that; the score also carries the CNN's
     confidence. A view the refinement left out as an outlier, and any instance whose polished
-    mask disagrees with the refined tube (IoU < min_agreement: the CNN failed here), keep the
-    refined tube mask. The polish moves its samples by at most polish_max_offset x the DLO
-    width (corrector `limited`): on a low-contrast DLO a confident larger move is the network
-    wandering off it, which the agreement check alone lets through; and it extends the ends by
-    at most polish_max_extension x the width: the refined ends are where the views agree, and
-    a longer run beyond them is the line following something DLO-like on past the end (seen on
-    seed 71003: 45 px along a dark streak of the table; on the 15 selection seeds the cap moves
-    3 seeds by -0.0001 to +0.0004 and leaves the mean IoU unchanged). Nor does it trim the
-    refined ends (polish_trims False): its end location may trim back its own extension only.
-    Along the DLO's axis a rounded end's colour turns before its tip, and trimmed ends came
-    back 1-6 px short (seed 76000: a braided DLO 0.89 refined, 0.84 polished). A view the
-    refinement's CNN did not look at gets its own pose correction from the polish's corrected lines
-    (`refine_view_pose`), and where that moves the projections by more than repose_px (90th
-    percentile) the polish runs again from the corrected pose."""
+    mask disagrees with the refined tube (IoU < options.min_agreement: the CNN failed here),
+    keep the refined tube mask. The polish's moves and end extensions are bounded by the DLO
+    width (`PolishOptions`: on a low-contrast DLO a confident larger move is the network
+    wandering off it; a run beyond the refined ends, where the views agree, is the line
+    following something DLO-like on past the end), and it does not trim the refined ends (a
+    rounded end's colour turns before its tip). A view the refinement's CNN did not look at
+    gets its own pose correction (`_polished_layers`). (measurements: docs/MEASUREMENTS.md)"""
     T = res.T_robot_camera[k]
     if res.fallback is not None:
         # nothing was refined (too few matches, an implausible correction): the geometry is
@@ -259,55 +332,17 @@ def refined_view_masks(
         )
     rms = res.per_view_rms_px[k]
     score = float(np.exp(-((rms / 3.0) ** 2))) if np.isfinite(rms) else 0.5
-    tubes = instance_layers(intr.shape, intr, T, res.instances)
-    for ly in tubes:
-        ly.score = score
+    tubes = _scored_tubes(intr, T, res.instances, score)
     # an outlier: a view with observations that the refinement left out (views the CNN did
     # not look at have no residual and are polished like the others)
     outlier = not bool(res.view_used[k]) and bool(np.isfinite(rms))
     if image is None or correct is None or outlier:
         # the refined tubes lie on their DLOs: their colours order overlaps
         return resolved_instance_masks(tubes, image=image)
-    if hasattr(correct, "single_pass"):
-        correct = correct.single_pass()
-    if hasattr(correct, "limited"):
-        correct = correct.limited(
-            max_offset_factor=polish_max_offset,
-            max_offset_px=1e9,
-            extend_max_factor=polish_max_extension,
-            trim_ends=polish_trims,
-        )
-    # a view the refinement's CNN did not look at has no pose correction of its own: one from
-    # this pass's corrected lines, and the pass again from it where it moves the projections
-    # by more than repose_px (a reported flange pose off by its own error; on exact ones the
-    # fit moves them by less and nothing more is done)
-    own = {} if not np.isfinite(rms) else None
-    # the image prepared once (the pass again corrects the same image)
-    fix = {"image": image, "correct": correct, "prepared": prepare_image(correct, image)}
-    polished = {
-        ly.instance_id: ly
-        for ly in instance_layers(intr.shape, intr, T, res.instances, detections=own, **fix)
-    }
-    if own:
-        T2, moved = refine_view_pose((T, intr, own), res.instances)
-        if moved > repose_px:
-            T = T2
-            tubes = instance_layers(intr.shape, intr, T, res.instances)
-            for ly in tubes:
-                ly.score = score
-            layers = instance_layers(intr.shape, intr, T, res.instances, **fix)
-            polished = {ly.instance_id: ly for ly in layers}
-    # each instance's polished mask where it agrees with its tube, then the overlaps of the
-    # chosen masks resolved once (the agreement is judged before either loses a crossing)
-    chosen = []
-    for ly in tubes:
-        p = polished.get(ly.instance_id)
-        if p is not None and mask_iou(p.mask, ly.mask) >= min_agreement:
-            p.score = score * p.score
-            chosen.append(p)
-        else:
-            chosen.append(ly)
-    return resolved_instance_masks(chosen, image=image)
+    polisher = _polish_corrector(correct, options)
+    seen = bool(np.isfinite(rms))
+    tubes, polished = _polished_layers(res, intr, T, image, polisher, tubes, score, seen, options)
+    return _agreeing_masks(tubes, polished, score, options.min_agreement, image)
 
 
 def label_views_with_refinement(
@@ -319,10 +354,11 @@ def label_views_with_refinement(
     annotations_per_view: Sequence[Sequence[Annotation2D]] | None = None,
     rounds: int = 2,
     polish: bool = True,
-    **refine_options,
+    options: RefineOptions = DEFAULT_REFINE,
 ) -> tuple[list[list[LabelMask]], RefineResult | None]:
     """label_views, also returning the RefineResult (None when nothing was refined); polish:
-    views with an image get a last CNN pass from the refined geometry (`refined_view_masks`)."""
+    views with an image get a last CNN pass from the refined geometry (`refined_view_masks`,
+    with options.polish)."""
     _check(views, annotations_per_view)
     anns = annotations_per_view or [[] for _ in views]
     insts = list(instances)
@@ -343,7 +379,7 @@ def label_views_with_refinement(
         LazyView(v.intr, v.T_robot_camera, None if v.image is None else (lambda im=v.image: im))
         for v in views
     ]
-    res = correct_and_refine(lazy, insts, correct, rounds=rounds, **refine_options)
+    res = correct_and_refine(lazy, insts, correct, rounds=rounds, options=options)
     out = []
     for k, (v, a) in enumerate(zip(views, anns, strict=True)):
         masks = refined_view_masks(
@@ -352,6 +388,7 @@ def label_views_with_refinement(
             v.intr,
             image=v.image if polish or res.fallback is not None else None,
             correct=correct if polish or res.fallback is not None else None,
+            options=options.polish,
         )
         if a:
             masks += label_image(
@@ -375,12 +412,13 @@ def label_views(
     refine: bool = True,
     annotations_per_view: Sequence[Sequence[Annotation2D]] | None = None,
     polish: bool = True,
-    **refine_options,
+    options: RefineOptions = DEFAULT_REFINE,
 ) -> list[list[LabelMask]]:
     """Masks of every view: pass 1 projects + corrects each instance per view, the instances
     and a common camera correction are refined across views (multiview.refine_instances), and
     pass 2 draws the masks of the refined instances with the refined poses (polish=True: after a
-    last CNN pass in each view with an image; False: the 3D tube masks).
+    last CNN pass in each view with an image; False: the 3D tube masks). options: the
+    refinement's and the polish's (`RefineOptions`).
 
     With refine=False (or correct=None) it is exactly per-view label_image(..., correct=correct).
     Views without an image take part in pass 2 only. Returns per view a list of LabelMask."""
@@ -391,5 +429,5 @@ def label_views(
         refine=refine,
         annotations_per_view=annotations_per_view,
         polish=polish,
-        **refine_options,
+        options=options,
     )[0]

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from workers.labeling.multiview import refine_instances
 from bench.multiview import (
     OracleCorrector,
     parse_calib_error,
@@ -14,7 +13,9 @@ from bench.multiview import (
     scene_views,
     view_ious,
 )
+from workers.labeling.multiview import refine_instances
 from workers.labeling.pipeline import Instance3D, label_image
+from workers.labeling.refine_options import PolishOptions, RefineOptions
 from workers.labeling.views import (
     ViewData,
     correct_views,
@@ -61,7 +62,9 @@ def _mean(rows):
 def test_refinement_fixes_failed_views(noisy):
     sc, views, insts, corr = noisy
     pv = label_views(views, insts, correct=corr, refine=False)
-    rf, res = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=1)
+    rf, res = label_views_with_refinement(
+        views, insts, correct=corr, options=RefineOptions(table_z=sc.table_z), rounds=1
+    )
     assert res is not None and res.fallback is None
     a, b = view_ious(sc, pv), view_ious(sc, rf)
     fa, fb = _mean([a[i] for i in FAIL]), _mean([b[i] for i in FAIL])
@@ -93,13 +96,13 @@ def test_view_without_detections(noisy):
     dets = correct_views(views, insts, corr)
     dets[3] = {}
     obs = [(v.T_robot_camera, v.intr, d) for v, d in zip(views, dets, strict=True)]
-    res = refine_instances(obs, insts, table_z=sc.table_z)
+    res = refine_instances(obs, insts, RefineOptions(table_z=sc.table_z))
     assert res.fallback is None and np.isnan(res.per_view_rms_px[3])
     assert not res.view_used[3]
     # a view with no image still gets masks from the refined instances
     vs = list(views)
     vs[3] = ViewData(None, vs[3].intr, vs[3].T_robot_camera)
-    out = label_views(vs, insts, correct=corr, table_z=sc.table_z)
+    out = label_views(vs, insts, correct=corr, options=RefineOptions(table_z=sc.table_z))
     assert _mean([view_ious(sc, out)[3]]) > 0.8
 
 
@@ -112,7 +115,7 @@ def test_no_data_falls_back_to_input(noisy):
         assert np.array_equal(a.centreline_robot, b.centreline_robot)
     assert np.allclose(res.T_correction, np.eye(4))
     # no match allowed by min_matches=0: the priors alone, nothing moves
-    res = refine_instances(obs, insts, min_matches=0)
+    res = refine_instances(obs, insts, RefineOptions(min_matches=0))
     assert res.fallback is None and res.n_matches == 0
     assert np.allclose(res.T_correction, np.eye(4))
     assert np.allclose(res.T_camera_correction, np.eye(4))
@@ -136,7 +139,7 @@ def test_a_refinement_that_fell_back_leaves_each_view_its_own_cnn_masks(noisy):
     assert all(np.array_equal(m.mask, r.mask) for m, r in zip(tubes, ref, strict=True))
     # label_views_with_refinement with polish off still corrects the views when it falls back
     out, res2 = label_views_with_refinement(
-        views[:2], insts, correct=corr, polish=False, min_matches=10**9
+        views[:2], insts, correct=corr, polish=False, options=RefineOptions(min_matches=10**9)
     )
     assert res2 is not None and res2.fallback is not None
     per_view = label_views(views[:2], insts, correct=corr, refine=False)
@@ -184,7 +187,7 @@ def test_no_errors_changes_little():
     corr = OracleCorrector(sc, [v.image for v in views])
     dets = correct_views(views, insts, corr)
     obs = [(v.T_robot_camera, v.intr, d) for v, d in zip(views, dets, strict=True)]
-    res = refine_instances(obs, insts, table_z=sc.table_z)
+    res = refine_instances(obs, insts, RefineOptions(table_z=sc.table_z))
     assert res.fallback is None
     for k, inst in enumerate(res.instances):
         # change w.r.t. the (exact) input, and error w.r.t. the truth (median measured: 0.30 /
@@ -242,7 +245,7 @@ def test_stretches_no_view_observes_are_bridged_smoothly_not_along_the_touches()
         gaps.append(dense[(f > 0.4) & (f < 0.6)])
     err = {}
     for bend in (0.00025, None):
-        res = refine_instances(obs, insts, table_z=sc.table_z, bend_sigma_m=bend)
+        res = refine_instances(obs, insts, RefineOptions(table_z=sc.table_z, bend_sigma_m=bend))
         assert res.fallback is None
         # the refined curve near the gap's true middle: its largest distance to the true DLO
         err[bend] = np.mean(
@@ -258,13 +261,17 @@ def test_stretches_no_view_observes_are_bridged_smoothly_not_along_the_touches()
         )
     assert err[0.00025] < 3.0 and err[0.00025] < 0.7 * err[None], err  # measured: 2.4, 3.9 mm
     with pytest.raises(ValueError, match="bend_sigma_m"):
-        refine_instances(obs, insts, bend_sigma_m=0.0)
+        RefineOptions(bend_sigma_m=0.0)
 
 
 def test_second_round_keeps_or_improves(noisy):
     sc, views, insts, corr = noisy
-    one, r1 = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=1)
-    two, r2 = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=2)
+    one, r1 = label_views_with_refinement(
+        views, insts, correct=corr, options=RefineOptions(table_z=sc.table_z), rounds=1
+    )
+    two, r2 = label_views_with_refinement(
+        views, insts, correct=corr, options=RefineOptions(table_z=sc.table_z), rounds=2
+    )
     assert _mean(view_ious(sc, two)) >= _mean(view_ious(sc, one)) - 0.01
     # the second round refines from the believed calibration again (same start, same priors),
     # with observations corrected from the refined geometry: the good views fit as well or better
@@ -287,7 +294,9 @@ def test_extra_rounds_follow_while_the_projections_still_move(noisy):
     lazy = [LazyView(v.intr, v.T_robot_camera, lambda im=v.image: im) for v in views]
     err, iou = {}, {}
     for extra in (0, 2):
-        res = correct_and_refine(lazy, insts, corr, table_z=sc.table_z, extra_rounds=extra)
+        res = correct_and_refine(
+            lazy, insts, corr, options=RefineOptions(table_z=sc.table_z), extra_rounds=extra
+        )
         assert res.fallback is None
         err[extra] = np.mean(
             [_err_mm(sc, k, i.centreline_robot) for k, i in enumerate(res.instances)]
@@ -301,7 +310,7 @@ def test_extra_rounds_follow_while_the_projections_still_move(noisy):
     assert iou[2] > iou[0] + 0.3 and err[2] < err[0], (iou, err)
     sc, views, insts, corr = noisy
     lazy = [LazyView(v.intr, v.T_robot_camera, lambda im=v.image: im) for v in views]
-    res = correct_and_refine(lazy, insts, corr, table_z=sc.table_z)
+    res = correct_and_refine(lazy, insts, corr, options=RefineOptions(table_z=sc.table_z))
     assert res.stats["rounds"] == 2 and res.stats["round_shifts_px"][0] <= 3.0
     with pytest.raises(ValueError, match="extra_rounds"):
         correct_and_refine(lazy, insts, corr, extra_rounds=-1)
@@ -345,7 +354,9 @@ def test_polish_corrects_good_views_and_keeps_tubes_where_the_corrector_failed(n
     from workers.labeling.views import refined_view_masks
 
     sc, views, insts, corr = noisy
-    _, res = label_views_with_refinement(views, insts, correct=corr, table_z=sc.table_z, rounds=1)
+    _, res = label_views_with_refinement(
+        views, insts, correct=corr, options=RefineOptions(table_z=sc.table_z), rounds=1
+    )
     # the tubes, their overlaps ordered by the view's colours as in the polished views
     tubes = [refined_view_masks(res, k, v.intr, image=v.image) for k, v in enumerate(views)]
     polished = [
@@ -403,7 +414,9 @@ def test_per_view_pose_corrections_fix_views_whose_reported_poses_are_off():
     obs = [(v.T_robot_camera, v.intr, d) for v, d in zip(views, dets, strict=True)]
     got = {}
     for per_view in (False, True):
-        res = refine_instances(obs, insts, table_z=sc.table_z, estimate_views=per_view)
+        res = refine_instances(
+            obs, insts, RefineOptions(table_z=sc.table_z, estimate_views=per_view)
+        )
         assert res.fallback is None
         tubes = [refined_view_masks(res, k, v.intr) for k, v in enumerate(views)]
         got[per_view] = (_mean(view_ious(sc, tubes)), float(np.nanmedian(res.per_view_rms_px)))
@@ -414,9 +427,9 @@ def test_per_view_pose_corrections_fix_views_whose_reported_poses_are_off():
     assert got[False][1] > 1.5 and got[True][1] < 0.6, got
     assert np.all(rot < 1.5)  # within a few times the pose errors
     with pytest.raises(ValueError, match="view_sigma"):
-        refine_instances(obs, insts, view_sigma_m=0.0)
+        RefineOptions(view_sigma_m=0.0)
     with pytest.raises(ValueError, match="view_point_iterations"):
-        refine_instances(obs, insts, view_point_iterations=0)
+        RefineOptions(view_point_iterations=0)
 
 
 def test_the_polish_corrects_the_pose_of_a_view_the_refinement_did_not_look_at():
@@ -432,14 +445,19 @@ def test_the_polish_corrects_the_pose_of_a_view_the_refinement_did_not_look_at()
     views, insts = scene_views(sc)
     dets = correct_views(views[:8], insts, OracleCorrector(sc, [v.image for v in views]))
     obs = [(v.T_robot_camera, v.intr, d) for v, d in zip(views, dets + [{}] * 4, strict=True)]
-    res = refine_instances(obs, insts, table_z=sc.table_z)
+    res = refine_instances(obs, insts, RefineOptions(table_z=sc.table_z))
     assert res.fallback is None and np.isnan(res.per_view_rms_px[8:]).all()
     cnn = load_default_corrector()
     got = {}
     for repose in (float("inf"), 1.0):
         masks = [
             refined_view_masks(
-                res, k, views[k].intr, image=views[k].image, correct=cnn, repose_px=repose
+                res,
+                k,
+                views[k].intr,
+                image=views[k].image,
+                correct=cnn,
+                options=PolishOptions(repose_px=repose),
             )
             for k in range(8, 12)
         ]
@@ -457,7 +475,8 @@ def test_correct_and_refine_gives_the_same_result_in_threads(noisy):
     sc, views, insts, _ = noisy
     cnn = load_default_corrector()
     lazy = [LazyView(v.intr, v.T_robot_camera, lambda im=v.image: im) for v in views[:6]]
-    one, two = (correct_and_refine(lazy, insts, cnn, table_z=sc.table_z, threads=t) for t in (1, 2))
+    opts = RefineOptions(table_z=sc.table_z)
+    one, two = (correct_and_refine(lazy, insts, cnn, options=opts, threads=t) for t in (1, 2))
     assert one.fallback is None and two.fallback is None
     for a, b in zip(one.instances, two.instances, strict=True):
         assert np.array_equal(a.centreline_robot, b.centreline_robot)

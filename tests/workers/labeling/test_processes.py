@@ -92,6 +92,7 @@ def test_worker_processes_map_in_order_raise_at_the_item_and_report_a_dead_worke
 def test_the_shared_pool_serves_equal_correctors_and_detects_in_the_workers(one_torch_thread):
     from workers.labeling.correction import load_default_corrector
     from workers.labeling.processes import close_shared, shared_processes
+    from workers.labeling.refine_options import RefineOptions
     from workers.labeling.views import LazyView, correct_and_refine
     from workers.synth.scene import make_scene
 
@@ -103,8 +104,9 @@ def test_the_shared_pool_serves_equal_correctors_and_detects_in_the_workers(one_
 
     views, insts = scene_views(scene)
     lazy = [LazyView(v.intr, v.T_robot_camera, lambda im=v.image: im) for v in views]
-    here = correct_and_refine(lazy, insts, b, threads=1, table_z=0.0)
-    there = correct_and_refine(lazy, insts, b, processes=pool, table_z=0.0)
+    opts = RefineOptions(table_z=0.0)
+    here = correct_and_refine(lazy, insts, b, threads=1, options=opts)
+    there = correct_and_refine(lazy, insts, b, processes=pool, options=opts)
     for x, y in zip(here.instances, there.instances, strict=True):
         np.testing.assert_array_equal(x.centreline_robot, y.centreline_robot)
     with pytest.raises(ValueError, match="processes"):

@@ -8,13 +8,20 @@ grid the masks are in, not turned."""
 
 from __future__ import annotations
 
+import io
 import struct
 import zlib
 
 import cv2
 import numpy as np
+from PIL import JpegImagePlugin, PngImagePlugin
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+JPEG_MAGIC = b"\xff\xd8"
+EXIF_PREFIX = b"Exif\x00\x00"  # before the TIFF structure in a JPEG's APP1 segment
+ORIENTATION_TAG = 0x0112
+# What Pillow raises on bytes it cannot read as the format they claim to be.
+PILLOW_ERRORS = (SyntaxError, OSError, ValueError, EOFError, struct.error)
 
 
 class ImageRejected(ValueError):
@@ -25,34 +32,36 @@ class ImageRejected(ValueError):
         self.too_large = too_large
 
 
-def _jpeg_size(data: bytes) -> tuple[int, int]:
-    i = 2
-    n = len(data)
-    while i + 9 < n:
-        if data[i] != 0xFF:
-            i += 1
-            continue
-        marker = data[i + 1]
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
-            return w, h
-        i += 2 + length
-    raise ImageRejected("file: JPEG without a frame header")
+def _png_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from the IHDR chunk, by Pillow's PNG chunk reader. (Not Image.open: that
+    reads every chunk up to the pixel data, and a bomb may be a bare IHDR, which check_image
+    must still size to answer 413.)"""
+    png = PngImagePlugin.PngStream(io.BytesIO(data[len(PNG_MAGIC) :]))
+    try:
+        cid, pos, length = png.read()
+        if cid != b"IHDR":
+            raise SyntaxError("no IHDR chunk first")
+        png.call(cid, pos, length)
+    except PILLOW_ERRORS as exc:
+        raise ImageRejected("file: truncated PNG header") from exc
+    return png.im_size
+
+
+def _jpeg_header(data: bytes) -> JpegImagePlugin.JpegImageFile:
+    """Pillow's JPEG with its header read (the segments up to the scan; no pixels decoded)."""
+    try:
+        return JpegImagePlugin.JpegImageFile(io.BytesIO(data))
+    except PILLOW_ERRORS as exc:
+        raise ImageRejected("file: JPEG without a frame header") from exc
 
 
 def sniff_image(data: bytes) -> tuple[str, int, int]:
     """(media_type, width, height) from the header alone; ImageRejected when not PNG/JPEG."""
     if data.startswith(PNG_MAGIC):
-        if len(data) < 24 or data[12:16] != b"IHDR":
-            raise ImageRejected("file: truncated PNG header")
-        w, h = struct.unpack(">II", data[16:24])
+        w, h = _png_size(data)
         return "image/png", w, h
-    if data.startswith(b"\xff\xd8"):
-        w, h = _jpeg_size(data)
+    if data.startswith(JPEG_MAGIC):
+        w, h = _jpeg_header(data).size
         return "image/jpeg", w, h
     raise ImageRejected("file: not a PNG or JPEG image")
 
@@ -101,54 +110,67 @@ def _tiff_orientation_at(tiff: bytes) -> int | None:
         if at + 12 > len(tiff):
             return None
         tag, kind, count = struct.unpack(e + "HHI", tiff[at : at + 8])
-        if tag == 0x0112:  # orientation
+        if tag == ORIENTATION_TAG:
             return at + 8 if kind == 3 and count == 1 else None
     return None
 
 
-def _reset_orientation(tiff: bytes) -> tuple[bytes, int | None]:
-    """(TIFF bytes with IFD0's orientation set to 1, the value it had; None: no such tag)."""
-    at = _tiff_orientation_at(tiff)
+def _exif_tiff(data: bytes) -> bytes | None:
+    """The EXIF TIFF structure of PNG/JPEG bytes as Pillow reads it from the header (a JPEG's
+    first APP1 Exif segment, a PNG's eXIf chunk before the pixel data); None without one."""
+    try:
+        if data.startswith(JPEG_MAGIC):
+            exif = _jpeg_header(data).info.get("exif")
+        elif data.startswith(PNG_MAGIC):
+            exif = PngImagePlugin.PngImageFile(io.BytesIO(data)).info.get("exif")
+        else:
+            return None
+    except (ImageRejected, *PILLOW_ERRORS):
+        return None
+    if not isinstance(exif, bytes) or not exif.startswith(EXIF_PREFIX):
+        return None
+    return exif[len(EXIF_PREFIX) :]
+
+
+def _orientation_in(data: bytes) -> tuple[int, int, str, int] | None:
+    """(offset in `data` of the EXIF TIFF structure, offset in that of the orientation's SHORT
+    value, its byte order, the value), or None where there is no such tag or the EXIF bytes
+    are not where the format has them (after "Exif\\0\\0" in a JPEG's APP1 segment, at the
+    start of a PNG's eXIf chunk)."""
+    tiff = _exif_tiff(data)
+    at = None if tiff is None else _tiff_orientation_at(tiff)
     if at is None:
-        return tiff, None
+        return None
+    head = tiff[: at + 2]  # IFD0 up to the value: where the TIFF starts in `data`
+    if data.startswith(JPEG_MAGIC):
+        found = data.find(EXIF_PREFIX + head)
+        start = found + len(EXIF_PREFIX)
+    else:
+        found = data.find(head)
+        start = found
+        if found < 8 or data[found - 4 : found] != b"eXIf":
+            return None
+    if found < 0:
+        return None
     e = "<" if tiff[:2] == b"II" else ">"
     (value,) = struct.unpack(e + "H", tiff[at : at + 2])
-    if value == 1:
-        return tiff, 1
-    return tiff[:at] + struct.pack(e + "H", 1) + tiff[at + 2 :], value
+    return start, at, e, value
 
 
 def without_orientation(data: bytes) -> tuple[bytes, int | None]:
     """PNG/JPEG bytes -> (the same bytes with an EXIF orientation tag set to 1, the tag's value
     before; None where there was none). Only the tag's value changes (and a PNG chunk's CRC);
     bytes it cannot follow are returned as they are."""
-    if data.startswith(b"\xff\xd8"):
-        i = 2
-        while i + 4 <= len(data) and data[i] == 0xFF:
-            marker = data[i + 1]
-            if marker == 0xDA or 0xD0 <= marker <= 0xD9:  # start of scan: no more headers
-                break
-            (length,) = struct.unpack(">H", data[i + 2 : i + 4])
-            seg = data[i + 4 : i + 2 + length]
-            if marker == 0xE1 and seg.startswith(b"Exif\x00\x00"):
-                tiff, value = _reset_orientation(seg[6:])
-                if value is not None:
-                    start = i + 4 + 6
-                    return data[:start] + tiff + data[start + len(tiff) :], value
-            i += 2 + length
+    found = _orientation_in(data)
+    if found is None:
         return data, None
-    if data.startswith(PNG_MAGIC):
-        i = len(PNG_MAGIC)
-        while i + 12 <= len(data):
-            (length,) = struct.unpack(">I", data[i : i + 4])
-            kind = data[i + 4 : i + 8]
-            if kind == b"eXIf":
-                tiff, value = _reset_orientation(data[i + 8 : i + 8 + length])
-                if value is None or value == 1:
-                    return data, value
-                crc = struct.pack(">I", zlib.crc32(kind + tiff) & 0xFFFFFFFF)
-                return data[: i + 8] + tiff + crc + data[i + 12 + length :], value
-            if kind in (b"IDAT", b"IEND"):  # (an eXIf chunk comes before the image data)
-                break
-            i += 12 + length
-    return data, None
+    start, at, e, value = found
+    if value == 1:
+        return data, 1
+    out = bytearray(data)
+    out[start + at : start + at + 2] = struct.pack(e + "H", 1)
+    if data.startswith(PNG_MAGIC):  # the eXIf chunk's CRC, over its type and data
+        (length,) = struct.unpack(">I", data[start - 8 : start - 4])
+        end = start + length
+        out[end : end + 4] = struct.pack(">I", zlib.crc32(out[start - 4 : end]) & 0xFFFFFFFF)
+    return bytes(out), value

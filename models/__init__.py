@@ -1,4 +1,5 @@
-"""DLO models: analytical mass-spring simulator, dynamics network, corrector CNN.
+"""DLO models: analytical mass-spring simulator, dynamics network, corrector CNN, and the
+primitives they and the workers share (polylines, shapes, checkpoints).
 
-Imports nothing of ours.
+Imports nothing of ours outside models.
 """

@@ -230,7 +230,7 @@ def test_clicks_beside_a_dlo_that_runs_off_the_image_are_corrected(stack):
     the mask is the DLO's up to the edge; a point far outside is still a 422 naming it."""
     from pycocotools import mask as mask_utils
 
-    from workers.labeling.correction import polyline_tangents
+    from models.polylines import polyline_tangents
     from workers.labeling.masks import polyline_mask_2d
     from workers.synth import crops as C
 

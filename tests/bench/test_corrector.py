@@ -9,7 +9,7 @@ from bench.corrector import (
     photo_centreline,
     photo_edge_offsets,
 )
-from workers.labeling.correction import polyline_tangents
+from models.polylines import polyline_tangents
 
 
 def _tube_image(centre_v: float, width: float) -> np.ndarray:

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 from backend.auth import Principal
 from backend.errors import field_error
 from backend.imaging import decode_rgb
-from backend.orm import Annotation, Mask
+from backend.orm import Annotation, Image, Mask
 from backend.runtime_core import Runtime
 from backend.schemas_labeling import CorrectRequest
 from backend.services.annotations import check_uv
@@ -63,6 +63,102 @@ def warm_up(runtime: Runtime) -> float:
     return time.perf_counter() - t0
 
 
+Item = tuple[int | None, np.ndarray, float]  # (annotation id or None, (N, 2) px clicks, width px)
+
+
+def _items_to_correct(session: Session, body: CorrectRequest, image: Image) -> list[Item]:
+    """The ad-hoc clicks (with width_px), or the image's annotations (all, or annotation_ids)."""
+    if body.points is not None:
+        if body.annotation_ids is not None:
+            raise field_error(
+                "annotation_ids", "give points (with width_px) or annotation_ids, not both"
+            )
+        if body.width_px is None:
+            raise field_error("width_px", "required with points")
+        if len(body.points) < 2:
+            raise field_error("points", "at least 2 points")
+        check_uv(body.points, image)
+        return [(None, np.asarray(body.points, float), float(body.width_px))]
+    stmt = select(Annotation).where(Annotation.image_id == image.id).order_by(Annotation.id)
+    if body.annotation_ids:
+        stmt = stmt.where(Annotation.id.in_(body.annotation_ids))
+    rows = list(session.execute(stmt).scalars())
+    if body.annotation_ids and len(rows) != len(set(body.annotation_ids)):
+        raise field_error("annotation_ids", "some annotations are not in this image")
+    return [(a.id, np.asarray(a.points, float), a.width_px) for a in rows]
+
+
+def _corrected_entry(
+    k: int,
+    item: Item,
+    image: Image,
+    pixels: np.ndarray | None,
+    corrector: Any | None,
+    prepared: Any,
+) -> dict[str, Any]:
+    """One item's corrected centreline (at most ~200 points, px) and its mask (COCO RLE, score,
+    area, bbox; None / 0 where it draws nothing), by label_image as the label job makes them."""
+    ann_id, uv, width = item
+    centrelines: list[np.ndarray] = []
+
+    def recording(img: np.ndarray, cl: np.ndarray, w: np.ndarray) -> Any:
+        result = corrector.correct(prepared, [(cl, w)])[0]
+        centrelines.append(np.asarray(result[0], float))
+        return result
+
+    masks = label_image(
+        image_shape=(image.height, image.width),
+        intr=None,
+        T_robot_camera=None,
+        instances=[],
+        annotations=[Annotation2D(id=k, uv=uv, width_px=width)],
+        image=pixels,
+        correct=recording if corrector else None,
+    )
+    line = centrelines[0] if centrelines else smooth_polyline(uv, spacing_px=1.0)
+    step = max(1, len(line) // 200)
+    entry: dict[str, Any] = {
+        "annotation_id": ann_id,
+        "points": line[::step].round(2).tolist(),
+        "rle": None,
+        "score": None,
+        "area": 0,
+        "bbox": [0, 0, 0, 0],
+    }
+    if masks:
+        rle = encode_rle(masks[0].mask)
+        entry.update(rle=rle, score=float(masks[0].score), area=rle_area(rle), bbox=rle_bbox(rle))
+    return entry
+
+
+def _save_machine_masks(
+    session: Session, image: Image, entries: list[dict[str, Any]], **provenance: Any
+) -> None:
+    """The annotations' masks replace their earlier machine masks (`provenance`: correction,
+    model, weights_sha256); ad-hoc clicks and empty masks are not saved."""
+    for entry in entries:
+        if entry["annotation_id"] is None or entry["rle"] is None:
+            continue
+        ann = session.get(Annotation, entry["annotation_id"])
+        session.execute(delete(Mask).where(Mask.annotation_id == ann.id, Mask.origin == "machine"))
+        session.add(
+            Mask(
+                project_id=image.project_id,
+                image_id=image.id,
+                source="annotation",
+                annotation_id=ann.id,
+                category=ann.category,
+                origin="machine",
+                rle=entry["rle"],
+                area=entry["area"],
+                bbox=entry["bbox"],
+                score=entry["score"],
+                **provenance,
+            )
+        )
+    session.commit()
+
+
 def correct_image(
     session: Session,
     principal: Principal,
@@ -75,26 +171,7 @@ def correct_image(
     """Correct the image's annotations (or ad-hoc clicks) and return their masks."""
     t0 = time.perf_counter()
     image = get_image(session, principal, project_id=project_id, image_id=image_id, write=body.save)
-    items: list[tuple[int | None, np.ndarray, float]] = []
-    if body.points is not None:
-        if body.annotation_ids is not None:
-            raise field_error(
-                "annotation_ids", "give points (with width_px) or annotation_ids, not both"
-            )
-        if body.width_px is None:
-            raise field_error("width_px", "required with points")
-        if len(body.points) < 2:
-            raise field_error("points", "at least 2 points")
-        check_uv(body.points, image)
-        items.append((None, np.asarray(body.points, float), float(body.width_px)))
-    else:
-        stmt = select(Annotation).where(Annotation.image_id == image_id).order_by(Annotation.id)
-        if body.annotation_ids:
-            stmt = stmt.where(Annotation.id.in_(body.annotation_ids))
-        rows = list(session.execute(stmt).scalars())
-        if body.annotation_ids and len(rows) != len(set(body.annotation_ids)):
-            raise field_error("annotation_ids", "some annotations are not in this image")
-        items = [(a.id, np.asarray(a.points, float), a.width_px) for a in rows]
+    items = _items_to_correct(session, body, image)
     corrector = get_corrector(runtime) if body.correction == "cnn" else None
     pixels = (
         decode_rgb(read_bytes(runtime.settings.images_dir, image.storage_key))
@@ -103,73 +180,18 @@ def correct_image(
     )
     # the image prepared once for every annotation's correction (its pyramid, blur, edges)
     prepared = corrector.prepare(pixels) if corrector else None
-    out = []
-    for k, (ann_id, uv, width) in enumerate(items):
-        centrelines: list[np.ndarray] = []
-
-        def recording(
-            img: np.ndarray, cl: np.ndarray, w: np.ndarray, centrelines: list = centrelines
-        ) -> Any:
-            result = corrector.correct(prepared, [(cl, w)])[0]
-            centrelines.append(np.asarray(result[0], float))
-            return result
-
-        masks = label_image(
-            image_shape=(image.height, image.width),
-            intr=None,
-            T_robot_camera=None,
-            instances=[],
-            annotations=[Annotation2D(id=k, uv=uv, width_px=width)],
-            image=pixels,
-            correct=recording if corrector else None,
-        )
-        line = centrelines[0] if centrelines else smooth_polyline(uv, spacing_px=1.0)
-        step = max(1, len(line) // 200)
-        entry: dict[str, Any] = {
-            "annotation_id": ann_id,
-            "points": line[::step].round(2).tolist(),
-            "rle": None,
-            "score": None,
-            "area": 0,
-            "bbox": [0, 0, 0, 0],
-        }
-        if masks:
-            rle = encode_rle(masks[0].mask)
-            entry.update(
-                rle=rle, score=float(masks[0].score), area=rle_area(rle), bbox=rle_bbox(rle)
-            )
-        out.append(entry)
+    out = [
+        _corrected_entry(k, item, image, pixels, corrector, prepared)
+        for k, item in enumerate(items)
+    ]
+    used = "cnn" if corrector else "none"
     model = getattr(corrector, "model_name", None) if corrector else None
     sha = getattr(corrector, "weights_sha256", None) if corrector else None
     if body.save:
-        for entry in out:
-            if entry["annotation_id"] is None or entry["rle"] is None:
-                continue
-            ann = session.get(Annotation, entry["annotation_id"])
-            session.execute(
-                delete(Mask).where(Mask.annotation_id == ann.id, Mask.origin == "machine")
-            )
-            session.add(
-                Mask(
-                    project_id=project_id,
-                    image_id=image_id,
-                    source="annotation",
-                    annotation_id=ann.id,
-                    category=ann.category,
-                    origin="machine",
-                    rle=entry["rle"],
-                    area=entry["area"],
-                    bbox=entry["bbox"],
-                    score=entry["score"],
-                    correction="cnn" if corrector else "none",
-                    model=model,
-                    weights_sha256=sha,
-                )
-            )
-        session.commit()
+        _save_machine_masks(session, image, out, correction=used, model=model, weights_sha256=sha)
     return {
         "masks": out,
-        "correction": "cnn" if corrector else "none",
+        "correction": used,
         "model": model,
         "weights_sha256": sha,
         "seconds": round(time.perf_counter() - t0, 4),

@@ -193,6 +193,16 @@ def cmd_run(settings: Settings) -> int:
         DLOLAB_ADMIN_TOKEN=token,
         DLOLAB_DATA_DIR=str(settings.data_dir),
         PYTHONUNBUFFERED="1",
+        # the worker's job processes end with it: their resource tracker's "leaked semaphore"
+        # note at that moment is noise (their semaphores go with them)
+        PYTHONWARNINGS=",".join(
+            w
+            for w in (
+                os.environ.get("PYTHONWARNINGS"),
+                "ignore::UserWarning:multiprocessing.resource_tracker",
+            )
+            if w
+        ),
     )
     procs = {name: _spawn([name], env) for name in CHILDREN}
     seed: subprocess.Popen[bytes] | None = _spawn(["seed-demo"], env)

@@ -169,6 +169,7 @@ def test_run_starts_quietly_and_stops_cleanly_on_sigint(tmp_path):
     assert code == 0, text[-3000:]
     assert stopped_s < 10, text[-3000:]
     assert "Traceback" not in text and "KeyboardInterrupt" not in text, text[-3000:]
+    assert "Warning" not in text, text[-3000:]
     assert not re.search(r"INFO\s+alembic", text), text[:3000]
     first_screen = text.splitlines()[:25]
     assert any("admin token" in line for line in first_screen), text[:3000]

@@ -9,7 +9,6 @@ is imported.
 from __future__ import annotations
 
 import ast
-import warnings
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -23,22 +22,6 @@ ALLOWED = {
     "backend": {"models", "workers", "backend"},
     "bench": {"models", "workers", "backend", "bench"},
 }
-
-# TEMPORARY: the backend/jobs cycle (runner <-> handlers <-> runtime <-> label <-> services), as
-# committed, is being broken by another change. Edges between two of these modules are left out
-# of the cycle check until it lands; the lead deletes this set then (empty checks everything).
-_KNOWN_BACKEND_CYCLE_MODULES: frozenset[str] = frozenset(
-    {
-        "backend.jobs.evaluate",
-        "backend.jobs.handlers",
-        "backend.jobs.label",
-        "backend.jobs.planning",
-        "backend.jobs.runner",
-        "backend.runtime",
-        "backend.services.correction",
-        "backend.services.planning",
-    }
-)
 
 
 def discover(repo: Path = REPO, roots: Iterable[str] = ROOTS) -> dict[str, Path]:
@@ -183,26 +166,12 @@ def layering_violations(graph: Mapping[str, Iterable[str]]) -> list[str]:
     return bad
 
 
-def _without_known_cycle(graph: Mapping[str, set[str]]) -> dict[str, set[str]]:
-    known = _KNOWN_BACKEND_CYCLE_MODULES
-    return {
-        node: (targets - known if node in known else set(targets))
-        for node, targets in graph.items()
-    }
-
-
 GRAPH = build_graph(discover())
 
 
 def test_no_import_cycles():
-    cycles = find_cycles(_without_known_cycle(GRAPH))
+    cycles = find_cycles(GRAPH)
     assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
-    known = _KNOWN_BACKEND_CYCLE_MODULES
-    known_graph = {n: GRAPH.get(n, set()) & known for n in known}
-    if known and not find_cycles(known_graph):
-        warnings.warn(
-            "the backend/jobs cycle is gone: delete _KNOWN_BACKEND_CYCLE_MODULES", stacklevel=1
-        )
 
 
 def test_layering():

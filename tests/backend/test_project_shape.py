@@ -47,9 +47,14 @@ def test_compose_env_switches_to_postgres_and_redis():
 def test_make_run_uses_the_same_cli():
     makefile = (REPO / "Makefile").read_text()
     assert "-m backend.cli run" in makefile
-    cli = (REPO / "backend" / "cli.py").read_text()
-    for sub in ('["api"]', '["worker"]', '["viewer"]'):
-        assert sub in cli
+    # `run` starts the same sub-commands that compose runs as services, each a real CLI command
+    from backend.cli import CHILDREN
+
+    assert set(CHILDREN) == {"api", "worker", "viewer"}
+    for child in CHILDREN:
+        with pytest.raises(SystemExit) as exc:
+            cli_main([child, "--help"])
+        assert exc.value.code == 0
 
 
 def _imports(path: Path) -> set[str]:

@@ -14,30 +14,13 @@ per dataset. The cables_dataset GT masks are offset ~1 px (mostly +x) from the c
 (a 1 px shift of a 7 px band alone costs ~0.2 IoU); `cables_dataset_registered` re-registers each
 image's masks by a content-based search (`register_masks`) as a secondary figure.
 
-A check of the ground truth itself, independent of it and of the corrector: `*_to_image_centre_px`
-is the median distance from the ground-truth (gt) and the corrected (cnn) centrelines to the DLO
-centre the photo shows (`image_centre_offsets`). Measured: exact synthetic ground truth 0.35-0.56
-(the measure's own floor), mBEST gt 0.27 / cnn 0.20, cables_dataset gt 0.98 / cnn 0.52: there
-the masks lie twice as far from the cables as the corrected lines do. That centroid leans towards
-a DLO's shaded side and its cast shadow; `*_to_photo_edges_px` measures from the middle of the
-DLO's two edges in the photo instead (`photo_edge_offsets`, the strongest colour step on each
-side). Measured (2026-12-24): exact ground truth of the procedural renders 0.12 (its floor),
-mBEST gt 0.19 / cnn 0.06, toy renders 0.23 / 0.14, cables_dataset gt 0.93 / cnn 0.26. It misses
-where a DLO's strongest step lies inside it: the scene renders' specular tubes, exact ground
-truth 0.68 / cnn 0.68.
-
-Two figures built on it (2026-12-24, a later session). `iou_photo`: each ground-truth
-centreline moved onto the middle of the photo's two edges (`photo_centreline`) and drawn at the
-true width: about what a corrector that finds every DLO exactly where the photo shows it would
-score, less the measure's own scatter. Where the ground truth is exact, that scatter costs
-0.04-0.065 (the procedural renders, `synthetic`, seeds 0-2: 0.871 / 0.820 / 0.842 against
-perfect 0.911 / 0.885 / 0.898; the scene renders' specular tubes 0.09). On real photos:
-mBEST 0.927 (perfect 0.921), toy renders 0.862 (0.874), but cables_dataset 0.755 (0.920):
-against those masks a line on the cable itself stays near 0.76-0.82, under 0.85.
-`gt_to_photo_edges_after_affine_px`: the ground truth's edge offsets left after the best affine
-map of each image (`affine_residuals`): mBEST 0.158, toy renders 0.183, the procedural renders
-0.123, the scene renders 0.151 (their specular bias is a shift), cables_dataset 0.71: its
-masks' errors are local (an annotator's hand), not a registration any shift or scale undoes.
+Checks of the ground truth itself, independent of it and of the corrector:
+`*_to_image_centre_px` (the median distance from the ground-truth and the corrected centrelines
+to the DLO centre the photo shows, `image_centre_offsets`), `*_to_photo_edges_px` (the same to
+the middle of the DLO's two edges in the photo, `photo_edge_offsets`), `iou_photo` (each true
+centreline moved onto that middle, `photo_centreline`, drawn at the true width) and
+`gt_to_photo_edges_after_affine_px` (what is left after the best affine map of each image,
+`affine_residuals`). What they measured: docs/MEASUREMENTS.md.
 """
 
 from __future__ import annotations

@@ -180,9 +180,8 @@ class NeuralModel:
 
     dtype ("auto", "float32", "bfloat16", "int8"; `workers.hardware.dynamics_precision`): the
     precision of calls that need no gradient (`precision`). bfloat16 (auto: where the CPU has it
-    natively) multiplies the hidden layers in bfloat16 (`with_bf16_hidden_layers`): a batch of
-    1024 ran 2.5x faster on a Zen 5 EPYC with AVX512-BF16 (10.6 -> 4.2 ms), its predictions
-    0.08 mm from float32's on average, the held-out error 0.5815 -> 0.5876 mm. int8 (auto:
+    natively) multiplies the hidden layers in bfloat16 (`with_bf16_hidden_layers`; its speed and
+    error: docs/MEASUREMENTS.md). int8 (auto:
     elsewhere, where torch's x86 int8 engine runs and the manifest has an int8 calibration)
     multiplies four hidden layers in int8 with calibrated activation ranges
     (`with_int8_hidden_layers`; the same output whatever the batch): figures in the manifest's

@@ -19,3 +19,13 @@ def write_section(
     manifest[key] = section
     path.write_text(json.dumps(manifest, indent=2, sort_keys=sort_keys))
     return path
+
+
+def portable_path(path: str | Path) -> str:
+    """A path as a manifest records it: relative to the working directory where it lies inside
+    it, else its last two parts (a shipped manifest names no folder of the machine it ran on)."""
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(Path(*p.parts[-2:]))

@@ -24,6 +24,7 @@ from torch.nn import functional as F
 from models.corrector import CorrectorConfig, build_corrector, normalise_crops, save_checkpoint
 from workers.synth.crops import CropBatch, concat
 from workers.training.corrector_data import centre_rows, evaluate, make_data, make_scene_data
+from workers.training.manifests import portable_path
 
 
 def soft_target(label: torch.Tensor, n_cols: int, sigma: float) -> torch.Tensor:
@@ -321,7 +322,7 @@ def _manifest(
         "metrics": history[-1] if history else {},
         "history": history,
         "command": "python -m workers.training.train_corrector "
-        + " ".join(argv if argv is not None else sys.argv[1:]),
+        + " ".join(_portable_args(argv if argv is not None else sys.argv[1:])),
     }
 
 
@@ -354,3 +355,12 @@ def _plot_curve(history: list[dict], path: Path) -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def _portable_args(argv: list[str]) -> list[str]:
+    """The command line as the manifest records it: --out's folder without this machine's path."""
+    out = list(argv)
+    for i, a in enumerate(out[:-1]):
+        if a == "--out":
+            out[i + 1] = portable_path(out[i + 1])
+    return out

@@ -19,6 +19,7 @@ import torch
 
 from models.dynamics import SCALE, DynamicsConfig, build_dynamics, save_checkpoint
 from workers.synth.dlo_data import load_shards
+from workers.training.manifests import portable_path
 
 
 def _tensors(data: dict, idx: np.ndarray) -> tuple[torch.Tensor, ...]:
@@ -154,7 +155,7 @@ def train(
     best_rec = min(curve, key=lambda c: c["val_loss"])
     manifest = {
         "data": {
-            "dir": str(data_dir),
+            "dir": portable_path(data_dir),
             "n": int(n),
             "n_train": int(len(train_idx)),
             "n_val": int(n_val),

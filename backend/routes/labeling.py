@@ -175,6 +175,7 @@ def _parse_meta(meta: str | None) -> ImageMeta:
 @router.post("/images", status_code=status.HTTP_201_CREATED, response_model=ImagePublic)
 async def upload_image(
     project_id: int,
+    *,
     session: SessionDep,
     principal: PrincipalDep,
     settings: SettingsDep,
@@ -466,6 +467,7 @@ def correct(
     project_id: int,
     image_id: int,
     body: CorrectRequest,
+    *,
     session: SessionDep,
     principal: PrincipalDep,
     runtime: RuntimeDep,

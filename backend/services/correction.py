@@ -92,6 +92,7 @@ def _corrected_entry(
     k: int,
     item: Item,
     image: Image,
+    *,
     pixels: np.ndarray | None,
     corrector: Any | None,
     prepared: Any,
@@ -181,7 +182,7 @@ def correct_image(
     # the image prepared once for every annotation's correction (its pyramid, blur, edges)
     prepared = corrector.prepare(pixels) if corrector else None
     out = [
-        _corrected_entry(k, item, image, pixels, corrector, prepared)
+        _corrected_entry(k, item, image, pixels=pixels, corrector=corrector, prepared=prepared)
         for k, item in enumerate(items)
     ]
     used = "cnn" if corrector else "none"

@@ -508,7 +508,7 @@ class _Rows:
         ).tocsr()
 
 
-def _curve_rows(jac, rr, ww, res, views, R_D, sc, estimate_camera):
+def _curve_rows(jac, rr, ww, res, views, *, R_D, sc, estimate_camera):
     """Append the point-to-curve matches `res` (`_residuals`) as rows: residual px, Cauchy
     weight at scale sc px, dr/dX_robot and (estimate_camera) dr/dD."""
     for vi, k, idx, r, g, y in res:
@@ -519,7 +519,7 @@ def _curve_rows(jac, rr, ww, res, views, R_D, sc, estimate_camera):
         ww.append(_cauchy(r, sc))
 
 
-def _end_rows(jac, rr, ww, views, view_used, cur, R_D, t_D, sc, o: RefineOptions):
+def _end_rows(jac, rr, ww, views, view_used, *, cur, R_D, t_D, sc, o: RefineOptions):
     """Append rows pulling the 3D ends (cur: {iid: (S, 3) m}) to the DLO ends seen inside the
     image (2 rows an end, px): every (view, instance) with seen ends projected at once (per
     camera), each end matched to the nearest seen end within end_gate_px."""
@@ -559,7 +559,7 @@ def _end_rows(jac, rr, ww, views, view_used, cur, R_D, t_D, sc, o: RefineOptions
             ww.append(np.full(2, o.end_weight) * _cauchy(np.linalg.norm(r2), 2 * sc))
 
 
-def _table_rows(jac, rr, ww, cur, diam, table_z: float, table_sigma_m: float):
+def _table_rows(jac, rr, ww, cur, diam, *, table_z: float, table_sigma_m: float):
     """Append the table prior's rows: each sample's height (m) above the table plus its
     instance's radius, in units of table_sigma_m (like a 1 px data residual)."""
     for k in cur:
@@ -574,7 +574,18 @@ def _table_rows(jac, rr, ww, cur, diam, table_z: float, table_sigma_m: float):
 
 
 def _point_step(
-    model: _OffsetModel, views, sub_views, view_used, cur, x, R_D, t_D, diam, sc, o: RefineOptions
+    model: _OffsetModel,
+    views,
+    sub_views,
+    view_used,
+    cur,
+    *,
+    x,
+    R_D,
+    t_D,
+    diam,
+    sc,
+    o: RefineOptions,
 ):
     """One IRLS Gauss-Newton step of the per-point stage from unknowns x (n_par,) with the
     curves cur ({iid: (S, 3) m}) and camera correction (R_D, t_D) they give, at Cauchy scale
@@ -583,10 +594,10 @@ def _point_step(
     if sum(len(x_[3]) for x_ in res) < o.min_matches:
         return None
     jac, rr, ww = _Rows(model), [], []
-    _curve_rows(jac, rr, ww, res, views, R_D, sc, o.estimate_camera)
-    _end_rows(jac, rr, ww, views, view_used, cur, R_D, t_D, sc, o)
+    _curve_rows(jac, rr, ww, res, views, R_D=R_D, sc=sc, estimate_camera=o.estimate_camera)
+    _end_rows(jac, rr, ww, views, view_used, cur=cur, R_D=R_D, t_D=t_D, sc=sc, o=o)
     if o.table_z is not None:
-        _table_rows(jac, rr, ww, cur, diam, o.table_z, o.table_sigma_m)
+        _table_rows(jac, rr, ww, cur, diam, table_z=o.table_z, table_sigma_m=o.table_sigma_m)
     if not rr:  # no match, no end and no table (min_matches=0): nothing to fit
         return None
     r = np.concatenate(rr)
@@ -600,7 +611,7 @@ def _point_step(
     return d if np.all(np.isfinite(d)) else None
 
 
-def _refine_points(views, view_used, rig, diam, R_D, t_D, o: RefineOptions, iterations: int):
+def _refine_points(views, view_used, rig, diam, *, R_D, t_D, o: RefineOptions, iterations: int):
     """Joint IRLS of the per-instance smooth offset fields (robot frame, m) and, optionally
     (estimate_camera), the camera correction D, over the views `view_used` (V,) bool: rig
     ({iid: (S, 3) m} rigidly corrected samples), diam ({iid: m}) -> ({iid: (S, 3) m} offsets,
@@ -614,7 +625,9 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, o: RefineOptions, iter
         if o.estimate_camera:
             R_D, t_D = model.camera(x, R_D0, t_D0)
         sc = max(o.scale_px, 3.0 * o.scale_px / (1 + it))
-        d = _point_step(model, views, sub_views, view_used, cur, x, R_D, t_D, diam, sc, o)
+        d = _point_step(
+            model, views, sub_views, view_used, cur, x=x, R_D=R_D, t_D=t_D, diam=diam, sc=sc, o=o
+        )
         if d is None:
             break
         x = x + d
@@ -630,7 +643,7 @@ def _refine_points(views, view_used, rig, diam, R_D, t_D, o: RefineOptions, iter
     return out, R_D, t_D
 
 
-def _beyond_bounds(points, centre, R_G, t_G, R_D, t_D, R_cr, t_cr, max_translation_m):
+def _beyond_bounds(points, centre, R_G, t_G, *, R_D, t_D, R_cr, t_cr, max_translation_m):
     """Whether a rigid fit is implausible: together, the instance correction G (about `centre`)
     and the camera correction D move one of `points` (N, 3) by more than max_translation_m in
     the camera frame of some view (R_cr, t_cr: robot -> camera of each). The images see only
@@ -672,7 +685,7 @@ class _Rigid:
         return (pts - self.centre) @ self.R_G.T + self.centre + self.t_G
 
 
-def _rigid_normal_equations(views, sub, rig: _Rigid, res, sc, n_par, estimate_camera):
+def _rigid_normal_equations(views, sub, rig: _Rigid, res, sc, *, n_par, estimate_camera):
     """The data terms of the rigid stage: matches res (`_residuals`) of the samples sub
     ({iid: (S, 3) m}) -> (H (n_par, n_par), b (n_par,)) at Cauchy scale sc px."""
     H, b = np.zeros((n_par, n_par)), np.zeros(n_par)
@@ -694,7 +707,7 @@ def _rigid_normal_equations(views, sub, rig: _Rigid, res, sc, n_par, estimate_ca
     return J.T @ (J * w[:, None]), J.T @ (w * r)
 
 
-def _rigid_table_terms(H, b, sub, cur, insts, rig: _Rigid, n_par, o: RefineOptions):
+def _rigid_table_terms(H, b, sub, cur, insts, *, rig: _Rigid, n_par, o: RefineOptions):
     """Add the table prior's terms to the rigid stage's H (n_par, n_par) and b (n_par,) in
     place: each sample's height (m) above the table plus its instance's radius."""
     for inst in insts:
@@ -709,7 +722,7 @@ def _rigid_table_terms(H, b, sub, cur, insts, rig: _Rigid, n_par, o: RefineOptio
         b += J.T @ (w * dz / o.table_sigma_m)
 
 
-def _fit_rigid(views, sub, insts, rig: _Rigid, scales, prior, o: RefineOptions) -> _Rigid:
+def _fit_rigid(views, sub, insts, rig: _Rigid, scales, *, prior, o: RefineOptions) -> _Rigid:
     """IRLS Gauss-Newton of the rigid corrections G (robot frame, about `centre`) and D (camera
     frame) over the robust point-to-curve residuals of the samples sub ({iid: (S, 3) m}), one
     iteration per Cauchy scale in `scales` (px); the prior (n_par,) is on the whole
@@ -725,11 +738,13 @@ def _fit_rigid(views, sub, insts, rig: _Rigid, scales, prior, o: RefineOptions) 
         H = np.diag(prior.copy())
         b = prior * rig.params(n_par)
         if res:
-            Hd, bd = _rigid_normal_equations(views, sub, rig, res, sc, n_par, o.estimate_camera)
+            Hd, bd = _rigid_normal_equations(
+                views, sub, rig, res, sc, n_par=n_par, estimate_camera=o.estimate_camera
+            )
             H += Hd
             b += bd
         if o.table_z is not None:
-            _rigid_table_terms(H, b, sub, cur, insts, rig, n_par, o)
+            _rigid_table_terms(H, b, sub, cur, insts, rig=rig, n_par=n_par, o=o)
         try:
             d = -np.linalg.solve(H, b)
         except np.linalg.LinAlgError:
@@ -798,29 +813,29 @@ def _rigid_stage(views, insts, base, o: RefineOptions) -> _RigidStage:
     scales = np.geomspace(10.0, o.scale_px, max(o.rigid_iterations - 2, 1))
     scales = np.concatenate([scales, [o.scale_px] * (o.rigid_iterations - len(scales))])
     prior = _rigid_prior(o)
-    rig = _fit_rigid(views, sub, insts, rig, scales, prior, o)
+    rig = _fit_rigid(views, sub, insts, rig, scales, prior=prior, o=o)
     view_used = _agreeing_views(views, sub, rig, o)
     if not view_used.all() and view_used.sum() >= 2:
         refit = [o.scale_px] * max(o.rigid_iterations // 2, 1)
-        rig = _fit_rigid(views.only(view_used), sub, insts, rig, refit, prior, o)
+        rig = _fit_rigid(views.only(view_used), sub, insts, rig, refit, prior=prior, o=o)
         view_used = _agreeing_views(views, sub, rig, o)
     if _beyond_bounds(
         allp,
         rig.centre,
         rig.R_G,
         rig.t_G,
-        rig.R_D,
-        rig.t_D,
-        views.R_cr,
-        views.t_cr,
-        o.max_translation_m,
+        R_D=rig.R_D,
+        t_D=rig.t_D,
+        R_cr=views.R_cr,
+        t_cr=views.t_cr,
+        max_translation_m=o.max_translation_m,
     ):
         fallback = "rigid correction beyond the allowed bounds"
         return _RigidStage(rig, view_used, rms_before, fallback)
     return _RigidStage(rig, view_used, rms_before)
 
 
-def _fit_views(views, cur, R_D, t_D, scales, o: RefineOptions):
+def _fit_views(views, cur, R_D, t_D, scales, *, o: RefineOptions):
     """Per-view rigid corrections E_v of the camera poses, each in its own believed camera
     frame before D (x_cam = D (E_v (R_cr X + t_cr))): IRLS Gauss-Newton of each view's 6
     parameters over its robust point-to-curve residuals against the curves `cur` ({iid: (S, 3)
@@ -884,7 +899,7 @@ def refine_view_pose(
     before = _residuals(views, cur, eye, np.zeros(3), o.fine_gate_px, grad=False)
     if sum(len(x[3]) for x in before) < o.min_matches:
         return as_transform(observation[0]).copy(), 0.0
-    _fit_views(views, cur, eye, np.zeros(3), _view_scales(o), o)
+    _fit_views(views, cur, eye, np.zeros(3), _view_scales(o), o=o)
     T = invert_transform(make_transform(views.R_cr[0], views.t_cr[0]))
     T0 = as_transform(observation[0])
     intr = observation[1]
@@ -963,11 +978,13 @@ def _point_stage(views, stage: _RigidStage, rig, diam, o: RefineOptions):
         return {k: np.zeros_like(v) for k, v in rig.items()}, R_D, t_D, E
     if o.estimate_views:
         pre, R_Dp, t_Dp = _refine_points(
-            views, used, rig, diam, R_D, t_D, o, o.view_point_iterations
+            views, used, rig, diam, R_D=R_D, t_D=t_D, o=o, iterations=o.view_point_iterations
         )
         cur = {k: rig[k] + pre[k] for k in rig}
-        E = _fit_views(views.only(used), cur, R_Dp, t_Dp, _view_scales(o), o)
-    offsets, R_D, t_D = _refine_points(views, used, rig, diam, R_D, t_D, o, o.point_iterations)
+        E = _fit_views(views.only(used), cur, R_Dp, t_Dp, _view_scales(o), o=o)
+    offsets, R_D, t_D = _refine_points(
+        views, used, rig, diam, R_D=R_D, t_D=t_D, o=o, iterations=o.point_iterations
+    )
     return offsets, R_D, t_D, E
 
 
@@ -990,6 +1007,7 @@ def _refined_result(
     out_insts,
     stage: _RigidStage,
     T_G,
+    *,
     offsets,
     R_D,
     t_D,
@@ -1072,4 +1090,16 @@ def refine_instances(
     diam = {i.id: i.diameter_m for i in insts}
     offsets, R_D, t_D, E = _point_stage(views, stage, rig, diam, o)
     out_insts = _output_instances(insts, rig, offsets, T_G, o.refine_points)
-    return _refined_result(views, insts, out_insts, stage, T_G, offsets, R_D, t_D, E, o, t_start)
+    return _refined_result(
+        views,
+        insts,
+        out_insts,
+        stage,
+        T_G,
+        offsets=offsets,
+        R_D=R_D,
+        t_D=t_D,
+        E=E,
+        o=o,
+        t_start=t_start,
+    )

@@ -11,6 +11,7 @@ from models.corrector import DEFAULT_WEIGHTS, CorrectorConfig, load_corrector
 from workers.labeling.correction import (
     CnnCorrector,
     CorrectorOptions,
+    SilhouetteOptions,
     correct_clicks,
     extract_crops,
     load_default_corrector,
@@ -703,7 +704,7 @@ def test_silhouette_gives_no_width_where_the_edge_pairs_disagree():
     edges = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
     w = np.full(len(curve), 17.0)
     assert np.isnan(silhouette(edges, curve, w)[2])
-    assert np.isfinite(silhouette(edges, curve, w, max_spread=1.0)[2])
+    assert np.isfinite(silhouette(edges, curve, w, options=SilhouetteOptions(max_spread=1.0))[2])
     assert np.isfinite(silhouette(cv2.GaussianBlur(a.astype(np.float32), (0, 0), 0.7), curve, w)[2])
 
 
@@ -771,7 +772,9 @@ def test_silhouette_takes_the_outer_edge_of_a_dlo_with_a_dim_limb():
 
     img, curve = _limbed_tube(18.0)
     edges, start = _centred_on_its_silhouette(img, curve, 18.0)
-    uv0, moved0, _ = silhouette(edges, start, np.full(len(start), 18.0), outer_fraction=0.0)
+    uv0, moved0, _ = silhouette(
+        edges, start, np.full(len(start), 18.0), options=SilhouetteOptions(outer_fraction=0.0)
+    )
     assert moved0.mean() < 0.3 and np.abs(_signed_offset(uv0, curve)).mean() > 0.6
 
 
@@ -784,7 +787,9 @@ def test_silhouette_finds_a_shaded_limb_on_a_dark_table():
 
     img, curve = _limbed_tube(18.0, limb=90.0, background=60.0)
     edges, start = _centred_on_its_silhouette(img, curve, 18.0)
-    uv3, moved3, _ = silhouette(edges, start, np.full(len(start), 18.0), outer_fraction=0.3)
+    uv3, moved3, _ = silhouette(
+        edges, start, np.full(len(start), 18.0), options=SilhouetteOptions(outer_fraction=0.3)
+    )
     assert moved3.mean() < 0.3 and np.abs(_signed_offset(uv3, curve)).mean() > 0.6
 
 
@@ -829,9 +834,16 @@ def test_silhouette_centres_a_lit_dlo_beside_its_cast_shadow():
     edges, start = _centred_on_its_silhouette(img, curve, 18.0)
     w = np.full(len(start), 18.0)
     for tol in ((0.0, 0.04), (0.04, 0.0)):  # either rule alone
-        uv1, _, _ = silhouette(edges, start, w, shadow_chroma_tol=tol[0], limb_chroma_tol=tol[1])
+        uv1, _, _ = silhouette(
+            edges,
+            start,
+            w,
+            options=SilhouetteOptions(shadow_chroma_tol=tol[0], limb_chroma_tol=tol[1]),
+        )
         assert np.abs(_signed_offset(uv1, curve)).mean() < 0.25
-    uv0, _, _ = silhouette(edges, start, w, shadow_chroma_tol=0.0, limb_chroma_tol=0.0)
+    uv0, _, _ = silhouette(
+        edges, start, w, options=SilhouetteOptions(shadow_chroma_tol=0.0, limb_chroma_tol=0.0)
+    )
     assert np.abs(_signed_offset(uv0, curve)).mean() > 1.0
 
 
@@ -868,7 +880,9 @@ def test_silhouette_places_a_dlo_whose_limb_fades_into_the_table_by_its_lit_edge
         assert moved.mean() > 0.8
         assert np.abs(_signed_offset(uv, curve)).mean() < 0.25
         assert np.isnan(factor)
-        uv0, _, factor0 = silhouette(edges, start, w, limb_chroma_tol=0.0)
+        uv0, _, factor0 = silhouette(
+            edges, start, w, options=SilhouetteOptions(limb_chroma_tol=0.0)
+        )
         assert np.abs(_signed_offset(uv0, curve)).mean() > 1.0 and factor0 < 0.9
 
 

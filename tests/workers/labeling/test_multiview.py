@@ -156,7 +156,17 @@ def test_rigid_bounds_judge_the_net_motion_the_cameras_see():
     cam = [eye], [np.array([0.0, 0.0, 0.5])]  # one view, 0.5 m in front of the line
 
     def beyond(pts, R_G, t_G, R_D, t_D, bound=0.10):
-        return _beyond_bounds(pts, zero, R_G, t_G, R_D, t_D, *cam, bound)
+        return _beyond_bounds(
+            pts,
+            zero,
+            R_G,
+            t_G,
+            R_D=R_D,
+            t_D=t_D,
+            R_cr=cam[0],
+            t_cr=cam[1],
+            max_translation_m=bound,
+        )
 
     about_axis = rotvec_to_matrix(np.radians([8.0, 0.0, 0.0]))  # the line's own axis
     across = rotvec_to_matrix(np.radians([0.0, 0.0, 8.0]))

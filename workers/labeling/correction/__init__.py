@@ -17,13 +17,14 @@ from .options import CorrectorOptions
 from .polylines import polyline_tangents, resample_polyline, smooth_resample, spline_through
 from .precision import shipped_precision
 from .prepared import PreparedImage
-from .silhouette import SNAP_FADE_PX, silhouette, snap_to_edges
+from .silhouette import SNAP_FADE_PX, SilhouetteOptions, silhouette, snap_to_edges
 
 __all__ = [
     "SNAP_FADE_PX",
     "CnnCorrector",
     "CorrectorOptions",
     "PreparedImage",
+    "SilhouetteOptions",
     "correct_clicks",
     "crops_to_tensor",
     "extract_crops",

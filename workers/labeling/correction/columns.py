@@ -32,10 +32,10 @@ def predict_offsets(
     dtype: torch.dtype,
     opts: CorrectorOptions,
     image: np.ndarray,
+    *,
     points_px: np.ndarray,
     tangents: np.ndarray,
     width_px: np.ndarray,
-    *,
     pyramid: list[np.ndarray] | None = None,
     logits_out: list | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -129,6 +129,7 @@ def passes(
     prepared: PreparedImage,
     pyr: list[np.ndarray],
     lines: list[Line],
+    *,
     opts: CorrectorOptions,
     config: CorrectorConfig,
 ) -> list[Line]:
@@ -151,7 +152,13 @@ def passes(
         offs, confs = np.split(off, cuts), np.split(conf, cuts)
         if together:
             offs, confs = exclusive(
-                prepared.blurred, samples, offs, confs, np.split(lg[0], cuts), opts, config
+                prepared.blurred,
+                samples,
+                offs,
+                confs,
+                np.split(lg[0], cuts),
+                opts=opts,
+                cfg=config,
             )
         lines = [
             smooth3(apply_offsets(sm, o, c, opts))

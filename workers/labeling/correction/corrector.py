@@ -90,9 +90,9 @@ class CnnCorrector:
             self.dtype,
             self.options,
             image,
-            points_px,
-            tangents,
-            width_px,
+            points_px=points_px,
+            tangents=tangents,
+            width_px=width_px,
             pyramid=pyramid,
             logits_out=logits_out,
         )
@@ -121,7 +121,9 @@ class CnnCorrector:
             return []
         opts = self.options
         pyr = prepared.pyramid(self._levels(np.concatenate([w for _, w, _ in states])))
-        states = columns.passes(self.predict_offsets, prepared, pyr, states, opts, self.config)
+        states = columns.passes(
+            self.predict_offsets, prepared, pyr, states, opts=opts, config=self.config
+        )
         extended = extend(self.predict_offsets, prepared, pyr, states, opts)
         # how far each end was extended (px of arc): with trim_ends off the ends may be
         # trimmed back by that much at most, never into the lines as given

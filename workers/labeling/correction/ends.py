@@ -51,11 +51,11 @@ def locate_ends(
             prepared.image.shape[:2],
             cuv,
             cw,
-            lateral,
-            models,
-            end_band,
-            end_contrast,
-            max_trim[end],
+            lateral=lateral,
+            models=models,
+            end_band=end_band,
+            end_contrast=end_contrast,
+            max_trim=max_trim[end],
         )
         if found is None:
             continue
@@ -81,7 +81,7 @@ def _colour_models(blurred, uv, w, lateral) -> list[tuple[np.ndarray, float]]:
     return models
 
 
-def _end_shift(blurred, shape, cuv, cw, lateral, models, end_band, end_contrast, max_trim):
+def _end_shift(blurred, shape, cuv, cw, *, lateral, models, end_band, end_contrast, max_trim):
     """Where the last end of cuv (K, 2) px lies along its tangent: (shift px, tangent (2,)),
     the shift clipped to [-min(1.5 w, max_trim), 1.5 w]; None where no end is found."""
     hgt, wid = shape

@@ -15,7 +15,7 @@ from .prepared import sample_colours
 __all__ = ["exclusive"]
 
 
-def exclusive(blur, samples, offs, confs, logits, opts: CorrectorOptions, cfg: CorrectorConfig):
+def exclusive(blur, samples, offs, confs, logits, *, opts: CorrectorOptions, cfg: CorrectorConfig):
     """Detections a line took from a neighbour of another colour (`_contested`) -> the
     crop's best column away from that neighbour's band; its confidence is the mass the net
     gave that column (in the softmax over all columns), 0 where it still lies on the band.

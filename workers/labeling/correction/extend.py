@@ -43,7 +43,7 @@ def extend(predict, prepared: PreparedImage, pyr, lines, opts: CorrectorOptions)
         active = [
             j
             for (j, cand), o, c in zip(live, off, conf, strict=True)
-            if _stepped(ends[j], cand, o, c, blurred, opts)
+            if _stepped(ends[j], cand, o, c, blurred, opts=opts)
         ]
     return _joined(lines, ends)
 
@@ -72,7 +72,7 @@ def _end_states(blurred, lines, opts: CorrectorOptions) -> list[list]:
     return ends
 
 
-def _stepped(state: list, cand, o: float, c: float, blurred, opts: CorrectorOptions) -> bool:
+def _stepped(state: list, cand, o: float, c: float, blurred, *, opts: CorrectorOptions) -> bool:
     """One end's step to the candidate point cand (2,) px, the net's offset o px and confidence
     c there: taken (state updated) where confident, near the candidate, of the DLO's colour
     and turning by less than 30 degrees."""

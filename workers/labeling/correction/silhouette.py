@@ -12,24 +12,61 @@ pairs' separations give the width factor (`_width_factor`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import cv2
 import numpy as np
 
 from .polylines import local_median, wide_tangents
 
-__all__ = ["SNAP_FADE_PX", "silhouette", "snap_to_edges"]
+__all__ = ["SNAP_FADE_PX", "SilhouetteOptions", "silhouette", "snap_to_edges"]
 
 # widths over which the silhouette centring fades in, px (measurements: docs/MEASUREMENTS.md)
 SNAP_FADE_PX = (7.0, 12.0)
 
 
+@dataclass(frozen=True)
+class SilhouetteOptions:
+    """The silhouette centring's tuning (`silhouette`): factors of the width w, or px."""
+
+    # profiles across the DLO every step_px samples of the dense centreline
+    step_px: float = 1.0
+    # edges are sought within search x w of -w/2 and +w/2
+    search: float = 0.2
+    # an edge pair's separation within width_tol x w (+1 px) of w
+    width_tol: float = 0.12
+    # an edge pair's midpoint within shift_tol x w (+0.5 px) of the centreline
+    shift_tol: float = 0.1
+    # the least colour-gradient magnitude of an edge
+    min_grad: float = 4.0
+    # the moves are smoothed over smooth_factor x w (at least 2 px)
+    smooth_factor: float = 0.25
+    # the profiles' step across the DLO, px
+    dt: float = 0.25
+    # the move fades in over these widths, px (thin DLOs keep the network's position)
+    fade_in_px: tuple[float, float] = SNAP_FADE_PX
+    # no width factor where the accepted pairs' ratios spread (IQR) wider than this
+    max_spread: float = 0.06
+    # the outermost peak counts from this x the strongest (0: the strongest only)
+    outer_fraction: float = 0.15
+    # a cast shadow's edge: chromaticity tolerance (0: the rule off) and probe distance, px
+    shadow_chroma_tol: float = 0.04
+    shadow_probe_px: float = 1.25
+    # a shaded limb's step inside the DLO: chromaticity tolerance (0: the rule off)
+    limb_chroma_tol: float = 0.04
+
+
+_DEFAULT_OPTIONS = SilhouetteOptions()
+
+
 def snap_to_edges(
-    image_f32: np.ndarray, uv: np.ndarray, w: np.ndarray, **options: Any
+    image_f32: np.ndarray,
+    uv: np.ndarray,
+    w: np.ndarray,
+    *,
+    options: SilhouetteOptions | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel silhouette centring (`silhouette`) -> (moved uv (K, 2), (K,) bool: moved)."""
-    out, moved, _ = silhouette(image_f32, uv, w, **options)
+    out, moved, _ = silhouette(image_f32, uv, w, options=options)
     return out, moved
 
 
@@ -38,23 +75,11 @@ def silhouette(
     uv: np.ndarray,
     w: np.ndarray,
     *,
-    step_px: float = 1.0,
-    search: float = 0.2,
-    width_tol: float = 0.12,
-    shift_tol: float = 0.1,
-    min_grad: float = 4.0,
-    smooth_factor: float = 0.25,
-    dt: float = 0.25,
-    fade_in_px: tuple[float, float] = SNAP_FADE_PX,
-    max_spread: float = 0.06,
-    outer_fraction: float = 0.15,
-    shadow_chroma_tol: float = 0.04,
-    shadow_probe_px: float = 1.25,
-    limb_chroma_tol: float = 0.04,
+    options: SilhouetteOptions | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Sub-pixel silhouette centring of a dense (~1 px) centreline (K, 2) px already within
     ~0.1 width of the DLO, widths w (K,) px -> (moved uv (K, 2), (K,) bool: moved, width
-    factor).
+    factor); options: `SilhouetteOptions` (None: the defaults).
 
     Edges are sought within search x w of -w/2 and +w/2 (`_side_peaks`: outer_fraction,
     shadow_chroma_tol / shadow_probe_px, limb_chroma_tol; a tol of 0 turns its rule off).
@@ -67,28 +92,30 @@ def silhouette(
     where too few were accepted or their ratios spread wider than max_spread (IQR).
     image_f32: (H, W, 3) float32, lightly blurred (`prepared.edge_image`); dt: profile step
     px."""
+    o = _DEFAULT_OPTIONS if options is None else options
     K = len(uv)
     moved = np.zeros(K, bool)
-    if K < 5 or float(np.max(w)) <= fade_in_px[0]:
+    if K < 5 or float(np.max(w)) <= o.fade_in_px[0]:
         return uv, moved, float("nan")
-    pr = _profiles(image_f32, uv, w, step_px=step_px, search=search, dt=dt)
-    probe = int(round(shadow_probe_px / dt))
+    pr = _profiles(image_f32, uv, w, step_px=o.step_px, search=o.search, dt=o.dt)
+    probe = int(round(o.shadow_probe_px / o.dt))
     tols = dict(
-        outer_fraction=outer_fraction, shadow_tol=shadow_chroma_tol, limb_tol=limb_chroma_tol
+        outer_fraction=o.outer_fraction, shadow_tol=o.shadow_chroma_tol, limb_tol=o.limb_chroma_tol
     )
     *left, limb_l = _side_peaks(pr, -0.5 * pr.ww, -1, probe=probe, **tols)
     *right, limb_r = _side_peaks(pr, 0.5 * pr.ww, 1, probe=probe, **tols)
     tl, tr, gl, gr, one_sided = _chosen_pair(left, right, limb_l, limb_r, pr.ww)
     mid, sep = 0.5 * (tl + tr), tr - tl
     ok = _accepted(
-        mid, sep, gl, gr, pr.ww, min_grad=min_grad, width_tol=width_tol, shift_tol=shift_tol
+        mid, sep, gl, gr, pr.ww, min_grad=o.min_grad, width_tol=o.width_tol, shift_tol=o.shift_tol
     )
     if ok is None:
         return uv, moved, float("nan")
-    fade = float(np.clip((pr.wm - fade_in_px[0]) / max(fade_in_px[1] - fade_in_px[0], 1e-9), 0, 1))
+    lo, hi = o.fade_in_px
+    fade = float(np.clip((pr.wm - lo) / max(hi - lo, 1e-9), 0, 1))
     two = ok & ~one_sided  # one-sided pairs have the expected width by construction
-    width_factor = _width_factor(sep, pr.ww, two, fade, max_spread=max_spread)
-    off, moved = _offsets(pr, mid, ok, K, fade_in_px=fade_in_px, smooth_factor=smooth_factor)
+    width_factor = _width_factor(sep, pr.ww, two, fade, max_spread=o.max_spread)
+    off, moved = _offsets(pr, mid, ok, K, fade_in_px=o.fade_in_px, smooth_factor=o.smooth_factor)
     return uv + off[:, None] * pr.nrm, moved, width_factor
 
 

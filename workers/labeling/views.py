@@ -120,6 +120,7 @@ def _corrected_round(
     T: Sequence[np.ndarray],
     insts: Sequence[Instance3D],
     correct: Corrector,
+    *,
     single: bool,
     threads: int,
     processes: Any,
@@ -196,7 +197,14 @@ def correct_and_refine(
             progress(_round_progress(r, f, rounds, extra_rounds))  # type: ignore[misc]
 
         dets = _corrected_round(
-            views, T, insts, correct, single, threads, processes, progress and step
+            views,
+            T,
+            insts,
+            correct,
+            single=single,
+            threads=threads,
+            processes=processes,
+            progress=progress and step,
         )
         # every round refines from the calibration and the instances as believed (their priors
         # stay where the operator put them); only the observations improve from round to round
@@ -251,7 +259,7 @@ def _polish_corrector(correct: Corrector, options: PolishOptions) -> Corrector:
     return correct
 
 
-def _polished_layers(res, intr, T, image, correct, tubes, score, seen: bool, options):
+def _polished_layers(res, intr, T, image, correct, *, tubes, score, seen: bool, options):
     """The polish's layers of every instance from pose T (4, 4) -> (tubes, {instance_id:
     polished layer}). A view the refinement's CNN did not look at (not `seen`) has no pose
     correction of its own: one from this pass's corrected lines (`refine_view_pose`), and the
@@ -341,7 +349,9 @@ def refined_view_masks(
         return resolved_instance_masks(tubes, image=image)
     polisher = _polish_corrector(correct, options)
     seen = bool(np.isfinite(rms))
-    tubes, polished = _polished_layers(res, intr, T, image, polisher, tubes, score, seen, options)
+    tubes, polished = _polished_layers(
+        res, intr, T, image, polisher, tubes=tubes, score=score, seen=seen, options=options
+    )
     return _agreeing_masks(tubes, polished, score, options.min_agreement, image)
 
 

@@ -197,58 +197,81 @@ def instance_layers(
     {instance id: [(corrected centreline (K, 2) px, confidence (K,)), ...]} (with `correct`).
     prepared: `prepare_image(correct, image)`, where the caller corrects this image again."""
     H, W = shape
+    _check_layer_inputs((H, W), intr, instances, image, correct)
+    T = as_transform(T_robot_camera, name="T_robot_camera")
+    if correct is None:
+        layers = [_tube_layer(inst, T, intr) for inst in instances]
+    else:
+        runs, fixed = _corrected_runs(
+            instances, T, intr, correct, image if prepared is None else prepared
+        )
+        if detections is not None:
+            for (kr, *_), (cl2, _w2, conf) in zip(runs, fixed, strict=True):
+                if len(cl2) >= 2:
+                    detections.setdefault(instances[kr].id, []).append((cl2, conf))
+        layers = [
+            _corrected_layer(k, inst, runs, fixed, (H, W)) for k, inst in enumerate(instances)
+        ]
+    return [ly for ly in layers if ly is not None and ly.mask.any()]
+
+
+def _check_layer_inputs(shape, intr: Intrinsics, instances, image, correct) -> None:
+    """`instance_layers`' inputs: the image size (H, W) px that of intr and of image, every
+    instance's centreline finite (N>=2, 3) m, an image where correct is given."""
+    H, W = shape
     if (intr.height, intr.width) != (H, W):
         raise ValueError(f"intr: size {intr.width}x{intr.height} differs from image {W}x{H}")
-    T = as_transform(T_robot_camera, name="T_robot_camera")
     for inst in instances:
         C = np.asarray(inst.centreline_robot, dtype=np.float64)
         if C.ndim != 2 or C.shape[1] != 3 or len(C) < 2 or not np.all(np.isfinite(C)):
             raise ValueError(f"instances[{inst.id}].centreline_robot: expected finite (N>=2, 3)")
     if image is not None and tuple(np.asarray(image).shape[:2]) != (H, W):
         raise ValueError("image: shape differs from the intrinsics")
-    if correct is not None:  # every visible run of every instance, corrected in one go
-        if image is None:
-            raise ValueError("image: required when correct is given")
-        runs = [
-            (k, cl, wpx, zd)
-            for k, inst in enumerate(instances)
-            for cl, wpx, zd in instance_centreline_px(inst, T, intr)
-        ]
-        source = image if prepared is None else prepared
-        fixed = correct_lines(
-            correct, source, [(cl, wpx) for _, cl, wpx, _ in runs], shared_width=True
-        )
-        if detections is not None:
-            for (kr, *_), (cl2, _w2, conf) in zip(runs, fixed, strict=True):
-                if len(cl2) >= 2:
-                    detections.setdefault(instances[kr].id, []).append((cl2, conf))
-    out = []
-    for k, inst in enumerate(instances):
-        if correct is None:
-            C = np.asarray(inst.centreline_robot, dtype=np.float64)
-            m, depth = tube_mask_3d(
-                _smooth_3d(C, T, intr), inst.diameter_m, T, intr, depth_map=False
-            )
-            score = 1.0
-        else:
-            m = None
-            confs, depths = [], []
-            for (kr, _cl, _w, zd), (cl2, w2, conf) in zip(runs, fixed, strict=True):
-                if kr != k or len(cl2) == 0:
-                    continue
-                mk = polyline_mask_2d(cl2, w2, (H, W))
-                m = mk if m is None else m | mk
-                # depth along the corrected line: the original depth profile resampled
-                zc = np.interp(np.linspace(0, 1, len(cl2)), np.linspace(0, 1, len(zd)), zd)
-                depths.append(LineDepth(cl2, zc))
-                confs.append(conf)
-            if m is None:  # no run of this instance in view
-                continue
-            depth = LineDepth.concat(depths)
-            score = float(np.mean(np.concatenate(confs)))
-        if m.any():
-            out.append(InstanceLayer(inst.id, m, depth, score))
-    return out
+    if correct is not None and image is None:
+        raise ValueError("image: required when correct is given")
+
+
+def _tube_layer(inst: Instance3D, T: np.ndarray, intr: Intrinsics) -> InstanceLayer:
+    """One instance's 3D tube mask (H, W) bool and its depth map from pose T (4, 4), score 1."""
+    C = np.asarray(inst.centreline_robot, dtype=np.float64)
+    m, depth = tube_mask_3d(_smooth_3d(C, T, intr), inst.diameter_m, T, intr, depth_map=False)
+    return InstanceLayer(inst.id, m, depth, 1.0)
+
+
+def _corrected_runs(instances, T: np.ndarray, intr: Intrinsics, correct: Corrector, source):
+    """Every visible run of every instance projected from pose T (4, 4) and corrected in one
+    go (`correct_lines`, one shared width) on source (the image or its prepared form) ->
+    (runs [(instance index, centreline (K, 2) px, width px, depth (K,) m)], corrected
+    [(centreline (K', 2) px, widths (K',) px, confidence (K',))])."""
+    runs = [
+        (k, cl, wpx, zd)
+        for k, inst in enumerate(instances)
+        for cl, wpx, zd in instance_centreline_px(inst, T, intr)
+    ]
+    fixed = correct_lines(correct, source, [(cl, wpx) for _, cl, wpx, _ in runs], shared_width=True)
+    return runs, fixed
+
+
+def _corrected_layer(k: int, inst: Instance3D, runs, fixed, shape) -> InstanceLayer | None:
+    """Instance k's layer from its corrected runs (`_corrected_runs`): the union of their
+    (H, W) bool masks, the original depth profiles resampled along the corrected lines, the
+    mean confidence as score; None where no run of it is in view."""
+    m = None
+    confs, depths = [], []
+    for (kr, _cl, _w, zd), (cl2, w2, conf) in zip(runs, fixed, strict=True):
+        if kr != k or len(cl2) == 0:
+            continue
+        mk = polyline_mask_2d(cl2, w2, shape)
+        m = mk if m is None else m | mk
+        # depth along the corrected line: the original depth profile resampled
+        zc = np.interp(np.linspace(0, 1, len(cl2)), np.linspace(0, 1, len(zd)), zd)
+        depths.append(LineDepth(cl2, zc))
+        confs.append(conf)
+    if m is None:  # no run of this instance in view
+        return None
+    return InstanceLayer(
+        inst.id, m, LineDepth.concat(depths), float(np.mean(np.concatenate(confs)))
+    )
 
 
 def resolved_instance_masks(

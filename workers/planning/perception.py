@@ -267,8 +267,9 @@ def _build_graph(skel: np.ndarray) -> _Graph:
             segs.append(_Seg(px=pix, a=a, b=b))
     # junction regions directly adjacent to each other cannot exist (they would be one region);
     # junction regions with no segment at all (isolated blobs) are dropped implicitly.
-    return _Graph(segs=segs, node_is_junction=node_is_junction, node_center=node_center,
-                  junction_pixels=jp)
+    return _Graph(
+        segs=segs, node_is_junction=node_is_junction, node_center=node_center, junction_pixels=jp
+    )
 
 
 def _degree(g: _Graph) -> np.ndarray:
@@ -384,8 +385,10 @@ def _best_pairing(
         nv = np.linalg.norm(v)
         if nv > 1e-6:
             v = v / nv
-            off = 0.5 * (math.acos(float(np.clip(np.dot(-dirs[a], v), -1, 1)))
-                         + math.acos(float(np.clip(np.dot(dirs[b], v), -1, 1))))
+            off = 0.5 * (
+                math.acos(float(np.clip(np.dot(-dirs[a], v), -1, 1)))
+                + math.acos(float(np.clip(np.dot(dirs[b], v), -1, 1)))
+            )
             ang += 0.25 * off
         return ang
 
@@ -421,8 +424,9 @@ def _best_pairing(
     return pairs
 
 
-def _join_chain_ends(chains: list[np.ndarray], width: float, near: float, far: float
-                     ) -> list[np.ndarray]:
+def _join_chain_ends(
+    chains: list[np.ndarray], width: float, near: float, far: float
+) -> list[np.ndarray]:
     """Join chains (M, 2) (row, col) whose ends meet and continue each other smoothly.
 
     A shallow crossing can leave both halves of one DLO unpaired at a junction (the pairing saw
@@ -450,8 +454,11 @@ def _join_chain_ends(chains: list[np.ndarray], width: float, near: float, far: f
                 bend = math.acos(float(np.clip(-np.dot(oa, ob), -1.0, 1.0)))
                 if dist > 0.5 * width:  # the gap itself must follow both tangents
                     g = gap / dist
-                    bend = max(bend, math.acos(float(np.clip(np.dot(oa, g), -1, 1))),
-                               math.acos(float(np.clip(-np.dot(ob, g), -1, 1))))
+                    bend = max(
+                        bend,
+                        math.acos(float(np.clip(np.dot(oa, g), -1, 1))),
+                        math.acos(float(np.clip(-np.dot(ob, g), -1, 1))),
+                    )
                 if bend < JOIN_MAX_BEND and (best is None or bend < best[0]):
                     best = (bend, ca, sa, cb, sb)
         if best is None:
@@ -511,30 +518,54 @@ def extract_line_graphs(
 
     Longest first.
     """
-    m = np.asarray(mask)
-    if m.ndim != 2:
-        raise ValueError(f"mask: expected a 2D array, got shape {m.shape}")
-    m = m.astype(bool)
-    if not m.any():
-        return []
-    # drop specks
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
-    keep = np.zeros(n, dtype=bool)
-    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_px
-    m = keep[lab]
-    if not m.any():
+    m = _cleaned_mask(mask, min_area_px)
+    if m is None:
         return []
     dt = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 5)
     skel = zhang_suen_thinning(m)
     if not skel.any():
         return []
     width_all = float(max(1.0, 2.0 * np.median(dt[skel]) - 1.0))
+    g = _pruned_graph(skel, width_all)
+    internal, root = _crossing_clusters(g, merge_widths * width_all)
+    near, far = DIR_NEAR_WIDTHS * width_all, max(4.0, DIR_FAR_WIDTHS * width_all)
+    link = _branch_links(g, internal, root, near, far)
+    chains = _join_chain_ends(_walked_chains(g, internal, link), width_all, near, far)
+    out = [lg for ch in chains if (lg := _chain_line_graph(ch, m, dt, width_all)) is not None]
+    out.sort(key=lambda lg: -lg.length_px)
+    return out
+
+
+def _cleaned_mask(mask: np.ndarray, min_area_px: int) -> np.ndarray | None:
+    """(H, W) mask -> (H, W) bool without its 8-connected specks under min_area_px px; None
+    where nothing is left."""
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ValueError(f"mask: expected a 2D array, got shape {m.shape}")
+    m = m.astype(bool)
+    if not m.any():
+        return None
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, dtype=bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_px
+    m = keep[lab]
+    return m if m.any() else None
+
+
+def _pruned_graph(skel: np.ndarray, width_all: float) -> _Graph:
+    """The (H, W) bool skeleton's pixel graph, its spurs (thinning artefacts shorter than
+    SPUR_WIDTHS x width_all px) pruned and its pass-through nodes contracted."""
     g = _build_graph(skel)
     _contract_pass_through(g)
     _prune_spurs(g, max(3.0, SPUR_WIDTHS * width_all))
     _contract_pass_through(g)
+    return g
 
-    # union junctions joined by short segments into crossing clusters
+
+def _crossing_clusters(g: _Graph, merge_px: float) -> tuple[np.ndarray, list[int]]:
+    """Junctions (of degree >= 3) joined by a segment shorter than merge_px px form one
+    crossing cluster -> ((n_segs,) bool: the segment lies inside a cluster, the cluster of
+    every node (its union-find root))."""
     nn = len(g.node_is_junction)
     parent = list(range(nn))
 
@@ -546,23 +577,36 @@ def extract_line_graphs(
 
     deg = _degree(g)
     internal = np.zeros(len(g.segs), dtype=bool)
-    merge_px = merge_widths * width_all
     for i, s in enumerate(g.segs):
         if not s.alive or s.a == s.b:
             continue
-        if (g.node_is_junction[s.a] and g.node_is_junction[s.b] and deg[s.a] >= 3
-                and deg[s.b] >= 3 and s.length < merge_px):
+        if (
+            g.node_is_junction[s.a]
+            and g.node_is_junction[s.b]
+            and deg[s.a] >= 3
+            and deg[s.b] >= 3
+            and s.length < merge_px
+        ):
             internal[i] = True
             parent[find(s.a)] = find(s.b)
-    # branches at each cluster: (segment index, side 0=start/1=end)
-    branches: dict[int, list[tuple[int, int]]] = {}
+    return internal, [find(x) for x in range(nn)]
+
+
+_Branch = tuple[int, int]  # (segment index, side 0 = its start / 1 = its end)
+
+
+def _branch_links(
+    g: _Graph, internal: np.ndarray, root: list[int], near: float, far: float
+) -> dict[_Branch, _Branch | None]:
+    """At every cluster its branches paired by minimal bending (`_best_pairing`, directions
+    measured near..far px along them) -> {branch: the branch it continues into, or None}."""
+    branches: dict[int, list[_Branch]] = {}
     for i, s in enumerate(g.segs):
         if not s.alive or internal[i]:
             continue
         for side, node in ((0, s.a), (1, s.b)):
-            branches.setdefault(find(node), []).append((i, side))
-    near, far = DIR_NEAR_WIDTHS * width_all, max(4.0, DIR_FAR_WIDTHS * width_all)
-    link: dict[tuple[int, int], tuple[int, int] | None] = {}
+            branches.setdefault(root[node], []).append((i, side))
+    link: dict[_Branch, _Branch | None] = {}
     for _, br in branches.items():
         if len(br) == 1:
             link[br[0]] = None
@@ -580,8 +624,14 @@ def extract_line_graphs(
         for a, b in pairs:
             link[br[a]] = br[b]
             link[br[b]] = br[a]
+    return link
 
-    # walk chains
+
+def _walked_chains(
+    g: _Graph, internal: np.ndarray, link: dict[_Branch, _Branch | None]
+) -> list[np.ndarray]:
+    """The segments walked end to end through their links -> chains (M, 2) (row, col) px:
+    from every free end, then the closed loops without one."""
     visited = np.zeros(len(g.segs), dtype=bool)
     chains: list[np.ndarray] = []
 
@@ -606,23 +656,26 @@ def extract_line_graphs(
     for i, s in enumerate(g.segs):  # closed loops without free ends
         if s.alive and not internal[i] and not visited[i]:
             chains.append(walk(i, 0))
+    return chains
 
-    chains = _join_chain_ends(chains, width_all, near, far)
-    out: list[LineGraph] = []
-    for ch in chains:
-        uv = ch[:, ::-1].copy()  # (row, col) -> (u, v)
-        if arc_length(uv) < MIN_CHAIN_WIDTHS * width_all:
-            continue
-        rr, cc = ch[:, 0].astype(int), ch[:, 1].astype(int)
-        # the skeleton runs on pixel centres up to half a pixel off the true centreline, so the
-        # median distance to the background is about half the width (unbiased on rendered bands)
-        w = float(max(1.0, 2.0 * np.median(dt[rr, cc])))
-        uv = _smooth(uv, max(3, int(round(w / 2)) | 1))
-        uv = _extend_end(uv, m, w)
-        uv = _extend_end(uv[::-1], m, w)[::-1]
-        out.append(LineGraph(dense_px=uv, width_px=w))
-    out.sort(key=lambda lg: -lg.length_px)
-    return out
+
+def _chain_line_graph(
+    ch: np.ndarray, m: np.ndarray, dt: np.ndarray, width_all: float
+) -> LineGraph | None:
+    """A chain (M, 2) (row, col) px -> its smoothed (u, v) polyline, extended at both ends to
+    the end of the (H, W) mask m, with its width from the distance transform dt (H, W) px;
+    None where shorter than MIN_CHAIN_WIDTHS x width_all px (noise)."""
+    uv = ch[:, ::-1].copy()  # (row, col) -> (u, v)
+    if arc_length(uv) < MIN_CHAIN_WIDTHS * width_all:
+        return None
+    rr, cc = ch[:, 0].astype(int), ch[:, 1].astype(int)
+    # the skeleton runs on pixel centres up to half a pixel off the true centreline, so the
+    # median distance to the background is about half the width (unbiased on rendered bands)
+    w = float(max(1.0, 2.0 * np.median(dt[rr, cc])))
+    uv = _smooth(uv, max(3, int(round(w / 2)) | 1))
+    uv = _extend_end(uv, m, w)
+    uv = _extend_end(uv[::-1], m, w)[::-1]
+    return LineGraph(dense_px=uv, width_px=w)
 
 
 # ----------------------------------------------------------------------------- public API
@@ -695,8 +748,14 @@ def perceive_all(
         raise ValueError("n_nodes: must be >= 2")
     intrinsics = as_intrinsics(intrinsics)
     return [
-        _perceive_graph(lg, intrinsics=intrinsics, T_robot_camera=T_robot_camera,
-                        table_z=table_z, previous=previous, n_nodes=n_nodes)
+        _perceive_graph(
+            lg,
+            intrinsics=intrinsics,
+            T_robot_camera=T_robot_camera,
+            table_z=table_z,
+            previous=previous,
+            n_nodes=n_nodes,
+        )
         for lg in extract_line_graphs(mask)
     ]
 
@@ -714,5 +773,11 @@ def perceive_mask(
     lgs = extract_line_graphs(mask)
     if not lgs:
         raise ValueError("mask: no DLO found")
-    return _perceive_graph(lgs[0], intrinsics=intrinsics, T_robot_camera=T_robot_camera,
-                           table_z=table_z, previous=previous, n_nodes=n_nodes)
+    return _perceive_graph(
+        lgs[0],
+        intrinsics=intrinsics,
+        T_robot_camera=T_robot_camera,
+        table_z=table_z,
+        previous=previous,
+        n_nodes=n_nodes,
+    )

@@ -26,8 +26,15 @@ REPO = Path(__file__).resolve().parents[3]
 PEER = Path(os.environ.get("DLOLAB_PEERDATA", REPO / ".." / "shared" / "peerdata"))
 MBEST = PEER / "mBEST"
 
-INTR = {"width": 640, "height": 480, "fx": 600.0, "fy": 600.0, "cx": 319.5, "cy": 239.5,
-        "dist": [-0.08, 0.02, 0.0005, -0.0003, 0.0]}
+INTR = {
+    "width": 640,
+    "height": 480,
+    "fx": 600.0,
+    "fy": 600.0,
+    "cx": 319.5,
+    "cy": 239.5,
+    "dist": [-0.08, 0.02, 0.0005, -0.0003, 0.0],
+}
 
 
 def camera_pose(height: float = 0.7, tilt_deg: float = 8.0) -> np.ndarray:
@@ -68,8 +75,13 @@ def render_rope(curve: np.ndarray, *, diameter: float, T: np.ndarray, table_z: f
     sh = 4  # sub-pixel drawing
     for i in range(len(curve) - 1):
         quad = np.array([uvl[i], uvl[i + 1], uvr[i + 1], uvr[i]])
-        cv2.fillConvexPoly(mask, np.round((quad + 0.0) * (1 << sh)).astype(np.int32), 1,
-                           lineType=cv2.LINE_8, shift=sh)
+        cv2.fillConvexPoly(
+            mask,
+            np.round((quad + 0.0) * (1 << sh)).astype(np.int32),
+            1,
+            lineType=cv2.LINE_8,
+            shift=sh,
+        )
     return mask.astype(bool)
 
 

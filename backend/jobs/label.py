@@ -5,18 +5,18 @@ from __future__ import annotations
 import logging
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterator
 from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import numpy as np
 from sqlalchemy import delete, select
 
 from backend.imaging import decode_rgb
-from backend.jobs.context import JobContext
+from backend.jobs.context import JobContext, JobInputError
 from backend.orm import Annotation, Camera, Image, Instance, Mask, Project
 from backend.schemas_labeling import LabelJobParams
 from backend.services.calibration import calibration_of
@@ -37,9 +37,14 @@ from workers.labeling.refine_options import RefineOptions
 from workers.labeling.threads import default_threads, ordered_map
 from workers.labeling.views import LazyView, correct_and_refine, refined_view_masks
 
+if TYPE_CHECKING:
+    from workers.labeling.correction import CnnCorrector
+
 log = logging.getLogger("dlolab.jobs.label")
 
 DECODED_CACHE_BYTES = 512 << 20  # decoded images a label job keeps for reuse, at most
+
+_Item = TypeVar("_Item")
 
 
 def instances_in_robot_frame(project: Project, rows: list[Instance]) -> list[Instance3D]:
@@ -94,7 +99,9 @@ def mask_row(
     )
 
 
-def label_processes(runtime: Any, corrector: Any | None, threads: int) -> CorrectorProcesses | None:
+def label_processes(
+    runtime: Any, corrector: CnnCorrector | None, threads: int
+) -> CorrectorProcesses | None:
     """The worker processes a label job runs its CNN work in, started once per process (on 2
     cores two processes do 2x the work of one, two threads 1.3-1.5x: the GIL); None (threads)
     with DLOLAB_JOB_POOL=threads, one worker, no corrector, or where processes cannot start."""
@@ -115,7 +122,15 @@ def start_label_processes(runtime: Any) -> None:
         label_processes(runtime, get_corrector(runtime) if threads > 1 else None, threads)
 
 
-def _mapped(results: Iterator[Any], fn: Callable[[int, Any], Any]) -> Iterator[Any]:
+def _cancellable(results: Iterator[_Item]) -> Generator[_Item, None, None]:
+    """A workers ordered map's results (`ordered_map`, `CorrectorProcesses.map`) as the
+    generators they are (typed Iterator there): closing one cancels the work not started."""
+    return cast(Generator[_Item, None, None], results)
+
+
+def _mapped(
+    results: Generator[Any, None, None], fn: Callable[[int, Any], Any]
+) -> Generator[Any, None, None]:
     """fn(i, result) for each of `results`; closing this closes `results` (cancels its work)."""
     with closing(results):
         for i, r in enumerate(results):
@@ -144,8 +159,12 @@ class LabelInputs:
 
 def load_inputs(ctx: JobContext, params: LabelJobParams) -> LabelInputs:
     """Read the job's project: images, cameras, instances and annotations."""
+    if ctx.project_id is None:
+        raise JobInputError("a label job needs a project")
     with ctx.runtime.session_factory() as s:
         project = s.get(Project, ctx.project_id)
+        if project is None:
+            raise JobInputError(f"project {ctx.project_id} not found")
         stmt = select(Image).where(Image.project_id == project.id).order_by(Image.id)
         if params.image_ids:
             stmt = stmt.where(Image.id.in_(params.image_ids))
@@ -206,7 +225,7 @@ class LabelRun:
     ctx: JobContext
     params: LabelJobParams
     inputs: LabelInputs
-    corrector: Any | None
+    corrector: CnnCorrector | None
     threads: int
     procs: CorrectorProcesses | None
     load: ImageLoader
@@ -308,7 +327,8 @@ def plan_views(run: LabelRun) -> LabelPlan:
         posed = is_posed[k]
         T_rc = np.asarray(image.T_robot_flange, float) @ T_fc if posed else None
         anns = run.inputs.annotations.get(image.id, [])
-        if run.refine and posed and instances:
+        # (posed: intr and T_rc are known; their checks only narrow the types)
+        if run.refine and posed and instances and intr is not None and T_rc is not None:
             plan.views.append((image.id, image.storage_key, intr, T_rc))
             plan.loaders.append(partial(run.load, image.storage_key) if k in chosen else None)
             posed = False  # its instance masks come from the refined geometry (polish_views)
@@ -330,13 +350,15 @@ def label_each_image(run: LabelRun, plan: LabelPlan) -> dict[int, list[Row]]:
     tasks = plan.tasks
     if run.procs is not None:
         work = _mapped(
-            run.procs.labelled(
-                (args, None if key is None else run.load(key)) for _, key, args in tasks
+            _cancellable(
+                run.procs.labelled(
+                    (args, None if key is None else run.load(key)) for _, key, args in tasks
+                )
             ),
             lambda j, masks: run.rows_of(tasks[j][0], masks),
         )
     else:
-        work = ordered_map(run.label_task, tasks, threads=run.threads)
+        work = _cancellable(ordered_map(run.label_task, tasks, threads=run.threads))
     per_image: dict[int, list[Row]] = {}
     # (closing: a cancelled job's exception stops the pending work at once)
     with closing(work) as done:
@@ -352,6 +374,8 @@ def refine_across_views(run: LabelRun, plan: LabelPlan) -> tuple[RefineResult, d
     """Correct the views the CNN looks at and refine the instances and poses across all views
     (`correct_and_refine`); returns the result and the job result's "refinement" summary."""
     p = run.params
+    if run.corrector is None:  # run.refine (plan.views) needs one
+        raise RuntimeError("refining across views needs the corrector")
     res = correct_and_refine(
         [
             LazyView(intr, T, ld)
@@ -405,11 +429,11 @@ def polish_views(
             for k, (_, key, intr, _) in enumerate(views)
         )
         work = _mapped(
-            run.procs.refined_masks(items),
+            _cancellable(run.procs.refined_masks(items)),
             lambda k, masks: run.rows_of(views[k][0], masks, refined=refined),
         )
     else:
-        work = ordered_map(view_rows, range(len(views)), threads=run.threads)
+        work = _cancellable(ordered_map(view_rows, range(len(views)), threads=run.threads))
     with closing(work) as done:
         for k, rows_k in enumerate(done):
             image_id = views[k][0]

@@ -8,9 +8,10 @@ import socket
 import threading
 import time
 from datetime import timedelta
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
-from sqlalchemy import select, update
+from sqlalchemy import CursorResult, Update, select, update
+from sqlalchemy.orm import Session
 
 from backend.jobs.context import JobCancelled, JobContext
 from backend.jobs.registry import HANDLERS
@@ -22,6 +23,12 @@ if TYPE_CHECKING:
 __all__ = ["HANDLERS", "JobContext", "execute_job", "reap_stale_jobs", "run_here"]
 
 log = logging.getLogger("dlolab.jobs")
+
+
+def _updated_rows(s: Session, stmt: Update) -> int:
+    """Run an UPDATE; the number of rows it matched (SQLAlchemy types `execute` as a plain
+    Result, though an UPDATE's is a CursorResult, which has rowcount)."""
+    return cast(CursorResult[Any], s.execute(stmt)).rowcount
 
 
 def worker_id() -> str:
@@ -60,7 +67,8 @@ def execute_job(runtime: Runtime, job_id: int) -> None:
     """Claim the job (only a queued one), run its handler (from the registry's HANDLERS), and
     record how it ended."""
     with runtime.session_factory.begin() as s:
-        claimed = s.execute(
+        claimed = _updated_rows(
+            s,
             update(Job)
             .where(Job.id == job_id, Job.status == "queued", Job.cancel_requested.is_(False))
             .values(
@@ -69,8 +77,8 @@ def execute_job(runtime: Runtime, job_id: int) -> None:
                 started_at=utcnow(),
                 heartbeat_at=utcnow(),
                 worker=worker_id(),
-            )
-        ).rowcount
+            ),
+        )
         job = s.get(Job, job_id)
         if not claimed or job is None:
             log.info("job.skip job_id=%s (not queued)", job_id)
@@ -118,7 +126,7 @@ def run_here(runtime: Runtime, project_id: int, params: dict[str, Any]) -> Job:
         job_id = job.id
     execute_job(runtime, job_id)
     with runtime.session_factory() as s:
-        return s.get(Job, job_id)
+        return s.get_one(Job, job_id)
 
 
 def reap_stale_jobs(runtime: Runtime) -> list[int]:
@@ -137,11 +145,12 @@ def reap_stale_jobs(runtime: Runtime) -> list[int]:
             if cancel:
                 s.execute(update(Job).where(*base).values(status="cancelled", finished_at=utcnow()))
             elif attempts < max_attempts:
-                n = s.execute(
+                n = _updated_rows(
+                    s,
                     update(Job)
                     .where(*base)
-                    .values(status="queued", message=f"retrying: {lost}", heartbeat_at=None)
-                ).rowcount
+                    .values(status="queued", message=f"retrying: {lost}", heartbeat_at=None),
+                )
                 if n:
                     requeued.append(job_id)
             else:

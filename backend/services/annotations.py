@@ -61,7 +61,7 @@ def create_annotation(
 ) -> Annotation:
     """A DLO clicked in one image (2D keypoints in px, width in px)."""
     image = get_image(session, principal, project_id=project_id, image_id=image_id, write=True)
-    check_category(session.get(Project, project_id), body.category)
+    check_category(session.get_one(Project, project_id), body.category)
     check_uv(body.points, image)
     annotation = Annotation(project_id=project_id, image_id=image_id, **body.model_dump())
     session.add(annotation)
@@ -97,9 +97,9 @@ def update_annotation(
     )
     changes = body.model_dump(exclude_unset=True)
     if "category" in changes:
-        check_category(session.get(Project, project_id), changes["category"])
+        check_category(session.get_one(Project, project_id), changes["category"])
     if "points" in changes:
-        check_uv(changes["points"], session.get(Image, annotation.image_id))
+        check_uv(changes["points"], session.get_one(Image, annotation.image_id))
     return update_row(session, annotation, changes)
 
 

@@ -3,7 +3,7 @@ set whole, or estimated from point pairs (tracker) or board views (hand-eye)."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from sqlalchemy.orm import Session
@@ -18,6 +18,8 @@ from workers.labeling.calibration import fit_rigid
 from workers.labeling.geometry import as_transform
 
 IDENTITY = np.eye(4).tolist()
+
+_V = TypeVar("_V")
 
 
 def checked_matrix(value: Any, name: str) -> list[list[float]]:
@@ -80,23 +82,37 @@ def estimate_tracker_calibration(
     return {"T_robot_tracker": project.T_robot_tracker, "rms_error": fit.rms_error_m}
 
 
+def _required_with_corners(value: _V | None, key: str) -> _V:
+    """`value`; 422 naming `key` when it is missing (the corners need it)."""
+    if value is None:
+        raise field_error(key, "required with corners_px")
+    return value
+
+
 def _boards_from_corners(
-    session: Session, principal: Principal, project_id: int, body: HandEyeRequest
+    session: Session,
+    principal: Principal,
+    project_id: int,
+    body: HandEyeRequest,
+    *,
+    corners_px: list[list[list[float]]],
 ) -> tuple[list[np.ndarray], dict[str, Any]]:
-    """T_camera_board (4, 4) of each view by solvePnP of its board corners (px) with the
-    camera's intrinsics, and what calibrate_hand_eye needs to report the reprojection error."""
+    """T_camera_board (4, 4) of each view by solvePnP of its board corners (`corners_px`, the
+    body's, (V, N, 2) px) with the camera's intrinsics, and what calibrate_hand_eye needs to
+    report the reprojection error."""
     import cv2
 
     from workers.labeling.calibration import BoardSpec
 
-    for key in ("camera_id", "board_cols", "board_rows", "square_m"):
-        if getattr(body, key) is None:
-            raise field_error(key, "required with corners_px")
-    camera = get_camera(session, principal, project_id=project_id, camera_id=body.camera_id)
+    camera_id = _required_with_corners(body.camera_id, "camera_id")
+    cols = _required_with_corners(body.board_cols, "board_cols")
+    rows = _required_with_corners(body.board_rows, "board_rows")
+    square_m = _required_with_corners(body.square_m, "square_m")
+    camera = get_camera(session, principal, project_id=project_id, camera_id=camera_id)
     intr = camera_intrinsics(camera)
-    obj = BoardSpec(body.board_cols, body.board_rows, body.square_m).object_points()
+    obj = BoardSpec(cols, rows, square_m).object_points()
     board = []
-    for k, corners in enumerate(body.corners_px):
+    for k, corners in enumerate(corners_px):
         uv = np.asarray(corners, dtype=np.float64)
         if uv.shape != (len(obj), 2) or not np.isfinite(uv).all():
             raise field_error(f"corners_px.{k}", f"expected {len(obj)} finite [u, v] corners")
@@ -109,7 +125,7 @@ def _boards_from_corners(
         board.append(T)
     extra = {
         "board_points": obj,
-        "corners_px": [np.asarray(c, float) for c in body.corners_px],
+        "corners_px": [np.asarray(c, float) for c in corners_px],
         "intrinsics": intr,
     }
     return board, extra
@@ -133,7 +149,9 @@ def estimate_hand_eye(
             for i, T in enumerate(body.T_camera_board)
         ]
     elif body.corners_px is not None:
-        board, extra = _boards_from_corners(session, principal, project_id, body)
+        board, extra = _boards_from_corners(
+            session, principal, project_id, body, corners_px=body.corners_px
+        )
     else:
         raise field_error("T_camera_board", "give T_camera_board or corners_px")
     if len(flange) != len(board):

@@ -9,8 +9,11 @@ from sqlalchemy.orm import Session
 
 from backend.auth import Principal, get_project_for
 from backend.errors import NotFound, Unprocessable, field_error
+from backend.orm import Annotation, Camera, Image, Instance
 
 Row = TypeVar("Row")
+# The tables list_in_project pages: each has an integer id and a project_id column.
+ProjectTable = type[Camera] | type[Image] | type[Instance] | type[Annotation]
 
 
 def paginate(session: Session, stmt: Select[Any], *, offset: int, limit: int) -> dict[str, Any]:
@@ -54,7 +57,7 @@ def get_in_project(
 def list_in_project(
     session: Session,
     principal: Principal,
-    model: type,
+    model: ProjectTable,
     *,
     project_id: int,
     offset: int,

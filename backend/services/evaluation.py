@@ -22,7 +22,7 @@ def import_ground_truth(
     session: Session, principal: Principal, *, project_id: int, coco: dict[str, Any]
 ) -> dict[str, Any]:
     """Replace the project's ground truth with a COCO dict (images matched by file_name or id)."""
-    from pycocotools import mask as mask_utils
+    from pycocotools import mask as mask_utils  # type: ignore[import-untyped]  # no stubs in the lock
 
     get_project_for(session, principal, project_id, write=True)
     if not isinstance(coco, dict) or not isinstance(coco.get("annotations"), list):
@@ -32,9 +32,10 @@ def import_ground_truth(
     except ValidationError as exc:
         raise validation_failed(exc) from exc
     images = list(session.execute(select(Image).where(Image.project_id == project_id)).scalars())
-    by_name = {im.file_name: im for im in images}
+    # Keyed so that a COCO entry's optional file_name / category_id looks up as it is.
+    by_name: dict[str | None, Image] = {im.file_name: im for im in images}
     by_id = {im.id: im for im in images}
-    cats = {c.id: c.name for c in gt.categories}
+    cats: dict[int | None, str] = {c.id: c.name for c in gt.categories}
     target: dict[int, Image] = {}
     for k, entry in enumerate(gt.images):
         im = by_name.get(entry.file_name) or by_id.get(entry.id)
@@ -107,7 +108,7 @@ def evaluate_project(session: Session, project_id: int) -> dict[str, Any]:
         matches = match_instances(
             [decode_rle(p.rle) for p in pred_rows], [decode_rle(g.rle) for g in gt_rows]
         )
-        instances = []
+        instances: list[dict[str, Any]] = []
         for mt in matches:
             p = pred_rows[mt.pred_index] if mt.pred_index is not None else None
             instances.append(

@@ -57,7 +57,7 @@ def check_camera_size(
     """422 when the camera's image size is not the image's."""
     if camera_id is None:
         return
-    camera = session.get(Camera, camera_id)
+    camera = session.get_one(Camera, camera_id)  # checked_meta found it
     if (camera.width, camera.height) != (w, h):
         raise field_error(
             field, f"camera {camera_id} is {camera.width}x{camera.height} but the image is {w}x{h}"

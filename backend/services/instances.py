@@ -80,7 +80,7 @@ def update_instance(
         session, principal, project_id=project_id, instance_id=instance_id, write=True
     )
     changes = body.model_dump(exclude_unset=True)
-    project = session.get(Project, project_id)
+    project = session.get_one(Project, project_id)  # get_instance found it
     if "category" in changes:
         check_category(project, changes["category"])
     if "points" in changes:

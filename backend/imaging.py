@@ -138,7 +138,9 @@ def _orientation_in(data: bytes) -> tuple[int, int, str, int] | None:
     are not where the format has them (after "Exif\\0\\0" in a JPEG's APP1 segment, at the
     start of a PNG's eXIf chunk)."""
     tiff = _exif_tiff(data)
-    at = None if tiff is None else _tiff_orientation_at(tiff)
+    if tiff is None:
+        return None
+    at = _tiff_orientation_at(tiff)
     if at is None:
         return None
     head = tiff[: at + 2]  # IFD0 up to the value: where the TIFF starts in `data`

@@ -14,13 +14,16 @@ import dataclasses
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
 from models import checkpoints
+
+if TYPE_CHECKING:
+    from torch.ao.nn.intrinsic.quantized import ConvReLU2d
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "corrector.pt"
 MODEL_NAME = "dlolab-column-corrector"
@@ -270,6 +273,12 @@ def int8_engine() -> Iterator[None]:
             engines.engine = before
 
 
+def _blocks(enc: Encoder) -> list[nn.Sequential]:
+    """An encoder's conv blocks, one per scale (`_conv_block`'s; torch types the items of a
+    ModuleList as Module)."""
+    return cast(list[nn.Sequential], list(enc))
+
+
 def _conv_relu_pairs(block: nn.Sequential) -> list[nn.Conv2d]:
     """The convs of a BatchNorm-folded conv block (Conv2d, Identity, ReLU, ...), each followed
     by a ReLU; ValueError for any other layout."""
@@ -280,7 +289,7 @@ def _conv_relu_pairs(block: nn.Sequential) -> list[nn.Conv2d]:
     )
     if not ok:
         raise ValueError("enc: expected BatchNorm-folded blocks of Conv2d (with bias) + ReLU")
-    return list(mods[0::2])
+    return [m for m in mods[0::2] if isinstance(m, nn.Conv2d)]  # all of them (ok)
 
 
 def int8_calibration(enc: Encoder, crops: torch.Tensor, *, batch: int = 512) -> dict[str, Any]:
@@ -291,13 +300,13 @@ def int8_calibration(enc: Encoder, crops: torch.Tensor, *, batch: int = 512) -> 
     minimises the quantisation error of the calibration values)."""
     from torch.ao.quantization.observer import HistogramObserver
 
-    convs = [c for block in enc for c in _conv_relu_pairs(block)]
+    convs = [c for block in _blocks(enc) for c in _conv_relu_pairs(block)]
 
     def observer() -> HistogramObserver:
         return HistogramObserver(dtype=torch.quint8, quant_min=0, quant_max=INT8_ACTIVATION_MAX)
 
     obs_in, obs = observer(), [observer() for _ in convs]
-    relus = [m for block in enc for m in block if isinstance(m, nn.ReLU)]
+    relus = [m for block in _blocks(enc) for m in block if isinstance(m, nn.ReLU)]
     hooks = [
         r.register_forward_hook(lambda _m, _i, out, o=o: o(out.detach().float()))
         for r, o in zip(relus, obs, strict=True)
@@ -327,7 +336,7 @@ class Int8Encoder(nn.Module):
 
     def __init__(self, enc: Encoder, qparams: dict[str, Any]) -> None:
         super().__init__()
-        convs_per_block = [_conv_relu_pairs(block) for block in enc]
+        convs_per_block = [_conv_relu_pairs(block) for block in _blocks(enc)]
         params = [tuple(p) for p in qparams["convs"]]
         if sum(map(len, convs_per_block)) != len(params):
             raise ValueError("qparams: expected one [scale, zero_point] per conv of the encoder")
@@ -345,6 +354,8 @@ class Int8Encoder(nn.Module):
         """A float conv (+ ReLU) -> its int8 ConvReLU2d with output scale / zero point."""
         from torch.ao.nn.intrinsic.quantized import ConvReLU2d
 
+        if conv.bias is None:  # (_conv_relu_pairs checked it has one)
+            raise ValueError("enc: expected BatchNorm-folded blocks of Conv2d (with bias) + ReLU")
         q = ConvReLU2d(
             conv.in_channels,
             conv.out_channels,
@@ -361,6 +372,11 @@ class Int8Encoder(nn.Module):
         q.scale, q.zero_point = float(out_qparams[0]), int(out_qparams[1])
         return q
 
+    def _out_qparams(self, i: int) -> tuple[float, int]:
+        """Block i's output scale and zero point: its last ConvReLU2d's (`_quantized`'s)."""
+        last = cast("ConvReLU2d", cast(nn.Sequential, self.blocks[i])[-1])
+        return last.scale, last.zero_point
+
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         """(B, 3, R, S) float crops -> each scale's activations (float32), as `Encoder`."""
         q = torch.quantize_per_tensor(x.float(), self.in_scale, self.in_zero_point, torch.quint8)
@@ -369,7 +385,7 @@ class Int8Encoder(nn.Module):
             if i > 0:
                 # 2x2 max pooling of the float copy, quantised again at its scale: the values
                 # of the int8 max_pool2d (the quantisation is monotonic), 5x faster than it
-                scale, zp = self.blocks[i - 1][-1].scale, self.blocks[i - 1][-1].zero_point
+                scale, zp = self._out_qparams(i - 1)
                 q = torch.quantize_per_tensor(_downsample(out[-1], False), scale, zp, torch.quint8)
             q = block(q)
             out.append(q.dequantize())

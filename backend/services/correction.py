@@ -20,7 +20,7 @@ from backend.services.annotations import check_uv
 from backend.services.images import get_image
 from backend.storage import read_bytes
 from workers.labeling.coco import encode_rle, rle_area, rle_bbox
-from workers.labeling.pipeline import Annotation2D, label_image
+from workers.labeling.pipeline import Annotation2D, Corrector, label_image
 from workers.labeling.spline import smooth_polyline
 
 log = logging.getLogger("dlolab.correction")
@@ -88,6 +88,18 @@ def _items_to_correct(session: Session, body: CorrectRequest, image: Image) -> l
     return [(a.id, np.asarray(a.points, float), a.width_px) for a in rows]
 
 
+def _recording(corrector: Any, prepared: Any, centrelines: list[np.ndarray]) -> Corrector:
+    """label_image's corrector: `corrector` on the `prepared` image, each corrected
+    centreline ((K, 2) px) also appended to `centrelines`."""
+
+    def recording(img: np.ndarray, cl: np.ndarray, w: np.ndarray) -> Any:
+        result = corrector.correct(prepared, [(cl, w)])[0]
+        centrelines.append(np.asarray(result[0], float))
+        return result
+
+    return recording
+
+
 def _corrected_entry(
     k: int,
     item: Item,
@@ -101,12 +113,6 @@ def _corrected_entry(
     area, bbox; None / 0 where it draws nothing), by label_image as the label job makes them."""
     ann_id, uv, width = item
     centrelines: list[np.ndarray] = []
-
-    def recording(img: np.ndarray, cl: np.ndarray, w: np.ndarray) -> Any:
-        result = corrector.correct(prepared, [(cl, w)])[0]
-        centrelines.append(np.asarray(result[0], float))
-        return result
-
     masks = label_image(
         image_shape=(image.height, image.width),
         intr=None,
@@ -114,7 +120,7 @@ def _corrected_entry(
         instances=[],
         annotations=[Annotation2D(id=k, uv=uv, width_px=width)],
         image=pixels,
-        correct=recording if corrector else None,
+        correct=_recording(corrector, prepared, centrelines) if corrector else None,
     )
     line = centrelines[0] if centrelines else smooth_polyline(uv, spacing_px=1.0)
     step = max(1, len(line) // 200)
@@ -140,7 +146,7 @@ def _save_machine_masks(
     for entry in entries:
         if entry["annotation_id"] is None or entry["rle"] is None:
             continue
-        ann = session.get(Annotation, entry["annotation_id"])
+        ann = session.get_one(Annotation, entry["annotation_id"])  # _items_to_correct's row
         session.execute(delete(Mask).where(Mask.annotation_id == ann.id, Mask.origin == "machine"))
         session.add(
             Mask(

@@ -233,7 +233,7 @@ def perceive(mask: np.ndarray, meta: dict[str, Any], *, all_dlos: bool) -> dict[
             f"mask is {mask.shape[1]}x{mask.shape[0]} but the intrinsics "
             f"say {intr['width']}x{intr['height']}",
         )
-    kw = dict(intrinsics=intr, T_robot_camera=T, table_z=table_z, previous=previous)
+    kw: dict[str, Any] = dict(intrinsics=intr, T_robot_camera=T, table_z=table_z, previous=previous)
     try:
         if all_dlos:
             found = perceive_all(mask, **kw)
@@ -254,7 +254,7 @@ def perceive_points(points: np.ndarray, meta: dict[str, Any], *, all_dlos: bool)
         )
     except ValueError as exc:
         raise field_error("file", str(exc)) from exc
-    if all_dlos:
+    if isinstance(found, list):  # all_dlos: every DLO
         return {"dlos": [_perceived(p) for p in found]}
     return _perceived(found)
 

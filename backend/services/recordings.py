@@ -29,8 +29,15 @@ def trajectory(
     project = get_project_for(session, principal, project_id)
     T_fc = np.array(calibration_of(project)["T_flange_camera"])
     try:
+        # the lists go as sent: ellipsoid_trajectory checks their sizes (its ValueError is the
+        # 422), though it types them as the arrays and pairs it makes of them
         poses = ellipsoid_trajectory(
-            body.center, body.axes, body.zenith, body.azimuth, body.count, T_flange_camera=T_fc
+            body.center,  # type: ignore[arg-type]
+            body.axes,  # type: ignore[arg-type]
+            body.zenith,  # type: ignore[arg-type]
+            body.azimuth,  # type: ignore[arg-type]
+            body.count,
+            T_flange_camera=T_fc,
         )
     except ValueError as exc:
         raise value_error(exc) from exc

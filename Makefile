@@ -18,6 +18,6 @@ bench: bootstrap
 
 # ruff (style, complexity, argument counts), the formatter's check, mypy on backend and models.
 lint: bootstrap
-	@.venv/bin/python -m ruff check backend workers models bench tests
-	@.venv/bin/python -m ruff format --check backend workers models bench tests
+	@.venv/bin/python -m ruff check backend workers models bench examples tests
+	@.venv/bin/python -m ruff format --check backend workers models bench examples tests
 	@.venv/bin/python -m mypy backend models

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import multiprocessing
 import os
 import sys
 import threading
@@ -61,10 +62,13 @@ def run_worker(settings: Settings, *, workers: int = 1) -> None:
 def exit_now(code: int = 0) -> None:
     """End the worker process at once, once its consumer has stopped: a job still running in
     a thread or in the label processes would hold a normal exit until it ends (the label
-    processes follow their parent out; the reaper settles the interrupted job)."""
+    processes go with it, killed: one still starting would print the traceback of its cut-off
+    start-up data; the reaper settles the interrupted job)."""
     logging.shutdown()
     sys.stdout.flush()
     sys.stderr.flush()
+    for child in multiprocessing.active_children():
+        child.kill()
     os._exit(code)
 
 

@@ -39,7 +39,7 @@ from scipy.sparse.csgraph import shortest_path
 from models.polylines import polyline_tangents, resample_by_spacing
 from workers.labeling.correction import load_default_corrector
 from workers.labeling.masks import polyline_mask_2d
-from workers.labeling.spline import label_spline
+from workers.labeling.spline import CLICK_SIGMA_PX, label_spline
 
 
 def peerdata_dir() -> Path:
@@ -57,9 +57,10 @@ def draw_mask(
     return polyline_mask_2d(uv_px, width_px, shape)
 
 
-def spline(points_px: np.ndarray) -> np.ndarray:
-    """(M, 2) clicks -> (K, 2) dense spline (~1 px): the labelling pipeline's own."""
-    return np.asarray(label_spline(points_px, spacing_px=1.0))
+def spline(points_px: np.ndarray, *, sigma_px: float | None = None) -> np.ndarray:
+    """(M, 2) clicks -> (K, 2) dense spline (~1 px): the labelling pipeline's own (interpolating;
+    approximating with sigma_px, the clicks' expected noise)."""
+    return np.asarray(label_spline(points_px, spacing_px=1.0, sigma_px=sigma_px))
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -556,7 +557,13 @@ def evaluate_dataset(
     `gt_to_photo_edges_after_affine_px`, the ground truth's edge offsets left after the best
     affine map of each image (`affine_residuals`): what no registration explains."""
     rng = np.random.default_rng(seed)
-    res = {"perfect": [], "photo": [], "spline": [], "cnn": []}
+    res: dict[str, list[float]] = {
+        "perfect": [],
+        "photo": [],
+        "spline": [],
+        "spline_approximating": [],
+        "cnn": [],
+    }
     offsets = {"gt": [], "cnn": []}
     edge_offsets = {"gt": [], "cnn": []}
     affine_left = []
@@ -583,6 +590,7 @@ def evaluate_dataset(
             m_perf = np.zeros(shape, bool)
             m_photo = np.zeros(shape, bool)
             m_spl = np.zeros(shape, bool)
+            m_apx = np.zeros(shape, bool)  # the approximating spline (`iou_spline_approximating`)
             m_cnn = np.zeros(shape, bool)
             for p, L in zip(pieces, lens, strict=True):
                 nc = max(2, int(round(n_total * L / lens.sum())))
@@ -590,6 +598,7 @@ def evaluate_dataset(
                 dense = spline(clicks)
                 m_perf |= draw_mask(p, width, shape)
                 m_spl |= draw_mask(dense, width, shape)
+                m_apx |= draw_mask(spline(clicks, sigma_px=CLICK_SIGMA_PX), width, shape)
                 offsets["gt"].append(image_centre_offsets(contrast, p, width))
                 edge_offsets["gt"].append(photo_edge_offsets(img, p, width))
                 gt_lines.append(p)
@@ -610,6 +619,7 @@ def evaluate_dataset(
             res["perfect"].append(iou(m_perf, ins["mask"]))
             res["photo"].append(iou(m_photo, ins["mask"]))
             res["spline"].append(iou(m_spl, ins["mask"]))
+            res["spline_approximating"].append(iou(m_apx, ins["mask"]))
             if corrector is not None:
                 res["cnn"].append(iou(m_cnn, ins["mask"]))
         affine_left.append(affine_residuals(gt_lines, gt_edges, shape))

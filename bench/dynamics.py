@@ -9,7 +9,8 @@ import numpy as np
 import torch
 
 from models.dynamics import DEFAULT_WEIGHTS, load_dynamics
-from models.simulator import PARAM_RANGES, simulate, straight_shape
+from models.shapes import PARAM_RANGES
+from models.simulator import simulate, straight_shape
 from workers.planning.model import NeuralModel
 from workers.synth.dlo_data import generate_samples, sample_actions
 

@@ -23,10 +23,8 @@ import torch
 from torch import nn
 
 from models import checkpoints
-from models.shapes import canonical_frame
+from models.shapes import N_NODES, canonical_frame
 
-N_NODES = 16
-N_EDGES = N_NODES - 1
 SCALE = 0.1  # m: coordinates and displacements are fed to the network in decimetres
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "dynamics.pt"
 

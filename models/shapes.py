@@ -7,11 +7,25 @@ accepted where noted; torch versions keep gradients.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
-N_NODES = 16
-N_EDGES = N_NODES - 1
+# The planning model's fixed sizes and ranges (docs/CONTRACT.md section 2), in one place for the
+# simulator, the network, perception and the planners.
+N_NODES = 16  # nodes of a DLO shape
+N_EDGES = N_NODES - 1  # graspable edges (links)
+PARAM_RANGES = {  # the ranges the model is valid for: N*s/m, N*m/rad, m, kg
+    "kd": (1.0, 30.0),
+    "kb": (0.05, 1.5),
+    "length": (0.15, 0.50),
+    "mass": (0.01, 0.10),
+}
+KD_RANGE = PARAM_RANGES["kd"]
+KB_RANGE = PARAM_RANGES["kb"]
+MAX_DISPLACEMENT = 0.10  # m: an action moves the grasped edge's midpoint at most this far
+MAX_ROTATION = math.pi / 4  # rad: and turns it at most this much
 
 
 def shape_error(a: np.ndarray | torch.Tensor, b: np.ndarray | torch.Tensor):

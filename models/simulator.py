@@ -18,26 +18,16 @@ nodes are eliminated from the linear system and given their prescribed velocitie
 
 from __future__ import annotations
 
-import math
-
 import scipy.linalg
 import scipy.linalg.lapack
 import torch
 
-N_NODES = 16
-N_EDGES = N_NODES - 1
+from models.shapes import N_EDGES, N_NODES
+
 MOTION_TIME = 1.0  # s
 SETTLE_TIME = 0.5  # s
 DEFAULT_DT = 0.01  # s: 150 steps; halving it moves nodes by ~0.1 mm on average (first order)
 AXIAL_STIFFNESS = 1.0e7  # N/m per link: "effectively inextensible"
-PARAM_RANGES = {
-    "kd": (1.0, 30.0),
-    "kb": (0.05, 1.5),
-    "length": (0.15, 0.50),
-    "mass": (0.01, 0.10),
-}
-MAX_DISPLACEMENT = 0.10  # m
-MAX_ROTATION = math.pi / 4  # rad
 _EPS = 1e-12
 _PENALTY = 1e9
 

@@ -16,11 +16,9 @@ from backend.errors import NotFound, field_error
 from backend.orm import PlanningSession, PlanningStep
 from backend.runtime_core import Runtime
 from backend.services.common import paginate
-from models.polylines import arc_length
-from models.polylines import resample_by_count as resample_polyline
-from models.shapes import shape_error
+from models.polylines import arc_length, resample_by_count
+from models.shapes import MAX_DISPLACEMENT, MAX_ROTATION, N_NODES, shape_error
 
-N_NODES = 16
 LENGTH_TOLERANCE = 0.10
 SIMULATOR_INFO = {
     "name": "mass-spring simulator (models.simulator)",
@@ -80,7 +78,7 @@ def checked_shape(
             field,
             f"arc length {L:.4f} m differs from params.length {length:.4f} m by more than 10 %",
         )
-    return resample_polyline(P, N_NODES)
+    return resample_by_count(P, N_NODES)
 
 
 def checked_action(action: dict[str, Any], field: str = "action") -> dict[str, Any]:
@@ -88,9 +86,9 @@ def checked_action(action: dict[str, Any], field: str = "action") -> dict[str, A
     dx, dy, dth = (float(action[k]) for k in ("dx", "dy", "dtheta"))
     if not all(math.isfinite(v) for v in (dx, dy, dth)):
         raise field_error(field, "dx, dy, dtheta must be finite")
-    if math.hypot(dx, dy) > 0.10 + 1e-12:
+    if math.hypot(dx, dy) > MAX_DISPLACEMENT + 1e-12:
         raise field_error(f"{field}.dx", f"displacement {math.hypot(dx, dy):.4g} m exceeds 0.10 m")
-    if abs(dth) > math.pi / 4 + 1e-12:
+    if abs(dth) > MAX_ROTATION + 1e-12:
         raise field_error(f"{field}.dtheta", f"|dtheta| = {abs(dth):.4f} rad exceeds pi/4")
     return {"edge": int(action["edge"]), "dx": dx, "dy": dy, "dtheta": dth}
 

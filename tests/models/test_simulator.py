@@ -5,8 +5,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from models.shapes import PARAM_RANGES
 from models.simulator import (
-    PARAM_RANGES,
     bending_angles,
     bending_energy,
     bending_forces,

@@ -35,7 +35,7 @@ from scipy import linalg, sparse
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
-from models.polylines import resample_by_spacing as resample_polyline
+from models.polylines import resample_by_spacing
 from workers.labeling.geometry import (
     Intrinsics,
     as_transform,
@@ -892,7 +892,7 @@ def refine_view_pose(
     insts = list(instances)
     views = _Views([observation], [int(i.id) for i in insts], o.min_confidence)
     cur = {
-        i.id: resample_polyline(np.asarray(i.centreline_robot, float), o.sample_spacing_m)
+        i.id: resample_by_spacing(np.asarray(i.centreline_robot, float), o.sample_spacing_m)
         for i in insts
     }
     eye = np.eye(3)
@@ -961,7 +961,7 @@ def _dense_samples(insts, spacing_m: float) -> dict[int, np.ndarray]:
     for inst in insts:
         C = np.asarray(inst.centreline_robot, float)
         dense = smooth_polyline(C, spacing_px=spacing_m) if len(C) > 2 else C
-        base[inst.id] = resample_polyline(dense, spacing_m)
+        base[inst.id] = resample_by_spacing(dense, spacing_m)
     return base
 
 

@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from models.shapes import MAX_DISPLACEMENT, MAX_ROTATION, N_EDGES, N_NODES
 from workers.planning.estimation import SimpleAdam
-from workers.planning.limits import MAX_DISPLACEMENT, MAX_ROTATION, N_EDGES, N_NODES
 from workers.planning.model import Model, is_differentiable
 
 

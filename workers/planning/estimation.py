@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from workers.planning.limits import KB_RANGE, KD_RANGE, N_EDGES, N_NODES
+from models.shapes import KB_RANGE, KD_RANGE, N_EDGES, N_NODES
 from workers.planning.model import Model, is_differentiable
 
 R_MIN = KB_RANGE[0] / KD_RANGE[1]

@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from models.shapes import KB_RANGE, KD_RANGE
 from workers.planning.actions import best_action
 from workers.planning.estimation import estimate_params, random_probe_actions
-from workers.planning.limits import KB_RANGE, KD_RANGE
 from workers.planning.model import Model, is_differentiable, load_planning_model
 from workers.planning.simsystem import SimulatedRope
 from workers.planning.targets import target_shape

@@ -19,10 +19,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from models.shapes import canonical_frame
-from workers.planning.limits import MAX_DISPLACEMENT, MAX_ROTATION, N_NODES
-
-SCALE = 0.1  # m: the network's coordinate unit (models.dynamics.SCALE)
+from models.dynamics import SCALE
+from models.shapes import MAX_DISPLACEMENT, MAX_ROTATION, N_NODES, canonical_frame
 
 
 @dataclass

@@ -12,8 +12,8 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
+from models.shapes import N_NODES
 from workers.hardware import dynamics_precision
-from workers.planning.limits import N_NODES
 
 
 @runtime_checkable

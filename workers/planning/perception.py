@@ -18,9 +18,8 @@ import cv2
 import numpy as np
 
 from models.polylines import arc_length, resample_by_count
+from models.shapes import N_NODES
 from workers.labeling.geometry import Intrinsics, as_intrinsics, as_transform
-
-N_NODES = 16
 
 # Tuning, in units of the DLO pixel width (measured on the mask).
 SPUR_WIDTHS = 1.2  # an end branch shorter than this at a junction is a thinning artefact

@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from models.shapes import N_NODES
 from workers.planning.actions import validate_action
-from workers.planning.limits import N_NODES
 
 
 class SimulatedRope:

@@ -18,14 +18,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.shapes import MAX_DISPLACEMENT, MAX_ROTATION, N_EDGES, N_NODES, PARAM_RANGES
 from models.simulator import (
     DEFAULT_DT,
-    MAX_DISPLACEMENT,
-    MAX_ROTATION,
     MOTION_TIME,
-    N_EDGES,
-    N_NODES,
-    PARAM_RANGES,
     SETTLE_TIME,
     simulate,
     straight_shape,

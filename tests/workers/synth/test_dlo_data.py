@@ -3,7 +3,7 @@ import json
 import numpy as np
 import torch
 
-from models.simulator import PARAM_RANGES
+from models.shapes import PARAM_RANGES
 from workers.synth.dlo_data import generate_samples, load_shards, write_shards
 
 torch.set_num_threads(1)

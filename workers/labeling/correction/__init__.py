@@ -14,7 +14,7 @@ confident (`extend`), locate the ends (`ends`) and centre wide DLOs on their sil
 from .corrector import CnnCorrector, correct_clicks, load_default_corrector
 from .crops import crops_to_tensor, extract_crops, image_pyramid
 from .options import CorrectorOptions
-from .polylines import polyline_tangents, resample_polyline, smooth_resample, spline_through
+from .polylines import polyline_tangents, resample_polyline, smooth_resample
 from .precision import shipped_precision
 from .prepared import PreparedImage
 from .silhouette import SNAP_FADE_PX, SilhouetteOptions, silhouette, snap_to_edges
@@ -36,5 +36,4 @@ __all__ = [
     "silhouette",
     "smooth_resample",
     "snap_to_edges",
-    "spline_through",
 ]

@@ -23,12 +23,13 @@ from models.corrector import (
     fold_batchnorm,
     load_corrector,
 )
+from workers.labeling.spline import label_spline
 
 from . import columns
 from .ends import locate_ends
 from .extend import _extension_px, extend
 from .options import CorrectorOptions
-from .polylines import smooth3, spline_through
+from .polylines import smooth3
 from .precision import freeze, set_precision
 from .prepared import PreparedImage
 from .silhouette import SNAP_FADE_PX, silhouette
@@ -297,15 +298,16 @@ def correct_clicks(
     *,
     smooth: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Line:
-    """2D interactive case: clicked points (M, 2) px + one width (px) -> spline through the clicks
-    (optional `smooth`, default a chord-length cubic spline), then the corrector's call (image
-    a `PreparedImage`, for several calls on one image: `corrector.correct` of it)."""
+    """2D interactive case: clicked points (M, 2) px + one width (px) -> the labelling spline
+    through the clicks (`workers.labeling.spline.label_spline`, as the correct route and the
+    label job draw them; or `smooth`), then the corrector's call (image a `PreparedImage`, for
+    several calls on one image: `corrector.correct` of it)."""
     clicks = np.asarray(clicks_px, float)
     if clicks.ndim != 2 or clicks.shape[1] != 2 or len(clicks) < 2:
         raise ValueError("clicks_px: expected (M, 2) px with M >= 2")
     if not np.isfinite(width_px) or width_px <= 0:
         raise ValueError("width_px: expected a positive number")
-    dense = smooth(clicks) if smooth is not None else spline_through(clicks)
+    dense = smooth(clicks) if smooth is not None else label_spline(clicks, spacing_px=1.0)
     width = np.full(len(dense), float(width_px))
     if isinstance(image, PreparedImage):
         return corrector.correct(image, [(dense, width)])[0]

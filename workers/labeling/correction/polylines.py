@@ -14,7 +14,6 @@ __all__ = [
     "resample_polyline",
     "smooth3",
     "smooth_resample",
-    "spline_through",
     "wide_tangents",
 ]
 
@@ -75,21 +74,3 @@ def local_median(x: np.ndarray, ok: np.ndarray, r: int) -> np.ndarray:
     out = np.zeros(len(x))
     out[rows] = np.where(n[rows] % 2 == 1, hi, (lo + hi) / 2)
     return out
-
-
-def spline_through(points_px: np.ndarray, *, step_px: float = 1.0) -> np.ndarray:
-    """(M, 2) px points -> (K, 2) px dense chord-length natural cubic spline, ~step_px apart
-    (the clicks' default spline in `correct_clicks`; not `spline.smooth_polyline`, whose
-    splprep spline and arc-length spacing give other points)."""
-    from scipy.interpolate import CubicSpline
-
-    p = np.asarray(points_px, float)
-    d = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    keep = np.concatenate([[True], d > 1e-6])
-    p = p[keep]
-    if len(p) < 3:
-        return resample_polyline(p, step_px)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-    cs = CubicSpline(s, p, bc_type="natural")
-    t = np.linspace(0, s[-1], max(int(np.ceil(s[-1] / step_px)), 1) + 1)
-    return cs(t)

@@ -62,11 +62,15 @@ def run_worker(settings: Settings, *, workers: int = 1) -> None:
 def exit_now(code: int = 0) -> None:
     """End the worker process at once, once its consumer has stopped: a job still running in
     a thread or in the label processes would hold a normal exit until it ends (the label
-    processes go with it, killed: one still starting would print the traceback of its cut-off
-    start-up data; the reaper settles the interrupted job)."""
+    processes go with it, killed, once none is being launched: one cut off in its launch
+    prints the traceback of its truncated start-up data; the reaper settles the interrupted
+    job)."""
+    from workers.labeling.processes import wait_for_launches
+
     logging.shutdown()
     sys.stdout.flush()
     sys.stderr.flush()
+    wait_for_launches(timeout_s=2.0)
     for child in multiprocessing.active_children():
         child.kill()
     os._exit(code)

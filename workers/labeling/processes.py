@@ -73,6 +73,16 @@ class _SpawnWithoutMain(multiprocessing.context.SpawnContext):
     Process = _SpawnProcessWithoutMain
 
 
+def wait_for_launches(timeout_s: float) -> bool:
+    """Wait (up to timeout_s) until no label process is being launched -> whether none is. A
+    process ends a launch once its start-up data (the corrector's copy) is written: a parent
+    that exits before then leaves the child a truncated pickle, and its traceback."""
+    if not _launch_lock.acquire(timeout=timeout_s):
+        return False
+    _launch_lock.release()
+    return True
+
+
 class WorkerDied(RuntimeError):
     """A label worker process ended mid-task (killed, out of memory)."""
 

@@ -48,15 +48,7 @@ def _checked_intrinsics(values: dict[str, Any]) -> dict[str, Any]:
     K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1]])
     if abs(np.linalg.det(K)) < 1e-9:
         raise field_error("fx", "K is singular")
-    return {
-        "width": intr.width,
-        "height": intr.height,
-        "fx": intr.fx,
-        "fy": intr.fy,
-        "cx": intr.cx,
-        "cy": intr.cy,
-        "dist": list(intr.dist_coeffs),
-    }
+    return intr.to_dict()
 
 
 def create_camera(

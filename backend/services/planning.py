@@ -18,6 +18,7 @@ from backend.runtime_core import Runtime
 from backend.services.common import paginate
 from models.polylines import arc_length, resample_by_count
 from models.shapes import MAX_DISPLACEMENT, MAX_ROTATION, N_NODES, shape_error
+from workers.labeling.geometry import Intrinsics, as_transform
 
 LENGTH_TOLERANCE = 0.10
 SIMULATOR_INFO = {
@@ -204,11 +205,9 @@ def best_action(runtime: Runtime, body: dict[str, Any]) -> dict[str, Any]:
 # --- perception ----------------------------------------------------------------------------------
 def _perceive_meta(
     meta: dict[str, Any],
-) -> tuple[dict[str, Any], np.ndarray, float, np.ndarray | None]:
-    from workers.labeling.geometry import Intrinsics, as_transform
-
+) -> tuple[Intrinsics, np.ndarray, float, np.ndarray | None]:
     try:
-        intr = Intrinsics.from_dict(meta["intrinsics"]).to_dict()
+        intr = Intrinsics.from_dict(meta["intrinsics"])
     except ValueError as exc:
         raise field_error("meta." + str(exc).split(": ")[0], str(exc).partition(": ")[2]) from exc
     try:
@@ -225,11 +224,11 @@ def perceive(mask: np.ndarray, meta: dict[str, Any], *, all_dlos: bool) -> dict[
     from workers.planning.perception import perceive_all, perceive_mask
 
     intr, T, table_z, previous = _perceive_meta(meta)
-    if mask.shape != (intr["height"], intr["width"]):
+    if mask.shape != (intr.height, intr.width):
         raise field_error(
             "file",
             f"mask is {mask.shape[1]}x{mask.shape[0]} but the intrinsics "
-            f"say {intr['width']}x{intr['height']}",
+            f"say {intr.width}x{intr.height}",
         )
     kw: dict[str, Any] = dict(intrinsics=intr, T_robot_camera=T, table_z=table_z, previous=previous)
     try:

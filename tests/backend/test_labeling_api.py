@@ -33,15 +33,7 @@ def _setup_scene_project(stack, scene, *, name="scene") -> tuple[int, list[int],
     cam = c.post(
         f"{API}/projects/{pid}/cameras",
         headers=h,
-        json={
-            "width": intr.width,
-            "height": intr.height,
-            "fx": intr.fx,
-            "fy": intr.fy,
-            "cx": intr.cx,
-            "cy": intr.cy,
-            "dist": list(intr.dist_coeffs),
-        },
+        json=intr.to_dict(),
     )
     assert cam.status_code == 201, cam.text
     r = c.put(

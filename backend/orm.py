@@ -17,7 +17,7 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
 )
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, declared_attr, mapped_column, relationship
 
 
 def utcnow() -> datetime:
@@ -29,6 +29,18 @@ class Base(DeclarativeBase):
     """Declarative base with a JSON type for dict/list columns."""
 
     type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON}
+
+
+class VersionedMixin:
+    """A row version for optimistic locking: every ORM update bumps it and checks that the
+    row still has the version it read (StaleDataError otherwise), and clients send it back
+    with If-Match so that a stale edit gets 409 instead of silently winning."""
+
+    version: Mapped[int] = mapped_column(Integer, default=1, server_default="1")
+
+    @declared_attr.directive
+    def __mapper_args__(cls) -> dict[str, Any]:  # noqa: N805 - SQLAlchemy's declared_attr
+        return {"version_id_col": cls.__table__.c.version}
 
 
 class TimestampMixin:
@@ -55,10 +67,15 @@ class ApiToken(TimestampMixin, Base):
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     name: Mapped[str] = mapped_column(String(200), default="default")
     last_used_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    # optional: a token past expires_at or with revoked_at set authenticates no one
+    expires_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    # a token may carry fewer rights than its user (None: the user's role)
+    role: Mapped[str | None] = mapped_column(String(20), nullable=True)
     user: Mapped[User] = relationship(back_populates="tokens")
 
 
-class Project(TimestampMixin, Base):
+class Project(VersionedMixin, TimestampMixin, Base):
     __tablename__ = "projects"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(200))
@@ -109,6 +126,10 @@ class Job(TimestampMixin, Base):
     heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     enqueued_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     worker: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    # a chunk of a fanned-out job points at the job it is part of
+    parent_id: Mapped[int | None] = mapped_column(
+        ForeignKey("jobs.id", ondelete="CASCADE"), nullable=True, index=True
+    )
 
 
 class Camera(TimestampMixin, Base):
@@ -145,7 +166,7 @@ class Image(TimestampMixin, Base):
     T_robot_flange: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
 
 
-class Instance(TimestampMixin, Base):
+class Instance(VersionedMixin, TimestampMixin, Base):
     __tablename__ = "instances"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     project_id: Mapped[int] = mapped_column(
@@ -157,7 +178,7 @@ class Instance(TimestampMixin, Base):
     points: Mapped[list[Any]] = mapped_column(JSON)
 
 
-class Annotation(TimestampMixin, Base):
+class Annotation(VersionedMixin, TimestampMixin, Base):
     __tablename__ = "annotations"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     project_id: Mapped[int] = mapped_column(
@@ -169,7 +190,7 @@ class Annotation(TimestampMixin, Base):
     points: Mapped[list[Any]] = mapped_column(JSON)
 
 
-class Mask(TimestampMixin, Base):
+class Mask(VersionedMixin, TimestampMixin, Base):
     """One mask of one DLO in one image: a machine prediction or a person's edit (origin)."""
 
     __tablename__ = "masks"

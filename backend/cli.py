@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from typing import Any
 
 from backend.settings import Settings
 
@@ -42,25 +43,110 @@ def cmd_migrate(settings: Settings) -> None:
 
 def cmd_create_user(settings: Settings, name: str, role: str) -> None:
     """Create a user and print their token once."""
-    from backend.db import make_engine, make_session_factory
     from backend.services.users import add_user
 
-    factory = make_session_factory(make_engine(settings))
-    with factory() as session:
+    with _session_factory(settings)() as session:
         user, token = add_user(session, name=name, role=role)
         print(f"user id={user.id} name={user.name} role={user.role}\ntoken: {token}")
 
 
-def cmd_create_token(settings: Settings, user_id: int) -> None:
-    """Print a new token for an existing user."""
-    from backend.auth import Principal
+def _session_factory(settings: Settings) -> Any:
     from backend.db import make_engine, make_session_factory
+
+    return make_session_factory(make_engine(settings))
+
+
+CLI_PRINCIPAL_NAME = "cli"
+
+
+def cmd_create_token(
+    settings: Settings,
+    user_id: int,
+    *,
+    name: str = "default",
+    role: str | None = None,
+    expires_in_s: int | None = None,
+    expires_at: str | None = None,
+) -> None:
+    """Print a new token for an existing user (optionally capped to a role, expiring)."""
+    from pydantic import ValidationError
+
+    from backend.auth import Principal
+    from backend.schemas_tokens import TokenCreate
     from backend.services.users import add_token
 
-    factory = make_session_factory(make_engine(settings))
-    with factory() as session:
-        token = add_token(session, Principal(None, "cli", "admin"), user_id=user_id)
+    try:
+        body = TokenCreate.model_validate(
+            {"name": name, "role": role, "expires_in_s": expires_in_s, "expires_at": expires_at}
+        )
+    except ValidationError as exc:
+        raise SystemExit(f"create-token: {exc}") from exc
+    with _session_factory(settings)() as session:
+        row, token = add_token(
+            session, Principal(None, CLI_PRINCIPAL_NAME, "admin"), user_id=user_id, body=body
+        )
+        expiry = row.expires_at.isoformat() if row.expires_at else "never"
+        print(f"token id={row.id} user_id={user_id} role={row.role or '-'} expires={expiry}")
         print(f"token: {token}")
+
+
+def cmd_list_tokens(settings: Settings, user_id: int) -> None:
+    """Print a user's tokens, one a line, without their secrets."""
+    from backend.auth import Principal
+    from backend.services.users import list_tokens
+
+    with _session_factory(settings)() as session:
+        page = list_tokens(
+            session,
+            Principal(None, CLI_PRINCIPAL_NAME, "admin"),
+            user_id=user_id,
+            offset=0,
+            limit=10**6,
+        )
+    print("id\tname\trole\tcreated_at\tlast_used_at\texpires_at\trevoked")
+    for t in page["items"]:
+        cells = [t["id"], t["name"], t["role"] or "-"]
+        cells += [t[k].isoformat() if t[k] else "-" for k in ("created_at", "last_used_at")]
+        cells += [t["expires_at"].isoformat() if t["expires_at"] else "never"]
+        cells += [t["revoked_at"].isoformat() if t["revoked"] else "no"]
+        print("\t".join(map(str, cells)))
+
+
+def cmd_revoke_token(settings: Settings, user_id: int, token_id: int) -> None:
+    """Revoke one of a user's tokens."""
+    from backend.auth import Principal
+    from backend.services.users import revoke_token
+
+    with _session_factory(settings)() as session:
+        revoke_token(
+            session,
+            Principal(None, CLI_PRINCIPAL_NAME, "admin"),
+            user_id=user_id,
+            token_id=token_id,
+        )
+    print(f"token {token_id} of user {user_id} revoked")
+
+
+# sysexits' EX_CONFIG: a server refused to start on its configuration
+EXIT_BAD_CONFIG = 78
+
+
+def refuse_weak_admin_token(settings: Settings) -> None:
+    """Exit (EXIT_BAD_CONFIG) with a clear message when a server would listen beyond loopback
+    (DLOLAB_HOST) with a short or well-known DLOLAB_ADMIN_TOKEN."""
+    from backend.auth import MIN_ADMIN_TOKEN_CHARS, weak_admin_token_reason
+
+    reason = weak_admin_token_reason(settings.admin_token, settings.host)
+    if reason is None:
+        return
+    print(
+        f"dlolab: refusing to start on {settings.host}: {reason}. Set DLOLAB_ADMIN_TOKEN to a "
+        f"random secret of at least {MIN_ADMIN_TOKEN_CHARS} characters (e.g. `openssl rand "
+        "-hex 24`), or serve on 127.0.0.1.",
+        file=sys.stderr,
+        flush=True,
+    )
+    raise SystemExit(EXIT_BAD_CONFIG)
 
 
 def cmd_api(settings: Settings, *, log_level: str = "info") -> None:
@@ -237,6 +323,33 @@ def cmd_run(settings: Settings) -> int:
     return code
 
 
+SERVERS = ("run", "api", "worker", "viewer")
+TOKEN_COMMANDS = ("create-token", "list-tokens", "revoke-token")
+
+
+def _token_command(settings: Settings, args: argparse.Namespace) -> None:
+    """create-token / list-tokens / revoke-token; a refused request exits 2 with its detail."""
+    from backend.errors import ServiceError
+
+    try:
+        if args.command == "create-token":
+            cmd_create_token(
+                settings,
+                args.user_id,
+                name=args.name,
+                role=args.role,
+                expires_in_s=args.expires_in,
+                expires_at=args.expires_at,
+            )
+        elif args.command == "list-tokens":
+            cmd_list_tokens(settings, args.user_id)
+        else:
+            cmd_revoke_token(settings, args.user_id, args.token_id)
+    except ServiceError as exc:
+        print(f"{args.command}: {exc.detail}", file=sys.stderr)
+        raise SystemExit(2) from exc
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     parser = argparse.ArgumentParser(prog="dlolab", description=__doc__)
@@ -262,10 +375,28 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("project_id", type=int)
     t = sub.add_parser("create-token", help="create another token for a user")
     t.add_argument("user_id", type=int)
+    t.add_argument("--name", default="default", help="what the token is for")
+    t.add_argument(
+        "--role",
+        choices=["admin", "annotator", "viewer"],
+        help="cap its rights (at most the user's)",
+    )
+    expiry = t.add_mutually_exclusive_group()
+    expiry.add_argument("--expires-in", type=int, metavar="SECONDS", help="expire after this long")
+    expiry.add_argument(
+        "--expires-at", metavar="ISO8601", help="expire at this time (UTC without a zone)"
+    )
+    lt = sub.add_parser("list-tokens", help="list a user's tokens (no secrets)")
+    lt.add_argument("user_id", type=int)
+    rt = sub.add_parser("revoke-token", help="revoke one of a user's tokens")
+    rt.add_argument("user_id", type=int)
+    rt.add_argument("token_id", type=int)
     args = parser.parse_args(argv)
     level = getattr(logging, args.log_level.upper())
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     settings = Settings()
+    if args.command in SERVERS:
+        refuse_weak_admin_token(settings)
     if args.command == "run":
         return cmd_run(settings)
     if args.command == "api":
@@ -287,8 +418,8 @@ def main(argv: list[str] | None = None) -> int:
         cmd_create_user(settings, args.name, args.role)
     elif args.command == "evaluate":
         cmd_evaluate(settings, args.project_id)
-    elif args.command == "create-token":
-        cmd_create_token(settings, args.user_id)
+    elif args.command in TOKEN_COMMANDS:
+        _token_command(settings, args)
     return 0
 
 

@@ -5,11 +5,12 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import Depends, Query, Request
+from fastapi import Depends, HTTPException, Query, Request
 from sqlalchemy.orm import Session
 
-from backend.auth import Principal, authenticate
+from backend.auth import ADMIN_TOKEN_PRINCIPAL_NAME, Principal, authenticate
 from backend.errors import Forbidden, Unauthorized
+from backend.ratelimit import RateLimiter, retry_after_header
 from backend.runtime import Runtime
 from backend.settings import Settings
 
@@ -44,7 +45,9 @@ SessionDep = Annotated[Session, Depends(get_session)]
 
 
 def get_principal(request: Request, session: SessionDep, settings: SettingsDep) -> Principal:
-    """The caller from `Authorization: Bearer <token>`; 401 when missing or unknown."""
+    """The caller from `Authorization: Bearer <token>`; 401 when missing, unknown, expired or
+    revoked. It commits only when authenticate refreshed the token's last_used_at (at most once
+    a minute): other requests end their read here without a write."""
     header = request.headers.get("authorization", "")
     scheme, _, token = header.partition(" ")
     if scheme.lower() != "bearer" or not token.strip():
@@ -52,7 +55,10 @@ def get_principal(request: Request, session: SessionDep, settings: SettingsDep) 
     principal = authenticate(session, token.strip(), admin_token=settings.admin_token)
     if principal is None:
         raise Unauthorized("invalid token")
-    session.commit()
+    if session.dirty:
+        session.commit()
+    else:
+        session.rollback()
     return principal
 
 
@@ -77,6 +83,40 @@ def require_writer(principal: PrincipalDep) -> Principal:
 
 
 WriterDep = Annotated[Principal, Depends(require_writer)]
+
+_LIMITER_ATTR = "cpu_rate_limiter"
+
+
+def _cpu_limiter(request: Request, settings: Settings) -> RateLimiter:
+    """The app's limiter of CPU-heavy requests (one per app, made on first use)."""
+    limiter = getattr(request.app.state, _LIMITER_ATTR, None)
+    if limiter is None:
+        limiter = RateLimiter(settings.rate_cpu_per_min)
+        # two first requests at once may both make one: the last one set is kept (harmless)
+        setattr(request.app.state, _LIMITER_ATTR, limiter)
+    return limiter
+
+
+def require_cpu_work(request: Request, principal: PrincipalDep, settings: SettingsDep) -> Principal:
+    """For routes that start CPU-heavy work (correct, estimate, best-action, datasets, jobs,
+    planning sessions): viewers get 403, and each caller has DLOLAB_RATE_CPU_PER_MIN such
+    requests a minute (a token bucket), then 429 with Retry-After."""
+    if principal.role == "viewer":
+        raise Forbidden("viewers cannot start CPU-heavy work")
+    key = principal.user_id if principal.user_id is not None else ADMIN_TOKEN_PRINCIPAL_NAME
+    wait_s = _cpu_limiter(request, settings).take(key)
+    if wait_s > 0:
+        retry = retry_after_header(wait_s)
+        raise HTTPException(
+            status_code=429,
+            detail=f"rate limit of {settings.rate_cpu_per_min} CPU-heavy requests a minute "
+            f"reached; retry in {retry} s",
+            headers={"Retry-After": retry},
+        )
+    return principal
+
+
+CpuWorkDep = Annotated[Principal, Depends(require_cpu_work)]
 
 
 class Paging:

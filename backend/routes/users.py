@@ -1,19 +1,24 @@
-"""Users and tokens."""
+"""Users and their API tokens (docs/ACCESS.md)."""
 
 from __future__ import annotations
 
-from typing import cast
+from typing import Annotated, cast
 
-from fastapi import APIRouter, status
+from fastapi import APIRouter, Body, status
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
+from backend.auth import Principal
 from backend.deps import AdminDep, PagingDep, PrincipalDep, SessionDep
 from backend.orm import User
-from backend.schemas import Me, Page, Role, TokenCreated, UserCreate, UserCreated, UserPublic
+from backend.schemas import IdPath, Me, Page, Role, UserCreate, UserCreated, UserPublic
+from backend.schemas_tokens import TokenCreate, TokenIssued, TokenPublic
 from backend.services import users as svc
 from backend.services.common import paginate
 
 router = APIRouter(tags=["users"])
+
+OptionalTokenBody = Annotated[TokenCreate | None, Body()]
 
 
 @router.post("/users", status_code=status.HTTP_201_CREATED, response_model=UserCreated)
@@ -33,19 +38,73 @@ def list_users(session: SessionDep, _: AdminDep, paging: PagingDep) -> dict:
 
 @router.get("/users/me", response_model=Me)
 def me(principal: PrincipalDep) -> Me:
-    """Who the token belongs to."""
+    """Who the token belongs to, with the role it acts with (a token's cap applied)."""
     return Me(id=principal.user_id, name=principal.name, role=cast(Role, principal.role))
 
 
+# the caller's own tokens (declared before /users/{user_id}/...: "me" is no id)
+@router.post("/users/me/tokens", status_code=status.HTTP_201_CREATED, response_model=TokenIssued)
+def create_my_token(
+    session: SessionDep, principal: PrincipalDep, body: OptionalTokenBody = None
+) -> dict:
+    """Another token for the caller: optional name, role cap and expiry; shown once."""
+    return _issued(session, principal, svc.own_user_id(principal), body)
+
+
+@router.get("/users/me/tokens", response_model=Page[TokenPublic])
+def list_my_tokens(session: SessionDep, principal: PrincipalDep, paging: PagingDep) -> dict:
+    """The caller's tokens, without their secrets."""
+    return svc.list_tokens(
+        session,
+        principal,
+        user_id=svc.own_user_id(principal),
+        offset=paging.offset,
+        limit=paging.limit,
+    )
+
+
+@router.delete("/users/me/tokens/{token_id}", status_code=status.HTTP_204_NO_CONTENT)
+def revoke_my_token(token_id: IdPath, session: SessionDep, principal: PrincipalDep) -> None:
+    """Revoke one of the caller's tokens (the one in use too)."""
+    svc.revoke_token(session, principal, user_id=svc.own_user_id(principal), token_id=token_id)
+
+
+# any user's tokens: admins, or the user themself
 @router.post(
-    "/users/{user_id}/tokens", status_code=status.HTTP_201_CREATED, response_model=TokenCreated
+    "/users/{user_id}/tokens", status_code=status.HTTP_201_CREATED, response_model=TokenIssued
 )
-def create_token(user_id: int, session: SessionDep, principal: PrincipalDep) -> TokenCreated:
-    """Another token for a user."""
-    return TokenCreated(user_id=user_id, token=svc.add_token(session, principal, user_id=user_id))
+def create_token(
+    user_id: IdPath, session: SessionDep, principal: PrincipalDep, body: OptionalTokenBody = None
+) -> dict:
+    """Another token for a user (admin, or the user themself); shown once."""
+    return _issued(session, principal, user_id, body)
+
+
+@router.get("/users/{user_id}/tokens", response_model=Page[TokenPublic])
+def list_tokens(
+    user_id: IdPath, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+) -> dict:
+    """A user's tokens without their secrets (admin, or the user themself)."""
+    return svc.list_tokens(
+        session, principal, user_id=user_id, offset=paging.offset, limit=paging.limit
+    )
+
+
+@router.delete("/users/{user_id}/tokens/{token_id}", status_code=status.HTTP_204_NO_CONTENT)
+def revoke_token(
+    user_id: IdPath, token_id: IdPath, session: SessionDep, principal: PrincipalDep
+) -> None:
+    """Revoke one of a user's tokens (admin, or the user themself)."""
+    svc.revoke_token(session, principal, user_id=user_id, token_id=token_id)
 
 
 @router.delete("/users/{user_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_user(user_id: int, session: SessionDep, _: AdminDep) -> None:
+def delete_user(user_id: IdPath, session: SessionDep, _: AdminDep) -> None:
     """Delete a user and their tokens."""
     svc.delete_user(session, user_id=user_id)
+
+
+def _issued(session: Session, principal: Principal, user_id: int, body: TokenCreate | None) -> dict:
+    """The new token's row as shown, with its plain text (this once)."""
+    row, token = svc.add_token(session, principal, user_id=user_id, body=body)
+    return {**svc.describe_token(row), "token": token}

@@ -7,9 +7,9 @@ from typing import Any
 from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
-from backend.auth import Principal, get_project_for
+from backend.auth import Principal, get_project_for, get_project_to_manage
 from backend.errors import Forbidden, NotFound
-from backend.orm import Membership, Project, User
+from backend.orm import Image, Membership, Project, User
 from backend.services.common import paginate
 from backend.storage import delete_project_files
 
@@ -58,9 +58,9 @@ def update_project(
 def delete_project(
     session: Session, principal: Principal, *, project_id: int, images_dir: Any
 ) -> None:
-    """Delete a project with everything in it (rows cascade; image files after commit)."""
-    project = get_project_for(session, principal, project_id, write=True)
-    from backend.orm import Image
+    """Delete a project with everything in it (rows cascade; image files after commit): its
+    owner or an admin only."""
+    project = get_project_to_manage(session, principal, project_id)
 
     keys = list(
         session.execute(select(Image.storage_key).where(Image.project_id == project_id)).scalars()
@@ -73,10 +73,8 @@ def delete_project(
 def add_member(
     session: Session, principal: Principal, *, project_id: int, user_id: int, role: str
 ) -> Membership:
-    """Give a user access to a project (owner or admin)."""
-    project = get_project_for(session, principal, project_id, write=True)
-    if not principal.is_admin and project.owner_id != principal.user_id:
-        raise Forbidden("only the owner or an admin can add members")
+    """Give a user access to a project, or change their role in it (owner or admin)."""
+    get_project_to_manage(session, principal, project_id)
     if session.get(User, user_id) is None:
         raise NotFound(f"user {user_id} not found")
     member = session.get(Membership, (project_id, user_id))
@@ -102,10 +100,8 @@ def list_members(session: Session, principal: Principal, *, project_id: int) -> 
 
 
 def remove_member(session: Session, principal: Principal, *, project_id: int, user_id: int) -> None:
-    """Take a user's access away."""
-    project = get_project_for(session, principal, project_id, write=True)
-    if not principal.is_admin and project.owner_id != principal.user_id:
-        raise Forbidden("only the owner or an admin can remove members")
+    """Take a user's access away (owner or admin)."""
+    get_project_to_manage(session, principal, project_id)
     member = session.get(Membership, (project_id, user_id))
     if member is None:
         raise NotFound(f"user {user_id} is not a member of project {project_id}")

@@ -28,6 +28,9 @@ class Settings(BaseSettings):
     job_stale_s: float = 30.0
     job_max_attempts: int = 3
     reaper_interval_s: float = 5.0
+    # requests a user may make per minute to the CPU-heavy routes, together (a token bucket of
+    # this size per user, refilled continuously; over it: 429 with Retry-After; 0: no limit)
+    rate_cpu_per_min: int = Field(default=60, ge=0, le=1_000_000)
     torch_threads: int = 1
     # threads one label job works on images with (0: one per CPU core, at most 4)
     job_threads: int = Field(default=0, ge=0, le=64)

@@ -37,6 +37,9 @@ class Settings(BaseSettings):
     # what those run in: worker processes (each its own GIL; started once per process and kept)
     # or threads of the job's process
     job_pool: Literal["processes", "threads"] = "processes"
+    # a label job over at least twice this many images (per stage) splits them into chunk jobs
+    # of this many that any worker on the queue takes (0: never split; docs/JOBS.md)
+    label_chunk_images: int = Field(default=20, ge=0, le=100_000)
     # the corrector encoder's precision (workers.hardware.corrector_precision)
     corrector_dtype: Literal["auto", "float32", "bfloat16", "int8"] = "auto"
     # the planning network's precision for calls without a gradient (NeuralModel)

@@ -1,4 +1,9 @@
-"""The `label` job: project every instance into every image, correct, and make the masks."""
+"""The `label` job: project every instance into every image, correct, and make the masks.
+
+A job over many images splits its per-image stages (pass 1, the polish) into `label-chunk`
+jobs that any worker takes (`label_chunks`); the refinement across views and the write stay in
+the job itself.
+"""
 
 from __future__ import annotations
 
@@ -16,7 +21,24 @@ import numpy as np
 from sqlalchemy import delete, select
 
 from backend.imaging import decode_rgb
-from backend.jobs.context import JobContext, JobInputError
+from backend.jobs.context import JobContext, JobInputError, keep_present
+from backend.jobs.label_chunks import (
+    ChunkFailed,
+    Fanout,
+    check_parent,
+    fans_out,
+    pack_instances,
+    pack_refined,
+    pack_task,
+    pack_view,
+    rows_result,
+    split,
+    stop_chunks,
+    unpack_instances,
+    unpack_refined,
+    unpack_task,
+    unpack_view,
+)
 from backend.orm import Annotation, Camera, Image, Instance, Mask, Project
 from backend.schemas_labeling import LabelJobParams
 from backend.services.calibration import calibration_of
@@ -42,6 +64,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("dlolab.jobs.label")
 
+# what a Mask row references (write_masks skips the rows whose reference was deleted)
+MASK_REFS = {"image_id": Image, "instance_id": Instance, "annotation_id": Annotation}
 DECODED_CACHE_BYTES = 512 << 20  # decoded images a label job keeps for reuse, at most
 
 _Item = TypeVar("_Item")
@@ -447,6 +471,13 @@ def write_masks(run: LabelRun, per_image: dict[int, list[Row]]) -> int:
     nothing changes); returns how many were written."""
     rows = [row for image_rows in per_image.values() for row in image_rows]
     with run.ctx.runtime.session_factory.begin() as s:
+        # fenced: only the attempt that owns the job writes (a reaped one that resumed does not)
+        run.ctx.fenced(s)
+        # an instance, annotation or image deleted while the job ran: its masks are skipped
+        # (named in the result), not a foreign-key failure (before the delete: no deadlock)
+        rows, skipped = keep_present(s, rows, MASK_REFS)
+        if skipped:
+            run.ctx.report["skipped"] = skipped
         ids = [im.id for im in run.inputs.images]
         for chunk in range(0, len(ids), 500):
             s.execute(
@@ -496,30 +527,170 @@ def timed(stages: dict[str, float], name: str, t0: float | None = None) -> Itera
     stages[name] = time.perf_counter() - start
 
 
+def chunk_base(run: LabelRun) -> dict[str, Any]:
+    """What every chunk of this job carries: the job's options and the categories."""
+    return {
+        "label": run.params.model_dump(),
+        "categories": [[k, v] for k, v in run.inputs.categories.items()],
+    }
+
+
+def gathered_rows(run: LabelRun, results: list[dict[str, Any]]) -> list[tuple[int, list[Row]]]:
+    """The chunks' Mask rows by image, in order, with this job's common columns; ChunkFailed
+    where a chunk's corrector was not this job's (the masks would depend on the split)."""
+    out = []
+    for k, r in enumerate(results):
+        if r.get("weights_sha256") != run.weights_sha256:
+            raise ChunkFailed(
+                f"chunk {k + 1} ran the corrector weights {r.get('weights_sha256')}, this job "
+                f"{run.weights_sha256}: every worker must load the same weights"
+            )
+        out += [
+            (image_id, [dict(row, **run.common) for row in rows]) for image_id, rows in r["rows"]
+        ]
+    return out
+
+
+def label_each_image_in_chunks(run: LabelRun, plan: LabelPlan, fan: Fanout) -> dict[int, list[Row]]:
+    """Pass 1 in chunk jobs of `label_chunk_images` tasks: the masks `label_each_image` makes."""
+    size = run.ctx.runtime.settings.label_chunk_images
+    base = dict(chunk_base(run), instances=pack_instances(run.inputs.instances))
+    payloads = [
+        dict(base, tasks=[pack_task(t) for t in plan.tasks[a:b]])
+        for a, b in split(len(plan.tasks), size)
+    ]
+    results = fan.run("label", payloads, band=(0.0, 0.2 if plan.views else 0.99))
+    return dict(gathered_rows(run, results))
+
+
+def polish_views_in_chunks(
+    run: LabelRun, plan: LabelPlan, res: RefineResult, per_image: dict[int, list[Row]], fan: Fanout
+) -> None:
+    """Pass 2 in chunk jobs of `label_chunk_images` views: what `polish_views` puts in
+    per_image (each chunk gets its views' share of the refined geometry)."""
+    run.load.clear()
+    size = run.ctx.runtime.settings.label_chunk_images
+    payloads = [
+        dict(
+            chunk_base(run),
+            views=[pack_view(v) for v in plan.views[a:b]],
+            refined=pack_refined(res, a, b),
+        )
+        for a, b in split(len(plan.views), size)
+    ]
+    for image_id, rows in gathered_rows(run, fan.run("polish", payloads, band=(0.85, 0.99))):
+        per_image[image_id] = rows + per_image.get(image_id, [])
+
+
+def start_fanout(run: LabelRun, plan: LabelPlan) -> Fanout | None:
+    """The job's chunk rounds where a stage has at least two chunks' worth (None: one piece)."""
+    size = run.ctx.runtime.settings.label_chunk_images
+    total = sum(
+        len(split(len(items), size))
+        for items in (plan.tasks, plan.views)
+        if fans_out(len(items), size)
+    )
+    return Fanout(run.ctx, total=total) if total else None
+
+
+def pass_one(run: LabelRun, plan: LabelPlan, fan: Fanout | None) -> dict[int, list[Row]]:
+    """Pass 1 (`label_each_image`), in chunk jobs where it fans out."""
+    if fan is not None and fans_out(len(plan.tasks), run.ctx.runtime.settings.label_chunk_images):
+        return label_each_image_in_chunks(run, plan, fan)
+    return label_each_image(run, plan)
+
+
+def refine_and_polish(
+    run: LabelRun,
+    plan: LabelPlan,
+    fan: Fanout | None,
+    per_image: dict[int, list[Row]],
+    stages: dict[str, float],
+) -> dict[str, Any]:
+    """With views: the refinement across them, here, then pass 2 (`polish_views`), in chunk
+    jobs where it fans out; returns the result's "refinement"."""
+    if not plan.views:
+        return {}
+    with timed(stages, "correct_and_refine"):
+        res, refinement = refine_across_views(run, plan)
+    with timed(stages, "polish" if run.params.polish else "tube_masks"):
+        if fan is not None and fans_out(
+            len(plan.views), run.ctx.runtime.settings.label_chunk_images
+        ):
+            polish_views_in_chunks(run, plan, res, per_image, fan)
+        else:
+            polish_views(run, plan, res, per_image)
+    refinement["polished"] = run.params.polish
+    return refinement
+
+
 def run_label(ctx: JobContext) -> dict[str, Any]:
     """Label the project's images; masks of earlier label jobs on these images are replaced."""
     t0 = time.perf_counter()
     stages: dict[str, float] = {}
-    refinement: dict[str, Any] = {}
-    with timed(stages, "load_and_pass_one", t0):
-        params = LabelJobParams.model_validate(ctx.params)
-        run = start_run(ctx, params, load_inputs(ctx, params))
-        plan = plan_views(run)
-        per_image = label_each_image(run, plan)
-    if plan.views:
-        with timed(stages, "correct_and_refine"):
-            res, refinement = refine_across_views(run, plan)
-        with timed(stages, "polish" if params.polish else "tube_masks"):
-            polish_views(run, plan, res, per_image)
-        refinement["polished"] = params.polish
-    with timed(stages, "write"):
-        masks = write_masks(run, per_image)
-    seconds = time.perf_counter() - t0
-    return label_result(
+    params = LabelJobParams.model_validate(ctx.params)
+    run = start_run(ctx, params, load_inputs(ctx, params))
+    plan = plan_views(run)
+    fan = start_fanout(run, plan)
+    try:
+        with timed(stages, "load_and_pass_one", t0):
+            per_image = pass_one(run, plan, fan)
+        refinement = refine_and_polish(run, plan, fan, per_image, stages)
+        with timed(stages, "write"):
+            masks = write_masks(run, per_image)
+    except Exception:
+        if fan is not None:  # (a failed or cancelled job's chunks stop too)
+            stop_chunks(ctx)
+        raise
+    result = label_result(
         run,
         masks=masks,
         refined=bool(plan.views),
         refinement=refinement,
-        seconds=seconds,
+        seconds=time.perf_counter() - t0,
         stages=stages,
     )
+    if fan is not None:
+        result["chunks"] = fan.summary(ctx.runtime.settings.label_chunk_images)
+    return result
+
+
+def run_label_chunk(ctx: JobContext) -> dict[str, Any]:
+    """One chunk of a label job (`label_chunks`): pass 1 of its tasks ("label") or the polish
+    of its views ("polish") -> its Mask rows by image, and the corrector that made them."""
+    t0 = time.perf_counter()
+    p = ctx.params
+    check_parent(ctx, p.get("parent_id"))
+    params = LabelJobParams.model_validate(p["label"])
+    stage = p.get("stage")
+    if stage not in ("label", "polish"):
+        raise JobInputError(f"label-chunk: unknown stage {stage!r}")
+    res = unpack_refined(p["refined"]) if stage == "polish" else None
+    instances = res.instances if res is not None else unpack_instances(p["instances"])
+    inputs = LabelInputs(
+        project_id=ctx.project_id or 0,
+        calib={},
+        images=[],
+        cameras={},
+        instances=instances,
+        annotations={},
+        categories={int(k): v for k, v in p["categories"]},
+    )
+    run = start_run(ctx, params, inputs)
+    if res is None:
+        tasks = [unpack_task(t, instances) for t in p["tasks"]]
+        per_image = label_each_image(run, LabelPlan(tasks=tasks, views=[], loaders=[]))
+    else:
+        per_image = {}
+        views = [unpack_view(v) for v in p["views"]]
+        polish_views(run, LabelPlan(tasks=[], views=views, loaders=[]), res, per_image)
+    return {
+        "stage": stage,
+        "images": len(per_image),
+        "rows": rows_result(per_image),
+        "model": run.model,
+        "weights_sha256": run.weights_sha256,
+        "network_dtype": getattr(run.corrector, "precision", None),
+        "threads": run.threads,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }

@@ -90,25 +90,37 @@ def list_project_jobs(
     limit: int,
     kind: str | None = None,
 ) -> dict[str, Any]:
-    """Jobs of a project, newest first."""
+    """Jobs of a project, newest first (a label job's chunks are not listed: GET /jobs/{id}
+    of the job shows their progress)."""
     get_project_for(session, principal, project_id)
-    stmt = select(Job).where(Job.project_id == project_id).order_by(Job.id.desc())
+    stmt = (
+        select(Job)
+        .where(Job.project_id == project_id, Job.parent_id.is_(None))
+        .order_by(Job.id.desc())
+    )
     if kind:
         stmt = stmt.where(Job.kind == kind)
     return paginate(session, stmt, offset=offset, limit=limit)
 
 
 def cancel_job(session: Session, principal: Principal, *, job_id: int) -> Job:
-    """Cancel a queued job at once; a running one stops at its next progress report."""
+    """Cancel a queued job at once; a running one stops at its next progress report. Its
+    chunks (a label job's) are cancelled with it."""
     job = get_job_for(session, principal, job_id=job_id, write=True)
     if job.status in ("succeeded", "failed", "cancelled"):
         raise Conflict(f"job {job_id} already {job.status}")
-    session.execute(update(Job).where(Job.id == job_id).values(cancel_requested=True))
-    session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.status == "queued")
-        .values(status="cancelled", finished_at=utcnow(), message="cancelled before start")
-    )
+    chunks = select(Job.id).where(Job.parent_id == job_id)
+    for target in (Job.id == job_id, Job.id.in_(chunks)):
+        session.execute(
+            update(Job)
+            .where(target, Job.status.in_(("queued", "running")))
+            .values(cancel_requested=True)
+        )
+        session.execute(
+            update(Job)
+            .where(target, Job.status == "queued")
+            .values(status="cancelled", finished_at=utcnow(), message="cancelled before start")
+        )
     session.commit()
     session.refresh(job)
     return job

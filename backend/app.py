@@ -10,9 +10,10 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from sqlalchemy.exc import DBAPIError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from backend.errors import ServiceError
+from backend.errors import ServiceError, database_error_handler
 from backend.runtime import Runtime, build_runtime
 from backend.settings import Settings
 
@@ -62,6 +63,9 @@ class _TooLarge(Exception):
 
 
 def _install_error_handlers(app: FastAPI) -> None:
+    # the database away (PostgreSQL down, SQLite locked past its busy timeout): 503
+    app.add_exception_handler(DBAPIError, database_error_handler)
+
     @app.exception_handler(ServiceError)
     async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
         headers = {"WWW-Authenticate": "Bearer"} if exc.status_code == 401 else None

@@ -6,6 +6,7 @@ builds one and wires the job task onto its queue.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -14,6 +15,8 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from backend.settings import Settings
+
+log = logging.getLogger("dlolab.jobs")
 
 
 @dataclass
@@ -28,7 +31,9 @@ class Runtime:
     cache: dict[str, Any] = field(default_factory=dict)
 
     def enqueue(self, job_id: int) -> None:
-        """Put a message for the job on the queue and note when (the reaper resends lost ones)."""
+        """Put a message for the committed job on the queue and note when (`enqueued_at`:
+        the reaper sends the jobs never sent and resends the long unclaimed); raises where the
+        broker does not take it."""
         from sqlalchemy import update
 
         from backend.orm import Job, utcnow
@@ -36,3 +41,14 @@ class Runtime:
         self.run_job_task(job_id)
         with self.session_factory.begin() as s:
             s.execute(update(Job).where(Job.id == job_id).values(enqueued_at=utcnow()))
+
+    def send(self, job_id: int) -> bool:
+        """`enqueue`, where a broker failure is only logged (False): the job row stays queued
+        and a reaper sends it once the broker answers. For jobs enqueued from a worker (the
+        reaper, a job's chunks), which have no client to tell."""
+        try:
+            self.enqueue(job_id)
+        except Exception:  # noqa: BLE001 - any broker or database failure; the reaper retries
+            log.exception("job.send_failed job_id=%s (the reaper sends it later)", job_id)
+            return False
+        return True

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -24,10 +24,16 @@ class Settings(BaseSettings):
     max_upload_bytes: int = 50 * 1024 * 1024
     max_image_pixels: int = 40_000_000
     queue_name: str = "dlolab"
-    job_heartbeat_s: float = 2.0
-    job_stale_s: float = 30.0
-    job_max_attempts: int = 3
-    reaper_interval_s: float = 5.0
+    # SQLite: how long a write waits for another writer's lock before it fails (503)
+    db_busy_timeout_s: float = Field(default=30.0, gt=0, le=600)
+    job_heartbeat_s: float = Field(default=2.0, gt=0)
+    # well above db_busy_timeout_s + a heartbeat (checked below): a beat that waited out a
+    # busy database is still in time, so a live worker is not reaped
+    job_stale_s: float = Field(default=90.0, gt=0)
+    job_max_attempts: int = Field(default=3, ge=1)
+    reaper_interval_s: float = Field(default=5.0, gt=0)
+    # accept the test-only job kinds (`sleep`) on POST /projects/{pid}/jobs
+    test_job_kinds: bool = False
     # requests a user may make per minute to the CPU-heavy routes, together (a token bucket of
     # this size per user, refilled continuously; over it: 429 with Retry-After; 0: no limit)
     rate_cpu_per_min: int = Field(default=60, ge=0, le=1_000_000)
@@ -49,6 +55,19 @@ class Settings(BaseSettings):
     @classmethod
     def _absolute(cls, value: Path) -> Path:
         return value.expanduser().resolve()
+
+    @model_validator(mode="after")
+    def _stale_outlasts_a_busy_beat(self) -> Settings:
+        """A heartbeat may wait up to the busy timeout for SQLite's write lock and is sent
+        every job_heartbeat_s: job_stale_s must exceed both together (with a heartbeat more
+        to spare), or a live worker that waited for the lock would be reaped."""
+        least = self.db_busy_timeout_s + 2 * self.job_heartbeat_s
+        if self.job_stale_s <= least:
+            raise ValueError(
+                f"job_stale_s ({self.job_stale_s:g} s) must be more than db_busy_timeout_s "
+                f"+ 2 * job_heartbeat_s ({least:g} s)"
+            )
+        return self
 
     @property
     def resolved_database_url(self) -> str:

@@ -100,6 +100,8 @@ def _stack_env(settings: Any) -> dict[str, str]:
             "DLOLAB_QUEUE_NAME": settings.queue_name,
             "DLOLAB_JOB_HEARTBEAT_S": str(settings.job_heartbeat_s),
             "DLOLAB_JOB_STALE_S": str(settings.job_stale_s),
+            "DLOLAB_DB_BUSY_TIMEOUT_S": str(settings.db_busy_timeout_s),
+            "DLOLAB_TEST_JOB_KINDS": "1" if settings.test_job_kinds else "0",
             "DLOLAB_REAPER_INTERVAL_S": str(settings.reaper_interval_s),
             "PYTHONPATH": str(REPO),
         }
@@ -130,8 +132,12 @@ def stack(
         admin_token=ADMIN,
         queue_name=queue,
         job_heartbeat_s=0.5,
-        job_stale_s=3.0,
+        # job_stale_s must outlast the busy timeout + 2 heartbeats (Settings checks it): short
+        # ones, so that the retry tests do not wait long
+        db_busy_timeout_s=3.0,
+        job_stale_s=5.0,
         reaper_interval_s=0.5,
+        test_job_kinds=True,
     )
     pg_name = None
     if request.param == "postgres":

@@ -1,4 +1,5 @@
-"""The job kinds a client may submit, each with the pydantic model of its options."""
+"""The job kinds a client may submit, each with the pydantic model of its options; `sleep` only
+where the settings enable the test-only kinds."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 from backend.errors import Unprocessable, validation_failed
 from backend.schemas import SleepJobParams
 from backend.schemas_labeling import LabelJobParams
+from backend.settings import Settings
 
 
 class EvaluateJobParams(BaseModel):
@@ -18,11 +20,23 @@ class EvaluateJobParams(BaseModel):
     kind: Literal["evaluate"]
 
 
+# what a client may submit to POST /projects/{pid}/jobs (and the schema names)
 PROJECT_JOB_KINDS: dict[str, type[BaseModel]] = {
-    "sleep": SleepJobParams,
     "label": LabelJobParams,
     "evaluate": EvaluateJobParams,
 }
+# test-only kinds: accepted only where DLOLAB_TEST_JOB_KINDS=1 (the tests' stacks)
+TEST_JOB_KINDS: dict[str, type[BaseModel]] = {
+    "sleep": SleepJobParams,
+}
+
+
+def project_job_kinds(settings: Settings) -> dict[str, type[BaseModel]]:
+    """The kinds POST /projects/{pid}/jobs accepts under these settings: the public ones, and
+    the test-only ones where `test_job_kinds` is set."""
+    if settings.test_job_kinds:
+        return {**PROJECT_JOB_KINDS, **TEST_JOB_KINDS}
+    return PROJECT_JOB_KINDS
 
 
 def parse_job_params(body: dict[str, Any], kinds: dict[str, type[BaseModel]]) -> dict[str, Any]:

@@ -1,4 +1,5 @@
-"""The `sleep` job: a demo that sleeps in counted steps, reporting progress."""
+"""The `sleep` job, test-only (DLOLAB_TEST_JOB_KINDS=1): sleeps in counted steps, reporting
+progress. The job tests use it to hold a worker busy for a known time."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from backend.jobs.context import JobContext
 
 
 def run_sleep(ctx: JobContext) -> dict[str, Any]:
-    """Demo job: sleep `seconds` in `steps` counted steps with progress."""
+    """Sleep `seconds` in `steps` counted steps with progress."""
     seconds = float(ctx.params.get("seconds", 1.0))
     steps = max(int(ctx.params.get("steps", 10)), 1)
     for i in range(steps):

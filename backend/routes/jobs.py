@@ -7,10 +7,10 @@ from typing import Annotated
 from fastapi import APIRouter, Query, status
 
 from backend.auth import get_project_for
-from backend.deps import PagingDep, PrincipalDep, RuntimeDep, SessionDep
+from backend.deps import CpuWorkDep, PagingDep, PrincipalDep, RuntimeDep, SessionDep
 from backend.errors import ServiceError
-from backend.jobs.kinds import PROJECT_JOB_KINDS, parse_job_params
-from backend.schemas import JobCreate, JobPublic, Page
+from backend.jobs.kinds import parse_job_params, project_job_kinds
+from backend.schemas import IdPath, JobCreate, JobPublic, Page
 from backend.services import jobs as svc
 
 router = APIRouter(tags=["jobs"])
@@ -24,15 +24,16 @@ class ServiceUnavailable(ServiceError):
     "/projects/{project_id}/jobs", status_code=status.HTTP_202_ACCEPTED, response_model=JobPublic
 )
 def submit_job(
-    project_id: int,
+    project_id: IdPath,
     body: JobCreate,
     session: SessionDep,
-    principal: PrincipalDep,
+    principal: CpuWorkDep,
     runtime: RuntimeDep,
 ) -> object:
-    """Queue a job of the project; progress and result on GET /jobs/{id}."""
+    """Queue a job of the project (CPU-heavy: rate-limited); progress and result on
+    GET /jobs/{id}."""
     get_project_for(session, principal, project_id, write=True)
-    params = parse_job_params(body.model_dump(), PROJECT_JOB_KINDS)
+    params = parse_job_params(body.model_dump(), project_job_kinds(runtime.settings))
     try:
         return svc.submit_job(
             session,
@@ -48,7 +49,7 @@ def submit_job(
 
 @router.get("/projects/{project_id}/jobs", response_model=Page[JobPublic])
 def list_jobs(
-    project_id: int,
+    project_id: IdPath,
     session: SessionDep,
     principal: PrincipalDep,
     paging: PagingDep,
@@ -66,12 +67,12 @@ def list_jobs(
 
 
 @router.get("/jobs/{job_id}", response_model=JobPublic)
-def get_job(job_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+def get_job(job_id: IdPath, session: SessionDep, principal: PrincipalDep) -> object:
     """One job: status, progress, message, result, error."""
     return svc.get_job_for(session, principal, job_id=job_id)
 
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobPublic)
-def cancel_job(job_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+def cancel_job(job_id: IdPath, session: SessionDep, principal: PrincipalDep) -> object:
     """Cancel a job."""
     return svc.cancel_job(session, principal, job_id=job_id)

@@ -11,7 +11,13 @@ from backend.auth import Principal
 from backend.errors import field_error
 from backend.orm import Annotation, Image, Project
 from backend.schemas_labeling import AnnotationCreate, AnnotationUpdate
-from backend.services.common import delete_row, get_in_project, list_in_project, update_row
+from backend.services.common import (
+    delete_row,
+    expected_version,
+    get_in_project,
+    list_in_project,
+    update_row,
+)
 from backend.services.images import get_image
 from backend.services.instances import check_category, checked_points
 
@@ -90,17 +96,20 @@ def update_annotation(
     project_id: int,
     annotation_id: int,
     body: AnnotationUpdate,
+    if_match: str | None = None,
 ) -> Annotation:
-    """Change a 2D annotation (the fields given)."""
+    """Change a 2D annotation (the fields given); with If-Match or the body's `version`, only
+    while it is at that version (409 otherwise)."""
+    expected = expected_version(if_match, body.version)
     annotation = get_annotation(
         session, principal, project_id=project_id, annotation_id=annotation_id, write=True
     )
-    changes = body.model_dump(exclude_unset=True)
+    changes = body.model_dump(exclude_unset=True, exclude={"version"})
     if "category" in changes:
         check_category(session.get_one(Project, project_id), changes["category"])
     if "points" in changes:
         check_uv(changes["points"], session.get_one(Image, annotation.image_id))
-    return update_row(session, annotation, changes)
+    return update_row(session, annotation, changes, expected=expected)
 
 
 def list_annotations(

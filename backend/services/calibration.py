@@ -13,7 +13,7 @@ from backend.errors import field_error
 from backend.orm import Project
 from backend.schemas_labeling import CalibrationSet, HandEyeRequest, TrackerCalibrationRequest
 from backend.services.cameras import camera_intrinsics, get_camera
-from backend.services.common import value_error
+from backend.services.common import check_version, commit_versioned, expected_version, value_error
 from workers.labeling.calibration import fit_rigid
 from workers.labeling.geometry import as_transform
 
@@ -31,20 +31,30 @@ def checked_matrix(value: Any, name: str) -> list[list[float]]:
 
 
 def calibration_of(project: Project) -> dict[str, Any]:
-    """The stored calibration with defaults filled in."""
+    """The stored calibration with defaults filled in, and its version: the project row's (a
+    PUT with If-Match checks it; any change to the project row bumps it)."""
     return {
         "T_robot_tracker": project.T_robot_tracker or IDENTITY,
         "T_flange_camera": project.T_flange_camera or IDENTITY,
         "table_z": float(project.table_z or 0.0),
         "info": project.calibration_info or {},
+        "version": project.version,
     }
 
 
 def set_calibration(
-    session: Session, principal: Principal, *, project_id: int, body: CalibrationSet
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    body: CalibrationSet,
+    if_match: str | None = None,
 ) -> dict[str, Any]:
-    """Replace the whole calibration (left-out fields reset to identity / 0)."""
+    """Replace the whole calibration (left-out fields reset to identity / 0); with If-Match
+    or the body's `version`, only while the project is at that version (409 otherwise)."""
+    expected = expected_version(if_match, body.version)
     project = get_project_for(session, principal, project_id, write=True)
+    check_version(project, expected)
     project.T_robot_tracker = checked_matrix(
         body.T_robot_tracker if body.T_robot_tracker is not None else IDENTITY, "T_robot_tracker"
     )
@@ -55,7 +65,7 @@ def set_calibration(
         raise field_error("table_z", "must be finite")
     project.table_z = float(body.table_z)
     project.calibration_info = {"source": "set"}
-    session.commit()
+    commit_versioned(session, project)
     return calibration_of(project)
 
 
@@ -78,7 +88,7 @@ def estimate_tracker_calibration(
     info = dict(project.calibration_info or {})
     info["tracker"] = {"rms_error": fit.rms_error_m, "pairs": len(body.tracker_points)}
     project.calibration_info = info
-    session.commit()
+    commit_versioned(session, project)
     return {"T_robot_tracker": project.T_robot_tracker, "rms_error": fit.rms_error_m}
 
 
@@ -170,5 +180,5 @@ def estimate_hand_eye(
         **(project.calibration_info or {}),
         "hand_eye": {**errors, "views": len(flange)},
     }
-    session.commit()
+    commit_versioned(session, project)
     return {"T_flange_camera": project.T_flange_camera, **errors}

@@ -11,7 +11,13 @@ from backend.auth import Principal, get_project_for
 from backend.errors import field_error
 from backend.orm import Instance, Project
 from backend.schemas_labeling import InstanceCreate, InstanceUpdate
-from backend.services.common import delete_row, get_in_project, list_in_project, update_row
+from backend.services.common import (
+    delete_row,
+    expected_version,
+    get_in_project,
+    list_in_project,
+    update_row,
+)
 
 
 def check_category(project: Project, category: str) -> str:
@@ -74,18 +80,21 @@ def update_instance(
     project_id: int,
     instance_id: int,
     body: InstanceUpdate,
+    if_match: str | None = None,
 ) -> Instance:
-    """Change a 3D instance (the fields given)."""
+    """Change a 3D instance (the fields given); with If-Match or the body's `version`, only
+    while it is at that version (409 otherwise)."""
+    expected = expected_version(if_match, body.version)
     instance = get_instance(
         session, principal, project_id=project_id, instance_id=instance_id, write=True
     )
-    changes = body.model_dump(exclude_unset=True)
+    changes = body.model_dump(exclude_unset=True, exclude={"version"})
     project = session.get_one(Project, project_id)  # get_instance found it
     if "category" in changes:
         check_category(project, changes["category"])
     if "points" in changes:
         checked_points(changes["points"], 3)
-    return update_row(session, instance, changes)
+    return update_row(session, instance, changes, expected=expected)
 
 
 def list_instances(

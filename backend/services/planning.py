@@ -8,14 +8,15 @@ from typing import Any
 
 import numpy as np
 import torch
-from sqlalchemy import select
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from backend.auth import Principal
-from backend.errors import NotFound, field_error
+from backend.errors import Conflict, NotFound, field_error
 from backend.orm import PlanningSession, PlanningStep
 from backend.runtime_core import Runtime
-from backend.services.common import paginate
+from backend.services.common import lock_row, paginate
 from models.polylines import arc_length, resample_by_count
 from models.shapes import MAX_DISPLACEMENT, MAX_ROTATION, N_NODES, shape_error
 from workers.labeling.geometry import Intrinsics, as_transform
@@ -339,6 +340,44 @@ def list_sessions(
     return paginate(session, stmt, offset=offset, limit=limit)
 
 
+def _next_index(session: Session, session_id: int) -> int:
+    """The index the session's next step takes (its steps are 0, 1, ...)."""
+    last = session.execute(
+        select(func.max(PlanningStep.index)).where(PlanningStep.session_id == session_id)
+    ).scalar()
+    return 0 if last is None else int(last) + 1
+
+
+def _taken(session_id: int, index: int) -> Conflict:
+    return Conflict(
+        f"planning session {session_id} recorded step {index} from another observation while "
+        "this one was planned: post the observation again (it was not recorded)"
+    )
+
+
+def _plan_step(runtime: Runtime, row: PlanningSession, step: PlanningStep) -> None:
+    """The best action from the step's observed shape toward the target (seeded by index)."""
+    from workers.planning.actions import best_action as search
+
+    model, info = planning_model(runtime)
+    ba = search(
+        np.asarray(step.observed),
+        np.asarray(row.target),
+        np.array([row.kd, row.kb, row.length, row.mass]),
+        model=model,
+        horizon=int(row.options.get("horizon", 1)),
+        seed=step.index,
+    )
+    step.action = ba.action
+    step.predicted = np.asarray(ba.predicted).tolist()
+    step.predicted_error = float(ba.predicted_error)
+    step.info = {
+        "grasp_before": dict(zip(("x", "y", "yaw"), ba.grasp_before, strict=True)),
+        "grasp_after": dict(zip(("x", "y", "yaw"), ba.grasp_after, strict=True)),
+        "model": info,
+    }
+
+
 def post_observation(
     session: Session,
     principal: Principal,
@@ -347,39 +386,39 @@ def post_observation(
     session_id: int,
     body: dict[str, Any],
 ) -> PlanningStep:
-    """Record an observed shape, and plan the next action toward the target."""
-    from workers.planning.actions import best_action as search
+    """Record an observed shape, and plan the next action toward the target.
 
+    Concurrent observations of one session are serialised: on PostgreSQL the session's row is
+    locked (SELECT ... FOR UPDATE) from reading the next index to the commit, so they take
+    consecutive indices in turn. SQLite has no row locks and holding its database write lock
+    through the search would stall every writer: the step is planned first, then the write
+    lock taken and the index checked again; one that another observation took meanwhile is a
+    409 (not recorded), never a 500 or two steps with one index."""
     row = get_session(session, principal, session_id=session_id)
     if principal.role == "viewer":
         from backend.errors import Forbidden
 
         raise Forbidden("viewers cannot change planning sessions")
     observed = checked_shape(body["shape"], "shape", length=row.length)
-    target = np.asarray(row.target)
-    err = float(shape_error(observed, target))
-    index = len(row.steps)
+    row_locks = session.get_bind().dialect.name != "sqlite"
+    if row_locks:
+        lock_row(session, PlanningSession, row.id)
+    index = _next_index(session, row.id)
+    err = float(shape_error(observed, np.asarray(row.target)))
     step = PlanningStep(session_id=row.id, index=index, observed=observed.tolist(), error=err)
     if body.get("plan", True):
-        model, info = planning_model(runtime)
-        ba = search(
-            observed,
-            target,
-            np.array([row.kd, row.kb, row.length, row.mass]),
-            model=model,
-            horizon=int(row.options.get("horizon", 1)),
-            seed=index,
-        )
-        step.action = ba.action
-        step.predicted = np.asarray(ba.predicted).tolist()
-        step.predicted_error = float(ba.predicted_error)
-        step.info = {
-            "grasp_before": dict(zip(("x", "y", "yaw"), ba.grasp_before, strict=True)),
-            "grasp_after": dict(zip(("x", "y", "yaw"), ba.grasp_after, strict=True)),
-            "model": info,
-        }
+        _plan_step(runtime, row, step)
+    if not row_locks:
+        lock_row(session, PlanningSession, row.id)
+        if _next_index(session, row.id) != index:
+            session.rollback()
+            raise _taken(row.id, index)
     session.add(step)
-    session.commit()
+    try:
+        session.commit()
+    except IntegrityError as exc:  # (the locks above make this the last line of defence)
+        session.rollback()
+        raise _taken(row.id, index) from exc
     return step
 
 

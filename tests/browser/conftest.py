@@ -102,7 +102,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         admin_token=ADMIN,
         queue_name=f"dlolab-browser-{uuid.uuid4().hex[:8]}",
         job_heartbeat_s=0.5,
-        job_stale_s=30.0,
+        job_stale_s=60.0,  # (more than the 30 s busy timeout + 2 heartbeats)
         reaper_interval_s=0.5,
     )
     runtime = build_runtime(settings)

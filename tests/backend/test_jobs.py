@@ -5,6 +5,8 @@ from __future__ import annotations
 import signal
 import time
 
+import pytest
+
 from tests.conftest import make_user, stop_process
 
 API = "/api/v1"
@@ -198,3 +200,151 @@ def test_progress_is_written_at_most_every_interval_and_a_cancel_is_seen_at_once
     assert job.status == "cancelled", job.error
     assert set(written[:50]) == {0.0} and written[50] == 1.0
     runtime.engine.dispose()
+
+
+def test_sleep_is_a_test_only_kind(tmp_path):
+    """Without DLOLAB_TEST_JOB_KINDS, `sleep` is refused with a 422 naming the kinds there are,
+    and the schema does not offer it."""
+    from fastapi.testclient import TestClient
+
+    from backend.app import create_app
+    from backend.migrate import upgrade
+    from backend.runtime import build_runtime
+    from backend.settings import Settings
+
+    settings = Settings(data_dir=tmp_path, admin_token="t" * 40, queue_name="public-kinds")
+    assert settings.test_job_kinds is False
+    runtime = build_runtime(settings)
+    upgrade(settings, engine=runtime.engine)
+    headers = {"Authorization": f"Bearer {'t' * 40}"}
+    with TestClient(create_app(settings, runtime=runtime)) as c:
+        pid = c.post(f"{API}/projects", json={"name": "p"}, headers=headers).json()["id"]
+        r = c.post(f"{API}/projects/{pid}/jobs", json={"kind": "sleep"}, headers=headers)
+        assert r.status_code == 422, r.text
+        err = r.json()["detail"][0]
+        assert err["loc"] == ["body", "kind"]
+        assert "'sleep'" in err["msg"] and "['evaluate', 'label']" in err["msg"]
+        assert c.get(f"{API}/projects/{pid}/jobs", headers=headers).json()["total"] == 0
+        assert '"sleep"' not in c.get("/openapi.json").text
+    runtime.engine.dispose()
+
+
+def test_a_job_committed_but_never_enqueued_is_sent_by_the_reaper(stack, consumer):
+    """A crash between the commit and the enqueue leaves a queued row with no message
+    (enqueued_at NULL): a worker's reaper sends it, and it runs once."""
+    from backend.orm import Job
+
+    pid = _project(stack)
+    params = {"kind": "sleep", "seconds": 0.2, "steps": 2}
+    with stack.runtime.session_factory.begin() as s:
+        job = Job(kind="sleep", project_id=pid, status="queued", params=params)
+        s.add(job)
+        s.flush()
+        jid = job.id
+    job = stack.wait_job(jid, timeout=60)
+    assert job["status"] == "succeeded" and job["attempts"] == 1, job
+    with stack.runtime.session_factory() as s:
+        assert s.get_one(Job, jid).enqueued_at is not None
+
+
+def _fence_runtimes(tmp_path, kind):
+    """Two runtimes on one fresh database (SQLite or PostgreSQL): `slow` beats rarely (its
+    worker looks stalled), `quick` reaps after 1 s."""
+    from backend.migrate import upgrade
+    from backend.runtime import build_runtime
+    from backend.settings import Settings
+    from tests.conftest import _pg_create
+
+    pg = _pg_create() if kind == "postgres" else None
+    url = f"postgresql+psycopg2://postgres@127.0.0.1:5432/{pg}" if pg else None
+    common = dict(data_dir=tmp_path, database_url=url, db_busy_timeout_s=0.5)
+    slow = Settings(queue_name="fence-slow", job_heartbeat_s=30, job_stale_s=90, **common)
+    quick = Settings(queue_name="fence-quick", job_heartbeat_s=0.2, job_stale_s=1.0, **common)
+    runtimes = build_runtime(slow), build_runtime(quick)
+    upgrade(slow, engine=runtimes[0].engine)
+    return runtimes, pg
+
+
+@pytest.mark.parametrize("kind", ["sqlite", "postgres"])
+def test_a_reaped_attempt_that_comes_back_changes_nothing(tmp_path, monkeypatch, kind):
+    """Attempt 1 stalls (no heartbeat) and is reaped; attempt 2 claims the job. Attempt 1
+    resumes while attempt 2 runs: its fenced write is refused and its finish changes nothing;
+    then attempt 2 finishes, and the row says what attempt 2 did."""
+    import threading
+
+    from sqlalchemy import select
+
+    from backend.jobs import runner
+    from backend.jobs.context import JobLost
+    from backend.orm import Job
+    from tests.conftest import _pg_drop
+
+    (slow, quick), pg = _fence_runtimes(tmp_path, kind)
+    resume, started, second_running, first_done = (threading.Event() for _ in range(4))
+    seen: dict[str, object] = {}
+
+    def handler(ctx):
+        if ctx.attempt == 2:
+            second_running.set()
+            first_done.wait(60)
+            return {"by": 2}
+        started.set()
+        resume.wait(60)
+        with ctx.runtime.session_factory.begin() as s:
+            seen["owner"] = ctx.still_owner(s)
+        try:
+            with ctx.runtime.session_factory.begin() as s:
+                ctx.fenced(s)
+                s.execute(
+                    Job.__table__.update()
+                    .where(Job.id == ctx.job_id)
+                    .values(message="written by attempt 1")
+                )
+        except JobLost as exc:
+            seen["lost"] = str(exc)
+        return {"by": 1}
+
+    def row(jid):
+        with quick.session_factory() as s:
+            return s.execute(select(Job.__table__).where(Job.id == jid)).one()
+
+    monkeypatch.setitem(runner.HANDLERS, "fence", handler)
+    threads: list[threading.Thread] = []
+    try:
+        with slow.session_factory.begin() as s:
+            job = Job(kind="fence", status="queued", params={}, max_attempts=3)
+            s.add(job)
+            s.flush()
+            jid = job.id
+        threads.append(threading.Thread(target=runner.execute_job, args=(slow, jid)))
+        threads[0].start()
+        assert started.wait(30)
+        deadline = time.time() + 30
+        while not runner.reap_stale_jobs(quick):
+            assert time.time() < deadline, "the stalled attempt was never reaped"
+            time.sleep(0.2)
+        # attempt 2 (the reaper's message is not consumed here: this thread claims the job)
+        threads.append(threading.Thread(target=runner.execute_job, args=(quick, jid)))
+        threads[1].start()
+        assert second_running.wait(30)
+        before = row(jid)
+        resume.set()
+        threads[0].join(30)
+        late = row(jid)
+        assert late.status == "running" and late.attempts == 2 and late.result == {}
+        assert late.message == before.message != "written by attempt 1"
+        assert late.finished_at is None
+        assert seen["owner"] is False and "attempt 1" in str(seen["lost"])
+        first_done.set()
+        threads[1].join(30)
+        final = row(jid)
+        assert final.status == "succeeded" and final.result == {"by": 2} and final.attempts == 2
+    finally:
+        resume.set()
+        first_done.set()
+        for t in threads:
+            t.join(30)
+        slow.engine.dispose()
+        quick.engine.dispose()
+        if pg:
+            _pg_drop(pg)

@@ -285,7 +285,9 @@ class Fanout:
         self.done += len(ids)
         self.states += states
         with self.ctx.runtime.session_factory() as s:
-            got = dict(s.execute(select(Job.id, Job.result).where(Job.id.in_(ids))).tuples().all())
+            got = {
+                r.id: r.result for r in s.execute(select(Job.id, Job.result).where(Job.id.in_(ids)))
+            }
         return [got[i] for i in ids]
 
     def _post(self, stage: str, params: list[dict[str, Any]]) -> list[int]:

@@ -1,7 +1,8 @@
 """`make bench`: the figures the issues name, as JSON (never asserted in tests).
 
 One module per area (`bench.label_job`, `bench.labeling`, `bench.corrector`, `bench.multiview`,
-`bench.dynamics`, `bench.planning`); this runner names the machine and runs the sections."""
+`bench.dynamics`, `bench.planning`, `bench.load`); this runner names the machine and runs
+the sections."""
 
 from __future__ import annotations
 
@@ -113,6 +114,11 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
         out["correct_request"] = bench_correct_request()
         return out
 
+    def load() -> dict[str, Any]:
+        from bench.load import bench
+
+        return bench()
+
     return {
         "label_job": label_job,
         "labeling": labeling,
@@ -120,6 +126,7 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
         "multiview": multiview,
         "dynamics": dynamics,
         "planning": planning,
+        "load": load,
     }
 
 

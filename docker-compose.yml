@@ -1,5 +1,8 @@
 # dlolab on PostgreSQL + Redis: the same commands `make run` starts, with the environment switched.
 # Scale workers with `docker compose up --scale worker=4`.
+# DLOLAB_ADMIN_TOKEN has no default: `DLOLAB_ADMIN_TOKEN=$(openssl rand -hex 24) docker compose up`
+# (the api, worker and viewer also refuse a token under 24 characters or a well-known default
+# when they listen beyond loopback, as here: docs/ACCESS.md).
 x-dlolab: &dlolab
   image: dlolab:latest
   build: .
@@ -9,14 +12,20 @@ x-dlolab: &dlolab
     DLOLAB_BROKER_URL: redis://redis:6379/0
     DLOLAB_DATA_DIR: /data
     DLOLAB_HOST: 0.0.0.0
-    DLOLAB_ADMIN_TOKEN: ${DLOLAB_ADMIN_TOKEN:-change-me}
+    DLOLAB_ADMIN_TOKEN: ${DLOLAB_ADMIN_TOKEN:?set DLOLAB_ADMIN_TOKEN to a random secret of at least 24 characters (openssl rand -hex 24 makes one)}
   volumes:
     - dlolab-data:/data
-  depends_on:
+  depends_on: &infra
     postgres:
       condition: service_healthy
     redis:
       condition: service_started
+
+# the api, worker and viewer start once the migrations have run
+x-after-migrate: &after_migrate
+  <<: *infra
+  migrate:
+    condition: service_completed_successfully
 
 services:
   migrate:
@@ -27,16 +36,19 @@ services:
   api:
     <<: *dlolab
     command: [".venv/bin/python", "-m", "backend.cli", "api"]
+    depends_on: *after_migrate
     ports:
       - "8000:8000"
 
   worker:
     <<: *dlolab
     command: [".venv/bin/python", "-m", "backend.cli", "worker"]
+    depends_on: *after_migrate
 
   viewer:
     <<: *dlolab
     command: [".venv/bin/python", "-m", "backend.cli", "viewer"]
+    depends_on: *after_migrate
     environment:
       <<: *env
       DLOLAB_VIEWER_PORT: "8080"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 from sqlalchemy import select
 
 from backend.auth import hash_token
@@ -125,3 +127,100 @@ def test_user_tokens_cli_path(stack):
     assert stack.client.get(f"{API}/users/me", headers=second).json()["id"] == user_id
     other, other_id = make_user(stack, "other")
     assert stack.client.post(f"{API}/users/{other_id}/tokens", headers=headers).status_code == 403
+
+
+def test_only_the_owner_or_an_admin_deletes_a_project_or_changes_members(stack):
+    c = stack.client
+    owner, _ = make_user(stack, "own")
+    member, member_id = make_user(stack, "mem")
+    stranger, _ = make_user(stack, "str")
+    _, third_id = make_user(stack, "third")
+    pid = c.post(f"{API}/projects", json={"name": "mine"}, headers=owner).json()["id"]
+    members = f"{API}/projects/{pid}/members"
+    body = {"user_id": member_id, "role": "annotator"}
+    assert c.post(members, json=body, headers=owner).status_code == 201
+    # the annotator member edits the project but cannot delete it or manage its members
+    assert c.patch(f"{API}/projects/{pid}", json={"name": "x"}, headers=member).status_code == 200
+    assert c.delete(f"{API}/projects/{pid}", headers=member).status_code == 403
+    add_third = {"user_id": third_id, "role": "annotator"}
+    assert c.post(members, json=add_third, headers=member).status_code == 403
+    promote = {"user_id": member_id, "role": "admin"}
+    assert c.post(members, json=promote, headers=member).status_code == 403
+    assert c.delete(f"{members}/{member_id}", headers=member).status_code == 403
+    # a stranger is told nothing
+    assert c.delete(f"{API}/projects/{pid}", headers=stranger).status_code == 404
+    assert c.post(members, json=add_third, headers=stranger).status_code == 404
+    # an owner's viewer-capped token cannot either
+    capped = c.post(f"{API}/users/me/tokens", json={"role": "viewer"}, headers=owner).json()
+    capped_h = {"Authorization": f"Bearer {capped['token']}"}
+    assert c.delete(f"{API}/projects/{pid}", headers=capped_h).status_code == 403
+    # the owner changes roles and removes members; an admin deletes
+    r = c.post(members, json={"user_id": member_id, "role": "viewer"}, headers=owner)
+    assert r.status_code == 201 and r.json()["role"] == "viewer"
+    assert c.patch(f"{API}/projects/{pid}", json={"name": "y"}, headers=member).status_code == 403
+    assert c.delete(f"{members}/{member_id}", headers=owner).status_code == 204
+    assert c.get(f"{API}/projects/{pid}", headers=member).status_code == 404
+    assert c.delete(f"{API}/projects/{pid}", headers=stack.admin).status_code == 204
+
+
+def test_rate_limiter_buckets_refill_continuously():
+    from backend.ratelimit import RateLimiter, retry_after_header
+
+    now = [0.0]
+    limiter = RateLimiter(3, clock=lambda: now[0])
+    assert [limiter.take("a") for _ in range(3)] == [0.0, 0.0, 0.0]
+    wait = limiter.take("a")
+    assert wait == 20.0 and retry_after_header(wait) == "20"  # 3 a minute: one per 20 s
+    assert limiter.take("b") == 0.0  # every caller has a bucket of its own
+    now[0] = 19.0
+    assert 0 < limiter.take("a") <= 1.0 and retry_after_header(0.01) == "1"
+    now[0] = 20.0
+    assert limiter.take("a") == 0.0 and limiter.take("a") > 0
+    now[0] = 10_000.0  # a bucket holds at most its size
+    assert [limiter.take("a") for _ in range(4)][-1] > 0
+    assert RateLimiter(0).take("a") == 0.0  # 0: no limit
+
+
+def test_cpu_heavy_routes_are_rate_limited_per_user(tmp_path):
+    """With DLOLAB_RATE_CPU_PER_MIN=2: a user's third CPU-heavy request, on any of the routes
+    docs/ACCESS.md marks `cpu`, gets 429 with Retry-After; other users, admins and the other
+    routes are not limited. The limiter runs before the body is read: `{}` bodies suffice."""
+    from fastapi.testclient import TestClient
+
+    from backend.app import create_app
+    from backend.migrate import upgrade
+    from backend.runtime import build_runtime
+    from backend.settings import Settings
+    from tests.backend.test_access_matrix import documented
+
+    settings = Settings(data_dir=tmp_path, admin_token="rate-admin-token", rate_cpu_per_min=2)
+    runtime = build_runtime(settings)
+    upgrade(settings, engine=runtime.engine)
+    admin = {"Authorization": "Bearer rate-admin-token"}
+    cpu = [key for key, row in documented().items() if row["limit"] == "cpu"]
+    assert len(cpu) >= 8
+    with TestClient(create_app(settings, runtime=runtime)) as c:
+
+        def user(name: str) -> dict[str, str]:
+            r = c.post(f"{API}/users", json={"name": name, "role": "annotator"}, headers=admin)
+            return {"Authorization": f"Bearer {r.json()['token']}"}
+
+        def call(key: tuple[str, str], headers: dict[str, str]) -> object:
+            url = API + key[1].format(project_id=1, image_id=1, session_id=1)
+            return c.request(key[0], url, json={}, headers=headers)
+
+        alice, bob = user("alice"), user("bob")
+        assert [call(cpu[0], alice).status_code for _ in range(2)] == [422, 422]
+        for key in cpu:
+            r = call(key, alice)
+            assert r.status_code == 429, (key, r.status_code, r.text)
+            assert int(r.headers["retry-after"]) >= 1 and "rate limit" in r.json()["detail"]
+        # no other route is limited (DELETEs left out: alice's token 1 is her own)
+        others = [k for k in documented() if k not in cpu and k[0] != "DELETE"]
+        for method, route in others:
+            url = API + re.sub(r"\{[a-z_]+\}", "1", route)
+            r = c.request(method, url, json={}, headers=alice)
+            assert r.status_code != 429, (method, route)
+        assert call(cpu[0], bob).status_code == 422  # bob has a bucket of his own
+        assert all(call(cpu[0], admin).status_code != 429 for _ in range(5))
+    runtime.engine.dispose()

@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Query, Request
 from sqlalchemy.orm import Session
 
-from backend.auth import ADMIN_TOKEN_PRINCIPAL_NAME, Principal, authenticate
+from backend.auth import Principal, authenticate
 from backend.errors import Forbidden, Unauthorized
 from backend.ratelimit import RateLimiter, retry_after_header
 from backend.runtime import Runtime
@@ -99,12 +99,14 @@ def _cpu_limiter(request: Request, settings: Settings) -> RateLimiter:
 
 def require_cpu_work(request: Request, principal: PrincipalDep, settings: SettingsDep) -> Principal:
     """For routes that start CPU-heavy work (correct, estimate, best-action, datasets, jobs,
-    planning sessions): viewers get 403, and each caller has DLOLAB_RATE_CPU_PER_MIN such
-    requests a minute (a token bucket), then 429 with Retry-After."""
+    planning sessions and experiments): viewers get 403, and each user other than an admin
+    has DLOLAB_RATE_CPU_PER_MIN such requests a minute (a token bucket), then 429 with
+    Retry-After. Admins (who run the service and its sweeps) are not limited."""
     if principal.role == "viewer":
         raise Forbidden("viewers cannot start CPU-heavy work")
-    key = principal.user_id if principal.user_id is not None else ADMIN_TOKEN_PRINCIPAL_NAME
-    wait_s = _cpu_limiter(request, settings).take(key)
+    if principal.is_admin:
+        return principal
+    wait_s = _cpu_limiter(request, settings).take(principal.user_id)
     if wait_s > 0:
         retry = retry_after_header(wait_s)
         raise HTTPException(

@@ -10,7 +10,14 @@ from fastapi import APIRouter, File, Form, UploadFile, status
 from fastapi.responses import JSONResponse, Response
 
 from backend.auth import get_project_for
-from backend.deps import PagingDep, PrincipalDep, RuntimeDep, SessionDep, SettingsDep
+from backend.deps import (
+    CpuWorkDep,
+    PagingDep,
+    PrincipalDep,
+    RuntimeDep,
+    SessionDep,
+    SettingsDep,
+)
 from backend.errors import field_error, validation_failed
 from backend.schemas import Page
 from backend.schemas_labeling import (
@@ -469,10 +476,11 @@ def correct(
     body: CorrectRequest,
     *,
     session: SessionDep,
-    principal: PrincipalDep,
+    principal: CpuWorkDep,
     runtime: RuntimeDep,
 ) -> dict:
-    """Correct this image's 2D annotations (or given clicks) now and return their masks."""
+    """Correct this image's 2D annotations (or given clicks) now and return their masks
+    (CPU-heavy: project writers only, rate-limited)."""
     return correction_svc.correct_image(
         session,
         principal,

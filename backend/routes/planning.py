@@ -12,7 +12,7 @@ from fastapi import APIRouter, File, Form, UploadFile, status
 from fastapi.responses import Response
 from pydantic import ValidationError
 
-from backend.deps import PagingDep, PrincipalDep, RuntimeDep, SessionDep, WriterDep
+from backend.deps import CpuWorkDep, PagingDep, PrincipalDep, RuntimeDep, SessionDep
 from backend.errors import NotFound, field_error, validation_failed
 from backend.schemas import JobPublic, Page
 from backend.schemas_planning import (
@@ -50,13 +50,13 @@ def predict(body: SimulateRequest, _: PrincipalDep, runtime: RuntimeDep) -> dict
 
 
 @router.post("/planning/estimate")
-def estimate(body: EstimateRequest, _: PrincipalDep, runtime: RuntimeDep) -> dict:
+def estimate(body: EstimateRequest, _: CpuWorkDep, runtime: RuntimeDep) -> dict:
     """kd and kb that explain the observations (their ratio is what they determine)."""
     return svc.estimate(runtime, body.model_dump())
 
 
 @router.post("/planning/best-action", response_model=BestActionResult)
-def best_action(body: BestActionRequest, _: PrincipalDep, runtime: RuntimeDep) -> dict:
+def best_action(body: BestActionRequest, _: CpuWorkDep, runtime: RuntimeDep) -> dict:
     """The valid action whose predicted result is closest to the target, with grasp poses."""
     return svc.best_action(runtime, body.model_dump())
 
@@ -124,7 +124,7 @@ async def perceive_cloud(
     "/planning/sessions", status_code=status.HTTP_201_CREATED, response_model=SessionPublic
 )
 def create_session(
-    body: SessionCreate, session: SessionDep, principal: WriterDep, runtime: RuntimeDep
+    body: SessionCreate, session: SessionDep, principal: CpuWorkDep, runtime: RuntimeDep
 ) -> object:
     """A planning session: DLO, parameters (given, estimated from observations, or mid), target."""
     return svc.create_session(session, principal, runtime, body=body.model_dump())
@@ -157,7 +157,7 @@ def post_observation(
     session_id: int,
     body: ObservationPost,
     session: SessionDep,
-    principal: PrincipalDep,
+    principal: CpuWorkDep,
     runtime: RuntimeDep,
 ) -> object:
     """Record the observed shape and get the next action (in the step's `action`)."""
@@ -177,7 +177,7 @@ def list_steps(session_id: int, session: SessionDep, principal: PrincipalDep) ->
     "/planning/experiments", status_code=status.HTTP_202_ACCEPTED, response_model=JobPublic
 )
 def run_experiment(
-    body: ExperimentCreate, session: SessionDep, principal: WriterDep, runtime: RuntimeDep
+    body: ExperimentCreate, session: SessionDep, principal: CpuWorkDep, runtime: RuntimeDep
 ) -> object:
     """Ropes from straight, parameters from 5 random actions, targets I/L/S/U: estimated vs mid."""
     return jobs_svc.submit_job(
@@ -203,7 +203,7 @@ def experiment_plot(job_id: int, session: SessionDep, principal: PrincipalDep) -
 # simulated datasets
 @router.post("/datasets", status_code=status.HTTP_202_ACCEPTED, response_model=DatasetPublic)
 def create_dataset(
-    body: DatasetCreate, session: SessionDep, principal: WriterDep, runtime: RuntimeDep
+    body: DatasetCreate, session: SessionDep, principal: CpuWorkDep, runtime: RuntimeDep
 ) -> object:
     """Generate N simulated samples in shards, fanned out over `chunks` queue tasks."""
     return datasets_svc.create_dataset(session, principal, runtime, body=body.model_dump())

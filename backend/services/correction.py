@@ -177,7 +177,8 @@ def correct_image(
 ) -> dict[str, Any]:
     """Correct the image's annotations (or ad-hoc clicks) and return their masks."""
     t0 = time.perf_counter()
-    image = get_image(session, principal, project_id=project_id, image_id=image_id, write=body.save)
+    # CPU-heavy even without `save`: for those who may change the project (viewers get 403)
+    image = get_image(session, principal, project_id=project_id, image_id=image_id, write=True)
     items = _items_to_correct(session, body, image)
     corrector = get_corrector(runtime) if body.correction == "cnn" else None
     pixels = (

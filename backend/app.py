@@ -11,6 +11,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy.exc import DBAPIError
+from sqlalchemy.orm.exc import StaleDataError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.errors import ServiceError, database_error_handler
@@ -23,22 +24,36 @@ API_PREFIX = "/api/v1"
 
 
 class BodyLimit:
-    """Reject request bodies over the limit with 413, by header or while streaming."""
+    """Reject request bodies over their limit with 413, by header or while streaming: a
+    multipart upload may carry up to `max_upload_bytes`, any other body (JSON) only
+    `max_json_bytes`, much less (a JSON body is parsed whole into Python objects)."""
 
-    def __init__(self, app: ASGIApp, *, max_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, *, max_upload_bytes: int, max_json_bytes: int) -> None:
         self.app = app
-        self.max_bytes = max_bytes
+        self.max_upload_bytes = max_upload_bytes
+        self.max_json_bytes = max_json_bytes
+
+    def _limit(self, headers: dict[bytes, bytes]) -> tuple[int, str]:
+        """(the byte limit, what it is named) of a request by its content type."""
+        content_type = headers.get(b"content-type", b"").split(b";")[0].strip().lower()
+        if content_type == b"multipart/form-data":
+            return self.max_upload_bytes, "an upload (DLOLAB_MAX_UPLOAD_BYTES)"
+        return self.max_json_bytes, "a JSON body (DLOLAB_MAX_JSON_BYTES)"
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         headers = dict(scope.get("headers") or [])
+        limit, what = self._limit(headers)
+        # multipart framing adds a little to the file itself: allow for it
+        max_bytes = limit + 64 * 1024 if what.startswith("an upload") else limit
         length = headers.get(b"content-length")
         too_large = JSONResponse(
-            {"detail": f"request body larger than {self.max_bytes} bytes"}, status_code=413
+            {"detail": f"request body larger than {limit} bytes, the limit for {what}"},
+            status_code=413,
         )
-        if length is not None and length.isdigit() and int(length) > self.max_bytes:
+        if length is not None and length.isdigit() and int(length) > max_bytes:
             await too_large(scope, receive, send)
             return
         seen = 0
@@ -48,7 +63,7 @@ class BodyLimit:
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
-                if seen > self.max_bytes:
+                if seen > max_bytes:
                     raise _TooLarge()
             return message
 
@@ -70,6 +85,15 @@ def _install_error_handlers(app: FastAPI) -> None:
     async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
         headers = {"WWW-Authenticate": "Bearer"} if exc.status_code == 401 else None
         return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
+
+    @app.exception_handler(StaleDataError)
+    async def _stale_row(_: Request, exc: StaleDataError) -> JSONResponse:
+        # a versioned row changed under a write that no service mapped itself (they name the
+        # row and its version): still a 409, never a 500 or a lost update
+        return JSONResponse(
+            {"detail": f"the row changed while this request wrote it; read it again ({exc})"},
+            status_code=409,
+        )
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -106,6 +130,9 @@ def create_app(settings: Settings, *, runtime: Runtime | None = None) -> FastAPI
         app.include_router(router, prefix=API_PREFIX)
     if FRONTEND_DIR.is_dir():
         app.mount("/", StaticFiles(directory=FRONTEND_DIR, html=True), name="frontend")
-    # Multipart framing adds a little to the file itself: allow for it.
-    app.add_middleware(BodyLimit, max_bytes=settings.max_upload_bytes + 64 * 1024)
+    app.add_middleware(
+        BodyLimit,
+        max_upload_bytes=settings.max_upload_bytes,
+        max_json_bytes=settings.max_json_bytes,
+    )
     return app

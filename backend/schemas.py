@@ -3,12 +3,58 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Generic, Literal, TypeVar
+from typing import Annotated, Any, Generic, Literal, TypeVar
 
+from fastapi import Path, Query
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 Role = Literal["admin", "annotator", "viewer"]
 T = TypeVar("T")
+
+# --- bounds every route shares (docs/LIMITS.md) ------------------------------------------------
+# Ids are what a database's signed 64-bit integer holds: 1 .. 2^63-1 (others: 422, never a 5xx).
+MAX_ID = 2**63 - 1
+# A seed that is only passed on (to numpy / torch): 0 .. 2^63-1.
+MAX_SEED = 2**63 - 1
+# A seed stored in an Integer column (32 bits on PostgreSQL): 0 .. 2^31-1.
+MAX_INT32 = 2**31 - 1
+NAME_LEN = 200  # String(200) columns: names, categories
+TEXT_LEN = 10_000  # Text columns (descriptions): a cap, not the column's
+MAX_CATEGORIES = 100
+
+IdPath = Annotated[int, Path(ge=1, le=MAX_ID, description="an id: 1 .. 2^63-1")]
+IdQuery = Annotated[int, Query(ge=1, le=MAX_ID, description="an id: 1 .. 2^63-1")]
+Id = Annotated[int, Field(ge=1, le=MAX_ID, description="an id: 1 .. 2^63-1")]
+Seed = Annotated[int, Field(ge=0, le=MAX_SEED, description="0 .. 2^63-1")]
+Name = Annotated[str, Field(max_length=NAME_LEN)]
+Category = Annotated[str, Field(min_length=1, max_length=NAME_LEN)]
+
+
+def _refuse_null(cls: Any, value: Any) -> Any:
+    if value is None:
+        raise ValueError("may not be null (leave the field out to keep its value)")
+    return value
+
+
+def not_null(*fields: str) -> Any:
+    """A validator for an update body's fields that may be left out but not sent as null
+    (null would set a column that cannot hold it): 422 naming the field. With NOT_NULL (the
+    same names) the schema says so too (`no_null_branches`)."""
+    return field_validator(*fields, mode="before")(_refuse_null)
+
+
+def no_null_branches(schema: dict[str, Any], model: Any) -> None:
+    """json_schema_extra of update bodies: the fields in `model.NOT_NULL` show their type
+    without its null branch and without `"default": null` (they may be left out, not null)."""
+    for name in getattr(model, "NOT_NULL", ()):
+        prop = schema.get("properties", {}).get(name)
+        if not prop or "anyOf" not in prop:
+            continue
+        branches = [b for b in prop["anyOf"] if b != {"type": "null"}]
+        if len(branches) == 1:
+            del prop["anyOf"]
+            prop.pop("default", None)
+            prop.update(branches[0])
 
 
 class Page(BaseModel, Generic[T]):
@@ -27,7 +73,7 @@ class Public(BaseModel):
 # --- users -------------------------------------------------------------------------------------
 class UserCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    name: str = Field(min_length=1, max_length=200)
+    name: str = Field(min_length=1, max_length=NAME_LEN)
     role: Role
 
 
@@ -59,9 +105,9 @@ class Me(BaseModel):
 # --- projects ----------------------------------------------------------------------------------
 class ProjectCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    name: str = Field(min_length=1, max_length=200)
-    categories: list[str] = Field(default_factory=lambda: ["dlo"])
-    description: str = ""
+    name: str = Field(min_length=1, max_length=NAME_LEN)
+    categories: list[Category] = Field(default_factory=lambda: ["dlo"], max_length=MAX_CATEGORIES)
+    description: str = Field(default="", max_length=TEXT_LEN)
 
     @field_validator("categories")
     @classmethod
@@ -75,10 +121,12 @@ class ProjectCreate(BaseModel):
 
 
 class ProjectUpdate(BaseModel):
+    """The fields given change (null, as leaving a field out, changes nothing)."""
+
     model_config = ConfigDict(extra="forbid")
-    name: str | None = Field(default=None, min_length=1, max_length=200)
-    description: str | None = None
-    categories: list[str] | None = None
+    name: str | None = Field(default=None, min_length=1, max_length=NAME_LEN)
+    description: str | None = Field(default=None, max_length=TEXT_LEN)
+    categories: list[Category] | None = Field(default=None, max_length=MAX_CATEGORIES)
 
     @field_validator("categories")
     @classmethod
@@ -98,7 +146,7 @@ class ProjectPublic(Public):
 
 class MemberCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    user_id: int
+    user_id: Id
     role: Role
 
 
@@ -116,7 +164,7 @@ class JobCreate(BaseModel):
     """A job request: `kind` plus that kind's own options (validated per kind)."""
 
     model_config = ConfigDict(extra="allow")
-    kind: str
+    kind: str = Field(max_length=50)
 
 
 class JobPublic(Public):

@@ -1,16 +1,71 @@
-"""Bodies of the labelling routes (CONTRACT section 3 "Labelling")."""
+"""Bodies of the labelling routes (CONTRACT section 3 "Labelling").
+
+Every bound here is in /openapi.json (docs/LIMITS.md lists them): lengths are their column's,
+lists are capped, numbers finite and in physical ranges. Update bodies take the fields given;
+a field that cannot be null is a 422 when sent as null (leave it out to keep it)."""
 
 from __future__ import annotations
 
+import math
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
-from backend.schemas import Public
+from backend.schemas import (
+    MAX_ID,
+    MAX_INT32,
+    Category,
+    Id,
+    Name,
+    Public,
+    no_null_branches,
+    not_null,
+)
 
-Matrix4 = list[list[float]]
-Point3 = list[float]
+MAX_POINTS = 10_000  # points of one instance, annotation, polygon or click list
+MAX_VIEWS = 1_000  # calibration views (poses, boards) in one request
+MAX_CORNERS = 10_000  # board corners of one view
+MAX_SIDE = 20_000  # an image's (a camera's) width or height, px
+MAX_METRES = 1_000.0  # a coordinate or translation in the robot or tracker frame, m
+MAX_PX = 25_000.0  # a pixel coordinate (the image plus the margin check_uv allows)
+MAX_RLE_COUNTS = 4_000_000  # characters of a compressed RLE, or runs of an uncompressed one
+IDENTITY = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+
+Metres = Annotated[float, Field(ge=-MAX_METRES, le=MAX_METRES, allow_inf_nan=False)]
+Pixel = Annotated[float, Field(ge=-MAX_PX, le=MAX_PX, allow_inf_nan=False)]
+Side = Annotated[int, Field(ge=1, le=MAX_SIDE)]
+# 4 rows of 4 finite numbers (rotation entries and translations in m); orthonormality and the
+# last row [0, 0, 0, 1] are checked in code (CONTRACT section 1: 422)
+ROW4_SCHEMA = {
+    "type": "array",
+    "minItems": 4,
+    "maxItems": 4,
+    "items": {"type": "number", "minimum": -MAX_METRES, "maximum": MAX_METRES},
+}
+
+
+def _shape_4x4(matrix: list[list[float]]) -> list[list[float]]:
+    """ValueError naming the shape unless 4 rows of 4 (the schema says so too: minItems and
+    maxItems 4 at both levels)."""
+    if len(matrix) != 4 or any(len(row) != 4 for row in matrix):
+        widths = sorted({len(row) for row in matrix})
+        raise ValueError(f"expected shape (4, 4), got {len(matrix)} rows of {widths} numbers")
+    return matrix
+
+
+Matrix4 = Annotated[
+    list[list[Metres]],
+    AfterValidator(_shape_4x4),
+    Field(
+        examples=[IDENTITY],
+        json_schema_extra={"minItems": 4, "maxItems": 4, "items": ROW4_SCHEMA},
+    ),
+]
+Matrix4Out = list[list[float]]
+Point3 = Annotated[list[Metres], Field(min_length=3, max_length=3)]
+UV = Annotated[list[Pixel], Field(min_length=2, max_length=2)]
+Corners = Annotated[list[UV], Field(min_length=1, max_length=MAX_CORNERS)]
 
 
 class Strict(BaseModel):
@@ -18,26 +73,75 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
-class CameraCreate(Strict):
-    width: int = Field(gt=0, le=20000)
-    height: int = Field(gt=0, le=20000)
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    dist: list[float] | None = None
-    name: str = ""
+class StrictUpdate(Strict):
+    """An update body: the fields given change; null only where the field may be null (the
+    fields in NOT_NULL may be left out, but null is a 422 naming them)."""
+
+    model_config = ConfigDict(
+        extra="forbid", allow_inf_nan=False, json_schema_extra=no_null_branches
+    )
+    NOT_NULL: ClassVar[tuple[str, ...]] = ()
 
 
-class CameraUpdate(Strict):
-    name: str | None = None
-    width: int | None = Field(default=None, gt=0, le=20000)
-    height: int | None = Field(default=None, gt=0, le=20000)
-    fx: float | None = None
-    fy: float | None = None
-    cx: float | None = None
-    cy: float | None = None
-    dist: list[float] | None = None
+Focal = Annotated[float, Field(gt=0, le=1e6, description="px")]
+Centre = Annotated[
+    float,
+    Field(
+        ge=-MAX_SIDE / 2,
+        le=1.5 * MAX_SIDE,
+        description="px; within the image widened by half its size on each side",
+    ),
+]
+Dist = Annotated[
+    list[Annotated[float, Field(ge=-1e3, le=1e3)]],
+    Field(min_length=5, max_length=5, description="[k1, k2, p1, p2, k3]"),
+]
+
+
+class CameraIntrinsics(Strict):
+    """Intrinsics JSON (CONTRACT section 1); the principal point is checked against the size."""
+
+    width: Side
+    height: Side
+    fx: Focal
+    fy: Focal
+    cx: Centre
+    cy: Centre
+    dist: Dist | None = None
+
+    @model_validator(mode="after")
+    def _centre_in_image(self) -> CameraIntrinsics:
+        check_principal_point(self.width, self.height, self.cx, self.cy)
+        return self
+
+
+def check_principal_point(width: int, height: int, cx: float, cy: float) -> None:
+    """ValueError ("cx: ...") unless (cx, cy) lies within the image widened by half its size."""
+    for name, c, side in (("cx", cx, width), ("cy", cy, height)):
+        if not -side / 2 <= c <= 1.5 * side:
+            raise ValueError(
+                f"{name}: {c:g} px is not within [{-side / 2:g}, {1.5 * side:g}] "
+                f"for an image {side} px {'wide' if name == 'cx' else 'high'}"
+            )
+
+
+class CameraCreate(CameraIntrinsics):
+    name: Name = ""
+
+
+class CameraUpdate(StrictUpdate):
+    """The fields given change; `dist: null` resets the distortion to zeros."""
+
+    NOT_NULL = ("name", "width", "height", "fx", "fy", "cx", "cy")
+    name: Name | None = None
+    width: Side | None = None
+    height: Side | None = None
+    fx: Focal | None = None
+    fy: Focal | None = None
+    cx: Centre | None = None
+    cy: Centre | None = None
+    dist: Dist | None = None
+    refuse_null = not_null(*NOT_NULL)
 
 
 class CameraPublic(Public):
@@ -53,26 +157,34 @@ class CameraPublic(Public):
     dist: list[float]
 
 
+IF_VERSION = (
+    "the version this change was made on (as If-Match): 409 when the row is at another one; "
+    "left out, the change applies to the current row (docs/CONCURRENCY.md)"
+)
+
+
 class CalibrationSet(Strict):
     T_robot_tracker: Matrix4 | None = None
     T_flange_camera: Matrix4 | None = None
-    table_z: float = 0.0
+    table_z: float = Field(default=0.0, ge=-100, le=100, description="m")
+    version: int | None = Field(default=None, ge=1, le=2**63 - 1, description=IF_VERSION)
 
 
 class CalibrationPublic(BaseModel):
-    T_robot_tracker: Matrix4
-    T_flange_camera: Matrix4
+    T_robot_tracker: Matrix4Out
+    T_flange_camera: Matrix4Out
     table_z: float
     info: dict[str, Any] = {}
+    version: int = Field(description="the project row's version (If-Match of a PUT)")
 
 
 class TrackerCalibrationRequest(Strict):
-    tracker_points: list[Point3] = Field(min_length=1)
-    robot_points: list[Point3] = Field(min_length=1)
+    tracker_points: list[Point3] = Field(min_length=3, max_length=MAX_POINTS)
+    robot_points: list[Point3] = Field(min_length=3, max_length=MAX_POINTS)
 
 
 class TrackerCalibrationResult(BaseModel):
-    T_robot_tracker: Matrix4
+    T_robot_tracker: Matrix4Out
     rms_error: float
 
 
@@ -81,17 +193,17 @@ class HandEyeRequest(Strict):
     camera or the board's inner corners in the image (then solvePnP with the camera's intrinsics).
     """
 
-    T_robot_flange: list[Matrix4] = Field(min_length=3)
-    T_camera_board: list[Matrix4] | None = None
-    corners_px: list[list[list[float]]] | None = None
-    camera_id: int | None = None
-    board_cols: int | None = Field(default=None, gt=1)
-    board_rows: int | None = Field(default=None, gt=1)
-    square_m: float | None = Field(default=None, gt=0)
+    T_robot_flange: list[Matrix4] = Field(min_length=3, max_length=MAX_VIEWS)
+    T_camera_board: list[Matrix4] | None = Field(default=None, max_length=MAX_VIEWS)
+    corners_px: list[Corners] | None = Field(default=None, max_length=MAX_VIEWS)
+    camera_id: Id | None = None
+    board_cols: int | None = Field(default=None, gt=1, le=100)
+    board_rows: int | None = Field(default=None, gt=1, le=100)
+    square_m: float | None = Field(default=None, gt=0, le=1)
 
 
 class HandEyeResult(BaseModel):
-    T_flange_camera: Matrix4
+    T_flange_camera: Matrix4Out
     rotation_error_deg: float
     translation_error_m: float
     reprojection_rms_px: float | None = None
@@ -100,25 +212,31 @@ class HandEyeResult(BaseModel):
 class IntrinsicsRequest(Strict):
     """Checkerboard corner detections (one list of inner corners per view) and the board."""
 
-    corners_px: list[list[list[float]]] = Field(min_length=3)
-    board_cols: int = Field(gt=1)
-    board_rows: int = Field(gt=1)
-    square_m: float = Field(gt=0)
-    width: int = Field(gt=0)
-    height: int = Field(gt=0)
+    corners_px: list[Corners] = Field(min_length=3, max_length=MAX_VIEWS)
+    board_cols: int = Field(gt=1, le=100)
+    board_rows: int = Field(gt=1, le=100)
+    square_m: float = Field(gt=0, le=1)
+    width: Side
+    height: Side
+
+
+Angle = Annotated[float, Field(ge=-10 * math.pi, le=10 * math.pi, description="rad")]
 
 
 class TrajectoryRequest(Strict):
-    center: list[float]
-    axes: list[float]
-    zenith: list[float]
-    azimuth: list[float]
+    center: Point3
+    axes: Annotated[
+        list[Annotated[float, Field(ge=0, le=100)]],
+        Field(min_length=3, max_length=3, description="semi-axes a, b, c (m)"),
+    ]
+    zenith: Annotated[list[Angle], Field(min_length=2, max_length=2)]
+    azimuth: Annotated[list[Angle], Field(min_length=2, max_length=2)]
     count: int = Field(ge=1, le=10000)
 
 
 class TrajectoryPoseOut(BaseModel):
-    T_robot_camera: Matrix4
-    T_robot_flange: Matrix4
+    T_robot_camera: Matrix4Out
+    T_robot_flange: Matrix4Out
 
 
 class TrajectoryResult(BaseModel):
@@ -126,13 +244,15 @@ class TrajectoryResult(BaseModel):
 
 
 class ImageMeta(Strict):
-    camera_id: int | None = None
+    camera_id: Id | None = None
     T_robot_flange: Matrix4 | None = None
-    file_name: str | None = None
+    file_name: str | None = Field(default=None, min_length=1, max_length=500)
 
 
 class ImageUpdate(Strict):
-    camera_id: int | None = None
+    """The fields given change; null clears the camera or the pose."""
+
+    camera_id: Id | None = None
     T_robot_flange: Matrix4 | None = None
 
 
@@ -145,7 +265,7 @@ class ImagePublic(Public):
     height: int
     sha256: str
     media_type: str
-    T_robot_flange: Matrix4 | None
+    T_robot_flange: Matrix4Out | None
     created_at: datetime
 
 
@@ -154,17 +274,23 @@ class ImportResult(BaseModel):
 
 
 class InstanceCreate(Strict):
-    category: str
+    category: Category
     diameter: float = Field(gt=0, le=0.2, description="m")
     frame: Literal["tracker", "robot"] = "robot"
-    points: list[Point3] = Field(min_length=2)
+    points: list[Point3] = Field(min_length=2, max_length=MAX_POINTS)
 
 
-class InstanceUpdate(Strict):
-    category: str | None = None
+class InstanceUpdate(StrictUpdate):
+    """The fields given change; none of them but `version` may be null (422: leave a field out
+    to keep it)."""
+
+    NOT_NULL = ("category", "diameter", "frame", "points")
+    category: Category | None = None
     diameter: float | None = Field(default=None, gt=0, le=0.2)
     frame: Literal["tracker", "robot"] | None = None
-    points: list[Point3] | None = Field(default=None, min_length=2)
+    points: list[Point3] | None = Field(default=None, min_length=2, max_length=MAX_POINTS)
+    refuse_null = not_null(*NOT_NULL)
+    version: int | None = Field(default=None, ge=1, le=2**63 - 1, description=IF_VERSION)
 
 
 class InstancePublic(Public):
@@ -173,7 +299,8 @@ class InstancePublic(Public):
     category: str
     diameter: float
     frame: str
-    points: list[Point3]
+    points: list[list[float]]
+    version: int
 
 
 UV_POINTS = (
@@ -183,15 +310,23 @@ UV_POINTS = (
 
 
 class AnnotationCreate(Strict):
-    category: str
+    category: Category
     width_px: float = Field(gt=0, le=1000)
-    points: list[list[float]] = Field(min_length=2, description=UV_POINTS)
+    points: list[UV] = Field(min_length=2, max_length=MAX_POINTS, description=UV_POINTS)
 
 
-class AnnotationUpdate(Strict):
-    category: str | None = None
+class AnnotationUpdate(StrictUpdate):
+    """The fields given change; none of them but `version` may be null (422: leave a field out
+    to keep it)."""
+
+    NOT_NULL = ("category", "width_px", "points")
+    category: Category | None = None
     width_px: float | None = Field(default=None, gt=0, le=1000)
-    points: list[list[float]] | None = Field(default=None, min_length=2, description=UV_POINTS)
+    points: list[UV] | None = Field(
+        default=None, min_length=2, max_length=MAX_POINTS, description=UV_POINTS
+    )
+    refuse_null = not_null(*NOT_NULL)
+    version: int | None = Field(default=None, ge=1, le=2**63 - 1, description=IF_VERSION)
 
 
 class AnnotationPublic(Public):
@@ -201,6 +336,7 @@ class AnnotationPublic(Public):
     category: str
     width_px: float
     points: list[list[float]]
+    version: int
 
 
 class MaskPublic(Public):
@@ -220,22 +356,49 @@ class MaskPublic(Public):
     weights_sha256: str | None
     job_id: int | None
     info: dict[str, Any]
+    version: int
+
+
+class RleIn(Strict):
+    """COCO RLE of one mask: `size` [h, w] (the image's: checked before decoding) and `counts`
+    (the compressed string, or the uncompressed runs)."""
+
+    size: Annotated[list[Side], Field(min_length=2, max_length=2, description="[h, w]")]
+    counts: (
+        Annotated[str, Field(min_length=1, max_length=MAX_RLE_COUNTS)]
+        | Annotated[
+            list[Annotated[int, Field(ge=0, le=MAX_SIDE * MAX_SIDE)]],
+            Field(min_length=1, max_length=MAX_RLE_COUNTS),
+        ]
+    )
+
+
+Polygon = Annotated[list[UV], Field(min_length=3, max_length=MAX_POINTS)]
 
 
 class MaskEdit(Strict):
     """A person's mask for one DLO in one image: wins over the machine's in exports."""
 
     source: Literal["instance", "annotation"]
-    source_id: int
-    rle: dict[str, Any] | None = None
-    polygon: list[list[float]] | None = None
+    source_id: Id
+    rle: RleIn | None = None
+    polygon: Polygon | None = None
+    version: int | None = Field(default=None, ge=1, le=2**63 - 1, description=IF_VERSION)
+
+
+class MaskUpdate(Strict):
+    """A person's mask redrawn: RLE or polygon, as in MaskEdit."""
+
+    rle: RleIn | None = None
+    polygon: Polygon | None = None
+    version: int | None = Field(default=None, ge=1, le=2**63 - 1, description=IF_VERSION)
 
 
 class CorrectRequest(Strict):
     """Interactive correction: annotation ids of the image (default all), or ad-hoc clicks."""
 
-    annotation_ids: list[int] | None = None
-    points: list[list[float]] | None = Field(default=None, description=UV_POINTS)
+    annotation_ids: list[Id] | None = Field(default=None, max_length=MAX_POINTS)
+    points: list[UV] | None = Field(default=None, max_length=MAX_POINTS, description=UV_POINTS)
     width_px: float | None = Field(default=None, gt=0, le=1000)
     correction: Literal["cnn", "none"] = "cnn"
     save: bool = False
@@ -245,31 +408,36 @@ class _CocoPart(BaseModel):
     model_config = ConfigDict(extra="allow")  # COCO files carry more than is read here
 
 
+MAX_COCO_ITEMS = 100_000  # images, categories or annotations of one ground-truth file
+CocoId = Annotated[int, Field(ge=-MAX_ID, le=MAX_ID)]
+
+
 class CocoImage(_CocoPart):
-    id: int
-    file_name: str | None = None
-    width: int
-    height: int
+    id: CocoId
+    file_name: str | None = Field(default=None, max_length=500)
+    width: Side
+    height: Side
 
 
 class CocoCategory(_CocoPart):
-    id: int
-    name: str
+    id: CocoId
+    name: Category
 
 
 class CocoAnnotation(_CocoPart):
-    id: int | None = None
-    image_id: int
-    category_id: int | None = None
-    segmentation: Any = None  # polygons or RLE: decoded (and judged) by the import
+    # stored as the mask's external id (an Integer column: 32 bits on PostgreSQL)
+    id: Annotated[int, Field(ge=-MAX_INT32 - 1, le=MAX_INT32)] | None = None
+    image_id: CocoId
+    category_id: CocoId | None = None
+    segmentation: Any = None  # polygons or RLE: sized against the image, then decoded
 
 
 class CocoGroundTruth(_CocoPart):
     """The parts of a COCO instance-segmentation file that a ground-truth import reads."""
 
-    images: list[CocoImage] = []
-    categories: list[CocoCategory] = []
-    annotations: list[CocoAnnotation]
+    images: list[CocoImage] = Field(default=[], max_length=MAX_COCO_ITEMS)
+    categories: list[CocoCategory] = Field(default=[], max_length=MAX_COCO_ITEMS)
+    annotations: list[CocoAnnotation] = Field(max_length=MAX_COCO_ITEMS)
 
 
 # --- jobs ------------------------------------------------------------------------------------
@@ -281,7 +449,9 @@ class LabelJobParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     kind: Literal["label"]
     correction: Literal["cnn", "none"] = "cnn"
-    image_ids: list[int] | None = Field(default=None, description="only these images")
+    image_ids: list[Id] | None = Field(
+        default=None, max_length=100_000, description="only these images"
+    )
     refine: bool = Field(default=True, description="multi-view refinement (with cnn)")
     refine_rounds: int = Field(
         default=2,

@@ -1,15 +1,29 @@
-"""Bodies of the planning routes (CONTRACT sections 2 and 3 "Planning")."""
+"""Bodies of the planning routes (CONTRACT sections 2 and 3 "Planning").
+
+Every bound here is in /openapi.json (docs/LIMITS.md): the model's parameter ranges and valid
+actions (CONTRACT section 2), shapes of at most MAX_SHAPE_POINTS finite [x, y] points on the
+table, seeds 0 .. 2^63-1 (a dataset's 0 .. 2^31-1: its column)."""
 
 from __future__ import annotations
 
+import math
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from backend.schemas import Public
+from backend.schemas import MAX_INT32, Name, Public, Seed
+from backend.schemas_labeling import CameraIntrinsics, Matrix4
 
-Shape = list[list[float]]
+MAX_SHAPE_POINTS = 1_000  # points of one polyline (it is resampled to 16 nodes)
+MAX_TABLE = 10.0  # |x|, |y| of a shape's point on the table, m
+TableXY = Annotated[float, Field(ge=-MAX_TABLE, le=MAX_TABLE, allow_inf_nan=False)]
+XY = Annotated[list[TableXY], Field(min_length=2, max_length=2)]
+Shape = Annotated[
+    list[XY],
+    Field(min_length=2, max_length=MAX_SHAPE_POINTS, description="[[x, y], ...] m, >= 2 points"),
+]
+ShapeOut = list[list[float]]
 
 
 class Strict(BaseModel):
@@ -26,13 +40,13 @@ class Params(Strict):
 
 class Action(Strict):
     edge: int = Field(ge=0, le=14)
-    dx: float
-    dy: float
-    dtheta: float
+    dx: float = Field(ge=-0.1, le=0.1, description="m; sqrt(dx^2 + dy^2) <= 0.10")
+    dy: float = Field(ge=-0.1, le=0.1, description="m; sqrt(dx^2 + dy^2) <= 0.10")
+    dtheta: float = Field(ge=-math.pi / 4, le=math.pi / 4, description="rad")
 
 
 class SimulateRequest(Strict):
-    shape: Shape = Field(min_length=2)
+    shape: Shape
     action: Action
     params: Params
 
@@ -44,14 +58,14 @@ class ModelInfo(BaseModel):
 
 
 class ShapeResult(BaseModel):
-    shape: Shape
+    shape: ShapeOut
     model: ModelInfo
 
 
 class Observation(Strict):
-    initial: Shape = Field(min_length=2)
+    initial: Shape
     action: Action
-    final: Shape = Field(min_length=2)
+    final: Shape
 
 
 class EstimateRequest(Strict):
@@ -62,13 +76,13 @@ class EstimateRequest(Strict):
 
 
 class BestActionRequest(Strict):
-    shape: Shape = Field(min_length=2)
-    target: Shape = Field(min_length=2)
+    shape: Shape
+    target: Shape
     params: Params
     horizon: int = Field(default=1, ge=1, le=3)
     restarts: int = Field(default=4, ge=1, le=32)
     steps: int = Field(default=50, ge=0, le=500)
-    seed: int = 0
+    seed: Seed = 0
 
 
 class Pose2D(BaseModel):
@@ -79,7 +93,7 @@ class Pose2D(BaseModel):
 
 class BestActionResult(BaseModel):
     action: dict[str, Any]
-    predicted: Shape
+    predicted: ShapeOut
     predicted_error: float
     grasp_before: Pose2D
     grasp_after: Pose2D
@@ -91,22 +105,24 @@ class BestActionResult(BaseModel):
 
 
 class PerceiveMeta(Strict):
-    intrinsics: dict[str, Any]
-    T_robot_camera: list[list[float]]
-    table_z: float = 0.0
+    intrinsics: CameraIntrinsics
+    T_robot_camera: Matrix4
+    table_z: float = Field(default=0.0, ge=-100, le=100, description="m")
     previous: Shape | None = None
 
 
 class SessionCreate(Strict):
-    name: str = ""
+    name: Name = ""
     length: float = Field(ge=0.15, le=0.50)
     mass: float = Field(ge=0.01, le=0.10)
     kd: float | None = Field(default=None, ge=1.0, le=30.0)
     kb: float | None = Field(default=None, ge=0.05, le=1.5)
-    observations: list[Observation] | None = Field(default=None, description="estimate kd, kb")
+    observations: list[Observation] | None = Field(
+        default=None, max_length=200, description="estimate kd, kb"
+    )
     target: Literal["I", "L", "S", "U"] | Shape = "U"
-    target_centre: list[float] | None = Field(default=None, min_length=2, max_length=2)
-    target_angle: float = 0.0
+    target_centre: XY | None = None
+    target_angle: float = Field(default=0.0, ge=-2 * math.pi, le=2 * math.pi, description="rad")
     horizon: int = Field(default=1, ge=1, le=3)
 
 
@@ -120,31 +136,31 @@ class SessionPublic(Public):
     params_source: str
     estimation: dict[str, Any]
     target_kind: str
-    target: Shape
+    target: ShapeOut
     options: dict[str, Any]
     created_at: datetime
 
 
 class ObservationPost(Strict):
-    shape: Shape = Field(min_length=2)
+    shape: Shape
     plan: bool = True
 
 
 class StepPublic(Public):
     id: int
     index: int
-    observed: Shape
+    observed: ShapeOut
     error: float
     action: dict[str, Any] | None
-    predicted: Shape | None
+    predicted: ShapeOut | None
     predicted_error: float | None
     info: dict[str, Any]
 
 
 class DatasetCreate(Strict):
-    name: str = ""
+    name: Name = ""
     n: int = Field(default=200_000, ge=1, le=5_000_000)
-    seed: int = 0
+    seed: int = Field(default=0, ge=0, le=MAX_INT32, description="0 .. 2^31-1 (its column)")
     shard_size: int = Field(default=10_000, ge=100, le=1_000_000)
     chunks: int = Field(default=1, ge=1, le=256, description="queue tasks to fan out over")
 
@@ -167,5 +183,5 @@ class ExperimentCreate(Strict):
     )
     shapes: str = Field(default="ILSU", pattern="^[ILSU]{1,4}$")
     steps: int = Field(default=10, ge=1, le=50)
-    seed: int = 0
+    seed: Seed = 0
     horizon: int = Field(default=1, ge=1, le=3)

@@ -22,6 +22,8 @@ class Settings(BaseSettings):
     api_port: int = 8000
     viewer_port: int = 8080
     max_upload_bytes: int = 50 * 1024 * 1024
+    # a request body that is not multipart (JSON): much smaller than an upload (docs/LIMITS.md)
+    max_json_bytes: int = Field(default=5 * 1024 * 1024, gt=0)
     max_image_pixels: int = 40_000_000
     queue_name: str = "dlolab"
     # SQLite: how long a write waits for another writer's lock before it fails (503)

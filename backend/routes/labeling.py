@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, UploadFile, status
+from fastapi import APIRouter, File, Form, Header, UploadFile, status
 from fastapi.responses import JSONResponse, Response
 
 from backend.auth import get_project_for
@@ -19,7 +19,7 @@ from backend.deps import (
     SettingsDep,
 )
 from backend.errors import field_error, validation_failed
-from backend.schemas import Page
+from backend.schemas import IdPath, Page
 from backend.schemas_labeling import (
     AnnotationCreate,
     AnnotationPublic,
@@ -42,6 +42,7 @@ from backend.schemas_labeling import (
     IntrinsicsRequest,
     MaskEdit,
     MaskPublic,
+    MaskUpdate,
     TrackerCalibrationRequest,
     TrackerCalibrationResult,
     TrajectoryRequest,
@@ -57,15 +58,23 @@ from backend.services import images as images_svc
 from backend.services import instances as instances_svc
 from backend.services import masks as masks_svc
 from backend.services import recordings as recordings_svc
-from backend.storage import read_bytes
+from backend.services.common import etag
 
 router = APIRouter(prefix="/projects/{project_id}", tags=["labelling"])
+# If-Match: the row version a write was made on (409 when stale; docs/CONCURRENCY.md)
+IfMatch = Annotated[str | None, Header(max_length=100, description="a row version (its ETag)")]
+
+
+def _tagged(response: Response, row: object) -> object:
+    """`row` with its version as the response's ETag (what If-Match sends back)."""
+    response.headers["ETag"] = etag(row["version"] if isinstance(row, dict) else row.version)  # type: ignore[attr-defined]
+    return row
 
 
 # cameras
 @router.post("/cameras", status_code=status.HTTP_201_CREATED, response_model=CameraPublic)
 def create_camera(
-    project_id: int, body: CameraCreate, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, body: CameraCreate, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """Add a camera (intrinsics JSON)."""
     return cameras_svc.create_camera(session, principal, project_id=project_id, body=body)
@@ -73,7 +82,7 @@ def create_camera(
 
 @router.get("/cameras", response_model=Page[CameraPublic])
 def list_cameras(
-    project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+    project_id: IdPath, session: SessionDep, principal: PrincipalDep, paging: PagingDep
 ) -> dict:
     """Cameras of the project."""
     return cameras_svc.list_cameras(
@@ -83,7 +92,7 @@ def list_cameras(
 
 @router.get("/cameras/{camera_id}", response_model=CameraPublic)
 def get_camera(
-    project_id: int, camera_id: int, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, camera_id: IdPath, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """One camera."""
     return cameras_svc.get_camera(session, principal, project_id=project_id, camera_id=camera_id)
@@ -91,8 +100,8 @@ def get_camera(
 
 @router.patch("/cameras/{camera_id}", response_model=CameraPublic)
 def update_camera(
-    project_id: int,
-    camera_id: int,
+    project_id: IdPath,
+    camera_id: IdPath,
     body: CameraUpdate,
     session: SessionDep,
     principal: PrincipalDep,
@@ -105,7 +114,7 @@ def update_camera(
 
 @router.delete("/cameras/{camera_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_camera(
-    project_id: int, camera_id: int, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, camera_id: IdPath, session: SessionDep, principal: PrincipalDep
 ) -> None:
     """Delete a camera."""
     cameras_svc.delete_camera(session, principal, project_id=project_id, camera_id=camera_id)
@@ -113,7 +122,7 @@ def delete_camera(
 
 @router.post("/cameras/calibrate", status_code=status.HTTP_201_CREATED)
 def calibrate_camera(
-    project_id: int, body: IntrinsicsRequest, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, body: IntrinsicsRequest, session: SessionDep, principal: PrincipalDep
 ) -> dict:
     """Intrinsics from checkerboard corners (cv2.calibrateCamera), stored as a new camera."""
     return cameras_svc.calibrate_camera(session, principal, project_id=project_id, body=body)
@@ -122,21 +131,38 @@ def calibrate_camera(
 # calibration
 @router.put("/calibration", response_model=CalibrationPublic)
 def put_calibration(
-    project_id: int, body: CalibrationSet, session: SessionDep, principal: PrincipalDep
-) -> dict:
-    """Replace the whole calibration."""
-    return calibration_svc.set_calibration(session, principal, project_id=project_id, body=body)
+    project_id: IdPath,
+    body: CalibrationSet,
+    *,
+    session: SessionDep,
+    principal: PrincipalDep,
+    response: Response,
+    if_match: IfMatch = None,
+) -> object:
+    """Replace the whole calibration (If-Match: only at that version, 409 otherwise)."""
+    return _tagged(
+        response,
+        calibration_svc.set_calibration(
+            session, principal, project_id=project_id, body=body, if_match=if_match
+        ),
+    )
 
 
 @router.get("/calibration", response_model=CalibrationPublic)
-def get_calibration(project_id: int, session: SessionDep, principal: PrincipalDep) -> dict:
-    """The calibration (identity / 0 where never set)."""
-    return calibration_svc.calibration_of(get_project_for(session, principal, project_id))
+def get_calibration(
+    project_id: IdPath, session: SessionDep, principal: PrincipalDep, response: Response
+) -> object:
+    """The calibration (identity / 0 where never set), its version as the ETag."""
+    project = get_project_for(session, principal, project_id)
+    return _tagged(response, calibration_svc.calibration_of(project))
 
 
 @router.post("/calibration/tracker", response_model=TrackerCalibrationResult)
 def calibrate_tracker(
-    project_id: int, body: TrackerCalibrationRequest, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath,
+    body: TrackerCalibrationRequest,
+    session: SessionDep,
+    principal: PrincipalDep,
 ) -> dict:
     """Estimate T_robot_tracker from point pairs and store it."""
     return calibration_svc.estimate_tracker_calibration(
@@ -146,7 +172,7 @@ def calibrate_tracker(
 
 @router.post("/calibration/hand-eye", response_model=HandEyeResult)
 def calibrate_hand_eye(
-    project_id: int, body: HandEyeRequest, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, body: HandEyeRequest, session: SessionDep, principal: PrincipalDep
 ) -> dict:
     """Estimate T_flange_camera from board views and store it."""
     return calibration_svc.estimate_hand_eye(session, principal, project_id=project_id, body=body)
@@ -154,7 +180,7 @@ def calibrate_hand_eye(
 
 @router.post("/trajectory", response_model=TrajectoryResult)
 def trajectory(
-    project_id: int, body: TrajectoryRequest, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, body: TrajectoryRequest, session: SessionDep, principal: PrincipalDep
 ) -> dict:
     """Poses of the ellipsoidal recording trajectory."""
     return recordings_svc.trajectory(session, principal, project_id=project_id, body=body)
@@ -167,7 +193,7 @@ def _parse_meta(meta: str | None) -> ImageMeta:
         return ImageMeta()
     try:
         raw = json.loads(meta)
-    except ValueError as exc:
+    except (ValueError, RecursionError) as exc:  # (RecursionError: nested too deeply)
         raise field_error("meta", f"not valid JSON: {exc}") from exc
     if not isinstance(raw, dict):
         raise field_error("meta", "expected a JSON object")
@@ -180,8 +206,8 @@ def _parse_meta(meta: str | None) -> ImageMeta:
 
 
 @router.post("/images", status_code=status.HTTP_201_CREATED, response_model=ImagePublic)
-async def upload_image(
-    project_id: int,
+def upload_image(
+    project_id: IdPath,
     *,
     session: SessionDep,
     principal: PrincipalDep,
@@ -189,8 +215,9 @@ async def upload_image(
     file: Annotated[UploadFile, File()],
     meta: Annotated[str | None, Form()] = None,
 ) -> object:
-    """Upload a PNG/JPEG with optional camera and pose."""
-    data = await file.read()
+    """Upload a PNG/JPEG with optional camera and pose (a plain def: the decoding and the
+    database wait run in the thread pool, never on the event loop)."""
+    data = file.file.read()
     return images_svc.add_image(
         session,
         principal,
@@ -204,15 +231,15 @@ async def upload_image(
 
 
 @router.post("/images/import", status_code=status.HTTP_201_CREATED, response_model=ImportResult)
-async def import_images(
-    project_id: int,
+def import_images(
+    project_id: IdPath,
     session: SessionDep,
     principal: PrincipalDep,
     settings: SettingsDep,
     file: Annotated[UploadFile, File()],
 ) -> dict:
     """Bulk import of a recording: a zip of images with poses.json."""
-    data = await file.read()
+    data = file.file.read()
     images = recordings_svc.import_recording(
         session,
         principal,
@@ -227,7 +254,7 @@ async def import_images(
 
 @router.get("/images", response_model=Page[ImagePublic])
 def list_images(
-    project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+    project_id: IdPath, session: SessionDep, principal: PrincipalDep, paging: PagingDep
 ) -> dict:
     """Images of the project."""
     return images_svc.list_images(
@@ -237,7 +264,7 @@ def list_images(
 
 @router.get("/images/{image_id}", response_model=ImagePublic)
 def get_image(
-    project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, image_id: IdPath, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """One image's metadata."""
     return images_svc.get_image(session, principal, project_id=project_id, image_id=image_id)
@@ -245,20 +272,26 @@ def get_image(
 
 @router.get("/images/{image_id}/file")
 def get_image_file(
-    project_id: int,
-    image_id: int,
+    project_id: IdPath,
+    image_id: IdPath,
     session: SessionDep,
     principal: PrincipalDep,
     settings: SettingsDep,
 ) -> Response:
     """The image bytes as uploaded."""
     image = images_svc.get_image(session, principal, project_id=project_id, image_id=image_id)
-    return Response(read_bytes(settings.images_dir, image.storage_key), media_type=image.media_type)
+    return Response(
+        images_svc.stored_bytes(settings.images_dir, image), media_type=image.media_type
+    )
 
 
 @router.patch("/images/{image_id}", response_model=ImagePublic)
 def update_image(
-    project_id: int, image_id: int, body: ImageUpdate, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath,
+    image_id: IdPath,
+    body: ImageUpdate,
+    session: SessionDep,
+    principal: PrincipalDep,
 ) -> object:
     """Set an image's camera or pose."""
     return images_svc.update_image(
@@ -268,8 +301,8 @@ def update_image(
 
 @router.delete("/images/{image_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_image(
-    project_id: int,
-    image_id: int,
+    project_id: IdPath,
+    image_id: IdPath,
     session: SessionDep,
     principal: PrincipalDep,
     settings: SettingsDep,
@@ -283,7 +316,7 @@ def delete_image(
 # 3D instances
 @router.post("/instances", status_code=status.HTTP_201_CREATED, response_model=InstancePublic)
 def create_instance(
-    project_id: int, body: InstanceCreate, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, body: InstanceCreate, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """A DLO labelled once in 3D with the tracker pen."""
     return instances_svc.create_instance(session, principal, project_id=project_id, body=body)
@@ -291,7 +324,7 @@ def create_instance(
 
 @router.get("/instances", response_model=Page[InstancePublic])
 def list_instances(
-    project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+    project_id: IdPath, session: SessionDep, principal: PrincipalDep, paging: PagingDep
 ) -> dict:
     """3D instances of the project."""
     return instances_svc.list_instances(
@@ -301,31 +334,49 @@ def list_instances(
 
 @router.get("/instances/{instance_id}", response_model=InstancePublic)
 def get_instance(
-    project_id: int, instance_id: int, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath,
+    instance_id: IdPath,
+    session: SessionDep,
+    principal: PrincipalDep,
+    response: Response,
 ) -> object:
-    """One 3D instance."""
-    return instances_svc.get_instance(
-        session, principal, project_id=project_id, instance_id=instance_id
+    """One 3D instance, its version as the ETag."""
+    return _tagged(
+        response,
+        instances_svc.get_instance(
+            session, principal, project_id=project_id, instance_id=instance_id
+        ),
     )
 
 
 @router.patch("/instances/{instance_id}", response_model=InstancePublic)
 def update_instance(
-    project_id: int,
-    instance_id: int,
+    project_id: IdPath,
+    instance_id: IdPath,
     body: InstanceUpdate,
+    *,
     session: SessionDep,
     principal: PrincipalDep,
+    response: Response,
+    if_match: IfMatch = None,
 ) -> object:
-    """Change a 3D instance."""
-    return instances_svc.update_instance(
-        session, principal, project_id=project_id, instance_id=instance_id, body=body
+    """Change a 3D instance (If-Match: only at that version, 409 otherwise)."""
+    return _tagged(
+        response,
+        instances_svc.update_instance(
+            session,
+            principal,
+            project_id=project_id,
+            instance_id=instance_id,
+            body=body,
+            if_match=if_match,
+        ),
     )
 
 
 @router.delete("/instances/{instance_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_instance(
-    project_id: int, instance_id: int, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, instance_id: IdPath, session: SessionDep, principal: PrincipalDep
 ) -> None:
     """Delete a 3D instance and its masks."""
     instances_svc.delete_instance(
@@ -340,8 +391,8 @@ def delete_instance(
     response_model=AnnotationPublic,
 )
 def create_annotation(
-    project_id: int,
-    image_id: int,
+    project_id: IdPath,
+    image_id: IdPath,
     body: AnnotationCreate,
     session: SessionDep,
     principal: PrincipalDep,
@@ -354,7 +405,11 @@ def create_annotation(
 
 @router.get("/images/{image_id}/annotations", response_model=Page[AnnotationPublic])
 def list_image_annotations(
-    project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+    project_id: IdPath,
+    image_id: IdPath,
+    session: SessionDep,
+    principal: PrincipalDep,
+    paging: PagingDep,
 ) -> dict:
     """2D annotations of one image."""
     images_svc.get_image(session, principal, project_id=project_id, image_id=image_id)
@@ -370,7 +425,7 @@ def list_image_annotations(
 
 @router.get("/annotations", response_model=Page[AnnotationPublic])
 def list_annotations(
-    project_id: int, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+    project_id: IdPath, session: SessionDep, principal: PrincipalDep, paging: PagingDep
 ) -> dict:
     """2D annotations of the project."""
     return annotations_svc.list_annotations(
@@ -385,31 +440,49 @@ def list_annotations(
 
 @router.get("/annotations/{annotation_id}", response_model=AnnotationPublic)
 def get_annotation(
-    project_id: int, annotation_id: int, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath,
+    annotation_id: IdPath,
+    session: SessionDep,
+    principal: PrincipalDep,
+    response: Response,
 ) -> object:
-    """One 2D annotation."""
-    return annotations_svc.get_annotation(
-        session, principal, project_id=project_id, annotation_id=annotation_id
+    """One 2D annotation, its version as the ETag."""
+    return _tagged(
+        response,
+        annotations_svc.get_annotation(
+            session, principal, project_id=project_id, annotation_id=annotation_id
+        ),
     )
 
 
 @router.patch("/annotations/{annotation_id}", response_model=AnnotationPublic)
 def update_annotation(
-    project_id: int,
-    annotation_id: int,
+    project_id: IdPath,
+    annotation_id: IdPath,
     body: AnnotationUpdate,
+    *,
     session: SessionDep,
     principal: PrincipalDep,
+    response: Response,
+    if_match: IfMatch = None,
 ) -> object:
-    """Change a 2D annotation."""
-    return annotations_svc.update_annotation(
-        session, principal, project_id=project_id, annotation_id=annotation_id, body=body
+    """Change a 2D annotation (If-Match: only at that version, 409 otherwise)."""
+    return _tagged(
+        response,
+        annotations_svc.update_annotation(
+            session,
+            principal,
+            project_id=project_id,
+            annotation_id=annotation_id,
+            body=body,
+            if_match=if_match,
+        ),
     )
 
 
 @router.delete("/annotations/{annotation_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_annotation(
-    project_id: int, annotation_id: int, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, annotation_id: IdPath, session: SessionDep, principal: PrincipalDep
 ) -> None:
     """Delete a 2D annotation and its masks."""
     annotations_svc.delete_annotation(
@@ -420,7 +493,7 @@ def delete_annotation(
 # masks
 @router.get("/images/{image_id}/masks", response_model=list[MaskPublic])
 def list_masks(
-    project_id: int, image_id: int, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, image_id: IdPath, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """Masks of an image (machine and human)."""
     return masks_svc.list_masks(session, principal, project_id=project_id, image_id=image_id)
@@ -430,17 +503,58 @@ def list_masks(
     "/images/{image_id}/masks", status_code=status.HTTP_201_CREATED, response_model=MaskPublic
 )
 def save_mask(
-    project_id: int, image_id: int, body: MaskEdit, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath,
+    image_id: IdPath,
+    body: MaskEdit,
+    *,
+    session: SessionDep,
+    principal: PrincipalDep,
+    response: Response,
+    if_match: IfMatch = None,
 ) -> object:
-    """A person's mask for one DLO (RLE or polygon); it wins over the machine's."""
-    return masks_svc.save_human_mask(
-        session, principal, project_id=project_id, image_id=image_id, body=body
+    """A person's mask for one DLO (RLE or polygon); it wins over the machine's. It replaces
+    their earlier edit of the DLO in place (If-Match: only at that version, 409 otherwise)."""
+    return _tagged(
+        response,
+        masks_svc.save_human_mask(
+            session,
+            principal,
+            project_id=project_id,
+            image_id=image_id,
+            body=body,
+            if_match=if_match,
+        ),
+    )
+
+
+@router.patch("/masks/{mask_id}", response_model=MaskPublic)
+def update_mask(
+    project_id: IdPath,
+    mask_id: IdPath,
+    body: MaskUpdate,
+    *,
+    session: SessionDep,
+    principal: PrincipalDep,
+    response: Response,
+    if_match: IfMatch = None,
+) -> object:
+    """Redraw a person's mask (If-Match: only at that version, 409 otherwise)."""
+    return _tagged(
+        response,
+        masks_svc.update_mask(
+            session,
+            principal,
+            project_id=project_id,
+            mask_id=mask_id,
+            body=body,
+            if_match=if_match,
+        ),
     )
 
 
 @router.delete("/masks/{mask_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_mask(
-    project_id: int, mask_id: int, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, mask_id: IdPath, session: SessionDep, principal: PrincipalDep
 ) -> None:
     """Delete a mask."""
     masks_svc.delete_mask(session, principal, project_id=project_id, mask_id=mask_id)
@@ -448,14 +562,14 @@ def delete_mask(
 
 # export
 @router.get("/export/coco")
-def export_coco(project_id: int, session: SessionDep, principal: PrincipalDep) -> JSONResponse:
+def export_coco(project_id: IdPath, session: SessionDep, principal: PrincipalDep) -> JSONResponse:
     """COCO instance segmentation of the current masks."""
     return JSONResponse(export_svc.build_coco(session, principal, project_id=project_id))
 
 
 @router.get("/export/zip")
 def export_zip(
-    project_id: int, session: SessionDep, principal: PrincipalDep, settings: SettingsDep
+    project_id: IdPath, session: SessionDep, principal: PrincipalDep, settings: SettingsDep
 ) -> Response:
     """Images plus annotations.json in one zip."""
     data = export_svc.build_zip(
@@ -471,8 +585,8 @@ def export_zip(
 # interactive correction and evaluation
 @router.post("/images/{image_id}/correct")
 def correct(
-    project_id: int,
-    image_id: int,
+    project_id: IdPath,
+    image_id: IdPath,
     body: CorrectRequest,
     *,
     session: SessionDep,
@@ -492,15 +606,15 @@ def correct(
 
 
 @router.put("/ground-truth")
-async def import_ground_truth(
-    project_id: int,
+def import_ground_truth(
+    project_id: IdPath,
     session: SessionDep,
     principal: PrincipalDep,
     file: Annotated[UploadFile, File()],
 ) -> dict:
     """Replace the project's ground truth with a COCO file (for the evaluate job)."""
     try:
-        coco = json.loads(await file.read())
-    except ValueError as exc:
+        coco = json.loads(file.file.read())
+    except (ValueError, RecursionError) as exc:  # (RecursionError: nested too deeply)
         raise field_error("file", f"not valid JSON: {exc}") from exc
     return evaluation_svc.import_ground_truth(session, principal, project_id=project_id, coco=coco)

@@ -14,7 +14,7 @@ from pydantic import ValidationError
 
 from backend.deps import CpuWorkDep, PagingDep, PrincipalDep, RuntimeDep, SessionDep
 from backend.errors import NotFound, field_error, validation_failed
-from backend.schemas import JobPublic, Page
+from backend.schemas import IdPath, JobPublic, Page
 from backend.schemas_planning import (
     BestActionRequest,
     BestActionResult,
@@ -64,7 +64,7 @@ def best_action(body: BestActionRequest, _: CpuWorkDep, runtime: RuntimeDep) -> 
 def _meta(meta: str) -> dict[str, Any]:
     try:
         raw = json.loads(meta)
-    except ValueError as exc:
+    except (ValueError, RecursionError) as exc:  # (RecursionError: nested too deeply)
         raise field_error("meta", f"not valid JSON: {exc}") from exc
     try:
         return PerceiveMeta.model_validate(raw).model_dump()
@@ -87,23 +87,23 @@ def _mask(data: bytes) -> np.ndarray:
 
 
 @router.post("/planning/perceive")
-async def perceive(
+def perceive(
     _: PrincipalDep, file: Annotated[UploadFile, File()], meta: Annotated[str, Form()]
 ) -> dict:
     """Binary mask PNG -> the largest DLO's 16 nodes on the table and its length."""
-    return svc.perceive(_mask(await file.read()), _meta(meta), all_dlos=False)
+    return svc.perceive(_mask(file.file.read()), _meta(meta), all_dlos=False)
 
 
 @router.post("/planning/perceive-all")
-async def perceive_all(
+def perceive_all(
     _: PrincipalDep, file: Annotated[UploadFile, File()], meta: Annotated[str, Form()]
 ) -> dict:
     """Binary mask PNG -> every DLO (longest first), each with its measured length."""
-    return svc.perceive(_mask(await file.read()), _meta(meta), all_dlos=True)
+    return svc.perceive(_mask(file.file.read()), _meta(meta), all_dlos=True)
 
 
 @router.post("/planning/perceive-cloud")
-async def perceive_cloud(
+def perceive_cloud(
     _: PrincipalDep,
     file: Annotated[UploadFile, File()],
     meta: Annotated[str, Form()],
@@ -113,8 +113,8 @@ async def perceive_cloud(
     from workers.planning.pointcloud import read_points
 
     try:
-        points = read_points(await file.read())
-    except ValueError as exc:
+        points = read_points(file.file.read())
+    except (ValueError, RecursionError) as exc:
         raise field_error("file", str(exc)) from exc
     return svc.perceive_points(points, _meta(meta), all_dlos=all)
 
@@ -137,13 +137,13 @@ def list_sessions(session: SessionDep, principal: PrincipalDep, paging: PagingDe
 
 
 @router.get("/planning/sessions/{session_id}", response_model=SessionPublic)
-def get_session(session_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+def get_session(session_id: IdPath, session: SessionDep, principal: PrincipalDep) -> object:
     """One planning session."""
     return svc.get_session(session, principal, session_id=session_id)
 
 
 @router.delete("/planning/sessions/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_session(session_id: int, session: SessionDep, principal: PrincipalDep) -> None:
+def delete_session(session_id: IdPath, session: SessionDep, principal: PrincipalDep) -> None:
     """Delete a session and its steps."""
     svc.delete_session(session, principal, session_id=session_id)
 
@@ -154,7 +154,7 @@ def delete_session(session_id: int, session: SessionDep, principal: PrincipalDep
     response_model=StepPublic,
 )
 def post_observation(
-    session_id: int,
+    session_id: IdPath,
     body: ObservationPost,
     session: SessionDep,
     principal: CpuWorkDep,
@@ -167,7 +167,7 @@ def post_observation(
 
 
 @router.get("/planning/sessions/{session_id}/steps", response_model=list[StepPublic])
-def list_steps(session_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+def list_steps(session_id: IdPath, session: SessionDep, principal: PrincipalDep) -> object:
     """Steps of a session in order."""
     return svc.get_session(session, principal, session_id=session_id).steps
 
@@ -191,7 +191,7 @@ def run_experiment(
 
 
 @router.get("/planning/experiments/{job_id}/plot.png")
-def experiment_plot(job_id: int, session: SessionDep, principal: PrincipalDep) -> Response:
+def experiment_plot(job_id: IdPath, session: SessionDep, principal: PrincipalDep) -> Response:
     """The error-per-step plot of a finished experiment job."""
     job = jobs_svc.get_job_for(session, principal, job_id=job_id)
     path = Path(job.result.get("plot", "")) if job.kind == "experiment" else None
@@ -216,6 +216,6 @@ def list_datasets(session: SessionDep, principal: PrincipalDep, paging: PagingDe
 
 
 @router.get("/datasets/{dataset_id}")
-def get_dataset(dataset_id: int, session: SessionDep, principal: PrincipalDep) -> dict:
+def get_dataset(dataset_id: IdPath, session: SessionDep, principal: PrincipalDep) -> dict:
     """A dataset with the progress of its jobs."""
     return datasets_svc.dataset_status(session, principal, dataset_id=dataset_id)

@@ -7,6 +7,7 @@ from fastapi import APIRouter, status
 from backend.auth import get_project_for
 from backend.deps import PagingDep, PrincipalDep, SessionDep, SettingsDep
 from backend.schemas import (
+    IdPath,
     MemberCreate,
     MemberPublic,
     Page,
@@ -34,14 +35,14 @@ def list_projects(session: SessionDep, principal: PrincipalDep, paging: PagingDe
 
 
 @router.get("/projects/{project_id}", response_model=ProjectPublic)
-def get_project(project_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+def get_project(project_id: IdPath, session: SessionDep, principal: PrincipalDep) -> object:
     """One project."""
     return get_project_for(session, principal, project_id)
 
 
 @router.patch("/projects/{project_id}", response_model=ProjectPublic)
 def update_project(
-    project_id: int, body: ProjectUpdate, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, body: ProjectUpdate, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """Change name, description or categories."""
     return svc.update_project(
@@ -54,7 +55,7 @@ def update_project(
 
 @router.delete("/projects/{project_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_project(
-    project_id: int, session: SessionDep, principal: PrincipalDep, settings: SettingsDep
+    project_id: IdPath, session: SessionDep, principal: PrincipalDep, settings: SettingsDep
 ) -> None:
     """Delete a project and everything in it."""
     svc.delete_project(session, principal, project_id=project_id, images_dir=settings.images_dir)
@@ -66,7 +67,7 @@ def delete_project(
     response_model=MemberPublic,
 )
 def add_member(
-    project_id: int, body: MemberCreate, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, body: MemberCreate, session: SessionDep, principal: PrincipalDep
 ) -> object:
     """Give a user access to the project."""
     return svc.add_member(
@@ -75,14 +76,14 @@ def add_member(
 
 
 @router.get("/projects/{project_id}/members", response_model=list[MemberPublic])
-def list_members(project_id: int, session: SessionDep, principal: PrincipalDep) -> object:
+def list_members(project_id: IdPath, session: SessionDep, principal: PrincipalDep) -> object:
     """Members of the project."""
     return svc.list_members(session, principal, project_id=project_id)
 
 
 @router.delete("/projects/{project_id}/members/{user_id}", status_code=status.HTTP_204_NO_CONTENT)
 def remove_member(
-    project_id: int, user_id: int, session: SessionDep, principal: PrincipalDep
+    project_id: IdPath, user_id: IdPath, session: SessionDep, principal: PrincipalDep
 ) -> None:
     """Take a user's access away."""
     svc.remove_member(session, principal, project_id=project_id, user_id=user_id)

@@ -11,7 +11,12 @@ from sqlalchemy.orm import Session
 from backend.auth import Principal, get_project_for
 from backend.errors import field_error
 from backend.orm import Camera, Image
-from backend.schemas_labeling import CameraCreate, CameraUpdate, IntrinsicsRequest
+from backend.schemas_labeling import (
+    CameraCreate,
+    CameraUpdate,
+    IntrinsicsRequest,
+    check_principal_point,
+)
 from backend.services.common import (
     delete_row,
     get_in_project,
@@ -43,6 +48,8 @@ def _checked_intrinsics(values: dict[str, Any]) -> dict[str, Any]:
     """Intrinsics JSON -> the Camera columns (dist filled in); 422 naming a bad field."""
     try:
         intr = Intrinsics.from_dict(values)
+        # (a PATCH may change the size or the centre alone: checked on the merged values)
+        check_principal_point(intr.width, intr.height, intr.cx, intr.cy)
     except ValueError as exc:
         raise value_error(exc) from exc
     K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1]])

@@ -12,13 +12,11 @@ from sqlalchemy.orm import Session
 
 from backend.auth import Principal
 from backend.errors import field_error
-from backend.imaging import decode_rgb
 from backend.orm import Annotation, Image, Mask
 from backend.runtime_core import Runtime
 from backend.schemas_labeling import CorrectRequest
 from backend.services.annotations import check_uv
-from backend.services.images import get_image
-from backend.storage import read_bytes
+from backend.services.images import get_image, stored_pixels
 from workers.labeling.coco import encode_rle, rle_area, rle_bbox
 from workers.labeling.pipeline import Annotation2D, Corrector, label_image
 from workers.labeling.spline import smooth_polyline
@@ -181,11 +179,7 @@ def correct_image(
     image = get_image(session, principal, project_id=project_id, image_id=image_id, write=True)
     items = _items_to_correct(session, body, image)
     corrector = get_corrector(runtime) if body.correction == "cnn" else None
-    pixels = (
-        decode_rgb(read_bytes(runtime.settings.images_dir, image.storage_key))
-        if corrector
-        else None
-    )
+    pixels = stored_pixels(runtime.settings.images_dir, image) if corrector else None
     # the image prepared once for every annotation's correction (its pyramid, blur, edges)
     prepared = corrector.prepare(pixels) if corrector else None
     out = [

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -12,18 +13,79 @@ from sqlalchemy.orm import Session
 from backend.auth import Principal, get_project_for
 from backend.errors import field_error, validation_failed
 from backend.orm import GroundTruthMask, Image
-from backend.schemas_labeling import CocoGroundTruth
+from backend.schemas_labeling import MAX_POINTS, CocoGroundTruth
 from backend.services.export import current_masks
 from workers.labeling.coco import decode_rle, encode_rle, rle_area
 from workers.labeling.evaluate import match_instances
+
+
+def _checked_size(seg: dict[str, Any], im: Image, *, at: str) -> None:
+    """422 unless an RLE's declared `size` is the image's [h, w]: checked before anything is
+    decoded, so a declared 100000 x 100000 never allocates its 10^10 pixels."""
+    size = seg.get("size")
+    if (
+        not isinstance(size, list)
+        or len(size) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) for v in size)
+    ):
+        raise field_error(f"{at}.size", "expected [h, w] (two integers)")
+    if size != [im.height, im.width]:
+        raise field_error(
+            f"{at}.size",
+            f"{size} is not the size [h, w] = [{im.height}, {im.width}] of image {im.id}",
+        )
+
+
+def _checked_polygons(seg: list[Any], *, at: str) -> None:
+    """422 unless `seg` is a list of polygons, each at least 3 finite [x, y] pairs, flat."""
+    if not seg:
+        raise field_error(at, "expected polygons [[x1, y1, x2, y2, ...], ...] or an RLE")
+    for j, poly in enumerate(seg):
+        if (
+            not isinstance(poly, list)
+            or len(poly) < 6
+            or len(poly) % 2
+            or len(poly) > 2 * MAX_POINTS
+            or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                for v in poly
+            )
+        ):
+            raise field_error(f"{at}.{j}", f"expected 3 .. {MAX_POINTS} finite [x, y] pairs, flat")
+
+
+def _gt_mask(seg: Any, im: Image, *, at: str) -> np.ndarray:
+    """One ground-truth segmentation (COCO polygons, or RLE with counts compressed or not)
+    as the image's (H, W) bool mask; 422 naming `at` (its size checked before decoding)."""
+    from pycocotools import mask as mask_utils  # type: ignore[import-untyped]  # no stubs in the lock
+
+    if isinstance(seg, dict):
+        _checked_size(seg, im, at=at)
+        counts = seg.get("counts")
+        if not isinstance(counts, str | list) or not counts:
+            raise field_error(f"{at}.counts", "expected a COCO RLE string or a list of runs")
+        if isinstance(counts, list) and not all(
+            isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts
+        ):
+            raise field_error(f"{at}.counts", "runs must be non-negative integers")
+        try:
+            return decode_rle({"size": [im.height, im.width], "counts": counts})
+        except (ValueError, TypeError, OverflowError) as exc:
+            raise field_error(f"{at}.counts", f"does not decode: {exc}") from exc
+    if not isinstance(seg, list):
+        raise field_error(at, "expected polygons [[x1, y1, x2, y2, ...], ...] or an RLE")
+    _checked_polygons(seg, at=at)
+    try:
+        parts = mask_utils.frPyObjects(seg, im.height, im.width)
+        return mask_utils.decode(mask_utils.merge(parts)).astype(bool)
+    except Exception as exc:  # noqa: BLE001 - pycocotools raises bare exceptions
+        raise field_error(at, f"does not decode: {exc}") from exc
 
 
 def import_ground_truth(
     session: Session, principal: Principal, *, project_id: int, coco: dict[str, Any]
 ) -> dict[str, Any]:
     """Replace the project's ground truth with a COCO dict (images matched by file_name or id)."""
-    from pycocotools import mask as mask_utils  # type: ignore[import-untyped]  # no stubs in the lock
-
     get_project_for(session, principal, project_id, write=True)
     if not isinstance(coco, dict) or not isinstance(coco.get("annotations"), list):
         raise field_error("annotations", "expected a COCO dict with an annotations list")
@@ -49,29 +111,7 @@ def import_ground_truth(
         im = target.get(ann.image_id)
         if im is None:
             raise field_error(f"annotations.{k}.image_id", "unknown image")
-        seg = ann.segmentation
-        try:
-            if isinstance(seg, dict):
-                rle = (
-                    seg
-                    if isinstance(seg.get("counts"), str)
-                    else mask_utils.frPyObjects(seg, im.height, im.width)
-                )
-                mask = decode_rle(
-                    {
-                        "size": rle["size"],
-                        "counts": rle["counts"]
-                        if isinstance(rle["counts"], str)
-                        else rle["counts"].decode(),
-                    }
-                )
-            else:
-                parts = mask_utils.frPyObjects(seg, im.height, im.width)
-                mask = mask_utils.decode(mask_utils.merge(parts)).astype(bool)
-        except Exception as exc:  # noqa: BLE001 - any malformed segmentation is the client's
-            raise field_error(f"annotations.{k}.segmentation", f"does not decode: {exc}") from exc
-        if mask.shape != (im.height, im.width):
-            raise field_error(f"annotations.{k}.segmentation", "size differs from the image")
+        mask = _gt_mask(ann.segmentation, im, at=f"annotations.{k}.segmentation")
         enc = encode_rle(mask)
         rows.append(
             GroundTruthMask(

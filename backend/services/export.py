@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 
 from backend.auth import Principal, get_project_for
 from backend.orm import Image, Mask
-from backend.storage import read_bytes
+from backend.services.images import stored_bytes
 from workers.labeling.coco import validate_coco
 
 
@@ -105,6 +105,6 @@ def build_zip(
             im = images[entry["id"]]
             name = f"images/{im.id:06d}_{Path(im.file_name).name}"
             entry["file_name"] = name
-            zf.writestr(name, read_bytes(images_dir, im.storage_key), zipfile.ZIP_STORED)
+            zf.writestr(name, stored_bytes(images_dir, im), zipfile.ZIP_STORED)
         zf.writestr("annotations.json", json.dumps(dataset))
     return buf.getvalue()

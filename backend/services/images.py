@@ -9,13 +9,42 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from backend.auth import Principal, get_project_for
-from backend.errors import PayloadTooLarge, field_error
-from backend.imaging import ImageRejected, check_image, without_orientation
+from backend.errors import PayloadTooLarge, ServiceError, field_error
+from backend.imaging import ImageRejected, check_image, decode_rgb, without_orientation
 from backend.orm import Camera, Image
+from backend.schemas import MAX_ID
 from backend.schemas_labeling import ImageMeta, ImageUpdate
 from backend.services.common import delete_row, get_in_project, list_in_project, value_error
-from backend.storage import delete_project_files, store_bytes
+from backend.storage import delete_project_files, read_bytes, store_bytes
 from workers.labeling.geometry import as_transform
+
+
+class StoredFileGone(ServiceError):
+    """410: an image row whose stored bytes are missing or no longer decode (the data dir
+    lost or damaged them); the detail names the image. Delete the image, or upload it again."""
+
+    status_code = 410
+
+
+def stored_bytes(images_dir: Path, image: Image) -> bytes:
+    """The stored bytes of an image; 410 naming it when its file has gone missing."""
+    try:
+        return read_bytes(images_dir, image.storage_key)
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError) as exc:
+        raise StoredFileGone(
+            f"image {image.id} ({image.file_name!r}): its stored file is missing"
+        ) from exc
+
+
+def stored_pixels(images_dir: Path, image: Image) -> Any:
+    """An image's stored bytes decoded to (H, W, 3) RGB; 410 naming it when they are missing
+    or do not decode any more."""
+    try:
+        return decode_rgb(stored_bytes(images_dir, image))
+    except ImageRejected as exc:
+        raise StoredFileGone(
+            f"image {image.id} ({image.file_name!r}): its stored file does not decode"
+        ) from exc
 
 
 def checked_bytes(data: bytes, *, max_pixels: int, field: str = "file") -> tuple[str, int, int]:
@@ -39,6 +68,12 @@ def checked_meta(
     """An image's camera (one of this project's) and T_robot_flange (4x4), each optional; 422
     naming `prefix`.camera_id or .T_robot_flange ("" for a JSON body's own fields)."""
     at = f"{prefix}." if prefix else ""
+    if camera_id is not None and (
+        isinstance(camera_id, bool)
+        or not isinstance(camera_id, int)
+        or not 1 <= camera_id <= MAX_ID
+    ):  # (a zip's poses.json is JSON as sent)
+        raise field_error(f"{at}camera_id", "expected an id: an integer in 1 .. 2^63-1")
     if camera_id is not None:
         camera = session.get(Camera, camera_id)
         if camera is None or camera.project_id != project_id:

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import io
 import json
+import lzma
 import zipfile
+import zlib
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -56,12 +58,35 @@ def _open_archive(data: bytes, max_bytes: int) -> zipfile.ZipFile:
     """The zip of the upload; 422 not a zip, 413 unpacking to more than 4 * max_bytes."""
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
-    except zipfile.BadZipFile as exc:
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
         raise field_error("file", "not a zip archive") from exc
     infos = [i for i in archive.infolist() if not i.is_dir()]
     if sum(i.file_size for i in infos) > 4 * max_bytes or len(infos) > 20000:
         raise PayloadTooLarge("file: the archive unpacks to more than the allowed size")
     return archive
+
+
+# What zipfile raises on an entry it cannot unpack: a bad CRC or a corrupt stream (BadZipFile,
+# zlib/lzma errors, EOFError), an encrypted entry (RuntimeError), an unsupported method.
+ZIP_ENTRY_ERRORS = (
+    zipfile.BadZipFile,
+    zlib.error,
+    lzma.LZMAError,
+    EOFError,
+    OSError,
+    RuntimeError,
+    NotImplementedError,
+    ValueError,
+)
+
+
+def _read_entry(archive: zipfile.ZipFile, info: zipfile.ZipInfo | str, *, field: str) -> bytes:
+    """One entry's bytes; 422 naming `field` and the entry when it does not unpack."""
+    name = info if isinstance(info, str) else info.filename
+    try:
+        return archive.read(info)
+    except ZIP_ENTRY_ERRORS as exc:
+        raise field_error(field, f"the archive's entry {name!r} does not unpack: {exc}") from exc
 
 
 def _pose_entries(
@@ -73,8 +98,8 @@ def _pose_entries(
     if poses_name is None:
         raise field_error("file", "the archive has no poses.json")
     try:
-        poses = json.loads(archive.read(poses_name))
-    except (ValueError, UnicodeDecodeError) as exc:
+        poses = json.loads(_read_entry(archive, by_name[poses_name], field="poses.json"))
+    except (ValueError, RecursionError) as exc:
         raise field_error("poses.json", f"not valid JSON: {exc}") from exc
     base = str(PurePosixPath(poses_name).parent)
     if not isinstance(poses, dict):
@@ -118,7 +143,7 @@ def import_recording(
         name = entry["file"] if base in ("", ".") else f"{base}/{entry['file']}"
         if name not in by_name:
             raise field_error(f"{at}.file", f"{entry['file']!r} is not in the archive")
-        blob = archive.read(by_name[name])
+        blob = _read_entry(archive, by_name[name], field=f"{at}.file")
         media, w, h = checked_bytes(blob, max_pixels=max_pixels, field=f"{at}.file")
         camera_id, pose = checked_meta(
             session,

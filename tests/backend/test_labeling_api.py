@@ -388,7 +388,7 @@ BAD_LABELLING_INPUTS = [
             }
         },
         422,
-        ["points", "0"],
+        ["points", 0],  # (the schema's: a point is 3 numbers)
         None,
     ),
     # all points at one place (a pen touched once): no line to label

@@ -79,7 +79,7 @@ def test_malformed_requests_get_4xx_on_every_route(stack):
     ids = _fixtures(client, h)
     failures, seen = [], 0
     for path, ops in client.app.openapi()["paths"].items():
-        url = re.sub(r"\{(\w+)\}", lambda m: str(ids[m.group(1)]), path)
+        url = re.sub(r"\{(\w+)\}", lambda m: str(ids.get(m.group(1), 999999)), path)
         for method, op in ops.items():
             if method == "delete":  # (keep the fixtures; deletes take no body)
                 continue

@@ -23,10 +23,12 @@ from sqlalchemy import delete, select
 from backend.imaging import decode_rgb
 from backend.jobs.context import JobContext, JobInputError, keep_present
 from backend.jobs.label_chunks import (
+    ChunkedDetections,
     ChunkFailed,
     Fanout,
     check_parent,
     fans_out,
+    pack_detections,
     pack_instances,
     pack_refined,
     pack_task,
@@ -34,6 +36,7 @@ from backend.jobs.label_chunks import (
     rows_result,
     split,
     stop_chunks,
+    unpack_array,
     unpack_instances,
     unpack_refined,
     unpack_task,
@@ -57,7 +60,13 @@ from workers.labeling.pipeline import (
 from workers.labeling.processes import CorrectorProcesses, shared_processes
 from workers.labeling.refine_options import RefineOptions
 from workers.labeling.threads import default_threads, ordered_map
-from workers.labeling.views import LazyView, correct_and_refine, refined_view_masks
+from workers.labeling.views import (
+    LazyView,
+    ViewData,
+    correct_and_refine,
+    correct_views,
+    refined_view_masks,
+)
 
 if TYPE_CHECKING:
     from workers.labeling.correction import CnnCorrector
@@ -67,6 +76,8 @@ log = logging.getLogger("dlolab.jobs.label")
 # what a Mask row references (write_masks skips the rows whose reference was deleted)
 MASK_REFS = {"image_id": Image, "instance_id": Instance, "annotation_id": Annotation}
 DECODED_CACHE_BYTES = 512 << 20  # decoded images a label job keeps for reuse, at most
+# a job whose polish is split: each refinement round's CNN views in at most this many chunks
+REFINE_CHUNKS = 4
 
 _Item = TypeVar("_Item")
 
@@ -394,17 +405,32 @@ def label_each_image(run: LabelRun, plan: LabelPlan) -> dict[int, list[Row]]:
     return per_image
 
 
-def refine_across_views(run: LabelRun, plan: LabelPlan) -> tuple[RefineResult, dict[str, Any]]:
+def _key_of(key: str) -> Callable[[], Any]:
+    """A LazyView loader that gives the image's storage key (`ChunkedDetections` sends keys)."""
+    return lambda: key
+
+
+def refine_across_views(
+    run: LabelRun, plan: LabelPlan, fan: Fanout | None = None
+) -> tuple[RefineResult, dict[str, Any]]:
     """Correct the views the CNN looks at and refine the instances and poses across all views
-    (`correct_and_refine`); returns the result and the job result's "refinement" summary."""
+    (`correct_and_refine`); returns the result and the job result's "refinement" summary. With
+    `fan`, each round's CNN views are corrected in chunk jobs (`ChunkedDetections`)."""
     p = run.params
     if run.corrector is None:  # run.refine (plan.views) needs one
         raise RuntimeError("refining across views needs the corrector")
+    views = [
+        LazyView(intr, T, ld) for (_, _, intr, T), ld in zip(plan.views, plan.loaders, strict=True)
+    ]
+    processes: Any = run.procs
+    if fan is not None:
+        views = [
+            LazyView(intr, T, None if ld is None else _key_of(key))
+            for (_, key, intr, T), ld in zip(plan.views, plan.loaders, strict=True)
+        ]
+        processes = ChunkedDetections(fan, run.corrector, chunk_base(run), chunks=REFINE_CHUNKS)
     res = correct_and_refine(
-        [
-            LazyView(intr, T, ld)
-            for (_, _, intr, T), ld in zip(plan.views, plan.loaders, strict=True)
-        ],
+        views,
         run.inputs.instances,
         run.corrector,
         rounds=p.refine_rounds,
@@ -412,7 +438,7 @@ def refine_across_views(run: LabelRun, plan: LabelPlan) -> tuple[RefineResult, d
         options=RefineOptions(table_z=run.inputs.calib["table_z"]),
         progress=lambda f: run.ctx.progress(0.2 + 0.65 * f, "correcting and refining views"),
         threads=run.threads,
-        processes=run.procs,
+        processes=processes,
     )
     info = {
         "fallback": res.fallback,
@@ -607,17 +633,18 @@ def refine_and_polish(
     per_image: dict[int, list[Row]],
     stages: dict[str, float],
 ) -> dict[str, Any]:
-    """With views: the refinement across them, here, then pass 2 (`polish_views`), in chunk
-    jobs where it fans out; returns the result's "refinement"."""
+    """With views: the refinement across them, then pass 2 (`polish_views`); where the
+    views fan out, the refinement rounds' CNN views and the polish in chunk jobs; returns the
+    result's "refinement"."""
     if not plan.views:
         return {}
+    size = run.ctx.runtime.settings.label_chunk_images
+    views_fan = fan if fan is not None and fans_out(len(plan.views), size) else None
     with timed(stages, "correct_and_refine"):
-        res, refinement = refine_across_views(run, plan)
+        res, refinement = refine_across_views(run, plan, views_fan)
     with timed(stages, "polish" if run.params.polish else "tube_masks"):
-        if fan is not None and fans_out(
-            len(plan.views), run.ctx.runtime.settings.label_chunk_images
-        ):
-            polish_views_in_chunks(run, plan, res, per_image, fan)
+        if views_fan is not None:
+            polish_views_in_chunks(run, plan, res, per_image, views_fan)
         else:
             polish_views(run, plan, res, per_image)
     refinement["polished"] = run.params.polish
@@ -655,39 +682,81 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
     return result
 
 
+def detect_views(
+    run: LabelRun,
+    views: list[tuple[str, Intrinsics, np.ndarray]],
+    insts: list[Instance3D],
+    *,
+    single: bool,
+) -> list[dict]:
+    """A refinement round's corrections of these views (key, intrinsics, T_robot_camera), as
+    `correct_and_refine` makes them (`correct_views`; single: `single_pass`), in order."""
+    if run.corrector is None:
+        raise JobInputError("a refinement chunk needs the corrector (no weights here)")
+    corr = run.corrector.single_pass() if single else run.corrector
+
+    def detect(view: tuple[str, Intrinsics, np.ndarray]) -> dict:
+        key, intr, T = view
+        return correct_views([ViewData(run.load(key), intr, T)], insts, corr)[0]
+
+    if run.procs is not None:
+        items = ((run.load(key), intr, T, insts, single) for key, intr, T in views)
+        work = _cancellable(run.procs.detections(items))
+    else:
+        work = _cancellable(ordered_map(detect, views, threads=run.threads))
+    dets = []
+    with closing(work) as done:
+        for k, det in enumerate(done):
+            dets.append(det)
+            run.ctx.progress((k + 1) / len(views), f"view {k + 1}/{len(views)}")
+    return dets
+
+
+def chunk_work(run: LabelRun, stage: str, p: dict[str, Any]) -> dict[str, Any]:
+    """A chunk's own work by stage -> its result's "rows" (pass 1, the polish) or
+    "detections" (a refinement round)."""
+    per_image: dict[int, list[Row]] = {}
+    if stage == "label":
+        tasks = [unpack_task(t, run.inputs.instances) for t in p["tasks"]]
+        per_image = label_each_image(run, LabelPlan(tasks=tasks, views=[], loaders=[]))
+        return {"images": len(per_image), "rows": rows_result(per_image)}
+    if stage == "polish":
+        views = [unpack_view(v) for v in p["views"]]
+        res = unpack_refined(p["refined"])
+        polish_views(run, LabelPlan(tasks=[], views=views, loaders=[]), res, per_image)
+        return {"images": len(per_image), "rows": rows_result(per_image)}
+    views_t = [
+        (v["key"], Intrinsics.from_dict(v["intr"]), unpack_array(v["T"])) for v in p["views"]
+    ]
+    dets = detect_views(run, views_t, run.inputs.instances, single=bool(p["single"]))
+    return {"images": len(views_t), "detections": [pack_detections(d) for d in dets]}
+
+
 def run_label_chunk(ctx: JobContext) -> dict[str, Any]:
-    """One chunk of a label job (`label_chunks`): pass 1 of its tasks ("label") or the polish
-    of its views ("polish") -> its Mask rows by image, and the corrector that made them."""
+    """One chunk of a label job (`label_chunks`): pass 1 of its tasks ("label"), a refinement
+    round's corrections of its views ("refine-<round>") or the polish of its views ("polish")
+    -> what it made, and the corrector that made it."""
     t0 = time.perf_counter()
     p = ctx.params
     check_parent(ctx, p.get("parent_id"))
     params = LabelJobParams.model_validate(p["label"])
-    stage = p.get("stage")
-    if stage not in ("label", "polish"):
+    stage = str(p.get("stage"))
+    if stage not in ("label", "polish") and not stage.startswith("refine-"):
         raise JobInputError(f"label-chunk: unknown stage {stage!r}")
-    res = unpack_refined(p["refined"]) if stage == "polish" else None
-    instances = res.instances if res is not None else unpack_instances(p["instances"])
+    packed = p["refined"]["instances"] if stage == "polish" else p["instances"]
     inputs = LabelInputs(
         project_id=ctx.project_id or 0,
         calib={},
         images=[],
         cameras={},
-        instances=instances,
+        instances=unpack_instances(packed),
         annotations={},
         categories={int(k): v for k, v in p["categories"]},
     )
     run = start_run(ctx, params, inputs)
-    if res is None:
-        tasks = [unpack_task(t, instances) for t in p["tasks"]]
-        per_image = label_each_image(run, LabelPlan(tasks=tasks, views=[], loaders=[]))
-    else:
-        per_image = {}
-        views = [unpack_view(v) for v in p["views"]]
-        polish_views(run, LabelPlan(tasks=[], views=views, loaders=[]), res, per_image)
     return {
         "stage": stage,
-        "images": len(per_image),
-        "rows": rows_result(per_image),
+        **chunk_work(run, stage, p),
         "model": run.model,
         "weights_sha256": run.weights_sha256,
         "network_dtype": getattr(run.corrector, "precision", None),

@@ -16,7 +16,7 @@ import base64
 import json
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Generator, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -169,6 +169,20 @@ def unpack_refined(d: dict[str, Any]) -> RefineResult:
     )
 
 
+def pack_detections(det: dict[int, list[tuple[np.ndarray, np.ndarray]]]) -> list[Any]:
+    """One view's corrected lines {instance id: [(centreline_px, confidence), ...]} -> JSON."""
+    return [
+        [int(iid), [[pack_array(cl), pack_array(conf)] for cl, conf in lines]]
+        for iid, lines in det.items()
+    ]
+
+
+def unpack_detections(items: list[Any]) -> dict[int, list[tuple[np.ndarray, np.ndarray]]]:
+    return {
+        iid: [(unpack_array(cl), unpack_array(conf)) for cl, conf in lines] for iid, lines in items
+    }
+
+
 def _plain(value: Any) -> Any:
     """json.dumps' default: NumPy scalars and arrays as Python numbers and lists."""
     if isinstance(value, np.generic):
@@ -220,14 +234,15 @@ def stop_chunks(ctx: JobContext) -> None:
 
 
 def check_parent(ctx: JobContext, parent_id: Any) -> None:
-    """A chunk whose parent is no longer running, or was cancelled, is cancelled."""
+    """A chunk whose parent ended or was cancelled is cancelled (one whose parent waits to be
+    retried runs: the retry adopts it)."""
     if not isinstance(parent_id, int):
         raise JobInputError("label-chunk: parent_id must be a job id")
     with ctx.runtime.session_factory() as s:
         row = s.execute(
             select(Job.status, Job.cancel_requested).where(Job.id == parent_id)
         ).one_or_none()
-    if row is None or row[0] != "running" or row[1]:
+    if row is None or row[0] in DONE or row[1]:
         raise JobCancelled()
 
 
@@ -274,15 +289,19 @@ class Fanout:
         self.ctx, self.total, self.done = ctx, total, 0
         self.states: list[ChunkState] = []  # every chunk the job has waited for, in order
 
-    def run(self, stage: str, payloads: list[dict[str, Any]], band: tuple[float, float]) -> list:
-        """Each payload becomes a chunk job of this stage; returns their results, in order."""
+    def run(
+        self, stage: str, payloads: list[dict[str, Any]], band: tuple[float, float] | None
+    ) -> list:
+        """Each payload becomes a chunk job of this stage; returns their results, in order.
+        band None: the chunks are not counted in the progress (a refinement round's)."""
         params = [
             dict(p, kind=CHUNK_KIND, parent_id=self.ctx.job_id, stage=stage, index=i)
             for i, p in enumerate(payloads)
         ]
         ids = self._post(stage, params)
         states = self._wait(stage, ids, band)
-        self.done += len(ids)
+        if band is not None:
+            self.done += len(ids)
         self.states += states
         with self.ctx.runtime.session_factory() as s:
             got = {
@@ -346,17 +365,22 @@ class Fanout:
             for k, i in enumerate(ids)
         ]
 
-    def _wait(self, stage: str, ids: list[int], band: tuple[float, float]) -> list[ChunkState]:
+    def _wait(
+        self, stage: str, ids: list[int], band: tuple[float, float] | None
+    ) -> list[ChunkState]:
         """Until every chunk succeeded: run a queued one here (the runner's claim: another
         worker may win it), or wait; JobCancelled when the parent is cancelled, ChunkFailed
         naming the first chunk that failed for good (or was cancelled alone)."""
-        lo, hi = band
         n = len(ids)
         while True:
             states = self._states(ids)
             ok = sum(st.status == "succeeded" for st in states)
-            # (raises JobCancelled when the parent was cancelled)
-            self.ctx.progress(lo + (hi - lo) * ok / n, f"chunk {self.done + ok}/{self.total}")
+            # (both raise JobCancelled when the parent was cancelled)
+            if band is None:
+                self.ctx.check_cancelled()
+            else:
+                lo, hi = band
+                self.ctx.progress(lo + (hi - lo) * ok / n, f"chunk {self.done + ok}/{self.total}")
             if ok == n:
                 return states
             for st in states:
@@ -370,10 +394,66 @@ class Fanout:
                 time.sleep(POLL_S)
 
     def summary(self, size: int) -> dict[str, Any]:
-        """The parent's result "chunks": how many of each stage, who ran them, which retried."""
+        """The parent's result "chunks": how many, who ran them, which retried."""
         return {
             "images_per_chunk": size,
             "count": len(self.states),
+            "counted": self.total,
             "workers": sorted({st.worker for st in self.states if st.worker}),
             "retried": [st.id for st in self.states if st.attempts > 1],
         }
+
+
+class ChunkedDetections:
+    """`correct_and_refine`'s `processes` for a job that fans out: each refinement round's CNN
+    views corrected in chunk jobs (at most `chunks` a round), the same detections, in order, as
+    its own threads or processes give. The views' loaders give their storage keys (the chunks
+    load the images), so no image is decoded here."""
+
+    def __init__(self, fan: Fanout, corrector: Any, base: dict[str, Any], *, chunks: int) -> None:
+        self.fan, self.corrector, self.base, self.chunks = fan, corrector, base, chunks
+        self.rounds = 0
+
+    def serves(self, corrector: Any) -> bool:
+        return corrector is self.corrector
+
+    def detections(self, items: Any) -> Iterator[dict]:
+        """items: (key or None, intr, T_robot_camera, instances, single) per view."""
+        return self._detections(list(items))
+
+    def _detections(self, items: list[Any]) -> Generator[dict, None, None]:
+        self.rounds += 1
+        seen = [k for k, item in enumerate(items) if item[0] is not None]
+        dets: list[dict] = [{} for _ in items]
+        if seen:
+            size = -(-len(seen) // self.chunks)
+            runs = [seen[a:b] for a, b in split(len(seen), size)]
+            _, _, _, insts, single = items[seen[0]]
+            payloads = [
+                dict(
+                    self.base,
+                    instances=pack_instances(insts),
+                    single=bool(single),
+                    views=[
+                        {
+                            "key": items[k][0],
+                            "intr": items[k][1].to_dict(),
+                            "T": pack_array(items[k][2]),
+                        }
+                        for k in run
+                    ],
+                )
+                for run in runs
+            ]
+            results = self.fan.run(f"refine-{self.rounds}", payloads, band=None)
+            weights = getattr(self.corrector, "weights_sha256", None)
+            for run, result in zip(runs, results, strict=True):
+                if result.get("weights_sha256") != weights:
+                    raise ChunkFailed(
+                        f"a refinement chunk ran the corrector weights "
+                        f"{result.get('weights_sha256')}, this job {weights}: every worker must "
+                        "load the same weights"
+                    )
+                for k, det in zip(run, result["detections"], strict=True):
+                    dets[k] = unpack_detections(det)
+        yield from dets

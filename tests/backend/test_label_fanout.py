@@ -12,6 +12,7 @@ import signal
 import subprocess
 import threading
 import time
+from collections import Counter
 from typing import Any
 
 import pytest
@@ -143,9 +144,16 @@ def test_masks_are_the_same_whatever_the_split(local: Any, params: dict[str, Any
         chunks[size] = _chunks(runtime, job.id)
         assert job.result.get("chunks", {}).get("count", 0) == len(chunks[size])
     runtime.settings.label_chunk_images = 20
-    # 6 views and 4 annotated: 4 + 6 chunks of one, 2 of three (only the polish: 4 < 2 x 3)
-    expected = {0: 0, 1: 10, 3: 2} if "refine" not in params else {0: 0, 1: 6, 3: 2}
-    assert {k: len(v) for k, v in chunks.items()} == expected
+    stages = {k: Counter(c.stage.split("-")[0] for c in v) for k, v in chunks.items()}
+    if "refine" in params:  # 6 views: pass 1 of each
+        assert stages == {0: {}, 1: {"label": 6}, 3: {"label": 2}}
+    else:
+        # 6 views, 4 annotated: pass 1 of the 4 in chunks of one, not of three (4 < 2 x 3);
+        # the polish in 6 and 2; where the polish is split, each refinement round's 3 CNN
+        # views in 3 chunks
+        refine = stages[1].pop("refine")
+        assert refine % 3 == 0 and refine >= 6 and stages[3].pop("refine") == refine
+        assert stages == {0: {}, 1: {"label": 4, "polish": 6}, 3: {"polish": 2}}
     assert all(c.status == "succeeded" and c.attempts == 1 for c in chunks[1] + chunks[3])
     n_annotations = 4
     assert len(got[0]) == 6 * 2 + n_annotations
@@ -264,7 +272,10 @@ def test_two_workers_take_chunks_of_one_job(stack: Any, scene: int) -> None:
             stop_process(w.proc)
     assert job["status"] == "succeeded", job
     chunks = _chunks(stack.runtime, jid)
-    assert len(chunks) == 6 and job["result"]["chunks"]["count"] == 6
+    # the polish in 6 chunks (and each refinement round's 3 CNN views in 3)
+    assert sum(c.stage == "polish" for c in chunks) == 6
+    assert job["result"]["chunks"]["count"] == len(chunks)
+    assert job["result"]["chunks"]["counted"] == 6
     assert all(c.status == "succeeded" and c.attempts == 1 for c in chunks)
     assert {_pid_of(c.worker) for c in chunks} == {w.pid for w in workers}
     assert set(job["result"]["chunks"]["workers"]) == {c.worker for c in chunks}
@@ -317,7 +328,8 @@ def test_a_killed_workers_chunk_is_retried_alone(stack: Any, scene: int) -> None
     assert job["status"] == "succeeded", job
     assert job["attempts"] == 1
     chunks = _chunks(stack.runtime, jid)
-    assert len(chunks) == 6 and all(c.status == "succeeded" for c in chunks)
+    assert sum(c.stage == "polish" for c in chunks) == 6
+    assert all(c.status == "succeeded" for c in chunks)
     # the killed chunk ran again (on the live worker), the others once
     assert {c.id: c.attempts for c in chunks} == {c.id: 2 if c.id == killed else 1 for c in chunks}
     assert _pid_of(next(c.worker for c in chunks if c.id == killed)) == parent_worker.pid
@@ -364,7 +376,8 @@ def test_cancelling_the_job_cancels_its_chunks(stack: Any, scene: int) -> None:
     assert job["status"] == "cancelled", job
     chunks = _chunks(stack.runtime, jid)
     # 2 chunks of pass 1, 12 of the polish: most of those never ran
-    assert len(chunks) == 14 and sum(c.status == "cancelled" for c in chunks) >= 6
+    assert sum(c.stage in ("label", "polish") for c in chunks) == 14
+    assert sum(c.status == "cancelled" for c in chunks) >= 6
     # the cancelled job wrote nothing: the earlier job's masks stand
     with stack.runtime.session_factory() as s:
         after = {m.id for m in s.execute(select(Mask).where(Mask.project_id == scene)).scalars()}

@@ -53,7 +53,7 @@ def list_jobs(
     session: SessionDep,
     principal: PrincipalDep,
     paging: PagingDep,
-    kind: Annotated[str | None, Query()] = None,
+    kind: Annotated[str | None, Query(max_length=50)] = None,
 ) -> dict:
     """Jobs of the project, newest first."""
     return svc.list_project_jobs(

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import collections
 import json
+import os
 import re
 from typing import Any
 
@@ -20,7 +21,9 @@ from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
 
 API = "/api/v1"
-EXAMPLES = {GenerationMode.POSITIVE: 6, GenerationMode.NEGATIVE: 4}
+# examples per operation and mode; DLOLAB_FUZZ_SCALE multiplies them for a deeper run
+SCALE = int(os.environ.get("DLOLAB_FUZZ_SCALE", "1"))
+EXAMPLES = {GenerationMode.POSITIVE: 6 * SCALE, GenerationMode.NEGATIVE: 4 * SCALE}
 
 
 def _seed_rows(stack: Any) -> dict[str, int]:

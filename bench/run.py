@@ -1,8 +1,8 @@
 """`make bench`: the figures the issues name, as JSON (never asserted in tests).
 
 One module per area (`bench.label_job`, `bench.labeling`, `bench.corrector`, `bench.multiview`,
-`bench.dynamics`, `bench.planning`, `bench.load`); this runner names the machine and runs
-the sections."""
+`bench.dynamics`, `bench.planning`, `bench.load`, `bench.label_fanout`); this runner names the
+machine and runs the sections."""
 
 from __future__ import annotations
 
@@ -119,6 +119,11 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
 
         return bench()
 
+    def label_fanout() -> dict[str, Any]:
+        from bench.label_fanout import bench_label_fanout
+
+        return bench_label_fanout()
+
     return {
         "label_job": label_job,
         "labeling": labeling,
@@ -127,6 +132,7 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
         "dynamics": dynamics,
         "planning": planning,
         "load": load,
+        "label_fanout": label_fanout,
     }
 
 

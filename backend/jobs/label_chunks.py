@@ -315,9 +315,14 @@ class Fanout:
         created; new ones are committed, then enqueued."""
         runtime = self.ctx.runtime
         with runtime.session_factory.begin() as s:
+            self.ctx.fenced(s)  # (JobLost: a retry of the job owns its chunks now)
             parent = s.get_one(Job, self.ctx.job_id)
             earlier = s.execute(
-                select(Job).where(Job.parent_id == parent.id, Job.kind == CHUNK_KIND)
+                select(Job).where(
+                    Job.parent_id == parent.id,
+                    Job.kind == CHUNK_KIND,
+                    Job.params["stage"].as_string() == stage,
+                )
             ).scalars()
             adopted, leftovers = _adoptable(list(earlier), stage, params)
             if leftovers:

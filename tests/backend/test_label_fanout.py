@@ -343,6 +343,43 @@ def test_a_killed_workers_chunk_is_retried_alone(stack: Any, scene: int) -> None
     assert len({(m.image_id, m.instance_id, m.annotation_id) for m in rows}) == len(rows)
 
 
+def test_a_killed_parent_is_retried_and_adopts_its_chunks(stack: Any, scene: int) -> None:
+    """The worker running the job itself is killed during the polish: the job's retry (on the
+    other worker) adopts the chunks it had made; those that succeeded do not run again."""
+    workers = _workers(stack, 2, DLOLAB_LABEL_CHUNK_IMAGES="2")
+    try:
+        jid = _submit(stack, scene, refine_views=3)
+        deadline = time.time() + 120
+        while not any(
+            c.stage == "polish" and c.status == "succeeded" for c in _chunks_of(stack, jid)
+        ):
+            assert time.time() < deadline, _chunks(stack.runtime, jid)
+            time.sleep(0.02)
+        (victim,) = [w for w in workers if w.pid == _pid_of_job(stack, jid)]
+        os.kill(victim.pid, signal.SIGKILL)
+        victim.proc.wait()
+        done_before = {c.id for c in _chunks_of(stack, jid) if c.status == "succeeded"}
+        job = _poll(stack, jid, lambda j: False, timeout=180)
+    finally:
+        for w in workers:
+            stop_process(w.proc)
+    assert job["status"] == "succeeded", job
+    assert job["attempts"] == 2
+    chunks = _chunks(stack.runtime, jid)
+    # no chunk made twice: the retry's polish chunks are the first attempt's
+    assert sum(c.stage == "polish" for c in chunks) == 6
+    assert all(c.status == "succeeded" for c in chunks)
+    assert all(c.attempts == 1 for c in chunks if c.id in done_before)
+    # at most the one the killed worker was running ran again
+    assert sum(c.attempts > 1 for c in chunks) <= 1
+    from backend.orm import Mask
+
+    with stack.runtime.session_factory() as s:
+        rows = list(s.execute(select(Mask).where(Mask.project_id == scene)).scalars())
+    assert len(rows) == 12 * 2 + 2 and {m.job_id for m in rows} == {jid}
+    assert len({(m.image_id, m.instance_id, m.annotation_id) for m in rows}) == len(rows)
+
+
 def _pid_of_job(stack: Any, jid: int) -> int | None:
     from backend.orm import Job
 

@@ -1,0 +1,256 @@
+"""A label job across workers: one worker process against two on the same queue.
+
+A ~200-image synthetic recording (3 DLOs) labelled by the default job (CNN, refinement over 8
+views, polish of every view) with one single-threaded worker process, then with two (SQLite and
+its huey queue by default; DLOLAB_JOB_THREADS=1 each, so two processes use two cores). The job
+splits its polish into chunks of `label_chunk_images`, and each refinement round's CNN views
+into up to 4, that both workers take. Reports the wall time of each, the speed-up, whether the
+masks are the same, and the CPU seconds each worker spent (on a machine whose other work takes
+cores, the wall times stretch; `speedup_cpu_time` is the speed-up those CPU times give).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class _Worker:
+    """`python -m backend.worker` on the bench's data dir; its stderr read (never blocks)."""
+
+    def __init__(self, env: dict[str, str]) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "backend.worker"],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        self.started = threading.Event()
+        self.tail: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for raw in self.proc.stderr:
+            self.tail = (self.tail + [raw.decode(errors="replace")])[-20:]
+            if "worker.started" in self.tail[-1]:
+                self.started.set()
+
+    def wait_started(self, timeout_s: float = 120.0) -> None:
+        if not self.started.wait(timeout_s):
+            raise RuntimeError("worker did not start: " + "".join(self.tail))
+
+    def cpu_s(self) -> float | None:
+        """The CPU seconds (user + system) the process has used so far (Linux; None elsewhere)."""
+        try:
+            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return None
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def _worker_env(settings: Any, chunk_images: int) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DLOLAB_")}
+    env.pop("DATABASE_URL", None)
+    env.update(
+        DLOLAB_DATA_DIR=str(settings.data_dir),
+        DLOLAB_QUEUE_NAME=settings.queue_name,
+        DLOLAB_JOB_THREADS="1",
+        DLOLAB_JOB_POOL="threads",
+        DLOLAB_TORCH_THREADS="1",
+        DLOLAB_LABEL_CHUNK_IMAGES=str(chunk_images),
+        PYTHONPATH=str(REPO),
+    )
+    return env
+
+
+def _run_job(runtime: Any, project_id: int, params: dict[str, Any], timeout_s: float) -> Any:
+    """Submit a label job as the API does; wait for it; (the finished row, wall seconds)."""
+    from backend.orm import Job
+    from backend.schemas_labeling import LabelJobParams
+    from backend.services.jobs import submit_job
+
+    full = LabelJobParams.model_validate({"kind": "label", **params}).model_dump()
+    t0 = time.perf_counter()
+    with runtime.session_factory() as s:
+        job_id = submit_job(
+            s, runtime, kind="label", params=full, project_id=project_id, created_by=None
+        ).id
+    deadline = t0 + timeout_s
+    while True:
+        with runtime.session_factory() as s:
+            job = s.get_one(Job, job_id)
+        if job.status in ("succeeded", "failed", "cancelled"):
+            return job, time.perf_counter() - t0
+        if time.perf_counter() > deadline:
+            raise RuntimeError(f"label job {job_id} still {job.status} after {timeout_s:g} s")
+        time.sleep(0.05)
+
+
+def _masks(runtime: Any, project_id: int) -> list[tuple]:
+    from sqlalchemy import select
+
+    from backend.orm import Mask
+
+    with runtime.session_factory() as s:
+        rows = s.execute(
+            select(Mask).where(Mask.project_id == project_id).order_by(Mask.id)
+        ).scalars()
+        return [
+            (m.image_id, m.instance_id, m.annotation_id, m.rle["counts"], m.score, m.bbox)
+            for m in rows
+        ]
+
+
+def _chunk_workers(runtime: Any, job_id: int) -> dict[str, int]:
+    """How many of the job's chunks each worker ran."""
+    from sqlalchemy import func, select
+
+    from backend.orm import Job
+
+    with runtime.session_factory() as s:
+        rows = s.execute(
+            select(Job.worker, func.count()).where(Job.parent_id == job_id).group_by(Job.worker)
+        ).all()
+    return {str(w): int(n) for w, n in rows}
+
+
+def _with_workers(
+    settings: Any,
+    runtime: Any,
+    n: int,
+    *,
+    chunk_images: int,
+    jobs: list[tuple[int, dict[str, Any]]],
+    timeout_s: float,
+) -> list[tuple[Any, float, list[float] | None]]:
+    """Start n workers, run `jobs` (project id, params) one after another, stop them; per job
+    (the finished row, wall seconds, the CPU seconds the workers spent on it)."""
+    workers = [_Worker(_worker_env(settings, chunk_images)) for _ in range(n)]
+    try:
+        for w in workers:
+            w.wait_started()
+        out = []
+        for pid, params in jobs:
+            before = [w.cpu_s() for w in workers]
+            job, wall = _run_job(runtime, pid, params, timeout_s)
+            after = [w.cpu_s() for w in workers]
+            used = [
+                None if a is None or b is None else b - a
+                for a, b in zip(before, after, strict=True)
+            ]
+            out.append((job, wall, None if None in used else [round(u or 0.0, 1) for u in used]))
+        return out
+    finally:
+        for w in workers:
+            w.stop()
+
+
+def bench_label_fanout(
+    *,
+    n_views: int = 200,
+    image_size: tuple[int, int] = (480, 270),
+    chunk_images: int | None = None,
+    seed: int = 2024,
+    timeout_s: float = 600.0,
+) -> dict[str, Any]:
+    """Wall time of the default label job over `n_views` images with one worker process and
+    with two (each single-threaded), on one SQLite database and queue; chunk_images: the
+    setting (None: its default). Each run starts with a warm-up job (the workers load the
+    network on their first chunk): a small project of two chunks."""
+    from backend.demo import create_scene_project
+    from backend.migrate import upgrade
+    from backend.runtime import build_runtime
+    from backend.settings import Settings
+    from workers.synth.scene import make_scene
+
+    size = Settings().label_chunk_images if chunk_images is None else chunk_images
+    out: dict[str, Any] = {
+        "images": n_views,
+        "size": f"{image_size[0]}x{image_size[1]}",
+        "dlos": 3,
+        "label_chunk_images": size,
+        "database": "sqlite",
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        settings = Settings(data_dir=Path(tmp), queue_name=f"bench-fanout-{os.getpid()}")
+        runtime = build_runtime(settings)
+        upgrade(settings, engine=runtime.engine)
+        t0 = time.perf_counter()
+        scenes = {
+            "job": make_scene(
+                seed,
+                n_dlos=3,
+                n_views=n_views,
+                image_size=image_size,
+                operator_error_m=0.002,
+                calib_error=(0.6, 0.004),
+            ),
+            "warm-up": make_scene(
+                seed + 1, n_dlos=3, n_views=2 * max(size, 1), image_size=(320, 180)
+            ),
+        }
+        with runtime.session_factory() as s:
+            pids = {k: create_scene_project(s, settings, sc, name=k) for k, sc in scenes.items()}
+        out["scene_seconds"] = round(time.perf_counter() - t0, 1)
+        masks = {}
+        for n in (1, 2):
+            # the warm-up job's two chunks load the network in both workers (most runs)
+            (warm, _, _), (job, wall, cpu) = _with_workers(
+                settings,
+                runtime,
+                n,
+                chunk_images=size,
+                jobs=[(pids["warm-up"], {}), (pids["job"], {})],
+                timeout_s=timeout_s,
+            )
+            key = f"workers_{n}"
+            out[key] = {
+                "status": job.status,
+                "error": job.error,
+                "wall_s": round(wall, 2),
+                "job_seconds": job.result.get("seconds"),
+                "images_per_s": round(n_views / wall, 2),
+                # the CPU seconds each worker spent on the job: on free cores the wall time
+                # is about the largest (the machine's other work stretches wall_s, not these)
+                "workers_cpu_s": cpu,
+                "stage_seconds": job.result.get("stage_seconds"),
+                "chunks": (job.result.get("chunks") or {}).get("count", 0),
+                "chunks_by_worker": sorted(_chunk_workers(runtime, job.id).values()),
+                "warm_up_chunks_by_worker": sorted(_chunk_workers(runtime, warm.id).values()),
+            }
+            masks[n] = _masks(runtime, pids["job"])
+        out["speedup"] = round(out["workers_1"]["wall_s"] / out["workers_2"]["wall_s"], 2)
+        cpu1, cpu2 = out["workers_1"]["workers_cpu_s"], out["workers_2"]["workers_cpu_s"]
+        if cpu1 and cpu2 and max(cpu2) > 0:
+            # what the speed-up is on two free cores: one worker's CPU time against the busier
+            # of the two (both ran the whole job in the time they were given the CPU)
+            out["speedup_cpu_time"] = round(sum(cpu1) / max(cpu2), 2)
+            out["fanout_cpu_overhead"] = round(sum(cpu2) / sum(cpu1) - 1, 3)
+        out["masks"] = len(masks[1])
+        out["masks_identical"] = masks[1] == masks[2]
+        # other processes on the machine slow both runs (the speed-up is only as good as the
+        # cores were free): the 1-minute load average at the end, against the cores
+        out["load_average_1min"] = round(os.getloadavg()[0], 2)
+        out["cores"] = os.cpu_count()
+        runtime.engine.dispose()
+    return out

@@ -9,6 +9,7 @@ matches, so its heartbeats, progress, final writes and finish change nothing.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -17,12 +18,16 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, NoReturn, cast
 
 from sqlalchemy import ColumnElement, CursorResult, select, update
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session
 
+from backend.errors import database_unavailable
 from backend.orm import Job, utcnow
 
 if TYPE_CHECKING:
     from backend.runtime_core import Runtime
+
+log = logging.getLogger("dlolab.jobs")
 
 
 class JobCancelled(Exception):
@@ -117,14 +122,26 @@ class JobContext:
             self.check_cancelled()
             return
         self._written_at = now
-        with self.runtime.session_factory.begin() as s:
-            if not mark_alive(
-                s, self.job_id, self.attempt, self.worker, progress=fraction, message=message
-            ):
-                self._lose()
-            cancelled = s.execute(
-                select(Job.cancel_requested).where(Job.id == self.job_id)
-            ).scalar_one()
+        try:
+            with self.runtime.session_factory.begin() as s:
+                owned = mark_alive(
+                    s, self.job_id, self.attempt, self.worker, progress=fraction, message=message
+                )
+                cancelled = (
+                    owned
+                    and s.execute(
+                        select(Job.cancel_requested).where(Job.id == self.job_id)
+                    ).scalar_one()
+                )
+        except DBAPIError as exc:
+            # the database away for a moment (a restart, a lock held past the busy timeout):
+            # progress is best effort, the job goes on (its heartbeat keeps trying)
+            if database_unavailable(exc) is None:
+                raise
+            log.warning("job.progress_not_written job_id=%s: %s", self.job_id, exc.orig)
+            return
+        if not owned:
+            self._lose()
         if cancelled:
             raise JobCancelled()
 
@@ -132,12 +149,17 @@ class JobContext:
         """Raise JobCancelled when the job was cancelled, JobLost when this attempt lost it."""
         if self.lost.is_set():
             raise JobLost(self._lost_reason())
-        with self.runtime.session_factory() as s:
-            row = s.execute(
-                select(Job.cancel_requested, Job.status, Job.attempts, Job.worker).where(
-                    Job.id == self.job_id
-                )
-            ).one_or_none()
+        try:
+            with self.runtime.session_factory() as s:
+                row = s.execute(
+                    select(Job.cancel_requested, Job.status, Job.attempts, Job.worker).where(
+                        Job.id == self.job_id
+                    )
+                ).one_or_none()
+        except DBAPIError as exc:
+            if database_unavailable(exc) is None:
+                raise
+            return  # (checked again at the next call)
         if row is None or (row.status, row.attempts, row.worker) != (
             "running",
             self.attempt,

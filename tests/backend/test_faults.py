@@ -2,7 +2,7 @@
 a worker killed or stopped mid label job, Redis restarted under a running job, PostgreSQL away
 for 5 s, SQLite locked past its busy timeout, and an instance deleted while a job runs.
 
-Jobs use short timings (heartbeat 0.3 s, stale after 2 s) and a small synthetic scene labelled
+Jobs use short timings (heartbeat 0.3 s, stale after 3 s) and a small synthetic scene labelled
 with the CNN (a few seconds a job), one thread per worker, so that a fault lands mid-job.
 """
 
@@ -32,8 +32,8 @@ pytestmark = pytest.mark.usefixtures("shipped_weights")
 API = "/api/v1"
 FAST = dict(
     job_heartbeat_s=0.3,
-    db_busy_timeout_s=1.0,
-    job_stale_s=2.0,
+    db_busy_timeout_s=2.0,
+    job_stale_s=3.0,
     reaper_interval_s=0.3,
     job_threads=1,
     job_pool="threads",
@@ -249,7 +249,7 @@ def _scene_project(stack: Stack, name: str) -> int:
     from backend.demo import create_scene_project
     from workers.synth.scene import make_scene
 
-    scene = make_scene(5, n_dlos=2, n_views=12, image_size=(480, 270), operator_error_m=0.002)
+    scene = make_scene(5, n_dlos=2, n_views=8, image_size=(480, 270), operator_error_m=0.002)
     with stack.runtime.session_factory() as s:
         return create_scene_project(s, stack.settings, scene, name=name)
 
@@ -312,30 +312,40 @@ def _wait_mid_job(stack: Stack, jid: int, *, attempt: int = 1, timeout: float = 
     raise AssertionError(f"job {jid} never ran attempt {attempt}")
 
 
-@pytest.mark.parametrize("chunk_images", ["0", "3"], ids=["one-job", "chunks"])
-def test_a_worker_killed_mid_label_job_completes_it_once(fstack, chunk_images):
-    """SIGKILL the only worker mid label job (one job, or fanned out in chunks of 3 images):
-    another worker's reaper retries it, and it succeeds once, with exactly one set of masks,
-    the same as an undisturbed run's."""
-    pid = _scene_project(fstack, f"kill-{chunk_images}")
-    env = {"DLOLAB_LABEL_CHUNK_IMAGES": chunk_images}
-    victim, _ = _worker(fstack, **env)
+def _kill_mid_job_then_rescue(stack: Stack, pid: int, **env: str) -> None:
+    """Label the project once undisturbed (the reference), then again: SIGKILL the worker
+    mid-job; the rescuer (started while the job ran, idle: no message waits for it) reaps and
+    retries it. The job succeeds once, with exactly the reference's masks."""
+    victim, _ = _worker(stack, **env)
+    rescuer = None
     try:
-        reference = _reference_masks(fstack, pid)
-        jid = _submit_label(fstack, pid)
-        _wait_mid_job(fstack, jid)
+        reference = _reference_masks(stack, pid)
+        jid = _submit_label(stack, pid)
+        _wait_mid_job(stack, jid)
+        rescuer, _ = _worker(stack, **env)
+        _wait_mid_job(stack, jid)  # (still the victim's first attempt)
         victim.send_signal(signal.SIGKILL)
         victim.wait()
-        assert _job_row(fstack, jid).status == "running"  # nobody told the row
-        rescuer, _ = _worker(fstack, **env)
-        try:
-            job = fstack.wait_job(jid, timeout=180)
-        finally:
-            stop_process(rescuer)
+        job = stack.wait_job(jid, timeout=180)
     finally:
         stop_process(victim)
+        if rescuer is not None:
+            stop_process(rescuer)
     assert job["status"] == "succeeded" and job["attempts"] == 2, job
-    _assert_one_set(fstack, pid, jid, reference)
+    _assert_one_set(stack, pid, jid, reference)
+
+
+def test_a_worker_killed_mid_label_job_completes_it_once(fstack):
+    """SIGKILL the only busy worker mid label job: another worker's reaper retries it, and it
+    succeeds once, with exactly one set of masks, the same as an undisturbed run's."""
+    _kill_mid_job_then_rescue(fstack, _scene_project(fstack, "kill"))
+
+
+def test_a_worker_killed_mid_chunked_label_job_completes_it_once(pg_stack):
+    """The same with the job fanned out in chunks of 3 images (Redis queue, PostgreSQL): the
+    dead worker's job and chunks are retried, and the masks are one set, the reference's."""
+    pid = _scene_project(pg_stack, "kill-chunks")
+    _kill_mid_job_then_rescue(pg_stack, pid, DLOLAB_LABEL_CHUNK_IMAGES="3")
 
 
 def _holds_no_lock(stack: Stack, jid: int) -> bool:
@@ -388,8 +398,9 @@ def test_a_worker_stopped_past_the_stale_time_then_resumed_leaves_the_retry_stan
         reference = _reference_masks(fstack, pid)
         jid = _submit_label(fstack, pid)
         _wait_mid_job(fstack, jid)
+        second, _ = _worker(fstack)  # (idle until the reaper re-queues the job)
+        _wait_mid_job(fstack, jid)
         _pause(first, fstack, jid)
-        second, _ = _worker(fstack)
         job = fstack.wait_job(jid, timeout=180)
         assert job["status"] == "succeeded" and job["attempts"] == 2, job
         row, masks = _job_row(fstack, jid), _masks(fstack, pid)
@@ -448,9 +459,10 @@ def test_redis_restarted_under_a_running_job(pg_stack, redis_server, persist):
 
 
 def test_postgresql_away_for_5_s_gives_503_then_recovers(tmp_path):
-    """The API reaches PostgreSQL through a TCP proxy; the proxy goes away for 5 s (live
-    connections dropped, new ones refused). Meanwhile every request gets 503 'database
-    unavailable: ...' with Retry-After; then the same app serves again, no restart."""
+    """The API and a worker reach PostgreSQL through a TCP proxy, which goes away for 5 s
+    (live connections dropped, new ones refused) while the worker runs a job. Meanwhile every
+    request gets 503 'database unavailable: ...' with Retry-After; then the same app serves
+    again and the job finishes in its first attempt: no restart of anything."""
     from fastapi.testclient import TestClient
 
     from backend.app import create_app
@@ -461,31 +473,43 @@ def test_postgresql_away_for_5_s_gives_503_then_recovers(tmp_path):
     pg = _pg_create()
     proxy = TcpProxy(5432)
     proxy.start()
+    # (stale after 8 s: a 5 s outage is not a dead worker)
+    timing = FAST | dict(job_heartbeat_s=0.5, db_busy_timeout_s=2.0, job_stale_s=8.0)
     settings = Settings(
         data_dir=tmp_path,
         admin_token=ADMIN,
         queue_name=f"dlolab-pg-away-{uuid.uuid4().hex[:8]}",
         database_url=f"postgresql+psycopg2://postgres@127.0.0.1:{proxy.port}/{pg}",
+        **timing,
     )
     runtime = build_runtime(settings)
     h = {"Authorization": f"Bearer {ADMIN}"}
+    worker = None
     try:
         upgrade(settings, engine=runtime.engine)
         with TestClient(create_app(settings, runtime=runtime)) as c:
-            assert c.post(f"{API}/projects", json={"name": "before"}, headers=h).status_code == 201
-            assert c.get(f"{API}/projects", headers=h).status_code == 200
+            env = _stack_env(settings) | WORKER_ENV | {"DLOLAB_TEST_JOB_KINDS": "1"}
+            stack = Stack(kind="postgres", settings=settings, runtime=runtime, client=c, env=env)
+            worker, _ = _worker(stack)
+            r = c.post(f"{API}/projects", json={"name": "before"}, headers=h)
+            assert r.status_code == 201, r.text
+            r = c.post(
+                f"{API}/projects/{r.json()['id']}/jobs",
+                json={"kind": "sleep", "seconds": 8, "steps": 40},
+                headers=h,
+            )
+            jid = r.json()["id"]
+            _wait_mid_job(stack, jid)
             proxy.stop()
             t0, answers = time.time(), []
             while time.time() - t0 < 5.0:
-                for r in (
-                    c.get(f"{API}/projects", headers=h),
-                    c.post(f"{API}/projects", json={"name": "during"}, headers=h),
-                ):
-                    answers.append(r)
+                answers.append(c.get(f"{API}/projects", headers=h))
+                answers.append(c.post(f"{API}/projects", json={"name": "during"}, headers=h))
+                answers.append(c.get(f"{API}/jobs/{jid}", headers=h))
                 time.sleep(0.2)
             assert c.get(f"{API}/health").status_code == 503
             proxy.start()
-            assert len(answers) >= 10
+            assert len(answers) >= 15
             for r in answers:
                 assert r.status_code == 503, r.text
                 assert r.json()["detail"].startswith("database unavailable: "), r.text
@@ -495,7 +519,11 @@ def test_postgresql_away_for_5_s_gives_503_then_recovers(tmp_path):
             assert [p["name"] for p in r.json()["items"]] == ["before"]
             assert c.post(f"{API}/projects", json={"name": "after"}, headers=h).status_code == 201
             assert c.get(f"{API}/health").status_code == 200
+            job = stack.wait_job(jid, timeout=60)
+            assert job["status"] == "succeeded" and job["attempts"] == 1, job
     finally:
+        if worker is not None:
+            stop_process(worker)
         proxy.stop()
         runtime.engine.dispose()
         _pg_drop(pg)

@@ -163,7 +163,9 @@ JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 class JobCreate(BaseModel):
     """A job request: `kind` plus that kind's own options (validated per kind)."""
 
-    model_config = ConfigDict(extra="allow")
+    model_config = ConfigDict(
+        extra="allow", json_schema_extra={"examples": [{"kind": "label", "correction": "cnn"}]}
+    )
     kind: str = Field(max_length=50)
 
 

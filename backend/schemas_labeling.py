@@ -126,6 +126,11 @@ def check_principal_point(width: int, height: int, cx: float, cy: float) -> None
 
 
 class CameraCreate(CameraIntrinsics):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [{"width": 640, "height": 480, "fx": 600, "fy": 600, "cx": 320, "cy": 240}]
+        }
+    )
     name: Name = ""
 
 
@@ -179,6 +184,16 @@ class CalibrationPublic(BaseModel):
 
 
 class TrackerCalibrationRequest(Strict):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "tracker_points": [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]],
+                    "robot_points": [[0.5, 0, 0], [0.6, 0, 0], [0.5, 0.1, 0], [0.5, 0, 0.1]],
+                }
+            ]
+        }
+    )
     tracker_points: list[Point3] = Field(min_length=3, max_length=MAX_POINTS)
     robot_points: list[Point3] = Field(min_length=3, max_length=MAX_POINTS)
 
@@ -274,6 +289,18 @@ class ImportResult(BaseModel):
 
 
 class InstanceCreate(Strict):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "category": "dlo",
+                    "diameter": 0.01,
+                    "frame": "robot",
+                    "points": [[0.4, -0.1, 0.01], [0.45, 0.0, 0.01], [0.5, 0.1, 0.01]],
+                }
+            ]
+        }
+    )
     category: Category
     diameter: float = Field(gt=0, le=0.2, description="m")
     frame: Literal["tracker", "robot"] = "robot"
@@ -310,6 +337,11 @@ UV_POINTS = (
 
 
 class AnnotationCreate(Strict):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [{"category": "dlo", "width_px": 3, "points": [[2, 2], [12, 8], [25, 15]]}]
+        }
+    )
     category: Category
     width_px: float = Field(gt=0, le=1000)
     points: list[UV] = Field(min_length=2, max_length=MAX_POINTS, description=UV_POINTS)

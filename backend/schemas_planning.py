@@ -45,7 +45,19 @@ class Action(Strict):
     dtheta: float = Field(ge=-math.pi / 4, le=math.pi / 4, description="rad")
 
 
+STRAIGHT_30CM = [[0.3 + 0.02 * k, 0.0] for k in range(16)]  # 0.30 m along robot x
+PARAMS_EXAMPLE = {"kd": 5.0, "kb": 0.5, "length": 0.3, "mass": 0.05}
+ACTION_EXAMPLE = {"edge": 7, "dx": 0.02, "dy": 0.03, "dtheta": 0.2}
+
+
 class SimulateRequest(Strict):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {"shape": STRAIGHT_30CM, "action": ACTION_EXAMPLE, "params": PARAMS_EXAMPLE}
+            ]
+        }
+    )
     shape: Shape
     action: Action
     params: Params
@@ -69,6 +81,20 @@ class Observation(Strict):
 
 
 class EstimateRequest(Strict):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "observations": [
+                        {"initial": STRAIGHT_30CM, "action": ACTION_EXAMPLE, "final": STRAIGHT_30CM}
+                    ],
+                    "length": 0.3,
+                    "mass": 0.05,
+                    "method": "grid",
+                }
+            ]
+        }
+    )
     observations: list[Observation] = Field(min_length=1, max_length=200)
     length: float = Field(ge=0.15, le=0.50)
     mass: float = Field(ge=0.01, le=0.10)
@@ -76,6 +102,19 @@ class EstimateRequest(Strict):
 
 
 class BestActionRequest(Strict):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "shape": STRAIGHT_30CM,
+                    "target": [[0.3 + 0.02 * k, 0.001 * k] for k in range(16)],
+                    "params": PARAMS_EXAMPLE,
+                    "restarts": 1,
+                    "steps": 5,
+                }
+            ]
+        }
+    )
     shape: Shape
     target: Shape
     params: Params
@@ -142,6 +181,9 @@ class SessionPublic(Public):
 
 
 class ObservationPost(Strict):
+    model_config = ConfigDict(
+        json_schema_extra={"examples": [{"shape": STRAIGHT_30CM, "plan": False}]}
+    )
     shape: Shape
     plan: bool = True
 

@@ -30,7 +30,9 @@ def _seed_rows(stack: Any) -> dict[str, int]:
     """One row of each kind a path id names (project, camera, image, instance, annotation,
     mask, job, planning session, dataset, user, token): the ids the generated cases reuse."""
     c, h = stack.client, stack.admin
-    pid = c.post(f"{API}/projects", json={"name": "fuzz", "categories": ["cable"]}, headers=h)
+    pid = c.post(
+        f"{API}/projects", json={"name": "fuzz", "categories": ["cable", "dlo"]}, headers=h
+    )
     pid = pid.json()["id"]
     cam = c.post(
         f"{API}/projects/{pid}/cameras",
@@ -95,8 +97,9 @@ def _order(operation: Any) -> tuple[int, int, str]:
     return (int(is_delete), -operation.path.count("/") if is_delete else 0, operation.label)
 
 
-def _with_real_ids(strategy: Any, operation: Any, ids: dict[str, int]) -> Any:
-    """Cases of the operation whose path ids are, each by a drawn flag, a seeded row's."""
+def _with_real_ids(strategy: Any, operation: Any, ids: dict[str, int], *, always: bool) -> Any:
+    """Cases of the operation whose path ids are a seeded row's: each by a drawn flag, or
+    (`always`, for the schema's own examples) all of them."""
     names = [n for n in re.findall(r"\{(\w+)\}", operation.path) if n in ids]
     if not names:
         return strategy
@@ -105,7 +108,7 @@ def _with_real_ids(strategy: Any, operation: Any, ids: dict[str, int]) -> Any:
         case, flags = drawn
         if case.path_parameters is not None:
             for name in names:
-                if flags[name] and name in case.path_parameters:
+                if (always or flags[name]) and name in case.path_parameters:
                     case.path_parameters[name] = ids[name]
         return case
 
@@ -113,41 +116,51 @@ def _with_real_ids(strategy: Any, operation: Any, ids: dict[str, int]) -> Any:
     return st.tuples(strategy, flags).map(reuse)
 
 
-def _fuzz(operation: Any, mode: GenerationMode, ids: dict[str, int], headers: dict[str, str]):
-    """Run the operation's cases of one mode; returns (status counts, server errors)."""
+def _fuzz(operation: Any, mode: str, strategy: Any, examples: int, headers: dict[str, str]):
+    """Run `examples` cases of the strategy; returns (status counts, server errors)."""
     counts: collections.Counter[int | str] = collections.Counter()
     errors: list[str] = []
 
     @settings(
-        max_examples=EXAMPLES[mode],
+        max_examples=examples,
         derandomize=True,
         deadline=None,
         database=None,
         suppress_health_check=list(HealthCheck),
         phases=[Phase.explicit, Phase.generate],
     )
-    @given(case=_with_real_ids(operation.as_strategy(generation_mode=mode), operation, ids))
+    @given(case=strategy)
     def run(case: Any) -> None:
         try:
             response = case.call(headers=headers)
         except Exception as exc:  # noqa: BLE001 - an exception the app let out is a 500
             counts["exception"] += 1
-            errors.append(f"{operation.label} [{mode.value}] raised {exc!r:.300}")
+            errors.append(f"{operation.label} [{mode}] raised {exc!r:.300}")
             return
         counts[response.status_code] += 1
         try:
             case.validate_response(response, checks=[not_a_server_error])
         except Exception:  # noqa: BLE001 - collected, reported together below
             errors.append(
-                f"{operation.label} [{mode.value}] {response.status_code}: "
+                f"{operation.label} [{mode}] {response.status_code}: "
                 f"{response.text[:300]} <- {case.as_curl_command(headers=None)[:400]}"
             )
 
     try:
         run()
     except Unsatisfiable:  # nothing to violate (GET /health has no parameters): no cases
-        assert mode is GenerationMode.NEGATIVE, operation.label
+        assert mode == GenerationMode.NEGATIVE.value, operation.label
     return counts, errors
+
+
+def _strategies(schema: Any, operation: Any, ids: dict[str, int]):
+    """(mode, strategy, examples) of an operation: the schema's own examples (each once),
+    then positive and negative generated cases."""
+    for example in schema.get_strategies_from_examples(operation):
+        yield "examples", _with_real_ids(example, operation, ids, always=True), 1
+    for mode, n in EXAMPLES.items():
+        cases = operation.as_strategy(generation_mode=mode)
+        yield mode.value, _with_real_ids(cases, operation, ids, always=False), n
 
 
 def test_no_operation_answers_a_server_error(stack):
@@ -159,11 +172,11 @@ def test_no_operation_answers_a_server_error(stack):
     never_accepted = []
     for operation in operations:
         accepted = False
-        for mode in EXAMPLES:
-            counts, found = _fuzz(operation, mode, ids, stack.admin)
+        for mode, strategy, examples in _strategies(schema, operation, ids):
+            counts, found = _fuzz(operation, mode, strategy, examples, stack.admin)
             errors += found
-            if mode is GenerationMode.POSITIVE:
-                accepted = any(isinstance(s, int) and s < 400 for s in counts)
+            if mode != GenerationMode.NEGATIVE.value:
+                accepted |= any(isinstance(s, int) and s < 400 for s in counts)
         if not accepted:
             never_accepted.append(operation.label)
     # what no positive case got past (its limits live in code the schema cannot state, such

@@ -404,6 +404,15 @@ class RleIn(Strict):
         ]
     )
 
+    @model_validator(mode="after")
+    def _runs_cover_the_mask(self) -> RleIn:
+        if isinstance(self.counts, list) and sum(self.counts) != self.size[0] * self.size[1]:
+            raise ValueError(
+                f"counts: the runs add up to {sum(self.counts)} pixels, not h * w = "
+                f"{self.size[0] * self.size[1]}"
+            )
+        return self
+
 
 Polygon = Annotated[list[UV], Field(min_length=3, max_length=MAX_POINTS)]
 

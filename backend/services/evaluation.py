@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -13,7 +12,7 @@ from sqlalchemy.orm import Session
 from backend.auth import Principal, get_project_for
 from backend.errors import field_error, validation_failed
 from backend.orm import GroundTruthMask, Image
-from backend.schemas_labeling import MAX_POINTS, CocoGroundTruth
+from backend.schemas_labeling import MAX_POINTS, MAX_PX, CocoGroundTruth
 from backend.services.export import current_masks
 from workers.labeling.coco import decode_rle, encode_rle, rle_area
 from workers.labeling.evaluate import match_instances
@@ -37,7 +36,9 @@ def _checked_size(seg: dict[str, Any], im: Image, *, at: str) -> None:
 
 
 def _checked_polygons(seg: list[Any], *, at: str) -> None:
-    """422 unless `seg` is a list of polygons, each at least 3 finite [x, y] pairs, flat."""
+    """422 unless `seg` is a list of polygons, each 3 .. MAX_POINTS [x, y] pairs, flat, within
+    MAX_PX of the image (pycocotools rasterises a polygon edge by edge: a coordinate of 1e308
+    would never end)."""
     if not seg:
         raise field_error(at, "expected polygons [[x1, y1, x2, y2, ...], ...] or an RLE")
     for j, poly in enumerate(seg):
@@ -47,11 +48,14 @@ def _checked_polygons(seg: list[Any], *, at: str) -> None:
             or len(poly) % 2
             or len(poly) > 2 * MAX_POINTS
             or not all(
-                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                isinstance(v, int | float) and not isinstance(v, bool) and abs(v) <= MAX_PX
                 for v in poly
             )
         ):
-            raise field_error(f"{at}.{j}", f"expected 3 .. {MAX_POINTS} finite [x, y] pairs, flat")
+            raise field_error(
+                f"{at}.{j}",
+                f"expected 3 .. {MAX_POINTS} [x, y] pairs, flat, within {MAX_PX:g} px of 0",
+            )
 
 
 def _gt_mask(seg: Any, im: Image, *, at: str) -> np.ndarray:
@@ -68,6 +72,11 @@ def _gt_mask(seg: Any, im: Image, *, at: str) -> np.ndarray:
             isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts
         ):
             raise field_error(f"{at}.counts", "runs must be non-negative integers")
+        if isinstance(counts, list) and sum(counts) != im.height * im.width:
+            raise field_error(
+                f"{at}.counts",
+                f"the runs add up to {sum(counts)} pixels, not h * w = {im.height * im.width}",
+            )
         try:
             return decode_rle({"size": [im.height, im.width], "counts": counts})
         except (ValueError, TypeError, OverflowError) as exc:

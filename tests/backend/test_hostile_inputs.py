@@ -221,6 +221,18 @@ def test_rle_with_a_bare_number_as_size_is_422(stack, world):
     )
     assert r.status_code == 422, r.text
     assert r.json()["detail"][0]["loc"] == ["body", "rle", "size"]
+    # uncompressed runs that do not cover the image: 422, not a mask padded out
+    r = stack.client.post(
+        f"{API}/projects/{world['pid']}/images/{world['image']}/masks",
+        json={
+            "source": "instance",
+            "source_id": world["instance"],
+            "rle": {"size": [20, 30], "counts": [1]},
+        },
+        headers=stack.admin,
+    )
+    assert r.status_code == 422, r.text
+    assert "counts" in r.json()["detail"][0]["msg"], r.text
 
 
 def test_ground_truth_rle_of_100000_squared_is_refused_before_decoding(stack, world):
@@ -252,6 +264,19 @@ def test_ground_truth_rle_of_100000_squared_is_refused_before_decoding(stack, wo
     assert err["loc"] == ["body", "annotations", "0", "segmentation", "size"], err
     assert "[20, 30]" in err["msg"], err
     assert peak < 200 * 1024 * 1024, f"{peak / 2**20:.0f} MiB allocated: it was decoded"
+    # runs that do not add up to the image, a polygon pycocotools would rasterise forever
+    for seg, loc in (
+        ({"size": [20, 30], "counts": [1]}, ["segmentation", "counts"]),
+        ([[1e308, 1e308, -1e308, 2.0, 3.0, 4.0]], ["segmentation", "0"]),
+    ):
+        coco["annotations"][0]["segmentation"] = seg
+        r = stack.client.put(
+            f"{API}/projects/{world['pid']}/ground-truth",
+            files={"file": ("gt.json", json.dumps(coco).encode(), "application/json")},
+            headers=stack.admin,
+        )
+        assert r.status_code == 422, r.text
+        assert r.json()["detail"][0]["loc"] == ["body", "annotations", "0", *loc], r.text
     # the same with the image's size imports
     coco["annotations"][0]["segmentation"] = {"size": [20, 30], "counts": [100, 500]}
     r = stack.client.put(

@@ -59,6 +59,11 @@ class Options:
     duration_s: float = 60.0
     databases: tuple[str, ...] = ("sqlite", "postgres")
     views: int = 24  # the label job's recording (960x540, 3 DLOs)
+    label_jobs: bool = True  # False: the load alone (what the API server does without them)
+    worker_nice: int = 0  # the worker's (and its label processes') niceness: API first at > 0
+    # 1: `python -m backend.cli api` (what `make run` serves); N > 1: uvicorn --workers N on
+    # the same app (app_from_env), to measure what more API processes would give
+    api_processes: int = 1
 
     @classmethod
     def from_env(cls, **given: Any) -> Options:
@@ -69,6 +74,12 @@ class Options:
             values["clients"] = int(env["DLOLAB_BENCH_LOAD_CLIENTS"])
         if "DLOLAB_BENCH_LOAD_SECONDS" in env:
             values["duration_s"] = float(env["DLOLAB_BENCH_LOAD_SECONDS"])
+        if "DLOLAB_BENCH_LOAD_LABEL_JOBS" in env:
+            values["label_jobs"] = env["DLOLAB_BENCH_LOAD_LABEL_JOBS"] not in ("0", "false")
+        if "DLOLAB_BENCH_LOAD_WORKER_NICE" in env:
+            values["worker_nice"] = int(env["DLOLAB_BENCH_LOAD_WORKER_NICE"])
+        if "DLOLAB_BENCH_LOAD_API_PROCESSES" in env:
+            values["api_processes"] = int(env["DLOLAB_BENCH_LOAD_API_PROCESSES"])
         if "DLOLAB_BENCH_LOAD_DATABASES" in env:
             names = env["DLOLAB_BENCH_LOAD_DATABASES"].split(",")
             values["databases"] = tuple(n.strip() for n in names if n.strip())
@@ -168,10 +179,25 @@ def _env(settings: Any, port: int) -> dict[str, str]:
     return env
 
 
-def _start(command: str, env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
+def app_from_env() -> Any:
+    """The API app on the environment's settings (uvicorn --factory, for api_processes > 1)."""
+    from backend.app import create_app
+    from backend.settings import Settings
+
+    return create_app(Settings())
+
+
+def _start(
+    command: str, env: dict[str, str], log: Path, *, processes: int = 1
+) -> subprocess.Popen[bytes]:
+    args = [sys.executable, "-m", "backend.cli", "--log-level", "warning", command]
+    if command == "api" and processes > 1:
+        args = [sys.executable, "-m", "uvicorn", "bench.load:app_from_env", "--factory"]
+        args += ["--workers", str(processes), "--port", env["DLOLAB_API_PORT"]]
+        args += ["--host", "127.0.0.1", "--log-level", "warning", "--no-access-log"]
     with log.open("wb") as out:
         return subprocess.Popen(
-            [sys.executable, "-m", "backend.cli", "--log-level", "warning", command],
+            args,
             cwd=REPO,
             env=env,
             stdout=out,
@@ -204,7 +230,7 @@ def _wait_healthy(base_url: str, proc: subprocess.Popen[bytes], log: Path) -> No
 
 
 @contextlib.contextmanager
-def service(kind: str, views: int) -> Iterator[Service]:
+def service(kind: str, views: int, *, api_processes: int = 1) -> Iterator[Service]:
     """The API server and one worker on a throwaway `kind` database with the load project."""
     from backend.settings import Settings
 
@@ -221,7 +247,7 @@ def service(kind: str, views: int) -> Iterator[Service]:
         pid, image_ids = _seed(settings, views)
         port = _free_port()
         env = _env(settings, port)
-        api = _start("api", env, Path(tmp) / "api.log")
+        api = _start("api", env, Path(tmp) / "api.log", processes=api_processes)
         svc = Service(f"http://127.0.0.1:{port}", db_url, pid, image_ids, procs=[api])
         try:
             _wait_healthy(svc.base_url, api, Path(tmp) / "api.log")
@@ -278,7 +304,7 @@ class LoadClient(threading.Thread):
             while time.time() < self.shared["deadline"]:
                 kind = self.rng.choices(kinds, weights)[0]
                 try:
-                    getattr(self, f"_{kind}")()
+                    getattr(self, f"op_{kind}")()
                 except httpx.HTTPError as exc:
                     self.ledger.transport_errors[f"{kind}: {type(exc).__name__}"] += 1
 
@@ -296,7 +322,7 @@ class LoadClient(threading.Thread):
     def _project(self, tail: str) -> str:
         return f"{API}/projects/{self.svc.project_id}{tail}"
 
-    def _create(self) -> None:
+    def op_create(self) -> None:
         self.seq += 1
         j = self.seq
         key = (10.0 + self.k, 10.0 + j % 500, 100.0 + j // 500)
@@ -317,10 +343,10 @@ class LoadClient(threading.Thread):
     def _own(self) -> int | None:
         return self.rng.choice(list(self.ledger.live)) if self.ledger.live else None
 
-    def _read(self) -> None:
+    def op_read(self) -> None:
         aid = self._own() if self.rng.random() < 0.7 else self.shared["hot"]
         if aid is None:
-            return self._create()
+            return self.op_create()
         r = self._timed("read", "GET", self._project(f"/annotations/{aid}"))
         if r.status_code == 200 and aid in self.ledger.live:
             if r.json()["version"] != self.ledger.live[aid][0]:
@@ -329,16 +355,16 @@ class LoadClient(threading.Thread):
             self.ledger.unexpected.append(f"read {aid} {r.status_code}")
         return None
 
-    def _list(self) -> None:
+    def op_list(self) -> None:
         iid = self.rng.choice(self.svc.image_ids)
         r = self._timed("list", "GET", self._project(f"/images/{iid}/annotations?limit=50"))
         if r.status_code != 200:
             self.ledger.unexpected.append(f"list {r.status_code}")
 
-    def _patch(self) -> None:
+    def op_patch(self) -> None:
         aid = self._own()
         if aid is None:
-            return self._create()
+            return self.op_create()
         version, _ = self.ledger.live[aid]
         width = self._unique_width()
         r = self._timed(
@@ -354,7 +380,7 @@ class LoadClient(threading.Thread):
             self.ledger.unexpected.append(f"patch own {aid} {r.status_code}: {r.text[:200]}")
         return None
 
-    def _patch_hot(self) -> None:
+    def op_patch_hot(self) -> None:
         """Read the shared row and change it on that version: 200 or 409."""
         url = self._project(f"/annotations/{self.shared['hot']}")
         got = self._timed("read", "GET", url)
@@ -373,9 +399,9 @@ class LoadClient(threading.Thread):
         elif r.status_code != 409 and r.status_code < 500:
             self.ledger.unexpected.append(f"patch hot {r.status_code}: {r.text[:200]}")
 
-    def _delete(self) -> None:
+    def op_delete(self) -> None:
         if len(self.ledger.live) < 3:
-            return self._create()
+            return self.op_create()
         aid = self._own()
         assert aid is not None
         r = self._timed("delete", "DELETE", self._project(f"/annotations/{aid}"))
@@ -386,13 +412,53 @@ class LoadClient(threading.Thread):
             self.ledger.unexpected.append(f"delete {aid} {r.status_code}")
         return None
 
-    def _poll_job(self) -> None:
+    def op_poll_job(self) -> None:
         jid = self.shared.get("job")
         if jid is None:
             return
         r = self._timed("poll_job", "GET", f"{API}/jobs/{jid}")
         if r.status_code != 200:
             self.ledger.unexpected.append(f"poll job {jid} {r.status_code}")
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    """CPU time (user + system) of a process and its live descendants, from /proc (Linux)."""
+    try:
+        stats = {}
+        for entry in Path("/proc").iterdir():
+            if entry.name.isdigit():
+                with contextlib.suppress(OSError):
+                    fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+                    stats[int(entry.name)] = (int(fields[1]), int(fields[11]) + int(fields[12]))
+    except OSError:
+        return None
+    tree, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        tree.add(p)
+        todo.extend(c for c, (ppid, _) in stats.items() if ppid == p and c not in tree)
+    ticks = sum(stats[p][1] for p in tree if p in stats)
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
+def _renice(pid: int, nice: int) -> None:
+    """Set the niceness of a process and its live descendants (the label processes)."""
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            with contextlib.suppress(OSError):
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+                if int(entry.name) == pid or int(fields[1]) == pid:
+                    os.setpriority(os.PRIO_PROCESS, int(entry.name), nice)
+
+
+def _cpu_use(procs: list[subprocess.Popen[bytes]], before: list[float | None], seconds: float):
+    """Each process's CPU over the run: seconds, and cores' worth (1.0 = one core all along)."""
+    out = {}
+    for name, proc, t0 in zip(("api", "worker"), procs, before, strict=False):
+        t1 = _cpu_seconds(proc.pid)
+        if t0 is not None and t1 is not None:
+            out[name] = {"cpu_s": round(t1 - t0, 1), "cores": round((t1 - t0) / seconds, 2)}
+    return out
 
 
 def _label_jobs(svc: Service, shared: dict[str, Any], out: list[dict[str, Any]]) -> None:
@@ -545,7 +611,7 @@ def latencies(ledgers: list[Ledger], seconds: float) -> dict[str, Any]:
 
 def run_one(kind: str, options: Options) -> dict[str, Any]:
     """One database: the service, the users, the hot row, the label jobs, the clients."""
-    with service(kind, options.views) as svc:
+    with service(kind, options.views, api_processes=options.api_processes) as svc:
         tokens = _users(svc, options.clients)
         hot = _hot_annotation(svc)
         shared: dict[str, Any] = {"start": threading.Event(), "hot": hot, "deadline": 0.0}
@@ -555,30 +621,44 @@ def run_one(kind: str, options: Options) -> dict[str, Any]:
         jobs: list[dict[str, Any]] = []
         shared["deadline"] = time.time() + 3600  # the first label job starts before the load
         jobs_thread = threading.Thread(target=_label_jobs, args=(svc, shared, jobs), daemon=True)
-        jobs_thread.start()
+        if options.label_jobs:
+            jobs_thread.start()
         while shared.get("job") is None and jobs_thread.is_alive():
             time.sleep(0.1)
+        if options.worker_nice:
+            _renice(svc.procs[1].pid, options.worker_nice)
         load_before = os.getloadavg()
+        cpu_before = [_cpu_seconds(p.pid) for p in svc.procs]
         t0 = time.time()
         shared["deadline"] = t0 + options.duration_s
         shared["start"].set()
         for c in clients:
             c.join()
         seconds = time.time() - t0
-        jobs_thread.join(timeout=600)
+        cpu = _cpu_use(svc.procs, cpu_before, seconds)
+        if options.label_jobs:
+            jobs_thread.join(timeout=600)
         ledgers = [c.ledger for c in clients]
         out: dict[str, Any] = {
             "clients": options.clients,
             "seconds": round(seconds, 1),
             "queue": "redis" if kind == "postgres" and _redis_or_none() else "embedded",
             "api_server": "one uvicorn process (python -m backend.cli api), sync routes in "
-            "its thread pool",
+            "its thread pool"
+            if options.api_processes == 1
+            else f"uvicorn --workers {options.api_processes} (the same app)",
             "label_jobs": jobs,
+            "cpu": cpu,
+            "worker_nice": options.worker_nice,
+            "cores": os.cpu_count(),
             # the machine's 1-minute load average as the clients started and ended (other
             # work on it slows every figure)
             "load_average_1min": [round(load_before[0], 1), round(os.getloadavg()[0], 1)],
             **latencies(ledgers, seconds),
         }
+        api_cpu = cpu.get("api", {}).get("cpu_s")
+        if api_cpu is not None and out["requests"]:
+            out["api_cpu_ms_per_request"] = round(1000 * api_cpu / out["requests"], 1)
         out.update(count(svc, ledgers, hot))
     return out
 

@@ -10,7 +10,7 @@ import math
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, JsonValue
 
 from backend.schemas import MAX_INT32, Name, Public, Seed
 from backend.schemas_labeling import CameraIntrinsics, Matrix4
@@ -45,9 +45,11 @@ class Action(Strict):
     dtheta: float = Field(ge=-math.pi / 4, le=math.pi / 4, description="rad")
 
 
-STRAIGHT_30CM = [[0.3 + 0.02 * k, 0.0] for k in range(16)]  # 0.30 m along robot x
-PARAMS_EXAMPLE = {"kd": 5.0, "kb": 0.5, "length": 0.3, "mass": 0.05}
-ACTION_EXAMPLE = {"edge": 7, "dx": 0.02, "dy": 0.03, "dtheta": 0.2}
+# the schema's examples: valid requests whose limits the schema cannot state (arc lengths)
+STRAIGHT_30CM: JsonValue = [[0.3 + 0.02 * k, 0.0] for k in range(16)]  # 0.30 m along x
+BENT_30CM: JsonValue = [[0.3 + 0.02 * k, 0.001 * k] for k in range(16)]
+PARAMS_EXAMPLE: JsonValue = {"kd": 5.0, "kb": 0.5, "length": 0.3, "mass": 0.05}
+ACTION_EXAMPLE: JsonValue = {"edge": 7, "dx": 0.02, "dy": 0.03, "dtheta": 0.2}
 
 
 class SimulateRequest(Strict):
@@ -107,7 +109,7 @@ class BestActionRequest(Strict):
             "examples": [
                 {
                     "shape": STRAIGHT_30CM,
-                    "target": [[0.3 + 0.02 * k, 0.001 * k] for k in range(16)],
+                    "target": BENT_30CM,
                     "params": PARAMS_EXAMPLE,
                     "restarts": 1,
                     "steps": 5,

@@ -5,8 +5,8 @@ views, polish of every view) with one single-threaded worker process, then with 
 its huey queue by default; DLOLAB_JOB_THREADS=1 each, so two processes use two cores). The job
 splits its polish into chunks of `label_chunk_images`, and each refinement round's CNN views
 into up to 4, that both workers take. Reports the wall time of each, the speed-up, whether the
-masks are the same, and the CPU seconds each worker spent (on a machine whose other work takes
-cores, the wall times stretch; `speedup_cpu_time` is the speed-up those CPU times give).
+masks are the same, the CPU seconds each worker spent, and the machine's load average (other
+work on the machine's cores stretches the wall times, and so the speed-up).
 """
 
 from __future__ import annotations
@@ -230,8 +230,8 @@ def bench_label_fanout(
                 "wall_s": round(wall, 2),
                 "job_seconds": job.result.get("seconds"),
                 "images_per_s": round(n_views / wall, 2),
-                # the CPU seconds each worker spent on the job: on free cores the wall time
-                # is about the largest (the machine's other work stretches wall_s, not these)
+                # the CPU seconds each worker spent on the job (the machine's other work
+                # stretches wall_s; these move less: ~10 % from run to run under load)
                 "workers_cpu_s": cpu,
                 "stage_seconds": job.result.get("stage_seconds"),
                 "chunks": (job.result.get("chunks") or {}).get("count", 0),
@@ -240,12 +240,6 @@ def bench_label_fanout(
             }
             masks[n] = _masks(runtime, pids["job"])
         out["speedup"] = round(out["workers_1"]["wall_s"] / out["workers_2"]["wall_s"], 2)
-        cpu1, cpu2 = out["workers_1"]["workers_cpu_s"], out["workers_2"]["workers_cpu_s"]
-        if cpu1 and cpu2 and max(cpu2) > 0:
-            # what the speed-up is on two free cores: one worker's CPU time against the busier
-            # of the two (both ran the whole job in the time they were given the CPU)
-            out["speedup_cpu_time"] = round(sum(cpu1) / max(cpu2), 2)
-            out["fanout_cpu_overhead"] = round(sum(cpu2) / sum(cpu1) - 1, 3)
         out["masks"] = len(masks[1])
         out["masks_identical"] = masks[1] == masks[2]
         # other processes on the machine slow both runs (the speed-up is only as good as the

@@ -419,3 +419,12 @@ def test_cancelling_the_job_cancels_its_chunks(stack: Any, scene: int) -> None:
     with stack.runtime.session_factory() as s:
         after = {m.id for m in s.execute(select(Mask).where(Mask.project_id == scene)).scalars()}
     assert after == before
+
+
+def test_clients_cannot_submit_chunks(stack: Any, scene: int) -> None:
+    r = stack.client.post(
+        f"{API}/projects/{scene}/jobs",
+        json={"kind": "label-chunk", "parent_id": 1, "stage": "polish"},
+        headers=stack.admin,
+    )
+    assert r.status_code == 422 and "label-chunk" in r.text, r.text

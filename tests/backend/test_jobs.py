@@ -229,7 +229,7 @@ def test_sleep_is_a_test_only_kind(tmp_path):
     runtime.engine.dispose()
 
 
-def test_a_job_committed_but_never_enqueued_is_sent_by_the_reaper(stack, consumer):
+def test_a_job_committed_but_never_enqueued_is_sent_by_the_reaper(stack):
     """A crash between the commit and the enqueue leaves a queued row with no message
     (enqueued_at NULL): a worker's reaper sends it, and it runs once."""
     from backend.orm import Job
@@ -241,7 +241,11 @@ def test_a_job_committed_but_never_enqueued_is_sent_by_the_reaper(stack, consume
         s.add(job)
         s.flush()
         jid = job.id
-    job = stack.wait_job(jid, timeout=60)
+    worker = stack.start_consumer()
+    try:
+        job = stack.wait_job(jid, timeout=60)
+    finally:
+        stop_process(worker)
     assert job["status"] == "succeeded" and job["attempts"] == 1, job
     with stack.runtime.session_factory() as s:
         assert s.get_one(Job, jid).enqueued_at is not None

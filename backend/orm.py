@@ -7,6 +7,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     DateTime,
     Float,
@@ -40,7 +41,7 @@ class VersionedMixin:
 
     @declared_attr.directive
     def __mapper_args__(cls) -> dict[str, Any]:  # noqa: N805 - SQLAlchemy's declared_attr
-        return {"version_id_col": cls.__table__.c.version}
+        return {"version_id_col": cls.__table__.c.version}  # type: ignore[attr-defined]
 
 
 class TimestampMixin:
@@ -234,7 +235,7 @@ class GroundTruthMask(TimestampMixin, Base):
     category: Mapped[str] = mapped_column(String(200))
     rle: Mapped[dict[str, Any]] = mapped_column(JSON)
     area: Mapped[int] = mapped_column(Integer)
-    external_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    external_id: Mapped[int | None] = mapped_column(BigInteger, nullable=True)  # COCO ids: 64-bit
 
 
 class PlanningSession(TimestampMixin, Base):
@@ -291,7 +292,7 @@ class Dataset(TimestampMixin, Base):
     )
     name: Mapped[str] = mapped_column(String(200), default="")
     n_samples: Mapped[int] = mapped_column(Integer)
-    seed: Mapped[int] = mapped_column(Integer)
+    seed: Mapped[int] = mapped_column(BigInteger)  # seeds are 0 .. 2^63-1
     shard_size: Mapped[int] = mapped_column(Integer)
     path: Mapped[str] = mapped_column(String(500))
     status: Mapped[str] = mapped_column(String(20), default="queued")

@@ -14,10 +14,8 @@ T = TypeVar("T")
 # --- bounds every route shares (docs/LIMITS.md) ------------------------------------------------
 # Ids are what a database's signed 64-bit integer holds: 1 .. 2^63-1 (others: 422, never a 5xx).
 MAX_ID = 2**63 - 1
-# A seed that is only passed on (to numpy / torch): 0 .. 2^63-1.
+# Seeds (passed on to numpy / torch, or stored in a BigInteger column): 0 .. 2^63-1.
 MAX_SEED = 2**63 - 1
-# A seed stored in an Integer column (32 bits on PostgreSQL): 0 .. 2^31-1.
-MAX_INT32 = 2**31 - 1
 NAME_LEN = 200  # String(200) columns: names, categories
 TEXT_LEN = 10_000  # Text columns (descriptions): a cap, not the column's
 MAX_CATEGORIES = 100

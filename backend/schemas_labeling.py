@@ -14,7 +14,6 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validat
 
 from backend.schemas import (
     MAX_ID,
-    MAX_INT32,
     Category,
     Id,
     Name,
@@ -466,8 +465,8 @@ class CocoCategory(_CocoPart):
 
 
 class CocoAnnotation(_CocoPart):
-    # stored as the mask's external id (an Integer column: 32 bits on PostgreSQL)
-    id: Annotated[int, Field(ge=-MAX_INT32 - 1, le=MAX_INT32)] | None = None
+    # stored as the mask's external id (a BigInteger column)
+    id: Annotated[int, Field(ge=-MAX_ID - 1, le=MAX_ID)] | None = None
     image_id: CocoId
     category_id: CocoId | None = None
     segmentation: Any = None  # polygons or RLE: sized against the image, then decoded

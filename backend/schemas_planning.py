@@ -2,7 +2,7 @@
 
 Every bound here is in /openapi.json (docs/LIMITS.md): the model's parameter ranges and valid
 actions (CONTRACT section 2), shapes of at most MAX_SHAPE_POINTS finite [x, y] points on the
-table, seeds 0 .. 2^63-1 (a dataset's 0 .. 2^31-1: its column)."""
+table, seeds 0 .. 2^63-1."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue
 
-from backend.schemas import MAX_INT32, Name, Public, Seed
+from backend.schemas import Name, Public, Seed
 from backend.schemas_labeling import CameraIntrinsics, Matrix4
 
 MAX_SHAPE_POINTS = 1_000  # points of one polyline (it is resampled to 16 nodes)
@@ -204,7 +204,7 @@ class StepPublic(Public):
 class DatasetCreate(Strict):
     name: Name = ""
     n: int = Field(default=200_000, ge=1, le=5_000_000)
-    seed: int = Field(default=0, ge=0, le=MAX_INT32, description="0 .. 2^31-1 (its column)")
+    seed: Seed = 0
     shard_size: int = Field(default=10_000, ge=100, le=1_000_000)
     chunks: int = Field(default=1, ge=1, le=256, description="queue tasks to fan out over")
 

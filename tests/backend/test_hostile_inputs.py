@@ -123,6 +123,14 @@ def test_dataset_with_90_bit_seed_is_422(stack):
     )
     assert r.status_code == 422, r.text
     assert ["body", "seed"] in _locs(r)
+    # the largest seed is stored as it is (a 64-bit column, on PostgreSQL too)
+    r = stack.client.post(
+        f"{API}/datasets",
+        json={"n": 100, "shard_size": 100, "seed": 2**63 - 1},
+        headers=stack.admin,
+    )
+    assert r.status_code == 202, r.text
+    assert r.json()["seed"] == 2**63 - 1
     # best-action passes its seed on only (to torch): any 0 .. 2^63-1; beyond it, 422
     shape = [[0.3 + 0.3 * k / 15, 0.0] for k in range(16)]
     r = stack.client.post(

@@ -26,6 +26,7 @@ RELEASED = {
     "0002_token_expiry_row_versions_job_chunks.py": (
         "8fa8ac8367a23bba7b0d2c04346702759394984b382f8560f16b6a260e693c21"
     ),
+    "0003_64bit_seeds.py": "35331b7483fc7f9494511815b4c615a77b98ba79ca1df1b312a57dc55dd4444b",
 }
 
 

@@ -79,6 +79,12 @@ def _worker_env(settings: Any, chunk_images: int) -> dict[str, str]:
         DLOLAB_TORCH_THREADS="1",
         DLOLAB_LABEL_CHUNK_IMAGES=str(chunk_images),
         PYTHONPATH=str(REPO),
+        # single-threaded through and through: OpenCV and BLAS would otherwise use every core
+        # (a "one-thread" worker then takes ~1.1 cores, which is not the comparison)
+        OPENCV_FOR_THREADS_NUM="1",
+        OMP_NUM_THREADS="1",
+        OPENBLAS_NUM_THREADS="1",
+        MKL_NUM_THREADS="1",
     )
     return env
 
@@ -134,35 +140,57 @@ def _chunk_workers(runtime: Any, job_id: int) -> dict[str, int]:
     return {str(w): int(n) for w, n in rows}
 
 
-def _with_workers(
-    settings: Any,
-    runtime: Any,
-    n: int,
-    *,
-    chunk_images: int,
-    jobs: list[tuple[int, dict[str, Any]]],
-    timeout_s: float,
-) -> list[tuple[Any, float, list[float] | None]]:
-    """Start n workers, run `jobs` (project id, params) one after another, stop them; per job
-    (the finished row, wall seconds, the CPU seconds the workers spent on it)."""
-    workers = [_Worker(_worker_env(settings, chunk_images)) for _ in range(n)]
-    try:
-        for w in workers:
+class _WorkerSet:
+    """n workers on their own queue of the bench's database: a set takes only its own jobs
+    (their chunks go to the set's queue), so a set of one and a set of two can wait side by
+    side and their runs alternate."""
+
+    def __init__(self, settings: Any, n: int, *, chunk_images: int) -> None:
+        from backend.runtime import build_runtime
+
+        self.settings = settings.model_copy(update={"queue_name": f"{settings.queue_name}-{n}"})
+        self.runtime = build_runtime(self.settings)
+        self.workers = [_Worker(_worker_env(self.settings, chunk_images)) for _ in range(n)]
+
+    def wait_started(self) -> None:
+        for w in self.workers:
             w.wait_started()
-        out = []
-        for pid, params in jobs:
-            before = [w.cpu_s() for w in workers]
-            job, wall = _run_job(runtime, pid, params, timeout_s)
-            after = [w.cpu_s() for w in workers]
-            used = [
-                None if a is None or b is None else b - a
-                for a, b in zip(before, after, strict=True)
-            ]
-            out.append((job, wall, None if None in used else [round(u or 0.0, 1) for u in used]))
-        return out
-    finally:
-        for w in workers:
+
+    def run(self, project_id: int, timeout_s: float) -> tuple[Any, float, list[float] | None]:
+        """One default label job: (the finished row, wall seconds, each worker's CPU seconds)."""
+        before = [w.cpu_s() for w in self.workers]
+        job, wall = _run_job(self.runtime, project_id, {}, timeout_s)
+        after = [w.cpu_s() for w in self.workers]
+        if None in before or None in after:
+            return job, wall, None
+        return (
+            job,
+            wall,
+            [round((b or 0.0) - (a or 0.0), 1) for a, b in zip(before, after, strict=True)],
+        )
+
+    def stop(self) -> None:
+        for w in self.workers:
             w.stop()
+        self.runtime.engine.dispose()
+
+
+def _summary(runs: list[tuple[Any, float, list[float] | None]], runtime: Any, n_views: int) -> dict:
+    """A set's runs: the fastest one's figures, and every run's wall time."""
+    job, wall, cpu = min(runs, key=lambda r: r[1])
+    return {
+        "status": job.status,
+        "error": job.error,
+        "wall_s": round(wall, 2),
+        "wall_s_runs": [round(r[1], 2) for r in runs],
+        "images_per_s": round(n_views / wall, 2),
+        # the CPU seconds each worker spent on the job (the machine's other work stretches
+        # wall_s; these move less: ~10 % from run to run under load)
+        "workers_cpu_s": cpu,
+        "stage_seconds": job.result.get("stage_seconds"),
+        "chunks": (job.result.get("chunks") or {}).get("count", 0),
+        "chunks_by_worker": sorted(_chunk_workers(runtime, job.id).values()),
+    }
 
 
 def bench_label_fanout(
@@ -171,12 +199,15 @@ def bench_label_fanout(
     image_size: tuple[int, int] = (480, 270),
     chunk_images: int | None = None,
     seed: int = 2024,
+    repeats: int = 2,
     timeout_s: float = 600.0,
 ) -> dict[str, Any]:
     """Wall time of the default label job over `n_views` images with one worker process and
-    with two (each single-threaded), on one SQLite database and queue; chunk_images: the
-    setting (None: its default). Each run starts with a warm-up job (the workers load the
-    network on their first chunk): a small project of two chunks."""
+    with two (each single-threaded), on one SQLite database; chunk_images: the setting (None:
+    its default). Both sets of workers wait side by side (each on its own queue) and their
+    runs alternate, `repeats` each: the fastest run of each is reported (other work on the
+    machine only slows a run), with every run's time. A warm-up job first (a small project of
+    two chunks) loads the network in the workers."""
     from backend.demo import create_scene_project
     from backend.migrate import upgrade
     from backend.runtime import build_runtime
@@ -190,59 +221,55 @@ def bench_label_fanout(
         "dlos": 3,
         "label_chunk_images": size,
         "database": "sqlite",
+        "repeats": repeats,
     }
     with tempfile.TemporaryDirectory() as tmp:
         settings = Settings(data_dir=Path(tmp), queue_name=f"bench-fanout-{os.getpid()}")
         runtime = build_runtime(settings)
         upgrade(settings, engine=runtime.engine)
-        t0 = time.perf_counter()
-        scenes = {
-            "job": make_scene(
-                seed,
-                n_dlos=3,
-                n_views=n_views,
-                image_size=image_size,
-                operator_error_m=0.002,
-                calib_error=(0.6, 0.004),
-            ),
-            "warm-up": make_scene(
-                seed + 1, n_dlos=3, n_views=2 * max(size, 1), image_size=(320, 180)
-            ),
-        }
-        with runtime.session_factory() as s:
-            pids = {k: create_scene_project(s, settings, sc, name=k) for k, sc in scenes.items()}
-        out["scene_seconds"] = round(time.perf_counter() - t0, 1)
-        masks = {}
-        for n in (1, 2):
-            # the warm-up job's two chunks load the network in both workers (most runs)
-            (warm, _, _), (job, wall, cpu) = _with_workers(
-                settings,
-                runtime,
-                n,
-                chunk_images=size,
-                jobs=[(pids["warm-up"], {}), (pids["job"], {})],
-                timeout_s=timeout_s,
-            )
-            key = f"workers_{n}"
-            out[key] = {
-                "status": job.status,
-                "error": job.error,
-                "wall_s": round(wall, 2),
-                "job_seconds": job.result.get("seconds"),
-                "images_per_s": round(n_views / wall, 2),
-                # the CPU seconds each worker spent on the job (the machine's other work
-                # stretches wall_s; these move less: ~10 % from run to run under load)
-                "workers_cpu_s": cpu,
-                "stage_seconds": job.result.get("stage_seconds"),
-                "chunks": (job.result.get("chunks") or {}).get("count", 0),
-                "chunks_by_worker": sorted(_chunk_workers(runtime, job.id).values()),
-                "warm_up_chunks_by_worker": sorted(_chunk_workers(runtime, warm.id).values()),
+        sets = {n: _WorkerSet(settings, n, chunk_images=size) for n in (1, 2)}
+        try:
+            t0 = time.perf_counter()
+            scenes = {
+                "job": make_scene(
+                    seed,
+                    n_dlos=3,
+                    n_views=n_views,
+                    image_size=image_size,
+                    operator_error_m=0.002,
+                    calib_error=(0.6, 0.004),
+                ),
+                "warm-up": make_scene(
+                    seed + 1, n_dlos=3, n_views=2 * max(size, 1), image_size=(320, 180)
+                ),
             }
-            masks[n] = _masks(runtime, pids["job"])
+            with runtime.session_factory() as s:
+                pids = {
+                    k: create_scene_project(s, settings, sc, name=k) for k, sc in scenes.items()
+                }
+            out["scene_seconds"] = round(time.perf_counter() - t0, 1)
+            for ws in sets.values():
+                ws.wait_started()
+                # (its two chunks load the network in both workers, most runs)
+                warm, _, _ = ws.run(pids["warm-up"], timeout_s)
+                out.setdefault("warm_up_chunks_by_worker", []).append(
+                    sorted(_chunk_workers(runtime, warm.id).values())
+                )
+            runs: dict[int, list] = {1: [], 2: []}
+            masks: list[list[tuple]] = []
+            for _ in range(repeats):
+                for n, ws in sets.items():
+                    runs[n].append(ws.run(pids["job"], timeout_s))
+                    masks.append(_masks(runtime, pids["job"]))
+        finally:
+            for ws in sets.values():
+                ws.stop()
+        for n in (1, 2):
+            out[f"workers_{n}"] = _summary(runs[n], runtime, n_views)
         out["speedup"] = round(out["workers_1"]["wall_s"] / out["workers_2"]["wall_s"], 2)
-        out["masks"] = len(masks[1])
-        out["masks_identical"] = masks[1] == masks[2]
-        # other processes on the machine slow both runs (the speed-up is only as good as the
+        out["masks"] = len(masks[0])
+        out["masks_identical"] = all(m == masks[0] for m in masks)
+        # other processes on the machine slow the runs (the speed-up is only as good as the
         # cores were free): the 1-minute load average at the end, against the cores
         out["load_average_1min"] = round(os.getloadavg()[0], 2)
         out["cores"] = os.cpu_count()

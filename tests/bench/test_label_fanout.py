@@ -14,7 +14,7 @@ def test_label_fanout_bench_runs_one_and_two_workers_to_the_same_masks():
         run = out[key]
         assert run["status"] == "succeeded", run
         assert run["wall_s"] > 0 and run["chunks"] >= 4  # the polish in 4 chunks, at least
-        assert sum(run["chunks_by_worker"]) == run["chunks"]
+        assert sum(run["chunks_by_worker"]) == run["chunks"] and len(run["wall_s_runs"]) == 2
     assert len(out["workers_1"]["chunks_by_worker"]) == 1
     assert out["masks"] > 0 and out["masks_identical"] is True
     assert out["speedup"] > 0

@@ -158,13 +158,18 @@ class MemberPublic(Public):
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
 
+# The kinds a client may submit (backend.jobs.kinds.PROJECT_JOB_KINDS; a test keeps the two
+# equal): in the schema so that a generated client offers them; test-only kinds are not here.
+PUBLIC_JOB_KINDS = ["evaluate", "label"]
+
+
 class JobCreate(BaseModel):
     """A job request: `kind` plus that kind's own options (validated per kind)."""
 
     model_config = ConfigDict(
         extra="allow", json_schema_extra={"examples": [{"kind": "label", "correction": "cnn"}]}
     )
-    kind: str = Field(max_length=50)
+    kind: str = Field(max_length=50, json_schema_extra={"enum": PUBLIC_JOB_KINDS})
 
 
 class JobPublic(Public):

@@ -225,7 +225,13 @@ def test_sleep_is_a_test_only_kind(tmp_path):
         assert err["loc"] == ["body", "kind"]
         assert "'sleep'" in err["msg"] and "['evaluate', 'label']" in err["msg"]
         assert c.get(f"{API}/projects/{pid}/jobs", headers=headers).json()["total"] == 0
-        assert '"sleep"' not in c.get("/openapi.json").text
+        schema = c.get("/openapi.json")
+        assert '"sleep"' not in schema.text
+        # the schema offers exactly the kinds a client may submit
+        from backend.jobs.kinds import PROJECT_JOB_KINDS
+
+        kind = schema.json()["components"]["schemas"]["JobCreate"]["properties"]["kind"]
+        assert kind["enum"] == sorted(PROJECT_JOB_KINDS)
     runtime.engine.dispose()
 
 

@@ -6,7 +6,7 @@ from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
 from fastapi import Path, Query
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, JsonValue, field_validator
 
 Role = Literal["admin", "annotator", "viewer"]
 T = TypeVar("T")
@@ -160,7 +160,7 @@ JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
 # The kinds a client may submit (backend.jobs.kinds.PROJECT_JOB_KINDS; a test keeps the two
 # equal): in the schema so that a generated client offers them; test-only kinds are not here.
-PUBLIC_JOB_KINDS = ["evaluate", "label"]
+PUBLIC_JOB_KINDS: list[JsonValue] = ["evaluate", "label"]
 
 
 class JobCreate(BaseModel):

@@ -56,6 +56,8 @@ class User(TimestampMixin, Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
     role: Mapped[str] = mapped_column(String(20))
+    # scrypt hash "scrypt$n$r$p$salt$hash" (hex); None: the user signs in with tokens only
+    password_hash: Mapped[str | None] = mapped_column(String(300), nullable=True)
     tokens: Mapped[list[ApiToken]] = relationship(
         back_populates="user", cascade="all, delete-orphan", passive_deletes=True
     )
@@ -76,6 +78,26 @@ class ApiToken(TimestampMixin, Base):
     user: Mapped[User] = relationship(back_populates="tokens")
 
 
+class ViewerTicket(TimestampMixin, Base):
+    """A short-lived, single-use ticket that opens the 3D view signed in as `user_id`, on one
+    project or planning session (the web app's links carry it, never the token itself)."""
+
+    __tablename__ = "viewer_tickets"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    ticket_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    # the rights of the token that minted it (None: the user's role)
+    role: Mapped[str | None] = mapped_column(String(20), nullable=True)
+    project_id: Mapped[int | None] = mapped_column(
+        ForeignKey("projects.id", ondelete="CASCADE"), nullable=True
+    )
+    session_id: Mapped[int | None] = mapped_column(
+        ForeignKey("planning_sessions.id", ondelete="CASCADE"), nullable=True
+    )
+    expires_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    used_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+
 class Project(VersionedMixin, TimestampMixin, Base):
     __tablename__ = "projects"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -90,6 +112,8 @@ class Project(VersionedMixin, TimestampMixin, Base):
     T_flange_camera: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
     table_z: Mapped[float] = mapped_column(Float, default=0.0)
     calibration_info: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    # the last trajectory planned for it: {"request": {...}, "poses": [4x4, ...]}
+    trajectory: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
 
 class Membership(Base):
@@ -220,6 +244,25 @@ class Mask(VersionedMixin, TimestampMixin, Base):
     job_id: Mapped[int | None] = mapped_column(
         ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True, index=True
     )
+    info: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+
+
+class Refinement(TimestampMixin, Base):
+    """What a label job's multi-view refinement found: the refined 3D centrelines and the
+    refined camera poses (robot frame), for the 3D view and other clients."""
+
+    __tablename__ = "refinements"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    project_id: Mapped[int] = mapped_column(
+        ForeignKey("projects.id", ondelete="CASCADE"), index=True
+    )
+    job_id: Mapped[int | None] = mapped_column(
+        ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True
+    )
+    # [{"id": instance id, "centreline_robot": [[x, y, z], ...]}, ...]
+    instances: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    # [{"image_id": int, "T_robot_camera": 4x4, "correction_mm": float, "correction_deg": float}]
+    views: Mapped[list[Any]] = mapped_column(JSON, default=list)
     info: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
 
 

@@ -309,6 +309,8 @@ ADDED_SINCE_FIRST_RELEASE = {
     ("api_tokens", "revoked_at"): None,
     ("api_tokens", "role"): None,
     ("jobs", "parent_id"): None,
+    ("users", "password_hash"): None,
+    ("projects", "trajectory"): None,
 }
 
 

@@ -954,15 +954,19 @@ def _unchanged(insts, views: _Views, reason: str, rms_before=None) -> RefineResu
     )
 
 
+def dense_centreline(centreline_robot: np.ndarray, spacing_m: float) -> np.ndarray:
+    """(N, 3) m centreline points -> (S, 3) m samples every spacing_m along a 3D interpolating
+    spline through them (a straight line for N <= 2): the curve the refinement starts from,
+    and the one the 3D view draws as the labelling's centreline."""
+    C = np.asarray(centreline_robot, float)
+    dense = smooth_polyline(C, spacing_px=spacing_m) if len(C) > 2 else C
+    return resample_by_spacing(dense, spacing_m)
+
+
 def _dense_samples(insts, spacing_m: float) -> dict[int, np.ndarray]:
     """{iid: (S, 3) m} samples every spacing_m along a 3D interpolating spline through each
-    instance's (N, 3) m centreline points."""
-    base = {}
-    for inst in insts:
-        C = np.asarray(inst.centreline_robot, float)
-        dense = smooth_polyline(C, spacing_px=spacing_m) if len(C) > 2 else C
-        base[inst.id] = resample_by_spacing(dense, spacing_m)
-    return base
+    instance's (N, 3) m centreline points (`dense_centreline`)."""
+    return {inst.id: dense_centreline(inst.centreline_robot, spacing_m) for inst in insts}
 
 
 def _point_stage(views, stage: _RigidStage, rig, diam, o: RefineOptions):

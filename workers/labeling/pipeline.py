@@ -92,6 +92,15 @@ class LabelMask:
     depth: float | None
 
 
+def touch_points_in_robot_frame(points: Any, frame: str, T_robot_tracker: Any) -> np.ndarray:
+    """(N, 3) pen points in `frame` ("tracker" or "robot") -> (N, 3) m in the robot frame."""
+    P = np.asarray(points, dtype=np.float64)
+    if frame == "tracker":
+        T = np.asarray(T_robot_tracker, dtype=np.float64)
+        P = P @ T[:3, :3].T + T[:3, 3]
+    return P
+
+
 def centreline_from_touch_points(
     points_robot: np.ndarray, diameter_m: float, *, table_z: float | None = None
 ) -> np.ndarray:

@@ -1,98 +1,418 @@
-"""The viser view draws what the database holds: camera poses, pen points, planned shapes."""
+"""The 3D view: elements from hand-made scene dicts and their diff, tickets (single use,
+expiry, role cap, 404 for others'), and that a visitor who has not signed in is sent no
+project name or data."""
 
 from __future__ import annotations
 
 import socket
+import time
+from datetime import timedelta
 
 import numpy as np
+import pytest
 
-from backend.orm import Camera, Image, Instance, PlanningSession, PlanningStep, Project
-from backend.viewer import _fingerprint, draw, rotation_to_wxyz, scene_snapshot
+from backend.viewer.elements import (
+    FRUSTUM_CHUNK,
+    MAX_THUMBNAILS,
+    build_elements,
+    diff,
+    matrices_to_wxyz,
+    tube_mesh,
+)
+from backend.viewer.painter import nearest_on_ray
 
 
-def test_rotation_to_wxyz_round_trip():
+def _pose(x: float) -> list[list[float]]:
+    T = np.eye(4)
+    T[:3, :3] = [[1, 0, 0], [0, -1, 0], [0, 0, -1]]  # looking down
+    T[:3, 3] = [x, 0.0, 0.5]
+    return T.tolist()
+
+
+def project_scene(n_images: int = 3) -> dict:
+    """A hand-made project scene in the docs/SCENE.md format."""
+    return {
+        "kind": "project",
+        "project": {"id": 1, "name": "hand-made"},
+        "frame": "robot",
+        "units": "m",
+        "version": "v1",
+        "robot": {"T_robot_base": np.eye(4).tolist()},
+        "table": {"z": 0.0, "center": [0.4, 0.0, 0.0], "size": [0.8, 0.6]},
+        "tracker": {"T_robot_tracker": np.eye(4).tolist()},
+        "frustums": [
+            {
+                "image_id": 10 + k,
+                "file_name": f"v{k}.png",
+                "camera_id": 1,
+                "T_robot_camera": _pose(0.01 * k),
+                "fov_y": 0.8,
+                "aspect": 1.5,
+                "width": 640,
+                "height": 480,
+                "thumbnail_url": f"/projects/1/images/{10 + k}/thumbnail",
+                "app_url": f"/#/p/1/i/{10 + k}",
+                "n_masks": 2,
+                "refined": {
+                    "T_robot_camera": _pose(0.01 * k + 0.002),
+                    "correction_mm": 2.0,
+                    "correction_deg": 0.3,
+                }
+                if k == 0
+                else None,
+            }
+            for k in range(n_images)
+        ],
+        "planned": [{"index": 0, "T_robot_camera": _pose(0.3), "fov_y": 0.8, "aspect": 1.5}],
+        "instances": [
+            {
+                "id": 5,
+                "category": "cable",
+                "diameter": 0.006,
+                "color": [200, 40, 40],
+                "points_robot": [[0.3, 0.0, 0.006], [0.4, 0.02, 0.006], [0.5, 0.0, 0.006]],
+                "centreline_robot": [[0.3, 0.0, 0.003], [0.4, 0.02, 0.003], [0.5, 0.0, 0.003]],
+                "refined": {
+                    "centreline_robot": [[0.3, 0.001, 0.003], [0.5, 0.001, 0.003]],
+                    "job_id": 1,
+                    "distance_mm": {"mean": 1.2, "max": 2.5},
+                },
+            }
+        ],
+        "refinement": None,
+    }
+
+
+def session_scene() -> dict:
+    """A hand-made planning session scene with two steps."""
+    line = [[0.3 + 0.02 * i, 0.0, 0.0] for i in range(16)]
+    bent = [[0.3 + 0.02 * i, 0.001 * i * i, 0.0] for i in range(16)]
+    T = np.eye(4)
+    T[:3, :3] = [[1, 0, 0], [0, -1, 0], [0, 0, -1]]
+    plan = {k: T.tolist() for k in ("pre_grasp", "grasp", "place", "retreat")}
+    step = {
+        "index": 0,
+        "error": 0.02,
+        "observed": line,
+        "predicted": bent,
+        "action": {"edge": 3, "dx": 0.02, "dy": 0.03, "dtheta": 0.2},
+        "grasped_edge": [3, 4],
+        "arrow": {"from": [0.37, 0.0, 0.0], "to": [0.39, 0.03, 0.0]},
+        "arc": {"center": [0.37, 0.0, 0.0], "radius": 0.03, "start": 0.0, "dtheta": 0.2},
+        "plan": {**plan, "frame": "robot", "gripper_width": 0.02, "duration_s": 1.0},
+        "hold_reason": None,
+    }
+    return {
+        "kind": "session",
+        "session": {"id": 3, "name": "s", "project_id": None, "length": 0.3, "mass": 0.05},
+        "frame": "robot",
+        "units": "m",
+        "version": "s1",
+        "table": {"z": 0.0, "center": [0.45, 0.0, 0.0], "size": [0.6, 0.6]},
+        "target": bent,
+        "steps": [step, {**step, "index": 1, "observed": bent, "arrow": None, "arc": None}],
+    }
+
+
+# --- pure: elements and their diff -----------------------------------------------------------
+
+
+def test_project_elements_cover_every_layer():
+    els = build_elements(project_scene())
+    names = set(els)
+    assert {"/table/plane", "/frames/robot", "/frames/tracker"} <= names
+    assert {"/frustums/c0/mesh", "/frustums/c0/edges", "/planned/c0/mesh"} <= names
+    assert "/refined_frustums/c0/mesh" in names and "/refined_frustums/labels/img10" in names
+    assert {"/instances/i5/pen", "/instances/i5/tube", "/instances/i5/refined"} <= names
+    assert "1.2 mm mean" in els["/instances/i5/refined_label"].args["text"]
+    assert "2.0 mm 0.30 deg" == els["/refined_frustums/labels/img10"].args["text"]
+    assert els["/frustums/c0/mesh"].meta["click_ids"] == [10, 11, 12]
+    assert {f"/thumbnails/img{i}" for i in (10, 11, 12)} <= names
+    assert els["/instances/i5/tube"].args["color"] == (200, 40, 40)
+
+
+def test_layers_turn_elements_off():
+    only = build_elements(project_scene(), {"frustums"})
+    assert all(n.startswith("/frustums/") for n in only)
+    assert build_elements(project_scene(), set()) == {}
+    assert build_elements(None) == {}
+
+
+def test_diff_adds_updates_and_removes_by_name():
+    a = build_elements(project_scene())
+    drawn = {n: e.digest for n, e in a.items()}
+    assert diff(drawn, a).empty
+    scene = project_scene()
+    scene["instances"][0]["points_robot"][0][0] += 0.01
+    scene["frustums"].pop()  # image 12 deleted
+    b = build_elements(scene)
+    d = diff(drawn, b)
+    assert "/instances/i5/pen" in d.updated
+    assert "/frustums/c0/mesh" in d.updated  # its chunk changed
+    assert "/thumbnails/img12" in d.removed
+    assert "/instances/i5/tube" not in d.updated  # the centreline did not move
+    assert not d.added
+
+
+def test_frustums_go_in_chunks_and_thumbnails_are_capped():
+    n = FRUSTUM_CHUNK * 2 + 5
+    els = build_elements(project_scene(n))
+    meshes = [k for k in els if k.startswith("/frustums/") and k.endswith("/mesh")]
+    assert len(meshes) == 3
+    assert sum(len(els[m].meta["click_ids"]) for m in meshes) == n
+    assert sum(k.startswith("/thumbnails/") for k in els) == min(n, MAX_THUMBNAILS)
+    # one image more changes only the last chunk
+    before = {k: e.digest for k, e in els.items() if k.startswith("/frustums/")}
+    scene = project_scene(n + 1)
+    after = {k: e for k, e in build_elements(scene).items() if k.startswith("/frustums/")}
+    assert set(diff(before, after).updated) == {"/frustums/c2/mesh", "/frustums/c2/edges"}
+
+
+def test_session_elements_follow_the_picked_step():
+    scene = session_scene()
+    last = build_elements(scene)
+    assert {
+        "/planning/target/nodes",
+        "/planning/observed/links",
+        "/planning/predicted/nodes",
+    } <= set(last)
+    assert "/planning/arrow" not in last  # step 1 has none
+    first = build_elements(scene, step=0)
+    assert {"/planning/arrow", "/planning/arc", "/planning/grasped_edge"} <= set(first)
+    assert {f"/planning/gripper/{k}" for k in ("pre_grasp", "grasp", "place", "retreat")} <= set(
+        first
+    )
+    seg = first["/planning/grasped_edge"].args["points"]
+    assert np.allclose(seg[0, :, 0], [0.36, 0.38], atol=1e-6)
+    arc = first["/planning/arc"].args["points"]
+    assert np.allclose(np.linalg.norm(arc[:, :2] - [0.37, 0.0], axis=1), 0.03, atol=1e-5)
+    assert d_changed(first, scene, step=1)
+
+
+def d_changed(first: dict, scene: dict, *, step: int) -> bool:
+    """Whether moving the slider to `step` changes the observed shape's nodes."""
+    drawn = {n: e.digest for n, e in first.items()}
+    return "/planning/observed/nodes" in diff(drawn, build_elements(scene, step=step)).updated
+
+
+def test_geometry_helpers():
     from scipy.spatial.transform import Rotation
 
-    for seed in range(5):
-        R = Rotation.random(random_state=seed)
-        w, x, y, z = rotation_to_wxyz(R.as_matrix())
-        assert np.allclose(Rotation.from_quat([x, y, z, w]).as_matrix(), R.as_matrix(), atol=1e-9)
+    R = Rotation.random(20, random_state=1).as_matrix()
+    T = np.tile(np.eye(4), (20, 1, 1))
+    T[:, :3, :3] = R
+    q = matrices_to_wxyz(T)
+    back = Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
+    assert np.allclose(back, R, atol=1e-9) and (q[:, 0] >= 0).all()
+    verts, faces = tube_mesh(np.array([[0, 0, 0], [0.1, 0, 0], [0.2, 0.05, 0]]), 0.003)
+    assert verts.shape == (24, 3) and faces.max() < 24
+    d = np.linalg.norm(verts[:8] - [0, 0, 0], axis=1)
+    assert np.allclose(d, 0.003, atol=1e-6)
+    with pytest.raises(ValueError, match="at least 2"):
+        tube_mesh(np.zeros((1, 3)), 0.01)
+    pos = np.array([[0.0, 0.0, 1.0], [0.5, 0.0, 1.0]])
+    assert nearest_on_ray([0.5, 0, 0], [0, 0, 1], pos) == 1
+    assert nearest_on_ray([0.5, 0, 2], [0, 0, 1], pos) is None  # both behind the ray
 
 
-def test_snapshot_and_draw(tmp_path):
-    import viser
+# --- tickets ----------------------------------------------------------------------------------
 
+
+def _headers(stack, name: str, role: str = "annotator") -> tuple[dict, int]:
+    from tests.conftest import make_user
+
+    return make_user(stack, name, role=role)
+
+
+def _ticket_of(url: str) -> str:
+    from urllib.parse import parse_qs, urlparse
+
+    ws = parse_qs(urlparse(url).query)["websocket"][0]
+    assert ws.startswith("ws://")
+    return ws.rsplit("/ticket/", 1)[1]
+
+
+def test_tickets_single_use_expiry_role_cap_and_404(stack):
+    from backend.viewer.tickets import consume_ticket
+
+    owner, owner_id = _headers(stack, "vt-owner")
+    stranger, _ = _headers(stack, "vt-stranger")
+    pid = stack.client.post(
+        "/api/v1/projects", json={"name": "vt-project", "categories": ["c"]}, headers=owner
+    ).json()["id"]
+    r = stack.client.post("/api/v1/viewer/tickets", json={"project_id": pid}, headers=owner)
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert body["url"].startswith(stack.settings.public_viewer_url + "/?websocket=")
+    token = owner["Authorization"].split()[1]
+    assert token not in body["url"]
+    plain = _ticket_of(body["url"])
+    with stack.runtime.session_factory() as s:
+        used = consume_ticket(s, plain)
+        assert used is not None and used.project_id == pid
+        assert used.principal.user_id == owner_id and used.principal.role == "annotator"
+        assert consume_ticket(s, plain) is None  # single use
+    # others' projects and sessions: 404, as the API
+    r = stack.client.post("/api/v1/viewer/tickets", json={"project_id": pid}, headers=stranger)
+    assert r.status_code == 404
+    r = stack.client.post("/api/v1/viewer/tickets", json={"session_id": 999999}, headers=owner)
+    assert r.status_code == 404
+    assert stack.client.post("/api/v1/viewer/tickets", json={}).status_code == 401
+    # a viewer-capped token's ticket signs in as a viewer
+    capped = stack.client.post(
+        "/api/v1/users/me/tokens", json={"role": "viewer"}, headers=owner
+    ).json()["token"]
+    r = stack.client.post(
+        "/api/v1/viewer/tickets",
+        json={"project_id": pid},
+        headers={"Authorization": f"Bearer {capped}"},
+    )
+    assert r.status_code == 201
+    with stack.runtime.session_factory() as s:
+        used = consume_ticket(s, _ticket_of(r.json()["url"]))
+        assert used is not None and used.principal.role == "viewer"
+    # expired after 60 s
+    r = stack.client.post("/api/v1/viewer/tickets", headers=owner)
+    assert r.status_code == 201
+    plain = _ticket_of(r.json()["url"])
+    with stack.runtime.session_factory() as s:
+        from backend.orm import utcnow
+
+        late = utcnow() + timedelta(seconds=61)
+        assert consume_ticket(s, plain, now=late) is None
+        assert consume_ticket(s, plain) is not None
+        assert consume_ticket(s, "vt_not-a-ticket") is None
+
+
+# --- the server: nothing before sign-in -------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture()
+def viewer_app(tmp_path):
+    """A ViewerApp on a fresh SQLite database with one project of 3 posed images."""
     from backend.migrate import upgrade
     from backend.runtime import build_runtime
     from backend.settings import Settings
+    from backend.viewer.server import ViewerApp
+    from bench.viewer import build_project
 
-    settings = Settings(data_dir=tmp_path)
+    settings = Settings(data_dir=tmp_path, admin_token="viewer-test-admin-token")
     runtime = build_runtime(settings)
     upgrade(settings, engine=runtime.engine)
-    T_rt = np.eye(4)
-    T_rt[:3, 3] = [1.0, 0.0, 0.0]
-    with runtime.session_factory.begin() as s:
-        p = Project(name="v", categories=["cable"], T_robot_tracker=T_rt.tolist())
-        s.add(p)
-        s.flush()
-        cam = Camera(
-            project_id=p.id, width=640, height=480, fx=500, fy=500, cx=320, cy=240, dist=[]
-        )
-        s.add(cam)
-        s.flush()
-        s.add(
-            Image(
-                project_id=p.id,
-                camera_id=cam.id,
-                file_name="a",
-                storage_key="k",
-                media_type="image/png",
-                width=640,
-                height=480,
-                sha256="0" * 64,
-                T_robot_flange=np.eye(4).tolist(),
-            )
-        )
-        s.add(
-            Instance(
-                project_id=p.id,
-                category="cable",
-                diameter=0.005,
-                frame="tracker",
-                points=[[0, 0, 0], [0.1, 0, 0]],
-            )
-        )
-        ps = PlanningSession(
-            name="s", length=0.3, mass=0.05, kd=15, kb=0.75, target=np.zeros((16, 2)).tolist()
-        )
-        s.add(ps)
-        s.flush()
-        s.add(
-            PlanningStep(
-                session_id=ps.id,
-                index=0,
-                observed=np.ones((16, 2)).tolist(),
-                error=0.1,
-                predicted=np.ones((16, 2)).tolist(),
-                info={
-                    "grasp_before": {"x": 0, "y": 0, "yaw": 0},
-                    "grasp_after": {"x": 0.1, "y": 0, "yaw": 0.2},
-                },
-            )
-        )
     with runtime.session_factory() as s:
-        snap = scene_snapshot(s)
-    proj = snap["projects"][0]
-    assert len(proj["poses"]) == 1 and np.allclose(proj["instances"][0][1][:, 0], [1.0, 1.1])
-    assert snap["sessions"][0]["steps"][0]["grasp_after"]["x"] == 0.1
-    key = _fingerprint(snap)
-    snap["projects"][0]["instances"][0][1][0, 0] += 0.001
-    assert _fingerprint(snap) != key
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    server = viser.ViserServer(host="127.0.0.1", port=port)
-    try:
-        draw(server, snap)
-    finally:
-        server.stop()
+        pid = build_project(s, settings, n_images=3, n_instances=2)
+    app = ViewerApp(settings, runtime.session_factory, port=_free_port())
+    yield app, pid, runtime
+    app.stop()
+    runtime.engine.dispose()
+
+
+def test_a_visitor_who_has_not_signed_in_gets_no_project(viewer_app):
+    """A raw websocket client (as a browser's) receives the sign-in modal and nothing of the
+    project: not its name, not a frustum."""
+    import viser
+    from websockets.sync.client import connect
+
+    app, pid, _ = viewer_app
+    app.poll_once()
+    received = b""
+    with connect(
+        f"ws://127.0.0.1:{app.port}/",
+        subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+        open_timeout=10,
+    ) as ws:
+        deadline = time.time() + 2.0
+        while time.time() < deadline:
+            try:
+                msg = ws.recv(timeout=0.3)
+            except TimeoutError:
+                continue
+            received += msg if isinstance(msg, bytes) else msg.encode()
+    assert b"viewer-bench" not in received
+    assert b"CameraFrustum" not in received and b"BatchedMeshes" not in received
+    # the server's shared scope holds nothing of it either
+    persistent = app.server._websock_server._broadcast_buffer.message_from_id
+    blob = repr(list(persistent.values())).encode()
+    assert b"viewer-bench" not in blob and b"view0" not in blob
+
+
+def test_sign_in_draws_only_what_the_principal_may_see(viewer_app):
+    """A ClientView (drawn into the server's own scope here) signs in with a token, sees its
+    own projects only, draws one, redraws on a change, and signs out to nothing."""
+    from backend.orm import Instance, Project
+    from backend.viewer.client import ClientView
+    from bench.viewer import LocalClient
+
+    app, pid, runtime = viewer_app
+    with runtime.session_factory.begin() as s:
+        from backend.auth import create_user
+
+        user, token = create_user(s, name="viewer-user", role="viewer")
+        uid = user.id
+        mine = Project(name="mine", categories=["c"], owner_id=uid)
+        s.add(mine)
+        s.flush()
+        mine_id = mine.id
+    view = ClientView(app, LocalClient(app.server), address="test")
+    view.show_sign_in()
+    view._try_token("wrong")
+    assert view.signed is None
+    view._try_token(token)
+    assert view.signed is not None and view.signed.principal.user_id == uid
+    labels = set(view.choices)
+    assert any("mine" in label for label in labels)
+    assert not any("viewer-bench" in label for label in labels)
+    view.open("project", pid)  # not theirs: nothing drawn
+    assert view.painter.drawn == {}
+    view.sign_out()
+    # an admin sees the bench project and gets it drawn
+    view._try_token("viewer-test-admin-token")
+    view.open("project", pid)
+    drawn = dict(view.painter.drawn)
+    assert "/frustums/c0/mesh" in drawn and "/thumbnails/img1" in drawn
+    assert any(n.startswith("/instances/") for n in drawn)
+    assert view.refresh() is False  # nothing changed
+    with runtime.session_factory.begin() as s:
+        inst = s.query(Instance).filter(Instance.project_id == pid).first()
+        inst.points = (np.asarray(inst.points) + [0, 0.01, 0]).tolist()
+    assert view.refresh() is True
+    changed = {n for n, d in view.painter.drawn.items() if drawn.get(n) != d}
+    assert changed and not any(n.startswith("/frustums/") for n in changed)
+    # a clicked frustum's panel: its image with masks and the web app link
+    view._picked(None, int(view.scene["frustums"][0]["image_id"]))
+    assert "Open in the web app" in view.controls["image_md"].content
+    view.sign_out()
+    assert view.painter.drawn == {} and view.signed is None
+    assert any(f"#{mine_id})" in label for label in labels)
+
+
+def test_a_ticket_link_signs_in_on_connect(viewer_app):
+    """The websocket path /ticket/<t> signs the tab in on the ticket's project, once."""
+    from backend.viewer.client import ClientView
+    from backend.viewer.tickets import mint_ticket
+    from bench.viewer import LocalClient
+
+    app, pid, runtime = viewer_app
+    with runtime.session_factory.begin() as s:
+        from backend.auth import Principal, create_user
+
+        user, _ = create_user(s, name="ticket-user", role="admin")
+        principal = Principal(user_id=user.id, name=user.name, role="admin")
+    with runtime.session_factory() as s:
+        plain, _ = mint_ticket(s, principal, project_id=pid)
+
+    client = LocalClient(app.server, client_id=12345)
+    app.request_path = lambda _cid: f"/ticket/{plain}"  # type: ignore[method-assign]
+    app._connected(client)
+    view: ClientView = app.views[12345]
+    assert view.signed is not None and view.choice is not None and view.choice.id == pid
+    assert "/frustums/c0/mesh" in view.painter.drawn
+    view.sign_out()
+    app._connected(client)  # the same link again: used
+    assert app.views[12345].signed is None

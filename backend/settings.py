@@ -21,6 +21,15 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     api_port: int = 8000
     viewer_port: int = 8080
+    # the 3D view binds loopback unless told otherwise (DLOLAB_HOST does not move it: put a
+    # proxy in front, or set this, docs/VIEWER.md); every visitor signs in either way
+    viewer_host: str = "127.0.0.1"
+    # the view's address as a browser reaches it (a ticket's url; behind a proxy its public
+    # https:// address); default http://127.0.0.1:{viewer_port}
+    viewer_url: str | None = None
+    # the web app's address as the view links to it (a clicked image's "open in the web app");
+    # default http://127.0.0.1:{api_port}
+    viewer_app_url: str | None = None
     max_upload_bytes: int = 50 * 1024 * 1024
     # a request body that is not multipart (JSON): much smaller than an upload (docs/LIMITS.md)
     max_json_bytes: int = Field(default=5 * 1024 * 1024, gt=0)
@@ -80,6 +89,16 @@ class Settings(BaseSettings):
                 url = "postgresql://" + url[len("postgres://") :]
             return url
         return f"sqlite:///{self.data_dir / 'dlolab.db'}"
+
+    @property
+    def public_viewer_url(self) -> str:
+        """The 3D view's base URL as a browser reaches it, without a trailing slash."""
+        return (self.viewer_url or f"http://127.0.0.1:{self.viewer_port}").rstrip("/")
+
+    @property
+    def public_app_url(self) -> str:
+        """The web app's base URL as the 3D view links to it, without a trailing slash."""
+        return (self.viewer_app_url or f"http://127.0.0.1:{self.api_port}").rstrip("/")
 
     @property
     def images_dir(self) -> Path:

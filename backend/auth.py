@@ -1,4 +1,5 @@
-"""Users, roles and API tokens (stored as sha256 hashes), and access checks for projects."""
+"""Users, roles, API tokens (stored as sha256 hashes) and passwords (scrypt, backend.passwords),
+and access checks for projects."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from datetime import UTC, datetime, timedelta
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from backend import passwords
 from backend.errors import Forbidden, NotFound, Unauthorized
 from backend.orm import ApiToken, Membership, Project, User, utcnow
 
@@ -103,11 +105,43 @@ def authenticate(session: Session, token: str, *, admin_token: str | None) -> Pr
     )
 
 
-def create_user(session: Session, *, name: str, role: str) -> tuple[User, str]:
-    """Create a user with a first token; the plain token is returned once."""
+def _storable(text: str) -> bool:
+    """Whether a string can be compared with a stored name at all: PostgreSQL holds no NUL
+    and the drivers encode no lone surrogate (such a name is no user's)."""
+    if "\x00" in text:
+        return False
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def principal_from_password(session: Session, name: str, password: str) -> Principal | None:
+    """The principal (the user's own role, no token) whose name and password these are, or
+    None. No such user, a user without a password and a wrong password all get None and cost
+    the same: one scrypt verification (against DUMMY_HASH when there is nothing to check), so
+    that neither the answer nor its time tells which names exist. It only reads; callers that
+    face a network limit the failed attempts (the API: backend.ratelimit.LoginThrottle)."""
+    user = None
+    if _storable(name):
+        user = session.execute(select(User).where(User.name == name)).scalar_one_or_none()
+    stored = user.password_hash if user is not None else None
+    matches = passwords.verify_password(password, stored or passwords.DUMMY_HASH)
+    if user is None or stored is None or not matches:
+        return None
+    return Principal(user_id=user.id, name=user.name, role=user.role)
+
+
+def create_user(
+    session: Session, *, name: str, role: str, password: str | None = None
+) -> tuple[User, str]:
+    """Create a user with a first token (and, given one, a password: stored as its scrypt
+    hash); the plain token is returned once."""
     if role not in ROLES:
         raise ValueError(f"role must be one of {ROLES}")
-    user = User(name=name, role=role)
+    password_hash = passwords.hash_password(password) if password is not None else None
+    user = User(name=name, role=role, password_hash=password_hash)
     session.add(user)
     session.flush()
     _, token = issue_token(session, user_id=user.id)

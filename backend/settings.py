@@ -48,6 +48,10 @@ class Settings(BaseSettings):
     # requests a user may make per minute to the CPU-heavy routes, together (a token bucket of
     # this size per user, refilled continuously; over it: 429 with Retry-After; 0: no limit)
     rate_cpu_per_min: int = Field(default=60, ge=0, le=1_000_000)
+    # failed sign-ins (POST /auth/login) a minute per user name and per client address (token
+    # buckets; a successful sign-in does not count; over it: 429 with Retry-After; 0: no limit)
+    rate_login_name_per_min: int = Field(default=10, ge=0, le=1_000_000)
+    rate_login_address_per_min: int = Field(default=30, ge=0, le=1_000_000)
     torch_threads: int = 1
     # threads one label job works on images with (0: one per CPU core, at most 4)
     job_threads: int = Field(default=0, ge=0, le=64)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Query, Request
@@ -10,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from backend.auth import Principal, authenticate
 from backend.errors import Forbidden, Unauthorized
-from backend.ratelimit import RateLimiter, retry_after_header
+from backend.ratelimit import LoginThrottle, RateLimiter, retry_after_header
 from backend.runtime import Runtime
 from backend.settings import Settings
 
@@ -119,6 +120,52 @@ def require_cpu_work(request: Request, principal: PrincipalDep, settings: Settin
 
 
 CpuWorkDep = Annotated[Principal, Depends(require_cpu_work)]
+
+_LOGIN_THROTTLE_ATTR = "login_throttle"
+
+
+def login_throttle(request: Request, settings: Settings) -> LoginThrottle:
+    """The app's limiter of failed sign-ins (one per app, made on first use)."""
+    throttle = getattr(request.app.state, _LOGIN_THROTTLE_ATTR, None)
+    if throttle is None:
+        throttle = LoginThrottle(
+            per_name=settings.rate_login_name_per_min,
+            per_address=settings.rate_login_address_per_min,
+        )
+        setattr(request.app.state, _LOGIN_THROTTLE_ATTR, throttle)
+    return throttle
+
+
+@dataclass(frozen=True)
+class SignInAttempt:
+    """One password check by a user name from a client address; it counts as failed until
+    `succeeded` is called."""
+
+    throttle: LoginThrottle
+    name: str
+    address: str
+
+    def succeeded(self) -> None:
+        """The password was right: the attempt does not count."""
+        self.throttle.succeeded(self.name, self.address)
+
+
+def begin_sign_in(request: Request, settings: Settings, name: str) -> SignInAttempt:
+    """Start a password check for `name`: 429 with Retry-After when this name or this client
+    address has used up its failed attempts (DLOLAB_RATE_LOGIN_NAME_PER_MIN,
+    DLOLAB_RATE_LOGIN_ADDRESS_PER_MIN). The address is the connection's peer: behind a proxy,
+    the proxy's (X-Forwarded-For is not trusted)."""
+    address = request.client.host if request.client else "unknown"
+    throttle = login_throttle(request, settings)
+    wait_s = throttle.attempt(name, address)
+    if wait_s > 0:
+        retry = retry_after_header(wait_s)
+        raise HTTPException(
+            status_code=429,
+            detail=f"too many failed sign-ins for this user name or address; retry in {retry} s",
+            headers={"Retry-After": retry},
+        )
+    return SignInAttempt(throttle=throttle, name=name, address=address)
 
 
 class Paging:

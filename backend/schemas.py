@@ -8,6 +8,8 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 from fastapi import Path, Query
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, field_validator
 
+from backend.passwords import MAX_PASSWORD_CHARS, MIN_PASSWORD_CHARS
+
 Role = Literal["admin", "annotator", "viewer"]
 T = TypeVar("T")
 
@@ -69,10 +71,25 @@ class Public(BaseModel):
 
 
 # --- users -------------------------------------------------------------------------------------
+# A new password: the policy of backend.passwords (8 .. 1024 characters; 422 naming the field)
+Password = Annotated[
+    str,
+    Field(
+        min_length=MIN_PASSWORD_CHARS,
+        max_length=MAX_PASSWORD_CHARS,
+        description=f"{MIN_PASSWORD_CHARS} .. {MAX_PASSWORD_CHARS} characters; stored as "
+        "its scrypt hash, never shown",
+    ),
+]
+
+
 class UserCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
     name: str = Field(min_length=1, max_length=NAME_LEN)
     role: Role
+    password: Password | None = Field(
+        default=None, description="optional: lets the user sign in by name (POST /auth/login)"
+    )
 
 
 class UserCreated(BaseModel):
@@ -87,6 +104,7 @@ class UserPublic(Public):
     name: str
     role: Role
     created_at: datetime
+    has_password: bool = Field(description="whether the user can sign in by name and password")
 
 
 class TokenCreated(BaseModel):

@@ -4,17 +4,20 @@ from __future__ import annotations
 
 from typing import Annotated, cast
 
-from fastapi import APIRouter, Body, status
-from sqlalchemy import select
+from fastapi import APIRouter, Body, Request, status
 from sqlalchemy.orm import Session
 
 from backend.auth import Principal
-from backend.deps import AdminDep, PagingDep, PrincipalDep, SessionDep
-from backend.orm import User
+from backend.deps import AdminDep, PagingDep, PrincipalDep, SessionDep, SettingsDep, begin_sign_in
 from backend.schemas import IdPath, Me, Page, Role, UserCreate, UserCreated, UserPublic
-from backend.schemas_tokens import TokenCreate, TokenIssued, TokenPublic
+from backend.schemas_tokens import (
+    PasswordChange,
+    PasswordSet,
+    TokenCreate,
+    TokenIssued,
+    TokenPublic,
+)
 from backend.services import users as svc
-from backend.services.common import paginate
 
 router = APIRouter(tags=["users"])
 
@@ -23,17 +26,15 @@ OptionalTokenBody = Annotated[TokenCreate | None, Body()]
 
 @router.post("/users", status_code=status.HTTP_201_CREATED, response_model=UserCreated)
 def create_user(body: UserCreate, session: SessionDep, _: AdminDep) -> UserCreated:
-    """Create a user; the token is shown once."""
-    user, token = svc.add_user(session, name=body.name, role=body.role)
+    """Create a user, optionally with a password to sign in by name; the token is shown once."""
+    user, token = svc.add_user(session, name=body.name, role=body.role, password=body.password)
     return UserCreated(id=user.id, name=user.name, role=cast(Role, user.role), token=token)
 
 
 @router.get("/users", response_model=Page[UserPublic])
 def list_users(session: SessionDep, _: AdminDep, paging: PagingDep) -> dict:
-    """All users (admin)."""
-    return paginate(
-        session, select(User).order_by(User.id), offset=paging.offset, limit=paging.limit
-    )
+    """All users (admin), with whether each has a password."""
+    return svc.list_users(session, offset=paging.offset, limit=paging.limit)
 
 
 @router.get("/users/me", response_model=Me)
@@ -67,6 +68,36 @@ def list_my_tokens(session: SessionDep, principal: PrincipalDep, paging: PagingD
 def revoke_my_token(token_id: IdPath, session: SessionDep, principal: PrincipalDep) -> None:
     """Revoke one of the caller's tokens (the one in use too)."""
     svc.revoke_token(session, principal, user_id=svc.own_user_id(principal), token_id=token_id)
+
+
+@router.put("/users/me/password", status_code=status.HTTP_204_NO_CONTENT)
+def change_my_password(
+    body: PasswordChange,
+    request: Request,
+    session: SessionDep,
+    settings: SettingsDep,
+    principal: PrincipalDep,
+) -> None:
+    """Set the caller's own password: `current_password` is required once they have one (a
+    wrong one is a 403, and counts as a failed sign-in for the rate limit, as a guess; other
+    refusals do not)."""
+    attempt = begin_sign_in(request, settings, principal.name)
+    try:
+        svc.change_own_password(
+            session, principal, current_password=body.current_password, password=body.password
+        )
+    except svc.WrongPassword:
+        raise
+    except Exception:
+        attempt.succeeded()
+        raise
+    attempt.succeeded()
+
+
+@router.put("/users/{user_id}/password", status_code=status.HTTP_204_NO_CONTENT)
+def set_password(user_id: IdPath, body: PasswordSet, session: SessionDep, admin: AdminDep) -> None:
+    """Set or replace a user's password (admin only); the user's tokens stay valid."""
+    svc.set_password(session, user_id=user_id, password=body.password, by=admin.name)
 
 
 # any user's tokens: admins, or the user themself

@@ -7,26 +7,133 @@ by a capped or expiring token inherits that cap and expiry unless it asks for le
 
 from __future__ import annotations
 
+import logging
 from datetime import datetime, timedelta
 from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from backend.auth import ROLE_RANK, Principal, as_utc, create_user, issue_token, lower_role
+from backend import passwords
+from backend.auth import (
+    ROLE_RANK,
+    Principal,
+    as_utc,
+    create_user,
+    issue_token,
+    lower_role,
+    principal_from_password,
+)
 from backend.errors import BadRequest, Conflict, Forbidden, NotFound, field_error
 from backend.orm import ApiToken, User, utcnow
 from backend.schemas_tokens import TokenCreate
 from backend.services.common import paginate
 
+log = logging.getLogger("dlolab.users")
 
-def add_user(session: Session, *, name: str, role: str) -> tuple[User, str]:
-    """Create a user; the token is returned once and only its hash is stored."""
+
+def add_user(
+    session: Session, *, name: str, role: str, password: str | None = None
+) -> tuple[User, str]:
+    """Create a user (with a password, optionally: only its scrypt hash is stored); the token
+    is returned once and only its hash is stored."""
+    if password is not None and (problem := passwords.password_problem(password)) is not None:
+        raise field_error("password", problem)
     if session.execute(select(User.id).where(User.name == name)).first():
         raise Conflict(f"user name {name!r} is taken")
-    user, token = create_user(session, name=name, role=role)
+    user, token = create_user(session, name=name, role=role, password=password)
     session.commit()
     return user, token
+
+
+def describe_user(user: User) -> dict[str, Any]:
+    """A user as the API lists them: never their password's hash, only whether there is one."""
+    return {
+        "id": user.id,
+        "name": user.name,
+        "role": user.role,
+        "created_at": as_utc(user.created_at),
+        "has_password": user.password_hash is not None,
+    }
+
+
+def list_users(session: Session, *, offset: int, limit: int) -> dict[str, Any]:
+    """All users, oldest first."""
+    page = paginate(session, select(User).order_by(User.id), offset=offset, limit=limit)
+    return {**page, "items": [describe_user(u) for u in page["items"]]}
+
+
+# --- passwords -----------------------------------------------------------------------------
+WRONG_CREDENTIALS = "wrong user name or password"
+
+
+class WrongPassword(Forbidden):
+    """A wrong current password on a password change: the one failure of that route that
+    counts against the sign-in rate limit (a guess), unlike a malformed or refused request."""
+
+
+def login(
+    session: Session, *, name: str, password: str, token_name: str, expires_in_s: int
+) -> tuple[Principal, ApiToken, str] | None:
+    """Sign in by name and password: a new token of the user (their own role, expiring after
+    `expires_in_s`), or None for a wrong name or password alike (principal_from_password).
+    A hash made with older scrypt parameters is replaced by one with the current ones."""
+    principal = principal_from_password(session, name, password)
+    if principal is None or principal.user_id is None:
+        return None
+    user = session.get(User, principal.user_id)
+    if user is not None and user.password_hash and passwords.needs_rehash(user.password_hash):
+        user.password_hash = passwords.hash_password(password)
+    expires_at = utcnow() + timedelta(seconds=expires_in_s)
+    row, token = issue_token(
+        session, user_id=principal.user_id, name=token_name, expires_at=expires_at
+    )
+    session.commit()
+    log.info("auth.login user_id=%s token_id=%s", principal.user_id, row.id)
+    return principal, row, token
+
+
+def set_password(session: Session, *, user_id: int, password: str, by: str) -> None:
+    """Set (or replace) a user's password, as an admin or the CLI (`by` names who, for the
+    log). The caller's tokens stay valid."""
+    user = session.get(User, user_id)
+    if user is None:
+        raise NotFound(f"user {user_id} not found")
+    _store_password(session, user, password, by=by)
+
+
+def change_own_password(
+    session: Session, principal: Principal, *, current_password: str | None, password: str
+) -> None:
+    """The caller sets their own password. Once they have one, `current_password` must match
+    (422 when missing, 403 when wrong). A first password can only be set with a token that has
+    the user's full rights and no expiry: a password signs in with the user's own role, again
+    and again, so a capped or expiring token must not make one (403)."""
+    user_id = own_user_id(principal)
+    user = session.get(User, user_id)
+    if user is None:
+        raise NotFound(f"user {user_id} not found")
+    if user.password_hash is not None:
+        if current_password is None:
+            raise field_error("current_password", "required: this user has a password")
+        if not passwords.verify_password(current_password, user.password_hash):
+            raise WrongPassword("the current password is wrong")
+    elif principal.role != user.role or principal.token_expires_at is not None:
+        raise Forbidden(
+            "a token with a role cap or an expiry cannot set a first password: use a token "
+            "with the user's full rights and no expiry, or ask an admin"
+        )
+    _store_password(session, user, password, by=f"user:{user_id}")
+
+
+def _store_password(session: Session, user: User, password: str, *, by: str) -> None:
+    """Store the hash of a new password that meets the policy (422 naming `password` else)."""
+    problem = passwords.password_problem(password)
+    if problem is not None:
+        raise field_error("password", problem)
+    user.password_hash = passwords.hash_password(password)
+    session.commit()
+    log.info("users.password_set user_id=%s by=%s", user.id, by)
 
 
 def own_user_id(principal: Principal) -> int:

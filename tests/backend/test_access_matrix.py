@@ -106,6 +106,7 @@ class World:
     experiment: int = 0
     board: tuple = ()
     cloud: tuple = ()
+    signin: str = ""
 
     def post(self, user: str, path: str, **kwargs: Any) -> dict[str, Any]:
         """A setup request that must succeed; its JSON."""
@@ -286,6 +287,18 @@ def _hand_eye(w: World, _: str) -> dict[str, Any]:
     return {"json": body}
 
 
+PASSWORD = "walk the table"
+
+
+def _login(w: World, _: str) -> dict[str, Any]:
+    """The name and password of a user made for signing in (once per world)."""
+    if not w.signin:
+        w.signin = f"acc-signin-{uuid.uuid4().hex[:8]}"
+        body = {"name": w.signin, "role": "viewer", "password": PASSWORD}
+        w.post("admin-token", "/users", json=body)
+    return {"json": {"name": w.signin, "password": PASSWORD}}
+
+
 def _json(body: Any) -> Callable[[World, str], dict[str, Any]]:
     return lambda w, user: {"json": body(w, user) if callable(body) else body}
 
@@ -295,7 +308,11 @@ BODIES: dict[tuple[str, str], Callable[[World, str], dict[str, Any]]] = {
     ("POST", "/users"): _json(
         lambda w, u: {"name": f"new-{uuid.uuid4().hex[:8]}", "role": "viewer"}
     ),
+    ("POST", "/auth/login"): _login,
     ("POST", "/users/me/tokens"): _json({"name": "walk", "expires_in_s": 3600}),
+    # the same password every time: the first call sets it, later ones give it as the current
+    ("PUT", "/users/me/password"): _json({"current_password": PASSWORD, "password": PASSWORD}),
+    ("PUT", "/users/{user_id}/password"): _json({"password": PASSWORD}),
     ("POST", "/users/{user_id}/tokens"): _json({"name": "walk"}),
     ("POST", "/projects"): _json({"name": "mine", "categories": ["cable"]}),
     ("PATCH", "/projects/{project_id}"): _json({"description": "walked"}),

@@ -41,13 +41,51 @@ def cmd_migrate(settings: Settings) -> None:
     print(f"database at head: {settings.resolved_database_url.split('@')[-1]}")
 
 
-def cmd_create_user(settings: Settings, name: str, role: str) -> None:
-    """Create a user and print their token once."""
+def read_password(stdin: Any = None) -> str:
+    """A password from stdin, never from argv (where `ps` and shell history would show it):
+    the first line of piped input without its line break, or typed twice at a terminal
+    without echo. Empty input exits with a message."""
+    import getpass
+
+    stdin = stdin or sys.stdin
+    if stdin.isatty():
+        password = getpass.getpass("password: ")
+        if getpass.getpass("again: ") != password:
+            raise SystemExit("the two passwords differ")
+    else:
+        password = stdin.readline().removesuffix("\n").removesuffix("\r")
+    if not password:
+        raise SystemExit("no password on stdin")
+    return password
+
+
+def cmd_create_user(
+    settings: Settings, name: str, role: str, *, password: str | None = None
+) -> None:
+    """Create a user (with a password to sign in by name, optionally) and print their token
+    once."""
     from backend.services.users import add_user
 
     with _session_factory(settings)() as session:
-        user, token = add_user(session, name=name, role=role)
-        print(f"user id={user.id} name={user.name} role={user.role}\ntoken: {token}")
+        user, token = add_user(session, name=name, role=role, password=password)
+        signs_in = " password=set" if password is not None else ""
+        print(f"user id={user.id} name={user.name} role={user.role}{signs_in}\ntoken: {token}")
+
+
+def cmd_set_password(settings: Settings, name: str, password: str) -> None:
+    """Set (or replace) the password of the user called `name`; their tokens stay valid."""
+    from sqlalchemy import select
+
+    from backend.errors import NotFound
+    from backend.orm import User
+    from backend.services.users import set_password
+
+    with _session_factory(settings)() as session:
+        user_id = session.execute(select(User.id).where(User.name == name)).scalar_one_or_none()
+        if user_id is None:
+            raise NotFound(f"no user named {name!r}")
+        set_password(session, user_id=user_id, password=password, by=CLI_PRINCIPAL_NAME)
+    print(f"password set for user id={user_id} name={name}")
 
 
 def _session_factory(settings: Settings) -> Any:
@@ -325,6 +363,35 @@ def cmd_run(settings: Settings) -> int:
 
 SERVERS = ("run", "api", "worker", "viewer")
 TOKEN_COMMANDS = ("create-token", "list-tokens", "revoke-token")
+USER_COMMANDS = ("create-user", "set-password")
+
+
+def _detail_text(detail: object) -> str:
+    """An error detail in words: a string, or a 422 list as `field: message; ...`."""
+    if isinstance(detail, list):
+        return "; ".join(
+            f"{'.'.join(map(str, d.get('loc', [])[1:]))}: {d.get('msg')}"
+            if isinstance(d, dict)
+            else str(d)
+            for d in detail
+        )
+    return str(detail)
+
+
+def _user_command(settings: Settings, args: argparse.Namespace) -> None:
+    """create-user / set-password; a refused request (a taken name, a password against the
+    policy, no such user) exits 2 with its detail, never echoing the password."""
+    from backend.errors import ServiceError
+
+    try:
+        if args.command == "create-user":
+            password = read_password() if args.password_stdin else None
+            cmd_create_user(settings, args.name, args.role, password=password)
+        else:
+            cmd_set_password(settings, args.name, read_password())
+    except ServiceError as exc:
+        print(f"{args.command}: {_detail_text(exc.detail)}", file=sys.stderr)
+        raise SystemExit(2) from exc
 
 
 def _token_command(settings: Settings, args: argparse.Namespace) -> None:
@@ -371,6 +438,18 @@ def main(argv: list[str] | None = None) -> int:
     u = sub.add_parser("create-user", help="create a user and print their token")
     u.add_argument("name")
     u.add_argument("--role", choices=["admin", "annotator", "viewer"], default="annotator")
+    u.add_argument(
+        "--password-stdin",
+        action="store_true",
+        help="read a password to sign in by name from stdin (never given on the command line)",
+    )
+    sp = sub.add_parser("set-password", help="set a user's password (read from stdin)")
+    sp.add_argument("--name", required=True, help="the user's name")
+    sp.add_argument(
+        "--password-stdin",
+        action="store_true",
+        help="read the password from stdin (the default: it is never given on the command line)",
+    )
     e = sub.add_parser("evaluate", help="IoU of a project's masks against its ground truth")
     e.add_argument("project_id", type=int)
     t = sub.add_parser("create-token", help="create another token for a user")
@@ -414,8 +493,8 @@ def main(argv: list[str] | None = None) -> int:
         cmd_seed_demo(settings)
     elif args.command == "admin-token":
         print(ensure_admin_token(settings))
-    elif args.command == "create-user":
-        cmd_create_user(settings, args.name, args.role)
+    elif args.command in USER_COMMANDS:
+        _user_command(settings, args)
     elif args.command == "evaluate":
         cmd_evaluate(settings, args.project_id)
     elif args.command in TOKEN_COMMANDS:

@@ -52,8 +52,12 @@ services:
     environment:
       <<: *env
       DLOLAB_VIEWER_PORT: "8080"
+      # inside the container it listens on all of the container's addresses, so that the
+      # published port reaches it; the host publishes it on loopback only (docs/VIEWER.md:
+      # put a TLS proxy in front to serve it further, and set DLOLAB_VIEWER_URL on the api)
+      DLOLAB_VIEWER_HOST: "0.0.0.0"
     ports:
-      - "8080:8080"
+      - "127.0.0.1:8080:8080"
 
   postgres:
     image: postgres:15

@@ -38,6 +38,17 @@ def test_compose_servers_listen_beyond_loopback(compose):
         assert compose["services"][name]["environment"]["DLOLAB_HOST"] == "0.0.0.0"
 
 
+def test_the_viewer_is_published_on_loopback_only(compose):
+    """The 3D view reaches the host's loopback only (a proxy serves it further)."""
+    viewer = compose["services"]["viewer"]
+    assert viewer["ports"] == ["127.0.0.1:8080:8080"]
+    # (inside its container it must listen beyond the container's loopback to be reached)
+    assert viewer["environment"]["DLOLAB_VIEWER_HOST"] == "0.0.0.0"
+    for name, service in compose["services"].items():
+        for port in service.get("ports", []):
+            assert not str(port).startswith("0.0.0.0:"), (name, port)
+
+
 def test_api_worker_and_viewer_wait_for_the_migrations(compose):
     for name in ("api", "worker", "viewer"):
         deps = compose["services"][name]["depends_on"]

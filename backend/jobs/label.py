@@ -42,7 +42,7 @@ from backend.jobs.label_chunks import (
     unpack_task,
     unpack_view,
 )
-from backend.orm import Annotation, Camera, Image, Instance, Mask, Project
+from backend.orm import Annotation, Camera, Image, Instance, Mask, Project, Refinement
 from backend.schemas_labeling import LabelJobParams
 from backend.services.calibration import calibration_of
 from backend.services.cameras import camera_intrinsics
@@ -56,6 +56,7 @@ from workers.labeling.pipeline import (
     Instance3D,
     centreline_from_touch_points,
     label_image,
+    touch_points_in_robot_frame,
 )
 from workers.labeling.processes import CorrectorProcesses, shared_processes
 from workers.labeling.refine_options import RefineOptions
@@ -67,6 +68,7 @@ from workers.labeling.views import (
     correct_views,
     refined_view_masks,
 )
+from workers.viewing.scene import refinement_record
 
 if TYPE_CHECKING:
     from workers.labeling.correction import CnnCorrector
@@ -88,9 +90,7 @@ def instances_in_robot_frame(project: Project, rows: list[Instance]) -> list[Ins
     T_rt = np.asarray(calib["T_robot_tracker"], dtype=np.float64)
     out = []
     for inst in rows:
-        P = np.asarray(inst.points, dtype=np.float64)
-        if inst.frame == "tracker":
-            P = P @ T_rt[:3, :3].T + T_rt[:3, 3]
+        P = touch_points_in_robot_frame(inst.points, inst.frame, T_rt)
         C = centreline_from_touch_points(P, inst.diameter, table_z=calib["table_z"])
         out.append(Instance3D(id=inst.id, centreline_robot=C, diameter_m=inst.diameter))
     return out
@@ -492,13 +492,18 @@ def polish_views(
     run.load.clear()
 
 
-def write_masks(run: LabelRun, per_image: dict[int, list[Row]]) -> int:
+def write_masks(
+    run: LabelRun, per_image: dict[int, list[Row]], refinement: dict[str, Any] | None = None
+) -> int:
     """In one transaction, the new masks replace the machine masks of the job's images (or
-    nothing changes); returns how many were written."""
+    nothing changes), and with `refinement` (`refinement_record`: what the multi-view
+    refinement found) a Refinement row records it; returns how many masks were written."""
     rows = [row for image_rows in per_image.values() for row in image_rows]
     with run.ctx.runtime.session_factory.begin() as s:
         # fenced: only the attempt that owns the job writes (a reaped one that resumed does not)
         run.ctx.fenced(s)
+        if refinement is not None:
+            s.add(Refinement(project_id=run.inputs.project_id, job_id=run.ctx.job_id, **refinement))
         # an instance, annotation or image deleted while the job ran: its masks are skipped
         # (named in the result), not a foreign-key failure (before the delete: no deadlock)
         rows, skipped = keep_present(s, rows, MASK_REFS)
@@ -632,12 +637,13 @@ def refine_and_polish(
     fan: Fanout | None,
     per_image: dict[int, list[Row]],
     stages: dict[str, float],
-) -> dict[str, Any]:
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """With views: the refinement across them, then pass 2 (`polish_views`); where the
     views fan out, the refinement rounds' CNN views and the polish in chunk jobs; returns the
-    result's "refinement"."""
+    result's "refinement" and the Refinement row's values (`refinement_record`; None without
+    views)."""
     if not plan.views:
-        return {}
+        return {}, None
     size = run.ctx.runtime.settings.label_chunk_images
     views_fan = fan if fan is not None and fans_out(len(plan.views), size) else None
     with timed(stages, "correct_and_refine"):
@@ -648,7 +654,8 @@ def refine_and_polish(
         else:
             polish_views(run, plan, res, per_image)
     refinement["polished"] = run.params.polish
-    return refinement
+    record = refinement_record(res, [v[0] for v in plan.views], [v[3] for v in plan.views])
+    return refinement, record
 
 
 def run_label(ctx: JobContext) -> dict[str, Any]:
@@ -662,9 +669,9 @@ def run_label(ctx: JobContext) -> dict[str, Any]:
     try:
         with timed(stages, "load_and_pass_one", t0):
             per_image = pass_one(run, plan, fan)
-        refinement = refine_and_polish(run, plan, fan, per_image, stages)
+        refinement, record = refine_and_polish(run, plan, fan, per_image, stages)
         with timed(stages, "write"):
-            masks = write_masks(run, per_image)
+            masks = write_masks(run, per_image, record)
     except Exception:
         if fan is not None:  # (a failed or cancelled job's chunks stop too)
             stop_chunks(ctx)

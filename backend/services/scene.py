@@ -60,8 +60,9 @@ def _aggregates(model: Any, where: Any, *, updated: bool = True) -> list[Any]:
 
 def project_scene_version(session: Session, project_id: int) -> str:
     """A tag that changes whenever the project's scene would (also its ETag): from one query of
-    aggregates (the project row's version, and per table the count, max id and max updated_at
-    of its cameras, images, instances and masks, and its latest refinement id). No access
+    aggregates (the project row's version; the count, max id and max updated_at of its
+    cameras, images and instances; its masks' count and max id, as the scene shows only how
+    many each image has; its latest refinement id). No access
     check: call `project_scene` for the caller first. NotFound when the project is gone."""
     pid = project_id
     stmt = select(
@@ -70,7 +71,7 @@ def project_scene_version(session: Session, project_id: int) -> str:
         *_aggregates(Camera, Camera.project_id == pid),
         *_aggregates(Image, Image.project_id == pid),
         *_aggregates(Instance, Instance.project_id == pid),
-        *_aggregates(Mask, Mask.project_id == pid),
+        *_aggregates(Mask, Mask.project_id == pid, updated=False),  # (the scene counts them)
         *_aggregates(Refinement, Refinement.project_id == pid, updated=False),
     ).where(Project.id == pid)
     row = session.execute(stmt).first()

@@ -102,11 +102,13 @@ def distance_to_polyline(P: Any, C: Any) -> np.ndarray:
     C = np.asarray(C, np.float64).reshape(-1, 3)
     if len(C) == 1:
         return np.linalg.norm(P - C[0], axis=1)
-    a, d = C[:-1], np.diff(C, axis=0)  # (K-1, 3)
+    a, d = C[:-1], np.diff(C, axis=0)  # (K-1, 3) segment starts and directions
     dd = np.maximum((d * d).sum(1), 1e-24)
-    t = np.clip(((P[:, None, :] - a[None]) * d[None]).sum(-1) / dd[None], 0.0, 1.0)
-    near = a[None] + t[..., None] * d[None]  # (M, K-1, 3)
-    return np.sqrt(((P[:, None, :] - near) ** 2).sum(-1).min(1))
+    # (M, K-1) by matrix products (no (M, K-1, 3) temporaries): pa = (p - a).d, |p - a|^2
+    pa = P @ d.T - (a * d).sum(1)
+    pa2 = (P * P).sum(1)[:, None] - 2 * P @ a.T + (a * a).sum(1)
+    t = np.clip(pa / dd, 0.0, 1.0)
+    return np.sqrt(np.maximum(pa2 - 2 * t * pa + t * t * dd, 0.0).min(1))
 
 
 def labelled_centreline(

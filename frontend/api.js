@@ -2,6 +2,8 @@
 
 export const API = "/api/v1";
 const TOKEN_KEY = "dlolab.token";
+// The id of the stored token when a password sign-in made it (signing out revokes it then).
+const SIGNIN_KEY = "dlolab.signin-token-id";
 
 export class ApiError extends Error {
   constructor(status, message, detail) {
@@ -16,10 +18,19 @@ export function getToken() {
   return localStorage.getItem(TOKEN_KEY) || "";
 }
 
-/** Store (or with "" forget) the token. */
-export function setToken(token) {
+/** Store (or with "" forget) the token; `signInTokenId` is its id when a password sign-in
+ * made it (a pasted token has none: signing out only forgets it, a script may still use it). */
+export function setToken(token, signInTokenId = null) {
   if (token) localStorage.setItem(TOKEN_KEY, token);
   else localStorage.removeItem(TOKEN_KEY);
+  if (token && signInTokenId != null) localStorage.setItem(SIGNIN_KEY, String(signInTokenId));
+  else localStorage.removeItem(SIGNIN_KEY);
+}
+
+/** The id of the stored token if a password sign-in made it, else null. */
+export function getSignInTokenId() {
+  const id = localStorage.getItem(SIGNIN_KEY);
+  return id && /^\d+$/.test(id) ? Number(id) : null;
 }
 
 /** Human text of an API error body's `detail` (a string, or a list of {loc, msg}). */

@@ -1,5 +1,8 @@
-// dlolab annotators' app: token login, projects, images, label jobs, 2D annotation with masks.
-import { api, download, fetchBlob, getToken, listAll, setToken, ApiError } from "./api.js";
+// dlolab annotators' app: sign-in (name + password, or a token), projects, images, label jobs,
+// 2D annotation with masks, and the admins' users panel.
+import {
+  api, download, fetchBlob, formatDetail, getSignInTokenId, getToken, listAll, setToken, ApiError,
+} from "./api.js";
 import { countsFromString, countsToString, decodeRle, paintRle } from "./rle.js";
 import { eventToImage, imageToCanvas } from "./geometry.js";
 
@@ -115,39 +118,91 @@ function renderAuth() {
     who.textContent = `${state.me.name} · ${state.me.role}`;
     who.hidden = false;
     $("#logout").hidden = false;
+    $("#logout").title = getSignInTokenId() != null
+      ? "Sign out: this sign-in's token is revoked"
+      : "Sign out: the pasted token is forgotten in this browser (it stays valid)";
   } else {
     who.hidden = true;
     $("#logout").hidden = true;
   }
+  $("#users-link").hidden = !(state.me && state.me.role === "admin");
 }
 
-$("#logout").addEventListener("click", () => {
+/** Forget the token; one made by a password sign-in is revoked first (DELETE of the caller's
+ * own token), so it cannot be used again from a copy. A pasted token is only forgotten: it may
+ * be a script's. */
+async function signOut() {
+  const tokenId = getSignInTokenId();
+  if (tokenId != null && getToken()) {
+    try {
+      await api(`/users/me/tokens/${tokenId}`, { method: "DELETE" });
+    } catch (err) {
+      // an expired or already revoked token: there is nothing left to revoke
+      if (!(err instanceof ApiError && err.status === 401)) {
+        showError(err);
+        return;
+      }
+    }
+  }
   setToken("");
   state.me = null;
   renderAuth();
+  clearError();
+  toast("Signed out");
   location.hash = "#/";
   route();
-});
+}
+
+$("#logout").addEventListener("click", () => guarded(signOut, $("#logout")));
+
+/** Signed in with this token (and `me`): store it, then show where the user was going. */
+function signedIn(token, me, signInTokenId = null) {
+  setToken(token, signInTokenId);
+  state.me = me;
+  clearError();
+  renderAuth();
+  toast(`Signed in as ${me.name}`);
+  if (location.hash === "#/login" || !location.hash) location.hash = "#/";
+  route();
+}
 
 function renderLogin() {
   runCleanups();
   crumbs([["Sign in"]]);
   mount("#tpl-login");
+  const name = $("#login-name");
+  const password = $("#login-password");
+  const error = $("#login-error");
+  name.focus();
+  $("#password-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    error.hidden = true;
+    const button = $("#password-login-btn");
+    button.disabled = true;
+    try {
+      const body = { name: name.value.trim(), password: password.value };
+      const signed = await api("/auth/login", { method: "POST", json: body, token: "" });
+      const me = await api("/users/me", { token: signed.token });
+      signedIn(signed.token, me, signed.token_id);
+    } catch (err) {
+      // the API's own words: "wrong user name or password", "too many failed sign-ins ..."
+      error.textContent = err instanceof ApiError
+        ? formatDetail(err.detail) || err.message
+        : String(err.message || err);
+      error.hidden = false;
+      password.select();
+    } finally {
+      button.disabled = false;
+    }
+  });
   const input = $("#token-input");
-  input.focus();
   $("#login-form").addEventListener("submit", async (ev) => {
     ev.preventDefault();
     const token = input.value.trim();
     if (!token) return;
     await guarded(async () => {
       const me = await api("/users/me", { token });
-      setToken(token);
-      state.me = me;
-      clearError();
-      renderAuth();
-      toast(`Signed in as ${me.name}`);
-      if (location.hash === "#/login" || !location.hash) location.hash = "#/";
-      route();
+      signedIn(token, me);
     }, $("#login-btn"));
   });
 }
@@ -182,6 +237,7 @@ async function route() {
   let m;
   if ((m = /^#\/p\/(\d+)\/i\/(\d+)$/.exec(hash))) return renderImage(+m[1], +m[2], seq);
   if ((m = /^#\/p\/(\d+)$/.exec(hash))) return renderProject(+m[1], seq);
+  if (hash === "#/users") return renderUsers(seq);
   return renderProjects(seq);
 }
 window.addEventListener("hashchange", route);
@@ -217,6 +273,82 @@ async function renderProjects(seq) {
       toast(`Project “${p.name}” created`);
       location.hash = `#/p/${p.id}`;
     }, $("#project-create"));
+  });
+  await guarded(load);
+}
+
+// ---------------------------------------------------------------------------------- users
+/** The admins' panel: every user (name, role, whether they have a password), a new user (with
+ * an optional password; their first token is shown once), a user's new password. */
+async function renderUsers(seq) {
+  crumbs([["Users"]]);
+  mount("#tpl-users");
+  if (!state.me || state.me.role !== "admin") {
+    $("#view").replaceChildren(el("section", { class: "card narrow" },
+      el("h1", {}, "Users"), el("p", { class: "muted" }, "Only admins manage users.")));
+    return;
+  }
+  const rows = $("#user-rows");
+  const pick = $("#setpw-user");
+  const choose = (uid) => {
+    pick.value = String(uid);
+    $("#setpw-password").focus();
+  };
+  const load = async () => {
+    const users = await listAll("/users");
+    if (seq !== routeSeq) return;
+    const chosen = pick.value;
+    rows.replaceChildren();
+    pick.replaceChildren();
+    for (const u of users) {
+      rows.append(el("tr", { dataset: { id: u.id, name: u.name } },
+        el("td", { class: "user-name" }, u.name),
+        el("td", {}, el("span", { class: "pill" }, u.role)),
+        el("td", { class: "user-password" }, u.has_password ? "yes" : el("span", { class: "muted" }, "no")),
+        el("td", {}, el("button", {
+          class: "btn small", type: "button", title: `Set ${u.name}'s password`,
+          onclick: () => choose(u.id),
+        }, "Set password"))));
+      pick.append(el("option", { value: u.id }, `${u.name} (${u.role})`));
+    }
+    if (chosen) pick.value = chosen;
+  };
+  $("#user-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    await guarded(async () => {
+      const body = { name: $("#user-name").value.trim(), role: $("#user-role").value };
+      const password = $("#user-password").value;
+      if (password) body.password = password;
+      const made = await api("/users", { method: "POST", json: body });
+      $("#user-form").reset();
+      $("#new-user-name").textContent = made.name;
+      $("#new-user-token").value = made.token;
+      $("#new-user").hidden = false;
+      toast(`User “${made.name}” created`);
+      await load();
+    }, $("#user-create"));
+  });
+  $("#new-user-copy").addEventListener("click", async () => {
+    const field = $("#new-user-token");
+    field.select();
+    try {
+      await navigator.clipboard.writeText(field.value);
+      toast("Token copied");
+    } catch {
+      toast("Select the token and copy it (Ctrl-C)");
+    }
+  });
+  $("#setpw-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    await guarded(async () => {
+      const uid = Number(pick.value);
+      const password = $("#setpw-password").value;
+      await api(`/users/${uid}/password`, { method: "PUT", json: { password } });
+      $("#setpw-password").value = "";
+      const name = pick.selectedOptions[0]?.textContent || `user ${uid}`;
+      toast(`Password set for ${name}`);
+      await load();
+    }, $("#setpw-btn"));
   });
   await guarded(load);
 }

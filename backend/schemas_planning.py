@@ -10,7 +10,7 @@ import math
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, JsonValue
+from pydantic import BaseModel, ConfigDict, Field, JsonValue, computed_field
 
 from backend.schemas import Name, Public, Seed
 from backend.schemas_labeling import CameraIntrinsics, Matrix4
@@ -199,6 +199,17 @@ class StepPublic(Public):
     predicted: ShapeOut | None
     predicted_error: float | None
     info: dict[str, Any]
+
+    @computed_field  # type: ignore[prop-decorator]
+    @property
+    def plan(self) -> dict[str, Any] | None:
+        """The gripper's poses for the action (CONTRACT "Planning sessions": `plan`; null
+        without an action), on the table plane z = 0 (`workers.planning.grasp.plan_poses`)."""
+        if self.action is None:
+            return None
+        from workers.planning.grasp import plan_poses
+
+        return plan_poses(self.observed, self.action)
 
 
 class DatasetCreate(Strict):

@@ -340,6 +340,7 @@ def test_session_scene_and_step_motion(stack, demo):
     mid = (obs[a["edge"]] + obs[a["edge"] + 1]) / 2
     assert np.allclose(s0["arrow"]["from"][:2], mid)
     assert np.allclose(np.subtract(s0["arrow"]["to"], s0["arrow"]["from"]), [a["dx"], a["dy"], 0])
+    assert api0["plan"] == s0["plan"]  # the step's own plan (the session has the plane z = 0)
     grasp = np.asarray(s0["plan"]["grasp"])
     assert np.allclose(grasp[:3, 3], [*mid, 0.0]) and np.allclose(grasp[:3, 2], [0, 0, -1])
     # the motion under the step's action
@@ -365,7 +366,7 @@ def test_session_scene_and_step_motion(stack, demo):
     scene = c.get(f"{API}/planning/sessions/{sid}/scene", headers=h)
     assert scene.headers["etag"] != r0 and len(scene.json()["steps"]) == 2
     last = scene.json()["steps"][1]
-    assert last["plan"] is None and last["hold_reason"]
+    assert last["plan"] is None and last["hold_reason"] and r.json()["plan"] is None
     assert c.get(f"{API}/planning/sessions/{sid}/steps/1/motion", headers=h).status_code == 404
     assert c.get(f"{API}/planning/sessions/{sid}/steps/9/motion", headers=h).status_code == 404
     assert c.get(f"{API}/planning/sessions/{sid}/steps/-1/motion", headers=h).status_code == 422

@@ -1,10 +1,12 @@
 """The scene routes (docs/SCENE.md) on the demo project and on planning sessions: frustums,
 centrelines, what a refined label job adds, access, versions, thumbnails and the stored
-trajectory (SQLite only: the routes read what the other tests already check on both)."""
+trajectory. SQLite only by default (the routes read what the other tests check on both);
+DLOLAB_TEST_SCENE_DBS=sqlite,postgres runs them on PostgreSQL too."""
 
 from __future__ import annotations
 
 import json
+import os
 
 import cv2
 import numpy as np
@@ -15,7 +17,9 @@ from tests.conftest import make_user
 from workers.viewing.scene import distance_to_polyline
 
 API = "/api/v1"
-pytestmark = pytest.mark.parametrize("stack", ["sqlite"], indirect=True)
+pytestmark = pytest.mark.parametrize(
+    "stack", os.environ.get("DLOLAB_TEST_SCENE_DBS", "sqlite").split(","), indirect=True
+)
 
 
 def _png(h=60, w=90) -> bytes:

@@ -283,3 +283,22 @@ def test_motion_frames_are_the_simulators_rollout():
     assert np.allclose(mid, (SHAPE[3] + SHAPE[4]) / 2 + [0.04, -0.03], atol=1e-9)
     with pytest.raises(ValueError, match="shape"):
         motion_frames(SHAPE[:5], ACTION, params)
+
+
+def test_a_very_long_instance_is_drawn_with_bounded_samples():
+    from workers.viewing.scene import MAX_CENTRELINE_SAMPLES, labelled_centreline
+
+    far = InstanceInfo(
+        id=1,
+        category="c",
+        diameter=0.01,
+        frame="robot",
+        points=[[0, 0, 0], [900, 0, 0], [900, 900, 0], [0, 900, 0]] * 50,
+    )
+    _, C = labelled_centreline(far, np.eye(4), 0.0)
+    assert len(C) < 2 * MAX_CENTRELINE_SAMPLES
+    near = InstanceInfo(
+        id=2, category="c", diameter=0.01, frame="robot", points=[[0.4, 0, 0.01], [0.5, 0, 0.01]]
+    )
+    _, C = labelled_centreline(near, np.eye(4), 0.0)
+    assert np.linalg.norm(np.diff(C, axis=0), axis=1).max() == pytest.approx(0.0025, abs=1e-9)

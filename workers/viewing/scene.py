@@ -29,6 +29,7 @@ from workers.planning.grasp import plan_poses
 
 # the spacing of the drawn centrelines: the label job's dense samples (RefineOptions)
 CENTRELINE_SPACING_M = RefineOptions().sample_spacing_m
+MAX_CENTRELINE_SAMPLES = 2000  # a drawn centreline's samples at most (wider spacing beyond)
 TABLE_MARGIN_M = 0.15  # the table drawn this far around what is on it, m
 TABLE_MIN_SIZE_M = 0.6  # and at least this wide, m
 API = "/api/v1"
@@ -102,6 +103,10 @@ def distance_to_polyline(P: Any, C: Any) -> np.ndarray:
     C = np.asarray(C, np.float64).reshape(-1, 3)
     if len(C) == 1:
         return np.linalg.norm(P - C[0], axis=1)
+    if len(P) > 1000:  # (in blocks: the (M, K-1) temporaries stay small)
+        return np.concatenate(
+            [distance_to_polyline(P[k : k + 1000], C) for k in range(0, len(P), 1000)]
+        )
     a, d = C[:-1], np.diff(C, axis=0)  # (K-1, 3) segment starts and directions
     dd = np.maximum((d * d).sum(1), 1e-24)
     # (M, K-1) by matrix products (no (M, K-1, 3) temporaries): pa = (p - a).d, |p - a|^2
@@ -115,12 +120,15 @@ def labelled_centreline(
     inst: InstanceInfo, T_robot_tracker: Any, table_z: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """An instance -> ((N, 3) pen points, (S, 3) dense centreline) in the robot frame, m: the
-    centreline the label job projects (`centreline_from_touch_points`, then `dense_centreline`)."""
+    centreline the label job projects (`centreline_from_touch_points`, then `dense_centreline`
+    every CENTRELINE_SPACING_M; wider on a line too long for MAX_CENTRELINE_SAMPLES)."""
     P = touch_points_in_robot_frame(
         np.asarray(inst.points, np.float64), inst.frame, T_robot_tracker
     )
     C = centreline_from_touch_points(P, inst.diameter, table_z=table_z)
-    return P, dense_centreline(C, CENTRELINE_SPACING_M)
+    length = float(np.linalg.norm(np.diff(C, axis=0), axis=1).sum())
+    spacing = max(CENTRELINE_SPACING_M, length / MAX_CENTRELINE_SAMPLES)
+    return P, dense_centreline(C, spacing)
 
 
 def _table(xy: np.ndarray, z: float, default_center: Sequence[float]) -> dict[str, Any]:

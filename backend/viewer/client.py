@@ -16,9 +16,11 @@ from backend.viewer import data
 from backend.viewer.elements import (
     DEFAULT_LAYERS,
     LAYERS,
+    SESSION_LAYERS,
     build_elements,
     legend_markdown,
     motion_elements,
+    view_pose,
 )
 from backend.viewer.painter import Painter
 
@@ -204,7 +206,7 @@ class ClientView:
                 key: gui.add_checkbox(text, initial_value=key in self.layers)
                 for key, text in LAYERS.items()
             }
-        step_folder = gui.add_folder("Planning step")
+        step_folder = gui.add_folder("Planning step", visible=False)
         self.gui.append(step_folder)
         with step_folder:
             slider = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0, disabled=True)
@@ -225,6 +227,8 @@ class ClientView:
             "slider": slider,
             "play": play,
             "legend": legend,
+            "step_folder": step_folder,
+            **{f"layer:{key}": box for key, box in boxes.items()},
             "image_folder": image_folder,
             "image_md": image_md,
             "image": None,
@@ -341,16 +345,35 @@ class ClientView:
                     self.painter.clear()
                     self._set("status", content=f"{choice.kind} {choice.id}: not found.")
                     return False
+            first = self.version is None
             self.scene = scene
             self.version = version
             self._after_load()
+            if first:
+                self._frame_camera()
             self.repaint()
             return True
+
+    def _frame_camera(self) -> None:
+        """Point the visitor's camera at the scene just opened (z up)."""
+        camera = getattr(self.client, "camera", None)
+        if camera is None or self.scene is None:
+            return
+        position, look_at = view_pose(self.scene)
+        try:
+            camera.up_direction = (0.0, 0.0, 1.0)
+            camera.position = tuple(float(x) for x in position)
+            camera.look_at = tuple(float(x) for x in look_at)
+        except (ValueError, AttributeError):  # a camera not yet reported by the browser
+            pass
 
     def _after_load(self) -> None:
         scene = self.scene or {}
         kind = scene.get("kind", "project")
         self._set("legend", content=legend_markdown(kind))
+        for key in LAYERS:
+            shown = key in SESSION_LAYERS if kind == "session" else key != "planning"
+            self._set(f"layer:{key}", visible=shown)
         if kind == "session":
             steps = scene.get("steps") or []
             n = len(steps)
@@ -361,11 +384,11 @@ class ClientView:
             if self.step in idx:
                 self._set("slider", value=idx.index(self.step))
             self._set("play", disabled=not n)
+            self._set("step_folder", visible=True)
             name = (scene.get("session") or {}).get("name", "")
             self._set("status", content=f"Session **{name}**: {n} steps.")
         else:
-            self._set("slider", disabled=True)
-            self._set("play", disabled=True)
+            self._set("step_folder", visible=False)
             name = (scene.get("project") or {}).get("name", "")
             self._set(
                 "status",

@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 
 # layer key -> what the visitor's checkbox says
+# the layers a session scene has (the others are a project's)
+SESSION_LAYERS = frozenset({"table", "planning"})
 LAYERS: dict[str, str] = {
     "frustums": "Camera frustums",
     "thumbnails": "Thumbnails",
@@ -425,7 +427,8 @@ def _instance_elements(
             "label",
             {
                 "text": f"{inst.get('category', '')} #{iid} ({diameter * 1000:.1f} mm)",
-                "position": tuple(float(x) for x in centre[len(centre) // 2] + [0, 0, 0.02]),
+                # at node 0's end: instances often cross near their middles
+                "position": tuple(float(x) for x in centre[0] + [0, 0, 0.015]),
             },
         )
     refined = inst.get("refined") or None
@@ -439,7 +442,7 @@ def _instance_elements(
             {
                 "text": f"refined #{iid}: {float(dist.get('mean', 0)):.1f} mm mean, "
                 f"{float(dist.get('max', 0)):.1f} mm max",
-                "position": tuple(float(x) for x in rc[len(rc) // 2] + [0, 0, 0.035]),
+                "position": tuple(float(x) for x in rc[-1] + [0, 0, 0.015]),
             },
         )
 
@@ -482,19 +485,19 @@ def _session_elements(
     if "planning" not in on:
         return out
     out.update(
-        shape_elements("/planning/target", scene.get("target") or [], COLORS["target"], size=0.008)
+        shape_elements("/planning/target", scene.get("target") or [], COLORS["target"], size=0.006)
     )
     st = pick_step(scene, step)
     if st is None:
         return out
     out.update(
         shape_elements(
-            "/planning/observed", st.get("observed") or [], COLORS["observed"], size=0.01
+            "/planning/observed", st.get("observed") or [], COLORS["observed"], size=0.007
         )
     )
     if st.get("predicted"):
         out.update(
-            shape_elements("/planning/predicted", st["predicted"], COLORS["predicted"], size=0.007)
+            shape_elements("/planning/predicted", st["predicted"], COLORS["predicted"], size=0.005)
         )
     observed = _pts(st.get("observed") or [])
     edge = st.get("grasped_edge")
@@ -541,7 +544,28 @@ def _session_elements(
 
 def motion_elements(frame: Any) -> dict[str, Element]:
     """One frame of a step's motion ("play"): the DLO as it moves, drawn over the observed."""
-    return shape_elements("/planning/motion", frame, (120, 60, 200), size=0.009)
+    return shape_elements("/planning/motion", frame, (120, 60, 200), size=0.006)
+
+
+def view_pose(scene: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Where a visitor's camera starts for a scene: (position, look_at) in the robot frame,
+    above and in front of the table, far enough to see the table and the cameras."""
+    table = scene.get("table") or {}
+    centre = np.asarray((list(table.get("center") or [0.4, 0.0, 0.0]) + [0.0] * 3)[:3], float)
+    extent = float(max(list(table.get("size") or [0.6, 0.6])[:2] + [0.3]))
+    if scene.get("kind") == "session":
+        shapes = [scene.get("target") or []] + [
+            st.get("observed") or [] for st in scene.get("steps") or []
+        ]
+        pts = np.asarray([p for shape in shapes for p in shape], dtype=float).reshape(-1, 3)
+        if len(pts):
+            centre = (pts.min(0) + pts.max(0)) / 2
+            extent = max(0.25, 1.3 * float(np.ptp(pts[:, :2], axis=0).max()))
+    cams = [f["T_robot_camera"] for f in scene.get("frustums") or []]
+    if cams:
+        pos = np.asarray(cams, dtype=float).reshape(-1, 4, 4)[:, :3, 3]
+        extent = max(extent, float(np.percentile(np.linalg.norm(pos - centre, axis=1), 90)) * 1.6)
+    return centre + np.array([-0.55, -1.0, 0.8]) * extent, centre
 
 
 def legend_markdown(kind: str | None) -> str:

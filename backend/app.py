@@ -116,15 +116,28 @@ def create_app(settings: Settings, *, runtime: Runtime | None = None) -> FastAPI
     app.state.runtime = runtime
     _install_error_handlers(app)
 
-    from backend.routes import health, jobs, labeling, planning, projects, users
+    from backend.routes import (
+        auth,
+        health,
+        jobs,
+        labeling,
+        planning,
+        projects,
+        scene,
+        users,
+        viewer,
+    )
 
     routers: list[Any] = [
         health.router,
+        auth.router,
         users.router,
         projects.router,
         jobs.router,
         labeling.router,
         planning.router,
+        scene.router,
+        viewer.router,
     ]
     for router in routers:
         app.include_router(router, prefix=API_PREFIX)

@@ -1,7 +1,8 @@
 """`make bench`: the figures the issues name, as JSON (never asserted in tests).
 
 One module per area (`bench.label_job`, `bench.labeling`, `bench.corrector`, `bench.multiview`,
-`bench.dynamics`, `bench.planning`, `bench.load`, `bench.label_fanout`); this runner names the
+`bench.dynamics`, `bench.planning`, `bench.load`, `bench.label_fanout`,
+`bench.scene`, `bench.viewer`); this runner names the
 machine and runs the sections."""
 
 from __future__ import annotations
@@ -124,6 +125,16 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
 
         return bench_label_fanout()
 
+    def scene() -> dict[str, Any]:
+        from bench.scene import bench
+
+        return bench()
+
+    def viewer() -> dict[str, Any]:
+        from bench.viewer import bench
+
+        return bench()
+
     return {
         "label_job": label_job,
         "labeling": labeling,
@@ -133,6 +144,8 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
         "planning": planning,
         "load": load,
         "label_fanout": label_fanout,
+        "scene": scene,
+        "viewer": viewer,
     }
 
 

@@ -139,6 +139,43 @@ def test_sign_in_pick_the_demo_and_step_a_session(page: Any, viewer: Any, tmp_pa
         shutil.copy(tmp_path / name, SHOTS / name)
     diff = np.abs(before.astype(int) - after.astype(int)).mean()
     assert diff > 0.05, "moving the slider changed nothing on screen"
+    page.get_by_role("button", name="Play the step's motion").click()
+    time.sleep(1.0)
+    assert "has no action to play" not in page.content()
+    page.get_by_role("button", name="Sign out").click()
+    page.get_by_text(MODAL_TITLE).wait_for()
+    assert "demo: synthetic cables" not in page.content()
     real = [m for m in console if "favicon" not in m]
     assert not real, real
+    assert not page.errors, page.errors  # type: ignore[attr-defined]
+
+
+def test_a_ticket_link_opens_the_view_signed_in(page: Any, viewer: Any, server: Any):
+    """POST /viewer/tickets as a user; its link opens the view on the project, signed in,
+    and works once."""
+    url, pid, _ = viewer
+    user = httpx.post(
+        f"{server.url}/api/v1/users",
+        json={"name": "ticket-browser", "role": "admin"},
+        headers=server.admin,
+    ).json()
+    r = httpx.post(
+        f"{server.url}/api/v1/viewer/tickets",
+        json={"project_id": pid},
+        headers={"Authorization": f"Bearer {user['token']}"},
+    )
+    assert r.status_code == 201, r.text
+    link = r.json()["url"]
+    assert user["token"] not in link
+    port = url.rsplit(":", 1)[1]
+    link = link.replace("127.0.0.1:8080", f"127.0.0.1:{port}").replace(
+        "127.0.0.1%3A8080", f"127.0.0.1%3A{port}"
+    )
+    page.goto(link)
+    page.get_by_text("Signed in as").wait_for(timeout=30000)
+    page.get_by_text("posed images").wait_for(timeout=30000)
+    assert MODAL_TITLE not in page.content()
+    page.goto("about:blank")
+    page.goto(link)
+    page.get_by_text("expired or was used already").wait_for(timeout=30000)
     assert not page.errors, page.errors  # type: ignore[attr-defined]

@@ -170,6 +170,18 @@ def bench(*, n_images: int = 2000, n_instances: int = 20) -> dict[str, Any]:
             redraw_ms = (time.perf_counter() - t0) * 1e3
             assert drew
             changed = sorted(n for n, d in view.painter.drawn.items() if before.get(n) != d)
+            # the same change again, the scene loaded untimed: the view's own part of a redraw
+            with runtime.session_factory.begin() as s:
+                inst = (
+                    s.execute(select(Instance).where(Instance.project_id == pid)).scalars().first()
+                )
+                assert inst is not None
+                inst.points = (np.asarray(inst.points) + [0.0, 0.01, 0.0]).tolist()
+            with runtime.session_factory() as s:
+                view.scene = data.load_scene(s, admin, "project", pid)
+            t0 = time.perf_counter()
+            view.repaint()
+            repaint_ms = (time.perf_counter() - t0) * 1e3
         finally:
             app.stop()
             runtime.engine.dispose()
@@ -186,6 +198,7 @@ def bench(*, n_images: int = 2000, n_instances: int = 20) -> dict[str, Any]:
         "poll_unchanged_ms": round(noop_ms, 2),
         "redraw_one_change_ms": round(redraw_ms, 1),
         "redraw_nodes_sent": changed,
+        "redraw_elements_diff_draw_ms": round(repaint_ms, 1),
         "target_ms": 1000,
     }
 

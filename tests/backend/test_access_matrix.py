@@ -142,6 +142,8 @@ def build_world(stack: Any, tmp: Path) -> World:
     w.mask = new_mask(w, w.annotation)
     w.job = w.post("owner", f"/projects/{w.project}/jobs", json=LABEL_JOB)["id"]
     w.session = w.post("owner", "/planning/sessions", json=SESSION)["id"]
+    # a planned step 0 (its action's motion: GET .../steps/{index}/motion)
+    w.post("owner", f"/planning/sessions/{w.session}/observations", json={"shape": STRAIGHT})
     w.dataset = w.post("owner", "/datasets", json=DATASET)["id"]
     w.experiment = experiment_with_plot(w, tmp)
     w.cloud = _cloud()
@@ -335,6 +337,7 @@ BODIES: dict[tuple[str, str], Callable[[World, str], dict[str, Any]]] = {
         }
     ),
     ("POST", "/projects/{project_id}/calibration/hand-eye"): _hand_eye,
+    ("PUT", "/projects/{project_id}/trajectory"): _json({"poses": [{"T_robot_flange": EYE}]}),
     ("POST", "/projects/{project_id}/trajectory"): _json(
         {
             "center": [0.5, 0, 0],
@@ -464,6 +467,7 @@ def path_ids(w: World, key: tuple[str, str], user: str) -> dict[str, int]:
         "session_id": w.session,
         "dataset_id": w.dataset,
         "user_id": w.ids["owner"],
+        "index": 0,
     }
     if key in FRESH:
         ids.update(FRESH[key](w, user))

@@ -54,10 +54,23 @@ class ViewerApp:
                 verbose=False,
             )
         self.server.scene.set_up_direction("+z")
+        self._refuse_share_tunnels()
         self.views: dict[int, ClientView] = {}
         self._lock = threading.Lock()
         self.server.on_client_connect(self._connected)
         self.server.on_client_disconnect(self._disconnected)
+
+    def _refuse_share_tunnels(self) -> None:
+        """viser opens a public tunnel (share.viser.studio) to this server when any client,
+        signed in or not, asks for a share URL: hide the button and drop those handlers, so
+        that a loopback-bound view is never served to the internet from a browser click."""
+        from viser import _messages
+
+        self.server.gui.configure_theme(show_share_button=False, control_width="medium")
+        ws = self.server._websock_server
+        for message in (_messages.ShareUrlRequest, _messages.ShareUrlDisconnect):
+            if message in ws._incoming_handlers:
+                ws.unregister_handler(message)
 
     @property
     def port(self) -> int:

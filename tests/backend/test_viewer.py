@@ -336,6 +336,11 @@ def test_a_visitor_who_has_not_signed_in_gets_no_project(viewer_app):
             received += msg if isinstance(msg, bytes) else msg.encode()
     assert b"viewer-bench" not in received
     assert b"CameraFrustum" not in received and b"BatchedMeshes" not in received
+    # no visitor can open viser's public share tunnel to this loopback-bound server
+    from viser import _messages
+
+    handlers = app.server._websock_server._incoming_handlers
+    assert _messages.ShareUrlRequest not in handlers
     # the server's shared scope holds nothing of it either
     persistent = app.server._websock_server._broadcast_buffer.message_from_id
     blob = repr(list(persistent.values())).encode()

@@ -421,3 +421,67 @@ def test_a_ticket_link_signs_in_on_connect(viewer_app):
     view.sign_out()
     app._connected(client)  # the same link again: used
     assert app.views[12345].signed is None
+
+
+class _Handle:
+    def __init__(self, log: list, name: str) -> None:
+        self.log, self.name, self.clicks = log, name, []
+
+    def on_click(self, cb):
+        self.clicks.append(cb)
+        return cb
+
+    def remove(self) -> None:
+        self.log.append(("remove", self.name))
+
+
+class _Scene:
+    """Records the painter's viser calls (any add_* method) and hands out handles."""
+
+    def __init__(self) -> None:
+        self.log: list = []
+        self.handles: dict = {}
+
+    def __getattr__(self, method: str):
+        def add(name: str, *args, **kwargs):
+            self.log.append((method, name))
+            self.handles[name] = _Handle(self.log, name)
+            return self.handles[name]
+
+        return add
+
+
+def test_painter_sends_the_difference_and_maps_clicks_to_images():
+    from types import SimpleNamespace
+
+    from backend.viewer.painter import Painter
+
+    scene, picked = _Scene(), []
+    painter = Painter(scene, on_pick=lambda client, image_id: picked.append(image_id))
+    first = build_elements(project_scene())
+    painter.draw(first)
+    labels = {"/frames/robot/label", "/frames/tracker/label"}  # (children of their frames)
+    assert {name for _, name in scene.log} == set(first) | labels
+    scene.log.clear()
+    assert painter.draw(first).empty and scene.log == []
+    changed = project_scene()
+    changed["frustums"].pop()
+    painter.draw(build_elements(changed))
+    assert ("remove", "/thumbnails/img12") in scene.log
+    assert ("add_batched_meshes_simple", "/frustums/c0/mesh") in scene.log
+    assert not any(name.startswith("/instances/") for _, name in scene.log)
+    (click,) = scene.handles["/frustums/c0/mesh"].clicks
+    click(
+        SimpleNamespace(
+            client=None, instance_index=1, ray_origin=(0, 0, 0), ray_direction=(0, 0, 1)
+        )
+    )
+    # no instance index: the frustum nearest the ray (image 10 sits at x = 0, z = 0.5)
+    click(
+        SimpleNamespace(
+            client=None, instance_index=None, ray_origin=(0, 0, 2), ray_direction=(0, 0, -1)
+        )
+    )
+    assert picked == [11, 10]
+    painter.clear()
+    assert painter.drawn == {} and painter.handles == {}

@@ -67,9 +67,11 @@ def session_scene(
     if_none_match: IfNoneMatch = None,
 ) -> Response:
     """The planning session's 3D scene (docs/SCENE.md); ETag as the project's."""
+    svc.check_session(session, principal, session_id)
+    version = svc.session_scene_version(session, session_id)
+    if _matches(if_none_match, version):
+        return Response(status_code=304, headers={"ETag": _tag(version)})
     body = svc.session_scene(session, principal, session_id)
-    if _matches(if_none_match, body["version"]):
-        return Response(status_code=304, headers={"ETag": _tag(body["version"])})
     return JSONResponse(body, headers={"ETag": _tag(body["version"])})
 
 

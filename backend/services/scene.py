@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +79,11 @@ def project_scene_version(session: Session, project_id: int) -> str:
     if row is None:
         raise NotFound(f"project {project_id} not found")
     return _digest(tuple(row))
+
+
+def check_session(session: Session, principal: Principal, session_id: int) -> None:
+    """NotFound unless the caller may see the planning session (its owner or an admin)."""
+    get_session(session, principal, session_id=session_id)
 
 
 def session_scene_version(session: Session, session_id: int) -> str:
@@ -282,7 +288,7 @@ def thumbnail(
         raise RuntimeError("thumbnail: JPEG encoding failed")
     data = buf.tobytes()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp = path.with_suffix(f".{uuid.uuid4().hex}.tmp")  # (one per writer: threads, processes)
     tmp.write_bytes(data)
     os.replace(tmp, path)  # (atomic: a concurrent reader sees the whole file or none)
     return data

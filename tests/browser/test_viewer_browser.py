@@ -91,6 +91,25 @@ def _pick(page: Any, label: str, option_prefix: str) -> None:
     page.get_by_role("option").filter(has_text=option_prefix).first.click()
 
 
+def _click_a_frustum(page: Any, tmp_path: Path) -> None:
+    """Click over the cameras (above the table, where the view frames them) until one
+    answers: its image panel shows the image and its link into the web app."""
+    w, h = page.viewport_size["width"], page.viewport_size["height"]
+    for y in np.linspace(0.12, 0.4, 8):
+        for x in np.linspace(0.3, 0.65, 12):
+            page.mouse.click(float(x * w), float(y * h))
+            if page.get_by_text("Open in the web app").count():
+                page.get_by_text("Open in the web app").wait_for()
+                shot = tmp_path / "viewer_clicked.png"
+                page.screenshot(path=str(shot))
+                shutil.copy(shot, SHOTS / shot.name)
+                link = page.get_by_role("link", name="Open in the web app")
+                assert "/#/p/" in (link.get_attribute("href") or "")
+                return
+            time.sleep(0.05)
+    raise AssertionError("no frustum answered a click")
+
+
 def _canvas_shot(page: Any, path: Path) -> np.ndarray:
     page.screenshot(path=str(path))
     img = cv2.imread(str(path))
@@ -125,6 +144,7 @@ def test_sign_in_pick_the_demo_and_step_a_session(page: Any, viewer: Any, tmp_pa
     scene_part = img[:, : int(w * 0.7)]  # the control panel floats on the right
     assert float(scene_part.std()) > 8.0, "the 3D view looks blank"
     assert MODAL_TITLE not in page.content()
+    _click_a_frustum(page, tmp_path)
 
     _pick(page, "Planning session", "demo: U")
     page.get_by_text("steps.").wait_for(timeout=30000)

@@ -374,3 +374,37 @@ def test_session_scene_and_step_motion(stack, demo):
     assert c.get(f"{API}/planning/sessions/{sid}/steps/1/motion", headers=h).status_code == 404
     assert c.get(f"{API}/planning/sessions/{sid}/steps/9/motion", headers=h).status_code == 404
     assert c.get(f"{API}/planning/sessions/{sid}/steps/-1/motion", headers=h).status_code == 422
+
+
+def test_the_refinement_row_is_written_only_by_the_attempt_that_owns_the_job(stack):
+    """write_masks adds the Refinement row inside its fenced transaction: an attempt that lost
+    the job writes none (nor masks), the owner writes it with the masks."""
+    from types import SimpleNamespace
+
+    from backend.jobs.context import JobLost
+    from backend.jobs.label import write_masks
+    from backend.orm import Refinement
+
+    pid, _ = _project(stack, stack.admin, "fenced")
+
+    class Ctx:
+        runtime, job_id, report, lost = stack.runtime, None, {}, True
+
+        def fenced(self, _session):
+            if self.lost:
+                raise JobLost("another attempt owns the job")
+
+    ctx = Ctx()
+    run = SimpleNamespace(ctx=ctx, inputs=SimpleNamespace(images=[], project_id=pid))
+    record = {"instances": [{"id": 1, "centreline_robot": [[0, 0, 0]]}], "views": [], "info": {}}
+
+    def rows():
+        with stack.runtime.session_factory() as s:
+            return s.execute(select(Refinement).where(Refinement.project_id == pid)).scalars().all()
+
+    with pytest.raises(JobLost):
+        write_masks(run, {}, record)  # type: ignore[arg-type]
+    assert rows() == []
+    ctx.lost = False
+    assert write_masks(run, {}, record) == 0  # type: ignore[arg-type]
+    assert [r.instances for r in rows()] == [record["instances"]]

@@ -21,7 +21,7 @@ from backend.settings import Settings
 log = logging.getLogger("dlolab.viewer")
 
 THUMBNAIL_PX = 160
-PANEL_PX = 640
+PANEL_PX = 512  # (the service's thumbnail sizes are 16 .. 512)
 # what a picker lists at most (the newest first beyond it would need paging: not in a dropdown)
 MAX_CHOICES = 500
 

@@ -439,6 +439,7 @@ class ClientView:
                     self.app.settings,
                     project_id=self.choice.id,
                     image_id=image_id,
+                    colors=self._instance_colors(),
                 )
         except (ServiceError, ValueError):
             return
@@ -464,6 +465,14 @@ class ClientView:
                     self.controls["image"] = self.client.gui.add_image(rgb, format="jpeg")
             folder.visible = True
             folder.expand_by_default = True
+
+    def _instance_colors(self) -> dict[int, tuple[int, int, int]]:
+        """Each instance's colour in the loaded scene (its masks are drawn in it)."""
+        out: dict[int, tuple[int, int, int]] = {}
+        for inst in (self.scene or {}).get("instances") or []:
+            r, g, b = (int(c) for c in (inst.get("color") or (200, 60, 60))[:3])
+            out[int(inst["id"])] = (r, g, b)
+        return out
 
     def _app_link(self, url: str) -> str:
         """The web app's address for a scene's app_url (relative to the app's root)."""

@@ -142,9 +142,11 @@ def image_panel(
     *,
     project_id: int,
     image_id: int,
+    colors: dict[int, tuple[int, int, int]] | None = None,
 ) -> tuple[np.ndarray, int]:
     """A clicked image at PANEL_PX with its current masks over it (a person's edit wins over
-    the machine's for the same DLO), and how many masks; NotFound as the API."""
+    the machine's for the same DLO; an instance's mask in the instance's colour, `colors`),
+    and how many masks; NotFound as the API."""
     from workers.labeling.coco import decode_rle
 
     get_project_for(session, principal, project_id)
@@ -180,7 +182,8 @@ def image_panel(
         except Exception:  # noqa: BLE001 - a damaged RLE: show the image without it
             continue
         small = cv2.resize(full.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
-        color = np.array(_PALETTE[k % len(_PALETTE)], dtype=np.float32)
+        rgb_of = (colors or {}).get(m.instance_id or -1) or _PALETTE[k % len(_PALETTE)]
+        color = np.array(rgb_of, dtype=np.float32)
         out[small] = out[small] * 0.45 + color * 0.55
     return out.clip(0, 255).astype(np.uint8), len(chosen)
 

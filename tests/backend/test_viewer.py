@@ -389,9 +389,38 @@ def test_sign_in_draws_only_what_the_principal_may_see(viewer_app):
     assert view.refresh() is True
     changed = {n for n, d in view.painter.drawn.items() if drawn.get(n) != d}
     assert changed and not any(n.startswith("/frustums/") for n in changed)
-    # a clicked frustum's panel: its image with masks and the web app link
-    view._picked(None, int(view.scene["frustums"][0]["image_id"]))
+    # a clicked frustum's panel: its image with its masks (in the instance's colour) and the
+    # web app link
+    from pycocotools import mask as mask_utils
+
+    from backend.orm import Mask
+
+    image_id = int(view.scene["frustums"][0]["image_id"])
+    inst0 = view.scene["instances"][0]
+    full = np.zeros((90, 160), np.uint8)
+    full[:, :80] = 1  # the left half
+    rle = mask_utils.encode(np.asfortranarray(full))
+    rle["counts"] = rle["counts"].decode()
+    with runtime.session_factory.begin() as s:
+        s.add(
+            Mask(
+                project_id=pid,
+                image_id=image_id,
+                source="instance",
+                instance_id=int(inst0["id"]),
+                category="cable",
+                rle=rle,
+                area=int(full.sum()),
+                bbox=[0, 0, 80, 90],
+            )
+        )
+    view._picked(None, image_id)
     assert "Open in the web app" in view.controls["image_md"].content
+    assert "1 masks" in view.controls["image_md"].content
+    panel = view.controls["image"].image.astype(int)
+    tint = np.asarray(inst0["color"]) - 128
+    left, right = panel[:, :70].mean((0, 1)), panel[:, 90:].mean((0, 1))
+    assert float((left - right) @ tint) > 0  # the masked half leans to the instance colour
     view.sign_out()
     assert view.painter.drawn == {} and view.signed is None
     assert any(f"#{mine_id})" in label for label in labels)

@@ -4,10 +4,13 @@ A temporary SQLite database with one project of `n_images` posed images (rows on
 reads no pixels), `n_instances` pen-labelled instances, a machine mask per instance per image
 and a refinement over every view (what a refined label job leaves); times
 `backend.services.scene.project_scene` (the whole description) and `project_scene_version`
-(what the viewer polls every second), p50 and max of `repeats` runs each, in ms."""
+(what the viewer polls every second), p50 and max of `repeats` runs each, in ms; and the
+scene again after `gc.freeze()` (the collector's full passes otherwise walk every object the
+process holds: about half of a build's time)."""
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import statistics
@@ -146,6 +149,13 @@ def bench(n_images: int = 2000, n_instances: int = 20, repeats: int = 7) -> dict
             size = len(json.dumps(scene))
             full = _times(lambda: project_scene(s, admin, pid), repeats)
             version = _times(lambda: project_scene_version(s, pid), max(repeats, 20))
+            # the same with the process's objects so far frozen out of the collector's passes
+            # (gc.freeze() after start-up: its full passes then skip torch, SQLAlchemy, ...)
+            gc.freeze()
+            try:
+                frozen = _times(lambda: project_scene(s, admin, pid), repeats)
+            finally:
+                gc.unfreeze()
         runtime.engine.dispose()
     return {
         "images": n_images,
@@ -156,6 +166,7 @@ def bench(n_images: int = 2000, n_instances: int = 20, repeats: int = 7) -> dict
         "setup_s": round(setup_s, 2),
         "project_scene": full,
         "project_scene_version": version,
+        "project_scene_gc_frozen": frozen,
         "repeats": repeats,
         "load_avg_1m": round(os.getloadavg()[0], 2),  # the machine's other work moves the times
     }

@@ -7,5 +7,5 @@ def test_scene_bench_builds_one_frustum_per_image():
 
     out = bench(n_images=12, n_instances=2, repeats=2)
     assert out["frustums"] == 12 and out["masks"] == 24
-    for key in ("project_scene", "project_scene_version"):
+    for key in ("project_scene", "project_scene_version", "project_scene_gc_frozen"):
         assert out[key]["p50_ms"] > 0 and out[key]["max_ms"] >= out[key]["p50_ms"]

@@ -176,19 +176,23 @@ def project_scene(
     T_fc = np.asarray(calibration["T_flange_camera"], np.float64)
     table_z = float(calibration["table_z"])
     refined_views = {int(v["image_id"]): v for v in (refinement.views if refinement else [])}
+    posed = [
+        (im, cameras[im.camera_id])
+        for im in images
+        if im.T_robot_flange is not None and im.camera_id is not None and im.camera_id in cameras
+    ]
+    # every pose product at once: (V, 4, 4) flange poses @ (4, 4) hand-eye, float64
+    flange = np.asarray([im.T_robot_flange for im, _ in posed], np.float64).reshape(-1, 4, 4)
+    T_rc_all = (flange @ T_fc).tolist()
     frustums = []
-    for im in images:
-        intr = cameras.get(im.camera_id) if im.camera_id is not None else None
-        if im.T_robot_flange is None or intr is None:
-            continue
-        T_rc = np.asarray(im.T_robot_flange, np.float64) @ T_fc
+    for (im, intr), T_rc in zip(posed, T_rc_all, strict=True):
         rv = refined_views.get(im.id)
         frustums.append(
             {
                 "image_id": im.id,
                 "file_name": im.file_name,
                 "camera_id": im.camera_id,
-                "T_robot_camera": T_rc.tolist(),
+                "T_robot_camera": T_rc,
                 **_lens(intr),
                 "width": im.width,
                 "height": im.height,
@@ -198,7 +202,8 @@ def project_scene(
                 "refined": None
                 if rv is None
                 else {
-                    "T_robot_camera": _m4(rv["T_robot_camera"]),
+                    # (as the label job stored it: refinement_record's 4x4 list of floats)
+                    "T_robot_camera": [[float(x) for x in row] for row in rv["T_robot_camera"]],
                     "correction_mm": float(rv["correction_mm"]),
                     "correction_deg": float(rv["correction_deg"]),
                 },

@@ -3,13 +3,32 @@ themselves are plain JSON documents (their format is docs/SCENE.md's), not pydan
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import Field
+from pydantic import ConfigDict, Field, JsonValue, model_validator
 
-from backend.schemas_labeling import Matrix4, Matrix4Out, Strict, TrajectoryRequest
+from backend.schemas_labeling import (
+    Angle,
+    Matrix4,
+    Matrix4Out,
+    Point3,
+    Strict,
+    TrajectoryRequest,
+)
 
 MAX_TRAJECTORY_POSES = 10_000  # as TrajectoryRequest.count
+REQUEST_FIELDS = tuple(TrajectoryRequest.model_fields)  # center, axes, zenith, azimuth, count
+Axes = Annotated[
+    list[Annotated[float, Field(ge=0, le=100)]],
+    Field(min_length=3, max_length=3, description="semi-axes a, b, c (m)"),
+]
+AngleRange = Annotated[list[Angle], Field(min_length=2, max_length=2)]
+EYE: JsonValue = [
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+]
 
 
 class TrajectoryPoseIn(Strict):
@@ -20,14 +39,47 @@ class TrajectoryPoseIn(Strict):
     T_robot_camera: Matrix4 | None = None
 
 
-class TrajectoryPoses(Strict):
-    """Store these poses as the project's trajectory (what POST /trajectory returns)."""
+class TrajectoryStore(Strict):
+    """PUT /projects/{pid}/trajectory: either the body of POST /trajectory (center, axes,
+    zenith, azimuth, count: planned with the project's hand-eye calibration, then stored) or
+    `poses` (as POST /trajectory returns them, or a robot cell's own), not both."""
 
-    poses: list[TrajectoryPoseIn] = Field(max_length=MAX_TRAJECTORY_POSES)
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={
+            "examples": [
+                {
+                    "center": [0.5, 0.0, 0.0],
+                    "axes": [0.3, 0.3, 0.3],
+                    "zenith": [0.3, 0.6],
+                    "azimuth": [0.0, 1.0],
+                    "count": 3,
+                },
+                {"poses": [{"T_robot_flange": EYE}]},
+            ]
+        },
+    )
+    center: Point3 | None = None
+    axes: Axes | None = None
+    zenith: AngleRange | None = None
+    azimuth: AngleRange | None = None
+    count: int | None = Field(default=None, ge=1, le=MAX_TRAJECTORY_POSES)
+    poses: list[TrajectoryPoseIn] | None = Field(default=None, max_length=MAX_TRAJECTORY_POSES)
 
+    @model_validator(mode="after")
+    def _one_form(self) -> TrajectoryStore:
+        given = [f for f in REQUEST_FIELDS if getattr(self, f) is not None]
+        if self.poses is not None and given:
+            raise ValueError(f"poses: give poses or the request's fields, not both ({given})")
+        if self.poses is None and len(given) < len(REQUEST_FIELDS):
+            missing = [f for f in REQUEST_FIELDS if f not in given]
+            raise ValueError(f"{missing[0]}: required (the request's fields, or poses)")
+        return self
 
-# PUT /projects/{pid}/trajectory: the body of POST /trajectory (planned, then stored) or poses
-TrajectoryStore = TrajectoryRequest | TrajectoryPoses
+    def request(self) -> dict[str, Any] | None:
+        """The POST /trajectory body given (None where poses are)."""
+        return None if self.poses is not None else self.model_dump(include=set(REQUEST_FIELDS))
 
 
 class TrajectoryPoseOut(Strict):

@@ -12,7 +12,7 @@ from fastapi.responses import JSONResponse, Response
 from backend.auth import get_project_for
 from backend.deps import PrincipalDep, SessionDep, SettingsDep
 from backend.schemas import MAX_ID, IdPath
-from backend.schemas_scene import StoredTrajectory, TrajectoryPoses, TrajectoryStore
+from backend.schemas_scene import StoredTrajectory, TrajectoryStore
 from backend.services import scene as svc
 
 router = APIRouter(tags=["scene"])
@@ -130,10 +130,8 @@ def put_trajectory(
     """Store the project's recording trajectory: the body of POST /trajectory (planned with
     the project's hand-eye calibration, then stored) or {"poses": [{"T_robot_flange"}, ...]}
     (as POST /trajectory returns them); the scene draws them as its planned frustums."""
-    if isinstance(body, TrajectoryPoses):
-        request, poses = None, [p.T_robot_flange for p in body.poses]
-    else:
-        request, poses = body.model_dump(), None
+    request = body.request()
+    poses = None if body.poses is None else [p.T_robot_flange for p in body.poses]
     response = svc.put_trajectory(
         session,
         principal,

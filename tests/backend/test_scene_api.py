@@ -319,10 +319,18 @@ def test_trajectory_put_and_get(stack):
     )
     assert r.status_code == 422, r.text
     assert r.json()["detail"][0]["loc"] == ["body", "poses", "1", "T_robot_flange"]
-    r = c.put(f"{API}/projects/{pid}/trajectory", json={**req, "count": 0}, headers=alice)
-    assert r.status_code == 422 and "count" in r.text
-    r = c.put(f"{API}/projects/{pid}/trajectory", json={"poses": [{}] * 10_001}, headers=alice)
-    assert r.status_code == 422 and "poses" in r.text
+    put = lambda body: c.put(f"{API}/projects/{pid}/trajectory", json=body, headers=alice)  # noqa: E731
+    locs = lambda r: [e["loc"] for e in r.json()["detail"]]  # noqa: E731
+    assert locs(put({**req, "count": 0})) == [["body", "count"]]
+    assert locs(put({"poses": [{}] * 10_001})) == [["body", "poses"]]
+    assert locs(put({"poses": [{"T_robot_flange": [[1.0]]}]})) == [
+        ["body", "poses", 0, "T_robot_flange"]
+    ]
+    r = put({k: v for k, v in req.items() if k != "axes"})
+    assert r.status_code == 422 and "axes: required" in r.text, r.text
+    r = put({**req, "poses": []})
+    assert r.status_code == 422 and "not both" in r.text, r.text
+    assert c.get(f"{API}/projects/{pid}/trajectory", headers=alice).json()["poses"] == []
 
 
 def test_session_scene_and_step_motion(stack, demo):

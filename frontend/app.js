@@ -111,6 +111,35 @@ function viewerUrl() {
 }
 $("#viewer-link").href = viewerUrl();
 
+/** The project the page shows (#/p/<pid>...), or null. */
+function pageProjectId() {
+  const m = /^#\/p\/(\d+)/.exec(location.hash || "");
+  return m ? +m[1] : null;
+}
+
+/** Open the 3D view signed in as this user, on `target` ({project_id} or {session_id}; none:
+ * just signed in): a single-use ticket valid for a minute (POST /viewer/tickets), never the
+ * token. The tab opens at once (inside the click) and goes to the ticket's URL when it comes. */
+async function openIn3D(target = {}) {
+  const tab = window.open("about:blank", "_blank");
+  if (tab) tab.opener = null;
+  try {
+    const { url } = await api("/viewer/tickets", { method: "POST", json: target });
+    if (tab) tab.location.href = url;
+    else location.assign(url);
+  } catch (err) {
+    if (tab) tab.close();
+    throw err;
+  }
+}
+
+$("#viewer-link").addEventListener("click", (ev) => {
+  if (!getToken()) return; // not signed in: the link opens the view's own sign-in
+  ev.preventDefault();
+  const pid = pageProjectId();
+  guarded(() => openIn3D(pid != null ? { project_id: pid } : {}));
+});
+
 // ---------------------------------------------------------------------------------- auth
 function renderAuth() {
   const who = $("#whoami");
@@ -376,6 +405,8 @@ async function renderProject(pid, seq) {
   if (!project || seq !== routeSeq) return;
   $("#project-title").textContent = project.name;
   crumbs([["Projects", "#/"], [project.name]]);
+  $("#project-3d").addEventListener("click", () =>
+    guarded(() => openIn3D({ project_id: pid }), $("#project-3d")));
 
   async function loadStats(images) {
     const [anns, inst] = await Promise.all([

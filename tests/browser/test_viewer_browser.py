@@ -199,3 +199,52 @@ def test_a_ticket_link_opens_the_view_signed_in(page: Any, viewer: Any, server: 
     page.goto(link)
     page.get_by_text("expired or was used already").wait_for(timeout=30000)
     assert not page.errors, page.errors  # type: ignore[attr-defined]
+
+
+def test_the_web_apps_open_in_3d_opens_the_project_signed_in(
+    page: Any, viewer: Any, server: Any
+):
+    """The project page's "Open in 3D" mints a ticket (never the token in the URL) and opens
+    the view signed in on that project in a new tab. The ticket's host is the configured
+    public address (127.0.0.1:8080); the test points it at this test's view."""
+    url, pid, _ = viewer
+    user = httpx.post(
+        f"{server.url}/api/v1/users",
+        json={"name": "open-in-3d", "role": "annotator"},
+        headers=server.admin,
+    ).json()
+    r = httpx.post(
+        f"{server.url}/api/v1/projects/{pid}/members",
+        json={"user_id": user["id"], "role": "annotator"},
+        headers=server.admin,
+    )
+    assert r.status_code < 300, r.text
+    port = url.rsplit(":", 1)[1]
+    minted: list[str] = []
+
+    def to_this_view(route: Any) -> None:
+        response = route.fetch()
+        body = response.json()
+        minted.append(body["url"])
+        body["url"] = (
+            body["url"]
+            .replace("127.0.0.1:8080", f"127.0.0.1:{port}")
+            .replace("127.0.0.1%3A8080", f"127.0.0.1%3A{port}")
+        )
+        route.fulfill(response=response, json=body)
+
+    page.route("**/api/v1/viewer/tickets", to_this_view)
+    page.goto(server.url + "/")
+    page.fill("#token-input", user["token"])
+    page.click("#login-btn")
+    page.goto(f"{server.url}/#/p/{pid}")
+    page.wait_for_selector("#project-3d")
+    with page.context.expect_page() as opened:
+        page.click("#project-3d")
+    view = opened.value
+    view.get_by_text("Signed in as").wait_for(timeout=30000)
+    view.get_by_text("posed images").wait_for(timeout=30000)
+    assert MODAL_TITLE not in view.content()
+    assert minted and user["token"] not in minted[0]
+    assert "/ticket/" in view.url
+    view.close()

@@ -8,10 +8,14 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
+
+from sqlalchemy.orm import Session, sessionmaker
 
 from backend.auth import Principal, authenticate
 from backend.errors import ServiceError
+from backend.ratelimit import LoginThrottle, RateLimiter
+from backend.settings import Settings
 from backend.viewer import data
 from backend.viewer.elements import (
     DEFAULT_LAYERS,
@@ -24,8 +28,16 @@ from backend.viewer.elements import (
 )
 from backend.viewer.painter import Painter
 
-if TYPE_CHECKING:
-    from backend.viewer.server import ViewerApp
+
+class ViewerHost(Protocol):
+    """What a tab's view needs of the server that holds it (backend.viewer.server.ViewerApp):
+    its settings, database sessions and the limits on failed sign-ins, shared by every tab."""
+
+    settings: Settings
+    session_factory: sessionmaker[Session]
+    failed_tokens: RateLimiter
+    login_throttle: LoginThrottle
+
 
 log = logging.getLogger("dlolab.viewer")
 
@@ -47,7 +59,7 @@ class SignedIn:
 class ClientView:
     """The GUI and scene of one connected browser tab."""
 
-    def __init__(self, app: ViewerApp, client: Any, *, address: str) -> None:
+    def __init__(self, app: ViewerHost, client: Any, *, address: str) -> None:
         self.app = app
         self.client = client
         self.address = address

@@ -338,6 +338,8 @@ BODIES: dict[tuple[str, str], Callable[[World, str], dict[str, Any]]] = {
     ),
     ("POST", "/projects/{project_id}/calibration/hand-eye"): _hand_eye,
     ("PUT", "/projects/{project_id}/trajectory"): _json({"poses": [{"T_robot_flange": EYE}]}),
+    # a link to the 3D view on P: whoever may see P gets one
+    ("POST", "/viewer/tickets"): _json(lambda w, u: {"project_id": w.project}),
     ("POST", "/projects/{project_id}/trajectory"): _json(
         {
             "center": [0.5, 0, 0],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import secrets
@@ -203,6 +204,9 @@ def cmd_api(settings: Settings, *, log_level: str = "info") -> None:
         log.info("api.warm_up seconds=%.2f", warm_up(app.state.runtime))
     except Exception as exc:  # noqa: BLE001
         log.warning("api.warm_up failed: %s", exc)
+    # what start-up made (modules, the corrector) lives as long as the process: out of the
+    # collector's sight, a scene of 2000 images builds in half the time (docs/MEASUREMENTS.md)
+    gc.freeze()
     uvicorn.run(
         app,
         host=settings.host,

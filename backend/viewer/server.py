@@ -5,6 +5,7 @@ picked scene when its version changes (about every POLL_S)."""
 from __future__ import annotations
 
 import contextlib
+import gc
 import io
 import logging
 import signal
@@ -151,6 +152,7 @@ def run_viewer(
             for signum in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(signum, lambda *_: stop.set())
     app = ViewerApp(settings, make_session_factory(make_engine(settings)))
+    gc.freeze()  # start-up's objects out of the collector's sight (as the API, backend.cli)
     log.info("viewer.started host=%s port=%s", settings.viewer_host, app.port)
     while not stop.is_set():
         t0 = time.monotonic()

@@ -201,9 +201,7 @@ def test_a_ticket_link_opens_the_view_signed_in(page: Any, viewer: Any, server: 
     assert not page.errors, page.errors  # type: ignore[attr-defined]
 
 
-def test_the_web_apps_open_in_3d_opens_the_project_signed_in(
-    page: Any, viewer: Any, server: Any
-):
+def test_the_web_apps_open_in_3d_opens_the_project_signed_in(page: Any, viewer: Any, server: Any):
     """The project page's "Open in 3D" mints a ticket (never the token in the URL) and opens
     the view signed in on that project in a new tab. The ticket's host is the configured
     public address (127.0.0.1:8080); the test points it at this test's view."""

@@ -389,6 +389,15 @@ def test_sign_in_draws_only_what_the_principal_may_see(viewer_app):
     assert view.refresh() is True
     changed = {n for n, d in view.painter.drawn.items() if drawn.get(n) != d}
     assert changed and not any(n.startswith("/frustums/") for n in changed)
+    # a deleted instance leaves the view at the next poll
+    with runtime.session_factory.begin() as s:
+        gone = s.query(Instance).filter(Instance.project_id == pid).order_by(Instance.id).first()
+        gone_prefix = f"/instances/i{gone.id}/"
+        assert any(n.startswith(gone_prefix) for n in view.painter.drawn)
+        s.delete(gone)
+    assert view.refresh() is True
+    assert not any(n.startswith(gone_prefix) for n in view.painter.drawn)
+    assert any(n.startswith("/instances/") for n in view.painter.drawn)
     # a clicked frustum's panel: its image with its masks (in the instance's colour) and the
     # web app link
     from pycocotools import mask as mask_utils

@@ -94,8 +94,32 @@ def _densify(P: np.ndarray, step: float = 1.0) -> np.ndarray:
 # ----------------------------------------------------------------------------- skeleton
 
 
+def _zhang_suen_luts() -> tuple[np.ndarray, np.ndarray]:
+    """The two Zhang-Suen sub-iterations as (256,) uint8 look-up tables over the 8-neighbour code
+    (bit i set where neighbour p(i+2) is: p2 north, then clockwise to p9 north-west)."""
+    codes = np.arange(256)
+    bits = [(codes >> i) & 1 for i in range(8)]
+    p2, _, p4, _, p6, _, p8, _ = bits
+    n_set = sum(bits)
+    ring = [*bits, bits[0]]
+    transitions = sum(((ring[i] == 0) & (ring[i + 1] == 1)).astype(np.int64) for i in range(8))
+    base = (n_set >= 2) & (n_set <= 6) & (transitions == 1)
+    first = ((p2 & p4 & p6) == 0) & ((p4 & p6 & p8) == 0)
+    second = ((p2 & p4 & p8) == 0) & ((p2 & p6 & p8) == 0)
+    return (base & first).astype(np.uint8), (base & second).astype(np.uint8)
+
+
+_ZS_LUTS = _zhang_suen_luts()
+# correlation weights: the code of a pixel is the sum of the weights of its set neighbours
+_ZS_CODE = np.array([[128, 1, 2], [64, 0, 4], [32, 16, 8]], dtype=np.float32)
+
+
 def zhang_suen_thinning(mask: np.ndarray) -> np.ndarray:
-    """(H, W) bool -> (H, W) bool one-pixel skeleton (Zhang-Suen, vectorised)."""
+    """(H, W) bool -> (H, W) bool one-pixel skeleton (Zhang-Suen).
+
+    Each sub-iteration looks only at the pixels that can change: the border pixels (a
+    background 8-neighbour) at the start, then those kept and the neighbours of those removed.
+    """
     m = np.asarray(mask).astype(bool)
     H, W = m.shape
     ys, xs = np.nonzero(m)
@@ -105,44 +129,37 @@ def zhang_suen_thinning(mask: np.ndarray) -> np.ndarray:
     y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
     img = np.zeros((y1 - y0 + 2, x1 - x0 + 2), dtype=np.uint8)
     img[1:-1, 1:-1] = m[y0:y1, x0:x1]
-    while True:
-        changed = False
-        for step in (0, 1):
-            p2 = img[:-2, 1:-1]
-            p3 = img[:-2, 2:]
-            p4 = img[1:-1, 2:]
-            p5 = img[2:, 2:]
-            p6 = img[2:, 1:-1]
-            p7 = img[2:, :-2]
-            p8 = img[1:-1, :-2]
-            p9 = img[:-2, :-2]
-            nb = [p2, p3, p4, p5, p6, p7, p8, p9, p2]
-            B = sum(x.astype(np.int16) for x in nb[:8])
-            A = sum(((nb[i] == 0) & (nb[i + 1] == 1)).astype(np.int16) for i in range(8))
-            if step == 0:
-                c = ((p2 & p4 & p6) == 0) & ((p4 & p6 & p8) == 0)
-            else:
-                c = ((p2 & p4 & p8) == 0) & ((p2 & p6 & p8) == 0)
-            core = img[1:-1, 1:-1]
-            rm = (core == 1) & (B >= 2) & (B <= 6) & (A == 1) & c
-            if rm.any():
-                core[rm] = 0
-                changed = True
-        if not changed:
-            break
+    Wp = img.shape[1]
+    # p2..p9 (north, then clockwise) as flat offsets; bit i of the code is p(i+2)
+    offs = np.array([-Wp, -Wp + 1, 1, Wp + 1, Wp, Wp - 1, -1, -Wp - 1], dtype=np.int64)
+    inner = cv2.erode(img, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    flat = img.ravel()
+    cand = np.flatnonzero((img - inner).ravel())
+    pos = np.zeros(flat.size, dtype=np.int64)
+    idle = 0
+    step = 0
+    while idle < 2 and cand.size:
+        lut = _ZS_LUTS[step % 2]
+        step += 1
+        code = np.zeros(cand.size, dtype=np.int64)
+        for k in range(8):
+            code |= flat[cand + offs[k]].astype(np.int64) << k
+        rm = lut[code].astype(bool)
+        if not rm.any():
+            idle += 1
+            continue
+        idle = 0
+        gone = cand[rm]
+        flat[gone] = 0
+        # the candidates kept, and the foreground neighbours of the pixels removed
+        nxt = np.concatenate([cand[~rm], (gone[:, None] + offs[None, :]).ravel()])
+        nxt = nxt[flat[nxt] == 1]
+        # dedupe without a sort: each index keeps the last of its occurrences
+        order = np.arange(nxt.size)
+        pos[nxt] = order
+        cand = nxt[pos[nxt] == order]
     out[y0:y1, x0:x1] = img[1:-1, 1:-1].astype(bool)
     return out
-
-
-_NB8 = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
-_K8 = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], dtype=np.float32)
-
-
-def _count8(m: np.ndarray) -> np.ndarray:
-    """Number of 8-neighbours set, per pixel."""
-    return cv2.filter2D(m.astype(np.float32), -1, _K8, borderType=cv2.BORDER_CONSTANT).astype(
-        np.int32
-    )
 
 
 @dataclass
@@ -166,105 +183,115 @@ class _Graph:
     junction_pixels: dict[int, np.ndarray] = field(default_factory=dict)
 
 
-def _order_component(pix: np.ndarray, index: dict[tuple[int, int], int]) -> np.ndarray:
-    """Order the pixels (L, 2) of a path/cycle component by walking from an end."""
-    L = pix.shape[0]
-    if L <= 1:
-        return pix
-    nbrs: list[list[int]] = [[] for _ in range(L)]
-    for i, (r, c) in enumerate(pix):
-        for dr, dc in _NB8:
-            j = index.get((int(r) + dr, int(c) + dc))
-            if j is not None:
-                nbrs[i].append(j)
-    deg = np.array([len(n) for n in nbrs])
-    ends = np.nonzero(deg <= 1)[0]
-    start = int(ends[0]) if ends.size else 0
-    order = [start]
-    seen = np.zeros(L, dtype=bool)
-    seen[start] = True
-    cur = start
-    while True:
-        nxt = [j for j in nbrs[cur] if not seen[j]]
-        if not nxt:
-            break
-        if len(nxt) > 1:  # prefer the 4-neighbour (keeps staircases in order)
-            r, c = pix[cur]
-            nxt.sort(key=lambda j: abs(pix[j][0] - r) + abs(pix[j][1] - c))
-        cur = nxt[0]
-        seen[cur] = True
-        order.append(cur)
-    if len(order) < L:  # branching inside (should not happen): keep what was walked
-        rest = [i for i in range(L) if not seen[i]]
-        order.extend(rest)
-    return pix[np.array(order)]
+# 4-neighbours first: a walk that prefers them keeps thinning staircases in order
+_NB8_WALK = [(-1, 0), (0, -1), (0, 1), (1, 0), (-1, -1), (-1, 1), (1, -1), (1, 1)]
+
+
+def _walk_paths(nb: np.ndarray, members: np.ndarray) -> list[list[int]]:
+    """Paths and cycles of pixels (each <= 2 neighbours apart from staircase corners) ->
+    their pixel indices in order, each path walked from an end (a cycle from its first pixel).
+
+    nb (N, 8): each pixel's neighbours among the members (-1 none), 4-neighbours first;
+    members (M,): the pixel indices to walk."""
+    deg = (nb[members] >= 0).sum(axis=1)
+    nbl = nb.tolist()
+    seen = bytearray(nb.shape[0])
+    out: list[list[int]] = []
+    # ends first (paths), then whatever is left (cycles)
+    for start in [*members[deg <= 1].tolist(), *members.tolist()]:
+        if seen[start]:
+            continue
+        cur = start
+        seen[cur] = 1
+        path = [cur]
+        while True:
+            for j in nbl[cur]:
+                if j >= 0 and not seen[j]:
+                    break
+            else:
+                break
+            cur = j
+            seen[cur] = 1
+            path.append(cur)
+        out.append(path)
+    return out
 
 
 def _build_graph(skel: np.ndarray) -> _Graph:
-    """Skeleton -> junction regions (nodes), free ends (nodes) and segments (edges)."""
-    n8 = _count8(skel)
-    junc = skel & (n8 >= 3)
-    segm = skel & ~junc
-    nj, jlab = cv2.connectedComponents(junc.astype(np.uint8), connectivity=8)
-    ns, slab = cv2.connectedComponents(segm.astype(np.uint8), connectivity=8)
+    """Skeleton -> junction regions (nodes), free ends (nodes) and segments (edges).
+
+    Works on the skeleton's pixel list (a few thousand), never on the whole image: a junction
+    pixel has >= 3 skeleton 8-neighbours, junction regions are their 8-connected groups."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    H, W = skel.shape
     node_is_junction: list[bool] = []
     node_center: list[np.ndarray] = []
     jp: dict[int, np.ndarray] = {}
-    if nj > 1:
-        jr, jc = np.nonzero(jlab)
-        jl = jlab[jr, jc]
-        o = np.argsort(jl, kind="stable")
-        jr, jc, jl = jr[o], jc[o], jl[o]
-        splits = np.searchsorted(jl, np.arange(1, nj + 1))
-        for k in range(1, nj):
-            sl = slice(splits[k - 1], splits[k])
-            p = np.stack([jr[sl], jc[sl]], axis=1)
-            jp[k - 1] = p
+    segs: list[_Seg] = []
+    found = cv2.findNonZero(np.asarray(skel).astype(np.uint8))
+    if found is None:
+        return _Graph(segs, node_is_junction, node_center, jp)
+    pix = found.reshape(-1, 2)[:, ::-1].astype(np.int64)  # (row, col), row-major order
+    n = pix.shape[0]
+    idx = np.zeros((H + 2, W + 2), dtype=np.int32)  # 1-based skeleton index, 0 none
+    r, c = pix[:, 0] + 1, pix[:, 1] + 1
+    idx[r, c] = np.arange(1, n + 1, dtype=np.int32)
+    nb = np.stack([idx[r + dr, c + dc] for dr, dc in _NB8_WALK], axis=1).astype(np.int64) - 1
+    has = nb >= 0
+    isj = has.sum(axis=1) >= 3
+    jlab = np.full(n, -1, dtype=np.int64)
+    jid = np.flatnonzero(isj)
+    if jid.size:
+        src_, k_ = np.nonzero(has[jid] & isj[np.where(has[jid], nb[jid], 0)])
+        u = jid[src_]
+        v = nb[u, k_]
+        local = np.full(n, -1, dtype=np.int64)
+        local[jid] = np.arange(jid.size)
+        adj = coo_matrix((np.ones(u.size), (local[u], local[v])), shape=(jid.size, jid.size))
+        nj, lab = connected_components(adj, directed=False)
+        jlab[jid] = lab
+        o = np.argsort(lab, kind="stable")
+        splits = np.searchsorted(lab[o], np.arange(nj + 1))
+        for k in range(nj):
+            p = pix[jid[o[splits[k] : splits[k + 1]]]]
+            jp[k] = p
             node_is_junction.append(True)
             node_center.append(p.mean(axis=0))
-    segs: list[_Seg] = []
-    if ns > 1:
-        sr, sc = np.nonzero(slab)
-        sl_ = slab[sr, sc]
-        o = np.argsort(sl_, kind="stable")
-        sr, sc, sl_ = sr[o], sc[o], sl_[o]
-        splits = np.searchsorted(sl_, np.arange(1, ns + 1))
-        H, W = skel.shape
-        for k in range(1, ns):
-            sl = slice(splits[k - 1], splits[k])
-            pix = np.stack([sr[sl], sc[sl]], axis=1)
-            index = {(int(r), int(c)): i for i, (r, c) in enumerate(pix)}
-            pix = _order_component(pix, index)
+    seg_members = np.flatnonzero(~isj)
+    if seg_members.size == 0:
+        return _Graph(segs, node_is_junction, node_center, jp)
+    nbs = np.where(has & ~isj[np.where(has, nb, 0)], nb, -1)
+    nbj = np.where(has, jlab[np.where(has, nb, 0)], -1).tolist()  # junction label per neighbour
 
-            def adj_junctions(p: np.ndarray) -> list[int]:
-                out = []
-                for dr, dc in _NB8:
-                    r, c = int(p[0]) + dr, int(p[1]) + dc
-                    if 0 <= r < H and 0 <= c < W and jlab[r, c] > 0:
-                        lab = int(jlab[r, c]) - 1
-                        if lab not in out:
-                            out.append(lab)
-                return out
+    def adj_junctions(p: int) -> list[int]:
+        out: list[int] = []
+        for lab_ in nbj[p]:
+            if lab_ >= 0 and lab_ not in out:
+                out.append(lab_)
+        return out
 
-            ja, jb = adj_junctions(pix[0]), adj_junctions(pix[-1])
-            if len(pix) == 1:
-                a = ja[0] if ja else None
-                b = ja[1] if len(ja) > 1 else None
-            else:
-                a = ja[0] if ja else None
-                b = jb[0] if jb else None
-                if len(pix) > 2 and a is not None and a == b and len(ja) == 1 and len(jb) == 1:
-                    pass  # a loop from a junction back to itself
-            if a is None:
-                node_is_junction.append(False)
-                node_center.append(pix[0].astype(np.float64))
-                a = len(node_is_junction) - 1
-            if b is None:
-                node_is_junction.append(False)
-                node_center.append(pix[-1].astype(np.float64))
-                b = len(node_is_junction) - 1
-            segs.append(_Seg(px=pix, a=a, b=b))
-    # junction regions directly adjacent to each other cannot exist (they would be one region);
+    for path in _walk_paths(nbs, seg_members):
+        ja, jb = adj_junctions(path[0]), adj_junctions(path[-1])
+        a: int | None
+        b: int | None
+        if len(path) == 1:
+            a = ja[0] if ja else None
+            b = ja[1] if len(ja) > 1 else None
+        else:
+            a = ja[0] if ja else None
+            b = jb[0] if jb else None
+        px = pix[path]
+        if a is None:
+            node_is_junction.append(False)
+            node_center.append(px[0].astype(np.float64))
+            a = len(node_is_junction) - 1
+        if b is None:
+            node_is_junction.append(False)
+            node_center.append(px[-1].astype(np.float64))
+            b = len(node_is_junction) - 1
+        segs.append(_Seg(px=px, a=a, b=b))
     # junction regions with no segment at all (isolated blobs) are dropped implicitly.
     return _Graph(
         segs=segs, node_is_junction=node_is_junction, node_center=node_center, junction_pixels=jp
@@ -313,37 +340,32 @@ def _prune_spurs(g: _Graph, spur_px: float) -> None:
 
 def _contract_pass_through(g: _Graph) -> None:
     """Join the two segments at every junction region with exactly 2 branches
-    (thinning staircases).
-    """
-    while True:
-        ends: dict[int, list[tuple[int, int]]] = {}
-        for i, s in enumerate(g.segs):
-            if s.alive:
-                ends.setdefault(s.a, []).append((i, 0))
-                ends.setdefault(s.b, []).append((i, 1))
-        done = True
-        for j, lst in ends.items():
-            if not g.node_is_junction[j] or len(lst) != 2 or lst[0][0] == lst[1][0]:
-                continue
-            (i1, s1), (i2, s2) = lst
-            a, b = g.segs[i1], g.segs[i2]
-            if not (a.alive and b.alive):
-                continue
-            pa = a.px if s1 == 1 else a.px[::-1]  # ends at j
-            pb = b.px if s2 == 0 else b.px[::-1]  # starts at j
-            na = a.a if s1 == 1 else a.b
-            nb = b.b if s2 == 0 else b.a
-            c = np.round(g.node_center[j]).astype(pa.dtype)[None]
-            a.px = np.concatenate([pa, c, pb], axis=0)
-            a.a, a.b = na, nb
-            b.alive = False
-            g.node_is_junction[j] = False  # consumed
-            done = False
-            break_outer = True
-            if break_outer:
-                break
-        if done:
-            return
+    (thinning staircases)."""
+    ends: dict[int, list[tuple[int, int]]] = {}
+    for i, s in enumerate(g.segs):
+        if s.alive:
+            ends.setdefault(s.a, []).append((i, 0))
+            ends.setdefault(s.b, []).append((i, 1))
+    for j in list(ends):
+        lst = ends[j]
+        if not g.node_is_junction[j] or len(lst) != 2 or lst[0][0] == lst[1][0]:
+            continue
+        (i1, s1), (i2, s2) = lst
+        a, b = g.segs[i1], g.segs[i2]
+        pa = a.px if s1 == 1 else a.px[::-1]  # ends at j
+        pb = b.px if s2 == 0 else b.px[::-1]  # starts at j
+        na = a.a if s1 == 1 else a.b
+        nb = b.b if s2 == 0 else b.a
+        c = np.round(g.node_center[j]).astype(pa.dtype)[None]
+        a.px = np.concatenate([pa, c, pb], axis=0)
+        a.a, a.b = na, nb
+        b.alive = False
+        g.node_is_junction[j] = False  # consumed
+        del ends[j]
+        for n in {na, nb}:
+            ends[n] = [e for e in ends[n] if e[0] not in (i1, i2)]
+        ends[na].append((i1, 0))
+        ends[nb].append((i1, 1))
 
 
 def _branch_dir(px: np.ndarray, near: float, far: float) -> np.ndarray:
@@ -544,7 +566,9 @@ def _cleaned_mask(mask: np.ndarray, min_area_px: int) -> np.ndarray | None:
     m = m.astype(bool)
     if not m.any():
         return None
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
+        m.astype(np.uint8), 8, cv2.CV_32S, cv2.CCL_GRANA
+    )
     keep = np.zeros(n, dtype=bool)
     keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_px
     m = keep[lab]

@@ -82,13 +82,16 @@ def _smooth(P: np.ndarray, win: int) -> np.ndarray:
 
 def _densify(P: np.ndarray, step: float = 1.0) -> np.ndarray:
     """Insert points so that consecutive points of (M, 2) are at most `step` apart."""
-    out = [P[:1]]
-    for a, b in zip(P[:-1], P[1:], strict=True):
-        d = float(np.linalg.norm(b - a))
-        k = max(1, int(math.ceil(d / step)))
-        t = np.arange(1, k + 1)[:, None] / k
-        out.append(a + t * (b - a))
-    return np.concatenate(out, axis=0)
+    P = np.asarray(P, dtype=np.float64)
+    if P.shape[0] < 2:
+        return P.copy()
+    seg = np.diff(P, axis=0)
+    k = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / step).astype(np.int64))
+    which = np.repeat(np.arange(k.size), k)
+    # the j-th of segment i's k_i new points sits at (j + 1) / k_i along it
+    j = np.arange(which.size) - np.repeat(np.cumsum(k) - k, k)
+    t = ((j + 1) / k[which])[:, None]
+    return np.concatenate([P[:1], P[which] + t * seg[which]], axis=0)
 
 
 # ----------------------------------------------------------------------------- skeleton
@@ -540,8 +543,11 @@ def extract_line_graphs(
     Longest first.
     """
     m = _cleaned_mask(mask, min_area_px)
-    if m is None:
-        return []
+    return [] if m is None else _line_graphs_of_clean(m, merge_widths=merge_widths)
+
+
+def _line_graphs_of_clean(m: np.ndarray, *, merge_widths: float = MERGE_WIDTHS) -> list[LineGraph]:
+    """`extract_line_graphs` of an (H, W) bool mask already cleaned of its specks."""
     dt = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 5)
     skel = zhang_suen_thinning(m)
     if not skel.any():

@@ -1,0 +1,136 @@
+"""Benchmark of mask -> DLO instances (`workers.planning.perception`) on mBEST's real photos.
+
+Protocol: the binary mask is the union of mBEST's ground-truth instance label maps, either as
+stored (1-5 px holes where rods meet) or `clean` (a 3x3 close then a 3x3 open, mBEST's own
+pre-processing). `segment_instances` turns it into one label map (each mask pixel to one DLO;
+with the photo, a crossing's pixels to the rod on top, judged by colour continuity). Figures per
+split and variant: mean instance IoU (Hungarian matching of predicted to true instances, the
+mean over max(n_true, n_pred) so that a missed or an extra rod counts 0), count accuracy (the
+share of images with the right number of DLOs) and ms an image (p50 / mean, one thread:
+`cv2.setNumThreads(1)`, `torch.set_num_threads(1)`). `band` is the line graphs alone, each drawn
+at its width through every crossing (what the perceive routes return; the figure the issue
+measured). `mBEST` holds ids 0-19 (development), `mBEST_eval` ids 20-39 (reporting only: no
+parameter was chosen on it).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from workers.planning.instances import render_band, segment_instances
+from workers.planning.perception import extract_line_graphs
+
+K3 = np.ones((3, 3), np.uint8)
+
+
+def peer_root() -> Path:
+    """../shared/peerdata (DLOLAB_PEERDATA overrides)."""
+    here = Path(__file__).resolve().parents[1]
+    return Path(os.environ.get("DLOLAB_PEERDATA", here / ".." / "shared" / "peerdata"))
+
+
+def load_split(root: Path) -> list[dict[str, Any]]:
+    """mBEST-layout folder -> [{name, image (H, W, 3) RGB uint8, label (H, W) uint8}]."""
+    out = []
+    for s in ("S1", "S2", "S3"):
+        for jp in sorted((root / s / "images").glob("img*.jpg"), key=lambda p: int(p.stem[3:])):
+            img = cv2.cvtColor(cv2.imread(str(jp)), cv2.COLOR_BGR2RGB)
+            lab = cv2.imread(str(root / s / "labels_png" / f"{jp.stem}.png"), cv2.IMREAD_UNCHANGED)
+            out.append({"name": f"{s}/{jp.stem}", "image": img, "label": lab})
+    return out
+
+
+def clean(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool -> (H, W) bool after a 3x3 close then a 3x3 open."""
+    m = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, K3)
+    return cv2.morphologyEx(m, cv2.MORPH_OPEN, K3).astype(bool)
+
+
+def instance_ious(truth: np.ndarray, pred: list[np.ndarray]) -> list[float]:
+    """(H, W) label map and K predicted (H, W) bool masks -> max(n_true, K) IoUs (0 unmatched)."""
+    k = int(truth.max())
+    n = max(k, len(pred))
+    iou = np.zeros((k, max(1, len(pred))))
+    for a in range(k):
+        g = truth == a + 1
+        for j, p in enumerate(pred):
+            u = (g | p).sum()
+            iou[a, j] = (g & p).sum() / u if u else 0.0
+    r, c = linear_sum_assignment(-iou)
+    got = list(iou[r, c]) if pred else []
+    return got + [0.0] * (n - len(got))
+
+
+def _evaluate(samples: list[dict[str, Any]], *, variant: str, method: str) -> dict[str, Any]:
+    ious: list[float] = []
+    right = 0
+    ms: list[float] = []
+    worst: list[tuple[float, str]] = []
+    for smp in samples:
+        label = smp["label"]
+        mask = label > 0
+        if variant == "clean":
+            mask = clean(mask)
+        t0 = time.perf_counter()
+        if method == "band":
+            lgs = extract_line_graphs(mask)
+            dt = time.perf_counter() - t0
+            pred = [render_band(mask.shape, lg.dense_px, lg.width_px) & mask for lg in lgs]
+        else:
+            image = smp["image"] if method == "image" else None
+            lgs, lab = segment_instances(mask, image=image)
+            dt = time.perf_counter() - t0
+            pred = [lab == j + 1 for j in range(len(lgs))]
+        ms.append(1e3 * dt)
+        got = instance_ious(label, pred)
+        ious.extend(got)
+        right += len(pred) == int(label.max())
+        worst.append((float(np.mean(got)), smp["name"]))
+    worst.sort()
+    return {
+        "mean_instance_iou": round(float(np.mean(ious)), 4),
+        "min_instance_iou": round(float(np.min(ious)), 4),
+        "count_accuracy": round(right / len(samples), 4),
+        "ms_p50": round(float(np.median(ms)), 1),
+        "ms_mean": round(float(np.mean(ms)), 1),
+        "images": len(samples),
+        "worst_images": [f"{n} {v:.3f}" for v, n in worst[:3]],
+    }
+
+
+def bench(
+    root: Path | None = None, *, methods: tuple[str, ...] = ("band", "mask", "image")
+) -> dict:
+    """Figures per split (mBEST dev, mBEST_eval), variant (clean, as stored) and method."""
+    import torch
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+    root = root or peer_root()
+    out: dict[str, Any] = {}
+    for split in ("mBEST", "mBEST_eval"):
+        if not (root / split).is_dir():
+            out[split] = {"skipped": f"{root / split} absent"}
+            continue
+        samples = load_split(root / split)
+        out[split] = {
+            f"{variant}/{method}": _evaluate(samples, variant=variant, method=method)
+            for variant in ("clean", "as_stored")
+            for method in methods
+        }
+    return out
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    splits = sys.argv[1:] or None
+    print(json.dumps(bench(), indent=1))

@@ -1,0 +1,153 @@
+"""Binary mask (+ optional RGB photo) -> one DLO instance label map, from the line graphs.
+
+Every mask pixel goes to one DLO: the one whose centreline band (its width) covers it, the
+nearest centreline where none or several do. Where two DLOs cross and a photo is given, the
+crossing's pixels go to the DLO on top, judged as mBEST does, by colour continuity: along each
+DLO's centreline through the crossing the photo shows the top DLO's own colour, while the DLO
+underneath shows another colour there (the top DLO's, its dark edges or the background of a
+hole), so the DLO whose colour through the crossing stays nearest its own colour elsewhere is
+on top.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from workers.planning.perception import LineGraph, _cleaned_mask, _densify, _line_graphs_of_clean
+
+BAND_MARGIN_PX = 0.5  # a pixel within width/2 + this of a centreline lies on that DLO
+REF_CLEAR_PX = 2.0  # reference colour: centreline samples this far outside the other bands
+MIN_RUN_SAMPLES = 2  # a centreline inside another DLO's band for fewer samples is no crossing
+
+
+def render_band(shape: tuple[int, int], dense_px: np.ndarray, width_px: float) -> np.ndarray:
+    """(M, 2) px (u, v) polyline -> (H, W) bool: the pixels within width_px / 2 of it."""
+    H, W = shape
+    d = np.ones((H, W), np.uint8)
+    P = np.round(np.asarray(dense_px, dtype=np.float64)).astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(d, [P], False, 0, 1)
+    return cv2.distanceTransform(d, cv2.DIST_L2, 5) <= width_px / 2
+
+
+def _lab(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(H, W, 3) RGB uint8 and (N, 2) px (u, v) -> (N, 3) CIELAB float at the rounded pixels."""
+    H, W = image.shape[:2]
+    u = np.clip(np.round(uv[:, 0]).astype(np.int64), 0, W - 1)
+    v = np.clip(np.round(uv[:, 1]).astype(np.int64), 0, H - 1)
+    rgb = np.ascontiguousarray(image[v, u, :3]).reshape(-1, 1, 3).astype(np.float32) / 255.0
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2Lab).reshape(-1, 3)
+
+
+def _runs(inside: np.ndarray) -> list[tuple[int, int]]:
+    """(M,) bool -> [(start, stop)] of its runs of True."""
+    x = np.concatenate([[0], inside.astype(np.int8), [0]])
+    d = np.diff(x)
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
+
+
+def crossings_on_top(
+    lgs: list[LineGraph], image: np.ndarray
+) -> list[tuple[np.ndarray, int, int, float]]:
+    """Line graphs and their (H, W, 3) RGB photo -> every crossing of two of them as
+    (centre (2,) px (u, v), the DLO on top, the one underneath, radius px)."""
+    if len(lgs) < 2:
+        return []
+    samples = [_densify(lg.dense_px, 0.5) for lg in lgs]
+    trees = [cKDTree(s) for s in samples]
+    cols = [_lab(image, s) for s in samples]
+    # each DLO's own colour: its centreline where no other DLO comes near
+    refs = []
+    for a, s in enumerate(samples):
+        clear = np.ones(len(s), dtype=bool)
+        for b, t in enumerate(trees):
+            if b != a:
+                d, _ = t.query(s, distance_upper_bound=lgs[b].width_px / 2 + REF_CLEAR_PX)
+                clear &= ~np.isfinite(d)
+        refs.append(np.median(cols[a][clear] if clear.sum() >= 10 else cols[a], axis=0))
+    # every passage of a centreline through another's band, as (centre, mean colour distance)
+    passages: dict[tuple[int, int], list[tuple[np.ndarray, float]]] = {}
+    for a, s in enumerate(samples):
+        dist = np.linalg.norm(cols[a] - refs[a], axis=1)
+        for b, t in enumerate(trees):
+            if b == a:
+                continue
+            d, _ = t.query(s, distance_upper_bound=lgs[b].width_px / 2 + BAND_MARGIN_PX)
+            for i0, i1 in _runs(np.isfinite(d)):
+                if i1 - i0 >= MIN_RUN_SAMPLES:
+                    mid = s[(i0 + i1) // 2]
+                    passages.setdefault((a, b), []).append((mid, float(dist[i0:i1].mean())))
+    out = []
+    for a in range(len(lgs)):
+        for b in range(a + 1, len(lgs)):
+            pb = passages.get((b, a), [])
+            for ca, ea in passages.get((a, b), []):
+                if not pb:
+                    continue
+                # the other DLO's passage through this crossing: the nearest one
+                k = int(np.argmin([np.linalg.norm(cb - ca) for cb, _ in pb]))
+                cb, eb = pb[k]
+                radius = lgs[a].width_px + lgs[b].width_px
+                if np.linalg.norm(cb - ca) > radius:
+                    continue
+                top, under = (a, b) if ea <= eb else (b, a)
+                out.append((0.5 * (ca + cb), top, under, float(radius)))
+    return out
+
+
+def segment_instances(
+    mask: np.ndarray, *, image: np.ndarray | None = None, min_area_px: int = 30
+) -> tuple[list[LineGraph], np.ndarray]:
+    """(H, W) bool mask [+ (H, W, 3) RGB uint8 photo] -> the line graphs (longest first) and an
+    (H, W) int32 label map: 0 background, j + 1 the pixels of line graph j.
+
+    Without a photo a crossing's pixels go to the nearest centreline (split between the two);
+    with one, to the DLO on top (`crossings_on_top`)."""
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ValueError(f"mask: expected a 2D array, got shape {m.shape}")
+    if image is not None:
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[:2] != m.shape or image.shape[2] < 3:
+            raise ValueError(
+                f"image: expected an (H, W, 3) RGB array of the mask's {m.shape}, "
+                f"got shape {image.shape}"
+            )
+        if image.dtype != np.uint8:
+            raise ValueError(f"image: expected uint8, got {image.dtype}")
+    labels = np.zeros(m.shape, dtype=np.int32)
+    clean = _cleaned_mask(m, min_area_px)
+    lgs = [] if clean is None else _line_graphs_of_clean(clean)
+    if not lgs or clean is None:
+        return lgs, labels
+    found = cv2.findNonZero(clean.astype(np.uint8))
+    ui = found.reshape(-1, 2).astype(np.int64)  # (N, 2) (u, v)
+    K = len(lgs)
+    # cheap first pass: which DLOs' bands (drawn a little wide) cover each mask pixel
+    cover = np.zeros((ui.shape[0], K), dtype=bool)
+    for j, lg in enumerate(lgs):
+        band = np.zeros(m.shape, np.uint8)
+        t = max(1, int(round(lg.width_px + 2 * BAND_MARGIN_PX)) + 2)
+        P = np.round(lg.dense_px).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(band, [P], False, 1, thickness=t)
+        cover[:, j] = band[ui[:, 1], ui[:, 0]] > 0
+    lab = np.argmax(cover, axis=1)
+    # the rest (covered by several or by none): the exact distances to each centreline
+    amb = np.flatnonzero(cover.sum(axis=1) != 1)
+    if amb.size:
+        uv = ui[amb].astype(np.float64)
+        dist = np.empty((amb.size, K))
+        for j, lg in enumerate(lgs):
+            dist[:, j], _ = cKDTree(_densify(lg.dense_px, 0.5)).query(uv)
+        lab[amb] = np.argmin(dist, axis=1)
+        if image is not None and K > 1:
+            half = np.array([lg.width_px / 2 + BAND_MARGIN_PX for lg in lgs])
+            on = dist <= half[None, :]
+            # smaller discs last, so that they win where two crossings' discs overlap
+            cross = crossings_on_top(lgs, image)
+            for c, top, under, r in sorted(cross, key=lambda x: -x[3]):
+                near = np.linalg.norm(uv - c, axis=1) <= r
+                lab[amb[near & on[:, top] & on[:, under]]] = top
+    labels[ui[:, 1], ui[:, 0]] = lab + 1
+    return lgs, labels

@@ -29,6 +29,9 @@ DIR_FAR_WIDTHS = 2.5  # ... to this far
 MIN_CHAIN_WIDTHS = 2.0  # chains shorter than this are noise
 JOIN_GAP_WIDTHS = 3.0  # chain ends closer than this (a crossing left unpaired) may be joined ...
 JOIN_MAX_BEND = math.radians(45)  # ... when one continues the other within this angle
+JOIN_OPEN_GAP_WIDTHS = 6.0  # two chain ends that are no skeleton tips: this far apart ...
+JOIN_OPEN_MAX_BEND = math.radians(75)  # ... and within this angle
+TIP_NEAR_PX = 3.0  # a chain end this close to a skeleton free end is a DLO end
 
 
 # ----------------------------------------------------------------------------- camera helpers
@@ -449,31 +452,47 @@ def _best_pairing(
 
 
 def _join_chain_ends(
-    chains: list[np.ndarray], width: float, near: float, far: float
+    chains: list[np.ndarray],
+    width: float,
+    near: float,
+    far: float,
+    tips: np.ndarray | None = None,
 ) -> list[np.ndarray]:
     """Join chains (M, 2) (row, col) whose ends meet and continue each other smoothly.
 
     A shallow crossing can leave both halves of one DLO unpaired at a junction (the pairing saw
     the overlap as one branch); two chain ends within JOIN_GAP_WIDTHS widths whose end tangents
     continue each other within JOIN_MAX_BEND are one DLO. Best (least bending) pairs first.
+    An end that is no skeleton tip (tips (T, 2) (row, col): the skeleton's free ends) stopped at
+    a crossing whose pairing left it over: where two such open ends face each other, they are
+    joined within the looser JOIN_OPEN_GAP_WIDTHS and JOIN_OPEN_MAX_BEND (a DLO that runs
+    along another one for a while leaves the crossing at a sharper angle than it came in).
     """
     chains = [c for c in chains if len(c) >= 2]
+
+    def is_open(p: np.ndarray) -> bool:
+        if tips is None or len(tips) == 0:
+            return False
+        return bool(np.min(np.linalg.norm(tips - p, axis=1)) > TIP_NEAR_PX)
+
     while True:
         ends = []
         for ci, ch in enumerate(chains):
             for side in (0, 1):
                 px = ch if side == 0 else ch[::-1]
-                ends.append((ci, side, px[0], -_branch_dir(px, near, far)))  # outward tangent
+                # outward tangent
+                ends.append((ci, side, px[0], -_branch_dir(px, near, far), is_open(px[0])))
         best = None
         for a in range(len(ends)):
-            ca, sa, pa, oa = ends[a]
+            ca, sa, pa, oa, open_a = ends[a]
             for b in range(a + 1, len(ends)):
-                cb, sb, pb, ob = ends[b]
+                cb, sb, pb, ob, open_b = ends[b]
                 if ca == cb or not oa.any() or not ob.any():
                     continue
+                both_open = open_a and open_b
                 gap = pb - pa
                 dist = float(np.linalg.norm(gap))
-                if dist > JOIN_GAP_WIDTHS * width:
+                if dist > (JOIN_OPEN_GAP_WIDTHS if both_open else JOIN_GAP_WIDTHS) * width:
                     continue
                 bend = math.acos(float(np.clip(-np.dot(oa, ob), -1.0, 1.0)))
                 if dist > 0.5 * width:  # the gap itself must follow both tangents
@@ -483,7 +502,8 @@ def _join_chain_ends(
                         math.acos(float(np.clip(np.dot(oa, g), -1, 1))),
                         math.acos(float(np.clip(-np.dot(ob, g), -1, 1))),
                     )
-                if bend < JOIN_MAX_BEND and (best is None or bend < best[0]):
+                limit = JOIN_OPEN_MAX_BEND if both_open else JOIN_MAX_BEND
+                if bend < limit and (best is None or bend < best[0]):
                     best = (bend, ca, sa, cb, sb)
         if best is None:
             return chains
@@ -557,7 +577,11 @@ def _line_graphs_of_clean(m: np.ndarray, *, merge_widths: float = MERGE_WIDTHS) 
     internal, root = _crossing_clusters(g, merge_widths * width_all)
     near, far = DIR_NEAR_WIDTHS * width_all, max(4.0, DIR_FAR_WIDTHS * width_all)
     link = _branch_links(g, internal, root, near, far)
-    chains = _join_chain_ends(_walked_chains(g, internal, link), width_all, near, far)
+    deg = _degree(g)
+    tips = np.array(
+        [g.node_center[n] for n in range(len(deg)) if deg[n] == 1 and not g.node_is_junction[n]]
+    ).reshape(-1, 2)
+    chains = _join_chain_ends(_walked_chains(g, internal, link), width_all, near, far, tips)
     out = [lg for ch in chains if (lg := _chain_line_graph(ch, m, dt, width_all)) is not None]
     out.sort(key=lambda lg: -lg.length_px)
     return out

@@ -20,6 +20,7 @@ from workers.planning.actions import grasp_poses, validate_action
 APPROACH_M = 0.05  # pre-grasp: this far above the grasp, m
 LIFT_M = 0.05  # retreat: this far above the place, m
 GRIPPER_WIDTH_M = 0.02  # the fingers' opening before they close on the DLO, m
+GRIPPER_CLEARANCE_M = 0.01  # the opening beyond the DLO's diameter (5 mm each side), m
 
 
 def gripper_pose(x: float, y: float, z: float, yaw: float) -> np.ndarray:
@@ -43,13 +44,23 @@ def plan_poses(
     lift_m: float = LIFT_M,
     grasp_height_m: float = 0.0,
     gripper_width_m: float = GRIPPER_WIDTH_M,
+    diameter_m: float | None = None,
+    model: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """(N >= 2, 2) m shape on the table and a valid action -> the contract's plan:
     {"frame": "robot", "pre_grasp", "grasp", "place", "retreat": 4x4 lists, "gripper_width":
     m, "duration_s": s}. grasp: at the edge's midpoint, grasp_height_m above the table plane
     z = table_z; pre_grasp approach_m above it; place: grasp moved by (dx, dy) and turned by
     dtheta about robot +z; retreat: lift_m above place. duration_s is the motion phase (grasp
-    to place). ValueError naming the bad input."""
+    to place). With `diameter_m` (the DLO's, m) the grasp is at table_z + diameter_m / 2 (the
+    centreline) and the opening diameter_m + GRIPPER_CLEARANCE_M, overriding grasp_height_m and
+    gripper_width_m; `model` ({"name", "weights_sha256", ...}): the model that planned it,
+    named in the plan. ValueError naming the bad input."""
+    if diameter_m is not None:
+        if not (math.isfinite(diameter_m) and diameter_m > 0):
+            raise ValueError("diameter_m: must be finite and > 0")
+        grasp_height_m = diameter_m / 2
+        gripper_width_m = diameter_m + GRIPPER_CLEARANCE_M
     S = np.asarray(shape, dtype=np.float64)
     if S.ndim != 2 or S.shape[1] != 2 or len(S) < 2 or not np.isfinite(S).all():
         raise ValueError(f"shape: expected finite (N>=2, 2) m, got {S.shape}")
@@ -76,7 +87,7 @@ def plan_poses(
     pre_grasp, retreat = grasp.copy(), place.copy()
     pre_grasp[2, 3] += approach_m
     retreat[2, 3] += lift_m
-    return {
+    out: dict[str, Any] = {
         "frame": "robot",
         "pre_grasp": pre_grasp.tolist(),
         "grasp": grasp.tolist(),
@@ -84,4 +95,9 @@ def plan_poses(
         "retreat": retreat.tolist(),
         "gripper_width": float(gripper_width_m),
         "duration_s": float(MOTION_TIME),
+        "table_z": float(table_z),
+        "approach_height": float(approach_m),
     }
+    if model is not None:
+        out["model"] = {"name": model.get("name"), "weights_sha256": model.get("weights_sha256")}
+    return out

@@ -300,6 +300,10 @@ class PlanningSession(TimestampMixin, Base):
     target_kind: Mapped[str] = mapped_column(String(20), default="custom")
     target: Mapped[list[Any]] = mapped_column(JSON)
     options: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    # "active" | "reached" (the last step's error under the session's tolerance)
+    status: Mapped[str] = mapped_column(String(20), default="active", server_default="active")
+    # the observations sent with the session's creation: learned from with its own steps
+    prior_observations: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
     steps: Mapped[list[PlanningStep]] = relationship(
         back_populates="session",
         cascade="all, delete-orphan",
@@ -322,6 +326,11 @@ class PlanningStep(TimestampMixin, Base):
     predicted: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
     predicted_error: Mapped[float | None] = mapped_column(Float, nullable=True)
     info: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    # the estimate the step planned with: {"kd", "kb", "ratio", "ratio_uncertainty", ...}
+    estimate: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    # the action that ran between the previous step's shape and this one's (None: none ran)
+    executed_action: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    hold_reason: Mapped[str | None] = mapped_column(String(300), nullable=True)
     session: Mapped[PlanningSession] = relationship(back_populates="steps")
 
 

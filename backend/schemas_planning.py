@@ -165,6 +165,24 @@ class SessionCreate(Strict):
     target_centre: XY | None = None
     target_angle: float = Field(default=0.0, ge=-2 * math.pi, le=2 * math.pi, description="rad")
     horizon: int = Field(default=1, ge=1, le=3)
+    # sessions that learn (docs/CONTRACT.md 5.5)
+    learn: bool = Field(default=True, description="re-estimate kd, kb after every executed step")
+    explore: int = Field(
+        default=0, ge=0, le=10, description="informative actions first (to tell kb/kd apart)"
+    )
+    hold_margin: float = Field(
+        default=0.0005, ge=0.0, le=0.05, description="m: hold unless predicted to gain this much"
+    )
+    tolerance: float = Field(
+        default=0.005, ge=0.0, le=0.1, description="m: reached when the error is under it"
+    )
+    table_z: float | None = Field(
+        default=None, ge=-10.0, le=10.0, description="m: the table plane (null: 0)"
+    )
+    approach_height: float = Field(
+        default=0.05, ge=0.0, le=0.5, description="m: pre-grasp and retreat above the grasp"
+    )
+    diameter: float = Field(default=0.01, ge=0.001, le=0.05, description="m: the DLO's")
 
 
 class SessionPublic(Public):
@@ -179,6 +197,7 @@ class SessionPublic(Public):
     target_kind: str
     target: ShapeOut
     options: dict[str, Any]
+    status: str = "active"
     created_at: datetime
 
 
@@ -188,6 +207,21 @@ class ObservationPost(Strict):
     )
     shape: Shape
     plan: bool = True
+    executed_action: Action | None = Field(
+        default=None,
+        description="the action that ran since the last step (default: the last step's; "
+        "null: none ran)",
+    )
+
+
+class StepEstimate(BaseModel):
+    kd: float
+    kb: float
+    ratio: float
+    ratio_uncertainty: float | None = Field(description="1-sigma of log(kb/kd); null: unknown")
+    n_observations: int
+    loss: float | None = Field(description="m: mean node distance at the estimate")
+    source: str
 
 
 class StepPublic(Public):
@@ -199,14 +233,20 @@ class StepPublic(Public):
     predicted: ShapeOut | None
     predicted_error: float | None
     info: dict[str, Any]
+    estimate: StepEstimate | None = None
+    executed_action: dict[str, Any] | None = None
+    hold_reason: str | None = None
 
     @computed_field  # type: ignore[prop-decorator]
     @property
     def plan(self) -> dict[str, Any] | None:
         """The gripper's poses for the action (CONTRACT "Planning sessions": `plan`; null
-        without an action), on the table plane z = 0 (`workers.planning.grasp.plan_poses`)."""
+        without an action): as planned with the session's table, approach and diameter, or
+        (a step planned before those settings) on the table plane z = 0."""
         if self.action is None:
             return None
+        if self.info.get("plan"):
+            return self.info["plan"]
         from workers.planning.grasp import plan_poses
 
         return plan_poses(self.observed, self.action)

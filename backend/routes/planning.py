@@ -160,10 +160,11 @@ def post_observation(
     principal: CpuWorkDep,
     runtime: RuntimeDep,
 ) -> object:
-    """Record the observed shape and get the next action (in the step's `action`)."""
-    return svc.post_observation(
-        session, principal, runtime, session_id=session_id, body=body.model_dump()
-    )
+    """Record the observed shape, learn kd and kb from the executed steps, and get the next
+    action (in the step's `action`; null, with `hold_reason`, when none is predicted to help)."""
+    data = body.model_dump()
+    data["executed_action_given"] = "executed_action" in body.model_fields_set
+    return svc.post_observation(session, principal, runtime, session_id=session_id, body=data)
 
 
 @router.get("/planning/sessions/{session_id}/steps", response_model=list[StepPublic])

@@ -267,6 +267,28 @@ def _perceived(p: Any) -> dict[str, Any]:
 
 
 # --- sessions ------------------------------------------------------------------------------------
+SESSION_SETTINGS = {  # what a session keeps in its options beside the horizon, with defaults
+    "learn": True,
+    "explore": 0,
+    "hold_margin": 0.0005,  # m
+    "tolerance": 0.005,  # m
+    "table_z": None,  # m (None: the plane z = 0)
+    "approach_height": 0.05,  # m
+    "diameter": 0.01,  # m
+}
+
+
+def _settings(body: dict[str, Any]) -> dict[str, Any]:
+    return {
+        k: body.get(k, v) if body.get(k) is not None else v for k, v in SESSION_SETTINGS.items()
+    }
+
+
+def _setting(row: PlanningSession, key: str) -> Any:
+    """A session setting (sessions from before a setting existed: its default)."""
+    return (row.options or {}).get(key, SESSION_SETTINGS[key])
+
+
 def create_session(
     session: Session, principal: Principal, runtime: Runtime, *, body: dict[str, Any]
 ) -> PlanningSession:
@@ -315,7 +337,8 @@ def create_session(
         estimation=estimation,
         target_kind=kind,
         target=np.asarray(nodes).tolist(),
-        options={"horizon": body.get("horizon", 1)},
+        options={"horizon": body.get("horizon", 1), **_settings(body)},
+        prior_observations=body.get("observations") or None,
     )
     session.add(row)
     session.commit()
@@ -355,27 +378,126 @@ def _taken(session_id: int, index: int) -> Conflict:
     )
 
 
-def _plan_step(runtime: Runtime, row: PlanningSession, step: PlanningStep) -> None:
-    """The best action from the step's observed shape toward the target (seeded by index)."""
+def _initial_estimate(row: PlanningSession) -> Any:
+    """The session's estimate before its own observations (from its creation)."""
+    from workers.planning.learning import SessionEstimate
+
+    sigma = (row.estimation or {}).get("ratio_uncertainty")
+    return SessionEstimate.initial(
+        row.kd, row.kb, row.params_source, sigma if isinstance(sigma, (int, float)) else None
+    )
+
+
+def _current_estimate(row: PlanningSession, steps: list[PlanningStep]) -> Any:
+    """The estimate the session's last step planned with (the initial one before any)."""
+    from workers.planning.learning import SessionEstimate
+
+    for s in reversed(steps):
+        if s.estimate:
+            return SessionEstimate.from_dict(s.estimate)
+    return _initial_estimate(row)
+
+
+def _learn(
+    runtime: Runtime,
+    row: PlanningSession,
+    *,
+    steps: list[PlanningStep],
+    observed: np.ndarray,
+    executed: dict[str, Any] | None,
+    seed: int,
+) -> Any:
+    """Re-estimate kd, kb from every executed step (and the creation's observations), warm
+    from the last estimate -> SessionEstimate."""
+    from workers.planning.learning import step_observations
+
+    previous = _current_estimate(row, steps)
+    if not _setting(row, "learn"):
+        return previous
+    pairs = [(s.observed, s.executed_action) for s in steps] + [(observed, executed)]
+    obs = step_observations(pairs)
+    if not obs:
+        return previous
+    prior = _observations(row.prior_observations or [], row.length)
+    from workers.planning.learning import learn
+
+    model, _ = planning_model(runtime)
+    return learn(
+        prior + obs, length=row.length, mass=row.mass, model=model, previous=previous, seed=seed
+    )
+
+
+def _plan_step(runtime: Runtime, row: PlanningSession, step: PlanningStep, est: Any) -> str:
+    """Plan the step's action with the estimate `est`: an informative action while the session
+    explores, else the best action toward the target (seeded by index), or none (hold /
+    reached: the reason in step.hold_reason) -> the session's status."""
     from workers.planning.actions import best_action as search
+    from workers.planning.actions import grasp_poses
+    from workers.planning.grasp import plan_poses
+    from workers.planning.learning import hold_or_act, hypotheses, informative_action
 
     model, info = planning_model(runtime)
-    ba = search(
-        np.asarray(step.observed),
-        np.asarray(row.target),
-        np.array([row.kd, row.kb, row.length, row.mass]),
-        model=model,
-        horizon=int(row.options.get("horizon", 1)),
-        seed=step.index,
-    )
-    step.action = ba.action
-    step.predicted = np.asarray(ba.predicted).tolist()
-    step.predicted_error = float(ba.predicted_error)
+    observed = np.asarray(step.observed)
+    tolerance = float(_setting(row, "tolerance"))
+    params = np.array([est.kd, est.kb, row.length, row.mass])
+    step.estimate = est.as_dict()
+    if step.index < int(_setting(row, "explore")) and step.error >= tolerance:
+        action, spread = informative_action(
+            observed,
+            hypotheses(est),
+            length=row.length,
+            mass=row.mass,
+            model=model,
+            seed=step.index,
+        )
+        predicted = _one(model, observed, action, params, torch.float32)
+        mode, status, extra = "explore", "active", {"disagreement": spread}
+    else:
+        ba = search(
+            observed,
+            np.asarray(row.target),
+            params,
+            model=model,
+            horizon=int(row.options.get("horizon", 1)),
+            seed=step.index,
+        )
+        expected = ba.predicted_error if ba.horizon == 1 else ba.sequence_error
+        reason, status = hold_or_act(
+            step.error,
+            float(expected),
+            tolerance=tolerance,
+            margin=float(_setting(row, "hold_margin")),
+        )
+        step.predicted = np.asarray(ba.predicted).tolist()
+        step.predicted_error = float(ba.predicted_error)
+        if reason is not None:
+            step.action, step.hold_reason = None, reason
+            mode = "reached" if status == "reached" else "hold"
+            step.info = {"mode": mode, "hold_reason": reason, "model": info}
+            return status
+        action, predicted = ba.action, np.asarray(ba.predicted)
+        mode, extra = "target", {}
+    step.action = action
+    step.predicted = predicted.tolist()
+    step.predicted_error = float(shape_error(predicted, np.asarray(row.target)))
+    before, after = grasp_poses(observed, action)
     step.info = {
-        "grasp_before": dict(zip(("x", "y", "yaw"), ba.grasp_before, strict=True)),
-        "grasp_after": dict(zip(("x", "y", "yaw"), ba.grasp_after, strict=True)),
+        "mode": mode,
+        **extra,
+        "grasp_before": dict(zip(("x", "y", "yaw"), before, strict=True)),
+        "grasp_after": dict(zip(("x", "y", "yaw"), after, strict=True)),
         "model": info,
+        "plan": plan_poses(
+            observed,
+            action,
+            table_z=float(_setting(row, "table_z") or 0.0),
+            approach_m=float(_setting(row, "approach_height")),
+            lift_m=float(_setting(row, "approach_height")),
+            diameter_m=float(_setting(row, "diameter")),
+            model=info,
+        ),
     }
+    return status
 
 
 def post_observation(
@@ -404,15 +526,47 @@ def post_observation(
     if row_locks:
         lock_row(session, PlanningSession, row.id)
     index = _next_index(session, row.id)
+    steps = list(
+        session.execute(
+            select(PlanningStep)
+            .where(PlanningStep.session_id == row.id)
+            .order_by(PlanningStep.index)
+        ).scalars()
+    )
+    if body.get("executed_action_given"):
+        executed = body.get("executed_action")  # what the cell says ran (null: nothing)
+    else:
+        executed = steps[-1].action if steps else None  # the last step's planned action
+    if executed is not None:
+        executed = checked_action(executed, "executed_action")
+    if not steps:
+        executed = None  # nothing ran before the first step
     err = float(shape_error(observed, np.asarray(row.target)))
-    step = PlanningStep(session_id=row.id, index=index, observed=observed.tolist(), error=err)
+    step = PlanningStep(
+        session_id=row.id,
+        index=index,
+        observed=observed.tolist(),
+        error=err,
+        executed_action=executed,
+    )
+    est = _learn(runtime, row, steps=steps, observed=observed, executed=executed, seed=index)
+    status = row.status
     if body.get("plan", True):
-        _plan_step(runtime, row, step)
+        status = _plan_step(runtime, row, step, est)
+    else:
+        step.estimate = est.as_dict()
     if not row_locks:
         lock_row(session, PlanningSession, row.id)
         if _next_index(session, row.id) != index:
             session.rollback()
             raise _taken(row.id, index)
+    if est.source == "learned":
+        row.kd, row.kb, row.params_source = est.kd, est.kb, "learned"
+        row.estimation = {
+            **{k: v for k, v in (row.estimation or {}).items() if k != "learned"},
+            "learned": est.as_dict(),
+        }
+    row.status = status
     session.add(step)
     try:
         session.commit()

@@ -185,7 +185,11 @@ def project_scene(session: Session, principal: Principal, project_id: int) -> di
 
 
 def _table_z(session: Session, row: PlanningSession) -> float:
-    """The session's table plane: its project's table_z (0 without a project)."""
+    """The session's table plane: its own `table_z` setting, else its project's table_z (0
+    without a project)."""
+    own = (row.options or {}).get("table_z")
+    if own is not None:
+        return float(own)
     if row.project_id is None:
         return 0.0
     z = session.execute(select(Project.table_z).where(Project.id == row.project_id)).scalar()

@@ -201,7 +201,8 @@ INSTANCE = {
 }
 ANNOTATION = {"category": "cable", "width_px": 5, "points": [[100, 100], [300, 200]]}
 LABEL_JOB = {"kind": "label", "correction": "none"}
-SESSION = {"length": 0.3, "mass": 0.05, "target": "I"}
+# a U: step 0 from STRAIGHT is far from it, so it is planned (an I there would be reached)
+SESSION = {"length": 0.3, "mass": 0.05, "target": "U"}
 DATASET = {"n": 100, "shard_size": 100}
 PARAMS = {"kd": 10.0, "kb": 0.5, "length": 0.3, "mass": 0.05}
 STRAIGHT = [[0.3 + 0.3 * i / 15, 0.0] for i in range(16)]

@@ -311,6 +311,11 @@ ADDED_SINCE_FIRST_RELEASE = {
     ("jobs", "parent_id"): None,
     ("users", "password_hash"): None,
     ("projects", "trajectory"): None,
+    ("planning_sessions", "status"): "active",
+    ("planning_sessions", "prior_observations"): None,
+    ("planning_steps", "estimate"): None,
+    ("planning_steps", "executed_action"): None,
+    ("planning_steps", "hold_reason"): None,
 }
 
 

@@ -284,6 +284,114 @@ def test_session_closed_loop(stack):
     )
 
 
+def test_session_learns_from_its_steps(stack):
+    """A mid-range session (kb/kd 0.05) on a stiff rope (kb/kd 0.4) through the routes: every
+    executed step is an observation, the estimate moves toward the hidden ratio, each step
+    names the estimate it planned with and its robot plan, and the error falls."""
+    from workers.planning.simsystem import SimulatedRope
+
+    kd, kb = 3.0, 1.2
+    body = {"length": 0.3, "mass": 0.05, "target": "U", "target_centre": [0.45, 0.0]}
+    body |= {"table_z": 0.1, "diameter": 0.012, "approach_height": 0.08, "tolerance": 0.002}
+    r = stack.client.post(f"{API}/planning/sessions", headers=stack.admin, json=body)
+    assert r.status_code == 201, r.text
+    sid, target = r.json()["id"], np.array(r.json()["target"])
+    assert r.json()["params_source"] == "mid" and r.json()["status"] == "active"
+    rope = SimulatedRope(0.3, 0.05, kd, kb, seed=2, centre=(0.45, 0.0))
+    obs, steps = rope.observe(), []
+    for _ in range(4):
+        step = stack.client.post(
+            f"{API}/planning/sessions/{sid}/observations",
+            headers=stack.admin,
+            json={"shape": obs.tolist()},
+        )
+        assert step.status_code == 201, step.text
+        steps.append(step.json())
+        if step.json()["action"] is None:
+            break
+        obs = rope.execute(step.json()["action"])
+    first, last = steps[0]["estimate"], steps[-1]["estimate"]
+    assert first["n_observations"] == 0 and first["source"] == "mid"
+    assert last["n_observations"] == len(steps) - 1 and last["source"] == "learned"
+    assert steps[1]["executed_action"] == steps[0]["action"]
+    hidden = math.log(kb / kd)
+    assert abs(math.log(last["ratio"]) - hidden) < 0.5 * abs(math.log(first["ratio"]) - hidden)
+    plan = steps[0]["plan"]
+    assert plan["grasp"][2][3] == pytest.approx(0.1 + 0.006)
+    assert plan["pre_grasp"][2][3] == pytest.approx(0.1 + 0.006 + 0.08)
+    assert plan["gripper_width"] > 0.012 and plan["model"]["name"]
+    final = float(np.linalg.norm(rope.state - target, axis=1).mean())
+    assert final < steps[0]["error"] * 0.8, ([s["error"] for s in steps], final)
+    sess = stack.client.get(f"{API}/planning/sessions/{sid}", headers=stack.admin).json()
+    assert sess["params_source"] == "learned" and sess["kb"] / sess["kd"] == pytest.approx(
+        last["ratio"], rel=0.05
+    )
+    # the action a cell reports is the one learned from; null: nothing ran
+    moved = {"edge": 3, "dx": 0.05, "dy": 0.02, "dtheta": 0.1}
+    before = rope.observe()
+    after = rope.execute(moved)
+    r1 = stack.client.post(
+        f"{API}/planning/sessions/{sid}/observations",
+        headers=stack.admin,
+        json={"shape": before.tolist(), "executed_action": None, "plan": False},
+    )
+    r2 = stack.client.post(
+        f"{API}/planning/sessions/{sid}/observations",
+        headers=stack.admin,
+        json={"shape": after.tolist(), "executed_action": moved},
+    )
+    assert r1.status_code == r2.status_code == 201, (r1.text, r2.text)
+    assert r1.json()["executed_action"] is None and r2.json()["executed_action"] == moved
+    assert r2.json()["estimate"]["n_observations"] == last["n_observations"] + 1
+
+
+def test_session_holds_and_reaches(stack):
+    """At the target the step has no action and says it is reached; an unreachable margin
+    holds with the reason."""
+    target = target_shape("L", 0.3, centre=(0.45, 0.0))
+    body = {"length": 0.3, "mass": 0.05, "target": target.tolist(), "kd": 10.0, "kb": 0.5}
+    r = stack.client.post(f"{API}/planning/sessions", headers=stack.admin, json=body)
+    sid = r.json()["id"]
+    step = stack.client.post(
+        f"{API}/planning/sessions/{sid}/observations",
+        headers=stack.admin,
+        json={"shape": target.tolist()},
+    ).json()
+    assert step["action"] is None and step["plan"] is None
+    assert step["hold_reason"].startswith("reached")
+    sess = stack.client.get(f"{API}/planning/sessions/{sid}", headers=stack.admin).json()
+    assert sess["status"] == "reached"
+    body |= {"target": "U", "target_centre": [0.45, 0.0], "hold_margin": 0.05}
+    sid = stack.client.post(f"{API}/planning/sessions", headers=stack.admin, json=body).json()["id"]
+    step = stack.client.post(
+        f"{API}/planning/sessions/{sid}/observations",
+        headers=stack.admin,
+        json={"shape": straight()},
+    ).json()
+    assert step["action"] is None and step["hold_reason"].startswith("hold")
+
+
+def test_session_explores_first(stack):
+    """explore: N makes the first N actions informative ones (mode "explore"), then the session
+    plans toward the target."""
+    from workers.planning.simsystem import SimulatedRope
+
+    body = {"length": 0.3, "mass": 0.05, "target": "S", "target_centre": [0.45, 0.0], "explore": 2}
+    sid = stack.client.post(f"{API}/planning/sessions", headers=stack.admin, json=body).json()["id"]
+    rope = SimulatedRope(0.3, 0.05, 5.0, 0.1, seed=3, centre=(0.45, 0.0))
+    obs, modes = rope.observe(), []
+    for _ in range(3):
+        step = stack.client.post(
+            f"{API}/planning/sessions/{sid}/observations",
+            headers=stack.admin,
+            json={"shape": obs.tolist()},
+        ).json()
+        modes.append(step["info"]["mode"])
+        assert step["info"].get("disagreement", 1.0) > 0
+        obs = rope.execute(step["action"])
+    assert modes == ["explore", "explore", "target"]
+
+
 def test_dataset_job_writes_shards(stack, consumer):
     r = stack.client.post(
         f"{API}/datasets",

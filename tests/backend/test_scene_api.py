@@ -354,7 +354,8 @@ def test_session_scene_and_step_motion(stack, demo):
     assert np.allclose(np.subtract(s0["arrow"]["to"], s0["arrow"]["from"]), [a["dx"], a["dy"], 0])
     assert api0["plan"] == s0["plan"]  # the step's own plan (the session has the plane z = 0)
     grasp = np.asarray(s0["plan"]["grasp"])
-    assert np.allclose(grasp[:3, 3], [*mid, 0.0]) and np.allclose(grasp[:3, 2], [0, 0, -1])
+    radius = session["options"].get("diameter", 0.0) / 2  # the grasp is on the centreline
+    assert np.allclose(grasp[:3, 3], [*mid, radius]) and np.allclose(grasp[:3, 2], [0, 0, -1])
     # the motion under the step's action
     r = c.get(f"{API}/planning/sessions/{sid}/steps/0/motion", headers=h)
     assert r.status_code == 200, r.text

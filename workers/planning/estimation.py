@@ -133,6 +133,17 @@ def _argmin_parabola(x: np.ndarray, y: np.ndarray) -> float:
     return float(x[i])
 
 
+def curvature_sigma(logr: np.ndarray, loss: np.ndarray, noise_m: float = 0.001) -> float:
+    """Half-width in log r where the mean-node-distance profile (m) rises by `noise_m` over its
+    minimum (a parabola fitted to the profile): the loss-curvature uncertainty of log r. inf
+    for a flat or concave profile (the observations do not tell the ratio)."""
+    x, y = np.asarray(logr, dtype=np.float64), np.asarray(loss, dtype=np.float64)
+    if len(x) < 3 or np.ptp(x) <= 0:
+        return math.inf
+    a = float(np.polyfit(x, y, 2)[0])
+    return math.sqrt(noise_m / a) if a > 1e-12 else math.inf
+
+
 def _bootstrap(logr: np.ndarray, L: np.ndarray, rng: np.random.Generator, n: int = 200):
     """Bootstrap over observations of the argmin of the mean profile -> (sigma log r, q05, q95)."""
     n_obs = L.shape[1]
@@ -193,14 +204,21 @@ class SimpleAdam:
             t.addcdiv_(m, denom, value=-self.lr / (1 - b1**self.k))
 
 
-def _gradient(model, obs, length, mass, *, starts, steps, lr, rng):
-    """Adam on sigmoid-bounded (kd, kb), `starts` starts x all observations in one batch."""
+def _gradient(model, obs, length, mass, *, starts, steps, lr, rng, init_ratio=None):
+    """Adam on sigmoid-bounded (kd, kb), `starts` starts x all observations in one batch.
+
+    With `init_ratio` (a warm start: the last estimate) the starts lie within +-0.5 of its
+    log r, else they spread over the whole log r range."""
     init, edges, mot, fin = obs
     n_obs = init.shape[0]
     dtype = init.dtype
-    # starts spread over log r
-    lr0 = np.linspace(math.log(R_MIN) + 0.7, math.log(R_MAX) - 0.7, starts)
-    lr0 = lr0 + rng.normal(0, 0.1, starts)
+    if init_ratio is not None:
+        c = math.log(float(np.clip(init_ratio, R_MIN, R_MAX)))
+        lr0 = c + (np.linspace(-0.5, 0.5, starts) if starts > 1 else np.zeros(1))
+        lr0 = np.clip(lr0, math.log(R_MIN) + 0.05, math.log(R_MAX) - 0.05)
+    else:  # starts spread over log r
+        lr0 = np.linspace(math.log(R_MIN) + 0.7, math.log(R_MAX) - 0.7, starts)
+        lr0 = lr0 + rng.normal(0, 0.1, starts)
     kd0 = np.array([split_ratio(math.exp(v))[0] for v in lr0])
     kb0 = np.clip(np.exp(lr0) * kd0, KB_RANGE[0] * 1.02, KB_RANGE[1] * 0.98)
     kd0 = np.clip(kd0, KD_RANGE[0] * 1.02, KD_RANGE[1] * 0.98)
@@ -250,11 +268,13 @@ def estimate_params(
     steps: int = 60,
     lr: float = 0.15,
     seed: int = 0,
+    init_ratio: float | None = None,
 ) -> Estimate:
     """[(initial (16,2) m, edge, motion (3,), final (16,2) m), ...] -> Estimate of kd, kb, kb/kd.
 
     method "grid": forward passes only (any model); "gradient": Adam through a differentiable model
-    (falls back to "grid" for a model without gradients, reported in `method`).
+    (falls back to "grid" for a model without gradients, reported in `method`). `init_ratio`:
+    warm-start the gradient's starts around this kb/kd (the last estimate of a session).
     """
     if method not in ("gradient", "grid"):
         raise ValueError(f"method: expected 'gradient' or 'grid', got {method!r}")
@@ -267,7 +287,15 @@ def estimate_params(
         used = "grid (model has no gradients)"
     if used == "gradient":
         ratios, curve = _gradient(
-            model, obs, length, mass, starts=starts, steps=steps, lr=lr, rng=rng
+            model,
+            obs,
+            length,
+            mass,
+            starts=starts,
+            steps=steps,
+            lr=lr,
+            rng=rng,
+            init_ratio=init_ratio,
         )
         # profile around the candidates: picks the best start and gives the uncertainty
         cands = np.log(np.clip(ratios, R_MIN, R_MAX))

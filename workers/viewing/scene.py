@@ -338,7 +338,8 @@ def _step(step: Mapping[str, Any], z: float) -> dict[str, Any]:
         "start": yaw0,
         "dtheta": a["dtheta"],
     }
-    out["plan"] = plan_poses(observed, a, table_z=z)
+    # as the session planned it (its table, approach and diameter), else on the table plane
+    out["plan"] = info.get("plan") or plan_poses(observed, a, table_z=z)
     return out
 
 

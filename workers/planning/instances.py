@@ -18,7 +18,6 @@ from scipy.spatial import cKDTree
 from workers.planning.perception import LineGraph, _cleaned_mask, _densify, _line_graphs_of_clean
 
 BAND_MARGIN_PX = 0.5  # a pixel within width/2 + this of a centreline lies on that DLO
-REF_CLEAR_PX = 2.0  # reference colour: centreline samples this far outside the other bands
 MIN_RUN_SAMPLES = 2  # a centreline inside another DLO's band for fewer samples is no crossing
 
 
@@ -32,12 +31,13 @@ def render_band(shape: tuple[int, int], dense_px: np.ndarray, width_px: float) -
 
 
 def _lab(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(H, W, 3) RGB uint8 and (N, 2) px (u, v) -> (N, 3) CIELAB float at the rounded pixels."""
+    """(H, W, 3) RGB uint8 and (N, 2) px (u, v) -> (N, 3) CIELAB (8-bit scale) at the rounded
+    pixels."""
     H, W = image.shape[:2]
     u = np.clip(np.round(uv[:, 0]).astype(np.int64), 0, W - 1)
     v = np.clip(np.round(uv[:, 1]).astype(np.int64), 0, H - 1)
-    rgb = np.ascontiguousarray(image[v, u, :3]).reshape(-1, 1, 3).astype(np.float32) / 255.0
-    return cv2.cvtColor(rgb, cv2.COLOR_RGB2Lab).reshape(-1, 3)
+    rgb = np.ascontiguousarray(image[v, u, :3]).reshape(-1, 1, 3)
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2Lab).reshape(-1, 3).astype(np.float32)
 
 
 def _runs(inside: np.ndarray) -> list[tuple[int, int]]:
@@ -47,34 +47,55 @@ def _runs(inside: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
 
 
+def _bands(shape: tuple[int, int], lgs: list[LineGraph]) -> list[np.ndarray]:
+    """One (H, W) uint8 band per line graph, drawn a little wider than the DLO (its width plus
+    2 x BAND_MARGIN_PX plus 2 px: cv2's thick lines are not exact)."""
+    out = []
+    for lg in lgs:
+        band = np.zeros(shape, np.uint8)
+        t = max(1, int(round(lg.width_px + 2 * BAND_MARGIN_PX)) + 2)
+        cv2.polylines(band, [np.round(lg.dense_px).astype(np.int32).reshape(-1, 1, 2)], False, 1, t)
+        out.append(band)
+    return out
+
+
+def _inside(band: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(H, W) band and (N, 2) px (u, v) -> (N,) bool: the rounded pixel lies in the band."""
+    H, W = band.shape
+    u = np.clip(np.round(uv[:, 0]).astype(np.int64), 0, W - 1)
+    v = np.clip(np.round(uv[:, 1]).astype(np.int64), 0, H - 1)
+    return band[v, u] > 0
+
+
 def crossings_on_top(
-    lgs: list[LineGraph], image: np.ndarray
+    lgs: list[LineGraph], image: np.ndarray, *, bands: list[np.ndarray] | None = None
 ) -> list[tuple[np.ndarray, int, int, float]]:
-    """Line graphs and their (H, W, 3) RGB photo -> every crossing of two of them as
-    (centre (2,) px (u, v), the DLO on top, the one underneath, radius px)."""
+    """Line graphs and their (H, W, 3) RGB uint8 photo -> every crossing of two of them as
+    (centre (2,) px (u, v), the DLO on top, the one underneath, radius px).
+
+    bands: `_bands` of the line graphs, where the caller has them."""
     if len(lgs) < 2:
         return []
-    samples = [_densify(lg.dense_px, 0.5) for lg in lgs]
-    trees = [cKDTree(s) for s in samples]
-    cols = [_lab(image, s) for s in samples]
-    # each DLO's own colour: its centreline where no other DLO comes near
-    refs = []
-    for a, s in enumerate(samples):
-        clear = np.ones(len(s), dtype=bool)
-        for b, t in enumerate(trees):
-            if b != a:
-                d, _ = t.query(s, distance_upper_bound=lgs[b].width_px / 2 + REF_CLEAR_PX)
-                clear &= ~np.isfinite(d)
-        refs.append(np.median(cols[a][clear] if clear.sum() >= 10 else cols[a], axis=0))
-    # every passage of a centreline through another's band, as (centre, mean colour distance)
+    bands = bands if bands is not None else _bands(image.shape[:2], lgs)
+    samples = [_densify(lg.dense_px, 1.0) for lg in lgs]
+    inside = {
+        (a, b): _inside(bands[b], s)
+        for a, s in enumerate(samples)
+        for b in range(len(lgs))
+        if b != a
+    }
+    # every passage of a centreline through another's band, as (centre, mean colour distance
+    # to the DLO's own colour: its median where no other DLO comes near)
     passages: dict[tuple[int, int], list[tuple[np.ndarray, float]]] = {}
     for a, s in enumerate(samples):
-        dist = np.linalg.norm(cols[a] - refs[a], axis=1)
-        for b, t in enumerate(trees):
+        col = _lab(image, s)
+        clear = ~np.any([inside[a, b] for b in range(len(lgs)) if b != a], axis=0)
+        ref = np.median(col[clear] if clear.sum() >= 10 else col, axis=0)
+        dist = np.linalg.norm(col - ref, axis=1)
+        for b in range(len(lgs)):
             if b == a:
                 continue
-            d, _ = t.query(s, distance_upper_bound=lgs[b].width_px / 2 + BAND_MARGIN_PX)
-            for i0, i1 in _runs(np.isfinite(d)):
+            for i0, i1 in _runs(inside[a, b]):
                 if i1 - i0 >= MIN_RUN_SAMPLES:
                     mid = s[(i0 + i1) // 2]
                     passages.setdefault((a, b), []).append((mid, float(dist[i0:i1].mean())))
@@ -121,17 +142,14 @@ def segment_instances(
     lgs = [] if clean is None else _line_graphs_of_clean(clean)
     if not lgs or clean is None:
         return lgs, labels
-    found = cv2.findNonZero(clean.astype(np.uint8))
-    ui = found.reshape(-1, 2).astype(np.int64)  # (N, 2) (u, v)
+    ui = cv2.findNonZero(clean.astype(np.uint8)).reshape(-1, 2).astype(np.int64)  # (N, 2) (u, v)
     K = len(lgs)
+    if K == 1:
+        labels[ui[:, 1], ui[:, 0]] = 1
+        return lgs, labels
     # cheap first pass: which DLOs' bands (drawn a little wide) cover each mask pixel
-    cover = np.zeros((ui.shape[0], K), dtype=bool)
-    for j, lg in enumerate(lgs):
-        band = np.zeros(m.shape, np.uint8)
-        t = max(1, int(round(lg.width_px + 2 * BAND_MARGIN_PX)) + 2)
-        P = np.round(lg.dense_px).astype(np.int32).reshape(-1, 1, 2)
-        cv2.polylines(band, [P], False, 1, thickness=t)
-        cover[:, j] = band[ui[:, 1], ui[:, 0]] > 0
+    bands = _bands(m.shape, lgs)
+    cover = np.stack([b[ui[:, 1], ui[:, 0]] > 0 for b in bands], axis=1)
     lab = np.argmax(cover, axis=1)
     # the rest (covered by several or by none): the exact distances to each centreline
     amb = np.flatnonzero(cover.sum(axis=1) != 1)
@@ -141,11 +159,11 @@ def segment_instances(
         for j, lg in enumerate(lgs):
             dist[:, j], _ = cKDTree(_densify(lg.dense_px, 0.5)).query(uv)
         lab[amb] = np.argmin(dist, axis=1)
-        if image is not None and K > 1:
+        if image is not None:
             half = np.array([lg.width_px / 2 + BAND_MARGIN_PX for lg in lgs])
             on = dist <= half[None, :]
             # smaller discs last, so that they win where two crossings' discs overlap
-            cross = crossings_on_top(lgs, image)
+            cross = crossings_on_top(lgs, image, bands=bands)
             for c, top, under, r in sorted(cross, key=lambda x: -x[3]):
                 near = np.linalg.norm(uv - c, axis=1) <= r
                 lab[amb[near & on[:, top] & on[:, under]]] = top

@@ -126,14 +126,14 @@ def zhang_suen_thinning(mask: np.ndarray) -> np.ndarray:
     Each sub-iteration looks only at the pixels that can change: the border pixels (a
     background 8-neighbour) at the start, then those kept and the neighbours of those removed.
     """
-    m = np.asarray(mask).astype(bool)
+    m = np.asarray(mask).astype(bool).view(np.uint8)
     H, W = m.shape
-    ys, xs = np.nonzero(m)
     out = np.zeros((H, W), dtype=bool)
-    if ys.size == 0:
+    x0, y0, bw, bh = cv2.boundingRect(m)
+    if bw == 0 or bh == 0:
         return out
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    img = np.zeros((y1 - y0 + 2, x1 - x0 + 2), dtype=np.uint8)
+    y1, x1 = y0 + bh, x0 + bw
+    img = np.zeros((bh + 2, bw + 2), dtype=np.uint8)
     img[1:-1, 1:-1] = m[y0:y1, x0:x1]
     Wp = img.shape[1]
     # p2..p9 (north, then clockwise) as flat offsets; bit i of the code is p(i+2)
@@ -147,9 +147,9 @@ def zhang_suen_thinning(mask: np.ndarray) -> np.ndarray:
     while idle < 2 and cand.size:
         lut = _ZS_LUTS[step % 2]
         step += 1
-        code = np.zeros(cand.size, dtype=np.int64)
-        for k in range(8):
-            code |= flat[cand + offs[k]].astype(np.int64) << k
+        code = flat[cand + offs[0]]
+        for k in range(1, 8):
+            code |= flat[cand + offs[k]] << k
         rm = lut[code].astype(bool)
         if not rm.any():
             idle += 1
@@ -594,14 +594,22 @@ def _cleaned_mask(mask: np.ndarray, min_area_px: int) -> np.ndarray | None:
     if m.ndim != 2:
         raise ValueError(f"mask: expected a 2D array, got shape {m.shape}")
     m = m.astype(bool)
-    if not m.any():
+    m8 = m.view(np.uint8)
+    contours, _ = cv2.findContours(m8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
         return None
-    n, lab, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
-        m.astype(np.uint8), 8, cv2.CV_32S, cv2.CCL_GRANA
-    )
-    keep = np.zeros(n, dtype=bool)
-    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_px
-    m = keep[lab]
+    # a component's pixel count from its outline alone (Pick: area + perimeter / 2 + 1);
+    # only those that may be small are counted exactly
+    small = [
+        c for c in contours if cv2.contourArea(c) + cv2.arcLength(c, True) / 2 + 1 < 4 * min_area_px
+    ]
+    if small:
+        n, lab, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
+            m8, 8, cv2.CV_32S, cv2.CCL_GRANA
+        )
+        keep = np.zeros(n, dtype=bool)
+        keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_px
+        m = keep[lab]
     return m if m.any() else None
 
 

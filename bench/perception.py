@@ -1,16 +1,17 @@
-"""Benchmark of mask -> DLO instances (`workers.planning.perception`) on mBEST's real photos.
+"""Benchmark of mask -> DLO instances (`workers.planning.instances`) on mBEST's real photos.
 
 Protocol: the binary mask is the union of mBEST's ground-truth instance label maps, either as
 stored (1-5 px holes where rods meet) or `clean` (a 3x3 close then a 3x3 open, mBEST's own
-pre-processing). `segment_instances` turns it into one label map (each mask pixel to one DLO;
-with the photo, a crossing's pixels to the rod on top, judged by colour continuity). Figures per
-split and variant: mean instance IoU (Hungarian matching of predicted to true instances, the
-mean over max(n_true, n_pred) so that a missed or an extra rod counts 0), count accuracy (the
-share of images with the right number of DLOs) and ms an image (p50 / mean, one thread:
-`cv2.setNumThreads(1)`, `torch.set_num_threads(1)`). `band` is the line graphs alone, each drawn
-at its width through every crossing (what the perceive routes return; the figure the issue
-measured). `mBEST` holds ids 0-19 (development), `mBEST_eval` ids 20-39 (reporting only: no
-parameter was chosen on it).
+pre-processing). Methods: `image` is `segment_instances` with the photo (each mask pixel to one
+DLO, a crossing's pixels to the rod on top, judged by colour continuity), `mask` the same without
+the photo (a crossing split between the two), `band` the line graphs alone, each drawn at its
+width through every crossing (what the perceive routes return). Figures per split, variant and
+method: mean instance IoU (Hungarian matching of predicted to true instances, the mean over
+max(n_true, n_pred), so that a missed or an extra rod counts 0), count accuracy (the share of
+images with the right number of DLOs) and ms an image (p50 / mean wall clock on one thread:
+`cv2.setNumThreads(1)`, `torch.set_num_threads(1)`; `cpu_ms_p50` the thread's CPU time, steadier
+than the wall clock on a shared machine). `mBEST` holds ids 0-19 (development), `mBEST_eval`
+ids 20-39 (reporting only: no parameter was chosen on it).
 """
 
 from __future__ import annotations
@@ -72,23 +73,25 @@ def _evaluate(samples: list[dict[str, Any]], *, variant: str, method: str) -> di
     ious: list[float] = []
     right = 0
     ms: list[float] = []
+    cpu_ms: list[float] = []
     worst: list[tuple[float, str]] = []
     for smp in samples:
         label = smp["label"]
         mask = label > 0
         if variant == "clean":
             mask = clean(mask)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         if method == "band":
             lgs = extract_line_graphs(mask)
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.thread_time() - c0
             pred = [render_band(mask.shape, lg.dense_px, lg.width_px) & mask for lg in lgs]
         else:
             image = smp["image"] if method == "image" else None
             lgs, lab = segment_instances(mask, image=image)
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.thread_time() - c0
             pred = [lab == j + 1 for j in range(len(lgs))]
         ms.append(1e3 * dt)
+        cpu_ms.append(1e3 * dc)
         got = instance_ious(label, pred)
         ious.extend(got)
         right += len(pred) == int(label.max())
@@ -100,6 +103,7 @@ def _evaluate(samples: list[dict[str, Any]], *, variant: str, method: str) -> di
         "count_accuracy": round(right / len(samples), 4),
         "ms_p50": round(float(np.median(ms)), 1),
         "ms_mean": round(float(np.mean(ms)), 1),
+        "cpu_ms_p50": round(float(np.median(cpu_ms)), 1),
         "images": len(samples),
         "worst_images": [f"{n} {v:.3f}" for v, n in worst[:3]],
     }
@@ -130,7 +134,5 @@ def bench(
 
 if __name__ == "__main__":
     import json
-    import sys
 
-    splits = sys.argv[1:] or None
     print(json.dumps(bench(), indent=1))

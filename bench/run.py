@@ -1,7 +1,7 @@
 """`make bench`: the figures the issues name, as JSON (never asserted in tests).
 
 One module per area (`bench.label_job`, `bench.labeling`, `bench.corrector`, `bench.multiview`,
-`bench.dynamics`, `bench.planning`, `bench.load`, `bench.label_fanout`,
+`bench.dynamics`, `bench.planning`, `bench.planning_learning`, `bench.perception`, `bench.load`, `bench.label_fanout`,
 `bench.scene`, `bench.viewer`); this runner names the
 machine and runs the sections."""
 
@@ -106,6 +106,11 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
 
         return bench(dtype=_dynamics_dtype())
 
+    def perception() -> dict[str, Any]:
+        from bench.perception import bench
+
+        return bench()
+
     def label_job() -> dict[str, Any]:
         out = bench_label_job()
         # a longer recording: the refinement's CNN still looks at 8 views, the polish at all
@@ -142,6 +147,8 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
         "multiview": multiview,
         "dynamics": dynamics,
         "planning": planning,
+        "planning_learning": planning_learning,
+        "perception": perception,
         "load": load,
         "label_fanout": label_fanout,
         "scene": scene,

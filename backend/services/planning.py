@@ -428,68 +428,45 @@ def _learn(
 
 
 def _plan_step(runtime: Runtime, row: PlanningSession, step: PlanningStep, est: Any) -> str:
-    """Plan the step's action with the estimate `est`: an informative action while the session
-    explores, else the best action toward the target (seeded by index), or none (hold /
-    reached: the reason in step.hold_reason) -> the session's status."""
-    from workers.planning.actions import best_action as search
+    """Plan the step's action with the estimate `est` (`workers.planning.learning.plan_next`:
+    exploring, toward the target, or none with step.hold_reason) -> the session's status."""
     from workers.planning.actions import grasp_poses
     from workers.planning.grasp import plan_poses
-    from workers.planning.learning import hold_or_act, hypotheses, informative_action
+    from workers.planning.learning import plan_next
 
     model, info = planning_model(runtime)
     observed = np.asarray(step.observed)
-    tolerance = float(_setting(row, "tolerance"))
-    params = np.array([est.kd, est.kb, row.length, row.mass])
+    nxt = plan_next(
+        observed,
+        row.target,
+        est,
+        index=step.index,
+        length=row.length,
+        mass=row.mass,
+        model=model,
+        explore=int(_setting(row, "explore")),
+        tolerance=float(_setting(row, "tolerance")),
+        margin=float(_setting(row, "hold_margin")),
+        horizon=int(row.options.get("horizon", 1)),
+    )
     step.estimate = est.as_dict()
-    if step.index < int(_setting(row, "explore")) and step.error >= tolerance:
-        action, spread = informative_action(
-            observed,
-            hypotheses(est),
-            length=row.length,
-            mass=row.mass,
-            model=model,
-            seed=step.index,
-        )
-        predicted = _one(model, observed, action, params, torch.float32)
-        mode, status, extra = "explore", "active", {"disagreement": spread}
-    else:
-        ba = search(
-            observed,
-            np.asarray(row.target),
-            params,
-            model=model,
-            horizon=int(row.options.get("horizon", 1)),
-            seed=step.index,
-        )
-        expected = ba.predicted_error if ba.horizon == 1 else ba.sequence_error
-        reason, status = hold_or_act(
-            step.error,
-            float(expected),
-            tolerance=tolerance,
-            margin=float(_setting(row, "hold_margin")),
-        )
-        step.predicted = np.asarray(ba.predicted).tolist()
-        step.predicted_error = float(ba.predicted_error)
-        if reason is not None:
-            step.action, step.hold_reason = None, reason
-            mode = "reached" if status == "reached" else "hold"
-            step.info = {"mode": mode, "hold_reason": reason, "model": info}
-            return status
-        action, predicted = ba.action, np.asarray(ba.predicted)
-        mode, extra = "target", {}
-    step.action = action
-    step.predicted = predicted.tolist()
-    step.predicted_error = float(shape_error(predicted, np.asarray(row.target)))
-    before, after = grasp_poses(observed, action)
+    step.action, step.hold_reason = nxt.action, nxt.hold_reason
+    step.predicted = None if nxt.predicted is None else nxt.predicted.tolist()
+    step.predicted_error = nxt.predicted_error
+    if nxt.action is None:
+        step.info = {"mode": nxt.mode, "hold_reason": nxt.hold_reason, "model": info}
+        return nxt.status
+    before, after = grasp_poses(observed, nxt.action)
+    extra = {} if nxt.disagreement is None else {"disagreement": nxt.disagreement}
     step.info = {
-        "mode": mode,
+        "mode": nxt.mode,
         **extra,
         "grasp_before": dict(zip(("x", "y", "yaw"), before, strict=True)),
         "grasp_after": dict(zip(("x", "y", "yaw"), after, strict=True)),
         "model": info,
         "plan": plan_poses(
             observed,
-            action,
+            nxt.action,
             table_z=float(_setting(row, "table_z") or 0.0),
             approach_m=float(_setting(row, "approach_height")),
             lift_m=float(_setting(row, "approach_height")),
@@ -497,7 +474,7 @@ def _plan_step(runtime: Runtime, row: PlanningSession, step: PlanningStep, est: 
             model=info,
         ),
     }
-    return status
+    return nxt.status
 
 
 def post_observation(

@@ -212,3 +212,68 @@ def hold_or_act(
             "active",
         )
     return None, "active"
+
+
+@dataclass(frozen=True)
+class NextStep:
+    """What a session does after an observation: the action (None: hold or reached), its
+    predicted shape (16, 2) m and error to the target m, the mode ("explore" | "target" | "hold"
+    | "reached"), the session's status, why it holds, and an exploring action's disagreement m."""
+
+    action: dict[str, Any] | None
+    predicted: np.ndarray | None
+    predicted_error: float | None
+    mode: str
+    status: str
+    hold_reason: str | None = None
+    disagreement: float | None = None
+
+
+def plan_next(
+    observed: Any,
+    target: Any,
+    est: SessionEstimate,
+    *,
+    index: int,
+    length: float,
+    mass: float,
+    model: Model,
+    explore: int = 0,
+    tolerance: float = 0.005,
+    margin: float = 0.0005,
+    horizon: int = 1,
+) -> NextStep:
+    """A session's step `index` from its observed (16, 2) m shape with the estimate `est`: an
+    informative action while index < explore (and the error above the tolerance), else the best
+    action toward the target (seeded by index), or none when the error is under the tolerance
+    or no action is predicted to lower it by `margin` m."""
+    from models.shapes import shape_error
+    from workers.planning.actions import best_action
+
+    S, T = np.asarray(observed, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    error = float(shape_error(S, T))
+    params = np.array([est.kd, est.kb, length, mass])
+    if index < explore and error >= tolerance:
+        action, spread = informative_action(
+            S, hypotheses(est), length=length, mass=mass, model=model, seed=index
+        )
+        dtype = torch.float32 if is_differentiable(model) else torch.float64
+        with torch.no_grad():
+            pred = model(
+                torch.as_tensor(S, dtype=dtype)[None],
+                torch.tensor([action["edge"]]),
+                torch.as_tensor(motion_of(action), dtype=dtype)[None],
+                torch.as_tensor(params, dtype=dtype)[None],
+            )
+        P = pred[0].detach().double().numpy()
+        return NextStep(
+            action, P, float(shape_error(P, T)), "explore", "active", disagreement=spread
+        )
+    ba = best_action(S, T, params, model=model, horizon=horizon, seed=index)
+    expected = ba.predicted_error if ba.horizon == 1 else ba.sequence_error
+    reason, status = hold_or_act(error, float(expected), tolerance=tolerance, margin=margin)
+    P = np.asarray(ba.predicted, dtype=np.float64)
+    if reason is not None:
+        mode = "reached" if status == "reached" else "hold"
+        return NextStep(None, P, float(ba.predicted_error), mode, status, hold_reason=reason)
+    return NextStep(ba.action, P, float(ba.predicted_error), "target", status)

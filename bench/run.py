@@ -1,7 +1,7 @@
 """`make bench`: the figures the issues name, as JSON (never asserted in tests).
 
 One module per area (`bench.label_job`, `bench.labeling`, `bench.corrector`, `bench.multiview`,
-`bench.dynamics`, `bench.planning`, `bench.planning_learning`, `bench.perception`, `bench.load`, `bench.label_fanout`,
+`bench.dynamics`, `bench.planning`, `bench.planning_learning`, `bench.load`, `bench.label_fanout`,
 `bench.scene`, `bench.viewer`); this runner names the
 machine and runs the sections."""
 
@@ -106,8 +106,8 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
 
         return bench(dtype=_dynamics_dtype())
 
-    def perception() -> dict[str, Any]:
-        from bench.perception import bench
+    def planning_learning() -> dict[str, Any]:
+        from bench.planning_learning import bench
 
         return bench()
 
@@ -148,7 +148,6 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
         "dynamics": dynamics,
         "planning": planning,
         "planning_learning": planning_learning,
-        "perception": perception,
         "load": load,
         "label_fanout": label_fanout,
         "scene": scene,

@@ -1,8 +1,8 @@
 """`make bench`: the figures the issues name, as JSON (never asserted in tests).
 
 One module per area (`bench.label_job`, `bench.labeling`, `bench.corrector`, `bench.multiview`,
-`bench.dynamics`, `bench.planning`, `bench.planning_learning`, `bench.load`, `bench.label_fanout`,
-`bench.scene`, `bench.viewer`); this runner names the
+`bench.dynamics`, `bench.planning`, `bench.planning_learning`, `bench.perception`, `bench.load`,
+`bench.label_fanout`, `bench.scene`, `bench.viewer`); this runner names the
 machine and runs the sections."""
 
 from __future__ import annotations
@@ -111,6 +111,11 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
 
         return bench()
 
+    def perception() -> dict[str, Any]:
+        from bench.perception import bench
+
+        return bench()
+
     def label_job() -> dict[str, Any]:
         out = bench_label_job()
         # a longer recording: the refinement's CNN still looks at 8 views, the polish at all
@@ -148,6 +153,7 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
         "dynamics": dynamics,
         "planning": planning,
         "planning_learning": planning_learning,
+        "perception": perception,
         "load": load,
         "label_fanout": label_fanout,
         "scene": scene,

@@ -200,7 +200,9 @@ def _walk_paths(nb: np.ndarray, members: np.ndarray) -> list[list[int]]:
     nb (N, 8): each pixel's neighbours among the members (-1 none), 4-neighbours first;
     members (M,): the pixel indices to walk."""
     deg = (nb[members] >= 0).sum(axis=1)
-    nbl = nb.tolist()
+    # a path pixel has <= 2 neighbours, one of them where the walk came from: keep two columns
+    # (the neighbours, -1 after them) to make the Python lists 4x smaller
+    nbl = np.sort(nb, axis=1)[:, :-3:-1].tolist()
     seen = bytearray(nb.shape[0])
     out: list[list[int]] = []
     # ends first (paths), then whatever is left (cycles)
@@ -269,11 +271,11 @@ def _build_graph(skel: np.ndarray) -> _Graph:
     if seg_members.size == 0:
         return _Graph(segs, node_is_junction, node_center, jp)
     nbs = np.where(has & ~isj[np.where(has, nb, 0)], nb, -1)
-    nbj = np.where(has, jlab[np.where(has, nb, 0)], -1).tolist()  # junction label per neighbour
+    nbj = np.where(has, jlab[np.where(has, nb, 0)], -1)  # junction label per neighbour
 
     def adj_junctions(p: int) -> list[int]:
         out: list[int] = []
-        for lab_ in nbj[p]:
+        for lab_ in nbj[p].tolist():
             if lab_ >= 0 and lab_ not in out:
                 out.append(lab_)
         return out

@@ -8,7 +8,8 @@ the photo (a crossing split between the two), `band` the line graphs alone, each
 width through every crossing (what the perceive routes return). Figures per split, variant and
 method: mean instance IoU (Hungarian matching of predicted to true instances, the mean over
 max(n_true, n_pred), so that a missed or an extra rod counts 0), count accuracy (the share of
-images with the right number of DLOs) and ms an image (p50 / mean wall clock on one thread:
+images with the right number of DLOs) and ms an image (each image timed 3 times, the fastest
+kept; p50 / mean wall clock on one thread:
 `cv2.setNumThreads(1)`, `torch.set_num_threads(1)`; `cpu_ms_p50` the thread's CPU time, steadier
 than the wall clock on a shared machine). `mBEST` holds ids 0-19 (development), `mBEST_eval`
 ids 20-39 (reporting only: no parameter was chosen on it).
@@ -16,6 +17,7 @@ ids 20-39 (reporting only: no parameter was chosen on it).
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from pathlib import Path
@@ -69,7 +71,9 @@ def instance_ious(truth: np.ndarray, pred: list[np.ndarray]) -> list[float]:
     return got + [0.0] * (n - len(got))
 
 
-def _evaluate(samples: list[dict[str, Any]], *, variant: str, method: str) -> dict[str, Any]:
+def _evaluate(
+    samples: list[dict[str, Any]], *, variant: str, method: str, repeats: int = 3
+) -> dict[str, Any]:
     ious: list[float] = []
     right = 0
     ms: list[float] = []
@@ -80,15 +84,20 @@ def _evaluate(samples: list[dict[str, Any]], *, variant: str, method: str) -> di
         mask = label > 0
         if variant == "clean":
             mask = clean(mask)
-        t0, c0 = time.perf_counter(), time.thread_time()
+        image = smp["image"] if method == "image" else None
+        # timed `repeats` times, the fastest kept: a shared machine only ever adds time
+        dt = dc = math.inf
+        for _ in range(repeats):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            if method == "band":
+                lgs = extract_line_graphs(mask)
+            else:
+                lgs, lab = segment_instances(mask, image=image)
+            dt = min(dt, time.perf_counter() - t0)
+            dc = min(dc, time.thread_time() - c0)
         if method == "band":
-            lgs = extract_line_graphs(mask)
-            dt, dc = time.perf_counter() - t0, time.thread_time() - c0
             pred = [render_band(mask.shape, lg.dense_px, lg.width_px) & mask for lg in lgs]
         else:
-            image = smp["image"] if method == "image" else None
-            lgs, lab = segment_instances(mask, image=image)
-            dt, dc = time.perf_counter() - t0, time.thread_time() - c0
             pred = [lab == j + 1 for j in range(len(lgs))]
         ms.append(1e3 * dt)
         cpu_ms.append(1e3 * dc)

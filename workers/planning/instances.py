@@ -156,8 +156,18 @@ def segment_instances(
     if amb.size:
         uv = ui[amb].astype(np.float64)
         dist = np.empty((amb.size, K))
-        for j, lg in enumerate(lgs):
-            dist[:, j], _ = cKDTree(_densify(lg.dense_px, 0.5)).query(uv)
+        # a k-d tree answers far queries slowly: bounded first, the few left unbounded
+        bound = 3.0 * max(lg.width_px for lg in lgs) + 2.0
+        trees = [
+            cKDTree(_densify(lg.dense_px, 1.0), balanced_tree=False, compact_nodes=False)
+            for lg in lgs
+        ]
+        for j, tree in enumerate(trees):
+            dist[:, j], _ = tree.query(uv, distance_upper_bound=bound)
+        far = np.flatnonzero(~np.isfinite(dist).any(axis=1))
+        for j, tree in enumerate(trees):
+            if far.size:
+                dist[far, j], _ = tree.query(uv[far])
         lab[amb] = np.argmin(dist, axis=1)
         if image is not None:
             half = np.array([lg.width_px / 2 + BAND_MARGIN_PX for lg in lgs])

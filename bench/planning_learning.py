@@ -120,6 +120,7 @@ def bench(
     margin: float = 0.0005,
     variants: tuple[str, ...] = VARIANTS,
     model_kind: str = "auto",
+    horizon: int = 1,
 ) -> dict[str, Any]:
     """-> JSON-able figures (errors in mm, ratio errors as fractions)."""
     torch.set_num_threads(1)
@@ -147,6 +148,7 @@ def bench(
         "explore": explore,
         "noise_m": noise,
         "hold_margin_m": margin,
+        "horizon": horizon,
         "estimated_once_ratio_rel_error": [
             abs(e.ratio / (r["kb"] / r["kd"]) - 1) for e, r in zip(once, ropes, strict=True)
         ],
@@ -187,7 +189,7 @@ def bench(
                 if k >= 1:
                     ratio_after[i][k] = est[i].ratio
                 if k == steps:
-                    break
+                    continue  # (the last shape: learned from, not planned from)
                 nxt = plan_next(
                     seen[i],
                     target_of[i],
@@ -199,6 +201,7 @@ def bench(
                     explore=n_explore,
                     tolerance=0.0,
                     margin=margin,
+                    horizon=horizon,
                 )
                 holds[i] += nxt.action is None
                 acts.append(nxt.action)

@@ -31,6 +31,7 @@ LEARN_STARTS = 3  # gradient starts of a warm-started re-estimate (around the la
 LEARN_STEPS = 30  # Adam steps of a warm-started re-estimate
 PERCEPTION_NOISE_M = 0.001  # the loss rise that the curvature uncertainty is measured at, m
 MIN_SIGMA = 0.05  # the hypotheses never lie closer than this (log r) to the estimate
+EXPLORE_SLACK_M = 0.005  # an exploring action may take the shape this much further from the target
 
 
 @dataclass(frozen=True)
@@ -167,11 +168,15 @@ def informative_action(
     model: Model,
     n_per_edge: int = 8,
     seed: int = 0,
+    target: Any = None,
+    slack: float = math.inf,
 ) -> tuple[dict[str, Any], float]:
     """(16, 2) m shape and H kb/kd hypotheses -> (the candidate action whose predicted results
     under the hypotheses disagree most, that disagreement: mean over nodes of the spread (std)
     of the predicted node positions across the hypotheses, m). Not random: the candidates are
-    drawn, the choice is the most telling one."""
+    drawn, the choice is the most telling one. With a (16, 2) m target, only candidates whose
+    mean predicted result is at most `slack` m further from it than the shape is now compete
+    (all of them when none is)."""
     S = np.asarray(shape, dtype=np.float64)
     cand = candidate_actions(n_per_edge, np.random.default_rng(seed))
     C, H = len(cand), len(ratios)
@@ -187,7 +192,14 @@ def informative_action(
         )
     P = pred.detach().double().reshape(H, C, -1, 2)
     spread = (P - P.mean(0, keepdim=True)).pow(2).sum(-1).mean(0).sqrt().mean(-1)  # (C,) m
-    k = int(spread.argmax())
+    score = spread.clone()
+    if target is not None and math.isfinite(slack):
+        T = torch.as_tensor(np.asarray(target, dtype=np.float64))
+        now = float((torch.as_tensor(S) - T).norm(dim=-1).mean())
+        worse = (P.mean(0) - T).norm(dim=-1).mean(-1) > now + slack  # (C,)
+        if not bool(worse.all()):
+            score[worse] = -1.0
+    k = int(score.argmax())
     a = cand[k]
     action = {"edge": int(a[0]), "dx": float(a[1]), "dy": float(a[2]), "dtheta": float(a[3])}
     return action, float(spread[k])
@@ -242,9 +254,11 @@ def plan_next(
     tolerance: float = 0.005,
     margin: float = 0.0005,
     horizon: int = 1,
+    explore_slack: float = EXPLORE_SLACK_M,
 ) -> NextStep:
     """A session's step `index` from its observed (16, 2) m shape with the estimate `est`: an
-    informative action while index < explore (and the error above the tolerance), else the best
+    informative action while index < explore (and the error above the tolerance; among those
+    predicted to take it at most `explore_slack` m further from the target), else the best
     action toward the target (seeded by index), or none when the error is under the tolerance
     or no action is predicted to lower it by `margin` m."""
     from models.shapes import shape_error
@@ -255,7 +269,14 @@ def plan_next(
     params = np.array([est.kd, est.kb, length, mass])
     if index < explore and error >= tolerance:
         action, spread = informative_action(
-            S, hypotheses(est), length=length, mass=mass, model=model, seed=index
+            S,
+            hypotheses(est),
+            length=length,
+            mass=mass,
+            model=model,
+            seed=index,
+            target=T,
+            slack=explore_slack,
         )
         dtype = torch.float32 if is_differentiable(model) else torch.float64
         with torch.no_grad():

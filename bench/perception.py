@@ -44,8 +44,11 @@ def load_split(root: Path) -> list[dict[str, Any]]:
     out = []
     for s in ("S1", "S2", "S3"):
         for jp in sorted((root / s / "images").glob("img*.jpg"), key=lambda p: int(p.stem[3:])):
-            img = cv2.cvtColor(cv2.imread(str(jp)), cv2.COLOR_BGR2RGB)
+            bgr = cv2.imread(str(jp))
             lab = cv2.imread(str(root / s / "labels_png" / f"{jp.stem}.png"), cv2.IMREAD_UNCHANGED)
+            if bgr is None or lab is None:
+                raise FileNotFoundError(f"{root / s}: {jp.stem} unreadable (photo or label)")
+            img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             out.append({"name": f"{s}/{jp.stem}", "image": img, "label": lab})
     return out
 

@@ -26,7 +26,9 @@ def _curve(kind: str) -> np.ndarray:
     return np.stack([150 + 340 * t, 30 + 420 * t + 25 * np.sin(3 * t)], 1)  # a diagonal
 
 
-def _scene(top: str, hole_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _scene(
+    top: str, hole_px: int, colours: tuple[tuple[int, int, int], ...] = (PINK, GREEN)
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Two 11 px rods crossing once -> (mask with a hole_px gap where the lower rod meets the
     upper one, the true label map (1 = a, 2 = b; the crossing to the rod on top), RGB photo)."""
     a = render_band((H, W), _curve("a"), 11.0)
@@ -41,7 +43,7 @@ def _scene(top: str, hole_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     # the photo: dark table, each rod its colour, darker towards its edges (a round rod)
     rng = np.random.default_rng(0)
     img = np.full((H, W, 3), 25.0) + rng.normal(0, 3, (H, W, 3))
-    for lab, col in ((1, PINK), (2, GREEN)):
+    for lab, col in ((1, colours[0]), (2, colours[1])):
         m = truth == lab
         dt = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 5)
         shade = 0.55 + 0.45 * np.clip(dt / 5.5, 0, 1)
@@ -64,8 +66,10 @@ def _ious(truth: np.ndarray, labels: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("top", ["a", "b"])
 @pytest.mark.parametrize("hole_px", [0, 3])
-def test_crossing_goes_to_the_rod_on_top(top, hole_px):
-    mask, truth, img = _scene(top, hole_px)
+@pytest.mark.parametrize("colours", [(PINK, GREEN), (PINK, PINK)], ids=["two_colours", "one"])
+def test_crossing_goes_to_the_rod_on_top(top, hole_px, colours):
+    """One colour: only the shading (a round rod's darker edges) tells which rod is on top."""
+    mask, truth, img = _scene(top, hole_px, colours)
     lgs, labels = segment_instances(mask, image=img)
     assert len(lgs) == 2
     ious = _ious(truth, labels)

@@ -23,6 +23,9 @@ pytestmark = [pytest.mark.browser]
 
 SHOTS = REPO / "var" / "screenshots"
 MODAL_TITLE = "Sign in to the dlolab 3D view"
+# Chromium here draws WebGL in software: a screenshot waits for a frame, which on a loaded
+# 2-core machine took over 15 s once (the page's default timeout)
+SHOT_TIMEOUT_MS = 120_000
 
 
 def _free_port() -> int:
@@ -101,7 +104,7 @@ def _click_a_frustum(page: Any, tmp_path: Path) -> None:
             if page.get_by_text("Open in the web app").count():
                 page.get_by_text("Open in the web app").wait_for()
                 shot = tmp_path / "viewer_clicked.png"
-                page.screenshot(path=str(shot))
+                page.screenshot(path=str(shot), timeout=SHOT_TIMEOUT_MS)
                 shutil.copy(shot, SHOTS / shot.name)
                 link = page.get_by_role("link", name="Open in the web app")
                 assert "/#/p/" in (link.get_attribute("href") or "")
@@ -111,7 +114,7 @@ def _click_a_frustum(page: Any, tmp_path: Path) -> None:
 
 
 def _canvas_shot(page: Any, path: Path) -> np.ndarray:
-    page.screenshot(path=str(path))
+    page.screenshot(path=str(path), timeout=SHOT_TIMEOUT_MS)
     img = cv2.imread(str(path))
     assert img is not None
     return img

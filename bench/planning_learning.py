@@ -8,7 +8,8 @@ closed loop of `steps` steps from the straight rope, planned with
       experiment does), never updated;
   (c) "learning": a session that learns from its own steps (`workers.planning.learning`, the
       functions a planning session runs: re-estimate after every executed step, warm-started);
-  (d) "learning_explore": (c) whose first `explore` actions are informative ones.
+  (d) "learning_explore": (c) whose first `explore` actions are informative ones;
+  and, as the ceiling of the planner itself, "oracle": the hidden kd, kb.
 Every variant holds (no action) when no action is predicted to lower the error by 0.5 mm, as a
 session does. Reported: mean and worst final error per variant, and for (c), (d) the kb/kd
 ratio error |r_est / r - 1| of the estimate after 1, 3 and `steps` steps (held steps
@@ -39,7 +40,7 @@ from workers.planning.learning import (
 from workers.planning.model import load_planning_model
 from workers.planning.targets import target_shape
 
-VARIANTS = ("mid", "estimated_once", "learning", "learning_explore")
+VARIANTS = ("mid", "estimated_once", "learning", "learning_explore", "oracle")
 TARGET_ANGLE = {"I": math.pi / 6, "L": 0.0, "S": 0.0, "U": 0.0}
 CENTRE = (0.45, 0.0)
 MID = (15.0, 0.75)
@@ -159,7 +160,11 @@ def bench(
         R = len(runs)
         state = np.stack([_straight(ropes[ri]["length"]) for ri, _ in runs])
         est = [
-            once[ri] if variant == "estimated_once" else SessionEstimate.initial(*MID, "mid")
+            once[ri]
+            if variant == "estimated_once"
+            else SessionEstimate.initial(ropes[ri]["kd"], ropes[ri]["kb"], "given")
+            if variant == "oracle"
+            else SessionEstimate.initial(*MID, "mid")
             for ri, _ in runs
         ]
         learning = variant.startswith("learning")

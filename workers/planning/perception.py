@@ -3,8 +3,11 @@
 Pipeline: mask -> Zhang-Suen thinning (vectorised numpy) -> skeleton pixel graph (junction regions
 and segments) -> spur pruning -> junction regions joined by short segments merged into crossing
 clusters -> at every cluster the branches are paired by minimal bending (the pair whose directions
-continue most straightly) -> chains walked end to end -> one dense ordered polyline per DLO with its
+continue most straightly) -> chains walked end to end (two ends left over at neighbouring
+crossings joined where they continue each other) -> one dense ordered polyline per DLO with its
 pixel width -> back-projection onto the table plane z = table_z (robot frame) -> 16 nodes.
+One instance label map per mask (a crossing's pixels to the DLO on top where a photo is
+given): `workers.planning.instances`.
 """
 
 from __future__ import annotations

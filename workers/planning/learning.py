@@ -110,7 +110,7 @@ def learn(
     """Re-estimate kd, kb from all the observations (the batched gradient estimate, warm-started
     at the previous ratio) -> SessionEstimate. Its uncertainty: the bootstrap over observations
     (3 or more), else the loss curvature (the log r half-width where the profile rises by 1 mm);
-    `previous` unchanged when there is nothing to learn from."""
+    `previous` unchanged when there is nothing to learn from (or the estimate is not finite)."""
     if not observations:
         return previous
     est = estimate_params(
@@ -124,6 +124,8 @@ def learn(
         seed=seed,
         init_ratio=previous.ratio,
     )
+    if not all(math.isfinite(v) for v in (est.kd, est.kb, est.ratio, est.loss)):
+        return previous  # (observations the model cannot explain at all: nothing learned)
     sigma = est.ratio_uncertainty
     if len(observations) < 3 or not math.isfinite(sigma):
         logr = np.log([p[0] for p in est.profile])

@@ -94,12 +94,36 @@ def perceive(
     return svc.perceive(_mask(file.file.read()), _meta(meta), all_dlos=False)
 
 
+def _photo(data: bytes) -> np.ndarray:
+    """The optional RGB photo of a mask (PNG / JPEG, as stored: no EXIF rotation) -> (H, W, 3)
+    uint8 RGB; 422 naming `image`."""
+    from backend.imaging import ImageRejected, check_image
+
+    try:
+        check_image(data, max_pixels=40_000_000)
+    except ImageRejected as exc:
+        raise field_error("image", str(exc).removeprefix("file: ")) from exc
+    bgr = cv2.imdecode(
+        np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    )
+    if bgr is None:
+        raise field_error("image", "not a decodable PNG or JPEG")
+    return cast(np.ndarray, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+
+
 @router.post("/planning/perceive-all")
 def perceive_all(
-    _: PrincipalDep, file: Annotated[UploadFile, File()], meta: Annotated[str, Form()]
+    _: PrincipalDep,
+    file: Annotated[UploadFile, File()],
+    meta: Annotated[str, Form()],
+    image: Annotated[UploadFile | None, File()] = None,
 ) -> dict:
-    """Binary mask PNG -> every DLO (longest first), each with its measured length."""
-    return svc.perceive(_mask(file.file.read()), _meta(meta), all_dlos=True)
+    """Binary mask PNG -> every DLO (longest first), each with its measured length and its
+    visible pixels (`mask`, COCO RLE). With the photo the mask was made from (`image`, same
+    size), a crossing's pixels go to the DLO on top (`crossings: "on top"`); without it they
+    are split between the two (`"shared"`)."""
+    photo = _photo(image.file.read()) if image is not None else None
+    return svc.perceive(_mask(file.file.read()), _meta(meta), all_dlos=True, image=photo)
 
 
 @router.post("/planning/perceive-cloud")

@@ -220,9 +220,19 @@ def _perceive_meta(
     return intr, T, float(meta.get("table_z", 0.0)), previous
 
 
-def perceive(mask: np.ndarray, meta: dict[str, Any], *, all_dlos: bool) -> dict[str, Any]:
-    """Mask -> line graph(s) on the table: 16 nodes and measured length."""
-    from workers.planning.perception import perceive_all, perceive_mask
+def perceive(
+    mask: np.ndarray,
+    meta: dict[str, Any],
+    *,
+    all_dlos: bool,
+    image: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """Mask -> line graph(s) on the table: 16 nodes and measured length. Every DLO (all_dlos)
+    also comes with its visible pixels as a COCO RLE `mask`: with the (H, W, 3) RGB photo
+    `image`, a crossing's pixels go to the DLO on top (workers.planning.instances)."""
+    from workers.labeling.coco import encode_rle
+    from workers.planning.instances import perceive_instances
+    from workers.planning.perception import perceive_mask
 
     intr, T, table_z, previous = _perceive_meta(meta)
     if mask.shape != (intr.height, intr.width):
@@ -231,11 +241,23 @@ def perceive(mask: np.ndarray, meta: dict[str, Any], *, all_dlos: bool) -> dict[
             f"mask is {mask.shape[1]}x{mask.shape[0]} but the intrinsics "
             f"say {intr.width}x{intr.height}",
         )
+    if image is not None and image.shape[:2] != mask.shape:
+        raise field_error(
+            "image",
+            f"photo is {image.shape[1]}x{image.shape[0]} but the mask is "
+            f"{mask.shape[1]}x{mask.shape[0]}",
+        )
     kw: dict[str, Any] = dict(intrinsics=intr, T_robot_camera=T, table_z=table_z, previous=previous)
     try:
         if all_dlos:
-            found = perceive_all(mask, **kw)
-            return {"dlos": [_perceived(p) for p in found]}
+            found, labels = perceive_instances(mask, image=image, **kw)
+            return {
+                "dlos": [
+                    {**_perceived(p), "mask": encode_rle(labels == j + 1)}
+                    for j, p in enumerate(found)
+                ],
+                "crossings": "on top" if image is not None else "shared",
+            }
         return _perceived(perceive_mask(mask, **kw))
     except ValueError as exc:
         raise field_error("file", str(exc)) from exc

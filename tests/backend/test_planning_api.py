@@ -433,3 +433,48 @@ def test_viewers_cannot_start_planning_work(stack):
         },
     )
     assert r.status_code == 200
+
+
+def test_perceive_all_gives_each_dlo_its_visible_pixels_and_the_crossing_to_the_top(stack):
+    """perceive-all with the photo: two rods, each with a COCO RLE of its visible pixels, the
+    crossing's pixels in the rod on top's mask; without the photo they are shared; a photo of
+    another size is a 422 naming `image`."""
+    from pycocotools import mask as mask_utils
+
+    from tests.workers.planning.test_perception_instances import H, W, _curve, _scene
+    from workers.planning.instances import render_band
+
+    mask, truth, rgb = _scene("b", 3)
+    intr = {"width": W, "height": H, "fx": 600.0, "fy": 600.0, "cx": W / 2 - 0.5, "cy": H / 2 - 0.5}
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [0.45, 0.0, 0.8]
+    meta = json.dumps({"intrinsics": intr, "T_robot_camera": T.tolist(), "table_z": 0.0})
+    png = cv2.imencode(".png", mask.astype(np.uint8) * 255)[1].tobytes()
+    photo = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
+
+    def post(**files: tuple[str, bytes, str]):
+        return stack.client.post(
+            f"{API}/planning/perceive-all",
+            headers=stack.admin,
+            files={"file": ("m.png", png, "image/png"), **files},
+            data={"meta": meta},
+        )
+
+    r = post(image=("photo.png", photo, "image/png"))
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["crossings"] == "on top" and len(out["dlos"]) == 2
+    masks = [
+        mask_utils.decode({**d["mask"], "counts": d["mask"]["counts"].encode()}) > 0
+        for d in out["dlos"]
+    ]
+    assert not (masks[0] & masks[1]).any() and ((masks[0] | masks[1]) == mask).all()
+    cross = render_band((H, W), _curve("a"), 11.0) & render_band((H, W), _curve("b"), 11.0)
+    top = max(range(2), key=lambda j: (masks[j] & (truth == 2)).sum())  # rod b is on top
+    assert masks[top][cross].mean() >= 0.9
+    shared = post().json()
+    assert shared["crossings"] == "shared" and len(shared["dlos"]) == 2
+    small = cv2.imencode(".png", rgb[: H // 2])[1].tobytes()
+    bad = post(image=("photo.png", small, "image/png"))
+    assert bad.status_code == 422 and "image" in bad.text, bad.text

@@ -11,11 +11,22 @@ on top.
 
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from workers.planning.perception import LineGraph, _cleaned_mask, _densify, _line_graphs_of_clean
+from models.shapes import N_NODES
+from workers.labeling.geometry import Intrinsics, as_intrinsics
+from workers.planning.perception import (
+    LineGraph,
+    Perceived,
+    _cleaned_mask,
+    _densify,
+    _line_graphs_of_clean,
+    _perceive_graph,
+)
 
 BAND_MARGIN_PX = 0.5  # a pixel within width/2 + this of a centreline lies on that DLO
 MIN_RUN_SAMPLES = 2  # a centreline inside another DLO's band for fewer samples is no crossing
@@ -179,3 +190,35 @@ def segment_instances(
                 lab[amb[near & on[:, top] & on[:, under]]] = top
     labels[ui[:, 1], ui[:, 0]] = lab + 1
     return lgs, labels
+
+
+def perceive_instances(
+    mask: np.ndarray,
+    *,
+    intrinsics: Intrinsics | dict[str, Any],
+    T_robot_camera: np.ndarray,
+    image: np.ndarray | None = None,
+    table_z: float = 0.0,
+    previous: np.ndarray | None = None,
+    n_nodes: int = N_NODES,
+) -> tuple[list[Perceived], np.ndarray]:
+    """`perceive_all` with each DLO's visible pixels: (H, W) bool mask [+ (H, W, 3) RGB uint8
+    photo] -> every DLO longest first (16 nodes (16, 2) m robot xy, length m) and the (H, W)
+    int32 label map of `segment_instances` (j + 1: DLO j; a crossing goes to the DLO on top
+    where the photo is given)."""
+    if n_nodes < 2:
+        raise ValueError("n_nodes: must be >= 2")
+    intr = as_intrinsics(intrinsics)
+    lgs, labels = segment_instances(mask, image=image)
+    found = [
+        _perceive_graph(
+            lg,
+            intrinsics=intr,
+            T_robot_camera=T_robot_camera,
+            table_z=table_z,
+            previous=previous,
+            n_nodes=n_nodes,
+        )
+        for lg in lgs
+    ]
+    return found, labels

@@ -169,6 +169,10 @@ export async function renderImage(ui, pid, iid, current) {
   $("#save-annotation").addEventListener("click", (ev) => saveAnnotation(ev.currentTarget));
   $("#undo").addEventListener("click", undo);
   $("#redo").addEventListener("click", redo);
+  // The toolbar hands the keys back to the image: Enter saves after a click on Undo, say.
+  $("#view-toolbar").addEventListener("click", (ev) => {
+    if (ev.target.closest("button") && ev.target.id !== "help-open") canvas.focus({ preventScroll: true });
+  });
   $("#clear-points").addEventListener("click", clearPoints);
   $("#correct").addEventListener("click", (ev) => correct(ev.currentTarget));
   $("#zoom-fit").addEventListener("click", () => fit());
@@ -191,13 +195,16 @@ export async function renderImage(ui, pid, iid, current) {
     s.fitted = fitted;
     const { k, tx, ty } = view;
     canvas.style.transform = `translate(${tx}px, ${ty}px) scale(${k})`;
+    // Enlarged: each image pixel a sharp square; reduced: smoothed (nearest would alias).
+    canvas.style.imageRendering = k * (window.devicePixelRatio || 1) >= 1 ? "pixelated" : "auto";
     wrap.dataset.zoom = String(k);
     $("#zoom-value").textContent = `${Math.round(k * window.devicePixelRatio * 100)} %`;
+    showCursor();
     drawOverlay();
   }
   /** Size the viewport: the stage's width, and as tall as the fitted image (within the window). */
   function layout() {
-    const cw = wrap.parentElement.clientWidth;
+    const cw = wrap.clientWidth;
     const maxH = Math.max(240, window.innerHeight - 190);
     const ch = Math.max(120, Math.min(maxH, Math.floor((cw * H) / W)));
     wrap.style.height = `${ch}px`;
@@ -270,17 +277,29 @@ export async function renderImage(ui, pid, iid, current) {
     const hit = hitPoint(s.view, s.points, x, y, HIT_RADIUS);
     if (hit >= 0 && !ev.shiftKey) {
       s.selected = hit;
-      press = { mode: "drag", index: hit, before: snapshot(), x0: x, y0: y, moved: false };
+      // Keep the grab offset: the point does not jump to the cursor when the drag starts.
+      const [u0, v0] = screenToImage(s.view, x, y);
+      const [pu, pv] = s.points[hit];
+      press = { mode: "drag", index: hit, before: snapshot(), x0: x, y0: y, moved: false, du: pu - u0, dv: pv - v0 };
       drawOverlay();
       return;
     }
     press = { mode: "click", x0: x, y0: y, view: s.view, moved: false, shift: ev.shiftKey };
   });
 
+  let cursor = null; // the pointer's last viewport position
+  function showCursor() {
+    if (!cursor) return;
+    const [u, v] = screenToImage(s.view, ...cursor);
+    $("#cursor-info").textContent = `u ${u.toFixed(2)}, v ${v.toFixed(2)} px · zoom ${s.view.k.toFixed(2)} · ${s.points.length} points · ? lists the shortcuts`;
+  }
+  wrap.addEventListener("pointerleave", () => { cursor = null; });
+
   wrap.addEventListener("pointermove", (ev) => {
     const [x, y] = local(ev);
     const [u, v] = screenToImage(s.view, x, y);
-    $("#cursor-info").textContent = `u ${u.toFixed(2)}, v ${v.toFixed(2)} px · zoom ${s.view.k.toFixed(2)} · ${s.points.length} points · ? lists the shortcuts`;
+    cursor = [x, y];
+    showCursor();
     if (ev.pointerType === "touch" && touches.has(ev.pointerId)) touches.set(ev.pointerId, [x, y]);
     if (!press) {
       wrap.classList.toggle("over-point", hitPoint(s.view, s.points, x, y, HIT_RADIUS) >= 0);
@@ -303,7 +322,7 @@ export async function renderImage(ui, pid, iid, current) {
       setView(panBy(press.view, x - press.x0, y - press.y0));
     } else if (press.mode === "drag" && (far || press.moved)) {
       press.moved = true;
-      s.points[press.index] = [round2(clampU(u)), round2(clampV(v))];
+      s.points[press.index] = [round2(clampU(u + press.du)), round2(clampV(v + press.dv))];
       updatePoints();
     }
   });
@@ -349,6 +368,8 @@ export async function renderImage(ui, pid, iid, current) {
       t instanceof HTMLSelectElement;
     if (typing) return;
     const key = ev.key;
+    // Enter and Space on a focused button, link or checkbox are that control's own.
+    if ((key === "Enter" || key === " ") && t.closest?.("button, a[href], input, summary")) return;
     const mod = ev.ctrlKey || ev.metaKey;
     const lower = key.length === 1 ? key.toLowerCase() : key;
     let done = true;

@@ -48,6 +48,9 @@ def _project(server: Any, tmp_path: Path, name: str, n_images: int = 1) -> tuple
 
 
 def _open(page: Any, server: Any, pid: int, iid: int) -> None:
+    """Sign in with the admin token and open the image view; console errors are collected."""
+    page.console_errors = []
+    page.on("console", lambda m: m.type == "error" and page.console_errors.append(m.text))
     page.goto(server.url + "/")
     page.evaluate(f"localStorage.setItem('dlolab.token', '{server.token}')")
     page.goto(f"{server.url}/#/p/{pid}/i/{iid}")
@@ -203,10 +206,11 @@ def test_clicks_store_exact_pixels_at_every_zoom(page: Any, server: Any, tmp_pat
     assert box["x"] >= vbox["x"] - 0.01 and box["y"] >= vbox["y"] - 0.01
     _shot(page, tmp_path, "image_view_fit.png")
     assert not page.errors, page.errors
+    assert not page.console_errors, page.console_errors
 
 
 def test_drag_insert_delete_undo_redo(page: Any, server: Any, tmp_path: Path) -> None:
-    """Points: add, drag, insert on a segment, delete; undo and redo each; width by keys."""
+    """Points: add, drag, insert on a segment, delete; undo and redo each."""
     pid, (iid,) = _project(server, tmp_path, "view-edit")
     _open(page, server, pid, iid)
     page.evaluate("() => window.dlolab.state.imageView.centreOn(2, 160, 120)")
@@ -263,7 +267,32 @@ def test_drag_insert_delete_undo_redo(page: Any, server: Any, tmp_path: Path) ->
     page.click("#redo")
     np.testing.assert_allclose(_points(page), [[60, 70], [115, 86], [260, 170]], atol=1e-6)
 
-    # Width by keyboard, undoable too.
+    # A drag that grabs a point off its centre moves it by the pointer's motion (no jump).
+    x, y = _screen(page, 260, 170)
+    page.mouse.move(x + 3, y + 2)
+    page.mouse.down()
+    page.mouse.move(x + 13, y + 2, steps=3)
+    page.mouse.move(x + 23, y - 8, steps=3)
+    page.mouse.up()
+    np.testing.assert_allclose(_points(page)[2], [270, 165], atol=1e-6)  # 20, -10 CSS px at 2x
+    page.keyboard.press("Control+z")
+    np.testing.assert_allclose(_points(page)[2], [260, 170], atol=1e-6)
+
+    page.locator("#canvas").focus()
+    page.keyboard.press("Enter")
+    page.wait_for_function("document.querySelector('#canvas').dataset.annotations === '1'")
+    (ann,) = _api(server, "GET", f"/projects/{pid}/images/{iid}/annotations")["items"]
+    np.testing.assert_allclose(ann["points"], [[60, 70], [115, 86], [260, 170]], atol=1e-6)
+    assert not page.errors, page.errors
+    assert not page.console_errors, page.console_errors
+
+
+def test_width_by_keys_and_slider_undo(page: Any, server: Any, tmp_path: Path) -> None:
+    """[ and ] change the width by 1 px; keys and the slider are undoable edits, and saved."""
+    pid, (iid,) = _project(server, tmp_path, "view-width")
+    _open(page, server, pid, iid)
+    _click(page, 60, 70)
+    _click(page, 260, 170)
     assert page.locator("#width").input_value() == "8"
     page.keyboard.press("]")
     page.keyboard.press("]")
@@ -274,13 +303,19 @@ def test_drag_insert_delete_undo_redo(page: Any, server: Any, tmp_path: Path) ->
     assert page.locator("#width").input_value() == "10"
     page.keyboard.press("Control+y")
     assert page.locator("#width").input_value() == "9"
+    page.locator("#width").fill("20")  # the slider: one edit
+    page.keyboard.press("Control+z")
+    assert page.locator("#width").input_value() == "9"
+    assert page.locator("#width-value").inner_text() == "9"
+    page.locator("#canvas").focus()
 
     page.keyboard.press("Enter")
     page.wait_for_function("document.querySelector('#canvas').dataset.annotations === '1'")
     (ann,) = _api(server, "GET", f"/projects/{pid}/images/{iid}/annotations")["items"]
-    np.testing.assert_allclose(ann["points"], [[60, 70], [115, 86], [260, 170]], atol=1e-6)
     assert ann["width_px"] == 9
+    np.testing.assert_allclose(ann["points"], [[60, 70], [260, 170]], atol=1e-6)
     assert not page.errors, page.errors
+    assert not page.console_errors, page.console_errors
 
 
 def test_keyboard_sheet_and_navigation(page: Any, server: Any, tmp_path: Path) -> None:
@@ -315,3 +350,4 @@ def test_keyboard_sheet_and_navigation(page: Any, server: Any, tmp_path: Path) -
     page.wait_for_url(f"**#/p/{pid}/i/{iids[0]}")
     page.wait_for_selector("[data-page='image'] #canvas[data-ready='1']")
     assert not page.errors, page.errors
+    assert not page.console_errors, page.console_errors

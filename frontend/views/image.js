@@ -23,7 +23,7 @@ const WIDTH_MAX = 80;
 export const SHORTCUTS = [
   ["Click", "add a point (at the end of the line)"],
   ["Drag a point", "move it"],
-  ["Shift + click", "insert a point on the nearest segment"],
+  ["Shift + click, double-click", "insert a point on the nearest segment"],
   ["Right-click a point", "delete it"],
   ["Click a point, Delete / Backspace", "delete the selected point (none selected: the last)"],
   ["Ctrl + Z", "undo"],
@@ -102,6 +102,16 @@ export async function renderImage(ui, pid, iid, current) {
   const nextA = $("#next-image");
   if (prev) prevA.href = `#/p/${pid}/i/${prev.id}`; else prevA.classList.add("disabled");
   if (next) nextA.href = `#/p/${pid}/i/${next.id}`; else nextA.classList.add("disabled");
+  /** Go to another image; unsaved points are only left behind when the user says so. */
+  function goTo(other) {
+    if (!other) return;
+    const n = s.points.length;
+    if (n && !window.confirm(`Leave this image? Its ${n} unsaved point${n === 1 ? "" : "s"} will be lost.`)) return;
+    location.hash = `#/p/${pid}/i/${other.id}`;
+  }
+  for (const [a, other] of [[prevA, prev], [nextA, next]]) {
+    a.addEventListener("click", (ev) => { ev.preventDefault(); goTo(other); });
+  }
 
   const W = s.image.width;
   const H = s.image.height;
@@ -348,8 +358,25 @@ export async function renderImage(ui, pid, iid, current) {
       edit(() => { s.points.splice(seg.index + 1, 0, [u, v]); s.selected = seg.index + 1; });
     } else {
       edit(() => { s.points.push([u, v]); s.selected = s.points.length - 1; });
+      lastAdd = { u, v, undo: s.undoStack.length };
     }
   };
+  // A double-click inserts on the nearest segment: its first click added a point at the end
+  // (its second only selected that point), so that addition is taken back, then inserted.
+  let lastAdd = null;
+  wrap.addEventListener("dblclick", (ev) => {
+    const a = lastAdd;
+    lastAdd = null;
+    const n = s.points.length;
+    if (!a || a.undo !== s.undoStack.length || n < 3) return;
+    const [lu, lv] = s.points[n - 1];
+    if (lu !== a.u || lv !== a.v) return;
+    const before = s.undoStack.pop();
+    s.points.pop();
+    const seg = nearestSegment(s.points, a.u, a.v);
+    edit(() => { s.points.splice(seg.index + 1, 0, [a.u, a.v]); s.selected = seg.index + 1; }, before);
+    ev.preventDefault();
+  });
   wrap.addEventListener("pointerup", endPress);
   wrap.addEventListener("pointercancel", endPress);
 
@@ -384,8 +411,8 @@ export async function renderImage(ui, pid, iid, current) {
     else if (key === "]") edit(() => setWidth(Number(widthInput.value) + 1));
     else if (lower === "c") correct($("#correct"));
     else if (lower === "m") { $("#show-masks").checked = !$("#show-masks").checked; draw(); }
-    else if (lower === "n" || key === "PageDown") { if (next) location.hash = `#/p/${pid}/i/${next.id}`; }
-    else if (lower === "p" || key === "PageUp") { if (prev) location.hash = `#/p/${pid}/i/${prev.id}`; }
+    else if (lower === "n" || key === "PageDown") goTo(next);
+    else if (lower === "p" || key === "PageUp") goTo(prev);
     else if (lower === "f") fit();
     else if (key === "1") oneToOne();
     else if (key === "+" || key === "=") zoomAbout(2 ** 0.5);
@@ -420,6 +447,7 @@ export async function renderImage(ui, pid, iid, current) {
     $("#undo").disabled = !s.undoStack.length;
     $("#redo").disabled = !s.redoStack.length;
     widthInput.dataset.last = widthInput.value;
+    showCursor();
     draw();
   }
 

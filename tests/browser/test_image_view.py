@@ -278,6 +278,14 @@ def test_drag_insert_delete_undo_redo(page: Any, server: Any, tmp_path: Path) ->
     page.keyboard.press("Control+z")
     np.testing.assert_allclose(_points(page)[2], [260, 170], atol=1e-6)
 
+    # A double-click inserts too (one edit).
+    page.mouse.dblclick(*_screen(page, 190, 128))
+    np.testing.assert_allclose(
+        _points(page), [[60, 70], [115, 86], [190, 128], [260, 170]], atol=1e-6
+    )
+    page.keyboard.press("Control+z")
+    np.testing.assert_allclose(_points(page), [[60, 70], [115, 86], [260, 170]], atol=1e-6)
+
     page.locator("#canvas").focus()
     page.keyboard.press("Enter")
     page.wait_for_function("document.querySelector('#canvas').dataset.annotations === '1'")
@@ -343,6 +351,13 @@ def test_keyboard_sheet_and_navigation(page: Any, server: Any, tmp_path: Path) -
     page.keyboard.press("f")
     assert float(page.locator("#viewport").get_attribute("data-zoom")) > 1
 
+    # Unsaved points are left behind only when the user says so.
+    _click(page, 100, 100)
+    page.once("dialog", lambda d: d.dismiss())
+    page.keyboard.press("n")
+    page.wait_for_timeout(200)
+    assert page.url.endswith(f"#/p/{pid}/i/{iids[0]}") and len(_points(page)) == 1
+    page.once("dialog", lambda d: d.accept())
     page.keyboard.press("n")
     page.wait_for_url(f"**#/p/{pid}/i/{iids[1]}")
     page.wait_for_selector("[data-page='image'] #canvas[data-ready='1']")

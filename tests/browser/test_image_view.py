@@ -16,6 +16,11 @@ pytestmark = [pytest.mark.browser]
 
 W, H = 320, 240
 SCREENSHOTS = Path(__file__).resolve().parents[2] / "var" / "screenshots"
+# The image pixel coordinates under a page position, from the view's own state.
+UNDER = """([x, y]) => {
+    const w = document.querySelector('#viewport').getBoundingClientRect();
+    const s = window.dlolab.state.imageView.view;
+    return [(x - w.left - s.tx) / s.k - 0.5, (y - w.top - s.ty) / s.k - 0.5]; }"""
 
 
 def _api(server: Any, method: str, path: str, **kw: Any) -> Any:
@@ -185,18 +190,24 @@ def test_clicks_store_exact_pixels_at_every_zoom(page: Any, server: Any, tmp_pat
 
     # Wheel zoom keeps the image point under the cursor (a wheel event's position is whole
     # CSS px, so the cursor is put on one).
-    under = """([x, y]) => { const w = document.querySelector('#viewport').getBoundingClientRect();
-        const s = window.dlolab.state.imageView.view;
-        return [(x - w.left - s.tx) / s.k - 0.5, (y - w.top - s.ty) / s.k - 0.5]; }"""
     x, y = (round(c) for c in _screen(page, 100, 80))
     page.mouse.move(x, y)
-    before = page.evaluate(under, [x, y])
+    before = page.evaluate(UNDER, [x, y])
     page.mouse.wheel(0, -300)
     page.wait_for_function(
         f"Number(document.querySelector('#viewport').dataset.zoom) > {view1['k']}"
     )
-    np.testing.assert_allclose(page.evaluate(under, [x, y]), before, atol=1e-6)
+    np.testing.assert_allclose(page.evaluate(UNDER, [x, y]), before, atol=1e-6)
     np.testing.assert_allclose(before, [100, 80], atol=0.5 / view1["k"])
+    # A trackpad pinch comes as a wheel with ctrlKey: it zooms in larger steps.
+    k0 = float(page.locator("#viewport").get_attribute("data-zoom"))
+    page.keyboard.down("Control")
+    page.mouse.wheel(0, -50)
+    page.keyboard.up("Control")
+    page.wait_for_function(f"Number(document.querySelector('#viewport').dataset.zoom) > {k0}")
+    k1 = float(page.locator("#viewport").get_attribute("data-zoom"))
+    np.testing.assert_allclose(k1 / k0, np.exp(0.5), rtol=1e-6)
+
     page.click("#zoom-1")
     assert float(page.locator("#viewport").get_attribute("data-zoom")) == 1
     page.click("#zoom-fit")
@@ -366,3 +377,39 @@ def test_keyboard_sheet_and_navigation(page: Any, server: Any, tmp_path: Path) -
     page.wait_for_selector("[data-page='image'] #canvas[data-ready='1']")
     assert not page.errors, page.errors
     assert not page.console_errors, page.console_errors
+
+
+def test_touch_pinch_zooms_about_the_fingers(browser: Any, server: Any, tmp_path: Path) -> None:
+    """Two fingers spread to twice their distance zoom 2x about their midpoint; no point added."""
+    pid, (iid,) = _project(server, tmp_path, "view-pinch")
+    context = browser.new_context(viewport={"width": 1400, "height": 950}, has_touch=True)
+    try:
+        page = context.new_page()
+        page.errors = []
+        page.on("pageerror", lambda exc: page.errors.append(str(exc)))
+        _open(page, server, pid, iid)
+        k0 = float(page.locator("#viewport").get_attribute("data-zoom"))
+        x, y = (round(c) for c in _screen(page, 160, 120))
+        before = page.evaluate(UNDER, [x, y])
+        cdp = context.new_cdp_session(page)
+
+        def touch(kind: str, d: float) -> None:
+            points = (
+                []
+                if kind == "touchEnd"
+                else [{"x": x - d, "y": y, "id": 0}, {"x": x + d, "y": y, "id": 1}]
+            )
+            cdp.send("Input.dispatchTouchEvent", {"type": kind, "touchPoints": points})
+
+        touch("touchStart", 40)
+        for d in (50, 60, 70, 80):
+            touch("touchMove", d)
+        touch("touchEnd", 0)
+        k1 = float(page.locator("#viewport").get_attribute("data-zoom"))
+        np.testing.assert_allclose(k1 / k0, 2, rtol=1e-6)
+        np.testing.assert_allclose(page.evaluate(UNDER, [x, y]), before, atol=1e-6)
+        assert _points(page) == []
+        assert not page.errors, page.errors
+        assert not page.console_errors, page.console_errors
+    finally:
+        context.close()

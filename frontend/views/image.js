@@ -167,7 +167,7 @@ export async function renderImage(ui, pid, iid, current) {
   widthInput.addEventListener("input", () => {
     if (!widthBefore) widthBefore = { points: s.points.map((p) => p.slice()), width: Number(widthInput.dataset.last || widthInput.value) };
     $("#width-value").textContent = widthInput.value;
-    draw();
+    drawOverlay();
   });
   widthInput.addEventListener("change", () => {
     const before = widthBefore || snapshot();
@@ -448,7 +448,7 @@ export async function renderImage(ui, pid, iid, current) {
     $("#redo").disabled = !s.redoStack.length;
     widthInput.dataset.last = widthInput.value;
     showCursor();
-    draw();
+    drawOverlay(); // points live on the overlay: a drag never repaints a large image
   }
 
   async function saveAnnotation(button) {

@@ -1,5 +1,6 @@
 """Users, roles, API tokens (stored as sha256 hashes) and passwords (scrypt, backend.passwords),
-and access checks for projects."""
+and access checks for projects and for what belongs to a project or, without one, to its
+creator (planning sessions)."""
 
 from __future__ import annotations
 
@@ -10,8 +11,8 @@ import secrets
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 
-from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy import ColumnElement, and_, or_, select
+from sqlalchemy.orm import InstrumentedAttribute, Session
 
 from backend import passwords
 from backend.errors import Forbidden, NotFound, Unauthorized
@@ -231,3 +232,34 @@ def get_project_to_manage(session: Session, principal: Principal, project_id: in
     if project.owner_id != principal.user_id or principal.role not in WRITE_ROLES:
         raise Forbidden(f"only the owner of project {project_id} or an admin can do this")
     return project
+
+
+def owned_or_project_role(
+    session: Session, principal: Principal, *, owner_id: int | None, project_id: int | None
+) -> str | None:
+    """The caller's role on a thing that belongs to a project (its members', as for images:
+    viewers read only) or, without a project, to its creator alone; None without access."""
+    if principal.is_admin:
+        return "admin"
+    if project_id is not None:
+        project = session.get(Project, project_id)
+        return None if project is None else project_role(session, principal, project)
+    if principal.user_id is not None and owner_id == principal.user_id:
+        return principal.role
+    return None
+
+
+def owned_or_project_clause(
+    principal: Principal,
+    owner_col: InstrumentedAttribute[int | None],
+    project_col: InstrumentedAttribute[int | None],
+) -> ColumnElement[bool]:
+    """The rows `owned_or_project_role` gives the (non-admin) caller a role on, as a WHERE."""
+    uid = principal.user_id
+    member_of = select(Membership.project_id).where(Membership.user_id == uid)
+    owns = select(Project.id).where(Project.owner_id == uid)
+    return or_(
+        and_(project_col.is_(None), owner_col == uid),
+        project_col.in_(member_of),
+        project_col.in_(owns),
+    )

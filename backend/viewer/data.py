@@ -50,10 +50,15 @@ def visible_projects(session: Session, principal: Principal) -> list[Choice]:
 
 
 def visible_sessions(session: Session, principal: Principal) -> list[Choice]:
-    """The planning sessions the principal may see (its own; admins all), as the API lists."""
+    """The planning sessions the principal may see (its own without a project, its projects';
+    admins all), as the API lists them (backend.auth.owned_or_project_clause)."""
+    from backend.auth import owned_or_project_clause
+
     stmt = select(PlanningSession.id, PlanningSession.name).order_by(PlanningSession.id)
     if not principal.is_admin:
-        stmt = stmt.where(PlanningSession.owner_id == principal.user_id)
+        stmt = stmt.where(
+            owned_or_project_clause(principal, PlanningSession.owner_id, PlanningSession.project_id)
+        )
     return [
         Choice("session", i, n or f"session {i}")
         for i, n in session.execute(stmt.limit(MAX_CHOICES))

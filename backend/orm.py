@@ -331,6 +331,9 @@ class PlanningStep(TimestampMixin, Base):
     # the action that ran between the previous step's shape and this one's (None: none ran)
     executed_action: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     hold_reason: Mapped[str | None] = mapped_column(String(300), nullable=True)
+    # what the session saw in a mask, photo or cloud observation (None: a shape was sent):
+    # {"kind", "size", "mask" (COCO RLE), "dense_px", "length", "width_px", "table_z", ...}
+    observation: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     session: Mapped[PlanningSession] = relationship(back_populates="steps")
 
 

@@ -152,8 +152,21 @@ class PerceiveMeta(Strict):
     previous: Shape | None = None
 
 
+RGB = Annotated[list[Annotated[int, Field(ge=0, le=255)]], Field(min_length=3, max_length=3)]
+
+
+class ColourKey(Strict):
+    """The colours of an RGB observation: the DLO's against the table's (docs/CONTRACT.md 5.5)."""
+
+    dlo: RGB = Field(description="[r, g, b] 0-255: the DLO's colour")
+    table: RGB = Field(description="[r, g, b] 0-255: the table's colour")
+
+
 class SessionCreate(Strict):
     name: Name = ""
+    project_id: int | None = Field(
+        default=None, ge=1, le=2**63 - 1, description="the project whose members see it"
+    )
     length: float = Field(ge=0.15, le=0.50)
     mass: float = Field(ge=0.01, le=0.10)
     kd: float | None = Field(default=None, ge=1.0, le=30.0)
@@ -183,11 +196,15 @@ class SessionCreate(Strict):
         default=0.05, ge=0.0, le=0.5, description="m: pre-grasp and retreat above the grasp"
     )
     diameter: float = Field(default=0.01, ge=0.001, le=0.05, description="m: the DLO's")
+    colour_key: ColourKey | None = Field(
+        default=None, description="the DLO's and table's colours, for RGB observations"
+    )
 
 
 class SessionPublic(Public):
     id: int
     name: str
+    project_id: int | None = None
     length: float
     mass: float
     kd: float
@@ -206,6 +223,33 @@ class ObservationPost(Strict):
         json_schema_extra={"examples": [{"shape": STRAIGHT_30CM, "plan": False}]}
     )
     shape: Shape
+    plan: bool = True
+    executed_action: Action | None = Field(
+        default=None,
+        description="the action that ran since the last step (default: the last step's; "
+        "null: none ran)",
+    )
+
+
+class ObservationMeta(Strict):
+    """`meta` of a multipart observation: what `file` is and how to map its pixels."""
+
+    kind: Literal["mask", "image", "cloud"] = Field(
+        default="mask",
+        description="file: a binary mask PNG, an RGB photo (PNG/JPEG, segmented by the colour "
+        "key) or a point cloud (PLY, JSON or XYZ, robot frame)",
+    )
+    intrinsics: CameraIntrinsics
+    T_robot_camera: Matrix4
+    table_z: float | None = Field(
+        default=None, ge=-100, le=100, description="m (null: the session's; a cloud's is fitted)"
+    )
+    previous: Shape | None = Field(
+        default=None, description="orients node 0 (default: the last step's, else smaller x)"
+    )
+    colour_key: ColourKey | None = Field(
+        default=None, description="for kind image (default: the session's)"
+    )
     plan: bool = True
     executed_action: Action | None = Field(
         default=None,
@@ -236,6 +280,11 @@ class StepPublic(Public):
     estimate: StepEstimate | None = None
     executed_action: dict[str, Any] | None = None
     hold_reason: str | None = None
+    observation: dict[str, Any] | None = Field(
+        default=None,
+        description="what the session saw in a mask, photo or cloud: kind, size [w, h], the "
+        "mask (COCO RLE), the line graph's dense_px, length m, table_z; null for a shape",
+    )
 
     @computed_field  # type: ignore[prop-decorator]
     @property

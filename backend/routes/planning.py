@@ -8,12 +8,13 @@ from typing import Annotated, Any, cast
 
 import cv2
 import numpy as np
-from fastapi import APIRouter, File, Form, UploadFile, status
+from fastapi import APIRouter, Depends, File, Form, Request, UploadFile, status
 from fastapi.responses import Response
 from pydantic import ValidationError
 
 from backend.deps import CpuWorkDep, PagingDep, PrincipalDep, RuntimeDep, SessionDep
-from backend.errors import NotFound, field_error, validation_failed
+from backend.errors import NotFound, Unprocessable, field_error, validation_failed
+from backend.routes.scene import StepIndex
 from backend.schemas import IdPath, JobPublic, Page
 from backend.schemas_planning import (
     BestActionRequest,
@@ -22,6 +23,7 @@ from backend.schemas_planning import (
     DatasetPublic,
     EstimateRequest,
     ExperimentCreate,
+    ObservationMeta,
     ObservationPost,
     PerceiveMeta,
     SessionCreate,
@@ -172,23 +174,149 @@ def delete_session(session_id: IdPath, session: SessionDep, principal: Principal
     svc.delete_session(session, principal, session_id=session_id)
 
 
+def _schema(model: type[Any]) -> dict[str, Any]:
+    """A model's JSON schema for openapi_extra (its nested models in components/schemas)."""
+    out = model.model_json_schema(ref_template="#/components/schemas/{model}")
+    out.pop("$defs", None)
+    return cast(dict[str, Any], out)
+
+
+_OBSERVATION_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": _schema(ObservationPost)},
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file", "meta"],
+                    "properties": {
+                        "file": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "meta.kind mask: a binary mask PNG (DLO pixels "
+                            "non-zero); image: an RGB photo (PNG/JPEG); cloud: PLY, JSON "
+                            "[[x, y, z], ...] or XYZ text, robot frame",
+                        },
+                        "meta": {
+                            "type": "string",
+                            "description": "JSON: ObservationMeta",
+                            "contentMediaType": "application/json",
+                        },
+                    },
+                }
+            },
+        },
+    }
+}
+
+
+async def _observation_body(request: Request) -> dict[str, Any]:
+    """The observation route's body, JSON (`ObservationPost`) or multipart (`file` + `meta`,
+    an `ObservationMeta`); 422 naming the field. Read here, in the event loop; the route's
+    work runs in the thread pool."""
+    ctype = request.headers.get("content-type", "")
+    if ctype.startswith("multipart/form-data"):
+        form = await request.form()
+        file, meta = form.get("file"), form.get("meta")
+        if not hasattr(file, "read"):
+            raise field_error("file", "Field required: the observed mask, photo or cloud")
+        if not isinstance(meta, str):
+            raise field_error("meta", "Field required: JSON with kind, intrinsics, ...")
+        data = await file.read()  # type: ignore[union-attr]
+        try:
+            raw = json.loads(meta)
+        except (ValueError, RecursionError) as exc:
+            raise field_error("meta", f"not valid JSON: {exc}") from exc
+        try:
+            m = ObservationMeta.model_validate(raw)
+        except ValidationError as exc:
+            raise validation_failed(exc, "meta") from exc
+        fields = m.model_dump()
+        return {
+            "meta": fields,
+            "raw": data,
+            "plan": m.plan,
+            "executed_action": fields.pop("executed_action"),
+            "executed_action_given": "executed_action" in m.model_fields_set,
+        }
+    body = await request.body()
+    if not body:
+        raise Unprocessable([{"loc": ["body"], "msg": "Field required", "type": "missing"}])
+    try:
+        raw = json.loads(body)
+    except (ValueError, RecursionError) as exc:
+        raise Unprocessable(
+            [{"loc": ["body"], "msg": f"JSON decode error: {exc}", "type": "json_invalid"}]
+        ) from exc
+    try:
+        obs = ObservationPost.model_validate(raw)
+    except ValidationError as exc:
+        raise validation_failed(exc) from exc
+    out = obs.model_dump()
+    out["executed_action_given"] = "executed_action" in obs.model_fields_set
+    return out
+
+
+def _observed_file(kind: str, data: bytes) -> Any:
+    """The multipart observation's file, decoded as meta.kind says; 422 naming `file`."""
+    if kind == "mask":
+        return _mask(data)
+    if kind == "image":
+        try:
+            return _photo(data)
+        except Unprocessable as exc:
+            raise field_error("file", str(exc.detail[0]["msg"])) from exc  # type: ignore[index]
+    from workers.planning.pointcloud import read_points
+
+    try:
+        return read_points(data)
+    except (ValueError, RecursionError) as exc:
+        raise field_error("file", str(exc)) from exc
+
+
 @router.post(
     "/planning/sessions/{session_id}/observations",
     status_code=status.HTTP_201_CREATED,
     response_model=StepPublic,
+    openapi_extra=_OBSERVATION_BODY,
 )
 def post_observation(
     session_id: IdPath,
-    body: ObservationPost,
+    body: Annotated[dict[str, Any], Depends(_observation_body)],
     session: SessionDep,
     principal: CpuWorkDep,
     runtime: RuntimeDep,
 ) -> object:
-    """Record the observed shape, learn kd and kb from the executed steps, and get the next
-    action (in the step's `action`; null, with `hold_reason`, when none is predicted to help)."""
-    data = body.model_dump()
-    data["executed_action_given"] = "executed_action" in body.model_fields_set
-    return svc.post_observation(session, principal, runtime, session_id=session_id, body=data)
+    """Record the observation, learn kd and kb from the executed steps, and get the next
+    action (in the step's `action`; null, with `hold_reason`, when none is predicted to help).
+
+    JSON `{"shape": ...}` (`ObservationPost`), or multipart: `file` and `meta` (JSON,
+    `ObservationMeta`: `kind` mask | image | cloud, the camera, `table_z`, ...); the session
+    then perceives the DLO itself and the step's `observation` holds what it saw. An
+    observation with no DLO, several, or one more than 25 % off the session's length is a 422
+    naming `file`, and the session stays as it was."""
+    if "raw" in body:
+        body = {**body, "data": _observed_file(body["meta"]["kind"], body.pop("raw"))}
+    return svc.post_observation(session, principal, runtime, session_id=session_id, body=body)
+
+
+@router.get(
+    "/planning/sessions/{session_id}/steps/{index}/mask.png",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}}},
+)
+def step_mask(
+    session_id: IdPath,
+    index: StepIndex,
+    session: SessionDep,
+    principal: PrincipalDep,
+) -> Response:
+    """The binary mask (PNG, 0 / 255) a step's mask, photo or cloud observation was perceived
+    from; 404 for a step observed as a shape."""
+    m = svc.step_mask(session, principal, session_id=session_id, index=index)
+    ok, png = cv2.imencode(".png", m.astype(np.uint8) * 255)
+    return Response(png.tobytes(), media_type="image/png")
 
 
 @router.get("/planning/sessions/{session_id}/steps", response_model=list[StepPublic])

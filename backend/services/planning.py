@@ -297,6 +297,7 @@ SESSION_SETTINGS = {  # what a session keeps in its options beside the horizon, 
     "table_z": None,  # m (None: the plane z = 0)
     "approach_height": 0.05,  # m
     "diameter": 0.01,  # m
+    "colour_key": None,  # {"dlo": [r, g, b], "table": [r, g, b]}: for RGB observations
 }
 
 
@@ -315,9 +316,22 @@ def create_session(
     session: Session, principal: Principal, runtime: Runtime, *, body: dict[str, Any]
 ) -> PlanningSession:
     """A planning session: the DLO, its parameters (given, estimated or mid) and a target."""
+    from backend.auth import get_project_for
     from workers.planning.targets import target_shape
 
     length, mass = body["length"], body["mass"]
+    if body.get("project_id") is not None:
+        get_project_for(session, principal, body["project_id"], write=True)
+    key = body.get("colour_key")
+    if key is not None:
+        from workers.planning.observe import MIN_KEY_SEPARATION, key_separation
+
+        if key_separation(key["dlo"], key["table"]) < MIN_KEY_SEPARATION:
+            raise field_error(
+                "colour_key",
+                f"the DLO's colour {key['dlo']} and the table's {key['table']} are too alike "
+                "to tell apart",
+            )
     estimation: dict[str, Any] = {}
     if body.get("observations"):
         est = estimate(
@@ -350,6 +364,7 @@ def create_session(
         kind = "custom"
     row = PlanningSession(
         owner_id=principal.user_id,
+        project_id=body.get("project_id"),
         name=body.get("name", ""),
         length=length,
         mass=mass,
@@ -367,21 +382,43 @@ def create_session(
     return row
 
 
-def get_session(session: Session, principal: Principal, *, session_id: int) -> PlanningSession:
-    """A planning session of the caller (admins see all)."""
+def get_session(
+    session: Session, principal: Principal, *, session_id: int, write: bool = False
+) -> PlanningSession:
+    """A planning session the caller may see (404 otherwise) and, for `write`, change (403):
+    a session in a project is its members' (viewers read only, as with images), one without a
+    project its creator's; admins see all (backend.auth.owned_or_project_role). The scene and
+    the viewer's tickets check sessions through this."""
+    from backend.auth import WRITE_ROLES, owned_or_project_role
+
     row = session.get(PlanningSession, session_id)
-    if row is None or (not principal.is_admin and row.owner_id != principal.user_id):
+    role = (
+        None
+        if row is None
+        else owned_or_project_role(
+            session, principal, owner_id=row.owner_id, project_id=row.project_id
+        )
+    )
+    if row is None or role is None:
         raise NotFound(f"planning session {session_id} not found")
+    if write and role not in WRITE_ROLES:
+        from backend.errors import Forbidden
+
+        raise Forbidden(f"role {role!r} cannot change planning session {session_id}")
     return row
 
 
 def list_sessions(
     session: Session, principal: Principal, *, offset: int, limit: int
 ) -> dict[str, Any]:
-    """The caller's planning sessions."""
+    """The planning sessions the caller may see: its own without a project, its projects'."""
+    from backend.auth import owned_or_project_clause
+
     stmt = select(PlanningSession).order_by(PlanningSession.id)
     if not principal.is_admin:
-        stmt = stmt.where(PlanningSession.owner_id == principal.user_id)
+        stmt = stmt.where(
+            owned_or_project_clause(principal, PlanningSession.owner_id, PlanningSession.project_id)
+        )
     return paginate(session, stmt, offset=offset, limit=limit)
 
 
@@ -499,6 +536,104 @@ def _plan_step(runtime: Runtime, row: PlanningSession, step: PlanningStep, est: 
     return nxt.status
 
 
+def _table_plane(session: Session, row: PlanningSession) -> float:
+    """The session's table plane z: its `table_z` setting, else its project's, else 0."""
+    z = _setting(row, "table_z")
+    if z is None and row.project_id is not None:
+        from backend.orm import Project
+
+        z = session.execute(select(Project.table_z).where(Project.id == row.project_id)).scalar()
+    return float(z or 0.0)
+
+
+def _see(
+    session: Session, row: PlanningSession, steps: list[PlanningStep], body: dict[str, Any]
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """A multipart observation (`body["meta"]` with its `kind`, `body["data"]`: the decoded
+    mask, photo or cloud) -> (the 16 nodes the session saw, what it stores with the step).
+    422 naming `file` for no DLO, several DLOs or a length more than 25 % off the session's;
+    `meta.colour_key` for a photo without a colour key. Node 0 follows `meta.previous`, else
+    the last step's, else it is the end with the smaller robot x (as /planning/perceive)."""
+    from workers.labeling.coco import encode_rle
+    from workers.planning.observe import BadObservation, colour_mask, see_mask
+    from workers.planning.pointcloud import cloud_to_mask
+
+    meta, data = body["meta"], body["data"]
+    kind = meta.get("kind", "mask")
+    intr, T, _, previous = _perceive_meta({**meta, "table_z": 0.0})
+    if previous is None and steps:
+        previous = np.asarray(steps[-1].observed, dtype=np.float64)
+    table_z = meta.get("table_z")
+    if table_z is None:
+        table_z = _table_plane(session, row)
+    extra: dict[str, Any] = {}
+    try:
+        if kind == "cloud":
+            mask, table_z = cloud_to_mask(data, intrinsics=intr, T_robot_camera=T)
+        else:
+            size = data.shape[:2]
+            if size != (intr.height, intr.width):
+                raise field_error(
+                    "file",
+                    f"the {kind} is {size[1]}x{size[0]} but the intrinsics say "
+                    f"{intr.width}x{intr.height}",
+                )
+            if kind == "image":
+                key = meta.get("colour_key") or _setting(row, "colour_key")
+                if not key:
+                    raise field_error(
+                        "meta.colour_key",
+                        "an RGB observation needs the DLO's and table's colours: the "
+                        "session's colour_key or meta.colour_key",
+                    )
+                mask = colour_mask(data, key["dlo"], key["table"])
+                extra["colour_key"] = {"dlo": list(key["dlo"]), "table": list(key["table"])}
+            else:
+                mask = np.asarray(data, dtype=bool)
+        seen = see_mask(
+            mask,
+            intrinsics=intr,
+            T_robot_camera=T,
+            table_z=float(table_z),
+            previous=previous,
+            length=row.length,
+        )
+    except BadObservation as exc:
+        raise field_error("file", f"{exc.problem}: {exc}") from exc
+    except ValueError as exc:
+        raise field_error("file", str(exc)) from exc
+    dense = seen.dense_px[:: max(1, len(seen.dense_px) // 400)]
+    record = {
+        "kind": kind,
+        "size": [int(mask.shape[1]), int(mask.shape[0])],
+        "mask": encode_rle(seen.mask),
+        "dense_px": np.asarray(dense).round(2).tolist(),
+        "length": seen.length,
+        "width_px": seen.width_px,
+        "table_z": seen.table_z,
+        "n_dlos": seen.n_dlos,
+        "intrinsics": meta["intrinsics"],
+        "T_robot_camera": np.asarray(T).tolist(),
+        **extra,
+    }
+    return seen.shape, record
+
+
+def step_mask(session: Session, principal: Principal, *, session_id: int, index: int) -> np.ndarray:
+    """The (H, W) bool mask a step's observation was perceived from (404 for a shape)."""
+    from workers.labeling.coco import decode_rle
+
+    get_session(session, principal, session_id=session_id)
+    step = session.execute(
+        select(PlanningStep).where(
+            PlanningStep.session_id == session_id, PlanningStep.index == index
+        )
+    ).scalar_one_or_none()
+    if step is None or not step.observation:
+        raise NotFound(f"planning session {session_id} has no observed mask at step {index}")
+    return decode_rle(step.observation["mask"])
+
+
 def post_observation(
     session: Session,
     principal: Principal,
@@ -515,12 +650,13 @@ def post_observation(
     through the search would stall every writer: the step is planned first, then the write
     lock taken and the index checked again; one that another observation took meanwhile is a
     409 (not recorded), never a 500 or two steps with one index."""
-    row = get_session(session, principal, session_id=session_id)
+    row = get_session(session, principal, session_id=session_id, write=True)
     if principal.role == "viewer":
         from backend.errors import Forbidden
 
         raise Forbidden("viewers cannot change planning sessions")
-    observed = checked_shape(body["shape"], "shape", length=row.length)
+    if body.get("shape") is not None:
+        observed = checked_shape(body["shape"], "shape", length=row.length)
     row_locks = session.get_bind().dialect.name != "sqlite"
     if row_locks:
         lock_row(session, PlanningSession, row.id)
@@ -532,6 +668,9 @@ def post_observation(
             .order_by(PlanningStep.index)
         ).scalars()
     )
+    seen = None
+    if body.get("shape") is None:  # a mask, photo or cloud: the session perceives it
+        observed, seen = _see(session, row, steps, body)
     if body.get("executed_action_given"):
         executed = body.get("executed_action")  # what the cell says ran (null: nothing)
     else:
@@ -547,6 +686,7 @@ def post_observation(
         observed=observed.tolist(),
         error=err,
         executed_action=executed,
+        observation=seen,
     )
     est = _learn(runtime, row, steps=steps, observed=observed, executed=executed, seed=index)
     status = row.status
@@ -577,6 +717,6 @@ def post_observation(
 
 def delete_session(session: Session, principal: Principal, *, session_id: int) -> None:
     """Delete a session with its steps."""
-    row = get_session(session, principal, session_id=session_id)
+    row = get_session(session, principal, session_id=session_id, write=True)
     session.delete(row)
     session.commit()

@@ -142,8 +142,16 @@ def build_world(stack: Any, tmp: Path) -> World:
     w.mask = new_mask(w, w.annotation)
     w.job = w.post("owner", f"/projects/{w.project}/jobs", json=LABEL_JOB)["id"]
     w.session = w.post("owner", "/planning/sessions", json=SESSION)["id"]
-    # a planned step 0 (its action's motion: GET .../steps/{index}/motion)
-    w.post("owner", f"/planning/sessions/{w.session}/observations", json={"shape": STRAIGHT})
+    # a planned step 0 observed as a mask (its action's motion: GET .../steps/{index}/motion,
+    # its mask: GET .../steps/{index}/mask.png)
+    from tests.backend.test_planning_observations import META, png, render_mask
+
+    w.post(
+        "owner",
+        f"/planning/sessions/{w.session}/observations",
+        files={"file": ("m.png", png(render_mask(np.array(STRAIGHT))), "image/png")},
+        data={"meta": json.dumps(META)},
+    )
     w.dataset = w.post("owner", "/datasets", json=DATASET)["id"]
     w.experiment = experiment_with_plot(w, tmp)
     w.cloud = _cloud()

@@ -316,6 +316,7 @@ ADDED_SINCE_FIRST_RELEASE = {
     ("planning_steps", "estimate"): None,
     ("planning_steps", "executed_action"): None,
     ("planning_steps", "hold_reason"): None,
+    ("planning_steps", "observation"): None,
 }
 
 

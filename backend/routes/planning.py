@@ -215,15 +215,17 @@ async def _observation_body(request: Request) -> dict[str, Any]:
     """The observation route's body, JSON (`ObservationPost`) or multipart (`file` + `meta`,
     an `ObservationMeta`); 422 naming the field. Read here, in the event loop; the route's
     work runs in the thread pool."""
-    ctype = request.headers.get("content-type", "")
-    if ctype.startswith("multipart/form-data"):
+    ctype = request.headers.get("content-type", "").lower()
+    if ctype.startswith(("multipart/form-data", "application/x-www-form-urlencoded")):
         form = await request.form()
         file, meta = form.get("file"), form.get("meta")
-        if not hasattr(file, "read"):
+        if file is None or isinstance(file, str):
             raise field_error("file", "Field required: the observed mask, photo or cloud")
-        if not isinstance(meta, str):
+        if meta is not None and not isinstance(meta, str):  # (sent as a file part)
+            meta = (await meta.read()).decode("utf-8", "replace")
+        if meta is None:
             raise field_error("meta", "Field required: JSON with kind, intrinsics, ...")
-        data = await file.read()  # type: ignore[union-attr]
+        data = await file.read()
         try:
             raw = json.loads(meta)
         except (ValueError, RecursionError) as exc:

@@ -312,6 +312,18 @@ def _setting(row: PlanningSession, key: str) -> Any:
     return (row.options or {}).get(key, SESSION_SETTINGS[key])
 
 
+def _check_colour_key(key: dict[str, Any], field: str) -> None:
+    """422 naming the field for a colour key whose two colours are too alike to segment by."""
+    from workers.planning.observe import MIN_KEY_SEPARATION, key_separation
+
+    if key_separation(key["dlo"], key["table"]) < MIN_KEY_SEPARATION:
+        raise field_error(
+            field,
+            f"the DLO's colour {key['dlo']} and the table's {key['table']} are too alike to "
+            "tell apart",
+        )
+
+
 def create_session(
     session: Session, principal: Principal, runtime: Runtime, *, body: dict[str, Any]
 ) -> PlanningSession:
@@ -322,16 +334,8 @@ def create_session(
     length, mass = body["length"], body["mass"]
     if body.get("project_id") is not None:
         get_project_for(session, principal, body["project_id"], write=True)
-    key = body.get("colour_key")
-    if key is not None:
-        from workers.planning.observe import MIN_KEY_SEPARATION, key_separation
-
-        if key_separation(key["dlo"], key["table"]) < MIN_KEY_SEPARATION:
-            raise field_error(
-                "colour_key",
-                f"the DLO's colour {key['dlo']} and the table's {key['table']} are too alike "
-                "to tell apart",
-            )
+    if body.get("colour_key") is not None:
+        _check_colour_key(body["colour_key"], "colour_key")
     estimation: dict[str, Any] = {}
     if body.get("observations"):
         est = estimate(
@@ -580,6 +584,8 @@ def _see(
                 )
             if kind == "image":
                 key = meta.get("colour_key") or _setting(row, "colour_key")
+                if meta.get("colour_key"):
+                    _check_colour_key(key, "meta.colour_key")
                 if not key:
                     raise field_error(
                         "meta.colour_key",

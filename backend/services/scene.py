@@ -82,7 +82,8 @@ def project_scene_version(session: Session, project_id: int) -> str:
 
 
 def check_session(session: Session, principal: Principal, session_id: int) -> None:
-    """NotFound unless the caller may see the planning session (its owner or an admin)."""
+    """NotFound unless the caller may see the planning session (backend.services.planning.
+    get_session: a project's members, else its creator; admins)."""
     get_session(session, principal, session_id=session_id)
 
 

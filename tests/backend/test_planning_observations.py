@@ -140,6 +140,17 @@ def test_bad_observations_are_422s_that_say_which_and_change_nothing(stack):
         files={"file": ("m.png", png(render_mask(straight)), "image/png")},
     )
     assert r.status_code == 422 and _field(r) == ["body.meta"], r.text
+    r = stack.client.post(
+        f"{API}/planning/sessions/{sid}/observations",
+        headers=stack.admin,
+        data={"meta": json.dumps(META)},
+    )
+    assert r.status_code == 422 and _field(r) == ["body.file"], r.text
+    same = {"dlo": RED, "table": RED}
+    r = post_file(
+        stack, sid, png(render_mask(straight)), {**META, "kind": "image", "colour_key": same}
+    )
+    assert r.status_code == 422 and _field(r) == ["body.meta.colour_key"], r.text
     after = stack.client.get(f"{API}/planning/sessions/{sid}", headers=stack.admin).json()
     assert after == before
     steps = stack.client.get(f"{API}/planning/sessions/{sid}/steps", headers=stack.admin).json()
@@ -191,8 +202,16 @@ def test_rgb_observation_with_the_sessions_colour_key(stack):
     # a JPEG with the key in meta (another colour than the session's names)
     jpg = cv2.imencode(".jpg", cv2.cvtColor(photo, cv2.COLOR_RGB2BGR))[1].tobytes()
     meta = {**META, "kind": "image", "colour_key": {"dlo": RED, "table": WOOD}}
-    r = post_file(stack, sess["id"], jpg, meta, name="p.jpg")
+    r = stack.client.post(  # (meta as a file part, as some clients send it)
+        f"{API}/planning/sessions/{sess['id']}/observations",
+        headers=stack.admin,
+        files={
+            "file": ("p.jpg", jpg, "image/jpeg"),
+            "meta": ("m.json", json.dumps(meta), "application/json"),
+        },
+    )
     assert r.status_code == 201, r.text
+    assert r.json()["index"] == 1 and r.json()["observation"]["kind"] == "image"
 
 
 def _cloud(shape: np.ndarray, rng) -> list:

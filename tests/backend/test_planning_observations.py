@@ -199,6 +199,15 @@ def test_rgb_observation_with_the_sessions_colour_key(stack):
     got = decode_rle(obs["mask"])
     iou = (got & truth).sum() / (got | truth).sum()
     assert iou > 0.8, iou
+    # the key named roughly ("red" on "wood"): the colours are refined from the photo
+    rough = {**META, "kind": "image", "colour_key": {"dlo": [255, 0, 0], "table": [200, 160, 120]}}
+    r = post_file(stack, sess["id"], png(photo), {**rough, "plan": False})
+    assert r.status_code == 201, r.text
+    assert np.linalg.norm(np.array(r.json()["observed"]) - shape, axis=1).mean() < 0.005
+    # an empty table, in uneven light: no DLO
+    empty = _photo(shape + [5.0, 5.0], np.random.default_rng(1))  # (the rope out of view)
+    r = post_file(stack, sess["id"], png(empty), {**META, "kind": "image"})
+    assert r.status_code == 422 and r.json()["detail"][0]["msg"].startswith("no DLO"), r.text
     # a JPEG with the key in meta (another colour than the session's names)
     jpg = cv2.imencode(".jpg", cv2.cvtColor(photo, cv2.COLOR_RGB2BGR))[1].tobytes()
     meta = {**META, "kind": "image", "colour_key": {"dlo": RED, "table": WOOD}}
@@ -211,7 +220,7 @@ def test_rgb_observation_with_the_sessions_colour_key(stack):
         },
     )
     assert r.status_code == 201, r.text
-    assert r.json()["index"] == 1 and r.json()["observation"]["kind"] == "image"
+    assert r.json()["index"] == 2 and r.json()["observation"]["kind"] == "image"
 
 
 def _cloud(shape: np.ndarray, rng) -> list:

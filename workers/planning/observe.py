@@ -64,34 +64,72 @@ def key_separation(dlo_rgb: Any, table_rgb: Any) -> float:
     return float(np.linalg.norm(_lab(np.array([dlo_rgb]))[0] - _lab(np.array([table_rgb]))[0]))
 
 
+def _table_light(image: np.ndarray, table_rgb: Any) -> np.ndarray:
+    """(H, W, 1) float32 per-pixel gains that bring the photo's local table brightness to the
+    key's table colour's (0.25-4): the local table colour is a wide median (the DLO covers
+    little of any window), taken on a reduced image."""
+    H, W = image.shape[:2]
+    f = max(1, min(H, W) // 120)
+    small = cv2.resize(image, (max(1, W // f), max(1, H // f)), interpolation=cv2.INTER_AREA)
+    k = max(3, (min(small.shape[:2]) // 6) | 1)
+    bg = cv2.medianBlur(small, min(k, 255))
+    bg = cv2.resize(bg, (W, H), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+    gain = (float(np.sum(table_rgb)) + 24.0) / (bg.sum(axis=-1, keepdims=True) + 24.0)
+    return np.clip(gain, 0.25, 4.0)
+
+
 def colour_mask(
-    image: np.ndarray, dlo_rgb: Any, table_rgb: Any, *, blur_px: int = 5, close_px: int = 5
+    image: np.ndarray,
+    dlo_rgb: Any,
+    table_rgb: Any,
+    *,
+    blur_px: int = 5,
+    close_px: int = 5,
+    refine: int = 3,
 ) -> np.ndarray:
     """(H, W, 3) uint8 RGB photo -> (H, W) bool DLO mask by the colour key.
 
-    In Lab (lightness weighted half, so that shading moves a pixel less than a change of
-    hue does), each pixel of the slightly blurred photo is placed on the line from the table's
-    colour to the DLO's: it is the DLO's when it lies past the middle (nearer the DLO's colour)
-    and not farther off that line than the two colours are apart (other objects, glare). A 3x3
+    The photo's lighting is first evened out: each pixel is scaled by the gain that brings the
+    local table brightness (a wide median) to the key's table colour's, so a gradient of light
+    dims the DLO and the table alike. Then, in Lab (lightness weighted half, so
+    that shading moves a pixel less than a change of hue does), each pixel of the slightly
+    blurred photo is placed on the line from the table's colour to the DLO's: it is the DLO's
+    when it lies past the middle (nearer the DLO's colour) and not farther off that line than
+    the two colours are apart (other objects, glare). The two colours are then refined
+    `refine` times as the means of the pixels so classified (a key named roughly, "red" for a
+    dark red rope, still finds it), each kept nearer its own key colour than the other's. A 3x3
     opening removes speckle, a closing fills pinholes."""
     if image.ndim != 3 or image.shape[2] != 3:
         raise ValueError("image: expected an RGB photo")
     img = image if blur_px <= 1 else cv2.GaussianBlur(image, (blur_px | 1, blur_px | 1), 0)
-    lab = _lab(img)
-    t0 = _lab(np.array([table_rgb]))[0]
-    d = _lab(np.array([dlo_rgb]))[0] - t0
-    sep2 = float(d @ d)
-    if sep2 < 1e-9:
+    even = np.clip(img.astype(np.float32) * _table_light(img, table_rgb), 0, 255)
+    lab = _lab(even.astype(np.uint8))
+    key_t, key_d = _lab(np.array([table_rgb]))[0], _lab(np.array([dlo_rgb]))[0]
+    if float(np.linalg.norm(key_d - key_t)) < 1e-6:
         raise ValueError("colour_key: the DLO's and the table's colours are the same")
-    rel = lab - t0
-    t = rel @ d / sep2
-    perp = np.linalg.norm(rel - t[..., None] * d, axis=-1)
-    fg = ((t > 0.5) & (perp < max(np.sqrt(sep2), 2 * MIN_KEY_SEPARATION))).astype(np.uint8)
-    fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    t0, d1 = key_t, key_d
+    min_px = max(20, lab.shape[0] * lab.shape[1] // 20000)
+    for it in range(refine + 1):
+        d = d1 - t0
+        sep2 = float(d @ d)
+        rel = lab - t0
+        t = rel @ d / sep2
+        perp = np.linalg.norm(rel - t[..., None] * d, axis=-1)
+        fg = (t > 0.5) & (perp < max(np.sqrt(sep2), 2 * MIN_KEY_SEPARATION))
+        if it == refine or fg.sum() < min_px or (~fg).sum() < min_px:
+            break
+        new_d, new_t = lab[fg].mean(axis=0), lab[~fg].mean(axis=0)
+        if np.linalg.norm(new_d - key_d) >= np.linalg.norm(new_d - key_t):
+            break  # (what was found is not the key's DLO colour: keep the key's)
+        if np.linalg.norm(new_d - new_t) < MIN_KEY_SEPARATION:
+            break
+        t0, d1 = new_t, new_d
+    out = fg.astype(np.uint8)
+    out = cv2.morphologyEx(out, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     if close_px > 1:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_px, close_px))
-        fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, k)
-    return fg.astype(bool)
+        out = cv2.morphologyEx(out, cv2.MORPH_CLOSE, k)
+    return out.astype(bool)
 
 
 def see_mask(

@@ -315,7 +315,7 @@ async function renderUsers(seq) {
   crumbs([["Users"]]);
   mount("#tpl-users");
   if (!state.me || state.me.role !== "admin") {
-    $("#view").replaceChildren(el("section", { class: "card narrow" },
+    $("#view").replaceChildren(el("section", { class: "card narrow", dataset: { page: "users" } },
       el("h1", {}, "Users"), el("p", { class: "muted" }, "Only admins manage users.")));
     return;
   }

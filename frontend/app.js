@@ -410,7 +410,7 @@ async function renderProject(pid, seq) {
   $("#project-3d").addEventListener("click", () =>
     guarded(() => openIn3D({ project_id: pid }), $("#project-3d")));
 
-  async function loadStats(images) {
+  async function loadStats(nImages) {
     const [anns, inst] = await Promise.all([
       listAll(`/projects/${pid}/annotations`),
       api(`/projects/${pid}/instances?limit=1`),
@@ -419,7 +419,7 @@ async function renderProject(pid, seq) {
     for (const a of anns) perImage.set(a.image_id, (perImage.get(a.image_id) || 0) + 1);
     const stats = $("#project-stats");
     stats.replaceChildren(
-      el("span", { class: "stat", id: "stat-images" }, el("b", {}, String(images.length)), " images"),
+      el("span", { class: "stat", id: "stat-images" }, el("b", {}, String(nImages)), " images"),
       el("span", { class: "stat", id: "stat-instances" }, el("b", {}, String(inst.total)), " 3D instances"),
       el("span", { class: "stat", id: "stat-annotations" }, el("b", {}, String(anns.length)), " 2D annotations"),
       el("span", { class: "tags" }, ...project.categories.map((c) => el("span", { class: "tag" }, c))),
@@ -427,15 +427,42 @@ async function renderProject(pid, seq) {
     return perImage;
   }
 
+  // The gallery: one page of images at a time, each a small cached JPEG from the thumbnail
+  // route (fetched with the token as a blob), never the full-size file.
+  const PAGE = 48;
+  const THUMB_SIZE = 256;
+  let galleryOffset = 0;
+  let galleryBlobs = [];
+  const dropGalleryBlobs = () => { galleryBlobs.forEach((u) => URL.revokeObjectURL(u)); galleryBlobs = []; };
+  cleanups.push(dropGalleryBlobs);
+
   async function loadImages() {
-    const images = await listAll(`/projects/${pid}/images`);
+    const page = await api(`/projects/${pid}/images?offset=${galleryOffset}&limit=${PAGE}`);
     if (!alive) return;
-    state.images.set(pid, images);
-    const perImage = await loadStats(images);
+    if (page.total > 0 && galleryOffset >= page.total) {
+      galleryOffset = Math.max(0, Math.floor((page.total - 1) / PAGE) * PAGE);
+      return loadImages();
+    }
+    const images = page.items;
+    state.images.delete(pid); // the image view lists every image itself (prev / next)
+    const perImage = await loadStats(page.total);
     if (!alive) return;
     const grid = $("#image-grid");
+    const gen = (grid.dataset.gen = String(Number(grid.dataset.gen || 0) + 1));
+    dropGalleryBlobs();
     grid.replaceChildren();
-    $("#image-empty").hidden = images.length > 0;
+    grid.dataset.offset = String(galleryOffset);
+    grid.dataset.total = String(page.total);
+    $("#image-empty").hidden = page.total > 0;
+    const pager = $("#image-pager");
+    pager.hidden = page.total <= PAGE;
+    const first = page.total ? galleryOffset + 1 : 0;
+    const last = galleryOffset + images.length;
+    $("#image-range").textContent = page.total
+      ? `${first}–${last} of ${page.total} image${page.total === 1 ? "" : "s"}`
+      : "";
+    $("#image-prev").disabled = galleryOffset <= 0;
+    $("#image-next").disabled = last >= page.total;
     const thumbs = [];
     for (const im of images) {
       const img = el("img", { alt: im.file_name, loading: "lazy" });
@@ -451,22 +478,36 @@ async function renderProject(pid, seq) {
     }
     // Thumbnails need the Authorization header: fetch as blobs, a few at a time.
     let next = 0;
+    const stale = () => !alive || grid.dataset.gen !== gen;
     const worker = async () => {
-      while (alive && next < thumbs.length) {
+      while (!stale() && next < thumbs.length) {
         const [im, img] = thumbs[next++];
         try {
-          const { blob } = await fetchBlob(`/projects/${pid}/images/${im.id}/file`);
-          if (!alive) return;
+          const { blob } = await fetchBlob(`/projects/${pid}/images/${im.id}/thumbnail?size=${THUMB_SIZE}`);
+          if (stale()) return;
           const url = URL.createObjectURL(blob);
-          blobUrls.push(url);
+          galleryBlobs.push(url);
           img.src = url;
         } catch (err) {
-          showError(err);
+          if (!stale()) {
+            img.replaceWith(el("span", { class: "muted small thumb-missing" },
+              err instanceof ApiError && err.status === 410 ? "file gone" : "no thumbnail"));
+            showError(err);
+          }
         }
       }
     };
     await Promise.all([worker(), worker(), worker(), worker()]);
   }
+  // (loadImages sets the buttons' disabled state: guarded is not given them to re-enable)
+  $("#image-prev").addEventListener("click", () => {
+    galleryOffset = Math.max(0, galleryOffset - PAGE);
+    guarded(loadImages);
+  });
+  $("#image-next").addEventListener("click", () => {
+    galleryOffset += PAGE;
+    guarded(loadImages);
+  });
 
   // upload (the file input, or files dropped on the upload card)
   const uploadForm = $("#upload-form");

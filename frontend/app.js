@@ -566,9 +566,57 @@ async function renderProject(pid, seq) {
     $("#job-progress").textContent = `${pct}%`;
     $("#job-message").textContent = `job ${job.id}${job.message ? " · " + job.message : ""}`;
     const errBox = $("#job-error");
-    errBox.hidden = !job.error;
-    errBox.textContent = job.error || "";
+    const failed = job.status === "failed" || job.status === "cancelled";
+    errBox.hidden = !(job.error || failed);
+    errBox.textContent = job.error
+      ? `${job.status === "cancelled" ? "Cancelled" : "Failed"}: ${job.error}`
+      : failed ? (job.status === "cancelled" ? "Cancelled." : "Failed (no reason given).") : "";
+    const active = job.status === "queued" || job.status === "running";
+    $("#job-cancel").hidden = !active;
+    $("#job-cancel").dataset.jobId = String(job.id);
+    const res = $("#job-result");
+    const words = job.kind && job.kind !== "label" ? [] : resultWords(job);
+    res.hidden = !words.length;
+    res.replaceChildren(...words.map((w) => el("div", {}, w)));
   }
+
+  /** A label job's result in words: images, masks, the correction used, the refinement (its
+   * largest pose correction), a fallback and why. */
+  function resultWords(job) {
+    const r = job.result || {};
+    if (job.status !== "succeeded" || r.images === undefined) return [];
+    const plural = (n, w) => `${n} ${w}${n === 1 ? "" : "s"}`;
+    const out = [`${plural(r.images, "image")}, ${plural(r.masks ?? 0, "mask")} in ${Number(r.seconds ?? 0).toFixed(1)} s.`];
+    let corr = `Correction: ${r.correction ?? "?"}`;
+    if (r.correction_requested && r.correction_requested !== r.correction) {
+      corr += ` (asked for ${r.correction_requested}: no corrector could be loaded)`;
+    }
+    if (r.model) corr += ` · model ${r.model}`;
+    out.push(corr + ".");
+    const f = r.refinement || {};
+    if (r.refined && Object.keys(f).length) {
+      const mm = Number(f.max_view_correction_mm ?? 0);
+      const deg = Number(f.max_view_correction_deg ?? 0);
+      out.push(`Refined across ${plural(f.views ?? 0, "view")} in ${plural(f.rounds ?? 0, "round")}` +
+        `; largest pose correction ${mm.toFixed(1)} mm / ${deg.toFixed(2)}°` +
+        (f.median_view_rms_px != null ? `; median view error ${Number(f.median_view_rms_px).toFixed(2)} px` : "") +
+        (f.inlier_fraction != null ? `; ${Math.round(100 * f.inlier_fraction)} % inliers` : "") +
+        (f.polished ? "; polished by the CNN." : "; tube masks."));
+      if (f.fallback) out.push(`Fallback: ${f.fallback} (the refinement was not used; each view got its own CNN correction).`);
+    } else {
+      out.push(job.params?.refine === false ? "No refinement (turned off)."
+        : r.correction !== "cnn" ? "No refinement (it needs the cnn correction)."
+        : "No refinement (it needs posed images with a camera, and 3D instances).");
+    }
+    return out;
+  }
+
+  $("#job-cancel").addEventListener("click", (ev) => guarded(async () => {
+    const id = ev.currentTarget.dataset.jobId;
+    const job = await api(`/jobs/${id}/cancel`, { method: "POST" });
+    showJob(job);
+    toast(`Label job ${job.id}: cancel asked`);
+  }, ev.currentTarget));
 
   async function poll(jobId) {
     clearTimeout(pollTimer);
@@ -609,11 +657,29 @@ async function renderProject(pid, seq) {
     return page;
   }
 
+  /** The label job's options as the form holds them (LabelJobParams; its defaults shown). */
+  function jobBody() {
+    const num = (id) => {
+      const input = $(id);
+      const v = input.value.trim() === "" ? Number(input.dataset.default) : Number(input.value);
+      return Math.round(v);
+    };
+    return {
+      kind: "label",
+      correction: $("#job-correction").value,
+      refine: $("#job-refine").checked,
+      polish: $("#job-polish").checked,
+      refine_views: num("#job-refine-views"),
+      refine_rounds: num("#job-refine-rounds"),
+      refine_extra_rounds: num("#job-refine-extra"),
+    };
+  }
+
   $("#job-form").addEventListener("submit", async (ev) => {
     ev.preventDefault();
     await guarded(async () => {
       const job = await api(`/projects/${pid}/jobs`, {
-        method: "POST", json: { kind: "label", correction: $("#job-correction").value } });
+        method: "POST", json: jobBody() });
       showJob({ progress: 0, ...job });
       await loadJobs();
       poll(job.id);

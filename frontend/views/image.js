@@ -31,7 +31,8 @@ export const SHORTCUTS = [
   ["[ and ]", "width 1 px narrower / wider"],
   ["Enter", "save the annotation"],
   ["Esc", "close this sheet, else clear the points"],
-  ["C", "correct the points"],
+  ["C", "correct the points (a preview)"],
+  ["S", "correct and save: store the annotation and its corrected mask at once"],
   ["M", "show or hide the masks"],
   ["N or Page Down", "next image"],
   ["P or Page Up", "previous image"],
@@ -185,6 +186,7 @@ export async function renderImage(ui, pid, iid, current) {
   });
   $("#clear-points").addEventListener("click", clearPoints);
   $("#correct").addEventListener("click", (ev) => correct(ev.currentTarget));
+  $("#correct-save").addEventListener("click", (ev) => correctAndSave(ev.currentTarget));
   $("#zoom-fit").addEventListener("click", () => fit());
   $("#zoom-1").addEventListener("click", () => oneToOne());
   $("#zoom-in").addEventListener("click", () => zoomAbout(2 ** 0.5));
@@ -410,6 +412,7 @@ export async function renderImage(ui, pid, iid, current) {
     else if (key === "[") edit(() => setWidth(Number(widthInput.value) - 1));
     else if (key === "]") edit(() => setWidth(Number(widthInput.value) + 1));
     else if (lower === "c") correct($("#correct"));
+    else if (lower === "s") correctAndSave($("#correct-save"));
     else if (lower === "m") { $("#show-masks").checked = !$("#show-masks").checked; draw(); }
     else if (lower === "n" || key === "PageDown") goTo(next);
     else if (lower === "p" || key === "PageUp") goTo(prev);
@@ -464,6 +467,59 @@ export async function renderImage(ui, pid, iid, current) {
       updatePoints();
       await loadAnnotations();
     }, button);
+  }
+
+  /** Correct and save in one step: the clicked points are stored as an annotation, then that
+   * one annotation is corrected by the correct route with `save` (its machine mask is stored
+   * with the corrector's provenance; no project-wide job), and the mask shown. */
+  async function correctAndSave(button) {
+    if (s.points.length < 2) { showError("Correct and save needs at least 2 points: click along the DLO first."); return; }
+    const info = $("#correct-info");
+    let saved = null;
+    await guarded(async () => {
+      info.textContent = "Saving…";
+      const body = { category: cat.value, width_px: Number(widthInput.value), points: s.points };
+      saved = await api(`/projects/${pid}/images/${iid}/annotations`, { method: "POST", json: body });
+      clearPoints();
+      s.undoStack = []; // the saved annotation is the server's now
+      s.redoStack = [];
+      updatePoints();
+      await loadAnnotations();
+      await correctSaved(saved.id, null);
+    }, button).finally(() => {
+      if (/^(Saving|Correcting)…$/.test(info.textContent)) {
+        info.textContent = saved ? `Annotation ${saved.id} is saved, but its mask was not made: use its Correct button to try again.` : "Nothing was saved.";
+      }
+    });
+  }
+
+  /** Correct stored annotation `annId` and store its mask (the correct route with `save`). */
+  async function correctSaved(annId, button) {
+    const info = $("#correct-info");
+    const run = async () => {
+      info.textContent = "Correcting…";
+      const res = await api(`/projects/${pid}/images/${iid}/correct`, {
+        method: "POST",
+        json: { annotation_ids: [annId], correction: $("#correct-method").value, save: true },
+      });
+      const m = (res.masks || [])[0];
+      await loadMasks();
+      if (!m || !m.rle) {
+        info.textContent = `Annotation ${annId} saved; the correction drew no mask (correction ${res.correction}).`;
+        showError(`Annotation ${annId} is saved, but its correction drew no mask: are the points on the image?`);
+        return;
+      }
+      info.textContent = `Annotation ${annId} and its mask saved · correction ${res.correction}` +
+        (res.model ? ` · model ${res.model}` : "") +
+        ` · score ${m.score == null ? "–" : Number(m.score).toFixed(2)} · area ${m.area} px` +
+        (typeof res.seconds === "number" ? ` · ${res.seconds.toFixed(2)} s` : "");
+      canvas.dataset.savedMask = String(annId);
+      toast(`Annotation ${annId} and its mask saved`);
+      $("#show-masks").checked = true;
+      draw();
+    };
+    if (button) await guarded(run, button);
+    else await run();
   }
 
   async function correct(button) {
@@ -564,6 +620,8 @@ export async function renderImage(ui, pid, iid, current) {
         el("span", { class: "swatch", style: `background:${css(rgb)}` }),
         el("span", {}, `#${a.id} ${a.category}`),
         el("span", { class: "muted small" }, ` ${a.points.length} pts · ${a.width_px} px`),
+        el("button", { class: "btn small correct-annotation", type: "button", title: "Correct this annotation and store its mask",
+          onclick: (ev) => correctSaved(a.id, ev.currentTarget) }, "Correct"),
         el("button", { class: "btn danger small delete-annotation", type: "button", title: "Delete this annotation and its masks",
           onclick: (ev) => guarded(async () => {
             await api(`/projects/${pid}/annotations/${a.id}`, { method: "DELETE" });

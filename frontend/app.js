@@ -615,7 +615,9 @@ async function renderProject(pid, seq) {
     const id = ev.currentTarget.dataset.jobId;
     const job = await api(`/jobs/${id}/cancel`, { method: "POST" });
     showJob(job);
-    toast(`Label job ${job.id}: cancel asked`);
+    toast(job.status === "cancelled" ? `Label job ${job.id} cancelled`
+      : `Label job ${job.id}: cancel asked (it stops at its next progress report)`);
+    await loadJobs();
   }, ev.currentTarget));
 
   async function poll(jobId) {

@@ -131,6 +131,29 @@ def test_gallery_uses_thumbnails_and_pages(page: Any, server: Any, tmp_path: Pat
     _no_errors(page)
 
 
+def test_label_job_cancel(page: Any, server: Any) -> None:
+    """A queued job shows Cancel; Cancel stops it (POST /jobs/{id}/cancel) and says so. (Runs
+    before the worker fixture starts a consumer when this file runs alone; skipped where another
+    file's worker already ran the job.)"""
+    pid, _ = _project(server, "job-cancel")
+    _sign_in(page, server)
+    page.goto(f"{server.url}/#/p/{pid}")
+    page.wait_for_selector("[data-page='project'] #job-form")
+    page.select_option("#job-correction", "none")
+    page.click("#job-run")
+    page.wait_for_selector("#job-box[data-status]")
+    if page.locator("#job-box").get_attribute("data-status") not in ("queued", "running"):
+        pytest.skip("a worker already ran the job")
+    page.click("#job-cancel")
+    page.wait_for_selector("#job-box[data-status='cancelled'], #job-box[data-status='succeeded']")
+    if page.locator("#job-box").get_attribute("data-status") == "succeeded":
+        pytest.skip("a worker finished the job before the cancel")
+    assert page.locator("#job-cancel").is_hidden()
+    assert page.locator("#job-error").inner_text().startswith("Cancelled")
+    assert page.locator("#job-list li .pill").first.inner_text() == "cancelled"
+    _no_errors(page)
+
+
 @pytest.mark.usefixtures("worker")
 def test_label_job_panel(page: Any, server: Any, tmp_path: Path) -> None:
     """The panel shows LabelJobParams' options at their defaults; a job runs to 100 % and its

@@ -118,8 +118,12 @@ def test_gallery_uses_thumbnails_and_pages(page: Any, server: Any, tmp_path: Pat
         "document.querySelectorAll('#image-grid .thumb img[src^=\"blob:\"]').length === 2"
     )
     assert page.locator("#image-range").inner_text() == "49–50 of 50 images"
-    ids = [int(x) for x in page.locator("#image-grid .thumb").evaluate_all(
-        "els => els.map((e) => e.dataset.id)")]
+    ids = [
+        int(x)
+        for x in page.locator("#image-grid .thumb").evaluate_all(
+            "els => els.map((e) => e.dataset.id)"
+        )
+    ]
     assert sorted(ids) == sorted(iids)[48:]
     assert page.locator("#image-next").is_disabled()
     page.click("#image-prev")
@@ -159,8 +163,12 @@ def test_label_job_panel(page: Any, server: Any, tmp_path: Path) -> None:
     """The panel shows LabelJobParams' options at their defaults; a job runs to 100 % and its
     result is said in words; the options sent are the form's."""
     pid, (iid,) = _project(server, "job-panel")
-    _api(server, "POST", f"/projects/{pid}/images/{iid}/annotations",
-         json={"category": "cable", "width_px": 6, "points": [[40, 60], [160, 120], [280, 180]]})
+    _api(
+        server,
+        "POST",
+        f"/projects/{pid}/images/{iid}/annotations",
+        json={"category": "cable", "width_px": 6, "points": [[40, 60], [160, 120], [280, 180]]},
+    )
     _sign_in(page, server)
     page.goto(f"{server.url}/#/p/{pid}")
     page.wait_for_selector("[data-page='project'] #job-form")
@@ -181,7 +189,8 @@ def test_label_job_panel(page: Any, server: Any, tmp_path: Path) -> None:
         "#job-box[data-status='succeeded'], #job-box[data-status='failed']", timeout=150000
     )
     assert page.locator("#job-box").get_attribute("data-status") == "succeeded", page.locator(
-        "#job-error").inner_text()
+        "#job-error"
+    ).inner_text()
     assert page.locator("#job-bar").evaluate("e => e.style.width") == "100%"
     assert page.locator("#job-progress").inner_text() == "100%"
     assert page.locator("#job-cancel").is_hidden()
@@ -205,8 +214,9 @@ def test_correct_and_save_in_one_step(page: Any, server: Any, tmp_path: Path) ->
     box = page.locator("#canvas").bounding_box()
     for t in np.linspace(0, 1, 5):
         u, v = 40 + 240 * t, 60 + 120 * t + 2
-        page.mouse.click(box["x"] + (u + 0.5) * box["width"] / W,
-                         box["y"] + (v + 0.5) * box["height"] / H)
+        page.mouse.click(
+            box["x"] + (u + 0.5) * box["width"] / W, box["y"] + (v + 0.5) * box["height"] / H
+        )
     assert page.locator("#canvas").get_attribute("data-points") == "5"
     page.select_option("#correct-method", "none")
     page.locator("#canvas").focus()

@@ -211,10 +211,11 @@ _OBSERVATION_BODY = {
 }
 
 
-async def _observation_body(request: Request) -> dict[str, Any]:
+async def _observation_body(request: Request, _: CpuWorkDep) -> dict[str, Any]:
     """The observation route's body, JSON (`ObservationPost`) or multipart (`file` + `meta`,
     an `ObservationMeta`); 422 naming the field. Read here, in the event loop; the route's
-    work runs in the thread pool."""
+    work runs in the thread pool. The caller is checked and rate-limited first (CpuWorkDep,
+    shared with the route): a refused request is not read."""
     ctype = request.headers.get("content-type", "").lower()
     if ctype.startswith(("multipart/form-data", "application/x-www-form-urlencoded")):
         form = await request.form()

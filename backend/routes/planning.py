@@ -96,21 +96,16 @@ def perceive(
     return svc.perceive(_mask(file.file.read()), _meta(meta), all_dlos=False)
 
 
-def _photo(data: bytes) -> np.ndarray:
-    """The optional RGB photo of a mask (PNG / JPEG, as stored: no EXIF rotation) -> (H, W, 3)
-    uint8 RGB; 422 naming `image`."""
-    from backend.imaging import ImageRejected, check_image
+def _photo(data: bytes, field: str = "image") -> np.ndarray:
+    """An RGB photo (PNG / JPEG, as stored: no EXIF rotation) -> (H, W, 3) uint8 RGB; 422
+    naming `field`."""
+    from backend.imaging import ImageRejected, check_image, decode_rgb
 
     try:
         check_image(data, max_pixels=40_000_000)
+        return decode_rgb(data)
     except ImageRejected as exc:
-        raise field_error("image", str(exc).removeprefix("file: ")) from exc
-    bgr = cv2.imdecode(
-        np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
-    )
-    if bgr is None:
-        raise field_error("image", "not a decodable PNG or JPEG")
-    return cast(np.ndarray, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        raise field_error(field, str(exc).removeprefix("file: ")) from exc
 
 
 @router.post("/planning/perceive-all")
@@ -266,10 +261,7 @@ def _observed_file(kind: str, data: bytes) -> Any:
     if kind == "mask":
         return _mask(data)
     if kind == "image":
-        try:
-            return _photo(data)
-        except Unprocessable as exc:
-            raise field_error("file", str(exc.detail[0]["msg"])) from exc  # type: ignore[index]
+        return _photo(data, "file")
     from workers.planning.pointcloud import read_points
 
     try:

@@ -275,6 +275,8 @@ class Ledger:
 
     live: dict[int, tuple[int, float]] = field(default_factory=dict)
     keys: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+    # rows it created: counted, not len(keys) (SQLite gives a deleted last row's id again)
+    created: int = 0
     deleted: list[int] = field(default_factory=list)
     hot_writes: dict[int, float] = field(default_factory=dict)
     timings: list[tuple[str, float, int]] = field(default_factory=list)  # kind, ms, status
@@ -337,6 +339,7 @@ class LoadClient(threading.Thread):
             aid = r.json()["id"]
             self.ledger.live[aid] = (r.json()["version"], 3.0)
             self.ledger.keys[aid] = key
+            self.ledger.created += 1
         elif r.status_code < 500:
             self.ledger.unexpected.append(f"create {r.status_code}: {r.text[:200]}")
 
@@ -559,7 +562,7 @@ def count(svc: Service, ledgers: list[Ledger], hot: int) -> dict[str, Any]:
     last = max(hot_versions, default=1)
     hot_value = next((lg.hot_writes[last] for lg in ledgers if last in lg.hot_writes), 2.0)
     return {
-        "annotations_created": sum(len(lg.keys) for lg in ledgers),
+        "annotations_created": sum(lg.created for lg in ledgers),
         "annotations_deleted": sum(len(lg.deleted) for lg in ledgers),
         "annotations_live_per_ledgers": len(expected),
         "annotations_in_database": len(rows),

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from backend.auth import Principal, get_project_for
 from backend.errors import field_error, validation_failed
-from backend.orm import GroundTruthMask, Image
+from backend.orm import Annotation, GroundTruthMask, Image, Instance
 from backend.schemas_labeling import MAX_POINTS, MAX_PX, CocoGroundTruth
 from backend.services.export import current_masks
 from workers.labeling.coco import decode_rle, encode_rle, rle_area
@@ -138,8 +138,64 @@ def import_ground_truth(
     return {"images": len(target), "annotations": len(rows)}
 
 
+def _clicks_per_label(session: Session, project_id: int, masks: list[Any]) -> dict[int, float]:
+    """The clicks that produced each mask (by mask id): an annotation's 2D clicks, or a 3D
+    instance's pen touches divided over the images it labelled (the images holding a current
+    mask of it), so a label made from 3D touches and one clicked in 2D compare per click."""
+    ann_ids = {m.annotation_id for m in masks if m.source == "annotation" and m.annotation_id}
+    inst_ids = {m.instance_id for m in masks if m.source == "instance" and m.instance_id}
+    ann_points = dict(
+        session.execute(
+            select(Annotation.id, Annotation.points).where(
+                Annotation.project_id == project_id, Annotation.id.in_(ann_ids)
+            )
+        ).all()
+    )
+    touches = dict(
+        session.execute(
+            select(Instance.id, Instance.points).where(
+                Instance.project_id == project_id, Instance.id.in_(inst_ids)
+            )
+        ).all()
+    )
+    images_of: dict[int, set[int]] = {}
+    for m in masks:
+        if m.source == "instance" and m.instance_id:
+            images_of.setdefault(m.instance_id, set()).add(m.image_id)
+    out: dict[int, float] = {}
+    for m in masks:
+        if m.source == "annotation" and m.annotation_id in ann_points:
+            out[m.id] = float(len(ann_points[m.annotation_id] or []))
+        elif m.source == "instance" and m.instance_id in touches:
+            n_images = len(images_of[m.instance_id])
+            out[m.id] = len(touches[m.instance_id] or []) / n_images
+    return out
+
+
+def _by_source(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Mean IoU and mean clicks of the matched labels of each source ("instance": 3D pen,
+    "annotation": 2D clicks), and IoU per click: their ratio."""
+    out: dict[str, dict[str, Any]] = {}
+    for source in ("instance", "annotation"):
+        mine = [r for r in rows if r["source"] == source]
+        if not mine:
+            continue
+        clicks = [r["clicks"] for r in mine if r["clicks"] is not None]
+        mean_iou = float(np.mean([r["iou"] for r in mine]))
+        mean_clicks = float(np.mean(clicks)) if clicks else None
+        out[source] = {
+            "labels": len(mine),
+            "mean_iou": mean_iou,
+            "mean_clicks": mean_clicks,
+            "iou_per_click": mean_iou / mean_clicks if mean_clicks else None,
+        }
+    return out
+
+
 def evaluate_project(session: Session, project_id: int) -> dict[str, Any]:
-    """IoU per image and GT instance of the current masks (one-to-one matching per image)."""
+    """IoU per image and GT instance of the current masks (one-to-one matching per image),
+    with the clicks that produced each matched label, the file name of each image, a summary
+    per label source (`by_source`) and how many GT instances no mask matched (`missed`)."""
     gts: dict[int, list[GroundTruthMask]] = {}
     for g in session.execute(
         select(GroundTruthMask)
@@ -147,11 +203,19 @@ def evaluate_project(session: Session, project_id: int) -> dict[str, Any]:
         .order_by(GroundTruthMask.id)
     ).scalars():
         gts.setdefault(g.image_id, []).append(g)
+    current = current_masks(session, project_id)
+    clicks = _clicks_per_label(session, project_id, current)
     preds: dict[int, list[Any]] = {}
-    for m in current_masks(session, project_id):
+    for m in current:
         preds.setdefault(m.image_id, []).append(m)
+    names = dict(
+        session.execute(
+            select(Image.id, Image.file_name).where(Image.project_id == project_id)
+        ).all()
+    )
     per_image = []
     all_ious = []
+    all_rows: list[dict[str, Any]] = []
     for image_id, gt_rows in sorted(gts.items()):
         pred_rows = preds.get(image_id, [])
         matches = match_instances(
@@ -167,12 +231,16 @@ def evaluate_project(session: Session, project_id: int) -> dict[str, Any]:
                     "mask_id": p.id if p else None,
                     "source": p.source if p else None,
                     "source_id": (p.instance_id or p.annotation_id) if p else None,
+                    "category": gt_rows[mt.gt_index].category,
+                    "clicks": clicks.get(p.id) if p else None,
                 }
             )
             all_ious.append(mt.iou)
+        all_rows.extend(instances)
         per_image.append(
             {
                 "image_id": image_id,
+                "file_name": names.get(image_id),
                 "mean_iou": float(np.mean([i["iou"] for i in instances])),
                 "instances": instances,
             }
@@ -181,4 +249,6 @@ def evaluate_project(session: Session, project_id: int) -> dict[str, Any]:
         "mean_iou": float(np.mean(all_ious)) if all_ious else None,
         "instances": len(all_ious),
         "images": per_image,
+        "missed": sum(1 for r in all_rows if r["mask_id"] is None),
+        "by_source": _by_source(all_rows),
     }

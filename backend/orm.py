@@ -189,6 +189,10 @@ class Image(TimestampMixin, Base):
     height: Mapped[int] = mapped_column(Integer)
     sha256: Mapped[str] = mapped_column(String(64))
     T_robot_flange: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
+    # None: the project's default recording
+    recording_id: Mapped[int | None] = mapped_column(
+        ForeignKey("recordings.id", ondelete="CASCADE"), nullable=True, index=True
+    )
 
 
 class Instance(VersionedMixin, TimestampMixin, Base):
@@ -201,6 +205,10 @@ class Instance(VersionedMixin, TimestampMixin, Base):
     diameter: Mapped[float] = mapped_column(Float)
     frame: Mapped[str] = mapped_column(String(20))
     points: Mapped[list[Any]] = mapped_column(JSON)
+    # an instance labels only the posed images of its own recording (None: the default one)
+    recording_id: Mapped[int | None] = mapped_column(
+        ForeignKey("recordings.id", ondelete="CASCADE"), nullable=True, index=True
+    )
 
 
 class Annotation(VersionedMixin, TimestampMixin, Base):
@@ -245,6 +253,50 @@ class Mask(VersionedMixin, TimestampMixin, Base):
         ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True, index=True
     )
     info: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    # a reviewer's decision: "pending" | "accepted" | "rejected" (a rejected mask stays
+    # rejected through later label jobs and is left out of exports and training)
+    review: Mapped[str] = mapped_column(String(20), default="pending", server_default="pending")
+    reviewed_by: Mapped[int | None] = mapped_column(
+        ForeignKey("users.id", ondelete="SET NULL"), nullable=True
+    )
+    reviewed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+
+class Recording(VersionedMixin, TimestampMixin, Base):
+    """One recorded scene of a project: its images and 3D instances, and where it differs, its
+    own calibration (None fields: the project's)."""
+
+    __tablename__ = "recordings"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    project_id: Mapped[int] = mapped_column(
+        ForeignKey("projects.id", ondelete="CASCADE"), index=True
+    )
+    name: Mapped[str] = mapped_column(String(200))
+    T_robot_tracker: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
+    T_flange_camera: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
+    table_z: Mapped[float | None] = mapped_column(Float, nullable=True)
+    calibration_info: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+
+
+class Segmenter(TimestampMixin, Base):
+    """A DLO segmentation model version trained on a project's masks: weights in storage, a
+    manifest (data, options, metrics, hash) and a training curve; at most one is active."""
+
+    __tablename__ = "segmenters"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    project_id: Mapped[int] = mapped_column(
+        ForeignKey("projects.id", ondelete="CASCADE"), index=True
+    )
+    job_id: Mapped[int | None] = mapped_column(
+        ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True
+    )
+    name: Mapped[str] = mapped_column(String(200), default="")
+    storage_key: Mapped[str] = mapped_column(String(200))
+    sha256: Mapped[str] = mapped_column(String(64))
+    manifest: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    metrics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    curve: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    active: Mapped[bool] = mapped_column(Boolean, default=False)
 
 
 class Refinement(TimestampMixin, Base):
@@ -304,6 +356,10 @@ class PlanningSession(TimestampMixin, Base):
     status: Mapped[str] = mapped_column(String(20), default="active", server_default="active")
     # the observations sent with the session's creation: learned from with its own steps
     prior_observations: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
+    # a project's segmenter that turns RGB observations into masks (None: masks, shapes, clouds)
+    segmenter_id: Mapped[int | None] = mapped_column(
+        ForeignKey("segmenters.id", ondelete="SET NULL"), nullable=True
+    )
     steps: Mapped[list[PlanningStep]] = relationship(
         back_populates="session",
         cascade="all, delete-orphan",

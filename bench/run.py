@@ -2,7 +2,8 @@
 
 One module per area (`bench.label_job`, `bench.labeling`, `bench.corrector`, `bench.multiview`,
 `bench.dynamics`, `bench.planning`, `bench.planning_learning`, `bench.perception`, `bench.load`,
-`bench.label_fanout`, `bench.scene`, `bench.viewer`); this runner names the
+`bench.label_fanout`, `bench.scene`, `bench.viewer`, `bench.masks_vs_grabcut`,
+`bench.segmenter`); this runner names the
 machine and runs the sections."""
 
 from __future__ import annotations
@@ -145,6 +146,16 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
 
         return bench()
 
+    def masks_vs_grabcut() -> dict[str, Any]:
+        from bench.masks_vs_grabcut import bench
+
+        return bench()
+
+    def segmenter() -> dict[str, Any]:
+        from bench.segmenter import bench
+
+        return bench()
+
     return {
         "label_job": label_job,
         "labeling": labeling,
@@ -158,6 +169,8 @@ def _sections() -> dict[str, Callable[[], dict[str, Any]]]:
         "label_fanout": label_fanout,
         "scene": scene,
         "viewer": viewer,
+        "masks_vs_grabcut": masks_vs_grabcut,
+        "segmenter": segmenter,
     }
 
 

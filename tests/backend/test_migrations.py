@@ -27,6 +27,15 @@ RELEASED = {
         "8fa8ac8367a23bba7b0d2c04346702759394984b382f8560f16b6a260e693c21"
     ),
     "0003_64bit_seeds.py": "35331b7483fc7f9494511815b4c615a77b98ba79ca1df1b312a57dc55dd4444b",
+    "0004_viewer_access_scene.py": (
+        "2eba3ab090e4a329773493422b2fcf228f3dbaa6ea74f2aa443b79d36a7a4dbc"
+    ),
+    "0005_sessions_that_learn.py": (
+        "2176000e2bc1b0a1a8411b9a36f3b20946adf867bdd2a69d153ba99113063183"
+    ),
+    "0006_observations_as_seen.py": (
+        "2e69b7846c3b3317e8bcf8985d8eb0c9752f895a57d5f505e116556b67cf85f1"
+    ),
 }
 
 
@@ -317,6 +326,12 @@ ADDED_SINCE_FIRST_RELEASE = {
     ("planning_steps", "executed_action"): None,
     ("planning_steps", "hold_reason"): None,
     ("planning_steps", "observation"): None,
+    ("images", "recording_id"): None,
+    ("instances", "recording_id"): None,
+    ("masks", "review"): "pending",
+    ("masks", "reviewed_by"): None,
+    ("masks", "reviewed_at"): None,
+    ("planning_sessions", "segmenter_id"): None,
 }
 
 

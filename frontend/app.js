@@ -6,6 +6,7 @@ import {
   $, clearError, guarded, openIn3D, pageProjectId, runCleanups, setOnUnauthorized,
   showError, state, toast, ui, viewerUrl,
 } from "./ui.js";
+import { renderEvaluation } from "./views/evaluation.js";
 import { renderImage } from "./views/image.js";
 import { renderLogin } from "./views/login.js";
 import { renderProject } from "./views/project.js";
@@ -99,6 +100,7 @@ setOnUnauthorized(() => {
 // says whether the page is still the routed one (a later hash change makes it false).
 const ROUTES = [
   [/^#\/p\/(\d+)\/i\/(\d+)$/, (m, current) => renderImage(ui, +m[1], +m[2], current)],
+  [/^#\/p\/(\d+)\/evaluation$/, (m, current) => renderEvaluation(ui, +m[1], current)],
   [/^#\/p\/(\d+)$/, (m, current) => renderProject(ui, +m[1], current)],
   [/^#\/users$/, (m, current) => renderUsers(ui, current)],
   [/^/, (m, current) => renderProjects(ui, current)], // #/ and anything unknown

@@ -22,6 +22,10 @@ export async function renderProject(ui, pid, current) {
   crumbs([["Projects", "#/"], [project.name]]);
   $("#project-3d").addEventListener("click", () =>
     guarded(() => openIn3D({ project_id: pid }), $("#project-3d")));
+  $("#project-3d").after(el("a", {
+    class: "btn", id: "project-evaluation", href: `#/p/${pid}/evaluation`,
+    title: "Upload ground truth, evaluate the masks: IoU per image and instance, IoU per click",
+  }, "Evaluation"));
 
   async function loadStats(nImages) {
     const [anns, inst] = await Promise.all([

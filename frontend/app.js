@@ -9,6 +9,7 @@ import {
 import { renderEvaluation } from "./views/evaluation.js";
 import { renderImage } from "./views/image.js";
 import { renderLogin } from "./views/login.js";
+import { renderPlanningList, renderPlanningSession } from "./views/planning.js";
 import { renderProject } from "./views/project.js";
 import { renderProjects } from "./views/projects.js";
 import { renderUsers } from "./views/users.js";
@@ -103,6 +104,8 @@ const ROUTES = [
   [/^#\/p\/(\d+)\/evaluation$/, (m, current) => renderEvaluation(ui, +m[1], current)],
   [/^#\/p\/(\d+)$/, (m, current) => renderProject(ui, +m[1], current)],
   [/^#\/users$/, (m, current) => renderUsers(ui, current)],
+  [/^#\/planning\/(\d+)$/, (m, current) => renderPlanningSession(ui, +m[1], current)],
+  [/^#\/planning$/, (m, current) => renderPlanningList(ui, current)],
   [/^/, (m, current) => renderProjects(ui, current)], // #/ and anything unknown
 ];
 

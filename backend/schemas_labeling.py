@@ -200,6 +200,9 @@ class TrackerCalibrationRequest(Strict):
 class TrackerCalibrationResult(BaseModel):
     T_robot_tracker: Matrix4Out
     rms_error: float
+    residuals: list[float] = Field(
+        default=[], description="each pair's distance (m) between T @ tracker point and robot point"
+    )
 
 
 class HandEyeRequest(Strict):
@@ -232,6 +235,19 @@ class IntrinsicsRequest(Strict):
     square_m: float = Field(gt=0, le=1)
     width: Side
     height: Side
+
+
+class BoardPhotos(BaseModel):
+    """The board in checkerboard photos (POST .../cameras/calibrate/photos, with the photos as
+    `files`): its inner-corner grid and square size, and the new camera's name. (The form's
+    other fields are ignored here: `files` is the route's own parameter.)"""
+
+    model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
+
+    board_cols: int = Field(gt=1, le=100, description="inner corners along a row")
+    board_rows: int = Field(gt=1, le=100, description="inner corners along a column")
+    square_m: float = Field(gt=0, le=1, description="m")
+    name: Name = "calibrated"
 
 
 Angle = Annotated[float, Field(ge=-10 * math.pi, le=10 * math.pi, description="rad")]

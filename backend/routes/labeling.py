@@ -24,6 +24,7 @@ from backend.schemas_labeling import (
     AnnotationCreate,
     AnnotationPublic,
     AnnotationUpdate,
+    BoardPhotos,
     CalibrationPublic,
     CalibrationSet,
     CameraCreate,
@@ -126,6 +127,29 @@ def calibrate_camera(
 ) -> dict:
     """Intrinsics from checkerboard corners (cv2.calibrateCamera), stored as a new camera."""
     return cameras_svc.calibrate_camera(session, principal, project_id=project_id, body=body)
+
+
+@router.post("/cameras/calibrate/photos", status_code=status.HTTP_201_CREATED)
+def calibrate_camera_from_photos(
+    project_id: IdPath,
+    body: Annotated[BoardPhotos, Form()],
+    *,
+    session: SessionDep,
+    principal: CpuWorkDep,
+    settings: SettingsDep,
+    files: Annotated[list[UploadFile], File(description="3 or more photos of the board")],
+) -> dict:
+    """Intrinsics from checkerboard photos: the server finds the corners (OpenCV), refuses
+    photos without a board naming each, and stores a new camera (CPU-heavy: rate-limited)."""
+    photos = [(f.filename or f"photo {k + 1}", f.file.read()) for k, f in enumerate(files)]
+    return cameras_svc.calibrate_camera_from_photos(
+        session,
+        principal,
+        project_id=project_id,
+        photos=photos,
+        body=body,
+        max_pixels=settings.max_image_pixels,
+    )
 
 
 # calibration

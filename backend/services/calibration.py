@@ -89,7 +89,22 @@ def estimate_tracker_calibration(
     info["tracker"] = {"rms_error": fit.rms_error_m, "pairs": len(body.tracker_points)}
     project.calibration_info = info
     commit_versioned(session, project)
-    return {"T_robot_tracker": project.T_robot_tracker, "rms_error": fit.rms_error_m}
+    return {
+        "T_robot_tracker": project.T_robot_tracker,
+        "rms_error": fit.rms_error_m,
+        "residuals": pair_residuals(fit.T_dst_src, body.tracker_points, body.robot_points),
+    }
+
+
+def pair_residuals(
+    T_robot_tracker: np.ndarray, tracker_points: list[Any], robot_points: list[Any]
+) -> list[float]:
+    """Each pair's distance (m) between the tracker point mapped by T_robot_tracker (4, 4) and
+    its robot point ((N, 3) m both): what the RMS error is the root mean square of."""
+    T = np.asarray(T_robot_tracker, dtype=np.float64)
+    P = np.asarray(tracker_points, dtype=np.float64)
+    Q = np.asarray(robot_points, dtype=np.float64)
+    return np.linalg.norm(P @ T[:3, :3].T + T[:3, 3] - Q, axis=1).tolist()
 
 
 def _required_with_corners(value: _V | None, key: str) -> _V:

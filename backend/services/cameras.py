@@ -9,9 +9,12 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.auth import Principal, get_project_for
-from backend.errors import field_error
+from backend.errors import Unprocessable, field_error
+from backend.imaging import ImageRejected, check_image, decode_rgb
 from backend.orm import Camera, Image
 from backend.schemas_labeling import (
+    MAX_VIEWS,
+    BoardPhotos,
     CameraCreate,
     CameraUpdate,
     IntrinsicsRequest,
@@ -156,3 +159,102 @@ def calibrate_camera(
     session.add(camera)
     session.commit()
     return {"camera_id": camera.id, "rms_px": result.rms_px, **intr.__dict__}
+
+
+def _photo_corners(
+    photos: list[tuple[str, bytes]], board_spec: Any, *, max_pixels: int
+) -> tuple[list[np.ndarray], tuple[int, int]]:
+    """Each photo's board corners ((N, 2) px) and the photos' size (W, H); one 422 listing every
+    photo that is not an image, is of another size than the first, or shows no whole board."""
+    import cv2
+
+    from workers.labeling.calibration import find_board_corners
+
+    errors: list[dict[str, Any]] = []
+    corners: list[np.ndarray] = []
+    size: tuple[int, int] | None = None
+    grid = f"{board_spec.cols}x{board_spec.rows}"
+    for k, (name, data) in enumerate(photos):
+        loc = ["body", "files", k]
+        try:
+            _, w, h = check_image(data, max_pixels=max_pixels)
+            rgb = decode_rgb(data)
+        except ImageRejected as exc:
+            msg = f"{name}: {str(exc).removeprefix('file: ')}"
+            errors.append({"loc": loc, "msg": msg, "type": "value_error"})
+            continue
+        if size is None:
+            size = (w, h)
+        elif (w, h) != size:
+            msg = f"{name}: {w}x{h} px, the first photo is {size[0]}x{size[1]} px"
+            errors.append({"loc": loc, "msg": msg, "type": "value_error"})
+            continue
+        found = find_board_corners(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), board_spec)
+        if found is None:
+            msg = f"{name}: no checkerboard of {grid} inner corners found"
+            errors.append({"loc": loc, "msg": msg, "type": "value_error"})
+            continue
+        corners.append(found)
+    if errors:
+        raise Unprocessable(errors)
+    assert size is not None  # (at least 3 photos, none refused)
+    return corners, size
+
+
+def calibrate_camera_from_photos(
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    photos: list[tuple[str, bytes]],
+    body: BoardPhotos,
+    max_pixels: int,
+) -> dict[str, Any]:
+    """Intrinsics from checkerboard photos ((file name, bytes) each): the server finds each
+    photo's inner corners itself (OpenCV), refuses the request naming every photo where it
+    finds no board (nothing stored), calibrates as calibrate_camera does and stores the camera.
+    Returns the camera, its RMS and per photo the corners found and its reprojection error."""
+    from workers.labeling.calibration import (
+        BoardSpec,
+        calibrate_intrinsics,
+        view_reprojection_rms,
+    )
+
+    get_project_for(session, principal, project_id, write=True)
+    if not 3 <= len(photos) <= MAX_VIEWS:
+        raise field_error("files", f"need 3 to {MAX_VIEWS} photos of the board, got {len(photos)}")
+    spec = BoardSpec(body.board_cols, body.board_rows, body.square_m)
+    corners, size = _photo_corners(photos, spec, max_pixels=max_pixels)
+    try:
+        result = calibrate_intrinsics(corners, spec, size)
+    except ValueError as exc:
+        raise value_error(exc, prefix="files") from exc
+    per_view = view_reprojection_rms(corners, spec, result)
+    intr = result.intrinsics
+    camera = Camera(
+        project_id=project_id,
+        name=body.name,
+        width=intr.width,
+        height=intr.height,
+        fx=intr.fx,
+        fy=intr.fy,
+        cx=intr.cx,
+        cy=intr.cy,
+        dist=list(intr.dist_coeffs),
+    )
+    session.add(camera)
+    session.commit()
+    return {
+        "camera_id": camera.id,
+        "name": camera.name,
+        "rms_px": result.rms_px,
+        **intr.__dict__,
+        "photos": [
+            {
+                "file_name": name,
+                "corners_px": np.round(c, 3).tolist(),
+                "reprojection_rms_px": err,
+            }
+            for (name, _), c, err in zip(photos, corners, per_view, strict=True)
+        ],
+    }

@@ -285,6 +285,15 @@ def _calibrate(w: World, _: str) -> dict[str, Any]:
     return {"json": body}
 
 
+def _board_photos(w: World, _: str) -> dict[str, Any]:
+    """Three rendered checkerboard photos and their board (the server finds the corners)."""
+    from tests.backend.board_photos import BOARD, board_pngs
+
+    files = [("files", (f"b{k}.png", b, "image/png")) for k, b in enumerate(board_pngs(3))]
+    form = {"board_cols": BOARD.cols, "board_rows": BOARD.rows, "square_m": BOARD.square_m}
+    return {"files": files, "data": {k: str(v) for k, v in form.items()}}
+
+
 def _hand_eye(w: World, _: str) -> dict[str, Any]:
     _, board, flanges, corners = w.board
     body = {
@@ -336,6 +345,7 @@ BODIES: dict[tuple[str, str], Callable[[World, str], dict[str, Any]]] = {
     ),
     ("PATCH", "/projects/{project_id}/cameras/{camera_id}"): _json({"name": "walked"}),
     ("POST", "/projects/{project_id}/cameras/calibrate"): _calibrate,
+    ("POST", "/projects/{project_id}/cameras/calibrate/photos"): _board_photos,
     ("PUT", "/projects/{project_id}/calibration"): _json(
         {"T_robot_tracker": EYE, "T_flange_camera": EYE, "table_z": 0.0}
     ),

@@ -136,6 +136,39 @@ def calibrate_intrinsics(
     return IntrinsicsCalibration(intr, float(rms), poses)
 
 
+def find_board_corners(gray: np.ndarray, board: BoardSpec) -> np.ndarray | None:
+    """The board's inner corners in a photo, or None where no whole board is found.
+
+    gray: (H, W) uint8. Returns (cols*rows, 2) px, sub-pixel refined, in OpenCV's detection
+    order (row by row, as BoardSpec.object_points; the board's symmetry may start it at the far
+    corner, which calibration does not mind: the board pose turns with it)."""
+    if gray.ndim != 2:
+        raise ValueError(f"gray: expected an (H, W) image, got shape {gray.shape}")
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+    found, corners = cv2.findChessboardCorners(gray, (board.cols, board.rows), flags=flags)
+    if not found or corners is None or len(corners) != board.cols * board.rows:
+        return None
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
+    refined = cv2.cornerSubPix(gray, corners.astype(np.float32), (5, 5), (-1, -1), criteria)
+    return refined.reshape(-1, 2).astype(np.float64)
+
+
+def view_reprojection_rms(
+    corners_px: Sequence[np.ndarray], board: BoardSpec, calib: IntrinsicsCalibration
+) -> list[float]:
+    """Each view's RMS distance (px) between its detected corners ((N, 2) px each) and the
+    board's corners projected with the calibrated intrinsics and that view's board pose."""
+    obj = board.object_points()
+    intr = calib.intrinsics
+    out = []
+    for c, T in zip(corners_px, calib.T_camera_board, strict=True):
+        rvec = cv2.Rodrigues(np.asarray(T)[:3, :3])[0]
+        uv, _ = cv2.projectPoints(obj, rvec, np.asarray(T)[:3, 3], intr.K, intr.dist)
+        d = uv.reshape(-1, 2) - np.asarray(c, dtype=np.float64)
+        out.append(float(np.sqrt(np.mean(np.sum(d**2, axis=1)))))
+    return out
+
+
 @dataclass(frozen=True)
 class HandEyeCalibration:
     """Result of calibrate_hand_eye: T_flange_camera, T_robot_board and residuals."""

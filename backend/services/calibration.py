@@ -51,10 +51,13 @@ def set_calibration(
     if_match: str | None = None,
 ) -> dict[str, Any]:
     """Replace the whole calibration (left-out fields reset to identity / 0); with If-Match
-    or the body's `version`, only while the project is at that version (409 otherwise)."""
+    or the body's `version`, only while the project is at that version (409 otherwise). The
+    fit figures of a transform sent back unchanged stay in `info` (setting the table height
+    keeps the tracker fit's RMS); those of a changed one go."""
     expected = expected_version(if_match, body.version)
     project = get_project_for(session, principal, project_id, write=True)
     check_version(project, expected)
+    before = calibration_of(project)
     project.T_robot_tracker = checked_matrix(
         body.T_robot_tracker if body.T_robot_tracker is not None else IDENTITY, "T_robot_tracker"
     )
@@ -64,9 +67,23 @@ def set_calibration(
     if not np.isfinite(body.table_z):
         raise field_error("table_z", "must be finite")
     project.table_z = float(body.table_z)
-    project.calibration_info = {"source": "set"}
+    project.calibration_info = {"source": "set", **_kept_fits(before, project)}
     commit_versioned(session, project)
     return calibration_of(project)
+
+
+# the info key of each transform's fit figures
+_FIT_OF = {"T_robot_tracker": "tracker", "T_flange_camera": "hand_eye"}
+
+
+def _kept_fits(before: dict[str, Any], project: Project) -> dict[str, Any]:
+    """The fit figures in `before["info"]` of each transform the project still has as it was."""
+    kept = {}
+    for name, key in _FIT_OF.items():
+        same = np.array_equal(np.asarray(before[name]), np.asarray(getattr(project, name)))
+        if same and key in before["info"]:
+            kept[key] = before["info"][key]
+    return kept
 
 
 def estimate_tracker_calibration(

@@ -80,3 +80,27 @@ def test_tracker_fit_returns_each_pairs_residual(stack):
     res = np.asarray(out["residuals"])
     assert res.shape == (6,) and int(np.argmax(res)) == 2
     assert np.isclose(np.sqrt(np.mean(res**2)), out["rms_error"])
+
+
+def test_setting_the_table_height_keeps_the_tracker_fit(stack):
+    """PUT /calibration with the fitted T_robot_tracker sent back and a new table_z keeps the
+    fit's figures in info; a changed T_robot_tracker drops them."""
+    c, h = stack.client, stack.admin
+    pid = c.post(f"{API}/projects", json={"name": "table"}, headers=h).json()["id"]
+    P = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]], float)
+    body = {"tracker_points": P.tolist(), "robot_points": (P + [0.5, 0, 0]).tolist()}
+    fit = c.post(f"{API}/projects/{pid}/calibration/tracker", headers=h, json=body).json()
+    cal = c.get(f"{API}/projects/{pid}/calibration", headers=h).json()
+    put = {k: cal[k] for k in ("T_robot_tracker", "T_flange_camera")}
+    r = c.put(f"{API}/projects/{pid}/calibration", headers=h, json={**put, "table_z": 0.02})
+    assert r.status_code == 200, r.text
+    assert r.json()["table_z"] == 0.02
+    assert r.json()["info"]["tracker"]["rms_error"] == fit["rms_error"]
+    moved = np.asarray(cal["T_robot_tracker"])
+    moved[0, 3] += 0.01
+    r = c.put(
+        f"{API}/projects/{pid}/calibration",
+        headers=h,
+        json={**put, "T_robot_tracker": moved.tolist(), "table_z": 0.02},
+    )
+    assert r.status_code == 200 and "tracker" not in r.json()["info"]

@@ -22,7 +22,7 @@ export async function renderProject(ui, pid, current) {
   crumbs([["Projects", "#/"], [project.name]]);
   $("#project-3d").addEventListener("click", () =>
     guarded(() => openIn3D({ project_id: pid }), $("#project-3d")));
-  $("#project-3d").after(el("a", {
+  $("#project-3d").parentElement.append(el("a", {
     class: "btn", id: "project-evaluation", href: `#/p/${pid}/evaluation`,
     title: "Upload ground truth, evaluate the masks: IoU per image and instance, IoU per click",
   }, "Evaluation"));
@@ -147,9 +147,11 @@ export async function renderProject(ui, pid, current) {
       try { JSON.parse(meta); } catch (err) { showError(`meta is not valid JSON: ${err.message}`); return; }
     }
     const status = $("#upload-status");
+    let done = 0;
+    let stoppedAt = null; // the file being sent: if the upload stops there, what was saved is said
     await guarded(async () => {
-      let done = 0;
       for (const f of files) {
+        stoppedAt = f.name;
         status.textContent = `Uploading ${f.name} (${done + 1}/${files.length})…`;
         const form = new FormData();
         form.append("file", f, f.name);
@@ -157,12 +159,17 @@ export async function renderProject(ui, pid, current) {
         await api(`/projects/${pid}/images`, { method: "POST", form });
         done += 1;
       }
+      stoppedAt = null;
       status.textContent = `Uploaded ${done} image${done === 1 ? "" : "s"}.`;
       $("#upload-files").value = "";
       toast(status.textContent);
       await loadImages();
     }, $("#upload-btn")).finally(() => {
-      if (status.textContent.startsWith("Uploading")) status.textContent = "Upload stopped.";
+      if (stoppedAt === null) return;
+      const rest = files.length - done - 1;
+      status.textContent = `Upload stopped at ${stoppedAt}: the ${done} before it ${done === 1 ? "is" : "are"} saved; `
+        + `${stoppedAt}${rest ? ` and the ${rest} after it` : ""} not (see the message above). Choose those files again.`;
+      if (done) guarded(loadImages);
     });
   }
 
@@ -181,7 +188,8 @@ export async function renderProject(ui, pid, current) {
     pill.textContent = job.status;
     pill.className = `pill ${job.status}`;
     $("#job-progress").textContent = `${pct}%`;
-    $("#job-message").textContent = `job ${job.id}${job.message ? " · " + job.message : ""}`;
+    const working = job.status === "queued" || job.status === "running";
+    $("#job-message").textContent = `job ${job.id}${working && job.message ? " · " + job.message : ""}`;
     const errBox = $("#job-error");
     const failed = job.status === "failed" || job.status === "cancelled";
     errBox.hidden = !(job.error || failed);

@@ -1,8 +1,8 @@
 """Planning sessions that learn (issue 34, "Done when" 1): the same hidden ropes, four ways.
 
 For each hidden rope (kd, kb log-uniform over the contract's full ranges [1, 30] N*s/m and
-[0.05, 1.5] N*m/rad, length 0.25-0.45 m, 1 mm perception noise) and each target I, L, S, U, a
-closed loop of `steps` steps from the straight rope, planned with
+[0.05, 1.5] N*m/rad, length 0.25-0.45 m) and each target I, L, S, U, a closed loop of `steps`
+steps from the straight rope, planned with
   (a) "mid": mid-range kd = 15, kb = 0.75, never updated;
   (b) "estimated_once": estimated once from 5 random actions (before the loop, as the D5.5
       experiment does), never updated;
@@ -14,21 +14,24 @@ Every variant holds (no action) when no action is predicted to lower the error b
 session does. Reported: mean and worst final error per variant, and for (c), (d) the kb/kd
 ratio error |r_est / r - 1| of the estimate after 1, 3 and `steps` steps (held steps
 count; median, mean, max, the share within 10 %). No tolerance: every run takes all its
-steps. The rope executes actions with the analytical simulator (a batch per step across all
-runs); planning and estimation use the shipped planning model.
+steps. The rope is `rope` of `workers.planning.simsystem.OPTIONS`: by default "apart", a
+simulator configured apart from the one the network learned (2.5 ms steps, a batch per step
+across all runs), seen through the line-graph perception on rendered masks; "mirror" is the
+model's own simulator with `noise` m Gaussian node noise. Planning and estimation use the
+shipped planning model.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 import torch
 
 from models.shapes import KB_RANGE, KD_RANGE
-from models.simulator import simulate
 from workers.planning.estimation import estimate_params, random_probe_actions
 from workers.planning.learning import (
     SessionEstimate,
@@ -38,6 +41,15 @@ from workers.planning.learning import (
     step_observations,
 )
 from workers.planning.model import load_planning_model
+from workers.planning.simsystem import (
+    MIRROR,
+    OPTIONS,
+    RopeConfig,
+    camera_above,
+    perceive_rope,
+    step_ropes,
+    straight_rope,
+)
 from workers.planning.targets import target_shape
 
 VARIANTS = ("mid", "estimated_once", "learning", "learning_explore", "oracle")
@@ -46,26 +58,29 @@ CENTRE = (0.45, 0.0)
 MID = (15.0, 0.75)
 
 
-def _straight(length: float) -> np.ndarray:
-    s = np.linspace(-0.5, 0.5, 16) * length
-    return np.stack([CENTRE[0] + s, np.full(16, CENTRE[1])], 1)
+CAMERA = camera_above(CENTRE)
 
 
-def _execute(states: np.ndarray, actions: list[dict | None], params: np.ndarray) -> np.ndarray:
-    """(R, 16, 2) true shapes, R actions (None: left alone), (R, 4) hidden params -> new true
-    shapes (the analytical simulator, one batch)."""
+def _execute(
+    states: np.ndarray, actions: list[dict | None], params: np.ndarray, cfg: RopeConfig
+) -> np.ndarray:
+    """(R, n, 2) simulated ropes, R actions (None: left alone), (R, 4) hidden params -> the
+    ropes after them (one batch)."""
     out = states.copy()
     idx = [i for i, a in enumerate(actions) if a is not None]
     if idx:
-        acts = [actions[i] for i in idx]
-        res = simulate(
-            torch.as_tensor(states[idx], dtype=torch.float64),
-            torch.tensor([a["edge"] for a in acts]),
-            torch.as_tensor(np.stack([motion_of(a) for a in acts]), dtype=torch.float64),
-            torch.as_tensor(params[idx], dtype=torch.float64),
-        )
-        out[idx] = res.numpy()
+        out[idx] = step_ropes(states[idx], [actions[i] for i in idx], params[idx], cfg)
     return out
+
+
+def _look(
+    states: np.ndarray, cfg: RopeConfig, rng: np.random.Generator, previous: list
+) -> np.ndarray:
+    """(R, n, 2) ropes -> (R, 16, 2) what the cell sees of each; `previous` (the last seen
+    shapes, node 0 kept) is updated."""
+    for i, rope in enumerate(states):
+        previous[i] = perceive_rope(rope, cfg, rng, camera=CAMERA, previous=previous[i])
+    return np.stack(previous)
 
 
 def _err(a: np.ndarray, b: np.ndarray) -> float:
@@ -93,17 +108,19 @@ def _ratio_errors(
 
 
 def _estimated_once(
-    ropes: list[dict], model: Any, rng: np.random.Generator, noise: float
+    ropes: list[dict], model: Any, rng: np.random.Generator, cfg: RopeConfig
 ) -> list[SessionEstimate]:
-    """(b): per rope 5 random actions from the straight rope (noisy shapes), one estimate."""
+    """(b): per rope 5 random actions from the straight rope (as seen), one estimate."""
     once = []
     for k, r in enumerate(ropes):
-        state, obs = _straight(r["length"]), []
+        state, obs = straight_rope(r["length"], cfg, CENTRE), []
         P = np.array([[r["kd"], r["kb"], r["length"], r["mass"]]])
+        seen = [state[:: cfg.nodes_per_link].copy()]
         for a in random_probe_actions(5, rng):
-            nxt = _execute(state[None], [a], P)[0]
-            noisy = lambda s: s + rng.normal(0, noise, s.shape)  # noqa: E731
-            obs.append((noisy(state), a["edge"], motion_of(a), noisy(nxt)))
+            nxt = _execute(state[None], [a], P, cfg)[0]
+            before = seen[0]
+            after = _look(nxt[None], cfg, rng, seen)[0]
+            obs.append((before, a["edge"], motion_of(a), after))
             state = nxt
         e = estimate_params(obs, length=r["length"], mass=r["mass"], model=model, seed=k)
         once.append(SessionEstimate(e.kd, e.kb, e.ratio, e.ratio_uncertainty, 5, e.loss, "once"))
@@ -122,9 +139,12 @@ def bench(
     variants: tuple[str, ...] = VARIANTS,
     model_kind: str = "auto",
     horizon: int = 1,
+    rope: str = "apart",
 ) -> dict[str, Any]:
     """-> JSON-able figures (errors in mm, ratio errors as fractions)."""
     torch.set_num_threads(1)
+    cfg = replace(MIRROR, noise=noise) if rope == "mirror" else OPTIONS[rope]
+    r_ = cfg.nodes_per_link
     t0 = time.perf_counter()
     model, info = load_planning_model(model_kind)
     rng = np.random.default_rng(seed)
@@ -133,7 +153,7 @@ def bench(
         kd = float(np.exp(rng.uniform(*np.log(KD_RANGE))))
         kb = float(np.exp(rng.uniform(*np.log(KB_RANGE))))
         ropes.append({"kd": kd, "kb": kb, "length": float(rng.uniform(0.25, 0.45)), "mass": 0.05})
-    once = _estimated_once(ropes, model, rng, noise)
+    once = _estimated_once(ropes, model, rng, cfg)
     runs = [(ri, t) for ri in range(n_ropes) for t in targets]
     hidden = np.array(
         [[ropes[ri]["kd"], ropes[ri]["kb"], ropes[ri]["length"], 0.05] for ri, _ in runs]
@@ -147,7 +167,7 @@ def bench(
         "targets": targets,
         "steps": steps,
         "explore": explore,
-        "noise_m": noise,
+        "rope": {"name": rope, **cfg.as_dict()},
         "hold_margin_m": margin,
         "horizon": horizon,
         "estimated_once_ratio_rel_error": [
@@ -158,7 +178,8 @@ def bench(
     for variant in variants:
         tv = time.perf_counter()
         R = len(runs)
-        state = np.stack([_straight(ropes[ri]["length"]) for ri, _ in runs])
+        state = np.stack([straight_rope(ropes[ri]["length"], cfg, CENTRE) for ri, _ in runs])
+        last_seen = [s[::r_].copy() for s in state]  # the cell knows where it laid each rope
         est = [
             once[ri]
             if variant == "estimated_once"
@@ -171,11 +192,13 @@ def bench(
         n_explore = explore if variant == "learning_explore" else 0
         history: list[list[tuple[np.ndarray, dict | None]]] = [[] for _ in runs]
         ratio_after: list[dict[int, float]] = [{} for _ in runs]  # steps taken -> kb/kd
-        errors = [[_err(state[i], target_of[i])] for i in range(R)]
+        errors = [[_err(state[i, ::r_], target_of[i])] for i in range(R)]
+        seen_err: list[float] = []
         holds = [0] * R
         planned: list[dict | None] = [None] * R
         for k in range(steps + 1):
-            seen = state + rng.normal(0, noise, state.shape)
+            seen = _look(state, cfg, rng, last_seen)
+            seen_err.append(_err(seen, state[:, ::r_]))
             acts: list[dict | None] = []
             for i, (ri, _) in enumerate(runs):
                 r = ropes[ri]
@@ -213,9 +236,9 @@ def bench(
                 planned[i] = nxt.action
             if k == steps:
                 break
-            state = _execute(state, acts, hidden)
+            state = _execute(state, acts, hidden, cfg)
             for i in range(R):
-                errors[i].append(_err(state[i], target_of[i]))
+                errors[i].append(_err(state[i, ::r_], target_of[i]))
         final = np.array([e[-1] for e in errors]) * 1000
         res: dict[str, Any] = {
             "mean_final_error_mm": float(final.mean()),
@@ -224,6 +247,7 @@ def bench(
             "mean_start_error_mm": float(np.mean([e[0] for e in errors]) * 1000),
             "mean_error_per_step_mm": (np.array(errors).mean(0) * 1000).round(2).tolist(),
             "holds": int(sum(holds)),
+            "perception_error_mm": 1000 * float(np.mean(seen_err)),
             "final_error_mm": {
                 f"{ri}/{t}": round(float(f), 2) for (ri, t), f in zip(runs, final, strict=True)
             },

@@ -33,7 +33,8 @@ def run_dataset(ctx: JobContext) -> dict[str, Any]:
 
 
 def run_experiment_job(ctx: JobContext) -> dict[str, Any]:
-    """Run the experiment with the process's planning model; JSON and PNG in the data dir."""
+    """Run the experiment with the process's planning model on a rope simulated and seen apart
+    from it (`workers.planning.simsystem.APART`); JSON and PNG in the data dir."""
     from workers.planning.experiment import plot_experiment, run_experiment
 
     p = ctx.params
@@ -53,6 +54,8 @@ def run_experiment_job(ctx: JobContext) -> dict[str, Any]:
     plot_experiment(result, Path(out / "experiment.png"))
     return {
         "summary": result["summary"],
+        "rope": result["rope"],
+        "perception_error_mm": result["perception_error_mm"],
         "model": info,
         "json": str(out / "experiment.json"),
         "plot": str(out / "experiment.png"),

@@ -1,14 +1,16 @@
-"""The D5.5 section 3.5 experiment on the simulated system: estimate, then reach I, L, S, U.
+"""The D5.5 section 3.5 experiment on a simulated system: estimate, then reach I, L, S, U.
 
-Per rope length: hidden kd, kb drawn uniformly from `hidden` (default kd in [6, 12], kb in
-[0.06, 0.15], kb/kd 0.005..0.025: ropes like the two of D5.5, estimated there at kd 8.7-9.0,
-kb 0.10-0.11; the contract's full range is `hidden=(KD_RANGE, KB_RANGE)`, but the simulated table
-has no friction, so a stiff rope (kb/kd above ~0.03) straightens by 2-5 cm in every 1.5 s action
-and cannot hold an L, S or U at all); kb/kd estimated from 5 random actions on the simulated
-rope; then, starting straight each time, every target shape is pursued closed loop (observe,
-plan best action, execute unless it is predicted to make things worse, see `hold`) for `steps`
-actions, once with the estimated parameters and once with the mid ones (kd 15, kb 0.75); the
-same hidden rope for both.
+An experiment that is not its own mirror: the rope is `workers.planning.simsystem.APART` by
+default, a simulator configured apart from the one the network learned (2.5 ms steps instead of
+10; as options `apart_fine`, 31 nodes instead of 16, and `apart_friction`, Coulomb friction on
+the table), and the cell sees it through the real perception, the line-graph pipeline on masks
+rendered by a camera above the table, not through noise added to the true nodes. Per rope
+length: hidden kd, kb drawn log-uniformly from the contract's full ranges (KD_RANGE, KB_RANGE);
+kb/kd estimated from 5 random actions on the simulated rope; then, starting straight each time,
+every target shape is pursued closed loop (observe, plan best action, execute unless it is
+predicted to make things worse, see `hold`) for `steps` actions, once with the estimated
+parameters and once with the mid ones (kd 15, kb 0.75); the same hidden rope for both.
+`rope=MIRROR` and a narrow `hidden` give the old mirror experiment back.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from models.shapes import KB_RANGE, KD_RANGE
 from workers.planning.actions import best_action
 from workers.planning.estimation import estimate_params, random_probe_actions
 from workers.planning.model import Model, is_differentiable, load_planning_model
-from workers.planning.simsystem import SimulatedRope
+from workers.planning.simsystem import APART, OPTIONS, RopeConfig, SimulatedRope
 from workers.planning.targets import target_shape
 
 MID_PARAMS = (15.0, 0.75)
@@ -36,6 +38,12 @@ TARGET_ANGLE = {"I": math.pi / 6, "L": 0.0, "S": 0.0, "U": 0.0}
 
 def _err(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(np.asarray(a) - np.asarray(b), axis=1).mean())
+
+
+def _look(sim: SimulatedRope, seen: np.ndarray, errs: list[float]) -> np.ndarray:
+    """What the cell saw, with its node error against the true rope noted in `errs` (m)."""
+    errs.append(_err(seen, sim.state))
+    return seen
 
 
 def run_experiment(
@@ -49,9 +57,9 @@ def run_experiment(
     model: Model,
     progress: Callable[[float, str], None] | None = None,
     planner: dict[str, Any] | None = None,
-    noise: float = 0.001,
-    hidden: tuple[tuple[float, float], tuple[float, float]] = ((6.0, 12.0), (0.06, 0.15)),
+    hidden: tuple[tuple[float, float], tuple[float, float]] = (KD_RANGE, KB_RANGE),
     hold: float = 0.0005,
+    rope: RopeConfig = APART,
 ) -> dict:
     """Run the experiment -> dict with per-rope estimates and per-run error per step (m).
 
@@ -89,14 +97,15 @@ def run_experiment(
             progress(done / total, msg)
 
     for li, length in enumerate(lengths):
-        kd = float(rng.uniform(*hidden[0]))
-        kb = float(rng.uniform(*hidden[1]))
+        kd = float(np.exp(rng.uniform(*np.log(hidden[0]))))
+        kb = float(np.exp(rng.uniform(*np.log(hidden[1]))))
         rope_seed = int(rng.integers(0, 2**31))
-        rope = SimulatedRope(length, mass, kd, kb, seed=rope_seed, noise=noise)
+        sim = SimulatedRope(length, mass, kd, kb, seed=rope_seed, config=rope)
+        seen_err: list[float] = []
         obs = []
         for a in random_probe_actions(5, rng):
-            before = rope.observe()
-            after = rope.execute(a)
+            before = _look(sim, sim.observe(), seen_err)
+            after = _look(sim, sim.execute(a), seen_err)
             obs.append((before, a["edge"], np.array([a["dx"], a["dy"], a["dtheta"]]), after))
         est = estimate_params(
             obs,
@@ -120,8 +129,8 @@ def run_experiment(
         tick(f"rope {length} estimated")
         for shape_kind in shapes:
             for pset in param_sets:
-                rope.reset()
-                start = rope.state.copy()
+                sim.reset()
+                start = sim.state.copy()
                 target = target_shape(
                     shape_kind,
                     length,
@@ -133,21 +142,23 @@ def run_experiment(
                     if pset == "estimated"
                     else [*MID_PARAMS, length, mass]
                 )
-                errors = [_err(rope.state, target)]
+                errors = [_err(sim.state, target)]
                 predicted, actions = [], []
-                obs_shape = rope.observe()
+                obs_shape = _look(sim, sim.observe(), seen_err)
                 for k in range(steps):
                     ba = best_action(
                         obs_shape, target, params, model=model, seed=seed + k, **planner
                     )
                     expect = ba.predicted_error if ba.horizon == 1 else ba.sequence_error
                     if hold > 0 and expect > _err(obs_shape, target) - hold:
-                        obs_shape = rope.observe()  # leave the rope; look again
+                        obs_shape = _look(
+                            sim, sim.observe(), seen_err
+                        )  # leave the rope; look again
                         actions.append(None)
                     else:
-                        obs_shape = rope.execute(ba.action)
+                        obs_shape = _look(sim, sim.execute(ba.action), seen_err)
                         actions.append(ba.action)
-                    errors.append(_err(rope.state, target))
+                    errors.append(_err(sim.state, target))
                     predicted.append(ba.predicted_error)
                 runs.append(
                     {
@@ -163,6 +174,7 @@ def run_experiment(
                     }
                 )
                 tick(f"rope {length} {shape_kind} {pset}: {errors[-1] * 1000:.1f} mm")
+        ropes[-1]["perception_error_mm"] = 1000 * float(np.mean(seen_err))
     summary = {}
     for pset in param_sets:
         fin = [r["final_error"] for r in runs if r["params"] == pset]
@@ -179,6 +191,8 @@ def run_experiment(
         "planner": planner,
         "differentiable_model": diff,
         "hidden_ranges": {"kd": list(hidden[0]), "kb": list(hidden[1])},
+        "rope": rope.as_dict(),
+        "perception_error_mm": float(np.mean([r["perception_error_mm"] for r in ropes])),
     }
 
 
@@ -188,6 +202,7 @@ def plot_experiment(result: dict, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     lengths = sorted({r["length"] for r in result["runs"]})
     shapes = sorted({r["shape"] for r in result["runs"]}, key="ILSU".index)
@@ -204,6 +219,7 @@ def plot_experiment(result: dict, path: Path) -> None:
         )
         ax.set_title(f"{r['shape']}, {r['length'] * 100:.0f} cm")
         ax.set_xlabel("action")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylabel("error [mm]")
         ax.grid(alpha=0.3)
     axes[0][0].legend()
@@ -224,10 +240,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--shapes", default="ILSU")
     ap.add_argument("--horizon", type=int, default=1)
+    ap.add_argument("--rope", default="apart", choices=sorted(OPTIONS))
     ap.add_argument(
-        "--full-range",
+        "--narrow",
         action="store_true",
-        help="draw hidden kd, kb from the whole contract range (stiff ropes included)",
+        help="hidden kd in [6, 12], kb in [0.06, 0.15] (like D5.5's ropes), not the full ranges",
     )
     args = ap.parse_args(argv)
     model, info = load_planning_model(args.model)
@@ -245,7 +262,8 @@ def main(argv: list[str] | None = None) -> int:
         shapes=args.shapes,
         model=model,
         planner=planner,
-        **({"hidden": (KD_RANGE, KB_RANGE)} if args.full_range else {}),
+        rope=OPTIONS[args.rope],
+        **({"hidden": ((6.0, 12.0), (0.06, 0.15))} if args.narrow else {}),
         progress=lambda f, m: print(f"{f * 100:5.1f}% {m}", flush=True),
     )
     res["model"] = {k: v for k, v in info.items() if k != "manifest"}

@@ -123,7 +123,9 @@ def create_app(settings: Settings, *, runtime: Runtime | None = None) -> FastAPI
         labeling,
         planning,
         projects,
+        recordings,
         scene,
+        segmenters,
         users,
         viewer,
     )
@@ -135,7 +137,9 @@ def create_app(settings: Settings, *, runtime: Runtime | None = None) -> FastAPI
         projects.router,
         jobs.router,
         labeling.router,
+        recordings.router,
         planning.router,
+        segmenters.router,
         scene.router,
         viewer.router,
     ]

@@ -273,17 +273,26 @@ class TrajectoryResult(BaseModel):
     poses: list[TrajectoryPoseOut]
 
 
+RECORDING_ID = (
+    "a recording of this project (POST /projects/{pid}/recordings); left out or null: the "
+    "project's default recording"
+)
+
+
 class ImageMeta(Strict):
     camera_id: Id | None = None
     T_robot_flange: Matrix4 | None = None
     file_name: str | None = Field(default=None, min_length=1, max_length=500)
+    recording_id: Id | None = Field(default=None, description=RECORDING_ID)
 
 
 class ImageUpdate(Strict):
-    """The fields given change; null clears the camera or the pose."""
+    """The fields given change; null clears the camera or the pose (or the recording: the
+    project's default one)."""
 
     camera_id: Id | None = None
     T_robot_flange: Matrix4 | None = None
+    recording_id: Id | None = Field(default=None, description=RECORDING_ID)
 
 
 class ImagePublic(Public):
@@ -296,6 +305,7 @@ class ImagePublic(Public):
     sha256: str
     media_type: str
     T_robot_flange: Matrix4Out | None
+    recording_id: int | None = None
     created_at: datetime
 
 
@@ -320,6 +330,7 @@ class InstanceCreate(Strict):
     diameter: float = Field(gt=0, le=0.2, description="m")
     frame: Literal["tracker", "robot"] = "robot"
     points: list[Point3] = Field(min_length=2, max_length=MAX_POINTS)
+    recording_id: Id | None = Field(default=None, description=RECORDING_ID)
 
 
 class InstanceUpdate(StrictUpdate):
@@ -331,6 +342,7 @@ class InstanceUpdate(StrictUpdate):
     diameter: float | None = Field(default=None, gt=0, le=0.2)
     frame: Literal["tracker", "robot"] | None = None
     points: list[Point3] | None = Field(default=None, min_length=2, max_length=MAX_POINTS)
+    recording_id: Id | None = Field(default=None, description=RECORDING_ID)
     refuse_null = not_null(*NOT_NULL)
     version: int | None = Field(default=None, ge=1, le=2**63 - 1, description=IF_VERSION)
 
@@ -342,6 +354,7 @@ class InstancePublic(Public):
     diameter: float
     frame: str
     points: list[list[float]]
+    recording_id: int | None = None
     version: int
 
 
@@ -403,6 +416,9 @@ class MaskPublic(Public):
     weights_sha256: str | None
     job_id: int | None
     info: dict[str, Any]
+    review: str = Field(default="pending", description='"pending" | "accepted" | "rejected"')
+    reviewed_by: int | None = None
+    reviewed_at: datetime | None = None
     version: int
 
 
@@ -533,4 +549,10 @@ class LabelJobParams(BaseModel):
         default=True,
         description="with refinement, correct every view once more by the CNN from the refined "
         "geometry and draw its masks from that (false: the refined 3D tube masks)",
+    )
+    segmenter: Id | Literal["active"] | None = Field(
+        default=None,
+        description="a segmenter of this project (its id, or \"active\"): the images get its "
+        "instance masks as machine masks (source \"segmenter\"), instead of the instances' "
+        "and annotations' (the options above do not apply)",
     )

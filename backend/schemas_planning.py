@@ -199,6 +199,13 @@ class SessionCreate(Strict):
     colour_key: ColourKey | None = Field(
         default=None, description="the DLO's and table's colours, for RGB observations"
     )
+    segmenter_id: int | None = Field(
+        default=None,
+        ge=1,
+        le=2**63 - 1,
+        description="a segmenter (of a project the caller may read) that segments the RGB "
+        "observations (kind image) instead of the colour key",
+    )
 
 
 class SessionPublic(Public):
@@ -215,6 +222,7 @@ class SessionPublic(Public):
     target: ShapeOut
     options: dict[str, Any]
     status: str = "active"
+    segmenter_id: int | None = None
     created_at: datetime
 
 

@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 from backend.errors import Unprocessable, validation_failed
 from backend.schemas import SleepJobParams
 from backend.schemas_labeling import LabelJobParams
+from backend.schemas_segmenter import TrainSegmenterParams
 from backend.settings import Settings
 
 
@@ -24,6 +25,7 @@ class EvaluateJobParams(BaseModel):
 PROJECT_JOB_KINDS: dict[str, type[BaseModel]] = {
     "label": LabelJobParams,
     "evaluate": EvaluateJobParams,
+    "train-segmenter": TrainSegmenterParams,
 }
 # test-only kinds: accepted only where DLOLAB_TEST_JOB_KINDS=1 (the tests' stacks)
 TEST_JOB_KINDS: dict[str, type[BaseModel]] = {

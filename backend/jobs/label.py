@@ -12,7 +12,7 @@ import time
 from collections import defaultdict
 from collections.abc import Callable, Generator, Iterator
 from contextlib import closing, contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar, cast
@@ -47,6 +47,8 @@ from backend.schemas_labeling import LabelJobParams
 from backend.services.calibration import calibration_of
 from backend.services.cameras import camera_intrinsics
 from backend.services.correction import get_corrector
+from backend.services.recordings import calibrations_by_recording
+from backend.services.reviews import decided_keys
 from backend.storage import read_bytes
 from workers.labeling.coco import encode_rle, rle_area, rle_bbox
 from workers.labeling.geometry import Intrinsics
@@ -84,9 +86,12 @@ REFINE_CHUNKS = 4
 _Item = TypeVar("_Item")
 
 
-def instances_in_robot_frame(project: Project, rows: list[Instance]) -> list[Instance3D]:
-    """Pen points -> robot frame -> centreline (diameter/2 below the touched tops)."""
-    calib = calibration_of(project)
+def instances_in_robot_frame(
+    project: Project, rows: list[Instance], calib: dict[str, Any] | None = None
+) -> list[Instance3D]:
+    """Pen points -> robot frame -> centreline (diameter/2 below the touched tops), with
+    `calib` (a recording's calibration; None: the project's)."""
+    calib = calibration_of(project) if calib is None else calib
     T_rt = np.asarray(calib["T_robot_tracker"], dtype=np.float64)
     out = []
     for inst in rows:
@@ -130,7 +135,9 @@ def mask_row(
         bbox=rle_bbox(rle),
         score=float(m.score),
         correction=correction + ("+refine" if refined and inst else ""),
-        info={"depth_m": m.depth} if m.depth is not None else {},
+        # the mask-building stage's decisions (crossings, hidden stretches, edges), then depth
+        info=dict(getattr(m, "info", None) or {})
+        | ({"depth_m": m.depth} if m.depth is not None else {}),
     )
 
 
@@ -190,6 +197,10 @@ class LabelInputs:
     instances: list[Instance3D]
     annotations: dict[int, list[Annotation2D]]
     categories: dict[int, str]
+    # recording id (None: the default) -> its calibration and its instances in the robot frame
+    recordings: dict[int | None, tuple[dict[str, Any], list[Instance3D]]] = field(
+        default_factory=dict
+    )
 
 
 def load_inputs(ctx: JobContext, params: LabelJobParams) -> LabelInputs:
@@ -214,6 +225,13 @@ def load_inputs(ctx: JobContext, params: LabelJobParams) -> LabelInputs:
             ).scalars()
         )
         categories = {i.id: i.category for i in inst_rows}
+        calibs = calibrations_by_recording(s, project)
+        recordings = {
+            rid: (calib, instances_in_robot_frame(project, rows, calib))
+            for rid, calib in calibs.items()
+            if (rows := [i for i in inst_rows if i.recording_id == rid])
+            or any(im.recording_id == rid for im in images)
+        }
         annotations: dict[int, list[Annotation2D]] = defaultdict(list)
         for a in s.execute(select(Annotation).where(Annotation.project_id == project.id)).scalars():
             annotations[a.image_id].append(
@@ -228,6 +246,7 @@ def load_inputs(ctx: JobContext, params: LabelJobParams) -> LabelInputs:
             instances=instances_in_robot_frame(project, inst_rows),
             annotations=annotations,
             categories=categories,
+            recordings=recordings,
         )
 
 
@@ -493,17 +512,22 @@ def polish_views(
 
 
 def write_masks(
-    run: LabelRun, per_image: dict[int, list[Row]], refinement: dict[str, Any] | None = None
+    run: LabelRun,
+    per_image: dict[int, list[Row]],
+    refinement: dict[str, Any] | list[dict[str, Any]] | None = None,
 ) -> int:
-    """In one transaction, the new masks replace the machine masks of the job's images (or
-    nothing changes), and with `refinement` (`refinement_record`: what the multi-view
-    refinement found) a Refinement row records it; returns how many masks were written."""
+    """In one transaction, the new masks replace the pending machine masks of the job's images
+    (or nothing changes), and with `refinement` (`refinement_record`: what the multi-view
+    refinement found; one per recording refined) a Refinement row records it; returns how many
+    masks were written. A machine mask a person decided (accepted or rejected) is kept, and no
+    new mask is written for its DLO in its image (backend.services.reviews)."""
     rows = [row for image_rows in per_image.values() for row in image_rows]
+    records = refinement if isinstance(refinement, list) else [refinement] if refinement else []
     with run.ctx.runtime.session_factory.begin() as s:
         # fenced: only the attempt that owns the job writes (a reaped one that resumed does not)
         run.ctx.fenced(s)
-        if refinement is not None:
-            s.add(Refinement(project_id=run.inputs.project_id, job_id=run.ctx.job_id, **refinement))
+        for record in records:
+            s.add(Refinement(project_id=run.inputs.project_id, job_id=run.ctx.job_id, **record))
         # an instance, annotation or image deleted while the job ran: its masks are skipped
         # (named in the result), not a foreign-key failure (before the delete: no deadlock)
         rows, skipped = keep_present(s, rows, MASK_REFS)
@@ -513,11 +537,22 @@ def write_masks(
         for chunk in range(0, len(ids), 500):
             s.execute(
                 delete(Mask).where(
-                    Mask.image_id.in_(ids[chunk : chunk + 500]), Mask.origin == "machine"
+                    Mask.image_id.in_(ids[chunk : chunk + 500]),
+                    Mask.origin == "machine",
+                    Mask.review == "pending",
                 )
             )
+        # (after the delete: a decision committed meanwhile is seen, one racing it waits)
+        if kept := decided_keys(s, ids):
+            rows = [r for r in rows if _mask_key(r) not in kept]
         s.add_all([Mask(**row) for row in rows])
     return len(rows)
+
+
+def _mask_key(row: Row) -> tuple[int, str, int | None]:
+    """(image id, source, instance or annotation id) of a Mask row's values."""
+    inst = row["source"] == "instance"
+    return row["image_id"], row["source"], row["instance_id"] if inst else row["annotation_id"]
 
 
 def label_result(
@@ -555,7 +590,7 @@ def timed(stages: dict[str, float], name: str, t0: float | None = None) -> Itera
     """stages[name] = the seconds the block took (from t0 where given)."""
     start = time.perf_counter() if t0 is None else t0
     yield
-    stages[name] = time.perf_counter() - start
+    stages[name] = stages.get(name, 0.0) + time.perf_counter() - start  # (parts add up)
 
 
 def chunk_base(run: LabelRun) -> dict[str, Any]:
@@ -658,34 +693,92 @@ def refine_and_polish(
     return refinement, record
 
 
+class _Share:
+    """A job context whose progress is one part's share (lo..hi) of the job's bar; all else
+    is the job's context (a label job over several recordings runs each as a part)."""
+
+    def __init__(self, ctx: JobContext, lo: float, hi: float) -> None:
+        self._ctx, self._lo, self._hi = ctx, lo, hi
+
+    def progress(self, fraction: float, message: str = "") -> None:
+        f = min(max(float(fraction), 0.0), 1.0)
+        self._ctx.progress(self._lo + (self._hi - self._lo) * f, message)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._ctx, name)
+
+
+def recording_runs(run: LabelRun) -> list[tuple[int | None, LabelRun]]:
+    """The job by recording (None: the default one): each part labels its own images with its
+    recording's calibration and its instances only (an instance labels only its own
+    recording's images; 2D annotations go with their image). Images all in one recording: one
+    part, with the job's own context."""
+    groups: dict[int | None, list[Image]] = defaultdict(list)
+    for image in run.inputs.images:
+        groups[image.recording_id].append(image)
+    if not groups or not run.inputs.recordings:
+        return [(None, run)]
+    parts = []
+    n = len(groups)
+    for k, (rid, images) in enumerate(groups.items()):
+        calib, instances = run.inputs.recordings.get(rid, (run.inputs.calib, []))
+        inputs = replace(run.inputs, calib=calib, images=images, instances=instances)
+        share = run.ctx if n == 1 else _Share(run.ctx, k / n, (k + 1) / n)
+        parts.append((rid, replace(run, inputs=inputs, ctx=cast(JobContext, share))))
+    return parts
+
+
 def run_label(ctx: JobContext) -> dict[str, Any]:
-    """Label the project's images; masks of earlier label jobs on these images are replaced."""
+    """Label the project's images, recording by recording; the pending machine masks of
+    earlier label jobs on these images are replaced (decided ones kept: `write_masks`)."""
     t0 = time.perf_counter()
     stages: dict[str, float] = {}
     params = LabelJobParams.model_validate(ctx.params)
+    if params.segmenter is not None:  # pre-labelling with a trained segmenter instead
+        from backend.jobs.prelabel import run_prelabel
+
+        return run_prelabel(ctx, params)
     run = start_run(ctx, params, load_inputs(ctx, params))
-    plan = plan_views(run)
-    fan = start_fanout(run, plan)
+    per_image: dict[int, list[Row]] = {}
+    records: list[dict[str, Any]] = []
+    by_recording: list[dict[str, Any]] = []
+    fans: list[Fanout | None] = []
+    refinement: dict[str, Any] = {}
     try:
-        with timed(stages, "load_and_pass_one", t0):
-            per_image = pass_one(run, plan, fan)
-        refinement, record = refine_and_polish(run, plan, fan, per_image, stages)
+        for rid, part in recording_runs(run):  # (one part: the images all in one recording)
+            plan = plan_views(part)
+            fan = start_fanout(part, plan)
+            fans.append(fan)
+            with timed(stages, "load_and_pass_one", None if by_recording else t0):
+                per_image.update(pass_one(part, plan, fan))
+            part_refinement, record = refine_and_polish(part, plan, fan, per_image, stages)
+            refinement = refinement or part_refinement
+            records += [record] if record is not None else []
+            by_recording.append(
+                {
+                    "recording_id": rid,
+                    "images": len(part.inputs.images),
+                    "refinement": part_refinement,
+                }
+            )
         with timed(stages, "write"):
-            masks = write_masks(run, per_image, record)
+            masks = write_masks(run, per_image, records)
     except Exception:
-        if fan is not None:  # (a failed or cancelled job's chunks stop too)
+        if any(f is not None for f in fans):  # (a failed or cancelled job's chunks stop too)
             stop_chunks(ctx)
         raise
     result = label_result(
         run,
         masks=masks,
-        refined=bool(plan.views),
+        refined=bool(records),
         refinement=refinement,
         seconds=time.perf_counter() - t0,
         stages=stages,
     )
-    if fan is not None:
-        result["chunks"] = fan.summary(ctx.runtime.settings.label_chunk_images)
+    if len(by_recording) > 1:
+        result["recordings"] = by_recording
+    if fans and fans[0] is not None:
+        result["chunks"] = fans[0].summary(ctx.runtime.settings.label_chunk_images)
     return result
 
 

@@ -6,6 +6,7 @@ from backend.jobs.context import Handler
 from backend.jobs.evaluate import run_evaluate
 from backend.jobs.label import run_label, run_label_chunk
 from backend.jobs.planning import run_dataset, run_experiment_job
+from backend.jobs.segmenter import run_train_segmenter
 from backend.jobs.sleep import run_sleep
 
 HANDLERS: dict[str, Handler] = {
@@ -15,4 +16,5 @@ HANDLERS: dict[str, Handler] = {
     "evaluate": run_evaluate,
     "dataset": run_dataset,
     "experiment": run_experiment_job,
+    "train-segmenter": run_train_segmenter,
 }

@@ -47,6 +47,10 @@ def submit_job(
 ) -> Job:
     """Write the job row, commit, then enqueue its id; a lost enqueue fails the row visibly."""
     _check_images(session, project_id, params.get("image_ids"))
+    if kind in ("train-segmenter", "label"):  # (usable masks; the label job's segmenter)
+        from backend.services.segmenters import check_segmenter_job
+
+        params = check_segmenter_job(session, project_id, params)
     job = Job(
         kind=kind,
         params=params,

@@ -336,6 +336,10 @@ def create_session(
         get_project_for(session, principal, body["project_id"], write=True)
     if body.get("colour_key") is not None:
         _check_colour_key(body["colour_key"], "colour_key")
+    if body.get("segmenter_id") is not None:
+        from backend.services.segmenters import segmenter_for_session
+
+        segmenter_for_session(session, principal, body["segmenter_id"])
     estimation: dict[str, Any] = {}
     if body.get("observations"):
         est = estimate(
@@ -380,6 +384,7 @@ def create_session(
         target=np.asarray(nodes).tolist(),
         options={"horizon": body.get("horizon", 1), **_settings(body)},
         prior_observations=body.get("observations") or None,
+        segmenter_id=body.get("segmenter_id"),
     )
     session.add(row)
     session.commit()
@@ -551,13 +556,18 @@ def _table_plane(session: Session, row: PlanningSession) -> float:
 
 
 def _see(
-    session: Session, row: PlanningSession, steps: list[PlanningStep], body: dict[str, Any]
+    session: Session,
+    row: PlanningSession,
+    steps: list[PlanningStep],
+    body: dict[str, Any],
+    runtime: Runtime | None = None,
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """A multipart observation (`body["meta"]` with its `kind`, `body["data"]`: the decoded
     mask, photo or cloud) -> (the 16 nodes the session saw, what it stores with the step).
     422 naming `file` for no DLO, several DLOs or a length more than 25 % off the session's;
     `meta.colour_key` for a photo without a colour key. Node 0 follows `meta.previous`, else
-    the last step's, else it is the end with the smaller robot x (as /planning/perceive)."""
+    the last step's, else it is the end with the smaller robot x (as /planning/perceive).
+    A photo of a session with a segmenter (and no `meta.colour_key`) is segmented by it."""
     from workers.labeling.coco import encode_rle
     from workers.planning.observe import BadObservation, colour_mask, see_mask
     from workers.planning.pointcloud import cloud_to_mask
@@ -582,7 +592,13 @@ def _see(
                     f"the {kind} is {size[1]}x{size[0]} but the intrinsics say "
                     f"{intr.width}x{intr.height}",
                 )
-            if kind == "image":
+            if kind == "image" and row.segmenter_id and not meta.get("colour_key") and runtime:
+                from backend.services.segmenters import segment_photo
+
+                mask, extra["segmenter"] = segment_photo(
+                    session, runtime.settings, row.segmenter_id, data
+                )
+            elif kind == "image":
                 key = meta.get("colour_key") or _setting(row, "colour_key")
                 if meta.get("colour_key"):
                     _check_colour_key(key, "meta.colour_key")
@@ -676,7 +692,7 @@ def post_observation(
     )
     seen = None
     if body.get("shape") is None:  # a mask, photo or cloud: the session perceives it
-        observed, seen = _see(session, row, steps, body)
+        observed, seen = _see(session, row, steps, body, runtime)
     if body.get("executed_action_given"):
         executed = body.get("executed_action")  # what the cell says ran (null: nothing)
     else:

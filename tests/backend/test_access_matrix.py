@@ -100,6 +100,8 @@ class World:
     instance: int = 0
     annotation: int = 0
     mask: int = 0
+    recording: int = 0
+    segmenter: int = 0
     job: int = 0
     session: int = 0
     dataset: int = 0
@@ -140,6 +142,8 @@ def build_world(stack: Any, tmp: Path) -> World:
     w.instance = w.post("owner", f"/projects/{w.project}/instances", json=INSTANCE)["id"]
     w.annotation = new_annotation(w)
     w.mask = new_mask(w, w.annotation)
+    w.recording = w.post("owner", f"/projects/{w.project}/recordings", json={"name": "R"})["id"]
+    w.segmenter = new_segmenter(w)
     w.job = w.post("owner", f"/projects/{w.project}/jobs", json=LABEL_JOB)["id"]
     w.session = w.post("owner", "/planning/sessions", json=SESSION)["id"]
     # a planned step 0 observed as a mask (its action's motion: GET .../steps/{index}/motion,
@@ -176,6 +180,29 @@ def new_annotation(w: World) -> int:
 def new_mask(w: World, annotation: int) -> int:
     body = {"source": "annotation", "source_id": annotation, "polygon": SQUARE}
     return w.post("owner", f"/projects/{w.project}/images/{w.image}/masks", json=body)["id"]
+
+
+def new_segmenter(w: World) -> int:
+    """An (untrained) segmenter model version of the project, stored as a train-segmenter job
+    stores one (a direct insert: training takes a while)."""
+    from backend.services.segmenters import add_segmenter, store_model
+    from models.segmenter import SegmenterNet
+
+    net = SegmenterNet(width=4, embed_dim=3)
+    manifest = {"net": net.config(), "input_long_side": 64}
+    key, sha = store_model(w.stack.settings, net.state_dict(), manifest)
+    with w.stack.runtime.session_factory.begin() as s:
+        row = add_segmenter(
+            s,
+            project_id=w.project,
+            name="walked",
+            storage_key=key,
+            sha256=sha,
+            manifest=manifest,
+            metrics={},
+            curve=[{"epoch": 1, "train_loss": 1.0, "val_iou": 0.1}],
+        )
+        return int(row.id)
 
 
 def experiment_with_plot(w: World, tmp: Path) -> int:
@@ -383,6 +410,12 @@ BODIES: dict[tuple[str, str], Callable[[World, str], dict[str, Any]]] = {
         lambda w, u: {"source": "instance", "source_id": w.instance, "polygon": SQUARE}
     ),
     ("PATCH", "/projects/{project_id}/masks/{mask_id}"): _json({"polygon": SQUARE}),
+    ("PUT", "/projects/{project_id}/masks/{mask_id}/review"): _json({"decision": "accepted"}),
+    ("POST", "/projects/{project_id}/recordings"): _json({"name": "walked"}),
+    ("PATCH", "/projects/{project_id}/recordings/{recording_id}"): _json({"name": "renamed"}),
+    ("PUT", "/projects/{project_id}/recordings/{recording_id}/calibration"): _json(
+        {"table_z": 0.01}
+    ),
     ("POST", "/projects/{project_id}/images/{image_id}/correct"): _json(
         {"points": [[100, 100], [200, 150], [300, 200]], "width_px": 5, "correction": "none"}
     ),
@@ -458,6 +491,11 @@ def _fresh_mask(w: World, _: str) -> dict[str, int]:
     return {"mask_id": new_mask(w, new_annotation(w))}
 
 
+def _fresh_recording(w: World, _: str) -> dict[str, int]:
+    body = {"name": "doomed"}
+    return {"recording_id": w.post("owner", f"/projects/{w.project}/recordings", json=body)["id"]}
+
+
 FRESH: dict[tuple[str, str], Callable[[World, str], dict[str, int]]] = {
     ("DELETE", "/projects/{project_id}"): _fresh_project,
     ("DELETE", "/projects/{project_id}/members/{user_id}"): _fresh_member,
@@ -471,6 +509,7 @@ FRESH: dict[tuple[str, str], Callable[[World, str], dict[str, int]]] = {
     ("DELETE", "/projects/{project_id}/instances/{instance_id}"): _fresh_instance,
     ("DELETE", "/projects/{project_id}/annotations/{annotation_id}"): _fresh_annotation,
     ("DELETE", "/projects/{project_id}/masks/{mask_id}"): _fresh_mask,
+    ("DELETE", "/projects/{project_id}/recordings/{recording_id}"): _fresh_recording,
 }
 
 
@@ -484,6 +523,8 @@ def path_ids(w: World, key: tuple[str, str], user: str) -> dict[str, int]:
         "instance_id": w.instance,
         "annotation_id": w.annotation,
         "mask_id": w.mask,
+        "recording_id": w.recording,
+        "segmenter_id": w.segmenter,
         "job_id": w.experiment if "experiments" in key[1] else w.job,
         "session_id": w.session,
         "dataset_id": w.dataset,

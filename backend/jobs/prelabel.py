@@ -1,0 +1,160 @@
+"""A `label` job with `segmenter`: pre-label the project's images (or `image_ids`) with a
+trained segmenter's instance masks, stored as machine masks with the model's score.
+
+Each mask is its own DLO (`source` "segmenter", no instance or annotation), `model`
+"segmenter:<id>", `weights_sha256` the model file's hash, `review` "pending": it enters the
+review queue like any other machine mask. A new run replaces the segmenter's pending machine
+masks of its images; the reviewed ones stay (accepted and rejected), and a prediction that
+overlaps one of them (IoU >= REVIEWED_IOU) is not stored again: a rejected mask is never
+recreated, an accepted one never doubled. The other label job's masks (instances,
+annotations) are left as they are, and a prediction of a DLO one of them (not rejected)
+already covers is not stored either (the export would hold the DLO twice).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from sqlalchemy import and_, delete, or_, select
+
+from backend.imaging import ImageRejected, decode_rgb
+from backend.jobs.context import JobContext, JobInputError, keep_present
+from backend.orm import Image, Mask, Project, Segmenter
+from backend.schemas_labeling import LabelJobParams
+from backend.services.segmenters import SOURCE, predict_instances
+from backend.storage import read_bytes
+from workers.labeling.coco import decode_rle, encode_rle, rle_area, rle_bbox
+
+REVIEWED_IOU = 0.5  # a prediction this close to a reviewed segmenter mask is that DLO again
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two (H, W) bool masks (0 for two empty ones)."""
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 0.0
+
+
+def new_predictions(found: list[Any], reviewed: list[np.ndarray]) -> tuple[list[Any], int]:
+    """The predictions (models.segmenter.InstancePrediction) that are no reviewed mask of the
+    image again (IoU < REVIEWED_IOU with each), and how many were."""
+    kept = [p for p in found if all(mask_iou(p.mask, r) < REVIEWED_IOU for r in reviewed)]
+    return kept, len(found) - len(kept)
+
+
+def _inputs(ctx: JobContext, params: LabelJobParams) -> tuple[Segmenter, list[Image], str]:
+    """The model (the project's: JobInputError otherwise), the images in id order and the
+    category the masks get (the project's first; "dlo" without one)."""
+    with ctx.runtime.session_factory() as s:
+        project = s.get(Project, ctx.project_id)
+        wanted = params.segmenter
+        if wanted == "active":  # (a job submitted through the API names the id already)
+            wanted = s.execute(
+                select(Segmenter.id).where(Segmenter.project_id == ctx.project_id, Segmenter.active)
+            ).scalar()
+        seg = None if wanted is None else s.get(Segmenter, wanted)
+        if project is None or seg is None or seg.project_id != project.id:
+            raise JobInputError(f"segmenter {params.segmenter} is not a model of this project")
+        stmt = select(Image).where(Image.project_id == project.id).order_by(Image.id)
+        if params.image_ids:
+            stmt = stmt.where(Image.id.in_(params.image_ids))
+        images = list(s.execute(stmt).scalars())
+        category = (project.categories or ["dlo"])[0]
+        s.expunge_all()
+        return seg, images, category
+
+
+def _reviewed(ctx: JobContext, image_ids: list[int]) -> dict[int, list[np.ndarray]]:
+    """The masks of these images a prediction must not repeat, decoded: the segmenter's
+    reviewed ones (accepted or rejected) and the other masks that are not rejected (an
+    instance's or annotation's DLO already has its mask: a second one would be a second DLO in
+    the export)."""
+    out: dict[int, list[np.ndarray]] = {}
+    with ctx.runtime.session_factory() as s:
+        for i in range(0, len(image_ids), 500):
+            rows = s.execute(
+                select(Mask.image_id, Mask.rle).where(
+                    Mask.image_id.in_(image_ids[i : i + 500]),
+                    or_(
+                        and_(Mask.source == SOURCE, Mask.review.in_(("accepted", "rejected"))),
+                        and_(Mask.source != SOURCE, Mask.review != "rejected"),
+                    ),
+                )
+            ).all()
+            for image_id, rle in rows:
+                out.setdefault(image_id, []).append(decode_rle(rle))
+    return out
+
+
+def run_prelabel(ctx: JobContext, params: LabelJobParams) -> dict[str, Any]:
+    """Run the segmenter on the images and store its masks (see the module's docstring)."""
+    t0 = time.perf_counter()
+    seg, images, category = _inputs(ctx, params)
+    settings = ctx.runtime.settings
+    reviewed = _reviewed(ctx, [im.id for im in images])
+    common = dict(
+        project_id=ctx.project_id,
+        source=SOURCE,
+        category=category,
+        origin="machine",
+        correction=SOURCE,
+        model=f"segmenter:{seg.id}",
+        weights_sha256=seg.sha256,
+        job_id=ctx.job_id,
+    )
+    rows: list[dict[str, Any]] = []
+    unreadable: dict[str, str] = {}
+    again = 0
+    for k, im in enumerate(images):
+        try:
+            rgb = decode_rgb(read_bytes(settings.images_dir, im.storage_key))
+        except (FileNotFoundError, ImageRejected) as exc:
+            unreadable[str(im.id)] = str(exc)
+            continue
+        found, n_again = new_predictions(
+            predict_instances(settings, seg, rgb), reviewed.get(im.id, [])
+        )
+        again += n_again
+        for rank, p in enumerate(found):
+            rle = encode_rle(np.asarray(p.mask, dtype=bool))
+            rows.append(
+                dict(
+                    common,
+                    image_id=im.id,
+                    rle=rle,
+                    area=rle_area(rle),
+                    bbox=rle_bbox(rle),
+                    score=float(p.score),
+                    info={"segmenter_id": seg.id, "rank": rank},
+                )
+            )
+        ctx.progress(0.02 + 0.95 * (k + 1) / max(1, len(images)), f"image {k + 1}/{len(images)}")
+    with ctx.runtime.session_factory.begin() as s:
+        ctx.fenced(s)  # (only the attempt that owns the job writes)
+        rows, skipped = keep_present(s, rows, {"image_id": Image})
+        if skipped:
+            ctx.report["skipped"] = skipped
+        ids = [im.id for im in images]
+        for i in range(0, len(ids), 500):
+            s.execute(
+                delete(Mask).where(
+                    Mask.image_id.in_(ids[i : i + 500]),
+                    Mask.source == SOURCE,
+                    Mask.origin == "machine",
+                    Mask.review == "pending",
+                )
+            )
+        s.add_all([Mask(**row) for row in rows])
+    seconds = time.perf_counter() - t0
+    return {
+        "images": len(images),
+        "masks": len(rows),
+        "segmenter": seg.id,
+        "model": common["model"],
+        "weights_sha256": seg.sha256,
+        "not_again": again,
+        "unreadable": unreadable,
+        "seconds": round(seconds, 3),
+        "images_per_s": round(len(images) / max(seconds, 1e-9), 2),
+    }

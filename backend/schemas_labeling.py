@@ -552,7 +552,7 @@ class LabelJobParams(BaseModel):
     )
     segmenter: Id | Literal["active"] | None = Field(
         default=None,
-        description="a segmenter of this project (its id, or \"active\"): the images get its "
-        "instance masks as machine masks (source \"segmenter\"), instead of the instances' "
+        description="a segmenter of this project (its id, or 'active'): the images get its "
+        "instance masks as machine masks (source 'segmenter'), instead of the instances' "
         "and annotations' (the options above do not apply)",
     )

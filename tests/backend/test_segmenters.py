@@ -403,3 +403,29 @@ def test_the_downloaded_model_gives_the_services_masks(stack, trained, tmp_path)
     )
     again = c.get(f"{API}/projects/{pid}/segmenters/{model_id}/export", headers=h)
     assert again.content == r.content  # made once per version
+
+
+def test_a_cancelled_training_stores_no_model(stack, trained):
+    from backend.jobs.context import JobContext
+    from backend.jobs.runner import execute_job
+
+    c, h, pid = stack.client, stack.admin, trained["pid"]
+    body = {"kind": "train-segmenter", "epochs": 50, "input_size": 160, "crop_px": 64}
+    job = _post(c, f"{API}/projects/{pid}/jobs", h, json=body)
+    progress = JobContext.progress
+
+    def cancel_when_training(self, fraction, message=""):
+        progress(self, fraction, message)
+        if message.startswith("training on"):  # (the trainer asks after each batch)
+            assert c.post(f"{API}/jobs/{job['id']}/cancel", headers=h).status_code == 200
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(JobContext, "progress", cancel_when_training)
+    try:
+        execute_job(stack.runtime, job["id"])
+    finally:
+        mp.undo()
+    done = c.get(f"{API}/jobs/{job['id']}", headers=h).json()
+    assert done["status"] == "cancelled", done
+    listed = c.get(f"{API}/projects/{pid}/segmenters", headers=h).json()
+    assert [m["id"] for m in listed["items"]] == [trained["model_id"]]

@@ -197,6 +197,44 @@ export async function api(path, {
   }
 }
 
+/**
+ * POST (or `method`) a FormData to `path` with upload progress: `onProgress(sent, total)` as
+ * the bytes leave (XMLHttpRequest's upload events; fetch has none). Resolves to the JSON
+ * answer; an error answer rejects with the ApiError api() would give (its `detail` the 422's
+ * list), a lost connection with one that says the upload may not have been stored. Never
+ * repeated by itself: the user decides to send again.
+ */
+export function uploadWithProgress(path, form, { method = "POST", onProgress, signal } = {}) {
+  return new Promise((resolve, reject) => {
+    const xhr = new XMLHttpRequest();
+    xhr.open(method, API + path);
+    const tok = getToken();
+    if (tok) xhr.setRequestHeader("Authorization", `Bearer ${tok}`);
+    xhr.upload.onprogress = (ev) => onProgress?.(ev.loaded, ev.lengthComputable ? ev.total : null);
+    xhr.onload = async () => {
+      const res = new Response(xhr.status === 204 ? null : xhr.responseText, {
+        status: xhr.status,
+        headers: { "content-type": xhr.getResponseHeader("content-type") || "",
+          "retry-after": xhr.getResponseHeader("retry-after") || "" },
+      });
+      if (xhr.status === 0 || UNAVAILABLE.has(xhr.status)) reportConnectionLost(`the server answers ${xhr.status}`);
+      else reportConnectionOk();
+      if (!res.ok) { reject(await errorFrom(res, true)); return; }
+      resolve(xhr.status === 204 ? null : JSON.parse(xhr.responseText || "null"));
+    };
+    xhr.onerror = () => {
+      reportConnectionLost("the server cannot be reached");
+      const err = new ApiError(0, "Network error: the upload did not reach the server, so it may not have been stored. "
+        + "Check the connection, then send it again (it was not repeated by itself).", null);
+      err.saved = null;
+      reject(err);
+    };
+    xhr.onabort = () => reject(new DOMException("upload cancelled", "AbortError"));
+    signal?.addEventListener("abort", () => xhr.abort());
+    xhr.send(form);
+  });
+}
+
 /** Every item of a paginated list route (follows offset/limit). */
 export async function listAll(path, { limit = 1000 } = {}) {
   const sep = path.includes("?") ? "&" : "?";

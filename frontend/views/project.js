@@ -20,6 +20,10 @@ export async function renderProject(ui, pid, current) {
   if (!project || !current()) return;
   $("#project-title").textContent = project.name;
   crumbs([["Projects", "#/"], [project.name]]);
+  $("#project-3d").before(el("a", {
+    class: "btn", id: "project-setup", href: `#/p/${pid}/setup`,
+    title: "Cameras, calibration, trajectory, importing a recording, 3D instances from the pen",
+  }, "Set-up"));
   $("#project-3d").addEventListener("click", () =>
     guarded(() => openIn3D({ project_id: pid }), $("#project-3d")));
   $("#project-3d").parentElement.append(el("a", {
@@ -34,6 +38,7 @@ export async function renderProject(ui, pid, current) {
     ]);
     const perImage = new Map();
     for (const a of anns) perImage.set(a.image_id, (perImage.get(a.image_id) || 0) + 1);
+    if (!alive) return perImage; // (the page was left while the counts came)
     const stats = $("#project-stats");
     stats.replaceChildren(
       el("span", { class: "stat", id: "stat-images" }, el("b", {}, String(nImages)), " images"),

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, Header, UploadFile, status
+from fastapi import APIRouter, File, Form, Header, Query, UploadFile, status
 from fastapi.responses import JSONResponse, Response
 
 from backend.auth import get_project_for
@@ -19,7 +19,7 @@ from backend.deps import (
     SettingsDep,
 )
 from backend.errors import field_error, validation_failed
-from backend.schemas import IdPath, Page
+from backend.schemas import MAX_ID, IdPath, Page
 from backend.schemas_labeling import (
     AnnotationCreate,
     AnnotationPublic,
@@ -64,6 +64,11 @@ from backend.services.common import etag
 router = APIRouter(prefix="/projects/{project_id}", tags=["labelling"])
 # If-Match: the row version a write was made on (409 when stale; docs/CONCURRENCY.md)
 IfMatch = Annotated[str | None, Header(max_length=100, description="a row version (its ETag)")]
+# ?recording_id= of the image and instance lists: a recording's rows (0: the default recording's)
+RecordingQuery = Annotated[
+    int | None,
+    Query(ge=0, le=MAX_ID, description="only this recording's (0: the project's default one)"),
+]
 
 
 def _tagged(response: Response, row: object) -> object:
@@ -257,12 +262,15 @@ def upload_image(
 @router.post("/images/import", status_code=status.HTTP_201_CREATED, response_model=ImportResult)
 def import_images(
     project_id: IdPath,
+    *,
     session: SessionDep,
     principal: PrincipalDep,
     settings: SettingsDep,
     file: Annotated[UploadFile, File()],
+    recording_id: Annotated[int | None, Form(ge=1, le=MAX_ID)] = None,
 ) -> dict:
-    """Bulk import of a recording: a zip of images with poses.json."""
+    """Bulk import of a recording: a zip of images with poses.json (into `recording_id`, or
+    the recording poses.json names; neither: the project's default recording)."""
     data = file.file.read()
     images = recordings_svc.import_recording(
         session,
@@ -272,17 +280,27 @@ def import_images(
         images_dir=settings.images_dir,
         max_pixels=settings.max_image_pixels,
         max_bytes=settings.max_upload_bytes,
+        recording_id=recording_id,
     )
     return {"images": images}
 
 
 @router.get("/images", response_model=Page[ImagePublic])
 def list_images(
-    project_id: IdPath, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+    project_id: IdPath,
+    session: SessionDep,
+    principal: PrincipalDep,
+    paging: PagingDep,
+    recording_id: RecordingQuery = None,
 ) -> dict:
-    """Images of the project."""
+    """Images of the project (or of one recording)."""
     return images_svc.list_images(
-        session, principal, project_id=project_id, offset=paging.offset, limit=paging.limit
+        session,
+        principal,
+        project_id=project_id,
+        offset=paging.offset,
+        limit=paging.limit,
+        recording_id=recording_id,
     )
 
 
@@ -348,11 +366,20 @@ def create_instance(
 
 @router.get("/instances", response_model=Page[InstancePublic])
 def list_instances(
-    project_id: IdPath, session: SessionDep, principal: PrincipalDep, paging: PagingDep
+    project_id: IdPath,
+    session: SessionDep,
+    principal: PrincipalDep,
+    paging: PagingDep,
+    recording_id: RecordingQuery = None,
 ) -> dict:
-    """3D instances of the project."""
+    """3D instances of the project (or of one recording)."""
     return instances_svc.list_instances(
-        session, principal, project_id=project_id, offset=paging.offset, limit=paging.limit
+        session,
+        principal,
+        project_id=project_id,
+        offset=paging.offset,
+        limit=paging.limit,
+        recording_id=recording_id,
     )
 
 

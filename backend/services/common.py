@@ -11,7 +11,8 @@ from sqlalchemy.orm.exc import StaleDataError
 
 from backend.auth import Principal, get_project_for
 from backend.errors import Conflict, NotFound, Unprocessable, field_error
-from backend.orm import Annotation, Camera, Image, Instance
+from backend.orm import Annotation, Camera, Image, Instance, Recording
+from backend.schemas import MAX_ID
 
 Row = TypeVar("Row")
 # The tables list_in_project pages: each has an integer id and a project_id column.
@@ -70,6 +71,37 @@ def list_in_project(
     get_project_for(session, principal, project_id)
     stmt = select(model).where(model.project_id == project_id, *where).order_by(model.id)
     return paginate(session, stmt, offset=offset, limit=limit)
+
+
+def checked_recording(
+    session: Session, project_id: int, recording_id: Any, field: str
+) -> int | None:
+    """`recording_id` when it is one of this project's recordings (None: the default one);
+    422 naming `field` otherwise (a zip's poses.json is JSON as sent: the type is checked)."""
+    if recording_id is None:
+        return None
+    if (
+        isinstance(recording_id, bool)
+        or not isinstance(recording_id, int)
+        or not 1 <= recording_id <= MAX_ID
+    ):
+        raise field_error(field, "expected a recording id: an integer in 1 .. 2^63-1")
+    row = session.get(Recording, recording_id)
+    if row is None or row.project_id != project_id:
+        raise field_error(field, f"recording {recording_id} is not a recording of this project")
+    return recording_id
+
+
+def recording_filter(
+    model: type[Image] | type[Instance], recording_id: int | None
+) -> tuple[ColumnElement[bool], ...]:
+    """The WHERE of a list filtered by `?recording_id=`: None no filter, 0 the project's
+    default recording (rows without one), else that recording's rows."""
+    if recording_id is None:
+        return ()
+    if recording_id == 0:
+        return (model.recording_id.is_(None),)
+    return (model.recording_id == recording_id,)
 
 
 MAX_VERSION = 2**63 - 1

@@ -17,9 +17,13 @@ from workers.labeling.coco import validate_coco
 
 
 def current_masks(session: Session, project_id: int) -> list[Mask]:
-    """One mask per (image, source, DLO): the human one when there is one, else the machine's."""
+    """One mask per (image, source, DLO): the human one when there is one, else the machine's;
+    a rejected mask (the review queue) is never one (a DLO whose masks were all rejected has
+    none)."""
     rows = session.execute(
-        select(Mask).where(Mask.project_id == project_id).order_by(Mask.image_id, Mask.id)
+        select(Mask)
+        .where(Mask.project_id == project_id, Mask.review != "rejected")
+        .order_by(Mask.image_id, Mask.id)
     ).scalars()
     chosen: dict[tuple[int, str, int | None], Mask] = {}
     for m in rows:
@@ -76,6 +80,7 @@ def build_coco(session: Session, principal: Principal, *, project_id: int) -> di
                 "dlolab_model": mask.model,
                 "dlolab_weights_sha256": mask.weights_sha256,
                 "dlolab_job_id": mask.job_id,
+                "dlolab_review": mask.review,
             }
         )
     dataset = {

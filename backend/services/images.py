@@ -14,7 +14,14 @@ from backend.imaging import ImageRejected, check_image, decode_rgb, without_orie
 from backend.orm import Camera, Image
 from backend.schemas import MAX_ID
 from backend.schemas_labeling import ImageMeta, ImageUpdate
-from backend.services.common import delete_row, get_in_project, list_in_project, value_error
+from backend.services.common import (
+    checked_recording,
+    delete_row,
+    get_in_project,
+    list_in_project,
+    recording_filter,
+    value_error,
+)
 from backend.storage import delete_project_files, read_bytes, store_bytes
 from workers.labeling.geometry import as_transform
 
@@ -119,10 +126,12 @@ def add_image(
     images_dir: Path,
     max_pixels: int,
 ) -> Image:
-    """Store an uploaded PNG/JPEG (checked by decoding) with its optional camera and pose."""
+    """Store an uploaded PNG/JPEG (checked by decoding) with its optional camera, pose and
+    recording (422 naming meta.recording_id when it is not one of this project's)."""
     get_project_for(session, principal, project_id, write=True)
     media, w, h = checked_bytes(data, max_pixels=max_pixels)
     camera_id, pose = checked_meta(session, project_id, meta.camera_id, meta.T_robot_flange)
+    recording_id = checked_recording(session, project_id, meta.recording_id, "meta.recording_id")
     check_camera_size(session, camera_id, w, h, field="meta.camera_id")
     image = stored_image(
         images_dir,
@@ -134,6 +143,7 @@ def add_image(
         width=w,
         height=h,
         T_robot_flange=pose,
+        recording_id=recording_id,
     )
     session.add(image)
     session.commit()
@@ -148,11 +158,23 @@ def get_image(
 
 
 def list_images(
-    session: Session, principal: Principal, *, project_id: int, offset: int, limit: int
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    offset: int,
+    limit: int,
+    recording_id: int | None = None,
 ) -> dict[str, Any]:
-    """Images of a project."""
+    """Images of a project (`recording_id`: of that recording only; 0: the default one)."""
     return list_in_project(
-        session, principal, Image, project_id=project_id, offset=offset, limit=limit
+        session,
+        principal,
+        Image,
+        project_id=project_id,
+        offset=offset,
+        limit=limit,
+        where=recording_filter(Image, recording_id),
     )
 
 
@@ -164,7 +186,8 @@ def update_image(
     image_id: int,
     body: ImageUpdate,
 ) -> Image:
-    """Set an image's camera or pose (the fields given; null clears one)."""
+    """Set an image's camera, pose or recording (the fields given; null clears one: no
+    recording is the project's default one)."""
     image = get_image(session, principal, project_id=project_id, image_id=image_id, write=True)
     camera_id, pose = checked_meta(
         session, project_id, body.camera_id, body.T_robot_flange, prefix=""
@@ -175,6 +198,10 @@ def update_image(
         image.camera_id = camera_id
     if "T_robot_flange" in given:
         image.T_robot_flange = pose
+    if "recording_id" in given:
+        image.recording_id = checked_recording(
+            session, project_id, body.recording_id, "recording_id"
+        )
     session.commit()
     return image
 

@@ -12,10 +12,12 @@ from backend.errors import field_error
 from backend.orm import Instance, Project
 from backend.schemas_labeling import InstanceCreate, InstanceUpdate
 from backend.services.common import (
+    checked_recording,
     delete_row,
     expected_version,
     get_in_project,
     list_in_project,
+    recording_filter,
     update_row,
 )
 
@@ -53,6 +55,7 @@ def create_instance(
     project = get_project_for(session, principal, project_id, write=True)
     check_category(project, body.category)
     checked_points(body.points, 3)
+    checked_recording(session, project_id, body.recording_id, "recording_id")
     instance = Instance(project_id=project_id, **body.model_dump())
     session.add(instance)
     session.commit()
@@ -94,15 +97,29 @@ def update_instance(
         check_category(project, changes["category"])
     if "points" in changes:
         checked_points(changes["points"], 3)
+    if "recording_id" in changes:
+        checked_recording(session, project_id, changes["recording_id"], "recording_id")
     return update_row(session, instance, changes, expected=expected)
 
 
 def list_instances(
-    session: Session, principal: Principal, *, project_id: int, offset: int, limit: int
+    session: Session,
+    principal: Principal,
+    *,
+    project_id: int,
+    offset: int,
+    limit: int,
+    recording_id: int | None = None,
 ) -> dict[str, Any]:
-    """3D instances of the project."""
+    """3D instances of the project (`recording_id`: of that recording only; 0: the default)."""
     return list_in_project(
-        session, principal, Instance, project_id=project_id, offset=offset, limit=limit
+        session,
+        principal,
+        Instance,
+        project_id=project_id,
+        offset=offset,
+        limit=limit,
+        where=recording_filter(Instance, recording_id),
     )
 
 

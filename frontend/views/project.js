@@ -20,6 +20,10 @@ export async function renderProject(ui, pid, current) {
   if (!project || !current()) return;
   $("#project-title").textContent = project.name;
   crumbs([["Projects", "#/"], [project.name]]);
+  $("#project-3d").after(el("a", {
+    class: "btn", id: "project-review", href: `#/p/${pid}/review`,
+    title: "Accept or reject the machine masks, lowest score first",
+  }, "Review"));
   $("#project-3d").before(el("a", {
     class: "btn", id: "project-setup", href: `#/p/${pid}/setup`,
     title: "Cameras, calibration, trajectory, importing a recording, 3D instances from the pen",
@@ -32,9 +36,11 @@ export async function renderProject(ui, pid, current) {
   }, "Evaluation"));
 
   async function loadStats(nImages) {
-    const [anns, inst] = await Promise.all([
+    const [anns, inst, review, recs] = await Promise.all([
       listAll(`/projects/${pid}/annotations`),
       api(`/projects/${pid}/instances?limit=1`),
+      api(`/projects/${pid}/review?limit=1`),
+      api(`/projects/${pid}/recordings?limit=100`),
     ]);
     const perImage = new Map();
     for (const a of anns) perImage.set(a.image_id, (perImage.get(a.image_id) || 0) + 1);
@@ -44,6 +50,17 @@ export async function renderProject(ui, pid, current) {
       el("span", { class: "stat", id: "stat-images" }, el("b", {}, String(nImages)), " images"),
       el("span", { class: "stat", id: "stat-instances" }, el("b", {}, String(inst.total)), " 3D instances"),
       el("span", { class: "stat", id: "stat-annotations" }, el("b", {}, String(anns.length)), " 2D annotations"),
+      el("a", {
+        class: "stat", id: "stat-done", href: `#/p/${pid}/review`,
+        title: "images whose every mask is decided (accepted or rejected; a person's mask counts as accepted)",
+      }, el("b", {}, String(review.counts.images_done)), ` of ${review.counts.images_with_masks} images reviewed`),
+      el("span", {
+        class: "stat", id: "stat-recordings",
+        title: recs.items.map((r) => `${r.name}: ${r.images} images, ${r.instances} instances`
+          + (r.own_calibration ? ", own calibration" : "")).join("\n")
+          + `${recs.items.length ? "\n" : ""}default: ${recs.default.images} images, ${recs.default.instances} instances`,
+      }, el("b", {}, String(recs.total)), ` recording${recs.total === 1 ? "" : "s"}`,
+        ...recs.items.map((r) => el("span", { class: "tag" }, r.name))),
       el("span", { class: "tags" }, ...project.categories.map((c) => el("span", { class: "tag" }, c))),
     );
     return perImage;

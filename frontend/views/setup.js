@@ -570,7 +570,7 @@ export async function renderSetup(ui, pid, step, isCurrent) {
       clearError();
       const box = $("#handeye-result");
       box.hidden = false;
-      box.replaceChildren(el("p", {}, "Stored. Rotation error ", el("b", {}, `${fmt(got.rotation_error_deg, 3)}°`),
+      box.replaceChildren(el("p", {}, "Stored. Rotation error ", el("b", { id: "handeye-rotation" }, `${fmt(got.rotation_error_deg, 3)}°`),
         ", translation error ", el("b", {}, `${fmt(got.translation_error_m * 1000, 2)} mm`),
         got.reprojection_rms_px != null ? `, reprojection RMS ${fmt(got.reprojection_rms_px, 2)} px` : "", "."));
       toast("T_flange_camera fitted");
@@ -794,7 +794,7 @@ export async function renderSetup(ui, pid, step, isCurrent) {
       if (!live()) return;
       clearError();
       status.className = "small ok-text";
-      status.textContent = `Added ${plural(made.length, "3D instance")} (ids ${made.map((m) => m.id).join(", ")}).`;
+      status.textContent = `Added ${plural(made.length, "3D instance")} (id${made.length === 1 ? "" : "s"} ${made.map((m) => m.id).join(", ")}).`;
       toast(status.textContent);
       await loadInstances();
     }, $("#inst-add"));

@@ -173,6 +173,30 @@ def _tracker_and_table(page: Any) -> None:
         "document.querySelector('#calibration-produced').textContent.includes('6 pairs')"
     )
 
+    # hand-eye from board poses: flange poses rotating about two axes, the board seen through
+    # a known flange-to-camera transform
+    X = make_transform(rotvec_to_matrix([0.02, -0.03, 1.5]), [0.01, -0.04, 0.06])
+    board = make_transform(rotvec_to_matrix([0, 0, 0.3]), [0.6, 0.05, 0.0])
+    flanges = [
+        make_transform(rotvec_to_matrix(r), t)
+        for r, t in [
+            ([3.0, 0.1, 0.0], [0.5, 0.0, 0.45]),
+            ([2.8, -0.3, 0.2], [0.55, 0.08, 0.42]),
+            ([3.1, 0.35, -0.3], [0.45, -0.06, 0.47]),
+            ([2.9, 0.0, 0.5], [0.6, 0.02, 0.4]),
+        ]
+    ]
+    seen = [np.linalg.inv(F @ X) @ board for F in flanges]
+    poses = {
+        "T_robot_flange": [F.tolist() for F in flanges],
+        "T_camera_board": [B.tolist() for B in seen],
+    }
+    page.fill("#handeye-json", json.dumps(poses))
+    page.click("#handeye-fit")
+    page.wait_for_selector("#handeye-result:not([hidden])")
+    assert float(page.inner_text("#handeye-rotation").rstrip("°")) < 0.01
+    _has(page, "#calibration-produced", "T_flange_camera from 4 views")
+
     page.fill("#table-z", "0.015")
     page.click("#table-save")
     page.wait_for_function(
@@ -182,6 +206,7 @@ def _tracker_and_table(page: Any) -> None:
         "document.querySelector('#calibration-produced').textContent.includes('0.0150 m')"
     )
     assert "6 pairs" in page.inner_text("#calibration-produced")
+    assert "4 views" in page.inner_text("#calibration-produced")
 
 
 def _trajectory(page: Any, server: Any, pid: int, token: str) -> None:
@@ -297,6 +322,15 @@ def _instances(page: Any, server: Any, pid: int, token: str) -> None:
     page.wait_for_function("document.querySelectorAll('#inst-rows tr').length === 1")
     assert _api(server, "GET", f"/projects/{pid}/instances", token)["total"] == 1
     assert "1 3D instance, 6 pen points" in page.inner_text("#instances-produced")
+
+    # pasted as JSON, in the tracker frame
+    page.fill(
+        "#inst-text", json.dumps({"points": [[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.1, 0.01, 0.0]]})
+    )
+    page.select_option("#inst-frame", "tracker")
+    page.click("#inst-add")
+    page.wait_for_function("document.querySelectorAll('#inst-rows tr').length === 2")
+    assert page.locator("#inst-rows tr").nth(1).locator("td").nth(3).inner_text() == "tracker"
 
 
 def test_set_up_a_project_in_the_browser(page: Any, server: Any, tmp_path: Path) -> None:

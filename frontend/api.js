@@ -78,10 +78,11 @@ function errorText(status, msg, { write, retryAfter }) {
   const notSaved = write ? " Nothing was saved." : "";
   const maybe = write ? " It may not have been saved: reload to check, then try again." : "";
   switch (status) {
-    case 400: return `${head}${notSaved}`;
+    case 400: return `${head}${notSaved} Correct what it names and try again.`;
     case 401: return `Not signed in or token rejected (401): ${msg}. Sign in again.`;
     case 403: return `Not allowed (403): ${msg}.${notSaved} Ask the project's owner or an admin for access.`;
     case 404: return `${head}${notSaved} It may have been deleted: reload the page.`;
+    case 410: return `${head}${notSaved} The stored file is gone from the server: upload it again.`;
     case 409: return `${head} Not saved: ${/version/i.test(msg)
       ? "someone changed it since you opened it; reload the page to see their change, then redo yours."
       : "it conflicts with what is stored."}`;

@@ -211,3 +211,20 @@ def test_refused_ground_truth_says_nothing_was_saved(
     # the browser's note of the 422 and the app's report of it, nothing else
     assert all("422" in c for c in console), console
     assert not page.errors, page.errors
+
+
+def test_unknown_project_says_what_to_do(page: Any, server: Any) -> None:
+    """The evaluation page of a project that is not there: the 404 in words, with what to do."""
+    page.goto(server.url + "/")
+    page.evaluate(f"localStorage.setItem('dlolab.token', '{server.token}')")
+    console: list[str] = []
+    page.on("console", lambda m: m.type == "error" and console.append(m.text))
+    page.goto(f"{server.url}/#/p/987654/evaluation")
+    page.wait_for_selector("#view > [data-page='evaluation']")
+    page.wait_for_selector("#banner:not([hidden])")
+    text = page.inner_text("#banner-text")
+    assert text.startswith("404: ") and "It may have been deleted: reload the page." in text
+    assert page.locator("#eval-results").is_hidden()
+    assert not page.errors, page.errors
+    # the browser's note of the 404 and the app's report of it, nothing else
+    assert console and all("404" in c for c in console), console

@@ -804,8 +804,15 @@ export async function renderPlanningSession(ui, sid, isCurrent) {
     byId("pl-exp-progress").textContent = `${pct}%`;
     byId("pl-exp-message").textContent = `job ${job.id}${job.message ? ` · ${job.message}` : ""}`;
     const sum = job.result?.summary;
+    const rope = job.result?.rope;
+    const ropeLine = rope ? el("div", { class: "muted", id: "pl-exp-rope" },
+      `rope simulated apart from the model: ${1000 * rope.dt} ms steps, ${15 * rope.nodes_per_link + 1} nodes`
+      + `${rope.friction ? `, table friction ${rope.friction}` : ""}; seen ${rope.perception === "mask"
+        ? "through rendered masks" : "with node noise"}`
+      + (job.result.perception_error_mm != null ? ` (perception error ${fmt(job.result.perception_error_mm, 1)} mm)` : "")) : null;
     byId("pl-exp-summary").replaceChildren(...(sum ? Object.entries(sum).map(([k, v]) =>
-      el("div", {}, `${k} parameters: mean final error ${mm(v.mean_final_error)}, worst ${mm(v.max_final_error)}`)) : []));
+      el("div", {}, `${k} parameters: mean final error ${mm(v.mean_final_error)}, worst ${mm(v.max_final_error)}`)) : []),
+    ...(ropeLine ? [ropeLine] : []));
   }
 
   async function showPlot(jobId) {

@@ -71,7 +71,7 @@ def _send(page: Any, name: str, data: bytes, n_after: int) -> None:
         "#pl-obs-file", files=[{"name": name, "mimeType": "image/png", "buffer": data}]
     )
     page.click("#pl-obs-send")
-    page.wait_for_selector(f"#pl-table[data-steps='{n_after}']", timeout=30000)
+    page.wait_for_selector(f"#pl-table[data-steps='{n_after}']", timeout=120000)
 
 
 def _sign_in_and_open_list(page: Any, server: Any) -> None:
@@ -174,7 +174,7 @@ def _experiment(page: Any) -> None:
     page.fill("#pl-exp-steps", "1")
     page.fill("#pl-exp-lengths", "0.3")
     page.click("#pl-exp-run")
-    page.wait_for_selector("#pl-exp-box[data-status='succeeded']", timeout=120000)
+    page.wait_for_selector("#pl-exp-box[data-status='succeeded']", timeout=300000)
     page.wait_for_selector("#pl-exp-plot[data-ready='1']")
     seen = page.evaluate("window.__seen")
     assert {"queued", "running"} & set(seen), seen

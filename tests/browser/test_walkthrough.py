@@ -1,7 +1,8 @@
 """The README walk-through "Label your first dataset in the browser" (docs/WALKTHROUGH.md), done
-as a new user would on a fresh server: sign in with a password, create a project, upload
-photos, click along a cable and correct and save it, run a label job to 100 %, upload ground
-truth and evaluate, download COCO that pycocotools loads. Each step's screenshot is an artifact
+as a new user would on a fresh server: sign in with a password, create a project, open its
+set-up page, upload photos, click along a cable and correct and save it, run a label job to
+100 %, accept the masks in the review queue, upload ground truth and evaluate, download COCO
+that pycocotools loads, open the planning page. Each step's screenshot is an artifact
 under var/screenshots/walkthrough/ (and a small palette PNG of it under .../small/, the ones
 docs/img/ holds)."""
 
@@ -118,7 +119,14 @@ def test_label_your_first_dataset_in_the_browser(  # noqa: PLR0915
     page.wait_for_selector("#view > [data-page='project'] #upload-form")
     pid = int(page.url.rsplit("/", 1)[1])
 
-    # 3. upload the photos
+    # 3. the set-up page: cameras, calibration, trajectory, recordings, 3D instances
+    page.click("#project-setup")
+    page.wait_for_selector("#view > [data-page='setup'][data-ready='1']")
+    _shot(page, "03-setup")
+    page.goto(f"{server.url}/#/p/{pid}")
+    page.wait_for_selector("#view > [data-page='project'] #upload-form")
+
+    # 4. upload the photos
     files = []
     for k in range(len(CABLES)):
         files.append(tmp_path / f"bench-{k}.png")
@@ -129,9 +137,9 @@ def test_label_your_first_dataset_in_the_browser(  # noqa: PLR0915
         "document.querySelectorAll('#image-grid .thumb img[src^=\"blob:\"]').length === 3"
     )
     assert "Uploaded 3 images" in page.inner_text("#upload-status")
-    _shot(page, "03-project")
+    _shot(page, "04-project")
 
-    # 4. click along each cable, then Correct & save: the annotation and its mask at once
+    # 5. click along each cable, then Correct & save: the annotation and its mask at once
     iids = [
         int(x)
         for x in page.locator("#image-grid .thumb").evaluate_all(
@@ -155,7 +163,7 @@ def test_label_your_first_dataset_in_the_browser(  # noqa: PLR0915
             THICK,
         )
         if k == 0:
-            _shot(page, "04-clicks")
+            _shot(page, "05-clicks")
         page.click("#correct-save")
         page.wait_for_function(
             "document.querySelector('#canvas').dataset.savedMask !== undefined"
@@ -164,9 +172,9 @@ def test_label_your_first_dataset_in_the_browser(  # noqa: PLR0915
         )
         assert page.locator("#banner").is_hidden(), page.inner_text("#banner-text")
         if k == 0:
-            _shot(page, "05-saved")
+            _shot(page, "06-saved")
 
-    # 5. the label job over the whole project, its bar to 100 %
+    # 6. the label job over the whole project, its bar to 100 %
     page.goto(f"{server.url}/#/p/{pid}")
     page.wait_for_selector("#view > [data-page='project'] #job-form")
     page.select_option("#job-correction", "none")
@@ -176,9 +184,26 @@ def test_label_your_first_dataset_in_the_browser(  # noqa: PLR0915
     page.wait_for_function(
         "document.querySelectorAll('#image-grid .thumb img[src^=\"blob:\"]').length === 3"
     )
-    _shot(page, "06-label-job")
+    _shot(page, "07-label-job")
 
-    # 6. ground truth and evaluation
+    # 7. review the machine's masks, lowest score first: A accepts (and moves on)
+    page.click("#project-review")
+    page.wait_for_selector("#view > [data-page='review']")
+    page.wait_for_function(
+        "[...document.querySelectorAll('#review-grid canvas')]"
+        ".filter((c) => c.dataset.drawn === '1').length === 3"
+    )
+    ids = page.locator(".review-tile").evaluate_all("els => els.map((e) => e.dataset.id)")
+    assert len(ids) == 3
+    for tid in ids:
+        page.wait_for_selector(f"#review-grid[data-selected='{tid}']")
+        page.keyboard.press("a")
+        page.wait_for_selector(f".review-tile[data-id='{tid}'][data-review='accepted']")
+    _shot(page, "08-review")
+    page.click("#review-back")
+    page.wait_for_selector("#view > [data-page='project'] #project-evaluation")
+
+    # 8. ground truth and evaluation
     gt: dict[str, Any] = {
         "images": [],
         "annotations": [],
@@ -202,9 +227,9 @@ def test_label_your_first_dataset_in_the_browser(  # noqa: PLR0915
     mean = float(page.inner_text("#eval-mean"))
     assert 0.5 < mean <= 1.0  # masks drawn from the clicks at the cable's own width
     assert page.locator("#eval-sources tr[data-source='annotation']").count() == 1
-    _shot(page, "07-evaluation", full_page=True)
+    _shot(page, "09-evaluation", full_page=True)
 
-    # 7. download the dataset as COCO
+    # 9. download the dataset as COCO
     page.click("#eval-back")
     page.wait_for_selector("#view > [data-page='project'] #export-coco")
     with page.expect_download() as dl:
@@ -217,6 +242,11 @@ def test_label_your_first_dataset_in_the_browser(  # noqa: PLR0915
     assert len(coco.getImgIds()) == 3 and len(coco.getAnnIds()) == 3
     for ann in coco.loadAnns(coco.getAnnIds()):
         assert coco.annToMask(ann).sum() > 0
+
+    # 10. beyond labelling: planning a manipulation from the masks (the top bar's Planning)
+    page.click("#planning-link")
+    page.wait_for_selector("[data-page='planning'] #pl-sessions[data-count]")
+    _shot(page, "10-planning")
 
     assert not page.errors, page.errors
     assert not console, console

@@ -9,11 +9,19 @@ overlaps one of them (IoU >= REVIEWED_IOU) is not stored again: a rejected mask 
 recreated, an accepted one never doubled. The other label job's masks (instances,
 annotations) are left as they are, and a prediction of a DLO one of them (not rejected)
 already covers is not stored either (the export would hold the DLO twice).
+
+Then, where a recording of the job's images has 3D instances and at least MIN_FIT_VIEWS posed
+views with a segmenter mask, its instances are fitted to the masks across those views: the
+label job's multi-view refinement with the masks as its observations (each projected point
+snapped onto the mask: `workers.labeling.mask_snap`) and the pen touches as its priors; a
+Refinement row records the refined centrelines and view poses (the 3D view draws them), the
+result's `fitted` says what each recording's fit did.
 """
 
 from __future__ import annotations
 
 import time
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -21,13 +29,21 @@ from sqlalchemy import and_, delete, or_, select
 
 from backend.imaging import ImageRejected, decode_rgb
 from backend.jobs.context import JobContext, JobInputError, keep_present
-from backend.orm import Image, Mask, Project, Segmenter
+from backend.orm import Camera, Image, Instance, Mask, Project, Refinement, Segmenter
 from backend.schemas_labeling import LabelJobParams
+from backend.services.cameras import camera_intrinsics
+from backend.services.recordings import calibrations_by_recording
 from backend.services.segmenters import SOURCE, predict_instances
 from backend.storage import read_bytes
 from workers.labeling.coco import decode_rle, encode_rle, rle_area, rle_bbox
+from workers.labeling.pipeline import (
+    Instance3D,
+    centreline_from_touch_points,
+    touch_points_in_robot_frame,
+)
 
 REVIEWED_IOU = 0.5  # a prediction this close to a reviewed segmenter mask is that DLO again
+MIN_FIT_VIEWS = 2  # posed views with a segmenter mask a recording's instances are fitted over
 
 
 def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -87,6 +103,95 @@ def _reviewed(ctx: JobContext, image_ids: list[int]) -> dict[int, list[np.ndarra
     return out
 
 
+def _given(mask: np.ndarray) -> np.ndarray:
+    """A view's loader for the fit: its segmenter mask (what `MaskSnapCorrector` reads)."""
+    return mask
+
+
+def _instances_3d(rows: list[Instance], calib: dict[str, Any]) -> list[Instance3D]:
+    """Pen points -> robot frame -> centreline, with a recording's calibration (as the label
+    job's `instances_in_robot_frame`; that module imports this one)."""
+    T_rt = np.asarray(calib["T_robot_tracker"], dtype=np.float64)
+    out = []
+    for inst in rows:
+        P = touch_points_in_robot_frame(inst.points, inst.frame, T_rt)
+        C = centreline_from_touch_points(P, inst.diameter, table_z=calib["table_z"])
+        out.append(Instance3D(id=inst.id, centreline_robot=C, diameter_m=inst.diameter))
+    return out
+
+
+def fit_views(
+    ctx: JobContext, images: list[Image], fg: dict[int, np.ndarray]
+) -> list[tuple[int | None, list[Any], list[Any], list[tuple[int, Any, np.ndarray]], float]]:
+    """What the 3D instances are fitted to, by recording: (recording id, its instances in
+    the robot frame, their rows, its posed views of the job's images with a segmenter mask:
+    (image id, intrinsics, T_robot_camera), its table height); only recordings with an
+    instance and at least MIN_FIT_VIEWS such views."""
+    out = []
+    with ctx.runtime.session_factory() as s:
+        project = s.get_one(Project, ctx.project_id)
+        cams = s.execute(select(Camera).where(Camera.project_id == project.id)).scalars()
+        cameras = {c.id: camera_intrinsics(c) for c in cams}
+        rows = list(
+            s.execute(
+                select(Instance).where(Instance.project_id == project.id).order_by(Instance.id)
+            ).scalars()
+        )
+        for rid, calib in calibrations_by_recording(s, project).items():
+            mine = [r for r in rows if r.recording_id == rid]
+            T_fc = np.asarray(calib["T_flange_camera"], dtype=np.float64)
+            views = [
+                (im.id, cameras[im.camera_id], np.asarray(im.T_robot_flange, float) @ T_fc)
+                for im in images
+                if im.recording_id == rid
+                and im.camera_id in cameras
+                and im.T_robot_flange is not None
+                and fg.get(im.id) is not None
+                and fg[im.id].any()
+            ]
+            if mine and len(views) >= MIN_FIT_VIEWS:
+                insts = _instances_3d(mine, calib)
+                out.append((rid, insts, mine, views, float(calib["table_z"])))
+    return out
+
+
+def fit_instances(
+    ctx: JobContext, images: list[Image], fg: dict[int, np.ndarray]
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Fit each recording's 3D instances to the segmenter's masks across its posed views:
+    the multi-view refinement with the masks as its observations (`MaskSnapCorrector`), the
+    pen touches its priors -> (the Refinement rows' values, what the result says of each)."""
+    from workers.labeling.mask_snap import MaskSnapCorrector
+    from workers.labeling.refine_options import RefineOptions
+    from workers.labeling.views import LazyView, correct_and_refine
+    from workers.viewing.scene import refinement_record
+
+    records, summary = [], []
+    for rid, insts, _rows, views, table_z in fit_views(ctx, images, fg):
+        lazy = [LazyView(intr, T, partial(_given, fg[i])) for i, intr, T in views]
+        res = correct_and_refine(
+            lazy,
+            insts,
+            MaskSnapCorrector(),
+            rounds=2,
+            extra_rounds=0,
+            options=RefineOptions(table_z=table_z),
+        )
+        record = refinement_record(res, [v[0] for v in views], [v[2] for v in views])
+        record["info"] = {**record["info"], "fitted_to": SOURCE}
+        records.append(record)
+        summary.append(
+            {
+                "recording_id": rid,
+                "views": len(views),
+                "instances": len(insts),
+                "fallback": res.fallback,
+                "inlier_fraction": float(res.inlier_fraction),
+            }
+        )
+    return records, summary
+
+
 def run_prelabel(ctx: JobContext, params: LabelJobParams) -> dict[str, Any]:
     """Run the segmenter on the images and store its masks (see the module's docstring)."""
     t0 = time.perf_counter()
@@ -104,6 +209,7 @@ def run_prelabel(ctx: JobContext, params: LabelJobParams) -> dict[str, Any]:
         job_id=ctx.job_id,
     )
     rows: list[dict[str, Any]] = []
+    fg: dict[int, np.ndarray] = {}
     unreadable: dict[str, str] = {}
     again = 0
     for k, im in enumerate(images):
@@ -112,9 +218,10 @@ def run_prelabel(ctx: JobContext, params: LabelJobParams) -> dict[str, Any]:
         except (FileNotFoundError, ImageRejected) as exc:
             unreadable[str(im.id)] = str(exc)
             continue
-        found, n_again = new_predictions(
-            predict_instances(settings, seg, rgb), reviewed.get(im.id, [])
-        )
+        predicted = predict_instances(settings, seg, rgb)
+        if predicted:  # (what the 3D instances are fitted to: every DLO pixel it found)
+            fg[im.id] = np.logical_or.reduce([np.asarray(p.mask, bool) for p in predicted])
+        found, n_again = new_predictions(predicted, reviewed.get(im.id, []))
         again += n_again
         for rank, p in enumerate(found):
             rle = encode_rle(np.asarray(p.mask, dtype=bool))
@@ -129,9 +236,13 @@ def run_prelabel(ctx: JobContext, params: LabelJobParams) -> dict[str, Any]:
                     info={"segmenter_id": seg.id, "rank": rank},
                 )
             )
-        ctx.progress(0.02 + 0.95 * (k + 1) / max(1, len(images)), f"image {k + 1}/{len(images)}")
+        ctx.progress(0.02 + 0.9 * (k + 1) / max(1, len(images)), f"image {k + 1}/{len(images)}")
+    ctx.progress(0.97, "fitting the 3D instances to the masks")
+    records, fitted = fit_instances(ctx, images, fg)
     with ctx.runtime.session_factory.begin() as s:
         ctx.fenced(s)  # (only the attempt that owns the job writes)
+        for record in records:
+            s.add(Refinement(project_id=ctx.project_id, job_id=ctx.job_id, **record))
         rows, skipped = keep_present(s, rows, {"image_id": Image})
         if skipped:
             ctx.report["skipped"] = skipped
@@ -154,6 +265,7 @@ def run_prelabel(ctx: JobContext, params: LabelJobParams) -> dict[str, Any]:
         "model": common["model"],
         "weights_sha256": seg.sha256,
         "not_again": again,
+        "fitted": fitted,
         "unreadable": unreadable,
         "seconds": round(seconds, 3),
         "images_per_s": round(len(images) / max(seconds, 1e-9), 2),

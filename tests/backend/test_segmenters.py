@@ -39,9 +39,9 @@ RED, WOOD = [200, 40, 30], [170, 140, 100]
 THICK = 8  # px: the rope's width in the photos
 
 
-def _uv(xy: np.ndarray) -> np.ndarray:
-    """Robot-frame table points (m) -> pixels of the camera above."""
-    pc = (np.column_stack([xy, np.zeros(len(xy))]) - T[:3, 3]) @ T[:3, :3]
+def _uv(xy: np.ndarray, pose: np.ndarray = T) -> np.ndarray:
+    """Robot-frame table points (m) -> pixels of the camera above (at `pose`)."""
+    pc = (np.column_stack([xy, np.zeros(len(xy))]) - pose[:3, 3]) @ pose[:3, :3]
     return pc[:, :2] / pc[:, 2:] * 300.0 + [159.5, 119.5]
 
 
@@ -53,11 +53,12 @@ def _shape(rng: np.random.Generator) -> np.ndarray:
     return np.stack([x0 + 0.28 * s, y0 + amp * np.sin(2 * np.pi * s + phase)], 1)
 
 
-def _photo(shape: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def _photo(shape: np.ndarray, seed: int, pose: np.ndarray = T) -> tuple[np.ndarray, np.ndarray]:
     """The rope (red) on a wooden table, a lighting gradient and sensor noise -> (RGB, mask)."""
     rng = np.random.default_rng(seed)
     m = np.zeros((H, W), np.uint8)
-    cv2.polylines(m, [np.round(_uv(shape) * 4).astype(np.int32)], False, 255, THICK, shift=2)
+    uv = np.round(_uv(shape, pose) * 4).astype(np.int32)
+    cv2.polylines(m, [uv], False, 255, THICK, shift=2)
     img = np.empty((H, W, 3), np.float64)
     img[:] = WOOD
     img[m > 0] = RED
@@ -429,3 +430,59 @@ def test_a_cancelled_training_stores_no_model(stack, trained):
     assert done["status"] == "cancelled", done
     listed = c.get(f"{API}/projects/{pid}/segmenters", headers=h).json()
     assert [m["id"] for m in listed["items"]] == [trained["model_id"]]
+
+
+def test_prelabelling_fits_the_3d_instances_to_the_masks_across_views(stack, trained):
+    """A recording's pen line 10 mm off the rope: the pre-label job's fit across 4 posed views
+    of the segmenter's masks brings the refined centreline onto the rope."""
+    from backend.orm import Refinement
+
+    c, h, pid, model_id = stack.client, stack.admin, trained["pid"], trained["model_id"]
+    cam = _post(c, f"{API}/projects/{pid}/cameras", h, json=INTR)["id"]
+    rope = _shape(np.random.default_rng(11))
+    dense = np.stack(
+        [np.interp(np.linspace(0, 39, 120), np.arange(40), rope[:, k]) for k in (0, 1)], 1
+    )
+    rec = _post(c, f"{API}/projects/{pid}/recordings", h, json={"name": "fit"})["id"]
+    image_ids, poses = [], []
+    for k, (dx, dy) in enumerate([(-0.04, -0.03), (0.04, -0.03), (-0.04, 0.03), (0.04, 0.03)]):
+        pose = T.copy()
+        pose[:2, 3] += [dx, dy]
+        rgb, _ = _photo(dense, seed=400 + k, pose=pose)
+        poses.append(pose)
+        meta = {"camera_id": cam, "T_robot_flange": pose.tolist(), "recording_id": rec}
+        files = {"file": ("v.png", _png(rgb), "image/png")}
+        url = f"{API}/projects/{pid}/images"
+        image_ids.append(_post(c, url, h, files=files, data={"meta": json.dumps(meta)})["id"])
+    touches = np.column_stack([rope[::4] + [0.0, 0.010], np.full(len(rope[::4]), 0.008)])
+    inst = {
+        "category": "rope",
+        "diameter": 0.008,
+        "frame": "robot",
+        "points": touches.tolist(),
+        "recording_id": rec,
+    }
+    _post(c, f"{API}/projects/{pid}/instances", h, json=inst)
+    job = _run(stack, pid, {"kind": "label", "segmenter": model_id, "image_ids": image_ids})
+    fitted = job["result"]["fitted"]
+    assert [(f["recording_id"], f["views"], f["instances"]) for f in fitted] == [(rec, 4, 1)]
+    assert fitted[0]["fallback"] is None, fitted
+    with stack.runtime.session_factory() as s:
+        row = s.query(Refinement).filter_by(job_id=job["id"]).one()
+        line = np.asarray(row.instances[0]["centreline_robot"])
+        refined_poses = {v["image_id"]: np.asarray(v["T_robot_camera"]) for v in row.views}
+    from scipy.spatial import cKDTree
+
+    def px_off(points: np.ndarray, pose: np.ndarray, truth_pose: np.ndarray) -> float:
+        """Mean px distance of 3D points seen from `pose` to the rope as photographed."""
+        pc = (points - pose[:3, 3]) @ pose[:3, :3]
+        uv = pc[:, :2] / pc[:, 2:] * 300.0 + [159.5, 119.5]
+        return float(cKDTree(_uv(dense, truth_pose)).query(uv)[0].mean())
+
+    pen = np.column_stack([touches[:, :2], touches[:, 2] - 0.004])
+    for image_id, pose in zip(image_ids, poses, strict=True):
+        before, after = px_off(pen, pose, pose), px_off(line, refined_poses[image_id], pose)
+        assert before > 3.0 and after < 0.5 * before, (image_id, before, after)
+    # (a shift common to all views is shared between the instance and the poses)
+    moved = cKDTree(dense).query(line[:, :2])[0].mean()
+    assert moved < 0.8 * cKDTree(dense).query(touches[:, :2])[0].mean()

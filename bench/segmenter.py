@@ -268,13 +268,14 @@ def _column(weak, gt, test, stats, options) -> tuple[dict[str, Any], SegmenterPr
 
 def bench(
     *,
-    n_train_scenes: int = 6,
-    n_test_scenes: int = 3,
-    n_views: int = 4,
+    n_train_scenes: int = 12,
+    n_test_scenes: int = 4,
+    n_views: int = 2,
     mbest_train_ids: range = range(0, 20),
     mbest_test_ids: range = range(20, 40),
     options: dict[str, Any] | None = None,
     threads: int | None = None,
+    columns: tuple[str, ...] = ("synthetic", "mbest"),
 ) -> dict[str, Any]:
     """The `segmenter` section: the issue's table (synthetic and mBEST; (a) weak labels vs (b)
     ground truth; mean instance IoU, ratio), training seconds, inference images/s."""
@@ -286,12 +287,15 @@ def bench(
     corrector = load_default_corrector()
     t0 = time.perf_counter()
     out: dict[str, Any] = {"options": asdict(opts), "torch_threads": torch.get_num_threads()}
-    weak, gt, test, stats = synthetic_data(n_train_scenes, n_test_scenes, n_views, corrector)
-    out["synthetic"], pred = _column(weak, gt, test, stats, opts)
-    out["inference_960x540"] = inference_speed(pred, [rgb for rgb, _ in test[:6]])
-    out["inference_960x540"]["input_long_side"] = opts.input_long_side
+    if "synthetic" in columns:
+        weak, gt, test, stats = synthetic_data(n_train_scenes, n_test_scenes, n_views, corrector)
+        out["synthetic"], pred = _column(weak, gt, test, stats, opts)
+        out["inference_960x540"] = inference_speed(pred, [rgb for rgb, _ in test[:6]])
+        out["inference_960x540"]["input_long_side"] = opts.input_long_side
     root = peerdata_dir()
-    if (root / "mBEST").is_dir() and (root / "mBEST_eval").is_dir():
+    if "mbest" not in columns:
+        pass
+    elif (root / "mBEST").is_dir() and (root / "mBEST_eval").is_dir():
         data = mbest_data(root, mbest_train_ids, mbest_test_ids, corrector)
         out["mbest"], _ = _column(*data, opts)
     else:
@@ -305,13 +309,14 @@ if __name__ == "__main__":
     import json
 
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--train-scenes", type=int, default=6)
-    ap.add_argument("--test-scenes", type=int, default=3)
-    ap.add_argument("--views", type=int, default=4)
+    ap.add_argument("--train-scenes", type=int, default=12)
+    ap.add_argument("--test-scenes", type=int, default=4)
+    ap.add_argument("--views", type=int, default=2)
     ap.add_argument("--mbest-train", type=int, default=20, help="ids 0..N-1 of each set")
     ap.add_argument("--mbest-test", type=int, default=20, help="ids 20..20+N-1 of each set")
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--columns", default="synthetic,mbest", help="synthetic, mbest or both")
     a = ap.parse_args()
     print(
         json.dumps(
@@ -323,6 +328,7 @@ if __name__ == "__main__":
                 mbest_test_ids=range(20, 20 + a.mbest_test),
                 options={"epochs": a.epochs} if a.epochs else None,
                 threads=a.threads,
+                columns=tuple(a.columns.split(",")),
             ),
             indent=2,
         )

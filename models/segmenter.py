@@ -145,6 +145,7 @@ def group_instances(
     bandwidth: float = DEFAULT_BANDWIDTH,
     min_area_px: int = 50,
     max_instances: int = 32,
+    max_points: int = 8000,
 ) -> list[InstancePrediction]:
     """Foreground probability (H, W) and embedding (E, H, W) -> instance masks (numpy only).
 
@@ -153,6 +154,7 @@ def group_instances(
     `bandwidth` of it (5 mean-shift steps), and mark those pixels assigned; a cluster under
     min_area_px is noise and yields no centre. Then every foreground pixel joins its nearest
     centre (so no pixel is lost between clusters), and instances under min_area_px are dropped.
+    The centres come from every k-th foreground pixel, at most max_points of them.
     Deterministic; ordered by area, largest first."""
     prob = np.asarray(prob, np.float32)
     emb = np.asarray(embedding, np.float32)
@@ -162,28 +164,32 @@ def group_instances(
         return []
     X = emb.reshape(emb.shape[0], -1)[:, idx].T  # (N, E)
     p = prob.reshape(-1)[idx]
-    order = np.argsort(-p, kind="stable")
-    free = np.ones(len(idx), bool)
+    # the centres from every step-th foreground pixel (at most max_points: a full HD mask's
+    # mean-shift would cost more than the network); every pixel is assigned below
+    step = max(1, -(-len(idx) // max_points))
+    Xs, ps, min_s = X[::step], p[::step], max(1, min_area_px // step)
+    order = np.argsort(-ps, kind="stable")
+    free = np.ones(len(Xs), bool)
     centres: list[np.ndarray] = []
     for _ in range(4 * max_instances):
-        if len(centres) >= max_instances or free.sum() < min_area_px:
+        if len(centres) >= max_instances or free.sum() < min_s:
             break
         seed = order[free[order]][0]
-        c = X[seed]
-        near = free & (np.linalg.norm(X - c, axis=1) < bandwidth)
+        c = Xs[seed]
+        near = free & (np.linalg.norm(Xs - c, axis=1) < bandwidth)
         for _ in range(5):
             if not near.any():
                 break
-            c = X[near].mean(0)
-            near = free & (np.linalg.norm(X - c, axis=1) < bandwidth)
+            c = Xs[near].mean(0)
+            near = free & (np.linalg.norm(Xs - c, axis=1) < bandwidth)
         near[seed] = True
         free &= ~near
-        if near.sum() >= min_area_px:
+        if near.sum() >= min_s:
             centres.append(c)
     if not centres:
         return []
     C = np.stack(centres)  # (K, E)
-    d = ((X[:, None, :] - C[None]) ** 2).sum(-1)  # (N, K)
+    d = (C**2).sum(1)[None] - 2.0 * (X @ C.T)  # (N, K): squared distance less |x|^2
     label = d.argmin(1)
     out = []
     for k in range(len(C)):

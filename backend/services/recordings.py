@@ -21,7 +21,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from backend.auth import Principal, get_project_for
-from backend.errors import Conflict, PayloadTooLarge, field_error
+from backend.errors import Conflict, PayloadTooLarge, Unprocessable, field_error
 from backend.orm import Image, Instance, Project, Recording
 from backend.schemas_labeling import TrajectoryRequest
 from backend.schemas_recordings import (
@@ -142,6 +142,40 @@ def _pose_entries(
     return base, default_camera, entries, recording
 
 
+def _checked_entry(
+    session: Session,
+    project_id: int,
+    archive: zipfile.ZipFile,
+    k: int,
+    entry: Any,
+    *,
+    by_name: dict[str, zipfile.ZipInfo],
+    base: str,
+    default_camera: Any,
+    max_pixels: int,
+) -> tuple[str, bytes, str, int, int, int | None, Any]:
+    """poses.json's entry k checked against the archive and the project: (file name, bytes,
+    media type, width, height, camera id, pose); a 422 naming what is wrong with it."""
+    at = f"poses.json.images.{k}"
+    if not isinstance(entry, dict):
+        raise field_error(at, 'expected {"file", "T_robot_flange"}')
+    if not isinstance(entry.get("file"), str):
+        raise field_error(f"{at}.file", "missing (a file name in the archive)")
+    name = entry["file"] if base in ("", ".") else f"{base}/{entry['file']}"
+    if name not in by_name:
+        raise field_error(f"{at}.file", f"{entry['file']!r} is not in the archive")
+    blob = _read_entry(archive, by_name[name], field=f"{at}.file")
+    media, w, h = checked_bytes(blob, max_pixels=max_pixels, field=f"{at}.file")
+    camera_id, pose = checked_meta(
+        session,
+        project_id,
+        entry.get("camera_id", default_camera),
+        entry.get("T_robot_flange"),
+        prefix=at,
+    )
+    return entry["file"], blob, media, w, h, camera_id, pose
+
+
 def import_recording(
     session: Session,
     principal: Principal,
@@ -153,10 +187,10 @@ def import_recording(
     max_bytes: int,
     recording_id: int | None = None,
 ) -> list[Image]:
-    """A zip of images plus `poses.json`; all of it is checked before anything is stored. The
-    images go to `recording_id` (the form field) or poses.json's "recording_id" (422 naming
-    it when it is not one of this project's, or when the two disagree); neither: the project's
-    default recording."""
+    """A zip of images plus `poses.json`; all of it is checked before anything is stored, and
+    one 422 lists every entry's problems. The images go to `recording_id` (the form field) or
+    poses.json's "recording_id" (422 naming it when it is not one of this project's, or when
+    the two disagree); neither: the project's default recording."""
     get_project_for(session, principal, project_id, write=True)
     recording_id = checked_recording(session, project_id, recording_id, "recording_id")
     archive = _open_archive(data, max_bytes)
@@ -170,25 +204,20 @@ def import_recording(
         )
     recording_id = recording_id if recording_id is not None else in_zip
     prepared = []
+    problems: list[Any] = []  # every entry's, so that one answer lists all there is to fix
     for k, entry in enumerate(entries):
-        at = f"poses.json.images.{k}"
-        if not isinstance(entry, dict):
-            raise field_error(at, 'expected {"file", "T_robot_flange"}')
-        if not isinstance(entry.get("file"), str):
-            raise field_error(f"{at}.file", "missing (a file name in the archive)")
-        name = entry["file"] if base in ("", ".") else f"{base}/{entry['file']}"
-        if name not in by_name:
-            raise field_error(f"{at}.file", f"{entry['file']!r} is not in the archive")
-        blob = _read_entry(archive, by_name[name], field=f"{at}.file")
-        media, w, h = checked_bytes(blob, max_pixels=max_pixels, field=f"{at}.file")
-        camera_id, pose = checked_meta(
-            session,
-            project_id,
-            entry.get("camera_id", default_camera),
-            entry.get("T_robot_flange"),
-            prefix=at,
-        )
-        prepared.append((entry["file"], blob, media, w, h, camera_id, pose))
+        try:
+            prepared.append(
+                _checked_entry(
+                    session, project_id, archive, k, entry,
+                    by_name=by_name, base=base, default_camera=default_camera,
+                    max_pixels=max_pixels,
+                )
+            )  # fmt: skip
+        except Unprocessable as exc:
+            problems.extend(exc.detail if isinstance(exc.detail, list) else [exc.detail])
+    if problems:
+        raise Unprocessable(problems)
     images = []
     for file_name, blob, media, w, h, camera_id, pose in prepared:
         image = stored_image(

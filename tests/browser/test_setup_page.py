@@ -236,17 +236,18 @@ def _trajectory(page: Any, server: Any, pid: int, token: str) -> None:
 
 
 def _import(page: Any, server: Any, pid: int, token: str, cam_id: int, tmp_path: Path) -> None:
-    """A zip whose poses.json names a photo it lacks is refused with that listed; the whole
+    """A zip whose poses.json names two photos it lacks is refused with both listed; the whole
     one goes in with its bar at 100 % (into a recording where the server has them)."""
-    bad = _zip(cam_id, ["a.png", "missing.png"], ["a.png"])
+    bad = _zip(cam_id, ["a.png", "missing.png", "gone.png"], ["a.png"])
     page.set_input_files(
         "#import-file", files=[{"name": "bad.zip", "mimeType": "application/zip", "buffer": bad}]
     )
     page.click("#import-run")
     page.wait_for_selector("#import-errors:not([hidden])")
-    assert "poses.json.images.1.file: 'missing.png' is not in the archive" in page.inner_text(
-        "#import-errors"
-    )
+    errors = page.inner_text("#import-errors")
+    assert "poses.json.images.1.file: 'missing.png' is not in the archive" in errors
+    assert "poses.json.images.2.file: 'gone.png' is not in the archive" in errors
+    assert page.locator("#import-errors li").count() == 2
     assert page.inner_text("#import-status").startswith("Not imported: bad.zip was refused")
     _shot_of(page, "#step-import", tmp_path, "setup_import_refused.png")
     page.click("#banner-close")

@@ -166,17 +166,22 @@ def fit_instances(
     from workers.labeling.views import LazyView, correct_and_refine
     from workers.viewing.scene import refinement_record
 
-    records, summary = [], []
+    records: list[dict[str, Any]] = []
+    summary: list[dict[str, Any]] = []
     for rid, insts, _rows, views, table_z in fit_views(ctx, images, fg):
         lazy = [LazyView(intr, T, partial(_given, fg[i])) for i, intr, T in views]
-        res = correct_and_refine(
-            lazy,
-            insts,
-            MaskSnapCorrector(),
-            rounds=2,
-            extra_rounds=0,
-            options=RefineOptions(table_z=table_z),
-        )
+        try:
+            res = correct_and_refine(
+                lazy,
+                insts,
+                MaskSnapCorrector(),
+                rounds=2,
+                extra_rounds=0,
+                options=RefineOptions(table_z=table_z),
+            )
+        except (ValueError, np.linalg.LinAlgError) as exc:  # (the masks stay stored)
+            summary.append({"recording_id": rid, "views": len(views), "error": str(exc)})
+            continue
         record = refinement_record(res, [v[0] for v in views], [v[2] for v in views])
         record["info"] = {**record["info"], "fitted_to": SOURCE}
         records.append(record)

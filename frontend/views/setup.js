@@ -303,7 +303,7 @@ export async function renderSetup(ui, pid, step, isCurrent) {
               field("Category", el("select", { id: "inst-category" })),
               field("Diameter", num("inst-diameter", 8, { min: 0.01, max: 200 }), "mm"),
               field("Frame", el("select", { id: "inst-frame" },
-                el("option", { value: "tracker" }, "tracker (the pen's)"), el("option", { value: "robot" }, "robot")))),
+                el("option", { value: "tracker", title: "the pen's own frame: mapped with T_robot_tracker" }, "tracker"), el("option", { value: "robot" }, "robot")))),
             el("label", { id: "inst-recording-box", hidden: true }, "Recording ", el("select", { id: "inst-recording" })),
             el("button", { class: "btn primary", type: "submit", id: "inst-add" }, "Add instances"),
             el("p", { class: "small", id: "inst-status", role: "status" })))),

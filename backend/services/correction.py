@@ -19,7 +19,7 @@ from backend.services.annotations import check_uv
 from backend.services.images import get_image, stored_pixels
 from workers.labeling.coco import encode_rle, rle_area, rle_bbox
 from workers.labeling.pipeline import Annotation2D, Corrector, label_image
-from workers.labeling.spline import smooth_polyline
+from workers.labeling.spline import label_spline, smooth_polyline
 
 log = logging.getLogger("dlolab.correction")
 
@@ -88,7 +88,8 @@ def _items_to_correct(session: Session, body: CorrectRequest, image: Image) -> l
 
 def _recording(corrector: Any, prepared: Any, centrelines: list[np.ndarray]) -> Corrector:
     """label_image's corrector: `corrector` on the `prepared` image, each corrected
-    centreline ((K, 2) px) also appended to `centrelines`."""
+    centreline ((K, 2) px) also appended to `centrelines` (in the order label_image corrects
+    the annotations: those whose clicks span more than a point)."""
 
     def recording(img: np.ndarray, cl: np.ndarray, w: np.ndarray) -> Any:
         result = corrector.correct(prepared, [(cl, w)])[0]
@@ -98,42 +99,70 @@ def _recording(corrector: Any, prepared: Any, centrelines: list[np.ndarray]) -> 
     return recording
 
 
-def _corrected_entry(
-    k: int,
-    item: Item,
+def _corrected_entries(
+    items: list[Item],
     image: Image,
     *,
     pixels: np.ndarray | None,
     corrector: Any | None,
     prepared: Any,
-) -> dict[str, Any]:
-    """One item's corrected centreline (at most ~200 points, px) and its mask (COCO RLE, score,
-    area, bbox; None / 0 where it draws nothing), by label_image as the label job makes them."""
-    ann_id, uv, width = item
+) -> list[dict[str, Any]]:
+    """Each item's corrected centreline (at most ~200 points, px) and its mask (COCO RLE,
+    score, area, bbox, info; None / 0 where it draws nothing), by label_image as the label
+    job makes them: the items labelled together, so each crossing between them goes to the
+    DLO on top and the mask's info says who is on top, by what and how sure (issue 39)."""
     centrelines: list[np.ndarray] = []
     masks = label_image(
         image_shape=(image.height, image.width),
         intr=None,
         T_robot_camera=None,
         instances=[],
-        annotations=[Annotation2D(id=k, uv=uv, width_px=width)],
+        annotations=[Annotation2D(id=k, uv=uv, width_px=w) for k, (_, uv, w) in enumerate(items)],
         image=pixels,
         correct=_recording(corrector, prepared, centrelines) if corrector else None,
     )
-    line = centrelines[0] if centrelines else smooth_polyline(uv, spacing_px=1.0)
-    step = max(1, len(line) // 200)
-    entry: dict[str, Any] = {
-        "annotation_id": ann_id,
-        "points": line[::step].round(2).tolist(),
-        "rle": None,
-        "score": None,
-        "area": 0,
-        "bbox": [0, 0, 0, 0],
-    }
-    if masks:
-        rle = encode_rle(masks[0].mask)
-        entry.update(rle=rle, score=float(masks[0].score), area=rle_area(rle), bbox=rle_bbox(rle))
-    return entry
+    by_item = {m.source_id: m for m in masks}
+    ids = {k: ann_id for k, (ann_id, _, _) in enumerate(items)}
+    recorded = iter(centrelines)
+    out = []
+    for k, (ann_id, uv, _w) in enumerate(items):
+        line = smooth_polyline(uv, spacing_px=1.0)
+        if corrector is not None and len(label_spline(uv, spacing_px=1.0)) >= 2:
+            line = next(recorded, line)  # label_image corrected it
+        step = max(1, len(line) // 200)
+        entry: dict[str, Any] = {
+            "annotation_id": ann_id,
+            "points": line[::step].round(2).tolist(),
+            "rle": None,
+            "score": None,
+            "area": 0,
+            "bbox": [0, 0, 0, 0],
+            "info": {},
+        }
+        m = by_item.get(k)
+        if m is not None:
+            rle = encode_rle(m.mask)
+            entry.update(
+                rle=rle,
+                score=float(m.score),
+                area=rle_area(rle),
+                bbox=rle_bbox(rle),
+                info=_named_info(m.info, ids),
+            )
+        out.append(entry)
+    return out
+
+
+def _named_info(info: dict[str, Any], ids: dict[int, int | None]) -> dict[str, Any]:
+    """A LabelMask's info with each crossing's other mask named by its annotation id (label_image
+    knows the items by their index here); null for ad-hoc clicks."""
+    crossings = [
+        {**c, "with": {"source": "annotation", "id": ids.get(c["with"]["id"])}}
+        if c.get("with", {}).get("source") == "annotation"
+        else c
+        for c in info.get("crossings", [])
+    ]
+    return {**info, "crossings": crossings} if crossings else dict(info)
 
 
 def _save_machine_masks(
@@ -158,6 +187,7 @@ def _save_machine_masks(
                 area=entry["area"],
                 bbox=entry["bbox"],
                 score=entry["score"],
+                info=entry["info"],
                 **provenance,
             )
         )
@@ -182,10 +212,7 @@ def correct_image(
     pixels = stored_pixels(runtime.settings.images_dir, image) if corrector else None
     # the image prepared once for every annotation's correction (its pyramid, blur, edges)
     prepared = corrector.prepare(pixels) if corrector else None
-    out = [
-        _corrected_entry(k, item, image, pixels=pixels, corrector=corrector, prepared=prepared)
-        for k, item in enumerate(items)
-    ]
+    out = _corrected_entries(items, image, pixels=pixels, corrector=corrector, prepared=prepared)
     used = "cnn" if corrector else "none"
     model = getattr(corrector, "model_name", None) if corrector else None
     sha = getattr(corrector, "weights_sha256", None) if corrector else None

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from workers.labeling.crossings import CrossingLine, visible_masks
+from workers.labeling.edges import silhouette_mask
 from workers.labeling.geometry import Intrinsics, as_transform
 from workers.labeling.masks import LineDepth, polyline_mask_2d, resolve_overlaps, tube_mask_3d
 from workers.labeling.projection import (
@@ -83,13 +85,16 @@ class Annotation2D:
 
 @dataclass
 class LabelMask:
-    """One output mask; depth is the mean depth in m (None for 2D annotations)."""
+    """One output mask; depth is the mean depth in m (None for 2D annotations); info: what
+    the mask-building stage decided (its crossings: who is on top, by what, how sure; the
+    stretches an unannotated DLO hides; the edges measured), for the Mask row's info."""
 
     source: str
     source_id: int
     mask: np.ndarray
     score: float
     depth: float | None
+    info: dict = field(default_factory=dict)
 
 
 def touch_points_in_robot_frame(points: Any, frame: str, T_robot_tracker: Any) -> np.ndarray:
@@ -187,6 +192,7 @@ class InstanceLayer:
     mask: np.ndarray
     depth: LineDepth | np.ndarray
     score: float
+    width_px: float | None = None  # the median width of its corrected lines (None: unknown)
 
 
 def instance_layers(
@@ -263,14 +269,17 @@ def _corrected_runs(instances, T: np.ndarray, intr: Intrinsics, correct: Correct
 
 def _corrected_layer(k: int, inst: Instance3D, runs, fixed, shape) -> InstanceLayer | None:
     """Instance k's layer from its corrected runs (`_corrected_runs`): the union of their
-    (H, W) bool masks, the original depth profiles resampled along the corrected lines, the
-    mean confidence as score; None where no run of it is in view."""
+    (H, W) bool masks at the corrector's per-sample widths (the edges it measured), the
+    original depth profiles resampled along the corrected lines, the mean confidence as score;
+    None where no run of it is in view."""
     m = None
-    confs, depths = [], []
+    confs, depths, widths = [], [], []
     for (kr, _cl, _w, zd), (cl2, w2, conf) in zip(runs, fixed, strict=True):
         if kr != k or len(cl2) == 0:
             continue
+        # the corrector's per-sample widths are its measured edges (`_visible_label_masks`)
         mk = polyline_mask_2d(cl2, w2, shape)
+        widths.append(np.asarray(w2, float).reshape(-1))
         m = mk if m is None else m | mk
         # depth along the corrected line: the original depth profile resampled
         zc = np.interp(np.linspace(0, 1, len(cl2)), np.linspace(0, 1, len(zd)), zd)
@@ -279,27 +288,57 @@ def _corrected_layer(k: int, inst: Instance3D, runs, fixed, shape) -> InstanceLa
     if m is None:  # no run of this instance in view
         return None
     return InstanceLayer(
-        inst.id, m, LineDepth.concat(depths), float(np.mean(np.concatenate(confs)))
+        inst.id,
+        m,
+        LineDepth.concat(depths),
+        float(np.mean(np.concatenate(confs))),
+        width_px=float(np.median(np.concatenate(widths))),
     )
+
+
+def _crossing_line(ly: InstanceLayer) -> CrossingLine | None:
+    """A layer's centreline, width and depth for the crossings (`visible_masks`); None where
+    its depth is a map (no line). The width where unknown: its mask's area / line length."""
+    d = ly.depth
+    if not isinstance(d, LineDepth) or len(d.z) < 2:
+        return None
+    w = ly.width_px
+    if w is None:
+        seg = np.linalg.norm(np.diff(d.uv, axis=0), axis=1)
+        seg[list(d.breaks)] = 0.0
+        w = float(np.count_nonzero(ly.mask)) / max(float(seg.sum()), 1.0)
+    return CrossingLine(d.uv, w, d)
+
+
+def _layer_depth(ly: InstanceLayer, m: np.ndarray) -> float | None:
+    """A layer's mean depth m over its final mask m (H, W) bool (LineDepth: along its line)."""
+    if isinstance(ly.depth, LineDepth):
+        return ly.depth.mean()
+    d = ly.depth[m]
+    d = d[np.isfinite(d)]
+    return float(d.mean()) if d.size else None
 
 
 def resolved_instance_masks(
     layers: Sequence[InstanceLayer], *, image: np.ndarray | None = None
 ) -> list[LabelMask]:
-    """Layers -> disjoint instance LabelMasks (`resolve_overlaps`; with `image`, overlaps go
-    to the DLO whose colour they show first), each with its mean depth; empty ones left out."""
+    """Layers -> disjoint instance LabelMasks, each with its mean depth; empty ones left out.
+    With `image` (H, W, 3) uint8 the pixels the photo shows (`visible_masks`: each crossing
+    to the DLO on top by colour, edges and depth; what an unannotated DLO hides taken out;
+    the decisions in each mask's info), else each overlap to the nearer (`resolve_overlaps`)."""
+    if image is not None:
+        lines = [_crossing_line(ly) for ly in layers]
+        masks, infos = visible_masks(image, [ly.mask for ly in layers], lines)
+    else:
+        masks = resolve_overlaps([ly.mask for ly in layers], [ly.depth for ly in layers])
+        infos = [{} for _ in layers]
     out = []
-    masks = resolve_overlaps([ly.mask for ly in layers], [ly.depth for ly in layers], image=image)
-    for m, ly in zip(masks, layers, strict=True):
+    for m, ly, info in zip(masks, layers, infos, strict=True):
         if not m.any():
             continue
-        if isinstance(ly.depth, LineDepth):
-            z = ly.depth.mean()
-        else:
-            d = ly.depth[m]
-            d = d[np.isfinite(d)]
-            z = float(d.mean()) if d.size else None
-        out.append(LabelMask("instance", ly.instance_id, m, ly.score, z))
+        for c in info.get("crossings", []):  # the other mask named by its instance id
+            c["with"] = {"source": "instance", "id": layers[c.pop("with")].instance_id}
+        out.append(LabelMask("instance", ly.instance_id, m, ly.score, _layer_depth(ly, m), info))
     return out
 
 
@@ -314,10 +353,16 @@ def label_image(
     correct: Corrector | None = None,
     overlaps_by_colour: bool | None = None,
 ) -> list[LabelMask]:
-    """Label one image: masks of the visible 3D instances (overlaps go to the DLO whose colour
-    they show, else the nearer one) and of its 2D annotations; empty masks are left out.
-    overlaps_by_colour (needs `image`): None = when correcting (masks from uncorrected
-    projections lie off their DLOs, and their colours mean nothing)."""
+    """Label one image: masks of the visible 3D instances and of its 2D annotations; empty
+    masks are left out. overlaps_by_colour (needs `image`; None = when correcting: masks from
+    uncorrected projections lie off their DLOs, and their colours mean nothing): every mask
+    follows the DLO's edges (the corrector's per-sample widths; uncorrected annotations: the
+    edges the photo shows, `silhouette_mask`) and holds only the pixels the photo shows of
+    its DLO: each crossing, between instances and annotations
+    alike, to the DLO on top (colour and edge continuity; the instances' depth where the image
+    cannot tell), the stretches an unannotated DLO hides taken out (`visible_masks`; the
+    decisions in each LabelMask's info). Otherwise the instances' overlaps go to the nearer
+    one and the annotations' masks are left as drawn."""
     if len(image_shape) < 2 or int(image_shape[0]) <= 0 or int(image_shape[1]) <= 0:
         raise ValueError("image_shape: expected (H, W)")
     H, W = int(image_shape[0]), int(image_shape[1])
@@ -335,7 +380,10 @@ def label_image(
         layers = instance_layers(
             (H, W), intr, T_robot_camera, instances, image=image, correct=correct, prepared=source
         )
-        results += resolved_instance_masks(layers, image=image if by_colour else None)
+        if not by_colour:
+            results += resolved_instance_masks(layers)
+    else:
+        layers = []
     lines = []
     for ann in annotations:
         uv = np.asarray(ann.uv, dtype=np.float64)
@@ -354,10 +402,58 @@ def label_image(
         fixed = correct_lines(correct, source, [lines[k] for k in fix])
         for k, (c, w, f) in zip(fix, fixed, strict=True):
             scored[k] = (c, w, float(f.mean()) if f.size else 0.0)
+    if not by_colour:
+        for ann, (cl, wpx, score) in zip(annotations, scored, strict=True):
+            m = polyline_mask_2d(cl, wpx, (H, W)) if len(cl) else None
+            if m is not None and m.any():
+                results.append(LabelMask("annotation", ann.id, m, score, None))
+        return results
+    return results + _visible_label_masks(
+        np.asarray(image), layers, annotations, scored, measure_edges=correct is None
+    )
+
+
+def _visible_label_masks(
+    image: np.ndarray,
+    layers: Sequence[InstanceLayer],
+    annotations,
+    scored,
+    *,
+    measure_edges: bool,
+) -> list[LabelMask]:
+    """`label_image`'s masks by what the photo shows: the instance layers and the annotations'
+    lines (scored: per annotation (centreline (K, 2) px, width (K,) px, score)), then all of
+    them resolved together (`visible_masks`). (H, W, 3) uint8 image. measure_edges (no
+    corrector ran): each annotation drawn between the edges the photo shows
+    (`silhouette_mask`); a corrected line keeps the corrector's per-sample widths, the edges
+    it measured (measuring them again cost 0.025 IoU on the scene renders, docs/MASKS.md)."""
+    H, W = image.shape[:2]
+    items: list[tuple[str, int, np.ndarray, float, float | None, dict]] = []
+    lines: list[CrossingLine | None] = []
+    for ly in layers:
+        items.append(("instance", ly.instance_id, ly.mask, ly.score, None, {}))
+        lines.append(_crossing_line(ly))
     for ann, (cl, wpx, score) in zip(annotations, scored, strict=True):
         if len(cl) == 0:
             continue
-        m = polyline_mask_2d(cl, wpx, (H, W))
+        if measure_edges and len(cl) >= 3:
+            m, edges = silhouette_mask(image, cl, wpx, (H, W))
+        else:
+            m, edges = polyline_mask_2d(cl, wpx, (H, W)), {}
         if m.any():
-            results.append(LabelMask("annotation", ann.id, m, score, None))
-    return results
+            items.append(("annotation", ann.id, m, score, None, edges))
+            lines.append(CrossingLine(cl, wpx) if len(cl) >= 2 else None)
+    masks, infos = visible_masks(image, [it[2] for it in items], lines)
+    out = []
+    for j, ((src, sid, _, score, _z, edges), m, info) in enumerate(
+        zip(items, masks, infos, strict=True)
+    ):
+        if not m.any():
+            continue
+        for c in info.get("crossings", []):  # the other mask named by its source and id
+            other = items[c.pop("with")]
+            c["with"] = {"source": other[0], "id": other[1]}
+        info = {**info, "edges": edges} if edges else info
+        z = _layer_depth(layers[j], m) if src == "instance" else None
+        out.append(LabelMask(src, sid, m, score, z, info))
+    return out

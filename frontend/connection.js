@@ -141,3 +141,10 @@ export function backoffMs(attempt) {
 // The browser's own word that the network is gone or back.
 window.addEventListener("offline", () => reportConnectionLost("the browser is offline"));
 window.addEventListener("online", () => probeNow());
+
+// Leaving the page while changes wait to be sent would lose them: the browser asks first.
+window.addEventListener("beforeunload", (ev) => {
+  if (waitingWrites === 0) return;
+  ev.preventDefault();
+  ev.returnValue = "";
+});

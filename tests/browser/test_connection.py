@@ -155,3 +155,23 @@ def test_unavailable_server_is_retried_after_retry_after(page: Any, server: Any)
     assert page.locator("#banner").is_hidden()
     assert not page.errors, page.errors
     assert not console, console
+
+
+def test_leaving_with_a_change_waiting_asks_first(page: Any, server: Any, tmp_path: Path) -> None:
+    """A change held back by a lost connection: closing the page asks first (beforeunload)."""
+    _open_evaluation(page, server, "conn-leave")
+    console = _console(page, ("net::ERR_INTERNET_DISCONNECTED",))
+    page.route(CUT, lambda route: route.abort("internetdisconnected"))
+    gt_file = tmp_path / "gt.json"
+    gt_file.write_text(json.dumps({"images": [], "categories": [], "annotations": []}))
+    page.set_input_files("#gt-file", str(gt_file))
+    page.click("#gt-upload")
+    page.wait_for_selector("#connection[data-writes='1']")
+    with page.expect_event("dialog") as info:
+        page.close(run_before_unload=True)
+    assert info.value.type == "beforeunload"
+    info.value.dismiss()  # stay: the page and its waiting change are still there
+    assert not page.is_closed()
+    assert page.get_attribute("#connection", "data-writes") == "1"
+    assert not page.errors, page.errors
+    assert not console, console

@@ -71,6 +71,7 @@ def test_review_accept_reject_survive_a_label_job(page: Any, server: Any, tmp_pa
     assert lit > 50, lit  # the centreline's yellow
     first, second = tiles[0]["id"], tiles[1]["id"]
 
+    page.wait_for_selector(f"#review-grid[data-selected='{first}']")  # (the keys act on it)
     page.keyboard.press("a")
     page.wait_for_selector(f".review-tile[data-id='{first}'][data-review='accepted']")
     page.wait_for_selector(f"#review-grid[data-selected='{second}']")

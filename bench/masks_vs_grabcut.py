@@ -44,6 +44,15 @@ GRABCUT_ITERATIONS = 5
 
 # what the overlays of the sets where GrabCut still wins showed (filled in from the overlays)
 WHY = {
+    "mbest": (
+        "overlays (S3/img3 and others): where a rod's clicks split into two lines at its own "
+        "crossing (chain_pieces), the corrector loses a loop's whole stretch (4,628 px on one "
+        "rod) that GrabCut, seeded from the clicks' spline, keeps; and the tube at the "
+        "corrector's widths misses a ~1 px strip along the edges that GrabCut's colour models "
+        "take (measuring the edges again, workers.labeling.edges, gains +0.004 here but costs "
+        "0.025 on the scene renders, so corrected lines keep the corrector's widths)"
+    ),
+    "mbest_eval": "as mbest (same rods and protocol)",
     "cables_dataset": (
         "the ground-truth masks sit ~1 px off the cables (bench.corrector module doc); GrabCut "
         "follows the photo's pixels and is scored against the same offset masks"

@@ -178,7 +178,7 @@ JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
 # The kinds a client may submit (backend.jobs.kinds.PROJECT_JOB_KINDS; a test keeps the two
 # equal): in the schema so that a generated client offers them; test-only kinds are not here.
-PUBLIC_JOB_KINDS: list[JsonValue] = ["evaluate", "label"]
+PUBLIC_JOB_KINDS: list[JsonValue] = ["evaluate", "label", "train-segmenter"]
 
 
 class JobCreate(BaseModel):

@@ -28,6 +28,8 @@ def current_masks(session: Session, project_id: int) -> list[Mask]:
     chosen: dict[tuple[int, str, int | None], Mask] = {}
     for m in rows:
         key = (m.image_id, m.source, m.instance_id if m.source == "instance" else m.annotation_id)
+        if m.source not in ("instance", "annotation"):  # a segmenter's: each its own DLO
+            key = (m.image_id, m.source, m.id)
         have = chosen.get(key)
         if have is None or (m.origin == "human" and have.origin != "human"):
             chosen[key] = m

@@ -268,8 +268,8 @@ def _column(weak, gt, test, stats, options) -> tuple[dict[str, Any], SegmenterPr
 
 def bench(
     *,
-    n_train_scenes: int = 12,
-    n_test_scenes: int = 4,
+    n_train_scenes: int = 24,
+    n_test_scenes: int = 6,
     n_views: int = 2,
     mbest_train_ids: range = range(0, 20),
     mbest_test_ids: range = range(20, 40),
@@ -309,8 +309,8 @@ if __name__ == "__main__":
     import json
 
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--train-scenes", type=int, default=12)
-    ap.add_argument("--test-scenes", type=int, default=4)
+    ap.add_argument("--train-scenes", type=int, default=24)
+    ap.add_argument("--test-scenes", type=int, default=6)
     ap.add_argument("--views", type=int, default=2)
     ap.add_argument("--mbest-train", type=int, default=20, help="ids 0..N-1 of each set")
     ap.add_argument("--mbest-test", type=int, default=20, help="ids 20..20+N-1 of each set")

@@ -47,6 +47,7 @@ from backend.schemas_labeling import LabelJobParams
 from backend.services.calibration import calibration_of
 from backend.services.cameras import camera_intrinsics
 from backend.services.correction import get_corrector
+from backend.services.instances import centrelines_in_robot_frame
 from backend.services.recordings import calibrations_by_recording
 from backend.services.reviews import decided_keys
 from backend.storage import read_bytes
@@ -56,9 +57,7 @@ from workers.labeling.multiview import RefineResult
 from workers.labeling.pipeline import (
     Annotation2D,
     Instance3D,
-    centreline_from_touch_points,
     label_image,
-    touch_points_in_robot_frame,
 )
 from workers.labeling.processes import CorrectorProcesses, shared_processes
 from workers.labeling.refine_options import RefineOptions
@@ -91,14 +90,7 @@ def instances_in_robot_frame(
 ) -> list[Instance3D]:
     """Pen points -> robot frame -> centreline (diameter/2 below the touched tops), with
     `calib` (a recording's calibration; None: the project's)."""
-    calib = calibration_of(project) if calib is None else calib
-    T_rt = np.asarray(calib["T_robot_tracker"], dtype=np.float64)
-    out = []
-    for inst in rows:
-        P = touch_points_in_robot_frame(inst.points, inst.frame, T_rt)
-        C = centreline_from_touch_points(P, inst.diameter, table_z=calib["table_z"])
-        out.append(Instance3D(id=inst.id, centreline_robot=C, diameter_m=inst.diameter))
-    return out
+    return centrelines_in_robot_frame(rows, calibration_of(project) if calib is None else calib)
 
 
 def spread_views(indices: list[int], limit: int) -> list[int]:

@@ -32,15 +32,11 @@ from backend.jobs.context import JobContext, JobInputError, keep_present
 from backend.orm import Camera, Image, Instance, Mask, Project, Refinement, Segmenter
 from backend.schemas_labeling import LabelJobParams
 from backend.services.cameras import camera_intrinsics
+from backend.services.instances import centrelines_in_robot_frame
 from backend.services.recordings import calibrations_by_recording
 from backend.services.segmenters import SOURCE, predict_instances
 from backend.storage import read_bytes
 from workers.labeling.coco import decode_rle, encode_rle, rle_area, rle_bbox
-from workers.labeling.pipeline import (
-    Instance3D,
-    centreline_from_touch_points,
-    touch_points_in_robot_frame,
-)
 
 REVIEWED_IOU = 0.5  # a prediction this close to a reviewed segmenter mask is that DLO again
 MIN_FIT_VIEWS = 2  # posed views with a segmenter mask a recording's instances are fitted over
@@ -108,18 +104,6 @@ def _given(mask: np.ndarray) -> np.ndarray:
     return mask
 
 
-def _instances_3d(rows: list[Instance], calib: dict[str, Any]) -> list[Instance3D]:
-    """Pen points -> robot frame -> centreline, with a recording's calibration (as the label
-    job's `instances_in_robot_frame`; that module imports this one)."""
-    T_rt = np.asarray(calib["T_robot_tracker"], dtype=np.float64)
-    out = []
-    for inst in rows:
-        P = touch_points_in_robot_frame(inst.points, inst.frame, T_rt)
-        C = centreline_from_touch_points(P, inst.diameter, table_z=calib["table_z"])
-        out.append(Instance3D(id=inst.id, centreline_robot=C, diameter_m=inst.diameter))
-    return out
-
-
 def fit_views(
     ctx: JobContext, images: list[Image], fg: dict[int, np.ndarray]
 ) -> list[tuple[int | None, list[Any], list[Any], list[tuple[int, Any, np.ndarray]], float]]:
@@ -150,7 +134,7 @@ def fit_views(
                 and fg[im.id].any()
             ]
             if mine and len(views) >= MIN_FIT_VIEWS:
-                insts = _instances_3d(mine, calib)
+                insts = centrelines_in_robot_frame(mine, calib)
                 out.append((rid, insts, mine, views, float(calib["table_z"])))
     return out
 

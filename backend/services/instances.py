@@ -20,6 +20,23 @@ from backend.services.common import (
     recording_filter,
     update_row,
 )
+from workers.labeling.pipeline import (
+    Instance3D,
+    centreline_from_touch_points,
+    touch_points_in_robot_frame,
+)
+
+
+def centrelines_in_robot_frame(rows: list[Instance], calib: dict[str, Any]) -> list[Instance3D]:
+    """Pen points -> robot frame (`calib`'s T_robot_tracker) -> centreline, diameter/2 below
+    the touched tops on `calib`'s table: the label and pre-label jobs' 3D instances."""
+    T_rt = np.asarray(calib["T_robot_tracker"], dtype=np.float64)
+    out = []
+    for inst in rows:
+        P = touch_points_in_robot_frame(inst.points, inst.frame, T_rt)
+        C = centreline_from_touch_points(P, inst.diameter, table_z=calib["table_z"])
+        out.append(Instance3D(id=inst.id, centreline_robot=C, diameter_m=inst.diameter))
+    return out
 
 
 def check_category(project: Project, category: str) -> str:

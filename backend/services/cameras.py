@@ -145,9 +145,15 @@ def calibrate_camera(
     except ValueError as exc:
         raise value_error(exc, prefix="corners_px") from exc
     intr = result.intrinsics
+    camera = _store_camera(session, project_id, "calibrated", intr)
+    return {"camera_id": camera.id, "rms_px": result.rms_px, **intr.__dict__}
+
+
+def _store_camera(session: Session, project_id: int, name: str, intr: Any) -> Camera:
+    """A committed camera row from calibrated intrinsics (workers.labeling.geometry.Intrinsics)."""
     camera = Camera(
         project_id=project_id,
-        name="calibrated",
+        name=name,
         width=intr.width,
         height=intr.height,
         fx=intr.fx,
@@ -158,7 +164,7 @@ def calibrate_camera(
     )
     session.add(camera)
     session.commit()
-    return {"camera_id": camera.id, "rms_px": result.rms_px, **intr.__dict__}
+    return camera
 
 
 def _photo_corners(
@@ -231,19 +237,7 @@ def calibrate_camera_from_photos(
         raise value_error(exc, prefix="files") from exc
     per_view = view_reprojection_rms(corners, spec, result)
     intr = result.intrinsics
-    camera = Camera(
-        project_id=project_id,
-        name=body.name,
-        width=intr.width,
-        height=intr.height,
-        fx=intr.fx,
-        fy=intr.fy,
-        cx=intr.cx,
-        cy=intr.cy,
-        dist=list(intr.dist_coeffs),
-    )
-    session.add(camera)
-    session.commit()
+    camera = _store_camera(session, project_id, body.name, intr)
     return {
         "camera_id": camera.id,
         "name": camera.name,

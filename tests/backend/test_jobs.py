@@ -208,6 +208,7 @@ def test_sleep_is_a_test_only_kind(tmp_path):
     from fastapi.testclient import TestClient
 
     from backend.app import create_app
+    from backend.jobs.kinds import PROJECT_JOB_KINDS
     from backend.migrate import upgrade
     from backend.runtime import build_runtime
     from backend.settings import Settings
@@ -223,13 +224,12 @@ def test_sleep_is_a_test_only_kind(tmp_path):
         assert r.status_code == 422, r.text
         err = r.json()["detail"][0]
         assert err["loc"] == ["body", "kind"]
-        assert "'sleep'" in err["msg"] and "['evaluate', 'label']" in err["msg"]
+        public = str(sorted(PROJECT_JOB_KINDS))  # the kinds a client may submit, named
+        assert "'sleep'" in err["msg"] and public in err["msg"] and "sleep" not in public
         assert c.get(f"{API}/projects/{pid}/jobs", headers=headers).json()["total"] == 0
         schema = c.get("/openapi.json")
         assert '"sleep"' not in schema.text
         # the schema offers exactly the kinds a client may submit
-        from backend.jobs.kinds import PROJECT_JOB_KINDS
-
         kind = schema.json()["components"]["schemas"]["JobCreate"]["properties"]["kind"]
         assert kind["enum"] == sorted(PROJECT_JOB_KINDS)
     runtime.engine.dispose()

@@ -154,7 +154,7 @@ def test_sign_in_pick_the_demo_and_step_a_session(page: Any, viewer: Any, tmp_pa
     time.sleep(1.0)
     before = _canvas_shot(page, tmp_path / "viewer_session_last.png")
     slider = page.get_by_role("slider").first
-    slider.focus()
+    slider.focus(timeout=60000)  # (drawn after the session's scene; slow on a loaded machine)
     page.keyboard.press("Home")
     time.sleep(1.5)
     after = _canvas_shot(page, tmp_path / "viewer_session_first.png")

@@ -49,7 +49,10 @@ def viewer(server: Any) -> Iterator[tuple[str, int, int]]:
     runtime = build_runtime(server.settings)
     with runtime.session_factory() as s:
         pid = s.execute(select(Project.id).where(Project.name == DEMO_NAME)).scalar_one()
-        sid = s.execute(select(PlanningSession.id).order_by(PlanningSession.id)).scalars().first()
+        # (by name: other tests on this session-wide server create planning sessions too)
+        sid = s.execute(
+            select(PlanningSession.id).where(PlanningSession.name == "demo: U")
+        ).scalar_one()
     assert sid is not None
     steps = httpx.get(
         f"{server.url}/api/v1/planning/sessions/{sid}/steps", headers=server.admin
@@ -154,7 +157,7 @@ def test_sign_in_pick_the_demo_and_step_a_session(page: Any, viewer: Any, tmp_pa
     time.sleep(1.0)
     before = _canvas_shot(page, tmp_path / "viewer_session_last.png")
     slider = page.get_by_role("slider").first
-    slider.focus(timeout=60000)  # (drawn after the session's scene; slow on a loaded machine)
+    slider.focus()
     page.keyboard.press("Home")
     time.sleep(1.5)
     after = _canvas_shot(page, tmp_path / "viewer_session_first.png")

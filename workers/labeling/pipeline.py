@@ -319,6 +319,14 @@ def _layer_depth(ly: InstanceLayer, m: np.ndarray) -> float | None:
     return float(d.mean()) if d.size else None
 
 
+def name_crossings(info: dict, name: Callable[[int], tuple[str, int]]) -> None:
+    """In place: each crossing in `visible_masks`' info names its other mask by (source, id)
+    (`name(index)`) instead of by its index in the call."""
+    for c in info.get("crossings", []):
+        source, sid = name(c.pop("with"))
+        c["with"] = {"source": source, "id": sid}
+
+
 def resolved_instance_masks(
     layers: Sequence[InstanceLayer], *, image: np.ndarray | None = None
 ) -> list[LabelMask]:
@@ -336,8 +344,7 @@ def resolved_instance_masks(
     for m, ly, info in zip(masks, layers, infos, strict=True):
         if not m.any():
             continue
-        for c in info.get("crossings", []):  # the other mask named by its instance id
-            c["with"] = {"source": "instance", "id": layers[c.pop("with")].instance_id}
+        name_crossings(info, lambda j: ("instance", layers[j].instance_id))
         out.append(LabelMask("instance", ly.instance_id, m, ly.score, _layer_depth(ly, m), info))
     return out
 
@@ -450,9 +457,7 @@ def _visible_label_masks(
     ):
         if not m.any():
             continue
-        for c in info.get("crossings", []):  # the other mask named by its source and id
-            other = items[c.pop("with")]
-            c["with"] = {"source": other[0], "id": other[1]}
+        name_crossings(info, lambda j: items[j][:2])
         info = {**info, "edges": edges} if edges else info
         z = _layer_depth(layers[j], m) if src == "instance" else None
         out.append(LabelMask(src, sid, m, score, z, info))

@@ -22,16 +22,16 @@ class TrainSegmenterParams(BaseModel):
     name: Name = Field(default="", description="the model version's name (default: its id)")
     epochs: int = Field(default=40, ge=1, le=1000, description="passes over the training images")
     input_size: int = Field(
-        default=480,
+        default=320,
         ge=64,
         le=2048,
         description="px: the longer side of the images as the network sees them",
     )
     crop_px: int = Field(
-        default=256, ge=32, le=1024, description="px: the square training crops' side"
+        default=128, ge=32, le=1024, description="px: the square training crops' side"
     )
     crops_per_image: int = Field(
-        default=2,
+        default=3,
         ge=1,
         le=64,
         description="training crops taken from each image per epoch (more: more steps per "

@@ -62,7 +62,7 @@ def bench_options(**overrides: Any) -> SegmenterTrainOptions:
         width=16,
         embed_dim=8,
         seed=0,
-        max_minutes=8.0,
+        max_minutes=60.0,  # a cap, not a budget: the epochs decide (a loaded machine is slower)
     )
     kw.update(overrides)
     return SegmenterTrainOptions(**kw)

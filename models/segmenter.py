@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 FORMAT = "dlolab-segmenter/1"
-DEFAULT_LONG_SIDE = 480
+DEFAULT_LONG_SIDE = 320
 DEFAULT_THRESHOLD = 0.5
 DEFAULT_BANDWIDTH = 1.0  # embedding distance of a pixel to its instance's centre (pull margin 0.5)
 PAD_MULTIPLE = 16  # 4 poolings
@@ -168,6 +168,11 @@ def group_instances(
     # mean-shift would cost more than the network); every pixel is assigned below
     step = max(1, -(-len(idx) // max_points))
     Xs, ps, min_s = X[::step], p[::step], max(1, min_area_px // step)
+    xx, bw2 = (Xs**2).sum(1), float(bandwidth) ** 2  # |x - c|^2 = |x|^2 - 2 x.c + |c|^2
+
+    def within(c: np.ndarray) -> np.ndarray:
+        return free & (xx - 2.0 * (Xs @ c) + float(c @ c) < bw2)
+
     order = np.argsort(-ps, kind="stable")
     free = np.ones(len(Xs), bool)
     centres: list[np.ndarray] = []
@@ -176,12 +181,12 @@ def group_instances(
             break
         seed = order[free[order]][0]
         c = Xs[seed]
-        near = free & (np.linalg.norm(Xs - c, axis=1) < bandwidth)
+        near = within(c)
         for _ in range(5):
             if not near.any():
                 break
             c = Xs[near].mean(0)
-            near = free & (np.linalg.norm(Xs - c, axis=1) < bandwidth)
+            near = within(c)
         near[seed] = True
         free &= ~near
         if near.sum() >= min_s:

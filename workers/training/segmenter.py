@@ -53,9 +53,9 @@ class SegmenterTrainOptions:
     """Training knobs (defaults: a few CPU minutes on tens of images)."""
 
     epochs: int = 40
-    input_long_side: int = 480
-    crop_px: int = 256
-    crops_per_image: int = 2
+    input_long_side: int = 320  # 960x540 runs at >= 5 images/s on one CPU core at this scale
+    crop_px: int = 128
+    crops_per_image: int = 3
     batch: int = 4
     lr: float = 3e-3
     weight_decay: float = 1e-4

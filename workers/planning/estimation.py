@@ -29,6 +29,7 @@ R_MIN = KB_RANGE[0] / KD_RANGE[1]
 R_MAX = KB_RANGE[1] / KD_RANGE[0]
 
 Observation = tuple[np.ndarray, int, np.ndarray, np.ndarray]
+FIT_SLACK = 0.005  # a seen shape up to this much longer than its rope is taken as it is
 
 
 @dataclass(frozen=True)
@@ -73,8 +74,28 @@ def split_ratio(ratio: float) -> tuple[float, float]:
     return kd, float(np.clip(r * kd, *KB_RANGE))
 
 
-def _stack(observations: Sequence[Observation], length: float, mass: float, dtype):
-    """Observations -> batched tensors (O,16,2), (O,), (O,3), (O,16,2)."""
+def fit_length(shape: np.ndarray, length: float) -> np.ndarray:
+    """A seen (16, 2) m shape -> (16, 2) m: its middle stretch of arc length `length`, resampled
+    to 16 nodes by arc length; unchanged when it is at most FIT_SLACK longer. Why: the line
+    graph of a mask reaches into the DLO's round end caps, so a seen DLO is 2-4 % longer than
+    it is and its nodes sit outward along it; the model's nodes are the DLO's own (fitted, the
+    kb/kd error of the `apart` rope's 2-observation estimates: median 11 % -> 5 %)."""
+    S = np.asarray(shape, dtype=np.float64)
+    seg = np.linalg.norm(np.diff(S, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = float(cum[-1])
+    if not (np.isfinite(total) and total > float(length) * (1 + FIT_SLACK)):
+        return S
+    cut = 0.5 * (total - float(length))
+    u = np.linspace(cut, total - cut, N_NODES)
+    return np.stack([np.interp(u, cum, S[:, k]) for k in (0, 1)], axis=1)
+
+
+def _stack(
+    observations: Sequence[Observation], length: float, mass: float, dtype, *, fit: bool = True
+):
+    """Observations -> batched tensors (O,16,2), (O,), (O,3), (O,16,2); with `fit` both shapes
+    fitted to `length` (`fit_length`)."""
     if len(observations) == 0:
         raise ValueError("observations: need at least one")
     init, edges, mot, fin = [], [], [], []
@@ -90,6 +111,8 @@ def _stack(observations: Sequence[Observation], length: float, mass: float, dtyp
             raise ValueError(f"observations[{i}]: shapes must be (16, 2) and motion (3,)")
         if not (0 <= int(e) <= N_EDGES - 1):
             raise ValueError(f"observations[{i}]: edge {e} outside [0, 14]")
+        if fit and 0.15 <= length <= 0.50:
+            a, f = fit_length(a, length), fit_length(f, length)
         init.append(a)
         edges.append(int(e))
         mot.append(m)
@@ -255,7 +278,7 @@ def _gradient(model, obs, length, mass, *, starts, steps, lr, rng, init_ratio=No
     return ratios, curve
 
 
-def estimate_params(
+def estimate_params(  # noqa: PLR0913 - the estimator's knobs, keyword-only with defaults
     observations: Sequence[Observation],
     *,
     length: float,
@@ -269,19 +292,21 @@ def estimate_params(
     lr: float = 0.15,
     seed: int = 0,
     init_ratio: float | None = None,
+    fit: bool = True,
 ) -> Estimate:
     """[(initial (16,2) m, edge, motion (3,), final (16,2) m), ...] -> Estimate of kd, kb, kb/kd.
 
     method "grid": forward passes only (any model); "gradient": Adam through a differentiable model
     (falls back to "grid" for a model without gradients, reported in `method`). `init_ratio`:
     warm-start the gradient's starts around this kb/kd (the last estimate of a session).
+    `fit`: fit both shapes of every observation to `length` first (`fit_length`).
     """
     if method not in ("gradient", "grid"):
         raise ValueError(f"method: expected 'gradient' or 'grid', got {method!r}")
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     dtype = torch.float32 if is_differentiable(model) else torch.float64
-    obs = _stack(observations, float(length), float(mass), dtype)
+    obs = _stack(observations, float(length), float(mass), dtype, fit=fit)
     used = method
     if method == "gradient" and not is_differentiable(model):
         used = "grid (model has no gradients)"

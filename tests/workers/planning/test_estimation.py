@@ -8,15 +8,17 @@ import numpy as np
 import pytest
 import torch
 
+from models.polylines import resample_by_count
 from workers.planning.estimation import (
     R_MAX,
     R_MIN,
     estimate_params,
+    fit_length,
     random_probe_actions,
     split_ratio,
 )
 from workers.planning.model import SimulatorModel, SurrogateModel
-from workers.planning.simsystem import SimulatedRope
+from workers.planning.simsystem import APART, SimulatedRope
 
 
 def _observations(model, kd, kb, length, mass, rng, n=5):
@@ -75,8 +77,8 @@ def test_gradient_recovers_ratio_with_differentiable_model():
     for _ in range(3):
         kd, kb = rng.uniform(1, 30), rng.uniform(0.05, 1.5)
         obs = _observations(sur, kd, kb, 0.4, 0.05, rng)
-        est = estimate_params(
-            obs, length=0.4, mass=0.05, model=sur, method="gradient", starts=3, steps=40
+        est = estimate_params(  # (the surrogate stretches the rope: not fitted to its length)
+            obs, length=0.4, mass=0.05, model=sur, method="gradient", starts=3, steps=40, fit=False
         )
         assert est.method == "gradient" and len(est.loss_curve) == 40
         assert est.loss_curve[-1] < est.loss_curve[0]
@@ -95,3 +97,46 @@ def test_bad_inputs():
             model=SurrogateModel(),
             method="magic",
         )
+
+
+def _extended(shape: np.ndarray, by: float) -> np.ndarray:
+    """The shape as a mask's line graph sees it: reaching `by` m further at both ends (the
+    round end caps), 16 nodes by arc length along that."""
+    s = np.array(shape, dtype=np.float64)
+    for end, nxt in ((0, 1), (-1, -2)):
+        t = s[end] - s[nxt]
+        s[end] = s[end] + by * t / np.linalg.norm(t)
+    return resample_by_count(s, 16)
+
+
+def test_fit_length_takes_the_middle_stretch_of_a_long_seen_shape():
+    true = np.zeros((16, 2))
+    true[:, 0] = np.linspace(0.2, 0.56, 16)
+    true[:, 1] = 0.02 * np.sin(np.linspace(0, 3, 16))
+    length = float(np.linalg.norm(np.diff(true, axis=0), axis=1).sum())
+    fitted = fit_length(_extended(true, 0.006), length)
+    assert fitted.shape == (16, 2)
+    assert np.linalg.norm(np.diff(fitted, axis=0), axis=1).sum() == pytest.approx(length, rel=1e-3)
+    assert np.linalg.norm(fitted - true, axis=1).mean() < 0.001
+    # a shape not longer than the length is kept as it is
+    assert np.array_equal(fit_length(true, length), true)
+    assert np.array_equal(fit_length(true, length * 1.2), true)
+
+
+def test_fitting_to_the_length_lowers_the_ratio_error_of_mask_observations():
+    """Ropes seen through the line graph of rendered masks (the `apart` rope, ~3 % long):
+    estimates from observations fitted to the length are closer to the hidden kb/kd."""
+    sim = SimulatorModel()
+    rng = np.random.default_rng(0)
+    for kd, kb, length in [(7.87, 0.598, 0.36), (2.77, 0.211, 0.26), (8.7, 0.125, 0.26)]:
+        rope = SimulatedRope(length, 0.05, kd, kb, config=APART)
+        obs = []
+        for a in random_probe_actions(3, rng):
+            before = rope.observe()
+            after = rope.execute(a)
+            obs.append((before, a["edge"], np.array([a["dx"], a["dy"], a["dtheta"]]), after))
+        kw = {"length": length, "mass": 0.05, "model": sim, "method": "grid"}
+        fitted = estimate_params(obs, **kw, n_coarse=11, n_fine=5)
+        raw = estimate_params(obs, **kw, n_coarse=11, n_fine=5, fit=False)
+        err = [abs(math.log(e.ratio / (kb / kd))) for e in (fitted, raw)]
+        assert err[0] < err[1], (kd, kb, fitted.ratio, raw.ratio)

@@ -12,9 +12,10 @@ steps from the straight rope, planned with
   and, as the ceiling of the planner itself, "oracle": the hidden kd, kb.
 Every variant holds (no action) when no action is predicted to lower the error by 0.5 mm, as a
 session does. Reported: mean and worst final error per variant, and for (c), (d) the kb/kd
-ratio error |r_est / r - 1| of the estimate after 1, 3 and `steps` steps (held steps
-count; median, mean, max, the share within 10 %). No tolerance: every run takes all its
-steps. The rope is `rope` of `workers.planning.simsystem.OPTIONS`: by default "apart", a
+ratio error |r_est / r - 1| of the estimate after 1, 3 and `steps` steps (held steps count;
+median, mean, max, the share within 10 %), and, as the physics' reference, `target_relaxed_mm`:
+how far each target laid exactly relaxes on its hidden rope. No tolerance: every run takes all
+its steps. The rope is `rope` of `workers.planning.simsystem.OPTIONS`: by default "apart", a
 simulator configured apart from the one the network learned (2.5 ms steps, a batch per step
 across all runs), seen through the line-graph perception on rendered masks; "mirror" is the
 model's own simulator with `noise` m Gaussian node noise. Planning and estimation use the
@@ -31,7 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from models.shapes import KB_RANGE, KD_RANGE
+from models.polylines import resample_by_count
+from models.shapes import KB_RANGE, KD_RANGE, N_NODES
 from workers.planning.estimation import estimate_params, random_probe_actions
 from workers.planning.learning import (
     SessionEstimate,
@@ -81,6 +83,18 @@ def _look(
     for i, rope in enumerate(states):
         previous[i] = perceive_rope(rope, cfg, rng, camera=CAMERA, previous=previous[i])
     return np.stack(previous)
+
+
+def _relaxed_targets(targets: list[np.ndarray], hidden: np.ndarray, cfg: RopeConfig) -> np.ndarray:
+    """(R,) m: each target laid exactly on its hidden rope, then one action that holds the
+    middle edge still (1 s) and lets go (0.5 s): how far the rope's own relaxation takes it from
+    the target. What a perfect placement keeps of a stiff rope's bend; a reference, not a bound
+    (an action can over-bend a rope so that it relaxes toward the target)."""
+    n = cfg.n_nodes
+    laid = np.stack([resample_by_count(t, n) for t in targets])
+    still = [{"edge": (N_NODES - 1) // 2, "dx": 0.0, "dy": 0.0, "dtheta": 0.0}] * len(targets)
+    out = step_ropes(laid, still, hidden, cfg)[:, :: cfg.nodes_per_link]
+    return np.linalg.norm(out - np.stack(targets), axis=-1).mean(-1)
 
 
 def _err(a: np.ndarray, b: np.ndarray) -> float:
@@ -174,6 +188,14 @@ def bench(
             abs(e.ratio / (r["kb"] / r["kd"]) - 1) for e, r in zip(once, ropes, strict=True)
         ],
         "variants": {},
+    }
+    relaxed = _relaxed_targets(target_of, hidden, cfg) * 1000
+    out["target_relaxed_mm"] = {
+        "mean": float(relaxed.mean()),
+        "worst": float(relaxed.max()),
+        "per_run": {
+            f"{ri}/{t}": round(float(f), 2) for (ri, t), f in zip(runs, relaxed, strict=True)
+        },
     }
     for variant in variants:
         tv = time.perf_counter()

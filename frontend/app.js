@@ -13,6 +13,7 @@ import { renderPlanningList, renderPlanningSession } from "./views/planning.js";
 import { renderProject } from "./views/project.js";
 import { renderProjects } from "./views/projects.js";
 import { renderReview } from "./views/review.js";
+import { renderSegmenters } from "./views/segmenters.js";
 import { renderSetup } from "./views/setup.js";
 import { renderUsers } from "./views/users.js";
 
@@ -105,6 +106,7 @@ const ROUTES = [
   [/^#\/p\/(\d+)\/i\/(\d+)$/, (m, current) => renderImage(ui, +m[1], +m[2], current)],
   [/^#\/p\/(\d+)\/evaluation$/, (m, current) => renderEvaluation(ui, +m[1], current)],
   [/^#\/p\/(\d+)\/review$/, (m, current) => renderReview(ui, +m[1], current)],
+  [/^#\/p\/(\d+)\/segmenters$/, (m, current) => renderSegmenters(ui, +m[1], current)],
   [/^#\/p\/(\d+)\/setup(?:\/([a-z]+))?$/, (m, current) => renderSetup(ui, +m[1], m[2] || null, current)],
   [/^#\/p\/(\d+)$/, (m, current) => renderProject(ui, +m[1], current)],
   [/^#\/users$/, (m, current) => renderUsers(ui, current)],

@@ -146,14 +146,17 @@ def group_instances(
     min_area_px: int = 50,
     max_instances: int = 32,
     max_points: int = 8000,
+    merge_bandwidths: float = 2.0,
 ) -> list[InstancePrediction]:
     """Foreground probability (H, W) and embedding (E, H, W) -> instance masks (numpy only).
 
     Foreground: prob > threshold. Centres: repeatedly take the unassigned foreground pixel of
     highest probability, move it to the mean embedding of the unassigned pixels within
     `bandwidth` of it (5 mean-shift steps), and mark those pixels assigned; a cluster under
-    min_area_px is noise and yields no centre. Then every foreground pixel joins its nearest
-    centre (so no pixel is lost between clusters), and instances under min_area_px are dropped.
+    min_area_px is noise and yields no centre, nor one within merge_bandwidths x bandwidth of
+    an earlier centre (that instance's drifted edge pixels: the loss pushes two instances'
+    means 3.0 apart). Then every foreground pixel joins its nearest centre (so no pixel is
+    lost between clusters), and instances under min_area_px are dropped.
     The centres come from every k-th foreground pixel, at most max_points of them.
     Deterministic; ordered by area, largest first."""
     prob = np.asarray(prob, np.float32)
@@ -169,6 +172,7 @@ def group_instances(
     step = max(1, -(-len(idx) // max_points))
     Xs, ps, min_s = X[::step], p[::step], max(1, min_area_px // step)
     xx, bw2 = (Xs**2).sum(1), float(bandwidth) ** 2  # |x - c|^2 = |x|^2 - 2 x.c + |c|^2
+    merge2 = (float(merge_bandwidths) * float(bandwidth)) ** 2
 
     def within(c: np.ndarray) -> np.ndarray:
         return free & (xx - 2.0 * (Xs @ c) + float(c @ c) < bw2)
@@ -189,7 +193,8 @@ def group_instances(
             near = within(c)
         near[seed] = True
         free &= ~near
-        if near.sum() >= min_s:
+        apart = all(float(((c - o) ** 2).sum()) >= merge2 for o in centres)
+        if near.sum() >= min_s and apart:
             centres.append(c)
     if not centres:
         return []

@@ -5,10 +5,11 @@ Each mask is its own DLO (`source` "segmenter", no instance or annotation), `mod
 "segmenter:<id>", `weights_sha256` the model file's hash, `review` "pending": it enters the
 review queue like any other machine mask. A new run replaces the segmenter's pending machine
 masks of its images; the reviewed ones stay (accepted and rejected), and a prediction that
-overlaps one of them (IoU >= REVIEWED_IOU) is not stored again: a rejected mask is never
-recreated, an accepted one never doubled. The other label job's masks (instances,
-annotations) are left as they are, and a prediction of a DLO one of them (not rejected)
-already covers is not stored either (the export would hold the DLO twice).
+is one of them again (IoU >= REVIEWED_IOU, or that share of it inside one: `same_dlo`) is
+not stored again: a rejected mask is never recreated, an accepted one never doubled. The
+other label job's masks (instances, annotations) are left as they are, and a prediction of a
+DLO one of them (not rejected) already covers is not stored either (the export would hold
+the DLO twice).
 
 Then, where a recording of the job's images has 3D instances and at least MIN_FIT_VIEWS posed
 views with a segmenter mask, its instances are fitted to the masks across those views: the
@@ -48,10 +49,18 @@ def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.logical_and(a, b).sum() / union) if union else 0.0
 
 
+def same_dlo(pred: np.ndarray, mask: np.ndarray) -> bool:
+    """Whether a predicted (H, W) bool mask is the DLO of `mask` again: IoU >= REVIEWED_IOU,
+    or at least REVIEWED_IOU of the prediction inside it (a piece of that DLO)."""
+    area = int(pred.sum())
+    inter = int(np.logical_and(pred, mask).sum())
+    return mask_iou(pred, mask) >= REVIEWED_IOU or (area > 0 and inter >= REVIEWED_IOU * area)
+
+
 def new_predictions(found: list[Any], reviewed: list[np.ndarray]) -> tuple[list[Any], int]:
     """The predictions (models.segmenter.InstancePrediction) that are no reviewed mask of the
-    image again (IoU < REVIEWED_IOU with each), and how many were."""
-    kept = [p for p in found if all(mask_iou(p.mask, r) < REVIEWED_IOU for r in reviewed)]
+    image again (`same_dlo` with none), and how many were."""
+    kept = [p for p in found if not any(same_dlo(p.mask, r) for r in reviewed)]
     return kept, len(found) - len(kept)
 
 

@@ -453,8 +453,9 @@ def export_zip(settings: Settings, row: Segmenter) -> bytes:
 
 
 def curve_png(row: Segmenter) -> bytes:
-    """The training curve as a PNG: each numeric series of the curve's entries over epochs
-    (losses on the left axis, IoUs on the right); 404 for a version without a curve."""
+    """The training curve as a PNG: the losses (left axis) and IoUs (right axis) of the
+    curve's entries over epochs (counters such as `epochs` or `seconds` are not drawn); 404
+    for a version without a curve."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -469,7 +470,9 @@ def curve_png(row: Segmenter) -> bytes:
             k
             for p in points
             for k, v in p.items()
-            if k != "epoch" and isinstance(v, int | float) and not isinstance(v, bool)
+            if ("loss" in k.lower() or "iou" in k.lower())
+            and isinstance(v, int | float)
+            and not isinstance(v, bool)
         }
     )
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)

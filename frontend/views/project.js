@@ -34,6 +34,10 @@ export async function renderProject(ui, pid, current) {
     class: "btn", id: "project-evaluation", href: `#/p/${pid}/evaluation`,
     title: "Upload ground truth, evaluate the masks: IoU per image and instance, IoU per click",
   }, "Evaluation"));
+  $("#project-3d").parentElement.append(el("a", {
+    class: "btn", id: "project-segmenters", href: `#/p/${pid}/segmenters`,
+    title: "Train a DLO segmenter on the project's masks, pre-label images with it, download it",
+  }, "Segmenter"));
 
   async function loadStats(nImages) {
     const [anns, inst, review, recs] = await Promise.all([

@@ -30,6 +30,7 @@ from backend.orm import (
     PlanningSession,
     PlanningStep,
     Project,
+    Recording,
     Refinement,
 )
 from backend.services.calibration import calibration_of, checked_matrix
@@ -37,6 +38,7 @@ from backend.services.cameras import camera_intrinsics
 from backend.services.common import check_version, commit_versioned, expected_version, value_error
 from backend.services.images import get_image, stored_pixels
 from backend.services.planning import get_session
+from backend.services.recordings import calibrations_by_recording
 from workers.labeling.trajectory import ellipsoid_trajectory
 from workers.viewing.scene import ImageInfo, InstanceInfo, RefinementInfo, motion_frames
 from workers.viewing.scene import project_scene as build_project_scene
@@ -62,9 +64,9 @@ def _aggregates(model: Any, where: Any, *, updated: bool = True) -> list[Any]:
 def project_scene_version(session: Session, project_id: int) -> str:
     """A tag that changes whenever the project's scene would (also its ETag): from one query of
     aggregates (the project row's version; the count, max id and max updated_at of its
-    cameras, images and instances; its masks' count and max id, as the scene shows only how
-    many each image has; its latest refinement id). No access
-    check: call `project_scene` for the caller first. NotFound when the project is gone."""
+    cameras, images, instances and recordings; its masks' count and max id, as the scene shows
+    only how many each image has; its latest refinement id). No access check: call
+    `project_scene` for the caller first. NotFound when the project is gone."""
     pid = project_id
     stmt = select(
         Project.version,
@@ -74,6 +76,7 @@ def project_scene_version(session: Session, project_id: int) -> str:
         *_aggregates(Instance, Instance.project_id == pid),
         *_aggregates(Mask, Mask.project_id == pid, updated=False),  # (the scene counts them)
         *_aggregates(Refinement, Refinement.project_id == pid, updated=False),
+        *_aggregates(Recording, Recording.project_id == pid),  # (their own calibrations)
     ).where(Project.id == pid)
     row = session.execute(stmt).first()
     if row is None:
@@ -133,6 +136,7 @@ def project_scene(session: Session, principal: Principal, project_id: int) -> di
             height=r.height,
             T_robot_flange=r.T_robot_flange,
             n_masks=int(n_masks.get(r.id, 0)),
+            recording_id=r.recording_id,
         )
         for r in session.execute(
             select(
@@ -142,6 +146,7 @@ def project_scene(session: Session, principal: Principal, project_id: int) -> di
                 Image.width,
                 Image.height,
                 Image.T_robot_flange,
+                Image.recording_id,
             )
             .where(Image.project_id == project_id)
             .order_by(Image.id)
@@ -149,7 +154,12 @@ def project_scene(session: Session, principal: Principal, project_id: int) -> di
     ]
     instances = [
         InstanceInfo(
-            id=i.id, category=i.category, diameter=i.diameter, frame=i.frame, points=i.points
+            id=i.id,
+            category=i.category,
+            diameter=i.diameter,
+            frame=i.frame,
+            points=i.points,
+            recording_id=i.recording_id,
         )
         for i in session.execute(
             select(Instance).where(Instance.project_id == project_id).order_by(Instance.id)
@@ -182,6 +192,9 @@ def project_scene(session: Session, principal: Principal, project_id: int) -> di
         refinement=refinement,
         trajectory=project.trajectory,
         version=version,
+        recordings={
+            rid: c for rid, c in calibrations_by_recording(session, project).items() if rid
+        },
     )
 
 

@@ -417,3 +417,53 @@ def test_the_refinement_row_is_written_only_by_the_attempt_that_owns_the_job(sta
     ctx.lost = False
     assert write_masks(run, {}, record) == 0  # type: ignore[arg-type]
     assert [r.instances for r in rows()] == [record["instances"]]
+
+
+def test_a_recording_with_its_own_calibration_is_drawn_with_it(stack):
+    """An image and a tracker-frame instance of a recording that sets its own hand-eye and
+    tracker calibration: the frustum is at T_robot_flange @ the recording's T_flange_camera, the
+    pen points go through the recording's T_robot_tracker; the default recording's keep the
+    project's; and setting the recording's calibration changes the scene's version."""
+    from backend.services.scene import project_scene_version
+
+    alice, _ = make_user(stack, "alice")
+    pid, cam = _project(stack, alice, "recording-calibration")
+    c = stack.client
+    rid = c.post(f"{API}/projects/{pid}/recordings", json={"name": "B"}, headers=alice).json()["id"]
+
+    def shifted(x=0.0, y=0.0, z=0.0):
+        T = np.eye(4)
+        T[:3, 3] = (x, y, z)
+        return T
+
+    flange = shifted(0.4, 0.0, 0.5)
+    for recording in (None, rid):
+        meta = {"camera_id": cam, "T_robot_flange": flange.tolist()}
+        if recording:
+            meta["recording_id"] = recording
+        r = c.post(
+            f"{API}/projects/{pid}/images",
+            headers=alice,
+            files={"file": ("a.png", _png(), "image/png")},
+            data={"meta": json.dumps(meta)},
+        )
+        assert r.status_code == 201, r.text
+        body = {**INSTANCE, "frame": "tracker"}
+        if recording:
+            body["recording_id"] = recording
+        assert (
+            c.post(f"{API}/projects/{pid}/instances", json=body, headers=alice).status_code == 201
+        )
+    with stack.runtime.session_factory() as s:
+        before = project_scene_version(s, pid)
+    own = {"T_flange_camera": shifted(z=0.1).tolist(), "T_robot_tracker": shifted(y=0.05).tolist()}
+    r = c.put(f"{API}/projects/{pid}/recordings/{rid}/calibration", json=own, headers=alice)
+    assert r.status_code == 200, r.text
+    scene = _scene(stack, pid, alice)
+    assert scene["version"] != before
+    by_rec = {f["recording_id"]: f for f in scene["frustums"]}
+    assert np.allclose(by_rec[None]["T_robot_camera"], flange)  # the project's: identity
+    assert np.allclose(by_rec[rid]["T_robot_camera"], flange @ shifted(z=0.1))
+    inst = {i["recording_id"]: np.asarray(i["points_robot"]) for i in scene["instances"]}
+    pen = np.asarray(INSTANCE["points"])
+    assert np.allclose(inst[None], pen) and np.allclose(inst[rid], pen + [0.0, 0.05, 0.0])

@@ -46,6 +46,7 @@ class ImageInfo:
     height: int
     T_robot_flange: Any = None
     n_masks: int = 0
+    recording_id: int | None = None
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,7 @@ class InstanceInfo:
     diameter: float
     frame: str
     points: Any
+    recording_id: int | None = None
 
 
 @dataclass(frozen=True)
@@ -164,17 +166,25 @@ def project_scene(
     refinement: RefinementInfo | None = None,
     trajectory: Mapping[str, Any] | None = None,
     version: str = "",
+    recordings: Mapping[int, Mapping[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """A project's scene (docs/SCENE.md "GET /projects/{pid}/scene").
 
     project: {"id", "name"}; calibration: {"T_robot_tracker", "T_flange_camera": 4x4, "table_z":
     m} (defaults filled in); cameras: intrinsics by camera id; images in id order; trajectory:
-    {"poses": [T_robot_flange 4x4, ...], ...} as stored (or None). One frustum per image with a
-    pose and a known camera, at T_robot_flange @ T_flange_camera (float64)."""
+    {"poses": [T_robot_flange 4x4, ...], ...} as stored (or None); recordings: the calibration
+    of each recording by id, in `calibration`'s shape (an image or instance of a recording not
+    given uses `calibration`). One frustum per image with a pose and a known camera, at
+    T_robot_flange @ T_flange_camera of its recording (float64)."""
     pid = int(project["id"])
     T_rt = np.asarray(calibration["T_robot_tracker"], np.float64)
     T_fc = np.asarray(calibration["T_flange_camera"], np.float64)
     table_z = float(calibration["table_z"])
+    own = dict(recordings or {})
+
+    def of(rid: int | None) -> Mapping[str, Any]:  # the calibration of a recording's rows
+        return own.get(rid, calibration) if rid is not None else calibration
+
     refined_views = {int(v["image_id"]): v for v in (refinement.views if refinement else [])}
     posed = [
         (im, cameras[im.camera_id])
@@ -183,7 +193,10 @@ def project_scene(
     ]
     # every pose product at once: (V, 4, 4) flange poses @ (4, 4) hand-eye, float64
     flange = np.asarray([im.T_robot_flange for im, _ in posed], np.float64).reshape(-1, 4, 4)
-    T_rc_all = (flange @ T_fc).tolist()
+    hand_eye = np.asarray(
+        [of(im.recording_id)["T_flange_camera"] for im, _ in posed], np.float64
+    ).reshape(-1, 4, 4)
+    T_rc_all = (flange @ hand_eye).tolist()
     frustums = []
     for (im, intr), T_rc in zip(posed, T_rc_all, strict=True):
         rv = refined_views.get(im.id)
@@ -192,6 +205,7 @@ def project_scene(
                 "image_id": im.id,
                 "file_name": im.file_name,
                 "camera_id": im.camera_id,
+                "recording_id": im.recording_id,
                 "T_robot_camera": T_rc,
                 **_lens(intr),
                 "width": im.width,
@@ -216,7 +230,10 @@ def project_scene(
     out_instances = []
     all_xy = []
     for inst in instances:
-        P, C = labelled_centreline(inst, T_rt, table_z)
+        rc = of(inst.recording_id)
+        P, C = labelled_centreline(
+            inst, np.asarray(rc["T_robot_tracker"], np.float64), float(rc["table_z"])
+        )
         all_xy.append(P[:, :2])
         refined = None
         R = refined_lines.get(inst.id)
@@ -231,6 +248,7 @@ def project_scene(
             {
                 "id": inst.id,
                 "category": inst.category,
+                "recording_id": inst.recording_id,
                 "diameter": float(inst.diameter),
                 "color": color_of(inst.id),
                 "points_robot": _pts(P),

@@ -205,6 +205,32 @@ def resolve_crossings(
     return list(out), infos
 
 
+def _samples(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32 image, (K, 2) px points -> (K, 3) bilinear colours (border kept)."""
+    p = pts.astype(np.float32)
+    out = cv2.remap(img, p[None, :, 0], p[None, :, 1], cv2.INTER_LINEAR, None, cv2.BORDER_REPLICATE)
+    return out[0]
+
+
+def _running_median(x: np.ndarray, win: int) -> np.ndarray:
+    """(K, C) samples -> their running median over win samples along K (ends held), taken on
+    every q-th sample (q ~ win / 15) and interpolated back: a window of 12 widths over every
+    ~1 px sample cost ~10 ms a DLO; the colour varies over widths, not pixels."""
+    K = len(x)
+    q = max(1, win // 15)
+    sub = ndimage.median_filter(x[::q], size=(max(3, win // q) | 1, 1), mode="nearest")
+    at = np.arange(0, K, q)
+    k = np.arange(K)
+    return np.stack([np.interp(k, at, sub[:, j]) for j in range(x.shape[1])], 1)
+
+
+def _crosses_itself(P: np.ndarray, i: int, w: float) -> bool:
+    """Whether the centreline (K, 2) px (~1 px spacing) passes within a width of its point i
+    again, more than 3 widths of arc away from it: the DLO crossing itself there."""
+    far = np.abs(np.arange(len(P)) - i) > 3.0 * w
+    return bool(far.any() and np.min(np.linalg.norm(P[far] - P[i], axis=1)) < w)
+
+
 def hidden_by_unlabelled(
     image: np.ndarray,
     mask: np.ndarray,
@@ -220,7 +246,9 @@ def hidden_by_unlabelled(
     A hidden stretch: along the centreline the photo's colour (the middle third across the
     DLO) departs from the DLO's own (a running median over ~12 widths) by more than
     max(min_rgb, 4 x its usual scatter), for between half a width and max_len widths, with
-    the DLO's own colour on both sides; there the pixels unlike the DLO's colour go. known
+    the DLO's own colour on both sides, and not where the DLO crosses itself (its own other
+    pass, `_crosses_itself`) or the colour shown is the ground's beside the DLO (the line ran
+    off its DLO); there the pixels unlike the DLO's colour and nearer the one shown go. known
     ((H, W) bool): the other masks' pixels; a stretch whose middle lies in them is a crossing
     of an annotated DLO (`resolve_crossings` decided it): left alone where this DLO is on top,
     else cleaned the same way (the upper mask may be narrower than the DLO it shows) but not
@@ -246,7 +274,10 @@ def hidden_by_unlabelled(
     )
     col = np.median(prof, axis=1)  # (K, 3)
     win = int(max(15, 12 * wm)) | 1
-    own = ndimage.median_filter(col, size=(win, 1), mode="nearest")
+    own = _running_median(col, win)
+    beside = [
+        _running_median(_samples(img, P + side * (wm + 2.0) * nrm), win) for side in (-1.0, 1.0)
+    ]
     d = np.linalg.norm(col - own, axis=1)
     thr = max(min_rgb, 4.0 * float(np.median(d)))
     far = d > thr
@@ -263,6 +294,11 @@ def hidden_by_unlabelled(
         annotated = known is not None and inside and bool(known[cv, cu])
         if annotated and m[cv, cu]:
             continue  # a crossing this DLO is on top of
+        if _crosses_itself(P, (s + e) // 2, wm):
+            continue  # the DLO crossing itself: its own other pass, not another DLO
+        shown = np.median(col[s:e], axis=0)
+        if min(np.linalg.norm(shown - b[(s + e) // 2]) for b in beside) < thr:
+            continue  # the background's colour: the line ran off its DLO, nothing lies on it
         if tree is None:
             mv, mu = nonzero_2d(m)
             if len(mv) == 0:
@@ -272,7 +308,9 @@ def hidden_by_unlabelled(
         sel = (near >= s) & (near < e)
         pv, pu = mv[sel], mu[sel]
         ref = own[(s + e) // 2]
-        unlike = np.linalg.norm(img[pv, pu] - ref, axis=1) > 0.5 * thr
+        dref = np.linalg.norm(img[pv, pu] - ref, axis=1)
+        # unlike the DLO's colour, and nearer the colour shown over the stretch than to it
+        unlike = (dref > 0.5 * thr) & (np.linalg.norm(img[pv, pu] - shown, axis=1) < dref)
         m[pv[unlike], pu[unlike]] = False
         if annotated:
             continue  # what is left of a crossing another mask is on top of: not reported

@@ -12,6 +12,7 @@ from workers.labeling.crossings import CrossingLine, visible_masks
 from workers.labeling.edges import silhouette_mask
 from workers.labeling.geometry import Intrinsics, as_transform
 from workers.labeling.masks import LineDepth, polyline_mask_2d, resolve_overlaps, tube_mask_3d
+from workers.labeling.pixels import follow_colours
 from workers.labeling.projection import (
     camera_points,
     in_view_mask,
@@ -432,8 +433,10 @@ def _visible_label_masks(
     lines (scored: per annotation (centreline (K, 2) px, width (K,) px, score)), then all of
     them resolved together (`visible_masks`). (H, W, 3) uint8 image. measure_edges (no
     corrector ran): each annotation drawn between the edges the photo shows
-    (`silhouette_mask`); a corrected line keeps the corrector's per-sample widths, the edges
-    it measured (measuring them again cost 0.025 IoU on the scene renders, docs/MASKS.md)."""
+    (`silhouette_mask`); a corrected line: the tube at the corrector's per-sample widths,
+    its outline then following the photo's colours where they separate the DLO from the
+    ground (`pixels.follow_colours`; measuring the edges again cost 0.025 IoU on the scene
+    renders, docs/MASKS.md)."""
     H, W = image.shape[:2]
     items: list[tuple[str, int, np.ndarray, float, float | None, dict]] = []
     lines: list[CrossingLine | None] = []
@@ -447,6 +450,9 @@ def _visible_label_masks(
             m, edges = silhouette_mask(image, cl, wpx, (H, W))
         else:
             m, edges = polyline_mask_2d(cl, wpx, (H, W)), {}
+            if len(cl) >= 2:  # the outline where the photo's colours separate DLO and ground
+                m, colours = follow_colours(image, m, cl, wpx)
+                edges = {"colours": colours} if colours["followed"] else {}
         if m.any():
             items.append(("annotation", ann.id, m, score, None, edges))
             lines.append(CrossingLine(cl, wpx) if len(cl) >= 2 else None)

@@ -45,12 +45,10 @@ GRABCUT_ITERATIONS = 5
 # what the overlays of the sets where GrabCut still wins showed (filled in from the overlays)
 WHY = {
     "mbest": (
-        "overlays (S3/img3 and others): where a rod's clicks split into two lines at its own "
-        "crossing (chain_pieces), the corrector loses a loop's whole stretch (4,628 px on one "
-        "rod) that GrabCut, seeded from the clicks' spline, keeps; and the tube at the "
-        "corrector's widths misses a ~1 px strip along the edges that GrabCut's colour models "
-        "take (measuring the edges again, workers.labeling.edges, gains +0.004 here but costs "
-        "0.025 on the scene renders, so corrected lines keep the corrector's widths)"
+        "overlays (issue 39): where the corrector's line leaves the rod for a stretch (a loop "
+        "crossing itself, cut short; a line a few px off) the colour-following band (2 widths) "
+        "recovers most of it but not all, while GrabCut, seeded from the clicks' spline, keeps "
+        "it; on three-rod photos the rest is at crossings of like-coloured rods"
     ),
     "mbest_eval": "as mbest (same rods and protocol)",
     "cables_dataset": (

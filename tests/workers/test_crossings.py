@@ -182,3 +182,22 @@ def test_unannotated_rod_on_top_takes_its_pixels_out():
         overlaps_by_colour=True,
     )
     assert (m2.mask & x).sum() >= 0.95 * x.sum() and "hidden" not in m2.info
+
+
+def test_a_line_off_its_rod_for_a_stretch_is_not_hidden_by_another():
+    # the photo shows the ground for 20 px along the rod's line (a gap, as where a corrected
+    # line leaves its rod): the ground's colour is no DLO lying on it, nothing is reported
+    from workers.labeling.crossings import hidden_by_unlabelled
+
+    img = np.zeros((H, W, 3), np.float64) + BG
+    _shaded(img, HORIZ, WIDTH, RED)
+    gap = polyline_mask_2d(np.array([[90.0, 80.0], [110.0, 80.0]]), WIDTH + 2, (H, W))
+    img[gap] = BG
+    img = img.astype(np.uint8)
+    tube = polyline_mask_2d(HORIZ, WIDTH, (H, W))
+    out, hidden = hidden_by_unlabelled(img, tube, HORIZ, WIDTH)
+    assert hidden == []
+    # while a rod of another colour across it is
+    img2, _, _ = _photo(HORIZ, VERT)
+    _, hidden2 = hidden_by_unlabelled(img2, tube, HORIZ, WIDTH)
+    assert len(hidden2) == 1

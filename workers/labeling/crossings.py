@@ -275,9 +275,7 @@ def hidden_by_unlabelled(
     col = np.median(prof, axis=1)  # (K, 3)
     win = int(max(15, 12 * wm)) | 1
     own = _running_median(col, win)
-    beside = [
-        _running_median(_samples(img, P + side * (wm + 2.0) * nrm), win) for side in (-1.0, 1.0)
-    ]
+    beside: list[np.ndarray] = []  # the ground's colour each side, where a stretch is found
     d = np.linalg.norm(col - own, axis=1)
     thr = max(min_rgb, 4.0 * float(np.median(d)))
     far = d > thr
@@ -297,6 +295,9 @@ def hidden_by_unlabelled(
         if _crosses_itself(P, (s + e) // 2, wm):
             continue  # the DLO crossing itself: its own other pass, not another DLO
         shown = np.median(col[s:e], axis=0)
+        if not beside:
+            ring = [P + t * (wm + 2.0) * nrm for t in (-1.0, 1.0)]
+            beside = [_running_median(_samples(img, p), win) for p in ring]
         if min(np.linalg.norm(shown - b[(s + e) // 2]) for b in beside) < thr:
             continue  # the background's colour: the line ran off its DLO, nothing lies on it
         if tree is None:
@@ -331,15 +332,16 @@ def visible_masks(
     disjoint; per mask its info {crossings: [...] (`resolve_crossings`), hidden: [...]
     (`hidden_by_unlabelled`)}, keys only where there is something to say)."""
     out, crossings = resolve_crossings(image, masks, lines)
-    claims = np.sum([np.asarray(m, bool) for m in masks], axis=0) if len(masks) else None
+    claims = np.sum([np.asarray(m, bool) for m in masks], axis=0, dtype=np.uint8) if masks else None
+    img = np.asarray(image, np.float32)  # once for every mask (~2 ms a call on 896x672)
     infos: list[dict] = []
     for k, ln in enumerate(lines):
         info: dict = {}
         if crossings[k]:
             info["crossings"] = crossings[k]
         if ln is not None and out[k].any():
-            known = claims - np.asarray(masks[k], bool) > 0  # the other masks' pixels
-            out[k], hidden = hidden_by_unlabelled(image, out[k], ln.uv, ln.width, known=known)
+            known = claims > np.asarray(masks[k], bool)  # the other masks' pixels
+            out[k], hidden = hidden_by_unlabelled(img, out[k], ln.uv, ln.width, known=known)
             if hidden:
                 info["hidden"] = hidden
         infos.append(info)

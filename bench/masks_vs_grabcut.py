@@ -45,10 +45,10 @@ GRABCUT_ITERATIONS = 5
 # what the overlays of the sets where GrabCut still wins showed (filled in from the overlays)
 WHY = {
     "mbest": (
-        "overlays (issue 39): where the corrector's line leaves the rod for a stretch (a loop "
-        "crossing itself, cut short; a line a few px off) the colour-following band (2 widths) "
-        "recovers most of it but not all, while GrabCut, seeded from the clicks' spline, keeps "
-        "it; on three-rod photos the rest is at crossings of like-coloured rods"
+        "overlays of ids 0-19 (issue 39): on the worst three-rod rods a thin strip along the "
+        "edges of the darker rods (contrast ~165 RGB), whose dim rim pixels (alpha 0.2-0.4 "
+        "between ground and rod colour) the true masks take and the colour-following's "
+        "threshold (0.4) leaves out; GrabCut's smoothness takes them"
     ),
     "mbest_eval": "as mbest (same rods and protocol)",
     "cables_dataset": (

@@ -29,6 +29,7 @@ from scipy.spatial import cKDTree
 
 from models.polylines import polyline_tangents, resample_by_spacing
 from workers.labeling.masks import LineDepth, nonzero_2d, resolve_overlaps
+from workers.labeling.pixels import BAND_OUT_WIDTHS
 
 __all__ = ["CrossingLine", "hidden_by_unlabelled", "resolve_crossings", "visible_masks"]
 
@@ -136,8 +137,11 @@ def resolve_crossings(
     image: np.ndarray,
     masks: Sequence[np.ndarray],
     lines: Sequence[CrossingLine | None],
+    *,
+    image_f32: np.ndarray | None = None,
 ) -> tuple[list[np.ndarray], list[list[dict]]]:
-    """(H, W, 3) uint8 image, N (H, W) bool masks, per mask its `CrossingLine` (or None) ->
+    """(H, W, 3) uint8 image (image_f32: the same as float32, where the caller has it),
+    N (H, W) bool masks, per mask its `CrossingLine` (or None) ->
     (disjoint masks, per mask its crossings [{with: index of the other mask, on_top: bool,
     by: what decided, confidence: 0..1, pixels: the region's size}]). Each crossing of two
     masks (an overlap region as thick as the DLOs, `_is_crossing`) goes whole to the one on
@@ -150,18 +154,17 @@ def resolve_crossings(
     infos: list[list[dict]] = [[] for _ in masks]
     if len(M) < 2:
         return [m.copy() for m in M], infos
-    img_all = np.asarray(image, np.float32)
+    img_all = np.asarray(image, np.float32) if image_f32 is None else image_f32
     count = M.sum(0, dtype=np.uint8)
     conflict = count > 1
     if not conflict.any():
         return [m.copy() for m in M], infos
-    n_lab, lab, stats, _ = cv2.connectedComponentsWithStats(conflict.astype(np.uint8), 8)
     H, W = conflict.shape
+    n_lab, lab, stats, thick = _conflict_regions(conflict)
     # pixel by pixel first (`resolve_overlaps`: each to the claimant whose colour it shows,
     # else the nearer): right where two masks share a sliver along their sides
     depths = [ln.depth if ln is not None and ln.depth is not None else 0.0 for ln in lines]
     out = np.stack(resolve_overlaps(list(M), depths, image=image))
-    thick = cv2.distanceTransform(conflict.astype(np.uint8), cv2.DIST_L2, 3)
     for c in range(1, n_lab):
         x, y, w, h, area = (int(v) for v in stats[c])
         pad = max(w, h) // 2 + 12
@@ -205,6 +208,27 @@ def resolve_crossings(
     return list(out), infos
 
 
+def _conflict_regions(conflict: np.ndarray):
+    """(H, W) bool pixels several masks claim -> (their 8-connected regions' count + 1,
+    (H, W) int32 labels, (count + 1, 5) stats (x, y, w, h, area), (H, W) float32 distance of
+    each to the nearest unclaimed pixel), computed in the pixels' bounding box and a 1 px
+    ring (unclaimed: the distances the same as over the whole image; ~7 ms less a call on
+    896x672)."""
+    H, W = conflict.shape
+    vv, uu = nonzero_2d(conflict)
+    y0, x0 = max(int(vv.min()) - 1, 0), max(int(uu.min()) - 1, 0)
+    y1, x1 = min(int(vv.max()) + 2, H), min(int(uu.max()) + 2, W)
+    box = np.ascontiguousarray(conflict[y0:y1, x0:x1], dtype=np.uint8)
+    n_lab, lab_box, stats, _ = cv2.connectedComponentsWithStats(box, 8)
+    stats[:, 0] += x0
+    stats[:, 1] += y0
+    lab = np.zeros((H, W), np.int32)
+    lab[y0:y1, x0:x1] = lab_box
+    thick = np.zeros((H, W), np.float32)
+    thick[y0:y1, x0:x1] = cv2.distanceTransform(box, cv2.DIST_L2, 3)
+    return n_lab, lab, stats, thick
+
+
 def _samples(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """(H, W, 3) float32 image, (K, 2) px points -> (K, 3) bilinear colours (border kept)."""
     p = pts.astype(np.float32)
@@ -229,6 +253,23 @@ def _crosses_itself(P: np.ndarray, i: int, w: float) -> bool:
     again, more than 3 widths of arc away from it: the DLO crossing itself there."""
     far = np.abs(np.arange(len(P)) - i) > 3.0 * w
     return bool(far.any() and np.min(np.linalg.norm(P[far] - P[i], axis=1)) < w)
+
+
+def _nearest_in(
+    tree, pixels: tuple[np.ndarray, np.ndarray], P: np.ndarray, s: int, e: int, *, reach: float
+):
+    """The mask pixels (rows, columns) whose nearest centreline point (`tree` of P
+    (K, 2) px) is one of P[s:e] -> (rows, columns). Only the pixels within reach px of the
+    stretch's bounding box are queried: a mask's pixels lie within half a width of its line,
+    plus at most BAND_OUT_WIDTHS widths where it follows the photo's colours
+    (`pixels.follow_colours`), so one farther from the stretch has a nearer point elsewhere;
+    a query over every pixel of a long DLO cost ~6 ms on mBEST's 896x672 photos."""
+    mv, mu = pixels
+    lo, hi = P[s:e].min(0) - reach, P[s:e].max(0) + reach
+    cand = np.flatnonzero((mu >= lo[0]) & (mu <= hi[0]) & (mv >= lo[1]) & (mv <= hi[1]))
+    _, near = tree.query(np.stack([mu[cand], mv[cand]], 1).astype(float))
+    sel = cand[(near >= s) & (near < e)]
+    return mv[sel], mu[sel]
 
 
 def hidden_by_unlabelled(
@@ -305,9 +346,8 @@ def hidden_by_unlabelled(
             if len(mv) == 0:
                 break
             tree = cKDTree(P)
-            _, near = tree.query(np.stack([mu, mv], 1).astype(float))
-        sel = (near >= s) & (near < e)
-        pv, pu = mv[sel], mu[sel]
+        reach = (1.0 + BAND_OUT_WIDTHS) * float(w.max()) + 8.0
+        pv, pu = _nearest_in(tree, (mv, mu), P, s, e, reach=reach)
         ref = own[(s + e) // 2]
         dref = np.linalg.norm(img[pv, pu] - ref, axis=1)
         # unlike the DLO's colour, and nearer the colour shown over the stretch than to it
@@ -331,9 +371,9 @@ def visible_masks(
     and their `CrossingLine`s (None: no line known) -> (the pixels the photo shows of each,
     disjoint; per mask its info {crossings: [...] (`resolve_crossings`), hidden: [...]
     (`hidden_by_unlabelled`)}, keys only where there is something to say)."""
-    out, crossings = resolve_crossings(image, masks, lines)
-    claims = np.sum([np.asarray(m, bool) for m in masks], axis=0, dtype=np.uint8) if masks else None
     img = np.asarray(image, np.float32)  # once for every mask (~2 ms a call on 896x672)
+    out, crossings = resolve_crossings(image, masks, lines, image_f32=img)
+    claims = np.sum([np.asarray(m, bool) for m in masks], axis=0, dtype=np.uint8) if masks else None
     infos: list[dict] = []
     for k, ln in enumerate(lines):
         info: dict = {}

@@ -954,3 +954,18 @@ def test_lines_of_one_colour_keep_their_detections():
     ref = load_default_corrector(options=CorrectorOptions(exclusive=False)).correct_many(img, lines)
     for (u1, w1, c1), (u2, w2, c2) in zip(got, ref, strict=True):
         assert np.array_equal(u1, u2) and np.array_equal(w1, w2) and np.array_equal(c1, c2)
+
+
+def test_edges_near_is_the_whole_edge_image_there():
+    """The silhouette's edge image blurred over a crop only (`PreparedImage.edges_near`) has
+    the whole image's values to the bit, away from and at the image's borders."""
+    from workers.labeling.correction.prepared import PreparedImage
+
+    img = np.random.default_rng(3).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    full = PreparedImage(img).edges
+    for pts, reach in (([[40.3, 50.7], [90.2, 70.1]], 6.0), ([[1.0, 2.0], [150.5, 30.0]], 9.0)):
+        crop, origin = PreparedImage(img).edges_near(np.array(pts), reach)
+        x0, y0 = origin.astype(int)
+        assert x0 <= min(p[0] for p in pts) - reach or x0 == 0
+        np.testing.assert_array_equal(crop, full[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]])
+        assert crop.shape[0] < full.shape[0]

@@ -132,7 +132,7 @@ class CnnCorrector:
             _extension_px(s[0], e[0]) if not opts.trim_ends else (np.inf, np.inf)
             for s, e in zip(states, extended, strict=True)
         ]
-        out, factors = [], []
+        located = []
         for (uv, w, conf), max_trim in zip(map(smooth3, extended), reach, strict=True):
             if opts.locate_ends:
                 uv, w, conf = locate_ends(
@@ -144,9 +144,19 @@ class CnnCorrector:
                     end_contrast=opts.end_contrast,
                     max_trim=max_trim,
                 )
+            located.append((uv, w, conf))
+        snap = [opts.edge_snap and float(np.max(w)) > SNAP_FADE_PX[0] for _, w, _ in located]
+        edges, origin = None, np.zeros(2)  # the edge image near the lines to snap, made once
+        if any(snap):
+            edges, origin = _edges_near(
+                prepared, [ln for ln, s in zip(located, snap, strict=True) if s]
+            )
+        out, factors = [], []
+        for (uv, w, conf), snapped in zip(located, snap, strict=True):
             factor = float("nan")
-            if opts.edge_snap and float(np.max(w)) > SNAP_FADE_PX[0]:
-                uv, _, factor = silhouette(prepared.edges, uv, w)
+            if snapped:
+                uv, _, factor = silhouette(edges, uv - origin, w)
+                uv = uv + origin
             factors.append(factor)
             out.append((uv, w, np.clip(conf, 0.0, 1.0)))
         return _with_widths(out, factors, shared_width) if opts.snap_width else out
@@ -256,6 +266,15 @@ def _checked_lines(lines: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[Line]
             raise ValueError(f"{wname}: expected (M,) positive px")
         states.append((uv, w, np.zeros(len(uv))))
     return states
+
+
+def _edges_near(prepared: PreparedImage, lines: list[Line]) -> tuple[np.ndarray, np.ndarray]:
+    """The edge image (crop, origin (x0, y0) px) over every line's reach
+    (`PreparedImage.edges_near`): the silhouette's profiles span half a width +
+    max(search x w, 1.5 px) + 2 dt (0.25 px) beyond a line and 1.5 px along it (search 0.2);
+    a width + 8 px covers them and the bilinear taps with room to spare."""
+    wmax = max(float(np.max(w)) for _, w, _ in lines)
+    return prepared.edges_near(np.concatenate([uv for uv, _, _ in lines]), wmax + 8.0)
 
 
 def _with_widths(out: list[Line], factors: list[float], shared_width: bool) -> list[Line]:

@@ -61,3 +61,21 @@ def test_colours_that_do_not_separate_keep_the_tube():
     out, info = follow_colours(img, tube, line, TUBE_W)
     assert info["followed"] is False and info["contrast"] < 150
     assert np.array_equal(out, tube)
+
+
+def test_a_dim_limb_inside_the_tube_stays_the_rods():
+    """A rod whose outer 2 px each side are shaded to a third of the way from the ground's
+    colour (below `ALPHA`): the threshold falls so the mask is not smaller than the tube's
+    pixels of the two colours, and the limb stays the rod's (its 12 px, to within a pixel)."""
+    img, gt, line = _bulging_photo()
+    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
+    w = np.full(W, 12.0)
+    w[60:86], w[150:181] = 16.0, 8.0
+    limb = gt & (np.abs(vv - 60.0) > w[uu] / 2 - 2)
+    img[limb] = (np.array(GROUND) + 0.33 * (np.array(ROD) - np.array(GROUND))).astype(np.uint8)
+    straight = np.r_[30:55, 95:145, 190:231]  # where the rod is 12 px wide
+    tube = polyline_mask_2d(line, TUBE_W, (H, W))
+    out, info = follow_colours(img, tube, line, TUBE_W)
+    assert info["followed"] is True and info["alpha"] < 0.33
+    assert np.abs(_widths(out, straight) - 12).max() <= 1
+    assert (out & limb).sum() >= 0.95 * limb.sum()

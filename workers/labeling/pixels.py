@@ -8,7 +8,9 @@ follows the pixels, in ~10 ms: one colour for the DLO (samples across its core, 
 fifth of its width of the centreline) and one for the ground beside it (a ring 0.5 to 1.5
 widths beyond each edge, less what falls in the tube); each pixel within `BAND_OUT_WIDTHS`
 widths beyond the edge, the tube included, is placed on the line between the two colours
-(alpha: 0 the ground's, 1 the DLO's) and is the DLO's where alpha > `ALPHA`. A pixel whose
+(alpha: 0 the ground's, 1 the DLO's) and is the DLO's where alpha > `ALPHA` (lowered, to
+`MIN_ALPHA` at most, where that would leave the mask fewer such pixels than the tube: a dim
+limb inside the silhouette). A pixel whose
 colour lies off that line (another DLO, a highlight: further from it than `OFF_LINE` of the two
 colours' distance) keeps the tube's decision, so the crossings stay for
 `crossings.visible_masks` to decide.
@@ -37,6 +39,7 @@ RIM_AT = (0.3, 0.7)  # where the rim is sampled, px beyond the tube's edge
 OFF_LINE = 0.1  # off the background-DLO colour line by more: keeps the tube's decision
 MIN_CONTRAST = 150.0  # least RGB distance between the two colours to follow them
 MAX_RIM_ALPHA = 0.25  # most mean alpha of the pixels just outside the tube to follow them
+MIN_ALPHA = 0.25  # least threshold the tube's floor may lower ALPHA to (`_tube_floor_alpha`)
 _MIN_PX = 10  # least samples to estimate a colour
 
 
@@ -87,13 +90,29 @@ def colour_models(
     return fg.mean(0).astype(np.float64), bg, _sampled(img, rim).astype(np.float64)
 
 
+def _tube_floor_alpha(alpha: np.ndarray, on_line: np.ndarray, in_tube: np.ndarray) -> float:
+    """The threshold on alpha for the search zone's pixels: `ALPHA`, or lower (to `MIN_ALPHA`
+    at least) where `ALPHA` would leave fewer pixels of the two colours than the tube holds.
+    The tube's width is the corrector's measure of the silhouette, so it is a floor: a dim or
+    shaded limb (mBEST's darker rods) sits below `ALPHA` but inside the silhouette. alpha,
+    on_line, in_tube: (N,) per zone pixel (its alpha, whether its colour is on the line
+    between the two, whether the tube holds it)."""
+    need = int(in_tube.sum()) - int((~on_line & in_tube).sum())
+    a = alpha[on_line]
+    if need <= 0 or need > len(a) or int((a > ALPHA).sum()) >= need:
+        return ALPHA
+    kth = np.partition(a, len(a) - need)[len(a) - need]
+    return max(float(kth) - 1e-6, MIN_ALPHA)
+
+
 def follow_colours(
     image: np.ndarray, tube: np.ndarray, uv: np.ndarray, width: np.ndarray | float
 ) -> tuple[np.ndarray, dict]:
     """(H, W, 3) uint8 image, (H, W) bool tube mask drawn about the centreline uv (K, 2) px at
     width (K,) or scalar px -> (mask (H, W) bool whose outline follows the photo's colours,
     info {contrast: RGB distance of the DLO's and the ground's colours, rim_alpha: mean alpha
-    just outside the tube, followed: whether the colours were used}). Where they do not
+    just outside the tube, alpha: the threshold used (`_tube_floor_alpha`), followed: whether the
+    colours were used}). Where they do not
     separate well the tube is returned unchanged (followed false)."""
     tube = np.asarray(tube, bool)
     P = np.asarray(uv, float).reshape(-1, 2)
@@ -134,6 +153,8 @@ def follow_colours(
     # on the line between the two colours: |rel|^2 - alpha^2 n2 <= OFF_LINE^2 n2
     on_line = (rel * rel).sum(1) * n2 - proj * proj <= (OFF_LINE * n2) ** 2
     out = tube.copy()
-    out[vv, uu] = np.where(on_line, proj > ALPHA * n2, tube[vv, uu])
+    t = _tube_floor_alpha(proj / n2, on_line, tube[vv, uu])
+    info["alpha"] = round(t, 3)
+    out[vv, uu] = np.where(on_line, proj > t * n2, tube[vv, uu])
     info["followed"] = True
     return out, info

@@ -47,9 +47,9 @@ WHY = {
     "mbest": (
         "overlays of ids 0-19 (issue 39): on the worst three-rod rods a thin strip along the "
         "edges of the darker rods (contrast ~165 RGB), whose dim rim pixels (alpha 0.2-0.4 "
-        "between ground and rod colour) the true masks take and the colour-following's "
-        "threshold (0.4) leaves out; GrabCut's mask takes most of them (rod 2 of the 56th "
-        "photo: 5,845 of its 6,252 edge pixels, dlolab 5,194)"
+        "between ground and rod colour) the true masks take; GrabCut's mask takes most of them "
+        "(rod 2 of the 56th photo: 5,845 of its 6,252 edge pixels), dlolab those inside the "
+        "corrector's tube (the threshold falls from 0.4 to 0.25 there) and few beyond it"
     ),
     "mbest_eval": "as mbest (same rods and protocol)",
     "cables_dataset": (

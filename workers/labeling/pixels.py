@@ -10,10 +10,9 @@ widths beyond each edge, less what falls in the tube); each pixel within `BAND_O
 widths beyond the edge, the tube included, is placed on the line between the two colours
 (alpha: 0 the ground's, 1 the DLO's) and is the DLO's where alpha > `ALPHA` (lowered, to
 `MIN_ALPHA` at most, where that would leave the mask fewer such pixels than the tube: a dim
-limb inside the silhouette). A pixel whose
-colour lies off that line (another DLO, a highlight: further from it than `OFF_LINE` of the two
-colours' distance) keeps the tube's decision, so the crossings stay for
-`crossings.visible_masks` to decide.
+limb inside the silhouette). A pixel whose colour lies off that line (another DLO, a
+highlight: further from it than `OFF_LINE` of the two colours' distance) keeps the tube's
+decision, so the crossings stay for `crossings.visible_masks` to decide.
 
 It is used only where the two colours separate well: at least `MIN_CONTRAST` apart, and the
 photo just outside the tube's edge (`RIM_AT`) mostly the ground's colour (mean alpha under

@@ -39,6 +39,25 @@ export async function renderProject(ui, pid, current) {
     title: "Train a DLO segmenter on the project's masks, pre-label images with it, download it",
   }, "Segmenter"));
 
+  // The recordings (contract: images and instances without one form the default recording),
+  // each a tag with its counts; the default one where it holds anything.
+  let recordingNames = new Map(); // id -> name, for the gallery's cards
+  function recordingsStat(recs) {
+    recordingNames = new Map(recs.items.map((r) => [r.id, r.name]));
+    const d = recs.default;
+    const rows = recs.items.map((r) => ({ id: String(r.id), ...r }));
+    if (d.images || d.instances) rows.push({ id: "default", name: "default", ...d });
+    const plural = (n, word) => `${n} ${word}${n === 1 ? "" : "s"}`;
+    const n = recs.total + (d.images || d.instances ? 1 : 0);
+    return el("span", { class: "stat", id: "stat-recordings" },
+      el("b", {}, String(n)), ` ${n === 1 ? "recording" : "recordings"}`,
+      ...rows.map((r) => el("span", {
+        class: "tag rec-tag", "data-recording": r.id,
+        title: `${r.name}: ${plural(r.images, "image")}, ${plural(r.instances, "3D instance")}`
+          + (r.own_calibration ? ", its own calibration" : ""),
+      }, `${r.name} · ${plural(r.images, "image")}`)));
+  }
+
   async function loadStats(nImages) {
     const [anns, inst, review, recs] = await Promise.all([
       listAll(`/projects/${pid}/annotations`),
@@ -58,13 +77,7 @@ export async function renderProject(ui, pid, current) {
         class: "stat", id: "stat-done", href: `#/p/${pid}/review`,
         title: "images whose every mask is decided (accepted or rejected; a person's mask counts as accepted)",
       }, el("b", {}, String(review.counts.images_done)), ` of ${review.counts.images_with_masks} images reviewed`),
-      el("span", {
-        class: "stat", id: "stat-recordings",
-        title: recs.items.map((r) => `${r.name}: ${r.images} images, ${r.instances} instances`
-          + (r.own_calibration ? ", own calibration" : "")).join("\n")
-          + `${recs.items.length ? "\n" : ""}default: ${recs.default.images} images, ${recs.default.instances} instances`,
-      }, el("b", {}, String(recs.total)), ` recording${recs.total === 1 ? "" : "s"}`,
-        ...recs.items.map((r) => el("span", { class: "tag" }, r.name))),
+      recordingsStat(recs),
       el("span", { class: "tags" }, ...project.categories.map((c) => el("span", { class: "tag" }, c))),
     );
     return perImage;
@@ -115,7 +128,8 @@ export async function renderProject(ui, pid, current) {
         el("div", { class: "thumb-meta" },
           el("span", { class: "thumb-name", title: im.file_name }, im.file_name),
           el("span", { class: "muted small" }, `${im.width}×${im.height} · ${n} annotation${n === 1 ? "" : "s"}`,
-            im.camera_id ? " · posed" : ""),
+            im.camera_id ? " · posed" : "",
+            im.recording_id ? ` · ${recordingNames.get(im.recording_id) || `recording ${im.recording_id}`}` : ""),
         )));
       thumbs.push([im, img]);
     }

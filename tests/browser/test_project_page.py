@@ -1,10 +1,11 @@
 """The project page (issue 33): every page's data-page opened by its hash, the gallery of cached
 thumbnails in pages, the label job panel (options, progress, result in words), and correct and
-save in one step on the image view."""
+save in one step on the image view; the recordings listed (issue 38)."""
 
 from __future__ import annotations
 
 import io
+import json
 import shutil
 from pathlib import Path
 from typing import Any
@@ -132,6 +133,29 @@ def test_gallery_uses_thumbnails_and_pages(page: Any, server: Any, tmp_path: Pat
     # a thumbnail opens its image view
     page.locator("#image-grid .thumb").first.click()
     page.wait_for_selector("[data-page='image'] #canvas[data-ready='1']")
+    _no_errors(page)
+
+
+def test_the_project_page_lists_its_recordings(page: Any, server: Any, tmp_path: Path) -> None:
+    """Two images in no recording and one in "morning": two recordings, each a tag with its
+    images (the default one too: the contract's images without a recording), and the card of
+    the image in "morning" says so."""
+    pid, _ = _project(server, "recordings-listed", 2)
+    rid = _api(server, "POST", f"/projects/{pid}/recordings", json={"name": "morning"})["id"]
+    files = {"file": ("m.png", io.BytesIO(_png(9)), "image/png")}
+    meta = {"meta": json.dumps({"recording_id": rid})}
+    _api(server, "POST", f"/projects/{pid}/images", files=files, data=meta)
+    _sign_in(page, server)
+    page.goto(f"{server.url}/#/p/{pid}")
+    page.wait_for_selector("#stat-recordings .rec-tag")
+    assert page.locator("#stat-recordings > b").inner_text() == "2"
+    tags = page.locator("#stat-recordings .rec-tag")
+    assert tags.all_inner_texts() == ["morning · 1 image", "default · 2 images"]
+    assert tags.first.get_attribute("data-recording") == str(rid)
+    page.wait_for_selector("#image-grid .thumb")
+    cards = page.locator("#image-grid .thumb-meta .muted").all_inner_texts()
+    assert sorted(c.endswith(" · morning") for c in cards) == [False, False, True], cards
+    _shot(page, tmp_path, "project_recordings.png")
     _no_errors(page)
 
 

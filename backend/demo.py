@@ -114,13 +114,14 @@ def seed_demo(settings: Settings, *, n_views: int = 8, seed: int = 7) -> int | N
             created_by=None,
             params={"kind": "label", "correction": "cnn", "image_ids": None, "refine": True},
         )
-        _seed_planning(s, runtime)
+        _seed_planning(s, runtime, project_id)
         log.info("demo.created project_id=%s label_job=%s", project_id, job.id)
         return project_id
 
 
-def _seed_planning(s, runtime) -> None:
-    """A planning session toward a U with its first observation, ready to step through."""
+def _seed_planning(s, runtime, project_id: int) -> None:
+    """A planning session toward a U with its first observation, ready to step through, in the
+    demo project (its members see it)."""
     from backend.services import planning
 
     if s.execute(select(PlanningSession.id).where(PlanningSession.name == "demo: U")).first():
@@ -131,6 +132,7 @@ def _seed_planning(s, runtime) -> None:
         runtime,
         body={
             "name": "demo: U",
+            "project_id": project_id,
             "length": 0.30,
             "mass": 0.05,
             "kd": 15.0,

@@ -1,4 +1,5 @@
-"""The demo seed: visible only when complete, cleared and redone after a seed killed midway."""
+"""The demo seed: visible only when complete, cleared and redone after a seed killed midway;
+its planning session in its project."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from sqlalchemy import func, select
 def test_seed_demo_replaces_a_half_built_demo_and_runs_once(tmp_path):
     from backend.demo import DEMO_NAME, SEED_PRINCIPAL, SEEDING_NAME, seed_demo
     from backend.migrate import upgrade
-    from backend.orm import Image, Instance, Job, Project
+    from backend.orm import Image, Instance, Job, PlanningSession, Project
     from backend.runtime import build_runtime
     from backend.services import projects
     from backend.settings import Settings
@@ -33,4 +34,5 @@ def test_seed_demo_replaces_a_half_built_demo_and_runs_once(tmp_path):
         assert count(Image) == 2
         assert count(Instance) == 3
         assert count(Job) == 1
+        assert count(PlanningSession) == 1  # the demo session is the demo project's
     assert seed_demo(settings, n_views=2) is None

@@ -5,27 +5,20 @@ the images so that the masks wait in the review queue."""
 from __future__ import annotations
 
 import io
-import shutil
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import cv2
-import httpx
 import numpy as np
 import pytest
+
+from tests.browser.test_project_page import _api, _no_errors, _shot, _sign_in
 
 pytestmark = [pytest.mark.browser]
 
 W, H = 320, 240
-SCREENSHOTS = Path(__file__).resolve().parents[2] / "var" / "screenshots"
 ROWS = ((56, 64), (156, 164))  # the two DLOs of every image: horizontal bands at these rows
-
-
-def _api(server: Any, method: str, path: str, **kw: Any) -> Any:
-    r = httpx.request(method, server.url + "/api/v1" + path, headers=server.admin, timeout=30, **kw)
-    assert r.status_code < 400, r.text
-    return r.json() if r.content else None
 
 
 def _png(i: int) -> bytes:
@@ -77,13 +70,6 @@ def _labelled_project(server: Any, n_images: int = 4) -> tuple[int, list[int]]:
     return pid, iids
 
 
-def _shot(page: Any, tmp_path: Path, name: str) -> None:
-    path = tmp_path / name
-    page.screenshot(path=str(path), full_page=True)
-    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
-    shutil.copy(path, SCREENSHOTS / name)
-
-
 def _train(page: Any, name: str, epochs: int) -> None:
     """Fill the form, press Train, and wait until that job (not an earlier one) has ended."""
     before = page.get_attribute("#seg-job", "data-job-id") or ""
@@ -113,10 +99,7 @@ def _wait_job(page: Any, box: str, before: str) -> None:
 @pytest.mark.usefixtures("worker")
 def test_train_activate_download_and_prelabel(page: Any, server: Any, tmp_path: Path) -> None:
     pid, iids = _labelled_project(server)
-    console: list[str] = []
-    page.on("console", lambda m: m.type == "error" and console.append(m.text))
-    page.goto(server.url + "/")
-    page.evaluate(f"localStorage.setItem('dlolab.token', '{server.token}')")
+    _sign_in(page, server)
     page.goto(f"{server.url}/#/p/{pid}")
     page.click("#project-segmenters")
     page.wait_for_selector("#view > [data-page='segmenters'] #seg-train-form")
@@ -178,8 +161,7 @@ def test_train_activate_download_and_prelabel(page: Any, server: Any, tmp_path: 
     _shot(page, tmp_path, "segmenters.png")
     page.click("#seg-pl-review")
     page.wait_for_selector("#view > [data-page='review']")
-    assert not page.errors, page.errors
-    assert not console, console
+    _no_errors(page)
 
 
 def test_training_a_project_without_masks_says_why(page: Any, server: Any) -> None:
@@ -187,10 +169,7 @@ def test_training_a_project_without_masks_says_why(page: Any, server: Any) -> No
     pid = _api(server, "POST", "/projects", json={"name": "seg-empty", "categories": ["cable"]})[
         "id"
     ]
-    console: list[str] = []
-    page.on("console", lambda m: m.type == "error" and console.append(m.text))
-    page.goto(server.url + "/")
-    page.evaluate(f"localStorage.setItem('dlolab.token', '{server.token}')")
+    _sign_in(page, server)
     page.goto(f"{server.url}/#/p/{pid}/segmenters")
     page.wait_for_selector("#view > [data-page='segmenters'] #seg-train-form")
     page.click("#seg-train")
@@ -198,5 +177,5 @@ def test_training_a_project_without_masks_says_why(page: Any, server: Any) -> No
     assert "422" in page.inner_text("#banner-text")
     assert page.is_hidden("#seg-job")
     assert _api(server, "GET", f"/projects/{pid}/segmenters")["items"] == []
-    assert all("422" in c for c in console), console
+    assert all("422" in c for c in page.console_errors), page.console_errors
     assert not page.errors, page.errors

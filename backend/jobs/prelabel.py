@@ -43,18 +43,12 @@ REVIEWED_IOU = 0.5  # a prediction this close to a reviewed segmenter mask is th
 MIN_FIT_VIEWS = 2  # posed views with a segmenter mask a recording's instances are fitted over
 
 
-def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
-    """IoU of two (H, W) bool masks (0 for two empty ones)."""
-    union = np.logical_or(a, b).sum()
-    return float(np.logical_and(a, b).sum() / union) if union else 0.0
-
-
 def same_dlo(pred: np.ndarray, mask: np.ndarray) -> bool:
-    """Whether a predicted (H, W) bool mask is the DLO of `mask` again: IoU >= REVIEWED_IOU,
-    or at least REVIEWED_IOU of the prediction inside it (a piece of that DLO)."""
+    """Whether a predicted (H, W) bool mask is the DLO of `mask` again: at least REVIEWED_IOU
+    of the prediction inside it (a piece of that DLO, or the whole: an IoU >= REVIEWED_IOU
+    implies it, as the intersection >= IoU x the union >= IoU x the prediction's area)."""
     area = int(pred.sum())
-    inter = int(np.logical_and(pred, mask).sum())
-    return mask_iou(pred, mask) >= REVIEWED_IOU or (area > 0 and inter >= REVIEWED_IOU * area)
+    return area > 0 and int(np.logical_and(pred, mask).sum()) >= REVIEWED_IOU * area
 
 
 def new_predictions(found: list[Any], reviewed: list[np.ndarray]) -> tuple[list[Any], int]:

@@ -109,6 +109,32 @@ export function runCleanups() {
   }
 }
 
+// ---------------------------------------------------------------------------------- jobs
+/** Follow job `id` (GET /jobs/{id} every `everyMs`), calling `onUpdate(job)` with each read,
+ * until it ends -> the ended job; null where `isLive()` turned false first (the page was left,
+ * or it follows another job now) or a read failed (said in the error banner). */
+export function followJob(id, { onUpdate, isLive = () => true, everyMs = 500 }) {
+  return new Promise((resolve) => {
+    let timer = null;
+    addCleanup(() => { clearTimeout(timer); resolve(null); });
+    const tick = async () => {
+      if (!isLive()) return resolve(null);
+      let job;
+      try {
+        job = await api(`/jobs/${id}`);
+      } catch (err) {
+        if (isLive()) showError(err);
+        return resolve(null);
+      }
+      if (!isLive()) return resolve(null);
+      onUpdate(job);
+      if (job.status === "queued" || job.status === "running") timer = setTimeout(tick, everyMs);
+      else resolve(job);
+    };
+    tick();
+  });
+}
+
 // ---------------------------------------------------------------------------------- data
 export async function getProject(pid) {
   const p = await api(`/projects/${pid}`);
@@ -152,5 +178,5 @@ export async function openIn3D(target = {}) {
 /** What a view module gets from the app: the shared helpers and its cleanup list. */
 export const ui = {
   $, el, mount, crumbs, guarded, showError, clearError, toast, colour, css, getProject, state,
-  addCleanup, openIn3D,
+  addCleanup, openIn3D, followJob,
 };

@@ -109,12 +109,11 @@ function scatterSvg(rows) {
 /** Render the evaluation page of project `pid`. `ui` holds the app's shared helpers;
  * `isCurrent()` says whether this page is still the routed one. */
 export async function renderEvaluation(ui, pid, isCurrent) {
-  const { $, el, crumbs, guarded, showError, clearError, toast } = ui;
+  const { $, el, crumbs, guarded, clearError, toast, followJob } = ui;
   let alive = true;
-  let pollTimer = null;
+  let following = null; // the job the page shows
   ui.addCleanup(() => {
     alive = false;
-    clearTimeout(pollTimer);
   });
   const live = () => alive && isCurrent();
 
@@ -205,20 +204,10 @@ export async function renderEvaluation(ui, pid, isCurrent) {
   }
 
   async function poll(jobId) {
-    clearTimeout(pollTimer);
-    if (!live()) return;
-    let job;
-    try {
-      job = await api(`/jobs/${jobId}`);
-    } catch (err) {
-      if (live()) showError(err);
-      return;
-    }
-    if (!live()) return;
-    showJob(job);
-    if (job.status === "queued" || job.status === "running") {
-      pollTimer = setTimeout(() => poll(jobId), POLL_MS);
-    } else if (job.status === "succeeded") {
+    following = jobId;
+    const isLive = () => live() && following === jobId;
+    const job = await followJob(jobId, { onUpdate: showJob, isLive, everyMs: POLL_MS });
+    if (job?.status === "succeeded") {
       showResult(job.result || {});
       toast(`Evaluation ${job.id} done`);
     }

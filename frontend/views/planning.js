@@ -420,17 +420,16 @@ export async function renderPlanningList(ui, isCurrent) {
 /** One planning session `sid`: its table, next action, plots, steps, observation upload and
  * the experiment job. */
 export async function renderPlanningSession(ui, sid, isCurrent) {
-  const { el, crumbs, guarded, toast, state } = ui;
+  const { el, crumbs, guarded, toast, state, followJob } = ui;
   crumbs([["Planning", "#/planning"], [`session ${sid}`]]);
   const view = document.querySelector("#view");
   let alive = true;
-  let pollTimer = null;
+  let following = null; // the experiment job the page shows
   const blobUrls = [];
   const s = { session: null, steps: [], job: null };
   state.planning = s;
   ui.addCleanup(() => {
     alive = false;
-    clearTimeout(pollTimer);
     blobUrls.forEach((u) => URL.revokeObjectURL(u));
   });
   const live = () => alive && isCurrent();
@@ -826,20 +825,19 @@ export async function renderPlanningSession(ui, sid, isCurrent) {
     img.hidden = false;
   }
 
-  async function poll(jobId) {
-    clearTimeout(pollTimer);
-    if (!live()) return;
-    const job = await api(`/jobs/${jobId}`);
-    if (!live()) return;
-    showJob(job);
-    if (job.status === "queued" || job.status === "running") {
-      pollTimer = setTimeout(() => guarded(() => poll(jobId)), 500);
-    } else if (job.status === "succeeded") {
-      toast(`Experiment ${job.id} done`);
-      await showPlot(job.id);
-    } else {
-      throw new Error(`Experiment job ${job.id} ${job.status}: ${job.error || "no reason given"} — to fix: run it again (fewer steps or targets take less time).`);
-    }
+  /** Follow the experiment job into its bar; its plot when it succeeds, the reason otherwise. */
+  function poll(jobId) {
+    following = jobId;
+    return guarded(async () => {
+      const job = await followJob(jobId, { onUpdate: showJob, isLive: () => live() && following === jobId });
+      if (!job) return;
+      if (job.status === "succeeded") {
+        toast(`Experiment ${job.id} done`);
+        await showPlot(job.id);
+      } else {
+        throw new Error(`Experiment job ${job.id} ${job.status}: ${job.error || "no reason given"} — to fix: run it again (fewer steps or targets take less time).`);
+      }
+    });
   }
 
   expForm.addEventListener("submit", (ev) => {
@@ -865,7 +863,7 @@ export async function renderPlanningSession(ui, sid, isCurrent) {
         throw e;
       }
       showJob({ progress: 0, ...job });
-      await poll(job.id);
+      poll(job.id); // (followed apart: the button is free again at once, as before)
     }, byId("pl-exp-run"));
   });
 

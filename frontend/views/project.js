@@ -4,15 +4,14 @@ import { api, ApiError, download, fetchBlob, listAll } from "../api.js";
 
 /** Render project `pid`; `current()` says whether this view is still the routed one. */
 export async function renderProject(ui, pid, current) {
-  const { $, el, mount, crumbs, guarded, showError, toast, getProject, openIn3D, addCleanup, state } = ui;
+  const { $, el, mount, crumbs, guarded, showError, toast, getProject, openIn3D, addCleanup, state, followJob } = ui;
   mount("#tpl-project");
   crumbs([["Projects", "#/"], [`project ${pid}`]]);
   const blobUrls = [];
   let alive = true;
-  let pollTimer = null;
+  let following = null; // the label job the panel shows
   addCleanup(() => {
     alive = false;
-    clearTimeout(pollTimer);
     blobUrls.forEach((u) => URL.revokeObjectURL(u));
   });
 
@@ -286,25 +285,13 @@ export async function renderProject(ui, pid, current) {
   }, ev.currentTarget));
 
   async function poll(jobId) {
-    clearTimeout(pollTimer);
-    if (!alive) return;
-    let job;
-    try {
-      job = await api(`/jobs/${jobId}`);
-    } catch (err) {
-      showError(err);
-      return;
-    }
-    if (!alive) return;
-    showJob(job);
-    if (job.status === "queued" || job.status === "running") {
-      pollTimer = setTimeout(() => poll(jobId), 500);
-    } else {
-      if (job.status === "failed") showError(`Label job ${job.id} failed: ${job.error || "no error text"}`);
-      else if (job.status === "succeeded") toast(`Label job ${job.id} done`);
-      await guarded(loadJobs);
-      await guarded(loadImages);
-    }
+    following = jobId;
+    const job = await followJob(jobId, { onUpdate: showJob, isLive: () => alive && following === jobId });
+    if (!job) return;
+    if (job.status === "failed") showError(`Label job ${job.id} failed: ${job.error || "no error text"}`);
+    else if (job.status === "succeeded") toast(`Label job ${job.id} done`);
+    await guarded(loadJobs);
+    await guarded(loadImages);
   }
 
   async function loadJobs() {

@@ -10,20 +10,14 @@ const fmt = (x, digits = 3) => (x == null || Number.isNaN(x) ? "–" : Number(x)
 
 /** Render the segmenter page of project `pid`; `isCurrent()` says whether it is still routed. */
 export async function renderSegmenters(ui, pid, isCurrent) {
-  const { $, el, crumbs, guarded, showError, clearError, toast } = ui;
+  const { $, el, crumbs, guarded, showError, clearError, toast, followJob } = ui;
   let alive = true;
-  const timers = new Set();
   const blobs = [];
   ui.addCleanup(() => {
     alive = false;
-    timers.forEach(clearTimeout);
     blobs.forEach((u) => URL.revokeObjectURL(u));
   });
   const live = () => alive && isCurrent();
-  const later = (fn, ms) => {
-    const t = setTimeout(() => { timers.delete(t); fn(); }, ms);
-    timers.add(t);
-  };
 
   crumbs([["Projects", "#/"], [`project ${pid}`, `#/p/${pid}`], ["Segmenter"]]);
   const num = (id, value, attrs) => el("input", { id, type: "number", value: String(value), ...attrs });
@@ -110,18 +104,9 @@ export async function renderSegmenters(ui, pid, isCurrent) {
 
   /** Poll job `id` into the line `prefix` until it ends; then `done(job)`. */
   async function follow(prefix, id, done) {
-    if (!live()) return;
-    let job;
-    try {
-      job = await api(`/jobs/${id}`);
-    } catch (err) {
-      if (live()) showError(err);
-      return;
-    }
-    if (!live()) return;
-    const working = prefix === "seg-job" ? trainingLine(job) : showJob(prefix, job);
-    if (working) later(() => follow(prefix, id, done), POLL_MS);
-    else done(job);
+    const onUpdate = (job) => (prefix === "seg-job" ? trainingLine(job) : showJob(prefix, job));
+    const job = await followJob(id, { onUpdate, isLive: live, everyMs: POLL_MS });
+    if (job) done(job);
   }
 
   // ---------------------------------------------------------------------- training

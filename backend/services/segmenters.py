@@ -477,10 +477,10 @@ def curve_png(row: Segmenter) -> bytes:
     )
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
     ax_iou = ax.twinx()
-    for name in series:
-        ys = [p.get(name) for p in points]
+    for k, name in enumerate(series):  # one colour per series across both axes
         target = ax_iou if "iou" in name.lower() else ax
-        target.plot(x, [np.nan if y is None else y for y in ys], label=name, marker=".")
+        ys = [np.nan if p.get(name) is None else p[name] for p in points]
+        target.plot(x, ys, label=name, marker=".", color=f"C{k}")
     ax.set_xlabel("epoch")
     ax.set_ylabel("loss")
     ax_iou.set_ylabel("IoU")

@@ -14,6 +14,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 pytestmark = [pytest.mark.browser]
 
@@ -172,7 +173,12 @@ def test_label_job_cancel(page: Any, server: Any) -> None:
     page.wait_for_selector("#job-box[data-status]")
     if page.locator("#job-box").get_attribute("data-status") not in ("queued", "running"):
         pytest.skip("a worker already ran the job")
-    page.click("#job-cancel")
+    try:
+        page.click("#job-cancel", timeout=5000)
+    except PlaywrightTimeout:  # the session's worker (another file's) ran it meanwhile
+        if page.locator("#job-box").get_attribute("data-status") in ("succeeded", "failed"):
+            pytest.skip("a worker finished the job before the cancel")
+        raise
     page.wait_for_selector("#job-box[data-status='cancelled'], #job-box[data-status='succeeded']")
     if page.locator("#job-box").get_attribute("data-status") == "succeeded":
         pytest.skip("a worker finished the job before the cancel")

@@ -244,8 +244,9 @@ class BoardPhotos(BaseModel):
 
     model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
 
-    board_cols: int = Field(gt=1, le=100, description="inner corners along a row")
-    board_rows: int = Field(gt=1, le=100, description="inner corners along a column")
+    # OpenCV's corner detector needs 3 inner corners a side or more (2 raised a 500)
+    board_cols: int = Field(ge=3, le=100, description="inner corners along a row")
+    board_rows: int = Field(ge=3, le=100, description="inner corners along a column")
     square_m: float = Field(gt=0, le=1, description="m")
     name: Name = "calibrated"
 

@@ -63,6 +63,11 @@ def test_camera_from_photos_corners_errors_and_refusals(stack):
         files=files,
     )
     assert r.status_code == 422 and "board_cols" in r.json()["detail"][0]["loc"]
+    # a grid OpenCV cannot look for (under 3 inner corners a side): 422 naming it, not a 500
+    r = c.post(
+        f"{API}/projects/{pid}/cameras/calibrate/photos", headers=h, data=_form(2), files=files
+    )
+    assert r.status_code == 422 and "board_cols" in r.json()["detail"][0]["loc"], r.text
 
 
 def test_tracker_fit_returns_each_pairs_residual(stack):

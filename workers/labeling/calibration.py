@@ -144,6 +144,8 @@ def find_board_corners(gray: np.ndarray, board: BoardSpec) -> np.ndarray | None:
     corner, which calibration does not mind: the board pose turns with it)."""
     if gray.ndim != 2:
         raise ValueError(f"gray: expected an (H, W) image, got shape {gray.shape}")
+    if board.cols < 3 or board.rows < 3:  # OpenCV's detector refuses smaller grids
+        raise ValueError("board: finding corners needs cols, rows >= 3")
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
     found, corners = cv2.findChessboardCorners(gray, (board.cols, board.rows), flags=flags)
     if not found or corners is None or len(corners) != board.cols * board.rows:

@@ -15,6 +15,7 @@ from sqlalchemy.orm.exc import StaleDataError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.errors import ServiceError, database_error_handler
+from backend.nul import RejectNul
 from backend.runtime import Runtime, build_runtime
 from backend.settings import Settings
 
@@ -147,6 +148,9 @@ def create_app(settings: Settings, *, runtime: Runtime | None = None) -> FastAPI
         app.include_router(router, prefix=API_PREFIX)
     if FRONTEND_DIR.is_dir():
         app.mount("/", StaticFiles(directory=FRONTEND_DIR, html=True), name="frontend")
+    app.add_middleware(
+        RejectNul
+    )  # inside BodyLimit (added last: outermost), which caps what it reads
     app.add_middleware(
         BodyLimit,
         max_upload_bytes=settings.max_upload_bytes,

@@ -9,11 +9,12 @@ from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
+from backend.nul import forbid_nul_text
 from backend.settings import Settings
 
 
 def make_engine(settings: Settings) -> Engine:
-    """Build the engine for the configured database."""
+    """Build the engine for the configured database (text holding a NUL refused: `backend.nul`)."""
     url = settings.resolved_database_url
     if url.startswith("sqlite"):
         settings.ensure_dirs()
@@ -31,14 +32,17 @@ def make_engine(settings: Settings) -> Engine:
             cur.execute(f"PRAGMA busy_timeout={int(busy_s * 1000)}")
             cur.close()
 
+        forbid_nul_text(engine)
         return engine
     # pre-ping: a connection that died while the server was away is replaced, not used (the
     # service recovers without a restart); connect_timeout: a request fails (503) rather than
     # hangs while the server is unreachable
     connect_args = {"connect_timeout": 5} if url.startswith("postgresql") else {}
-    return create_engine(
+    engine = create_engine(
         url, pool_pre_ping=True, pool_size=5, max_overflow=10, connect_args=connect_args
     )
+    forbid_nul_text(engine)  # PostgreSQL's driver raises on a NUL in text: a 422 instead
+    return engine
 
 
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:

@@ -176,7 +176,6 @@ def test_a_wrong_password_and_an_unknown_name_get_the_same_answer_and_work(stack
         ("wrong password", user["name"]),
         ("unknown name", unique("nobody")),
         ("no password", no_password["name"]),
-        ("NUL in the name", "a\x00b"),
     ):
         checked.clear()
         r = login(stack, name, "not the password")
@@ -187,6 +186,11 @@ def test_a_wrong_password_and_an_unknown_name_get_the_same_answer_and_work(stack
             assert checked == [passwords.DUMMY_HASH], case
     assert len({str(a) for a in answers.values()}) == 1, answers
     assert answers["unknown name"] == (401, WRONG, "Bearer")
+    # a name with a NUL is nobody's, on every database: refused as text before any check
+    checked.clear()
+    r = login(stack, "a\x00b", "not the password")
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "name"], r.text
+    assert checked == []
     checked.clear()
     assert login(stack, user["name"], "correct horse").status_code == 200
     assert len(checked) == 1

@@ -1,4 +1,5 @@
-"""The demo project `make run` seeds so a new user sees images, instances and masks at once."""
+"""The demo project `make run` seeds so a new user sees images, instances and masks at once
+(and can score them: the scene's own masks are its ground truth)."""
 
 from __future__ import annotations
 
@@ -103,6 +104,7 @@ def seed_demo(settings: Settings, *, n_views: int = 8, seed: int = 7) -> int | N
             description=f"A synthetic scene: 3 cables seen from {n_views} eye-in-hand views, "
             "labelled once with the tracker pen.",
         )
+        _seed_ground_truth(s, project_id, scene)
         projects.update_project(
             s, SEED_PRINCIPAL, project_id=project_id, changes={"name": DEMO_NAME}
         )
@@ -117,6 +119,35 @@ def seed_demo(settings: Settings, *, n_views: int = 8, seed: int = 7) -> int | N
         _seed_planning(s, runtime, project_id)
         log.info("demo.created project_id=%s label_job=%s", project_id, job.id)
         return project_id
+
+
+def _seed_ground_truth(s, project_id: int, scene) -> None:
+    """The scene's own visible masks as the project's ground truth (a COCO dict, as a user
+    uploads one), so that the evaluation page scores the label job's masks at once."""
+    from backend.services import evaluation
+    from workers.labeling.coco import encode_rle
+
+    images: list[dict] = []
+    annotations: list[dict] = []
+    H, W = scene.intrinsics.height, scene.intrinsics.width
+    for i in range(scene.n_views):
+        images.append({"id": i + 1, "file_name": f"view_{i:02d}.png", "width": W, "height": H})
+        for mask in scene.gt_masks(i):
+            if mask.any():
+                annotations.append(
+                    {
+                        "id": len(annotations) + 1,
+                        "image_id": i + 1,
+                        "category_id": 1,
+                        "segmentation": encode_rle(mask),
+                    }
+                )
+    coco = {
+        "images": images,
+        "annotations": annotations,
+        "categories": [{"id": 1, "name": "cable"}],
+    }
+    evaluation.import_ground_truth(s, SEED_PRINCIPAL, project_id=project_id, coco=coco)
 
 
 def _seed_planning(s, runtime, project_id: int) -> None:

@@ -656,6 +656,12 @@ def correct(
     )
 
 
+@router.get("/ground-truth")
+def ground_truth_summary(project_id: IdPath, session: SessionDep, principal: PrincipalDep) -> dict:
+    """How much ground truth the project holds (images and DLOs; 0 where none was imported)."""
+    return evaluation_svc.ground_truth_summary(session, principal, project_id=project_id)
+
+
 @router.put("/ground-truth")
 def import_ground_truth(
     project_id: IdPath,

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 from pydantic import ValidationError
-from sqlalchemy import delete, select
+from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from backend.auth import Principal, get_project_for
@@ -89,6 +89,18 @@ def _gt_mask(seg: Any, im: Image, *, at: str) -> np.ndarray:
         return mask_utils.decode(mask_utils.merge(parts)).astype(bool)
     except Exception as exc:  # noqa: BLE001 - pycocotools raises bare exceptions
         raise field_error(at, f"does not decode: {exc}") from exc
+
+
+def ground_truth_summary(session: Session, principal: Principal, *, project_id: int) -> dict:
+    """How much ground truth the project holds: {"images": n, "annotations": n} (0 and 0 where
+    none was imported), for a page that says whether there is any to score against."""
+    get_project_for(session, principal, project_id)
+    images, annotations = session.execute(
+        select(
+            func.count(func.distinct(GroundTruthMask.image_id)), func.count(GroundTruthMask.id)
+        ).where(GroundTruthMask.project_id == project_id)
+    ).one()
+    return {"images": int(images), "annotations": int(annotations)}
 
 
 def import_ground_truth(

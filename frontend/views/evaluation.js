@@ -305,15 +305,23 @@ export async function renderEvaluation(ui, pid, isCurrent) {
               el("td", { class: `num iou ${im.mean_iou < 0.5 ? "bad" : ""}` }, fmt(im.mean_iou)))))))));
   }
 
-  // the latest evaluation of the project: its result, or its bar while it runs
+  // what ground truth the project holds, then its latest evaluation: its result, or its bar
+  // while it runs
   await guarded(async () => {
-    const page = await api(`/projects/${pid}/jobs?kind=evaluate&limit=1`);
+    const [gt, page] = await Promise.all([
+      api(`/projects/${pid}/ground-truth`),
+      api(`/projects/${pid}/jobs?kind=evaluate&limit=1`),
+    ]);
     if (!live()) return;
-    const job = page.items[0];
-    if (!job) {
-      $("#gt-status").textContent = "Upload the ground truth, then run the evaluation.";
-      return;
+    const status = $("#gt-status");
+    if (!status.textContent) { // (an upload answered meanwhile says more)
+      status.textContent = gt.annotations
+        ? `The project holds ${gt.annotations} ground-truth DLO${gt.annotations === 1 ? "" : "s"} in `
+          + `${gt.images} image${gt.images === 1 ? "" : "s"}; a file uploaded here replaces them.`
+        : "Upload the ground truth, then run the evaluation.";
     }
+    const job = page.items[0];
+    if (!job) return;
     showJob(job);
     if (job.status === "queued" || job.status === "running") poll(job.id);
     else if (job.status === "succeeded") showResult(job.result || {});

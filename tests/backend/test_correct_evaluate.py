@@ -135,12 +135,15 @@ def test_ground_truth_and_evaluate_job(stack, consumer):
             }
         ],
     }
+    gt_url = f"{API}/projects/{pid}/ground-truth"
+    assert c.get(gt_url, headers=h).json() == {"images": 0, "annotations": 0}
     r = c.put(
-        f"{API}/projects/{pid}/ground-truth",
+        gt_url,
         headers=h,
         files={"file": ("gt.json", io.BytesIO(json.dumps(coco).encode()), "application/json")},
     )
     assert r.status_code == 200 and r.json() == {"images": 1, "annotations": 1}, r.text
+    assert c.get(gt_url, headers=h).json() == {"images": 1, "annotations": 1}
     job = c.post(f"{API}/projects/{pid}/jobs", json={"kind": "evaluate"}, headers=h).json()
     result = stack.wait_job(job["id"])
     assert result["status"] == "succeeded", result
@@ -156,6 +159,7 @@ def test_ground_truth_and_evaluate_job(stack, consumer):
         files={"file": ("gt.json", io.BytesIO(json.dumps(coco).encode()), "application/json")},
     )
     assert r.status_code == 422
+    assert c.get(gt_url, headers=h).json() == {"images": 1, "annotations": 1}  # kept
 
 
 def test_malformed_ground_truth_is_422_naming_the_part(stack):

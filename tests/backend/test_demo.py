@@ -9,7 +9,7 @@ from sqlalchemy import func, select
 def test_seed_demo_replaces_a_half_built_demo_and_runs_once(tmp_path):
     from backend.demo import DEMO_NAME, SEED_PRINCIPAL, SEEDING_NAME, seed_demo
     from backend.migrate import upgrade
-    from backend.orm import Image, Instance, Job, PlanningSession, Project
+    from backend.orm import GroundTruthMask, Image, Instance, Job, PlanningSession, Project
     from backend.runtime import build_runtime
     from backend.services import projects
     from backend.settings import Settings
@@ -35,4 +35,5 @@ def test_seed_demo_replaces_a_half_built_demo_and_runs_once(tmp_path):
         assert count(Instance) == 3
         assert count(Job) == 1
         assert count(PlanningSession) == 1  # the demo session is the demo project's
+        assert count(GroundTruthMask) == 6  # the scene's masks: 3 cables in each of 2 views
     assert seed_demo(settings, n_views=2) is None

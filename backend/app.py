@@ -15,9 +15,9 @@ from sqlalchemy.orm.exc import StaleDataError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.errors import ServiceError, database_error_handler
-from backend.nul import RejectNul
 from backend.runtime import Runtime, build_runtime
 from backend.settings import Settings
+from backend.text_checks import RejectNul
 
 log = logging.getLogger("dlolab.api")
 FRONTEND_DIR = Path(__file__).resolve().parents[1] / "frontend"

@@ -9,12 +9,13 @@ from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
-from backend.nul import forbid_nul_text
 from backend.settings import Settings
+from backend.text_checks import forbid_nul_text
 
 
 def make_engine(settings: Settings) -> Engine:
-    """Build the engine for the configured database (text holding a NUL refused: `backend.nul`)."""
+    """Build the engine for the configured database (refusing text holding a NUL:
+    `backend.text_checks`)."""
     url = settings.resolved_database_url
     if url.startswith("sqlite"):
         settings.ensure_dirs()

@@ -1,7 +1,12 @@
-"""Text holding a NUL (U+0000) is a 422 naming where it is, on SQLite and on PostgreSQL
-(whose driver raised on it: a 500 the schemathesis test found), and nothing is stored."""
+"""Text the databases cannot store is a 422 naming where it is, on SQLite and on PostgreSQL,
+and nothing is stored: a NUL (U+0000; PostgreSQL's driver raised on it, a 500 the
+schemathesis test found), and an uploaded file's name longer than its column (PostgreSQL
+raised, a 500; SQLite stored it whole)."""
 
 from __future__ import annotations
+
+import cv2
+import numpy as np
 
 from tests.backend.board_photos import BOARD, board_pngs
 
@@ -51,3 +56,18 @@ def test_a_nul_in_a_form_field_is_refused_before_the_database(stack):
     form["name"] = "wrist cam"
     r = c.post(f"{API}/projects/{pid}/cameras/calibrate/photos", headers=h, data=form, files=files)
     assert r.status_code == 201, r.text
+
+
+def test_a_file_name_longer_than_its_column_is_a_422(stack):
+    c, h = stack.client, stack.admin
+    pid = c.post(f"{API}/projects", json={"name": "long names"}, headers=h).json()["id"]
+    ok, png = cv2.imencode(".png", np.full((20, 30, 3), 200, np.uint8))
+    assert ok
+    url = f"{API}/projects/{pid}/images"
+    r = c.post(url, headers=h, files={"file": ("x" * 700 + ".png", png.tobytes(), "image/png")})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["loc"] == ["body", "file_name"]
+    assert "at most 500 characters (704 given)" in r.json()["detail"][0]["msg"]
+    assert c.get(url, headers=h).json()["total"] == 0
+    r = c.post(url, headers=h, files={"file": ("x" * 496 + ".png", png.tobytes(), "image/png")})
+    assert r.status_code == 201, r.text  # 500 exactly is the column's

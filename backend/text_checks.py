@@ -1,11 +1,13 @@
-"""Text holding a NUL character (U+0000) is refused with a 422 naming where it is.
+"""Text the databases cannot store is refused with a 422 naming where it is.
 
-PostgreSQL cannot store a NUL in text (its driver raised, a 500) and SQLite's C strings end at
-one, so neither database is asked to. `RejectNul` checks a request's path, query and JSON
-body before any route runs (the 422 names the field, as FastAPI's own do); `forbid_nul_text`
-is the backstop on the engine for what arrives another way (a multipart form's fields, a
-file name): a statement with such a parameter is not sent, and the request's transaction
-rolls back whole."""
+A NUL character (U+0000): PostgreSQL cannot store one in text (its driver raised, a 500) and
+SQLite's C strings end at one, so neither database is asked to. `RejectNul` checks a request's
+path, query and JSON body before any route runs (the 422 names the field, as FastAPI's own
+do); `forbid_nul_text` is the backstop on the engine for what arrives another way (a multipart
+form's fields, a file name): a statement with such a parameter is not sent. Text longer than
+its column (an uploaded file's name over 500 characters: PostgreSQL raised, a 500, and SQLite
+stored it whole) is refused before the row is written (`check_text_lengths`, on every table).
+Either way the request's transaction rolls back whole."""
 
 from __future__ import annotations
 
@@ -15,11 +17,12 @@ from typing import Any
 from urllib.parse import parse_qsl
 
 from fastapi.responses import JSONResponse
-from sqlalchemy import event
+from sqlalchemy import String, event
 from sqlalchemy.engine import Engine
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.errors import Unprocessable
+from backend.orm import Base
 
 MESSAGE = "text may not contain a NUL character (U+0000)"
 
@@ -139,3 +142,31 @@ def forbid_nul_text(engine: Engine) -> None:
             # bound names are the column's, numbered where a statement binds it more than once
             field = re.sub(r"(__\d+|_m?\d+)$", "", name) if name[:1].isalpha() else "a text field"
             raise Unprocessable([{"loc": ["body", field], "msg": MESSAGE, "type": "value_error"}])
+
+
+def _overlong(mapper: Any, target: Any) -> tuple[str, int, int] | None:
+    """(attribute, its column's length, the value's) of the first text value of `target`
+    longer than its column allows, or None."""
+    for column in mapper.columns:
+        limit = getattr(column.type, "length", None)
+        if not isinstance(column.type, String) or not limit:
+            continue
+        key = mapper.get_property_by_column(column).key
+        value = target.__dict__.get(key)
+        if isinstance(value, str) and len(value) > limit:
+            return key, int(limit), len(value)
+    return None
+
+
+def check_text_lengths(mapper: Any, _connection: Any, target: Any) -> None:
+    """Mapper event (before insert and update, every table): a text value longer than its
+    column -> 422 naming the attribute, before anything is written."""
+    found = _overlong(mapper, target)
+    if found is not None:
+        key, limit, n = found
+        msg = f"at most {limit} characters ({n} given)"
+        raise Unprocessable([{"loc": ["body", key], "msg": msg, "type": "string_too_long"}])
+
+
+event.listen(Base, "before_insert", check_text_lengths, propagate=True)
+event.listen(Base, "before_update", check_text_lengths, propagate=True)

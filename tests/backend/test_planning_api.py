@@ -242,6 +242,26 @@ def test_perceive_mask(stack):
     assert bad.status_code == 422 and "T_robot_camera" in bad.json()["detail"][0]["loc"]
 
 
+@pytest.mark.parametrize("density", [0.3, 0.5])
+def test_a_noise_mask_is_a_422_at_once(stack, density):
+    """Random pixels are no DLOs: a 422 saying why, in well under a second (the skeleton's
+    thousands of pieces, or one crossing of thousands of branches, ran for minutes)."""
+    _, intr, T, _ = _render_rope_mask()
+    noise = (np.random.default_rng(0).random((480, 640)) < density).astype(np.uint8) * 255
+    ok, png = cv2.imencode(".png", noise)
+    meta = {"intrinsics": intr, "T_robot_camera": T.tolist(), "table_z": 0.0}
+    for route in ("perceive", "perceive-all"):
+        r = stack.client.post(
+            f"{API}/planning/{route}",
+            headers=stack.admin,
+            files={"file": ("noise.png", png.tobytes(), "image/png")},
+            data={"meta": json.dumps(meta)},
+        )
+        assert r.status_code == 422, r.text
+        assert r.json()["detail"][0]["loc"] == ["body", "file"]
+        assert "is it a DLO mask?" in r.json()["detail"][0]["msg"]
+
+
 def test_session_closed_loop(stack):
     from workers.planning.simsystem import SimulatedRope
 

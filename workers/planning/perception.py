@@ -35,6 +35,12 @@ JOIN_MAX_BEND = math.radians(45)  # ... when one continues the other within this
 JOIN_OPEN_GAP_WIDTHS = 6.0  # two chain ends that are no skeleton tips: this far apart ...
 JOIN_OPEN_MAX_BEND = math.radians(75)  # ... and within this angle
 TIP_NEAR_PX = 3.0  # a chain end this close to a skeleton free end is a DLO end
+# more branches than this at one crossing is not DLOs (mBEST's masks: 8 at most); a noise
+# mask's one cluster of thousands made the pairing run for minutes
+MAX_CROSSING_BRANCHES = 32
+# more separate pieces of line than this is not DLOs either (mBEST's masks: 5 at most): the
+# joining of their ends grows with the cube of their number
+MAX_LINE_PIECES = 200
 
 
 # ----------------------------------------------------------------------------- camera helpers
@@ -474,6 +480,11 @@ def _join_chain_ends(
     along another one for a while leaves the crossing at a sharper angle than it came in).
     """
     chains = [c for c in chains if len(c) >= 2]
+    if len(chains) > MAX_LINE_PIECES:
+        raise ValueError(
+            f"mask: its skeleton falls into {len(chains)} pieces of line, more than DLOs make "
+            f"(at most {MAX_LINE_PIECES}): is it a DLO mask?"
+        )
 
     def is_open(p: np.ndarray) -> bool:
         if tips is None or len(tips) == 0:
@@ -665,13 +676,20 @@ def _branch_links(
     g: _Graph, internal: np.ndarray, root: list[int], near: float, far: float
 ) -> dict[_Branch, _Branch | None]:
     """At every cluster its branches paired by minimal bending (`_best_pairing`, directions
-    measured near..far px along them) -> {branch: the branch it continues into, or None}."""
+    measured near..far px along them) -> {branch: the branch it continues into, or None};
+    ValueError where more than MAX_CROSSING_BRANCHES meet at one cluster (noise, not DLOs)."""
     branches: dict[int, list[_Branch]] = {}
     for i, s in enumerate(g.segs):
         if not s.alive or internal[i]:
             continue
         for side, node in ((0, s.a), (1, s.b)):
             branches.setdefault(root[node], []).append((i, side))
+    worst = max((len(br) for br in branches.values()), default=0)
+    if worst > MAX_CROSSING_BRANCHES:
+        raise ValueError(
+            f"mask: {worst} branches of its skeleton meet at one place, which no DLOs do "
+            f"(at most {MAX_CROSSING_BRANCHES}): is it a DLO mask?"
+        )
     link: dict[_Branch, _Branch | None] = {}
     for _, br in branches.items():
         if len(br) == 1:

@@ -254,6 +254,38 @@ def test_point_cloud_observation(stack):
     assert r.status_code == 422 and _field(r) == ["body.file"], r.text
 
 
+_PLY = "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+BAD_PLYS = {  # malformed PLY files -> a word of the 422's message
+    "no vertices in the body": (_PLY + "property float z\nend_header\n", "body holds 0"),
+    "short vertex lines": (_PLY + "property float z\nend_header\n0 0\n1 1\n", "vertex 0"),
+    "a count that is no number": (_PLY.replace(" 2", " two") + "end_header\n", "element"),
+    "a property without its name": (_PLY + "property float\nend_header\n", "property"),
+    "an unknown type": (_PLY + "property half z\nend_header\n", "half"),
+    "an unknown format": (_PLY.replace("ascii", "text") + "end_header\n", "format"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_PLYS))
+def test_a_malformed_ply_is_a_422_naming_file(stack, case):
+    """Every malformed PLY is a 422 naming `file` and what is wrong, on the perceive route and
+    as a session's observation (some raised IndexError: a 500)."""
+    text, word = BAD_PLYS[case]
+    meta = {"kind": "cloud", "intrinsics": INTR, "T_robot_camera": T.tolist()}
+    sess = new_session(stack, kd=10.0, kb=0.5)
+    r = post_file(stack, sess["id"], text.encode(), meta, name="c.ply")
+    assert r.status_code == 422 and _field(r) == ["body.file"], r.text
+    assert word in r.text, r.text
+    r = stack.client.post(
+        f"{API}/planning/perceive-cloud",
+        headers=stack.admin,
+        files={"file": ("c.ply", text.encode(), "application/octet-stream")},
+        data={"meta": json.dumps(meta)},
+    )
+    assert r.status_code == 422 and _field(r) == ["body.file"], r.text
+    steps = stack.client.get(f"{API}/planning/sessions/{sess['id']}/steps", headers=stack.admin)
+    assert steps.status_code == 200 and steps.json() == [], steps.text  # nothing stored
+
+
 def test_session_in_a_project_is_its_members(stack):
     owner, _ = make_user(stack, "ps-owner")
     member, mid = make_user(stack, "ps-member")

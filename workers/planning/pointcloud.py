@@ -73,61 +73,115 @@ _PLY_TYPES = {
 }
 
 
-def _read_ply(raw: bytes) -> np.ndarray:
-    """Vertices x, y, z of a PLY file."""
-    end = raw.find(b"end_header")
-    if end < 0:
-        raise ValueError("points: PLY without end_header")
-    header = raw[:end].decode("ascii", "replace").splitlines()
-    body = raw[raw.index(b"\n", end) + 1 :]
-    fmt, n, props, in_vertex = "ascii", 0, [], False
-    for line in header:
+_PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+
+
+def _ply_header(lines: list[str]) -> tuple[str, int, list[tuple[str, str]]]:
+    """A PLY header's lines -> (format, vertex count, vertex properties [(name, struct code)]).
+    ValueError ("points: ...") naming the line that is wrong: the vertices must be the first
+    element (what comes before them in a binary body is not skipped), of scalar properties."""
+    fmt, n, props, element = "", -1, [], ""
+    for line in lines[1:]:
         t = line.split()
-        if not t:
+        if not t or t[0] in ("comment", "obj_info"):
             continue
         if t[0] == "format":
+            if len(t) < 2 or t[1] not in _PLY_FORMATS:
+                raise ValueError(f"points: PLY format {line!r}: expected one of {_PLY_FORMATS}")
             fmt = t[1]
         elif t[0] == "element":
-            in_vertex = t[1] == "vertex"
-            if in_vertex:
+            if len(t) != 3 or not t[2].isdigit():
+                raise ValueError(f"points: PLY {line!r}: expected 'element <name> <count>'")
+            if not element and t[1] != "vertex":
+                raise ValueError(f"points: PLY element {t[1]!r} before the vertices")
+            element = t[1]
+            if element == "vertex":
                 n = int(t[2])
-        elif t[0] == "property" and in_vertex:
-            if t[1] == "list":
-                raise ValueError("points: list properties on vertices are not supported")
+        elif t[0] == "property" and element == "vertex":
+            if len(t) >= 2 and t[1] == "list":
+                raise ValueError("points: PLY list properties on vertices are not supported")
+            if len(t) != 3 or t[1] not in _PLY_TYPES:
+                raise ValueError(
+                    f"points: PLY {line!r}: expected 'property <type> <name>' with a type of "
+                    f"{sorted(_PLY_TYPES)}"
+                )
             props.append((t[2], _PLY_TYPES[t[1]]))
+    if not fmt:
+        raise ValueError("points: PLY without a format line")
+    if n < 0:
+        raise ValueError("points: PLY without 'element vertex <count>'")
+    return fmt, n, props
+
+
+def _read_ply(raw: bytes) -> np.ndarray:
+    """Vertices x, y, z of a PLY file; ValueError ("points: ...") where it is malformed or
+    holds fewer vertices than its header says."""
+    end = raw.find(b"end_header")
+    nl = raw.find(b"\n", end)
+    if end < 0 or nl < 0:
+        raise ValueError("points: PLY without an 'end_header' line")
+    fmt, n, props = _ply_header(raw[:end].decode("ascii", "replace").splitlines())
     names = [p[0] for p in props]
+    if len(set(names)) < len(names):
+        raise ValueError(f"points: PLY vertex properties named twice: {names}")
     if not all(k in names for k in ("x", "y", "z")):
         raise ValueError("points: PLY vertices need x, y, z")
     ix = [names.index(k) for k in ("x", "y", "z")]
+    body = raw[nl + 1 :]
     if fmt == "ascii":
-        rows = body.decode().split("\n")[:n]
-        A = np.array([[float(v) for v in r.split()[: len(props)]] for r in rows if r.strip()])
-        return A[:, ix]
+        rows = [r.split() for r in body.decode("ascii", "replace").splitlines() if r.strip()][:n]
+        if len(rows) < n:
+            raise ValueError(
+                f"points: the PLY header says {n} vertices; the body holds {len(rows)}"
+            )
+        short = next((i for i, r in enumerate(rows) if len(r) < len(props)), None)
+        if short is not None:
+            raise ValueError(
+                f"points: PLY vertex {short} holds {len(rows[short])} values, not the "
+                f"{len(props)} of the header"
+            )
+        try:
+            A = np.array([[float(r[i]) for i in ix] for r in rows], dtype=np.float64)
+        except ValueError as exc:
+            raise ValueError(f"points: a PLY vertex is not numbers ({exc})") from exc
+        return A.reshape(n, 3)
     endian = "<" if fmt == "binary_little_endian" else ">"
-    st = struct.Struct(endian + "".join(p[1] for p in props))
+    size = struct.calcsize(endian + "".join(p[1] for p in props))
+    if len(body) < n * size:
+        raise ValueError(
+            f"points: the PLY header says {n} vertices of {size} bytes; the body holds "
+            f"{len(body) // max(size, 1)}"
+        )
     dt = np.dtype([(nm, endian + tp) for nm, tp in props])
-    A = np.frombuffer(body[: n * st.size], dtype=dt, count=n)
+    A = np.frombuffer(body[: n * size], dtype=dt, count=n)
     return np.stack([A["x"], A["y"], A["z"]], axis=1).astype(np.float64)
+
+
+RANSAC_SAMPLE = 20_000  # points a plane hypothesis is scored on (a large cloud's subset)
 
 
 def ransac_plane(
     points: np.ndarray, *, threshold: float = 0.003, iterations: int = 200, seed: int = 0
 ) -> tuple[np.ndarray, float]:
-    """(N, 3) m -> plane (unit normal n with n_z >= 0, d) with n.p + d = 0, most inliers."""
+    """(N, 3) m -> plane (unit normal n with n_z >= 0, d) with n.p + d = 0, most inliers.
+    The hypotheses are drawn from and scored on at most RANSAC_SAMPLE of the points (a
+    seeded random subset: a cloud of millions costs what 20 000 do), the least-squares refit
+    uses every inlier."""
     P = np.asarray(points, dtype=np.float64)
     if P.shape[0] < 3:
         raise ValueError("points: need at least 3 points")
     rng = np.random.default_rng(seed)
+    S = P if len(P) <= RANSAC_SAMPLE else P[rng.choice(len(P), RANSAC_SAMPLE, replace=False)]
     best, best_in = (np.array([0.0, 0.0, 1.0]), 0.0), -1
     for _ in range(iterations):
-        a, b, c = P[rng.choice(P.shape[0], 3, replace=False)]
+        a, b, c = S[rng.choice(S.shape[0], 3, replace=False)]
         n = np.cross(b - a, c - a)
         nn = np.linalg.norm(n)
         if nn < 1e-12:
             continue
         n /= nn
         d = -n @ a
-        k = int((np.abs(P @ n + d) < threshold).sum())
+        k = int((np.abs(S @ n + d) < threshold).sum())
         if k > best_in:
             best, best_in = (n, d), k
     n, d = best

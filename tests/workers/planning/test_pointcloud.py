@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from models.polylines import resample_by_count
-from workers.planning.pointcloud import perceive_cloud, ransac_plane, read_points
+from workers.planning.pointcloud import RANSAC_SAMPLE, perceive_cloud, ransac_plane, read_points
 
 _spec = importlib.util.spec_from_file_location(
     "_perc_helpers", Path(__file__).with_name("test_perception.py")
@@ -64,6 +64,19 @@ def test_ransac_finds_table():
     cloud = synthetic_cloud(curve, table_z=0.02, radius=0.004, rng=rng)
     n, d = ransac_plane(cloud)
     assert n[2] > 0.999 and abs(-d - 0.02) < 0.001
+
+
+def test_ransac_scores_a_large_cloud_on_a_subset():
+    """A cloud over RANSAC_SAMPLE points: the hypotheses are scored on a subset, the refit on
+    all inliers finds the tilted table as well as on a small cloud."""
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(-0.5, 0.5, (RANSAC_SAMPLE * 5, 2))
+    z = 0.01 + 0.05 * xy[:, 0] + rng.normal(0, 0.0005, len(xy))  # ~3 degrees about y
+    clutter = rng.uniform(-0.5, 0.5, (len(xy) // 3, 3))  # a third as many points off it
+    n, d = ransac_plane(np.concatenate([np.column_stack([xy, z]), clutter]))
+    truth = np.array([-0.05, 0.0, 1.0]) / np.linalg.norm([-0.05, 0.0, 1.0])
+    assert np.degrees(np.arccos(min(n @ truth, 1.0))) < 0.1
+    assert abs(-d / n[2] - 0.01) < 0.0005
 
 
 def test_cloud_perception_matches_rope():

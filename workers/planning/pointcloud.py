@@ -4,8 +4,10 @@
 
 from __future__ import annotations
 
+import io
 import json
 import struct
+import warnings
 from typing import Any
 
 import cv2
@@ -26,10 +28,7 @@ def read_points(data: bytes | str | list) -> np.ndarray:
         if raw[:3] == b"ply":
             P = _read_ply(raw)
         elif raw.lstrip()[:1] in (b"[", b"{"):
-            try:
-                P = np.asarray(json.loads(raw.decode()), dtype=np.float64)
-            except (ValueError, TypeError) as exc:
-                raise ValueError(f"points: not a JSON list of [x, y, z] points ({exc})") from exc
+            P = _read_json(raw)
         else:
             P = _read_xyz(raw)
     if P.ndim != 2 or P.shape[1] < 3:
@@ -38,15 +37,44 @@ def read_points(data: bytes | str | list) -> np.ndarray:
     return P[np.all(np.isfinite(P), axis=1)]
 
 
-def _read_xyz(raw: bytes) -> np.ndarray:
-    """Points of an XYZ text file (x y z, optionally more columns, spaces or commas)."""
+_NUMBER_BYTES = b"0123456789.eE+- \t\r\n"
+
+
+def _read_json(raw: bytes) -> np.ndarray:
+    """Points of a JSON list [[x, y, z, ...], ...] (every point as long as the first).
+    Once its brackets and commas are those of such a list, numpy reads the numbers between
+    them (no Python object a value: a 50 MB upload stays a few times its size in memory);
+    any other JSON goes to json.loads, which names what is wrong with it."""
+    skeleton = raw.translate(None, _NUMBER_BYTES)  # only the brackets and commas are left
+    k = skeleton.find(b"]") - 1  # "[[" + (k - 1) commas + "]": the first point's length
+    if k >= 1 and skeleton[:2] == b"[[":
+        point = b"[" + b"," * (k - 1) + b"]"
+        n = (len(skeleton) - 1) // (len(point) + 1)
+        if skeleton == b"[" + b",".join([point] * n) + b"]":
+            text = raw.translate(bytes.maketrans(b"[],", b"   ")).decode("ascii")
+            try:  # a token that is no number: json.loads below says where
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", DeprecationWarning)
+                    values = np.fromstring(text, dtype=np.float64, sep=" ")
+            except ValueError:
+                values = np.empty(0)
+            if values.size == n * k:
+                return values.reshape(n, k)
     try:
-        rows = [
-            line.replace(",", " ").split()
-            for line in raw.decode("ascii").splitlines()
-            if line.strip() and not line.lstrip().startswith("#")
-        ]
-        return np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)
+        return np.asarray(json.loads(raw.decode()), dtype=np.float64)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"points: not a JSON list of [x, y, z] points ({exc})") from exc
+
+
+def _read_xyz(raw: bytes) -> np.ndarray:
+    """Points of an XYZ text file (x y z, optionally more columns, spaces or commas; # starts
+    a comment), read by numpy's loadtxt (no Python object a value)."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # an empty file: no data
+            return np.loadtxt(
+                io.BytesIO(raw.replace(b",", b" ")), dtype=np.float64, comments="#", ndmin=2
+            )
     except (UnicodeDecodeError, ValueError) as exc:
         raise ValueError(
             "points: expected a PLY file, a JSON list [[x, y, z], ...] or XYZ text (x y z a line)"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
 from pathlib import Path
 
@@ -53,9 +54,35 @@ def test_ply_and_json_readers_roundtrip():
     assert np.allclose(read_points(P.tolist()), P)
     xyz = "# x y z\n" + "\n".join(",".join(f"{v:.6f}" for v in p) + " 255" for p in P) + "\n\n"
     assert np.allclose(read_points(xyz), P, atol=1e-5)  # XYZ text, extra columns dropped
-    for bad in (b"", b"\x93NUMPY\x01\x00", b"1 2 3\n4 5\n", b"[[1, 2, 3], [4, 5]]"):
+    bad_files = (
+        b"",
+        b"\x93NUMPY\x01\x00",
+        b"1 2 3\n4 5\n",
+        b"[[1, 2, 3], [4, 5]]",
+        b"[[1, 2, 3, 4], [5, 6]]",  # as many numbers as two points of 3, in other lists
+        b"[[1.2.3, 2, 3]]",
+        b"[[1 2, 3, 4]]",
+        b"[[1, 2, 3],]",
+        b"[[[1, 2, 3]]]",
+    )
+    for bad in bad_files:
         with pytest.raises(ValueError, match="points: "):
             read_points(bad)
+
+
+def test_json_points_read_as_json_loads_reads_them():
+    """The JSON list of points is read without json.loads where its brackets and commas
+    allow; the values are what json.loads gives, whatever the spacing and number forms."""
+    P = np.random.default_rng(5).normal(scale=[1.0, 1e-4, 1e4], size=(50, 3))
+    for text in (
+        json.dumps(P.tolist()),
+        json.dumps(P.tolist(), indent=2),
+        json.dumps(np.column_stack([P, np.ones(50)]).tolist()),  # a fourth value: dropped
+        "[" + ",".join(f"[{x:.6e}, {y:.3E}, {z:.1f}]" for x, y, z in P) + "]",
+    ):
+        want = np.asarray(json.loads(text), dtype=np.float64)[:, :3]
+        assert np.array_equal(read_points(text.encode()), want)
+    assert read_points(b"[[1, 2, 3], [NaN, 2, 3]]").tolist() == [[1.0, 2.0, 3.0]]
 
 
 def test_ransac_finds_table():

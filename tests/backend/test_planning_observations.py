@@ -257,7 +257,7 @@ def test_point_cloud_observation(stack):
 _PLY = "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
 BAD_PLYS = {  # malformed PLY files -> a word of the 422's message
     "no vertices in the body": (_PLY + "property float z\nend_header\n", "body holds 0"),
-    "short vertex lines": (_PLY + "property float z\nend_header\n0 0\n1 1\n", "vertex 0"),
+    "short vertex lines": (_PLY + "property float z\nend_header\n0 0\n1 1\n", "vertex line"),
     "a count that is no number": (_PLY.replace(" 2", " two") + "end_header\n", "element"),
     "a property without its name": (_PLY + "property float\nend_header\n", "property"),
     "an unknown type": (_PLY + "property half z\nend_header\n", "half"),

@@ -156,23 +156,20 @@ def _read_ply(raw: bytes) -> np.ndarray:
         raise ValueError("points: PLY vertices need x, y, z")
     ix = [names.index(k) for k in ("x", "y", "z")]
     body = raw[nl + 1 :]
-    if fmt == "ascii":
-        rows = [r.split() for r in body.decode("ascii", "replace").splitlines() if r.strip()][:n]
-        if len(rows) < n:
-            raise ValueError(
-                f"points: the PLY header says {n} vertices; the body holds {len(rows)}"
-            )
-        short = next((i for i, r in enumerate(rows) if len(r) < len(props)), None)
-        if short is not None:
-            raise ValueError(
-                f"points: PLY vertex {short} holds {len(rows[short])} values, not the "
-                f"{len(props)} of the header"
-            )
+    if fmt == "ascii":  # the vertex lines first; faces or other elements may follow
         try:
-            A = np.array([[float(r[i]) for i in ix] for r in rows], dtype=np.float64)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # no lines at all
+                A = np.loadtxt(
+                    io.BytesIO(body), dtype=np.float64, usecols=ix, max_rows=n, ndmin=2
+                ).reshape(-1, 3)
         except ValueError as exc:
-            raise ValueError(f"points: a PLY vertex is not numbers ({exc})") from exc
-        return A.reshape(n, 3)
+            raise ValueError(
+                f"points: a PLY vertex line is not {len(props)} numbers ({exc})"
+            ) from exc
+        if len(A) < n:
+            raise ValueError(f"points: the PLY header says {n} vertices; the body holds {len(A)}")
+        return A
     endian = "<" if fmt == "binary_little_endian" else ">"
     size = struct.calcsize(endian + "".join(p[1] for p in props))
     if len(body) < n * size:

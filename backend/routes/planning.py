@@ -81,11 +81,12 @@ def _mask(data: bytes) -> np.ndarray:
         check_image(data, max_pixels=40_000_000)
     except ImageRejected as exc:
         raise field_error("file", str(exc).removeprefix("file: ")) from exc
-    # as stored: an EXIF orientation is not applied (as for every image)
-    img = cv2.imdecode(
-        np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION
-    )
-    return cast(np.ndarray, img) > 0
+    # as stored (8 or 16 bits; an EXIF orientation is not applied, as for every image): a
+    # 16-bit mask of 1s was all 0 as 8-bit grey
+    img = cast(np.ndarray, cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED))
+    if img.ndim == 3:  # a colour mask: any colour channel non-zero; an alpha channel is not
+        img = img[..., :3].max(axis=2)
+    return img > 0
 
 
 @router.post("/planning/perceive")

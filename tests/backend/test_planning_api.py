@@ -242,6 +242,30 @@ def test_perceive_mask(stack):
     assert bad.status_code == 422 and "T_robot_camera" in bad.json()["detail"][0]["loc"]
 
 
+def test_a_mask_is_its_non_zero_pixels_at_any_depth(stack):
+    """The same rope as an 8-bit mask of 255s, a 16-bit mask of 1s (an instance-label PNG:
+    read as 8-bit grey it was all 0), an RGB mask of one dim channel and an RGBA mask on an
+    opaque black ground: the same perceived shape."""
+    png, intr, T, _ = _render_rope_mask()
+    on = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED) > 0
+    rgb = np.zeros((*on.shape, 3), np.uint8)
+    rgb[on, 0] = 1
+    rgba = np.dstack([rgb * 255, np.full(on.shape, 255, np.uint8)])
+    meta = {"intrinsics": intr, "T_robot_camera": T.tolist(), "table_z": 0.0}
+    shapes = []
+    for img in (on.astype(np.uint8) * 255, on.astype(np.uint16), rgb, rgba):
+        r = stack.client.post(
+            f"{API}/planning/perceive",
+            headers=stack.admin,
+            files={"file": ("m.png", cv2.imencode(".png", img)[1].tobytes(), "image/png")},
+            data={"meta": json.dumps(meta)},
+        )
+        assert r.status_code == 200, (img.dtype, img.shape, r.text)
+        shapes.append(np.array(r.json()["shape"]))
+    for s in shapes[1:]:
+        assert np.array_equal(s, shapes[0])
+
+
 @pytest.mark.parametrize("density", [0.3, 0.5])
 def test_a_noise_mask_is_a_422_at_once(stack, density):
     """Random pixels are no DLOs: a 422 saying why, in well under a second (the skeleton's

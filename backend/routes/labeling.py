@@ -4,10 +4,12 @@ resource (cameras, calibration, recordings, images, instances, annotations, mask
 from __future__ import annotations
 
 import json
+import os
+from collections.abc import Iterator
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Header, Query, UploadFile, status
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, Response, StreamingResponse
 
 from backend.auth import get_project_for
 from backend.deps import (
@@ -622,14 +624,24 @@ def export_coco(project_id: IdPath, session: SessionDep, principal: PrincipalDep
 def export_zip(
     project_id: IdPath, session: SessionDep, principal: PrincipalDep, settings: SettingsDep
 ) -> Response:
-    """Images plus annotations.json in one zip."""
-    data = export_svc.build_zip(
+    """Images plus annotations.json in one zip, sent from a temporary file in chunks."""
+    zipped = export_svc.write_zip(
         session, principal, project_id=project_id, images_dir=settings.images_dir
     )
-    return Response(
-        data,
+    size = os.fstat(zipped.fileno()).st_size
+
+    def chunks() -> Iterator[bytes]:
+        with zipped:
+            while block := zipped.read(1 << 20):
+                yield block
+
+    return StreamingResponse(
+        chunks(),
         media_type="application/zip",
-        headers={"Content-Disposition": f'attachment; filename="project_{project_id}.zip"'},
+        headers={
+            "Content-Disposition": f'attachment; filename="project_{project_id}.zip"',
+            "Content-Length": str(size),
+        },
     )
 
 

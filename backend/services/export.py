@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import io
+import tempfile
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -95,10 +95,12 @@ def build_coco(session: Session, principal: Principal, *, project_id: int) -> di
     return dataset
 
 
-def build_zip(
+def write_zip(
     session: Session, principal: Principal, *, project_id: int, images_dir: Path
-) -> bytes:
-    """A zip of images/ (as stored) and annotations.json (the COCO export)."""
+) -> BinaryIO:
+    """A zip of images/ (as stored) and annotations.json (the COCO export) in a temporary file
+    without a name (gone when it is closed, or when the process ends), returned open at its
+    start: the images go through one at a time, so a project larger than the memory exports."""
     import json
 
     dataset = build_coco(session, principal, project_id=project_id)
@@ -106,12 +108,17 @@ def build_zip(
         im.id: im
         for im in session.execute(select(Image).where(Image.project_id == project_id)).scalars()
     }
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
-        for entry in dataset["images"]:
-            im = images[entry["id"]]
-            name = f"images/{im.id:06d}_{Path(im.file_name).name}"
-            entry["file_name"] = name
-            zf.writestr(name, stored_bytes(images_dir, im), zipfile.ZIP_STORED)
-        zf.writestr("annotations.json", json.dumps(dataset))
-    return buf.getvalue()
+    out = tempfile.TemporaryFile(prefix="dlolab-export-", suffix=".zip")
+    try:
+        with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as zf:
+            for entry in dataset["images"]:
+                im = images[entry["id"]]
+                arc = f"images/{im.id:06d}_{Path(im.file_name).name}"
+                entry["file_name"] = arc
+                zf.writestr(arc, stored_bytes(images_dir, im), zipfile.ZIP_STORED)
+            zf.writestr("annotations.json", json.dumps(dataset))
+        out.seek(0)
+    except BaseException:
+        out.close()
+        raise
+    return out

@@ -187,7 +187,11 @@ def test_annotations_masks_and_human_edits(stack, consumer):
     assert a["dlolab_origin"] == "human" and a["dlolab_instance_id"] == ann_id
     assert a["area"] == int(mask_utils.area(a["segmentation"])) and 100 <= a["area"] <= 130
     # The zip export carries the image bytes and the same annotations.
-    z = zipfile.ZipFile(io.BytesIO(c.get(f"{API}/projects/{pid}/export/zip", headers=h).content))
+    r = c.get(f"{API}/projects/{pid}/export/zip", headers=h)
+    assert r.headers["content-type"] == "application/zip"
+    assert r.headers["content-disposition"] == f'attachment; filename="project_{pid}.zip"'
+    assert int(r.headers["content-length"]) == len(r.content)
+    z = zipfile.ZipFile(io.BytesIO(r.content))
     ann = json.loads(z.read("annotations.json"))
     assert len(ann["annotations"]) == 1 and z.read(ann["images"][0]["file_name"]) == _png(60, 80)
     # Bytes are served back as uploaded.

@@ -41,6 +41,9 @@ MAX_CROSSING_BRANCHES = 32
 # more separate pieces of line than this is not DLOs either (mBEST's masks: 5 at most): the
 # joining of their ends grows with the cube of their number
 MAX_LINE_PIECES = 200
+# the most foreground pixels thinned at full resolution; a mask of more is read coarser (a
+# 120 px hose across a 3840 x 2160 frame has 0.5 M; 18 M took the thinning 15 s)
+MAX_THINNED_PX = 4_000_000
 
 
 # ----------------------------------------------------------------------------- camera helpers
@@ -583,7 +586,26 @@ def extract_line_graphs(
 
 
 def _line_graphs_of_clean(m: np.ndarray, *, merge_widths: float = MERGE_WIDTHS) -> list[LineGraph]:
-    """`extract_line_graphs` of an (H, W) bool mask already cleaned of its specks."""
+    """`extract_line_graphs` of an (H, W) bool mask already cleaned of its specks; a mask of
+    more than MAX_THINNED_PX foreground pixels is read at 1/2, 1/4, ... of its resolution,
+    the first that holds at most that many (the thinning's time grows with them)."""
+    scale = 1
+    while np.count_nonzero(m) > MAX_THINNED_PX * scale * scale:
+        scale *= 2
+    if scale == 1:
+        return _line_graphs_at_scale(m, merge_widths=merge_widths)
+    H, W = m.shape
+    size = (-(-W // scale), -(-H // scale))
+    small = cv2.resize(m.view(np.uint8) * np.uint8(255), size, interpolation=cv2.INTER_AREA)
+    # a coarse pixel (i, j) covers fine pixels [i s, (i + 1) s): its centre is i s + (s - 1) / 2
+    return [
+        LineGraph(lg.dense_px * scale + (scale - 1) / 2.0, lg.width_px * scale)
+        for lg in _line_graphs_at_scale(small >= 128, merge_widths=merge_widths)
+    ]
+
+
+def _line_graphs_at_scale(m: np.ndarray, *, merge_widths: float) -> list[LineGraph]:
+    """The line graphs of an (H, W) bool mask cleaned of its specks, at its resolution."""
     dt = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 5)
     skel = zhang_suen_thinning(m)
     if not skel.any():

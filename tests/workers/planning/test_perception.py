@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 from models.polylines import resample_by_count
 from workers.labeling.geometry import Intrinsics
 from workers.labeling.projection import project_points
+from workers.planning import perception
 from workers.planning.perception import (
     extract_line_graphs,
     perceive_all,
@@ -119,6 +120,23 @@ def test_ordering_follows_previous():
     q = perceive_mask(mask, intrinsics=INTR, T_robot_camera=T)
     assert q.shape[0, 0] <= q.shape[-1, 0]
     assert np.allclose(p.shape[::-1], q.shape)
+
+
+@pytest.mark.parametrize("kind", ["arc", "s"])
+def test_a_mask_of_many_pixels_is_read_coarser_and_nearly_the_same(kind, monkeypatch):
+    """A mask of more foreground pixels than MAX_THINNED_PX is read at half resolution (or
+    coarser): the rope's nodes within 2 mm of those read at full resolution, the same
+    length to 1 %. (A limit of a few thousand pixels stands in for the 4 M of a real one.)"""
+    T = camera_pose()
+    mask = render_rope(rope_curve(kind), diameter=0.016, T=T)
+    full = perceive_mask(mask, intrinsics=INTR, T_robot_camera=T, table_z=0.0)
+    area = int(mask.sum())
+    for limit, scale in ((area // 3, 2), (area // 10, 4)):
+        monkeypatch.setattr(perception, "MAX_THINNED_PX", limit)
+        coarse = perceive_mask(mask, intrinsics=INTR, T_robot_camera=T, table_z=0.0)
+        assert np.linalg.norm(coarse.shape - full.shape, axis=1).mean() < 0.002, scale
+        assert coarse.length == pytest.approx(full.length, rel=0.01), scale
+        assert coarse.width_px == pytest.approx(full.width_px, abs=scale), scale
 
 
 def test_perceive_all_two_ropes_crossing():

@@ -25,6 +25,7 @@ def read_points(data: bytes | str | list) -> np.ndarray:
         P = np.asarray(data, dtype=np.float64)
     else:
         raw = data.encode() if isinstance(data, str) else bytes(data)
+        raw = raw.removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte order mark (Notepad's)
         if raw[:3] == b"ply":
             P = _read_ply(raw)
         elif raw.lstrip()[:1] in (b"[", b"{"):

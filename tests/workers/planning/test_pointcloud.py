@@ -54,6 +54,9 @@ def test_ply_and_json_readers_roundtrip():
     assert np.allclose(read_points(P.tolist()), P)
     xyz = "# x y z\n" + "\n".join(",".join(f"{v:.6f}" for v in p) + " 255" for p in P) + "\n\n"
     assert np.allclose(read_points(xyz), P, atol=1e-5)  # XYZ text, extra columns dropped
+    bom = b"\xef\xbb\xbf"  # a UTF-8 byte order mark, CRLF lines: a Windows editor's
+    assert np.allclose(read_points(bom + xyz.replace("\n", "\r\n").encode()), P, atol=1e-5)
+    assert np.allclose(read_points(bom + json.dumps(P.tolist()).encode()), P)
     bad_files = (
         b"",
         b"\x93NUMPY\x01\x00",

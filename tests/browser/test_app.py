@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -217,6 +218,11 @@ def test_annotate_label_and_overlay(  # noqa: PLR0915
         page.click("#export-coco")
     coco = json.loads(Path(dl.value.path()).read_text())
     assert len(coco["annotations"]) == 1 and coco["annotations"][0]["image_id"] == iid
+    with page.expect_download() as dl:  # the zip, streamed from its temporary file
+        page.click("#export-zip")
+    with zipfile.ZipFile(dl.value.path()) as zf:
+        assert json.loads(zf.read("annotations.json"))["annotations"] == coco["annotations"]
+        assert sum(n.startswith("images/") for n in zf.namelist()) == len(coco["images"])
 
     # The mask is drawn over the image.
     page.click(f"#image-grid .thumb[data-id='{iid}']")

@@ -66,11 +66,12 @@ def sniff_image(data: bytes) -> tuple[str, int, int]:
     raise ImageRejected("file: not a PNG or JPEG image")
 
 
-def check_image(data: bytes, *, max_pixels: int) -> tuple[str, int, int]:
-    """Validate bytes as a decodable PNG/JPEG of at most `max_pixels`; returns (type, w, h)."""
+def decode_checked(data: bytes, *, max_pixels: int) -> np.ndarray:
+    """Bytes validated as a PNG/JPEG of at most `max_pixels`, decoded as stored (8 or 16 bits,
+    its channels, no EXIF rotation): (H, W) or (H, W, C). ImageRejected naming what is wrong."""
     if not data:
         raise ImageRejected("file: empty")
-    media, w, h = sniff_image(data)
+    _, w, h = sniff_image(data)
     if w <= 0 or h <= 0:
         raise ImageRejected(f"file: bad image size {w}x{h}")
     if w * h > max_pixels:
@@ -83,7 +84,13 @@ def check_image(data: bytes, *, max_pixels: int) -> tuple[str, int, int]:
         raise ImageRejected("file: the image does not decode")
     if image.shape[1] != w or image.shape[0] != h:
         raise ImageRejected("file: header size and decoded size differ")
-    return media, w, h
+    return image
+
+
+def check_image(data: bytes, *, max_pixels: int) -> tuple[str, int, int]:
+    """Validate bytes as a decodable PNG/JPEG of at most `max_pixels`; returns (type, w, h)."""
+    image = decode_checked(data, max_pixels=max_pixels)
+    return sniff_image(data)[0], image.shape[1], image.shape[0]
 
 
 def decode_rgb(data: bytes) -> np.ndarray:

@@ -75,16 +75,16 @@ def _meta(meta: str) -> dict[str, Any]:
 
 
 def _mask(data: bytes) -> np.ndarray:
-    from backend.imaging import ImageRejected, check_image
+    """A mask PNG / JPEG, decoded once as stored (8 or 16 bits, no EXIF rotation, as for every
+    image) -> (H, W) bool: any colour channel non-zero (an alpha channel is not read; a 16-bit
+    mask of 1s was all 0 read as 8-bit grey); 422 naming `file`."""
+    from backend.imaging import ImageRejected, decode_checked
 
     try:
-        check_image(data, max_pixels=40_000_000)
+        img = decode_checked(data, max_pixels=40_000_000)
     except ImageRejected as exc:
         raise field_error("file", str(exc).removeprefix("file: ")) from exc
-    # as stored (8 or 16 bits; an EXIF orientation is not applied, as for every image): a
-    # 16-bit mask of 1s was all 0 as 8-bit grey
-    img = cast(np.ndarray, cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED))
-    if img.ndim == 3:  # a colour mask: any colour channel non-zero; an alpha channel is not
+    if img.ndim == 3:
         img = img[..., :3].max(axis=2)
     return img > 0
 

@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import struct
 import warnings
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -28,7 +29,7 @@ def read_points(data: bytes | str | list) -> np.ndarray:
         raw = raw.removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte order mark (Notepad's)
         if raw[:3] == b"ply":
             P = _read_ply(raw)
-        elif raw.lstrip()[:1] in (b"[", b"{"):
+        elif _first_byte(raw) in (b"[", b"{"):
             P = _read_json(raw)
         else:
             P = _read_xyz(raw)
@@ -39,6 +40,13 @@ def read_points(data: bytes | str | list) -> np.ndarray:
 
 
 _NUMBER_BYTES = b"0123456789.eE+- \t\r\n"
+_SPACE = re.compile(rb"\s*")
+
+
+def _first_byte(raw: bytes) -> bytes:
+    """The first byte that is not white space (b"" for none), without copying `raw`."""
+    k = cast(re.Match[bytes], _SPACE.match(raw)).end()
+    return raw[k : k + 1]
 
 
 def _read_json(raw: bytes) -> np.ndarray:

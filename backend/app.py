@@ -148,9 +148,8 @@ def create_app(settings: Settings, *, runtime: Runtime | None = None) -> FastAPI
         app.include_router(router, prefix=API_PREFIX)
     if FRONTEND_DIR.is_dir():
         app.mount("/", StaticFiles(directory=FRONTEND_DIR, html=True), name="frontend")
-    app.add_middleware(
-        RejectNul
-    )  # inside BodyLimit (added last: outermost), which caps what it reads
+    # inside BodyLimit (added last, so outermost), which caps what RejectNul reads
+    app.add_middleware(RejectNul)
     app.add_middleware(
         BodyLimit,
         max_upload_bytes=settings.max_upload_bytes,

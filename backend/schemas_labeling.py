@@ -21,6 +21,7 @@ from backend.schemas import (
     no_null_branches,
     not_null,
 )
+from workers.labeling.calibration import MIN_BOARD_CORNERS
 
 MAX_POINTS = 10_000  # points of one instance, annotation, polygon or click list
 MAX_VIEWS = 1_000  # calibration views (poses, boards) in one request
@@ -244,9 +245,10 @@ class BoardPhotos(BaseModel):
 
     model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
 
-    # OpenCV's corner detector needs 3 inner corners a side or more (2 raised a 500)
-    board_cols: int = Field(ge=3, le=100, description="inner corners along a row")
-    board_rows: int = Field(ge=3, le=100, description="inner corners along a column")
+    board_cols: int = Field(ge=MIN_BOARD_CORNERS, le=100, description="inner corners along a row")
+    board_rows: int = Field(
+        ge=MIN_BOARD_CORNERS, le=100, description="inner corners along a column"
+    )
     square_m: float = Field(gt=0, le=1, description="m")
     name: Name = "calibrated"
 

@@ -136,6 +136,9 @@ def calibrate_intrinsics(
     return IntrinsicsCalibration(intr, float(rms), poses)
 
 
+MIN_BOARD_CORNERS = 3  # inner corners a side OpenCV's chessboard detector needs at least
+
+
 def find_board_corners(gray: np.ndarray, board: BoardSpec) -> np.ndarray | None:
     """The board's inner corners in a photo, or None where no whole board is found.
 
@@ -144,8 +147,8 @@ def find_board_corners(gray: np.ndarray, board: BoardSpec) -> np.ndarray | None:
     corner, which calibration does not mind: the board pose turns with it)."""
     if gray.ndim != 2:
         raise ValueError(f"gray: expected an (H, W) image, got shape {gray.shape}")
-    if board.cols < 3 or board.rows < 3:  # OpenCV's detector refuses smaller grids
-        raise ValueError("board: finding corners needs cols, rows >= 3")
+    if min(board.cols, board.rows) < MIN_BOARD_CORNERS:  # the detector raises on smaller
+        raise ValueError(f"board: finding corners needs cols, rows >= {MIN_BOARD_CORNERS}")
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
     found, corners = cv2.findChessboardCorners(gray, (board.cols, board.rows), flags=flags)
     if not found or corners is None or len(corners) != board.cols * board.rows:

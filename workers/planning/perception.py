@@ -41,8 +41,8 @@ MAX_CROSSING_BRANCHES = 32
 # more separate pieces of line than this is not DLOs either (mBEST's masks: 5 at most): the
 # joining of their ends grows with the cube of their number
 MAX_LINE_PIECES = 200
-# the most foreground pixels thinned at full resolution; a mask of more is read coarser (a
-# 120 px hose across a 3840 x 2160 frame has 0.5 M; 18 M took the thinning 15 s)
+# the most foreground pixels thinned at full resolution (the thinning's time grows with them);
+# a mask of more is read coarser. Figures: docs/MEASUREMENTS.md, "2026-12-25, last"
 MAX_THINNED_PX = 4_000_000
 
 
